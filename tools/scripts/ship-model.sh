@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Ships a trained checkpoint as the model in model-weights/ and regenerates everything derived
 # from it: the float files, the quantized blob and its conversion report, the pinned descriptor
-# digests the tests check, the validation metrics for the model card, and the firmware table.
+# digests the tests check, the validation metrics (float and int8) for the model card, and, for
+# the model the binaries embed (autoscaler-x4-c32), the firmware table.
 #
 #   tools/scripts/ship-model.sh CHECKPOINT [NAME] [PYTHON]
 #     CHECKPOINT  a train.py checkpoint, e.g. tools/train/runs/x4-c32/checkpoint.pt
@@ -21,6 +22,7 @@ echo "==> export $ck -> $out.{safetensors,json}"
 echo "==> convert (calibration: tests/data/calibration; fidelity: tests/data/images)"
 cargo build --release -q -p autoscaler-tools --bin convert-weights
 cargo build --release -q -p autoscaler --example digest
+cargo build --release -q -p autoscaler-tools --bin autoscaler
 target/release/convert-weights --weights "$out.safetensors" --config "$out.json" \
     --calibration tests/data/calibration --eval-images tests/data/images \
     --output "$out.asq" --report "$out.report.json"
@@ -42,9 +44,11 @@ mv "$tmp" "$out.digests"
 trap - EXIT
 
 echo "==> validation metrics -> $out.eval.json"
-"$py" tools/train/eval.py --weights "$out.safetensors" --config "$out.json" --json "$out.eval.json"
+"$py" tools/train/eval.py --weights "$out.safetensors" --config "$out.json" --blob "$out.asq" \
+    --json "$out.eval.json"
 
-if [ -x tests/firmware/run.sh ]; then
+if [ "$name" = autoscaler-x4-c32 ] && [ -x tests/firmware/run.sh ]; then
+    cargo build --release -q -p autoscaler-tools --bin autoscaler  # re-embed the new blob
     echo "==> firmware table"
     tests/firmware/run.sh
 fi

@@ -82,8 +82,13 @@ VALIDATION_PHOTOS: List[Photo] = [
 ]
 
 # Share of training sources that are procedural textures rather than photos.
+# Bumped whenever a change alters the pairs a (seed, index) produces (train.py's pair cache).
+DATA_VERSION = 2
+
 PROCEDURAL_SHARE = 0.3
 DEAD_LEAVES_POOL = 48  # distinct procedural textures (cached), seeds 0..POOL-1
+# Validation textures come from seeds training never draws.
+VALIDATION_DEAD_LEAVES_SEEDS = range(10_000, 10_016)
 MIN_SOURCE_SIDE = 512  # small photos are upsampled so every view fits inside the source
 
 
@@ -146,7 +151,7 @@ def dead_leaves(seed: int, size: int = 512) -> np.ndarray:
     return img
 
 
-@functools.lru_cache(maxsize=DEAD_LEAVES_POOL)
+@functools.lru_cache(maxsize=DEAD_LEAVES_POOL + len(VALIDATION_DEAD_LEAVES_SEEDS))
 def _dead_leaves_cached(seed: int) -> np.ndarray:
     return dead_leaves(seed)
 
@@ -158,6 +163,9 @@ def pick_source(rng: np.random.Generator, split: str) -> Tuple[str, np.ndarray]:
             return f"dead_leaves:{s}", _dead_leaves_cached(s)
         p = TRAIN_PHOTOS[int(rng.integers(len(TRAIN_PHOTOS)))]
     elif split == "val":
+        if rng.uniform() < PROCEDURAL_SHARE:
+            s = VALIDATION_DEAD_LEAVES_SEEDS[int(rng.integers(len(VALIDATION_DEAD_LEAVES_SEEDS)))]
+            return f"dead_leaves:{s}", _dead_leaves_cached(s)
         p = VALIDATION_PHOTOS[int(rng.integers(len(VALIDATION_PHOTOS)))]
     else:
         raise ValueError(f"unknown split {split!r}")
@@ -232,6 +240,9 @@ class PairOptions:
     occluders: bool = True
     # Probability that the two views differ in scale by 2× to 3× (else within ±√2×).
     large_scale_share: float = 0.4
+    # Source pixels per view pixel of the less zoomed-out view (log-uniform). Below ~1 a 96 px
+    # view of a 512 px photo shows a few flat square centimetres: nothing can match there.
+    view_scale: Tuple[float, float] = (1.0, 2.2)
     max_occluders: int = 3
 
 
@@ -343,7 +354,7 @@ def make_pair(rng: np.random.Generator, split: str = "train", options: Optional[
             ratio = np.exp(rng.uniform(-0.5 * np.log(2.0), 0.5 * np.log(2.0)))
         if rng.uniform() < 0.5:
             ratio = 1.0 / ratio
-        s_small = np.exp(rng.uniform(np.log(0.6), np.log(1.5)))
+        s_small = np.exp(rng.uniform(np.log(o.view_scale[0]), np.log(o.view_scale[1])))
         s1 = s_small if ratio >= 1 else s_small / ratio
         s2 = s1 * ratio
         a1 = _random_view_params(rng, size, src.shape, s1)

@@ -3,14 +3,16 @@
     python tools/train/eval.py --checkpoint tools/train/runs/x4-c32/checkpoint.pt [--json OUT]
     python tools/train/eval.py --weights M.safetensors --config M.json
     python tools/train/eval.py --baselines-only
+    python tools/train/eval.py --weights M.safetensors --config M.json --blob M.asq   # + the int8 engine
 
 Two numbers per method (protocol.py):
 - ``top1_201``: the GT among the paper's 201 candidates (GT + 200 negatives drawn in the ±radius
   window), the same sampling as training, fixed seed;
 - ``top1_window``: the best of every pixel of the ±radius window (radius 32) is the GT.
-Methods: the model (float, eval mode), NCC of 9×9 luma patches, and skimage DAISY (luma,
-radius 15, 3 rings, 8 histograms, 8 orientations, L2-normalised) — all on the same pairs, the same
-source pixels and the same candidates.
+Methods: the model (float, eval mode; any Table 1 model for ``--checkpoint``), the int8 engine
+on a quantized blob (``--blob``, through the ``autoscaler`` CLI: engine_eval.py), NCC of 9×9 luma
+patches, and skimage DAISY (luma, radius 15, 3 rings, 8 histograms, 8 orientations,
+L2-normalised) — all on the same pairs, the same source pixels and the same candidates.
 """
 
 from __future__ import annotations
@@ -85,6 +87,8 @@ def main(argv=None) -> int:
     src.add_argument("--weights", help="exported NAME.safetensors (needs --config)")
     src.add_argument("--baselines-only", action="store_true")
     ap.add_argument("--config")
+    ap.add_argument("--blob", help="also evaluate this quantized blob (.asq) on the int8 engine")
+    ap.add_argument("--cli", help="the autoscaler binary for --blob (default target/release/autoscaler)")
     ap.add_argument("--no-baselines", action="store_true")
     ap.add_argument("--pairs", type=int, default=48)
     ap.add_argument("--crop", type=int, default=96)
@@ -101,14 +105,12 @@ def main(argv=None) -> int:
     if args.checkpoint or args.weights:
         import torch
 
-        from model import describe_u8, load_model
+        import baselines
+        from model import load_model
 
         torch.set_num_threads(args.threads)
         if args.checkpoint:
-            from export import load_checkpoint_model
-
-            model = load_checkpoint_model(args.checkpoint)
-            it = torch.load(args.checkpoint, map_location="cpu", weights_only=False)["iteration"]
+            model, it = baselines.load_checkpoint(args.checkpoint)
             label = f"model@{it}"
         else:
             if not args.config:
@@ -116,9 +118,13 @@ def main(argv=None) -> int:
             model = load_model(args.weights, args.config)
             label = "model"
         model.eval()
-        methods[label] = lambda im: describe_u8(model, im)[0].numpy()
-    elif not args.baselines_only:
-        ap.error("give --checkpoint, --weights or --baselines-only")
+        methods[label] = lambda im: baselines.describe(model, im)
+    elif not args.baselines_only and not args.blob:
+        ap.error("give --checkpoint, --weights, --blob or --baselines-only")
+    if args.blob:
+        from engine_eval import DEFAULT_CLI, engine_describer
+
+        methods["int8"] = engine_describer(args.blob, args.cli or DEFAULT_CLI)
     if not args.no_baselines:
         methods["ncc9x9"] = ncc_descriptors
         methods["daisy"] = daisy_descriptors
@@ -133,8 +139,11 @@ def main(argv=None) -> int:
         "radius": args.radius,
         "seed": args.seed,
         "validation_photos": [p.name for p in data.VALIDATION_PHOTOS],
+        "validation_textures": [f"dead_leaves:{k}" for k in data.VALIDATION_DEAD_LEAVES_SEEDS],
+        "data_version": data.DATA_VERSION,
     }
-    print(f"validation: {args.pairs} pairs of {args.crop}x{args.crop} from {meta['validation_photos']}, "
+    print(f"validation: {args.pairs} pairs of {args.crop}x{args.crop} from {meta['validation_photos']} "
+          f"and {len(meta['validation_textures'])} dead-leaves textures, "
           f"radius {args.radius}, {args.negatives} negatives, seed {args.seed}")
     print(f"{'method':<16} {'top1_201':>9} {'top1_window':>12} {'points':>7}")
     for name, r in res.items():

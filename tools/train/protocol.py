@@ -25,12 +25,21 @@ def round_half_up(x: np.ndarray) -> np.ndarray:
     return np.floor(x + 0.5).astype(np.int64)
 
 
-def sample_sources(rng: np.random.Generator, valid: np.ndarray, n: int) -> np.ndarray:
-    """Up to ``n`` distinct source pixels ``[P, 2]`` (x, y) among ``valid``."""
+def sample_sources(rng: np.random.Generator, valid: np.ndarray, n: int, weight=None) -> np.ndarray:
+    """Up to ``n`` distinct source pixels ``[P, 2]`` (x, y) among ``valid``, uniformly or with
+    probability proportional to ``weight`` (``[H, W]``, non-negative)."""
     ys, xs = np.nonzero(valid)
     if len(xs) == 0:
         return np.zeros((0, 2), np.int64)
-    idx = rng.choice(len(xs), size=min(n, len(xs)), replace=False)
+    p = None
+    if weight is not None:
+        w = weight[ys, xs].astype(np.float64)
+        k = min(n, len(xs), int(np.count_nonzero(w)))
+        if k == 0:
+            return np.zeros((0, 2), np.int64)
+        p = w / w.sum()
+        n = k
+    idx = rng.choice(len(xs), size=min(n, len(xs)), replace=False, p=p)
     return np.stack([xs[idx], ys[idx]], axis=1).astype(np.int64)
 
 
@@ -75,11 +84,26 @@ def sample_candidates(
     return cand
 
 
-def pair_protocol(rng: np.random.Generator, pair: dict, n_points: int, n_neg: int, radius: int):
+def texture_weight(image_u8: np.ndarray, floor: float = 0.1) -> np.ndarray:
+    """Per-pixel sampling weight for training sources: local luma gradient energy (Gaussian
+    window, σ 2 px) normalised by its median, clipped to [floor, 1]. Flat pixels carry no
+    correspondence signal; sampling them less spends the loss on pixels that can be learned."""
+    from scipy import ndimage
+
+    g = image_u8.astype(np.float64)
+    if g.ndim == 3:
+        g = g @ np.array([0.299, 0.587, 0.114])
+    e = ndimage.gaussian_filter(ndimage.sobel(g, 0) ** 2 + ndimage.sobel(g, 1) ** 2, 2.0)
+    e = np.sqrt(e)
+    return np.clip(e / max(float(np.median(e)), 1e-6), floor, 1.0)
+
+
+def pair_protocol(rng: np.random.Generator, pair: dict, n_points: int, n_neg: int, radius: int, weight=None):
     """Source pixels, rounded GT and candidates for one pair. Sources whose rounded GT falls
-    outside image 2 (possible only at the very border) are dropped."""
+    outside image 2 (possible only at the very border) are dropped. ``weight``: optional source
+    sampling weight (training only; evaluation samples valid pixels uniformly)."""
     h, w = pair["valid"].shape
-    src = sample_sources(rng, pair["valid"], n_points)
+    src = sample_sources(rng, pair["valid"], n_points, weight)
     gt = gt_targets(pair["flow"], src)
     keep = (gt[:, 0] >= 0) & (gt[:, 0] < w) & (gt[:, 1] >= 0) & (gt[:, 1] < h)
     src, gt = src[keep], gt[keep]

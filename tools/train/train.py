@@ -37,19 +37,46 @@ import protocol  # noqa: E402
 PREFETCH = 3
 
 
+CACHED_KEYS = ("image1", "image2", "flow", "valid")
+
+
+def load_train_pair(seed, index, crop, cache_dir):
+    """``data.train_pair``, through an optional on-disk cache shared by concurrent runs (a pair is
+    a pure function of (data version, seed, index, crop), so the cache changes nothing)."""
+    if not cache_dir:
+        return data.train_pair(seed, index, data.PairOptions(size=crop))
+    path = os.path.join(cache_dir, f"v{data.DATA_VERSION}-s{seed}-c{crop}-{index}.npz")
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in CACHED_KEYS}
+    except (OSError, ValueError, KeyError):
+        pass
+    p = data.train_pair(seed, index, data.PairOptions(size=crop))
+    os.makedirs(cache_dir, exist_ok=True)
+    tmp = f"{path}.{os.getpid()}.tmp.npz"
+    np.savez(tmp, **{k: p[k] for k in CACHED_KEYS})
+    os.replace(tmp, path)
+    return p
+
+
 def make_batch(args_tuple):
     """Pairs and protocol samples for one iteration (runs in the data worker; numpy only)."""
-    seed, it, pairs, crop, points, negatives, radius, gray = args_tuple
-    opts = data.PairOptions(size=crop)
+    seed, it, pairs, crop, points, negatives, radius, gray, textured, cache_dir, daisy_radii = args_tuple
     out = []
     for b in range(pairs):
-        p = data.train_pair(seed, it * pairs + b, opts)
+        p = load_train_pair(seed, it * pairs + b, crop, cache_dir)
         rng = np.random.default_rng([seed, it, b, 99])
-        src, gt, cand = protocol.pair_protocol(rng, p, points, negatives, radius)
+        weight = protocol.texture_weight(p["image1"]) if textured else None
+        src, gt, cand = protocol.pair_protocol(rng, p, points, negatives, radius, weight)
         i1, i2 = p["image1"], p["image2"]
         if gray:
             i1, i2 = data.luma(i1)[..., None], data.luma(i2)[..., None]
-        out.append((i1, i2, src, cand))
+        extra = None
+        if daisy_radii:
+            import baselines
+
+            extra = tuple(baselines.daisy_stack(im, daisy_radii).astype(np.float16) for im in (p["image1"], p["image2"]))
+        out.append((i1, i2, src, cand, extra))
     return it, out
 
 
@@ -89,7 +116,7 @@ def validate(model, pairs, gray, points=300, negatives=200, radius=32, seed=1):
     """Top-1 on the 201-candidate and the full-window protocols (model in eval mode)."""
     import torch
 
-    from model import describe_u8
+    import baselines
 
     was_training = model.training
     model.eval()
@@ -99,8 +126,8 @@ def validate(model, pairs, gray, points=300, negatives=200, radius=32, seed=1):
             rng = np.random.default_rng([seed, i])
             src, gt, cand = protocol.pair_protocol(rng, p, points, negatives, radius)
             i1, i2 = p["image1"], p["image2"]
-            d1 = describe_u8(model, i1)[0].numpy()
-            d2 = describe_u8(model, i2)[0].numpy()
+            d1 = baselines.describe(model, i1)
+            d2 = baselines.describe(model, i2)
             hits_c.append(protocol.top1_candidates(d1, d2, src, cand))
             hits_w.append(protocol.top1_window(d1, d2, src, gt, radius))
     model.train(was_training)
@@ -131,6 +158,10 @@ def main(argv=None) -> int:
     ap.add_argument("--negatives", type=int, default=200)
     ap.add_argument("--radius", type=int, default=32, help="negatives within ±radius of the GT")
     ap.add_argument("--lr", type=float, default=0.002)
+    ap.add_argument("--data-cache", default="", help="directory caching training pairs across runs (optional)")
+    ap.add_argument("--lr-drops", type=int, default=2, help="lr ÷5 this many times, evenly over --iterations")
+    ap.add_argument("--optimizer", choices=["sgd", "adam"], default="sgd")
+    ap.add_argument("--textured", action="store_true", help="sample training sources by texture (protocol.texture_weight)")
     ap.add_argument("--momentum", type=float, default=0.9)
     ap.add_argument("--weight-decay", type=float, default=1e-4)
     ap.add_argument("--loss-reduction", choices=["sum", "mean"], default="mean",
@@ -151,7 +182,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from model import AutoScaler, ModelConfig
+    import baselines
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -159,11 +190,13 @@ def main(argv=None) -> int:
     ck_path = os.path.join(args.run_dir, "checkpoint.pt")
     log_path = os.path.join(args.run_dir, "log.jsonl")
 
-    cfg = ModelConfig.load(args.config)
-    model = AutoScaler(cfg)
-    opt = torch.optim.SGD(
-        model.parameters(), lr=args.lr, momentum=args.momentum, nesterov=True, weight_decay=args.weight_decay
-    )
+    model, cfg = baselines.build(baselines.load_config(args.config))
+    if args.optimizer == "sgd":
+        opt = torch.optim.SGD(
+            model.parameters(), lr=args.lr, momentum=args.momentum, nesterov=True, weight_decay=args.weight_decay
+        )
+    else:
+        opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     start, elapsed = 0, 0.0
     if args.resume and os.path.exists(ck_path):
         ck = torch.load(ck_path, map_location="cpu", weights_only=False)
@@ -207,7 +240,8 @@ def main(argv=None) -> int:
             atomic_torch_save(ck, os.path.join(args.run_dir, f"checkpoint-{it}.pt"))
 
     def job(it):
-        return (args.seed, it, args.pairs, args.crop, args.points, args.negatives, args.radius, gray)
+        return (args.seed, it, args.pairs, args.crop, args.points, args.negatives, args.radius, gray, args.textured, args.data_cache,
+                tuple(cfg.daisy_radii) if getattr(model, "needs_daisy", False) else ())
 
     ctx = mp.get_context("fork")
     model.train()
@@ -223,14 +257,17 @@ def main(argv=None) -> int:
                 pending.append(pool.apply_async(make_batch, (job(next_it),)))
                 next_it += 1
             t0 = time.time()
-            lr = lr_at(it, args.lr, args.iterations)
+            lr = lr_at(it, args.lr, args.iterations, drops=args.lr_drops)
             for g in opt.param_groups:
                 g["lr"] = lr
             i1 = to_tensor_u8([b[0] for b in batch])
             i2 = to_tensor_u8([b[1] for b in batch])
             from model import normalize
 
-            d, _ = model(normalize(torch.cat([i1, i2])))
+            daisy = None
+            if getattr(model, "needs_daisy", False):
+                daisy = baselines.daisy_tensor([b[4][0] for b in batch] + [b[4][1] for b in batch])
+            d, _ = model(normalize(torch.cat([i1, i2])), daisy) if daisy is not None else model(normalize(torch.cat([i1, i2])))
             d1, d2 = d[: len(batch)], d[len(batch) :]
             loss, acc = siamese_loss(d1, d2, [b[2] for b in batch], [b[3] for b in batch], args.loss_reduction)
             n_pts = sum(len(b[2]) for b in batch)

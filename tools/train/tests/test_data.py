@@ -118,7 +118,8 @@ def test_validation_uses_only_validation_photos():
     assert not train_names & val_names
     assert "stereo_motorcycle" not in train_names | val_names
     pairs = validation_pairs(3, PairOptions(size=32))
-    assert all(p["source"] in val_names for p in pairs)
+    val_textures = {f"dead_leaves:{k}" for k in data.VALIDATION_DEAD_LEAVES_SEEDS}
+    assert all(p["source"] in val_names | val_textures for p in pairs)
     again = validation_pairs(3, PairOptions(size=32))
     assert all(np.array_equal(x["image1"], y["image1"]) for x, y in zip(pairs, again))
 
@@ -129,3 +130,22 @@ def test_output_types():
     assert p["image2"].dtype == np.uint8
     assert p["flow"].dtype == np.float32 and p["flow"].shape == (40, 40, 2)
     assert p["valid"].dtype == np.bool_
+
+
+def test_validation_textures_are_never_training_textures():
+    assert min(data.VALIDATION_DEAD_LEAVES_SEEDS) >= data.DEAD_LEAVES_POOL
+    rng = np.random.default_rng(3)
+    train_sources = {data.pick_source(rng, "train")[0] for _ in range(400)}
+    val_sources = {data.pick_source(rng, "val")[0] for _ in range(400)}
+    assert any(s.startswith("dead_leaves:") for s in val_sources)
+    assert not train_sources & val_sources
+
+
+def test_view_scale_sets_how_much_of_the_source_a_view_shows():
+    # Same draws, views twice as zoomed out: the background maps twice as many source pixels.
+    near = data.make_pair(np.random.default_rng(11), "train", PairOptions(size=48, view_scale=(1.0, 1.0),
+                                                                       photometric=False, occluders=False))
+    far = data.make_pair(np.random.default_rng(11), "train", PairOptions(size=48, view_scale=(2.0, 2.0),
+                                                                      photometric=False, occluders=False))
+    assert near["source"] == far["source"]
+    assert not np.array_equal(near["image1"], far["image1"])

@@ -46,3 +46,24 @@ def test_top1_protocols_on_known_descriptors():
 
 def test_rounding_half_up():
     assert protocol.round_half_up(np.array([0.5, 1.49, -0.5, 2.5])).tolist() == [1, 1, 0, 3]
+
+
+def test_weighted_sources_avoid_zero_weight_pixels():
+    rng = np.random.default_rng(0)
+    valid = np.ones((20, 30), bool)
+    weight = np.zeros((20, 30))
+    weight[5:10, 7:12] = 1.0  # 25 pixels
+    src = protocol.sample_sources(rng, valid, 100, weight)
+    assert len(src) == 25 and len({tuple(p) for p in src}) == 25
+    assert ((src[:, 0] >= 7) & (src[:, 0] < 12) & (src[:, 1] >= 5) & (src[:, 1] < 10)).all()
+    assert len(protocol.sample_sources(rng, valid, 10, np.zeros((20, 30)))) == 0
+
+
+def test_texture_weight_is_floor_on_flat_and_one_on_edges():
+    flat = np.full((32, 32, 3), 120, np.uint8)
+    assert np.allclose(protocol.texture_weight(flat), 0.1)
+    step = np.zeros((32, 32), np.uint8)
+    step[:, 16:] = 200
+    w = protocol.texture_weight(step)
+    assert w[:, 14:18].min() == 1.0
+    assert w.min() >= 0.1 and w.max() <= 1.0

@@ -47,3 +47,29 @@ def test_lr_schedule_divides_by_five_at_thirds():
     assert train.lr_at(1999, 0.002, 6000) == 0.002
     assert abs(train.lr_at(2000, 0.002, 6000) - 0.0004) < 1e-12
     assert abs(train.lr_at(5999, 0.002, 6000) - 0.00008) < 1e-12
+
+
+@pytest.mark.parametrize("config", ["cnn31-c32.json", "daisy-attention-c32.json"])
+def test_table1_baselines_train_and_describe(tmp_path, config):
+    import baselines
+    import numpy as np
+
+    cfg = os.path.join(os.path.dirname(__file__), "..", "configs", config)
+    argv = ["--config", cfg, "--run-dir", str(tmp_path / "run"), "--iterations", "2", "--crop", "32",
+            "--points", "30", "--negatives", "20", "--radius", "8", "--val-every", "2", "--val-pairs", "1",
+            "--optimizer", "adam", "--lr", "0.001", "--textured", "--data-cache", str(tmp_path / "cache")]
+    assert train.main(argv) == 0
+    model, it = baselines.load_checkpoint(str(tmp_path / "run" / "checkpoint.pt"))
+    assert it == 2
+    d = baselines.describe(model, np.zeros((24, 20, 3), np.uint8))
+    assert d.shape[:2] == (24, 20)
+
+
+def test_pair_cache_changes_nothing(tmp_path):
+    import numpy as np
+
+    direct = train.load_train_pair(0, 5, 32, "")
+    first = train.load_train_pair(0, 5, 32, str(tmp_path))
+    cached = train.load_train_pair(0, 5, 32, str(tmp_path))
+    for k in train.CACHED_KEYS:
+        assert np.array_equal(direct[k], first[k]) and np.array_equal(direct[k], cached[k])
