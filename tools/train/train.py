@@ -6,8 +6,11 @@
 Loss (PAPER.md "Training", protocol.py): per sampled source pixel with valid GT, the 201
 candidates are the rounded GT pixel + 200 negatives drawn in the ±radius window around it;
 softmax cross-entropy over the inner products, GT as the class; no attention supervision.
-SGD, Nesterov momentum 0.9, lr 0.002 divided by 5 at 1/3 and 2/3 of the budget (the paper's
-"/5 every 50K" scaled to our budget), weight decay 1e-4.
+Defaults are the paper's recipe: SGD, Nesterov momentum 0.9, lr 0.002 divided by 5 at 1/3 and
+2/3 of the budget (the paper's "/5 every 50K" scaled to our budget), weight decay 1e-4, uniform
+source pixels. The shipped models use ``--optimizer adam --lr 0.001 --textured`` and their own
+``--lr-drops`` (tools/train/README.md has the measurements behind that choice). ``--config`` may
+also name a Table 1 baseline (baselines.py).
 
 The run directory gets ``checkpoint.pt`` (latest, written atomically every
 ``--checkpoint-every`` iterations), ``checkpoint-{N}.pt`` every ``--keep-every`` iterations and
