@@ -19,8 +19,9 @@ iteration, 1000 textured source pixels per pair) for the same number of iteratio
 
 The x4 run's schedule keeps the learning rate constant up to its first drop (half of its longer
 budget), so its checkpoint at ITERATION saw exactly what a run stopped there would have: the rows
-differ only in architecture. For the AutoScaler rows the checkpoint is also exported, converted
-with ``convert-weights`` (the shipped calibration crops) and evaluated on the int8 engine.
+differ only in architecture. For the rows the engine runs (Single, Concat x2, AutoScaler x2 and
+x4: every variant FORMAT.md describes) the checkpoint is also exported, converted with
+``convert-weights`` (the shipped calibration crops) and evaluated on the int8 engine.
 Both protocols of eval.py / protocol.py, same pairs, pixels and candidates for every row.
 """
 
@@ -51,7 +52,7 @@ ROWS = [
     ("AutoScaler x2", "table1-x2-c32"),
     ("AutoScaler x4", "x4-c32"),
 ]
-INT8_ROWS = ("Single", "AutoScaler x2", "AutoScaler x4")
+INT8_ROWS = ("Single", "Concat x2", "AutoScaler x2", "AutoScaler x4")
 PAPER_SINTEL = {
     "Daisy concat": 56.79, "Daisy attention": 78.30, "CNN-31x31": 86.02, "Single": 86.95,
     "Concat x2": 87.65, "AutoScaler x2": 89.12, "AutoScaler x4": 91.84,
@@ -83,6 +84,7 @@ def main(argv=None) -> int:
     ap.add_argument("--radius", type=int, default=32)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-int8", action="store_true")
+    ap.add_argument("--only", help="comma-separated row names (a partial table: no --markdown)")
     ap.add_argument("--cli", default=DEFAULT_CLI)
     ap.add_argument("--convert", default=DEFAULT_CONVERT)
     ap.add_argument("--json", help="write the results here")
@@ -94,7 +96,12 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     methods, meta_rows = {}, {}
     work = tempfile.TemporaryDirectory()
+    only = set(args.only.split(",")) if args.only else None
+    if only and args.markdown:
+        ap.error("--markdown needs every row")
     for row, run in ROWS:
+        if only and row not in only:
+            continue
         if run is None:
             methods[row] = baselines.daisy_concat
             meta_rows[row] = {"checkpoint": None}
@@ -139,7 +146,7 @@ def write_markdown(path: str, res: dict, meta: dict) -> None:
         f"Validation: {meta['pairs']} pairs, {meta['points_per_pair']} source pixels each, "
         f"radius {meta['radius']}; every learned row after {meta['iteration']} iterations.",
         "",
-        "| row | top-1, 201 candidates (float) | top-1, ±32 window (float) | int8 engine: 201 / window | paper, Sintel top-1 |",
+        "| row | top-1 %, 201 candidates (float) | top-1 %, ±32 window (float) | int8 engine %: 201 / window | paper, Sintel top-1 % |",
         "|---|---:|---:|---:|---:|",
     ]
     for row, _ in ROWS:
