@@ -137,8 +137,9 @@ def validate(model, pairs, gray, points=300, negatives=200, radius=32, seed=1):
     return float(np.concatenate(hits_c).mean()), float(np.concatenate(hits_w).mean())
 
 
-def lr_at(it, base, iterations, drops=2, factor=0.2):
-    step = math.ceil(iterations / (drops + 1))
+def lr_at(it, base, iterations, drops=2, factor=0.2, step=0):
+    """``base`` ÷5 ``drops`` times: every ``step`` iterations, or evenly over ``iterations``."""
+    step = step or math.ceil(iterations / (drops + 1))
     return base * factor ** min(drops, it // step)
 
 
@@ -163,6 +164,7 @@ def main(argv=None) -> int:
     ap.add_argument("--lr", type=float, default=0.002)
     ap.add_argument("--data-cache", default="", help="directory caching training pairs across runs (optional)")
     ap.add_argument("--lr-drops", type=int, default=2, help="lr ÷5 this many times, evenly over --iterations")
+    ap.add_argument("--lr-step", type=int, default=0, help="drop every this many iterations instead (0: evenly)")
     ap.add_argument("--optimizer", choices=["sgd", "adam"], default="sgd")
     ap.add_argument("--textured", action="store_true", help="sample training sources by texture (protocol.texture_weight)")
     ap.add_argument("--momentum", type=float, default=0.9)
@@ -260,7 +262,7 @@ def main(argv=None) -> int:
                 pending.append(pool.apply_async(make_batch, (job(next_it),)))
                 next_it += 1
             t0 = time.time()
-            lr = lr_at(it, args.lr, args.iterations, drops=args.lr_drops)
+            lr = lr_at(it, args.lr, args.iterations, drops=args.lr_drops, step=args.lr_step)
             for g in opt.param_groups:
                 g["lr"] = lr
             i1 = to_tensor_u8([b[0] for b in batch])

@@ -49,6 +49,13 @@ def test_lr_schedule_divides_by_five_at_thirds():
     assert abs(train.lr_at(5999, 0.002, 6000) - 0.00008) < 1e-12
 
 
+def test_lr_step_fixes_the_drop_whatever_the_budget():
+    for iterations in (2400, 3000, 9000):
+        assert train.lr_at(1199, 0.001, iterations, drops=1, step=1200) == 0.001
+        assert abs(train.lr_at(1200, 0.001, iterations, drops=1, step=1200) - 0.0002) < 1e-15
+        assert abs(train.lr_at(8999, 0.001, iterations, drops=1, step=1200) - 0.0002) < 1e-15
+
+
 @pytest.mark.parametrize("config", ["cnn31-c32.json", "daisy-attention-c32.json"])
 def test_table1_baselines_train_and_describe(tmp_path, config):
     import baselines
