@@ -3,12 +3,12 @@
 //! for every pixel of a grid in the left view, does the best inner product over the ±R window of
 //! the right view land on the same pixel with int8 descriptors as with float ones?
 //!
-//! Measured on the shipped interim x4-c32 (iteration 1000) with
+//! Measured on the shipped x4-c32 (iteration 2000) with
 //! `cargo test --release -p autoscaler-tools --test shipped_int8_vs_float -- --nocapture`:
-//! mean cosine 0.9999 (left) / 0.9999 (right); dense top-1 agreement over 4 800 points
-//! (R = 16) 70.4 % exact, 84.3 % within 1 px. The disagreements sit where the undertrained
-//! model's scores are nearly flat over the window, so a one-LSB change moves the arg-max. The
-//! bounds below are the cosine target and a margin under the measured agreement.
+//! mean cosine 0.9997 (left) / 0.9997 (right); dense top-1 agreement over 4 800 points
+//! (R = 16) 90.9 % exact, 97.9 % within 1 px (the iteration-1000 model of the first session,
+//! with flatter scores, agreed on 70.4 % / 84.3 %: a one-LSB change moves a flat arg-max). The
+//! //! bounds below are the cosine target and a margin under the measured agreement.
 
 use std::path::{Path, PathBuf};
 
@@ -137,9 +137,9 @@ fn shipped_int8_descriptors_track_the_float_model() {
         points.len()
     );
     assert!(cos_l >= 0.98 && cos_r >= 0.98, "cosine {cos_l} / {cos_r}");
-    assert!(agreement >= 0.65, "dense top-1 agreement {agreement}");
+    assert!(agreement >= 0.85, "dense top-1 agreement {agreement}");
     assert!(
-        agreement_1px >= 0.8,
+        agreement_1px >= 0.95,
         "dense top-1 agreement within 1 px {agreement_1px}"
     );
 }

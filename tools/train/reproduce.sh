@@ -13,6 +13,6 @@ mkdir -p "$RUN"
 RESUME=""
 [ -f "$RUN/checkpoint.pt" ] && RESUME="--resume"
 nice -n 10 "$PY" tools/train/train.py --config tools/train/configs/x4-c32.json \
-    --run-dir "$RUN" --iterations 2500 --lr-drops 1 --lr-step 1200 --optimizer adam --lr 0.001 \
+    --run-dir "$RUN" --iterations 2000 --lr-drops 1 --lr-step 1200 --optimizer adam --lr 0.001 \
     --textured --data-cache tools/train/runs/cache --keep-every 500 --val-every 500 --seed 0 $RESUME
 tools/scripts/ship-model.sh "$RUN/checkpoint.pt" autoscaler-x4-c32 "$PY"

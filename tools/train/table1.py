@@ -85,6 +85,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-int8", action="store_true")
     ap.add_argument("--only", help="comma-separated row names (a partial table: no --markdown)")
+    ap.add_argument("--reuse", help="results JSON of an earlier run with the same settings: its rows are kept, not recomputed")
     ap.add_argument("--cli", default=DEFAULT_CLI)
     ap.add_argument("--convert", default=DEFAULT_CONVERT)
     ap.add_argument("--json", help="write the results here")
@@ -99,8 +100,20 @@ def main(argv=None) -> int:
     only = set(args.only.split(",")) if args.only else None
     if only and args.markdown:
         ap.error("--markdown needs every row")
+    settings = {"iteration": args.iteration, "pairs": args.pairs, "points_per_pair": args.points,
+                "radius": args.radius, "seed": args.seed}
+    reused, reused_rows = {}, {}
+    if args.reuse and os.path.exists(args.reuse):
+        with open(args.reuse) as f:
+            old = json.load(f)
+        if {k: old["meta"].get(k) for k in settings} != settings:
+            raise SystemExit(f"{args.reuse}: other settings than this run's ({old['meta']})")
+        reused, reused_rows = old["results"], old["meta"]["rows"]
     for row, run in ROWS:
         if only and row not in only:
+            continue
+        if row in reused and (row not in INT8_ROWS or args.no_int8 or row + " int8" in reused):
+            meta_rows[row] = reused_rows[row]
             continue
         if run is None:
             methods[row] = baselines.daisy_concat
@@ -116,13 +129,15 @@ def main(argv=None) -> int:
             d = os.path.join(work.name, run)
             os.makedirs(d)
             methods[row + " int8"] = engine_describer(quantize(model, d, args.convert), args.cli)
-    methods["NCC 9x9"] = ev.ncc_descriptors
-    methods["DAISY r15"] = ev.daisy_descriptors
+    for name, fn in (("NCC 9x9", ev.ncc_descriptors), ("DAISY r15", ev.daisy_descriptors)):
+        if name not in reused:
+            methods[name] = fn
 
     pairs = data.validation_pairs(args.pairs, data.PairOptions())
-    res = ev.evaluate(methods, pairs, args.points, 200, args.radius, args.seed)
-    meta = {"iteration": args.iteration, "pairs": args.pairs, "points_per_pair": args.points,
-            "radius": args.radius, "seed": args.seed, "rows": meta_rows}
+    res = {k: v for k, v in reused.items() if not only or k in only or k.removesuffix(" int8") in only
+           or k in ("NCC 9x9", "DAISY r15")}
+    res.update(ev.evaluate(methods, pairs, args.points, 200, args.radius, args.seed) if methods else {})
+    meta = dict(settings, rows=meta_rows)
     print(f"{'row':<22} {'top1_201':>9} {'top1_window':>12}")
     for name, r in res.items():
         print(f"{name:<22} {100 * r['top1_201']:>8.2f}% {100 * r['top1_window']:>11.2f}%")
