@@ -26,7 +26,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from model import AutoScaler, BN_EPS, ConvBN, ModelConfig, ResBlock, describe_u8, normalize
+from model import AutoScaler, BN_EPS, ConvBN, ModelConfig, ResBlock, describe_u8, image_tensor_u8, normalize
 
 BASELINE_FORMAT = "autoscaler-baseline"
 # DAISY radii of the multi-scale rows (the "daisy" baseline of eval.py uses radius 15 alone).
@@ -151,10 +151,7 @@ def describe(model, image_u8: np.ndarray) -> np.ndarray:
     """Eval-mode ``[H, W, C]`` descriptors of one u8 image for any Table 1 model."""
     if isinstance(model, AutoScaler):
         return describe_u8(model, image_u8)[0].numpy()
-    img = np.asarray(image_u8)
-    if img.ndim == 2:
-        img = img[..., None]
-    t = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))[None]
+    t = image_tensor_u8(image_u8, model.config.input_channels)
     daisy = daisy_tensor([daisy_stack(image_u8, model.config.daisy_radii)]) if model.needs_daisy else None
     with torch.no_grad():
         d, _ = model(normalize(t), daisy)

@@ -268,22 +268,28 @@ def load_model(safetensors_path: str, config_path: str) -> AutoScaler:
     return model.eval()
 
 
+def image_tensor_u8(image_hwc_u8, input_channels: int) -> torch.Tensor:
+    """u8 ``[1, C_in, H, W]`` from a numpy ``[H, W, C]`` or ``[H, W]`` image; an RGB image for a
+    gray model becomes its NUMERICS.md §1 luma."""
+    import numpy as np
+
+    img = np.asarray(image_hwc_u8)
+    if img.ndim == 2:
+        img = img[..., None]
+    if input_channels == 1 and img.shape[2] == 3:
+        img = luma_u8(img)[..., None]
+    if img.shape[2] != input_channels:
+        raise ValueError(f"image has {img.shape[2]} channels, model takes {input_channels}")
+    return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))[None]
+
+
 def describe_u8(model: AutoScaler, image_hwc_u8) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
     """Eval-mode descriptors of one u8 image (numpy ``[H, W, C]`` or ``[H, W]``).
 
     An RGB image given to a gray model is converted with the luma of NUMERICS.md §1.
     Returns ``[H, W, C_out]`` descriptors and ``[H, W, K]`` attention (or ``None``).
     """
-    import numpy as np
-
-    img = np.asarray(image_hwc_u8)
-    if img.ndim == 2:
-        img = img[..., None]
-    if model.config.input_channels == 1 and img.shape[2] == 3:
-        img = luma_u8(img)[..., None]
-    if img.shape[2] != model.config.input_channels:
-        raise ValueError(f"image has {img.shape[2]} channels, model takes {model.config.input_channels}")
-    t = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))[None]
+    t = image_tensor_u8(image_hwc_u8, model.config.input_channels)
     with torch.no_grad():
         d, a = model(normalize(t))
     d = d[0].permute(1, 2, 0).contiguous()
