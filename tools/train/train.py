@@ -143,6 +143,21 @@ def lr_at(it, base, iterations, drops=2, factor=0.2, step=0):
     return base * factor ** min(drops, it // step)
 
 
+def parse_lr_schedule(text):
+    """``"0:1e-3,1200:2e-4"`` → [(0, 1e-3), (1200, 2e-4)]: lr from each iteration on, first at 0."""
+    try:
+        steps = [(int(a), float(b)) for a, b in (item.split(":") for item in text.split(","))]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--lr-schedule {text!r}: expected ITER:LR[,ITER:LR...]") from None
+    if not steps or steps[0][0] != 0 or any(b[0] <= a[0] for a, b in zip(steps, steps[1:])) or any(lr <= 0 for _, lr in steps):
+        raise argparse.ArgumentTypeError(f"--lr-schedule {text!r}: iterations must start at 0 and increase, lrs be > 0")
+    return steps
+
+
+def scheduled_lr(it, steps):
+    return [lr for start, lr in steps if start <= it][-1]
+
+
 def atomic_torch_save(obj, path):
     import torch
 
@@ -165,6 +180,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data-cache", default="", help="directory caching training pairs across runs (optional)")
     ap.add_argument("--lr-drops", type=int, default=2, help="lr ÷5 this many times, evenly over --iterations")
     ap.add_argument("--lr-step", type=int, default=0, help="drop every this many iterations instead (0: evenly)")
+    ap.add_argument("--lr-schedule", type=parse_lr_schedule, default=None,
+                    help="piecewise-constant lr ITER:LR,... (first at 0); replaces --lr, --lr-drops and --lr-step")
     ap.add_argument("--optimizer", choices=["sgd", "adam"], default="sgd")
     ap.add_argument("--textured", action="store_true", help="sample training sources by texture (protocol.texture_weight)")
     ap.add_argument("--momentum", type=float, default=0.9)
@@ -262,7 +279,10 @@ def main(argv=None) -> int:
                 pending.append(pool.apply_async(make_batch, (job(next_it),)))
                 next_it += 1
             t0 = time.time()
-            lr = lr_at(it, args.lr, args.iterations, drops=args.lr_drops, step=args.lr_step)
+            if args.lr_schedule:
+                lr = scheduled_lr(it, args.lr_schedule)
+            else:
+                lr = lr_at(it, args.lr, args.iterations, drops=args.lr_drops, step=args.lr_step)
             for g in opt.param_groups:
                 g["lr"] = lr
             i1 = to_tensor_u8([b[0] for b in batch])

@@ -56,6 +56,23 @@ def test_lr_step_fixes_the_drop_whatever_the_budget():
         assert abs(train.lr_at(8999, 0.001, iterations, drops=1, step=1200) - 0.0002) < 1e-15
 
 
+def test_lr_schedule_is_piecewise_constant_and_reproduces_the_step_schedule():
+    steps = train.parse_lr_schedule("0:0.001,1200:0.0002,2700:0.001")
+    assert steps == [(0, 0.001), (1200, 0.0002), (2700, 0.001)]
+    for it in (0, 1199, 1200, 2699):
+        assert train.scheduled_lr(it, steps) == train.lr_at(it, 0.001, 2700, drops=1, step=1200)
+    assert train.scheduled_lr(2700, steps) == 0.001
+    assert train.scheduled_lr(10**6, steps) == 0.001
+
+
+@pytest.mark.parametrize("bad", ["", "100:0.001", "0:0.001,0:0.002", "0:0.001,50", "0:x", "0:0"])
+def test_lr_schedule_rejects_malformed_text(bad):
+    import argparse
+
+    with pytest.raises(argparse.ArgumentTypeError):
+        train.parse_lr_schedule(bad)
+
+
 @pytest.mark.parametrize("config", ["cnn31-c32.json", "daisy-attention-c32.json"])
 def test_table1_baselines_train_and_describe(tmp_path, config):
     import baselines
