@@ -3,12 +3,13 @@
 //! for every pixel of a grid in the left view, does the best inner product over the ±R window of
 //! the right view land on the same pixel with int8 descriptors as with float ones?
 //!
-//! Measured on the shipped x4-c32 (iteration 2000) with
+//! Measured on the shipped x4-c32 (iteration 6700) with
 //! `cargo test --release -p autoscaler-tools --test shipped_int8_vs_float -- --nocapture`:
-//! mean cosine 0.9997 (left) / 0.9997 (right); dense top-1 agreement over 4 800 points
-//! (R = 16) 90.9 % exact, 97.9 % within 1 px (the iteration-1000 model of the first session,
-//! with flatter scores, agreed on 70.4 % / 84.3 %: a one-LSB change moves a flat arg-max). The
-//! //! bounds below are the cosine target and a margin under the measured agreement.
+//! mean cosine 0.9997 (left) / 0.9996 (right); dense top-1 agreement over 4 800 points
+//! (R = 16) 94.3 % exact, 98.9 % within 1 px (iteration 2000 agreed on 90.9 % / 97.9 %, the
+//! iteration-1000 model of the first session, with flatter scores, on 70.4 % / 84.3 %: a
+//! one-LSB change moves a flat arg-max). The bounds below are the cosine target and a
+//! margin under the measured agreement.
 
 use std::path::{Path, PathBuf};
 
