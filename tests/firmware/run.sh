@@ -96,8 +96,10 @@ for core in m7 m4; do
         m4) cpu=cortex-m4; machine=mps2-an386 ;;
     esac
     say "build $core ($cpu)"
+    # Panic locations embed source paths: remapping the checkout makes the image, and the flash
+    # sizes in the table, the same wherever the repository was cloned.
     (cd "$fw" && env "${build_env[@]}" \
-        RUSTFLAGS="-C link-arg=-Tlink.x -C target-cpu=$cpu" \
+        RUSTFLAGS="-C link-arg=-Tlink.x -C target-cpu=$cpu --remap-path-prefix=$root=autoscaler" \
         nice -n 5 cargo build -q --release --target "$target" --target-dir "target/$core" "${build_flags[@]}") ||
         die "build for $core failed"
     elf[$core]="$fw/target/$core/$target/release/autoscaler-firmware"
