@@ -137,10 +137,11 @@ def validate(model, pairs, gray, points=300, negatives=200, radius=32, seed=1):
     return float(np.concatenate(hits_c).mean()), float(np.concatenate(hits_w).mean())
 
 
-def lr_at(it, base, iterations, drops=2, factor=0.2, step=0):
-    """``base`` ÷5 ``drops`` times: every ``step`` iterations, or evenly over ``iterations``."""
+def step_schedule(base, iterations, drops=2, factor=0.2, step=0):
+    """``base`` ÷5 ``drops`` times, every ``step`` iterations or evenly over ``iterations``, as an
+    ``--lr-schedule``."""
     step = step or math.ceil(iterations / (drops + 1))
-    return base * factor ** min(drops, it // step)
+    return [(k * step, base * factor**k) for k in range(drops + 1)]
 
 
 def parse_lr_schedule(text):
@@ -156,6 +157,11 @@ def parse_lr_schedule(text):
 
 def scheduled_lr(it, steps):
     return [lr for start, lr in steps if start <= it][-1]
+
+
+def lr_at(it, base, iterations, drops=2, factor=0.2, step=0):
+    """The lr of iteration ``it`` under ``step_schedule``."""
+    return scheduled_lr(it, step_schedule(base, iterations, drops, factor, step))
 
 
 def atomic_torch_save(obj, path):
@@ -201,6 +207,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-seconds", type=float, default=0, help="stop (with a checkpoint) after this long; 0 = no limit")
     ap.add_argument("--stop-at", type=int, default=0, help="stop (with a checkpoint) after this iteration; the lr schedule stays that of --iterations")
     args = ap.parse_args(argv)
+    lr_schedule = args.lr_schedule or step_schedule(args.lr, args.iterations, args.lr_drops, step=args.lr_step)
 
     import torch
 
@@ -279,10 +286,7 @@ def main(argv=None) -> int:
                 pending.append(pool.apply_async(make_batch, (job(next_it),)))
                 next_it += 1
             t0 = time.time()
-            if args.lr_schedule:
-                lr = scheduled_lr(it, args.lr_schedule)
-            else:
-                lr = lr_at(it, args.lr, args.iterations, drops=args.lr_drops, step=args.lr_step)
+            lr = scheduled_lr(it, lr_schedule)
             for g in opt.param_groups:
                 g["lr"] = lr
             i1 = to_tensor_u8([b[0] for b in batch])
