@@ -75,7 +75,8 @@ impl fmt::Display for FidelityError {
 
 impl std::error::Error for FidelityError {}
 
-fn cosine(q: &[i8], r: &[f32]) -> f64 {
+/// Cosine of one pixel's int8 and f32 descriptors, as the module documentation defines it.
+pub fn pixel_cosine(q: &[i8], r: &[f32]) -> f64 {
     let (mut dot, mut nq, mut nr) = (0f64, 0f64, 0f64);
     for (&a, &b) in q.iter().zip(r) {
         let (a, b) = (f64::from(a), f64::from(b));
@@ -146,7 +147,7 @@ pub fn int8_vs_reference(
             .chunks_exact(c)
             .zip(out.descriptors.data.chunks_exact(c))
         {
-            let cs = cosine(q, r);
+            let cs = pixel_cosine(q, r);
             sum += cs;
             min = min.min(cs);
         }
@@ -182,7 +183,7 @@ pub fn int8_vs_reference(
 
 #[cfg(test)]
 mod tests {
-    use super::cosine;
+    use super::pixel_cosine as cosine;
 
     #[test]
     fn cosine_edge_cases() {

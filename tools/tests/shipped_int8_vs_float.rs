@@ -1,5 +1,6 @@
 //! The shipped model, int8 engine against the f32 reference, on images that calibration never
-//! saw (the bundled Middlebury pair): per-pixel descriptor cosine, and dense top-1 agreement —
+//! saw (the bundled Middlebury pair): per-pixel descriptor cosine (`fidelity::pixel_cosine`), and
+//! dense top-1 agreement —
 //! for every pixel of a grid in the left view, does the best inner product over the ±R window of
 //! the right view land on the same pixel with int8 descriptors as with float ones?
 //!
@@ -14,7 +15,10 @@
 use std::path::{Path, PathBuf};
 
 use autoscaler::{extract_into, ExtractConfig, ImageView as EngineImage, Model, PixelFormat};
-use autoscaler_tools::matching::{grid_points, match_points, DescriptorMap, MatchOptions};
+use autoscaler_tools::fidelity::pixel_cosine;
+use autoscaler_tools::matching::{
+    grid_points, match_points, DescriptorElement, DescriptorMap, MatchOptions,
+};
 use autoscaler_tools::model_file::FloatModel;
 use autoscaler_tools::reference::{ImageView, Reference};
 
@@ -47,23 +51,31 @@ fn float(reference: &Reference<'_>, pixels: &[u8], w: usize, h: usize) -> Vec<f3
     reference.run(view).unwrap().descriptors.data
 }
 
-fn mean_cosine(a: &[i8], b: &[f32], channels: usize) -> f64 {
-    let mut sum = 0.0;
-    let mut n = 0usize;
-    for (da, db) in a.chunks_exact(channels).zip(b.chunks_exact(channels)) {
-        let (mut ab, mut aa, mut bb) = (0.0f64, 0.0f64, 0.0f64);
-        for (&x, &y) in da.iter().zip(db) {
-            let (x, y) = (f64::from(x), f64::from(y));
-            ab += x * y;
-            aa += x * x;
-            bb += y * y;
-        }
-        if aa > 0.0 && bb > 0.0 {
-            sum += ab / (aa.sqrt() * bb.sqrt());
-            n += 1;
-        }
-    }
-    sum / n as f64
+fn mean_cosine(q: &[i8], r: &[f32], channels: usize) -> f64 {
+    let pixels = q.len() / channels;
+    q.chunks_exact(channels)
+        .zip(r.chunks_exact(channels))
+        .map(|(q, r)| pixel_cosine(q, r))
+        .sum::<f64>()
+        / pixels as f64
+}
+
+/// Best match in the window for every point, as `(x', y')`.
+fn best_matches<T: DescriptorElement>(
+    (w, h, c): (usize, usize, usize),
+    left: Vec<T>,
+    right: Vec<T>,
+    points: &[(usize, usize)],
+    options: &MatchOptions,
+) -> Vec<(f32, f32)> {
+    let left = DescriptorMap::new(w, h, c, left).unwrap();
+    let right = DescriptorMap::new(w, h, c, right).unwrap();
+    match_points(&left, &right, points, options, &|_| {})
+        .unwrap()
+        .matches
+        .iter()
+        .map(|m| (m.x2, m.y2))
+        .collect()
 }
 
 #[test]
@@ -97,36 +109,15 @@ fn shipped_int8_descriptors_track_the_float_model() {
         ..MatchOptions::default()
     };
     let points = grid_points(w, h, 2).unwrap();
-    let run = |a: Vec<_>, b: Vec<_>| {
-        match_points(
-            &DescriptorMap::new(w, h, c, a).unwrap(),
-            &DescriptorMap::new(w, h, c, b).unwrap(),
-            &points,
-            &options,
-            &|_| {},
-        )
-        .unwrap()
-        .matches
-    };
-    let m_int8 = run(li, ri);
-    let m_float = {
-        let a = DescriptorMap::new(w, h, c, lf).unwrap();
-        let b = DescriptorMap::new(w, h, c, rf).unwrap();
-        match_points(&a, &b, &points, &options, &|_| {})
-            .unwrap()
-            .matches
-    };
+    let m_int8 = best_matches((w, h, c), li, ri, &points, &options);
+    let m_float = best_matches((w, h, c), lf, rf, &points, &options);
     assert_eq!(m_int8.len(), points.len());
     assert_eq!(m_float.len(), points.len());
-    let same = m_int8
-        .iter()
-        .zip(&m_float)
-        .filter(|(a, b)| a.x2 == b.x2 && a.y2 == b.y2)
-        .count();
+    let same = m_int8.iter().zip(&m_float).filter(|(a, b)| a == b).count();
     let near = m_int8
         .iter()
         .zip(&m_float)
-        .filter(|(a, b)| (a.x2 - b.x2).abs() <= 1.0 && (a.y2 - b.y2).abs() <= 1.0)
+        .filter(|(a, b)| (a.0 - b.0).abs() <= 1.0 && (a.1 - b.1).abs() <= 1.0)
         .count();
     let agreement = same as f64 / points.len() as f64;
     let agreement_1px = near as f64 / points.len() as f64;
