@@ -1,8 +1,8 @@
 //! The shipped model, int8 engine against the f32 reference, on images that calibration never
 //! saw (the bundled Middlebury pair): per-pixel descriptor cosine (`fidelity::pixel_cosine`), and
-//! dense top-1 agreement —
-//! for every pixel of a grid in the left view, does the best inner product over the ±R window of
-//! the right view land on the same pixel with int8 descriptors as with float ones?
+//! dense top-1 agreement — for every pixel of a grid in the left view, does the best inner
+//! product over the ±R window of the right view land on the same pixel with int8 descriptors as
+//! with float ones?
 //!
 //! Measured on the shipped x4-c32 (iteration 6700) with
 //! `cargo test --release -p autoscaler-tools --test shipped_int8_vs_float -- --nocapture`:
