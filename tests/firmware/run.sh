@@ -1,10 +1,16 @@
 #!/usr/bin/env bash
 # Builds the firmware for Cortex-M7 and Cortex-M4, runs it on qemu (mps2-an500, mps2-an386),
-# compares its descriptor digest with the host engine's for the same model and image, and
-# regenerates tests/firmware/RESULTS.md (tests/firmware/target/RESULTS.md when it falls back to
-# the random-init test model). Exits non-zero on any mismatch or failure.
+# compares its descriptor digest with the host engine's for the same model and image, and writes
+# the results table. Exits non-zero on any mismatch or failure.
 #
-#   tests/firmware/run.sh
+#   tests/firmware/run.sh                  the test; its table goes to tests/firmware/target/RESULTS.md
+#   tests/firmware/run.sh --update-docs    also rewrites the committed tests/firmware/RESULTS.md and
+#                                          README's firmware section (shipped model only)
+#
+# The test never modifies tracked files. With the shipped model it also checks the rows of the
+# committed table that no toolchain changes (model and image bytes, scratch, MACs, digest), so a
+# stale table fails it; code size, stack and instruction counts differ between compilers (rustup's
+# rustc and Debian's) and are regenerated only by --update-docs, whose table names its compiler.
 #
 # Environment (all optional):
 #   AUTOSCALER_FW_MODEL  quantized model blob (.asq), relative to the repository root;
@@ -13,11 +19,10 @@
 #                        quantized by convert-weights
 #   AUTOSCALER_FW_IMAGE  8-bit RGB PNG; default tests/data/images/astronaut.png (64×48)
 #   AUTOSCALER_FW_TILE   output tile edge the firmware uses; default 16
+#   AUTOSCALER_CROSS     auto (default), rustup or debian: the cross toolchain, chosen by
+#                        tools/scripts/cross-toolchain.sh (the rustup target if it is or can be
+#                        installed, else Debian's rustc-web with -Zbuild-std=core and lld-22)
 #   FW_QEMU_TIMEOUT      seconds per emulated run; default 300
-#
-# Toolchain: an installed rustup thumbv7em-none-eabihf target if there is one, else Debian's
-# rustc-web + rust-web-src + lld-22 with -Zbuild-std=core (RUSTC_BOOTSTRAP=1 confined to the build
-# commands here), as tools/scripts/cross-build.sh does for the library.
 #
 # Instruction counts: qemu runs with `-icount shift=0` (every instruction advances virtual time by
 # exactly 1 ns) and the firmware reads the CMSDK timer (25 MHz, 40 ns a tick) before and after the
@@ -33,15 +38,23 @@ timeout_s="${FW_QEMU_TIMEOUT:-300}"
 say() { printf 'firmware: %s\n' "$*"; }
 die() { printf 'firmware: error: %s\n' "$*" >&2; exit 1; }
 
+update_docs=0
+for arg in "$@"; do
+    case $arg in
+        --update-docs) update_docs=1 ;;
+        *) die "unknown argument '$arg' (usage: tests/firmware/run.sh [--update-docs])" ;;
+    esac
+done
+
 for tool in qemu-system-arm llvm-size-22 llvm-objdump-22 python3; do
     command -v "$tool" >/dev/null || die "$tool not found (apt-get install qemu-system-arm llvm-22 lld-22)"
 done
 
 # --- inputs --------------------------------------------------------------------------------
 shipped=model-weights/autoscaler-x4-c32.asq
-# The committed table is rewritten for the shipped model or a model asked for by name; the
-# fallback test model's table goes under target/ so a plain test run leaves the tree clean.
-results="$fw/RESULTS.md"
+committed="$fw/RESULTS.md"
+results="$fw/target/RESULTS.md"
+mkdir -p "$fw/target"
 if [ -z "${AUTOSCALER_FW_MODEL:-}" ]; then
     if [ -f "$shipped" ]; then
         AUTOSCALER_FW_MODEL=$shipped
@@ -49,7 +62,6 @@ if [ -z "${AUTOSCALER_FW_MODEL:-}" ]; then
         # Until training has produced the shipped model: the committed random-init x4 C=8 float
         # model, quantized here by convert-weights (deterministic: same bytes every time).
         AUTOSCALER_FW_MODEL=tests/firmware/target/random-x4-c8.asq
-        results="$fw/target/RESULTS.md"
         say "warning: no shipped $shipped yet; using the random-init test model, converted to $AUTOSCALER_FW_MODEL"
         mkdir -p tests/firmware/target
         cargo build -q --release -p autoscaler-tools --bin convert-weights || die "cannot build convert-weights"
@@ -63,20 +75,16 @@ export AUTOSCALER_FW_IMAGE="${AUTOSCALER_FW_IMAGE:-tests/data/images/astronaut.p
 export AUTOSCALER_FW_TILE="${AUTOSCALER_FW_TILE:-16}"
 [ -f "$AUTOSCALER_FW_MODEL" ] || die "model $AUTOSCALER_FW_MODEL not found"
 [ -f "$AUTOSCALER_FW_IMAGE" ] || die "image $AUTOSCALER_FW_IMAGE not found"
+if [ "$update_docs" = 1 ] && { [ "$AUTOSCALER_FW_MODEL" != "$shipped" ] ||
+    [ "$AUTOSCALER_FW_IMAGE" != tests/data/images/astronaut.png ] || [ "$AUTOSCALER_FW_TILE" != 16 ]; }; then
+    die "--update-docs documents the shipped model on the default image and tile only"
+fi
 say "model $AUTOSCALER_FW_MODEL, image $AUTOSCALER_FW_IMAGE, tile $AUTOSCALER_FW_TILE"
 
 # --- toolchain -----------------------------------------------------------------------------
-build_env=()
-build_flags=()
-if command -v rustup >/dev/null 2>&1 && (cd "$fw" && rustup target list --installed 2>/dev/null) | grep -qx "$target"; then
-    say "toolchain: rustup target $target"
-elif [ -x /usr/bin/rustc ] && [ -d "$(/usr/bin/rustc --print sysroot)/lib/rustlib/src/rust/library/core" ]; then
-    say "toolchain: $(/usr/bin/rustc --version) with -Zbuild-std=core"
-    build_env=(RUSTC=/usr/bin/rustc RUSTC_BOOTSTRAP=1)
-    build_flags=(-Zbuild-std=core)
-else
-    die "no $target toolchain: install the rustup target, or apt-get install rustc-web rust-web-src lld-22"
-fi
+. "$root/tools/scripts/cross-toolchain.sh"
+cross_toolchain "$target" || die "no cross toolchain"
+say "toolchain: $cross_desc"
 
 # --- host digest ---------------------------------------------------------------------------
 # The host engine, untiled, over a full descriptor buffer (examples/digest.rs).
@@ -98,11 +106,11 @@ for core in m7 m4; do
     say "build $core ($cpu)"
     # Panic locations embed source paths: remapping the checkout makes the image, and the flash
     # sizes in the table, the same wherever the repository was cloned.
-    (cd "$fw" && env "${build_env[@]}" \
+    (cd "$fw" && env "${cross_env[@]}" \
         RUSTFLAGS="-C link-arg=-Tlink.x -C target-cpu=$cpu --remap-path-prefix=$root=autoscaler" \
-        nice -n 5 cargo build -q --release --target "$target" --target-dir "target/$core" "${build_flags[@]}") ||
+        nice -n 5 cargo build -q --release --target "$target" --target-dir "target/$cross_path-$core" "${cross_flags[@]}") ||
         die "build for $core failed"
-    elf[$core]="$fw/target/$core/$target/release/autoscaler-firmware"
+    elf[$core]="$fw/target/$cross_path-$core/$target/release/autoscaler-firmware"
     say "run $machine ($cpu), timeout ${timeout_s}s"
     rc=0
     out[$core]=$(timeout "$timeout_s" qemu-system-arm -machine "$machine" -cpu "$cpu" -nographic \
@@ -158,26 +166,27 @@ other_const() { echo $((${rodata[$1]} - ${model_len[$1]} - ${image_len[$1]})); }
 # (hot_loop.py), and the DSP multiply-accumulates in the whole M7 binary.
 declare -A loops
 for core in m7 m4; do
-    llvm-objdump-22 -d --no-show-raw-insn "${elf[$core]}" >"$fw/target/$core/disassembly.txt"
-    loops[$core]=$(python3 "$fw/hot_loop.py" "$fw/target/$core/disassembly.txt" | sed 's/^/  - /')
+    dis="$fw/target/$cross_path-$core/disassembly.txt"
+    llvm-objdump-22 -d --no-show-raw-insn "${elf[$core]}" >"$dis"
+    loops[$core]=$(python3 "$fw/hot_loop.py" "$dis" | sed 's/^/  - /')
 done
 dsp_counts=$(awk '{ o = $2; sub(/\.w$/, "", o) }
     o ~ /^(smlad|smladx|smlabb|smlabt|smlatb|smlatt|smulbb|smuad|sxtb16|sxtab16)$/ { n[o]++ }
     END { s = ""; for (k in n) s = s sprintf("%s%s ×%d", (s == "" ? "" : ", "), k, n[k]); print (s == "" ? "none" : s) }' \
-    "$fw/target/m7/disassembly.txt")
+    "$fw/target/$cross_path-m7/disassembly.txt")
 
 tmp=$(mktemp "$results.XXXXXX")
 trap 'rm -f "$tmp"' EXIT
 {
-    echo "# Firmware results (generated by tests/firmware/run.sh — do not edit)"
+    echo "# Firmware results (generated by tests/firmware/run.sh --update-docs — do not edit)"
     echo
     echo "Model \`$AUTOSCALER_FW_MODEL\` ($(field m7 model_desc)), image \`$AUTOSCALER_FW_IMAGE\` ($(field m7 image)), output tile $AUTOSCALER_FW_TILE×$AUTOSCALER_FW_TILE, $(field m7 tiles) tiles."
     if [ "$AUTOSCALER_FW_MODEL" != "$shipped" ]; then
         echo
-        echo "**Not the shipped model** (\`$shipped\` does not exist yet). The digest is this blob's. Sizes, scratch, stack and MACs depend only on the architecture (variant, C, scales, blocks) and the image size; the instruction counts came out identical, to the instruction, for two different random blobs of each of x4-c8 and x4-c32, so all figures but the digest hold for the shipped model of the same architecture. Rerun \`tests/firmware/run.sh\` once it exists."
+        echo "**Not the shipped model** (\`$shipped\`): the digest is this blob's. Sizes, scratch, stack and MACs depend only on the architecture and the image size, so they hold for any model of the same architecture."
         echo
     fi
-    echo "qemu $(qemu-system-arm --version | head -1 | awk '{print $4}'), \`-icount shift=0\`; build: \`$target\`, \`-C target-cpu=cortex-m7|cortex-m4\`, release, fat LTO."
+    echo "qemu $(qemu-system-arm --version | head -1 | awk '{print $4}'), \`-icount shift=0\`; build: \`$target\` by $cross_desc, \`-C target-cpu=cortex-m7|cortex-m4\`, release, fat LTO."
     echo
     row "" "Cortex-M7 (mps2-an500)" "Cortex-M4 (mps2-an386)"
     row "---" "---:" "---:"
@@ -209,12 +218,23 @@ trap 'rm -f "$tmp"' EXIT
     echo "16-bit DSP multiply-accumulates anywhere in the M7 binary: $dsp_counts."
 } >"$tmp"
 mv "$tmp" "$results"
+trap - EXIT
 say "wrote ${results#"$root"/}"
 
-# README's firmware section is the head of the committed table (model line, the table itself),
-# between its marker comments; rewritten only with the committed table.
-if [ "$results" = "$fw/RESULTS.md" ] && grep -q '<!-- firmware-table:begin -->' README.md; then
-    python3 - "$results" README.md <<'PY' || die "cannot update README.md"
+# The rows that no toolchain changes, as "label|M7|M4" lines of a results table.
+fixed_rows() {
+    grep -E '^\| (flash: model blob|flash: test image|  of which scratch|MACs|descriptor digest)' "$1" |
+        awk -F'|' '{ for (i = 2; i <= 4; i++) gsub(/^ +| +$/, "", $i); print $2 "|" $3 "|" $4 }'
+}
+
+if [ "$update_docs" = 1 ]; then
+    [ "$status" -eq 0 ] || die "firmware results differ from the host: the committed table is left as it was"
+    cp "$results" "$committed.tmp" && mv "$committed.tmp" "$committed"
+    say "wrote ${committed#"$root"/}"
+    # README's firmware section is the head of the committed table (model line, the table
+    # itself), between its marker comments.
+    python3 - "$committed" README.md <<'PY' || die "cannot update README.md"
+import os
 import sys
 results, readme = sys.argv[1], sys.argv[2]
 lines = open(results, encoding="utf-8").read().splitlines()
@@ -226,13 +246,21 @@ a = text.index("<!-- firmware-table:begin -->") + len("<!-- firmware-table:begin
 b = text.index("<!-- firmware-table:end -->")
 new = text[:a] + "\n" + block + "\n" + text[b:]
 if new != text:
-    tmp = readme + ".tmp"
-    open(tmp, "w", encoding="utf-8").write(new)
-    import os
-    os.replace(tmp, readme)
+    open(readme + ".tmp", "w", encoding="utf-8").write(new)
+    os.replace(readme + ".tmp", readme)
 PY
     say "updated README.md's firmware table"
+elif [ "$AUTOSCALER_FW_MODEL" = "$shipped" ] && [ "$AUTOSCALER_FW_IMAGE" = tests/data/images/astronaut.png ] &&
+    [ "$AUTOSCALER_FW_TILE" = 16 ]; then
+    if stale=$(diff <(fixed_rows "$committed") <(fixed_rows "$results")); then
+        say "committed table agrees on model and image bytes, scratch, MACs and digest"
+    else
+        printf '%s\n' "$stale" | sed 's/^/  /'
+        say "the committed ${committed#"$root"/} is stale in the rows above (< committed, > this run):"
+        say "regenerate it with tests/firmware/run.sh --update-docs"
+        status=1
+    fi
 fi
 
-[ "$status" -eq 0 ] || die "firmware results differ from the host"
+[ "$status" -eq 0 ] || die "firmware results differ from the host or from the committed table"
 say "ok: M7 and M4 match the host digest $host_digest"

@@ -50,6 +50,6 @@ echo "==> validation metrics -> $out.eval.json"
 if [ "$name" = autoscaler-x4-c32 ] && [ -x tests/firmware/run.sh ]; then
     cargo build --release -q -p autoscaler-tools --bin autoscaler  # re-embed the new blob
     echo "==> firmware table"
-    tests/firmware/run.sh
+    AUTOSCALER_CROSS=debian tests/firmware/run.sh --update-docs
 fi
 echo "shipped $name from $ck"

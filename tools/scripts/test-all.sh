@@ -1,8 +1,13 @@
 #!/usr/bin/env bash
 # Runs every test of the project: the Rust workspace, the training data code (numpy only, no
-# torch), the no_std cross-build and, when its toolchain is present, the emulated firmware run.
+# torch), the no_std cross-build and the emulated firmware run. It modifies no tracked file.
 #
 #   tools/scripts/test-all.sh
+#
+# Cross toolchains: Debian's path (rustc-web + rust-web-src + lld-22, -Zbuild-std=core) is always
+# tested, so a machine without the rustup thumbv7em target cannot hide a broken fallback; the
+# rustup target is tested too when it is installed or `rustup target add` can install it
+# (tools/scripts/cross-toolchain.sh). AUTOSCALER_CROSS=debian skips the rustup path.
 #
 # Python: uses $AUTOSCALER_PYTHON if set, else a venv at target/test-venv made from
 # tools/train/requirements-test.txt (numpy, scipy, scikit-image, pytest; no torch).
@@ -12,14 +17,11 @@ cd "$root"
 
 step() { printf '\n==> %s\n' "$*"; }
 
-# Debian packages the tests need: the offline Cortex-M toolchain (rustc-web's core sources and
-# lld), qemu for the emulated firmware and llvm-22 (llvm-size, llvm-objdump for its table).
-# Installed when missing and we are root; otherwise the missing ones are named and the script
-# stops.
-need=(llvm-22 qemu-system-arm)
-if ! rustup target list --installed 2>/dev/null | grep -qx thumbv7em-none-eabihf; then
-    need+=(rustc-web rust-web-src lld-22)
-fi
+# Debian packages the tests need: the offline Cortex-M toolchain (rustc-web, its core sources,
+# lld-22 to link), qemu for the emulated firmware and llvm-22 (llvm-size, llvm-objdump for its
+# table). Installed when missing and we are root; otherwise the missing ones are named and the
+# script stops.
+need=(llvm-22 qemu-system-arm rustc-web rust-web-src lld-22)
 missing=()
 for pkg in "${need[@]}"; do
     dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
@@ -60,10 +62,18 @@ if [ -d tools/train/tests ]; then
     "$py" -m pytest tools/train/tests -q
 fi
 
-step "no_std cross-build (thumbv7em-none-eabihf)"
-tools/scripts/cross-build.sh thumbv7em-none-eabihf
-
-if [ -x tests/firmware/run.sh ]; then
-    step "firmware on emulated Cortex-M7 and Cortex-M4"
-    tests/firmware/run.sh
+. tools/scripts/cross-toolchain.sh
+paths=(debian)
+if [ "${AUTOSCALER_CROSS:-auto}" != debian ] && cross_rustup_ready thumbv7em-none-eabihf; then
+    paths+=(rustup)
+else
+    echo "test-all: no rustup thumbv7em-none-eabihf target: testing Debian's cross toolchain only"
 fi
+for path in "${paths[@]}"; do
+    step "no_std cross-build (thumbv7em-none-eabihf, $path toolchain)"
+    AUTOSCALER_CROSS=$path tools/scripts/cross-build.sh thumbv7em-none-eabihf
+done
+for path in "${paths[@]}"; do
+    step "firmware on emulated Cortex-M7 and Cortex-M4 ($path toolchain)"
+    AUTOSCALER_CROSS=$path tests/firmware/run.sh
+done
