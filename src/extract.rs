@@ -1,11 +1,13 @@
-//! The driver: tile by tile, every scale's pyramid region, feature net, the attention net at
-//! factor 1 (sharing F_1), softmax and fusion, then the tile goes to the caller's sink.
+//! The driver: tile by tile and scale by scale, the pyramid region, then the op graph walked
+//! forwards ([`crate::graph`]: the feature net, and at factor 1 the attention net sharing F_1
+//! and its softmax head), then fusion; the tile goes to the caller's sink.
 
 use crate::attention::{head_softmax, weight_at};
 use crate::conv::{conv_region, relu_in_place, Frame};
 use crate::error::{Error, ExtractError};
-use crate::format::{LayerRole, Model, Variant};
+use crate::format::{Model, Variant};
 use crate::fuse::{fuse_tile, ScaleFeatures};
+use crate::graph::{Input, OpKind, MAX_SLOTS};
 use crate::image::ImageView;
 use crate::numerics::MAX_SCALES;
 use crate::plan::{ExtractConfig, Plan, Rect};
@@ -88,6 +90,66 @@ fn take<'s>(buf: &mut &'s mut [i8], n: usize) -> Result<&'s mut [i8], Error> {
     Ok(head)
 }
 
+/// Slot `src` to read and slot `dst` to write, which must differ.
+fn slot_pair<'b>(
+    slots: &'b mut [&mut [i8]; MAX_SLOTS],
+    src: usize,
+    dst: usize,
+) -> Result<(&'b [i8], &'b mut [i8]), Error> {
+    if src == dst || src >= MAX_SLOTS || dst >= MAX_SLOTS {
+        return Err(Error::KernelShape);
+    }
+    let (lo, hi) = slots.split_at_mut(src.max(dst));
+    let (low, high) = (&mut *lo[src.min(dst)], &mut *hi[0]);
+    Ok(if src < dst { (low, high) } else { (high, low) })
+}
+
+/// Zero point of op `i`'s output: its layer's, or for a ReLU its input's (NUMERICS.md §8).
+fn output_zero(model: &Model<'_>, i: usize) -> Result<i8, Error> {
+    let mut i = i;
+    loop {
+        let op = model.graph().ops().get(i).ok_or(Error::KernelShape)?;
+        match (op.kind, op.input) {
+            (OpKind::Relu, Input::Op(j)) => i = j,
+            (OpKind::Relu, Input::Level) => return Ok(0),
+            _ => {
+                let l = op.layer().ok_or(Error::KernelShape)?;
+                let rec = model.layer_records().get(l).ok_or(Error::KernelShape)?;
+                return Ok(rec.output_zero);
+            }
+        }
+    }
+}
+
+/// Copies `region` of a map from `src` (stored in `src_frame`) to `dst` (`dst_frame`).
+fn copy_region(
+    src: &[i8],
+    src_frame: &Frame,
+    dst: &mut [i8],
+    dst_frame: &Frame,
+    region: &Rect,
+) -> Result<(), Error> {
+    let row = region.x.len() * src_frame.channels;
+    if region.area() == 0 {
+        return Ok(());
+    }
+    if src_frame.channels != dst_frame.channels
+        || !src_frame.rect().contains(region)
+        || !dst_frame.rect().contains(region)
+    {
+        return Err(Error::KernelShape);
+    }
+    for y in region.y.start..region.y.end {
+        let s = src_frame.index(region.x.start, y);
+        let d = dst_frame.index(region.x.start, y);
+        let (Some(to), Some(from)) = (dst.get_mut(d..d + row), src.get(s..s + row)) else {
+            return Err(Error::KernelShape);
+        };
+        to.copy_from_slice(from);
+    }
+    Ok(())
+}
+
 /// Computes the descriptor map of `image` with `model`, tile by tile, and hands each tile to
 /// `sink` (row-major tile order). Integer-only (NUMERICS.md); the output is bit-identical for
 /// every tile size. `scratch` must hold at least [`crate::scratch_len`] bytes for the same
@@ -125,8 +187,10 @@ pub fn extract<S: DescriptorSink>(
     let lay = *plan.scratch_layout();
     let mut rest = &mut scratch[..];
     let pyr = take(&mut rest, lay.pyramid)?;
-    let act_a = take(&mut rest, lay.activation)?;
-    let act_b = take(&mut rest, lay.activation)?;
+    let mut slots: [&mut [i8]; MAX_SLOTS] = Default::default();
+    for (slot, &n) in slots.iter_mut().zip(lay.activations.iter()) {
+        *slot = take(&mut rest, n)?;
+    }
     let mut feats: [&mut [i8]; MAX_SCALES] = Default::default();
     for (k, f) in feats.iter_mut().enumerate() {
         *f = take(&mut rest, lay.features[k])?;
@@ -135,11 +199,9 @@ pub fn extract<S: DescriptorSink>(
     let desc = take(&mut rest, lay.descriptors)?;
 
     let geo = plan.geometry;
+    let graph = model.graph();
     let c = geo.channels;
     let table = model.softmax_table();
-    let z_f = model.fusion().feature_zero;
-    let layer = |role| model.layer_by_role(role).ok_or(Error::KernelShape);
-    let stem = layer(LayerRole::Stem)?;
     let (width, height) = (image.width(), image.height());
 
     for row in 0..plan.tiles_y() {
@@ -147,7 +209,7 @@ pub fn extract<S: DescriptorSink>(
             let tile = plan.tile_rect(col, row);
             let mut frames = [Frame::of(&Rect::default(), c); MAX_SCALES];
             for k in 0..geo.scales {
-                let (rx, ry) = plan.regions(k, &tile);
+                let (rx, ry) = plan.regions(graph, k, &tile);
                 let (lw, lh) = (rx.level, ry.level);
                 let p_frame = Frame::of(
                     &Rect {
@@ -157,51 +219,60 @@ pub fn extract<S: DescriptorSink>(
                     geo.in_channels,
                 );
                 crate::pyramid::pyramid_region(image, lw, lh, &p_frame, pyr)?;
-                let frame = Frame::of(
-                    &Rect {
-                        x: rx.stem,
-                        y: ry.stem,
-                    },
-                    c,
-                );
-                conv_region(&stem, pyr, &p_frame, act_a, &frame, &frame.rect(), lw, lh)?;
-                let g = Rect { x: rx.g, y: ry.g };
-                for b in 0..geo.feature_convs / 2 {
-                    let remaining = geo.feature_convs - 2 * b;
-                    let conv1 = layer(LayerRole::FeatureConv1(b as u8))?;
-                    let conv2 = layer(LayerRole::FeatureConv2(b as u8))?;
-                    let r1 = g.expand(remaining - 1, lw, lh);
-                    conv_region(&conv1, act_a, &frame, act_b, &frame, &r1, lw, lh)?;
-                    let r2 = g.expand(remaining - 2, lw, lh);
-                    conv_region(&conv2, act_b, &frame, act_a, &frame, &r2, lw, lh)?;
-                }
-                // Keep the fusion region Q_k of F_k before the attention net reuses the buffers.
-                let q = Rect { x: rx.q, y: ry.q };
-                frames[k] = Frame::of(&q, c);
-                let dst = &mut feats[k][..];
-                let row_len = q.x.len() * c;
-                if frames[k].len().is_none_or(|n| n > dst.len()) {
-                    return Err(Error::KernelShape.into());
-                }
-                for (i, y) in (q.y.start..q.y.end).enumerate() {
-                    let s = frame.index(q.x.start, y);
-                    dst[i * row_len..(i + 1) * row_len].copy_from_slice(&act_a[s..s + row_len]);
-                }
-                if geo.attention && geo.unit == Some(k) {
-                    // NUMERICS.md §6: the attention net reads ReLU(F_1) on G = tile + halo.
-                    relu_in_place(act_a, &frame, &g, z_f)?;
-                    for b in 0..geo.attention_convs / 2 {
-                        let remaining = geo.attention_convs - 2 * b;
-                        let conv1 = layer(LayerRole::AttentionConv1(b as u8))?;
-                        let conv2 = layer(LayerRole::AttentionConv2(b as u8))?;
-                        let r1 = tile.expand(remaining - 1, lw, lh);
-                        conv_region(&conv1, act_a, &frame, act_b, &frame, &r1, lw, lh)?;
-                        let r2 = tile.expand(remaining - 2, lw, lh);
-                        conv_region(&conv2, act_b, &frame, act_a, &frame, &r2, lw, lh)?;
+                let frame_of = |i: usize| {
+                    let r = Rect {
+                        x: rx.frame(graph, i),
+                        y: ry.frame(graph, i),
+                    };
+                    Frame::of(&r, graph.ops()[i].channels)
+                };
+                for (i, op) in graph.ops().iter().enumerate() {
+                    if !geo.runs(op.net, k) {
+                        continue;
                     }
-                    let head = layer(LayerRole::Head)?;
-                    let table = table.as_ref().ok_or(Error::KernelShape)?;
-                    head_softmax(&head, act_a, &frame, &tile, table, att)?;
+                    let region = Rect {
+                        x: rx.ops[i],
+                        y: ry.ops[i],
+                    };
+                    let input_slot = match op.input {
+                        Input::Op(j) => Some((j, graph.ops()[j].slot)),
+                        Input::Level => None,
+                    };
+                    match (op.kind, input_slot) {
+                        (OpKind::Conv { layer, .. }, None) => {
+                            let layer = model.layer(layer).ok_or(Error::KernelShape)?;
+                            let dst = slots.get_mut(op.slot).ok_or(Error::KernelShape)?;
+                            conv_region(&layer, pyr, &p_frame, dst, &frame_of(i), &region, lw, lh)?;
+                        }
+                        (OpKind::Conv { layer, .. }, Some((j, src))) => {
+                            let layer = model.layer(layer).ok_or(Error::KernelShape)?;
+                            let (src, dst) = slot_pair(&mut slots, src, op.slot)?;
+                            let (in_frame, out_frame) = (frame_of(j), frame_of(i));
+                            conv_region(&layer, src, &in_frame, dst, &out_frame, &region, lw, lh)?;
+                        }
+                        (OpKind::Relu, input) => {
+                            if let Some((j, src)) = input.filter(|&(_, s)| s != op.slot) {
+                                let (src, dst) = slot_pair(&mut slots, src, op.slot)?;
+                                copy_region(src, &frame_of(j), dst, &frame_of(i), &region)?;
+                            }
+                            let dst = slots.get_mut(op.slot).ok_or(Error::KernelShape)?;
+                            relu_in_place(dst, &frame_of(i), &region, output_zero(model, i)?)?;
+                        }
+                        (OpKind::Head { layer }, Some((j, src))) => {
+                            let head = model.layer(layer).ok_or(Error::KernelShape)?;
+                            let table = table.as_ref().ok_or(Error::KernelShape)?;
+                            let src = slots.get(src).ok_or(Error::KernelShape)?;
+                            head_softmax(&head, src, &frame_of(j), &tile, table, att)?;
+                        }
+                        (OpKind::Head { .. }, None) => return Err(Error::KernelShape.into()),
+                    }
+                    if i == graph.features() {
+                        // Keep the fusion region Q_k of F_k before later ops reuse its buffer.
+                        let q = Rect { x: rx.q, y: ry.q };
+                        frames[k] = Frame::of(&q, c);
+                        let src = slots.get(op.slot).ok_or(Error::KernelShape)?;
+                        copy_region(src, &frame_of(i), feats[k], &frames[k], &q)?;
+                    }
                 }
             }
             let mut scales = [ScaleFeatures {

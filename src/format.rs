@@ -11,6 +11,7 @@
 //! (`include_bytes!` in flash works as is) and no input, however malformed, makes it panic.
 
 use crate::error::{FormatError, Section};
+use crate::graph::Graph;
 use crate::numerics::{multiplier_is_valid, MAX_SCALES, SOFTMAX_ONE};
 
 /// First 8 bytes of every blob.
@@ -800,6 +801,7 @@ pub struct Model<'a> {
     scales: heapless::Vec<Scale, MAX_SCALES>,
     layers: heapless::Vec<LayerRecord, MAX_LAYERS>,
     fusion: FusionRecord,
+    graph: Graph,
 }
 
 fn section(bytes: &[u8], section: Section, offset: u32, len: usize) -> Result<&[u8], FormatError> {
@@ -1047,13 +1049,24 @@ impl<'a> Model<'a> {
             }
         }
 
+        // The header passed Header::decode, so the graph fits its bounds.
+        let graph = Graph::from_header(&header).ok_or(FormatError::InvalidField {
+            field: "layer count",
+            value: header.layer_count.into(),
+        })?;
         Ok(Model {
             bytes,
             header,
             scales,
             layers,
             fusion,
+            graph,
         })
+    }
+
+    /// The op graph every consumer walks ([`crate::graph`]).
+    pub fn graph(&self) -> &Graph {
+        &self.graph
     }
 
     /// The blob this model borrows.

@@ -60,15 +60,16 @@
 //! scratch); the only documented panics are [`digest`]'s checks of caller bugs.
 //!
 //! # Scratch and halo cost
-//! Scratch bytes ([`scratch_len`]) and MACs relative to an untiled run ([`Macs::overhead`]) for
-//! the shipped model's shape (x4: factors ½, 1, 3⁄2, 2; C = 32; 5 + 4 blocks; RGB):
+//! Scratch bytes ([`scratch_len`]) and MACs relative to an untiled run ([`Macs::overhead`];
+//! `cargo run --release --example scratch_table` prints the table) for the shipped model's
+//! shape (x4: factors ½, 1, 3⁄2, 2; C = 32; 5 + 4 blocks; RGB):
 //!
 //! | image \ tile | 8×8 | 16×16 | 32×32 (default) | 64×64 | untiled |
 //! |---|---|---|---|---|---|
-//! | 64×48   | 139 726 (×4.71) | 240 812 (×2.17) | 596 875 (×1.40) | 1 506 304 (×1.00) | 1 506 304 |
-//! | 160×120 | 145 772 (×5.52) | 240 812 (×2.63) | 705 868 (×1.58) | 2 285 334 (×1.21) | 9 413 120 |
-//! | 320×240 | 145 772 (×5.80) | 240 812 (×2.72) | 705 868 (×1.68) | 2 387 500 (×1.26) | 37 647 360 |
-//! | 640×480 | 145 772 (×5.95) | 240 812 (×2.79) | 705 868 (×1.71) | 2 387 500 (×1.31) | 150 599 680 |
+//! | 64×48   | 135 694 (×4.71) | 234 284 (×2.17) | 592 171 (×1.40) | 1 506 304 (×1.00) | 1 506 304 |
+//! | 160×120 | 140 268 (×5.52) | 234 284 (×2.63) | 695 244 (×1.58) | 2 271 830 (×1.21) | 9 413 120 |
+//! | 320×240 | 140 268 (×5.80) | 234 284 (×2.72) | 695 244 (×1.68) | 2 368 684 (×1.26) | 37 647 360 |
+//! | 640×480 | 140 268 (×5.95) | 234 284 (×2.79) | 695 244 (×1.71) | 2 368 684 (×1.31) | 150 599 680 |
 //!
 //! Once the image exceeds the tile plus its halo, scratch stops growing. The halo is deep: 20
 //! 3×3 layers at factor 1 (feature + attention net), 11 at the other factors. Besides scratch,
@@ -76,9 +77,11 @@
 //! the AVX-512 VNNI kernel, which packs a layer's weights on the stack).
 //!
 //! # Modules, in pipeline order
-//! [`format`] (blob and parser) → [`image`] → [`plan`] (tiling, scratch, MACs) → [`pyramid`] →
-//! [`conv`] → [`attention`] (head + softmax) → [`fuse`] → [`mod@extract`] (driver); [`numerics`]
-//! holds every integer rule; [`digest`] fingerprints descriptor maps; [`error`].
+//! [`format`] (blob and parser) → [`graph`] (the network as an op list, the spine every later
+//! stage walks) → [`image`] → [`plan`] (tiling, scratch, MACs: the graph walked backwards) →
+//! [`pyramid`] → [`conv`] → [`attention`] (head + softmax) → [`fuse`] → [`mod@extract`] (driver:
+//! the graph walked forwards); [`numerics`] holds every integer rule; [`digest`] fingerprints
+//! descriptor maps; [`error`].
 #![no_std]
 #![deny(unsafe_code)]
 #![warn(missing_docs)]
@@ -92,6 +95,7 @@ pub mod error;
 pub mod extract;
 pub mod format;
 pub mod fuse;
+pub mod graph;
 pub mod image;
 pub mod numerics;
 pub mod plan;

@@ -1,20 +1,22 @@
-//! Tiling plan (NUMERICS.md §9): which region of every layer's map each output tile depends on,
+//! Tiling plan (NUMERICS.md §9): which region of every op's map each output tile depends on,
 //! how much scratch a run needs, and what the halo recomputation costs in MACs.
 //!
 //! The output (original resolution) is cut into tiles, row-major. For a tile and a scale, the
-//! regions are found by walking the network backwards: the bilinear taps of the up-sampling
-//! (§5) give the feature region `Q`; the attention net adds one pixel per 3×3 conv at factor 1
-//! (region `G`); each 3×3 conv of the feature net adds one more; the pyramid taps (§3) are
-//! computed per pixel from the original image. Every region is clipped to its own map, where
-//! the map's zero padding takes over, so every value computed equals the whole-image value.
+//! regions are found by walking the op graph ([`crate::graph`]) backwards: the bilinear taps of
+//! the up-sampling (§5) give the feature region `Q`, the attention head needs the tile itself,
+//! and every op needs what its consumers read — a 3×3 conv's output region grown by one pixel
+//! from its input, a residual's region as is; the pyramid taps (§3) are computed per pixel from
+//! the original image. Every region is clipped to its own map, where the map's zero padding
+//! takes over, so every value computed equals the whole-image value.
 //!
 //! The regions of a tile are a product of an x interval and a y interval, each depending only
 //! on the tile's column (resp. row) range. The plan therefore walks the two axes separately:
 //! the largest region is (largest width) × (largest height) and the MAC sum over all tiles is
-//! (Σ widths) × (Σ heights) per layer — exact, and cheap even for 1×1 tiles.
+//! (Σ widths) × (Σ heights) per op — exact, and cheap even for 1×1 tiles.
 
 use crate::error::Error;
-use crate::format::{Model, Variant, MAX_LAYERS};
+use crate::format::{Model, Variant};
+use crate::graph::{Graph, Input, Net, Op, OpKind, MAX_OPS, MAX_SLOTS};
 use crate::image::MAX_DIMENSION;
 use crate::numerics::{resample_tap, MAX_SCALES};
 
@@ -118,19 +120,51 @@ impl ExtractConfig {
     }
 }
 
-/// The intervals of one tile on one axis at one scale.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+/// The intervals of one tile on one axis at one scale, found by walking the graph backwards.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct AxisRegions {
     /// Level length on this axis.
     pub level: usize,
     /// Feature interval the fusion reads (up-sampling taps, §5).
     pub q: Interval,
-    /// Feature interval computed: `q`, plus the attention halo at factor 1.
-    pub g: Interval,
-    /// Stem output interval (the frame of the activation buffers).
-    pub stem: Interval,
+    /// Interval of every op's output map the tile needs (empty for ops that do not run at
+    /// this scale).
+    pub ops: [Interval; MAX_OPS],
     /// Pyramid image interval.
     pub pyramid: Interval,
+}
+
+impl AxisRegions {
+    /// The interval op `i` writes to: its own need, or for an op that works in place, the
+    /// interval of the tensor it overwrites (which contains its need).
+    pub fn frame(&self, graph: &Graph, i: usize) -> Interval {
+        let mut i = i;
+        loop {
+            let op = graph.ops()[i];
+            i = match (op.kind, op.input) {
+                (
+                    OpKind::Conv {
+                        residual: Some(r), ..
+                    },
+                    _,
+                ) if op.slot == graph.ops()[r].slot => r,
+                (OpKind::Relu, Input::Op(j)) if op.slot == graph.ops()[j].slot => j,
+                _ => return self.ops[i],
+            };
+        }
+    }
+}
+
+/// The smallest interval holding both (an empty one holds nothing).
+fn hull(a: Interval, b: Interval) -> Interval {
+    match (a.is_empty(), b.is_empty()) {
+        (true, _) => b,
+        (_, true) => a,
+        _ => Interval {
+            start: a.start.min(b.start),
+            end: a.end.max(b.end),
+        },
+    }
 }
 
 /// Model geometry the plan needs, decoded once.
@@ -141,10 +175,6 @@ pub(crate) struct Geometry {
     pub level_h: [usize; MAX_SCALES],
     pub unit: Option<usize>,
     pub attention: bool,
-    /// 3×3 convs after the stem in the feature net (2 per block).
-    pub feature_convs: usize,
-    /// 3×3 convs in the attention net (2 per block).
-    pub attention_convs: usize,
     pub channels: usize,
     pub in_channels: usize,
     pub descriptor_channels: usize,
@@ -164,26 +194,29 @@ impl Geometry {
             level_h,
             unit: model.unit_scale(),
             attention: model.variant() == Variant::Attention,
-            feature_convs: 2 * model.feature_blocks(),
-            attention_convs: 2 * model.attention_blocks(),
             channels: model.channels(),
             in_channels: model.input().channels(),
             descriptor_channels: model.descriptor_channels(),
         })
     }
 
-    /// Extra feature halo of scale `k`: the attention net's convs at factor 1 (§6).
-    fn halo(&self, k: usize) -> usize {
-        if self.attention && self.unit == Some(k) {
-            self.attention_convs
-        } else {
-            0
-        }
+    /// Whether the attention net runs at scale `k` (the factor-1 level of an attention model).
+    pub fn runs(&self, net: Net, k: usize) -> bool {
+        net == Net::Feature || (self.attention && self.unit == Some(k))
     }
 
     /// Intervals of the output tile `[t0, t1)` of an axis of length `n` at scale `k` whose
-    /// level has length `level`.
-    pub fn axis(&self, k: usize, n: usize, level: usize, t0: usize, t1: usize) -> AxisRegions {
+    /// level has length `level`: every op's need is the hull of what its consumers read, its
+    /// own output interval grown by its reach for the main input and as is for a residual.
+    pub fn axis(
+        &self,
+        graph: &Graph,
+        k: usize,
+        n: usize,
+        level: usize,
+        t0: usize,
+        t1: usize,
+    ) -> AxisRegions {
         // Taps are monotone in the output index, so the end points bound the interval; a zero
         // weight never reads its second tap (NUMERICS.md §3, λ = 0).
         let first = resample_tap(t0, level, n);
@@ -195,14 +228,39 @@ impl Geometry {
             },
             _ => Interval::default(),
         };
-        let g = q.expand(self.halo(k), level);
-        let stem = g.expand(self.feature_convs, level);
-        let pyramid = stem.expand(1, level);
+        let mut ops = [Interval::default(); MAX_OPS];
+        let mut pyramid = Interval::default();
+        for (i, op) in graph.ops().iter().enumerate().rev() {
+            if !self.runs(op.net, k) {
+                continue;
+            }
+            if i == graph.features() {
+                ops[i] = hull(ops[i], q);
+            }
+            if let OpKind::Head { .. } = op.kind {
+                // The head runs at the factor-1 level, whose axis is the output's.
+                ops[i] = Interval { start: t0, end: t1 };
+            }
+            let need = ops[i];
+            if need.is_empty() {
+                continue;
+            }
+            let read = need.expand(op.reach(), level);
+            match op.input {
+                Input::Op(j) => ops[j] = hull(ops[j], read),
+                Input::Level => pyramid = hull(pyramid, read),
+            }
+            if let OpKind::Conv {
+                residual: Some(r), ..
+            } = op.kind
+            {
+                ops[r] = hull(ops[r], need);
+            }
+        }
         AxisRegions {
             level,
             q,
-            g,
-            stem,
+            ops,
             pyramid,
         }
     }
@@ -233,8 +291,9 @@ impl Macs {
 pub struct ScratchLayout {
     /// Pyramid image region (C_in channels).
     pub pyramid: usize,
-    /// Each of the two activation buffers (C channels, the stem region's frame).
-    pub activation: usize,
+    /// The activation buffers, one per graph slot ([`crate::graph::Op::slot`]); unused
+    /// entries are 0.
+    pub activations: [usize; MAX_SLOTS],
     /// Kept feature regions `Q_k` for fusion, per scale.
     pub features: [usize; MAX_SCALES],
     /// Attention weights of a tile (2 bytes per Q15 value, K per pixel; attention models).
@@ -246,7 +305,10 @@ pub struct ScratchLayout {
 impl ScratchLayout {
     /// Total bytes.
     pub fn total(&self) -> Option<usize> {
-        let mut t = self.pyramid.checked_add(self.activation.checked_mul(2)?)?;
+        let mut t = self.pyramid;
+        for a in self.activations {
+            t = t.checked_add(a)?;
+        }
         for f in self.features {
             t = t.checked_add(f)?;
         }
@@ -254,44 +316,42 @@ impl ScratchLayout {
     }
 }
 
-/// Per-axis summary of all tiles: largest intervals and sums of interval lengths per layer.
+/// Per-axis summary of all tiles: largest intervals and sums of interval lengths per op.
 #[derive(Debug, Clone, Copy)]
 struct AxisSummary {
     max_q: [usize; MAX_SCALES],
-    max_stem: [usize; MAX_SCALES],
     max_pyramid: [usize; MAX_SCALES],
-    /// Σ over tiles of each layer's output interval length, table order, per scale
-    /// (attention layers only at the unit scale).
-    sum_len: [[u64; MAX_LAYERS]; MAX_SCALES],
+    /// Largest written interval (frame) of each op that owns its buffer, per scale.
+    max_frame: [[usize; MAX_OPS]; MAX_SCALES],
+    /// Σ over tiles of each op's output interval length, per scale.
+    sum_len: [[u64; MAX_OPS]; MAX_SCALES],
 }
 
-fn summarize(geo: &Geometry, n: usize, tile: usize, levels: &[usize; MAX_SCALES]) -> AxisSummary {
+fn summarize(
+    geo: &Geometry,
+    graph: &Graph,
+    n: usize,
+    tile: usize,
+    levels: &[usize; MAX_SCALES],
+) -> AxisSummary {
     let mut s = AxisSummary {
         max_q: [0; MAX_SCALES],
-        max_stem: [0; MAX_SCALES],
         max_pyramid: [0; MAX_SCALES],
-        sum_len: [[0; MAX_LAYERS]; MAX_SCALES],
+        max_frame: [[0; MAX_OPS]; MAX_SCALES],
+        sum_len: [[0; MAX_OPS]; MAX_SCALES],
     };
     let mut t0 = 0;
     while t0 < n {
         let t1 = t0.saturating_add(tile).min(n);
-        let tile_iv = Interval { start: t0, end: t1 };
         for k in 0..geo.scales {
-            let r = geo.axis(k, n, levels[k], t0, t1);
+            let r = geo.axis(graph, k, n, levels[k], t0, t1);
             s.max_q[k] = s.max_q[k].max(r.q.len());
-            s.max_stem[k] = s.max_stem[k].max(r.stem.len());
             s.max_pyramid[k] = s.max_pyramid[k].max(r.pyramid.len());
-            let sums = &mut s.sum_len[k];
-            sums[0] += r.stem.len() as u64;
-            for i in 1..=geo.feature_convs {
-                sums[i] += r.g.expand(geo.feature_convs - i, r.level).len() as u64;
-            }
-            if geo.attention && geo.unit == Some(k) {
-                let base = 1 + geo.feature_convs;
-                for j in 1..=geo.attention_convs {
-                    sums[base + j - 1] += tile_iv.expand(geo.attention_convs - j, n).len() as u64;
+            for (i, op) in graph.ops().iter().enumerate() {
+                s.sum_len[k][i] += r.ops[i].len() as u64;
+                if !op.in_place() {
+                    s.max_frame[k][i] = s.max_frame[k][i].max(r.ops[i].len());
                 }
-                sums[base + geo.attention_convs] += tile_iv.len() as u64;
             }
         }
         t0 = t1;
@@ -299,20 +359,22 @@ fn summarize(geo: &Geometry, n: usize, tile: usize, levels: &[usize; MAX_SCALES]
     s
 }
 
-/// MACs per output pixel of layer `index` (table order).
-fn layer_macs(model: &Model<'_>, index: usize) -> u64 {
-    model.layer_records().get(index).map_or(0, |r| {
-        let k = r.kind.kernel() as u64;
-        k * k * u64::from(r.in_channels) * u64::from(r.out_channels)
-    })
+/// MACs per output pixel of op `op`: `k²·C_in·C_out` of its layer.
+fn op_macs(model: &Model<'_>, op: &Op) -> u64 {
+    op.layer()
+        .and_then(|l| model.layer_records().get(l))
+        .map_or(0, |r| {
+            let k = r.kind.kernel() as u64;
+            k * k * u64::from(r.in_channels) * u64::from(r.out_channels)
+        })
 }
 
 fn total_macs(model: &Model<'_>, geo: &Geometry, x: &AxisSummary, y: &AxisSummary) -> u64 {
     let mut total: u64 = 0;
     for k in 0..geo.scales {
-        for i in 0..model.layer_count().min(MAX_LAYERS) {
+        for (i, op) in model.graph().ops().iter().enumerate() {
             let area = x.sum_len[k][i].saturating_mul(y.sum_len[k][i]);
-            total = total.saturating_add(area.saturating_mul(layer_macs(model, i)));
+            total = total.saturating_add(area.saturating_mul(op_macs(model, op)));
         }
     }
     total
@@ -361,20 +423,26 @@ impl Plan {
         }
         let tile_width = config.tile_width.min(width);
         let tile_height = config.tile_height.min(height);
-        let xs = summarize(&geometry, width, tile_width, &geometry.level_w);
-        let ys = summarize(&geometry, height, tile_height, &geometry.level_h);
-        let ux = summarize(&geometry, width, width, &geometry.level_w);
-        let uy = summarize(&geometry, height, height, &geometry.level_h);
+        let graph = model.graph();
+        let xs = summarize(&geometry, graph, width, tile_width, &geometry.level_w);
+        let ys = summarize(&geometry, graph, height, tile_height, &geometry.level_h);
+        let ux = summarize(&geometry, graph, width, width, &geometry.level_w);
+        let uy = summarize(&geometry, graph, height, height, &geometry.level_h);
 
         let ovf = Error::SizeOverflow;
         let mul = |a: usize, b: usize| a.checked_mul(b).ok_or(ovf);
         let (c, cin) = (geometry.channels, geometry.in_channels);
         let mut pyramid = 0;
-        let mut activation = 0;
+        let mut activations = [0; MAX_SLOTS];
         let mut features = [0; MAX_SCALES];
         for k in 0..geometry.scales {
             pyramid = pyramid.max(mul(mul(xs.max_pyramid[k], ys.max_pyramid[k])?, cin)?);
-            activation = activation.max(mul(mul(xs.max_stem[k], ys.max_stem[k])?, c)?);
+            for (i, op) in graph.ops().iter().enumerate() {
+                let frame = mul(mul(xs.max_frame[k][i], ys.max_frame[k][i])?, op.channels)?;
+                if let Some(a) = activations.get_mut(op.slot) {
+                    *a = (*a).max(frame);
+                }
+            }
             features[k] = mul(mul(xs.max_q[k], ys.max_q[k])?, c)?;
         }
         let tile_area = mul(tile_width, tile_height)?;
@@ -386,7 +454,7 @@ impl Plan {
         let descriptors = mul(tile_area, geometry.descriptor_channels)?;
         let layout = ScratchLayout {
             pyramid,
-            activation,
+            activations,
             features,
             attention,
             descriptors,
@@ -467,11 +535,23 @@ impl Plan {
     }
 
     /// Regions of scale `k` for output tile `tile`: (x intervals, y intervals).
-    pub(crate) fn regions(&self, k: usize, tile: &Rect) -> (AxisRegions, AxisRegions) {
+    pub(crate) fn regions(
+        &self,
+        graph: &Graph,
+        k: usize,
+        tile: &Rect,
+    ) -> (AxisRegions, AxisRegions) {
         let g = &self.geometry;
         (
-            g.axis(k, self.width, g.level_w[k], tile.x.start, tile.x.end),
-            g.axis(k, self.height, g.level_h[k], tile.y.start, tile.y.end),
+            g.axis(graph, k, self.width, g.level_w[k], tile.x.start, tile.x.end),
+            g.axis(
+                graph,
+                k,
+                self.height,
+                g.level_h[k],
+                tile.y.start,
+                tile.y.end,
+            ),
         )
     }
 }
