@@ -43,18 +43,35 @@ PREFETCH = 3
 CACHED_KEYS = ("image1", "image2", "flow", "valid")
 
 
-def load_train_pair(seed, index, crop, cache_dir):
-    """``data.train_pair``, through an optional on-disk cache shared by concurrent runs (a pair is
-    a pure function of (data version, seed, index, crop), so the cache changes nothing)."""
-    if not cache_dir:
+def _render_pair(seed, index, crop, source):
+    if source == "synthetic":
         return data.train_pair(seed, index, data.PairOptions(size=crop))
-    path = os.path.join(cache_dir, f"v{data.DATA_VERSION}-s{seed}-c{crop}-{index}.npz")
+    import train_pairs
+
+    return train_pairs.train_pair(seed, index, crop)
+
+
+def _cache_tag(source):
+    if source == "synthetic":
+        return f"v{data.DATA_VERSION}"
+    import train_pairs
+
+    return f"real{train_pairs.PAIRS_VERSION}"
+
+
+def load_train_pair(seed, index, crop, cache_dir, source="synthetic"):
+    """``data.train_pair`` (``source`` "synthetic") or ``train_pairs.train_pair`` ("real"),
+    through an optional on-disk cache shared by concurrent runs (a pair is a pure function of
+    (data version, seed, index, crop), so the cache changes nothing)."""
+    if not cache_dir:
+        return _render_pair(seed, index, crop, source)
+    path = os.path.join(cache_dir, f"{_cache_tag(source)}-s{seed}-c{crop}-{index}.npz")
     try:
         with np.load(path) as z:
             return {k: z[k] for k in CACHED_KEYS}
     except (OSError, ValueError, KeyError):
         pass
-    p = data.train_pair(seed, index, data.PairOptions(size=crop))
+    p = _render_pair(seed, index, crop, source)
     os.makedirs(cache_dir, exist_ok=True)
     tmp = f"{path}.{os.getpid()}.tmp.npz"
     np.savez(tmp, **{k: p[k] for k in CACHED_KEYS})
@@ -64,10 +81,10 @@ def load_train_pair(seed, index, crop, cache_dir):
 
 def make_batch(args_tuple):
     """Pairs and protocol samples for one iteration (runs in the data worker; numpy only)."""
-    seed, it, pairs, crop, points, negatives, radius, gray, textured, cache_dir, daisy_radii = args_tuple
+    seed, it, pairs, crop, points, negatives, radius, gray, textured, cache_dir, daisy_radii, source = args_tuple
     out = []
     for b in range(pairs):
-        p = load_train_pair(seed, it * pairs + b, crop, cache_dir)
+        p = load_train_pair(seed, it * pairs + b, crop, cache_dir, source)
         rng = np.random.default_rng([seed, it, b, 99])
         weight = protocol.texture_weight(p["image1"]) if textured else None
         src, gt, cand = protocol.pair_protocol(rng, p, points, negatives, radius, weight)
@@ -79,7 +96,8 @@ def make_batch(args_tuple):
             import baselines
 
             extra = tuple(baselines.daisy_stack(im, daisy_radii).astype(np.float16) for im in (p["image1"], p["image2"]))
-        out.append((i1, i2, src, cand, extra))
+        gt = src.astype(np.float64) + p["flow"][src[:, 1], src[:, 0]]  # float GT in image 2
+        out.append((i1, i2, src, cand, extra, gt))
     return it, out
 
 
@@ -135,6 +153,28 @@ def validate(model, pairs, gray, points=300, negatives=200, radius=32, seed=1):
             hits_w.append(protocol.top1_window(d1, d2, src, gt, radius))
     model.train(was_training)
     return float(np.concatenate(hits_c).mean()), float(np.concatenate(hits_w).mean())
+
+
+def build_model(config_dict):
+    """(model, config) for an AutoScaler config of either version (model.build) or a Table 1
+    baseline (baselines.build)."""
+    import baselines
+    import model as model_lib
+
+    if config_dict.get("format") == "autoscaler-float":
+        m = model_lib.build(config_dict)
+        return m, m.config
+    return baselines.build(config_dict)
+
+
+def load_checkpoint(path):
+    """(eval-mode model, iteration) from a train.py checkpoint (any config version, baselines)."""
+    import torch
+
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    m, _ = build_model(ck["config"])
+    m.load_state_dict(ck["model"])
+    return m.eval(), int(ck["iteration"])
 
 
 def step_schedule(base, iterations, drops=2, factor=0.2, step=0):
@@ -196,6 +236,21 @@ def main(argv=None) -> int:
                     help="mean over sampled pixels, or their sum (the paper's Eq. 1; diverges here with lr 0.002)")
     ap.add_argument("--loss-scale", type=float, default=1.0,
                     help="multiply the loss (a mean scaled by k = a sum over k pixel-equivalents)")
+    ap.add_argument("--pairs-source", choices=["synthetic", "real"], default="synthetic",
+                    help="data.py's synthetic pairs, or train_pairs.py's real-photo pairs (corpus train split)")
+    ap.add_argument("--loss", choices=["paper", "matching"], default="paper",
+                    help="paper: 201-way softmax over raw inner products; matching: losses.MatchingLoss "
+                         "(normalised descriptors, cosine/T, 201-candidate term + whole-image negatives)")
+    ap.add_argument("--temperature", type=float, default=0.07, help="matching: softmax temperature on cosines")
+    ap.add_argument("--learn-temperature", action="store_true", help="matching: learn log(1/T), starting at --temperature")
+    ap.add_argument("--w-window", type=float, default=1.0, help="matching: weight of the 201-candidate term")
+    ap.add_argument("--w-dense", type=float, default=1.0, help="matching: weight of the whole-image term")
+    ap.add_argument("--dense-stride", type=int, default=4, help="matching: B's pixels on this grid are the negatives")
+    ap.add_argument("--dense-points", type=int, default=256, help="matching: source pixels per pair in the whole-image term")
+    ap.add_argument("--dense-exclude", type=float, default=3.0, help="matching: grid pixels closer than this (px) to the GT are not negatives")
+    ap.add_argument("--no-batch-negatives", action="store_true", help="matching: no negatives from the other pairs' B")
+    ap.add_argument("--val-mma-every", type=int, default=0,
+                    help="every this many iterations, wholeval.py's whole-image MMA (0: never)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads; 1 is much faster than 2 when another process holds the other core")
     ap.add_argument("--checkpoint-every", type=int, default=100)
@@ -219,19 +274,32 @@ def main(argv=None) -> int:
     ck_path = os.path.join(args.run_dir, "checkpoint.pt")
     log_path = os.path.join(args.run_dir, "log.jsonl")
 
-    model, cfg = baselines.build(baselines.load_config(args.config))
-    if args.optimizer == "sgd":
-        opt = torch.optim.SGD(
-            model.parameters(), lr=args.lr, momentum=args.momentum, nesterov=True, weight_decay=args.weight_decay
+    with open(args.config) as f:
+        model, cfg = build_model(json.load(f))
+    matching = None
+    groups = [{"params": list(model.parameters())}]
+    if args.loss == "matching":
+        import losses
+
+        matching = losses.MatchingLoss(
+            temperature=args.temperature, learn_temperature=args.learn_temperature, w_window=args.w_window,
+            w_dense=args.w_dense, dense_stride=args.dense_stride, dense_points=args.dense_points,
+            dense_exclude=args.dense_exclude, batch_negatives=not args.no_batch_negatives,
         )
+        if args.learn_temperature:
+            groups.append({"params": [matching.log_scale], "weight_decay": 0.0})
+    if args.optimizer == "sgd":
+        opt = torch.optim.SGD(groups, lr=args.lr, momentum=args.momentum, nesterov=True, weight_decay=args.weight_decay)
     else:
-        opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+        opt = torch.optim.Adam(groups, lr=args.lr, weight_decay=args.weight_decay)
     start, elapsed = 0, 0.0
     if args.resume and os.path.exists(ck_path):
         ck = torch.load(ck_path, map_location="cpu", weights_only=False)
         if ck["config"] != cfg.to_json_dict():
             raise SystemExit(f"{ck_path}: checkpoint config differs from {args.config}")
         model.load_state_dict(ck["model"])
+        if matching is not None:
+            matching.load_state_dict(ck["loss"])
         opt.load_state_dict(ck["optimizer"])
         start, elapsed = ck["iteration"], ck.get("elapsed", 0.0)
         torch.set_rng_state(ck["torch_rng"])
@@ -264,19 +332,21 @@ def main(argv=None) -> int:
             "args": vars(args),
             "torch_rng": torch.get_rng_state(),
         }
+        if matching is not None:
+            ck["loss"] = matching.state_dict()
         atomic_torch_save(ck, ck_path)
         if it % args.keep_every == 0:
             atomic_torch_save(ck, os.path.join(args.run_dir, f"checkpoint-{it}.pt"))
 
     def job(it):
         return (args.seed, it, args.pairs, args.crop, args.points, args.negatives, args.radius, gray, args.textured, args.data_cache,
-                tuple(cfg.daisy_radii) if getattr(model, "needs_daisy", False) else ())
+                tuple(cfg.daisy_radii) if getattr(model, "needs_daisy", False) else (), args.pairs_source)
 
     ctx = mp.get_context("fork")
     model.train()
     t_run = time.time()
     with ctx.Pool(1) as pool, open(log_path, "a") as log:
-        loss_acc, n_acc, t_last = 0.0, 0.0, time.time()
+        loss_acc, n_acc, t_last, extra_acc = 0.0, 0.0, time.time(), {}
         # One data worker, at most PREFETCH batches ahead (imap would race through the whole run).
         pending = [pool.apply_async(make_batch, (job(i),)) for i in range(start, min(start + PREFETCH, args.iterations))]
         next_it = start + len(pending)
@@ -298,9 +368,16 @@ def main(argv=None) -> int:
                 daisy = baselines.daisy_tensor([b[4][0] for b in batch] + [b[4][1] for b in batch])
             d, _ = model(normalize(torch.cat([i1, i2])), daisy) if daisy is not None else model(normalize(torch.cat([i1, i2])))
             d1, d2 = d[: len(batch)], d[len(batch) :]
-            loss, acc = siamese_loss(d1, d2, [b[2] for b in batch], [b[3] for b in batch], args.loss_reduction)
+            if matching is None:
+                loss, acc = siamese_loss(d1, d2, [b[2] for b in batch], [b[3] for b in batch], args.loss_reduction)
+                extra = {}
+            else:
+                loss, extra = matching(d1, d2, [b[2] for b in batch], [b[3] for b in batch], [b[5] for b in batch])
+                acc = extra.pop("top1_201")
             n_pts = sum(len(b[2]) for b in batch)
             per_pixel = float(loss.detach()) / (n_pts if args.loss_reduction == "sum" else 1)
+            for k, v in extra.items():
+                extra_acc[k] = extra_acc.get(k, 0.0) + v
             loss = loss * args.loss_scale
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -321,13 +398,27 @@ def main(argv=None) -> int:
                     "s_per_iter": round((now - t_last) / k, 3),
                     "wall": round(now - t_run, 1),
                 }
+                rec.update({key: round(v / k, 5) for key, v in extra_acc.items()})
                 log.write(json.dumps(rec) + "\n")
                 log.flush()
                 print(json.dumps(rec), flush=True)
-                loss_acc, n_acc, t_last = 0.0, 0.0, now
+                loss_acc, n_acc, t_last, extra_acc = 0.0, 0.0, now, {}
             if done % args.val_every == 0 or done == args.iterations:
                 a201, awin = validate(model, val, gray, radius=args.radius)
                 rec = {"iter": done, "val_top1_201": round(a201, 4), "val_top1_window": round(awin, 4)}
+                log.write(json.dumps(rec) + "\n")
+                log.flush()
+                print(json.dumps(rec), flush=True)
+            if args.val_mma_every and (done % args.val_mma_every == 0 or done == args.iterations):
+                import wholeval
+
+                was = model.training
+                model.eval()
+                r = wholeval.evaluate(wholeval.model_describer(model))
+                model.train(was)
+                rec = {"iter": done}
+                for g in ("viewpoint", "zoom", "zoom_rot", "mean"):
+                    rec.update({f"val_{g}_{k}": v for k, v in r[g].items() if k in ("mma3", "mnn") or g == "mean"})
                 log.write(json.dumps(rec) + "\n")
                 log.flush()
                 print(json.dumps(rec), flush=True)

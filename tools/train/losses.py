@@ -1,0 +1,149 @@
+"""Whole-image matching loss (issue 16): cosine softmax with a temperature, the paper's
+201-candidate term and negatives from the whole of image B.
+
+Descriptors are L2-normalised per pixel (NUMERICS.md §12), so every score is a cosine and the
+loss cannot be lowered by inflating a pixel's norm (which is what made raw inner products fail
+over a whole image). Scores are ``cos / T``; ``T`` is fixed or learned (``log(1/T)`` is a
+parameter of this module, trained by the model's optimizer and saved in the checkpoint).
+
+Terms, each a softmax cross-entropy with the positive as class 0, averaged over source pixels:
+
+- ``window`` (weight ``w_window``): the paper's 201 candidates of protocol.py — the rounded GT
+  pixel and 200 negatives within ±radius of it. It teaches precise localisation (near-GT
+  negatives are the hard ones).
+- ``dense`` (weight ``w_dense``): each of up to ``dense_points`` source pixels of A against every
+  pixel of a stride-``dense_stride`` grid of B. The positive is B's descriptor bilinearly sampled
+  at the exact (float) GT and renormalised; grid pixels closer than ``dense_exclude`` px to the GT are
+  left out (they are near-copies of the positive, not negatives). With ``batch_negatives`` the
+  grids of the *other* pairs' B images are negatives too (all of them: another scene). It
+  teaches what whole-image nearest neighbour needs: the true point must beat every pixel of B,
+  not only those within ±32 px.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import List, Optional, Sequence
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+class MatchingLoss(nn.Module):
+    def __init__(
+        self,
+        temperature: float = 0.07,
+        learn_temperature: bool = False,
+        w_window: float = 1.0,
+        w_dense: float = 1.0,
+        dense_stride: int = 4,
+        dense_points: int = 256,
+        dense_exclude: float = 3.0,
+        batch_negatives: bool = True,
+        max_scale: float = 100.0,
+    ):
+        super().__init__()
+        if temperature <= 0:
+            raise ValueError("temperature must be > 0")
+        self.log_scale = nn.Parameter(torch.tensor(math.log(1.0 / temperature)), requires_grad=learn_temperature)
+        self.w_window = w_window
+        self.w_dense = w_dense
+        self.dense_stride = dense_stride
+        self.dense_points = dense_points
+        self.dense_exclude = dense_exclude
+        self.batch_negatives = batch_negatives
+        self.max_scale = max_scale
+
+    @property
+    def temperature(self) -> float:
+        return float(1.0 / self.scale().detach())
+
+    def scale(self) -> torch.Tensor:
+        return self.log_scale.exp().clamp(max=self.max_scale)
+
+    def forward(
+        self,
+        d1: torch.Tensor,
+        d2: torch.Tensor,
+        srcs: Sequence[np.ndarray],
+        cands: Sequence[np.ndarray],
+        gts: Sequence[np.ndarray],
+    ):
+        """``d1``, ``d2``: ``[B, C, H, W]`` (normalised here); per pair ``src`` ``[P, 2]``,
+        ``cand`` ``[P, K, 2]`` and the float GT ``gt`` ``[P, 2]`` (x, y in image 2).
+
+        Returns (loss, stats): stats has each term's value, the 201-candidate train top-1 and
+        the dense term's top-1 (positive above every negative of the grid).
+        """
+        d1 = F.normalize(d1, dim=1)
+        d2 = F.normalize(d2, dim=1)
+        scale = self.scale()
+        stats = {"temperature": float(1.0 / scale.detach())}
+        total = d1.new_zeros(())
+
+        # The paper's 201-candidate term (protocol.py), on cosines.
+        z = []
+        for b, (src, cand) in enumerate(zip(srcs, cands)):
+            if len(src) == 0:
+                continue
+            s = torch.from_numpy(src)
+            c = torch.from_numpy(cand)
+            a = d1[b][:, s[:, 1], s[:, 0]].t()
+            cd = d2[b][:, c[..., 1], c[..., 0]].permute(1, 2, 0)
+            z.append(torch.einsum("pc,pkc->pk", a, cd))
+        z = torch.cat(z)
+        stats["top1_201"] = float((z[:, 0] > z[:, 1:].max(dim=1).values).float().mean())
+        if self.w_window > 0:
+            lw = F.cross_entropy(scale * z, torch.zeros(len(z), dtype=torch.long))
+            stats["loss_window"] = float(lw.detach())
+            total = total + self.w_window * lw
+
+        if self.w_dense > 0:
+            ld, acc = self._dense(d1, d2, srcs, gts, scale)
+            stats["loss_dense"] = float(ld.detach())
+            stats["top1_dense"] = acc
+            total = total + self.w_dense * ld
+        return total, stats
+
+    def _dense(self, d1, d2, srcs, gts, scale):
+        n, c, h, w = d2.shape
+        st = self.dense_stride
+        gy = torch.arange(0, h, st)
+        gx = torch.arange(0, w, st)
+        grid = d2[:, :, ::st, ::st]  # [B, C, gh, gw]
+        gh, gw = grid.shape[-2:]
+        grid_flat = grid.reshape(n, c, gh * gw)  # [B, C, G]
+        yy = gy[:, None].expand(gh, gw).reshape(-1).float()
+        xx = gx[None, :].expand(gh, gw).reshape(-1).float()
+        logits, keep_masks = [], []
+        for b, (src, gt) in enumerate(zip(srcs, gts)):
+            p = min(len(src), self.dense_points)
+            if p == 0:
+                continue
+            s = torch.from_numpy(src[:p])
+            q = torch.from_numpy(gt[:p].astype(np.float32))  # [P, 2] float x, y
+            a = d1[b][:, s[:, 1], s[:, 0]].t()  # [P, C]
+            # Positive: bilinear (align_corners=True maps pixel centres to integer coordinates).
+            g = torch.stack([q[:, 0] / max(w - 1, 1) * 2 - 1, q[:, 1] / max(h - 1, 1) * 2 - 1], -1)
+            pos = F.grid_sample(d2[b : b + 1], g.view(1, 1, p, 2), mode="bilinear", align_corners=True)
+            pos = F.normalize(pos.view(c, p).t(), dim=1)  # [P, C]
+            lp = (a * pos).sum(1, keepdim=True)  # [P, 1]
+            own = a @ grid_flat[b]  # [P, G]
+            dist2 = (xx[None] - q[:, :1]) ** 2 + (yy[None] - q[:, 1:]) ** 2
+            parts, masks = [lp, own], [torch.zeros_like(lp, dtype=torch.bool), dist2 < self.dense_exclude**2]
+            if self.batch_negatives and n > 1:
+                others = torch.cat([grid_flat[o] for o in range(n) if o != b], dim=1)  # [C, (B-1)G]
+                parts.append(a @ others)
+                masks.append(torch.zeros(p, others.shape[1], dtype=torch.bool))
+            logits.append(torch.cat(parts, dim=1))
+            keep_masks.append(torch.cat(masks, dim=1))
+        z = torch.cat(logits)
+        excluded = torch.cat(keep_masks)
+        # Mask after scaling: -inf·scale would give the temperature a NaN gradient.
+        zs = (scale * z).masked_fill(excluded, float("-inf"))
+        loss = F.cross_entropy(zs, torch.zeros(len(z), dtype=torch.long))
+        zm = z.masked_fill(excluded, float("-inf"))
+        acc = float((zm[:, 0] > zm[:, 1:].max(dim=1).values).float().mean())
+        return loss, acc

@@ -1,0 +1,138 @@
+"""Write the version-2 graph configs (FORMAT.md §1.1) of the small AutoScaler models and print
+their MACs per output pixel (NUMERICS.md §11, at 320×240).
+
+    python tools/train/make_configs.py            # writes tools/train/configs/{mcu,mid}-*.json
+
+Every model keeps AutoScaler's structure: one feature net shared by every pyramid level, fused
+by a per-pixel softmax attention over the levels. The feature net is a small U-net:
+
+- a shallow full-resolution path (one 3×3 conv) for localisation;
+- an encoder of stride-2 3×3 convs (1/2, 1/4, 1/8 of the level), each stage followed by
+  depthwise-separable residual blocks (3×3 depthwise → ReLU → 1×1 → + input → ReLU), where the
+  context (receptive field) is gathered cheaply;
+- a decoder that upsamples each stage to the one above (upsample to a named layer), concatenates
+  it with that stage and mixes with a 1×1 conv;
+- F = a 1×1 conv of [decoder at 1/2 upsampled to full size, full-resolution path].
+
+The attention net reads ReLU(F_1) through a stride-2 depthwise 3×3 + 1×1, a stride-2 3×3 and a
+depthwise-separable block, and ends in the 1×1 head (K logits at 1/4 size, upsampled to W×H).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from typing import Dict, List, Sequence
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import model  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def conv(name, src, out, k=3, stride=1, relu=True, depthwise=False, residual=None, bias=False) -> Dict:
+    d = {"name": name, "op": "conv", "in": src, "k": k, "out": out}
+    if stride != 1:
+        d["stride"] = stride
+    if depthwise:
+        d["depthwise"] = True
+    if relu:
+        d["relu"] = True
+    if residual:
+        d["residual"] = residual
+    if bias:
+        d["bias"] = True
+    return d
+
+
+def sep_blocks(prefix: str, src: str, width: int, n: int) -> (List[Dict], str):
+    """``n`` residual depthwise-separable blocks at ``width`` channels."""
+    layers = []
+    for i in range(n):
+        dw, pw = f"{prefix}b{i}dw", f"{prefix}b{i}pw"
+        layers += [conv(dw, src, width, depthwise=True), conv(pw, dw, width, k=1, residual=src)]
+        src = pw
+    return layers, src
+
+
+def unet_feature(full: int, widths: Sequence[int], blocks: Sequence[int], dec: Sequence[int], out: int) -> List[Dict]:
+    """The feature list: ``widths``/``blocks`` per encoder stage (1/2, 1/4, ...), ``dec`` the
+    decoder width per stage (same order; the coarsest stage's decoder is its encoder output)."""
+    layers = [conv("full", "input", full)]
+    enc, src = [], "input"
+    for i, (w, n) in enumerate(zip(widths, blocks)):
+        layers.append(conv(f"e{i}", src, w, stride=2))
+        bl, src = sep_blocks(f"e{i}", f"e{i}", w, n)
+        layers += bl
+        enc.append(src)
+    top = enc[-1]
+    for i in range(len(widths) - 2, -1, -1):
+        layers += [
+            {"name": f"u{i}", "op": "upsample", "in": top, "to": enc[i]},
+            {"name": f"c{i}", "op": "concat", "in": [f"u{i}", enc[i]]},
+            conv(f"d{i}", f"c{i}", dec[i], k=1),
+        ]
+        top = f"d{i}"
+    layers += [
+        {"name": "up", "op": "upsample", "in": top, "to": "full"},
+        {"name": "cat", "op": "concat", "in": ["up", "full"]},
+        conv("f", "cat", out, k=1, relu=False),
+    ]
+    return layers
+
+
+def attention(width: int, k: int) -> List[Dict]:
+    return [
+        {"name": "r", "op": "relu", "in": "input"},
+        conv("a0dw", "r", None, stride=2, depthwise=True),
+        conv("a0", "a0dw", width, k=1),
+        conv("a1", "a0", width, stride=2),
+        conv("a2dw", "a1", width, depthwise=True),
+        conv("a2", "a2dw", width, k=1, residual="a1"),
+        conv("head", "a2", k, k=1, relu=False, bias=True),
+    ]
+
+
+def graph_config(feature: List[Dict], scales: Sequence[float], att_width: int, normalize=True) -> Dict:
+    out = feature[-1]["out"]
+    att = attention(att_width, len(scales)) if len(scales) > 1 else None
+    if att:
+        att[1]["out"] = out  # the depthwise conv keeps F's channels
+    d = {"format": "autoscaler-float", "version": 2, "input_channels": 3, "scales": list(map(float, scales)),
+         "bn_eps": 1e-5, "normalize": normalize, "feature": feature}
+    if att:
+        d["attention"] = att
+    return d
+
+
+MODELS = {
+    # ≤ 6 000 MACs per output pixel.
+    "mcu-c32": graph_config(
+        unet_feature(full=12, widths=(24, 40, 64), blocks=(1, 2, 2), dec=(32, 40), out=32),
+        scales=(1.0, 2.0, 4.0), att_width=16),
+    # ≤ 26 000 MACs per output pixel.
+    "mid-c64": graph_config(
+        unet_feature(full=24, widths=(48, 96, 128), blocks=(1, 3, 3), dec=(64, 96), out=64),
+        scales=(1.0, 2.0, 4.0), att_width=32),
+}
+
+
+def main() -> int:
+    for name, cfg in MODELS.items():
+        model.GraphConfig.from_json_dict(cfg)  # validates
+        path = os.path.join(HERE, "configs", f"{name}.json")
+        with open(path, "w") as f:
+            json.dump(cfg, f, indent=1)
+            f.write("\n")
+        m = model.build(cfg)
+        params = sum(p.numel() for p in m.parameters())
+        print(f"{name}: {model.macs_per_pixel(cfg):,.0f} MACs/pixel at 320x240, {params:,} parameters -> {path}")
+    for name in ("single-c32", "x2-c32", "x4-c32"):
+        print(f"{name}: {model.macs_per_pixel(os.path.join(HERE, 'configs', name + '.json')):,.0f} MACs/pixel")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
