@@ -11,7 +11,7 @@
 //! (`include_bytes!` in flash works as is) and no input, however malformed, makes it panic.
 
 use crate::error::{FormatError, Section};
-use crate::graph::Graph;
+use crate::graph::{Graph, Input, OpKind, MAX_OPS};
 use crate::numerics::{multiplier_is_valid, MAX_SCALES, SOFTMAX_ONE};
 
 /// First 8 bytes of every blob.
@@ -903,90 +903,104 @@ impl<'a> Model<'a> {
             }
         })?)?;
 
-        // Zero point of the tensor flowing into the next layer, and of the current block input.
-        let mut prev_zero: i8 = 0; // the input is (1/128, 0), NUMERICS.md §1
-        let mut block_input_zero: i8 = 0;
-        let mut feature_zero: i8 = 0;
-        for (i, chunk) in table.chunks_exact(LAYER_RECORD_LEN).enumerate() {
-            let li = i as u16;
-            let raw: &[u8; LAYER_RECORD_LEN] =
-                chunk
-                    .try_into()
-                    .map_err(|_| FormatError::SectionOutOfBounds {
-                        section: Section::LayerTable,
-                        offset: header.layer_table_offset,
-                        len: (count * LAYER_RECORD_LEN) as u64,
-                    })?;
-            let rec = LayerRecord::decode(raw, li)?;
-            let role = LayerRole::of(&header, i).ok_or(FormatError::InvalidLayer {
+        // The graph fixes what each record must be; zero points are chained along its edges
+        // (NUMERICS.md §8: a layer's input parameters are its input tensor's, a residual's the
+        // block input's; ReLU keeps its input's).
+        let graph = Graph::from_header(&header).ok_or(FormatError::InvalidField {
+            field: "layer count",
+            value: header.layer_count.into(),
+        })?;
+        let mut zeros = [0i8; MAX_OPS];
+        let zero_of = |input: Input, zeros: &[i8; MAX_OPS]| match input {
+            Input::Level => 0, // the input is (1/128, 0), NUMERICS.md §1
+            Input::Op(j) => zeros[j],
+        };
+        let mut records = table.chunks_exact(LAYER_RECORD_LEN);
+        for (i, op) in graph.ops().iter().enumerate() {
+            let (layer, kind, relu, residual) = match op.kind {
+                OpKind::Conv {
+                    layer,
+                    kernel,
+                    relu,
+                    residual,
+                } => {
+                    let kind = if kernel == 1 {
+                        LayerKind::Conv1x1
+                    } else {
+                        LayerKind::Conv3x3
+                    };
+                    (layer, kind, relu, residual)
+                }
+                OpKind::Head { layer } => (layer, LayerKind::Conv1x1, false, None),
+                OpKind::Relu => {
+                    zeros[i] = zero_of(op.input, &zeros);
+                    continue;
+                }
+            };
+            let li = layer as u16;
+            let count_error = FormatError::InvalidLayer {
                 layer: li,
                 field: "layer count",
                 expected: header.expected_layer_count().into(),
                 found: header.layer_count.into(),
-            })?;
-            let want = role.shape(&header);
+            };
+            let raw: &[u8; LAYER_RECORD_LEN] = records
+                .next()
+                .and_then(|chunk| chunk.try_into().ok())
+                .ok_or(count_error)?;
+            let rec = LayerRecord::decode(raw, li)?;
             let mismatch = |field, expected: i64, found: i64| FormatError::InvalidLayer {
                 layer: li,
                 field,
                 expected,
                 found,
             };
-            if rec.kind != want.kind {
-                return Err(mismatch("kind", want.kind as i64, rec.kind as i64));
+            if rec.kind != kind {
+                return Err(mismatch("kind", kind as i64, rec.kind as i64));
             }
-            if rec.in_channels != want.in_channels {
+            let in_channels = graph.input_channels(op, header.input.channels());
+            if usize::from(rec.in_channels) != in_channels {
                 return Err(mismatch(
                     "input channels",
-                    want.in_channels.into(),
+                    in_channels as i64,
                     rec.in_channels.into(),
                 ));
             }
-            if rec.out_channels != want.out_channels {
+            if usize::from(rec.out_channels) != op.channels {
                 return Err(mismatch(
                     "output channels",
-                    want.out_channels.into(),
+                    op.channels as i64,
                     rec.out_channels.into(),
                 ));
             }
-            if rec.relu != want.relu {
-                return Err(mismatch("flags.relu", want.relu.into(), rec.relu.into()));
+            if rec.relu != relu {
+                return Err(mismatch("flags.relu", relu.into(), rec.relu.into()));
             }
-            if rec.residual != want.residual {
+            if rec.residual != residual.is_some() {
                 return Err(mismatch(
                     "flags.residual",
-                    want.residual.into(),
+                    residual.is_some().into(),
                     rec.residual.into(),
                 ));
             }
-            // The attention net starts from ReLU(F_1) (NUMERICS.md §6), which keeps (s_F, z_F).
-            if role == LayerRole::AttentionConv1(0) {
-                prev_zero = feature_zero;
-                block_input_zero = feature_zero;
-            }
-            if matches!(
-                role,
-                LayerRole::FeatureConv1(_) | LayerRole::AttentionConv1(_)
-            ) {
-                block_input_zero = prev_zero;
-            }
-            if rec.input_zero != prev_zero {
+            let input_zero = zero_of(op.input, &zeros);
+            if rec.input_zero != input_zero {
                 return Err(mismatch(
                     "input zero point",
-                    prev_zero.into(),
+                    input_zero.into(),
                     rec.input_zero.into(),
                 ));
             }
-            if rec.residual && rec.residual_zero != block_input_zero {
-                return Err(mismatch(
-                    "residual zero point",
-                    block_input_zero.into(),
-                    rec.residual_zero.into(),
-                ));
+            if let Some(r) = residual {
+                if rec.residual_zero != zeros[r] {
+                    return Err(mismatch(
+                        "residual zero point",
+                        zeros[r].into(),
+                        rec.residual_zero.into(),
+                    ));
+                }
             }
-            prev_zero = rec.output_zero;
-            if matches!(role, LayerRole::FeatureConv2(b) if b + 1 == header.feature_blocks) {
-                feature_zero = rec.output_zero;
-            }
+            zeros[i] = rec.output_zero;
 
             let out = usize::from(rec.out_channels);
             section(
@@ -1022,6 +1036,7 @@ impl<'a> Model<'a> {
             })?;
         }
 
+        let feature_zero = zeros[graph.features()];
         if fusion.feature_zero != feature_zero {
             return Err(FormatError::InvalidField {
                 field: "feature zero point",
@@ -1049,11 +1064,6 @@ impl<'a> Model<'a> {
             }
         }
 
-        // The header passed Header::decode, so the graph fits its bounds.
-        let graph = Graph::from_header(&header).ok_or(FormatError::InvalidField {
-            field: "layer count",
-            value: header.layer_count.into(),
-        })?;
         Ok(Model {
             bytes,
             header,

@@ -52,6 +52,8 @@ pub enum OpKind {
         kernel: usize,
         /// The op whose output is added (the block input).
         residual: Option<usize>,
+        /// Whether the output is clamped at its zero point.
+        relu: bool,
     },
     /// `max(x, z)` with the input's `(s, z)` (the attention net's ReLU(F_1), NUMERICS.md §6).
     Relu,
@@ -135,41 +137,35 @@ impl Graph {
             .ok()
             .map(|_| ops.len() - 1)
         };
-        let conv = |layer: &mut usize, residual| {
+        let conv = |layer: &mut usize, residual, relu| {
             *layer += 1;
             OpKind::Conv {
                 layer: *layer - 1,
                 kernel: 3,
                 residual,
+                relu,
             }
         };
-        let stem = push(&mut ops, conv(&mut layer, None), Net::Feature, Input::Level)?;
+        // NUMERICS.md §4, §6: every conv but a net's last is followed by ReLU.
+        let stem = conv(&mut layer, None, true);
+        let stem = push(&mut ops, stem, Net::Feature, Input::Level)?;
         let mut x = stem;
-        for _ in 0..header.feature_blocks {
-            let c1 = push(&mut ops, conv(&mut layer, None), Net::Feature, Input::Op(x))?;
-            x = push(
-                &mut ops,
-                conv(&mut layer, Some(x)),
-                Net::Feature,
-                Input::Op(c1),
-            )?;
+        for b in 0..header.feature_blocks {
+            let last = b + 1 == header.feature_blocks;
+            let c1 = conv(&mut layer, None, true);
+            let c1 = push(&mut ops, c1, Net::Feature, Input::Op(x))?;
+            let c2 = conv(&mut layer, Some(x), !last);
+            x = push(&mut ops, c2, Net::Feature, Input::Op(c1))?;
         }
         let features = x;
         if header.variant == Variant::Attention {
             x = push(&mut ops, OpKind::Relu, Net::Attention, Input::Op(features))?;
-            for _ in 0..header.attention_blocks {
-                let c1 = push(
-                    &mut ops,
-                    conv(&mut layer, None),
-                    Net::Attention,
-                    Input::Op(x),
-                )?;
-                x = push(
-                    &mut ops,
-                    conv(&mut layer, Some(x)),
-                    Net::Attention,
-                    Input::Op(c1),
-                )?;
+            for b in 0..header.attention_blocks {
+                let last = b + 1 == header.attention_blocks;
+                let c1 = conv(&mut layer, None, true);
+                let c1 = push(&mut ops, c1, Net::Attention, Input::Op(x))?;
+                let c2 = conv(&mut layer, Some(x), !last);
+                x = push(&mut ops, c2, Net::Attention, Input::Op(c1))?;
             }
             let head = push(
                 &mut ops,
@@ -191,6 +187,14 @@ impl Graph {
     /// The ops in topological order.
     pub fn ops(&self) -> &[Op] {
         &self.ops
+    }
+
+    /// Channels of an op's main input: the level's (`level_channels`) or the input op's.
+    pub fn input_channels(&self, op: &Op, level_channels: usize) -> usize {
+        match op.input {
+            Input::Level => level_channels,
+            Input::Op(j) => self.ops.get(j).map_or(0, |o| o.channels),
+        }
     }
 
     /// Index of the op whose output is the feature map F (the feature net's last op).
