@@ -43,6 +43,7 @@ class MatchingLoss(nn.Module):
         dense_exclude: float = 3.0,
         batch_negatives: bool = True,
         max_scale: float = 100.0,
+        inputs_normalized: bool = False,
     ):
         super().__init__()
         if temperature <= 0:
@@ -55,6 +56,8 @@ class MatchingLoss(nn.Module):
         self.dense_exclude = dense_exclude
         self.batch_negatives = batch_negatives
         self.max_scale = max_scale
+        # True when the model ends in NUMERICS.md §12's normalisation (config "normalize").
+        self.inputs_normalized = inputs_normalized
 
     @property
     def temperature(self) -> float:
@@ -77,22 +80,25 @@ class MatchingLoss(nn.Module):
         Returns (loss, stats): stats has each term's value, the 201-candidate train top-1 and
         the dense term's top-1 (positive above every negative of the grid).
         """
-        d1 = F.normalize(d1, dim=1)
-        d2 = F.normalize(d2, dim=1)
+        if not self.inputs_normalized:
+            d1 = F.normalize(d1, dim=1)
+            d2 = F.normalize(d2, dim=1)
         scale = self.scale()
         stats = {"temperature": float(1.0 / scale.detach())}
         total = d1.new_zeros(())
 
-        # The paper's 201-candidate term (protocol.py), on cosines.
+        # The paper's 201-candidate term (protocol.py), on cosines. Gathering whole rows of a
+        # pixel-major copy is several times faster on a CPU than gathering channel-major.
+        n, c, h, w = d2.shape
+        rows1 = d1.permute(0, 2, 3, 1).reshape(n, h * w, c)
+        rows2 = d2.permute(0, 2, 3, 1).reshape(n, h * w, c)
         z = []
         for b, (src, cand) in enumerate(zip(srcs, cands)):
             if len(src) == 0:
                 continue
-            s = torch.from_numpy(src)
-            c = torch.from_numpy(cand)
-            a = d1[b][:, s[:, 1], s[:, 0]].t()
-            cd = d2[b][:, c[..., 1], c[..., 0]].permute(1, 2, 0)
-            z.append(torch.einsum("pc,pkc->pk", a, cd))
+            a = rows1[b][torch.from_numpy(src[:, 1] * w + src[:, 0])]  # [P, C]
+            cd = rows2[b][torch.from_numpy(cand[..., 1] * w + cand[..., 0])]  # [P, K, C]
+            z.append(torch.bmm(cd, a.unsqueeze(2)).squeeze(2))
         z = torch.cat(z)
         stats["top1_201"] = float((z[:, 0] > z[:, 1:].max(dim=1).values).float().mean())
         if self.w_window > 0:

@@ -285,6 +285,7 @@ def main(argv=None) -> int:
             temperature=args.temperature, learn_temperature=args.learn_temperature, w_window=args.w_window,
             w_dense=args.w_dense, dense_stride=args.dense_stride, dense_points=args.dense_points,
             dense_exclude=args.dense_exclude, batch_negatives=not args.no_batch_negatives,
+            inputs_normalized=bool(getattr(cfg, "normalize", False)),
         )
         if args.learn_temperature:
             groups.append({"params": [matching.log_scale], "weight_decay": 0.0})
