@@ -120,6 +120,32 @@ def load_photo(name: str) -> np.ndarray:
     raise KeyError(name)
 
 
+def corpus_photos(split: str) -> List[Photo]:
+    """The real-photo corpus's ``split`` (``"train"`` or ``"val"``) as Photo entries (corpus.py).
+
+    Not part of the synthetic stream above (TRAIN_PHOTOS / VALIDATION_PHOTOS, DATA_VERSION 2):
+    a training change that draws from it should bump DATA_VERSION. ``load`` gives u8 RGB at a
+    long side of corpus.CACHE_LONG_SIDE (1600 px, cached as PNG by ``corpus.py fetch``); the
+    sample photos of TRAIN_PHOTOS / VALIDATION_PHOTOS are in the same split here. Validation
+    photos are never to be trained on."""
+    import corpus
+
+    return [Photo(p.name, functools.partial(corpus.load_u8, p), p.licence) for p in corpus.photos(split)]
+
+
+@functools.lru_cache(maxsize=96)
+def load_corpus_photo(name: str) -> np.ndarray:
+    """Float RGB ``[H, W, 3]`` in [0, 1] of a corpus photo by manifest name (e.g.
+    ``"mate-backgrounds:Aqua"``), as ``load_photo`` does for the sample photos. The whole
+    train split takes about 0.6 GB of memory once cached."""
+    import corpus
+
+    for p in corpus.photos():
+        if p.name == name:
+            return _to_float_rgb(corpus.load_u8(p))
+    raise KeyError(name)
+
+
 def dead_leaves(seed: int, size: int = 512) -> np.ndarray:
     """Dead-leaves texture: discs with radii ∝ r⁻³ (scale-invariant), painted back to front.
 
