@@ -22,16 +22,14 @@ A path ``FILE.edj#edje/images/N`` is a JPEG stored inside an Enlightenment Edje 
 Eet archive); ``_edj_members`` reads those without EFL.
 
 Which files are photographs, and which copies of one photo (sizes, crops) are the same, was
-judged by eye on contact sheets (``scan --sheet``) helped by a perceptual hash; the decisions
-are in ``tools/train/corpus/curation.tsv`` and the result in the manifest. A file listed in
-neither was not looked at.
+judged by eye on contact sheets (``scan --sheet-dir DIR``) helped by a perceptual hash; the decisions
+are in ``tools/train/corpus/curation.tsv`` and the result in the manifest.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import fnmatch
 import functools
 import hashlib
 import io
@@ -191,16 +189,19 @@ def fetch_deb(package: str, version: Optional[str]) -> Tuple[Optional[Path], Opt
     got = None
     if version and list(debs.glob(f"{package}_{version.replace(':', '%3a')}_*.deb")):
         got = version  # downloaded before (apt-get verified it then)
-    for attempt in range(0 if got else 2):
-        for want in ([f"{package}={version}"] if version else []) + [package]:
-            r = _run(["apt-get", "download", want], cwd=debs)
+    # The exact version first; after one `apt-get update`, the exact version again, then
+    # whatever Debian serves now (the caller reports which files changed).
+    tries: List[List[Optional[str]]] = [] if got else [[version], [version, None]] if version else [[None], [None]]
+    for attempt, wants in enumerate(tries):
+        if attempt:
+            _AptUpdate.once()
+        for want in wants:
+            r = _run(["apt-get", "download", f"{package}={want}" if want else package], cwd=debs)
             if r.returncode == 0:
-                got = version if "=" in want else candidate_version(package)
+                got = want or candidate_version(package)
                 break
         if got:
             break
-        if attempt == 0:
-            _AptUpdate.once()
     if not got:
         print(f"  {package}: apt-get download failed", file=sys.stderr)
         return None, None

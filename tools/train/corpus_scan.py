@@ -184,7 +184,7 @@ def read_curation(path: Path = corpus.CURATION) -> List[Rule]:
     if not path.exists():
         return rules
     with open(path, newline="") as f:
-        for row in csv.reader((line for line in f if line.strip() and not line.startswith("#")), delimiter="\t"):
+        for row in csv.reader((line for line in f if line.strip() and not line.startswith("#")), delimiter="\t", quoting=csv.QUOTE_NONE):
             row = row + [""] * (5 - len(row))
             rules.append(Rule(*[c.strip() for c in row[:5]]))
     return rules
