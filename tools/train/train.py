@@ -250,7 +250,10 @@ def main(argv=None) -> int:
     ap.add_argument("--dense-exclude", type=float, default=3.0, help="matching: grid pixels closer than this (px) to the GT are not negatives")
     ap.add_argument("--no-batch-negatives", action="store_true", help="matching: no negatives from the other pairs' B")
     ap.add_argument("--val-mma-every", type=int, default=0,
-                    help="every this many iterations, wholeval.py's whole-image MMA (0: never)")
+                    help="every this many iterations, whole-image MMA validation (wholeval.py; 0: never)")
+    ap.add_argument("--val-mma-protocol", choices=["real", "skimage"], default="real",
+                    help="real: eval.py's protocol on realpairs.py's 48 held-out corpus pairs; skimage: wholeval.py's 18")
+    ap.add_argument("--val-mma-step", type=int, default=8, help="grid step of the real-pair validation")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads; 1 is much faster than 2 when another process holds the other core")
     ap.add_argument("--checkpoint-every", type=int, default=100)
@@ -415,11 +418,18 @@ def main(argv=None) -> int:
 
                 was = model.training
                 model.eval()
-                r = wholeval.evaluate(wholeval.model_describer(model))
-                model.train(was)
                 rec = {"iter": done}
-                for g in ("viewpoint", "zoom", "zoom_rot", "mean"):
-                    rec.update({f"val_{g}_{k}": v for k, v in r[g].items() if k in ("mma3", "mnn") or g == "mean"})
+                if args.val_mma_protocol == "real":
+                    r = wholeval.real_validation(wholeval.model_describer(model), step=args.val_mma_step)
+                    for g in ("viewpoint", "zoom", "zoom_rot"):
+                        rec[f"val_real_{g}_mma3"] = r[g]["mma@3"]
+                    rec.update({f"val_real_all_{k}": v for k, v in r["all"].items()})
+                    rec["val_real_top1_201"] = r["top1_201"]
+                else:
+                    r = wholeval.evaluate(wholeval.model_describer(model))
+                    for g in ("viewpoint", "zoom", "zoom_rot", "mean"):
+                        rec.update({f"val_{g}_{k}": v for k, v in r[g].items() if k in ("mma3", "mnn") or g == "mean"})
+                model.train(was)
                 log.write(json.dumps(rec) + "\n")
                 log.flush()
                 print(json.dumps(rec), flush=True)

@@ -1,8 +1,13 @@
-"""A small whole-image validation for choosing training variants (issue 16), until eval.py's
-real-pair protocol exists: real photos warped by known homographies, nearest neighbour over
-every pixel of B, MMA@1/2/3/5 and the mutual-nearest-neighbour share.
+"""Whole-image validation of train.py checkpoints (any config version), for choosing training
+variants (issue 16): nearest neighbour over every pixel of B, MMA@1/2/3/5, mutual share.
 
     python tools/train/wholeval.py --checkpoint tools/train/runs/NAME/checkpoint.pt [--json OUT]
+
+Default protocol ``real``: eval.py's (eval.evaluate_real) on realpairs.py's 48 held-out corpus
+pairs, L2-normalised descriptors — the validation models are chosen on. (eval.py's own
+``--checkpoint`` reads version-1 configs only, through baselines.load_checkpoint.)
+
+``--protocol skimage``: this file's own small set, written before the corpus existed:
 
 Photos: data.VALIDATION_PHOTOS only (coffee, china, clock: the validation split of DATA.md,
 never used in training), at their own resolution (no upsampling). Per photo six pairs of
@@ -188,11 +193,36 @@ def model_describer(model) -> Callable[[np.ndarray], np.ndarray]:
     return lambda im: baselines.describe(model, im)
 
 
+def real_validation(describe: Callable[[np.ndarray], np.ndarray], n: int = 48, step: int = 8) -> Dict:
+    """eval.py's whole-image protocol on realpairs.py's held-out corpus pairs (the committed
+    validation of issue 16), L2-normalised descriptors: MMA@1/2/3/5 and mutual share per group
+    and over all pairs, plus top1_201 on the same pairs."""
+    import eval as ev
+    import realpairs
+
+    pairs = _real_pairs(n)
+    r = ev.evaluate_real({"m": describe}, pairs, step=step)["m"]
+    out = {g: {k: round(v, 4) for k, v in r["normalized"][g].items() if k not in ("pairs", "points")}
+           for g in list(realpairs.GROUPS) + ["all"]}
+    out["top1_201"] = round(r["top1_201"]["all"], 4)
+    return out
+
+
+@functools.lru_cache(maxsize=2)
+def _real_pairs(n: int):
+    import realpairs
+
+    return realpairs.validation_pairs(n)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", action="append", default=[], help="train.py checkpoint (repeatable)")
+    ap.add_argument("--protocol", choices=["real", "skimage"], default="real",
+                    help="real: eval.py's 48 held-out corpus pairs (realpairs.py); skimage: this file's 18 pairs")
+    ap.add_argument("--step", type=int, default=8, help="grid step (real protocol)")
     ap.add_argument("--ncc", action="store_true", help="also NCC 9×9")
-    ap.add_argument("--raw", action="store_true", help="match raw inner products (no L2 normalisation)")
+    ap.add_argument("--raw", action="store_true", help="skimage protocol: raw inner products (no L2 normalisation)")
     ap.add_argument("--json", default="")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
@@ -201,16 +231,23 @@ def main(argv=None) -> int:
     import train
 
     torch.set_num_threads(args.threads)
-    results = {}
+    methods = {}
     if args.ncc:
         import eval as ev
 
-        results["ncc9"] = evaluate(ev.ncc_descriptors)
+        methods["ncc9"] = ev.ncc_descriptors
     for ck in args.checkpoint:
         model, it = train.load_checkpoint(ck)
-        results[f"{ck}@{it}"] = evaluate(model_describer(model), normalize=not args.raw)
-    for name, r in results.items():
-        print(name, json.dumps({g: r[g] for g in r if g != "pairs"}))
+        methods[f"{ck}@{it}"] = model_describer(model)
+    results = {}
+    for name, fn in methods.items():
+        if args.protocol == "real":
+            results[name] = real_validation(fn, step=args.step)
+            print(name, json.dumps(results[name]), flush=True)
+        else:
+            r = evaluate(fn, normalize=not args.raw)
+            results[name] = r
+            print(name, json.dumps({g: r[g] for g in r if g != "pairs"}), flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=1)

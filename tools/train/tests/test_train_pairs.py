@@ -1,0 +1,65 @@
+"""train_pairs.py: deterministic, exact ground truth, train split only (skipped without the
+fetched corpus)."""
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import data  # noqa: E402
+import train_pairs as T  # noqa: E402
+
+
+def _corpus_ready():
+    try:
+        import corpus
+
+        return len(corpus.available("train")) == len(corpus.photos("train")) > 0
+    except Exception:
+        return False
+
+
+pytestmark = pytest.mark.skipif(not _corpus_ready(), reason="corpus not fetched (python tools/train/corpus.py fetch)")
+
+
+def test_only_train_photos():
+    import corpus
+
+    val = {p.name for p in corpus.photos("val")}
+    names = {p.name for p in T.train_photos()}
+    assert names and not names & val
+
+
+def test_pairs_are_deterministic():
+    a = T.train_pair(3, 5, 64)
+    b = T.train_pair(3, 5, 64)
+    for k in ("image1", "image2", "flow", "valid"):
+        assert np.array_equal(a[k], b[k]), k
+
+
+def test_ground_truth_is_exact_without_degradations(monkeypatch):
+    monkeypatch.setattr(T, "degrade", lambda rng, img: img)
+    monkeypatch.setattr(T, "to_u8", lambda rng, img: data._to_u8(img))
+    errs = []
+    for i in range(4):
+        p = T.make_pair(np.random.default_rng([1, i]), 96)
+        w = data.warp_image2_to_image1(p["image2"], p["flow"])
+        d = np.abs(w - p["image1"].astype(np.float32)).mean(-1)
+        errs.append(float(d[p["valid"]].mean()))
+        assert p["valid"].any()
+    assert max(errs) < 4.0, errs  # grey levels; unrelated views differ by ~30
+
+
+def test_geometry_spans_the_issue_ranges():
+    rng = np.random.default_rng(0)
+    zooms, rots = [], []
+    for _ in range(400):
+        h = T._relative_h(rng, 192)
+        zooms.append(data.local_scale(h, 192))
+        a = h[:2, :2] / np.sqrt(abs(np.linalg.det(h[:2, :2])))
+        rots.append(np.degrees(np.arctan2(a[1, 0] - a[0, 1], a[0, 0] + a[1, 1])))
+    assert min(zooms) < 0.4 and max(zooms) > 2.5
+    assert min(rots) < -35 and max(rots) > 35
