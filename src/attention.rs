@@ -1,59 +1,57 @@
-//! The attention head and the fixed-point softmax over scales (NUMERICS.md §6).
+//! The fixed-point softmax over scales of the attention head's logits (NUMERICS.md §6, §11).
 
-use crate::conv::{dot, Frame, Params};
+use crate::conv::Frame;
 use crate::error::Error;
-use crate::format::Layer;
-use crate::numerics::{clamp_i8, requantize, softmax_q15, MAX_SCALES};
-use crate::plan::Rect;
+use crate::numerics::{softmax_q15, MAX_SCALES};
+use crate::ops::{upsample_region, MapRef};
+use crate::plan::{Interval, Rect};
 
-/// For every pixel of `tile`, applies the 1×1 `head` (C → K logits, int8 with scale `s_L`) to
-/// `input` (laid out as `frame`), then the Q15 softmax with `table`, and stores the K weights
-/// of each pixel, row-major over the tile, as little-endian u16 bit patterns (2 bytes each) in
-/// `out`.
+/// For every pixel of `tile` of the `width × height` output, the Q15 softmax (NUMERICS.md §6)
+/// over the K logits of the head's output map `logits` (int8, scale `s_L`, zero point `zero`),
+/// upsampled to the output first when that map is smaller (§11's upsample rule; at the same
+/// size it reads the logits as they are). Stores the K weights of each pixel, row-major over
+/// the tile, as little-endian u16 bit patterns (2 bytes each) in `out`.
 ///
 /// # Errors
-/// [`Error::KernelShape`] if the head has more than 4 outputs, its input channels differ from
-/// the frame's, `tile` is outside the frame or a buffer is too short.
-pub fn head_softmax(
-    head: &Layer<'_>,
-    input: &[i8],
-    frame: &Frame,
+/// [`Error::KernelShape`] if K exceeds 4, a tap lies outside the logits frame or a buffer is
+/// too short.
+#[allow(clippy::too_many_arguments)]
+pub fn softmax_tile(
+    logits: &MapRef<'_>,
+    zero: i8,
     tile: &Rect,
+    width: usize,
+    height: usize,
     table: &[u32; 256],
     out: &mut [i8],
 ) -> Result<(), Error> {
-    let rec = &head.record;
-    let k = usize::from(rec.out_channels);
-    let cin = usize::from(rec.in_channels);
+    let k = logits.frame.channels;
     if k > MAX_SCALES
-        || cin != frame.channels
-        || rec.kind.kernel() != 1
-        || head.weight_bytes().len() != k * cin
-        || !(tile.area() == 0 || frame.rect().contains(tile))
-        || frame.len().is_none_or(|n| n > input.len())
         || tile.area() * 2 * k > out.len()
+        || tile.x.end > width
+        || tile.y.end > height
     {
         return Err(Error::KernelShape);
     }
-    let params = Params::of(head);
-    let z_in = i16::from(rec.input_zero);
-    let z_out = i32::from(rec.output_zero);
-    let mut logits = [0i8; MAX_SCALES];
+    // One upsampling pass into a K-channel pixel at a time: the same rule as the upsample op.
+    let mut px = [0i8; MAX_SCALES];
     let mut weights = [0u16; MAX_SCALES];
     let mut at = 0;
     for y in tile.y.start..tile.y.end {
         for x in tile.x.start..tile.x.end {
-            let px = &input[frame.index(x, y)..frame.index(x, y) + cin];
-            for (o, l) in logits[..k].iter_mut().enumerate() {
-                let acc = dot(&head.weight_bytes()[o * cin..(o + 1) * cin], px, z_in);
-                let v = z_out.saturating_add(requantize(
-                    acc.saturating_add(params.bias(o)),
-                    params.multiplier(o),
-                    params.shift(o),
-                ));
-                *l = clamp_i8(v, -128);
-            }
-            softmax_q15(&logits[..k], table, &mut weights[..k]);
+            let one = Rect {
+                x: Interval {
+                    start: x,
+                    end: x + 1,
+                },
+                y: Interval {
+                    start: y,
+                    end: y + 1,
+                },
+            };
+            let frame = Frame::of(&one, k);
+            upsample_region(logits, &mut px[..k], &frame, &one, width, height, zero)?;
+            softmax_q15(&px[..k], table, &mut weights[..k]);
             for &a in &weights[..k] {
                 let [lo, hi] = a.to_le_bytes();
                 out[at] = lo as i8;
@@ -65,7 +63,7 @@ pub fn head_softmax(
     Ok(())
 }
 
-/// Reads Q15 weight `i` from a buffer written by [`head_softmax`].
+/// Reads Q15 weight `i` from a buffer written by [`softmax_tile`].
 #[inline]
 pub(crate) fn weight_at(buf: &[i8], i: usize) -> u16 {
     match buf.get(2 * i..2 * i + 2) {

@@ -90,28 +90,58 @@ impl Frame {
     }
 }
 
-/// `Σ w·(x − z)` over two equally long slices (weights as the blob's i8 bit patterns).
-#[inline(always)]
-pub(crate) fn dot(w: &[u8], x: &[i8], z: i16) -> i32 {
-    let mut acc = 0i32;
-    for (&w, &x) in w.iter().zip(x) {
-        acc += i32::from(w as i8 as i16) * i32::from(i16::from(x) - z);
+/// Map sizes and stride of one conv call (NUMERICS.md §11): output pixel `o` of the
+/// `out_w × out_h` map reads input pixels `stride·o − (k−1)/2 + t` of the `in_w × in_h` map.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvDims {
+    /// Input map width.
+    pub in_w: usize,
+    /// Input map height.
+    pub in_h: usize,
+    /// Output map width, `ceil(in_w / stride)`.
+    pub out_w: usize,
+    /// Output map height, `ceil(in_h / stride)`.
+    pub out_h: usize,
+    /// 1 or 2.
+    pub stride: usize,
+}
+
+impl ConvDims {
+    /// A stride-1 conv on a `w × h` map.
+    pub fn same(w: usize, h: usize) -> Self {
+        ConvDims {
+            in_w: w,
+            in_h: h,
+            out_w: w,
+            out_h: h,
+            stride: 1,
+        }
     }
-    acc
+
+    /// The input rectangle the outputs `region` read, clipped to the input map.
+    fn reads(&self, region: &Rect, kernel: usize) -> Rect {
+        let pad = kernel / 2;
+        let axis = |iv: crate::plan::Interval, n: usize| crate::plan::Interval {
+            start: (self.stride * iv.start).saturating_sub(pad),
+            end: (self.stride * iv.end.saturating_sub(1) + kernel - pad).min(n),
+        };
+        Rect {
+            x: axis(region.x, self.in_w),
+            y: axis(region.y, self.in_h),
+        }
+    }
 }
 
 /// Checks that a conv of `layer` from `input` (`in_frame`) to `output` (`out_frame`) over
-/// `region` of a `map_w × map_h` map touches only stored elements.
-#[allow(clippy::too_many_arguments)]
+/// `region` of the output map touches only stored elements.
 fn check_shapes(
     layer: &Layer<'_>,
+    dims: &ConvDims,
     input: &[i8],
     in_frame: &Frame,
     output: &[i8],
     out_frame: &Frame,
     region: &Rect,
-    map_w: usize,
-    map_h: usize,
 ) -> Result<(), Error> {
     let rec = &layer.record;
     let k = rec.kind.kernel();
@@ -120,13 +150,14 @@ fn check_shapes(
         && in_frame.len().is_some_and(|n| n <= input.len())
         && out_frame.len().is_some_and(|n| n <= output.len())
         && layer.weight_bytes().len() == rec.weights_len()
-        && region.x.end <= map_w
-        && region.y.end <= map_h
+        && (dims.stride == 1 || dims.stride == 2)
+        && dims.out_w == dims.in_w.div_ceil(dims.stride)
+        && dims.out_h == dims.in_h.div_ceil(dims.stride)
+        && region.x.end <= dims.out_w
+        && region.y.end <= dims.out_h
         && (region.area() == 0
             || (out_frame.rect().contains(region)
-                && in_frame
-                    .rect()
-                    .contains(&region.expand(k / 2, map_w, map_h))));
+                && in_frame.rect().contains(&dims.reads(region, k))));
     if ok {
         Ok(())
     } else {
@@ -233,16 +264,33 @@ pub fn conv_region(
     map_w: usize,
     map_h: usize,
 ) -> Result<(), Error> {
-    conv_region_with(
+    let dims = ConvDims::same(map_w, map_h);
+    conv_map(layer, &dims, input, in_frame, output, out_frame, region)
+}
+
+/// [`conv_region`] for any conv of the graph (NUMERICS.md §11): stride 1 or 2 between maps of
+/// `dims`' sizes, and depthwise layers ([`LayerKind::Depthwise3x3`]).
+///
+/// # Errors
+/// As [`conv_region`].
+pub fn conv_map(
+    layer: &Layer<'_>,
+    dims: &ConvDims,
+    input: &[i8],
+    in_frame: &Frame,
+    output: &mut [i8],
+    out_frame: &Frame,
+    region: &Rect,
+) -> Result<(), Error> {
+    conv_map_with(
         ConvKernel::NATIVE,
         layer,
+        dims,
         input,
         in_frame,
         output,
         out_frame,
         region,
-        map_w,
-        map_h,
     )
 }
 
@@ -262,13 +310,43 @@ pub fn conv_region_with(
     map_w: usize,
     map_h: usize,
 ) -> Result<(), Error> {
-    check_shapes(
-        layer, input, in_frame, output, out_frame, region, map_w, map_h,
-    )?;
+    let dims = ConvDims::same(map_w, map_h);
+    conv_map_with(
+        kernel_shape,
+        layer,
+        &dims,
+        input,
+        in_frame,
+        output,
+        out_frame,
+        region,
+    )
+}
+
+/// [`conv_map`] with an explicit inner-loop shape (for tests and benchmarks comparing them).
+///
+/// # Errors
+/// As [`conv_region`].
+#[allow(clippy::too_many_arguments)]
+pub fn conv_map_with(
+    kernel_shape: ConvKernel,
+    layer: &Layer<'_>,
+    dims: &ConvDims,
+    input: &[i8],
+    in_frame: &Frame,
+    output: &mut [i8],
+    out_frame: &Frame,
+    region: &Rect,
+) -> Result<(), Error> {
+    check_shapes(layer, dims, input, in_frame, output, out_frame, region)?;
     let rec = &layer.record;
+    if rec.kind == LayerKind::Depthwise3x3 {
+        return depthwise(layer, dims, input, in_frame, output, out_frame, region);
+    }
+    let (map_w, map_h, stride) = (dims.in_w, dims.in_h, dims.stride);
     let cin = usize::from(rec.in_channels);
     let (kernel, half): (usize, usize) = match rec.kind {
-        LayerKind::Conv3x3 => (3, 1),
+        LayerKind::Conv3x3 | LayerKind::Depthwise3x3 => (3, 1),
         LayerKind::Conv1x1 => (1, 0),
     };
     let taps = kernel * kernel * cin;
@@ -283,7 +361,7 @@ pub fn conv_region_with(
         target_feature = "avx512vnni"
     ))]
     let kernel_shape = match kernel_shape {
-        ConvKernel::Vnni512 => {
+        ConvKernel::Vnni512 if stride == 1 => {
             if vnni::conv(
                 layer, input, in_frame, output, out_frame, region, map_w, map_h,
             ) {
@@ -291,6 +369,7 @@ pub fn conv_region_with(
             }
             ConvKernel::Block8
         }
+        ConvKernel::Vnni512 => ConvKernel::Block8,
         other => other,
     };
     let block = (PATCH / padded).min(8);
@@ -314,8 +393,8 @@ pub fn conv_region_with(
                     p,
                     input,
                     in_frame,
-                    x + j,
-                    y,
+                    stride * (x + j),
+                    stride * y,
                     kernel,
                     half,
                     map_w,
@@ -331,8 +410,9 @@ pub fn conv_region_with(
     Ok(())
 }
 
-/// Writes the im2col patch of output pixel `(x, y)`: `x − z_in` for taps in the map, 0 for
-/// padding and for the round-up tail, in `[ky][kx][ci]` order (the weights' order).
+/// Writes the im2col patch centred on input pixel `(x, y)` (`stride ×` the output pixel):
+/// `x − z_in` for taps in the `map_w × map_h` input map, 0 for padding and for the round-up
+/// tail, in `[ky][kx][ci]` order (the weights' order).
 #[allow(clippy::too_many_arguments)]
 #[inline]
 fn gather(
@@ -541,6 +621,77 @@ pub fn relu_in_place(data: &mut [i8], frame: &Frame, region: &Rect, z: i8) -> Re
         let b = a + region.x.len() * c;
         for v in &mut data[a..b] {
             *v = (*v).max(z);
+        }
+    }
+    Ok(())
+}
+
+/// Most channels a depthwise layer may have (one i32 accumulator per channel on the stack).
+const DEPTHWISE_MAX: usize = crate::format::MAX_CHANNELS as usize;
+
+/// Depthwise 3×3 conv (NUMERICS.md §11): `acc[c] = bias[c] + Σ_t w[c][ky][kx]·(x[c] − z_in)`
+/// over the taps inside the input map, then §8's requantization, residual and clamp. Taps are
+/// walked outermost so each reads one contiguous run of channels. The caller has checked the
+/// shapes ([`check_shapes`]).
+fn depthwise(
+    layer: &Layer<'_>,
+    dims: &ConvDims,
+    input: &[i8],
+    in_frame: &Frame,
+    output: &mut [i8],
+    out_frame: &Frame,
+    region: &Rect,
+) -> Result<(), Error> {
+    let rec = &layer.record;
+    let c = usize::from(rec.out_channels);
+    if c > DEPTHWISE_MAX || usize::from(rec.in_channels) != c {
+        return Err(Error::KernelShape);
+    }
+    let weights = layer.weight_bytes();
+    let params = Params::of(layer);
+    let z_in = i32::from(rec.input_zero);
+    let z_out = i32::from(rec.output_zero);
+    let lo = if rec.relu { rec.output_zero } else { -128 };
+    let mut acc = [0i32; DEPTHWISE_MAX];
+    for y in region.y.start..region.y.end {
+        for x in region.x.start..region.x.end {
+            for (o, a) in acc[..c].iter_mut().enumerate() {
+                *a = params.bias(o);
+            }
+            for ky in 0..3 {
+                let iy = (dims.stride * y + ky).wrapping_sub(1);
+                if iy >= dims.in_h {
+                    continue;
+                }
+                for kx in 0..3 {
+                    let ix = (dims.stride * x + kx).wrapping_sub(1);
+                    if ix >= dims.in_w {
+                        continue;
+                    }
+                    let at = in_frame.index(ix, iy);
+                    let px = input.get(at..at + c).ok_or(Error::KernelShape)?;
+                    let t = ky * 3 + kx;
+                    for (o, (a, &v)) in acc[..c].iter_mut().zip(px).enumerate() {
+                        let w = i32::from(weights.get(o * 9 + t).copied().unwrap_or(0) as i8);
+                        *a += w * (i32::from(v) - z_in);
+                    }
+                }
+            }
+            let at = out_frame.index(x, y);
+            let out = output.get_mut(at..at + c).ok_or(Error::KernelShape)?;
+            for (o, (d, &a)) in out.iter_mut().zip(&acc[..c]).enumerate() {
+                let mut v =
+                    z_out.saturating_add(requantize(a, params.multiplier(o), params.shift(o)));
+                if rec.residual {
+                    let r = i32::from(*d) - i32::from(rec.residual_zero);
+                    v = v.saturating_add(requantize(
+                        r,
+                        rec.residual_multiplier,
+                        rec.residual_shift,
+                    ));
+                }
+                *d = clamp_i8(v, lo);
+            }
         }
     }
     Ok(())

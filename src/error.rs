@@ -12,6 +12,8 @@ pub enum Section {
     Header,
     /// The layer table (`L` records of 48 bytes).
     LayerTable,
+    /// The op table of format version 2 (`N` records of 24 bytes).
+    OpTable,
     /// The 16-byte fusion record.
     Fusion,
     /// The 1024-byte softmax table.
@@ -31,6 +33,7 @@ impl fmt::Display for Section {
         match self {
             Section::Header => f.write_str("header"),
             Section::LayerTable => f.write_str("layer table"),
+            Section::OpTable => f.write_str("op table"),
             Section::Fusion => f.write_str("fusion record"),
             Section::SoftmaxTable => f.write_str("softmax table"),
             Section::Weights(l) => write!(f, "weights of layer {l}"),
@@ -125,6 +128,17 @@ pub enum FormatError {
         /// Value found.
         found: i64,
     },
+    /// An op record (format version 2) is out of range or contradicts the ops it names.
+    InvalidOp {
+        /// Op index (table order).
+        op: u16,
+        /// Field name as in FORMAT.md §2.1.
+        field: &'static str,
+        /// Value the graph implies (or the bound it breaks).
+        expected: i64,
+        /// Value found.
+        found: i64,
+    },
     /// Scale factor `index` is not a valid `num/den` with `1 ≤ num, den ≤ 16`, or duplicates an
     /// earlier factor, or the variant lacks the factor 1 it requires.
     InvalidScale {
@@ -185,7 +199,9 @@ impl FormatError {
             | InvalidMultiplier { .. }
             | InvalidSoftmaxTable { .. } => FormatErrorKind::OutOfRange,
             SectionOutOfBounds { .. } | Misaligned { .. } => FormatErrorKind::Layout,
-            InvalidLayer { .. } | InvalidScale { .. } => FormatErrorKind::Inconsistent,
+            InvalidLayer { .. } | InvalidOp { .. } | InvalidScale { .. } => {
+                FormatErrorKind::Inconsistent
+            }
         }
     }
 }
@@ -225,6 +241,12 @@ impl fmt::Display for FormatError {
                 f,
                 "layer {layer}: field `{field}` is {found}, expected {expected}"
             ),
+            InvalidOp {
+                op,
+                field,
+                expected,
+                found,
+            } => write!(f, "op {op}: field `{field}` is {found}, expected {expected}"),
             InvalidScale { index, num, den } => {
                 write!(f, "scale factor {index} ({num}/{den}) is invalid or duplicated")
             }

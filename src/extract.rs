@@ -2,14 +2,16 @@
 //! forwards ([`crate::graph`]: the feature net, and at factor 1 the attention net sharing F_1
 //! and its softmax head), then fusion; the tile goes to the caller's sink.
 
-use crate::attention::{head_softmax, weight_at};
-use crate::conv::{conv_region, relu_in_place, Frame};
+use crate::attention::{softmax_tile, weight_at};
+use crate::conv::{conv_map, relu_in_place, ConvDims, Frame};
 use crate::error::{Error, ExtractError};
 use crate::format::{Model, Variant};
 use crate::fuse::{fuse_tile, ScaleFeatures};
-use crate::graph::{Input, OpKind, MAX_SLOTS};
+use crate::graph::{Graph, Input, Net, Op, OpKind, MAX_SLOTS};
 use crate::image::ImageView;
+use crate::numerics::normalize_descriptor;
 use crate::numerics::MAX_SCALES;
+use crate::ops::{add_region, concat_region, upsample_region, MapRef};
 use crate::plan::{ExtractConfig, Plan, Rect};
 
 /// One finished tile of the descriptor map.
@@ -90,34 +92,11 @@ fn take<'s>(buf: &mut &'s mut [i8], n: usize) -> Result<&'s mut [i8], Error> {
     Ok(head)
 }
 
-/// Slot `src` to read and slot `dst` to write, which must differ.
-fn slot_pair<'b>(
-    slots: &'b mut [&mut [i8]; MAX_SLOTS],
-    src: usize,
-    dst: usize,
-) -> Result<(&'b [i8], &'b mut [i8]), Error> {
-    if src == dst || src >= MAX_SLOTS || dst >= MAX_SLOTS {
-        return Err(Error::KernelShape);
-    }
-    let (lo, hi) = slots.split_at_mut(src.max(dst));
-    let (low, high) = (&mut *lo[src.min(dst)], &mut *hi[0]);
-    Ok(if src < dst { (low, high) } else { (high, low) })
-}
-
-/// Zero point of op `i`'s output: its layer's, or for a ReLU its input's (NUMERICS.md §8).
-fn output_zero(model: &Model<'_>, i: usize) -> Result<i8, Error> {
-    let mut i = i;
-    loop {
-        let op = model.graph().ops().get(i).ok_or(Error::KernelShape)?;
-        match (op.kind, op.input) {
-            (OpKind::Relu, Input::Op(j)) => i = j,
-            (OpKind::Relu, Input::Level) => return Ok(0),
-            _ => {
-                let l = op.layer().ok_or(Error::KernelShape)?;
-                let rec = model.layer_records().get(l).ok_or(Error::KernelShape)?;
-                return Ok(rec.output_zero);
-            }
-        }
+/// Zero point of an op's main input (the level's is 0, NUMERICS.md §1).
+fn input_zero(graph: &Graph, op: &Op) -> i8 {
+    match op.input {
+        Input::Op(j) => graph.ops()[j].zero,
+        Input::Level => 0,
     }
 }
 
@@ -208,6 +187,7 @@ pub fn extract<S: DescriptorSink>(
         for col in 0..plan.tiles_x() {
             let tile = plan.tile_rect(col, row);
             let mut frames = [Frame::of(&Rect::default(), c); MAX_SCALES];
+            let mut feature_maps = [(0usize, 0usize); MAX_SCALES];
             for k in 0..geo.scales {
                 let (rx, ry) = plan.regions(graph, k, &tile);
                 let (lw, lh) = (rx.level, ry.level);
@@ -234,45 +214,111 @@ pub fn extract<S: DescriptorSink>(
                         x: rx.ops[i],
                         y: ry.ops[i],
                     };
-                    let input_slot = match op.input {
-                        Input::Op(j) => Some((j, graph.ops()[j].slot)),
-                        Input::Level => None,
+                    let (out_w, out_h) = (rx.maps[i], ry.maps[i]);
+                    // This op's buffer is taken out of the slot array while the op runs, so its
+                    // inputs can be borrowed from the others.
+                    let dst = core::mem::take(slots.get_mut(op.slot).ok_or(Error::KernelShape)?);
+                    let out_frame = frame_of(i);
+                    let map = |j: usize| MapRef {
+                        data: slots.get(graph.ops()[j].slot).map_or(&[][..], |s| &s[..]),
+                        frame: frame_of(j),
+                        width: rx.maps[j],
+                        height: ry.maps[j],
                     };
-                    match (op.kind, input_slot) {
-                        (OpKind::Conv { layer, .. }, None) => {
+                    let input = match op.input {
+                        Input::Op(j) => map(j),
+                        Input::Level => MapRef {
+                            data: &pyr[..],
+                            frame: p_frame,
+                            width: lw,
+                            height: lh,
+                        },
+                    };
+                    let zero_of = |j: usize| graph.ops()[j].zero;
+                    let done = match op.kind {
+                        OpKind::Conv { layer, stride, .. } => {
                             let layer = model.layer(layer).ok_or(Error::KernelShape)?;
-                            let dst = slots.get_mut(op.slot).ok_or(Error::KernelShape)?;
-                            conv_region(&layer, pyr, &p_frame, dst, &frame_of(i), &region, lw, lh)?;
+                            let dims = ConvDims {
+                                in_w: input.width,
+                                in_h: input.height,
+                                out_w,
+                                out_h,
+                                stride,
+                            };
+                            conv_map(
+                                &layer,
+                                &dims,
+                                input.data,
+                                &input.frame,
+                                dst,
+                                &out_frame,
+                                &region,
+                            )
                         }
-                        (OpKind::Conv { layer, .. }, Some((j, src))) => {
-                            let layer = model.layer(layer).ok_or(Error::KernelShape)?;
-                            let (src, dst) = slot_pair(&mut slots, src, op.slot)?;
-                            let (in_frame, out_frame) = (frame_of(j), frame_of(i));
-                            conv_region(&layer, src, &in_frame, dst, &out_frame, &region, lw, lh)?;
+                        OpKind::Relu => {
+                            let in_place =
+                                matches!(op.input, Input::Op(j) if graph.ops()[j].slot == op.slot);
+                            let copied = if in_place {
+                                Ok(())
+                            } else {
+                                copy_region(input.data, &input.frame, dst, &out_frame, &region)
+                            };
+                            copied.and_then(|()| relu_in_place(dst, &out_frame, &region, op.zero))
                         }
-                        (OpKind::Relu, input) => {
-                            if let Some((j, src)) = input.filter(|&(_, s)| s != op.slot) {
-                                let (src, dst) = slot_pair(&mut slots, src, op.slot)?;
-                                copy_region(src, &frame_of(j), dst, &frame_of(i), &region)?;
-                            }
-                            let dst = slots.get_mut(op.slot).ok_or(Error::KernelShape)?;
-                            relu_in_place(dst, &frame_of(i), &region, output_zero(model, i)?)?;
+                        OpKind::Upsample { .. } => {
+                            upsample_region(&input, dst, &out_frame, &region, out_w, out_h, op.zero)
                         }
-                        (OpKind::Head { layer }, Some((j, src))) => {
-                            let head = model.layer(layer).ok_or(Error::KernelShape)?;
-                            let table = table.as_ref().ok_or(Error::KernelShape)?;
-                            let src = slots.get(src).ok_or(Error::KernelShape)?;
-                            head_softmax(&head, src, &frame_of(j), &tile, table, att)?;
+                        OpKind::Concat { second, requant } => {
+                            let zeros = (input_zero(graph, op), zero_of(second), op.zero);
+                            concat_region(
+                                &input,
+                                &map(second),
+                                requant,
+                                zeros,
+                                dst,
+                                &out_frame,
+                                &region,
+                            )
                         }
-                        (OpKind::Head { .. }, None) => return Err(Error::KernelShape.into()),
-                    }
+                        OpKind::Add {
+                            second,
+                            requant,
+                            relu,
+                        } => {
+                            let zeros = (input_zero(graph, op), zero_of(second), op.zero);
+                            add_region(
+                                &input,
+                                &map(second),
+                                requant,
+                                zeros,
+                                relu,
+                                dst,
+                                &out_frame,
+                                &region,
+                            )
+                        }
+                    };
+                    slots[op.slot] = dst;
+                    done?;
                     if i == graph.features() {
                         // Keep the fusion region Q_k of F_k before later ops reuse its buffer.
                         let q = Rect { x: rx.q, y: ry.q };
                         frames[k] = Frame::of(&q, c);
+                        feature_maps[k] = (out_w, out_h);
                         let src = slots.get(op.slot).ok_or(Error::KernelShape)?;
-                        copy_region(src, &frame_of(i), feats[k], &frames[k], &q)?;
+                        copy_region(src, &out_frame, feats[k], &frames[k], &q)?;
                     }
+                }
+                if let Some(h) = graph.head().filter(|_| geo.runs(Net::Attention, k)) {
+                    let table = table.as_ref().ok_or(Error::KernelShape)?;
+                    let logits = MapRef {
+                        data: slots.get(graph.ops()[h].slot).map_or(&[][..], |s| &s[..]),
+                        frame: frame_of(h),
+                        width: rx.maps[h],
+                        height: ry.maps[h],
+                    };
+                    let z = graph.ops()[h].zero;
+                    softmax_tile(&logits, z, &tile, width, height, table, att)?;
                 }
             }
             let mut scales = [ScaleFeatures {
@@ -285,8 +331,8 @@ pub fn extract<S: DescriptorSink>(
                 scales[k] = ScaleFeatures {
                     data: &feats[k][..],
                     frame: frames[k],
-                    level_w: geo.level_w[k],
-                    level_h: geo.level_h[k],
+                    level_w: feature_maps[k].0,
+                    level_h: feature_maps[k].1,
                 };
             }
             let variant = model.variant();
@@ -302,6 +348,11 @@ pub fn extract<S: DescriptorSink>(
                 desc,
             )?;
             let n = tile.area() * geo.descriptor_channels;
+            if model.normalize() {
+                for px in desc[..n].chunks_exact_mut(geo.descriptor_channels) {
+                    normalize_descriptor(px);
+                }
+            }
             let out = DescriptorTile {
                 x: tile.x.start,
                 y: tile.y.start,

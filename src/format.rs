@@ -10,14 +10,20 @@
 //! The parser reads multi-byte values with `from_le_bytes`, so the buffer needs no alignment
 //! (`include_bytes!` in flash works as is) and no input, however malformed, makes it panic.
 
+mod op_record;
+
+pub use op_record::{OpCode, OpRecord, NET_INPUT, OP_RECORD_LEN};
+
 use crate::error::{FormatError, Section};
 use crate::graph::{Graph, Input, OpKind, MAX_OPS};
 use crate::numerics::{multiplier_is_valid, MAX_SCALES, SOFTMAX_ONE};
 
 /// First 8 bytes of every blob.
 pub const MAGIC: [u8; 8] = *b"ASCALER\0";
-/// The format version this crate reads and writes.
-pub const VERSION: u16 = 1;
+/// The newest format version this crate reads and writes (FORMAT.md §2.1: the op table).
+pub const VERSION: u16 = 2;
+/// The first format version, whose header fixes the layout by block counts; still read.
+pub const VERSION_1: u16 = 1;
 /// Length of the header.
 pub const HEADER_LEN: usize = 64;
 /// Length of one layer record.
@@ -117,8 +123,10 @@ impl InputKind {
 pub enum LayerKind {
     /// 3×3 convolution, stride 1, zero padding 1.
     Conv3x3 = 0,
-    /// 1×1 convolution (the attention head).
+    /// 1×1 convolution (the attention head, pointwise convs).
     Conv1x1 = 1,
+    /// Depthwise 3×3 convolution, zero padding 1 (format version 2): weights `[out][ky][kx]`.
+    Depthwise3x3 = 2,
 }
 
 impl LayerKind {
@@ -127,15 +135,20 @@ impl LayerKind {
         match v {
             0 => Some(LayerKind::Conv3x3),
             1 => Some(LayerKind::Conv1x1),
+            2 => Some(LayerKind::Depthwise3x3),
             _ => None,
         }
     }
     /// Kernel side (3 or 1).
     pub fn kernel(self) -> usize {
         match self {
-            LayerKind::Conv3x3 => 3,
+            LayerKind::Conv3x3 | LayerKind::Depthwise3x3 => 3,
             LayerKind::Conv1x1 => 1,
         }
+    }
+    /// Input channels each output channel reads: all of them, or one for depthwise.
+    pub fn reads_all_channels(self) -> bool {
+        self != LayerKind::Depthwise3x3
     }
 }
 
@@ -232,6 +245,14 @@ pub struct Header {
     pub fusion_offset: u32,
     /// Offset of the softmax table, 0 when there is no attention.
     pub softmax_offset: u32,
+    /// Format version: [`VERSION_1`] (layout from the block counts) or [`VERSION`] (op table).
+    pub version: u16,
+    /// Version 2: descriptors are L2-normalised (NUMERICS.md §12). Always false in version 1.
+    pub normalize: bool,
+    /// Version 2: number of op records (0 in version 1).
+    pub op_count: u16,
+    /// Version 2: offset of the op table (0 in version 1).
+    pub op_table_offset: u32,
 }
 
 impl Header {
@@ -256,15 +277,22 @@ impl Header {
     pub fn encode(&self, out: &mut [u8; HEADER_LEN]) {
         *out = [0; HEADER_LEN];
         wr(out, 0, &MAGIC);
-        wr(out, 8, &VERSION.to_le_bytes());
+        wr(out, 8, &self.version.to_le_bytes());
         wr(out, 10, &(HEADER_LEN as u16).to_le_bytes());
         wr(out, 12, &self.total_len.to_le_bytes());
         out[16] = self.variant as u8;
         out[17] = self.input as u8;
         wr(out, 18, &self.channels.to_le_bytes());
         out[20] = self.scale_count;
-        out[21] = self.feature_blocks;
-        out[22] = self.attention_blocks;
+        if self.version == VERSION_1 {
+            out[21] = self.feature_blocks;
+            out[22] = self.attention_blocks;
+        } else {
+            out[21] = u8::from(self.normalize);
+            wr(out, 56, &self.op_count.to_le_bytes());
+            wr(out, 58, &(OP_RECORD_LEN as u16).to_le_bytes());
+            wr(out, 60, &self.op_table_offset.to_le_bytes());
+        }
         out[24..24 + MAX_SCALES].copy_from_slice(&self.scale_num);
         out[32..32 + MAX_SCALES].copy_from_slice(&self.scale_den);
         wr(out, 40, &self.layer_count.to_le_bytes());
@@ -286,9 +314,10 @@ impl Header {
             return Err(FormatError::BadMagic { found: magic });
         }
         let version = rd_u16(b, 8);
-        if version != VERSION {
+        if version != VERSION && version != VERSION_1 {
             return Err(FormatError::UnsupportedVersion { found: version });
         }
+        let v1 = version == VERSION_1;
         let header_len = rd_u16(b, 10);
         if usize::from(header_len) != HEADER_LEN {
             return Err(FormatError::BadRecordLength {
@@ -306,7 +335,17 @@ impl Header {
         check_zero(b, 23..24, Section::Header)?;
         check_zero(b, 24 + MAX_SCALES..32, Section::Header)?;
         check_zero(b, 32 + MAX_SCALES..40, Section::Header)?;
-        check_zero(b, 56..64, Section::Header)?;
+        if v1 {
+            check_zero(b, 56..64, Section::Header)?;
+        } else {
+            let op_len = rd_u16(b, 58);
+            if usize::from(op_len) != OP_RECORD_LEN {
+                return Err(FormatError::BadRecordLength {
+                    section: Section::OpTable,
+                    found: op_len,
+                });
+            }
+        }
 
         let invalid = |field, value: u32| FormatError::InvalidField {
             field,
@@ -321,23 +360,34 @@ impl Header {
         let scale_count = b[20];
         let k_ok = match variant {
             Variant::Single => scale_count == 1,
-            Variant::Concat | Variant::Attention => (2..=MAX_SCALES as u8).contains(&scale_count),
+            Variant::Concat => v1 && (2..=MAX_SCALES as u8).contains(&scale_count),
+            Variant::Attention => (2..=MAX_SCALES as u8).contains(&scale_count),
         };
         if !k_ok {
             return Err(invalid("number of scales", scale_count.into()));
         }
-        let feature_blocks = b[21];
-        if !(1..=MAX_BLOCKS).contains(&feature_blocks) {
-            return Err(invalid("feature blocks", feature_blocks.into()));
-        }
-        let attention_blocks = b[22];
-        let ab_ok = match variant {
-            Variant::Attention => (1..=MAX_BLOCKS).contains(&attention_blocks),
-            _ => attention_blocks == 0,
+        // Version 1: block counts; version 2: flags, and the op table says the rest.
+        let (feature_blocks, attention_blocks, normalize) = if v1 {
+            let feature_blocks = b[21];
+            if !(1..=MAX_BLOCKS).contains(&feature_blocks) {
+                return Err(invalid("feature blocks", feature_blocks.into()));
+            }
+            let attention_blocks = b[22];
+            let ab_ok = match variant {
+                Variant::Attention => (1..=MAX_BLOCKS).contains(&attention_blocks),
+                _ => attention_blocks == 0,
+            };
+            if !ab_ok {
+                return Err(invalid("attention blocks", attention_blocks.into()));
+            }
+            (feature_blocks, attention_blocks, false)
+        } else {
+            if b[21] & !1 != 0 {
+                return Err(invalid("flags", b[21].into()));
+            }
+            check_zero(b, 22..23, Section::Header)?;
+            (0, 0, b[21] & 1 != 0)
         };
-        if !ab_ok {
-            return Err(invalid("attention blocks", attention_blocks.into()));
-        }
         let mut scale_num = [0u8; MAX_SCALES];
         let mut scale_den = [0u8; MAX_SCALES];
         let mut has_unit = false;
@@ -390,9 +440,21 @@ impl Header {
             layer_table_offset: rd_u32(b, 44),
             fusion_offset: rd_u32(b, 48),
             softmax_offset: rd_u32(b, 52),
+            version,
+            normalize,
+            op_count: if v1 { 0 } else { rd_u16(b, 56) },
+            op_table_offset: if v1 { 0 } else { rd_u32(b, 60) },
         };
+        if !v1 {
+            if !(1..=MAX_OPS).contains(&usize::from(header.op_count)) {
+                return Err(invalid("op count", header.op_count.into()));
+            }
+            if !(1..=MAX_LAYERS).contains(&usize::from(header.layer_count)) {
+                return Err(invalid("layer count", header.layer_count.into()));
+            }
+        }
         let expected = header.expected_layer_count();
-        if header.layer_count != expected {
+        if v1 && header.layer_count != expected {
             return Err(FormatError::InvalidLayer {
                 layer: 0,
                 field: "layer count",
@@ -445,10 +507,15 @@ pub struct LayerRecord {
 }
 
 impl LayerRecord {
-    /// Length in bytes of the weight tensor, `out·k·k·in`.
+    /// Length in bytes of the weight tensor, `out·k·k·in` (`out·9` for depthwise).
     pub fn weights_len(&self) -> usize {
         let k = self.kind.kernel();
-        usize::from(self.out_channels) * k * k * usize::from(self.in_channels)
+        let per_out = if self.kind.reads_all_channels() {
+            usize::from(self.in_channels)
+        } else {
+            1
+        };
+        usize::from(self.out_channels) * k * k * per_out
     }
 
     /// Writes the record.
@@ -822,6 +889,43 @@ fn section(bytes: &[u8], section: Section, offset: u32, len: usize) -> Result<&[
     bytes.get(start..end).ok_or(oob)
 }
 
+/// Checks that layer `li`'s tensors lie inside the blob and its per-channel requantization
+/// pairs are valid (NUMERICS.md §8).
+fn check_layer_tensors(bytes: &[u8], li: u16, rec: &LayerRecord) -> Result<(), FormatError> {
+    let out = usize::from(rec.out_channels);
+    section(
+        bytes,
+        Section::Weights(li),
+        rec.weights_offset,
+        rec.weights_len(),
+    )?;
+    section(bytes, Section::Bias(li), rec.bias_offset, 4 * out)?;
+    let mult = section(
+        bytes,
+        Section::Multiplier(li),
+        rec.multiplier_offset,
+        4 * out,
+    )?;
+    let shift = section(bytes, Section::Shift(li), rec.shift_offset, out)?;
+    for (c, (m, &n)) in mult.chunks_exact(4).zip(shift).enumerate() {
+        let m = rd_i32(m, 0);
+        if !multiplier_is_valid(m, n) {
+            return Err(FormatError::InvalidMultiplier {
+                layer: Some(li),
+                channel: c as u16,
+                multiplier: m,
+                shift: n,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// A record of `len` bytes at `index` of a table section.
+fn record<const N: usize>(table: &[u8], index: usize) -> Option<&[u8; N]> {
+    table.get(index * N..(index + 1) * N)?.try_into().ok()
+}
+
 impl<'a> Model<'a> {
     /// Parses and validates a blob (FORMAT.md §2, "Validation done by the parser"): magic,
     /// version, record lengths, total length equal to `bytes.len()`, CRC-32, every enumerated
@@ -849,7 +953,7 @@ impl<'a> Model<'a> {
             return Err(FormatError::BadMagic { found });
         }
         let version = rd_u16(head, 8);
-        if version != VERSION {
+        if version != VERSION && version != VERSION_1 {
             return Err(FormatError::UnsupportedVersion { found: version });
         }
         let total = rd_u32(head, 12);
@@ -903,10 +1007,105 @@ impl<'a> Model<'a> {
             }
         })?)?;
 
+        let graph = if header.version == VERSION_1 {
+            Self::graph_v1(bytes, &header, table, &mut layers)?
+        } else {
+            Self::graph_v2(bytes, &header, table, &mut layers)?
+        };
+        let feature_zero = graph.ops()[graph.features()].zero;
+        if fusion.feature_zero != feature_zero {
+            return Err(FormatError::InvalidField {
+                field: "feature zero point",
+                value: fusion.feature_zero.into(),
+            });
+        }
+
+        if header.variant == Variant::Attention {
+            let t = section(
+                bytes,
+                Section::SoftmaxTable,
+                header.softmax_offset,
+                4 * SOFTMAX_TABLE_LEN,
+            )?;
+            let mut prev = SOFTMAX_ONE;
+            for (i, e) in t.chunks_exact(4).enumerate() {
+                let e = rd_u32(e, 0);
+                if (i == 0 && e != SOFTMAX_ONE) || e > prev {
+                    return Err(FormatError::InvalidSoftmaxTable {
+                        index: i as u16,
+                        value: e,
+                    });
+                }
+                prev = e;
+            }
+        }
+
+        Ok(Model {
+            bytes,
+            header,
+            scales,
+            layers,
+            fusion,
+            graph,
+        })
+    }
+
+    /// Format version 2: the layer records, then the op table checked against them.
+    fn graph_v2(
+        bytes: &[u8],
+        header: &Header,
+        table: &[u8],
+        layers: &mut heapless::Vec<LayerRecord, MAX_LAYERS>,
+    ) -> Result<Graph, FormatError> {
+        for li in 0..usize::from(header.layer_count) {
+            let raw =
+                record::<LAYER_RECORD_LEN>(table, li).ok_or(FormatError::SectionOutOfBounds {
+                    section: Section::LayerTable,
+                    offset: header.layer_table_offset,
+                    len: table.len() as u64,
+                })?;
+            let rec = LayerRecord::decode(raw, li as u16)?;
+            check_layer_tensors(bytes, li as u16, &rec)?;
+            layers.push(rec).map_err(|_| FormatError::InvalidField {
+                field: "layer count",
+                value: header.layer_count.into(),
+            })?;
+        }
+        let count = usize::from(header.op_count);
+        let ops = section(
+            bytes,
+            Section::OpTable,
+            header.op_table_offset,
+            count * OP_RECORD_LEN,
+        )?;
+        let mut records: heapless::Vec<OpRecord, MAX_OPS> = heapless::Vec::new();
+        for i in 0..count {
+            let raw = record::<OP_RECORD_LEN>(ops, i).ok_or(FormatError::SectionOutOfBounds {
+                section: Section::OpTable,
+                offset: header.op_table_offset,
+                len: ops.len() as u64,
+            })?;
+            let rec = OpRecord::decode(raw, i as u16)?;
+            records.push(rec).map_err(|_| FormatError::InvalidField {
+                field: "op count",
+                value: header.op_count.into(),
+            })?;
+        }
+        Graph::from_records(header, records.iter().copied(), layers)
+    }
+
+    /// Format version 1: the graph the header's block counts fix, each layer record checked
+    /// against its op.
+    fn graph_v1(
+        bytes: &[u8],
+        header: &Header,
+        table: &[u8],
+        layers: &mut heapless::Vec<LayerRecord, MAX_LAYERS>,
+    ) -> Result<Graph, FormatError> {
         // The graph fixes what each record must be; zero points are chained along its edges
         // (NUMERICS.md §8: a layer's input parameters are its input tensor's, a residual's the
         // block input's; ReLU keeps its input's).
-        let graph = Graph::from_header(&header).ok_or(FormatError::InvalidField {
+        let mut graph = Graph::from_header(header).ok_or(FormatError::InvalidField {
             field: "layer count",
             value: header.layer_count.into(),
         })?;
@@ -923,6 +1122,7 @@ impl<'a> Model<'a> {
                     kernel,
                     relu,
                     residual,
+                    ..
                 } => {
                     let kind = if kernel == 1 {
                         LayerKind::Conv1x1
@@ -931,8 +1131,7 @@ impl<'a> Model<'a> {
                     };
                     (layer, kind, relu, residual)
                 }
-                OpKind::Head { layer } => (layer, LayerKind::Conv1x1, false, None),
-                OpKind::Relu => {
+                _ => {
                     zeros[i] = zero_of(op.input, &zeros);
                     continue;
                 }
@@ -1002,32 +1201,7 @@ impl<'a> Model<'a> {
             }
             zeros[i] = rec.output_zero;
 
-            let out = usize::from(rec.out_channels);
-            section(
-                bytes,
-                Section::Weights(li),
-                rec.weights_offset,
-                rec.weights_len(),
-            )?;
-            section(bytes, Section::Bias(li), rec.bias_offset, 4 * out)?;
-            let mult = section(
-                bytes,
-                Section::Multiplier(li),
-                rec.multiplier_offset,
-                4 * out,
-            )?;
-            let shift = section(bytes, Section::Shift(li), rec.shift_offset, out)?;
-            for (c, (m, &n)) in mult.chunks_exact(4).zip(shift).enumerate() {
-                let m = rd_i32(m, 0);
-                if !multiplier_is_valid(m, n) {
-                    return Err(FormatError::InvalidMultiplier {
-                        layer: Some(li),
-                        channel: c as u16,
-                        multiplier: m,
-                        shift: n,
-                    });
-                }
-            }
+            check_layer_tensors(bytes, li, &rec)?;
             layers.push(rec).map_err(|_| FormatError::InvalidLayer {
                 layer: li,
                 field: "layer count",
@@ -1035,43 +1209,10 @@ impl<'a> Model<'a> {
                 found: header.layer_count.into(),
             })?;
         }
-
-        let feature_zero = zeros[graph.features()];
-        if fusion.feature_zero != feature_zero {
-            return Err(FormatError::InvalidField {
-                field: "feature zero point",
-                value: fusion.feature_zero.into(),
-            });
+        for i in 0..graph.ops().len() {
+            graph.set_zero(i, zeros[i]);
         }
-
-        if header.variant == Variant::Attention {
-            let t = section(
-                bytes,
-                Section::SoftmaxTable,
-                header.softmax_offset,
-                4 * SOFTMAX_TABLE_LEN,
-            )?;
-            let mut prev = SOFTMAX_ONE;
-            for (i, e) in t.chunks_exact(4).enumerate() {
-                let e = rd_u32(e, 0);
-                if (i == 0 && e != SOFTMAX_ONE) || e > prev {
-                    return Err(FormatError::InvalidSoftmaxTable {
-                        index: i as u16,
-                        value: e,
-                    });
-                }
-                prev = e;
-            }
-        }
-
-        Ok(Model {
-            bytes,
-            header,
-            scales,
-            layers,
-            fusion,
-            graph,
-        })
+        Ok(graph)
     }
 
     /// The op graph every consumer walks ([`crate::graph`]).
@@ -1105,6 +1246,10 @@ impl<'a> Model<'a> {
             Variant::Concat => self.channels() * self.scales.len(),
             _ => self.channels(),
         }
+    }
+    /// Whether descriptors are L2-normalised to scale 1/127 (NUMERICS.md §12; format version 2).
+    pub fn normalize(&self) -> bool {
+        self.header.normalize
     }
     /// The scale factors, in the model's order (the order of logits and of concat channels).
     pub fn scales(&self) -> &[Scale] {
@@ -1266,6 +1411,10 @@ mod tests {
             layer_table_offset: 64,
             fusion_offset: 1024,
             softmax_offset: 2048,
+            version: VERSION_1,
+            normalize: false,
+            op_count: 0,
+            op_table_offset: 0,
         }
     }
 

@@ -46,7 +46,7 @@ struct Corners {
 /// channels `k·C..(k+1)·C`), then `D = clamp(rq(acc, M_D, n_D), −128, 127)`.
 ///
 /// `attention` holds K Q15 weights per tile pixel as written by
-/// [`crate::attention::head_softmax`] (ignored unless `variant` is attention).
+/// [`crate::attention::softmax_tile`] (ignored unless `variant` is attention).
 ///
 /// # Errors
 /// [`Error::KernelShape`] if a scale's frame lacks a tap the tile needs or a buffer is short.

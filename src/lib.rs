@@ -98,6 +98,7 @@ pub mod fuse;
 pub mod graph;
 pub mod image;
 pub mod numerics;
+pub mod ops;
 pub mod plan;
 pub mod pyramid;
 

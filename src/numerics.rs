@@ -231,6 +231,45 @@ pub fn clamp_i8(v: i32, lo: i8) -> i8 {
     v.clamp(i32::from(lo), 127) as i8
 }
 
+/// `floor(sqrt(v))`, exact, by the bit-by-bit method (no floats: the same on every target).
+pub fn isqrt_u64(v: u64) -> u64 {
+    let mut rem = v;
+    let mut root = 0u64;
+    let mut bit = 1u64 << 62;
+    while bit > rem {
+        bit >>= 2;
+    }
+    while bit != 0 {
+        if rem >= root + bit {
+            rem -= root + bit;
+            root = (root >> 1) + bit;
+        } else {
+            root >>= 1;
+        }
+        bit >>= 2;
+    }
+    root
+}
+
+/// Scales one int8 descriptor (zero point 0) to unit L2 norm at scale 1/127 in place
+/// (NUMERICS.md §12): `S = Σ q²`, `r = isqrt(S·2¹⁶)`,
+/// `y = sign(q)·((2·|q|·127·2⁸ + r) div (2r))` clamped to ±127; all zero stays all zero.
+pub fn normalize_descriptor(d: &mut [i8]) {
+    let s: u64 = d
+        .iter()
+        .map(|&q| (i64::from(q) * i64::from(q)) as u64)
+        .sum();
+    if s == 0 {
+        return;
+    }
+    let r = isqrt_u64(s << 16);
+    for q in d.iter_mut() {
+        let m = u64::from(q.unsigned_abs());
+        let y = ((2 * m * 127 * 256 + r) / (2 * r)).min(127) as i8;
+        *q = if *q < 0 { -y } else { y };
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -516,5 +555,38 @@ mod tests {
         assert_eq!(clamp_i8(200, -128), 127);
         assert_eq!(clamp_i8(-200, -128), -128);
         assert_eq!(clamp_i8(-200, -5), -5);
+    }
+
+    #[test]
+    fn isqrt_is_the_exact_floor() {
+        for v in [
+            0u64,
+            1,
+            2,
+            3,
+            4,
+            15,
+            16,
+            17,
+            1 << 40,
+            (1 << 40) - 1,
+            u64::MAX >> 2,
+        ] {
+            let r = isqrt_u64(v);
+            assert!(r * r <= v && (r + 1) * (r + 1) > v, "{v}");
+        }
+    }
+
+    #[test]
+    fn normalized_descriptors_have_norm_127() {
+        let mut d = [3i8, -4, 0, 0];
+        normalize_descriptor(&mut d);
+        assert_eq!(d, [76, -102, 0, 0]); // 127·(0.6, −0.8) = (76.2, −101.6)
+        let mut z = [0i8; 4];
+        normalize_descriptor(&mut z);
+        assert_eq!(z, [0; 4]);
+        let mut one = [-128i8, 0];
+        normalize_descriptor(&mut one);
+        assert_eq!(one, [-127, 0]);
     }
 }

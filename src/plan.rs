@@ -125,6 +125,8 @@ impl ExtractConfig {
 pub(crate) struct AxisRegions {
     /// Level length on this axis.
     pub level: usize,
+    /// Length of every op's output map on this axis.
+    pub maps: [usize; MAX_OPS],
     /// Feature interval the fusion reads (up-sampling taps, §5).
     pub q: Interval,
     /// Interval of every op's output map the tile needs (empty for ops that do not run at
@@ -153,6 +155,14 @@ impl AxisRegions {
             };
         }
     }
+
+    /// Length of op `i`'s main input map on this axis.
+    pub fn input_map(&self, op: &Op) -> usize {
+        match op.input {
+            Input::Level => self.level,
+            Input::Op(j) => self.maps[j],
+        }
+    }
 }
 
 /// The smallest interval holding both (an empty one holds nothing).
@@ -164,6 +174,38 @@ fn hull(a: Interval, b: Interval) -> Interval {
             start: a.start.min(b.start),
             end: a.end.max(b.end),
         },
+    }
+}
+
+/// Input indices that the bilinear resampling (§3) of an `n_in` axis to `n_out` reads for the
+/// outputs `[t0, t1)`. Taps are monotone in the output index, so the end points bound the
+/// interval; a zero weight never reads its second tap (λ = 0).
+fn resample_reads(t0: usize, t1: usize, n_in: usize, n_out: usize) -> Interval {
+    if t1 <= t0 {
+        return Interval::default();
+    }
+    match (
+        resample_tap(t0, n_in, n_out),
+        resample_tap(t1 - 1, n_in, n_out),
+    ) {
+        (Some(a), Some(b)) => Interval {
+            start: a.i0,
+            end: if b.lambda10 == 0 { b.i0 } else { b.i1 } + 1,
+        },
+        _ => Interval::default(),
+    }
+}
+
+/// Input indices a k-tap conv of stride `t` reads for the outputs `out` (NUMERICS.md §11:
+/// output `o` reads `t·o − (k−1)/2 + j`), clipped to an input of length `n_in`.
+fn conv_reads(out: Interval, kernel: usize, stride: usize, n_in: usize) -> Interval {
+    if out.is_empty() {
+        return Interval::default();
+    }
+    let pad = kernel / 2;
+    Interval {
+        start: (stride * out.start).saturating_sub(pad),
+        end: (stride * (out.end - 1) + kernel - pad).min(n_in),
     }
 }
 
@@ -206,8 +248,9 @@ impl Geometry {
     }
 
     /// Intervals of the output tile `[t0, t1)` of an axis of length `n` at scale `k` whose
-    /// level has length `level`: every op's need is the hull of what its consumers read, its
-    /// own output interval grown by its reach for the main input and as is for a residual.
+    /// level has length `level`: the fusion reads F's taps, the softmax the head's, and every
+    /// op needs the hull of what its consumers read — a conv's output interval mapped through
+    /// its taps and stride, an upsample's through its resampling taps, anything else's as is.
     pub fn axis(
         &self,
         graph: &Graph,
@@ -217,52 +260,53 @@ impl Geometry {
         t0: usize,
         t1: usize,
     ) -> AxisRegions {
-        // Taps are monotone in the output index, so the end points bound the interval; a zero
-        // weight never reads its second tap (NUMERICS.md §3, λ = 0).
-        let first = resample_tap(t0, level, n);
-        let last = resample_tap(t1.saturating_sub(1), level, n);
-        let q = match (first, last) {
-            (Some(a), Some(b)) => Interval {
-                start: a.i0,
-                end: if b.lambda10 == 0 { b.i0 } else { b.i1 } + 1,
-            },
-            _ => Interval::default(),
+        let ops = graph.ops();
+        let mut r = AxisRegions {
+            level,
+            maps: [0; MAX_OPS],
+            q: Interval::default(),
+            ops: [Interval::default(); MAX_OPS],
+            pyramid: Interval::default(),
         };
-        let mut ops = [Interval::default(); MAX_OPS];
-        let mut pyramid = Interval::default();
-        for (i, op) in graph.ops().iter().enumerate().rev() {
+        for (i, op) in ops.iter().enumerate() {
+            let input = r.input_map(op);
+            r.maps[i] = match op.kind {
+                OpKind::Conv { stride, .. } => input.div_ceil(stride.max(1)),
+                OpKind::Upsample { to } => r.maps[to],
+                _ => input,
+            };
+        }
+        let f = graph.features();
+        r.q = resample_reads(t0, t1, r.maps[f], n);
+        if let Some(h) = graph.head().filter(|_| self.runs(Net::Attention, k)) {
+            r.ops[h] = resample_reads(t0, t1, r.maps[h], n);
+        }
+        for (i, op) in ops.iter().enumerate().rev() {
             if !self.runs(op.net, k) {
                 continue;
             }
-            if i == graph.features() {
-                ops[i] = hull(ops[i], q);
+            if i == f {
+                r.ops[i] = hull(r.ops[i], r.q);
             }
-            if let OpKind::Head { .. } = op.kind {
-                // The head runs at the factor-1 level, whose axis is the output's.
-                ops[i] = Interval { start: t0, end: t1 };
-            }
-            let need = ops[i];
-            if need.is_empty() {
+            let out = r.ops[i];
+            if out.is_empty() {
                 continue;
             }
-            let read = need.expand(op.reach(), level);
+            let input = r.input_map(op);
+            let read = match op.kind {
+                OpKind::Conv { kernel, stride, .. } => conv_reads(out, kernel, stride, input),
+                OpKind::Upsample { .. } => resample_reads(out.start, out.end, input, r.maps[i]),
+                _ => out,
+            };
             match op.input {
-                Input::Op(j) => ops[j] = hull(ops[j], read),
-                Input::Level => pyramid = hull(pyramid, read),
+                Input::Op(j) => r.ops[j] = hull(r.ops[j], read),
+                Input::Level => r.pyramid = hull(r.pyramid, read),
             }
-            if let OpKind::Conv {
-                residual: Some(r), ..
-            } = op.kind
-            {
-                ops[r] = hull(ops[r], need);
+            if let Some(b) = op.second() {
+                r.ops[b] = hull(r.ops[b], out);
             }
         }
-        AxisRegions {
-            level,
-            q,
-            ops,
-            pyramid,
-        }
+        r
     }
 }
 
@@ -316,42 +360,42 @@ impl ScratchLayout {
     }
 }
 
-/// Per-axis summary of all tiles: largest intervals and sums of interval lengths per op.
+/// Per-axis summary of all tiles at one scale: largest intervals and sums of interval lengths
+/// per op.
 #[derive(Debug, Clone, Copy)]
 struct AxisSummary {
-    max_q: [usize; MAX_SCALES],
-    max_pyramid: [usize; MAX_SCALES],
-    /// Largest written interval (frame) of each op that owns its buffer, per scale.
-    max_frame: [[usize; MAX_OPS]; MAX_SCALES],
-    /// Σ over tiles of each op's output interval length, per scale.
-    sum_len: [[u64; MAX_OPS]; MAX_SCALES],
+    max_q: usize,
+    max_pyramid: usize,
+    /// Largest written interval (frame) of each op that owns its buffer.
+    max_frame: [usize; MAX_OPS],
+    /// Σ over tiles of each op's output interval length.
+    sum_len: [u64; MAX_OPS],
 }
 
 fn summarize(
     geo: &Geometry,
     graph: &Graph,
+    k: usize,
     n: usize,
     tile: usize,
-    levels: &[usize; MAX_SCALES],
+    level: usize,
 ) -> AxisSummary {
     let mut s = AxisSummary {
-        max_q: [0; MAX_SCALES],
-        max_pyramid: [0; MAX_SCALES],
-        max_frame: [[0; MAX_OPS]; MAX_SCALES],
-        sum_len: [[0; MAX_OPS]; MAX_SCALES],
+        max_q: 0,
+        max_pyramid: 0,
+        max_frame: [0; MAX_OPS],
+        sum_len: [0; MAX_OPS],
     };
     let mut t0 = 0;
     while t0 < n {
         let t1 = t0.saturating_add(tile).min(n);
-        for k in 0..geo.scales {
-            let r = geo.axis(graph, k, n, levels[k], t0, t1);
-            s.max_q[k] = s.max_q[k].max(r.q.len());
-            s.max_pyramid[k] = s.max_pyramid[k].max(r.pyramid.len());
-            for (i, op) in graph.ops().iter().enumerate() {
-                s.sum_len[k][i] += r.ops[i].len() as u64;
-                if !op.in_place() {
-                    s.max_frame[k][i] = s.max_frame[k][i].max(r.ops[i].len());
-                }
+        let r = geo.axis(graph, k, n, level, t0, t1);
+        s.max_q = s.max_q.max(r.q.len());
+        s.max_pyramid = s.max_pyramid.max(r.pyramid.len());
+        for (i, op) in graph.ops().iter().enumerate() {
+            s.sum_len[i] += r.ops[i].len() as u64;
+            if !op.in_place() {
+                s.max_frame[i] = s.max_frame[i].max(r.ops[i].len());
             }
         }
         t0 = t1;
@@ -359,23 +403,19 @@ fn summarize(
     s
 }
 
-/// MACs per output pixel of op `op`: `k²·C_in·C_out` of its layer.
+/// MACs per output pixel of op `op`: one per weight of its layer (`k²·C_in·C_out`, `9·C` for
+/// depthwise); resampling, concat and add are not counted (NUMERICS.md §11).
 fn op_macs(model: &Model<'_>, op: &Op) -> u64 {
     op.layer()
         .and_then(|l| model.layer_records().get(l))
-        .map_or(0, |r| {
-            let k = r.kind.kernel() as u64;
-            k * k * u64::from(r.in_channels) * u64::from(r.out_channels)
-        })
+        .map_or(0, |r| r.weights_len() as u64)
 }
 
-fn total_macs(model: &Model<'_>, geo: &Geometry, x: &AxisSummary, y: &AxisSummary) -> u64 {
+fn scale_macs(model: &Model<'_>, x: &AxisSummary, y: &AxisSummary) -> u64 {
     let mut total: u64 = 0;
-    for k in 0..geo.scales {
-        for (i, op) in model.graph().ops().iter().enumerate() {
-            let area = x.sum_len[k][i].saturating_mul(y.sum_len[k][i]);
-            total = total.saturating_add(area.saturating_mul(op_macs(model, op)));
-        }
+    for (i, op) in model.graph().ops().iter().enumerate() {
+        let area = x.sum_len[i].saturating_mul(y.sum_len[i]);
+        total = total.saturating_add(area.saturating_mul(op_macs(model, op)));
     }
     total
 }
@@ -424,26 +464,32 @@ impl Plan {
         let tile_width = config.tile_width.min(width);
         let tile_height = config.tile_height.min(height);
         let graph = model.graph();
-        let xs = summarize(&geometry, graph, width, tile_width, &geometry.level_w);
-        let ys = summarize(&geometry, graph, height, tile_height, &geometry.level_h);
-        let ux = summarize(&geometry, graph, width, width, &geometry.level_w);
-        let uy = summarize(&geometry, graph, height, height, &geometry.level_h);
-
         let ovf = Error::SizeOverflow;
         let mul = |a: usize, b: usize| a.checked_mul(b).ok_or(ovf);
         let (c, cin) = (geometry.channels, geometry.in_channels);
         let mut pyramid = 0;
         let mut activations = [0; MAX_SLOTS];
         let mut features = [0; MAX_SCALES];
+        let mut macs = Macs {
+            tiled: 0,
+            untiled: 0,
+        };
         for k in 0..geometry.scales {
-            pyramid = pyramid.max(mul(mul(xs.max_pyramid[k], ys.max_pyramid[k])?, cin)?);
+            let (lw, lh) = (geometry.level_w[k], geometry.level_h[k]);
+            let xs = summarize(&geometry, graph, k, width, tile_width, lw);
+            let ys = summarize(&geometry, graph, k, height, tile_height, lh);
+            pyramid = pyramid.max(mul(mul(xs.max_pyramid, ys.max_pyramid)?, cin)?);
             for (i, op) in graph.ops().iter().enumerate() {
-                let frame = mul(mul(xs.max_frame[k][i], ys.max_frame[k][i])?, op.channels)?;
+                let frame = mul(mul(xs.max_frame[i], ys.max_frame[i])?, op.channels)?;
                 if let Some(a) = activations.get_mut(op.slot) {
                     *a = (*a).max(frame);
                 }
             }
-            features[k] = mul(mul(xs.max_q[k], ys.max_q[k])?, c)?;
+            features[k] = mul(mul(xs.max_q, ys.max_q)?, c)?;
+            let ux = summarize(&geometry, graph, k, width, width, lw);
+            let uy = summarize(&geometry, graph, k, height, height, lh);
+            macs.tiled = macs.tiled.saturating_add(scale_macs(model, &xs, &ys));
+            macs.untiled = macs.untiled.saturating_add(scale_macs(model, &ux, &uy));
         }
         let tile_area = mul(tile_width, tile_height)?;
         let attention = if geometry.attention {
@@ -460,10 +506,6 @@ impl Plan {
             descriptors,
         };
         let scratch_len = layout.total().ok_or(ovf)?;
-        let macs = Macs {
-            tiled: total_macs(model, &geometry, &xs, &ys),
-            untiled: total_macs(model, &geometry, &ux, &uy),
-        };
         Ok(Plan {
             geometry,
             width,

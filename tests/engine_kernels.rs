@@ -3,9 +3,10 @@
 
 mod engine_common;
 
-use autoscaler::attention::head_softmax;
+use autoscaler::attention::softmax_tile;
 use autoscaler::conv::{conv_region, relu_in_place, Frame};
 use autoscaler::numerics::softmax_q15;
+use autoscaler::ops::MapRef;
 use autoscaler::plan::{Interval, Rect};
 use autoscaler::pyramid::pyramid_region;
 use autoscaler::{Error, ImageView, LayerRole, Model, PixelFormat, Variant};
@@ -158,7 +159,7 @@ fn pyramid_region_matches_whole_level() {
 }
 
 #[test]
-fn head_softmax_matches_plain_head_and_softmax() {
+fn head_conv_then_softmax_matches_plain_head_and_softmax() {
     let mut rng = Rng::new(13);
     for case in 0..40 {
         let k = 2 + rng.below(3) as usize;
@@ -181,7 +182,27 @@ fn head_softmax_matches_plain_head_and_softmax() {
         let frame = Frame::of(&tile.expand(rng.below(2) as usize, w, h), usize::from(c));
         let data = crop(&input, w, &frame);
         let mut out = vec![0i8; tile.area() * 2 * k];
-        head_softmax(&head, &data, &frame, &tile, &table, &mut out).unwrap();
+        let logits_frame = Frame::of(&tile, k);
+        let mut logits_buf = vec![0i8; logits_frame.len().unwrap()];
+        conv_region(
+            &head,
+            &data,
+            &frame,
+            &mut logits_buf,
+            &logits_frame,
+            &tile,
+            w,
+            h,
+        )
+        .unwrap();
+        let map = MapRef {
+            data: &logits_buf,
+            frame: logits_frame,
+            width: w,
+            height: h,
+        };
+        let z = head.record.output_zero;
+        softmax_tile(&map, z, &tile, w, h, &table, &mut out).unwrap();
         let mut i = 0;
         for y in tile.y.start..tile.y.end {
             for x in tile.x.start..tile.x.end {

@@ -205,8 +205,8 @@ fn specific_inconsistencies_are_named() {
         F::InvalidSoftmaxTable { index: 2, .. }
     ));
     assert!(matches!(
-        mutate(&|b| b[8] = 2),
-        F::UnsupportedVersion { found: 2 }
+        mutate(&|b| b[8] = 3),
+        F::UnsupportedVersion { found: 3 }
     ));
     let mut b = blob.clone();
     b.push(0);

@@ -56,7 +56,7 @@ pub(super) fn conv(
 ) -> bool {
     let rec = &layer.record;
     let (k, half) = match rec.kind {
-        LayerKind::Conv3x3 => (3usize, 1usize),
+        LayerKind::Conv3x3 | LayerKind::Depthwise3x3 => (3usize, 1usize),
         LayerKind::Conv1x1 => (1, 0),
     };
     let cin = usize::from(rec.in_channels);

@@ -119,6 +119,10 @@ pub fn random_blob(spec: &Spec, rng: &mut Rng) -> Vec<u8> {
         layer_table_offset: 0,
         fusion_offset: 0,
         softmax_offset: 0,
+        version: autoscaler::format::VERSION_1,
+        normalize: false,
+        op_count: 0,
+        op_table_offset: 0,
     };
     let lay = BlobLayout::new(&cfg).expect("valid spec");
     let h = lay.header;

@@ -226,6 +226,10 @@ pub fn blob_header(model: &FloatModel) -> Header {
         layer_table_offset: 0,
         fusion_offset: 0,
         softmax_offset: 0,
+        version: autoscaler::format::VERSION_1,
+        normalize: false,
+        op_count: 0,
+        op_table_offset: 0,
     }
 }
 

@@ -1,0 +1,221 @@
+//! The graph's non-conv map ops on HWC int8 frames (NUMERICS.md §11): bilinear upsampling to
+//! another map's size, channel concat and add, each over a region of its output map.
+//!
+//! Like the conv kernels they compute exactly the region asked for, read only taps inside the
+//! input frames and return [`Error::KernelShape`] rather than touch anything outside a buffer.
+
+use crate::conv::Frame;
+use crate::error::Error;
+use crate::graph::Requant;
+use crate::numerics::{clamp_i8, requantize};
+use crate::plan::Rect;
+use crate::pyramid::tap;
+
+/// A stored region of a map and the map's size.
+#[derive(Debug, Clone, Copy)]
+pub struct MapRef<'b> {
+    /// The stored elements.
+    pub data: &'b [i8],
+    /// How they are laid out.
+    pub frame: Frame,
+    /// Map width.
+    pub width: usize,
+    /// Map height.
+    pub height: usize,
+}
+
+impl MapRef<'_> {
+    fn holds(&self, rect: &Rect) -> bool {
+        rect.area() == 0
+            || (self.frame.rect().contains(rect)
+                && self.frame.len().is_some_and(|n| n <= self.data.len()))
+    }
+}
+
+/// `out`'s layout check: `region` inside the frame and the buffer.
+fn writable(out: &[i8], frame: &Frame, region: &Rect) -> bool {
+    region.area() == 0
+        || (frame.rect().contains(region) && frame.len().is_some_and(|n| n <= out.len()))
+}
+
+/// The one bilinear sample of §3 on zero-point-free values `v − z`, returned with `z` added
+/// back: `z + ((V + 2¹⁹) >> 20)`.
+#[inline]
+fn bilinear(v: [i8; 4], lx: u32, ly: u32, z: i8) -> i8 {
+    let f = |q: i8| i32::from(q) - i32::from(z);
+    let (lx, ly) = (lx as i32, ly as i32);
+    let top = (1024 - lx) * f(v[0]) + lx * f(v[1]);
+    let bottom = (1024 - lx) * f(v[2]) + lx * f(v[3]);
+    let sample = (1024 - ly) * top + ly * bottom;
+    clamp_i8(i32::from(z) + ((sample + (1 << 19)) >> 20), -128)
+}
+
+/// Resamples `input` to an `out_w × out_h` map over `region` (NUMERICS.md §11 upsample: §3's
+/// bilinear rule on `q − z`, the output keeping the input's `(s, z)`).
+///
+/// # Errors
+/// [`Error::KernelShape`] if a tap lies outside the input frame, `region` outside the output
+/// map or frame, channels differ, or a buffer is short.
+#[allow(clippy::too_many_arguments)]
+pub fn upsample_region(
+    input: &MapRef<'_>,
+    output: &mut [i8],
+    out_frame: &Frame,
+    region: &Rect,
+    out_w: usize,
+    out_h: usize,
+    zero: i8,
+) -> Result<(), Error> {
+    let c = out_frame.channels;
+    if region.area() == 0 {
+        return Ok(());
+    }
+    let first = (
+        tap(region.x.start, input.width, out_w),
+        tap(region.y.start, input.height, out_h),
+    );
+    let last = (
+        tap(region.x.end - 1, input.width, out_w),
+        tap(region.y.end - 1, input.height, out_h),
+    );
+    let reads = Rect {
+        x: crate::plan::Interval {
+            start: first.0.i0,
+            end: last.0.i1 + 1,
+        },
+        y: crate::plan::Interval {
+            start: first.1.i0,
+            end: last.1.i1 + 1,
+        },
+    };
+    if input.frame.channels != c
+        || region.x.end > out_w
+        || region.y.end > out_h
+        || !input.holds(&reads)
+        || !writable(output, out_frame, region)
+    {
+        return Err(Error::KernelShape);
+    }
+    for y in region.y.start..region.y.end {
+        let ty = tap(y, input.height, out_h);
+        for x in region.x.start..region.x.end {
+            let tx = tap(x, input.width, out_w);
+            let corner = |xx: usize, yy: usize| input.frame.index(xx, yy);
+            let (a, b, cc, d) = (
+                corner(tx.i0, ty.i0),
+                corner(tx.i1, ty.i0),
+                corner(tx.i0, ty.i1),
+                corner(tx.i1, ty.i1),
+            );
+            let at = out_frame.index(x, y);
+            for ch in 0..c {
+                let v = [
+                    input.data[a + ch],
+                    input.data[b + ch],
+                    input.data[cc + ch],
+                    input.data[d + ch],
+                ];
+                output[at + ch] = bilinear(v, tx.lambda10, ty.lambda10, zero);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Requantizes one value to the output's parameters: `z_out + rq(x − z_x, M, n)` (unclamped).
+#[inline]
+fn to_output(x: i8, z_x: i8, q: Requant, z_out: i32) -> i32 {
+    z_out.saturating_add(requantize(
+        i32::from(x) - i32::from(z_x),
+        q.multiplier,
+        q.shift,
+    ))
+}
+
+/// Concatenates the channels of `a` then `b` over `region` into `output` (NUMERICS.md §11):
+/// each value `clamp(z_out + rq(x − z_x, M_x, n_x), −128, 127)`. `zeros` are `(z_a, z_b,
+/// z_out)`.
+///
+/// # Errors
+/// [`Error::KernelShape`] if an input frame lacks `region`, the output frame does, or the
+/// output's channels are not the sum of the inputs'.
+pub fn concat_region(
+    a: &MapRef<'_>,
+    b: &MapRef<'_>,
+    requant: [Requant; 2],
+    zeros: (i8, i8, i8),
+    output: &mut [i8],
+    out_frame: &Frame,
+    region: &Rect,
+) -> Result<(), Error> {
+    let (ca, cb) = (a.frame.channels, b.frame.channels);
+    if out_frame.channels != ca + cb
+        || !a.holds(region)
+        || !b.holds(region)
+        || !writable(output, out_frame, region)
+    {
+        return Err(Error::KernelShape);
+    }
+    let z_out = i32::from(zeros.2);
+    for y in region.y.start..region.y.end {
+        for x in region.x.start..region.x.end {
+            let at = out_frame.index(x, y);
+            let (ia, ib) = (a.frame.index(x, y), b.frame.index(x, y));
+            for ch in 0..ca {
+                output[at + ch] =
+                    clamp_i8(to_output(a.data[ia + ch], zeros.0, requant[0], z_out), -128);
+            }
+            for ch in 0..cb {
+                output[at + ca + ch] =
+                    clamp_i8(to_output(b.data[ib + ch], zeros.1, requant[1], z_out), -128);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `a + b` over `region` into `output` (NUMERICS.md §11):
+/// `z_out + rq(a − z_a, M_a, n_a) + rq(b − z_b, M_b, n_b)`, clamped to `[z_out, 127]` with
+/// `relu`, `[−128, 127]` without. `zeros` are `(z_a, z_b, z_out)`.
+///
+/// # Errors
+/// [`Error::KernelShape`] if a frame lacks `region` or the channels differ.
+#[allow(clippy::too_many_arguments)]
+pub fn add_region(
+    a: &MapRef<'_>,
+    b: &MapRef<'_>,
+    requant: [Requant; 2],
+    zeros: (i8, i8, i8),
+    relu: bool,
+    output: &mut [i8],
+    out_frame: &Frame,
+    region: &Rect,
+) -> Result<(), Error> {
+    let c = out_frame.channels;
+    if a.frame.channels != c
+        || b.frame.channels != c
+        || !a.holds(region)
+        || !b.holds(region)
+        || !writable(output, out_frame, region)
+    {
+        return Err(Error::KernelShape);
+    }
+    let z_out = i32::from(zeros.2);
+    let lo = if relu { zeros.2 } else { -128 };
+    for y in region.y.start..region.y.end {
+        for x in region.x.start..region.x.end {
+            let at = out_frame.index(x, y);
+            let (ia, ib) = (a.frame.index(x, y), b.frame.index(x, y));
+            for ch in 0..c {
+                let va = to_output(a.data[ia + ch], zeros.0, requant[0], z_out);
+                let vb = requantize(
+                    i32::from(b.data[ib + ch]) - i32::from(zeros.1),
+                    requant[1].multiplier,
+                    requant[1].shift,
+                );
+                output[at + ch] = clamp_i8(va.saturating_add(vb), lo);
+            }
+        }
+    }
+    Ok(())
+}
