@@ -1293,7 +1293,11 @@ impl<'a> Model<'a> {
             self.bytes.get(s..s.checked_add(len)?)
         };
         Some(Layer {
-            role: LayerRole::of(&self.header, index)?,
+            role: if self.header.version == VERSION_1 {
+                Some(LayerRole::of(&self.header, index)?)
+            } else {
+                None
+            },
             record: rec,
             weights: get(rec.weights_offset, rec.weights_len())?,
             bias: get(rec.bias_offset, 4 * out)?,
@@ -1306,7 +1310,7 @@ impl<'a> Model<'a> {
     pub fn layer_by_role(&self, role: LayerRole) -> Option<Layer<'a>> {
         (0..self.layers.len()).find_map(|i| {
             let l = self.layer(i)?;
-            (l.role == role).then_some(l)
+            (l.role == Some(role)).then_some(l)
         })
     }
 
@@ -1328,8 +1332,8 @@ impl<'a> Model<'a> {
 /// One layer of a parsed model: its record and zero-copy views of its tensors.
 #[derive(Debug, Clone, Copy)]
 pub struct Layer<'a> {
-    /// Where the layer sits in the network.
-    pub role: LayerRole,
+    /// Where the layer sits in a format-1 network (`None` in format 2, whose op graph says it).
+    pub role: Option<LayerRole>,
     /// The decoded record.
     pub record: LayerRecord,
     weights: &'a [u8],
@@ -1610,7 +1614,7 @@ mod tests {
         assert_eq!(m.descriptor_channels(), 4);
         assert_eq!(m.unit_scale(), Some(1));
         assert_eq!(m.softmax_table(), Some(t));
-        assert_eq!(m.layer(7).unwrap().role, LayerRole::Head);
+        assert_eq!(m.layer(7).unwrap().role, Some(LayerRole::Head));
         assert_eq!(m.layer(1).unwrap().multiplier(3), Some(1 << 30));
         // Any single flipped bit is caught (by the CRC at least), never a panic.
         for bit in 0..blob.len() * 8 {

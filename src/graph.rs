@@ -27,8 +27,10 @@ pub const MAX_OPS: usize = 64;
 /// Largest number of activation buffers a graph may need at once.
 pub const MAX_SLOTS: usize = 8;
 
-// A version-1 graph (stem, 2 × 8 feature convs, ReLU, 2 × 8 attention convs, head) fits.
-const _: () = assert!(1 + 2 * MAX_BLOCKS as usize + 1 + 2 * MAX_BLOCKS as usize + 1 <= MAX_OPS);
+/// Ops of the largest version-1 graph: stem, 2 × 8 feature convs, ReLU, 2 × 8 attention
+/// convs, head.
+const MAX_V1_OPS: usize = 1 + 2 * MAX_BLOCKS as usize + 1 + 2 * MAX_BLOCKS as usize + 1;
+const _: () = assert!(MAX_V1_OPS <= MAX_OPS);
 
 /// Which net an op belongs to: the feature net runs on every pyramid level, the attention net
 /// on the factor-1 level only.
