@@ -17,7 +17,8 @@ of the largest view that fits the photo, the zoomed-out view of a zoom pair 55�
 - ``viewpoint``: the photo is a plane; A looks at it frontally, B from a camera turned by
   θ ∈ [20°, 50°] about an in-plane axis of random direction through the plane point at A's
   centre (both cameras at the same distance, focal length ``FOCAL`` × the view width, i.e. a
-  ~53° horizontal field of view), with a roll within ±10°;
+  ~53° horizontal field of view), with a roll within ±10° (draws whose views leave the photo
+  are drawn again, which thins out the steepest tilts: the default 16 pairs span 22°–45°);
 - ``zoom``: B magnified ×z or ×1/z, z log-uniform in [1.5, 3], rotation within ±5°;
 - ``zoom_rot``: z log-uniform in [1.3, 2.5] either way, rotation uniform in ±45°.
 
