@@ -1,0 +1,532 @@
+//! The zero-copy, fully validating parser: [`Model::parse`] and the layers it hands out.
+
+use super::*;
+
+/// A parsed, validated model borrowing the blob (zero-copy).
+///
+/// Holds the decoded header, layer table (a bounded `heapless::Vec`, no heap) and fusion record;
+/// weights and per-channel parameters stay in the blob and are read through [`Layer`].
+#[derive(Debug, Clone)]
+pub struct Model<'a> {
+    bytes: &'a [u8],
+    header: Header,
+    scales: heapless::Vec<Scale, MAX_SCALES>,
+    layers: heapless::Vec<LayerRecord, MAX_LAYERS>,
+    fusion: FusionRecord,
+    graph: Graph,
+}
+
+fn section(bytes: &[u8], section: Section, offset: u32, len: usize) -> Result<&[u8], FormatError> {
+    let oob = FormatError::SectionOutOfBounds {
+        section,
+        offset,
+        len: len as u64,
+    };
+    if offset % 4 != 0 {
+        return Err(FormatError::Misaligned { section, offset });
+    }
+    let start = offset as usize;
+    let end = start.checked_add(len).ok_or(oob)?;
+    // Sections lie after the header and before the CRC trailer.
+    if start < HEADER_LEN || end > bytes.len().saturating_sub(CRC_LEN) {
+        return Err(oob);
+    }
+    bytes.get(start..end).ok_or(oob)
+}
+
+/// Checks that layer `li`'s tensors lie inside the blob and its per-channel requantization
+/// pairs are valid (NUMERICS.md §8).
+fn check_layer_tensors(bytes: &[u8], li: u16, rec: &LayerRecord) -> Result<(), FormatError> {
+    let out = usize::from(rec.out_channels);
+    section(
+        bytes,
+        Section::Weights(li),
+        rec.weights_offset,
+        rec.weights_len(),
+    )?;
+    section(bytes, Section::Bias(li), rec.bias_offset, 4 * out)?;
+    let mult = section(
+        bytes,
+        Section::Multiplier(li),
+        rec.multiplier_offset,
+        4 * out,
+    )?;
+    let shift = section(bytes, Section::Shift(li), rec.shift_offset, out)?;
+    for (c, (m, &n)) in mult.chunks_exact(4).zip(shift).enumerate() {
+        let m = rd_i32(m, 0);
+        if !multiplier_is_valid(m, n) {
+            return Err(FormatError::InvalidMultiplier {
+                layer: Some(li),
+                channel: c as u16,
+                multiplier: m,
+                shift: n,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// A record of `len` bytes at `index` of a table section.
+fn record<const N: usize>(table: &[u8], index: usize) -> Option<&[u8; N]> {
+    table.get(index * N..(index + 1) * N)?.try_into().ok()
+}
+
+impl<'a> Model<'a> {
+    /// Parses and validates a blob (FORMAT.md §2, "Validation done by the parser"): magic,
+    /// version, record lengths, total length equal to `bytes.len()`, CRC-32, every enumerated
+    /// field in range, every section inside the blob and 4-aligned, the layer table consistent
+    /// with the header (kind, channels, flags, zero points chained from layer to layer),
+    /// multipliers and shifts in range, the softmax table non-increasing from 65536.
+    ///
+    /// Zero-copy: the returned model borrows `bytes`; the buffer needs no alignment.
+    ///
+    /// # Errors
+    /// The first violated rule as a [`FormatError`]; no input makes this function panic.
+    pub fn parse(bytes: &'a [u8]) -> Result<Self, FormatError> {
+        let min = HEADER_LEN + CRC_LEN;
+        let head: &[u8; HEADER_LEN] = bytes
+            .get(..HEADER_LEN)
+            .and_then(|s| s.try_into().ok())
+            .ok_or(FormatError::TooShort {
+                len: bytes.len(),
+                min,
+            })?;
+        // Identify the file before anything else, so a wrong file gets a clear error.
+        if head[..8] != MAGIC {
+            let mut found = [0u8; 8];
+            found.copy_from_slice(&head[..8]);
+            return Err(FormatError::BadMagic { found });
+        }
+        let version = rd_u16(head, 8);
+        if version != VERSION && version != VERSION_1 {
+            return Err(FormatError::UnsupportedVersion { found: version });
+        }
+        let total = rd_u32(head, 12);
+        if total as usize != bytes.len() || (total as u64) != bytes.len() as u64 {
+            return Err(FormatError::LengthMismatch {
+                header: total,
+                buffer: bytes.len(),
+            });
+        }
+        if bytes.len() < min {
+            return Err(FormatError::TooShort {
+                len: bytes.len(),
+                min,
+            });
+        }
+        let body = bytes.len() - CRC_LEN;
+        let stored = rd_u32(bytes, body);
+        let computed = crc32(bytes.get(..body).unwrap_or(&[]));
+        if stored != computed {
+            return Err(FormatError::ChecksumMismatch { stored, computed });
+        }
+        let header = Header::decode(head)?;
+
+        let mut scales = heapless::Vec::new();
+        for k in 0..usize::from(header.scale_count) {
+            if let Some(s) = header.scale(k) {
+                // Capacity MAX_SCALES ≥ K, checked by Header::decode.
+                let _ = scales.push(s);
+            }
+        }
+
+        let count = usize::from(header.layer_count);
+        let table = section(
+            bytes,
+            Section::LayerTable,
+            header.layer_table_offset,
+            count * LAYER_RECORD_LEN,
+        )?;
+        let mut layers: heapless::Vec<LayerRecord, MAX_LAYERS> = heapless::Vec::new();
+        let fusion_bytes = section(
+            bytes,
+            Section::Fusion,
+            header.fusion_offset,
+            FUSION_RECORD_LEN,
+        )?;
+        let fusion = FusionRecord::decode(fusion_bytes.try_into().map_err(|_| {
+            FormatError::SectionOutOfBounds {
+                section: Section::Fusion,
+                offset: header.fusion_offset,
+                len: FUSION_RECORD_LEN as u64,
+            }
+        })?)?;
+
+        let graph = if header.version == VERSION_1 {
+            Self::graph_v1(bytes, &header, table, &mut layers)?
+        } else {
+            Self::graph_v2(bytes, &header, table, &mut layers)?
+        };
+        let feature_zero = graph.ops()[graph.features()].zero;
+        if fusion.feature_zero != feature_zero {
+            return Err(FormatError::InvalidField {
+                field: "feature zero point",
+                value: fusion.feature_zero.into(),
+            });
+        }
+
+        if header.variant == Variant::Attention {
+            let t = section(
+                bytes,
+                Section::SoftmaxTable,
+                header.softmax_offset,
+                4 * SOFTMAX_TABLE_LEN,
+            )?;
+            let mut prev = SOFTMAX_ONE;
+            for (i, e) in t.chunks_exact(4).enumerate() {
+                let e = rd_u32(e, 0);
+                if (i == 0 && e != SOFTMAX_ONE) || e > prev {
+                    return Err(FormatError::InvalidSoftmaxTable {
+                        index: i as u16,
+                        value: e,
+                    });
+                }
+                prev = e;
+            }
+        }
+
+        Ok(Model {
+            bytes,
+            header,
+            scales,
+            layers,
+            fusion,
+            graph,
+        })
+    }
+
+    /// Format version 2: the layer records, then the op table checked against them.
+    fn graph_v2(
+        bytes: &[u8],
+        header: &Header,
+        table: &[u8],
+        layers: &mut heapless::Vec<LayerRecord, MAX_LAYERS>,
+    ) -> Result<Graph, FormatError> {
+        for li in 0..usize::from(header.layer_count) {
+            let raw =
+                record::<LAYER_RECORD_LEN>(table, li).ok_or(FormatError::SectionOutOfBounds {
+                    section: Section::LayerTable,
+                    offset: header.layer_table_offset,
+                    len: table.len() as u64,
+                })?;
+            let rec = LayerRecord::decode(raw, li as u16)?;
+            check_layer_tensors(bytes, li as u16, &rec)?;
+            layers.push(rec).map_err(|_| FormatError::InvalidField {
+                field: "layer count",
+                value: header.layer_count.into(),
+            })?;
+        }
+        let count = usize::from(header.op_count);
+        let ops = section(
+            bytes,
+            Section::OpTable,
+            header.op_table_offset,
+            count * OP_RECORD_LEN,
+        )?;
+        let mut records: heapless::Vec<OpRecord, MAX_OPS> = heapless::Vec::new();
+        for i in 0..count {
+            let raw = record::<OP_RECORD_LEN>(ops, i).ok_or(FormatError::SectionOutOfBounds {
+                section: Section::OpTable,
+                offset: header.op_table_offset,
+                len: ops.len() as u64,
+            })?;
+            let rec = OpRecord::decode(raw, i as u16)?;
+            records.push(rec).map_err(|_| FormatError::InvalidField {
+                field: "op count",
+                value: header.op_count.into(),
+            })?;
+        }
+        Graph::from_records(header, records.iter().copied(), layers)
+    }
+
+    /// Format version 1: the graph the header's block counts fix, each layer record checked
+    /// against its op.
+    fn graph_v1(
+        bytes: &[u8],
+        header: &Header,
+        table: &[u8],
+        layers: &mut heapless::Vec<LayerRecord, MAX_LAYERS>,
+    ) -> Result<Graph, FormatError> {
+        // The graph fixes what each record must be; zero points are chained along its edges
+        // (NUMERICS.md §8: a layer's input parameters are its input tensor's, a residual's the
+        // block input's; ReLU keeps its input's).
+        let mut graph = Graph::from_header(header).ok_or(FormatError::InvalidField {
+            field: "layer count",
+            value: header.layer_count.into(),
+        })?;
+        let mut zeros = [0i8; MAX_OPS];
+        let zero_of = |input: Input, zeros: &[i8; MAX_OPS]| match input {
+            Input::Level => 0, // the input is (1/128, 0), NUMERICS.md §1
+            Input::Op(j) => zeros[j],
+        };
+        let mut records = table.chunks_exact(LAYER_RECORD_LEN);
+        for (i, op) in graph.ops().iter().enumerate() {
+            let (layer, kind, relu, residual) = match op.kind {
+                OpKind::Conv {
+                    layer,
+                    kernel,
+                    relu,
+                    residual,
+                    ..
+                } => {
+                    let kind = if kernel == 1 {
+                        LayerKind::Conv1x1
+                    } else {
+                        LayerKind::Conv3x3
+                    };
+                    (layer, kind, relu, residual)
+                }
+                _ => {
+                    zeros[i] = zero_of(op.input, &zeros);
+                    continue;
+                }
+            };
+            let li = layer as u16;
+            let count_error = FormatError::InvalidLayer {
+                layer: li,
+                field: "layer count",
+                expected: header.expected_layer_count().into(),
+                found: header.layer_count.into(),
+            };
+            let raw: &[u8; LAYER_RECORD_LEN] = records
+                .next()
+                .and_then(|chunk| chunk.try_into().ok())
+                .ok_or(count_error)?;
+            let rec = LayerRecord::decode(raw, li)?;
+            let mismatch = |field, expected: i64, found: i64| FormatError::InvalidLayer {
+                layer: li,
+                field,
+                expected,
+                found,
+            };
+            if rec.kind != kind {
+                return Err(mismatch("kind", kind as i64, rec.kind as i64));
+            }
+            let in_channels = graph.input_channels(op, header.input.channels());
+            if usize::from(rec.in_channels) != in_channels {
+                return Err(mismatch(
+                    "input channels",
+                    in_channels as i64,
+                    rec.in_channels.into(),
+                ));
+            }
+            if usize::from(rec.out_channels) != op.channels {
+                return Err(mismatch(
+                    "output channels",
+                    op.channels as i64,
+                    rec.out_channels.into(),
+                ));
+            }
+            if rec.relu != relu {
+                return Err(mismatch("flags.relu", relu.into(), rec.relu.into()));
+            }
+            if rec.residual != residual.is_some() {
+                return Err(mismatch(
+                    "flags.residual",
+                    residual.is_some().into(),
+                    rec.residual.into(),
+                ));
+            }
+            let input_zero = zero_of(op.input, &zeros);
+            if rec.input_zero != input_zero {
+                return Err(mismatch(
+                    "input zero point",
+                    input_zero.into(),
+                    rec.input_zero.into(),
+                ));
+            }
+            if let Some(r) = residual {
+                if rec.residual_zero != zeros[r] {
+                    return Err(mismatch(
+                        "residual zero point",
+                        zeros[r].into(),
+                        rec.residual_zero.into(),
+                    ));
+                }
+            }
+            zeros[i] = rec.output_zero;
+
+            check_layer_tensors(bytes, li, &rec)?;
+            layers.push(rec).map_err(|_| FormatError::InvalidLayer {
+                layer: li,
+                field: "layer count",
+                expected: MAX_LAYERS as i64,
+                found: header.layer_count.into(),
+            })?;
+        }
+        for i in 0..graph.ops().len() {
+            graph.set_zero(i, zeros[i]);
+        }
+        Ok(graph)
+    }
+
+    /// The op graph every consumer walks ([`crate::graph`]).
+    pub fn graph(&self) -> &Graph {
+        &self.graph
+    }
+
+    /// The blob this model borrows.
+    pub fn bytes(&self) -> &'a [u8] {
+        self.bytes
+    }
+    /// The decoded header.
+    pub fn header(&self) -> &Header {
+        &self.header
+    }
+    /// Model variant.
+    pub fn variant(&self) -> Variant {
+        self.header.variant
+    }
+    /// Input kind (gray or RGB).
+    pub fn input(&self) -> InputKind {
+        self.header.input
+    }
+    /// Feature channels C.
+    pub fn channels(&self) -> usize {
+        usize::from(self.header.channels)
+    }
+    /// Descriptor channels: C, or K·C for concat (NUMERICS.md §7).
+    pub fn descriptor_channels(&self) -> usize {
+        match self.header.variant {
+            Variant::Concat => self.channels() * self.scales.len(),
+            _ => self.channels(),
+        }
+    }
+    /// Whether descriptors are L2-normalised to scale 1/127 (NUMERICS.md §12; format version 2).
+    pub fn normalize(&self) -> bool {
+        self.header.normalize
+    }
+    /// The scale factors, in the model's order (the order of logits and of concat channels).
+    pub fn scales(&self) -> &[Scale] {
+        &self.scales
+    }
+    /// Scales as `(num, den)` pairs.
+    pub fn scale_fractions(&self) -> impl Iterator<Item = (u8, u8)> + '_ {
+        self.scales.iter().map(|s| (s.num, s.den))
+    }
+    /// Index of factor 1 in [`Model::scales`] (present for single and attention models).
+    pub fn unit_scale(&self) -> Option<usize> {
+        self.scales.iter().position(|s| s.is_unit())
+    }
+    /// Number of residual blocks of the feature net.
+    pub fn feature_blocks(&self) -> usize {
+        usize::from(self.header.feature_blocks)
+    }
+    /// Number of residual blocks of the attention net (0 without attention).
+    pub fn attention_blocks(&self) -> usize {
+        usize::from(self.header.attention_blocks)
+    }
+    /// Number of layers L.
+    pub fn layer_count(&self) -> usize {
+        self.layers.len()
+    }
+    /// The fusion record.
+    pub fn fusion(&self) -> &FusionRecord {
+        &self.fusion
+    }
+    /// The decoded layer records in table order.
+    pub fn layer_records(&self) -> &[LayerRecord] {
+        &self.layers
+    }
+
+    /// Layer `index` in table order, with its tensors.
+    pub fn layer(&self, index: usize) -> Option<Layer<'a>> {
+        let rec = *self.layers.get(index)?;
+        let out = usize::from(rec.out_channels);
+        let get = |off: u32, len: usize| {
+            let s = off as usize;
+            self.bytes.get(s..s.checked_add(len)?)
+        };
+        Some(Layer {
+            role: if self.header.version == VERSION_1 {
+                Some(LayerRole::of(&self.header, index)?)
+            } else {
+                None
+            },
+            record: rec,
+            weights: get(rec.weights_offset, rec.weights_len())?,
+            bias: get(rec.bias_offset, 4 * out)?,
+            multiplier: get(rec.multiplier_offset, 4 * out)?,
+            shift: get(rec.shift_offset, out)?,
+        })
+    }
+
+    /// The layer with `role`, if the model has it.
+    pub fn layer_by_role(&self, role: LayerRole) -> Option<Layer<'a>> {
+        (0..self.layers.len()).find_map(|i| {
+            let l = self.layer(i)?;
+            (l.role == Some(role)).then_some(l)
+        })
+    }
+
+    /// The softmax table `E` (NUMERICS.md §6), for attention models.
+    pub fn softmax_table(&self) -> Option<[u32; SOFTMAX_TABLE_LEN]> {
+        if self.header.variant != Variant::Attention {
+            return None;
+        }
+        let s = self.header.softmax_offset as usize;
+        let t = self.bytes.get(s..s.checked_add(4 * SOFTMAX_TABLE_LEN)?)?;
+        let mut out = [0u32; SOFTMAX_TABLE_LEN];
+        for (o, e) in out.iter_mut().zip(t.chunks_exact(4)) {
+            *o = rd_u32(e, 0);
+        }
+        Some(out)
+    }
+}
+
+/// One layer of a parsed model: its record and zero-copy views of its tensors.
+#[derive(Debug, Clone, Copy)]
+pub struct Layer<'a> {
+    /// Where the layer sits in a format-1 network (`None` in format 2, whose op graph says it).
+    pub role: Option<LayerRole>,
+    /// The decoded record.
+    pub record: LayerRecord,
+    weights: &'a [u8],
+    bias: &'a [u8],
+    multiplier: &'a [u8],
+    shift: &'a [u8],
+}
+
+impl<'a> Layer<'a> {
+    /// All weights as raw bytes (i8 bit patterns), `[out][ky][kx][in]`.
+    pub fn weight_bytes(&self) -> &'a [u8] {
+        self.weights
+    }
+    /// The raw bias, multiplier and shift sections (little-endian i32, i32, u8 per channel).
+    pub fn param_bytes(&self) -> (&'a [u8], &'a [u8], &'a [u8]) {
+        (self.bias, self.multiplier, self.shift)
+    }
+    /// The filter of output channel `out`, `k·k·in` bytes `[ky][kx][in]` (i8 bit patterns).
+    pub fn filter(&self, out: usize) -> Option<&'a [u8]> {
+        let k = self.record.kind.kernel();
+        let n = k * k * usize::from(self.record.in_channels);
+        self.weights
+            .get(out.checked_mul(n)?..out.checked_mul(n)?.checked_add(n)?)
+    }
+    /// Weight `w[out][ky][kx][in]`.
+    pub fn weight(&self, out: usize, ky: usize, kx: usize, input: usize) -> Option<i8> {
+        let k = self.record.kind.kernel();
+        let cin = usize::from(self.record.in_channels);
+        if ky >= k || kx >= k || input >= cin {
+            return None;
+        }
+        let idx = ((out.checked_mul(k)? + ky) * k + kx) * cin + input;
+        self.weights.get(idx).map(|&b| b as i8)
+    }
+    /// Bias of output channel `out`.
+    pub fn bias(&self, out: usize) -> Option<i32> {
+        self.bias
+            .get(out.checked_mul(4)?..out * 4 + 4)
+            .map(|b| rd_i32(b, 0))
+    }
+    /// Requantization multiplier `M[out]`.
+    pub fn multiplier(&self, out: usize) -> Option<i32> {
+        self.multiplier
+            .get(out.checked_mul(4)?..out * 4 + 4)
+            .map(|b| rd_i32(b, 0))
+    }
+    /// Requantization shift `n[out]`.
+    pub fn shift(&self, out: usize) -> Option<u8> {
+        self.shift.get(out).copied()
+    }
+}
