@@ -77,11 +77,13 @@
 //! the AVX-512 VNNI kernel, which packs a layer's weights on the stack).
 //!
 //! # Modules, in pipeline order
-//! [`format`] (blob and parser) → [`graph`] (the network as an op list, the spine every later
-//! stage walks) → [`image`] → [`plan`] (tiling, scratch, MACs: the graph walked backwards) →
-//! [`pyramid`] → [`conv`] → [`attention`] (head + softmax) → [`fuse`] → [`mod@extract`] (driver:
-//! the graph walked forwards); [`numerics`] holds every integer rule; [`digest`] fingerprints
-//! descriptor maps; [`error`].
+//! [`format`] (blob and parser; format 1 fixes the layout by block counts, format 2 stores an
+//! op table) → [`graph`] (the network as an op list, the spine every later stage walks) →
+//! [`image`] → [`plan`] (tiling, scratch, MACs: the graph walked backwards) → [`pyramid`] →
+//! [`conv`] (3×3, 1×1, depthwise, stride 1 or 2) and [`ops`] (upsample, concat, add) →
+//! [`attention`] (softmax over the head's logits) → [`fuse`] (and §12's normalisation) →
+//! [`mod@extract`] (driver: the graph walked forwards); [`numerics`] holds every integer rule;
+//! [`digest`] fingerprints descriptor maps; [`error`].
 #![no_std]
 #![deny(unsafe_code)]
 #![warn(missing_docs)]
