@@ -152,7 +152,7 @@ def print_real(res: dict, n_pairs: int, step: int) -> None:
           "MMA@3 by whole-image NN, mean over pairs")
     g = realpairs.GROUPS
     head = "".join(f"{x:>10}" for x in g) + f"{'all':>8}{'MMA@1':>7}{'@2':>6}{'@5':>6}{'mutual':>8}{'mut&3':>7}{'top1_201':>9}"
-    print(f"{'method':<26}{head}")
+    print(f"{'method':<34}{head}")
     for name, r in res.items():
         for mode in ("raw", "normalized"):
             m = r[mode]
@@ -160,7 +160,7 @@ def print_real(res: dict, n_pairs: int, step: int) -> None:
             cells += f"{100 * m['all']['mma@3']:>7.1f}%{100 * m['all']['mma@1']:>6.1f}%{100 * m['all']['mma@2']:>5.1f}%"
             cells += f"{100 * m['all']['mma@5']:>5.1f}%{100 * m['all']['mutual']:>7.1f}%{100 * m['all']['mutual_mma@3']:>6.1f}%"
             t = f"{100 * r['top1_201']['all']:>8.1f}%" if mode == "raw" else ""
-            print(f"{name + ' ' + mode:<26}{cells}{t}")
+            print(f"{name + ' ' + mode:<34}{cells}{t}")
 
 
 def main(argv=None) -> int:
