@@ -4,7 +4,7 @@
 //! Model: `AUTOSCALER_BENCH_MODEL=path/to/model.asq` if set, else the shipped
 //! `model-weights/autoscaler-x4-c32.asq` if it exists, else a random blob with the shipped model's shape (x4, C = 32, 5 + 4 blocks, RGB),
 //! which runs exactly the same arithmetic. Tile size: `AUTOSCALER_BENCH_TILE=WxH` (default 32x32).
-//! The conv kernel is timed in every shape the build has (`ConvKernel::ALL`): build with
+//! The conv kernel is timed in every shape this CPU runs (`ConvKernel::available()`); build with
 //! `RUSTFLAGS="-C target-cpu=native" CARGO_TARGET_DIR=target/native` for the AVX-512 VNNI one.
 
 #[path = "../tests/engine_common/mod.rs"]
@@ -118,13 +118,13 @@ fn conv_kernel(c: &mut Criterion) {
     let macs = (w * h * 9 * cin * cout) as u64;
     eprintln!(
         "conv3x3 {w}x{h}x{cin} -> {cout}: {macs} MACs; native kernel {:?}",
-        ConvKernel::NATIVE
+        ConvKernel::detect()
     );
     let mut group = c.benchmark_group("conv3x3");
     group.sample_size(20);
     group.throughput(Throughput::Elements(macs));
-    // Every kernel shape this build has (the VNNI one with RUSTFLAGS="-C target-cpu=native").
-    for &kernel in ConvKernel::ALL {
+    // Every kernel this CPU runs (the VNNI one where cpuid reports it).
+    for kernel in ConvKernel::available() {
         group.bench_function(format!("{w}x{h}_c{cin}_{kernel:?}"), |b| {
             b.iter(|| {
                 conv_region_with(

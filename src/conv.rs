@@ -10,27 +10,24 @@
 //! `[out][ky][kx][in]`) — of `w · (x − z_in)` with both factors in i16 range and an i32
 //! accumulator: the shape LLVM turns into `pmaddwd` on x86 and SMLAD pairs on Cortex-M.
 //!
-//! Builds that enable `avx512f`, `avx512bw` and `avx512vnni` (e.g. `-C target-cpu=native` on a
-//! recent Xeon) also get `ConvKernel::Vnni512` (`conv/vnni.rs`, the only `unsafe` in the crate),
-//! which [`conv_region`] then uses: `vpdpbusd` on u8-offset activations with an exact
-//! per-channel correction, register-blocked, same integers (BENCHMARKS.md has the speed-up).
+//! On x86-64 CPUs with `avx512f`, `avx512bw` and `avx512vnni` (a recent Xeon, found at run time
+//! by [`ConvKernel::detect`]) there is also `ConvKernel::Vnni512` (`conv/vnni.rs`, the only
+//! `unsafe` in the crate): `vpdpbusd` on u8-offset activations with an exact per-channel
+//! correction, register-blocked, same integers (BENCHMARKS.md has the speed-up).
 
 use crate::error::Error;
 use crate::format::{Layer, LayerKind};
 use crate::numerics::{clamp_i8, requantize};
 use crate::plan::Rect;
 
-/// Compiled only when the build enables the features (no run-time detection in `core`):
-/// `RUSTFLAGS="-C target-cpu=native"` on a VNNI machine, or
-/// `-C target-feature=+avx512f,+avx512bw,+avx512vnni`.
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "avx512f",
-    target_feature = "avx512bw",
-    target_feature = "avx512vnni"
-))]
+/// Compiled into every x86-64 build; used where [`Avx512Vnni::detect`] finds the features at
+/// run time (cpuid, which `core` can execute).
+#[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod vnni;
+
+#[cfg(target_arch = "x86_64")]
+pub use vnni::Avx512Vnni;
 
 /// A stored rectangle of a map: pixel `(x, y)` (map coordinates) starts at element
 /// `((y − y0)·width + (x − x0))·channels`.
@@ -185,50 +182,57 @@ pub enum ConvKernel {
     Pairs,
     /// x86-64 AVX-512 VNNI (`vpdpbusd`, u8 × i8 in groups of 4): activations offset to u8 with
     /// an exact per-channel correction, weights packed once per call, 8 pixels × 32 output
-    /// channels of register accumulators, vectorised requantization. Present only in builds
-    /// with `avx512f`, `avx512bw` and `avx512vnni` enabled; layers beyond its budgets (3×3
-    /// with more than 64 channels in or out) run [`ConvKernel::Block8`].
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "avx512f",
-        target_feature = "avx512bw",
-        target_feature = "avx512vnni"
-    ))]
-    Vnni512,
+    /// channels of register accumulators, vectorised requantization. Only
+    /// [`Avx512Vnni::detect`] makes the token, so this variant exists only on CPUs that have
+    /// the features; layers beyond its budgets (3×3 with more than 64 channels in or out) and
+    /// strided convs run [`ConvKernel::Block8`].
+    #[cfg(target_arch = "x86_64")]
+    Vnni512(Avx512Vnni),
 }
 
 impl ConvKernel {
-    /// The kernel [`conv_region`] uses on this target: [`ConvKernel::Pairs`] on 32-bit Arm,
-    /// `ConvKernel::Vnni512` where the build enables AVX-512 VNNI, [`ConvKernel::Block8`]
-    /// elsewhere.
-    pub const NATIVE: ConvKernel = Self::native();
-
-    /// Every kernel shape this build contains (tests compare them all).
-    pub const ALL: &'static [ConvKernel] = &[
-        ConvKernel::Block8,
-        ConvKernel::Pairs,
-        #[cfg(all(
-            target_arch = "x86_64",
-            target_feature = "avx512f",
-            target_feature = "avx512bw",
-            target_feature = "avx512vnni"
-        ))]
-        ConvKernel::Vnni512,
-    ];
-
-    const fn native() -> ConvKernel {
-        #[cfg(all(
-            target_arch = "x86_64",
-            target_feature = "avx512f",
-            target_feature = "avx512bw",
-            target_feature = "avx512vnni"
-        ))]
-        return ConvKernel::Vnni512;
-        #[allow(unreachable_code)]
+    /// The fastest kernel this CPU runs, chosen at run time: `Vnni512` where cpuid reports
+    /// AVX-512 VNNI (and the OS saves its registers), [`ConvKernel::Pairs`] on 32-bit Arm,
+    /// [`ConvKernel::Block8`] elsewhere.
+    pub fn detect() -> ConvKernel {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(token) = Avx512Vnni::detect() {
+            return ConvKernel::Vnni512(token);
+        }
         if cfg!(target_arch = "arm") {
             ConvKernel::Pairs
         } else {
             ConvKernel::Block8
+        }
+    }
+
+    /// Every kernel this CPU can run (tests compare them all).
+    pub fn available() -> heapless::Vec<ConvKernel, 3> {
+        let mut all = heapless::Vec::new();
+        let _ = all.push(ConvKernel::Block8);
+        let _ = all.push(ConvKernel::Pairs);
+        #[cfg(target_arch = "x86_64")]
+        if let Some(token) = Avx512Vnni::detect() {
+            let _ = all.push(ConvKernel::Vnni512(token));
+        }
+        all
+    }
+
+    /// The kernel named `name` (`block8`, `pairs`, `vnni512`), if this CPU runs it: for
+    /// forcing a kernel from a command line or an environment variable.
+    pub fn by_name(name: &str) -> Option<ConvKernel> {
+        ConvKernel::available()
+            .into_iter()
+            .find(|k| k.name() == name)
+    }
+
+    /// The kernel's name, as [`ConvKernel::by_name`] takes it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            ConvKernel::Block8 => "block8",
+            ConvKernel::Pairs => "pairs",
+            #[cfg(target_arch = "x86_64")]
+            ConvKernel::Vnni512(_) => "vnni512",
         }
     }
 }
@@ -283,7 +287,7 @@ pub fn conv_map(
     region: &Rect,
 ) -> Result<(), Error> {
     conv_map_with(
-        ConvKernel::NATIVE,
+        ConvKernel::detect(),
         layer,
         dims,
         input,
@@ -354,22 +358,17 @@ pub fn conv_map_with(
     if taps == 0 || padded > PATCH {
         return Err(Error::KernelShape);
     }
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "avx512f",
-        target_feature = "avx512bw",
-        target_feature = "avx512vnni"
-    ))]
+    #[cfg(target_arch = "x86_64")]
     let kernel_shape = match kernel_shape {
-        ConvKernel::Vnni512 if stride == 1 => {
+        ConvKernel::Vnni512(token) if stride == 1 => {
             if vnni::conv(
-                layer, input, in_frame, output, out_frame, region, map_w, map_h,
+                token, layer, input, in_frame, output, out_frame, region, map_w, map_h,
             ) {
                 return Ok(());
             }
             ConvKernel::Block8
         }
-        ConvKernel::Vnni512 => ConvKernel::Block8,
+        ConvKernel::Vnni512(_) => ConvKernel::Block8,
         other => other,
     };
     let block = (PATCH / padded).min(8);
@@ -491,13 +490,8 @@ impl Ctx<'_, '_> {
                     acc[..4].copy_from_slice(&dot_block::<4>(wide, padded, patch, n))
                 }
                 ConvKernel::Pairs => acc = dot_pairs(wide, padded, patch, n),
-                #[cfg(all(
-                    target_arch = "x86_64",
-                    target_feature = "avx512f",
-                    target_feature = "avx512bw",
-                    target_feature = "avx512vnni"
-                ))]
-                ConvKernel::Vnni512 => acc = dot_block::<8>(wide, padded, patch, n),
+                #[cfg(target_arch = "x86_64")]
+                ConvKernel::Vnni512(_) => acc = dot_block::<8>(wide, padded, patch, n),
             }
             for (j, &a) in acc.iter().enumerate().take(n) {
                 let at = out_frame.index(x + j, y) + o;

@@ -95,7 +95,7 @@ impl Digest {
         );
         let row_len = block.len() / rows;
         assert!(
-            row_len * rows == block.len() && row_len % channels == 0,
+            row_len * rows == block.len() && row_len.is_multiple_of(channels),
             "digest: block length {} is not rows {} × channels {} × cols",
             block.len(),
             rows,

@@ -3,7 +3,7 @@
 //! and its softmax head), then fusion; the tile goes to the caller's sink.
 
 use crate::attention::{softmax_tile, weight_at};
-use crate::conv::{conv_map, relu_in_place, ConvDims, Frame};
+use crate::conv::{conv_map_with, relu_in_place, ConvDims, ConvKernel, Frame};
 use crate::error::{Error, ExtractError};
 use crate::format::{Model, Variant};
 use crate::fuse::{fuse_tile, ScaleFeatures};
@@ -182,6 +182,7 @@ pub fn extract<S: DescriptorSink>(
     let c = geo.channels;
     let table = model.softmax_table();
     let (width, height) = (image.width(), image.height());
+    let kernel = config.kernel.unwrap_or_else(ConvKernel::detect);
 
     for row in 0..plan.tiles_y() {
         for col in 0..plan.tiles_x() {
@@ -245,7 +246,8 @@ pub fn extract<S: DescriptorSink>(
                                 out_h,
                                 stride,
                             };
-                            conv_map(
+                            conv_map_with(
+                                kernel,
                                 &layer,
                                 &dims,
                                 input.data,

@@ -22,8 +22,8 @@
 //! - No float inference (the f32 reference lives in `autoscaler-tools`), no training, no
 //!   matching (inner products over descriptors are the caller's, NUMERICS.md §10).
 //! - No threads, no allocation, no global state; no `unsafe` outside `src/conv/vnni.rs` (vector
-//!   loads/stores of the AVX-512 VNNI kernel, compiled only when the build enables
-//!   `avx512f`, `avx512bw` and `avx512vnni`, e.g. `-C target-cpu=native`; each use states its
+//!   loads/stores of the AVX-512 VNNI kernel, run only where cpuid reports `avx512f`,
+//!   `avx512bw` and `avx512vnni` ([`conv::ConvKernel::detect`]); each use states its
 //!   invariant and the kernel is tested bit-identical to the portable one).
 //! - No image decoding or colour conversion beyond [`numerics::luma`]: a gray model takes a
 //!   [`PixelFormat::Gray8`] view, an RGB model an [`PixelFormat::Rgb8`] view.

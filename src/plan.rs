@@ -14,6 +14,7 @@
 //! the largest region is (largest width) × (largest height) and the MAC sum over all tiles is
 //! (Σ widths) × (Σ heights) per op — exact, and cheap even for 1×1 tiles.
 
+use crate::conv::ConvKernel;
 use crate::error::Error;
 use crate::format::{Model, Variant};
 use crate::graph::{Graph, Input, Net, Op, OpKind, MAX_OPS, MAX_SLOTS};
@@ -87,6 +88,9 @@ pub struct ExtractConfig {
     pub tile_height: usize,
     /// Deliver the per-pixel attention weights with each tile (attention models only).
     pub attention: bool,
+    /// The conv kernel to use; `None` takes [`ConvKernel::detect`]'s choice, detected once per
+    /// run. Every kernel gives the same bytes; forcing one is for tests and benchmarks.
+    pub kernel: Option<ConvKernel>,
 }
 
 impl Default for ExtractConfig {
@@ -97,6 +101,7 @@ impl Default for ExtractConfig {
             tile_width: 32,
             tile_height: 32,
             attention: false,
+            kernel: None,
         }
     }
 }
@@ -108,6 +113,7 @@ impl ExtractConfig {
             tile_width,
             tile_height,
             attention: false,
+            kernel: None,
         }
     }
     /// One tile covering the whole image: no halo recomputation, the most scratch.
@@ -117,6 +123,10 @@ impl ExtractConfig {
     /// The same configuration with attention output on or off.
     pub fn with_attention(self, attention: bool) -> Self {
         ExtractConfig { attention, ..self }
+    }
+    /// The same configuration with the conv kernel forced (`None`: detected at run time).
+    pub fn with_kernel(self, kernel: Option<ConvKernel>) -> Self {
+        ExtractConfig { kernel, ..self }
     }
 }
 

@@ -301,8 +301,7 @@ fn conv_region_wide_channels_use_smaller_pixel_blocks() {
 
 #[test]
 fn every_kernel_shape_gives_identical_results() {
-    // ConvKernel::ALL includes the AVX-512 VNNI kernel in builds that enable it
-    // (tools/bench/run.sh runs these tests with -C target-cpu=native).
+    // ConvKernel::available() includes the AVX-512 VNNI kernel on CPUs that have it.
     use autoscaler::conv::{conv_region_with, ConvKernel};
     let mut rng = Rng::new(16);
     for case in 0..40 {
@@ -329,7 +328,7 @@ fn every_kernel_shape_gives_identical_results() {
                 x: Interval { start: 0, end: w },
                 y: Interval { start: 0, end: h },
             };
-            for &kernel in ConvKernel::ALL {
+            for kernel in ConvKernel::available() {
                 let mut out = resid.clone();
                 conv_region_with(
                     kernel,

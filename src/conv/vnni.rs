@@ -1,6 +1,7 @@
-//! The AVX-512 VNNI conv kernel ([`super::ConvKernel::Vnni512`]), compiled only when the build
-//! enables `avx512f`, `avx512bw` and `avx512vnni` (e.g. `-C target-cpu=native` on a Xeon since
-//! Cascade Lake; there is no run-time detection in `core`).
+//! The AVX-512 VNNI conv kernel ([`super::ConvKernel::Vnni512`]), compiled into every x86-64
+//! build and run where [`Avx512Vnni::detect`] finds the features at run time (a Xeon since
+//! Cascade Lake, say): the kernel's functions carry `#[target_feature]`, and the token that
+//! proves detection is the only way to reach them.
 //!
 //! Same integers as the portable kernels, by exact integer algebra (NUMERICS.md §8):
 //! `Σ w·(x − z) = Σ w·u − (z + 128)·Σ w` with `u = x + 128 ∈ [0, 255]` (the bit pattern of `x`
@@ -13,14 +14,10 @@
 //! broadcast input word serves 2 weight vectors. Requantization runs on i64 lanes with the
 //! clamps of the portable code, so saturation behaves identically.
 //!
-//! `unsafe` here: calling the `#[target_feature]` functions (sound because the `cfg` that
-//! compiles this module requires the same features at build time) and the unaligned vector
-//! loads/stores, each of whose bounds is checked in safe code first (see each `SAFETY:`).
-
-// The AVX-512 intrinsics are stable since Rust 1.89, above the crate's MSRV (1.85): builds
-// that enable these target features need 1.89 or newer; every other build never compiles this
-// module.
-#![allow(clippy::incompatible_msrv)]
+//! `unsafe` here: cpuid/xgetbv for the detection, calling the `#[target_feature]` functions
+//! (sound because an [`Avx512Vnni`] token exists only where detection found the features) and
+//! the unaligned vector loads/stores, each of whose bounds is checked in safe code first (see
+//! each `SAFETY:`).
 
 use core::arch::x86_64::*;
 
@@ -39,12 +36,76 @@ const BLOCK: usize = 8;
 /// Input strip budget: `k` rows × `(BLOCK + k − 1)` pixels × `⌈C_in/4⌉·4` bytes.
 const STRIP_MAX: usize = 3 * (BLOCK + 2) * 64;
 
+/// Proof that this CPU has AVX-512 F, BW and VNNI and that the OS saves the AVX-512 registers:
+/// made only by [`Avx512Vnni::detect`], it is what makes [`super::ConvKernel::Vnni512`] safe
+/// to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Avx512Vnni(());
+
+impl Avx512Vnni {
+    /// The token, if cpuid reports `avx512f`, `avx512bw` and `avx512vnni` and XCR0 shows the
+    /// OS saving the SSE, AVX and AVX-512 state. Costs a few cpuid instructions (slow under a
+    /// hypervisor): callers detect once per run.
+    pub fn detect() -> Option<Self> {
+        // SAFETY: cpuid exists on every x86-64 CPU; leaf 7 is read only when leaf 0 reports it.
+        #[allow(unused_unsafe)]
+        let (max_leaf, leaf1, leaf7) = unsafe {
+            let max = __cpuid(0).eax;
+            let l7 = if max >= 7 {
+                __cpuid_count(7, 0)
+            } else {
+                __cpuid(0)
+            };
+            (max, __cpuid(1), l7)
+        };
+        let osxsave = leaf1.ecx & (1 << 27) != 0;
+        if max_leaf < 7 || !osxsave {
+            return None;
+        }
+        let f = leaf7.ebx & (1 << 16) != 0;
+        let bw = leaf7.ebx & (1 << 30) != 0;
+        let vnni = leaf7.ecx & (1 << 11) != 0;
+        // SAFETY: OSXSAVE (checked above) means xgetbv is available and enabled.
+        let xcr0 = unsafe { xcr0() };
+        // SSE (bit 1), AVX (2), opmask (5), ZMM_Hi256 (6), Hi16_ZMM (7).
+        let os_saves = xcr0 & 0xE6 == 0xE6;
+        (f && bw && vnni && os_saves).then_some(Avx512Vnni(()))
+    }
+}
+
+#[target_feature(enable = "xsave")]
+unsafe fn xcr0() -> u64 {
+    _xgetbv(0)
+}
+
 /// Runs the conv of [`super::conv_region_with`] (shapes already checked by the caller) and
 /// returns `true`, or returns `false` without writing anything when the layer is outside this
 /// kernel's budgets (more than 64 input channels for 3×3, a shift outside `[1, 62]`): the
 /// caller then uses the portable kernel.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn conv(
+    token: Avx512Vnni,
+    layer: &Layer<'_>,
+    input: &[i8],
+    in_frame: &Frame,
+    output: &mut [i8],
+    out_frame: &Frame,
+    region: &Rect,
+    map_w: usize,
+    map_h: usize,
+) -> bool {
+    let _ = token;
+    // SAFETY: the token exists only where `detect` found every feature `conv_avx512` enables.
+    unsafe {
+        conv_avx512(
+            layer, input, in_frame, output, out_frame, region, map_w, map_h,
+        )
+    }
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn conv_avx512(
     layer: &Layer<'_>,
     input: &[i8],
     in_frame: &Frame,
@@ -229,9 +290,8 @@ pub(super) fn conv(
             while cb * 16 < cout {
                 let wb = &packed[cb * kk * groups * 64..];
                 let at = |j: usize| out_frame.index(x + j, y);
-                // SAFETY: this module is compiled only with avx512f, avx512bw and avx512vnni
-                // enabled for the whole build, so the target features are present.
-                unsafe {
+                // `block` needs the features this function is compiled with: a safe call.
+                {
                     if cout - cb * 16 > 16 {
                         if n > 4 {
                             block::<8, 2>(strip, wb, &geometry, &requant, cb * 16, n, output, at);

@@ -22,7 +22,7 @@ fn section(bytes: &[u8], section: Section, offset: u32, len: usize) -> Result<&[
         offset,
         len: len as u64,
     };
-    if offset % 4 != 0 {
+    if !offset.is_multiple_of(4) {
         return Err(FormatError::Misaligned { section, offset });
     }
     let start = offset as usize;

@@ -233,7 +233,7 @@ impl LayerRole {
         let i = index - 1;
         if i < 2 * fb {
             let b = (i / 2) as u8;
-            return Some(if i % 2 == 0 {
+            return Some(if i.is_multiple_of(2) {
                 LayerRole::FeatureConv1(b)
             } else {
                 LayerRole::FeatureConv2(b)
@@ -242,7 +242,7 @@ impl LayerRole {
         let j = i - 2 * fb;
         if j < 2 * ab {
             let b = (j / 2) as u8;
-            return Some(if j % 2 == 0 {
+            return Some(if j.is_multiple_of(2) {
                 LayerRole::AttentionConv1(b)
             } else {
                 LayerRole::AttentionConv2(b)
