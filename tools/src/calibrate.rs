@@ -1,18 +1,21 @@
 //! Calibration of the int8 activation parameters (docs/NUMERICS.md §8) on images, with the f32
 //! reference, and the image loading it needs (png/jpeg; RGB → luma for gray models, §1).
 //!
-//! Two passes over the calibration images:
-//! 1. the observed range `[min, max]` of every layer's output, pooled over all images and all
-//!    pyramid levels (a layer shares one `(s, z)` across scales), and `max|D|` of the descriptors;
+//! Every op of the network with its own `(s, z)` — conv, concat, add — is calibrated; relu and
+//! upsample outputs keep their input's parameters (NUMERICS.md §11). Two passes over the
+//! calibration images:
+//! 1. the observed range `[min, max]` of every calibrated op's output, pooled over all images
+//!    and all pyramid levels (an op shares one `(s, z)` across scales), and `max|D|` of the
+//!    descriptors (before the §12 normalisation);
 //! 2. for each of [`SHRINK_FACTORS`] (the range scaled towards 0), the exact quantization noise
-//!    `Σ (v − dequant(quant(v)))²` of the layer's own f32 output under the parameters of that
+//!    `Σ (v − dequant(quant(v)))²` of the op's own f32 output under the parameters of that
 //!    range. [`Clipping::MinMax`] keeps the full range (factor 1); [`Clipping::Mse`] keeps the
 //!    factor with the least noise. The report gives the SQNR of both.
 
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use crate::model_file::LayerRole;
+use crate::model_file::{Network, OpKind, Src};
 use crate::quantize::{sqnr_db, QuantParams};
 use crate::reference::{ImageView, LayerObserver, Reference, ReferenceError, Tensor};
 
@@ -151,9 +154,11 @@ pub fn load_images(args: &[PathBuf], channels: usize) -> Result<Vec<ModelInput>,
         .collect()
 }
 
-/// Calibration result of one layer.
+/// Calibration result of one calibrated op (conv, concat, add).
 #[derive(Debug, Clone, PartialEq)]
 pub struct LayerCalibration {
+    /// The op (index into [`Network::ops`]).
+    pub op: usize,
     /// Smallest observed output value (all images, all levels).
     pub observed_min: f32,
     /// Largest observed output value.
@@ -185,11 +190,13 @@ pub struct DescriptorCalibration {
     pub minmax_sqnr_db: f64,
 }
 
-/// Activation parameters of every layer and of the descriptors.
+/// Activation parameters of every op and of the descriptors.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Calibration {
-    /// Per layer, blob order.
+    /// Per calibrated op, in op order (for a version-1 model: the convs, in blob order).
     pub layers: Vec<LayerCalibration>,
+    /// The output `(s, z)` of every op (relu and upsample: their input's), in op order.
+    pub op_params: Vec<QuantParams>,
     /// Descriptors.
     pub descriptor: DescriptorCalibration,
     /// The clipping rule used.
@@ -207,7 +214,7 @@ struct RangeObserver {
 }
 
 impl LayerObserver for RangeObserver {
-    fn layer_output(&mut self, layer: usize, _level: usize, output: &Tensor) {
+    fn op_output(&mut self, layer: usize, _level: usize, output: &Tensor) {
         let (lo, hi) = output
             .data
             .iter()
@@ -281,13 +288,15 @@ impl NoiseStats {
 
 /// Pass 2: noise of every candidate.
 struct NoiseObserver {
-    layers: Vec<NoiseStats>,
+    layers: Vec<Option<NoiseStats>>,
     descriptor: NoiseStats,
 }
 
 impl LayerObserver for NoiseObserver {
-    fn layer_output(&mut self, layer: usize, _level: usize, output: &Tensor) {
-        self.layers[layer].add(&output.data);
+    fn op_output(&mut self, op: usize, _level: usize, output: &Tensor) {
+        if let Some(st) = self.layers[op].as_mut() {
+            st.add(&output.data);
+        }
     }
 
     fn descriptors(&mut self, d: &Tensor) {
@@ -308,8 +317,8 @@ pub fn calibrate(
     if images.is_empty() {
         return Err(CalibrateError::Empty);
     }
-    let roles: Vec<LayerRole> = reference.model().layers().iter().map(|(_, r)| *r).collect();
-    let n = roles.len();
+    let net = &reference.model().net;
+    let n = net.ops.len();
     let mut ranges = RangeObserver {
         min: vec![f32::INFINITY; n],
         max: vec![f32::NEG_INFINITY; n],
@@ -334,14 +343,19 @@ pub fn calibrate(
         Clipping::Mse => &SHRINK_FACTORS,
     };
     let mut noise = NoiseObserver {
-        layers: (0..n)
-            .map(|l| {
-                let (lo, hi) = (f64::from(ranges.min[l]), f64::from(ranges.max[l]));
-                let c = factors
-                    .iter()
-                    .map(|f| QuantParams::asymmetric(f * lo, f * hi))
-                    .collect();
-                NoiseStats::new(c, roles[l].relu)
+        layers: net
+            .ops
+            .iter()
+            .enumerate()
+            .map(|(l, op)| {
+                op.is_calibrated().then(|| {
+                    let (lo, hi) = (f64::from(ranges.min[l]), f64::from(ranges.max[l]));
+                    let c = factors
+                        .iter()
+                        .map(|f| QuantParams::asymmetric(f * lo, f * hi))
+                        .collect();
+                    NoiseStats::new(c, op.relu_output())
+                })
             })
             .collect(),
         descriptor: NoiseStats::new(
@@ -356,12 +370,13 @@ pub fn calibrate(
         run(img, &mut noise)?;
     }
 
-    let layers = (0..n)
-        .map(|l| {
-            let st = &noise.layers[l];
+    let layers: Vec<LayerCalibration> = (0..n)
+        .filter_map(|l| {
+            let st = noise.layers[l].as_ref()?;
             let b = st.best();
             let (lo, hi) = (f64::from(ranges.min[l]), f64::from(ranges.max[l]));
-            LayerCalibration {
+            Some(LayerCalibration {
+                op: l,
                 observed_min: ranges.min[l],
                 observed_max: ranges.max[l],
                 range: (factors[b] * lo, factors[b] * hi),
@@ -369,13 +384,15 @@ pub fn calibrate(
                 sqnr_db: sqnr_db(st.signal, st.noise[b]),
                 minmax_sqnr_db: sqnr_db(st.signal, st.noise[0]),
                 elements: ranges.count[l],
-            }
+            })
         })
         .collect();
+    let op_params = resolve_op_params(net, &layers);
     let d = &noise.descriptor;
     let b = d.best();
     Ok(Calibration {
         layers,
+        op_params,
         descriptor: DescriptorCalibration {
             observed_absmax: ranges.desc_absmax,
             absmax: factors[b] * f64::from(ranges.desc_absmax),
@@ -386,6 +403,30 @@ pub fn calibrate(
         clipping,
         images: images.len(),
     })
+}
+
+/// The output `(s, z)` of every op: a calibrated op's own, a relu's or upsample's that of its
+/// input (NUMERICS.md §11), where the attention net's input F_1 has the feature op's and the
+/// feature net's input the fixed §1 parameters. `layers` must hold one entry per calibrated op
+/// (ops without one get the input parameters of §1, which [`crate::quantize`] never meets:
+/// it checks the calibration against the network first).
+pub fn resolve_op_params(net: &Network, layers: &[LayerCalibration]) -> Vec<QuantParams> {
+    let mut out: Vec<QuantParams> = Vec::with_capacity(net.ops.len());
+    for (i, op) in net.ops.iter().enumerate() {
+        let p = match op.kind {
+            OpKind::Relu | OpKind::Upsample { .. } => match op.inputs[0] {
+                Src::Op(j) => out[j],
+                Src::Input if op.net == crate::model_file::Net::Attention => out[net.features],
+                Src::Input => QuantParams::INPUT,
+            },
+            _ => layers
+                .iter()
+                .find(|l| l.op == i)
+                .map_or(QuantParams::INPUT, |l| l.params),
+        };
+        out.push(p);
+    }
+    out
 }
 
 /// Why calibration (or loading its images) failed. `Display` is one line naming the problem.

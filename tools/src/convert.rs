@@ -4,11 +4,12 @@
 
 use std::fmt::Write as _;
 
+use autoscaler::{FormatError, Model};
 use serde_json::{json, Value};
 
 use crate::calibrate::{calibrate, CalibrateError, Calibration, Clipping, ModelInput};
 use crate::fidelity::{int8_vs_reference, Fidelity, FidelityError};
-use crate::model_file::FloatModel;
+use crate::model_file::{FloatModel, OpKind};
 use crate::quantize::{quantize_model, QuantizeError, QuantizedModel};
 use crate::reference::Reference;
 
@@ -19,12 +20,19 @@ pub struct Conversion {
     pub quantized: QuantizedModel,
     /// The activation calibration.
     pub calibration: Calibration,
-    /// Layer names, blob order.
+    /// Names of the calibrated ops (one per [`Calibration::layers`] entry).
     pub layer_names: Vec<String>,
-    /// Int8 engine vs f32 reference on the calibration images.
-    pub calibration_fidelity: Fidelity,
-    /// Int8 engine vs f32 reference on the evaluation images (None when none were given).
+    /// For each calibrated op, its conv layer (index into [`QuantizedModel::weights`]), if it
+    /// is a conv.
+    pub layer_weights: Vec<Option<usize>>,
+    /// Int8 engine vs f32 reference on the calibration images (None when the engine cannot
+    /// read the blob's format version yet: see [`Conversion::fidelity_skipped`]).
+    pub calibration_fidelity: Option<Fidelity>,
+    /// Int8 engine vs f32 reference on the evaluation images (None when none were given or the
+    /// comparison was skipped).
     pub eval_fidelity: Option<Fidelity>,
+    /// Why the engine comparison was skipped, if it was.
+    pub fidelity_skipped: Option<String>,
 }
 
 /// Why a conversion failed.
@@ -67,21 +75,50 @@ pub fn convert(
     let reference = Reference::new(model);
     let calibration = calibrate(&reference, images, clipping).map_err(ConvertError::Calibrate)?;
     let quantized = quantize_model(model, &calibration).map_err(ConvertError::Quantize)?;
+    let net = &model.net;
+    let layer_names = calibration
+        .layers
+        .iter()
+        .map(|l| net.ops[l.op].name.clone())
+        .collect();
+    let layer_weights = calibration
+        .layers
+        .iter()
+        .map(|l| match net.ops[l.op].kind {
+            OpKind::Conv { layer, .. } => Some(layer),
+            _ => None,
+        })
+        .collect();
     let fid = |imgs: &[ModelInput]| {
         int8_vs_reference(&quantized.blob, &reference, imgs).map_err(ConvertError::Fidelity)
     };
-    let calibration_fidelity = fid(images)?;
-    let eval_fidelity = if eval_images.is_empty() {
-        None
+    // The int8 engine reads format version 2 once issue 15's engine side lands; until then a
+    // version-2 blob is written and checked by the tools alone.
+    let fidelity_skipped = match Model::parse(&quantized.blob) {
+        Err(e @ FormatError::UnsupportedVersion { .. }) => {
+            Some(format!("the int8 engine cannot run this blob yet ({e})"))
+        }
+        _ => None,
+    };
+    let (calibration_fidelity, eval_fidelity) = if fidelity_skipped.is_some() {
+        (None, None)
     } else {
-        Some(fid(eval_images)?)
+        let cal = fid(images)?;
+        let eval = if eval_images.is_empty() {
+            None
+        } else {
+            Some(fid(eval_images)?)
+        };
+        (Some(cal), eval)
     };
     Ok(Conversion {
         quantized,
         calibration,
-        layer_names: model.layer_names(),
+        layer_names,
+        layer_weights,
         calibration_fidelity,
         eval_fidelity,
+        fidelity_skipped,
     })
 }
 
@@ -127,6 +164,11 @@ fn db_json(v: f64) -> Value {
 }
 
 impl Conversion {
+    /// Weight statistics of calibrated op `i`, if it is a conv.
+    fn weights_of(&self, i: usize) -> Option<&crate::quantize::WeightStats> {
+        self.layer_weights[i].and_then(|l| self.quantized.weights.get(l))
+    }
+
     /// The per-layer table printed by `convert-weights`.
     pub fn table(&self) -> String {
         let mut s = String::new();
@@ -143,19 +185,18 @@ impl Conversion {
             "SQNR dB",
             "minmax"
         );
-        for (i, (l, w)) in self
-            .calibration
-            .layers
-            .iter()
-            .zip(&self.quantized.weights)
-            .enumerate()
-        {
+        for (i, l) in self.calibration.layers.iter().enumerate() {
+            let w = self.weights_of(i);
+            let (w_range, w_db) = match w {
+                Some(w) => (format!("[{:.3}, {:.3}]", w.min, w.max), db(w.sqnr_db)),
+                None => ("-".to_string(), "-".to_string()),
+            };
             let _ = writeln!(
                 s,
                 "{:<20} {:>18} {:>6} {:>20} {:>20} {:>10.4e} {:>4} {:>7} {:>7}",
                 self.layer_names[i],
-                format!("[{:.3}, {:.3}]", w.min, w.max),
-                db(w.sqnr_db),
+                w_range,
+                w_db,
                 format!("[{:.3}, {:.3}]", l.observed_min, l.observed_max),
                 format!("[{:.3}, {:.3}]", l.range.0, l.range.1),
                 l.params.scale,
@@ -178,7 +219,12 @@ impl Conversion {
             db(d.sqnr_db),
             db(d.minmax_sqnr_db),
         );
-        s.push_str(&fidelity_line("calibration", &self.calibration_fidelity));
+        if let Some(c) = &self.calibration_fidelity {
+            s.push_str(&fidelity_line("calibration", c));
+        }
+        if let Some(why) = &self.fidelity_skipped {
+            let _ = writeln!(s, "int8 engine vs f32 reference: skipped: {why}");
+        }
         if let Some(e) = &self.eval_fidelity {
             s.push_str(&fidelity_line("evaluation", e));
         }
@@ -191,14 +237,14 @@ impl Conversion {
             .calibration
             .layers
             .iter()
-            .zip(&self.quantized.weights)
             .enumerate()
-            .map(|(i, (l, w))| {
+            .map(|(i, l)| {
+                let w = self.weights_of(i);
                 json!({
                     "name": self.layer_names[i],
-                    "weight_min": w.min,
-                    "weight_max": w.max,
-                    "weight_sqnr_db": db_json(w.sqnr_db),
+                    "weight_min": w.map(|w| w.min),
+                    "weight_max": w.map(|w| w.max),
+                    "weight_sqnr_db": w.map_or(Value::Null, |w| db_json(w.sqnr_db)),
                     "activation_min": l.observed_min,
                     "activation_max": l.observed_max,
                     "range": [l.range.0, l.range.1],
@@ -226,7 +272,7 @@ impl Conversion {
                 "sqnr_db": db_json(d.sqnr_db),
                 "minmax_sqnr_db": db_json(d.minmax_sqnr_db),
             },
-            "calibration_fidelity": fidelity_json(&self.calibration_fidelity),
+            "calibration_fidelity": self.calibration_fidelity.as_ref().map(fidelity_json),
             "eval_fidelity": self.eval_fidelity.as_ref().map(fidelity_json),
         })
     }

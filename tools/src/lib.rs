@@ -2,6 +2,7 @@
 //! building blocks (formats, matching, evaluation, pictures).
 
 pub mod atomic;
+pub mod blob;
 pub mod calibrate;
 pub mod cli;
 pub mod convert;

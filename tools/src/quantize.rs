@@ -1,5 +1,11 @@
-//! Int8 quantization of a BN-folded float model and the quantized blob writer
-//! (docs/NUMERICS.md §8, docs/FORMAT.md §2).
+//! Int8 quantization of a BN-folded float model into the contents of a blob
+//! (docs/NUMERICS.md §8, §11; docs/FORMAT.md §2, §2.1), written by [`crate::blob::write_blob`].
+//!
+//! The quantizer walks the model's op list ([`crate::model_file::Network`]): each conv's input,
+//! residual and output parameters are those of the ops its edges name, concat and add get
+//! per-input requantization multipliers, and a version-2 model gets its op table. A version-1
+//! model is written as format version 1 (the shipped blobs keep their bytes), a version-2 model
+//! as format version 2.
 //!
 //! Conventions (NUMERICS.md §8): every activation scale is rounded to f32 once, because the blob
 //! stores scales as f32; every derived quantity (zero points, biases, multipliers) is then
@@ -9,15 +15,15 @@
 
 use std::fmt;
 
-use autoscaler::format::{
-    seal, BlobLayout, FusionRecord, Header, InputKind, LayerKind, LayerRecord,
-    Variant as BlobVariant, FUSION_RECORD_LEN, HEADER_LEN, LAYER_RECORD_LEN,
-};
+use autoscaler::format::{FusionRecord, InputKind, LayerRecord, Variant as BlobVariant};
 use autoscaler::numerics::{quantize_multiplier, softmax_exp_table};
 use autoscaler::{FormatError, Model};
 
+use crate::blob::{
+    layer_kind, write_blob, BlobContents, BlobError, BlobGraph, OpCode, OpRecord, QuantLayer, NO_OP,
+};
 use crate::calibrate::Calibration;
-use crate::model_file::{Conv, FloatModel, Variant};
+use crate::model_file::{Conv, FloatModel, Fusion, Net, OpKind, Src};
 
 /// Scale and zero point of an int8 tensor: real value `scale·(q − zero)`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -162,15 +168,23 @@ pub struct QuantizedModel {
 /// Why quantization failed.
 #[derive(Debug, Clone, PartialEq)]
 pub enum QuantizeError {
-    /// The calibration does not belong to this model (layer count differs).
+    /// The calibration does not belong to this model (calibrated ops differ).
     CalibrationMismatch {
-        /// Layers of the model.
+        /// Calibrated ops of the model.
         model: usize,
         /// Layers in the calibration.
         calibration: usize,
     },
-    /// The model cannot be described by the blob format, or the written blob failed to parse
-    /// (a bug in the writer).
+    /// The network has something the blob format cannot state.
+    Unsupported {
+        /// The op.
+        op: String,
+        /// What.
+        reason: String,
+    },
+    /// The blob cannot be laid out.
+    Blob(BlobError),
+    /// The written blob failed to parse (a bug in the writer).
     Format(FormatError),
 }
 
@@ -181,6 +195,10 @@ impl fmt::Display for QuantizeError {
                 f,
                 "calibration has {calibration} layers, the model has {model}"
             ),
+            Self::Unsupported { op, reason } => {
+                write!(f, "op {op}: the blob format cannot state {reason}")
+            }
+            Self::Blob(e) => write!(f, "quantized format: {e}"),
             Self::Format(e) => write!(f, "quantized format: {e}"),
         }
     }
@@ -194,100 +212,102 @@ impl From<FormatError> for QuantizeError {
     }
 }
 
-/// The blob header (without offsets) describing `model`'s configuration.
-pub fn blob_header(model: &FloatModel) -> Header {
-    let cfg = &model.config;
-    let mut scale_num = [0u8; 4];
-    let mut scale_den = [0u8; 4];
-    for (k, s) in cfg.scales.iter().enumerate().take(4) {
-        // Config validation guarantees 1 ≤ num, den ≤ 16.
-        scale_num[k] = s.num as u8;
-        scale_den[k] = s.den as u8;
+impl From<BlobError> for QuantizeError {
+    fn from(e: BlobError) -> Self {
+        Self::Blob(e)
     }
-    Header {
-        total_len: 0,
-        variant: match cfg.variant {
-            Variant::Single => BlobVariant::Single,
-            Variant::Concat2 => BlobVariant::Concat,
-            Variant::X2 | Variant::X4 => BlobVariant::Attention,
-        },
-        input: if cfg.input_channels == 1 {
-            InputKind::Gray
-        } else {
-            InputKind::Rgb
-        },
-        channels: cfg.channels as u16,
-        scale_count: cfg.scales.len() as u8,
-        feature_blocks: cfg.feature_blocks as u8,
-        attention_blocks: cfg.attention_blocks as u8,
-        scale_num,
-        scale_den,
-        layer_count: 0,
-        layer_table_offset: 0,
-        fusion_offset: 0,
-        softmax_offset: 0,
-        version: autoscaler::format::VERSION_1,
-        normalize: false,
-        op_count: 0,
-        op_table_offset: 0,
+}
+
+/// The blob's variant for `model`: version 2 has single (K = 1) and attention only.
+fn blob_variant(model: &FloatModel) -> BlobVariant {
+    match model.config.variant.fusion() {
+        Fusion::Single => BlobVariant::Single,
+        Fusion::Concat => BlobVariant::Concat,
+        Fusion::Attention => BlobVariant::Attention,
+    }
+}
+
+/// Requantization `(M, n)` of a tensor with parameters `x` into `out` (NUMERICS.md §11): the
+/// identity `(2³⁰, 30)` when they are the same, else `s_x/s_out`.
+pub fn requantization(x: QuantParams, out: QuantParams) -> (i32, u8) {
+    if x == out {
+        (1 << 30, 30)
+    } else {
+        quantize_multiplier(f64::from(x.scale) / f64::from(out.scale))
     }
 }
 
 /// Quantizes `model` with the activation parameters of `calibration` and writes the blob
-/// (NUMERICS.md §8, FORMAT.md §2). Layer `l`'s input is layer `l−1`'s output (the stem's is the
-/// fixed input of §1; attention block 0 reads ReLU(F_1), which keeps `(s_F, z_F)`), and the
-/// residual of a block's second conv is layer `l−2`'s output.
+/// (NUMERICS.md §8, §11, FORMAT.md §2, §2.1). A conv's input and residual parameters are those
+/// of the ops its edges name (the feature net's input has §1's fixed parameters, the attention
+/// net's input F_1 the feature op's, relu and upsample their input's).
+///
+/// The written blob is parsed once by [`Model::parse`]; a version-2 blob only once the engine
+/// reads format version 2 (until then its parse reports the version and is skipped).
 ///
 /// # Errors
 /// [`QuantizeError::CalibrationMismatch`] if `calibration` was made for another model;
-/// [`QuantizeError::Format`] if the configuration does not fit the format.
+/// [`QuantizeError::Unsupported`] / [`QuantizeError::Blob`] if the network does not fit the
+/// format; [`QuantizeError::Format`] if the written blob does not parse.
 pub fn quantize_model(
     model: &FloatModel,
     calibration: &Calibration,
 ) -> Result<QuantizedModel, QuantizeError> {
-    let layers = model.layers();
-    if calibration.layers.len() != layers.len() {
+    let net = &model.net;
+    let calibrated: Vec<usize> = (0..net.ops.len())
+        .filter(|&i| net.ops[i].is_calibrated())
+        .collect();
+    let matches = calibration.layers.len() == calibrated.len()
+        && calibration.op_params.len() == net.ops.len()
+        && calibration
+            .layers
+            .iter()
+            .zip(&calibrated)
+            .all(|(l, &i)| l.op == i);
+    if !matches {
         return Err(QuantizeError::CalibrationMismatch {
-            model: layers.len(),
+            model: calibrated.len(),
             calibration: calibration.layers.len(),
         });
     }
-    let out_params: Vec<QuantParams> = calibration.layers.iter().map(|l| l.params).collect();
-    let layout = BlobLayout::new(&blob_header(model))?;
-    let mut blob = vec![0u8; layout.total_len()];
-    let mut header_bytes = [0u8; HEADER_LEN];
-    layout.header.encode(&mut header_bytes);
-    blob[..HEADER_LEN].copy_from_slice(&header_bytes);
+    let params = &calibration.op_params;
+    let src_params = |op_net: Net, s: Src| match s {
+        Src::Op(j) => params[j],
+        Src::Input if op_net == Net::Attention => params[net.features],
+        Src::Input => QuantParams::INPUT,
+    };
 
-    let mut weight_report = Vec::with_capacity(layers.len());
-    for (l, (conv, role)) in layers.iter().enumerate() {
-        let input = if l == 0 {
-            QuantParams::INPUT
-        } else {
-            out_params[l - 1]
+    let mut layers = Vec::with_capacity(net.convs.len());
+    let mut weight_report = Vec::with_capacity(net.convs.len());
+    for (i, conv) in net.conv_ops() {
+        let op = &net.ops[i];
+        let OpKind::Conv { residual, relu, .. } = op.kind else {
+            continue;
         };
-        let output = out_params[l];
+        if conv.depthwise && conv.kernel != 3 {
+            return Err(QuantizeError::Unsupported {
+                op: op.name.clone(),
+                reason: "a depthwise 1x1 conv (depthwise layers are 3x3)".into(),
+            });
+        }
+        let input = src_params(op.net, op.inputs[0]);
+        let output = params[i];
         let q = quantize_weights(conv);
         weight_report.push(weight_stats(conv, &q));
         let s_in = f64::from(input.scale);
         let s_out = f64::from(output.scale);
-        let offs = layout.layers[l];
-
-        let (residual_zero, residual_multiplier, residual_shift) = if role.residual {
-            let res = out_params[l - 2];
-            let (m, n) = quantize_multiplier(f64::from(res.scale) / s_out);
-            (res.zero, m, n)
-        } else {
-            (0, 0, 0)
+        let (residual_zero, residual_multiplier, residual_shift) = match residual {
+            Some(r) => {
+                let res = src_params(op.net, r);
+                let (m, n) = quantize_multiplier(f64::from(res.scale) / s_out);
+                (res.zero, m, n)
+            }
+            None => (0, 0, 0),
         };
         let record = LayerRecord {
-            kind: if conv.kernel == 3 {
-                LayerKind::Conv3x3
-            } else {
-                LayerKind::Conv1x1
-            },
-            relu: role.relu,
-            residual: role.residual,
+            kind: layer_kind(conv.kernel),
+            relu,
+            residual: residual.is_some(),
             in_channels: conv.in_channels as u16,
             out_channels: conv.out_channels as u16,
             input_zero: input.zero,
@@ -297,39 +317,37 @@ pub fn quantize_model(
             residual_multiplier,
             input_scale: input.scale,
             output_scale: output.scale,
-            weights_offset: offs.weights,
-            bias_offset: offs.bias,
-            multiplier_offset: offs.multiplier,
-            shift_offset: offs.shift,
+            weights_offset: 0,
+            bias_offset: 0,
+            multiplier_offset: 0,
+            shift_offset: 0,
         };
-        let mut rec = [0u8; LAYER_RECORD_LEN];
-        record.encode(&mut rec);
-        let at = layout.header.layer_table_offset as usize + l * LAYER_RECORD_LEN;
-        blob[at..at + LAYER_RECORD_LEN].copy_from_slice(&rec);
-
-        let w_at = offs.weights as usize;
-        for (dst, &w) in blob[w_at..w_at + q.weights.len()]
-            .iter_mut()
-            .zip(&q.weights)
-        {
-            *dst = w as u8;
-        }
+        let mut bias = Vec::with_capacity(conv.out_channels);
+        let mut multipliers = Vec::with_capacity(conv.out_channels);
+        let mut shifts = Vec::with_capacity(conv.out_channels);
         for (c, &s_w) in q.scales.iter().enumerate() {
             let acc_scale = s_in * s_w;
-            let bias = (f64::from(conv.bias[c]) / acc_scale)
-                .round()
-                .clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
+            bias.push(
+                (f64::from(conv.bias[c]) / acc_scale)
+                    .round()
+                    .clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32,
+            );
             let (m, n) = quantize_multiplier(acc_scale / s_out);
-            let b_at = offs.bias as usize + 4 * c;
-            blob[b_at..b_at + 4].copy_from_slice(&bias.to_le_bytes());
-            let m_at = offs.multiplier as usize + 4 * c;
-            blob[m_at..m_at + 4].copy_from_slice(&m.to_le_bytes());
-            blob[offs.shift as usize + c] = n;
+            multipliers.push(m);
+            shifts.push(n);
         }
+        layers.push(QuantLayer {
+            record,
+            depthwise: conv.depthwise,
+            weights: q.weights,
+            bias,
+            multipliers,
+            shifts,
+        });
     }
 
     // NUMERICS.md §7: D_q = rq(Σ a·u, M_D, n_D), real multiplier s_F / (2¹⁹·s_D).
-    let features = out_params[model.last_feature_layer()];
+    let features = params[net.features];
     let descriptor = calibration.descriptor.params;
     let (m_d, n_d) = quantize_multiplier(
         f64::from(features.scale) / (f64::from(1u32 << 19) * f64::from(descriptor.scale)),
@@ -341,25 +359,131 @@ pub fn quantize_model(
         feature_scale: features.scale,
         descriptor_scale: descriptor.scale,
     };
-    let mut fusion_bytes = [0u8; FUSION_RECORD_LEN];
-    fusion.encode(&mut fusion_bytes);
-    let f_at = layout.header.fusion_offset as usize;
-    blob[f_at..f_at + FUSION_RECORD_LEN].copy_from_slice(&fusion_bytes);
+    // NUMERICS.md §6: the table of the head's output (logit) scale s_L.
+    let softmax = net.head.map(|h| softmax_exp_table(params[h].scale));
 
-    if model.head.is_some() {
-        // NUMERICS.md §6: the table of the head's output (logit) scale s_L.
-        let s_l = out_params[layers.len() - 1].scale;
-        let t_at = layout.header.softmax_offset as usize;
-        for (i, e) in softmax_exp_table(s_l).iter().enumerate() {
-            blob[t_at + 4 * i..t_at + 4 * i + 4].copy_from_slice(&e.to_le_bytes());
+    let cfg = &model.config;
+    let graph = if cfg.version == 2 {
+        BlobGraph::Ops {
+            normalize: cfg.normalize,
+            ops: op_records(model, params, &src_params)?,
         }
+    } else {
+        BlobGraph::Blocks {
+            feature_blocks: cfg.feature_blocks as u8,
+            attention_blocks: cfg.attention_blocks as u8,
+        }
+    };
+    let contents = BlobContents {
+        variant: blob_variant(model),
+        input: if cfg.input_channels == 1 {
+            InputKind::Gray
+        } else {
+            InputKind::Rgb
+        },
+        channels: cfg.channels as u16,
+        // Config validation guarantees 1 ≤ num, den ≤ 16.
+        scales: cfg
+            .scales
+            .iter()
+            .map(|s| (s.num as u8, s.den as u8))
+            .collect(),
+        graph,
+        layers,
+        fusion,
+        softmax,
+    };
+    let blob = write_blob(&contents)?;
+    match Model::parse(&blob) {
+        Ok(_) => {}
+        // The engine does not read format version 2 yet (issue 15): nothing to check against.
+        Err(FormatError::UnsupportedVersion { found: 2 }) if cfg.version == 2 => {}
+        Err(e) => return Err(e.into()),
     }
-    seal(&mut blob);
-    Model::parse(&blob)?;
     Ok(QuantizedModel {
         blob,
         weights: weight_report,
     })
+}
+
+/// The op table of a version-2 model (FORMAT.md §2.1).
+fn op_records(
+    model: &FloatModel,
+    params: &[QuantParams],
+    src_params: &dyn Fn(Net, Src) -> QuantParams,
+) -> Result<Vec<OpRecord>, QuantizeError> {
+    let net = &model.net;
+    let unsupported = |op: &str, reason: &str| QuantizeError::Unsupported {
+        op: op.to_string(),
+        reason: reason.to_string(),
+    };
+    let idx = |s: Src| match s {
+        Src::Input => NO_OP,
+        Src::Op(j) => j as u16,
+    };
+    let mut out = Vec::with_capacity(net.ops.len());
+    for (i, op) in net.ops.iter().enumerate() {
+        let mut rec = OpRecord {
+            kind: OpCode::Conv,
+            attention: op.net == Net::Attention,
+            stride: 1,
+            depthwise: false,
+            relu: false,
+            input_a: idx(op.inputs[0]),
+            input_b: NO_OP,
+            aux: NO_OP,
+            output_zero: params[i].zero,
+            multipliers: [0; 2],
+            shifts: [0; 2],
+        };
+        match op.kind {
+            OpKind::Conv {
+                layer, residual, ..
+            } => {
+                let conv = &net.convs[layer];
+                rec.stride = conv.stride as u8;
+                rec.depthwise = conv.depthwise;
+                rec.aux = layer as u16;
+                rec.input_b = match residual {
+                    None => NO_OP,
+                    Some(Src::Op(j)) => j as u16,
+                    Some(Src::Input) => {
+                        return Err(unsupported(
+                            &op.name,
+                            "a residual that is the net's input (name an op instead)",
+                        ))
+                    }
+                };
+            }
+            OpKind::Relu => rec.kind = OpCode::Relu,
+            OpKind::Upsample { to } => {
+                rec.kind = OpCode::Upsample;
+                rec.aux = idx(to);
+            }
+            OpKind::Concat | OpKind::Add { .. } => {
+                if op.inputs.len() != 2 {
+                    return Err(unsupported(
+                        &op.name,
+                        &format!("a concat of {} inputs (2 per op)", op.inputs.len()),
+                    ));
+                }
+                rec.kind = if matches!(op.kind, OpKind::Concat) {
+                    OpCode::Concat
+                } else {
+                    OpCode::Add
+                };
+                rec.relu = matches!(op.kind, OpKind::Add { relu: true });
+                rec.input_b = idx(op.inputs[1]);
+                for (k, &s) in op.inputs.iter().enumerate() {
+                    let (m, n) = requantization(src_params(op.net, s), params[i]);
+                    rec.multipliers[k] = m;
+                    rec.shifts[k] = n;
+                }
+            }
+        }
+        out.push(rec);
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -385,6 +509,8 @@ mod tests {
     fn weights_are_per_channel_symmetric() {
         let conv = Conv {
             kernel: 1,
+            stride: 1,
+            depthwise: false,
             in_channels: 2,
             out_channels: 3,
             weights: vec![0.5, -1.0, 0.0, 0.0, 2.0, 0.25],

@@ -1,18 +1,19 @@
-//! The f32 reference forward pass of every AutoScaler variant (docs/NUMERICS.md §1-§7), on the
-//! whole image, in HWC layout.
+//! The f32 reference forward pass of every AutoScaler model (docs/NUMERICS.md §1-§7, §11, §12),
+//! on the whole image, in HWC layout: it walks the model's op list ([`crate::model_file::Network`])
+//! on every pyramid level and, for attention models, once more for the attention net on F_1.
 //!
 //! It follows the float rules of the spec literally — in particular the bilinear rule of
 //! NUMERICS.md §3 with an f32 ratio `n_in/n_out`, PyTorch's `F.interpolate(align_corners=False)`
 //! — so it matches the PyTorch model to float rounding (the golden test,
 //! `tools/tests/reference_golden.rs`, states the metric). For calibration
-//! ([`crate::quantize`]), [`Reference::run_observed`] hands every layer's output at every pyramid
+//! ([`crate::calibrate`]), [`Reference::run_observed`] hands every op's output at every pyramid
 //! level to a [`LayerObserver`].
 
 use std::fmt;
 
 use rayon::prelude::*;
 
-use crate::model_file::{Conv, FloatModel, Variant};
+use crate::model_file::{Conv, FloatModel, Fusion, Net, OpKind, Src};
 
 /// A dense f32 map, `[height][width][channels]`, row-major, channels innermost.
 #[derive(Debug, Clone, PartialEq)]
@@ -74,13 +75,13 @@ pub struct ReferenceOutput {
 
 /// Receives intermediate results of [`Reference::run_observed`].
 pub trait LayerObserver {
-    /// Output of layer `layer` (blob order, [`FloatModel::layers`]) at pyramid level `level`
-    /// (index into the model's scales): after BN, residual sum and ReLU, i.e. the tensor the
-    /// int8 engine stores with that layer's `(s, z)` (NUMERICS.md §8). Attention layers are
-    /// reported at the level of factor 1 only.
-    fn layer_output(&mut self, layer: usize, level: usize, output: &Tensor);
+    /// Output of op `op` (index into [`crate::model_file::Network::ops`]) at pyramid level
+    /// `level` (index into the model's scales): for a conv after BN, residual sum and ReLU, i.e.
+    /// the tensor the int8 engine stores with that op's `(s, z)` (NUMERICS.md §8, §11).
+    /// Attention ops are reported at the level of factor 1 only.
+    fn op_output(&mut self, op: usize, level: usize, output: &Tensor);
 
-    /// The fused descriptors (NUMERICS.md §7).
+    /// The fused descriptors (NUMERICS.md §7), before the §12 normalisation.
     fn descriptors(&mut self, _descriptors: &Tensor) {}
 }
 
@@ -88,7 +89,7 @@ pub trait LayerObserver {
 struct NoObserver;
 
 impl LayerObserver for NoObserver {
-    fn layer_output(&mut self, _: usize, _: usize, _: &Tensor) {}
+    fn op_output(&mut self, _: usize, _: usize, _: &Tensor) {}
 }
 
 /// Why the reference refused an input.
@@ -110,6 +111,16 @@ pub enum ReferenceError {
         /// Bytes given.
         actual: usize,
     },
+    /// At this image size, two tensors an op combines (residual, add, concat) differ in map
+    /// size (a strided graph whose sizes only line up for some image sizes).
+    Shape {
+        /// The op.
+        op: String,
+        /// `(height, width)` of its first input (a conv: its output).
+        expected: (usize, usize),
+        /// `(height, width)` of the other tensor.
+        found: (usize, usize),
+    },
 }
 
 impl fmt::Display for ReferenceError {
@@ -125,15 +136,27 @@ impl fmt::Display for ReferenceError {
                     "the image buffer has {actual} bytes, expected {expected}"
                 )
             }
+            Self::Shape {
+                op,
+                expected,
+                found,
+            } => write!(
+                f,
+                "op {op}: combines a {}x{} map with a {}x{} one at this image size",
+                expected.1, expected.0, found.1, found.0
+            ),
         }
     }
 }
 
 impl std::error::Error for ReferenceError {}
 
-/// A conv with weights rearranged for the HWC inner loop: `[ky][kx][in][out]`.
+/// A conv with weights rearranged for the HWC inner loop: `[ky][kx][in][out]` (depthwise:
+/// `[ky][kx][c]`).
 struct PreparedConv {
     kernel: usize,
+    stride: usize,
+    depthwise: bool,
     c_in: usize,
     c_out: usize,
     weights: Vec<f32>,
@@ -143,16 +166,19 @@ struct PreparedConv {
 impl PreparedConv {
     fn new(conv: &Conv) -> Self {
         let (k, ci, co) = (conv.kernel, conv.in_channels, conv.out_channels);
-        let mut weights = vec![0f32; k * k * ci * co];
+        let per = conv.taps_per_channel() / (k * k);
+        let mut weights = vec![0f32; k * k * per * co];
         for o in 0..co {
             for t in 0..k * k {
-                for i in 0..ci {
-                    weights[(t * ci + i) * co + o] = conv.weights[(o * k * k + t) * ci + i];
+                for i in 0..per {
+                    weights[(t * per + i) * co + o] = conv.weights[(o * k * k + t) * per + i];
                 }
             }
         }
         PreparedConv {
             kernel: k,
+            stride: conv.stride,
+            depthwise: conv.depthwise,
             c_in: ci,
             c_out: co,
             weights,
@@ -160,11 +186,18 @@ impl PreparedConv {
         }
     }
 
+    /// Output map size: `ceil(n / stride)` on each axis (NUMERICS.md §11).
+    fn out_size(&self, x: &Tensor) -> (usize, usize) {
+        let s = self.stride;
+        (x.height.div_ceil(s), x.width.div_ceil(s))
+    }
+
     /// `y = act(bias + conv(x) [+ residual])` with zero padding at this map's border
-    /// (NUMERICS.md §4).
+    /// (NUMERICS.md §4, §11). The residual has the output's shape (checked by the caller).
     fn apply(&self, x: &Tensor, residual: Option<&Tensor>, relu: bool) -> Tensor {
         debug_assert_eq!(x.channels, self.c_in);
-        let (h, w, co) = (x.height, x.width, self.c_out);
+        let (h, w) = self.out_size(x);
+        let co = self.c_out;
         let mut out = Tensor::zeros(h, w, co);
         // Rows are independent and each is summed in a fixed order: the result does not depend
         // on the thread count.
@@ -183,27 +216,36 @@ impl PreparedConv {
         out
     }
 
-    /// One output row `y` of the conv, bias included, without residual and activation.
+    /// One output row `y` of the conv, bias included, without residual and activation: output
+    /// pixel `o` reads input pixels `stride·o − pad + t`.
     fn apply_row(&self, x: &Tensor, y: usize, row: &mut [f32]) {
-        let (h, w, ci, co) = (x.height, x.width, self.c_in, self.c_out);
-        let pad = self.kernel / 2;
+        let (h, w_in, ci, co) = (x.height, x.width, self.c_in, self.c_out);
+        let (s, pad) = (self.stride, self.kernel / 2);
+        let w_out = row.len() / co.max(1);
         for px in row.chunks_exact_mut(co) {
             px.copy_from_slice(&self.bias);
         }
+        let per = if self.depthwise { 1 } else { ci };
         for ky in 0..self.kernel {
-            let Some(yy) = (y + ky).checked_sub(pad).filter(|&v| v < h) else {
+            let Some(yy) = (y * s + ky).checked_sub(pad).filter(|&v| v < h) else {
                 continue;
             };
-            let in_row = &x.data[yy * w * ci..(yy + 1) * w * ci];
+            let in_row = &x.data[yy * w_in * ci..(yy + 1) * w_in * ci];
             for kx in 0..self.kernel {
-                let taps = &self.weights[(ky * self.kernel + kx) * ci * co..][..ci * co];
-                // Output columns whose tap (kx) lands inside the map.
-                let x_lo = pad.saturating_sub(kx);
-                let x_hi = (w + pad).saturating_sub(kx).min(w);
+                let taps = &self.weights[(ky * self.kernel + kx) * per * co..][..per * co];
+                // Output columns whose tap (kx) lands inside the map: 0 ≤ s·xo + kx − pad < w_in.
+                let x_lo = pad.saturating_sub(kx).div_ceil(s);
+                let x_hi = (w_in + pad).saturating_sub(kx).div_ceil(s).min(w_out);
                 for xo in x_lo..x_hi {
-                    let xi = xo + kx - pad;
+                    let xi = xo * s + kx - pad;
                     let acc = &mut row[xo * co..(xo + 1) * co];
                     let input = &in_row[xi * ci..(xi + 1) * ci];
+                    if self.depthwise {
+                        for ((a, &v), &wv) in acc.iter_mut().zip(input).zip(taps) {
+                            *a += v * wv;
+                        }
+                        continue;
+                    }
                     for (&v, wrow) in input.iter().zip(taps.chunks_exact(co)) {
                         // About half the inputs are ReLU zeros; skipping them changes at most
                         // the sign of a zero sum, never a value.
@@ -284,18 +326,14 @@ pub fn resize_bilinear(t: &Tensor, out_h: usize, out_w: usize) -> Tensor {
 /// The f32 forward pass of one model, with weights prepared once.
 pub struct Reference<'m> {
     model: &'m FloatModel,
-    /// All convs in blob order ([`FloatModel::layers`]).
+    /// All convs in blob order ([`crate::model_file::Network::convs`]).
     convs: Vec<PreparedConv>,
 }
 
 impl<'m> Reference<'m> {
     /// Prepares `model`'s weights for the HWC inner loop.
     pub fn new(model: &'m FloatModel) -> Self {
-        let convs = model
-            .layers()
-            .iter()
-            .map(|(c, _)| PreparedConv::new(c))
-            .collect();
+        let convs = model.net.convs.iter().map(PreparedConv::new).collect();
         Reference { model, convs }
     }
 
@@ -308,12 +346,13 @@ impl<'m> Reference<'m> {
     ///
     /// # Errors
     /// [`ReferenceError`] when the image is empty, its channel count differs from the model's
-    /// input channels, or its buffer has the wrong length.
+    /// input channels, or its buffer has the wrong length; [`ReferenceError::Shape`] when the
+    /// graph's maps do not line up at this image size.
     pub fn run(&self, image: ImageView<'_>) -> Result<ReferenceOutput, ReferenceError> {
         self.run_observed(image, &mut NoObserver)
     }
 
-    /// As [`Reference::run`], reporting every layer output and the descriptors to `observer`.
+    /// As [`Reference::run`], reporting every op output and the descriptors to `observer`.
     ///
     /// # Errors
     /// As [`Reference::run`].
@@ -356,72 +395,152 @@ impl<'m> Reference<'m> {
         let mut unit_features = None;
         for (level, s) in cfg.scales.iter().enumerate() {
             let features = if s.is_one() {
-                self.features(&input, level, observer)
+                self.run_net(Net::Feature, &input, level, observer)?
             } else {
                 // NUMERICS.md §2: every level from the original image, rounded size.
                 let ph = pyramid_len(h, s.num, s.den);
                 let pw = pyramid_len(w, s.num, s.den);
-                self.features(&resize_bilinear(&input, ph, pw), level, observer)
+                let level_input = resize_bilinear(&input, ph, pw);
+                self.run_net(Net::Feature, &level_input, level, observer)?
             };
-            // NUMERICS.md §5: back to H×W (identity at factor 1).
+            // NUMERICS.md §5, §11: F_s from its own size back to H×W (identity when equal).
             upsampled.push(resize_bilinear(&features, h, w));
             if s.is_one() {
                 unit_features = Some(features);
             }
         }
 
-        let (descriptors, attention) = match cfg.variant {
-            Variant::Single => (upsampled.swap_remove(0), None),
-            Variant::Concat2 => (concat_channels(&upsampled), None),
-            Variant::X2 | Variant::X4 => {
-                let level = cfg
-                    .unit_scale_index()
-                    .expect("validated config: attention variants have the factor 1");
-                let f1 = unit_features.expect("factor 1 was computed above");
-                let logits = self.attention_logits(f1, level, observer);
-                let attention = softmax_channels(&logits);
+        let (mut descriptors, attention) = match cfg.variant.fusion() {
+            Fusion::Single => (upsampled.swap_remove(0), None),
+            Fusion::Concat => (concat_channels(&upsampled), None),
+            Fusion::Attention => {
+                // Config validation: attention models have the factor 1.
+                let level = cfg.unit_scale_index().unwrap_or(0);
+                let f1 = unit_features.unwrap_or_else(|| upsampled[level].clone());
+                let logits = self.run_net(Net::Attention, &f1, level, observer)?;
+                // NUMERICS.md §11: logits smaller than W×H are upsampled before the softmax.
+                let attention = softmax_channels(&resize_bilinear(&logits, h, w));
                 (fuse(&attention, &upsampled), Some(attention))
             }
         };
         observer.descriptors(&descriptors);
+        if cfg.normalize {
+            normalize_pixels(&mut descriptors);
+        }
         Ok(ReferenceOutput {
             descriptors,
             attention,
         })
     }
 
-    /// Stem and feature blocks on one pyramid level (NUMERICS.md §4); returns F_s.
-    fn features(&self, level_input: &Tensor, level: usize, obs: &mut dyn LayerObserver) -> Tensor {
-        let mut x = self.convs[0].apply(level_input, None, true);
-        obs.layer_output(0, level, &x);
-        let nf = self.model.feature.len();
-        for i in 0..nf {
-            let (l1, l2) = (1 + 2 * i, 2 + 2 * i);
-            let y = self.convs[l1].apply(&x, None, true);
-            obs.layer_output(l1, level, &y);
-            x = self.convs[l2].apply(&y, Some(&x), i + 1 < nf);
-            obs.layer_output(l2, level, &x);
+    /// Runs the ops of `net` on `input` (the level for the feature net, F_1 for the attention
+    /// net); returns the net's last op's output (F_s, or the logits).
+    fn run_net(
+        &self,
+        net: Net,
+        input: &Tensor,
+        level: usize,
+        obs: &mut dyn LayerObserver,
+    ) -> Result<Tensor, ReferenceError> {
+        let ops = &self.model.net.ops;
+        let mut values: Vec<Option<Tensor>> = vec![None; ops.len()];
+        // Free a tensor after its last reader (the maps of a whole image add up).
+        let mut last_use: Vec<usize> = (0..ops.len()).collect();
+        for (i, op) in ops.iter().enumerate() {
+            for r in op.references() {
+                if let Src::Op(j) = r {
+                    last_use[j] = last_use[j].max(i);
+                }
+            }
         }
-        x
+        let mut last = None;
+        for (i, op) in ops.iter().enumerate().filter(|(_, op)| op.net == net) {
+            let get = |s: Src| -> &Tensor {
+                match s {
+                    Src::Input => input,
+                    // The network refers to earlier ops of the same net only, each still held.
+                    Src::Op(j) => values[j].as_ref().unwrap_or(input),
+                }
+            };
+            let same = |a: &Tensor, b: &Tensor| -> Result<(), ReferenceError> {
+                if (a.height, a.width) == (b.height, b.width) {
+                    Ok(())
+                } else {
+                    Err(ReferenceError::Shape {
+                        op: op.name.clone(),
+                        expected: (a.height, a.width),
+                        found: (b.height, b.width),
+                    })
+                }
+            };
+            let x = get(op.inputs[0]);
+            let y = match op.kind {
+                OpKind::Conv {
+                    layer,
+                    residual,
+                    relu,
+                } => {
+                    let conv = &self.convs[layer];
+                    let res = residual.map(get);
+                    if let Some(r) = res {
+                        let (oh, ow) = conv.out_size(x);
+                        same(&Tensor::zeros(oh, ow, 0), r)?;
+                    }
+                    conv.apply(x, res, relu)
+                }
+                OpKind::Relu => {
+                    let mut y = x.clone();
+                    relu_in_place(&mut y);
+                    y
+                }
+                OpKind::Upsample { to } => {
+                    let t = get(to);
+                    resize_bilinear(x, t.height, t.width)
+                }
+                OpKind::Concat => {
+                    let maps: Vec<&Tensor> = op.inputs.iter().map(|&s| get(s)).collect();
+                    for m in &maps[1..] {
+                        same(x, m)?;
+                    }
+                    concat_refs(&maps)
+                }
+                OpKind::Add { relu } => {
+                    let b = get(op.inputs[1]);
+                    same(x, b)?;
+                    let mut y = x.clone();
+                    for (v, &bv) in y.data.iter_mut().zip(&b.data) {
+                        *v += bv;
+                    }
+                    if relu {
+                        relu_in_place(&mut y);
+                    }
+                    y
+                }
+            };
+            obs.op_output(i, level, &y);
+            for r in op.references() {
+                if let Src::Op(j) = r {
+                    if last_use[j] == i {
+                        values[j] = None;
+                    }
+                }
+            }
+            values[i] = Some(y);
+            last = Some(i);
+        }
+        Ok(last
+            .and_then(|i| values[i].take())
+            .unwrap_or_else(|| input.clone()))
     }
+}
 
-    /// The attention net's own part on F_1 (NUMERICS.md §6): ReLU, blocks, head → logits.
-    fn attention_logits(&self, f1: Tensor, level: usize, obs: &mut dyn LayerObserver) -> Tensor {
-        let mut x = f1;
-        relu_in_place(&mut x);
-        let first = 1 + 2 * self.model.feature.len();
-        let na = self.model.attention.len();
-        for j in 0..na {
-            let (l1, l2) = (first + 2 * j, first + 2 * j + 1);
-            let y = self.convs[l1].apply(&x, None, true);
-            obs.layer_output(l1, level, &y);
-            x = self.convs[l2].apply(&y, Some(&x), j + 1 < na);
-            obs.layer_output(l2, level, &x);
+/// NUMERICS.md §12, float: `D̂ = D / max(‖D‖₂, 1e-12)` per pixel.
+fn normalize_pixels(d: &mut Tensor) {
+    for px in d.data.chunks_exact_mut(d.channels.max(1)) {
+        let norm = px.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+        for v in px.iter_mut() {
+            *v /= norm;
         }
-        let head = first + 2 * na;
-        let logits = self.convs[head].apply(&x, None, false);
-        obs.layer_output(head, level, &logits);
-        logits
     }
 }
 
@@ -432,6 +551,11 @@ fn pyramid_len(n: usize, num: u32, den: u32) -> usize {
 
 /// Channel concatenation in factor order (NUMERICS.md §7).
 fn concat_channels(maps: &[Tensor]) -> Tensor {
+    concat_refs(&maps.iter().collect::<Vec<_>>())
+}
+
+/// Channel concatenation of maps of one size, in order (NUMERICS.md §7, §11).
+fn concat_refs(maps: &[&Tensor]) -> Tensor {
     let (h, w) = (maps[0].height, maps[0].width);
     let total: usize = maps.iter().map(|m| m.channels).sum();
     let mut out = Tensor::zeros(h, w, total);
@@ -505,6 +629,8 @@ mod tests {
         // ones as its in-map neighbourhood has.
         let conv = Conv {
             kernel: 3,
+            stride: 1,
+            depthwise: false,
             in_channels: 1,
             out_channels: 1,
             weights: vec![1.0; 9],

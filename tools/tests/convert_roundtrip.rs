@@ -46,6 +46,7 @@ fn written_blob_parses_and_matches_the_quantizer() {
             Variant::Single => BlobVariant::Single,
             Variant::Concat2 => BlobVariant::Concat,
             Variant::X2 | Variant::X4 => BlobVariant::Attention,
+            Variant::Graph { .. } => unreachable!("version-1 models only"),
         };
         assert_eq!(parsed.variant(), want_variant, "{name}");
         assert_eq!(parsed.input().channels(), cfg.input_channels);
@@ -117,7 +118,7 @@ fn written_blob_parses_and_matches_the_quantizer() {
 
         // Fusion and softmax table.
         let fusion = parsed.fusion();
-        let f = conv.calibration.layers[model.last_feature_layer()].params;
+        let f = conv.calibration.op_params[model.net.features];
         assert_eq!(
             (fusion.feature_zero, fusion.feature_scale),
             (f.zero, f.scale)

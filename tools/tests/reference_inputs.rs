@@ -116,14 +116,14 @@ fn reference_refuses_mismatched_images() {
     }
 }
 
-/// The observer sees every feature layer at every pyramid level (at that level's size,
-/// NUMERICS.md §2) and every attention layer once, at factor 1.
+/// The observer sees every feature op at every pyramid level (at that level's size,
+/// NUMERICS.md §2) and every attention op (ReLU(F_1), the blocks, the head) once, at factor 1.
 #[test]
 fn observer_sees_every_layer_at_every_level() {
     use autoscaler_tools::reference::{LayerObserver, Tensor};
     struct Log(Vec<(usize, usize, usize, usize, usize)>, usize);
     impl LayerObserver for Log {
-        fn layer_output(&mut self, layer: usize, level: usize, t: &Tensor) {
+        fn op_output(&mut self, layer: usize, level: usize, t: &Tensor) {
             self.0.push((layer, level, t.height, t.width, t.channels));
         }
         fn descriptors(&mut self, _: &Tensor) {
@@ -158,9 +158,9 @@ fn observer_sees_every_layer_at_every_level() {
             want.push((layer, level, h, w, 8));
         }
     }
-    for layer in 11..19 {
-        want.push((layer, 1, 5, 7, 8));
+    for op in 11..20 {
+        want.push((op, 1, 5, 7, 8));
     }
-    want.push((19, 1, 5, 7, 4));
+    want.push((20, 1, 5, 7, 4));
     assert_eq!(log.0, want);
 }
