@@ -163,3 +163,28 @@ fn reference_matches_pytorch_at_odd_sizes() {
     println!("{checked} tensors checked, worst relative max error {worst:.3e}");
     assert_eq!(checked, 6 * (2 + 1 + 2));
 }
+
+/// The version-2 test model `random-graph-c8` (FORMAT.md §1.1; every op kind of NUMERICS.md
+/// §11: stride-2, depthwise and 1×1 convs, residual, upsample to a layer named later in the
+/// JSON, concat, add with ReLU, relu, a stride-4 attention net whose logits are upsampled, and
+/// §12 normalisation) on random images of tiny and odd sizes (1×1 … 17×24, where stride-2 maps
+/// are ceil(n/2) and upsampling goes back to n ∈ {2m − 1, 2m}). Same metric as above.
+#[test]
+fn reference_matches_pytorch_on_the_graph_model() {
+    let name = "random-graph-c8";
+    let model = load_random(name);
+    assert_eq!(model.config.version, 2);
+    let reference = Reference::new(&model);
+    let bytes = std::fs::read(data_dir().join(format!("{name}.golden.safetensors"))).unwrap();
+    let golden = SafeTensors::deserialize(&bytes).unwrap();
+    let mut stems: Vec<String> = golden
+        .names()
+        .iter()
+        .filter_map(|n| n.strip_suffix(".image").map(str::to_string))
+        .collect();
+    stems.sort();
+    assert_eq!(stems.len(), 7, "{name}");
+    let (checked, worst) = check(name, &reference, &golden, &stems);
+    println!("{checked} tensors checked, worst relative max error {worst:.3e}");
+    assert_eq!(checked, 7 * 2);
+}

@@ -11,10 +11,19 @@ Random-init model for development (reproducible: same seed, same bytes)::
     python tools/train/export.py --random --config tools/train/configs/x4-c8.json --seed 0 \
         --out tests/data/random/random-x4-c8
 
+Either config version works: a version-2 config (FORMAT.md §1.1) gives a ``GraphNet``. The
+small version-2 test model with every op kind (tests/data/README.md)::
+
+    python tools/train/export.py --random --config tests/data/random/random-graph-c8.json \
+        --seed 0 --out tests/data/random/random-graph-c8 \
+        --images '' --random-sizes 1x1,2x3,3x1,5x4,7x5,11x13,17x24
+
 Golden file: for every ``tests/data/images/*.png`` (sorted by name) with stem ``S``:
 ``S.descriptors`` f32 ``[H, W, C_out]`` and, for attention variants, ``S.attention`` f32
 ``[H, W, K]`` — PyTorch eval mode — plus ``S.image`` u8 ``[H, W, C_in]``, the exact pixels the
-model was given. For a gray model (input_channels 1) that is the luma of the RGB PNG computed with
+model was given. ``--images`` may also name one PNG; ``--random-sizes HxW,...`` adds seeded
+random-pixel images with stems ``random-HxW`` (odd and tiny sizes, where strided maps, bilinear
+borders and 1-pixel maps matter). For a gray model (input_channels 1) that is the luma of the RGB PNG computed with
 NUMERICS.md §1 (``Y = (77R + 150G + 29B + 128) >> 8``).
 """
 
@@ -33,7 +42,16 @@ from safetensors.torch import save_file
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from model import AutoScaler, ModelConfig, describe_u8, luma_u8, normalize  # noqa: E402
+from model import (  # noqa: E402
+    AutoScaler,
+    GraphNet,
+    build,
+    config_from_dict,
+    describe_u8,
+    load_config,
+    luma_u8,
+    normalize,
+)
 
 REPO = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 DEFAULT_IMAGES = os.path.join(REPO, "tests", "data", "images")
@@ -98,16 +116,42 @@ def write_model(model: AutoScaler, out_prefix: str) -> None:
     _atomic_write_bytes(out_prefix + ".json", wj)
 
 
-def write_golden(model: AutoScaler, out_prefix: str, image_dir: str) -> dict:
+def golden_inputs(model, image_dir: str, random_sizes=(), seed: int = 12345):
+    """``(stem, [H, W, C_in] u8)`` of every golden input: the PNGs of ``image_dir`` (a directory,
+    sorted by name, or one PNG file; none when empty), then a seeded random image of each
+    ``(h, w)``."""
+    if not image_dir:
+        paths = []
+    elif os.path.isfile(image_dir):
+        paths = [image_dir]
+    else:
+        paths = sorted(glob.glob(os.path.join(image_dir, "*.png")))
+    if not paths and not random_sizes:
+        raise ValueError(f"no PNG images in {image_dir}")
+    out = [(os.path.splitext(os.path.basename(p))[0], model_input_u8(model, read_png_u8(p))) for p in paths]
+    rng = np.random.default_rng(seed)
+    for h, w in random_sizes:
+        img = rng.integers(0, 256, size=(h, w, model.config.input_channels), dtype=np.uint8)
+        out.append((f"random-{h}x{w}", img))
+    return out
+
+
+def parse_sizes(text: str):
+    """``"1x1,7x5"`` → ``[(1, 1), (7, 5)]`` (height × width)."""
+    if not text:
+        return []
+    sizes = []
+    for part in text.split(","):
+        h, w = part.lower().split("x")
+        sizes.append((int(h), int(w)))
+    return sizes
+
+
+def write_golden(model, out_prefix: str, image_dir: str, random_sizes=()) -> dict:
     model.eval()
     tensors = {}
     stats = {}
-    paths = sorted(glob.glob(os.path.join(image_dir, "*.png")))
-    if not paths:
-        raise ValueError(f"no PNG images in {image_dir}")
-    for path in paths:
-        stem = os.path.splitext(os.path.basename(path))[0]
-        x = model_input_u8(model, read_png_u8(path))
+    for stem, x in golden_inputs(model, image_dir, random_sizes):
         d, a = describe_u8(model, x)
         tensors[f"{stem}.image"] = torch.from_numpy(x.copy())
         tensors[f"{stem}.descriptors"] = d.to(torch.float32).contiguous()
@@ -121,12 +165,38 @@ def write_golden(model: AutoScaler, out_prefix: str, image_dir: str) -> dict:
     return stats
 
 
-def random_init(model: AutoScaler, seed: int, calibration_dir: str) -> None:
+def _residual_bns(model) -> set:
+    """Names of the BN modules whose output feeds a residual sum: ``…bn2`` of a version-1 block,
+    the BN of a version-2 conv with ``residual`` or of a conv feeding an ``add``."""
+    if not isinstance(model, GraphNet):
+        return {n for n, m in model.named_modules() if isinstance(m, torch.nn.BatchNorm2d) and n.endswith("bn2")}
+    names = set()
+    for list_name in ("feature", "attention"):
+        layers = getattr(model.config, list_name) or []
+        summed = set()
+        for l in layers:
+            if l["op"] == "add":
+                summed.update(l["in"])
+        for l in layers:
+            if l["op"] == "conv" and not l.get("bias", False) and ("residual" in l or l["name"] in summed):
+                names.add(f"{list_name}.{l['name']}.bn")
+    return names
+
+
+def _head_conv(model):
+    """The attention head's ``Conv2d``."""
+    if isinstance(model, GraphNet):
+        return model.attention.layer(model.config.attention[-1]["name"]).conv
+    return model.attention.head
+
+
+def random_init(model, seed: int, calibration_dir: str) -> None:
     """Non-degenerate random weights whose eval-mode BN is far from identity.
 
     Kaiming-normal convs; BN γ, β random; running statistics first measured on the calibration
     crops at every pyramid level (so activations stay O(1)) and then perturbed, so that folding
-    BN into the conv (NUMERICS.md §4) changes the weights and biases noticeably.
+    BN into the conv (NUMERICS.md §4) changes the weights and biases noticeably. Works for
+    version-1 (AutoScaler) and version-2 (GraphNet) models.
     """
     g = torch.Generator().manual_seed(seed)
 
@@ -137,9 +207,10 @@ def random_init(model: AutoScaler, seed: int, calibration_dir: str) -> None:
         return lo + (hi - lo) * torch.rand(shape, generator=g)
 
     bns = []
+    residual_bns = _residual_bns(model)
     for name, m in model.named_modules():
         if isinstance(m, torch.nn.Conv2d):
-            fan_in = m.in_channels * m.kernel_size[0] * m.kernel_size[1]
+            fan_in = (m.in_channels // m.groups) * m.kernel_size[0] * m.kernel_size[1]
             with torch.no_grad():
                 m.weight.copy_(normal(m.weight.shape, (2.0 / fan_in) ** 0.5))
                 if m.bias is not None:
@@ -150,7 +221,7 @@ def random_init(model: AutoScaler, seed: int, calibration_dir: str) -> None:
                 m.weight.copy_(uniform(m.weight.shape, 0.6, 1.4))
                 # The second BN of a block feeds the residual sum: keep it smaller so the
                 # residual stream does not grow block after block.
-                if name.endswith("bn2"):
+                if name in residual_bns:
                     m.weight.mul_(0.5)
                 m.bias.copy_(normal(m.bias.shape, 0.2))
 
@@ -184,14 +255,14 @@ def random_init(model: AutoScaler, seed: int, calibration_dir: str) -> None:
                 t = normalize(torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))[None])
                 logits = model.attention(model.features(t))
                 spread.append((logits - logits.mean(dim=1, keepdim=True)).std())
-            model.attention.head.weight.mul_(1.0 / float(torch.stack(spread).mean()))
-            model.attention.head.bias.copy_(normal(model.attention.head.bias.shape, 0.3))
+            head = _head_conv(model)
+            head.weight.mul_(1.0 / float(torch.stack(spread).mean()))
+            head.bias.copy_(normal(head.bias.shape, 0.3))
 
 
-def load_checkpoint_model(path: str) -> AutoScaler:
+def load_checkpoint_model(path: str):
     ck = torch.load(path, map_location="cpu", weights_only=False)
-    cfg = ModelConfig.from_json_dict(ck["config"])
-    model = AutoScaler(cfg)
+    model = build(config_from_dict(ck["config"]))
     model.load_state_dict(ck["model"])
     return model.eval()
 
@@ -204,7 +275,8 @@ def main(argv=None) -> int:
     ap.add_argument("--config", help="model config JSON (FORMAT.md §1)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True, help="output prefix: writes OUT.safetensors, OUT.json, OUT.golden.safetensors")
-    ap.add_argument("--images", default=DEFAULT_IMAGES, help="directory of golden PNGs")
+    ap.add_argument("--images", default=DEFAULT_IMAGES, help="directory of golden PNGs, or one PNG, or '' for none")
+    ap.add_argument("--random-sizes", default="", help="also golden random images of these sizes, e.g. 1x1,7x5 (HxW)")
     ap.add_argument("--calibration", default=DEFAULT_CALIBRATION, help="PNGs that set random BN statistics")
     ap.add_argument("--no-golden", action="store_true")
     args = ap.parse_args(argv)
@@ -213,14 +285,14 @@ def main(argv=None) -> int:
     if args.random:
         if not args.config:
             ap.error("--random needs --config")
-        model = AutoScaler(ModelConfig.load(args.config))
+        model = build(load_config(args.config))
         random_init(model, args.seed, args.calibration)
     else:
         model = load_checkpoint_model(args.checkpoint)
     write_model(model, args.out)
     print(f"wrote {args.out}.safetensors, {args.out}.json")
     if not args.no_golden:
-        stats = write_golden(model, args.out, args.images)
+        stats = write_golden(model, args.out, args.images, parse_sizes(args.random_sizes))
         print(f"wrote {args.out}.golden.safetensors")
         for k, v in stats.items():
             print(f"  {k}: {json.dumps(v)}")
