@@ -11,32 +11,74 @@
 //! - **coverage**: predicted pixels / valid GT pixels.
 //!
 //! Disparity ground truth of a rectified pair is compared as the flow `(−d, 0)`.
+//!
+//! Matches between two views of a plane are scored against the true homography `H` instead
+//! ([`evaluate_homography`]): the error of a match `p → q` is `‖q − π(H·p)‖`, and MMA@k (mean
+//! matching accuracy) is the share of matches with error ≤ k px.
 
 use std::fmt;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::Serialize;
+use thiserror::Error;
 
 use crate::flow_io::{
     decode_disparity_png, decode_kitti_flow_png, parse_flo, parse_pfm, Disparity, Flow, FormatError,
 };
+use crate::matching::geometry::transfer;
+use crate::matching::linalg::Mat3;
+use crate::matching::{Match, StageCount};
 
 /// What went wrong in an evaluation.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct EvalError(pub String);
-
-impl fmt::Display for EvalError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for EvalError {}
-
-impl From<FormatError> for EvalError {
-    fn from(e: FormatError) -> Self {
-        EvalError(e.to_string())
-    }
+#[derive(Debug, Error)]
+pub enum EvalError {
+    /// Prediction and ground truth differ in size.
+    #[error("prediction is {predicted_width}×{predicted_height} but ground truth is {truth_width}×{truth_height}")]
+    SizeMismatch {
+        /// Prediction width.
+        predicted_width: usize,
+        /// Prediction height.
+        predicted_height: usize,
+        /// Ground-truth width.
+        truth_width: usize,
+        /// Ground-truth height.
+        truth_height: usize,
+    },
+    /// The ground truth has no valid pixel.
+    #[error("the ground truth has no valid pixel")]
+    NoValidTruth,
+    /// No prediction at a pixel with valid ground truth.
+    #[error("no prediction falls on a pixel with valid ground truth")]
+    NoPrediction,
+    /// No match to score.
+    #[error("no matches to evaluate")]
+    NoMatches,
+    /// A file could not be read.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A file with an extension the reader does not know.
+    #[error("{}: {what} must be {expected}", path.display())]
+    Extension {
+        /// The file.
+        path: PathBuf,
+        /// Which input.
+        what: &'static str,
+        /// The accepted kinds.
+        expected: &'static str,
+    },
+    /// A malformed flow or disparity file.
+    #[error("{}: {source}", path.display())]
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        source: FormatError,
+    },
 }
 
 /// Error statistics over one set of pixels.
@@ -197,20 +239,19 @@ fn nearest_valid(width: usize, height: usize, valid: &[bool]) -> Option<Vec<usiz
 /// valid ground-truth pixel.
 pub fn evaluate(predicted: &Flow, truth: &Flow) -> Result<EvalReport, EvalError> {
     if (predicted.width(), predicted.height()) != (truth.width(), truth.height()) {
-        return Err(EvalError(format!(
-            "prediction is {}×{} but ground truth is {}×{}",
-            predicted.width(),
-            predicted.height(),
-            truth.width(),
-            truth.height()
-        )));
+        return Err(EvalError::SizeMismatch {
+            predicted_width: predicted.width(),
+            predicted_height: predicted.height(),
+            truth_width: truth.width(),
+            truth_height: truth.height(),
+        });
     }
     let (width, height) = (truth.width(), truth.height());
     let pred = predicted.vectors();
     let gt = truth.vectors();
     let gt_pixels = gt.iter().filter(|v| v.is_some()).count();
     if gt_pixels == 0 {
-        return Err(EvalError("the ground truth has no valid pixel".into()));
+        return Err(EvalError::NoValidTruth);
     }
     let mut matched = Accumulator::default();
     let mut predictions_without_gt = 0;
@@ -222,9 +263,7 @@ pub fn evaluate(predicted: &Flow, truth: &Flow) -> Result<EvalReport, EvalError>
         }
     }
     if matched.pixels == 0 {
-        return Err(EvalError(
-            "no prediction falls on a pixel with valid ground truth".into(),
-        ));
+        return Err(EvalError::NoPrediction);
     }
     let valid: Vec<bool> = pred.iter().map(Option::is_some).collect();
     let nearest = nearest_valid(width, height, &valid).expect("some prediction is valid");
@@ -254,7 +293,10 @@ pub fn evaluate(predicted: &Flow, truth: &Flow) -> Result<EvalReport, EvalError>
 /// # Errors
 /// Unreadable or malformed files, unknown extensions.
 pub fn read_ground_truth(path: &Path, disparity_scale: Option<f32>) -> Result<Flow, EvalError> {
-    let bytes = std::fs::read(path).map_err(|e| EvalError(format!("{}: {e}", path.display())))?;
+    let bytes = std::fs::read(path).map_err(|source| EvalError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
     let extension = path
         .extension()
         .and_then(|e| e.to_str())
@@ -274,13 +316,17 @@ pub fn read_ground_truth(path: &Path, disparity_scale: Option<f32>) -> Result<Fl
             }
         }
         _ => {
-            return Err(EvalError(format!(
-                "{}: ground truth must be .flo, .pfm or .png",
-                path.display()
-            )))
+            return Err(EvalError::Extension {
+                path: path.to_path_buf(),
+                what: "ground truth",
+                expected: ".flo, .pfm or .png",
+            })
         }
     };
-    flow.map_err(|e| EvalError(format!("{}: {e}", path.display())))
+    flow.map_err(|source| EvalError::Format {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// Reads a dense or sparse predicted flow: `.flo` or KITTI flow `.png`.
@@ -292,13 +338,109 @@ pub fn read_predicted_flow(path: &Path) -> Result<Flow, EvalError> {
         .extension()
         .and_then(|e| e.to_str())
         .map(str::to_ascii_lowercase);
-    match extension.as_deref() {
-        Some("flo") => Ok(crate::flow_io::read_flo(path)?),
-        Some("png") => Ok(crate::flow_io::read_kitti_flow_png(path)?),
-        _ => Err(EvalError(format!(
-            "{}: predicted flow must be .flo or a KITTI .png",
-            path.display()
-        ))),
+    let flow = match extension.as_deref() {
+        Some("flo") => crate::flow_io::read_flo(path),
+        Some("png") => crate::flow_io::read_kitti_flow_png(path),
+        _ => {
+            return Err(EvalError::Extension {
+                path: path.to_path_buf(),
+                what: "predicted flow",
+                expected: ".flo or a KITTI .png",
+            })
+        }
+    };
+    flow.map_err(|source| match source {
+        FormatError::Io { path, source } => EvalError::Io { path, source },
+        source => EvalError::Format {
+            path: path.to_path_buf(),
+            source,
+        },
+    })
+}
+
+/// The thresholds of [`HomographyReport::mma`], in pixels.
+pub const MMA_THRESHOLDS: [f64; 4] = [1.0, 2.0, 3.0, 5.0];
+
+/// Matches scored against a known homography ([`evaluate_homography`]).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct HomographyReport {
+    /// Matches scored.
+    pub matches: usize,
+    /// Share (0..=1) of matches within 1, 2, 3 and 5 px of `π(H·p)`.
+    pub mma: [f64; 4],
+    /// Mean error in pixels.
+    pub mean_error: f64,
+    /// Median error in pixels.
+    pub median_error: f64,
+    /// Source points of the match run (from the JSON's stages).
+    pub source_points: Option<usize>,
+    /// Share of the source points whose match was a mutual nearest neighbour (from the JSON's
+    /// `mutual nearest` stage).
+    pub mutual_share: Option<f64>,
+}
+
+/// Scores `matches` (pixels of A → B) against the homography `h` (A → B); `stages` are the
+/// match run's counts, for the mutual share (empty for a CSV: not reported).
+///
+/// # Errors
+/// [`EvalError::NoMatches`] for an empty list.
+pub fn evaluate_homography(
+    matches: &[Match],
+    h: &Mat3,
+    stages: &[StageCount],
+) -> Result<HomographyReport, EvalError> {
+    if matches.is_empty() {
+        return Err(EvalError::NoMatches);
+    }
+    let mut errors: Vec<f64> = matches
+        .iter()
+        .map(|m| {
+            transfer(h, [f64::from(m.x), f64::from(m.y)]).map_or(f64::INFINITY, |[u, v]| {
+                (f64::from(m.x2) - u).hypot(f64::from(m.y2) - v)
+            })
+        })
+        .collect();
+    errors.sort_by(f64::total_cmp);
+    let n = errors.len() as f64;
+    let mma = MMA_THRESHOLDS.map(|t| errors.iter().filter(|&&e| e <= t).count() as f64 / n);
+    let median_error = if errors.len() % 2 == 1 {
+        errors[errors.len() / 2]
+    } else {
+        0.5 * (errors[errors.len() / 2 - 1] + errors[errors.len() / 2])
+    };
+    let stage = |name: &str| stages.iter().find(|s| s.stage == name).map(|s| s.remaining);
+    let source_points = stage("source points");
+    let mutual_share = source_points
+        .zip(stage("mutual nearest"))
+        .map(|(all, mutual)| mutual as f64 / all.max(1) as f64);
+    Ok(HomographyReport {
+        matches: matches.len(),
+        mma,
+        mean_error: errors.iter().sum::<f64>() / n,
+        median_error,
+        source_points,
+        mutual_share,
+    })
+}
+
+impl fmt::Display for HomographyReport {
+    /// The report as plain text (percentages for shares).
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "{:<24}{:>10}", "matches", self.matches)?;
+        for (t, share) in MMA_THRESHOLDS.iter().zip(&self.mma) {
+            writeln!(f, "{:<24}{:>10.2}", format!("MMA@{t} (%)"), 100.0 * share)?;
+        }
+        writeln!(f, "{:<24}{:>10.3}", "mean error (px)", self.mean_error)?;
+        writeln!(f, "{:<24}{:>10.3}", "median error (px)", self.median_error)?;
+        if let (Some(share), Some(points)) = (self.mutual_share, self.source_points) {
+            writeln!(
+                f,
+                "{:<24}{:>10.2}",
+                format!("mutual share (%) of {points}"),
+                100.0 * share
+            )?;
+        }
+        Ok(())
     }
 }
 
@@ -459,11 +601,57 @@ mod tests {
         assert_eq!(report.matched.epe, 0.5);
         assert_eq!(report.matched.within_1px, 1.0);
         let small = Flow::new_invalid(1, 1);
-        assert!(evaluate(&small, &truth).unwrap_err().0.contains("1×1"));
+        assert!(evaluate(&small, &truth)
+            .unwrap_err()
+            .to_string()
+            .contains("1×1"));
         assert!(evaluate(&Flow::new_invalid(2, 1), &truth).is_err());
         assert!(evaluate(&predicted, &Flow::new_invalid(2, 1)).is_err());
         let extra = Flow::from_vectors(2, 1, vec![Some([0.0, 0.0]); 2]).unwrap();
         let half = Flow::from_vectors(2, 1, vec![Some([0.0, 0.0]), None]).unwrap();
         assert_eq!(evaluate(&extra, &half).unwrap().predictions_without_gt, 1);
+    }
+
+    #[test]
+    fn homography_accuracy_counts_thresholds_inclusively() {
+        // H: shift by (10, −4). Errors 0, 1, 2.5, 5, 9.
+        let h = [[1.0, 0.0, 10.0], [0.0, 1.0, -4.0], [0.0, 0.0, 1.0]];
+        let m = |x: f32, dx: f32| Match {
+            x,
+            y: 3.0,
+            x2: x + 10.0 + dx,
+            y2: -1.0,
+            score: 0.0,
+        };
+        let matches = [
+            m(0.0, 0.0),
+            m(1.0, 1.0),
+            m(2.0, -2.5),
+            m(3.0, 5.0),
+            m(4.0, 9.0),
+        ];
+        let stages = [
+            StageCount {
+                stage: "source points".into(),
+                remaining: 20,
+            },
+            StageCount {
+                stage: "mutual nearest".into(),
+                remaining: 5,
+            },
+        ];
+        let report = evaluate_homography(&matches, &h, &stages).unwrap();
+        assert_eq!(report.mma, [0.4, 0.4, 0.6, 0.8]);
+        assert_eq!(report.median_error, 2.5);
+        assert_eq!(report.mean_error, 17.5 / 5.0);
+        assert_eq!(report.mutual_share, Some(0.25));
+        assert_eq!(report.source_points, Some(20));
+        let no_stages = evaluate_homography(&matches[..2], &h, &[]).unwrap();
+        assert_eq!(no_stages.mutual_share, None);
+        assert_eq!(no_stages.median_error, 0.5);
+        assert!(matches!(
+            evaluate_homography(&[], &h, &[]),
+            Err(EvalError::NoMatches)
+        ));
     }
 }

@@ -95,7 +95,7 @@ pub fn read_descriptors(path: &Path) -> Result<AnyDescriptorMap, String> {
             let data: Vec<i8> = file.into_vec().map_err(|e| fail(e.to_string()))?;
             DescriptorMap::new(w, h, c, data)
                 .map(AnyDescriptorMap::Int8)
-                .map_err(|e| fail(e.0))
+                .map_err(|e| fail(e.to_string()))
         }
         "'<f4'" => {
             let data: Vec<f32> = file.into_vec().map_err(|e| fail(e.to_string()))?;
@@ -104,7 +104,7 @@ pub fn read_descriptors(path: &Path) -> Result<AnyDescriptorMap, String> {
             }
             DescriptorMap::new(w, h, c, data)
                 .map(AnyDescriptorMap::Float)
-                .map_err(|e| fail(e.0))
+                .map_err(|e| fail(e.to_string()))
         }
         other => Err(fail(format!(
             "descriptors must be int8 (|i1) or float32 (<f4), not {other}"

@@ -236,8 +236,13 @@ fn error_cases_leave_no_output() {
             csv_s,
             "--model",
             &blob,
+            "--geometry",
+            "fundamental",
+            "--quiet",
+            "--min-score",
+            "1e12",
         ]),
-        "same size",
+        "a fundamental needs at least 8 matches, 0 survived",
     );
     assert_fails_with(
         &autoscaler(&["match", &a, &b, "-o", csv_s, "--min-score", "1e12"]),

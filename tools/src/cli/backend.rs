@@ -261,8 +261,8 @@ impl Backend {
                         autoscaler::ExtractError::Sink(e) => e,
                     },
                 )?;
-                let descriptors =
-                    DescriptorMap::new(width, height, c, descriptors).map_err(|e| CliError(e.0))?;
+                let descriptors = DescriptorMap::new(width, height, c, descriptors)
+                    .map_err(|e| CliError(e.to_string()))?;
                 Ok(Extraction {
                     descriptors: AnyDescriptorMap::Int8(descriptors),
                     attention: weights.map(|w| crate::viz::q15_to_unit(&w)),
@@ -283,7 +283,7 @@ impl Backend {
                     .map_err(|e| CliError(format!("f32 reference: {e}")))?;
                 let d = output.descriptors;
                 let descriptors = DescriptorMap::new(d.width, d.height, d.channels, d.data)
-                    .map_err(|e| CliError(e.0))?;
+                    .map_err(|e| CliError(e.to_string()))?;
                 on_tile(1, 1);
                 Ok(Extraction {
                     descriptors: AnyDescriptorMap::Float(descriptors),
