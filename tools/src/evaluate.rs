@@ -377,6 +377,26 @@ pub struct HomographyReport {
     /// Share of the source points whose match was a mutual nearest neighbour (from the JSON's
     /// `mutual nearest` stage).
     pub mutual_share: Option<f64>,
+    /// Mean distance between where the fitted homography (the JSON's `geometry`) and the true
+    /// one send the four corners of A ([`corner_error`]).
+    pub model_corner_error: Option<f64>,
+}
+
+/// Mean distance in pixels between `π(fitted·c)` and `π(truth·c)` over the four corner pixels
+/// `c` of a `width × height` image (infinite if either sends a corner to infinity).
+pub fn corner_error(fitted: &Mat3, truth: &Mat3, width: usize, height: usize) -> f64 {
+    let (w, h) = (
+        width.saturating_sub(1) as f64,
+        height.saturating_sub(1) as f64,
+    );
+    [[0.0, 0.0], [w, 0.0], [0.0, h], [w, h]]
+        .iter()
+        .map(|&c| match (transfer(fitted, c), transfer(truth, c)) {
+            (Some(a), Some(b)) => (a[0] - b[0]).hypot(a[1] - b[1]),
+            _ => f64::INFINITY,
+        })
+        .sum::<f64>()
+        / 4.0
 }
 
 /// Scores `matches` (pixels of A → B) against the homography `h` (A → B); `stages` are the
@@ -420,6 +440,7 @@ pub fn evaluate_homography(
         median_error,
         source_points,
         mutual_share,
+        model_corner_error: None,
     })
 }
 
@@ -432,6 +453,9 @@ impl fmt::Display for HomographyReport {
         }
         writeln!(f, "{:<24}{:>10.3}", "mean error (px)", self.mean_error)?;
         writeln!(f, "{:<24}{:>10.3}", "median error (px)", self.median_error)?;
+        if let Some(error) = self.model_corner_error {
+            writeln!(f, "{:<24}{:>10.3}", "model corner error (px)", error)?;
+        }
         if let (Some(share), Some(points)) = (self.mutual_share, self.source_points) {
             writeln!(
                 f,
@@ -653,5 +677,8 @@ mod tests {
             evaluate_homography(&[], &h, &[]),
             Err(EvalError::NoMatches)
         ));
+        // A model off by (3, 4) everywhere: 5 px at every corner.
+        let off = [[1.0, 0.0, 13.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        assert_eq!(corner_error(&off, &h, 10, 8), 5.0);
     }
 }

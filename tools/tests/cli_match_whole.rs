@@ -187,6 +187,17 @@ fn geometry_recovers_the_homography_and_keeps_inliers() {
         })
         .fold(0.0, f64::max);
     assert!(corner_error < 0.5, "corner error {corner_error} px");
+    let report: serde_json::Value = serde_json::from_str(&assert_ok(&autoscaler(&[
+        "eval",
+        "--matches",
+        out.to_str().unwrap(),
+        "--homography",
+        &pair.h,
+        "--json",
+    ])))
+    .unwrap();
+    let mean_corner = report["model_corner_error"].as_f64().unwrap();
+    assert!(mean_corner <= corner_error, "{report}");
 
     // Too few matches for a model: an error, and no output.
     let points = dir.path().join("p.txt");

@@ -5,9 +5,11 @@ use std::path::PathBuf;
 
 use clap::{ArgGroup, Args};
 
-use crate::evaluate::{evaluate, evaluate_homography, read_ground_truth, read_predicted_flow};
+use crate::evaluate::{
+    corner_error, evaluate, evaluate_homography, read_ground_truth, read_predicted_flow,
+};
 use crate::matching::geometry::read_homography;
-use crate::matching::{matches_to_flow, read_matches_document};
+use crate::matching::{matches_to_flow, read_matches_document, GeometryKind};
 
 use super::{print_stdout, CliError};
 
@@ -64,8 +66,14 @@ pub(crate) fn run_eval(args: &EvalArgs) -> Result<(), CliError> {
             .as_ref()
             .ok_or_else(|| CliError("--homography needs --matches".into()))?;
         let document = read_matches_document(path).map_err(|e| error(&e))?;
-        let report = evaluate_homography(&document.matches, &h, &document.stages)
+        let mut report = evaluate_homography(&document.matches, &h, &document.stages)
             .map_err(|e| CliError(format!("{}: {e}", path.display())))?;
+        if let Some(g) = &document.geometry {
+            if g.kind == GeometryKind::Homography && document.width > 0 {
+                report.model_corner_error =
+                    Some(corner_error(&g.matrix, &h, document.width, document.height));
+            }
+        }
         return print_report(&report, args.json);
     }
     let gt = args
