@@ -77,3 +77,14 @@ for path in "${paths[@]}"; do
     step "firmware on emulated Cortex-M7 and Cortex-M4 ($path toolchain)"
     AUTOSCALER_CROSS=$path tests/firmware/run.sh
 done
+
+# A format-2 model with every op kind of the graph (NUMERICS.md §11-§12), converted here by
+# convert-weights from the committed random-init float model.
+step "firmware: the format-2 graph test model (every op kind) on Cortex-M7 and Cortex-M4"
+graph_blob=tests/firmware/target/random-graph-c8.asq
+mkdir -p tests/firmware/target
+cargo build -q --release -p autoscaler-tools --bin convert-weights
+target/release/convert-weights --weights tests/data/random/random-graph-c8.safetensors \
+    --config tests/data/random/random-graph-c8.json --calibration tests/data/calibration \
+    --output "$graph_blob" >/dev/null
+AUTOSCALER_CROSS=debian AUTOSCALER_FW_MODEL=$graph_blob tests/firmware/run.sh
