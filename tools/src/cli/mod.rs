@@ -1,4 +1,4 @@
-//! The `autoscaler` command line: `extract`, `match` and `eval`.
+//! The `autoscaler` command line: `extract`, `match`, `eval` and `info`.
 //!
 //! Results go to files (written atomically) and a short summary to stdout; progress bars and
 //! warnings go to stderr (bars only when stderr is a terminal). Every failure is one line on
@@ -9,6 +9,7 @@ pub mod backend;
 pub mod embedded;
 pub mod eval;
 pub mod extract;
+pub mod info;
 pub mod input;
 pub mod matching;
 
@@ -22,6 +23,7 @@ use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use backend::Backend;
 pub use eval::EvalArgs;
 pub use extract::ExtractArgs;
+pub use info::InfoArgs;
 pub use matching::{MatchArgs, VizStyle};
 
 /// A failure of a subcommand, as the one line printed to stderr.
@@ -62,6 +64,8 @@ pub enum Command {
     Match(MatchArgs),
     /// Scores predicted matches or flow against ground truth.
     Eval(EvalArgs),
+    /// A quantized model's parameters, flash bytes, MACs per pixel and scratch.
+    Info(InfoArgs),
 }
 
 /// Which model computes descriptors.
@@ -95,6 +99,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Extract(args) => extract::run_extract(&args, &reporter),
         Command::Match(args) => matching::run_match(&args, &reporter),
         Command::Eval(args) => eval::run_eval(&args),
+        Command::Info(args) => info::run_info(&args),
     }
 }
 
