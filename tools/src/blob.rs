@@ -13,129 +13,22 @@
 
 use std::fmt;
 
+pub use autoscaler::format::{OpCode, OpRecord, OP_RECORD_LEN};
+
 use autoscaler::format::{
-    seal, FusionRecord, InputKind, LayerKind, LayerRecord, Variant, CRC_LEN, FUSION_RECORD_LEN,
-    HEADER_LEN, LAYER_RECORD_LEN, MAGIC, SOFTMAX_TABLE_LEN,
+    seal, FusionRecord, Header, InputKind, LayerKind, LayerRecord, Variant, CRC_LEN,
+    FUSION_RECORD_LEN, HEADER_LEN, LAYER_RECORD_LEN, NET_INPUT, SOFTMAX_TABLE_LEN, VERSION,
+    VERSION_1,
 };
 
-/// Byte ranges of the 64-byte header (FORMAT.md §2, §2.1).
-pub mod header {
-    use core::ops::Range;
-    /// `b"ASCALER\0"`.
-    pub const MAGIC: Range<usize> = 0..8;
-    /// u16 format version.
-    pub const VERSION: Range<usize> = 8..10;
-    /// u16 header length (64).
-    pub const HEADER_LEN: Range<usize> = 10..12;
-    /// u32 total length.
-    pub const TOTAL_LEN: Range<usize> = 12..16;
-    /// u8 variant.
-    pub const VARIANT: usize = 16;
-    /// u8 input channels.
-    pub const INPUT: usize = 17;
-    /// u16 channels C.
-    pub const CHANNELS: Range<usize> = 18..20;
-    /// u8 scale count K.
-    pub const SCALE_COUNT: usize = 20;
-    /// Version 1: feature blocks; version 2: flags (bit 0 normalise).
-    pub const BYTE_21: usize = 21;
-    /// Version 1: attention blocks; version 2: reserved.
-    pub const BYTE_22: usize = 22;
-    /// `num[k]` at 24 + k.
-    pub const SCALE_NUM: usize = 24;
-    /// `den[k]` at 32 + k.
-    pub const SCALE_DEN: usize = 32;
-    /// u16 layer count.
-    pub const LAYER_COUNT: Range<usize> = 40..42;
-    /// u16 layer record length (48).
-    pub const LAYER_RECORD_LEN: Range<usize> = 42..44;
-    /// u32 layer table offset.
-    pub const LAYER_TABLE: Range<usize> = 44..48;
-    /// u32 fusion record offset.
-    pub const FUSION: Range<usize> = 48..52;
-    /// u32 softmax table offset.
-    pub const SOFTMAX: Range<usize> = 52..56;
-    /// Version 2: u16 op count.
-    pub const OP_COUNT: Range<usize> = 56..58;
-    /// Version 2: u16 op record length (24).
-    pub const OP_RECORD_LEN: Range<usize> = 58..60;
-    /// Version 2: u32 op table offset.
-    pub const OP_TABLE: Range<usize> = 60..64;
-}
-
 /// Layer record kind 2 (FORMAT.md §2.1): depthwise 3×3.
-pub const DEPTHWISE_3X3: u8 = 2;
-
-/// Version-2 op record length (FORMAT.md §2.1).
-pub const OP_RECORD_LEN: usize = 24;
-/// Largest op count of a version-2 blob.
-pub const MAX_OPS: usize = 64;
-/// Largest conv (layer record) count of a version-2 blob.
-pub const MAX_CONV_LAYERS: usize = 32;
+pub const DEPTHWISE_3X3: u8 = LayerKind::Depthwise3x3 as u8;
+/// Largest op count of a version-2 blob (the engine's bound).
+pub const MAX_OPS: usize = autoscaler::graph::MAX_OPS;
+/// Largest conv (layer record) count of a blob (the engine's bound).
+pub const MAX_CONV_LAYERS: usize = autoscaler::format::MAX_LAYERS;
 /// The "no op" / "the net's input" reference of an op record.
-pub const NO_OP: u16 = 0xFFFF;
-
-/// Op kind codes of FORMAT.md §2.1.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u8)]
-pub enum OpCode {
-    /// k×k conv of a layer record.
-    Conv = 0,
-    /// `max(q, z)`.
-    Relu = 1,
-    /// Bilinear resampling to another op's size.
-    Upsample = 2,
-    /// Channel concatenation of two inputs.
-    Concat = 3,
-    /// Sum of two inputs.
-    Add = 4,
-}
-
-/// One 24-byte op record (FORMAT.md §2.1).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct OpRecord {
-    /// Kind.
-    pub kind: OpCode,
-    /// 0 feature, 1 attention.
-    pub attention: bool,
-    /// Conv stride (1 or 2); 1 for the other kinds.
-    pub stride: u8,
-    /// Flag bit 0 (conv).
-    pub depthwise: bool,
-    /// Flag bit 1 (add).
-    pub relu: bool,
-    /// Input a: an earlier op, or [`NO_OP`] for the net's input.
-    pub input_a: u16,
-    /// Conv: the residual op or [`NO_OP`]; concat, add: the second input; else [`NO_OP`].
-    pub input_b: u16,
-    /// Conv: layer record index; upsample: the op whose size it takes; else [`NO_OP`].
-    pub aux: u16,
-    /// Output zero point.
-    pub output_zero: i8,
-    /// Concat, add: `(M_a, M_b)`.
-    pub multipliers: [i32; 2],
-    /// Concat, add: `(n_a, n_b)`.
-    pub shifts: [u8; 2],
-}
-
-impl OpRecord {
-    /// Writes the record (reserved bytes 0).
-    pub fn encode(&self, out: &mut [u8; OP_RECORD_LEN]) {
-        *out = [0; OP_RECORD_LEN];
-        out[0] = self.kind as u8;
-        out[1] = u8::from(self.attention);
-        out[2] = self.stride;
-        out[3] = u8::from(self.depthwise) | (u8::from(self.relu) << 1);
-        out[4..6].copy_from_slice(&self.input_a.to_le_bytes());
-        out[6..8].copy_from_slice(&self.input_b.to_le_bytes());
-        out[8..10].copy_from_slice(&self.aux.to_le_bytes());
-        out[10] = self.output_zero as u8;
-        out[12..16].copy_from_slice(&self.multipliers[0].to_le_bytes());
-        out[16..20].copy_from_slice(&self.multipliers[1].to_le_bytes());
-        out[20] = self.shifts[0];
-        out[21] = self.shifts[1];
-    }
-}
+pub const NO_OP: u16 = NET_INPUT;
 
 /// One conv layer: its record (the offset fields are filled in by [`write_blob`]) and tensors.
 #[derive(Debug, Clone, PartialEq)]
@@ -359,52 +252,57 @@ pub fn write_blob(c: &BlobContents) -> Result<Vec<u8>, BlobError> {
     let off32 = |v: usize| u32::try_from(v).map_err(|_| BlobError::TooLarge);
 
     let mut blob = vec![0u8; at];
-    let (version, byte21, byte22, ops_len) = match &c.graph {
+    let (version, feature_blocks, attention_blocks, normalize, ops_len) = match &c.graph {
         BlobGraph::Blocks {
             feature_blocks,
             attention_blocks,
-        } => (1u16, *feature_blocks, *attention_blocks, 0usize),
-        BlobGraph::Ops { normalize, ops } => (2, u8::from(*normalize), 0, ops.len()),
+        } => (VERSION_1, *feature_blocks, *attention_blocks, false, 0usize),
+        BlobGraph::Ops { normalize, ops } => (VERSION, 0, 0, *normalize, ops.len()),
     };
-    let h = &mut blob[..HEADER_LEN];
-    h[header::MAGIC].copy_from_slice(&MAGIC);
-    h[header::VERSION].copy_from_slice(&version.to_le_bytes());
-    h[header::HEADER_LEN].copy_from_slice(&(HEADER_LEN as u16).to_le_bytes());
-    h[header::TOTAL_LEN].copy_from_slice(&total.to_le_bytes());
-    h[header::VARIANT] = c.variant as u8;
-    h[header::INPUT] = c.input as u8;
-    h[header::CHANNELS].copy_from_slice(&c.channels.to_le_bytes());
-    h[header::SCALE_COUNT] = c.scales.len() as u8;
-    // Version 1: feature and attention blocks; version 2: flags and a reserved 0.
-    h[header::BYTE_21] = byte21;
-    h[header::BYTE_22] = byte22;
-    for (k, &(n, d)) in c.scales.iter().enumerate() {
-        h[header::SCALE_NUM + k] = n;
-        h[header::SCALE_DEN + k] = d;
+    let mut scale_num = [0u8; 4];
+    let mut scale_den = [0u8; 4];
+    for (k, &(n, d)) in c.scales.iter().enumerate().take(4) {
+        scale_num[k] = n;
+        scale_den[k] = d;
     }
-    h[header::LAYER_COUNT].copy_from_slice(&(c.layers.len() as u16).to_le_bytes());
-    h[header::LAYER_RECORD_LEN].copy_from_slice(&(LAYER_RECORD_LEN as u16).to_le_bytes());
-    h[header::LAYER_TABLE].copy_from_slice(&off32(layer_table)?.to_le_bytes());
-    h[header::FUSION].copy_from_slice(&off32(fusion)?.to_le_bytes());
-    h[header::SOFTMAX].copy_from_slice(&off32(softmax)?.to_le_bytes());
-    if version == 2 {
-        h[header::OP_COUNT].copy_from_slice(&(ops_len as u16).to_le_bytes());
-        h[header::OP_RECORD_LEN].copy_from_slice(&(OP_RECORD_LEN as u16).to_le_bytes());
-        h[header::OP_TABLE].copy_from_slice(&off32(op_table)?.to_le_bytes());
-    }
+    let header = Header {
+        total_len: total,
+        variant: c.variant,
+        input: c.input,
+        channels: c.channels,
+        scale_count: c.scales.len() as u8,
+        feature_blocks,
+        attention_blocks,
+        scale_num,
+        scale_den,
+        layer_count: c.layers.len() as u16,
+        layer_table_offset: off32(layer_table)?,
+        fusion_offset: off32(fusion)?,
+        softmax_offset: off32(softmax)?,
+        version,
+        normalize,
+        op_count: ops_len as u16,
+        op_table_offset: if version == VERSION_1 {
+            0
+        } else {
+            off32(op_table)?
+        },
+    };
+    let mut hb = [0u8; HEADER_LEN];
+    header.encode(&mut hb);
+    blob[..HEADER_LEN].copy_from_slice(&hb);
 
     for (l, (q, &(w, b, m, s))) in c.layers.iter().zip(&offsets).enumerate() {
         let mut rec = q.record;
+        if q.depthwise {
+            rec.kind = LayerKind::Depthwise3x3;
+        }
         rec.weights_offset = off32(w)?;
         rec.bias_offset = off32(b)?;
         rec.multiplier_offset = off32(m)?;
         rec.shift_offset = off32(s)?;
         let mut rb = [0u8; LAYER_RECORD_LEN];
         rec.encode(&mut rb);
-        if q.depthwise {
-            // FORMAT.md §2.1: layer kind 2, depthwise 3×3.
-            rb[0] = DEPTHWISE_3X3;
-        }
         let r_at = layer_table + l * LAYER_RECORD_LEN;
         blob[r_at..r_at + LAYER_RECORD_LEN].copy_from_slice(&rb);
         for (dst, &v) in blob[w..w + q.weights.len()].iter_mut().zip(&q.weights) {
@@ -486,17 +384,17 @@ mod tests {
             graph: BlobGraph::Ops {
                 normalize: false,
                 ops: vec![OpRecord {
-                    kind: OpCode::Conv,
+                    code: OpCode::Conv,
                     attention: false,
                     stride: 2,
                     depthwise: true,
                     relu: false,
                     input_a: NO_OP,
                     input_b: NO_OP,
-                    aux: 0,
+                    param: 0,
                     output_zero: -128,
-                    multipliers: [0; 2],
-                    shifts: [0; 2],
+                    multiplier: [0; 2],
+                    shift: [0; 2],
                 }],
             },
             layers: vec![depthwise_layer(3)],

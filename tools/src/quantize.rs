@@ -424,17 +424,17 @@ fn op_records(
     let mut out = Vec::with_capacity(net.ops.len());
     for (i, op) in net.ops.iter().enumerate() {
         let mut rec = OpRecord {
-            kind: OpCode::Conv,
+            code: OpCode::Conv,
             attention: op.net == Net::Attention,
             stride: 1,
             depthwise: false,
             relu: false,
             input_a: idx(op.inputs[0]),
             input_b: NO_OP,
-            aux: NO_OP,
+            param: NO_OP,
             output_zero: params[i].zero,
-            multipliers: [0; 2],
-            shifts: [0; 2],
+            multiplier: [0; 2],
+            shift: [0; 2],
         };
         match op.kind {
             OpKind::Conv {
@@ -443,7 +443,7 @@ fn op_records(
                 let conv = &net.convs[layer];
                 rec.stride = conv.stride as u8;
                 rec.depthwise = conv.depthwise;
-                rec.aux = layer as u16;
+                rec.param = layer as u16;
                 rec.input_b = match residual {
                     None => NO_OP,
                     Some(Src::Op(j)) => j as u16,
@@ -455,10 +455,10 @@ fn op_records(
                     }
                 };
             }
-            OpKind::Relu => rec.kind = OpCode::Relu,
+            OpKind::Relu => rec.code = OpCode::Relu,
             OpKind::Upsample { to } => {
-                rec.kind = OpCode::Upsample;
-                rec.aux = idx(to);
+                rec.code = OpCode::Upsample;
+                rec.param = idx(to);
             }
             OpKind::Concat | OpKind::Add { .. } => {
                 if op.inputs.len() != 2 {
@@ -467,7 +467,7 @@ fn op_records(
                         &format!("a concat of {} inputs (2 per op)", op.inputs.len()),
                     ));
                 }
-                rec.kind = if matches!(op.kind, OpKind::Concat) {
+                rec.code = if matches!(op.kind, OpKind::Concat) {
                     OpCode::Concat
                 } else {
                     OpCode::Add
@@ -476,8 +476,8 @@ fn op_records(
                 rec.input_b = idx(op.inputs[1]);
                 for (k, &s) in op.inputs.iter().enumerate() {
                     let (m, n) = requantization(src_params(op.net, s), params[i]);
-                    rec.multipliers[k] = m;
-                    rec.shifts[k] = n;
+                    rec.multiplier[k] = m;
+                    rec.shift[k] = n;
                 }
             }
         }

@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 
-use autoscaler_tools::blob::{header, DEPTHWISE_3X3, NO_OP, OP_RECORD_LEN};
+use autoscaler_tools::blob::{DEPTHWISE_3X3, NO_OP, OP_RECORD_LEN};
 use autoscaler_tools::calibrate::{load_images, Clipping};
 use autoscaler_tools::convert::{convert, Conversion};
 use autoscaler_tools::model_file::{FloatModel, OpKind, Src};
@@ -75,7 +75,7 @@ fn graph_model_writes_a_version_2_blob_field_by_field() {
     let p = &conv.calibration.op_params;
 
     // Header (FORMAT.md §2.1).
-    assert_eq!(&b[header::MAGIC], b"ASCALER\0");
+    assert_eq!(&b[..8], b"ASCALER\0");
     assert_eq!(u16_at(b, 8), 2, "format version");
     assert_eq!(u16_at(b, 10), 64);
     assert_eq!(u32_at(b, 12) as usize, b.len());
