@@ -378,8 +378,14 @@ fn block<const P: usize, const NV: usize>(
     let kk = k * k;
     // Bounds for the unchecked loads below, checked once: strip words up to pixel
     // (P − 1 + k − 1) of row k − 1, group `groups − 1`; weights of NV channel blocks.
-    assert!(P + k - 1 <= strip_w && strip.len() >= k * strip_w * cin4);
-    assert!(packed.len() >= NV * kk * groups * 64);
+    // `conv_avx512` sizes both so that this always holds; were it ever violated, the block is
+    // left unwritten rather than read out of bounds or panic.
+    if !(P + k - 1 <= strip_w
+        && strip.len() >= k * strip_w * cin4
+        && packed.len() >= NV * kk * groups * 64)
+    {
+        return;
+    }
     let mut acc = [[_mm512_setzero_si512(); NV]; P];
     let sp = strip.as_ptr();
     let wp = packed.as_ptr();
@@ -425,10 +431,9 @@ fn block<const P: usize, const NV: usize>(
             // full 16-channel case uses fixed-size moves; the tail goes through an out-of-line
             // copy so LLVM cannot merge both into one variable-length memcpy call.
             if valid == 16 {
-                let dst: &mut [i8; 16] = (&mut output[base + c..base + c + 16])
-                    .try_into()
-                    .expect("a 16-element slice");
-                *dst = requantize16(sum, rq, c, dst);
+                if let Some((dst, _)) = output[base + c..].split_first_chunk_mut::<16>() {
+                    *dst = requantize16(sum, rq, c, dst);
+                }
             } else {
                 let dst = &mut output[base + c..base + c + valid];
                 let mut r = [0i8; 16];
@@ -484,9 +489,9 @@ fn store_fast<const P: usize, const NV: usize>(
         let round = (lanes(fast.round, c), lanes(fast.round, c + 8));
         let shift = (lanes(fast.shift, c), lanes(fast.shift, c + 8));
         for j in 0..n.min(P) {
-            let dst: &mut [i8; 16] = (&mut output[bases[j] + c..bases[j] + c + 16])
-                .try_into()
-                .expect("a 16-element slice");
+            let Some((dst, _)) = output[bases[j] + c..].split_first_chunk_mut::<16>() else {
+                continue;
+            };
             let s = _mm512_add_epi32(acc[j][v], offset);
             let mut y = _mm512_add_epi32(mul_round_shift!(s, mult, round, shift), z_out);
             if let Some((zero, m, r_round, r_shift)) = res {
