@@ -10,9 +10,13 @@
 #[path = "../tests/engine_common/mod.rs"]
 mod engine_common;
 
-use autoscaler::conv::{conv_region_with, ConvKernel, Frame};
+use autoscaler::conv::{conv, ConvKernel, ConvParams, Frame, MapMut};
+use autoscaler::ops::MapRef;
 use autoscaler::plan::{Interval, Rect};
-use autoscaler::{extract, DescriptorTile, ExtractConfig, ImageView, Model, PixelFormat, Plan};
+use autoscaler::{
+    extract, extract_prepared, prepared_len, DescriptorTile, ExtractConfig, ImageView, Model,
+    PixelFormat, Plan, Prepared,
+};
 use criterion::{black_box, criterion_group, criterion_main, Criterion, Throughput};
 use engine_common::{random_blob, random_image, Rng, Spec};
 use std::time::Duration;
@@ -127,16 +131,22 @@ fn conv_kernel(c: &mut Criterion) {
     for kernel in ConvKernel::available() {
         group.bench_function(format!("{w}x{h}_c{cin}_{kernel:?}"), |b| {
             b.iter(|| {
-                conv_region_with(
+                conv(
                     kernel,
-                    &layer,
-                    &input,
-                    &in_frame,
-                    &mut output,
-                    &out_frame,
+                    &ConvParams::of(&layer),
+                    &MapRef {
+                        data: &input,
+                        frame: in_frame,
+                        width: w,
+                        height: h,
+                    },
+                    &mut MapMut {
+                        data: &mut output,
+                        frame: out_frame,
+                        width: w,
+                        height: h,
+                    },
                     &map,
-                    w,
-                    h,
                 )
                 .unwrap();
                 black_box(output[0])
@@ -146,5 +156,49 @@ fn conv_kernel(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, conv_kernel, end_to_end);
+/// Extraction with the native kernel, the model unprepared (the kernel prepares each layer for
+/// every tile and scale) and prepared once (`autoscaler::prepare`), at 160×120 on tiles of
+/// 8×8, 16×16 and 32×32 and untiled.
+fn prepare_once(c: &mut Criterion) {
+    let (blob, name) = load_blob();
+    let model = Model::parse(&blob).expect("benchmark model parses");
+    let fmt = match model.input() {
+        autoscaler::InputKind::Gray => PixelFormat::Gray8,
+        autoscaler::InputKind::Rgb => PixelFormat::Rgb8,
+    };
+    let kernel = ConvKernel::detect();
+    let mut memory = vec![0i64; prepared_len(&model, kernel)];
+    eprintln!(
+        "prepare ({name}) for {kernel:?}: {} bytes of prepared memory",
+        memory.len() * 8
+    );
+    let prepared = Prepared::new(&model, kernel, &mut memory).unwrap();
+    let (w, h) = (160usize, 120usize);
+    let mut rng = Rng::new(7);
+    let pixels = random_image(w, h, fmt, &mut rng);
+    let img = ImageView::packed(&pixels, w, h, fmt).unwrap();
+    let mut group = c.benchmark_group("prepare");
+    group.sample_size(10);
+    group.warm_up_time(Duration::from_millis(1));
+    group.measurement_time(Duration::from_secs(2));
+    for (tw, th) in [(8usize, 8usize), (16, 16), (32, 32), (w, h)] {
+        let cfg = ExtractConfig::new(tw, th).with_kernel(Some(kernel));
+        let plan = Plan::new(&model, w, h, &cfg).unwrap();
+        let mut scratch = vec![0i8; plan.scratch_len()];
+        group.throughput(Throughput::Elements(plan.macs().tiled));
+        let mut sink = |t: &DescriptorTile<'_>| {
+            black_box(t.descriptors[0]);
+            Ok::<(), ()>(())
+        };
+        group.bench_function(format!("{w}x{h}_tile{tw}x{th}_unprepared"), |b| {
+            b.iter(|| extract(&model, &img, &cfg, &mut scratch, &mut sink).unwrap())
+        });
+        group.bench_function(format!("{w}x{h}_tile{tw}x{th}_prepared"), |b| {
+            b.iter(|| extract_prepared(&prepared, &img, &cfg, &mut scratch, &mut sink).unwrap())
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, conv_kernel, end_to_end, prepare_once);
 criterion_main!(benches);

@@ -1,6 +1,7 @@
 //! The fixed-point softmax over scales of the attention head's logits (NUMERICS.md §6, §11).
 
 use crate::conv::Frame;
+use crate::conv::MapMut;
 use crate::error::Error;
 use crate::numerics::{softmax_q15, MAX_SCALES};
 use crate::ops::{upsample_region, MapRef};
@@ -49,8 +50,13 @@ pub fn softmax_tile(
                     end: y + 1,
                 },
             };
-            let frame = Frame::of(&one, k);
-            upsample_region(logits, &mut px[..k], &frame, &one, width, height, zero)?;
+            let mut pixel = MapMut {
+                data: &mut px[..k],
+                frame: Frame::of(&one, k),
+                width,
+                height,
+            };
+            upsample_region(logits, &mut pixel, &one, zero)?;
             softmax_q15(&px[..k], table, &mut weights[..k]);
             for &a in &weights[..k] {
                 let [lo, hi] = a.to_le_bytes();

@@ -18,6 +18,7 @@
 use crate::error::Error;
 use crate::format::{Layer, LayerKind};
 use crate::numerics::{clamp_i8, requantize};
+use crate::ops::MapRef;
 use crate::plan::Rect;
 
 /// Compiled into every x86-64 build; used where [`Avx512Vnni::detect`] finds the features at
@@ -28,6 +29,8 @@ mod vnni;
 
 #[cfg(target_arch = "x86_64")]
 pub use vnni::Avx512Vnni;
+#[cfg(target_arch = "x86_64")]
+pub(crate) use vnni::{prepare as vnni_prepare, prepared_words as vnni_prepared_words};
 
 /// A stored rectangle of a map: pixel `(x, y)` (map coordinates) starts at element
 /// `((y − y0)·width + (x − x0))·channels`.
@@ -87,34 +90,73 @@ impl Frame {
     }
 }
 
+/// What one conv op applies — CMSIS-NN's conv, quant and activation parameters together: the
+/// layer (its record holds kernel size, channels, zero points, ReLU and residual flags; its
+/// payload the weights, biases and per-channel requantization) and the op's stride.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvParams<'l, 'a> {
+    /// The conv layer.
+    pub layer: &'l Layer<'a>,
+    /// 1 or 2 (NUMERICS.md §11).
+    pub stride: usize,
+    /// The layer in the form [`crate::prepare`] made for the kernel; [`PreparedLayer::NONE`]
+    /// makes kernels that need one derive it per call.
+    pub prepared: PreparedLayer<'l>,
+}
+
+impl<'l, 'a> ConvParams<'l, 'a> {
+    /// A stride-1 conv of `layer`, unprepared.
+    pub fn of(layer: &'l Layer<'a>) -> Self {
+        ConvParams {
+            layer,
+            stride: 1,
+            prepared: PreparedLayer::NONE,
+        }
+    }
+}
+
+/// One layer's kernel-specific constants (packed weights, folded per-channel offsets) as
+/// [`crate::prepare::Prepared`] holds them: opaque words only the kernel they were made for
+/// reads.
+#[derive(Clone, Copy, Default)]
+pub struct PreparedLayer<'p>(pub(crate) &'p [i64]);
+
+impl core::fmt::Debug for PreparedLayer<'_> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "PreparedLayer({} words)", self.0.len())
+    }
+}
+
+impl PreparedLayer<'_> {
+    /// Nothing prepared: the kernel prepares the layer itself on every call.
+    pub const NONE: PreparedLayer<'static> = PreparedLayer(&[]);
+}
+
+/// A conv's output map: the mutable twin of [`MapRef`].
+#[derive(Debug)]
+pub struct MapMut<'b> {
+    /// The stored elements.
+    pub data: &'b mut [i8],
+    /// How they are laid out.
+    pub frame: Frame,
+    /// Map width.
+    pub width: usize,
+    /// Map height.
+    pub height: usize,
+}
+
 /// Map sizes and stride of one conv call (NUMERICS.md §11): output pixel `o` of the
 /// `out_w × out_h` map reads input pixels `stride·o − (k−1)/2 + t` of the `in_w × in_h` map.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ConvDims {
-    /// Input map width.
-    pub in_w: usize,
-    /// Input map height.
-    pub in_h: usize,
-    /// Output map width, `ceil(in_w / stride)`.
-    pub out_w: usize,
-    /// Output map height, `ceil(in_h / stride)`.
-    pub out_h: usize,
-    /// 1 or 2.
-    pub stride: usize,
+struct ConvDims {
+    in_w: usize,
+    in_h: usize,
+    out_w: usize,
+    out_h: usize,
+    stride: usize,
 }
 
 impl ConvDims {
-    /// A stride-1 conv on a `w × h` map.
-    pub fn same(w: usize, h: usize) -> Self {
-        ConvDims {
-            in_w: w,
-            in_h: h,
-            out_w: w,
-            out_h: h,
-            stride: 1,
-        }
-    }
-
     /// The input rectangle the outputs `region` read, clipped to the input map.
     fn reads(&self, region: &Rect, kernel: usize) -> Rect {
         let pad = kernel / 2;
@@ -169,7 +211,7 @@ const PATCH: usize = 9 * 256;
 /// Patches are padded to a multiple of this many values (whole SIMD vectors of i16).
 const CHUNK: usize = 8;
 
-/// The inner-loop shape of [`conv_region_with`]. Both give exactly the same integers; they
+/// The inner loop of [`conv`]. Both give exactly the same integers; they
 /// differ only in what the compiler makes of them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ConvKernel {
@@ -181,7 +223,8 @@ pub enum ConvKernel {
     /// one SMLAD, and one accumulator fits Cortex-M's 13 registers without spills.
     Pairs,
     /// x86-64 AVX-512 VNNI (`vpdpbusd`, u8 × i8 in groups of 4): activations offset to u8 with
-    /// an exact per-channel correction, weights packed once per call, 8 pixels × 32 output
+    /// an exact per-channel correction, weights packed once per model by [`crate::prepare`] (or per
+    /// call without it), 8 pixels × 32 output
     /// channels of register accumulators, vectorised requantization. Only
     /// [`Avx512Vnni::detect`] makes the token, so this variant exists only on CPUs that have
     /// the features; layers beyond its budgets (3×3 with more than 64 channels in or out) and
@@ -237,133 +280,73 @@ impl ConvKernel {
     }
 }
 
-/// Computes `layer` at every pixel of `region` of a `map_w × map_h` map (NUMERICS.md §8):
-/// `y = z_out + rq(bias + Σ w·(x − z_in), M[c], n[c])`, plus `rq(r − z_res, M_res, n_res)`
-/// for a residual layer, clamped to `[z_out, 127]` with ReLU or `[−128, 127]` without.
+/// Computes the conv of `params` at every pixel of `region` of the output map (NUMERICS.md §8,
+/// §11): `y = z_out + rq(bias + Σ w·(x − z_in), M[c], n[c])`, plus `rq(r − z_res, M_res,
+/// n_res)` for a residual layer, clamped to `[z_out, 127]` with ReLU or `[−128, 127]` without.
+/// Output pixel `o` reads input pixels `stride·o − (k−1)/2 + t`; the output map must be
+/// `⌈input / stride⌉` in each direction.
 ///
 /// For a residual layer the block input `r` is read from `output` itself at the same pixel
 /// before it is overwritten: the output frame must hold the block input on `region` (in-place
 /// residual, NUMERICS.md §9; `y(p)` needs only `r(p)`).
 ///
-/// Method: up to 8 horizontally adjacent output pixels at a time are gathered into i16 im2col
-/// patches `x − z_in` (padding taps are 0, so borders need no special case); each output
-/// channel's filter is widened to i16 once per block and multiplied into all patches in one
-/// loop of i16 × i16 → i32 reductions — the `pmaddwd` / SMLAD shape (8 pixels: 5.5 GMAC/s vs
-/// 2.2 for one pixel at a time on the dev machine). Exactly the same integers as the plain
-/// formula (tests compare them). Stack: about 9 KiB (patches + widened filter).
+/// `kernel` picks the inner loop; every kernel gives the same integers (tests compare them).
+/// The portable ones gather up to 8 horizontally adjacent output pixels into i16 im2col patches
+/// `x − z_in` (padding taps are 0, so borders need no special case), widen each output
+/// channel's filter once per block and multiply it into all patches in one loop of i16 × i16 →
+/// i32 reductions — the `pmaddwd` / SMLAD shape. Stack: about 9 KiB (patches + widened
+/// filter). Depthwise layers ([`LayerKind::Depthwise3x3`]) have their own loop.
 ///
 /// # Errors
-/// [`Error::KernelShape`] if the frames' channels differ from the layer's, a buffer is shorter
-/// than its frame, `region` is not inside the map and the output frame, the input frame lacks
-/// a tap inside the map, or `k·k·C_in` exceeds the patch buffer (never for valid blobs:
-/// C_in ≤ 256). Nothing is written then.
-#[allow(clippy::too_many_arguments)]
-pub fn conv_region(
-    layer: &Layer<'_>,
-    input: &[i8],
-    in_frame: &Frame,
-    output: &mut [i8],
-    out_frame: &Frame,
-    region: &Rect,
-    map_w: usize,
-    map_h: usize,
-) -> Result<(), Error> {
-    let dims = ConvDims::same(map_w, map_h);
-    conv_map(layer, &dims, input, in_frame, output, out_frame, region)
-}
-
-/// [`conv_region`] for any conv of the graph (NUMERICS.md §11): stride 1 or 2 between maps of
-/// `dims`' sizes, and depthwise layers ([`LayerKind::Depthwise3x3`]).
-///
-/// # Errors
-/// As [`conv_region`].
-pub fn conv_map(
-    layer: &Layer<'_>,
-    dims: &ConvDims,
-    input: &[i8],
-    in_frame: &Frame,
-    output: &mut [i8],
-    out_frame: &Frame,
+/// [`Error::KernelShape`] if the maps' channels differ from the layer's, a buffer is shorter
+/// than its frame, the map sizes do not fit the stride, `region` is not inside the output map
+/// and frame, the input frame lacks a tap inside the map, or `k·k·C_in` exceeds the patch
+/// buffer (never for valid blobs: C_in ≤ 256). Nothing is written then.
+pub fn conv(
+    kernel: ConvKernel,
+    params: &ConvParams<'_, '_>,
+    input: &MapRef<'_>,
+    output: &mut MapMut<'_>,
     region: &Rect,
 ) -> Result<(), Error> {
-    conv_map_with(
-        ConvKernel::detect(),
-        layer,
-        dims,
-        input,
-        in_frame,
-        output,
-        out_frame,
-        region,
-    )
-}
-
-/// [`conv_region`] with an explicit inner-loop shape (for tests and benchmarks comparing them).
-///
-/// # Errors
-/// As [`conv_region`].
-#[allow(clippy::too_many_arguments)]
-pub fn conv_region_with(
-    kernel_shape: ConvKernel,
-    layer: &Layer<'_>,
-    input: &[i8],
-    in_frame: &Frame,
-    output: &mut [i8],
-    out_frame: &Frame,
-    region: &Rect,
-    map_w: usize,
-    map_h: usize,
-) -> Result<(), Error> {
-    let dims = ConvDims::same(map_w, map_h);
-    conv_map_with(
-        kernel_shape,
-        layer,
-        &dims,
-        input,
-        in_frame,
-        output,
-        out_frame,
-        region,
-    )
-}
-
-/// [`conv_map`] with an explicit inner-loop shape (for tests and benchmarks comparing them).
-///
-/// # Errors
-/// As [`conv_region`].
-#[allow(clippy::too_many_arguments)]
-pub fn conv_map_with(
-    kernel_shape: ConvKernel,
-    layer: &Layer<'_>,
-    dims: &ConvDims,
-    input: &[i8],
-    in_frame: &Frame,
-    output: &mut [i8],
-    out_frame: &Frame,
-    region: &Rect,
-) -> Result<(), Error> {
-    check_shapes(layer, dims, input, in_frame, output, out_frame, region)?;
+    let dims = ConvDims {
+        in_w: input.width,
+        in_h: input.height,
+        out_w: output.width,
+        out_h: output.height,
+        stride: params.stride,
+    };
+    let layer = params.layer;
+    let (in_frame, out_frame) = (&input.frame, &output.frame);
+    let (input, output) = (input.data, &mut *output.data);
+    check_shapes(layer, &dims, input, in_frame, output, out_frame, region)?;
     let rec = &layer.record;
     if rec.kind == LayerKind::Depthwise3x3 {
-        return depthwise(layer, dims, input, in_frame, output, out_frame, region);
+        return depthwise(layer, &dims, input, in_frame, output, out_frame, region);
     }
     let (map_w, map_h, stride) = (dims.in_w, dims.in_h, dims.stride);
     let cin = usize::from(rec.in_channels);
-    let (kernel, half): (usize, usize) = match rec.kind {
+    let (kernel_size, half): (usize, usize) = match rec.kind {
         LayerKind::Conv3x3 | LayerKind::Depthwise3x3 => (3, 1),
         LayerKind::Conv1x1 => (1, 0),
     };
-    let taps = kernel * kernel * cin;
+    let taps = kernel_size * kernel_size * cin;
     let padded = taps.div_ceil(CHUNK) * CHUNK;
     if taps == 0 || padded > PATCH {
         return Err(Error::KernelShape);
     }
     #[cfg(target_arch = "x86_64")]
-    let kernel_shape = match kernel_shape {
+    let kernel = match kernel {
         ConvKernel::Vnni512(token) if stride == 1 => {
-            if vnni::conv(
-                token, layer, input, in_frame, output, out_frame, region, map_w, map_h,
-            ) {
+            let maps = vnni::Maps {
+                input,
+                in_frame,
+                output: &mut *output,
+                out_frame,
+                map_w,
+                map_h,
+            };
+            if vnni::conv(token, layer, params.prepared, maps, region) {
                 return Ok(());
             }
             ConvKernel::Block8
@@ -375,7 +358,7 @@ pub fn conv_map_with(
     let mut patch = [0i16; PATCH];
     let mut wide = [0i16; PATCH];
     let ctx = Ctx {
-        kernel: kernel_shape,
+        kernel,
         layer,
         params: Params::of(layer),
         taps,
@@ -394,7 +377,7 @@ pub fn conv_map_with(
                     in_frame,
                     stride * (x + j),
                     stride * y,
-                    kernel,
+                    kernel_size,
                     half,
                     map_w,
                     map_h,

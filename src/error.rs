@@ -336,6 +336,14 @@ pub enum Error {
         /// Bytes given.
         provided: usize,
     },
+    /// The persistent memory given to [`crate::Prepared::new`] is too small
+    /// ([`crate::prepared_len`] tells the size).
+    PreparedTooSmall {
+        /// Words needed.
+        needed: usize,
+        /// Words given.
+        provided: usize,
+    },
     /// A caller's output buffer has the wrong length ([`crate::extract_into`]).
     OutputSizeMismatch {
         /// Elements needed.
@@ -385,6 +393,10 @@ impl fmt::Display for Error {
             ScratchTooSmall { needed, provided } => write!(
                 f,
                 "scratch buffer holds {provided} bytes, this run needs {needed}"
+            ),
+            PreparedTooSmall { needed, provided } => write!(
+                f,
+                "prepared-model memory holds {provided} words, the model needs {needed}"
             ),
             OutputSizeMismatch { needed, provided } => write!(
                 f,

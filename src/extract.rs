@@ -3,7 +3,7 @@
 //! and its softmax head), then fusion; the tile goes to the caller's sink.
 
 use crate::attention::{softmax_tile, weight_at};
-use crate::conv::{conv_map_with, relu_in_place, ConvDims, ConvKernel, Frame};
+use crate::conv::{conv, relu_in_place, ConvKernel, ConvParams, Frame, MapMut, PreparedLayer};
 use crate::error::{Error, ExtractError};
 use crate::format::{Model, Variant};
 use crate::fuse::{fuse_tile, ScaleFeatures};
@@ -13,6 +13,7 @@ use crate::numerics::normalize_descriptor;
 use crate::numerics::MAX_SCALES;
 use crate::ops::{add_region, concat_region, upsample_region, MapRef};
 use crate::plan::{ExtractConfig, Plan, Rect};
+use crate::prepare::Prepared;
 
 /// One finished tile of the descriptor map.
 ///
@@ -148,6 +149,18 @@ pub fn extract<S: DescriptorSink>(
     scratch: &mut [i8],
     sink: &mut S,
 ) -> Result<(), ExtractError<S::Error>> {
+    extract_with(model, None, image, config, scratch, sink)
+}
+
+/// [`extract`], with the layers' prepared forms and kernel when `prepared` is given.
+pub(crate) fn extract_with<S: DescriptorSink>(
+    model: &Model<'_>,
+    prepared: Option<&Prepared<'_, '_>>,
+    image: &ImageView<'_>,
+    config: &ExtractConfig,
+    scratch: &mut [i8],
+    sink: &mut S,
+) -> Result<(), ExtractError<S::Error>> {
     if !image.format().matches(model.input()) {
         return Err(Error::InputMismatch {
             model_channels: model.input().channels(),
@@ -182,7 +195,10 @@ pub fn extract<S: DescriptorSink>(
     let c = geo.channels;
     let table = model.softmax_table();
     let (width, height) = (image.width(), image.height());
-    let kernel = config.kernel.unwrap_or_else(ConvKernel::detect);
+    let kernel = match prepared {
+        Some(p) => p.kernel(),
+        None => config.kernel.unwrap_or_else(ConvKernel::detect),
+    };
 
     for row in 0..plan.tiles_y() {
         for col in 0..plan.tiles_x() {
@@ -236,26 +252,22 @@ pub fn extract<S: DescriptorSink>(
                         },
                     };
                     let zero_of = |j: usize| graph.ops()[j].zero;
+                    let mut output = MapMut {
+                        data: &mut *dst,
+                        frame: out_frame,
+                        width: out_w,
+                        height: out_h,
+                    };
                     let done = match op.kind {
                         OpKind::Conv { layer, stride, .. } => {
+                            let prepared = prepared.map_or(PreparedLayer::NONE, |p| p.layer(layer));
                             let layer = model.layer(layer).ok_or(Error::KernelShape)?;
-                            let dims = ConvDims {
-                                in_w: input.width,
-                                in_h: input.height,
-                                out_w,
-                                out_h,
+                            let params = ConvParams {
+                                layer: &layer,
                                 stride,
+                                prepared,
                             };
-                            conv_map_with(
-                                kernel,
-                                &layer,
-                                &dims,
-                                input.data,
-                                &input.frame,
-                                dst,
-                                &out_frame,
-                                &region,
-                            )
+                            conv(kernel, &params, &input, &mut output, &region)
                         }
                         OpKind::Relu => {
                             let in_place =
@@ -263,24 +275,25 @@ pub fn extract<S: DescriptorSink>(
                             let copied = if in_place {
                                 Ok(())
                             } else {
-                                copy_region(input.data, &input.frame, dst, &out_frame, &region)
+                                copy_region(
+                                    input.data,
+                                    &input.frame,
+                                    output.data,
+                                    &out_frame,
+                                    &region,
+                                )
                             };
-                            copied.and_then(|()| relu_in_place(dst, &out_frame, &region, op.zero))
+                            copied.and_then(|()| {
+                                relu_in_place(output.data, &out_frame, &region, op.zero)
+                            })
                         }
                         OpKind::Upsample { .. } => {
-                            upsample_region(&input, dst, &out_frame, &region, out_w, out_h, op.zero)
+                            upsample_region(&input, &mut output, &region, op.zero)
                         }
                         OpKind::Concat { second, requant } => {
                             let zeros = (input_zero(graph, op), zero_of(second), op.zero);
-                            concat_region(
-                                &input,
-                                &map(second),
-                                requant,
-                                zeros,
-                                dst,
-                                &out_frame,
-                                &region,
-                            )
+                            let b = map(second);
+                            concat_region(&input, &b, requant, zeros, &mut output, &region)
                         }
                         OpKind::Add {
                             second,
@@ -288,16 +301,8 @@ pub fn extract<S: DescriptorSink>(
                             relu,
                         } => {
                             let zeros = (input_zero(graph, op), zero_of(second), op.zero);
-                            add_region(
-                                &input,
-                                &map(second),
-                                requant,
-                                zeros,
-                                relu,
-                                dst,
-                                &out_frame,
-                                &region,
-                            )
+                            let b = map(second);
+                            add_region(&input, &b, requant, zeros, relu, &mut output, &region)
                         }
                     };
                     slots[op.slot] = dst;

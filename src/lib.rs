@@ -73,13 +73,21 @@
 //!
 //! Once the image exceeds the tile plus its halo, scratch stops growing. The halo is deep: 20
 //! 3×3 layers at factor 1 (feature + attention net), 11 at the other factors. Besides scratch,
-//! a run uses about 10 KiB of stack (the conv kernel's im2col patches; about 64 KiB in builds with
-//! the AVX-512 VNNI kernel, which packs a layer's weights on the stack).
+//! a run uses about 10 KiB of stack (the conv kernel's im2col patches; about 64 KiB where the
+//! AVX-512 VNNI kernel runs on an unprepared model, packing each layer's weights on the stack).
+//!
+//! # Prepare once, extract many
+//! [`Prepared::new`] computes the form of each conv layer that one kernel wants into persistent
+//! memory the caller provides ([`prepared_len`] words), and [`extract_prepared`] uses it for
+//! every tile and call: the same bytes as [`extract()`]. Only the AVX-512 VNNI kernel prepares
+//! anything (packed weights, folded offsets: 198 KiB for the shipped x4); the portable kernels
+//! read the blob as it is, so firmware needs no preparation.
 //!
 //! # Modules, in pipeline order
 //! [`format`] (blob and parser; format 1 fixes the layout by block counts, format 2 stores an
 //! op table) → [`graph`] (the network as an op list, the spine every later stage walks) →
-//! [`image`] → [`plan`] (tiling, scratch, MACs: the graph walked backwards) → [`pyramid`] →
+//! [`prepare`] (per-kernel layer forms, once per model) → [`image`] → [`plan`] (tiling,
+//! scratch, MACs: the graph walked backwards) → [`pyramid`] →
 //! [`conv`] (3×3, 1×1, depthwise, stride 1 or 2) and [`ops`] (upsample, concat, add) →
 //! [`attention`] (softmax over the head's logits) → [`fuse`] (and §12's normalisation) →
 //! [`mod@extract`] (driver: the graph walked forwards); [`numerics`] holds every integer rule;
@@ -102,6 +110,7 @@ pub mod image;
 pub mod numerics;
 pub mod ops;
 pub mod plan;
+pub mod prepare;
 pub mod pyramid;
 
 pub use error::{Error, ExtractError, FormatError, FormatErrorKind, Section};
@@ -112,6 +121,7 @@ pub use format::{
 };
 pub use image::{ImageView, PixelFormat, MAX_DIMENSION};
 pub use plan::{scratch_len, ExtractConfig, Macs, Plan, ScratchLayout};
+pub use prepare::{extract_prepared, prepared_len, Prepared};
 
 impl From<FormatError> for Error {
     fn from(e: FormatError) -> Self {

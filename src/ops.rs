@@ -4,7 +4,7 @@
 //! Like the conv kernels they compute exactly the region asked for, read only taps inside the
 //! input frames and return [`Error::KernelShape`] rather than touch anything outside a buffer.
 
-use crate::conv::Frame;
+use crate::conv::{Frame, MapMut};
 use crate::error::Error;
 use crate::graph::Requant;
 use crate::numerics::{clamp_i8, requantize};
@@ -56,16 +56,14 @@ fn bilinear(v: [i8; 4], lx: u32, ly: u32, z: i8) -> i8 {
 /// # Errors
 /// [`Error::KernelShape`] if a tap lies outside the input frame, `region` outside the output
 /// map or frame, channels differ, or a buffer is short.
-#[allow(clippy::too_many_arguments)]
 pub fn upsample_region(
     input: &MapRef<'_>,
-    output: &mut [i8],
-    out_frame: &Frame,
+    output: &mut MapMut<'_>,
     region: &Rect,
-    out_w: usize,
-    out_h: usize,
     zero: i8,
 ) -> Result<(), Error> {
+    let (out_frame, out_w, out_h) = (&output.frame, output.width, output.height);
+    let output = &mut *output.data;
     let c = out_frame.channels;
     if region.area() == 0 {
         return Ok(());
@@ -144,10 +142,11 @@ pub fn concat_region(
     b: &MapRef<'_>,
     requant: [Requant; 2],
     zeros: (i8, i8, i8),
-    output: &mut [i8],
-    out_frame: &Frame,
+    output: &mut MapMut<'_>,
     region: &Rect,
 ) -> Result<(), Error> {
+    let out_frame = &output.frame;
+    let output = &mut *output.data;
     let (ca, cb) = (a.frame.channels, b.frame.channels);
     if out_frame.channels != ca + cb
         || !a.holds(region)
@@ -180,17 +179,17 @@ pub fn concat_region(
 ///
 /// # Errors
 /// [`Error::KernelShape`] if a frame lacks `region` or the channels differ.
-#[allow(clippy::too_many_arguments)]
 pub fn add_region(
     a: &MapRef<'_>,
     b: &MapRef<'_>,
     requant: [Requant; 2],
     zeros: (i8, i8, i8),
     relu: bool,
-    output: &mut [i8],
-    out_frame: &Frame,
+    output: &mut MapMut<'_>,
     region: &Rect,
 ) -> Result<(), Error> {
+    let out_frame = &output.frame;
+    let output = &mut *output.data;
     let c = out_frame.channels;
     if a.frame.channels != c
         || b.frame.channels != c

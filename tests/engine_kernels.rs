@@ -4,12 +4,14 @@
 mod engine_common;
 
 use autoscaler::attention::softmax_tile;
-use autoscaler::conv::{conv_region, relu_in_place, Frame};
+use autoscaler::conv::{conv, relu_in_place, ConvKernel, ConvParams, Frame, MapMut, PreparedLayer};
 use autoscaler::numerics::softmax_q15;
 use autoscaler::ops::MapRef;
 use autoscaler::plan::{Interval, Rect};
 use autoscaler::pyramid::pyramid_region;
-use autoscaler::{Error, ImageView, LayerRole, Model, PixelFormat, Variant};
+use autoscaler::{
+    prepared_len, Error, ImageView, LayerRole, Model, PixelFormat, Prepared, Variant,
+};
 use engine_common::{random_blob, random_image, ref_conv, ref_pyramid, Rng, Spec};
 
 fn rand_rect(rng: &mut Rng, w: usize, h: usize) -> Rect {
@@ -76,15 +78,22 @@ fn conv_region_matches_plain_conv_on_random_shapes() {
             let in_data = crop(&input, w, &in_frame);
             let mut out_data = crop(&resid, w, &out_frame);
             let before = out_data.clone();
-            conv_region(
-                &layer,
-                &in_data,
-                &in_frame,
-                &mut out_data,
-                &out_frame,
+            conv(
+                ConvKernel::detect(),
+                &ConvParams::of(&layer),
+                &MapRef {
+                    data: &in_data,
+                    frame: in_frame,
+                    width: w,
+                    height: h,
+                },
+                &mut MapMut {
+                    data: &mut out_data,
+                    frame: out_frame,
+                    width: w,
+                    height: h,
+                },
                 &region,
-                w,
-                h,
             )
             .unwrap();
             for y in out_rect.y.start..out_rect.y.end {
@@ -116,7 +125,23 @@ fn conv_region_matches_plain_conv_on_random_shapes() {
                 let f = Frame::of(&short, cin);
                 let d = crop(&input, w, &f);
                 assert_eq!(
-                    conv_region(&layer, &d, &f, &mut out_data, &out_frame, &region, w, h),
+                    conv(
+                        ConvKernel::detect(),
+                        &ConvParams::of(&layer),
+                        &MapRef {
+                            data: &d,
+                            frame: f,
+                            width: w,
+                            height: h
+                        },
+                        &mut MapMut {
+                            data: &mut out_data,
+                            frame: out_frame,
+                            width: w,
+                            height: h
+                        },
+                        &region,
+                    ),
                     Err(Error::KernelShape)
                 );
             }
@@ -184,15 +209,22 @@ fn head_conv_then_softmax_matches_plain_head_and_softmax() {
         let mut out = vec![0i8; tile.area() * 2 * k];
         let logits_frame = Frame::of(&tile, k);
         let mut logits_buf = vec![0i8; logits_frame.len().unwrap()];
-        conv_region(
-            &head,
-            &data,
-            &frame,
-            &mut logits_buf,
-            &logits_frame,
+        conv(
+            ConvKernel::detect(),
+            &ConvParams::of(&head),
+            &MapRef {
+                data: &data,
+                frame,
+                width: w,
+                height: h,
+            },
+            &mut MapMut {
+                data: &mut logits_buf,
+                frame: logits_frame,
+                width: w,
+                height: h,
+            },
             &tile,
-            w,
-            h,
         )
         .unwrap();
         let map = MapRef {
@@ -294,7 +326,24 @@ fn conv_region_wide_channels_use_smaller_pixel_blocks() {
         };
         let frame = Frame::of(&map, n);
         let mut out = vec![0i8; w * h * n];
-        conv_region(&layer, &input, &frame, &mut out, &frame, &map, w, h).unwrap();
+        conv(
+            ConvKernel::detect(),
+            &ConvParams::of(&layer),
+            &MapRef {
+                data: &input,
+                frame,
+                width: w,
+                height: h,
+            },
+            &mut MapMut {
+                data: &mut out,
+                frame,
+                width: w,
+                height: h,
+            },
+            &map,
+        )
+        .unwrap();
         assert_eq!(out, want, "C = {c}");
     }
 }
@@ -302,7 +351,6 @@ fn conv_region_wide_channels_use_smaller_pixel_blocks() {
 #[test]
 fn every_kernel_shape_gives_identical_results() {
     // ConvKernel::available() includes the AVX-512 VNNI kernel on CPUs that have it.
-    use autoscaler::conv::{conv_region_with, ConvKernel};
     let mut rng = Rng::new(16);
     for case in 0..40 {
         let c = 1 + rng.below(40) as u16;
@@ -329,20 +377,31 @@ fn every_kernel_shape_gives_identical_results() {
                 y: Interval { start: 0, end: h },
             };
             for kernel in ConvKernel::available() {
-                let mut out = resid.clone();
-                conv_region_with(
-                    kernel,
-                    &layer,
-                    &input,
-                    &Frame::of(&map, cin),
-                    &mut out,
-                    &Frame::of(&map, cout),
-                    &map,
-                    w,
-                    h,
-                )
-                .unwrap();
-                assert_eq!(out, want, "case {case} layer {index} {kernel:?}");
+                // Unprepared, and with the layer's form from `Prepared` (VNNI packs weights).
+                let mut memory = vec![0i64; prepared_len(&model, kernel)];
+                let prepared = Prepared::new(&model, kernel, &mut memory).unwrap();
+                for form in [PreparedLayer::NONE, prepared.layer(index)] {
+                    let mut out = resid.clone();
+                    let params = ConvParams {
+                        layer: &layer,
+                        stride: 1,
+                        prepared: form,
+                    };
+                    let input = MapRef {
+                        data: &input,
+                        frame: Frame::of(&map, cin),
+                        width: w,
+                        height: h,
+                    };
+                    let mut output = MapMut {
+                        data: &mut out,
+                        frame: Frame::of(&map, cout),
+                        width: w,
+                        height: h,
+                    };
+                    conv(kernel, &params, &input, &mut output, &map).unwrap();
+                    assert_eq!(out, want, "case {case} layer {index} {kernel:?} {form:?}");
+                }
             }
         }
     }

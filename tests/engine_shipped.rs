@@ -8,9 +8,14 @@ mod engine_common;
 
 use std::path::{Path, PathBuf};
 
+use autoscaler::conv::ConvKernel;
 use autoscaler::digest::digest_map;
+use autoscaler::digest::DigestSink;
 use autoscaler::numerics::luma;
-use autoscaler::{ExtractConfig, ImageView, InputKind, Model, PixelFormat};
+use autoscaler::{
+    extract_prepared, prepared_len, scratch_len, ExtractConfig, ImageView, InputKind, Model,
+    PixelFormat, Prepared,
+};
 use engine_common::run_engine;
 
 fn root() -> &'static Path {
@@ -27,7 +32,7 @@ fn shipped_blobs() -> Vec<PathBuf> {
     blobs
 }
 
-fn digest(model: &Model, image: &Path, tile: usize) -> u64 {
+fn view_of(model: &Model, image: &Path) -> (Vec<u8>, usize, usize, PixelFormat) {
     let rgb = image::open(image).expect("test image").to_rgb8();
     let (w, h) = (rgb.width() as usize, rgb.height() as usize);
     let pixels: Vec<u8> = match model.input() {
@@ -38,6 +43,11 @@ fn digest(model: &Model, image: &Path, tile: usize) -> u64 {
         InputKind::Rgb => PixelFormat::Rgb8,
         InputKind::Gray => PixelFormat::Gray8,
     };
+    (pixels, w, h, format)
+}
+
+fn digest(model: &Model, image: &Path, tile: usize) -> u64 {
+    let (pixels, w, h, format) = view_of(model, image);
     let view = ImageView::packed(&pixels, w, h, format).unwrap();
     let config = if tile == 0 {
         ExtractConfig::untiled()
@@ -86,5 +96,39 @@ fn shipped_blobs_reproduce_their_pinned_digests() {
             checked += 1;
         }
         assert!(checked >= 2, "{}: no digests pinned", pins_path.display());
+    }
+}
+
+/// Every kernel this CPU runs, with the model prepared once for it (`autoscaler::prepare`):
+/// the pinned bytes on 16×16 tiles, where an unprepared VNNI kernel would pack each layer for
+/// every tile and scale.
+#[test]
+fn prepared_models_reproduce_the_pinned_digests_with_every_kernel() {
+    let image = "tests/data/images/astronaut.png";
+    for blob_path in shipped_blobs() {
+        let blob = std::fs::read(&blob_path).unwrap();
+        let model = Model::parse(&blob).unwrap();
+        let pins = std::fs::read_to_string(blob_path.with_extension("digests")).unwrap();
+        let expected = pins
+            .lines()
+            .find_map(|l| l.strip_prefix(&format!("{image} 16 ")))
+            .map(|d| u64::from_str_radix(d.trim(), 16).unwrap())
+            .expect("a 16x16 pin for astronaut.png");
+        let (pixels, w, h, format) = view_of(&model, &root().join(image));
+        let view = ImageView::packed(&pixels, w, h, format).unwrap();
+        let config = ExtractConfig::new(16, 16);
+        let mut scratch = vec![0i8; scratch_len(&model, w, h, &config).unwrap()];
+        for kernel in ConvKernel::available() {
+            let mut memory = vec![0i64; prepared_len(&model, kernel)];
+            let prepared = Prepared::new(&model, kernel, &mut memory).unwrap();
+            let mut sink = DigestSink::new(w);
+            extract_prepared(&prepared, &view, &config, &mut scratch, &mut sink).unwrap();
+            assert_eq!(
+                sink.value(),
+                expected,
+                "{} prepared for {kernel:?}",
+                blob_path.display()
+            );
+        }
     }
 }

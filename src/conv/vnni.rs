@@ -24,7 +24,7 @@ use core::arch::x86_64::*;
 use crate::format::{Layer, LayerKind};
 use crate::plan::Rect;
 
-use super::{Frame, Params};
+use super::{Frame, Params, PreparedLayer};
 
 /// Packed-weight budget in bytes (`k²·⌈C_in/4⌉·4·⌈C_out/16⌉·16`): every 3×3 layer up to
 /// C_in = C_out = 64. Wider layers use the portable kernel.
@@ -78,85 +78,154 @@ unsafe fn xcr0() -> u64 {
     _xgetbv(0)
 }
 
-/// Runs the conv of [`super::conv_region_with`] (shapes already checked by the caller) and
-/// returns `true`, or returns `false` without writing anything when the layer is outside this
-/// kernel's budgets (more than 64 input channels for 3×3, a shift outside `[1, 62]`): the
-/// caller then uses the portable kernel.
-#[allow(clippy::too_many_arguments)]
+/// The maps of one call (shapes already checked by [`super::conv`]).
+pub(super) struct Maps<'a, 'b> {
+    pub(super) input: &'a [i8],
+    pub(super) in_frame: &'a Frame,
+    pub(super) output: &'b mut [i8],
+    pub(super) out_frame: &'a Frame,
+    pub(super) map_w: usize,
+    pub(super) map_h: usize,
+}
+
+/// Runs a stride-1 conv and returns `true`, or returns `false` without writing anything when
+/// the layer is outside this kernel's budgets (more than 64 input channels for 3×3, a shift
+/// outside `[1, 62]`): the caller then uses the portable kernel. `prepared` is the layer's
+/// [`prepare`]d form, or empty: then the layer is prepared on the stack for this call.
 pub(super) fn conv(
     token: Avx512Vnni,
     layer: &Layer<'_>,
-    input: &[i8],
-    in_frame: &Frame,
-    output: &mut [i8],
-    out_frame: &Frame,
+    prepared: PreparedLayer<'_>,
+    maps: Maps<'_, '_>,
     region: &Rect,
-    map_w: usize,
-    map_h: usize,
 ) -> bool {
     let _ = token;
+    let Some(words) = prepared_words(layer) else {
+        return false;
+    };
+    let mut stack = [0i64; WORDS_MAX];
+    let form = if prepared.0.len() == words {
+        prepared.0
+    } else {
+        if !prepare(layer, &mut stack[..words]) {
+            return false;
+        }
+        &stack[..words]
+    };
     // SAFETY: the token exists only where `detect` found every feature `conv_avx512` enables.
-    unsafe {
-        conv_avx512(
-            layer, input, in_frame, output, out_frame, region, map_w, map_h,
-        )
+    unsafe { conv_avx512(layer, form, maps, region) }
+}
+
+/// Words of [`prepare`]d form per layer, `None` when the layer is outside this kernel's budgets
+/// (it then runs the portable kernel and needs no preparation).
+pub(crate) fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+    let g = Shape::of(layer)?;
+    let params = Params::of(layer);
+    let rec = &layer.record;
+    let shifts_ok = (0..g.cout).all(|o| (1..=62).contains(&params.shift(o)))
+        && (!rec.residual || (1..=62).contains(&rec.residual_shift));
+    shifts_ok.then(|| CONSTANT_ROWS * g.cout16 + 1 + g.packed_len().div_ceil(8))
+}
+
+/// Channel and tap counts of a layer, `None` outside the budgets.
+struct Shape {
+    k: usize,
+    cin: usize,
+    cout: usize,
+    cin4: usize,
+    cout16: usize,
+}
+
+impl Shape {
+    fn of(layer: &Layer<'_>) -> Option<Shape> {
+        let rec = &layer.record;
+        let k = match rec.kind {
+            LayerKind::Conv3x3 => 3usize,
+            LayerKind::Conv1x1 => 1,
+            LayerKind::Depthwise3x3 => return None,
+        };
+        let cin = usize::from(rec.in_channels);
+        let cout = usize::from(rec.out_channels);
+        let cin4 = cin.div_ceil(4) * 4;
+        let cout16 = cout.div_ceil(16) * 16;
+        let ok = cin > 0
+            && cout > 0
+            && cout <= COUT_MAX
+            && k * k * cin4 * cout16 <= PACK_MAX
+            && k * (BLOCK + k - 1) * cin4 <= STRIP_MAX;
+        ok.then_some(Shape {
+            k,
+            cin,
+            cout,
+            cin4,
+            cout16,
+        })
+    }
+    fn packed_len(&self) -> usize {
+        self.k * self.k * self.cin4 * self.cout16
     }
 }
 
-#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn conv_avx512(
-    layer: &Layer<'_>,
-    input: &[i8],
-    in_frame: &Frame,
-    output: &mut [i8],
-    out_frame: &Frame,
-    region: &Rect,
-    map_w: usize,
-    map_h: usize,
-) -> bool {
-    let rec = &layer.record;
-    let (k, half) = match rec.kind {
-        LayerKind::Conv3x3 | LayerKind::Depthwise3x3 => (3usize, 1usize),
-        LayerKind::Conv1x1 => (1, 0),
-    };
-    let cin = usize::from(rec.in_channels);
-    let cout = usize::from(rec.out_channels);
-    let cin4 = cin.div_ceil(4) * 4;
-    let cout16 = cout.div_ceil(16) * 16;
-    let kk = k * k;
-    if cin == 0
-        || cout == 0
-        || cout > COUT_MAX
-        || kk * cin4 * cout16 > PACK_MAX
-        || k * (BLOCK + k - 1) * cin4 > STRIP_MAX
-    {
-        return false;
-    }
-    let params = Params::of(layer);
-    if (0..cout).any(|o| !(1..=62).contains(&params.shift(o)))
-        || (rec.residual && !(1..=62).contains(&rec.residual_shift))
-    {
-        return false;
-    }
+/// Rows of `cout16` words of per-channel constants ahead of the flag word and the packed
+/// weights: offset, mult, round, shift (general requantization, i64), fast round and shift
+/// (i64, vpmuldq lane order), fast offset and mult (i32, one row of words for both).
+const CONSTANT_ROWS: usize = 7;
+/// Largest prepared form, the stack buffer of an unprepared call.
+const WORDS_MAX: usize = CONSTANT_ROWS * COUT_MAX + 1 + PACK_MAX / 8;
 
-    // Weights once per call into [co/16][tap][ci/4][co%16][ci%4], zero where co ≥ C_out or
-    // ci ≥ C_in; the per-channel constant folds the bias and the zero-point correction.
-    let groups = cin4 / 4;
+fn as_i32(w: &[i64]) -> &[i32] {
+    // SAFETY: i32 has a smaller alignment than i64 and every bit pattern is valid; the view
+    // covers exactly the same bytes and borrows them for as long as `w`.
+    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i32>(), w.len() * 2) }
+}
+
+fn as_i32_mut(w: &mut [i64]) -> &mut [i32] {
+    // SAFETY: as `as_i32`, with the unique borrow carried over.
+    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i32>(), w.len() * 2) }
+}
+
+fn as_i8(w: &[i64]) -> &[i8] {
+    // SAFETY: as `as_i32`.
+    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i8>(), w.len() * 8) }
+}
+
+fn as_i8_mut(w: &mut [i64]) -> &mut [i8] {
+    // SAFETY: as `as_i32_mut`.
+    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i8>(), w.len() * 8) }
+}
+
+/// Writes the layer's form for this kernel into `words` (exactly [`prepared_words`] long):
+/// weights packed into `[co/16][tap][ci/4][co%16][ci%4]`, zero where co ≥ C_out or ci ≥ C_in,
+/// and the per-channel constants, which fold the bias and the zero-point correction. Returns
+/// `false`, writing nothing meaningful, for a layer outside the budgets.
+pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
+    let (Some(g), Some(n_words)) = (Shape::of(layer), prepared_words(layer)) else {
+        return false;
+    };
+    if words.len() != n_words {
+        return false;
+    }
+    words.fill(0);
+    let rec = &layer.record;
+    let params = Params::of(layer);
+    let n16 = g.cout16;
+    let kk = g.k * g.k;
+    let groups = g.cin4 / 4;
     let z_in = i32::from(rec.input_zero);
     let weights = layer.weight_bytes();
-    let taps = kk * cin;
-    let mut packed = [0i8; PACK_MAX];
-    let mut offset = [0i64; COUT_MAX];
-    let mut mult = [0i64; COUT_MAX];
-    let mut round = [0i64; COUT_MAX];
-    let mut shift = [0i64; COUT_MAX];
+    let taps = kk * g.cin;
+    let (constants, rest) = words.split_at_mut(CONSTANT_ROWS * n16);
+    let (flag, packed) = rest.split_at_mut(1);
+    let packed = as_i8_mut(packed);
+    let (offset, constants) = constants.split_at_mut(n16);
+    let (mult, constants) = constants.split_at_mut(n16);
+    let (round, constants) = constants.split_at_mut(n16);
+    let (shift, constants) = constants.split_at_mut(n16);
     // The fast requantization (i32 lanes, no intermediate clamps) where bounds prove that no
     // saturation can happen; see `Fast`.
-    let mut fast_offset = [0i32; COUT_MAX];
-    let mut fast_mult = [0i32; COUT_MAX];
-    let mut fast_round = [0i64; COUT_MAX];
-    let mut fast_shift = [0i64; COUT_MAX];
+    let (fast_round, constants) = constants.split_at_mut(n16);
+    let (fast_shift, fast32) = constants.split_at_mut(n16);
+    let (fast_offset, fast_mult) = as_i32_mut(fast32).split_at_mut(n16);
     let residual_bound = if rec.residual {
         // |rq(r − z_res)| for |r − z_res| ≤ 255, plus 1 for the floor of negative values.
         ((255 * i128::from(rec.residual_multiplier).abs() + (1i128 << (rec.residual_shift - 1)))
@@ -166,19 +235,19 @@ unsafe fn conv_avx512(
         0
     };
     let mut fast_ok = true;
-    for (o, w) in weights.chunks_exact(taps).take(cout).enumerate() {
+    for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
         let (cb, lane) = (o / 16, o % 16);
         let mut sum = 0i32;
         let mut sum_abs = 0i64;
-        for (t, src) in w.chunks_exact(cin).enumerate() {
+        for (t, src) in w.chunks_exact(g.cin).enumerate() {
             sum += src.iter().map(|&b| i32::from(b as i8)).sum::<i32>();
             sum_abs += src
                 .iter()
                 .map(|&b| i64::from((b as i8).unsigned_abs()))
                 .sum::<i64>();
             // Four input channels at a time: one word per (tap, group, channel).
-            for (g, quad) in src.chunks(4).enumerate() {
-                let at = ((cb * kk + t) * groups + g) * 64 + lane * 4;
+            for (q, quad) in src.chunks(4).enumerate() {
+                let at = ((cb * kk + t) * groups + q) * 64 + lane * 4;
                 for (d, &b) in packed[at..at + quad.len()].iter_mut().zip(quad) {
                     *d = b as i8;
                 }
@@ -209,12 +278,43 @@ unsafe fn conv_avx512(
         fast_round[at] = 1i64 << (n - 1);
         fast_shift[at] = i64::from(n);
     }
+    flag[0] = i64::from(fast_ok);
+    true
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+    let Some(g) = Shape::of(layer) else {
+        return false;
+    };
+    let rec = &layer.record;
+    let Maps {
+        input,
+        in_frame,
+        output,
+        out_frame,
+        map_w,
+        map_h,
+    } = maps;
+    let (k, half) = (g.k, g.k / 2);
+    let (cin, cout, cin4, cout16) = (g.cin, g.cout, g.cin4, g.cout16);
+    let kk = k * k;
+    let groups = cin4 / 4;
+    let z_in = i32::from(rec.input_zero);
+    let n16 = cout16;
+    let row = |r: usize| form.get(r * n16..(r + 1) * n16).unwrap_or(&[]);
+    let fast32 = as_i32(row(6));
+    let fast_ok = form.get(CONSTANT_ROWS * n16).copied() == Some(1);
+    let packed = as_i8(form.get(CONSTANT_ROWS * n16 + 1..).unwrap_or(&[]));
+    if packed.len() < kk * groups * cout16 * 4 || fast32.len() < 2 * n16 {
+        return false;
+    }
     let packed = &packed[..kk * groups * cout16 * 4];
     let requant = Requant {
-        offset: &offset[..cout16.min(COUT_MAX)],
-        mult: &mult[..cout16.min(COUT_MAX)],
-        round: &round[..cout16.min(COUT_MAX)],
-        shift: &shift[..cout16.min(COUT_MAX)],
+        offset: row(0),
+        mult: row(1),
+        round: row(2),
+        shift: row(3),
         z_out: i64::from(rec.output_zero),
         lo: if rec.relu {
             i64::from(rec.output_zero)
@@ -229,10 +329,10 @@ unsafe fn conv_avx512(
         }),
         cout,
         fast: fast_ok.then_some(Fast {
-            offset: &fast_offset[..cout16],
-            mult: &fast_mult[..cout16],
-            round: &fast_round[..cout16],
-            shift: &fast_shift[..cout16],
+            offset: &fast32[..n16],
+            mult: &fast32[n16..2 * n16],
+            round: row(4),
+            shift: row(5),
         }),
     };
     let pad = (z_in + 128) as u8;

@@ -301,3 +301,49 @@ fn error_cases_leave_no_output() {
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
+
+/// `AUTOSCALER_KERNEL` forces each conv kernel this CPU runs (VNNI where cpuid has it), and
+/// every one writes the same bytes; an unknown name is refused before anything is written.
+#[test]
+fn every_forced_kernel_writes_the_same_npy() {
+    let dir = tempfile::tempdir().unwrap();
+    let blob = repo().join("model-weights/autoscaler-x4-c32.asq");
+    let image = test_image("astronaut.png");
+    let mut outputs = Vec::new();
+    for kernel in autoscaler::conv::ConvKernel::available() {
+        let out = dir.path().join(format!("{}.npy", kernel.name()));
+        let run = std::process::Command::new(env!("CARGO_BIN_EXE_autoscaler"))
+            .args([
+                "extract",
+                image.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+            ])
+            .args(["--model", blob.to_str().unwrap(), "--tile", "16"])
+            .env("AUTOSCALER_KERNEL", kernel.name())
+            .output()
+            .unwrap();
+        assert_ok(&run);
+        outputs.push((kernel.name(), std::fs::read(&out).unwrap()));
+    }
+    for (name, bytes) in &outputs[1..] {
+        assert!(
+            bytes == &outputs[0].1,
+            "{name} differs from {}",
+            outputs[0].0
+        );
+    }
+    let out = dir.path().join("bad.npy");
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_autoscaler"))
+        .args([
+            "extract",
+            image.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+        ])
+        .env("AUTOSCALER_KERNEL", "neon")
+        .output()
+        .unwrap();
+    assert_fails_with(&run, "AUTOSCALER_KERNEL=neon");
+    assert!(!out.exists());
+}

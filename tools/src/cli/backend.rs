@@ -4,6 +4,7 @@
 use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 
+use autoscaler::conv::ConvKernel;
 use autoscaler::{ExtractConfig, ImageView as EngineImage, InputKind, Model, PixelFormat, Plan};
 
 use crate::matching::DescriptorMap;
@@ -223,6 +224,10 @@ impl Backend {
                 let view = EngineImage::packed(&pixels, width, height, format)
                     .map_err(|e| CliError(format!("int8 engine: {e}")))?;
                 let attention = want_attention && model.softmax_table().is_some();
+                let kernel = kernel_from_env()?;
+                let mut prepared_memory = vec![0i64; autoscaler::prepared_len(&model, kernel)];
+                let prepared = autoscaler::Prepared::new(&model, kernel, &mut prepared_memory)
+                    .map_err(|e| CliError(format!("int8 engine: {e}")))?;
                 let config = ExtractConfig::new(*tile, *tile).with_attention(attention);
                 let plan = Plan::new(&model, width, height, &config)
                     .map_err(|e| CliError(format!("int8 engine: {e}")))?;
@@ -253,14 +258,13 @@ impl Backend {
                     on_tile(done, tiles);
                     Ok(())
                 };
-                autoscaler::extract(&model, &view, &config, &mut scratch, &mut sink).map_err(
-                    |e| match e {
+                autoscaler::extract_prepared(&prepared, &view, &config, &mut scratch, &mut sink)
+                    .map_err(|e| match e {
                         autoscaler::ExtractError::Engine(e) => {
                             CliError(format!("int8 engine: {e}"))
                         }
                         autoscaler::ExtractError::Sink(e) => e,
-                    },
-                )?;
+                    })?;
                 let descriptors = DescriptorMap::new(width, height, c, descriptors)
                     .map_err(|e| CliError(e.to_string()))?;
                 Ok(Extraction {
@@ -294,5 +298,24 @@ impl Backend {
                 })
             }
         }
+    }
+}
+
+/// The conv kernel the int8 engine runs: `AUTOSCALER_KERNEL` (`block8`, `pairs`, `vnni512`)
+/// when set, for comparing kernels and testing each one, else [`ConvKernel::detect`]'s choice.
+/// Every kernel gives the same bytes.
+///
+/// # Errors
+/// If the variable names a kernel this CPU does not run.
+pub fn kernel_from_env() -> Result<ConvKernel, CliError> {
+    match std::env::var("AUTOSCALER_KERNEL") {
+        Ok(name) if !name.is_empty() => ConvKernel::by_name(&name).ok_or_else(|| {
+            let names: Vec<&str> = ConvKernel::available().iter().map(|k| k.name()).collect();
+            CliError(format!(
+                "AUTOSCALER_KERNEL={name}: not a kernel this CPU runs (it runs {})",
+                names.join(", ")
+            ))
+        }),
+        _ => Ok(ConvKernel::detect()),
     }
 }

@@ -1,0 +1,146 @@
+//! Prepare once, extract many (TFLite Micro's Prepare/Eval split): the form of a model's conv
+//! layers that one [`ConvKernel`] wants, computed once into caller-provided persistent memory
+//! sized by [`prepared_len`], then used by every [`extract_prepared`] call and every tile.
+//!
+//! What a kernel prepares:
+//! - [`ConvKernel::Vnni512`]: weights packed into 4-input × 16-channel groups for `vpdpbusd`,
+//!   the bias folded with the zero-point correction `(z_in + 128)·Σw`, and the requantization
+//!   constants in vector-lane order, per conv layer within its budgets. Without preparation the
+//!   kernel does this on the stack for every layer × scale × tile.
+//! - [`ConvKernel::Block8`] and [`ConvKernel::Pairs`]: nothing (`prepared_len` is 0). They
+//!   read weights and per-channel parameters straight from the blob, which on a
+//!   microcontroller stays in flash; packing them would cost RAM the portable kernels do not
+//!   repay.
+//!
+//! The alternative — weights laid out packed in the blob by `convert-weights` — was not taken:
+//! the packed form is specific to one kernel and one ISA, and a blob is meant to run on every
+//! target bit-exactly. BENCHMARKS.md measures what preparing saves.
+
+use crate::conv::{ConvKernel, PreparedLayer};
+use crate::error::{Error, ExtractError};
+use crate::extract::{extract_with, DescriptorSink};
+use crate::format::{Model, MAX_LAYERS};
+use crate::image::ImageView;
+use crate::plan::ExtractConfig;
+
+/// Persistent memory [`Prepared::new`] needs for `model` and `kernel`, in `i64` words (0 for
+/// kernels that prepare nothing).
+pub fn prepared_len(model: &Model<'_>, kernel: ConvKernel) -> usize {
+    (0..model.layer_count())
+        .filter_map(|i| model.layer(i))
+        .map(|layer| layer_words(kernel, &layer))
+        .sum()
+}
+
+fn layer_words(kernel: ConvKernel, layer: &crate::format::Layer<'_>) -> usize {
+    match kernel {
+        #[cfg(target_arch = "x86_64")]
+        ConvKernel::Vnni512(_) => crate::conv::vnni_prepared_words(layer).unwrap_or(0),
+        _ => {
+            let _ = layer;
+            0
+        }
+    }
+}
+
+/// Writes `layer`'s form for `kernel` into `dst` (exactly [`layer_words`] long); `false` if
+/// the kernel prepares nothing for it.
+fn prepare_layer(kernel: ConvKernel, layer: &crate::format::Layer<'_>, dst: &mut [i64]) -> bool {
+    match kernel {
+        #[cfg(target_arch = "x86_64")]
+        ConvKernel::Vnni512(_) => crate::conv::vnni_prepare(layer, dst),
+        _ => {
+            let _ = (layer, dst);
+            false
+        }
+    }
+}
+
+/// A model prepared for one kernel: the model, the kernel and, per conv layer, its prepared
+/// form in the caller's memory.
+#[derive(Debug, Clone, Copy)]
+pub struct Prepared<'m, 'p> {
+    model: &'m Model<'m>,
+    kernel: ConvKernel,
+    /// Word range of each layer's form in `words` (empty: the layer runs unprepared).
+    spans: [(u32, u32); MAX_LAYERS],
+    words: &'p [i64],
+}
+
+impl<'m, 'p> Prepared<'m, 'p> {
+    /// Prepares every conv layer of `model` for `kernel` into the first
+    /// [`prepared_len`]`(model, kernel)` words of `memory`; the rest is not touched.
+    ///
+    /// # Errors
+    /// [`Error::PreparedTooSmall`] when `memory` is shorter than that.
+    pub fn new(
+        model: &'m Model<'m>,
+        kernel: ConvKernel,
+        memory: &'p mut [i64],
+    ) -> Result<Self, Error> {
+        let needed = prepared_len(model, kernel);
+        if memory.len() < needed {
+            return Err(Error::PreparedTooSmall {
+                needed,
+                provided: memory.len(),
+            });
+        }
+        let mut spans = [(0u32, 0u32); MAX_LAYERS];
+        let mut at = 0usize;
+        for (i, span) in spans.iter_mut().enumerate().take(model.layer_count()) {
+            let Some(layer) = model.layer(i) else {
+                continue;
+            };
+            let n = layer_words(kernel, &layer);
+            if n == 0 {
+                continue;
+            }
+            if prepare_layer(kernel, &layer, &mut memory[at..at + n]) {
+                // needed ≤ memory.len(), and a slice never holds more than isize::MAX bytes.
+                *span = (at as u32, (at + n) as u32);
+            }
+            at += n;
+        }
+        Ok(Prepared {
+            model,
+            kernel,
+            spans,
+            words: &memory[..needed],
+        })
+    }
+
+    /// The model.
+    pub fn model(&self) -> &'m Model<'m> {
+        self.model
+    }
+
+    /// The kernel it was prepared for.
+    pub fn kernel(&self) -> ConvKernel {
+        self.kernel
+    }
+
+    /// Conv layer `index`'s prepared form ([`PreparedLayer::NONE`] when it has none).
+    pub fn layer(&self, index: usize) -> PreparedLayer<'p> {
+        match self.spans.get(index) {
+            Some(&(a, b)) if b > a => {
+                PreparedLayer(self.words.get(a as usize..b as usize).unwrap_or(&[]))
+            }
+            _ => PreparedLayer::NONE,
+        }
+    }
+}
+
+/// [`crate::extract()`] with the kernel and layer forms of `prepared` (the `kernel` field of
+/// `config` is ignored): the same bytes, without re-preparing layers per tile.
+///
+/// # Errors
+/// As [`crate::extract()`].
+pub fn extract_prepared<S: DescriptorSink>(
+    prepared: &Prepared<'_, '_>,
+    image: &ImageView<'_>,
+    config: &ExtractConfig,
+    scratch: &mut [i8],
+    sink: &mut S,
+) -> Result<(), ExtractError<S::Error>> {
+    extract_with(prepared.model, Some(prepared), image, config, scratch, sink)
+}
