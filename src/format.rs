@@ -2,7 +2,7 @@
 //! ([`Model::parse`], this crate) and the writer (`tools/convert-weights`), and the zero-copy,
 //! fully validating parser — one file per concern: `crc` (the trailer), `header`, `records`
 //! (layer and fusion records, and the roles of a format-1 layer table), `op_record` (format 2's
-//! op table), `layout` (the canonical section layout writers use) and `model` (the parser,
+//! op table), `writer` (the one blob writer, into a caller's buffer) and `model` (the parser,
 //! which builds the [`crate::graph::Graph`] every later stage walks).
 //!
 //! Every record type has `encode(&self, &mut [u8; N])` and `decode(&[u8; N])`; `decode` checks
@@ -15,17 +15,17 @@
 
 mod crc;
 mod header;
-mod layout;
 mod model;
 mod op_record;
 mod records;
+mod writer;
 
 pub use crc::crc32;
 pub use header::Header;
-pub use layout::{seal, BlobLayout, LayerOffsets};
 pub use model::{Layer, Model};
 pub use op_record::{OpCode, OpRecord, NET_INPUT, OP_RECORD_LEN};
 pub use records::{FusionRecord, LayerRecord, LayerRole, LayerShape};
+pub use writer::{seal, BlobSpec, LayerTensors, NetworkSpec, WriteError};
 
 use crate::error::{FormatError, Section};
 use crate::graph::{Graph, Input, OpKind, MAX_OPS};
@@ -349,26 +349,22 @@ mod tests {
         ));
     }
 
-    /// Builds a tiny valid attention blob with the canonical layout and parses it.
+    /// Builds a tiny valid attention blob with the writer and parses it.
     #[test]
-    fn layout_roundtrip_parses() {
+    fn written_blob_roundtrip_parses() {
         extern crate std;
-        use std::vec;
+        use std::{vec, vec::Vec};
         let mut cfg = header();
         cfg.channels = 4;
         cfg.feature_blocks = 2;
         cfg.attention_blocks = 1;
-        let lay = BlobLayout::new(&cfg).unwrap();
-        let h = lay.header;
-        let mut blob = vec![0u8; lay.total_len()];
-        let mut hb = [0u8; HEADER_LEN];
-        h.encode(&mut hb);
-        blob[..HEADER_LEN].copy_from_slice(&hb);
+        cfg.layer_count = cfg.expected_layer_count();
         let mut prev = 0i8;
         let mut block_in = 0i8;
-        for (i, off) in lay.layers.iter().enumerate() {
-            let role = LayerRole::of(&h, i).unwrap();
-            let s = role.shape(&h);
+        let mut records = Vec::new();
+        for i in 0..usize::from(cfg.layer_count) {
+            let role = LayerRole::of(&cfg, i).unwrap();
+            let s = role.shape(&cfg);
             if matches!(
                 role,
                 LayerRole::FeatureConv1(_) | LayerRole::AttentionConv1(_)
@@ -376,7 +372,7 @@ mod tests {
                 block_in = prev;
             }
             let z_out = if s.relu { -128 } else { -(i as i8) };
-            let rec = LayerRecord {
+            records.push(LayerRecord {
                 kind: s.kind,
                 relu: s.relu,
                 residual: s.residual,
@@ -389,22 +385,34 @@ mod tests {
                 residual_multiplier: if s.residual { 1 << 30 } else { 0 },
                 input_scale: 1.0,
                 output_scale: 1.0,
-                weights_offset: off.weights,
-                bias_offset: off.bias,
-                multiplier_offset: off.multiplier,
-                shift_offset: off.shift,
-            };
+                weights_offset: 0,
+                bias_offset: 0,
+                multiplier_offset: 0,
+                shift_offset: 0,
+            });
             prev = z_out;
-            let mut rb = [0u8; LAYER_RECORD_LEN];
-            rec.encode(&mut rb);
-            let at = h.layer_table_offset as usize + i * LAYER_RECORD_LEN;
-            blob[at..at + LAYER_RECORD_LEN].copy_from_slice(&rb);
-            for c in 0..usize::from(s.out_channels) {
-                let m = off.multiplier as usize + 4 * c;
-                blob[m..m + 4].copy_from_slice(&(1i32 << 30).to_le_bytes());
-                blob[off.shift as usize + c] = 40;
-            }
         }
+        type Tensors = (Vec<i8>, Vec<i32>, Vec<i32>, Vec<u8>);
+        let tensors: Vec<Tensors> = records
+            .iter()
+            .map(|r| {
+                let out = usize::from(r.out_channels);
+                let k = r.kind.kernel();
+                let w = vec![0i8; out * k * k * usize::from(r.in_channels)];
+                (w, vec![0; out], vec![1 << 30; out], vec![40; out])
+            })
+            .collect();
+        let layers: Vec<LayerTensors> = records
+            .iter()
+            .zip(&tensors)
+            .map(|(r, (w, b, m, sh))| LayerTensors {
+                record: *r,
+                weights: w,
+                bias: b,
+                multipliers: m,
+                shifts: sh,
+            })
+            .collect();
         let z_f = -4; // output zero of layer 4 (feature block 1 conv2, no ReLU)
         let f = FusionRecord {
             multiplier: 1 << 30,
@@ -413,16 +421,29 @@ mod tests {
             feature_scale: 1.0,
             descriptor_scale: 1.0,
         };
-        let mut fb = [0u8; FUSION_RECORD_LEN];
-        f.encode(&mut fb);
-        let fo = h.fusion_offset as usize;
-        blob[fo..fo + FUSION_RECORD_LEN].copy_from_slice(&fb);
         let t = crate::numerics::softmax_exp_table(0.1);
-        for (i, e) in t.iter().enumerate() {
-            let o = h.softmax_offset as usize + 4 * i;
-            blob[o..o + 4].copy_from_slice(&e.to_le_bytes());
-        }
-        seal(&mut blob);
+        let spec = BlobSpec {
+            variant: cfg.variant,
+            input: cfg.input,
+            channels: cfg.channels,
+            scales: &[(1, 2), (1, 1), (3, 2), (2, 1)],
+            network: NetworkSpec::Blocks {
+                feature_blocks: 2,
+                attention_blocks: 1,
+            },
+            layers: &layers,
+            fusion: f,
+            softmax: Some(&t),
+        };
+        let mut blob = vec![0u8; spec.blob_len().unwrap()];
+        assert_eq!(
+            spec.write(&mut blob[..10]),
+            Err(WriteError::BufferTooSmall {
+                needed: blob.len(),
+                provided: 10
+            })
+        );
+        assert_eq!(spec.write(&mut blob), Ok(blob.len()));
         let m = Model::parse(&blob).expect("valid blob");
         assert_eq!(m.layer_count(), 8);
         assert_eq!(m.descriptor_channels(), 4);
@@ -442,7 +463,7 @@ mod tests {
         }
         // Breaking the zero-point chain is an inconsistency even with a good CRC.
         let mut b = blob.clone();
-        let at = h.layer_table_offset as usize + 2 * LAYER_RECORD_LEN + 6;
+        let at = HEADER_LEN + 2 * LAYER_RECORD_LEN + 6;
         b[at] = 5;
         seal(&mut b);
         assert!(matches!(

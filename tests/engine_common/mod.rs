@@ -1,17 +1,17 @@
 //! Shared helpers of the engine's integration tests: a small PRNG, random valid quantized blobs
-//! built with the crate's own encoders, random images, and a plain whole-image reference
+//! written by the crate's one blob writer (`autoscaler::format::BlobSpec`), random images, and a plain whole-image reference
 //! implementation of NUMERICS.md written independently of the engine's kernels.
 #![allow(dead_code)]
 
 use autoscaler::format::{
-    BlobLayout, FusionRecord, Header, InputKind, LayerRecord, LayerRole, Model, Variant,
-    FUSION_RECORD_LEN, HEADER_LEN, LAYER_RECORD_LEN,
+    BlobSpec, FusionRecord, Header, InputKind, LayerRecord, LayerRole, LayerTensors, Model,
+    NetworkSpec, Variant,
 };
 use autoscaler::numerics::{
     bilinear_q20, clamp_i8, pyramid_pixel, quantize_multiplier, requantize, resample_tap,
     softmax_exp_table, softmax_q15, upsample_q4,
 };
-use autoscaler::{seal, ImageView, PixelFormat};
+use autoscaler::{ImageView, PixelFormat};
 
 /// xorshift64* — deterministic, no dependencies.
 pub struct Rng(pub u64);
@@ -105,7 +105,7 @@ pub fn random_blob(spec: &Spec, rng: &mut Rng) -> Vec<u8> {
         num[k] = n;
         den[k] = d;
     }
-    let cfg = Header {
+    let mut h = Header {
         total_len: 0,
         variant: spec.variant,
         input: spec.input,
@@ -124,18 +124,21 @@ pub fn random_blob(spec: &Spec, rng: &mut Rng) -> Vec<u8> {
         op_count: 0,
         op_table_offset: 0,
     };
-    let lay = BlobLayout::new(&cfg).expect("valid spec");
-    let h = lay.header;
-    let mut blob = vec![0u8; lay.total_len()];
-    let mut hb = [0u8; HEADER_LEN];
-    h.encode(&mut hb);
-    blob[..HEADER_LEN].copy_from_slice(&hb);
+    h.layer_count = h.expected_layer_count();
 
+    struct Owned {
+        record: LayerRecord,
+        weights: Vec<i8>,
+        bias: Vec<i32>,
+        multipliers: Vec<i32>,
+        shifts: Vec<u8>,
+    }
+    let mut owned = Vec::new();
     let mut prev_zero: i8 = 0;
     let mut block_in: i8 = 0;
     let mut feature_zero: i8 = 0;
-    for (i, off) in lay.layers.iter().enumerate() {
-        let role = LayerRole::of(&h, i).unwrap();
+    for i in 0..usize::from(h.layer_count) {
+        let role = LayerRole::of(&h, i).expect("valid spec");
         let s = role.shape(&h);
         if role == LayerRole::AttentionConv1(0) {
             prev_zero = feature_zero;
@@ -153,7 +156,7 @@ pub fn random_blob(spec: &Spec, rng: &mut Rng) -> Vec<u8> {
         };
         let taps = (s.kind.kernel() * s.kind.kernel()) as f64 * f64::from(s.in_channels);
         let (rm, rn) = quantize_multiplier(0.5 + rng.unit());
-        let rec = LayerRecord {
+        let record = LayerRecord {
             kind: s.kind,
             relu: s.relu,
             residual: s.residual,
@@ -166,53 +169,72 @@ pub fn random_blob(spec: &Spec, rng: &mut Rng) -> Vec<u8> {
             residual_multiplier: if s.residual { rm } else { 0 },
             input_scale: 0.02,
             output_scale: 0.02,
-            weights_offset: off.weights,
-            bias_offset: off.bias,
-            multiplier_offset: off.multiplier,
-            shift_offset: off.shift,
+            weights_offset: 0,
+            bias_offset: 0,
+            multiplier_offset: 0,
+            shift_offset: 0,
         };
         prev_zero = z_out;
         if matches!(role, LayerRole::FeatureConv2(b) if b + 1 == h.feature_blocks) {
             feature_zero = z_out;
         }
-        let mut rb = [0u8; LAYER_RECORD_LEN];
-        rec.encode(&mut rb);
-        let at = h.layer_table_offset as usize + i * LAYER_RECORD_LEN;
-        blob[at..at + LAYER_RECORD_LEN].copy_from_slice(&rb);
-        let wl = rec.weights_len();
-        let w = rng.bytes(wl);
-        blob[off.weights as usize..off.weights as usize + wl].copy_from_slice(&w);
-        for c in 0..usize::from(s.out_channels) {
-            let bias = rng.range(-3000, 3000) as i32;
+        let weights = rng
+            .bytes(record.weights_len())
+            .into_iter()
+            .map(|b| b as i8)
+            .collect();
+        let out = usize::from(s.out_channels);
+        let (mut bias, mut multipliers, mut shifts) = (vec![], vec![], vec![]);
+        for _ in 0..out {
+            bias.push(rng.range(-3000, 3000) as i32);
             let real = (0.5 + rng.unit()) / (taps.sqrt() * 45.0);
             let (m, n) = quantize_multiplier(real);
-            let b = off.bias as usize + 4 * c;
-            blob[b..b + 4].copy_from_slice(&bias.to_le_bytes());
-            let mo = off.multiplier as usize + 4 * c;
-            blob[mo..mo + 4].copy_from_slice(&m.to_le_bytes());
-            blob[off.shift as usize + c] = n;
+            multipliers.push(m);
+            shifts.push(n);
         }
+        owned.push(Owned {
+            record,
+            weights,
+            bias,
+            multipliers,
+            shifts,
+        });
     }
     let (m, n) = quantize_multiplier((0.5 + rng.unit()) / f64::from(1u32 << 19));
-    let f = FusionRecord {
+    let fusion = FusionRecord {
         multiplier: m,
         shift: n,
         feature_zero,
         feature_scale: 0.05,
         descriptor_scale: 0.05,
     };
-    let mut fb = [0u8; FUSION_RECORD_LEN];
-    f.encode(&mut fb);
-    let fo = h.fusion_offset as usize;
-    blob[fo..fo + FUSION_RECORD_LEN].copy_from_slice(&fb);
-    if spec.variant == Variant::Attention {
-        let t = softmax_exp_table((0.01 + 0.1 * rng.unit()) as f32);
-        for (i, e) in t.iter().enumerate() {
-            let o = h.softmax_offset as usize + 4 * i;
-            blob[o..o + 4].copy_from_slice(&e.to_le_bytes());
-        }
-    }
-    seal(&mut blob);
+    let table = (spec.variant == Variant::Attention)
+        .then(|| softmax_exp_table((0.01 + 0.1 * rng.unit()) as f32));
+    let layers: Vec<LayerTensors> = owned
+        .iter()
+        .map(|o| LayerTensors {
+            record: o.record,
+            weights: &o.weights,
+            bias: &o.bias,
+            multipliers: &o.multipliers,
+            shifts: &o.shifts,
+        })
+        .collect();
+    let blob_spec = BlobSpec {
+        variant: spec.variant,
+        input: spec.input,
+        channels: spec.channels,
+        scales: &spec.scales,
+        network: NetworkSpec::Blocks {
+            feature_blocks: spec.feature_blocks,
+            attention_blocks: spec.attention_blocks,
+        },
+        layers: &layers,
+        fusion,
+        softmax: table.as_ref(),
+    };
+    let mut blob = vec![0u8; blob_spec.blob_len().expect("valid spec")];
+    blob_spec.write(&mut blob).expect("valid spec");
     Model::parse(&blob).expect("random blob parses");
     blob
 }

@@ -3,8 +3,9 @@
 
     tests/firmware/hot_loop.py DISASSEMBLY.txt
 
-Input: `llvm-objdump -d --no-show-raw-insn` output. Looks at the function
-`autoscaler::conv::conv_region`, takes its innermost loops (backward branches whose body holds
+Input: `llvm-objdump -d --no-show-raw-insn` output. Looks at the functions of the module
+`autoscaler::conv` (the kernels are inlined into whichever of them the compiler keeps), takes
+their innermost loops (backward branches whose body holds
 no other loop) and prints each distinct one that multiply-accumulates, most MACs first, one line each:
 instructions in its body, MACs (SMLAD/SMLADX count 2, SMLAxy 1; MLA/MUL are index arithmetic
 here), instructions per MAC, and its multiply/load/store opcodes. Used by run.sh for RESULTS.md.
@@ -23,7 +24,7 @@ def main(path):
     with open(path) as f:
         for line in f:
             if re.match(r"^[0-9a-f]+ <", line):
-                inside = "4conv11conv_region" in line
+                inside = "10autoscaler4conv" in line
                 continue
             m = INSN.match(line)
             if inside and m:
@@ -46,7 +47,7 @@ def main(path):
         if macs:
             found.append((ops, macs))
     if not found:
-        print("no multiply-accumulate loop found in conv_region")
+        print("no multiply-accumulate loop found in autoscaler::conv")
         return
     # One line per distinct loop shape, most MACs first.
     shapes = {}

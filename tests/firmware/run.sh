@@ -209,7 +209,7 @@ trap 'rm -f "$tmp"' EXIT
     echo "Instructions are counted by qemu, not cycles: \`-icount shift=0\` makes each instruction 1 ns of virtual time and the CMSDK timer ticks every 40 ns, so instructions = ticks × 40 (resolution 40; a 2,000,000-instruction calibration loop reads exactly 2,000,000). Real M7/M4 cycle counts differ (dual issue on M7, wait states, memory)."
     echo "The stack is painted from the end of .bss to the stack pointer before the run and scanned after it; the figure is the deepest use from the top of RAM, including the start-up code and \`main\`."
     echo
-    echo "Inner loops of \`conv_region\` (innermost loops with multiply-accumulates; \`tests/firmware/hot_loop.py\`):"
+    echo "Inner loops of the conv kernels, \`autoscaler::conv\` (innermost loops with multiply-accumulates; \`tests/firmware/hot_loop.py\`):"
     echo "- Cortex-M7:"
     echo "${loops[m7]}"
     echo "- Cortex-M4:"

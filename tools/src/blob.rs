@@ -1,24 +1,17 @@
-//! The one writer of quantized model blobs (docs/FORMAT.md §2 version 1, §2.1 version 2).
+//! Quantized model blobs as owned data, written by the engine's one writer (docs/FORMAT.md §2
+//! version 1, §2.1 version 2).
 //!
-//! [`BlobContents`] holds everything a blob says — header fields, the op table (version 2),
+//! [`BlobContents`] owns everything a blob says — header fields, the op table (version 2),
 //! one [`QuantLayer`] per conv with its int8 tensors, the fusion record and the softmax table —
-//! and [`write_blob`] lays it out canonically: header, layer table, op table (version 2),
-//! fusion record, softmax table (attention only), then per layer weights, biases, multipliers
-//! and shifts (each section 4-aligned), then the CRC. For version 1 this is exactly
-//! `autoscaler::format::BlobLayout`'s layout, so the shipped blobs keep their bytes.
-//!
-//! The writer checks what it needs to lay the blob out (counts, lengths, references that fit
-//! their fields) and returns a [`BlobError`] naming the problem; everything else is the
-//! parser's job (`autoscaler::Model::parse`).
-
-use std::fmt;
+//! and [`write_blob`] hands it to the engine's writer (`autoscaler::format::BlobSpec`), which
+//! lays it out canonically and is also what the engine's own tests build blobs with: one
+//! writer, so the shipped blobs keep their bytes.
 
 pub use autoscaler::format::{OpCode, OpRecord, OP_RECORD_LEN};
 
 use autoscaler::format::{
-    seal, FusionRecord, Header, InputKind, LayerKind, LayerRecord, Variant, CRC_LEN,
-    FUSION_RECORD_LEN, HEADER_LEN, LAYER_RECORD_LEN, NET_INPUT, SOFTMAX_TABLE_LEN, VERSION,
-    VERSION_1,
+    BlobSpec, FusionRecord, InputKind, LayerKind, LayerRecord, LayerTensors, NetworkSpec,
+    Variant, NET_INPUT, SOFTMAX_TABLE_LEN,
 };
 
 /// Layer record kind 2 (FORMAT.md §2.1): depthwise 3×3.
@@ -101,236 +94,58 @@ pub struct BlobContents {
     pub softmax: Option<[u32; SOFTMAX_TABLE_LEN]>,
 }
 
-/// Why a blob cannot be written.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum BlobError {
-    /// Too many scales, ops or layers for the format.
-    TooMany {
-        /// What.
-        what: &'static str,
-        /// How many.
-        count: usize,
-        /// The format's limit.
-        max: usize,
-    },
-    /// A layer's tensors do not have the lengths its record implies.
-    TensorLength {
-        /// Layer index.
-        layer: usize,
-        /// Which tensor.
-        tensor: &'static str,
-        /// Expected length.
-        expected: usize,
-        /// Given length.
-        found: usize,
-    },
-    /// The softmax table's presence does not match the variant.
-    Softmax,
-    /// The blob would be larger than 4 GiB.
-    TooLarge,
-}
+/// Why a blob cannot be written: the engine writer's error.
+pub use autoscaler::format::WriteError as BlobError;
 
-impl fmt::Display for BlobError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Self::TooMany { what, count, max } => {
-                write!(f, "{count} {what}, the blob format holds at most {max}")
-            }
-            Self::TensorLength {
-                layer,
-                tensor,
-                expected,
-                found,
-            } => write!(
-                f,
-                "layer {layer}: {found} {tensor} values, its record implies {expected}"
-            ),
-            Self::Softmax => write!(
-                f,
-                "a softmax table is present exactly when the variant is attention"
-            ),
-            Self::TooLarge => write!(f, "the blob would exceed 4 GiB"),
-        }
-    }
-}
-
-impl std::error::Error for BlobError {}
-
-fn align4(v: usize) -> usize {
-    (v + 3) & !3
-}
-
-/// Lays out and seals the blob of `c` (see the module documentation).
+/// Lays out and seals the blob of `c` with the engine's writer (`autoscaler::format::BlobSpec`,
+/// the one writer: see the module documentation).
 ///
 /// # Errors
 /// [`BlobError`] when a count exceeds the format, a tensor has the wrong length, the softmax
 /// table does not match the variant or the blob would exceed 4 GiB.
 pub fn write_blob(c: &BlobContents) -> Result<Vec<u8>, BlobError> {
-    if c.scales.is_empty() || c.scales.len() > 4 {
-        return Err(BlobError::TooMany {
-            what: "scales",
-            count: c.scales.len(),
-            max: 4,
-        });
-    }
-    if c.softmax.is_some() != (c.variant == Variant::Attention) {
-        return Err(BlobError::Softmax);
-    }
-    let op_count = match &c.graph {
-        BlobGraph::Blocks { .. } => 0,
-        BlobGraph::Ops { ops, .. } => {
-            if ops.len() > MAX_OPS || ops.is_empty() {
-                return Err(BlobError::TooMany {
-                    what: "ops",
-                    count: ops.len(),
-                    max: MAX_OPS,
-                });
+    let layers: Vec<LayerTensors<'_>> = c
+        .layers
+        .iter()
+        .map(|q| {
+            let mut record = q.record;
+            if q.depthwise {
+                record.kind = LayerKind::Depthwise3x3;
             }
-            if c.layers.len() > MAX_CONV_LAYERS {
-                return Err(BlobError::TooMany {
-                    what: "conv layers",
-                    count: c.layers.len(),
-                    max: MAX_CONV_LAYERS,
-                });
+            LayerTensors {
+                record,
+                weights: &q.weights,
+                bias: &q.bias,
+                multipliers: &q.multipliers,
+                shifts: &q.shifts,
             }
-            ops.len()
-        }
-    };
-    if c.layers.len() > usize::from(u16::MAX) {
-        return Err(BlobError::TooMany {
-            what: "conv layers",
-            count: c.layers.len(),
-            max: usize::from(u16::MAX),
-        });
-    }
-    for (l, q) in c.layers.iter().enumerate() {
-        let out = usize::from(q.record.out_channels);
-        for (tensor, expected, found) in [
-            ("weight", q.weights_len(), q.weights.len()),
-            ("bias", out, q.bias.len()),
-            ("multiplier", out, q.multipliers.len()),
-            ("shift", out, q.shifts.len()),
-        ] {
-            if expected != found {
-                return Err(BlobError::TensorLength {
-                    layer: l,
-                    tensor,
-                    expected,
-                    found,
-                });
-            }
-        }
-    }
-
-    // Layout.
-    let layer_table = HEADER_LEN;
-    let op_table = layer_table + c.layers.len() * LAYER_RECORD_LEN;
-    let fusion = op_table + op_count * OP_RECORD_LEN;
-    let mut at = fusion + FUSION_RECORD_LEN;
-    let softmax = if c.softmax.is_some() {
-        let s = at;
-        at += 4 * SOFTMAX_TABLE_LEN;
-        s
-    } else {
-        0
-    };
-    let mut offsets = Vec::with_capacity(c.layers.len());
-    for q in &c.layers {
-        let out = usize::from(q.record.out_channels);
-        let w = at;
-        at = align4(at + q.weights.len());
-        let b = at;
-        at += 4 * out;
-        let m = at;
-        at += 4 * out;
-        let s = at;
-        at = align4(at + out);
-        offsets.push((w, b, m, s));
-    }
-    at += CRC_LEN;
-    let total = u32::try_from(at).map_err(|_| BlobError::TooLarge)?;
-    let off32 = |v: usize| u32::try_from(v).map_err(|_| BlobError::TooLarge);
-
-    let mut blob = vec![0u8; at];
-    let (version, feature_blocks, attention_blocks, normalize, ops_len) = match &c.graph {
+        })
+        .collect();
+    let network = match &c.graph {
         BlobGraph::Blocks {
             feature_blocks,
             attention_blocks,
-        } => (VERSION_1, *feature_blocks, *attention_blocks, false, 0usize),
-        BlobGraph::Ops { normalize, ops } => (VERSION, 0, 0, *normalize, ops.len()),
+        } => NetworkSpec::Blocks {
+            feature_blocks: *feature_blocks,
+            attention_blocks: *attention_blocks,
+        },
+        BlobGraph::Ops { normalize, ops } => NetworkSpec::Ops {
+            normalize: *normalize,
+            ops,
+        },
     };
-    let mut scale_num = [0u8; 4];
-    let mut scale_den = [0u8; 4];
-    for (k, &(n, d)) in c.scales.iter().enumerate().take(4) {
-        scale_num[k] = n;
-        scale_den[k] = d;
-    }
-    let header = Header {
-        total_len: total,
+    let spec = BlobSpec {
         variant: c.variant,
         input: c.input,
         channels: c.channels,
-        scale_count: c.scales.len() as u8,
-        feature_blocks,
-        attention_blocks,
-        scale_num,
-        scale_den,
-        layer_count: c.layers.len() as u16,
-        layer_table_offset: off32(layer_table)?,
-        fusion_offset: off32(fusion)?,
-        softmax_offset: off32(softmax)?,
-        version,
-        normalize,
-        op_count: ops_len as u16,
-        op_table_offset: if version == VERSION_1 {
-            0
-        } else {
-            off32(op_table)?
-        },
+        scales: &c.scales,
+        network,
+        layers: &layers,
+        fusion: c.fusion,
+        softmax: c.softmax.as_ref(),
     };
-    let mut hb = [0u8; HEADER_LEN];
-    header.encode(&mut hb);
-    blob[..HEADER_LEN].copy_from_slice(&hb);
-
-    for (l, (q, &(w, b, m, s))) in c.layers.iter().zip(&offsets).enumerate() {
-        let mut rec = q.record;
-        if q.depthwise {
-            rec.kind = LayerKind::Depthwise3x3;
-        }
-        rec.weights_offset = off32(w)?;
-        rec.bias_offset = off32(b)?;
-        rec.multiplier_offset = off32(m)?;
-        rec.shift_offset = off32(s)?;
-        let mut rb = [0u8; LAYER_RECORD_LEN];
-        rec.encode(&mut rb);
-        let r_at = layer_table + l * LAYER_RECORD_LEN;
-        blob[r_at..r_at + LAYER_RECORD_LEN].copy_from_slice(&rb);
-        for (dst, &v) in blob[w..w + q.weights.len()].iter_mut().zip(&q.weights) {
-            *dst = v as u8;
-        }
-        for (ch, (&bias, &mult)) in q.bias.iter().zip(&q.multipliers).enumerate() {
-            blob[b + 4 * ch..b + 4 * ch + 4].copy_from_slice(&bias.to_le_bytes());
-            blob[m + 4 * ch..m + 4 * ch + 4].copy_from_slice(&mult.to_le_bytes());
-        }
-        blob[s..s + q.shifts.len()].copy_from_slice(&q.shifts);
-    }
-    if let BlobGraph::Ops { ops, .. } = &c.graph {
-        for (i, op) in ops.iter().enumerate() {
-            let mut ob = [0u8; OP_RECORD_LEN];
-            op.encode(&mut ob);
-            let o_at = op_table + i * OP_RECORD_LEN;
-            blob[o_at..o_at + OP_RECORD_LEN].copy_from_slice(&ob);
-        }
-    }
-    let mut fb = [0u8; FUSION_RECORD_LEN];
-    c.fusion.encode(&mut fb);
-    blob[fusion..fusion + FUSION_RECORD_LEN].copy_from_slice(&fb);
-    if let Some(table) = &c.softmax {
-        for (i, e) in table.iter().enumerate() {
-            blob[softmax + 4 * i..softmax + 4 * i + 4].copy_from_slice(&e.to_le_bytes());
-        }
-    }
-    seal(&mut blob);
+    let mut blob = vec![0u8; spec.blob_len()?];
+    spec.write(&mut blob)?;
     Ok(blob)
 }
 
