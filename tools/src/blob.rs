@@ -10,8 +10,8 @@
 pub use autoscaler::format::{OpCode, OpRecord, OP_RECORD_LEN};
 
 use autoscaler::format::{
-    BlobSpec, FusionRecord, InputKind, LayerKind, LayerRecord, LayerTensors, NetworkSpec,
-    Variant, NET_INPUT, SOFTMAX_TABLE_LEN,
+    BlobSpec, FusionRecord, InputKind, LayerKind, LayerRecord, LayerTensors, NetworkSpec, Variant,
+    NET_INPUT, SOFTMAX_TABLE_LEN,
 };
 
 /// Layer record kind 2 (FORMAT.md §2.1): depthwise 3×3.

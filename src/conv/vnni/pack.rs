@@ -1,0 +1,173 @@
+//! The VNNI kernel's form of a layer: weights packed for `vpdpbusd` and the per-channel
+//! constants, made once per model by [`crate::prepare`] or per call on the stack.
+
+use crate::format::{Layer, LayerKind};
+
+use super::super::Params;
+use super::{BLOCK, COUT_MAX, PACK_MAX, STRIP_MAX};
+
+/// Words of [`prepare`]d form per layer, `None` when the layer is outside this kernel's budgets
+/// (it then runs the portable kernel and needs no preparation).
+pub(crate) fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+    let g = Shape::of(layer)?;
+    let params = Params::of(layer);
+    let rec = &layer.record;
+    let shifts_ok = (0..g.cout).all(|o| (1..=62).contains(&params.shift(o)))
+        && (!rec.residual || (1..=62).contains(&rec.residual_shift));
+    shifts_ok.then(|| CONSTANT_ROWS * g.cout16 + 1 + g.packed_len().div_ceil(8))
+}
+
+/// Channel and tap counts of a layer, `None` outside the budgets.
+pub(super) struct Shape {
+    pub(super) k: usize,
+    pub(super) cin: usize,
+    pub(super) cout: usize,
+    pub(super) cin4: usize,
+    pub(super) cout16: usize,
+}
+
+impl Shape {
+    pub(super) fn of(layer: &Layer<'_>) -> Option<Shape> {
+        let rec = &layer.record;
+        let k = match rec.kind {
+            LayerKind::Conv3x3 => 3usize,
+            LayerKind::Conv1x1 => 1,
+            LayerKind::Depthwise3x3 => return None,
+        };
+        let cin = usize::from(rec.in_channels);
+        let cout = usize::from(rec.out_channels);
+        let cin4 = cin.div_ceil(4) * 4;
+        let cout16 = cout.div_ceil(16) * 16;
+        let ok = cin > 0
+            && cout > 0
+            && cout <= COUT_MAX
+            && k * k * cin4 * cout16 <= PACK_MAX
+            && k * (BLOCK + k - 1) * cin4 <= STRIP_MAX;
+        ok.then_some(Shape {
+            k,
+            cin,
+            cout,
+            cin4,
+            cout16,
+        })
+    }
+    pub(super) fn packed_len(&self) -> usize {
+        self.k * self.k * self.cin4 * self.cout16
+    }
+}
+
+/// Rows of `cout16` words of per-channel constants ahead of the flag word and the packed
+/// weights: offset, mult, round, shift (general requantization, i64), fast round and shift
+/// (i64, vpmuldq lane order), fast offset and mult (i32, one row of words for both).
+pub(super) const CONSTANT_ROWS: usize = 7;
+/// Largest prepared form, the stack buffer of an unprepared call.
+pub(super) const WORDS_MAX: usize = CONSTANT_ROWS * COUT_MAX + 1 + PACK_MAX / 8;
+
+pub(super) fn as_i32(w: &[i64]) -> &[i32] {
+    // SAFETY: i32 has a smaller alignment than i64 and every bit pattern is valid; the view
+    // covers exactly the same bytes and borrows them for as long as `w`.
+    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i32>(), w.len() * 2) }
+}
+
+fn as_i32_mut(w: &mut [i64]) -> &mut [i32] {
+    // SAFETY: as `as_i32`, with the unique borrow carried over.
+    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i32>(), w.len() * 2) }
+}
+
+pub(super) fn as_i8(w: &[i64]) -> &[i8] {
+    // SAFETY: as `as_i32`.
+    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i8>(), w.len() * 8) }
+}
+
+fn as_i8_mut(w: &mut [i64]) -> &mut [i8] {
+    // SAFETY: as `as_i32_mut`.
+    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i8>(), w.len() * 8) }
+}
+
+/// Writes the layer's form for this kernel into `words` (exactly [`prepared_words`] long):
+/// weights packed into `[co/16][tap][ci/4][co%16][ci%4]`, zero where co ≥ C_out or ci ≥ C_in,
+/// and the per-channel constants, which fold the bias and the zero-point correction. Returns
+/// `false`, writing nothing meaningful, for a layer outside the budgets.
+pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
+    let (Some(g), Some(n_words)) = (Shape::of(layer), prepared_words(layer)) else {
+        return false;
+    };
+    if words.len() != n_words {
+        return false;
+    }
+    words.fill(0);
+    let rec = &layer.record;
+    let params = Params::of(layer);
+    let n16 = g.cout16;
+    let kk = g.k * g.k;
+    let groups = g.cin4 / 4;
+    let z_in = i32::from(rec.input_zero);
+    let weights = layer.weight_bytes();
+    let taps = kk * g.cin;
+    let (constants, rest) = words.split_at_mut(CONSTANT_ROWS * n16);
+    let (flag, packed) = rest.split_at_mut(1);
+    let packed = as_i8_mut(packed);
+    let (offset, constants) = constants.split_at_mut(n16);
+    let (mult, constants) = constants.split_at_mut(n16);
+    let (round, constants) = constants.split_at_mut(n16);
+    let (shift, constants) = constants.split_at_mut(n16);
+    // The fast requantization (i32 lanes, no intermediate clamps) where bounds prove that no
+    // saturation can happen; see `Fast`.
+    let (fast_round, constants) = constants.split_at_mut(n16);
+    let (fast_shift, fast32) = constants.split_at_mut(n16);
+    let (fast_offset, fast_mult) = as_i32_mut(fast32).split_at_mut(n16);
+    let residual_bound = if rec.residual {
+        // |rq(r − z_res)| for |r − z_res| ≤ 255, plus 1 for the floor of negative values.
+        ((255 * i128::from(rec.residual_multiplier).abs() + (1i128 << (rec.residual_shift - 1)))
+            >> rec.residual_shift)
+            + 1
+    } else {
+        0
+    };
+    let mut fast_ok = true;
+    for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
+        let (cb, lane) = (o / 16, o % 16);
+        let mut sum = 0i32;
+        let mut sum_abs = 0i64;
+        for (t, src) in w.chunks_exact(g.cin).enumerate() {
+            sum += src.iter().map(|&b| i32::from(b as i8)).sum::<i32>();
+            sum_abs += src
+                .iter()
+                .map(|&b| i64::from((b as i8).unsigned_abs()))
+                .sum::<i64>();
+            // Four input channels at a time: one word per (tap, group, channel).
+            for (q, quad) in src.chunks(4).enumerate() {
+                let at = ((cb * kk + t) * groups + q) * 64 + lane * 4;
+                for (d, &b) in packed[at..at + quad.len()].iter_mut().zip(quad) {
+                    *d = b as i8;
+                }
+            }
+        }
+        // |Σ w·u| ≤ 9·256·128·255 and |(z+128)·Σ w| ≤ 255·9·256·128: both far inside i32, and
+        // their difference is exactly the portable kernel's accumulator.
+        offset[o] = i64::from(params.bias(o)) - i64::from((z_in + 128) * sum);
+        mult[o] = i64::from(params.multiplier(o));
+        let n = params.shift(o);
+        round[o] = 1i64 << (n - 1);
+        shift[o] = i64::from(n);
+        // |acc| ≤ 255·Σ|w| (|x − z_in| ≤ 255): with the bias it must fit i32 unsaturated, and
+        // so must z_out + rq(acc + bias) + rq_res(r − z_res).
+        let s_max = 255 * sum_abs + i64::from(params.bias(o)).abs();
+        let rq_max = ((i128::from(s_max) * i128::from(params.multiplier(o)).abs()
+            + (1i128 << (n - 1)))
+            >> n)
+            + 1;
+        fast_ok &= s_max <= i64::from(i32::MAX)
+            && i128::from(rec.output_zero).abs() + rq_max + residual_bound <= i128::from(i32::MAX);
+        // bias − correction may wrap: the lane sum with the accumulator is exact when the true
+        // value fits i32, which the bound above guarantees.
+        fast_offset[o] = params.bias(o).wrapping_sub((z_in + 128) * sum);
+        fast_mult[o] = params.multiplier(o);
+        // Even channels of each 16-channel block first, then the odd ones (vpmuldq lanes).
+        let at = o / 16 * 16 + (o % 2) * 8 + (o % 16) / 2;
+        fast_round[at] = 1i64 << (n - 1);
+        fast_shift[at] = i64::from(n);
+    }
+    flag[0] = i64::from(fast_ok);
+    true
+}
