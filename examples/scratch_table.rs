@@ -1,6 +1,7 @@
-//! Prints the scratch / halo-recomputation table of README.md and the crate docs for a model:
+//! Prints the scratch / halo-recomputation tables of README.md and the crate docs for a model:
 //! for each image size and tile size, `scratch_len` in bytes and, in brackets, the MACs a tiled
-//! run executes relative to an untiled one (`Plan::macs`).
+//! run executes relative to an untiled one (`Plan::macs`); then the same for the streamed
+//! schedule (`ExtractConfig::streamed`) with full-width bands and bands of 64 and 128 columns.
 //!
 //! ```text
 //! cargo run --release --example scratch_table -- [MODEL.asq]   (default: the shipped x4-c32)
@@ -55,6 +56,22 @@ fn run() -> Result<(), String> {
             cells.join(" | "),
             grouped(untiled.scratch_len())
         );
+    }
+    println!();
+    println!("Streamed (`ExtractConfig::streamed(band, strip)`):");
+    println!();
+    println!("| image \\ band × strip | full × 1 | full × 4 | full × 8 | 128 × 4 | 64 × 4 |");
+    println!("|---|---|---|---|---|---|");
+    for (w, h) in IMAGES {
+        let mut cells = Vec::new();
+        for (band, strip) in [(w, 1), (w, 4), (w, 8), (128, 4), (64, 4)] {
+            let plan = Plan::new(&model, w, h, &ExtractConfig::streamed(band, strip))
+                .map_err(|e| e.to_string())?;
+            let overhead = plan.macs().overhead();
+            cells.push(format!("{} (×{overhead:.2})", grouped(plan.scratch_len())));
+        }
+        let label = format!("{w}×{h}");
+        println!("| {label:<7} | {} |", cells.join(" | "));
     }
     Ok(())
 }

@@ -19,7 +19,7 @@ use crate::error::Error;
 use crate::format::{Layer, LayerKind};
 use crate::numerics::{clamp_i8, requantize};
 use crate::ops::MapRef;
-use crate::plan::Rect;
+use crate::plan::{Interval, Rect};
 
 /// Compiled into every x86-64 build; used where [`Avx512Vnni::detect`] finds the features at
 /// run time (cpuid, which `core` can execute).
@@ -33,7 +33,9 @@ pub use vnni::Avx512Vnni;
 pub(crate) use vnni::{prepare as vnni_prepare, prepared_words as vnni_prepared_words};
 
 /// A stored rectangle of a map: pixel `(x, y)` (map coordinates) starts at element
-/// `((y − y0)·width + (x − x0))·channels`.
+/// `(row·width + (x − x0))·channels`, with `row = y − y0` — or, in a ring frame (the rolling
+/// line buffers of the streamed schedule, [`crate::plan::Schedule::Rows`]), `row = y mod
+/// height`, so a row keeps its place while the window `[y0, y0 + height)` moves down.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Frame {
     /// Map column of the first stored column.
@@ -46,6 +48,8 @@ pub struct Frame {
     pub height: usize,
     /// Channels per pixel.
     pub channels: usize,
+    /// Rows are stored at `y mod height` instead of `y − y0`.
+    pub ring: bool,
 }
 
 impl Frame {
@@ -57,11 +61,22 @@ impl Frame {
             width: rect.x.len(),
             height: rect.y.len(),
             channels,
+            ring: false,
+        }
+    }
+    /// A ring frame of `rows` rows whose current window starts at `y0`, columns `x`.
+    pub fn ring(x: Interval, y0: usize, rows: usize, channels: usize) -> Frame {
+        Frame {
+            x0: x.start,
+            y0,
+            width: x.len(),
+            height: rows,
+            channels,
+            ring: true,
         }
     }
     /// The rectangle this frame stores.
     pub fn rect(&self) -> Rect {
-        use crate::plan::Interval;
         Rect {
             x: Interval {
                 start: self.x0,
@@ -86,7 +101,13 @@ impl Frame {
     /// Element index of channel 0 of map pixel `(x, y)`; the pixel must be in the frame.
     #[inline]
     pub fn index(&self, x: usize, y: usize) -> usize {
-        ((y - self.y0) * self.width + (x - self.x0)) * self.channels
+        let row = if self.ring {
+            // A ring of 0 rows stores nothing; 0 keeps the index defined.
+            y.checked_rem(self.height).unwrap_or(0)
+        } else {
+            y - self.y0
+        };
+        (row * self.width + (x - self.x0)) * self.channels
     }
 }
 

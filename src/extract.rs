@@ -1,18 +1,22 @@
 //! The driver: tile by tile and scale by scale, the pyramid region, then the op graph walked
 //! forwards ([`crate::graph`]: the feature net, and at factor 1 the attention net sharing F_1
 //! and its softmax head), then fusion; the tile goes to the caller's sink.
+//!
+//! Two schedules ([`Schedule`]) share the op dispatch and the fusion: independent tiles in
+//! shared slot buffers, or streamed strips of column bands where every op's new rows go into its
+//! own ring buffer and the rows earlier strips computed are reused.
 
 use crate::attention::{softmax_tile, weight_at};
 use crate::conv::{conv, relu_in_place, ConvKernel, ConvParams, Frame, MapMut, PreparedLayer};
 use crate::error::{Error, ExtractError};
 use crate::format::{Model, Variant};
 use crate::fuse::{fuse_tile, ScaleFeatures};
-use crate::graph::{Graph, Input, Net, Op, OpKind, MAX_SLOTS};
+use crate::graph::{Graph, Input, Net, Op, OpKind, MAX_OPS, MAX_SLOTS};
 use crate::image::ImageView;
 use crate::numerics::normalize_descriptor;
 use crate::numerics::MAX_SCALES;
 use crate::ops::{add_region, concat_region, upsample_region, MapRef};
-use crate::plan::{ExtractConfig, Plan, Rect};
+use crate::plan::{AxisRegions, ExtractConfig, Interval, Plan, Rect, Schedule, StreamDone};
 use crate::prepare::Prepared;
 
 /// One finished tile of the descriptor map.
@@ -67,7 +71,7 @@ impl<'a> DescriptorTile<'a> {
     }
 }
 
-/// Receives descriptor tiles as they are finished, in row-major tile order. Returning an error
+/// Receives descriptor tiles as they are finished, in row-major tile order (band by band, each top to bottom, for [`Schedule::Rows`]). Returning an error
 /// stops the run; [`extract()`] passes it back as [`ExtractError::Sink`].
 pub trait DescriptorSink {
     /// The sink's own error.
@@ -131,7 +135,7 @@ fn copy_region(
 }
 
 /// Computes the descriptor map of `image` with `model`, tile by tile, and hands each tile to
-/// `sink` (row-major tile order). Integer-only (NUMERICS.md); the output is bit-identical for
+/// `sink` (row-major tile order; band by band for [`Schedule::Rows`]). Integer-only (NUMERICS.md); the output is bit-identical for
 /// every tile size. `scratch` must hold at least [`crate::scratch_len`] bytes for the same
 /// model, image size and configuration; the extra is unused. Nothing is allocated.
 ///
@@ -183,198 +187,432 @@ pub(crate) fn extract_with<S: DescriptorSink>(
     for (slot, &n) in slots.iter_mut().zip(lay.activations.iter()) {
         *slot = take(&mut rest, n)?;
     }
+    let mut streams: [&mut [i8]; MAX_SCALES] = Default::default();
+    for (ring, &n) in streams.iter_mut().zip(lay.streams.iter()) {
+        *ring = take(&mut rest, n)?;
+    }
     let mut feats: [&mut [i8]; MAX_SCALES] = Default::default();
     for (k, f) in feats.iter_mut().enumerate() {
         *f = take(&mut rest, lay.features[k])?;
     }
     let att = take(&mut rest, lay.attention)?;
     let desc = take(&mut rest, lay.descriptors)?;
-
-    let geo = plan.geometry;
-    let graph = model.graph();
-    let c = geo.channels;
-    let table = model.softmax_table();
-    let (width, height) = (image.width(), image.height());
-    let kernel = match prepared {
-        Some(p) => p.kernel(),
-        None => config.kernel.unwrap_or_else(ConvKernel::detect),
+    let run = Run {
+        model,
+        graph: model.graph(),
+        prepared,
+        kernel: match prepared {
+            Some(p) => p.kernel(),
+            None => config.kernel.unwrap_or_else(ConvKernel::detect),
+        },
+        plan: &plan,
+        image,
     };
-
-    for row in 0..plan.tiles_y() {
-        for col in 0..plan.tiles_x() {
-            let tile = plan.tile_rect(col, row);
-            let mut frames = [Frame::of(&Rect::default(), c); MAX_SCALES];
-            let mut feature_maps = [(0usize, 0usize); MAX_SCALES];
-            for k in 0..geo.scales {
-                let (rx, ry) = plan.regions(graph, k, &tile);
-                let (lw, lh) = (rx.level, ry.level);
-                let p_frame = Frame::of(
-                    &Rect {
-                        x: rx.pyramid,
-                        y: ry.pyramid,
-                    },
-                    geo.in_channels,
-                );
-                crate::pyramid::pyramid_region(image, lw, lh, &p_frame, pyr)?;
-                let frame_of = |i: usize| {
-                    let r = Rect {
-                        x: rx.frame(graph, i),
-                        y: ry.frame(graph, i),
-                    };
-                    Frame::of(&r, graph.ops()[i].channels)
-                };
-                for (i, op) in graph.ops().iter().enumerate() {
-                    if !geo.runs(op.net, k) {
-                        continue;
+    let mut out = Outputs {
+        feats,
+        att,
+        desc,
+        frames: [Frame::of(&Rect::default(), plan.geometry.channels); MAX_SCALES],
+        feature_maps: [(0, 0); MAX_SCALES],
+    };
+    match plan.schedule() {
+        Schedule::Tiles => {
+            for row in 0..plan.tiles_y() {
+                for col in 0..plan.tiles_x() {
+                    let tile = plan.tile_rect(col, row);
+                    for k in 0..plan.geometry.scales {
+                        run.tile_scale(k, &tile, pyr, &mut slots, &mut out)?;
                     }
-                    let region = Rect {
-                        x: rx.ops[i],
-                        y: ry.ops[i],
-                    };
-                    let (out_w, out_h) = (rx.maps[i], ry.maps[i]);
-                    // This op's buffer is taken out of the slot array while the op runs, so its
-                    // inputs can be borrowed from the others.
-                    let dst = core::mem::take(slots.get_mut(op.slot).ok_or(Error::KernelShape)?);
-                    let out_frame = frame_of(i);
-                    let map = |j: usize| MapRef {
-                        data: slots.get(graph.ops()[j].slot).map_or(&[][..], |s| &s[..]),
-                        frame: frame_of(j),
-                        width: rx.maps[j],
-                        height: ry.maps[j],
-                    };
-                    let input = match op.input {
-                        Input::Op(j) => map(j),
-                        Input::Level => MapRef {
-                            data: &pyr[..],
-                            frame: p_frame,
-                            width: lw,
-                            height: lh,
-                        },
-                    };
-                    let zero_of = |j: usize| graph.ops()[j].zero;
-                    let mut output = MapMut {
-                        data: &mut *dst,
-                        frame: out_frame,
-                        width: out_w,
-                        height: out_h,
-                    };
-                    let done = match op.kind {
-                        OpKind::Conv { layer, stride, .. } => {
-                            let prepared = prepared.map_or(PreparedLayer::NONE, |p| p.layer(layer));
-                            let layer = model.layer(layer).ok_or(Error::KernelShape)?;
-                            let params = ConvParams {
-                                layer: &layer,
-                                stride,
-                                prepared,
-                            };
-                            conv(kernel, &params, &input, &mut output, &region)
-                        }
-                        OpKind::Relu => {
-                            let in_place =
-                                matches!(op.input, Input::Op(j) if graph.ops()[j].slot == op.slot);
-                            let copied = if in_place {
-                                Ok(())
-                            } else {
-                                copy_region(
-                                    input.data,
-                                    &input.frame,
-                                    output.data,
-                                    &out_frame,
-                                    &region,
-                                )
-                            };
-                            copied.and_then(|()| {
-                                relu_in_place(output.data, &out_frame, &region, op.zero)
-                            })
-                        }
-                        OpKind::Upsample { .. } => {
-                            upsample_region(&input, &mut output, &region, op.zero)
-                        }
-                        OpKind::Concat { second, requant } => {
-                            let zeros = (input_zero(graph, op), zero_of(second), op.zero);
-                            let b = map(second);
-                            concat_region(&input, &b, requant, zeros, &mut output, &region)
-                        }
-                        OpKind::Add {
-                            second,
-                            requant,
-                            relu,
-                        } => {
-                            let zeros = (input_zero(graph, op), zero_of(second), op.zero);
-                            let b = map(second);
-                            add_region(&input, &b, requant, zeros, relu, &mut output, &region)
-                        }
-                    };
-                    slots[op.slot] = dst;
-                    done?;
-                    if i == graph.features() {
-                        // Keep the fusion region Q_k of F_k before later ops reuse its buffer.
-                        let q = Rect { x: rx.q, y: ry.q };
-                        frames[k] = Frame::of(&q, c);
-                        feature_maps[k] = (out_w, out_h);
-                        let src = slots.get(op.slot).ok_or(Error::KernelShape)?;
-                        copy_region(src, &out_frame, feats[k], &frames[k], &q)?;
+                    run.finish(&tile, &mut out, sink)?;
+                }
+            }
+        }
+        Schedule::Rows => {
+            for col in 0..plan.tiles_x() {
+                let mut done = [StreamDone::START; MAX_SCALES];
+                for row in 0..plan.tiles_y() {
+                    let tile = plan.tile_rect(col, row);
+                    for (k, ring) in streams.iter_mut().enumerate().take(plan.geometry.scales) {
+                        run.strip_scale(k, &tile, &mut done[k], ring, &mut out)?;
                     }
-                }
-                if let Some(h) = graph.head().filter(|_| geo.runs(Net::Attention, k)) {
-                    let table = table.as_ref().ok_or(Error::KernelShape)?;
-                    let logits = MapRef {
-                        data: slots.get(graph.ops()[h].slot).map_or(&[][..], |s| &s[..]),
-                        frame: frame_of(h),
-                        width: rx.maps[h],
-                        height: ry.maps[h],
-                    };
-                    let z = graph.ops()[h].zero;
-                    softmax_tile(&logits, z, &tile, width, height, table, att)?;
+                    run.finish(&tile, &mut out, sink)?;
                 }
             }
-            let mut scales = [ScaleFeatures {
-                data: &[],
-                frame: frames[0],
-                level_w: 0,
-                level_h: 0,
-            }; MAX_SCALES];
-            for k in 0..geo.scales {
-                scales[k] = ScaleFeatures {
-                    data: &feats[k][..],
-                    frame: frames[k],
-                    level_w: feature_maps[k].0,
-                    level_h: feature_maps[k].1,
-                };
-            }
-            let variant = model.variant();
-            fuse_tile(
-                variant,
-                &scales[..geo.scales],
-                c,
-                model.fusion(),
-                att,
-                width,
-                height,
-                &tile,
-                desc,
-            )?;
-            let n = tile.area() * geo.descriptor_channels;
-            if model.normalize() {
-                for px in desc[..n].chunks_exact_mut(geo.descriptor_channels) {
-                    normalize_descriptor(px);
-                }
-            }
-            let out = DescriptorTile {
-                x: tile.x.start,
-                y: tile.y.start,
-                width: tile.x.len(),
-                height: tile.y.len(),
-                channels: geo.descriptor_channels,
-                descriptors: &desc[..n],
-                scales: geo.scales,
-                attention: (plan.attention_output() && variant == Variant::Attention)
-                    .then(|| &att[..tile.area() * 2 * geo.scales]),
-            };
-            sink.write_tile(&out).map_err(ExtractError::Sink)?;
         }
     }
     Ok(())
+}
+
+/// What every step of a run shares.
+struct Run<'r, 'm> {
+    model: &'r Model<'m>,
+    graph: &'r Graph,
+    prepared: Option<&'r Prepared<'r, 'r>>,
+    kernel: ConvKernel,
+    plan: &'r Plan,
+    image: &'r ImageView<'r>,
+}
+
+/// Per-tile results every scale adds to, and the buffers fusion writes.
+struct Outputs<'s> {
+    feats: [&'s mut [i8]; MAX_SCALES],
+    att: &'s mut [i8],
+    desc: &'s mut [i8],
+    /// Where `feats[k]` holds F_k (the fusion region Q_k).
+    frames: [Frame; MAX_SCALES],
+    /// F_k's map size.
+    feature_maps: [(usize, usize); MAX_SCALES],
+}
+
+impl Run<'_, '_> {
+    /// Op `op` over `region` into `output` from `input` and, for concat, add and a residual
+    /// conv, `second`. An in-place op's output already holds the tensor it consumes (the tiled
+    /// schedule's shared slots); otherwise that tensor's `region` is copied there first.
+    fn op(
+        &self,
+        op: &Op,
+        input: &MapRef<'_>,
+        second: Option<&MapRef<'_>>,
+        output: &mut MapMut<'_>,
+        region: &Rect,
+        in_place: bool,
+    ) -> Result<(), Error> {
+        let zero_of = |j: usize| self.graph.ops().get(j).map_or(0, |o| o.zero);
+        let second_zero = op.second().map_or(0, zero_of);
+        let copy_in = |from: &MapRef<'_>, output: &mut MapMut<'_>| {
+            copy_region(from.data, &from.frame, output.data, &output.frame, region)
+        };
+        match op.kind {
+            OpKind::Conv { layer, stride, .. } => {
+                if let (false, Some(r)) = (in_place, second) {
+                    copy_in(r, output)?;
+                }
+                let prepared = self
+                    .prepared
+                    .map_or(PreparedLayer::NONE, |p| p.layer(layer));
+                let layer = self.model.layer(layer).ok_or(Error::KernelShape)?;
+                let params = ConvParams {
+                    layer: &layer,
+                    stride,
+                    prepared,
+                };
+                conv(self.kernel, &params, input, output, region)
+            }
+            OpKind::Relu => {
+                if !in_place {
+                    copy_in(input, output)?;
+                }
+                relu_in_place(output.data, &output.frame, region, op.zero)
+            }
+            OpKind::Upsample { .. } => upsample_region(input, output, region, op.zero),
+            OpKind::Concat { requant, .. } => {
+                let b = second.ok_or(Error::KernelShape)?;
+                let zeros = (input_zero(self.graph, op), second_zero, op.zero);
+                concat_region(input, b, requant, zeros, output, region)
+            }
+            OpKind::Add { requant, relu, .. } => {
+                let b = second.ok_or(Error::KernelShape)?;
+                let zeros = (input_zero(self.graph, op), second_zero, op.zero);
+                add_region(input, b, requant, zeros, relu, output, region)
+            }
+        }
+    }
+
+    /// Scale `k` of a tile (the tiled schedule): the pyramid region, every op of the graph
+    /// on its region in the shared slots, F_k's fusion region kept, the softmax.
+    fn tile_scale(
+        &self,
+        k: usize,
+        tile: &Rect,
+        pyr: &mut [i8],
+        slots: &mut [&mut [i8]; MAX_SLOTS],
+        out: &mut Outputs<'_>,
+    ) -> Result<(), Error> {
+        let (graph, geo) = (self.graph, &self.plan.geometry);
+        let (rx, ry) = self.plan.regions(graph, k, tile);
+        let (lw, lh) = (rx.level, ry.level);
+        let p_frame = Frame::of(
+            &Rect {
+                x: rx.pyramid,
+                y: ry.pyramid,
+            },
+            geo.in_channels,
+        );
+        crate::pyramid::pyramid_region(self.image, lw, lh, &p_frame, pyr)?;
+        let frame_of = |i: usize| {
+            let r = Rect {
+                x: rx.frame(graph, i),
+                y: ry.frame(graph, i),
+            };
+            Frame::of(&r, graph.ops()[i].channels)
+        };
+        for (i, op) in graph.ops().iter().enumerate() {
+            if !geo.runs(op.net, k) {
+                continue;
+            }
+            let region = Rect {
+                x: rx.ops[i],
+                y: ry.ops[i],
+            };
+            let slot_of = |j: usize| graph.ops().get(j).map(|o| o.slot);
+            let in_place = match (op.kind, op.input) {
+                (OpKind::Relu, Input::Op(j)) => slot_of(j) == Some(op.slot),
+                (OpKind::Conv { .. }, _) => op.second().map(slot_of) == Some(Some(op.slot)),
+                _ => false,
+            };
+            // This op's buffer is taken out of the slot array while the op runs, so its
+            // inputs can be borrowed from the others.
+            let dst = core::mem::take(slots.get_mut(op.slot).ok_or(Error::KernelShape)?);
+            let map = |j: usize| MapRef {
+                data: slot_of(j)
+                    .and_then(|s| slots.get(s))
+                    .map_or(&[][..], |s| &s[..]),
+                frame: frame_of(j),
+                width: rx.maps[j],
+                height: ry.maps[j],
+            };
+            let input = match op.input {
+                Input::Op(j) => map(j),
+                Input::Level => MapRef {
+                    data: &pyr[..],
+                    frame: p_frame,
+                    width: lw,
+                    height: lh,
+                },
+            };
+            let second = op.second().filter(|_| !in_place);
+            let second = second.map(map);
+            let mut output = MapMut {
+                data: &mut *dst,
+                frame: frame_of(i),
+                width: rx.maps[i],
+                height: ry.maps[i],
+            };
+            let done = self.op(op, &input, second.as_ref(), &mut output, &region, in_place);
+            slots[op.slot] = dst;
+            done?;
+            if i == graph.features() {
+                // Keep the fusion region Q_k of F_k before later ops reuse its buffer.
+                let src = slots.get(op.slot).ok_or(Error::KernelShape)?;
+                self.keep_features(k, src, &frame_of(i), &rx, &ry, out)?;
+            }
+        }
+        if let Some(h) = graph.head().filter(|_| geo.runs(Net::Attention, k)) {
+            let logits = MapRef {
+                data: slots.get(graph.ops()[h].slot).map_or(&[][..], |s| &s[..]),
+                frame: frame_of(h),
+                width: rx.maps[h],
+                height: ry.maps[h],
+            };
+            self.softmax(&logits, tile, out)?;
+        }
+        Ok(())
+    }
+
+    /// Scale `k` of one strip of a streamed band ([`Schedule::Rows`]): the new rows of the
+    /// level and of every op into their rings in `rings` (the level's, then one per op), F_k's
+    /// fusion region kept, the softmax.
+    fn strip_scale(
+        &self,
+        k: usize,
+        tile: &Rect,
+        done: &mut StreamDone,
+        rings: &mut [i8],
+        out: &mut Outputs<'_>,
+    ) -> Result<(), Error> {
+        let (graph, geo, sizes) = (self.graph, &self.plan.geometry, &self.plan.rings);
+        let (rx, ry) = self.plan.regions(graph, k, tile);
+        let step = geo.stream_step(graph, k, &ry, done);
+        let (level, ops_rings) = rings
+            .split_at_mut_checked(sizes.level_bytes[k])
+            .ok_or(Error::KernelShape)?;
+        let cin = geo.in_channels;
+        let p_frame = Frame::ring(
+            rx.pyramid,
+            step.pyramid_resident.start,
+            sizes.level_rows[k],
+            cin,
+        );
+        let row_len = rx.pyramid.len() * cin;
+        for y in step.pyramid_new.start..step.pyramid_new.end {
+            let row = Rect {
+                x: rx.pyramid,
+                y: Interval {
+                    start: y,
+                    end: y + 1,
+                },
+            };
+            let at = p_frame.index(rx.pyramid.start, y);
+            let dst = level.get_mut(at..at + row_len).ok_or(Error::KernelShape)?;
+            crate::pyramid::pyramid_region(
+                self.image,
+                rx.level,
+                ry.level,
+                &Frame::of(&row, cin),
+                dst,
+            )?;
+        }
+        let ring_of = |i: usize| {
+            let op = &graph.ops()[i];
+            Frame::ring(
+                rx.ops[i],
+                step.resident[i].start,
+                sizes.rows[k][i],
+                op.channels,
+            )
+        };
+        let mut offset = [0usize; MAX_OPS];
+        let mut at = 0usize;
+        for (o, &n) in offset.iter_mut().zip(&sizes.bytes[k]) {
+            *o = at;
+            at = at.checked_add(n).ok_or(Error::KernelShape)?;
+        }
+        for (i, op) in graph.ops().iter().enumerate() {
+            let new = step.new[i];
+            if !geo.runs(op.net, k) || new.is_empty() {
+                continue;
+            }
+            let region = Rect {
+                x: rx.ops[i],
+                y: new,
+            };
+            // Inputs come before the op in the graph's order, so they lie in `before`.
+            let (before, rest) = ops_rings
+                .split_at_mut_checked(offset[i])
+                .ok_or(Error::KernelShape)?;
+            let dst = rest
+                .get_mut(..sizes.bytes[k][i])
+                .ok_or(Error::KernelShape)?;
+            let map = |j: usize| MapRef {
+                data: before
+                    .get(offset[j]..offset[j] + sizes.bytes[k][j])
+                    .unwrap_or(&[]),
+                frame: ring_of(j),
+                width: rx.maps[j],
+                height: ry.maps[j],
+            };
+            let input = match op.input {
+                Input::Op(j) => map(j),
+                Input::Level => MapRef {
+                    data: &level[..],
+                    frame: p_frame,
+                    width: rx.level,
+                    height: ry.level,
+                },
+            };
+            let second = op.second().map(map);
+            let mut output = MapMut {
+                data: dst,
+                frame: ring_of(i),
+                width: rx.maps[i],
+                height: ry.maps[i],
+            };
+            self.op(op, &input, second.as_ref(), &mut output, &region, false)?;
+        }
+        let view = |i: usize| {
+            ops_rings
+                .get(offset[i]..offset[i] + sizes.bytes[k][i])
+                .unwrap_or(&[])
+        };
+        let f = graph.features();
+        self.keep_features(k, view(f), &ring_of(f), &rx, &ry, out)?;
+        if let Some(h) = graph.head().filter(|_| geo.runs(Net::Attention, k)) {
+            let logits = MapRef {
+                data: view(h),
+                frame: ring_of(h),
+                width: rx.maps[h],
+                height: ry.maps[h],
+            };
+            self.softmax(&logits, tile, out)?;
+        }
+        Ok(())
+    }
+
+    /// Copies F_k's fusion region Q_k (NUMERICS.md §5) from its buffer `src` (`frame`).
+    fn keep_features(
+        &self,
+        k: usize,
+        src: &[i8],
+        frame: &Frame,
+        rx: &AxisRegions,
+        ry: &AxisRegions,
+        out: &mut Outputs<'_>,
+    ) -> Result<(), Error> {
+        let f = self.graph.features();
+        let q = Rect { x: rx.q, y: ry.q };
+        out.frames[k] = Frame::of(&q, self.plan.geometry.channels);
+        out.feature_maps[k] = (rx.maps[f], ry.maps[f]);
+        copy_region(src, frame, out.feats[k], &out.frames[k], &q)
+    }
+
+    fn softmax(
+        &self,
+        logits: &MapRef<'_>,
+        tile: &Rect,
+        out: &mut Outputs<'_>,
+    ) -> Result<(), Error> {
+        let table = self.model.softmax_table();
+        let table = table.as_ref().ok_or(Error::KernelShape)?;
+        let h = self.graph.head().ok_or(Error::KernelShape)?;
+        let z = self.graph.ops()[h].zero;
+        let (w, hgt) = (self.image.width(), self.image.height());
+        softmax_tile(logits, z, tile, w, hgt, table, out.att)
+    }
+
+    /// Fusion of the scales (NUMERICS.md §7), §12's normalisation, and the tile to the sink.
+    fn finish<S: DescriptorSink>(
+        &self,
+        tile: &Rect,
+        out: &mut Outputs<'_>,
+        sink: &mut S,
+    ) -> Result<(), ExtractError<S::Error>> {
+        let geo = &self.plan.geometry;
+        let mut scales = [ScaleFeatures {
+            data: &[],
+            frame: out.frames[0],
+            level_w: 0,
+            level_h: 0,
+        }; MAX_SCALES];
+        for k in 0..geo.scales {
+            scales[k] = ScaleFeatures {
+                data: &out.feats[k][..],
+                frame: out.frames[k],
+                level_w: out.feature_maps[k].0,
+                level_h: out.feature_maps[k].1,
+            };
+        }
+        let variant = self.model.variant();
+        let (width, height) = (self.image.width(), self.image.height());
+        fuse_tile(
+            variant,
+            &scales[..geo.scales],
+            geo.channels,
+            self.model.fusion(),
+            out.att,
+            width,
+            height,
+            tile,
+            out.desc,
+        )?;
+        let n = tile.area() * geo.descriptor_channels;
+        if self.model.normalize() {
+            for px in out.desc[..n].chunks_exact_mut(geo.descriptor_channels) {
+                normalize_descriptor(px);
+            }
+        }
+        let result = DescriptorTile {
+            x: tile.x.start,
+            y: tile.y.start,
+            width: tile.x.len(),
+            height: tile.y.len(),
+            channels: geo.descriptor_channels,
+            descriptors: &out.desc[..n],
+            scales: geo.scales,
+            attention: (self.plan.attention_output() && variant == Variant::Attention)
+                .then(|| &out.att[..tile.area() * 2 * geo.scales]),
+        };
+        sink.write_tile(&result).map_err(ExtractError::Sink)
+    }
 }
 
 /// Sink that copies tiles into full-image buffers.

@@ -79,13 +79,31 @@ impl Rect {
     }
 }
 
+/// In what order the output is computed, and what is kept between steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Schedule {
+    /// Independent tiles, row-major (NUMERICS.md §9): each recomputes its halo in both
+    /// directions, and ops whose lives do not overlap share activation buffers.
+    #[default]
+    Tiles,
+    /// Column bands `tile_width` wide, each streamed top to bottom `tile_height` rows at a
+    /// time: every op of every scale keeps a rolling window of its rows in a ring buffer
+    /// ([`crate::conv::Frame::ring`]), so within a band no row is computed twice; only the
+    /// horizontal halo between bands is recomputed. Tiles reach the sink band by band.
+    Rows,
+}
+
 /// Tiling and output options of a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ExtractConfig {
-    /// Tile width in output pixels (clamped to the image width).
+    /// Tile width in output pixels (clamped to the image width); the band width of
+    /// [`Schedule::Rows`].
     pub tile_width: usize,
-    /// Tile height in output pixels (clamped to the image height).
+    /// Tile height in output pixels (clamped to the image height); the strip height of
+    /// [`Schedule::Rows`].
     pub tile_height: usize,
+    /// Tiles, or streamed rows.
+    pub schedule: Schedule,
     /// Deliver the per-pixel attention weights with each tile (attention models only).
     pub attention: bool,
     /// The conv kernel to use; `None` takes [`ConvKernel::detect`]'s choice, detected once per
@@ -100,6 +118,7 @@ impl Default for ExtractConfig {
         ExtractConfig {
             tile_width: 32,
             tile_height: 32,
+            schedule: Schedule::Tiles,
             attention: false,
             kernel: None,
         }
@@ -112,8 +131,17 @@ impl ExtractConfig {
         ExtractConfig {
             tile_width,
             tile_height,
+            schedule: Schedule::Tiles,
             attention: false,
             kernel: None,
+        }
+    }
+    /// [`Schedule::Rows`]: bands `band_width` wide (clamped to the image), streamed
+    /// `strip_height` rows at a time. Full-width bands recompute nothing.
+    pub fn streamed(band_width: usize, strip_height: usize) -> Self {
+        ExtractConfig {
+            schedule: Schedule::Rows,
+            ..Self::new(band_width, strip_height)
         }
     }
     /// One tile covering the whole image: no halo recomputation, the most scratch.
@@ -320,6 +348,149 @@ impl Geometry {
     }
 }
 
+/// The rows one strip of a streamed band ([`Schedule::Rows`]) computes and keeps, at one
+/// scale: for every op the rows no earlier strip of the band computed, and the window of rows
+/// that must be in its ring while the strip runs (what its consumers read for their new rows,
+/// and its own new rows). The same function sizes the rings (the plan) and places them (the
+/// run), so the two cannot disagree.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct StreamStep {
+    pub new: [Interval; MAX_OPS],
+    pub resident: [Interval; MAX_OPS],
+    pub pyramid_new: Interval,
+    pub pyramid_resident: Interval,
+}
+
+/// What a band has computed so far at one scale: the end of every op's rows and the level's.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct StreamDone {
+    pub ops: [usize; MAX_OPS],
+    pub pyramid: usize,
+}
+
+impl StreamDone {
+    pub const START: StreamDone = StreamDone {
+        ops: [0; MAX_OPS],
+        pyramid: 0,
+    };
+}
+
+fn after(need: Interval, done: usize) -> Interval {
+    if need.end <= done || need.is_empty() {
+        Interval::default()
+    } else {
+        Interval {
+            start: need.start.max(done),
+            end: need.end,
+        }
+    }
+}
+
+fn window(reads: Interval, new: Interval, need: Interval) -> Interval {
+    let first = hull(reads, new);
+    if first.is_empty() {
+        Interval::default()
+    } else {
+        Interval {
+            start: first.start,
+            end: need.end,
+        }
+    }
+}
+
+impl Geometry {
+    /// The strip whose needs are `cur` (its [`Geometry::axis`] on y), after `done`; `done` is
+    /// advanced past it.
+    pub fn stream_step(
+        &self,
+        graph: &Graph,
+        k: usize,
+        cur: &AxisRegions,
+        done: &mut StreamDone,
+    ) -> StreamStep {
+        let ops = graph.ops();
+        let mut step = StreamStep {
+            new: [Interval::default(); MAX_OPS],
+            resident: [Interval::default(); MAX_OPS],
+            pyramid_new: after(cur.pyramid, done.pyramid),
+            pyramid_resident: Interval::default(),
+        };
+        for (i, op) in ops.iter().enumerate() {
+            if self.runs(op.net, k) {
+                step.new[i] = after(cur.ops[i], done.ops[i]);
+            }
+        }
+        let mut reads = [Interval::default(); MAX_OPS];
+        let mut level_reads = Interval::default();
+        let f = graph.features();
+        reads[f] = cur.q;
+        if let Some(h) = graph.head().filter(|_| self.runs(Net::Attention, k)) {
+            reads[h] = cur.ops[h];
+        }
+        for (i, op) in ops.iter().enumerate() {
+            let new = step.new[i];
+            if new.is_empty() {
+                continue;
+            }
+            let input = cur.input_map(op);
+            let read = match op.kind {
+                OpKind::Conv { kernel, stride, .. } => conv_reads(new, kernel, stride, input),
+                OpKind::Upsample { .. } => resample_reads(new.start, new.end, input, cur.maps[i]),
+                _ => new,
+            };
+            match op.input {
+                Input::Op(j) => reads[j] = hull(reads[j], read),
+                Input::Level => level_reads = hull(level_reads, read),
+            }
+            if let Some(b) = op.second() {
+                reads[b] = hull(reads[b], new);
+            }
+        }
+        for (i, op) in ops.iter().enumerate() {
+            if self.runs(op.net, k) {
+                step.resident[i] = window(reads[i], step.new[i], cur.ops[i]);
+                done.ops[i] = done.ops[i].max(cur.ops[i].end);
+            }
+        }
+        step.pyramid_resident = window(level_reads, step.pyramid_new, cur.pyramid);
+        done.pyramid = done.pyramid.max(cur.pyramid.end);
+        step
+    }
+}
+
+/// Ring rows of every op (and of the level) that the strips of an axis of length `n` cut into
+/// strips of `strip` rows need at scale `k`, and the rows each op computes in all (Σ of new).
+fn stream_summary(
+    geo: &Geometry,
+    graph: &Graph,
+    k: usize,
+    n: usize,
+    strip: usize,
+    level: usize,
+) -> AxisSummary {
+    let mut s = AxisSummary {
+        max_q: 0,
+        max_pyramid: 0,
+        max_frame: [0; MAX_OPS],
+        sum_len: [0; MAX_OPS],
+    };
+    let mut done = StreamDone::START;
+    let mut t0 = 0;
+    while t0 < n {
+        let t1 = t0.saturating_add(strip).min(n);
+        let cur = geo.axis(graph, k, n, level, t0, t1);
+        let step = geo.stream_step(graph, k, &cur, &mut done);
+        s.max_q = s.max_q.max(cur.q.len());
+        s.max_pyramid = s.max_pyramid.max(step.pyramid_resident.len());
+        for i in 0..graph.ops().len() {
+            s.sum_len[i] += step.new[i].len() as u64;
+            s.max_frame[i] = s.max_frame[i].max(step.resident[i].len());
+        }
+        t0 = t1;
+    }
+    s
+}
+
 /// MACs of a run: with the tiling's halo recomputation, and without (one tile).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Macs {
@@ -346,8 +517,11 @@ pub struct ScratchLayout {
     /// Pyramid image region (C_in channels).
     pub pyramid: usize,
     /// The activation buffers, one per graph slot ([`crate::graph::Op::slot`]); unused
-    /// entries are 0.
+    /// entries are 0. [`Schedule::Rows`] uses none (nor `pyramid`).
     pub activations: [usize; MAX_SLOTS],
+    /// [`Schedule::Rows`]: the ring buffers of each scale — its level's, then one per op (ops
+    /// never share one: every op's rows outlive the strip).
+    pub streams: [usize; MAX_SCALES],
     /// Kept feature regions `Q_k` for fusion, per scale.
     pub features: [usize; MAX_SCALES],
     /// Attention weights of a tile (2 bytes per Q15 value, K per pixel; attention models).
@@ -360,8 +534,8 @@ impl ScratchLayout {
     /// Total bytes.
     pub fn total(&self) -> Option<usize> {
         let mut t = self.pyramid;
-        for a in self.activations {
-            t = t.checked_add(a)?;
+        for a in self.activations.iter().chain(&self.streams) {
+            t = t.checked_add(*a)?;
         }
         for f in self.features {
             t = t.checked_add(f)?;
@@ -389,6 +563,7 @@ fn summarize(
     n: usize,
     tile: usize,
     level: usize,
+    own_buffers: bool,
 ) -> AxisSummary {
     let mut s = AxisSummary {
         max_q: 0,
@@ -404,7 +579,7 @@ fn summarize(
         s.max_pyramid = s.max_pyramid.max(r.pyramid.len());
         for (i, op) in graph.ops().iter().enumerate() {
             s.sum_len[i] += r.ops[i].len() as u64;
-            if !op.in_place() {
+            if own_buffers || !op.in_place() {
                 s.max_frame[i] = s.max_frame[i].max(r.ops[i].len());
             }
         }
@@ -430,6 +605,25 @@ fn scale_macs(model: &Model<'_>, x: &AxisSummary, y: &AxisSummary) -> u64 {
     total
 }
 
+/// Ring buffer sizes of a streamed run ([`Schedule::Rows`]), per scale: rows and bytes of the
+/// level's ring and of every op's.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Rings {
+    pub level_rows: [usize; MAX_SCALES],
+    pub level_bytes: [usize; MAX_SCALES],
+    pub rows: [[usize; MAX_OPS]; MAX_SCALES],
+    pub bytes: [[usize; MAX_OPS]; MAX_SCALES],
+}
+
+impl Rings {
+    const NONE: Rings = Rings {
+        level_rows: [0; MAX_SCALES],
+        level_bytes: [0; MAX_SCALES],
+        rows: [[0; MAX_OPS]; MAX_SCALES],
+        bytes: [[0; MAX_OPS]; MAX_SCALES],
+    };
+}
+
 /// The tiling of one run: tile grid, scratch layout and MAC counts.
 #[derive(Debug, Clone)]
 pub struct Plan {
@@ -439,6 +633,8 @@ pub struct Plan {
     tile_width: usize,
     tile_height: usize,
     attention_out: bool,
+    schedule: Schedule,
+    pub(crate) rings: Rings,
     layout: ScratchLayout,
     scratch_len: usize,
     macs: Macs,
@@ -484,22 +680,45 @@ impl Plan {
             tiled: 0,
             untiled: 0,
         };
+        let streamed = config.schedule == Schedule::Rows;
+        let mut rings = Rings::NONE;
         for k in 0..geometry.scales {
             let (lw, lh) = (geometry.level_w[k], geometry.level_h[k]);
-            let xs = summarize(&geometry, graph, k, width, tile_width, lw);
-            let ys = summarize(&geometry, graph, k, height, tile_height, lh);
-            pyramid = pyramid.max(mul(mul(xs.max_pyramid, ys.max_pyramid)?, cin)?);
+            let xs = summarize(&geometry, graph, k, width, tile_width, lw, streamed);
+            let ys = if streamed {
+                stream_summary(&geometry, graph, k, height, tile_height, lh)
+            } else {
+                summarize(&geometry, graph, k, height, tile_height, lh, false)
+            };
+            let level = mul(mul(xs.max_pyramid, ys.max_pyramid)?, cin)?;
+            if streamed {
+                rings.level_rows[k] = ys.max_pyramid;
+                rings.level_bytes[k] = level;
+            } else {
+                pyramid = pyramid.max(level);
+            }
             for (i, op) in graph.ops().iter().enumerate() {
                 let frame = mul(mul(xs.max_frame[i], ys.max_frame[i])?, op.channels)?;
-                if let Some(a) = activations.get_mut(op.slot) {
+                if streamed {
+                    rings.rows[k][i] = ys.max_frame[i];
+                    rings.bytes[k][i] = frame;
+                } else if let Some(a) = activations.get_mut(op.slot) {
                     *a = (*a).max(frame);
                 }
             }
             features[k] = mul(mul(xs.max_q, ys.max_q)?, c)?;
-            let ux = summarize(&geometry, graph, k, width, width, lw);
-            let uy = summarize(&geometry, graph, k, height, height, lh);
+            let ux = summarize(&geometry, graph, k, width, width, lw, false);
+            let uy = summarize(&geometry, graph, k, height, height, lh, false);
             macs.tiled = macs.tiled.saturating_add(scale_macs(model, &xs, &ys));
             macs.untiled = macs.untiled.saturating_add(scale_macs(model, &ux, &uy));
+        }
+        let mut streams = [0usize; MAX_SCALES];
+        for (k, total) in streams.iter_mut().enumerate() {
+            let mut t = rings.level_bytes[k];
+            for &b in &rings.bytes[k] {
+                t = t.checked_add(b).ok_or(ovf)?;
+            }
+            *total = t;
         }
         let tile_area = mul(tile_width, tile_height)?;
         let attention = if geometry.attention {
@@ -511,6 +730,7 @@ impl Plan {
         let layout = ScratchLayout {
             pyramid,
             activations,
+            streams,
             features,
             attention,
             descriptors,
@@ -523,6 +743,8 @@ impl Plan {
             tile_width,
             tile_height,
             attention_out: config.attention,
+            schedule: config.schedule,
+            rings,
             layout,
             scratch_len,
             macs,
@@ -568,6 +790,10 @@ impl Plan {
     /// Whether tiles carry attention weights.
     pub fn attention_output(&self) -> bool {
         self.attention_out
+    }
+    /// Tiles or streamed rows.
+    pub fn schedule(&self) -> Schedule {
+        self.schedule
     }
 
     /// The output rectangle of tile `(col, row)`.

@@ -574,6 +574,11 @@ fn graph_model_matches_reference_for_every_tiling() {
                 let (dt, at) = run_engine(&model, &img, &ExtractConfig::new(tw, th), true);
                 assert_eq!(dt, d, "tile {tw}x{th} on {w}x{h}");
                 assert_eq!(at, a, "attention, tile {tw}x{th} on {w}x{h}");
+                // Streamed: bands of tw, strips of th rows (strides 2 and 4, upsample, concat,
+                // add and residuals all cross strip edges).
+                let (ds, as_) = run_engine(&model, &img, &ExtractConfig::streamed(tw, th), true);
+                assert_eq!(ds, d, "streamed {tw}x{th} on {w}x{h}");
+                assert_eq!(as_, a, "attention, streamed {tw}x{th} on {w}x{h}");
             }
         }
         if normalize {

@@ -269,6 +269,7 @@ fn relu_in_place_clamps_only_the_region() {
             width: w,
             height: h,
             channels: c,
+            ring: false,
         };
         let mut data: Vec<i8> = rng.bytes(w * h * c).into_iter().map(|b| b as i8).collect();
         let before = data.clone();

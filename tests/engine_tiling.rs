@@ -48,6 +48,11 @@ fn check(spec: &Spec, sizes: &[(usize, usize)], tiles: &[(usize, usize)], seed: 
             if attention {
                 assert_eq!(a, untiled_att, "attention, tile {tw}x{th} on {w}x{h}");
             }
+            let (d, a) = run_engine(&model, &img, &ExtractConfig::streamed(tw, th), attention);
+            assert_eq!(d, untiled, "streamed {tw}x{th} on {w}x{h}, {spec:?}");
+            if attention {
+                assert_eq!(a, untiled_att, "attention, streamed {tw}x{th} on {w}x{h}");
+            }
         }
     }
 }
