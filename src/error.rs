@@ -329,6 +329,13 @@ pub enum Error {
     },
     /// Attention output was requested from a model without attention.
     NoAttention,
+    /// [`crate::ExtractConfig::part`] names no part: `count` is 0 or `index ≥ count`.
+    InvalidPart {
+        /// Part index given.
+        index: usize,
+        /// Part count given.
+        count: usize,
+    },
     /// The scratch buffer is too small for this run ([`crate::scratch_len`] tells the size).
     ScratchTooSmall {
         /// Bytes needed.
@@ -390,6 +397,9 @@ impl fmt::Display for Error {
                 tile_height,
             } => write!(f, "tile size {tile_width}x{tile_height} has a zero side"),
             NoAttention => f.write_str("attention output requested from a model without attention"),
+            InvalidPart { index, count } => {
+                write!(f, "part {index} of {count} does not exist")
+            }
             ScratchTooSmall { needed, provided } => write!(
                 f,
                 "scratch buffer holds {provided} bytes, this run needs {needed}"

@@ -217,7 +217,7 @@ pub(crate) fn extract_with<S: DescriptorSink>(
     };
     match plan.schedule() {
         Schedule::Tiles => {
-            for row in 0..plan.tiles_y() {
+            for row in plan.part_range() {
                 for col in 0..plan.tiles_x() {
                     let tile = plan.tile_rect(col, row);
                     for k in 0..plan.geometry.scales {
@@ -228,7 +228,7 @@ pub(crate) fn extract_with<S: DescriptorSink>(
             }
         }
         Schedule::Rows => {
-            for col in 0..plan.tiles_x() {
+            for col in plan.part_range() {
                 let mut done = [StreamDone::START; MAX_SCALES];
                 for row in 0..plan.tiles_y() {
                     let tile = plan.tile_rect(col, row);

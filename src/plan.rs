@@ -104,6 +104,11 @@ pub struct ExtractConfig {
     pub tile_height: usize,
     /// Tiles, or streamed rows.
     pub schedule: Schedule,
+    /// Which part of the run to compute, `(index, count)`: the tile rows (for
+    /// [`Schedule::Rows`], the bands) are cut into `count` near-equal consecutive runs and
+    /// only run `index` is computed — for threads, each running one part with its own scratch.
+    /// `(0, 1)` is the whole image. Every part of the same run has the same scratch size.
+    pub part: (usize, usize),
     /// Deliver the per-pixel attention weights with each tile (attention models only).
     pub attention: bool,
     /// The conv kernel to use; `None` takes [`ConvKernel::detect`]'s choice, detected once per
@@ -119,6 +124,7 @@ impl Default for ExtractConfig {
             tile_width: 32,
             tile_height: 32,
             schedule: Schedule::Tiles,
+            part: (0, 1),
             attention: false,
             kernel: None,
         }
@@ -132,8 +138,17 @@ impl ExtractConfig {
             tile_width,
             tile_height,
             schedule: Schedule::Tiles,
+            part: (0, 1),
             attention: false,
             kernel: None,
+        }
+    }
+    /// The same configuration computing only part `index` of `count` (see
+    /// [`ExtractConfig::part`]).
+    pub fn with_part(self, index: usize, count: usize) -> Self {
+        ExtractConfig {
+            part: (index, count),
+            ..self
         }
     }
     /// [`Schedule::Rows`]: bands `band_width` wide (clamped to the image), streamed
@@ -634,6 +649,7 @@ pub struct Plan {
     tile_height: usize,
     attention_out: bool,
     schedule: Schedule,
+    part: (usize, usize),
     pub(crate) rings: Rings,
     layout: ScratchLayout,
     scratch_len: usize,
@@ -662,6 +678,10 @@ impl Plan {
                 tile_width: config.tile_width,
                 tile_height: config.tile_height,
             });
+        }
+        let (index, count) = config.part;
+        if count == 0 || index >= count {
+            return Err(Error::InvalidPart { index, count });
         }
         let geometry = Geometry::new(model, width, height)?;
         if config.attention && !geometry.attention {
@@ -744,6 +764,7 @@ impl Plan {
             tile_height,
             attention_out: config.attention,
             schedule: config.schedule,
+            part: config.part,
             rings,
             layout,
             scratch_len,
@@ -794,6 +815,17 @@ impl Plan {
     /// Tiles or streamed rows.
     pub fn schedule(&self) -> Schedule {
         self.schedule
+    }
+    /// The tile rows ([`Schedule::Tiles`]) or bands ([`Schedule::Rows`]) this part of the run
+    /// computes ([`ExtractConfig::part`]).
+    pub fn part_range(&self) -> core::ops::Range<usize> {
+        let n = match self.schedule {
+            Schedule::Tiles => self.tiles_y(),
+            Schedule::Rows => self.tiles_x(),
+        };
+        let (index, count) = self.part;
+        // index < count ≤ usize::MAX, n ≤ 2¹⁴: no overflow.
+        (n * index / count)..(n * (index + 1) / count)
     }
 
     /// The output rectangle of tile `(col, row)`.

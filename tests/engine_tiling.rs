@@ -201,3 +201,37 @@ fn random_configurations_match_reference() {
         }
     }
 }
+
+/// The parts of a run (`ExtractConfig::with_part`, one per thread) compute disjoint tile rows
+/// (bands, streamed) whose union is the whole map, with the same scratch; a part that does not
+/// exist is an error.
+#[test]
+fn parts_together_give_the_whole_map() {
+    let mut rng = Rng::new(31);
+    let blob = random_blob(&Spec::x4(4), &mut rng);
+    let model = Model::parse(&blob).unwrap();
+    let (w, h) = (23, 17);
+    let pixels = random_image(w, h, PixelFormat::Rgb8, &mut rng);
+    let img = ImageView::packed(&pixels, w, h, PixelFormat::Rgb8).unwrap();
+    let (whole, _) = run_engine(&model, &img, &ExtractConfig::untiled(), false);
+    for config in [ExtractConfig::new(5, 4), ExtractConfig::streamed(6, 3)] {
+        let n = autoscaler::scratch_len(&model, w, h, &config).unwrap();
+        for count in [1, 2, 3, 7] {
+            let mut map = vec![0i8; whole.len()];
+            for index in 0..count {
+                let part = config.with_part(index, count);
+                assert_eq!(autoscaler::scratch_len(&model, w, h, &part), Ok(n));
+                let mut scratch = vec![0i8; n];
+                autoscaler::extract_into(&model, &img, &part, &mut scratch, &mut map, None)
+                    .unwrap();
+            }
+            assert_eq!(map, whole, "{count} parts of {config:?}");
+        }
+        for (index, count) in [(0, 0), (3, 3)] {
+            assert_eq!(
+                autoscaler::scratch_len(&model, w, h, &config.with_part(index, count)),
+                Err(autoscaler::Error::InvalidPart { index, count })
+            );
+        }
+    }
+}

@@ -347,3 +347,41 @@ fn every_forced_kernel_writes_the_same_npy() {
     assert_fails_with(&run, "AUTOSCALER_KERNEL=neon");
     assert!(!out.exists());
 }
+
+/// `--threads` splits the tile rows between threads; every count writes the same bytes, and 0
+/// is refused.
+#[test]
+fn every_thread_count_writes_the_same_npy() {
+    let dir = tempfile::tempdir().unwrap();
+    let blob = repo().join("model-weights/autoscaler-x4-c32.asq");
+    let image = test_image("astronaut.png");
+    let mut outputs = Vec::new();
+    for threads in ["1", "2", "3"] {
+        let out = dir.path().join(format!("t{threads}.npy"));
+        assert_ok(&autoscaler(&[
+            "extract",
+            image.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--model",
+            blob.to_str().unwrap(),
+            "--tile",
+            "16",
+            "--threads",
+            threads,
+        ]));
+        outputs.push(std::fs::read(&out).unwrap());
+    }
+    assert!(outputs.iter().all(|o| o == &outputs[0]));
+    let out = dir.path().join("zero.npy");
+    let run = autoscaler(&[
+        "extract",
+        image.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--threads",
+        "0",
+    ]);
+    assert_fails_with(&run, "--threads must be at least 1");
+    assert!(!out.exists());
+}

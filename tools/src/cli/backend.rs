@@ -3,6 +3,8 @@
 
 use std::borrow::Cow;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
 
 use autoscaler::conv::ConvKernel;
 use autoscaler::{ExtractConfig, ImageView as EngineImage, InputKind, Model, PixelFormat, Plan};
@@ -199,8 +201,9 @@ impl Backend {
         }
     }
 
-    /// Extracts dense descriptors (and attention weights if `want_attention`); `on_tile` is
-    /// called after each finished engine tile with the number of tiles (for a progress bar).
+    /// Extracts dense descriptors (and attention weights if `want_attention`) with the int8
+    /// engine on `threads` threads (the same bytes for any count); `on_tile` is called after
+    /// each finished engine tile with the number of tiles (for a progress bar).
     ///
     /// # Errors
     /// If the model refuses the picture.
@@ -208,6 +211,7 @@ impl Backend {
         &self,
         image: &InputImage,
         want_attention: bool,
+        threads: usize,
         on_tile: &(dyn Fn(u64, u64) + Sync),
     ) -> Result<Extraction, CliError> {
         match self {
@@ -232,39 +236,69 @@ impl Backend {
                 let plan = Plan::new(&model, width, height, &config)
                     .map_err(|e| CliError(format!("int8 engine: {e}")))?;
                 let tiles = (plan.tiles_x() * plan.tiles_y()) as u64;
-                let mut scratch = vec![0i8; plan.scratch_len()];
                 let c = model.descriptor_channels();
                 let k = model.scales().len();
-                let mut descriptors = vec![0i8; width * height * c];
-                let mut weights = attention.then(|| vec![0u16; width * height * k]);
-                let mut done = 0u64;
-                let mut sink = |t: &autoscaler::DescriptorTile<'_>| -> Result<(), CliError> {
-                    for row in 0..t.height {
-                        let src = &t.descriptors[row * t.width * c..(row + 1) * t.width * c];
-                        let at = ((t.y + row) * width + t.x) * c;
-                        descriptors[at..at + t.width * c].copy_from_slice(src);
-                        if let Some(weights) = weights.as_mut() {
-                            for col in 0..t.width {
-                                for s in 0..k {
-                                    let w = t.attention(col, row, s).ok_or_else(|| {
-                                        CliError("int8 engine: tile without attention".into())
-                                    })?;
-                                    weights[((t.y + row) * width + t.x + col) * k + s] = w;
+                let output = Mutex::new((
+                    vec![0i8; width * height * c],
+                    attention.then(|| vec![0u16; width * height * k]),
+                ));
+                let done = AtomicU64::new(0);
+                // Each thread computes one part of the tile rows with its own scratch (the
+                // engine's ExtractConfig::part); tiles are independent, so the bytes are those
+                // of one thread.
+                let parts = threads.max(1).min(plan.tiles_y());
+                let run_part = |index: usize| -> Result<(), CliError> {
+                    let config = config.with_part(index, parts);
+                    let mut scratch = vec![0i8; plan.scratch_len()];
+                    let mut sink = |t: &autoscaler::DescriptorTile<'_>| -> Result<(), CliError> {
+                        let mut guard = output
+                            .lock()
+                            .map_err(|_| CliError("int8 engine: a worker thread failed".into()))?;
+                        let (descriptors, weights) = &mut *guard;
+                        for row in 0..t.height {
+                            let src = &t.descriptors[row * t.width * c..(row + 1) * t.width * c];
+                            let at = ((t.y + row) * width + t.x) * c;
+                            descriptors[at..at + t.width * c].copy_from_slice(src);
+                            if let Some(weights) = weights.as_mut() {
+                                for col in 0..t.width {
+                                    for s in 0..k {
+                                        let w = t.attention(col, row, s).ok_or_else(|| {
+                                            CliError("int8 engine: tile without attention".into())
+                                        })?;
+                                        weights[((t.y + row) * width + t.x + col) * k + s] = w;
+                                    }
                                 }
                             }
                         }
-                    }
-                    done += 1;
-                    on_tile(done, tiles);
-                    Ok(())
+                        drop(guard);
+                        on_tile(done.fetch_add(1, Ordering::Relaxed) + 1, tiles);
+                        Ok(())
+                    };
+                    autoscaler::extract_prepared(&prepared, &view, &config, &mut scratch, &mut sink)
+                        .map_err(|e| match e {
+                            autoscaler::ExtractError::Engine(e) => {
+                                CliError(format!("int8 engine: {e}"))
+                            }
+                            autoscaler::ExtractError::Sink(e) => e,
+                        })
                 };
-                autoscaler::extract_prepared(&prepared, &view, &config, &mut scratch, &mut sink)
-                    .map_err(|e| match e {
-                        autoscaler::ExtractError::Engine(e) => {
-                            CliError(format!("int8 engine: {e}"))
-                        }
-                        autoscaler::ExtractError::Sink(e) => e,
-                    })?;
+                std::thread::scope(|scope| {
+                    let workers: Vec<_> = (1..parts)
+                        .map(|index| scope.spawn(move || run_part(index)))
+                        .collect();
+                    let first = run_part(0);
+                    workers
+                        .into_iter()
+                        .map(|w| {
+                            w.join().unwrap_or_else(|_| {
+                                Err(CliError("int8 engine: a worker thread panicked".into()))
+                            })
+                        })
+                        .fold(first, Result::and)
+                })?;
+                let (descriptors, weights) = output
+                    .into_inner()
+                    .map_err(|_| CliError("int8 engine: a worker thread failed".into()))?;
                 let descriptors = DescriptorMap::new(width, height, c, descriptors)
                     .map_err(|e| CliError(e.to_string()))?;
                 Ok(Extraction {
@@ -299,6 +333,11 @@ impl Backend {
             }
         }
     }
+}
+
+/// The number of threads the machine runs at once (1 if unknown).
+pub fn all_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 /// The conv kernel the int8 engine runs: `AUTOSCALER_KERNEL` (`block8`, `pairs`, `vnni512`)

@@ -24,6 +24,10 @@ pub struct ExtractArgs {
     /// Also write the scale-attention map as a picture (one colour per scale, paper Fig. 4).
     #[arg(long, value_name = "OUT.png")]
     pub attention: Option<PathBuf>,
+    /// Engine threads, each computing a part of the tile rows [default: all cores]; the
+    /// output is the same for any count.
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
     /// Model selection.
     #[command(flatten)]
     pub model: ModelArgs,
@@ -53,6 +57,9 @@ pub(crate) fn run_extract(args: &ExtractArgs, reporter: &Reporter) -> Result<(),
     if let Some(path) = &args.attention {
         check_output(path, &["png"], "the attention picture")?;
     }
+    if args.threads == Some(0) {
+        return Err(CliError("--threads must be at least 1".into()));
+    }
     let backend = Backend::from_args(&args.model)?;
     if args.attention.is_some() && !backend.has_attention() {
         return Err(CliError(format!(
@@ -64,10 +71,12 @@ pub(crate) fn run_extract(args: &ExtractArgs, reporter: &Reporter) -> Result<(),
     warn_if_untrained(&backend, reporter);
     let started = Instant::now();
     let bar = reporter.bar(1, "extract");
-    let extraction = backend.extract(&image, args.attention.is_some(), &|done, total| {
-        bar.set_length(total);
-        bar.set_position(done);
-    })?;
+    let threads = args.threads.unwrap_or_else(super::backend::all_cores);
+    let extraction =
+        backend.extract(&image, args.attention.is_some(), threads, &|done, total| {
+            bar.set_length(total);
+            bar.set_position(done);
+        })?;
     bar.finish_and_clear();
     // Encode the picture before writing anything, so a failure leaves no output at all.
     let picture = match &args.attention {

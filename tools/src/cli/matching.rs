@@ -181,10 +181,11 @@ fn load_match_inputs(args: &MatchArgs, reporter: &Reporter) -> Result<MatchInput
                 }
             };
             let (on_a, on_b) = (progress(&bar_a), progress(&bar_b));
-            // One picture per core: the engine runs each picture on one thread.
+            // The two pictures side by side, each on half the cores.
+            let threads = (super::backend::all_cores() / 2).max(1);
             let (a, b) = rayon::join(
-                || backend.extract(&image_a, false, &on_a),
-                || backend.extract(&image_b, false, &on_b),
+                || backend.extract(&image_a, false, threads, &on_a),
+                || backend.extract(&image_b, false, threads, &on_b),
             );
             bar_a.finish_and_clear();
             bar_b.finish_and_clear();
