@@ -8,6 +8,8 @@
 #     CHECKPOINT  a train.py checkpoint, e.g. tools/train/runs/x4-c32/checkpoint.pt
 #     NAME        default autoscaler-x4-c32
 #     PYTHON      an interpreter with tools/train/requirements.txt (default python3)
+#   EVAL_FLAGS (environment) extra tools/train/eval.py flags, e.g. "--no-baselines" when
+#     re-shipping a model whose card already has this validation set's baseline rows
 set -euo pipefail
 ck="${1:?usage: ship-model.sh CHECKPOINT [NAME] [PYTHON]}"
 name="${2:-autoscaler-x4-c32}"
@@ -29,6 +31,7 @@ target/release/convert-weights --weights "$out.safetensors" --config "$out.json"
 
 echo "==> pinned digests -> $out.digests"
 tmp="$(mktemp "$out.digests.XXXXXX")"
+chmod 644 "$tmp"
 trap 'rm -f "$tmp"' EXIT
 {
     echo "# image tile digest — int8 descriptors of $name.asq (autoscaler::digest), checked by tests/engine_shipped.rs"
@@ -45,7 +48,7 @@ trap - EXIT
 
 echo "==> validation metrics -> $out.eval.json"
 "$py" tools/train/eval.py --weights "$out.safetensors" --config "$out.json" --blob "$out.asq" \
-    --json "$out.eval.json"
+    --json "$out.eval.json" ${EVAL_FLAGS:-}
 
 if [ "$name" = autoscaler-x4-c32 ] && [ -x tests/firmware/run.sh ]; then
     cargo build --release -q -p autoscaler-tools --bin autoscaler  # re-embed the new blob
