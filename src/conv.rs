@@ -27,6 +27,11 @@ use crate::plan::Rect;
 #[allow(unsafe_code)]
 mod vnni;
 
+/// [`ConvKernel::Pairs`]: 2 output channels × 2 pixels over words of four i16 taps.
+mod pairs;
+
+pub(crate) use pairs::{prepare as pairs_prepare, prepared_words as pairs_prepared_words};
+
 #[cfg(target_arch = "x86_64")]
 pub use vnni::Avx512Vnni;
 #[cfg(target_arch = "x86_64")]
@@ -218,9 +223,10 @@ pub enum ConvKernel {
     /// Up to 8 pixels per widened filter, one reduction per pixel over single taps: LLVM's loop
     /// vectorizer turns it into `pmaddwd` on x86 (SSE2 and up).
     Block8,
-    /// Up to 8 pixels per widened filter, one pixel's reduction at a time over adjacent i16 tap
-    /// pairs (`acc += w₀·p₀ + w₁·p₁`, single-use loads): LLVM's Arm backend fuses each pair into
-    /// one SMLAD, and one accumulator fits Cortex-M's 13 registers without spills.
+    /// The Cortex-M kernel (`conv/pairs.rs`): 2 output channels × 2 pixels per inner loop over
+    /// 64-bit words of four i16 taps, each loaded register feeding two multiply-accumulates
+    /// (SMLABB / SMLATT on Cortex-M4/M7), filters packed once per model by [`crate::prepare`]
+    /// (or per block without it). Depthwise layers run their own loop.
     Pairs,
     /// x86-64 AVX-512 VNNI (`vpdpbusd`, u8 × i8 in groups of 4): activations offset to u8 with
     /// an exact per-channel correction, weights packed once per model by [`crate::prepare`] (or per
@@ -354,6 +360,18 @@ pub fn conv(
         ConvKernel::Vnni512(_) => ConvKernel::Block8,
         other => other,
     };
+    if kernel == ConvKernel::Pairs {
+        let call = pairs::Call {
+            layer,
+            dims: &dims,
+            input,
+            in_frame,
+            out_frame,
+        };
+        if pairs::conv(&call, params.prepared, output, region) {
+            return Ok(());
+        }
+    }
     let block = (PATCH / padded).min(8);
     let mut patch = [0i16; PATCH];
     let mut wide = [0i16; PATCH];
@@ -472,7 +490,7 @@ impl Ctx<'_, '_> {
                 ConvKernel::Block8 => {
                     acc[..4].copy_from_slice(&dot_block::<4>(wide, padded, patch, n))
                 }
-                ConvKernel::Pairs => acc = dot_pairs(wide, padded, patch, n),
+                ConvKernel::Pairs => acc = dot_block::<8>(wide, padded, patch, n),
                 #[cfg(target_arch = "x86_64")]
                 ConvKernel::Vnni512(_) => acc = dot_block::<8>(wide, padded, patch, n),
             }
@@ -517,29 +535,6 @@ fn dot_block<const B: usize>(w: &[i16], padded: usize, patch: &[i16], n: usize) 
         for j in 0..B {
             s[j] += wi * i32::from(p[j][i]);
         }
-    }
-    s
-}
-
-/// `Σ w·p_j` for the `n ≤ 8` patches of a block, one pixel at a time with [`pair_dot`].
-#[inline(always)]
-fn dot_pairs(w: &[i16], padded: usize, patch: &[i16], n: usize) -> [i32; 8] {
-    let len = w.len().min(padded);
-    let w = &w[..len];
-    let mut out = [0i32; 8];
-    for (j, o) in out.iter_mut().enumerate().take(n) {
-        *o = pair_dot(w, &patch[j * padded..j * padded + len]);
-    }
-    out
-}
-
-/// `Σ w·p` in adjacent pairs, one pixel: every load has a single use, which LLVM's Arm
-/// parallel-DSP pass needs to fuse a pair of 16-bit multiply-accumulates into one SMLAD.
-#[inline(always)]
-fn pair_dot(w: &[i16], p: &[i16]) -> i32 {
-    let mut s = 0i32;
-    for (w, p) in w.chunks_exact(2).zip(p.chunks_exact(2)) {
-        s += i32::from(w[0]) * i32::from(p[0]) + i32::from(w[1]) * i32::from(p[1]);
     }
     s
 }

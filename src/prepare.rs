@@ -7,10 +7,13 @@
 //!   the bias folded with the zero-point correction `(z_in + 128)·Σw`, and the requantization
 //!   constants in vector-lane order, per conv layer within its budgets. Without preparation the
 //!   kernel does this on the stack for every layer × scale × tile.
-//! - [`ConvKernel::Block8`] and [`ConvKernel::Pairs`]: nothing (`prepared_len` is 0). They
-//!   read weights and per-channel parameters straight from the blob, which on a
-//!   microcontroller stays in flash; packing them would cost RAM the portable kernels do not
-//!   repay.
+//! - [`ConvKernel::Pairs`] (the Cortex-M kernel): each dense conv layer's filters widened to
+//!   i16 and interleaved by output-channel pair, four taps per word (`conv/pairs.rs`), so
+//!   the inner loop loads every register once for two multiply-accumulates and nothing is
+//!   widened per tile. Twice the weight bytes, in RAM; the per-channel requantization
+//!   constants stay in the blob. Depthwise layers are read from the blob.
+//! - [`ConvKernel::Block8`]: nothing (`prepared_len` is 0); it reads weights and per-channel
+//!   parameters straight from the blob and widens each filter per 8-pixel block.
 //!
 //! The alternative — weights laid out packed in the blob by `convert-weights` — was not taken:
 //! the packed form is specific to one kernel and one ISA, and a blob is meant to run on every
@@ -36,10 +39,8 @@ fn layer_words(kernel: ConvKernel, layer: &crate::format::Layer<'_>) -> usize {
     match kernel {
         #[cfg(target_arch = "x86_64")]
         ConvKernel::Vnni512(_) => crate::conv::vnni_prepared_words(layer).unwrap_or(0),
-        _ => {
-            let _ = layer;
-            0
-        }
+        ConvKernel::Pairs => crate::conv::pairs_prepared_words(layer).unwrap_or(0),
+        ConvKernel::Block8 => 0,
     }
 }
 
@@ -49,10 +50,8 @@ fn prepare_layer(kernel: ConvKernel, layer: &crate::format::Layer<'_>, dst: &mut
     match kernel {
         #[cfg(target_arch = "x86_64")]
         ConvKernel::Vnni512(_) => crate::conv::vnni_prepare(layer, dst),
-        _ => {
-            let _ = (layer, dst);
-            false
-        }
+        ConvKernel::Pairs => crate::conv::pairs_prepare(layer, dst),
+        ConvKernel::Block8 => false,
     }
 }
 

@@ -14,7 +14,8 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use autoscaler::numerics::luma;
-use autoscaler::{scratch_len, ExtractConfig, InputKind, Model};
+use autoscaler::conv::ConvKernel;
+use autoscaler::{prepared_len, scratch_len, ExtractConfig, InputKind, Model};
 
 fn main() {
     let out = PathBuf::from(env::var_os("OUT_DIR").expect("cargo sets OUT_DIR"));
@@ -67,6 +68,8 @@ fn main() {
     let config = ExtractConfig::new(tile, tile);
     let scratch = scratch_len(&model, width, height, &config)
         .unwrap_or_else(|e| fail(&format!("scratch_len: {e}")));
+    // The kernel `ConvKernel::detect` picks on Cortex-M.
+    let prepared = prepared_len(&model, ConvKernel::Pairs);
 
     println!(
         "cargo:rustc-env=AUTOSCALER_FW_MODEL_PATH={}",
@@ -83,6 +86,8 @@ fn main() {
          pub const TILE: usize = {tile};\n\
          /// `scratch_len` of this model, image size and tile, computed on the host.\n\
          pub const SCRATCH_LEN: usize = {scratch};\n\
+         /// `prepared_len` of this model for `ConvKernel::Pairs`, in i64 words.\n\
+         pub const PREPARED_LEN: usize = {prepared};\n\
          /// The embedded model's file name.\n\
          pub const MODEL_NAME: &str = {name:?};\n",
         image = image_path.display(),

@@ -146,7 +146,7 @@ done
 # statics in .rodata whose sizes the firmware prints.
 section() { llvm-size-22 -A "$1" | awk -v s="$2" '$1 == s { print $2; f = 1 } END { if (!f) print 0 }'; }
 row() { printf '| %s | %s | %s |\n' "$1" "$2" "$3"; }
-declare -A code rodata ram model_len image_len scratch stack instr macs ipm
+declare -A code rodata ram model_len image_len scratch prepared stack instr macs ipm
 for core in m7 m4; do
     e=${elf[$core]}
     code[$core]=$(($(section "$e" .vector_table) + $(section "$e" .text)))
@@ -155,6 +155,7 @@ for core in m7 m4; do
     model_len[$core]=$(field "$core" model_bytes)
     image_len[$core]=$(field "$core" image_bytes)
     scratch[$core]=$(field "$core" scratch_bytes)
+    prepared[$core]=$(field "$core" prepared_bytes)
     stack[$core]=$(field "$core" stack_high_water)
     instr[$core]=$(field "$core" instructions)
     macs[$core]=$(field "$core" macs)
@@ -196,12 +197,14 @@ trap 'rm -f "$tmp"' EXIT
     row "flash: other constants (.rodata rest), bytes" "$(other_const m7)" "$(other_const m4)"
     row "static RAM (.data + .bss), bytes" "${ram[m7]}" "${ram[m4]}"
     row "  of which scratch (\`scratch_len\`), bytes" "${scratch[m7]}" "${scratch[m4]}"
+    row "  of which prepared conv layers (\`prepared_len\`, kernel \`$(field m7 kernel)\`), bytes" "${prepared[m7]}" "${prepared[m4]}"
     row "stack high-water mark (painted), bytes" "${stack[m7]}" "${stack[m4]}"
     row "instructions for the extraction (±40)" "${instr[m7]}" "${instr[m4]}"
     row "MACs (\`Plan::macs\`, tiled)" "${macs[m7]}" "${macs[m4]}"
     row "MACs untiled (tiling's halo recomputation ×)" "$(field m7 macs_untiled) (×$(awk -v t="${macs[m7]}" -v u="$(field m7 macs_untiled)" 'BEGIN { printf "%.2f", t / u }'))" "$(field m4 macs_untiled)"
     row "instructions per MAC" "${ipm[m7]}" "${ipm[m4]}"
     row "instructions for \`Model::parse\` (validation + CRC-32)" "$(field m7 parse_instructions)" "$(field m4 parse_instructions)"
+    row "instructions for \`Prepared::new\` (once per model)" "$(field m7 prepare_instructions)" "$(field m4 prepare_instructions)"
     row "descriptor digest" "\`$(field m7 digest)\`" "\`$(field m4 digest)\`"
     echo
     echo "Host digest (examples/digest.rs, untiled): \`$host_digest\` — $([ "$status" -eq 0 ] && echo "both cores match bit for bit" || echo "MISMATCH")."

@@ -13,7 +13,10 @@ mod measure;
 use core::ptr::addr_of_mut;
 
 use autoscaler::digest::DigestSink;
-use autoscaler::{extract, ExtractConfig, ExtractError, ImageView, Model, Plan};
+use autoscaler::conv::ConvKernel;
+use autoscaler::{
+    extract_prepared, prepared_len, ExtractConfig, ExtractError, ImageView, Model, Plan, Prepared,
+};
 use cortex_m_rt::entry;
 use cortex_m_semihosting::{debug, hprintln};
 use panic_semihosting as _;
@@ -21,7 +24,7 @@ use panic_semihosting as _;
 mod config {
     include!(concat!(env!("OUT_DIR"), "/config.rs"));
 }
-use config::{FORMAT, HEIGHT, MODEL_NAME, SCRATCH_LEN, TILE, WIDTH};
+use config::{FORMAT, HEIGHT, MODEL_NAME, PREPARED_LEN, SCRATCH_LEN, TILE, WIDTH};
 
 /// The quantized model, in flash, read in place (FORMAT.md §2 needs no alignment).
 static MODEL: &[u8] = include_bytes!(env!("AUTOSCALER_FW_MODEL_PATH"));
@@ -31,6 +34,10 @@ static IMAGE: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/image.raw"));
 
 /// The engine's scratch: exactly `scratch_len` bytes for this model, image and tile (build.rs).
 static mut SCRATCH: [i8; SCRATCH_LEN] = [0; SCRATCH_LEN];
+
+/// The model's conv layers in the kernel's form (`Prepared::new`, once per model): exactly
+/// `prepared_len` words (build.rs).
+static mut PREPARED: [i64; PREPARED_LEN] = [0; PREPARED_LEN];
 
 /// Prints the reason and leaves qemu with a failure status.
 fn fail(what: &str, error: &dyn core::fmt::Display) -> ! {
@@ -61,11 +68,23 @@ fn main() -> ! {
     }
     // SAFETY: the only reference ever made to SCRATCH, in the only thread (no interrupts).
     let scratch: &mut [i8] = unsafe { &mut *addr_of_mut!(SCRATCH) };
+    let kernel = ConvKernel::detect();
+    if prepared_len(&model, kernel) != PREPARED_LEN {
+        fail(
+            "prepared_len on the target differs from the host's",
+            &prepared_len(&model, kernel),
+        );
+    }
+    // SAFETY: the only reference ever made to PREPARED, in the only thread (no interrupts).
+    let memory: &mut [i64] = unsafe { &mut *addr_of_mut!(PREPARED) };
+    let t0 = timer.now();
+    let prepared = Prepared::new(&model, kernel, memory).unwrap_or_else(|e| fail("prepare", &e));
+    let prepare_ticks = measure::ticks_between(t0, timer.now());
     let mut sink = DigestSink::new(WIDTH);
 
     let depth_at_call = measure::paint_stack();
     let t0 = timer.now();
-    let result = extract(&model, &image, &config, scratch, &mut sink);
+    let result = extract_prepared(&prepared, &image, &config, scratch, &mut sink);
     let t1 = timer.now();
     let high_water = measure::stack_high_water();
     if let Err(ExtractError::Engine(e)) = result {
@@ -102,6 +121,12 @@ fn main() -> ! {
         "parse_instructions: {}",
         u64::from(parse_ticks) * measure::INSTRUCTIONS_PER_TICK
     );
+    hprintln!(
+        "prepare_instructions: {}",
+        u64::from(prepare_ticks) * measure::INSTRUCTIONS_PER_TICK
+    );
+    hprintln!("prepared_bytes: {}", 8 * PREPARED_LEN);
+    hprintln!("kernel: {}", kernel.name());
     hprintln!("macs: {}", macs.tiled);
     hprintln!("macs_untiled: {}", macs.untiled);
     hprintln!(

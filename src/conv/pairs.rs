@@ -1,0 +1,272 @@
+//! [`ConvKernel::Pairs`](super::ConvKernel::Pairs): the Cortex-M kernel (CMSIS-NN's
+//! `arm_nn_mat_mult_kernel_s8_s16` shape in safe Rust). 2 output channels × 2 pixels per inner
+//! loop over 64-bit words of four i16 values, so each loaded register feeds two
+//! multiply-accumulates.
+//!
+//! Why words, not `&[i16]`: the halves of an `i32` word `a` are `(a << 16) >> 16` and
+//! `a >> 16`, and the Arm backend selects `acc + lo(a)·lo(b)` and `acc + hi(a)·hi(b)` as one
+//! SMLABB / SMLATT each, whatever the loop around them looks like. SMLAD (two products per
+//! instruction) comes only from LLVM's ARMParallelDSP pass, which pairs i16 loads. It gives
+//! each loaded pair to at most one SMLAD, so a register shared by two output channels or two
+//! pixels falls back to SMLABB/SMLATT anyway. It also looks at no more than 16 loads per basic
+//! block, which LLVM's Cortex-M unrolling exceeds. The words also let the prepared form live in
+//! [`Prepared`](crate::Prepared)'s `i64` memory without `unsafe`.
+//!
+//! Layouts (one word = 4 taps of the `[ky][kx][ci]` patch order, tap `4k + t` in bits
+//! `16t..16t + 16`, zero past the layer's taps):
+//! - weights, prepared once per model ([`prepare`]) or per block without it: channel pair `q`
+//!   (channels `2q`, `2q + 1`; a missing last channel is zeros) is `2·W` words, word `2k + j`
+//!   holding word `k` of channel `2q + j` (`W` = padded taps / 4);
+//! - im2col columns, per block: pixel pair `r` likewise, word `2k + j` holding word `k` of
+//!   pixel `2r + j`'s patch `x − z_in`.
+//!
+//! Same integers as the other kernels (NUMERICS.md §8): every product is an exact i16 × i16 and
+//! the i32 sums cannot overflow for `k·k·C_in ≤ 2304`.
+
+use super::{gather, ConvDims, Frame, Params, PreparedLayer, CHUNK, PATCH};
+use crate::format::{Layer, LayerKind};
+use crate::numerics::{clamp_i8, requantize};
+use crate::plan::Rect;
+
+/// Taps per word.
+const LANES: usize = 4;
+
+/// Im2col column words per block: two maximal patches (`PATCH` taps each), so every block
+/// holds at least one pixel pair. 9 KiB of stack.
+const COLUMNS: usize = 2 * PATCH / LANES;
+
+/// A dense conv layer's geometry: kernel edge, `k·k·C_in`, and that rounded up to [`CHUNK`];
+/// `None` for depthwise layers (their own loop) and patches beyond [`PATCH`].
+fn geometry(layer: &Layer<'_>) -> Option<(usize, usize, usize)> {
+    let rec = &layer.record;
+    let k = match rec.kind {
+        LayerKind::Conv3x3 => 3,
+        LayerKind::Conv1x1 => 1,
+        LayerKind::Depthwise3x3 => return None,
+    };
+    let taps = k * k * usize::from(rec.in_channels);
+    let padded = taps.div_ceil(CHUNK) * CHUNK;
+    (taps > 0 && padded <= PATCH).then_some((k, taps, padded))
+}
+
+/// Words [`prepare`] writes for `layer`: `⌈C_out / 2⌉ · 2 · padded / 4`; `None` when the kernel
+/// prepares nothing for it (depthwise).
+pub(crate) fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+    let (_, _, padded) = geometry(layer)?;
+    Some(usize::from(layer.record.out_channels).div_ceil(2) * 2 * (padded / LANES))
+}
+
+/// Four i16 values as one word, the first in the low bits.
+#[inline(always)]
+fn word(v: [i16; 4]) -> i64 {
+    let half = |a: i16, b: i16| u32::from(a as u16) | (u32::from(b as u16) << 16);
+    (u64::from(half(v[0], v[1])) | (u64::from(half(v[2], v[3])) << 32)) as i64
+}
+
+/// Channel pair `q`'s interleaved filter words into `dst` (`2·padded/4` words).
+fn pack_pair(layer: &Layer<'_>, taps: usize, q: usize, dst: &mut [i64]) {
+    let cout = usize::from(layer.record.out_channels);
+    let weights = layer.weight_bytes();
+    for j in 0..2 {
+        let o = 2 * q + j;
+        let filter = if o < cout {
+            weights.get(o * taps..(o + 1) * taps).unwrap_or(&[])
+        } else {
+            &[]
+        };
+        let tap = |i: usize| filter.get(i).map_or(0, |&b| i16::from(b as i8));
+        for (k, pair) in dst.chunks_exact_mut(2).enumerate() {
+            let i = LANES * k;
+            pair[j] = word([tap(i), tap(i + 1), tap(i + 2), tap(i + 3)]);
+        }
+    }
+}
+
+/// Writes `layer`'s interleaved filter words into `dst` (exactly [`prepared_words`] long);
+/// `false` if the kernel prepares nothing for it.
+pub(crate) fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
+    let (Some((_, taps, padded)), Some(n)) = (geometry(layer), prepared_words(layer)) else {
+        return false;
+    };
+    if dst.len() != n {
+        return false;
+    }
+    let pair = 2 * (padded / LANES);
+    for (q, d) in dst.chunks_exact_mut(pair).enumerate() {
+        pack_pair(layer, taps, q, d);
+    }
+    true
+}
+
+/// `lo(a)·lo(b) + hi(a)·hi(b)` added to `acc`: one SMLABB and one SMLATT.
+#[inline(always)]
+fn mac2(acc: i32, a: i32, b: i32) -> i32 {
+    let lo = |v: i32| (v << 16) >> 16;
+    acc.wrapping_add(lo(a) * lo(b))
+        .wrapping_add((a >> 16) * (b >> 16))
+}
+
+/// The four products of one word of taps, added to `acc`.
+#[inline(always)]
+fn mac4(acc: i32, a: i64, b: i64) -> i32 {
+    mac2(
+        mac2(acc, a as i32, b as i32),
+        (a >> 32) as i32,
+        (b >> 32) as i32,
+    )
+}
+
+/// `[Σ w₀·p₀, Σ w₀·p₁, Σ w₁·p₀, Σ w₁·p₁]` over a channel pair's and a pixel pair's interleaved
+/// words: the inner loop, 4 loads per 16 multiply-accumulates.
+#[inline(always)]
+fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
+    let mut s = [0i32; 4];
+    for (w, p) in w.chunks_exact(2).zip(p.chunks_exact(2)) {
+        s[0] = mac4(s[0], w[0], p[0]);
+        s[1] = mac4(s[1], w[0], p[1]);
+        s[2] = mac4(s[2], w[1], p[0]);
+        s[3] = mac4(s[3], w[1], p[1]);
+    }
+    s
+}
+
+/// What one conv call's blocks share.
+pub(super) struct Call<'c, 'l, 'a> {
+    pub(super) layer: &'l Layer<'a>,
+    pub(super) dims: &'c ConvDims,
+    pub(super) input: &'c [i8],
+    pub(super) in_frame: &'c Frame,
+    pub(super) out_frame: &'c Frame,
+}
+
+/// Where a block's channel-pair filter words come from.
+enum Filters<'w> {
+    /// All pairs, as [`prepare`] wrote them.
+    Prepared(&'w [i64]),
+    /// Packed into this buffer (one pair) when needed.
+    Packed(&'w mut [i64]),
+}
+
+/// The dense conv of `call` over `region` (checked by the caller), with `prepared` when it is
+/// this kernel's form of the layer and channel pairs packed per block otherwise; `false` (and
+/// nothing written) for a layer this kernel does not run.
+pub(super) fn conv(
+    call: &Call<'_, '_, '_>,
+    prepared: PreparedLayer<'_>,
+    output: &mut [i8],
+    region: &Rect,
+) -> bool {
+    match prepared_words(call.layer) {
+        Some(n) if prepared.0.len() == n => {
+            rows(call, output, region, Filters::Prepared(prepared.0))
+        }
+        Some(_) => unprepared(call, output, region),
+        None => false,
+    }
+}
+
+/// [`conv`] without a prepared form: each channel pair is packed into a stack buffer per block
+/// (9 KiB more stack, in this frame only).
+#[inline(never)]
+fn unprepared(call: &Call<'_, '_, '_>, output: &mut [i8], region: &Rect) -> bool {
+    let mut buffer = [0i64; COLUMNS];
+    rows(call, output, region, Filters::Packed(&mut buffer))
+}
+
+/// Every block of up to 8 pixels of `region`, row by row: gather the im2col columns, then every
+/// channel pair against every pixel pair.
+#[inline(always)]
+fn rows(
+    call: &Call<'_, '_, '_>,
+    output: &mut [i8],
+    region: &Rect,
+    mut filters: Filters<'_>,
+) -> bool {
+    let Some((kernel, taps, padded)) = geometry(call.layer) else {
+        return false;
+    };
+    let rec = &call.layer.record;
+    let (cin, cout) = (usize::from(rec.in_channels), usize::from(rec.out_channels));
+    let words = padded / LANES;
+    let pair = 2 * words;
+    let block = (COLUMNS / words).min(8) & !1;
+    let params = Params::of(call.layer);
+    let z_in = i16::from(rec.input_zero);
+    let stride = call.dims.stride;
+    let mut patch = [0i16; PATCH];
+    let mut columns = [0i64; COLUMNS];
+    for y in region.y.start..region.y.end {
+        let mut x = region.x.start;
+        while x < region.x.end {
+            let n = block.min(region.x.end - x);
+            for j in 0..n {
+                let p = &mut patch[..padded];
+                gather(
+                    p,
+                    call.input,
+                    call.in_frame,
+                    stride * (x + j),
+                    stride * y,
+                    kernel,
+                    kernel / 2,
+                    call.dims.in_w,
+                    call.dims.in_h,
+                    cin,
+                    z_in,
+                );
+                let cols = &mut columns[(j / 2) * pair..(j / 2 + 1) * pair];
+                for (d, v) in cols.chunks_exact_mut(2).zip(p.chunks_exact(LANES)) {
+                    d[j % 2] = word([v[0], v[1], v[2], v[3]]);
+                }
+            }
+            for q in 0..cout.div_ceil(2) {
+                let w: &[i64] = match &mut filters {
+                    Filters::Prepared(all) => all.get(q * pair..(q + 1) * pair).unwrap_or(&[]),
+                    Filters::Packed(buffer) => match buffer.get_mut(..pair) {
+                        Some(dst) => {
+                            pack_pair(call.layer, taps, q, dst);
+                            dst
+                        }
+                        None => &[],
+                    },
+                };
+                if w.len() != pair {
+                    return false;
+                }
+                for r in 0..n.div_ceil(2) {
+                    let s = dot2x2(w, &columns[r * pair..(r + 1) * pair]);
+                    for (i, &a) in s.iter().enumerate() {
+                        let (o, px) = (2 * q + i / 2, 2 * r + i % 2);
+                        if o < cout && px < n {
+                            let at = call.out_frame.index(x + px, y) + o;
+                            store(call.layer, &params, o, a, output, at);
+                        }
+                    }
+                }
+            }
+            x += n;
+        }
+    }
+    true
+}
+
+/// NUMERICS.md §8's requantization, residual and clamp of output channel `o`'s sum `acc`,
+/// written to `output[at]`.
+#[inline(always)]
+fn store(layer: &Layer<'_>, params: &Params<'_>, o: usize, acc: i32, output: &mut [i8], at: usize) {
+    let rec = &layer.record;
+    let lo = if rec.relu { rec.output_zero } else { -128 };
+    let Some(d) = output.get_mut(at) else {
+        return;
+    };
+    let mut v = i32::from(rec.output_zero).saturating_add(requantize(
+        acc.saturating_add(params.bias(o)),
+        params.multiplier(o),
+        params.shift(o),
+    ));
+    if rec.residual {
+        let r = i32::from(*d) - i32::from(rec.residual_zero);
+        v = v.saturating_add(requantize(r, rec.residual_multiplier, rec.residual_shift));
+    }
+    *d = clamp_i8(v, lo);
+}
