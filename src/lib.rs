@@ -80,10 +80,11 @@
 //! [`Prepared::new`] computes the form of each conv layer that one kernel wants into persistent
 //! memory the caller provides ([`prepared_len`] words), and [`extract_prepared`] uses it for
 //! every tile and call: the same bytes as [`extract()`]. The AVX-512 VNNI kernel packs weights
-//! and folds offsets (198 KiB for the shipped x4); the Cortex-M kernel ([`conv::ConvKernel::Pairs`])
-//! stores i16 filters interleaved by channel pair (about twice the conv weight bytes, in RAM);
-//! [`conv::ConvKernel::Block8`] reads the blob as it is. Without preparation each kernel derives its
-//! form per call (per 8-pixel block for the Cortex-M kernel).
+//! and folds offsets (198 KiB for the shipped x4); the Cortex-M kernel
+//! ([`conv::ConvKernel::Pairs`]) stores i16 filters interleaved by channel pair (about twice
+//! the conv weight bytes, in RAM); [`conv::ConvKernel::Block8`] reads the blob as it is.
+//! Without preparation each kernel derives its form per call (per 8-pixel block for the
+//! Cortex-M kernel).
 //!
 //! # Modules, in pipeline order
 //! [`format`] (blob and parser; format 1 fixes the layout by block counts, format 2 stores an

@@ -24,6 +24,7 @@
 //! the i32 sums cannot overflow for `k·k·C_in ≤ 2304`.
 
 use super::{gather, ConvDims, Frame, Params, PreparedLayer, CHUNK, PATCH};
+
 use crate::format::{Layer, LayerKind};
 use crate::numerics::{clamp_i8, requantize};
 use crate::plan::Rect;
@@ -31,12 +32,16 @@ use crate::plan::Rect;
 /// Taps per word.
 const LANES: usize = 4;
 
-/// Im2col column words per block: two maximal patches (`PATCH` taps each), so every block
-/// holds at least one pixel pair. 9 KiB of stack.
-const COLUMNS: usize = 2 * PATCH / LANES;
+/// Most taps (padded) a layer may have here: half the portable kernels' [`PATCH`], 3×3 up to
+/// 128 input channels. Wider layers run [`ConvKernel::Block8`](super::ConvKernel::Block8).
+const MAX_TAPS: usize = PATCH / 2;
+
+/// Im2col column words per block: two maximal patches, so every block holds at least one pixel
+/// pair. 4.5 KiB of stack, plus 2.25 KiB for one pixel's i16 patch.
+const COLUMNS: usize = 2 * MAX_TAPS / LANES;
 
 /// A dense conv layer's geometry: kernel edge, `k·k·C_in`, and that rounded up to [`CHUNK`];
-/// `None` for depthwise layers (their own loop) and patches beyond [`PATCH`].
+/// `None` for depthwise layers (their own loop) and patches beyond [`MAX_TAPS`].
 fn geometry(layer: &Layer<'_>) -> Option<(usize, usize, usize)> {
     let rec = &layer.record;
     let k = match rec.kind {
@@ -46,7 +51,7 @@ fn geometry(layer: &Layer<'_>) -> Option<(usize, usize, usize)> {
     };
     let taps = k * k * usize::from(rec.in_channels);
     let padded = taps.div_ceil(CHUNK) * CHUNK;
-    (taps > 0 && padded <= PATCH).then_some((k, taps, padded))
+    (taps > 0 && padded <= MAX_TAPS).then_some((k, taps, padded))
 }
 
 /// Words [`prepare`] writes for `layer`: `⌈C_out / 2⌉ · 2 · padded / 4`; `None` when the kernel
@@ -166,7 +171,7 @@ pub(super) fn conv(
 }
 
 /// [`conv`] without a prepared form: each channel pair is packed into a stack buffer per block
-/// (9 KiB more stack, in this frame only).
+/// (4.5 KiB more stack, in this frame only).
 #[inline(never)]
 fn unprepared(call: &Call<'_, '_, '_>, output: &mut [i8], region: &Rect) -> bool {
     let mut buffer = [0i64; COLUMNS];
@@ -193,7 +198,7 @@ fn rows(
     let params = Params::of(call.layer);
     let z_in = i16::from(rec.input_zero);
     let stride = call.dims.stride;
-    let mut patch = [0i16; PATCH];
+    let mut patch = [0i16; MAX_TAPS];
     let mut columns = [0i64; COLUMNS];
     for y in region.y.start..region.y.end {
         let mut x = region.x.start;
@@ -233,13 +238,15 @@ fn rows(
                 if w.len() != pair {
                     return false;
                 }
+                let channels = [2 * q, 2 * q + 1].map(|o| Channel::of(&params, o));
                 for r in 0..n.div_ceil(2) {
                     let s = dot2x2(w, &columns[r * pair..(r + 1) * pair]);
                     for (i, &a) in s.iter().enumerate() {
-                        let (o, px) = (2 * q + i / 2, 2 * r + i % 2);
+                        let (j, px) = (i / 2, 2 * r + i % 2);
+                        let o = 2 * q + j;
                         if o < cout && px < n {
                             let at = call.out_frame.index(x + px, y) + o;
-                            store(call.layer, &params, o, a, output, at);
+                            store(call.layer, &channels[j], a, output, at);
                         }
                     }
                 }
@@ -250,19 +257,37 @@ fn rows(
     true
 }
 
-/// NUMERICS.md §8's requantization, residual and clamp of output channel `o`'s sum `acc`,
-/// written to `output[at]`.
+/// One output channel's requantization constants, read from the blob once per block.
+struct Channel {
+    bias: i32,
+    multiplier: i32,
+    shift: u8,
+}
+
+impl Channel {
+    #[inline(always)]
+    fn of(params: &Params<'_>, o: usize) -> Channel {
+        Channel {
+            bias: params.bias(o),
+            multiplier: params.multiplier(o),
+            shift: params.shift(o),
+        }
+    }
+}
+
+/// NUMERICS.md §8's requantization, residual and clamp of one output's sum `acc`, written to
+/// `output[at]`.
 #[inline(always)]
-fn store(layer: &Layer<'_>, params: &Params<'_>, o: usize, acc: i32, output: &mut [i8], at: usize) {
+fn store(layer: &Layer<'_>, ch: &Channel, acc: i32, output: &mut [i8], at: usize) {
     let rec = &layer.record;
     let lo = if rec.relu { rec.output_zero } else { -128 };
     let Some(d) = output.get_mut(at) else {
         return;
     };
     let mut v = i32::from(rec.output_zero).saturating_add(requantize(
-        acc.saturating_add(params.bias(o)),
-        params.multiplier(o),
-        params.shift(o),
+        acc.saturating_add(ch.bias),
+        ch.multiplier,
+        ch.shift,
     ));
     if rec.residual {
         let r = i32::from(*d) - i32::from(rec.residual_zero);
