@@ -642,9 +642,10 @@ fn depthwise(
                     }
                     let at = in_frame.index(ix, iy);
                     let px = input.get(at..at + c).ok_or(Error::KernelShape)?;
+                    // Weights are `[c][ky][kx]`: tap `t` of channel `o` is byte `9·o + t`.
                     let t = ky * 3 + kx;
-                    for (o, (a, &v)) in acc[..c].iter_mut().zip(px).enumerate() {
-                        let w = i32::from(weights.get(o * 9 + t).copied().unwrap_or(0) as i8);
+                    for ((a, &v), w) in acc[..c].iter_mut().zip(px).zip(weights.chunks_exact(9)) {
+                        let w = i32::from(w.get(t).copied().unwrap_or(0) as i8);
                         *a += w * (i32::from(v) - z_in);
                     }
                 }
