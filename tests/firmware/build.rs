@@ -13,8 +13,8 @@ use std::env;
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use autoscaler::numerics::luma;
 use autoscaler::conv::ConvKernel;
+use autoscaler::numerics::luma;
 use autoscaler::{prepared_len, scratch_len, ExtractConfig, InputKind, Model};
 
 fn main() {

@@ -12,8 +12,8 @@ mod measure;
 
 use core::ptr::addr_of_mut;
 
-use autoscaler::digest::DigestSink;
 use autoscaler::conv::ConvKernel;
+use autoscaler::digest::DigestSink;
 use autoscaler::{
     extract_prepared, prepared_len, ExtractConfig, ExtractError, ImageView, Model, Plan, Prepared,
 };
