@@ -262,15 +262,40 @@ struct Channel {
     bias: i32,
     multiplier: i32,
     shift: u8,
+    /// `2^(n−1)`, the rounding term of [`requantize`], when [`Channel::scale`] may take the
+    /// short path: `32 ≤ n ≤ 62` and `M ≥ 0`.
+    round: Option<i64>,
 }
 
 impl Channel {
     #[inline(always)]
     fn of(params: &Params<'_>, o: usize) -> Channel {
+        Channel::new(params.bias(o), params.multiplier(o), params.shift(o))
+    }
+
+    #[inline(always)]
+    fn new(bias: i32, multiplier: i32, shift: u8) -> Channel {
         Channel {
-            bias: params.bias(o),
-            multiplier: params.multiplier(o),
-            shift: params.shift(o),
+            bias,
+            multiplier,
+            shift,
+            round: ((32..=62).contains(&shift) && multiplier >= 0).then(|| 1i64 << (shift - 1)),
+        }
+    }
+
+    /// [`requantize`]`(acc, M, n)`, exactly. With `n ≥ 32` and `0 ≤ M < 2³¹` the rounded
+    /// `(acc·M + 2^(n−1)) >> n` has magnitude at most `|acc|·2^(31−n) + 1/2`, so it fits `i32`
+    /// (no clamp) and is the high word of the 64-bit sum shifted by `n − 32`: SMLAL and one ASR
+    /// on Cortex-M instead of a 64-bit shift and clamp. Real layers' `n` is about 40 (NUMERICS.md
+    /// §8: `M ∈ [2³⁰, 2³¹)` times a scale ratio well below 1).
+    #[inline(always)]
+    fn scale(&self, acc: i32) -> i32 {
+        match self.round {
+            Some(round) => {
+                let sum = i64::from(acc) * i64::from(self.multiplier) + round;
+                ((sum >> 32) as i32) >> (self.shift - 32)
+            }
+            None => requantize(acc, self.multiplier, self.shift),
         }
     }
 }
@@ -284,14 +309,40 @@ fn store(layer: &Layer<'_>, ch: &Channel, acc: i32, output: &mut [i8], at: usize
     let Some(d) = output.get_mut(at) else {
         return;
     };
-    let mut v = i32::from(rec.output_zero).saturating_add(requantize(
-        acc.saturating_add(ch.bias),
-        ch.multiplier,
-        ch.shift,
-    ));
+    let mut v = i32::from(rec.output_zero).saturating_add(ch.scale(acc.saturating_add(ch.bias)));
     if rec.residual {
         let r = i32::from(*d) - i32::from(rec.residual_zero);
         v = v.saturating_add(requantize(r, rec.residual_multiplier, rec.residual_shift));
     }
     *d = clamp_i8(v, lo);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{requantize, Channel};
+
+    #[test]
+    fn short_requantization_path_is_exact() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let edges = [i32::MIN, i32::MIN + 1, -1, 0, 1, i32::MAX - 1, i32::MAX];
+        for shift in 0..=64u8 {
+            for m in [0, 1, 1 << 30, i32::MAX, -1, i32::MIN, (1 << 30) + 12345] {
+                let ch = Channel::new(0, m, shift);
+                for i in 0..2000 {
+                    let acc = edges.get(i).copied().unwrap_or(next() as i32 >> (i % 31));
+                    assert_eq!(
+                        ch.scale(acc),
+                        requantize(acc, m, shift),
+                        "{acc} {m} {shift}"
+                    );
+                }
+            }
+        }
+    }
 }
