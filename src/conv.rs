@@ -653,8 +653,8 @@ fn depthwise(
             let at = out_frame.index(x, y);
             let out = output.get_mut(at..at + c).ok_or(Error::KernelShape)?;
             for (o, (d, &a)) in out.iter_mut().zip(&acc[..c]).enumerate() {
-                let mut v =
-                    z_out.saturating_add(requantize(a, params.multiplier(o), params.shift(o)));
+                let scale = pairs::Channel::new(0, params.multiplier(o), params.shift(o));
+                let mut v = z_out.saturating_add(scale.scale(a));
                 if rec.residual {
                     let r = i32::from(*d) - i32::from(rec.residual_zero);
                     v = v.saturating_add(requantize(

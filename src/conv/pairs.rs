@@ -258,7 +258,7 @@ fn rows(
 }
 
 /// One output channel's requantization constants, read from the blob once per block.
-struct Channel {
+pub(super) struct Channel {
     bias: i32,
     multiplier: i32,
     shift: u8,
@@ -274,7 +274,7 @@ impl Channel {
     }
 
     #[inline(always)]
-    fn new(bias: i32, multiplier: i32, shift: u8) -> Channel {
+    pub(super) fn new(bias: i32, multiplier: i32, shift: u8) -> Channel {
         Channel {
             bias,
             multiplier,
@@ -289,7 +289,7 @@ impl Channel {
     /// on Cortex-M instead of a 64-bit shift and clamp. Real layers' `n` is about 40 (NUMERICS.md
     /// §8: `M ∈ [2³⁰, 2³¹)` times a scale ratio well below 1).
     #[inline(always)]
-    fn scale(&self, acc: i32) -> i32 {
+    pub(super) fn scale(&self, acc: i32) -> i32 {
         match self.round {
             Some(round) => {
                 let sum = i64::from(acc) * i64::from(self.multiplier) + round;
