@@ -196,6 +196,7 @@ fn rows(
     let pair = 2 * words;
     let block = (COLUMNS / words).min(8) & !1;
     let params = Params::of(call.layer);
+    let out = Out::of(call.layer);
     let z_in = i16::from(rec.input_zero);
     let stride = call.dims.stride;
     let mut patch = [0i16; MAX_TAPS];
@@ -246,7 +247,7 @@ fn rows(
                         let o = 2 * q + j;
                         if o < cout && px < n {
                             let at = call.out_frame.index(x + px, y) + o;
-                            store(call.layer, &channels[j], a, output, at);
+                            out.store(&channels[j], a, output, at);
                         }
                     }
                 }
@@ -300,26 +301,66 @@ impl Channel {
     }
 }
 
-/// NUMERICS.md §8's requantization, residual and clamp of one output's sum `acc`, written to
-/// `output[at]`.
-#[inline(always)]
-fn store(layer: &Layer<'_>, ch: &Channel, acc: i32, output: &mut [i8], at: usize) {
-    let rec = &layer.record;
-    let lo = if rec.relu { rec.output_zero } else { -128 };
-    let Some(d) = output.get_mut(at) else {
-        return;
-    };
-    let mut v = i32::from(rec.output_zero).saturating_add(ch.scale(acc.saturating_add(ch.bias)));
-    if rec.residual {
-        let r = i32::from(*d) - i32::from(rec.residual_zero);
-        v = v.saturating_add(requantize(r, rec.residual_multiplier, rec.residual_shift));
+/// What every output of a layer shares in NUMERICS.md §8's output stage: `z_out`, the clamp's
+/// lower end, and the residual term's constants.
+struct Out {
+    z_out: i32,
+    lo: i8,
+    /// `(z_res, M_res, n_res, 2^(n_res − 1))` of a residual layer; the rounding term only when
+    /// [`Out::residual`] may take the short path (`9 ≤ n_res ≤ 62`, `M_res ≥ 0`).
+    residual: Option<(i32, i32, u8, Option<i64>)>,
+}
+
+impl Out {
+    fn of(layer: &Layer<'_>) -> Out {
+        let rec = &layer.record;
+        let (m, n) = (rec.residual_multiplier, rec.residual_shift);
+        Out {
+            z_out: i32::from(rec.output_zero),
+            lo: if rec.relu { rec.output_zero } else { -128 },
+            residual: rec
+                .residual
+                .then(|| (i32::from(rec.residual_zero), m, n, Out::round(m, n))),
+        }
     }
-    *d = clamp_i8(v, lo);
+
+    /// The rounding term `2^(n − 1)` where [`Out::residual`] takes the short path.
+    fn round(m: i32, n: u8) -> Option<i64> {
+        ((9..=62).contains(&n) && m >= 0).then(|| 1i64 << (n - 1))
+    }
+
+    /// [`requantize`]`(r − z_res, M_res, n_res)`, exactly: `|r − z_res| ≤ 255` and
+    /// `0 ≤ M_res < 2³¹` keep `|(r − z_res)·M_res| < 2³⁹`, so for `n_res ≥ 9` the shifted sum
+    /// fits `i32` and needs no clamp.
+    #[inline(always)]
+    fn residual(r: i8, (zero, m, n, round): (i32, i32, u8, Option<i64>)) -> i32 {
+        let r = i32::from(r) - zero;
+        match round {
+            Some(round) => ((i64::from(r) * i64::from(m) + round) >> n) as i32,
+            None => requantize(r, m, n),
+        }
+    }
+
+    /// NUMERICS.md §8's requantization, residual and clamp of one output's sum `acc`, written
+    /// to `output[at]` (which holds the block input `r` of a residual layer, §9).
+    #[inline(always)]
+    fn store(&self, ch: &Channel, acc: i32, output: &mut [i8], at: usize) {
+        let Some(d) = output.get_mut(at) else {
+            return;
+        };
+        let mut v = self
+            .z_out
+            .saturating_add(ch.scale(acc.saturating_add(ch.bias)));
+        if let Some(residual) = self.residual {
+            v = v.saturating_add(Out::residual(*d, residual));
+        }
+        *d = clamp_i8(v, self.lo);
+    }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::{requantize, Channel};
+    use super::{requantize, Channel, Out};
 
     #[test]
     fn short_requantization_path_is_exact() {
