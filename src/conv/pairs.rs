@@ -383,6 +383,15 @@ mod tests {
                         "{acc} {m} {shift}"
                     );
                 }
+                for r in i8::MIN..=i8::MAX {
+                    for zero in [-128, -1, 0, 5, 127] {
+                        assert_eq!(
+                            Out::residual(r, (zero, m, shift, Out::round(m, shift))),
+                            requantize(i32::from(r) - zero, m, shift),
+                            "{r} {zero} {m} {shift}"
+                        );
+                    }
+                }
             }
         }
     }
