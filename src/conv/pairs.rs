@@ -206,13 +206,19 @@ fn rows(
         while x < region.x.end {
             let n = block.min(region.x.end - x);
             for j in 0..n {
+                let cols = &mut columns[(j / 2) * pair..(j / 2 + 1) * pair];
+                let (ix, iy) = (stride * (x + j), stride * y);
+                if cin % LANES == 0 {
+                    column(cols, j & 1, call, ix, iy, kernel, z_in);
+                    continue;
+                }
                 let p = &mut patch[..padded];
                 gather(
                     p,
                     call.input,
                     call.in_frame,
-                    stride * (x + j),
-                    stride * y,
+                    ix,
+                    iy,
                     kernel,
                     kernel / 2,
                     call.dims.in_w,
@@ -220,7 +226,6 @@ fn rows(
                     cin,
                     z_in,
                 );
-                let cols = &mut columns[(j / 2) * pair..(j / 2 + 1) * pair];
                 for (d, v) in cols.chunks_exact_mut(2).zip(p.chunks_exact(LANES)) {
                     d[j % 2] = word([v[0], v[1], v[2], v[3]]);
                 }
@@ -256,6 +261,70 @@ fn rows(
         }
     }
     true
+}
+
+/// Four input bytes (4 channels of one tap) as the word of `x − z_in` [`word`] makes: one
+/// 32-bit load, the bytes sign-extended in place.
+#[inline(always)]
+fn word_of_bytes(b: &[i8], z: i32) -> i64 {
+    let v = match *b {
+        [a, b, c, d] => i32::from_le_bytes([a as u8, b as u8, c as u8, d as u8]),
+        _ => return 0,
+    };
+    let lane = |t: i32| t - z;
+    let lo = (lane((v << 24) >> 24) & 0xffff) | (lane((v << 16) >> 24) << 16);
+    let hi = (lane((v << 8) >> 24) & 0xffff) | (lane(v >> 24) << 16);
+    (u64::from(lo as u32) | (u64::from(hi as u32) << 32)) as i64
+}
+
+/// Slot `j` (0 or 1) of a pixel pair's interleaved column words straight from the input bytes,
+/// for `C_in` a multiple of 4 (each word then holds 4 channels of one tap): the same words as
+/// [`gather`] and [`word`] give for the patch centred on input pixel `(x, y)`.
+fn column(
+    cols: &mut [i64],
+    j: usize,
+    call: &Call<'_, '_, '_>,
+    x: usize,
+    y: usize,
+    k: usize,
+    z: i16,
+) {
+    let cin = usize::from(call.layer.record.in_channels);
+    let (half, per_tap, z) = (k / 2, cin / LANES, i32::from(z));
+    let mut at = 0;
+    for ky in 0..k {
+        let iy = (y + ky).wrapping_sub(half);
+        for kx in 0..k {
+            let ix = (x + kx).wrapping_sub(half);
+            let dst = cols.get_mut(2 * at..2 * (at + per_tap)).unwrap_or(&mut []);
+            let src = if iy < call.dims.in_h && ix < call.dims.in_w {
+                let i = call.in_frame.index(ix, iy);
+                call.input.get(i..i + cin)
+            } else {
+                None
+            };
+            match src {
+                Some(src) => {
+                    for (d, b) in dst.chunks_exact_mut(2).zip(src.chunks_exact(LANES)) {
+                        d[j & 1] = word_of_bytes(b, z);
+                    }
+                }
+                None => {
+                    for d in dst.chunks_exact_mut(2) {
+                        d[j & 1] = 0;
+                    }
+                }
+            }
+            at += per_tap;
+        }
+    }
+    for d in cols
+        .get_mut(2 * at..)
+        .unwrap_or(&mut [])
+        .chunks_exact_mut(2)
+    {
+        d[j & 1] = 0;
+    }
 }
 
 /// One output channel's requantization constants, read from the blob once per block.
