@@ -1,4 +1,4 @@
-//! [`ConvKernel::Pairs`](super::ConvKernel::Pairs): the Cortex-M kernel (CMSIS-NN's
+//! [`ConvKernel::Pairs`](crate::conv::ConvKernel::Pairs): the Cortex-M kernel (CMSIS-NN's
 //! `arm_nn_mat_mult_kernel_s8_s16` shape in safe Rust). 2 output channels × 2 pixels per inner
 //! loop over 64-bit words of four i16 values, so each loaded register feeds two
 //! multiply-accumulates.
@@ -14,14 +14,19 @@
 //!
 //! Layouts (one word = 4 taps of the `[ky][kx][ci]` patch order, tap `4k + t` in bits
 //! `16t..16t + 16`, zero past the layer's taps):
-//! - weights, prepared once per model ([`prepare`]) or per block without it: channel pair `q`
-//!   (channels `2q`, `2q + 1`; a missing last channel is zeros) is `2·W` words, word `2k + j`
-//!   holding word `k` of channel `2q + j` (`W` = padded taps / 4);
+//! - weights, prepared once per model ([`prepare`](crate::conv::pairs::prepare)) or per block
+//!   without it: channel pair `q` (channels `2q`, `2q + 1`; a missing last channel is zeros)
+//!   is `2·W` words, word `2k + j` holding word `k` of channel `2q + j` (`W` = padded taps / 4);
 //! - im2col columns, per block: pixel pair `r` likewise, word `2k + j` holding word `k` of
-//!   pixel `2r + j`'s patch `x − z_in`.
+//!   pixel `2r + j`'s patch `x − z_in` (built from 4 input bytes at a time when `C_in` is a
+//!   multiple of 4, through the portable `gather` otherwise).
 //!
 //! Same integers as the other kernels (NUMERICS.md §8): every product is an exact i16 × i16 and
-//! the i32 sums cannot overflow for `k·k·C_in ≤ 2304`.
+//! the i32 sums cannot overflow for `k·k·C_in ≤ 1152`
+//! ([`MAX_TAPS`](crate::conv::pairs::MAX_TAPS)). The output stage takes exact short paths
+//! through the requantization where its operands allow
+//! ([`Channel::scale`](crate::conv::pairs::Channel::scale),
+//! [`Out::residual`](crate::conv::pairs::Out::residual)).
 
 use super::{gather, ConvDims, Frame, Params, PreparedLayer, CHUNK, PATCH};
 
