@@ -27,6 +27,11 @@ use crate::plan::{Interval, Rect};
 #[allow(unsafe_code)]
 mod vnni;
 
+/// [`ConvKernel::Pairs`]: 2 output channels × 2 pixels over words of four i16 taps.
+mod pairs;
+
+pub(crate) use pairs::{prepare as pairs_prepare, prepared_words as pairs_prepared_words};
+
 #[cfg(target_arch = "x86_64")]
 pub use vnni::Avx512Vnni;
 #[cfg(target_arch = "x86_64")]
@@ -239,9 +244,10 @@ pub enum ConvKernel {
     /// Up to 8 pixels per widened filter, one reduction per pixel over single taps: LLVM's loop
     /// vectorizer turns it into `pmaddwd` on x86 (SSE2 and up).
     Block8,
-    /// Up to 8 pixels per widened filter, one pixel's reduction at a time over adjacent i16 tap
-    /// pairs (`acc += w₀·p₀ + w₁·p₁`, single-use loads): LLVM's Arm backend fuses each pair into
-    /// one SMLAD, and one accumulator fits Cortex-M's 13 registers without spills.
+    /// The Cortex-M kernel (`conv/pairs.rs`): 2 output channels × 2 pixels per inner loop over
+    /// 64-bit words of four i16 taps, each loaded register feeding two multiply-accumulates
+    /// (SMLABB / SMLATT on Cortex-M4/M7), filters packed once per model by [`crate::prepare`]
+    /// (or per block without it). Depthwise layers run their own loop.
     Pairs,
     /// x86-64 AVX-512 VNNI (`vpdpbusd`, u8 × i8 in groups of 4): activations offset to u8 with
     /// an exact per-channel correction, weights packed once per model by [`crate::prepare`] (or per
@@ -375,6 +381,18 @@ pub fn conv(
         ConvKernel::Vnni512(_) => ConvKernel::Block8,
         other => other,
     };
+    if kernel == ConvKernel::Pairs {
+        let call = pairs::Call {
+            layer,
+            dims: &dims,
+            input,
+            in_frame,
+            out_frame,
+        };
+        if pairs::conv(&call, params.prepared, output, region) {
+            return Ok(());
+        }
+    }
     let block = (PATCH / padded).min(8);
     let mut patch = [0i16; PATCH];
     let mut wide = [0i16; PATCH];
@@ -493,7 +511,7 @@ impl Ctx<'_, '_> {
                 ConvKernel::Block8 => {
                     acc[..4].copy_from_slice(&dot_block::<4>(wide, padded, patch, n))
                 }
-                ConvKernel::Pairs => acc = dot_pairs(wide, padded, patch, n),
+                ConvKernel::Pairs => acc = dot_block::<8>(wide, padded, patch, n),
                 #[cfg(target_arch = "x86_64")]
                 ConvKernel::Vnni512(_) => acc = dot_block::<8>(wide, padded, patch, n),
             }
@@ -538,29 +556,6 @@ fn dot_block<const B: usize>(w: &[i16], padded: usize, patch: &[i16], n: usize) 
         for j in 0..B {
             s[j] += wi * i32::from(p[j][i]);
         }
-    }
-    s
-}
-
-/// `Σ w·p_j` for the `n ≤ 8` patches of a block, one pixel at a time with [`pair_dot`].
-#[inline(always)]
-fn dot_pairs(w: &[i16], padded: usize, patch: &[i16], n: usize) -> [i32; 8] {
-    let len = w.len().min(padded);
-    let w = &w[..len];
-    let mut out = [0i32; 8];
-    for (j, o) in out.iter_mut().enumerate().take(n) {
-        *o = pair_dot(w, &patch[j * padded..j * padded + len]);
-    }
-    out
-}
-
-/// `Σ w·p` in adjacent pairs, one pixel: every load has a single use, which LLVM's Arm
-/// parallel-DSP pass needs to fuse a pair of 16-bit multiply-accumulates into one SMLAD.
-#[inline(always)]
-fn pair_dot(w: &[i16], p: &[i16]) -> i32 {
-    let mut s = 0i32;
-    for (w, p) in w.chunks_exact(2).zip(p.chunks_exact(2)) {
-        s += i32::from(w[0]) * i32::from(p[0]) + i32::from(w[1]) * i32::from(p[1]);
     }
     s
 }
@@ -668,9 +663,10 @@ fn depthwise(
                     }
                     let at = in_frame.index(ix, iy);
                     let px = input.get(at..at + c).ok_or(Error::KernelShape)?;
+                    // Weights are `[c][ky][kx]`: tap `t` of channel `o` is byte `9·o + t`.
                     let t = ky * 3 + kx;
-                    for (o, (a, &v)) in acc[..c].iter_mut().zip(px).enumerate() {
-                        let w = i32::from(weights.get(o * 9 + t).copied().unwrap_or(0) as i8);
+                    for ((a, &v), w) in acc[..c].iter_mut().zip(px).zip(weights.chunks_exact(9)) {
+                        let w = i32::from(w.get(t).copied().unwrap_or(0) as i8);
                         *a += w * (i32::from(v) - z_in);
                     }
                 }
@@ -678,8 +674,8 @@ fn depthwise(
             let at = out_frame.index(x, y);
             let out = output.get_mut(at..at + c).ok_or(Error::KernelShape)?;
             for (o, (d, &a)) in out.iter_mut().zip(&acc[..c]).enumerate() {
-                let mut v =
-                    z_out.saturating_add(requantize(a, params.multiplier(o), params.shift(o)));
+                let scale = pairs::Channel::new(0, params.multiplier(o), params.shift(o));
+                let mut v = z_out.saturating_add(scale.scale(a));
                 if rec.residual {
                     let r = i32::from(*d) - i32::from(rec.residual_zero);
                     v = v.saturating_add(requantize(

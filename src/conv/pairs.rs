@@ -1,0 +1,472 @@
+//! [`ConvKernel::Pairs`](crate::conv::ConvKernel::Pairs): the Cortex-M kernel (CMSIS-NN's
+//! `arm_nn_mat_mult_kernel_s8_s16` shape in safe Rust). 2 output channels × 2 pixels per inner
+//! loop over 64-bit words of four i16 values, so each loaded register feeds two
+//! multiply-accumulates.
+//!
+//! Why words, not `&[i16]`: the halves of an `i32` word `a` are `(a << 16) >> 16` and
+//! `a >> 16`, and the Arm backend selects `acc + lo(a)·lo(b)` and `acc + hi(a)·hi(b)` as one
+//! SMLABB / SMLATT each, whatever the loop around them looks like. SMLAD (two products per
+//! instruction) comes only from LLVM's ARMParallelDSP pass, which pairs i16 loads. It gives
+//! each loaded pair to at most one SMLAD, so a register shared by two output channels or two
+//! pixels falls back to SMLABB/SMLATT anyway. It also looks at no more than 16 loads per basic
+//! block, which LLVM's Cortex-M unrolling exceeds. The words also let the prepared form live in
+//! [`Prepared`](crate::Prepared)'s `i64` memory without `unsafe`.
+//!
+//! Layouts (one word = 4 taps of the `[ky][kx][ci]` patch order, tap `4k + t` in bits
+//! `16t..16t + 16`, zero past the layer's taps):
+//! - weights, prepared once per model ([`prepare`](crate::conv::pairs::prepare)) or per block
+//!   without it: channel pair `q` (channels `2q`, `2q + 1`; a missing last channel is zeros)
+//!   is `2·W` words, word `2k + j` holding word `k` of channel `2q + j` (`W` = padded taps / 4);
+//! - im2col columns, per block: pixel pair `r` likewise, word `2k + j` holding word `k` of
+//!   pixel `2r + j`'s patch `x − z_in` (built from 4 input bytes at a time when `C_in` is a
+//!   multiple of 4, through the portable `gather` otherwise).
+//!
+//! Same integers as the other kernels (NUMERICS.md §8): every product is an exact i16 × i16 and
+//! the i32 sums cannot overflow for `k·k·C_in ≤ 1152`
+//! ([`MAX_TAPS`](crate::conv::pairs::MAX_TAPS)). The output stage takes exact short paths
+//! through the requantization where its operands allow
+//! ([`Channel::scale`](crate::conv::pairs::Channel::scale),
+//! [`Out::residual`](crate::conv::pairs::Out::residual)).
+
+use super::{gather, ConvDims, Frame, Params, PreparedLayer, CHUNK, PATCH};
+
+use crate::format::{Layer, LayerKind};
+use crate::numerics::{clamp_i8, requantize};
+use crate::plan::Rect;
+
+/// Taps per word.
+const LANES: usize = 4;
+
+/// Most taps (padded) a layer may have here: half the portable kernels' [`PATCH`], 3×3 up to
+/// 128 input channels. Wider layers run [`ConvKernel::Block8`](super::ConvKernel::Block8).
+const MAX_TAPS: usize = PATCH / 2;
+
+/// Im2col column words per block: two maximal patches, so every block holds at least one pixel
+/// pair. 4.5 KiB of stack, plus 2.25 KiB for one pixel's i16 patch.
+const COLUMNS: usize = 2 * MAX_TAPS / LANES;
+
+/// A dense conv layer's geometry: kernel edge, `k·k·C_in`, and that rounded up to [`CHUNK`];
+/// `None` for depthwise layers (their own loop) and patches beyond [`MAX_TAPS`].
+fn geometry(layer: &Layer<'_>) -> Option<(usize, usize, usize)> {
+    let rec = &layer.record;
+    let k = match rec.kind {
+        LayerKind::Conv3x3 => 3,
+        LayerKind::Conv1x1 => 1,
+        LayerKind::Depthwise3x3 => return None,
+    };
+    let taps = k * k * usize::from(rec.in_channels);
+    let padded = taps.div_ceil(CHUNK) * CHUNK;
+    (taps > 0 && padded <= MAX_TAPS).then_some((k, taps, padded))
+}
+
+/// Words [`prepare`] writes for `layer`: `⌈C_out / 2⌉ · 2 · padded / 4`; `None` when the kernel
+/// prepares nothing for it (depthwise).
+pub(crate) fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+    let (_, _, padded) = geometry(layer)?;
+    Some(usize::from(layer.record.out_channels).div_ceil(2) * 2 * (padded / LANES))
+}
+
+/// Four i16 values as one word, the first in the low bits.
+#[inline(always)]
+fn word(v: [i16; 4]) -> i64 {
+    let half = |a: i16, b: i16| u32::from(a as u16) | (u32::from(b as u16) << 16);
+    (u64::from(half(v[0], v[1])) | (u64::from(half(v[2], v[3])) << 32)) as i64
+}
+
+/// Channel pair `q`'s interleaved filter words into `dst` (`2·padded/4` words).
+fn pack_pair(layer: &Layer<'_>, taps: usize, q: usize, dst: &mut [i64]) {
+    let cout = usize::from(layer.record.out_channels);
+    let weights = layer.weight_bytes();
+    for j in 0..2 {
+        let o = 2 * q + j;
+        let filter = if o < cout {
+            weights.get(o * taps..(o + 1) * taps).unwrap_or(&[])
+        } else {
+            &[]
+        };
+        let tap = |i: usize| filter.get(i).map_or(0, |&b| i16::from(b as i8));
+        for (k, pair) in dst.chunks_exact_mut(2).enumerate() {
+            let i = LANES * k;
+            pair[j] = word([tap(i), tap(i + 1), tap(i + 2), tap(i + 3)]);
+        }
+    }
+}
+
+/// Writes `layer`'s interleaved filter words into `dst` (exactly [`prepared_words`] long);
+/// `false` if the kernel prepares nothing for it.
+pub(crate) fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
+    let (Some((_, taps, padded)), Some(n)) = (geometry(layer), prepared_words(layer)) else {
+        return false;
+    };
+    if dst.len() != n {
+        return false;
+    }
+    let pair = 2 * (padded / LANES);
+    for (q, d) in dst.chunks_exact_mut(pair).enumerate() {
+        pack_pair(layer, taps, q, d);
+    }
+    true
+}
+
+/// `lo(a)·lo(b) + hi(a)·hi(b)` added to `acc`: one SMLABB and one SMLATT.
+#[inline(always)]
+fn mac2(acc: i32, a: i32, b: i32) -> i32 {
+    let lo = |v: i32| (v << 16) >> 16;
+    acc.wrapping_add(lo(a) * lo(b))
+        .wrapping_add((a >> 16) * (b >> 16))
+}
+
+/// The four products of one word of taps, added to `acc`.
+#[inline(always)]
+fn mac4(acc: i32, a: i64, b: i64) -> i32 {
+    mac2(
+        mac2(acc, a as i32, b as i32),
+        (a >> 32) as i32,
+        (b >> 32) as i32,
+    )
+}
+
+/// `[Σ w₀·p₀, Σ w₀·p₁, Σ w₁·p₀, Σ w₁·p₁]` over a channel pair's and a pixel pair's interleaved
+/// words: the inner loop, 4 loads per 16 multiply-accumulates.
+#[inline(always)]
+fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
+    let mut s = [0i32; 4];
+    for (w, p) in w.chunks_exact(2).zip(p.chunks_exact(2)) {
+        s[0] = mac4(s[0], w[0], p[0]);
+        s[1] = mac4(s[1], w[0], p[1]);
+        s[2] = mac4(s[2], w[1], p[0]);
+        s[3] = mac4(s[3], w[1], p[1]);
+    }
+    s
+}
+
+/// What one conv call's blocks share.
+pub(super) struct Call<'c, 'l, 'a> {
+    pub(super) layer: &'l Layer<'a>,
+    pub(super) dims: &'c ConvDims,
+    pub(super) input: &'c [i8],
+    pub(super) in_frame: &'c Frame,
+    pub(super) out_frame: &'c Frame,
+}
+
+/// Where a block's channel-pair filter words come from.
+enum Filters<'w> {
+    /// All pairs, as [`prepare`] wrote them.
+    Prepared(&'w [i64]),
+    /// Packed into this buffer (one pair) when needed.
+    Packed(&'w mut [i64]),
+}
+
+/// The dense conv of `call` over `region` (checked by the caller), with `prepared` when it is
+/// this kernel's form of the layer and channel pairs packed per block otherwise; `false` (and
+/// nothing written) for a layer this kernel does not run.
+pub(super) fn conv(
+    call: &Call<'_, '_, '_>,
+    prepared: PreparedLayer<'_>,
+    output: &mut [i8],
+    region: &Rect,
+) -> bool {
+    match prepared_words(call.layer) {
+        Some(n) if prepared.0.len() == n => {
+            rows(call, output, region, Filters::Prepared(prepared.0))
+        }
+        Some(_) => unprepared(call, output, region),
+        None => false,
+    }
+}
+
+/// [`conv`] without a prepared form: each channel pair is packed into a stack buffer per block
+/// (4.5 KiB more stack, in this frame only).
+#[inline(never)]
+fn unprepared(call: &Call<'_, '_, '_>, output: &mut [i8], region: &Rect) -> bool {
+    let mut buffer = [0i64; COLUMNS];
+    rows(call, output, region, Filters::Packed(&mut buffer))
+}
+
+/// Every block of up to 8 pixels of `region`, row by row: gather the im2col columns, then every
+/// channel pair against every pixel pair.
+#[inline(always)]
+fn rows(
+    call: &Call<'_, '_, '_>,
+    output: &mut [i8],
+    region: &Rect,
+    mut filters: Filters<'_>,
+) -> bool {
+    let Some((kernel, taps, padded)) = geometry(call.layer) else {
+        return false;
+    };
+    let rec = &call.layer.record;
+    let (cin, cout) = (usize::from(rec.in_channels), usize::from(rec.out_channels));
+    let words = padded / LANES;
+    let pair = 2 * words;
+    let block = (COLUMNS / words).min(8) & !1;
+    let params = Params::of(call.layer);
+    let out = Out::of(call.layer);
+    let z_in = i16::from(rec.input_zero);
+    let stride = call.dims.stride;
+    let mut patch = [0i16; MAX_TAPS];
+    let mut columns = [0i64; COLUMNS];
+    for y in region.y.start..region.y.end {
+        let mut x = region.x.start;
+        while x < region.x.end {
+            let n = block.min(region.x.end - x);
+            for j in 0..n {
+                let cols = &mut columns[(j / 2) * pair..(j / 2 + 1) * pair];
+                let (ix, iy) = (stride * (x + j), stride * y);
+                if cin % LANES == 0 {
+                    column(cols, j & 1, call, ix, iy, kernel, z_in);
+                    continue;
+                }
+                let p = &mut patch[..padded];
+                gather(
+                    p,
+                    call.input,
+                    call.in_frame,
+                    ix,
+                    iy,
+                    kernel,
+                    kernel / 2,
+                    call.dims.in_w,
+                    call.dims.in_h,
+                    cin,
+                    z_in,
+                );
+                for (d, v) in cols.chunks_exact_mut(2).zip(p.chunks_exact(LANES)) {
+                    d[j % 2] = word([v[0], v[1], v[2], v[3]]);
+                }
+            }
+            for q in 0..cout.div_ceil(2) {
+                let w: &[i64] = match &mut filters {
+                    Filters::Prepared(all) => all.get(q * pair..(q + 1) * pair).unwrap_or(&[]),
+                    Filters::Packed(buffer) => match buffer.get_mut(..pair) {
+                        Some(dst) => {
+                            pack_pair(call.layer, taps, q, dst);
+                            dst
+                        }
+                        None => &[],
+                    },
+                };
+                if w.len() != pair {
+                    return false;
+                }
+                let channels = [2 * q, 2 * q + 1].map(|o| Channel::of(&params, o));
+                for r in 0..n.div_ceil(2) {
+                    let s = dot2x2(w, &columns[r * pair..(r + 1) * pair]);
+                    for (i, &a) in s.iter().enumerate() {
+                        let (j, px) = (i / 2, 2 * r + i % 2);
+                        let o = 2 * q + j;
+                        if o < cout && px < n {
+                            let at = call.out_frame.index(x + px, y) + o;
+                            out.store(&channels[j], a, output, at);
+                        }
+                    }
+                }
+            }
+            x += n;
+        }
+    }
+    true
+}
+
+/// Four input bytes (4 channels of one tap) as the word of `x − z_in` [`word`] makes: one
+/// 32-bit load, the bytes sign-extended in place.
+#[inline(always)]
+fn word_of_bytes(b: &[i8], z: i32) -> i64 {
+    let v = match *b {
+        [a, b, c, d] => i32::from_le_bytes([a as u8, b as u8, c as u8, d as u8]),
+        _ => return 0,
+    };
+    let lane = |t: i32| t - z;
+    let lo = (lane((v << 24) >> 24) & 0xffff) | (lane((v << 16) >> 24) << 16);
+    let hi = (lane((v << 8) >> 24) & 0xffff) | (lane(v >> 24) << 16);
+    (u64::from(lo as u32) | (u64::from(hi as u32) << 32)) as i64
+}
+
+/// Slot `j` (0 or 1) of a pixel pair's interleaved column words straight from the input bytes,
+/// for `C_in` a multiple of 4 (each word then holds 4 channels of one tap): the same words as
+/// [`gather`] and [`word`] give for the patch centred on input pixel `(x, y)`.
+fn column(
+    cols: &mut [i64],
+    j: usize,
+    call: &Call<'_, '_, '_>,
+    x: usize,
+    y: usize,
+    k: usize,
+    z: i16,
+) {
+    let cin = usize::from(call.layer.record.in_channels);
+    let (half, per_tap, z) = (k / 2, cin / LANES, i32::from(z));
+    let mut at = 0;
+    for ky in 0..k {
+        let iy = (y + ky).wrapping_sub(half);
+        for kx in 0..k {
+            let ix = (x + kx).wrapping_sub(half);
+            let dst = cols.get_mut(2 * at..2 * (at + per_tap)).unwrap_or(&mut []);
+            let src = if iy < call.dims.in_h && ix < call.dims.in_w {
+                let i = call.in_frame.index(ix, iy);
+                call.input.get(i..i + cin)
+            } else {
+                None
+            };
+            match src {
+                Some(src) => {
+                    for (d, b) in dst.chunks_exact_mut(2).zip(src.chunks_exact(LANES)) {
+                        d[j & 1] = word_of_bytes(b, z);
+                    }
+                }
+                None => {
+                    for d in dst.chunks_exact_mut(2) {
+                        d[j & 1] = 0;
+                    }
+                }
+            }
+            at += per_tap;
+        }
+    }
+    for d in cols
+        .get_mut(2 * at..)
+        .unwrap_or(&mut [])
+        .chunks_exact_mut(2)
+    {
+        d[j & 1] = 0;
+    }
+}
+
+/// One output channel's requantization constants, read from the blob once per block.
+pub(super) struct Channel {
+    bias: i32,
+    multiplier: i32,
+    shift: u8,
+    /// `2^(n−1)`, the rounding term of [`requantize`], when [`Channel::scale`] may take the
+    /// short path: `32 ≤ n ≤ 62` and `M ≥ 0`.
+    round: Option<i64>,
+}
+
+impl Channel {
+    #[inline(always)]
+    fn of(params: &Params<'_>, o: usize) -> Channel {
+        Channel::new(params.bias(o), params.multiplier(o), params.shift(o))
+    }
+
+    #[inline(always)]
+    pub(super) fn new(bias: i32, multiplier: i32, shift: u8) -> Channel {
+        Channel {
+            bias,
+            multiplier,
+            shift,
+            round: ((32..=62).contains(&shift) && multiplier >= 0).then(|| 1i64 << (shift - 1)),
+        }
+    }
+
+    /// [`requantize`]`(acc, M, n)`, exactly. With `n ≥ 32` and `0 ≤ M < 2³¹` the rounded
+    /// `(acc·M + 2^(n−1)) >> n` has magnitude at most `|acc|·2^(31−n) + 1/2`, so it fits `i32`
+    /// (no clamp) and is the high word of the 64-bit sum shifted by `n − 32`: SMLAL and one ASR
+    /// on Cortex-M instead of a 64-bit shift and clamp. Real layers' `n` is about 40 (NUMERICS.md
+    /// §8: `M ∈ [2³⁰, 2³¹)` times a scale ratio well below 1).
+    #[inline(always)]
+    pub(super) fn scale(&self, acc: i32) -> i32 {
+        match self.round {
+            Some(round) => {
+                let sum = i64::from(acc) * i64::from(self.multiplier) + round;
+                ((sum >> 32) as i32) >> (self.shift - 32)
+            }
+            None => requantize(acc, self.multiplier, self.shift),
+        }
+    }
+}
+
+/// What every output of a layer shares in NUMERICS.md §8's output stage: `z_out`, the clamp's
+/// lower end, and the residual term's constants.
+struct Out {
+    z_out: i32,
+    lo: i8,
+    /// `(z_res, M_res, n_res, 2^(n_res − 1))` of a residual layer; the rounding term only when
+    /// [`Out::residual`] may take the short path (`9 ≤ n_res ≤ 62`, `M_res ≥ 0`).
+    residual: Option<(i32, i32, u8, Option<i64>)>,
+}
+
+impl Out {
+    fn of(layer: &Layer<'_>) -> Out {
+        let rec = &layer.record;
+        let (m, n) = (rec.residual_multiplier, rec.residual_shift);
+        Out {
+            z_out: i32::from(rec.output_zero),
+            lo: if rec.relu { rec.output_zero } else { -128 },
+            residual: rec
+                .residual
+                .then(|| (i32::from(rec.residual_zero), m, n, Out::round(m, n))),
+        }
+    }
+
+    /// The rounding term `2^(n − 1)` where [`Out::residual`] takes the short path.
+    fn round(m: i32, n: u8) -> Option<i64> {
+        ((9..=62).contains(&n) && m >= 0).then(|| 1i64 << (n - 1))
+    }
+
+    /// [`requantize`]`(r − z_res, M_res, n_res)`, exactly: `|r − z_res| ≤ 255` and
+    /// `0 ≤ M_res < 2³¹` keep `|(r − z_res)·M_res| < 2³⁹`, so for `n_res ≥ 9` the shifted sum
+    /// fits `i32` and needs no clamp.
+    #[inline(always)]
+    fn residual(r: i8, (zero, m, n, round): (i32, i32, u8, Option<i64>)) -> i32 {
+        let r = i32::from(r) - zero;
+        match round {
+            Some(round) => ((i64::from(r) * i64::from(m) + round) >> n) as i32,
+            None => requantize(r, m, n),
+        }
+    }
+
+    /// NUMERICS.md §8's requantization, residual and clamp of one output's sum `acc`, written
+    /// to `output[at]` (which holds the block input `r` of a residual layer, §9).
+    #[inline(always)]
+    fn store(&self, ch: &Channel, acc: i32, output: &mut [i8], at: usize) {
+        let Some(d) = output.get_mut(at) else {
+            return;
+        };
+        let mut v = self
+            .z_out
+            .saturating_add(ch.scale(acc.saturating_add(ch.bias)));
+        if let Some(residual) = self.residual {
+            v = v.saturating_add(Out::residual(*d, residual));
+        }
+        *d = clamp_i8(v, self.lo);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{requantize, Channel, Out};
+
+    #[test]
+    fn short_requantization_path_is_exact() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let edges = [i32::MIN, i32::MIN + 1, -1, 0, 1, i32::MAX - 1, i32::MAX];
+        for shift in 0..=64u8 {
+            for m in [0, 1, 1 << 30, i32::MAX, -1, i32::MIN, (1 << 30) + 12345] {
+                let ch = Channel::new(0, m, shift);
+                for i in 0..2000 {
+                    let acc = edges.get(i).copied().unwrap_or(next() as i32 >> (i % 31));
+                    assert_eq!(
+                        ch.scale(acc),
+                        requantize(acc, m, shift),
+                        "{acc} {m} {shift}"
+                    );
+                }
+                for r in i8::MIN..=i8::MAX {
+                    for zero in [-128, -1, 0, 5, 127] {
+                        assert_eq!(
+                            Out::residual(r, (zero, m, shift, Out::round(m, shift))),
+                            requantize(i32::from(r) - zero, m, shift),
+                            "{r} {zero} {m} {shift}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
