@@ -9,7 +9,7 @@ RUN=tools/train/runs/mcu-c32
 RESUME=
 [ -f $RUN/checkpoint.pt ] && RESUME=--resume
 exec nice -n 10 "$PY" tools/train/train.py --config tools/train/configs/mcu-c32.json --run-dir $RUN \
-    --iterations 8500 --optimizer adam --lr-schedule 0:0.001,6500:0.0002,8000:0.00004 \
+    --iterations 5200 --optimizer adam --lr-schedule 0:0.001,4600:0.0002,5000:0.00004 \
     --textured --crop 192 --pairs 2 --pairs-source real \
     --loss matching --temperature 0.07 --w-window 1 --w-dense 1 --dense-stride 4 --dense-points 256 \
     --threads 1 --checkpoint-every 100 --keep-every 1000 --log-every 10 \
