@@ -156,7 +156,7 @@ impl Accumulator {
 
 /// For every pixel, the index of a nearest valid pixel (exact squared Euclidean distance;
 /// Felzenszwalb & Huttenlocher's two-pass distance transform), `None` if nothing is valid.
-fn nearest_valid(width: usize, height: usize, valid: &[bool]) -> Option<Vec<usize>> {
+pub(crate) fn nearest_valid(width: usize, height: usize, valid: &[bool]) -> Option<Vec<usize>> {
     if !valid.iter().any(|&v| v) {
         return None;
     }

@@ -8,6 +8,7 @@ pub mod cli;
 pub mod convert;
 pub mod evaluate;
 pub mod fidelity;
+pub mod flow;
 pub mod flow_io;
 pub mod matching;
 pub mod model_file;

@@ -74,6 +74,15 @@ pub struct MatchArgs {
     /// Write the matches as a sparse Middlebury .flo (unmatched pixels invalid).
     #[arg(long, value_name = "sparse.flo")]
     pub flo: Option<PathBuf>,
+    /// Source points, search, filters, geometry and model.
+    #[command(flatten)]
+    pub search: SearchArgs,
+}
+
+/// The flags that choose source points, the search, the filters, the geometric model and the
+/// model: shared by `match` and `flow`.
+#[derive(Debug, Args)]
+pub struct SearchArgs {
     /// Source points on a grid with this spacing in pixels.
     #[arg(long, value_name = "N", default_value_t = 8, conflicts_with = "points")]
     pub step: usize,
@@ -148,17 +157,25 @@ struct MatchInputs {
     pictures: Option<(InputImage, InputImage)>,
 }
 
-fn load_match_inputs(args: &MatchArgs, reporter: &Reporter) -> Result<MatchInputs, CliError> {
+/// Loads A and B: two `.npy` maps, or two pictures whose descriptors `search.model` computes
+/// (then also the pictures). `pictures_needed` names what needs pictures, for the error.
+fn load_match_inputs(
+    a_path: &Path,
+    b_path: &Path,
+    search: &SearchArgs,
+    pictures_needed: Option<&str>,
+    reporter: &Reporter,
+) -> Result<MatchInputs, CliError> {
     let is_npy = |p: &Path| extension_of(p).as_deref() == Some("npy");
-    match (is_npy(&args.a), is_npy(&args.b)) {
+    match (is_npy(a_path), is_npy(b_path)) {
         (true, true) => {
-            if args.viz.is_some() {
-                return Err(CliError(
-                    "--viz needs pictures as inputs, not .npy descriptors".into(),
-                ));
+            if let Some(what) = pictures_needed {
+                return Err(CliError(format!(
+                    "{what} needs pictures as inputs, not .npy descriptors"
+                )));
             }
-            let a = read_descriptors(&args.a).map_err(CliError)?;
-            let b = read_descriptors(&args.b).map_err(CliError)?;
+            let a = read_descriptors(a_path).map_err(CliError)?;
+            let b = read_descriptors(b_path).map_err(CliError)?;
             Ok(MatchInputs {
                 a,
                 b,
@@ -166,9 +183,9 @@ fn load_match_inputs(args: &MatchArgs, reporter: &Reporter) -> Result<MatchInput
             })
         }
         (false, false) => {
-            let image_a = load_image(&args.a)?;
-            let image_b = load_image(&args.b)?;
-            let backend = Backend::from_args(&args.model)?;
+            let image_a = load_image(a_path)?;
+            let image_b = load_image(b_path)?;
+            let backend = Backend::from_args(&search.model)?;
             warn_if_untrained(&backend, reporter);
             let started = Instant::now();
             let bar_a = reporter.bar(1, "descriptors A");
@@ -220,7 +237,7 @@ fn run_matching<T: DescriptorElement>(
 }
 
 /// The matching options the flags ask for.
-pub(crate) fn match_options(args: &MatchArgs) -> MatchOptions {
+pub(crate) fn match_options(args: &SearchArgs) -> MatchOptions {
     let similarity = match (args.similarity, args.whole_image) {
         (Some(SimilarityArg::Cosine), _) | (None, true) => Similarity::Cosine,
         (Some(SimilarityArg::Dot), _) | (None, false) => Similarity::Dot,
@@ -248,21 +265,28 @@ pub(crate) fn match_options(args: &MatchArgs) -> MatchOptions {
     }
 }
 
-pub(crate) fn run_match(args: &MatchArgs, reporter: &Reporter) -> Result<(), CliError> {
-    if let Some(path) = &args.output {
-        check_output(path, &["csv", "json"], "the matches output")?;
-    }
-    if let Some(path) = &args.viz {
-        check_output(path, &["png"], "the match picture")?;
-    }
-    if let Some(path) = &args.flo {
-        check_output(path, &["flo"], "the sparse flow output")?;
-    }
-    if args.threads == Some(0) {
+/// The matches of A and B, A's size, and the pictures when the inputs were pictures.
+pub(crate) struct Found {
+    pub(crate) result: MatchResult,
+    pub(crate) width: usize,
+    pub(crate) height: usize,
+    pub(crate) pictures: Option<(InputImage, InputImage)>,
+}
+
+/// Descriptors, source points, search and filters: everything `match` and `flow` share. Prints
+/// the stage table (unless quiet); no surviving match is an error.
+pub(crate) fn find_matches(
+    a_path: &Path,
+    b_path: &Path,
+    search: &SearchArgs,
+    pictures_needed: Option<&str>,
+    reporter: &Reporter,
+) -> Result<Found, CliError> {
+    if search.threads == Some(0) {
         return Err(CliError("--threads must be at least 1".into()));
     }
-    let options = match_options(args);
-    let inputs = load_match_inputs(args, reporter)?;
+    let options = match_options(search);
+    let inputs = load_match_inputs(a_path, b_path, search, pictures_needed, reporter)?;
     let (wa, ha, ca) = inputs.a.shape();
     let (_, _, cb) = inputs.b.shape();
     if ca != cb {
@@ -270,9 +294,9 @@ pub(crate) fn run_match(args: &MatchArgs, reporter: &Reporter) -> Result<(), Cli
             "A has {ca} descriptor channels but B has {cb}"
         )));
     }
-    let points = match &args.points {
+    let points = match &search.points {
         Some(path) => read_points(path, wa, ha),
-        None => grid_points(wa, ha, args.step),
+        None => grid_points(wa, ha, search.step),
     }
     .map_err(|e| CliError(e.to_string()))?;
     if points.is_empty() {
@@ -326,7 +350,36 @@ pub(crate) fn run_match(args: &MatchArgs, reporter: &Reporter) -> Result<(), Cli
             rows.join(", ")
         ));
     }
+    Ok(Found {
+        result,
+        width: wa,
+        height: ha,
+        pictures: inputs.pictures,
+    })
+}
 
+pub(crate) fn run_match(args: &MatchArgs, reporter: &Reporter) -> Result<(), CliError> {
+    if let Some(path) = &args.output {
+        check_output(path, &["csv", "json"], "the matches output")?;
+    }
+    if let Some(path) = &args.viz {
+        check_output(path, &["png"], "the match picture")?;
+    }
+    if let Some(path) = &args.flo {
+        check_output(path, &["flo"], "the sparse flow output")?;
+    }
+    let Found {
+        result,
+        width: wa,
+        height: ha,
+        pictures,
+    } = find_matches(
+        &args.a,
+        &args.b,
+        &args.search,
+        args.viz.as_ref().map(|_| "--viz"),
+        reporter,
+    )?;
     // Build every output in memory first; then write them, each atomically.
     let flow = match &args.flo {
         Some(_) => {
@@ -334,7 +387,7 @@ pub(crate) fn run_match(args: &MatchArgs, reporter: &Reporter) -> Result<(), Cli
         }
         None => None,
     };
-    let picture = match (&args.viz, &inputs.pictures) {
+    let picture = match (&args.viz, &pictures) {
         (Some(_), Some((a, b))) => Some(match args.viz_style {
             VizStyle::Lines => {
                 let zoom = args

@@ -1,4 +1,4 @@
-//! The `autoscaler` command line: `extract`, `match`, `eval` and `info`.
+//! The `autoscaler` command line: `extract`, `match`, `flow`, `eval` and `info`.
 //!
 //! Results go to files (written atomically) and a short summary to stdout; progress bars and
 //! warnings go to stderr (bars only when stderr is a terminal). Every failure is one line on
@@ -9,6 +9,7 @@ pub mod backend;
 pub mod embedded;
 pub mod eval;
 pub mod extract;
+pub mod flow;
 pub mod info;
 pub mod input;
 pub mod matching;
@@ -23,8 +24,9 @@ use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use backend::Backend;
 pub use eval::EvalArgs;
 pub use extract::ExtractArgs;
+pub use flow::FlowArgs;
 pub use info::InfoArgs;
-pub use matching::{MatchArgs, VizStyle};
+pub use matching::{MatchArgs, SearchArgs, VizStyle};
 
 /// A failure of a subcommand, as the one line printed to stderr.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -62,6 +64,8 @@ pub enum Command {
     Extract(ExtractArgs),
     /// Sparse correspondences from picture A to picture B.
     Match(MatchArgs),
+    /// Dense flow from A to B: the matches interpolated along A's edges (EpicFlow-style).
+    Flow(FlowArgs),
     /// Scores predicted matches or flow against ground truth.
     Eval(EvalArgs),
     /// A quantized model's parameters, flash bytes, MACs per pixel and scratch.
@@ -98,6 +102,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
     match cli.command {
         Command::Extract(args) => extract::run_extract(&args, &reporter),
         Command::Match(args) => matching::run_match(&args, &reporter),
+        Command::Flow(args) => flow::run_flow(&args, &reporter),
         Command::Eval(args) => eval::run_eval(&args),
         Command::Info(args) => info::run_info(&args),
     }
