@@ -87,12 +87,15 @@ pub(crate) fn parabola_offset(minus: f64, center: f64, plus: f64) -> f32 {
 }
 
 /// Sub-pixel position of the best match `(bx, by)` (score `best`) of `descriptor` in
-/// `target`: a parabola through the score and its two neighbours on each axis.
+/// `target`: a parabola through the score and its two neighbours on each axis — on x only
+/// when `along_y` is false (a row-only search of a rectified pair, whose matches lie on the
+/// source row by construction).
 pub(crate) fn refine<T: DescriptorElement>(
     descriptor: &[T],
     target: &DescriptorMap<T>,
     (bx, by): (usize, usize),
     best: f64,
+    along_y: bool,
 ) -> (f32, f32) {
     let score_at =
         |x: usize, y: usize| T::score_to_f64(T::dot(descriptor, target.descriptor(x, y)));
@@ -101,7 +104,7 @@ pub(crate) fn refine<T: DescriptorElement>(
     } else {
         0.0
     };
-    let dy = if by > 0 && by + 1 < target.height() {
+    let dy = if along_y && by > 0 && by + 1 < target.height() {
         parabola_offset(score_at(bx, by - 1), best, score_at(bx, by + 1))
     } else {
         0.0

@@ -20,7 +20,8 @@
 //! 4. mutual nearest (`mutual`): the backward match of `q` is exactly `p`,
 //!
 //! then sub-pixel refinement of the survivors (a parabola through the best score and its two
-//! neighbours on each axis, in B), and optionally a robust geometric model ([`geometry`]) whose
+//! neighbours on each axis, in B; on x only for a row-only search, `radius_y = 0`, whose
+//! matches stay on the source row), and optionally a robust geometric model ([`geometry`]) whose
 //! inliers are kept. The result does not depend on the thread count.
 
 pub mod descriptor;
@@ -327,12 +328,14 @@ pub fn match_points<T: DescriptorElement>(
         progress(survivors.len() as u64);
     }
 
+    // A row-only search (rectified stereo) keeps its matches on the row.
+    let refine_y = options.whole_image || options.radius_y != Some(0);
     let mut matches: Vec<Match> = survivors
         .par_iter()
         .map(|&((x, y), best)| {
             let score = T::score_to_f64(best.score);
             let (x2, y2) = if options.subpixel {
-                filters::refine(a.descriptor(x, y), b, (best.x, best.y), score)
+                filters::refine(a.descriptor(x, y), b, (best.x, best.y), score, refine_y)
             } else {
                 (best.x as f32, best.y as f32)
             };

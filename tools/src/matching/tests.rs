@@ -189,6 +189,38 @@ fn subpixel_refinement_finds_the_parabola_vertex() {
 }
 
 #[test]
+fn a_row_only_search_refines_along_x_only() {
+    // B: a parabola in x peaking at 2.25 on row 1, and rows 0 and 2 that pull a vertical
+    // parabola up to y = 1 − 0.5·2.5/3.5 when one is fitted.
+    let a = DescriptorMap::new(1, 3, 1, vec![0.0f32, 1.0, 0.0]).unwrap();
+    let mut rows = Vec::new();
+    for y in 0..3 {
+        for x in 0..5 {
+            let peak = 10.0 - (x as f32 - 2.25).powi(2);
+            rows.push(if y == 0 {
+                peak - 0.5
+            } else if y == 1 {
+                peak
+            } else {
+                peak - 3.0
+            });
+        }
+    }
+    let b = DescriptorMap::new(5, 3, 1, rows).unwrap();
+    for (radius_y, y2) in [(Some(0), 1.0), (None, 1.0 - 1.25 / 3.5)] {
+        let options = MatchOptions {
+            radius: 4,
+            radius_y,
+            fb_threshold: None,
+            ..MatchOptions::default()
+        };
+        let result = match_points(&a, &b, &[(0, 1)], &options, &|_| {}).unwrap();
+        assert_eq!(result.matches[0].x2, 2.25);
+        assert!((result.matches[0].y2 - y2).abs() < 1e-6, "{radius_y:?}");
+    }
+}
+
+#[test]
 fn score_and_ratio_filters_count_exactly() {
     let a = DescriptorMap::new(2, 1, 1, vec![1i8, 1]).unwrap();
     let b = DescriptorMap::new(5, 1, 1, vec![0i8, 10, 0, 0, 9]).unwrap();

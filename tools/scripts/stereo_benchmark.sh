@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Stereo measurement of issue 19 on synthetic rectified pairs with exact disparity (8–70 px;
+# tools/examples/stereo_pair.rs, 741×500) made from the first N held-out `val` photos of
+# tools/train/corpus/manifest.tsv: `match --radius 80 --radius-y 0 --step 2` plus each set of
+# extra flags, scored by `eval --gt disp.pfm` (share of matches within 2 px of the truth, over
+# matches on pixels with ground truth; the match count is all matches). A stand-in for the
+# Middlebury pair the issue quotes: nothing is chosen on benchmark ground truth.
+#
+#   tools/scripts/stereo_benchmark.sh [N] ["FLAGS" ...]     (default: N = 6; "" and the
+#                                                            filters of docs/CLI.md)
+# Env: PHOTOS (default ~/.cache/autoscaler-corpus/photos-1600), BIN (default the release
+# autoscaler, built here), WORK (default: a temp dir, removed). Needs jq. Writes nothing in the
+# repository.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+n=${1:-6}
+shift || true
+if [ $# -eq 0 ]; then set -- "" "--fb-threshold 1" "--mutual" "--ratio 0.95" \
+    "--ratio 0.95 --fb-threshold 1"; fi
+photos=${PHOTOS:-$HOME/.cache/autoscaler-corpus/photos-1600}
+command -v jq >/dev/null || { echo "stereo_benchmark: needs jq" >&2; exit 1; }
+cargo build --release -q -p autoscaler-tools --bin autoscaler --example stereo_pair
+bin=${BIN:-target/release/autoscaler}
+if [ -n "${WORK:-}" ]; then work=$WORK; mkdir -p "$work"; else
+    work=$(mktemp -d); trap 'rm -rf "$work"' EXIT; fi
+ids=()
+while IFS=$'\t' read -r name _ _ _ sha _ _ _ s; do
+    [ "$s" = val ] && [ -f "$photos/${sha:0:20}.png" ] && ids+=("${sha:0:20}:${name#*:}")
+done < <(grep -v '^#' tools/train/corpus/manifest.tsv | tail -n +2)
+ids=("${ids[@]:0:$n}")
+for entry in "${ids[@]}"; do
+    id=${entry%%:*}
+    d=$work/$id
+    if [ ! -f "$d/right.npy" ]; then
+        target/release/examples/stereo_pair "$photos/$id.png" "$d" >/dev/null
+        for side in left right; do "$bin" -q extract "$d/$side.png" -o "$d/$side.npy"; done
+    fi
+done
+echo "| flags | $(for e in "${ids[@]}"; do printf '%s | ' "${e#*:}"; done)"
+echo "|---|$(for _ in "${ids[@]}"; do printf -- '---|'; done)"
+for flags in "$@"; do
+    line="| \`${flags:-(none)}\` |"
+    for entry in "${ids[@]}"; do
+        d=$work/${entry%%:*}
+        # shellcheck disable=SC2086
+        if "$bin" -q match "$d/left.npy" "$d/right.npy" --radius 80 --radius-y 0 --step 2 \
+            -o "$d/m.json" $flags 2>/dev/null; then
+            count=$(jq '.matches | length' "$d/m.json")
+            share=$("$bin" eval --matches "$d/m.json" --gt "$d/disp.pfm" --json \
+                | jq -r '.matched.within_2px * 100')
+            line="$line $(printf '%.1f %% of %d' "$share" "$count") |"
+        else
+            line="$line none |"
+        fi
+    done
+    echo "$line"
+done
