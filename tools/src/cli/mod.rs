@@ -45,7 +45,7 @@ impl std::error::Error for CliError {}
 #[command(
     name = "autoscaler",
     version,
-    about = "Dense AutoScaler descriptors (int8 engine or f32 reference), sparse matches, evaluation and pictures",
+    about = "Dense AutoScaler descriptors (int8 engine or f32 reference), sparse matches, dense flow, evaluation and pictures",
     long_about = None
 )]
 pub struct Cli {
