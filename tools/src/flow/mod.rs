@@ -12,7 +12,7 @@
 //! 4. **Outlier filter** (optional, `outlier_threshold`): a seed whose flow is farther than
 //!    the threshold from the component-wise median of its `k` geodesic neighbours is dropped,
 //!    and steps 3–5 use the survivors (EpicFlow's match pre-filtering, in a simple form).
-//! 5. **Interpolation** ([`interpolate`]): with EpicFlow's approximation — a pixel's `K` nearest
+//! 5. **Interpolation** ([`interpolate()`]): with EpicFlow's approximation — a pixel's `K` nearest
 //!    seeds are its cell seed's `K` nearest seeds, at distance `d(p, s) + D(s, s_k)` — the
 //!    weights `exp(−D/τ)` of all pixels of a cell differ by one factor, so one fit per cell is
 //!    exact under it: [`Method::Affine`] (EpicFlow's LA: a weighted least-squares affine model
@@ -104,7 +104,7 @@ pub enum Method {
     Nearest,
 }
 
-/// Settings of [`interpolate`].
+/// Settings of [`interpolate()`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct InterpolationOptions {
     /// The interpolation.
