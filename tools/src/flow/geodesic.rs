@@ -130,7 +130,7 @@ pub fn seed_graph(
 /// component is smaller.
 pub fn nearest_seeds(graph: &[Vec<(u32, f32)>], source: u32, k: usize) -> Vec<(u32, f32)> {
     let mut best: HashMap<u32, f32> = HashMap::new();
-    let mut settled = Vec::with_capacity(k);
+    let mut settled = Vec::with_capacity(k.min(graph.len()));
     let mut heap = BinaryHeap::new();
     best.insert(source, 0.0);
     heap.push(Reverse((0u32, source)));
