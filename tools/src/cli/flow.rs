@@ -61,6 +61,9 @@ pub struct FlowArgs {
     /// Edge weight λ of the geodesic cost 1 + λ·edge.
     #[arg(long, value_name = "LAMBDA", default_value_t = InterpolationOptions::default().edge_weight)]
     pub edge_weight: f32,
+    /// Ridge ρ (px²) of the affine fit: penalty ρ·Σw·‖J‖² on its Jacobian J.
+    #[arg(long, value_name = "RHO", default_value_t = InterpolationOptions::default().ridge)]
+    pub ridge: f32,
     /// Gaussian smoothing (σ, px) of A's luma before its edge map.
     #[arg(long, value_name = "SIGMA", default_value_t = InterpolationOptions::default().edge_sigma)]
     pub edge_sigma: f32,
@@ -90,6 +93,7 @@ fn interpolation_options(args: &FlowArgs) -> InterpolationOptions {
         k: args.neighbours,
         tau: args.tau,
         edge_weight: args.edge_weight,
+        ridge: args.ridge,
         edge_sigma: args.edge_sigma,
         outlier_threshold: (!args.no_outlier_filter).then_some(args.outlier_threshold),
     }

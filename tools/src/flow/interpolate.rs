@@ -89,6 +89,7 @@ fn affine_fit(
     origin: &Seed,
     neighbours: &[(u32, f32)],
     tau: f32,
+    ridge: f64,
 ) -> Option<CellModel> {
     if neighbours.len() < 3 {
         return None;
@@ -119,6 +120,10 @@ fn affine_fit(
     if smallest.is_nan() || smallest < MIN_SPREAD {
         return None;
     }
+    // Ridge on the Jacobian: minimise Σ w‖u − u₀ − J·d‖² + ρ·Σw·‖J‖², so a cell whose seeds
+    // spread little (≲ √ρ px) leans towards a constant flow rather than fitting their noise.
+    m[0][0] += ridge * total;
+    m[1][1] += ridge * total;
     let det = |a: &[[f64; 3]; 3]| {
         a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
             - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
@@ -267,7 +272,13 @@ pub fn interpolate(
         .zip(&near)
         .map(|(seed, neighbours)| {
             let fit = match options.method {
-                Method::Affine => affine_fit(&kept, seed, neighbours, options.tau),
+                Method::Affine => affine_fit(
+                    &kept,
+                    seed,
+                    neighbours,
+                    options.tau,
+                    f64::from(options.ridge),
+                ),
                 _ => None,
             };
             match fit {
@@ -326,6 +337,7 @@ mod tests {
         let luma: Vec<f32> = (0..w * h).map(|i| ((i * 37) % 11) as f32 / 11.0).collect();
         let field = |x: f32, y: f32| [2.0 + 0.05 * x - 0.02 * y, -1.0 + 0.03 * y];
         let seeds = grid_seeds(w, h, 5, field);
+        // Without a ridge (the default), LA reproduces an affine field.
         let (flow, report) =
             interpolate(&luma, w, h, &seeds, &InterpolationOptions::default()).unwrap();
         assert_eq!(report.outliers, 0);
@@ -335,15 +347,23 @@ mod tests {
             ..Default::default()
         };
         let (nearest, _) = interpolate(&luma, w, h, &seeds, &nn).unwrap();
-        let (mut la_error, mut nn_error) = (0.0f32, 0.0f32);
+        let ridge = InterpolationOptions {
+            ridge: 1000.0,
+            ..Default::default()
+        };
+        let (ridged, _) = interpolate(&luma, w, h, &seeds, &ridge).unwrap();
+        let (mut la_error, mut nn_error, mut ridged_error) = (0.0f32, 0.0f32, 0.0f32);
         for y in 0..h {
             for x in 0..w {
                 let truth = field(x as f32, y as f32);
                 let e = |f: [f32; 2]| (f[0] - truth[0]).hypot(f[1] - truth[1]);
                 la_error = la_error.max(e(flow.get(x, y).unwrap()));
                 nn_error = nn_error.max(e(nearest.get(x, y).unwrap()));
+                ridged_error = ridged_error.max(e(ridged.get(x, y).unwrap()));
             }
         }
+        // A strong ridge flattens the fit towards the weighted mean: no longer exact.
+        assert!(ridged_error > 0.05, "ridge {ridged_error}");
         assert!(la_error < 1e-3, "LA max error {la_error}");
         assert!(nn_error > 0.1, "NN max error {nn_error}");
     }
