@@ -1,6 +1,7 @@
 //! Embeds the default model into the `autoscaler` binary.
 //!
-//! The quantized blob is the shipped `model-weights/autoscaler-x4-c32.asq`. While it does not
+//! The quantized blob is the shipped `model-weights/autoscaler-mcu-c32.asq` (the best model at
+//! or under 26,000 MACs per pixel on the real-pair validation, MODEL_CARD.md). While it does not
 //! exist yet (it is produced by training + `convert-weights`), the build falls back to the
 //! only `model-weights/*.asq`, then to the random-init test blob
 //! `tests/data/random/random-x4-c8.asq`, with a cargo warning; if none exists the binary has no
@@ -13,7 +14,7 @@ use std::fmt::Write as _;
 use std::fs;
 use std::path::{Path, PathBuf};
 
-const SHIPPED_STEM: &str = "autoscaler-x4-c32";
+const SHIPPED_STEM: &str = "autoscaler-mcu-c32";
 const TEST_STEM: &str = "tests/data/random/random-x4-c8";
 
 fn sibling(blob: &Path, extension: &str) -> Option<PathBuf> {

@@ -4,7 +4,7 @@
 //!
 //! Inputs (environment, read at build time; relative paths are from the repository root):
 //! - `AUTOSCALER_FW_MODEL`: the quantized model blob to embed; default: the shipped
-//!   `model-weights/autoscaler-x4-c32.asq`, else the random-init test blob
+//!   `model-weights/autoscaler-mcu-c32.asq`, else the random-init test blob
 //!   `tests/data/random/random-x4-c8.asq`.
 //! - `AUTOSCALER_FW_IMAGE`: the PNG to embed (8-bit RGB); default
 //!   `tests/data/images/astronaut.png` (64×48).
@@ -100,10 +100,10 @@ fn main() {
 }
 
 /// The default model, chosen as tools/build.rs and run.sh choose it: the shipped
-/// `model-weights/autoscaler-x4-c32.asq`, else the random-init test blob
+/// `model-weights/autoscaler-mcu-c32.asq`, else the random-init test blob
 /// `tests/data/random/random-x4-c8.asq` (with a warning).
 fn default_model(repo: &Path) -> PathBuf {
-    let shipped = repo.join("model-weights/autoscaler-x4-c32.asq");
+    let shipped = repo.join("model-weights/autoscaler-mcu-c32.asq");
     let test = repo.join("tests/data/random/random-x4-c8.asq");
     println!("cargo:rerun-if-changed={}", shipped.display());
     println!("cargo:rerun-if-changed={}", test.display());

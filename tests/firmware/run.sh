@@ -14,7 +14,7 @@
 #
 # Environment (all optional):
 #   AUTOSCALER_FW_MODEL  quantized model blob (.asq), relative to the repository root;
-#                        default: the shipped model-weights/autoscaler-x4-c32.asq, else (before
+#                        default: the shipped model-weights/autoscaler-mcu-c32.asq, else (before
 #                        training has produced it) tests/data/random/random-x4-c8.safetensors
 #                        quantized by convert-weights
 #   AUTOSCALER_FW_IMAGE  8-bit RGB PNG; default tests/data/images/astronaut.png (64×48)
@@ -51,7 +51,7 @@ for tool in qemu-system-arm llvm-size-22 llvm-objdump-22 python3; do
 done
 
 # --- inputs --------------------------------------------------------------------------------
-shipped=model-weights/autoscaler-x4-c32.asq
+shipped=model-weights/autoscaler-mcu-c32.asq
 committed="$fw/RESULTS.md"
 results="$fw/target/RESULTS.md"
 mkdir -p "$fw/target"

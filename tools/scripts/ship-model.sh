@@ -2,7 +2,7 @@
 # Ships a trained checkpoint as the model in model-weights/ and regenerates everything derived
 # from it: the float files, the quantized blob and its conversion report, the pinned descriptor
 # digests the tests check, the validation metrics (float and int8) for the model card, and, for
-# the model the binaries embed (autoscaler-x4-c32), the firmware table.
+# the model the binaries and the firmware embed (autoscaler-mcu-c32), the firmware table.
 #
 #   tools/scripts/ship-model.sh CHECKPOINT [NAME] [PYTHON]
 #     CHECKPOINT  a train.py checkpoint, e.g. tools/train/runs/x4-c32/checkpoint.pt
@@ -50,7 +50,7 @@ echo "==> validation metrics -> $out.eval.json"
 "$py" tools/train/eval.py --weights "$out.safetensors" --config "$out.json" --blob "$out.asq" \
     --json "$out.eval.json" ${EVAL_FLAGS:-}
 
-if [ "$name" = autoscaler-x4-c32 ] && [ -x tests/firmware/run.sh ]; then
+if [ "$name" = autoscaler-mcu-c32 ] && [ -x tests/firmware/run.sh ]; then
     cargo build --release -q -p autoscaler-tools --bin autoscaler  # re-embed the new blob
     echo "==> firmware table"
     AUTOSCALER_CROSS=debian tests/firmware/run.sh --update-docs

@@ -57,7 +57,7 @@ def main() -> int:
                 baselines[method] = mma3(entry)
                 continue
             name = method.removesuffix("-int8")
-            if name in ("model",):
+            if name in ("model", "int8"):
                 name = os.path.basename(path).removesuffix(".eval.json")
             macs = macs_per_pixel(args.cli, name)
             if macs is None:
@@ -79,7 +79,8 @@ def main() -> int:
     ax.set_ylabel("MMA@3, whole image, 48 held-out real pairs (%)")
     ax.set_title("Quality against cost (tools/train/quality_plot.py)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_xlim(left=min([m for m, _ in models.values()] or [1e3]) / 2)
     fig.tight_layout()
     tmp = args.out + ".tmp.png"
     fig.savefig(tmp)
