@@ -9,6 +9,8 @@
 //! - `AUTOSCALER_FW_IMAGE`: the PNG to embed (8-bit RGB); default
 //!   `tests/data/images/astronaut.png` (64×48).
 //! - `AUTOSCALER_FW_TILE`: edge of the square output tiles; default 16.
+//! - `AUTOSCALER_FW_STREAM`: `BANDxSTRIP` runs the streamed schedule
+//!   (`ExtractConfig::streamed`) instead of tiles; default unset.
 use std::env;
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -65,7 +67,24 @@ fn main() {
         }),
         _ => 16,
     };
-    let config = ExtractConfig::new(tile, tile);
+    println!("cargo:rerun-if-env-changed=AUTOSCALER_FW_STREAM");
+    let stream: Option<(usize, usize)> = match env::var("AUTOSCALER_FW_STREAM") {
+        Ok(v) if !v.is_empty() => Some(
+            v.split_once('x')
+                .and_then(|(b, s)| Some((b.parse().ok()?, s.parse().ok()?)))
+                .filter(|&(b, s): &(usize, usize)| b > 0 && s > 0)
+                .unwrap_or_else(|| {
+                    fail(&format!(
+                        "AUTOSCALER_FW_STREAM: not BANDxSTRIP with positive numbers: {v:?}"
+                    ))
+                }),
+        ),
+        _ => None,
+    };
+    let config = match stream {
+        Some((band, strip)) => ExtractConfig::streamed(band, strip),
+        None => ExtractConfig::new(tile, tile),
+    };
     let scratch = scratch_len(&model, width, height, &config)
         .unwrap_or_else(|e| fail(&format!("scratch_len: {e}")));
     // The kernel `ConvKernel::detect` picks on Cortex-M.
@@ -84,6 +103,8 @@ fn main() {
          pub const FORMAT: autoscaler::PixelFormat = autoscaler::PixelFormat::{format};\n\
          /// Edge of the square output tiles.\n\
          pub const TILE: usize = {tile};\n\
+         /// `Some((band, strip))`: the streamed schedule instead of tiles.\n\
+         pub const STREAM: Option<(usize, usize)> = {stream:?};\n\
          /// `scratch_len` of this model, image size and tile, computed on the host.\n\
          pub const SCRATCH_LEN: usize = {scratch};\n\
          /// `prepared_len` of this model for `ConvKernel::Pairs`, in i64 words.\n\

@@ -24,7 +24,7 @@ use panic_semihosting as _;
 mod config {
     include!(concat!(env!("OUT_DIR"), "/config.rs"));
 }
-use config::{FORMAT, HEIGHT, MODEL_NAME, PREPARED_LEN, SCRATCH_LEN, TILE, WIDTH};
+use config::{FORMAT, HEIGHT, MODEL_NAME, PREPARED_LEN, SCRATCH_LEN, STREAM, TILE, WIDTH};
 
 /// The quantized model, in flash, read in place (FORMAT.md §2 needs no alignment).
 static MODEL: &[u8] = include_bytes!(env!("AUTOSCALER_FW_MODEL_PATH"));
@@ -57,7 +57,10 @@ fn main() -> ! {
 
     let image =
         ImageView::packed(IMAGE, WIDTH, HEIGHT, FORMAT).unwrap_or_else(|e| fail("image", &e));
-    let config = ExtractConfig::new(TILE, TILE);
+    let config = match STREAM {
+        Some((band, strip)) => ExtractConfig::streamed(band, strip),
+        None => ExtractConfig::new(TILE, TILE),
+    };
     let plan = Plan::new(&model, WIDTH, HEIGHT, &config).unwrap_or_else(|e| fail("plan", &e));
     // The host computed SCRATCH_LEN with the same engine; the target must agree.
     if plan.scratch_len() != SCRATCH_LEN {
