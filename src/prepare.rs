@@ -17,7 +17,8 @@
 //!
 //! The alternative — weights laid out packed in the blob by `convert-weights` — was not taken:
 //! the packed form is specific to one kernel and one ISA, and a blob is meant to run on every
-//! target bit-exactly. BENCHMARKS.md measures what preparing saves.
+//! target bit-exactly. README.md (Benchmarks) and tests/firmware/RESULTS.md measure what preparing
+//! saves and costs.
 
 use crate::conv::{ConvKernel, PreparedLayer};
 use crate::error::{Error, ExtractError};
