@@ -30,6 +30,9 @@ mod vnni;
 /// [`ConvKernel::Pairs`]: 2 output channels × 2 pixels over words of four i16 taps.
 mod pairs;
 
+/// Depthwise 3×3, one channel along one output row at a time (every kernel runs it).
+mod depthwise;
+
 pub(crate) use pairs::{prepare as pairs_prepare, prepared_words as pairs_prepared_words};
 
 #[cfg(target_arch = "x86_64")]
@@ -246,7 +249,7 @@ pub enum ConvKernel {
     Block8,
     /// The Cortex-M kernel (`conv/pairs.rs`): 2 output channels × 2 pixels per inner loop over
     /// 64-bit words of four i16 taps, each loaded register feeding two multiply-accumulates
-    /// (SMLABB / SMLATT on Cortex-M4/M7), filters packed once per model by [`crate::prepare`]
+    /// (one SMLAD per word half on Cortex-M4/M7), filters packed once per model by [`crate::prepare`]
     /// (or per block without it). Depthwise layers run their own loop.
     Pairs,
     /// x86-64 AVX-512 VNNI (`vpdpbusd`, u8 × i8 in groups of 4): activations offset to u8 with
@@ -349,7 +352,7 @@ pub fn conv(
     check_shapes(layer, &dims, input, in_frame, output, out_frame, region)?;
     let rec = &layer.record;
     if rec.kind == LayerKind::Depthwise3x3 {
-        return depthwise(layer, &dims, input, in_frame, output, out_frame, region);
+        return depthwise::depthwise(layer, &dims, input, in_frame, output, out_frame, region);
     }
     let (map_w, map_h, stride) = (dims.in_w, dims.in_h, dims.stride);
     let cin = usize::from(rec.in_channels);
@@ -614,78 +617,6 @@ pub fn relu_in_place(data: &mut [i8], frame: &Frame, region: &Rect, z: i8) -> Re
         let b = a + region.x.len() * c;
         for v in &mut data[a..b] {
             *v = (*v).max(z);
-        }
-    }
-    Ok(())
-}
-
-/// Most channels a depthwise layer may have (one i32 accumulator per channel on the stack).
-const DEPTHWISE_MAX: usize = crate::format::MAX_CHANNELS as usize;
-
-/// Depthwise 3×3 conv (NUMERICS.md §11): `acc[c] = bias[c] + Σ_t w[c][ky][kx]·(x[c] − z_in)`
-/// over the taps inside the input map, then §8's requantization, residual and clamp. Taps are
-/// walked outermost so each reads one contiguous run of channels. The caller has checked the
-/// shapes ([`check_shapes`]).
-fn depthwise(
-    layer: &Layer<'_>,
-    dims: &ConvDims,
-    input: &[i8],
-    in_frame: &Frame,
-    output: &mut [i8],
-    out_frame: &Frame,
-    region: &Rect,
-) -> Result<(), Error> {
-    let rec = &layer.record;
-    let c = usize::from(rec.out_channels);
-    if c > DEPTHWISE_MAX || usize::from(rec.in_channels) != c {
-        return Err(Error::KernelShape);
-    }
-    let weights = layer.weight_bytes();
-    let params = Params::of(layer);
-    let z_in = i32::from(rec.input_zero);
-    let z_out = i32::from(rec.output_zero);
-    let lo = if rec.relu { rec.output_zero } else { -128 };
-    let mut acc = [0i32; DEPTHWISE_MAX];
-    for y in region.y.start..region.y.end {
-        for x in region.x.start..region.x.end {
-            for (o, a) in acc[..c].iter_mut().enumerate() {
-                *a = params.bias(o);
-            }
-            for ky in 0..3 {
-                let iy = (dims.stride * y + ky).wrapping_sub(1);
-                if iy >= dims.in_h {
-                    continue;
-                }
-                for kx in 0..3 {
-                    let ix = (dims.stride * x + kx).wrapping_sub(1);
-                    if ix >= dims.in_w {
-                        continue;
-                    }
-                    let at = in_frame.index(ix, iy);
-                    let px = input.get(at..at + c).ok_or(Error::KernelShape)?;
-                    // Weights are `[c][ky][kx]`: tap `t` of channel `o` is byte `9·o + t`.
-                    let t = ky * 3 + kx;
-                    for ((a, &v), w) in acc[..c].iter_mut().zip(px).zip(weights.chunks_exact(9)) {
-                        let w = i32::from(w.get(t).copied().unwrap_or(0) as i8);
-                        *a += w * (i32::from(v) - z_in);
-                    }
-                }
-            }
-            let at = out_frame.index(x, y);
-            let out = output.get_mut(at..at + c).ok_or(Error::KernelShape)?;
-            for (o, (d, &a)) in out.iter_mut().zip(&acc[..c]).enumerate() {
-                let scale = pairs::Channel::new(0, params.multiplier(o), params.shift(o));
-                let mut v = z_out.saturating_add(scale.scale(a));
-                if rec.residual {
-                    let r = i32::from(*d) - i32::from(rec.residual_zero);
-                    v = v.saturating_add(requantize(
-                        r,
-                        rec.residual_multiplier,
-                        rec.residual_shift,
-                    ));
-                }
-                *d = clamp_i8(v, lo);
-            }
         }
     }
     Ok(())

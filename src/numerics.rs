@@ -101,14 +101,30 @@ pub fn resample_tap(d: usize, n_in: usize, n_out: usize) -> Option<Tap> {
     if n_in == 0 || n_out == 0 || d >= n_out {
         return None;
     }
-    // u64 covers every size the engine plans (≤ 2¹⁸ per axis); u128 keeps it exact beyond.
-    let fast = (2 * d as u64 + 1)
-        .checked_mul(n_in as u64)
-        .and_then(|v| v.checked_mul(1024))
-        .map(|num| num / (2 * n_out as u64));
-    let src = match fast {
+    // u32 covers the sizes a microcontroller sees (one UDIV there; a u64 division is a
+    // library call of ~100 instructions, and this runs per output pixel), u64 every size the
+    // engine plans (≤ 2¹⁸ per axis), u128 keeps it exact beyond.
+    let narrow = u32::try_from(d)
+        .ok()
+        .zip(u32::try_from(n_in).ok())
+        .and_then(|(d, n_in)| {
+            let den = u32::try_from(n_out).ok()?.checked_mul(2)?;
+            let num = d
+                .checked_mul(2)?
+                .checked_add(1)?
+                .checked_mul(n_in)?
+                .checked_mul(1024)?;
+            Some(num / den)
+        });
+    let src = match narrow {
         Some(q) => u128::from(q),
-        None => ((2 * d as u128 + 1) * n_in as u128 * 1024) / (2 * n_out as u128),
+        None => match (2 * d as u64 + 1)
+            .checked_mul(n_in as u64)
+            .and_then(|v| v.checked_mul(1024))
+        {
+            Some(num) => u128::from(num / (2 * n_out as u64)),
+            None => ((2 * d as u128 + 1) * n_in as u128 * 1024) / (2 * n_out as u128),
+        },
     }
     .saturating_sub(512);
     // src < 1024·n_in (NUMERICS.md §3), so i0 ≤ n_in − 1 and the casts are lossless.
@@ -437,6 +453,30 @@ mod tests {
         assert_eq!((taps[3].i0, taps[3].i1, taps[3].lambda10), (1, 1, 256));
         assert_eq!(resample_tap(0, 0, 3), None);
         assert_eq!(resample_tap(3, 3, 3), None);
+    }
+
+    #[test]
+    fn resample_tap_is_the_exact_rule_on_every_width() {
+        // The u32, u64 and u128 paths agree with the rule computed in u128 throughout.
+        for &(n_in, n_out) in &[
+            (3usize, 7usize),
+            (640, 160),
+            (1 << 11, 3),
+            (1 << 20, (1 << 20) - 1),
+            (1 << 33, 5),
+        ] {
+            for d in [0, 1, n_out / 2, n_out - 1] {
+                let src = ((2 * d as u128 + 1) * n_in as u128 * 1024 / (2 * n_out as u128))
+                    .saturating_sub(512);
+                let tap = resample_tap(d, n_in, n_out).unwrap();
+                let i0 = ((src >> 10) as usize).min(n_in - 1);
+                assert_eq!(
+                    (tap.i0, tap.lambda10),
+                    (i0, (src & 1023) as u32),
+                    "{d} {n_in} {n_out}"
+                );
+            }
+        }
     }
 
     #[test]

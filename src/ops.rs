@@ -156,17 +156,42 @@ pub fn concat_region(
         return Err(Error::KernelShape);
     }
     let z_out = i32::from(zeros.2);
+    let value = |x: i8, z_x: i8, q: Requant| clamp_i8(to_output(x, z_x, q, z_out), -128);
+    // Each value's result depends on its byte alone: past 256 values per input a table of all
+    // 256 is cheaper than a 64-bit requantization per value (most of a Cortex-M concat).
+    let tabled = region.area().saturating_mul(ca.min(cb)) >= 256;
+    let table = |z_x: i8, q: Requant| {
+        let mut t = [0i8; 256];
+        if tabled {
+            for (i, t) in t.iter_mut().enumerate() {
+                *t = value(i as u8 as i8, z_x, q);
+            }
+        }
+        t
+    };
+    let (ta, tb) = (table(zeros.0, requant[0]), table(zeros.1, requant[1]));
     for y in region.y.start..region.y.end {
         for x in region.x.start..region.x.end {
             let at = out_frame.index(x, y);
             let (ia, ib) = (a.frame.index(x, y), b.frame.index(x, y));
-            for ch in 0..ca {
-                output[at + ch] =
-                    clamp_i8(to_output(a.data[ia + ch], zeros.0, requant[0], z_out), -128);
-            }
-            for ch in 0..cb {
-                output[at + ca + ch] =
-                    clamp_i8(to_output(b.data[ib + ch], zeros.1, requant[1], z_out), -128);
+            let dst = output.get_mut(at..at + ca + cb).ok_or(Error::KernelShape)?;
+            let (da, db) = dst.split_at_mut(ca);
+            let sa = a.data.get(ia..ia + ca).ok_or(Error::KernelShape)?;
+            let sb = b.data.get(ib..ib + cb).ok_or(Error::KernelShape)?;
+            if tabled {
+                for (d, &v) in da.iter_mut().zip(sa) {
+                    *d = ta[usize::from(v as u8)];
+                }
+                for (d, &v) in db.iter_mut().zip(sb) {
+                    *d = tb[usize::from(v as u8)];
+                }
+            } else {
+                for (d, &v) in da.iter_mut().zip(sa) {
+                    *d = value(v, zeros.0, requant[0]);
+                }
+                for (d, &v) in db.iter_mut().zip(sb) {
+                    *d = value(v, zeros.1, requant[1]);
+                }
             }
         }
     }

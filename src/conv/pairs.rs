@@ -4,12 +4,11 @@
 //! multiply-accumulates.
 //!
 //! Why words, not `&[i16]`: the halves of an `i32` word `a` are `(a << 16) >> 16` and
-//! `a >> 16`, and the Arm backend selects `acc + lo(a)·lo(b)` and `acc + hi(a)·hi(b)` as one
-//! SMLABB / SMLATT each, whatever the loop around them looks like. SMLAD (two products per
-//! instruction) comes only from LLVM's ARMParallelDSP pass, which pairs i16 loads. It gives
-//! each loaded pair to at most one SMLAD, so a register shared by two output channels or two
-//! pixels falls back to SMLABB/SMLATT anyway. It also looks at no more than 16 loads per basic
-//! block, which LLVM's Cortex-M unrolling exceeds. The words also let the prepared form live in
+//! `a >> 16`, and one word pair feeds `acc + lo(a)·lo(b) + hi(a)·hi(b)`: one SMLAD on Armv7E-M
+//! (inline asm, [`mac2`]), SMLABB + SMLATT on other Arm cores. LLVM would form SMLAD only in its
+//! ARMParallelDSP pass, which pairs i16 loads, gives each loaded pair to at most one SMLAD (a
+//! register shared by two output channels or two pixels falls back to SMLABB/SMLATT) and looks
+//! at no more than 16 loads per basic block. The words also let the prepared form live in
 //! [`Prepared`](crate::Prepared)'s `i64` memory without `unsafe`.
 //!
 //! Layouts (one word = 4 taps of the `[ky][kx][ci]` patch order, tap `4k + t` in bits
@@ -108,7 +107,35 @@ pub(crate) fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
     true
 }
 
-/// `lo(a)·lo(b) + hi(a)·hi(b)` added to `acc`: one SMLABB and one SMLATT.
+/// `lo(a)·lo(b) + hi(a)·hi(b)` added to `acc`, wrapping (which the i32 sums never need,
+/// see the module doc): one SMLAD on Armv7E-M (`build.rs` sets `autoscaler_smlad` for
+/// `thumbv7em-*` targets, whose DSP extension is architectural). Inline asm because
+/// `core::arch::arm::__smlad` is unstable and LLVM forms SMLAD only from paired i16 loads (module
+/// doc); SMLAD's wrapping sum is exactly this function's portable body, which every other
+/// target runs and the host tests compare against the other kernels.
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+#[allow(unsafe_code)]
+fn mac2(acc: i32, a: i32, b: i32) -> i32 {
+    let out: i32;
+    // SAFETY: SMLAD reads two registers and an accumulator and writes one register; it touches
+    // no memory and no stack, and changes only the sticky Q flag, which nothing reads.
+    unsafe {
+        core::arch::asm!(
+            "smlad {out}, {a}, {b}, {acc}",
+            out = lateout(reg) out,
+            a = in(reg) a,
+            b = in(reg) b,
+            acc = in(reg) acc,
+            options(pure, nomem, nostack),
+        );
+    }
+    out
+}
+
+/// `lo(a)·lo(b) + hi(a)·hi(b)` added to `acc`, wrapping: one SMLABB and one SMLATT on Arm
+/// cores without SMLAD's guarantee, a pair of `pmaddwd`-shaped multiplies elsewhere.
+#[cfg(not(autoscaler_smlad))]
 #[inline(always)]
 fn mac2(acc: i32, a: i32, b: i32) -> i32 {
     let lo = |v: i32| (v << 16) >> 16;
@@ -377,7 +404,7 @@ impl Channel {
 
 /// What every output of a layer shares in NUMERICS.md §8's output stage: `z_out`, the clamp's
 /// lower end, and the residual term's constants.
-struct Out {
+pub(super) struct Out {
     z_out: i32,
     lo: i8,
     /// `(z_res, M_res, n_res, 2^(n_res − 1))` of a residual layer; the rounding term only when
@@ -386,7 +413,7 @@ struct Out {
 }
 
 impl Out {
-    fn of(layer: &Layer<'_>) -> Out {
+    pub(super) fn of(layer: &Layer<'_>) -> Out {
         let rec = &layer.record;
         let (m, n) = (rec.residual_multiplier, rec.residual_shift);
         Out {
@@ -419,9 +446,14 @@ impl Out {
     /// to `output[at]` (which holds the block input `r` of a residual layer, §9).
     #[inline(always)]
     fn store(&self, ch: &Channel, acc: i32, output: &mut [i8], at: usize) {
-        let Some(d) = output.get_mut(at) else {
-            return;
-        };
+        if let Some(d) = output.get_mut(at) {
+            self.store_to(ch, acc, d);
+        }
+    }
+
+    /// [`Out::store`] into `d`.
+    #[inline(always)]
+    pub(super) fn store_to(&self, ch: &Channel, acc: i32, d: &mut i8) {
         let mut v = self
             .z_out
             .saturating_add(ch.scale(acc.saturating_add(ch.bias)));
