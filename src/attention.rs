@@ -8,8 +8,8 @@ use crate::ops::{upsample_region, MapRef};
 use crate::plan::{Interval, Rect};
 
 /// For every pixel of `tile` of the `width × height` output, the Q15 softmax (NUMERICS.md §6)
-/// over the K logits of the head's output map `logits` (int8, scale `s_L`, zero point `zero`),
-/// upsampled to the output first when that map is smaller (§11's upsample rule; at the same
+/// over the K logits of the head's output map `logits` (int8, scale `s_L`; the softmax and the
+/// upsampling read differences of logits only, so their zero point does not enter), upsampled to the output first when that map is smaller (§11's upsample rule; at the same
 /// size it reads the logits as they are). Stores the K weights of each pixel, row-major over
 /// the tile, as little-endian u16 bit patterns (2 bytes each) in `out`.
 ///
@@ -19,7 +19,6 @@ use crate::plan::{Interval, Rect};
 #[allow(clippy::too_many_arguments)]
 pub fn softmax_tile(
     logits: &MapRef<'_>,
-    zero: i8,
     tile: &Rect,
     width: usize,
     height: usize,
@@ -56,7 +55,7 @@ pub fn softmax_tile(
                 width,
                 height,
             };
-            upsample_region(logits, &mut pixel, &one, zero)?;
+            upsample_region(logits, &mut pixel, &one)?;
             softmax_q15(&px[..k], table, &mut weights[..k]);
             for &a in &weights[..k] {
                 let [lo, hi] = a.to_le_bytes();

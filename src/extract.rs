@@ -304,7 +304,7 @@ impl Run<'_, '_> {
                 }
                 relu_in_place(output.data, &output.frame, region, op.zero)
             }
-            OpKind::Upsample { .. } => upsample_region(input, output, region, op.zero),
+            OpKind::Upsample { .. } => upsample_region(input, output, region),
             OpKind::Concat { requant, .. } => {
                 let b = second.ok_or(Error::KernelShape)?;
                 let zeros = (input_zero(self.graph, op), second_zero, op.zero);
@@ -553,10 +553,8 @@ impl Run<'_, '_> {
     ) -> Result<(), Error> {
         let table = self.model.softmax_table();
         let table = table.as_ref().ok_or(Error::KernelShape)?;
-        let h = self.graph.head().ok_or(Error::KernelShape)?;
-        let z = self.graph.ops()[h].zero;
         let (w, hgt) = (self.image.width(), self.image.height());
-        softmax_tile(logits, z, tile, w, hgt, table, out.att)
+        softmax_tile(logits, tile, w, hgt, table, out.att)
     }
 
     /// Fusion of the scales (NUMERICS.md §7), §12's normalisation, and the tile to the sink.

@@ -6,7 +6,7 @@ use crate::conv::Frame;
 use crate::error::Error;
 use crate::format::{FusionRecord, Variant};
 use crate::numerics::{
-    bilinear_q20, clamp_i8, fuse_term, requantize, upsample_q4, MAX_SCALES, Q15_ONE,
+    bilinear_weights, clamp_i8, fuse_term, requantize, upsample_q4, MAX_SCALES, Q15_ONE,
 };
 use crate::plan::Rect;
 use crate::pyramid::tap;
@@ -28,15 +28,14 @@ pub struct ScaleFeatures<'a> {
 }
 
 /// Element offsets of the four bilinear corners of one output pixel in one scale's frame, and
-/// the axis weights.
+/// their Q20 weights ([`bilinear_weights`]).
 #[derive(Clone, Copy, Default)]
 struct Corners {
     i00: usize,
     i01: usize,
     i10: usize,
     i11: usize,
-    lx: u32,
-    ly: u32,
+    w: [i32; 4],
 }
 
 /// Fuses the tile `tile` of a `width × height` output (NUMERICS.md §7) into `out`
@@ -116,8 +115,7 @@ pub fn fuse_tile(
                     i01: f.index(tx.i1, ty.i0),
                     i10: f.index(tx.i0, ty.i1),
                     i11: f.index(tx.i1, ty.i1),
-                    lx: tx.lambda10,
-                    ly: ty.lambda10,
+                    w: bilinear_weights(tx.lambda10, ty.lambda10),
                 };
                 if variant == Variant::Attention {
                     a[k] = weight_at(attention, pixel * k_count + k);
@@ -144,9 +142,18 @@ pub fn fuse_tile(
                     .zip(r10)
                     .zip(r11)
                     .map(|((((t, &v00), &v01), &v10), &v11)| (t, v00, v01, v10, v11));
+                // §5 samples `F − z_F`; with weights summing to 2²⁰ that is the sample of the
+                // stored values minus `z_F·2²⁰`, which `upsample_q4`'s `>> 16` turns into an
+                // exact `− 16·z_F`: one multiply-accumulate per corner, no per-value offset.
+                let [w00, w01, w10, w11] = q.w;
+                let z_q4 = 16 * z_f;
                 for (t, v00, v01, v10, v11) in terms {
-                    let v = |x: i8| i32::from(x) - z_f;
-                    let up = upsample_q4(bilinear_q20(v(v00), v(v01), v(v10), v(v11), q.lx, q.ly));
+                    let v = |w: i32, x: i8| w.wrapping_mul(i32::from(x));
+                    let sample = v(w00, v00)
+                        .wrapping_add(v(w01, v01))
+                        .wrapping_add(v(w10, v10))
+                        .wrapping_add(v(w11, v11));
+                    let up = upsample_q4(sample).wrapping_sub(z_q4);
                     // The first scale starts the sum (no zeroing pass over the buffer).
                     let start = if variant == Variant::Attention && k > 0 {
                         *t

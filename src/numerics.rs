@@ -157,6 +157,22 @@ pub fn bilinear_q20(v00: i32, v01: i32, v10: i32, v11: i32, lx: u32, ly: u32) ->
         .wrapping_add(ly.wrapping_mul(bot))
 }
 
+/// §3's four Q20 corner weights `[(1024−λx)(1024−λy), λx(1024−λy), (1024−λx)λy, λx·λy]`, in the
+/// order `v00, v01, v10, v11`. They sum to 2²⁰, and `Σ w·v` is [`bilinear_q20`]'s `V` exactly
+/// for |v| ≤ 2¹¹ (no term wraps): one multiply-accumulate per corner, and a zero point `z`
+/// leaves the sum as `Σ w·q − z·2²⁰`, so kernels may sample the stored `q` and subtract it after.
+#[inline]
+pub fn bilinear_weights(lx: u32, ly: u32) -> [i32; 4] {
+    let lx = lx.min(1024) as i32;
+    let ly = ly.min(1024) as i32;
+    [
+        (1024 - lx) * (1024 - ly),
+        lx * (1024 - ly),
+        (1024 - lx) * ly,
+        lx * ly,
+    ]
+}
+
 /// Image pyramid value from a Q20 sample of u8 pixels: `q = ((V + 2¹⁹) >> 20) − 128`
 /// (NUMERICS.md §3), the int8 input of §1.
 #[inline]
@@ -222,14 +238,14 @@ pub fn softmax_q15(logits: &[i8], table: &[u32; 256], out: &mut [u16]) {
     }
     for (a, &l) in out.iter_mut().zip(logits) {
         let e = u64::from(table[(i16::from(m) - i16::from(l)) as usize]);
-        *a = if sum == 0 {
-            0
-        } else {
-            ((e << 15) + sum / 2)
-                .checked_div(sum)
-                .unwrap_or(0)
-                .min(u64::from(u16::MAX)) as u16
+        let num = (e << 15) + sum / 2;
+        // A valid table keeps e ≤ 2¹⁶ and S < 2²⁰ (a few scales), so the quotient is a u32
+        // division: one UDIV on Cortex-M instead of a ~100-instruction u64 library call.
+        let q = match (u32::try_from(num), u32::try_from(sum)) {
+            (Ok(num), Ok(sum)) => num.checked_div(sum).map(u64::from),
+            _ => num.checked_div(sum),
         };
+        *a = q.unwrap_or(0).min(u64::from(u16::MAX)) as u16;
     }
 }
 
@@ -279,9 +295,16 @@ pub fn normalize_descriptor(d: &mut [i8]) {
         return;
     }
     let r = isqrt_u64(s << 16);
+    // For up to 2¹⁶ channels 2r < 2²⁶ and the numerator < 2²⁶, so the per-channel quotient is
+    // a u32 division (one UDIV on Cortex-M, not a u64 library call per value).
+    let narrow = u32::try_from(2 * r).ok().zip(u32::try_from(r).ok());
     for q in d.iter_mut() {
-        let m = u64::from(q.unsigned_abs());
-        let y = ((2 * m * 127 * 256 + r) / (2 * r)).min(127) as i8;
+        let m = u32::from(q.unsigned_abs());
+        let y = match narrow {
+            Some((den, r)) => u64::from((2 * m * 127 * 256 + r) / den),
+            None => (2 * u64::from(m) * 127 * 256 + r) / (2 * r),
+        };
+        let y = y.min(127) as i8;
         *q = if *q < 0 { -y } else { y };
     }
 }
@@ -628,5 +651,46 @@ mod tests {
         let mut one = [-128i8, 0];
         normalize_descriptor(&mut one);
         assert_eq!(one, [-127, 0]);
+    }
+
+    #[test]
+    fn corner_weights_are_the_two_pass_sample() {
+        let mut rng = Rng(0x243f_6a88_85a3_08d3);
+        for _ in 0..20_000 {
+            let (lx, ly) = (rng.below(1025) as u32, rng.below(1025) as u32);
+            let v: [i32; 4] = core::array::from_fn(|_| rng.below(511) as i32 - 255);
+            let w = bilinear_weights(lx, ly);
+            assert_eq!(w.iter().sum::<i32>(), 1 << 20);
+            let sum: i32 = w.iter().zip(&v).map(|(w, v)| w * v).sum();
+            assert_eq!(sum, bilinear_q20(v[0], v[1], v[2], v[3], lx, ly));
+        }
+    }
+
+    #[test]
+    fn normalization_is_the_u64_rule_literally() {
+        let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
+        for len in [1usize, 3, 32, 64, 256] {
+            for _ in 0..200 {
+                let mut d = [0i8; 256];
+                for q in d[..len].iter_mut() {
+                    *q = rng.next() as i8;
+                }
+                let s: u64 = d[..len]
+                    .iter()
+                    .map(|&q| (i64::from(q) * i64::from(q)) as u64)
+                    .sum();
+                let mut want = d;
+                if s != 0 {
+                    let r = isqrt_u64(s << 16);
+                    for q in want[..len].iter_mut() {
+                        let m = u64::from(q.unsigned_abs());
+                        let y = ((2 * m * 127 * 256 + r) / (2 * r)).min(127) as i8;
+                        *q = if *q < 0 { -y } else { y };
+                    }
+                }
+                normalize_descriptor(&mut d[..len]);
+                assert_eq!(d[..len], want[..len]);
+            }
+        }
     }
 }

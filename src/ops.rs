@@ -7,7 +7,7 @@
 use crate::conv::{Frame, MapMut};
 use crate::error::Error;
 use crate::graph::Requant;
-use crate::numerics::{clamp_i8, requantize};
+use crate::numerics::{bilinear_weights, clamp_i8, requantize};
 use crate::plan::Rect;
 use crate::pyramid::tap;
 
@@ -38,20 +38,10 @@ fn writable(out: &[i8], frame: &Frame, region: &Rect) -> bool {
         || (frame.rect().contains(region) && frame.len().is_some_and(|n| n <= out.len()))
 }
 
-/// The one bilinear sample of §3 on zero-point-free values `v − z`, returned with `z` added
-/// back: `z + ((V + 2¹⁹) >> 20)`.
-#[inline]
-fn bilinear(v: [i8; 4], lx: u32, ly: u32, z: i8) -> i8 {
-    let f = |q: i8| i32::from(q) - i32::from(z);
-    let (lx, ly) = (lx as i32, ly as i32);
-    let top = (1024 - lx) * f(v[0]) + lx * f(v[1]);
-    let bottom = (1024 - lx) * f(v[2]) + lx * f(v[3]);
-    let sample = (1024 - ly) * top + ly * bottom;
-    clamp_i8(i32::from(z) + ((sample + (1 << 19)) >> 20), -128)
-}
-
 /// Resamples `input` to an `out_w × out_h` map over `region` (NUMERICS.md §11 upsample: §3's
-/// bilinear rule on `q − z`, the output keeping the input's `(s, z)`).
+/// bilinear rule on `q − z`, the output keeping the input's `(s, z)`). The weights sum to 2²⁰,
+/// so the rule's result `z + ((Σ w·(q − z) + 2¹⁹) >> 20)` is `(Σ w·q + 2¹⁹) >> 20` for every
+/// `z`: the zero point needs no argument.
 ///
 /// # Errors
 /// [`Error::KernelShape`] if a tap lies outside the input frame, `region` outside the output
@@ -60,7 +50,6 @@ pub fn upsample_region(
     input: &MapRef<'_>,
     output: &mut MapMut<'_>,
     region: &Rect,
-    zero: i8,
 ) -> Result<(), Error> {
     let (out_frame, out_w, out_h) = (&output.frame, output.width, output.height);
     let output = &mut *output.data;
@@ -94,26 +83,39 @@ pub fn upsample_region(
     {
         return Err(Error::KernelShape);
     }
+    let fx0 = input.frame.x0;
+    fn pixel(row: &[i8], x: usize, c: usize) -> Result<&[i8], Error> {
+        row.get(x * c..x * c + c).ok_or(Error::KernelShape)
+    }
     for y in region.y.start..region.y.end {
         let ty = tap(y, input.height, out_h);
-        for x in region.x.start..region.x.end {
+        let row = |iy: usize| {
+            let at = input.frame.index(fx0, iy);
+            input
+                .data
+                .get(at..at + input.frame.width * c)
+                .ok_or(Error::KernelShape)
+        };
+        let (top, bottom) = (row(ty.i0)?, row(ty.i1)?);
+        let at = out_frame.index(region.x.start, y);
+        let out_row = output
+            .get_mut(at..at + region.x.len() * c)
+            .ok_or(Error::KernelShape)?;
+        for (x, dst) in (region.x.start..region.x.end).zip(out_row.chunks_exact_mut(c)) {
             let tx = tap(x, input.width, out_w);
-            let corner = |xx: usize, yy: usize| input.frame.index(xx, yy);
-            let (a, b, cc, d) = (
-                corner(tx.i0, ty.i0),
-                corner(tx.i1, ty.i0),
-                corner(tx.i0, ty.i1),
-                corner(tx.i1, ty.i1),
-            );
-            let at = out_frame.index(x, y);
-            for ch in 0..c {
-                let v = [
-                    input.data[a + ch],
-                    input.data[b + ch],
-                    input.data[cc + ch],
-                    input.data[d + ch],
-                ];
-                output[at + ch] = bilinear(v, tx.lambda10, ty.lambda10, zero);
+            let (x0, x1) = (tx.i0 - fx0, tx.i1 - fx0);
+            let (v00, v01) = (pixel(top, x0, c)?, pixel(top, x1, c)?);
+            let (v10, v11) = (pixel(bottom, x0, c)?, pixel(bottom, x1, c)?);
+            let [w00, w01, w10, w11] = bilinear_weights(tx.lambda10, ty.lambda10);
+            let corners = v00.iter().zip(v01).zip(v10).zip(v11);
+            for (d, (((&a, &b), &p), &q)) in dst.iter_mut().zip(corners) {
+                // §3 on `q − z` with weights summing to 2²⁰ is the sample of the stored values
+                // minus `z·2²⁰`, which the rounding shift turns into an exact `− z`.
+                let s = w00 * i32::from(a)
+                    + w01 * i32::from(b)
+                    + w10 * i32::from(p)
+                    + w11 * i32::from(q);
+                *d = clamp_i8((s + (1 << 19)) >> 20, -128);
             }
         }
     }

@@ -233,8 +233,7 @@ fn head_conv_then_softmax_matches_plain_head_and_softmax() {
             width: w,
             height: h,
         };
-        let z = head.record.output_zero;
-        softmax_tile(&map, z, &tile, w, h, &table, &mut out).unwrap();
+        softmax_tile(&map, &tile, w, h, &table, &mut out).unwrap();
         let mut i = 0;
         for y in tile.y.start..tile.y.end {
             for x in tile.x.start..tile.x.end {
