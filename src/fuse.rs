@@ -6,7 +6,7 @@ use crate::conv::Frame;
 use crate::error::Error;
 use crate::format::{FusionRecord, Variant};
 use crate::numerics::{
-    bilinear_weights, clamp_i8, fuse_term, requantize, upsample_q4, MAX_SCALES, Q15_ONE,
+    bilinear_weights, clamp_i8, fuse_term, upsample_q4, Rescale, MAX_SCALES, Q15_ONE,
 };
 use crate::plan::Rect;
 use crate::pyramid::tap;
@@ -100,6 +100,7 @@ pub fn fuse_tile(
         }
     }
     let z_f = i32::from(fusion.feature_zero);
+    let rescale = Rescale::new(fusion.multiplier, fusion.shift);
     let mut corners = [Corners::default(); MAX_SCALES];
     let mut a = [Q15_ONE as u16; MAX_SCALES];
     let mut pixel = 0;
@@ -122,7 +123,7 @@ pub fn fuse_tile(
                 }
             }
             let d = &mut out[pixel * dc..(pixel + 1) * dc];
-            let rq = |acc: i32| clamp_i8(requantize(acc, fusion.multiplier, fusion.shift), -128);
+            let rq = |acc: i32| clamp_i8(rescale.apply(acc), -128);
             // Channels innermost over contiguous slices of the four corners, so the loop
             // vectorises; all terms are wrapping i32 (NUMERICS.md §5, §7), the same integers
             // in any order.

@@ -33,6 +33,43 @@ pub fn requantize(acc: i32, multiplier: i32, shift: u8) -> i32 {
     r.clamp(i128::from(i32::MIN), i128::from(i32::MAX)) as i32
 }
 
+/// [`requantize`] by one `(M, n)` applied to many sums, exactly, with its short path chosen
+/// once: for `32 ≤ n ≤ 62` and `0 ≤ M < 2³¹` the rounded `(acc·M + 2^(n−1)) >> n` has magnitude
+/// at most `|acc|·2^(31−n) + 1/2`, so it fits `i32` (no clamp) and is the high word of the
+/// 64-bit sum shifted by `n − 32`: SMLAL and one ASR on Cortex-M instead of a 64-bit shift and
+/// clamp. Real layers' `n` is about 40 (§8: `M ∈ [2³⁰, 2³¹)` times a scale ratio well below 1).
+#[derive(Debug, Clone, Copy)]
+pub struct Rescale {
+    multiplier: i32,
+    shift: u8,
+    /// `2^(n−1)` when the short path applies.
+    round: Option<i64>,
+}
+
+impl Rescale {
+    /// The rescale by `(multiplier, shift)`.
+    #[inline(always)]
+    pub fn new(multiplier: i32, shift: u8) -> Rescale {
+        Rescale {
+            multiplier,
+            shift,
+            round: ((32..=62).contains(&shift) && multiplier >= 0).then(|| 1i64 << (shift - 1)),
+        }
+    }
+
+    /// [`requantize`]`(acc, M, n)`.
+    #[inline(always)]
+    pub fn apply(&self, acc: i32) -> i32 {
+        match self.round {
+            Some(round) => {
+                let sum = i64::from(acc) * i64::from(self.multiplier) + round;
+                ((sum >> 32) as i32) >> (self.shift - 32)
+            }
+            None => requantize(acc, self.multiplier, self.shift),
+        }
+    }
+}
+
 /// Whether `(multiplier, shift)` is a pair a valid blob may hold (NUMERICS.md §8, FORMAT.md §2):
 /// `shift ∈ [1, 62]` and `multiplier ∈ [2³⁰, 2³¹)`; or `multiplier = 0`; or, for a real factor
 /// too small for `n = 62`, `shift = 62` with `multiplier ∈ [0, 2³⁰)`.

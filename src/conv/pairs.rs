@@ -30,7 +30,7 @@
 use super::{gather, ConvDims, Frame, Params, PreparedLayer, CHUNK, PATCH};
 
 use crate::format::{Layer, LayerKind};
-use crate::numerics::{clamp_i8, requantize};
+use crate::numerics::{clamp_i8, requantize, Rescale};
 use crate::plan::Rect;
 
 /// Taps per word.
@@ -362,11 +362,7 @@ fn column(
 /// One output channel's requantization constants, read from the blob once per block.
 pub(super) struct Channel {
     bias: i32,
-    multiplier: i32,
-    shift: u8,
-    /// `2^(n−1)`, the rounding term of [`requantize`], when [`Channel::scale`] may take the
-    /// short path: `32 ≤ n ≤ 62` and `M ≥ 0`.
-    round: Option<i64>,
+    rescale: Rescale,
 }
 
 impl Channel {
@@ -379,26 +375,14 @@ impl Channel {
     pub(super) fn new(bias: i32, multiplier: i32, shift: u8) -> Channel {
         Channel {
             bias,
-            multiplier,
-            shift,
-            round: ((32..=62).contains(&shift) && multiplier >= 0).then(|| 1i64 << (shift - 1)),
+            rescale: Rescale::new(multiplier, shift),
         }
     }
 
-    /// [`requantize`]`(acc, M, n)`, exactly. With `n ≥ 32` and `0 ≤ M < 2³¹` the rounded
-    /// `(acc·M + 2^(n−1)) >> n` has magnitude at most `|acc|·2^(31−n) + 1/2`, so it fits `i32`
-    /// (no clamp) and is the high word of the 64-bit sum shifted by `n − 32`: SMLAL and one ASR
-    /// on Cortex-M instead of a 64-bit shift and clamp. Real layers' `n` is about 40 (NUMERICS.md
-    /// §8: `M ∈ [2³⁰, 2³¹)` times a scale ratio well below 1).
+    /// [`requantize`]`(acc, M, n)`, exactly ([`Rescale`]'s short path where it applies).
     #[inline(always)]
     pub(super) fn scale(&self, acc: i32) -> i32 {
-        match self.round {
-            Some(round) => {
-                let sum = i64::from(acc) * i64::from(self.multiplier) + round;
-                ((sum >> 32) as i32) >> (self.shift - 32)
-            }
-            None => requantize(acc, self.multiplier, self.shift),
-        }
+        self.rescale.apply(acc)
     }
 }
 
