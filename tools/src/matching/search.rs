@@ -1,5 +1,5 @@
 //! Nearest-neighbour search of one descriptor in a target map: over a window around a pixel
-//! ([`search_window`]), or over every pixel of the target ([`search_whole`], chunked, threaded
+//! (`search_window`), or over every pixel of the target (`search_whole`, chunked, threaded
 //! and vectorised). Both follow NUMERICS.md §10: the highest score wins, ties go to the first
 //! candidate in row-major order.
 
