@@ -448,9 +448,7 @@ fn summarize(
         max_frame: [0; MAX_OPS],
         sum_len: [0; MAX_OPS],
     };
-    let mut t0 = 0;
-    while t0 < n {
-        let t1 = t0.saturating_add(tile).min(n);
+    for (t0, t1) in pieces(n, tile) {
         let r = geo.axis(graph, k, n, level, t0, t1);
         s.max_q = s.max_q.max(r.q.len());
         s.max_pyramid = s.max_pyramid.max(r.pyramid.len());
@@ -460,9 +458,18 @@ fn summarize(
                 s.max_frame[i] = s.max_frame[i].max(r.ops[i].len());
             }
         }
-        t0 = t1;
     }
     s
+}
+
+/// The pieces `[t0, t1)` an axis of length `n` is cut into, `len` at a time (the last one
+/// shorter): tiles for [`summarize`], strips for the streamed summary, in the order the run
+/// visits them.
+fn pieces(n: usize, len: usize) -> impl Iterator<Item = (usize, usize)> {
+    let len = len.max(1);
+    (0..n)
+        .step_by(len)
+        .map(move |t0| (t0, t0.saturating_add(len).min(n)))
 }
 
 /// MACs per output pixel of op `op`: one per weight of its layer (`k²·C_in·C_out`, `9·C` for

@@ -132,9 +132,7 @@ pub(super) fn stream_summary(
         sum_len: [0; MAX_OPS],
     };
     let mut done = StreamDone::START;
-    let mut t0 = 0;
-    while t0 < n {
-        let t1 = t0.saturating_add(strip).min(n);
+    for (t0, t1) in super::pieces(n, strip) {
         let cur = geo.axis(graph, k, n, level, t0, t1);
         let step = geo.stream_step(graph, k, &cur, &mut done);
         s.max_q = s.max_q.max(cur.q.len());
@@ -143,7 +141,6 @@ pub(super) fn stream_summary(
             s.sum_len[i] += step.new[i].len() as u64;
             s.max_frame[i] = s.max_frame[i].max(step.resident[i].len());
         }
-        t0 = t1;
     }
     s
 }
