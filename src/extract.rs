@@ -363,13 +363,11 @@ impl Run<'_, '_> {
             // This op's buffer is taken out of the slot array while the op runs, so its
             // inputs can be borrowed from the others.
             let dst = core::mem::take(slots.get_mut(op.slot).ok_or(Error::KernelShape)?);
-            let map = |j: usize| MapRef {
-                data: slot_of(j)
+            let map = |j: usize| {
+                let data = slot_of(j)
                     .and_then(|s| slots.get(s))
-                    .map_or(&[][..], |s| &s[..]),
-                frame: frame_of(j),
-                width: rx.maps[j],
-                height: ry.maps[j],
+                    .map_or(&[][..], |s| &s[..]);
+                op_map(data, frame_of(j), &rx, &ry, j)
             };
             let input = match op.input {
                 Input::Op(j) => map(j),
@@ -382,12 +380,7 @@ impl Run<'_, '_> {
             };
             let second = op.second().filter(|_| !in_place);
             let second = second.map(map);
-            let mut output = MapMut {
-                data: &mut *dst,
-                frame: frame_of(i),
-                width: rx.maps[i],
-                height: ry.maps[i],
-            };
+            let mut output = op_map_mut(&mut *dst, frame_of(i), &rx, &ry, i);
             let done = self.op(op, &input, second.as_ref(), &mut output, &region, in_place);
             slots[op.slot] = dst;
             done?;
@@ -398,12 +391,8 @@ impl Run<'_, '_> {
             }
         }
         if let Some(h) = graph.head().filter(|_| geo.runs(Net::Attention, k)) {
-            let logits = MapRef {
-                data: slots.get(graph.ops()[h].slot).map_or(&[][..], |s| &s[..]),
-                frame: frame_of(h),
-                width: rx.maps[h],
-                height: ry.maps[h],
-            };
+            let data = slots.get(graph.ops()[h].slot).map_or(&[][..], |s| &s[..]);
+            let logits = op_map(data, frame_of(h), &rx, &ry, h);
             self.softmax(&logits, tile, out)?;
         }
         Ok(())
@@ -483,13 +472,11 @@ impl Run<'_, '_> {
             let dst = rest
                 .get_mut(..sizes.bytes[k][i])
                 .ok_or(Error::KernelShape)?;
-            let map = |j: usize| MapRef {
-                data: before
+            let map = |j: usize| {
+                let data = before
                     .get(offset[j]..offset[j] + sizes.bytes[k][j])
-                    .unwrap_or(&[]),
-                frame: ring_of(j),
-                width: rx.maps[j],
-                height: ry.maps[j],
+                    .unwrap_or(&[]);
+                op_map(data, ring_of(j), &rx, &ry, j)
             };
             let input = match op.input {
                 Input::Op(j) => map(j),
@@ -501,12 +488,7 @@ impl Run<'_, '_> {
                 },
             };
             let second = op.second().map(map);
-            let mut output = MapMut {
-                data: dst,
-                frame: ring_of(i),
-                width: rx.maps[i],
-                height: ry.maps[i],
-            };
+            let mut output = op_map_mut(dst, ring_of(i), &rx, &ry, i);
             self.op(op, &input, second.as_ref(), &mut output, &region, false)?;
         }
         let view = |i: usize| {
@@ -517,12 +499,7 @@ impl Run<'_, '_> {
         let f = graph.features();
         self.keep_features(k, view(f), &ring_of(f), &rx, &ry, out)?;
         if let Some(h) = graph.head().filter(|_| geo.runs(Net::Attention, k)) {
-            let logits = MapRef {
-                data: view(h),
-                frame: ring_of(h),
-                width: rx.maps[h],
-                height: ry.maps[h],
-            };
+            let logits = op_map(view(h), ring_of(h), &rx, &ry, h);
             self.softmax(&logits, tile, out)?;
         }
         Ok(())
@@ -610,6 +587,39 @@ impl Run<'_, '_> {
                 .then(|| &out.att[..tile.area() * 2 * geo.scales]),
         };
         sink.write_tile(&result).map_err(ExtractError::Sink)
+    }
+}
+
+/// Op `j`'s map at one scale of a tile or strip (its size from the axis regions), stored in
+/// `data` as `frame`: how both schedules hand buffers to [`Run::op`].
+fn op_map<'d>(
+    data: &'d [i8],
+    frame: Frame,
+    rx: &AxisRegions,
+    ry: &AxisRegions,
+    j: usize,
+) -> MapRef<'d> {
+    MapRef {
+        data,
+        frame,
+        width: rx.maps[j],
+        height: ry.maps[j],
+    }
+}
+
+/// [`op_map`], writable.
+fn op_map_mut<'d>(
+    data: &'d mut [i8],
+    frame: Frame,
+    rx: &AxisRegions,
+    ry: &AxisRegions,
+    j: usize,
+) -> MapMut<'d> {
+    MapMut {
+        data,
+        frame,
+        width: rx.maps[j],
+        height: ry.maps[j],
     }
 }
 
