@@ -18,29 +18,8 @@ use std::path::PathBuf;
 use autoscaler_tools::flow_io::{write_flo, Flow};
 use autoscaler_tools::matching::geometry::transfer;
 use autoscaler_tools::matching::linalg::{inverse, Mat3};
+use autoscaler_tools::resample::bilinear_rgb;
 use image::{Rgb, RgbImage};
-
-fn bilinear(image: &RgbImage, x: f64, y: f64) -> Option<Rgb<u8>> {
-    let (w, h) = (f64::from(image.width()), f64::from(image.height()));
-    if !(x >= 0.0 && y >= 0.0 && x <= w - 1.0 && y <= h - 1.0) {
-        return None;
-    }
-    let (x0, y0) = (x.floor(), y.floor());
-    let (fx, fy) = (x - x0, y - y0);
-    let (x0, y0) = (x0 as u32, y0 as u32);
-    let (x1, y1) = (
-        (x0 + 1).min(image.width() - 1),
-        (y0 + 1).min(image.height() - 1),
-    );
-    let mut out = [0u8; 3];
-    for (c, value) in out.iter_mut().enumerate() {
-        let p = |x: u32, y: u32| f64::from(image.get_pixel(x, y).0[c]);
-        let top = p(x0, y0) * (1.0 - fx) + p(x1, y0) * fx;
-        let bottom = p(x0, y1) * (1.0 - fx) + p(x1, y1) * fx;
-        *value = (top * (1.0 - fy) + bottom * fy).round().clamp(0.0, 255.0) as u8;
-    }
-    Some(Rgb(out))
-}
 
 /// `T(c)·Z·R·T(−c)` plus a shift and a perspective row: zoom `s` and rotation `deg` about
 /// the centre `c`.
@@ -164,10 +143,9 @@ fn main() {
             .iter()
             .rposition(|l| l.contains(xf - l.shift[0], yf - l.shift[1]));
         *pixel = match front {
-            Some(i) => bilinear(&turned, xf - layers[i].shift[0], yf - layers[i].shift[1]),
-            None => {
-                transfer(&background_inverse, [xf, yf]).and_then(|p| bilinear(&base, p[0], p[1]))
-            }
+            Some(i) => bilinear_rgb(&turned, xf - layers[i].shift[0], yf - layers[i].shift[1]),
+            None => transfer(&background_inverse, [xf, yf])
+                .and_then(|p| bilinear_rgb(&base, p[0], p[1])),
         }
         .unwrap_or(Rgb([0, 0, 0]));
     }

@@ -19,24 +19,8 @@
 use std::path::PathBuf;
 
 use autoscaler_tools::flow_io::{write_pfm, Disparity};
+use autoscaler_tools::resample::bilinear_rgb;
 use image::{Rgb, RgbImage};
-
-fn bilinear(image: &RgbImage, x: f64, y: u32) -> Option<Rgb<u8>> {
-    let w = f64::from(image.width());
-    if !(x >= 0.0 && x <= w - 1.0) {
-        return None;
-    }
-    let x0 = x.floor();
-    let f = x - x0;
-    let x0 = x0 as u32;
-    let x1 = (x0 + 1).min(image.width() - 1);
-    let (a, b) = (image.get_pixel(x0, y).0, image.get_pixel(x1, y).0);
-    Some(Rgb(std::array::from_fn(|c| {
-        (f64::from(a[c]) * (1.0 - f) + f64::from(b[c]) * f)
-            .round()
-            .clamp(0.0, 255.0) as u8
-    })))
-}
 
 /// An elliptical layer with disparity `d = base + slope·(x − cx)` over its ellipse in the
 /// left image.
@@ -145,8 +129,8 @@ fn main() {
                 l.contains(x, yf).then_some(x)
             });
             let pixel = match front {
-                Some(x) => bilinear(&turned, x, y),
-                None => bilinear(&base, qf + background(yf), y),
+                Some(x) => bilinear_rgb(&turned, x, f64::from(y)),
+                None => bilinear_rgb(&base, qf + background(yf), f64::from(y)),
             };
             let Rgb(rgb) = pixel.unwrap_or(Rgb([0, 0, 0]));
             let camera = rgb.map(|v| {

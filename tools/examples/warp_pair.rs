@@ -10,6 +10,7 @@ use std::path::PathBuf;
 
 use autoscaler_tools::matching::geometry::transfer;
 use autoscaler_tools::matching::linalg::{inverse, mul, Mat3};
+use autoscaler_tools::resample::bilinear_rgb;
 use image::{Rgb, RgbImage};
 
 /// `H = K·[r₁ r₂ t₂]·(K·[e₁ e₂ t₁])⁻¹` for the plane Z = 0 at distance `d` in front of camera 1
@@ -31,28 +32,6 @@ fn orbit_homography(width: f64, height: f64, degrees: f64) -> Mat3 {
         &inverse(&mul(&k, &view1)).expect("invertible"),
     );
     h.map(|row| row.map(|v| v / h[2][2]))
-}
-
-fn bilinear(image: &RgbImage, x: f64, y: f64) -> Option<Rgb<u8>> {
-    let (w, h) = (f64::from(image.width()), f64::from(image.height()));
-    if !(x >= 0.0 && y >= 0.0 && x <= w - 1.0 && y <= h - 1.0) {
-        return None;
-    }
-    let (x0, y0) = (x.floor(), y.floor());
-    let (fx, fy) = (x - x0, y - y0);
-    let (x0, y0) = (x0 as u32, y0 as u32);
-    let (x1, y1) = (
-        (x0 + 1).min(image.width() - 1),
-        (y0 + 1).min(image.height() - 1),
-    );
-    let mut out = [0u8; 3];
-    for (c, value) in out.iter_mut().enumerate() {
-        let p = |x: u32, y: u32| f64::from(image.get_pixel(x, y).0[c]);
-        let top = p(x0, y0) * (1.0 - fx) + p(x1, y0) * fx;
-        let bottom = p(x0, y1) * (1.0 - fx) + p(x1, y1) * fx;
-        *value = (top * (1.0 - fy) + bottom * fy).round().clamp(0.0, 255.0) as u8;
-    }
-    Some(Rgb(out))
 }
 
 fn main() {
@@ -78,7 +57,7 @@ fn main() {
     let mut b = RgbImage::new(width, height);
     for (x, y, pixel) in b.enumerate_pixels_mut() {
         if let Some(p) = transfer(&h_inv, [f64::from(x), f64::from(y)]) {
-            *pixel = bilinear(&a, p[0], p[1]).unwrap_or(Rgb([0, 0, 0]));
+            *pixel = bilinear_rgb(&a, p[0], p[1]).unwrap_or(Rgb([0, 0, 0]));
         }
     }
     std::fs::create_dir_all(&out).expect("output directory");

@@ -15,4 +15,5 @@ pub mod model_file;
 pub mod npy;
 pub mod quantize;
 pub mod reference;
+pub mod resample;
 pub mod viz;
