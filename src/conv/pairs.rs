@@ -158,11 +158,16 @@ fn mac4(acc: i32, a: i64, b: i64) -> i32 {
 #[inline(always)]
 fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
     let mut s = [0i32; 4];
-    for (w, p) in w.chunks_exact(2).zip(p.chunks_exact(2)) {
-        s[0] = mac4(s[0], w[0], p[0]);
-        s[1] = mac4(s[1], w[0], p[1]);
-        s[2] = mac4(s[2], w[1], p[0]);
-        s[3] = mac4(s[3], w[1], p[1]);
+    // Two words of taps per iteration: padded taps are a multiple of 8, so a channel pair's
+    // 2·W words split into fours exactly, and the loop's compare and branch (LLVM does not
+    // unroll around the inline SMLADs) are paid per 32 multiply-accumulates, not per 16.
+    for (w, p) in w.chunks_exact(4).zip(p.chunks_exact(4)) {
+        for t in [0, 2] {
+            s[0] = mac4(s[0], w[t], p[t]);
+            s[1] = mac4(s[1], w[t], p[t + 1]);
+            s[2] = mac4(s[2], w[t + 1], p[t]);
+            s[3] = mac4(s[3], w[t + 1], p[t + 1]);
+        }
     }
     s
 }
@@ -234,6 +239,9 @@ fn rows(
     let mut patch = [0i16; MAX_TAPS];
     let mut columns = [0i64; COLUMNS];
     for y in region.y.start..region.y.end {
+        // Output pixels of a row are consecutive in its frame (a ring frame too): one index
+        // per row, not one division and multiply per output.
+        let row_at = call.out_frame.index(region.x.start, y);
         let mut x = region.x.start;
         while x < region.x.end {
             let n = block.min(region.x.end - x);
@@ -283,7 +291,7 @@ fn rows(
                         let (j, px) = (i / 2, 2 * r + i % 2);
                         let o = 2 * q + j;
                         if o < cout && px < n {
-                            let at = call.out_frame.index(x + px, y) + o;
+                            let at = row_at + (x + px - region.x.start) * cout + o;
                             out.store(&channels[j], a, output, at);
                         }
                     }
