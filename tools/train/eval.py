@@ -109,8 +109,6 @@ def evaluate_real(methods, pairs, step: int = 8, points: int = 500, negatives: i
 
     Returns ``{method: {"raw": {group: pooled, ..., "all": pooled}, "normalized": ...,
     "top1_201": {group: share, "all": share}, "pairs": [per-pair records]}}``."""
-    import realpairs
-
     out = {}
     for name, fn in methods.items():
         per = {"raw": [], "normalized": []}
@@ -131,12 +129,14 @@ def evaluate_real(methods, pairs, step: int = 8, points: int = 500, negatives: i
             rec["top1_201"] = top1[-1]
             records.append(rec)
         res = {}
+        # The groups the pairs carry, in their order (realpairs.GROUPS or DEGRADATION_GROUPS).
+        groups = list(dict.fromkeys(p["group"] for p in pairs))
         for mode in ("raw", "normalized"):
             res[mode] = {g: matching.pool([r for r, p in zip(per[mode], pairs) if p["group"] == g])
-                         for g in realpairs.GROUPS}
+                         for g in groups}
             res[mode]["all"] = matching.pool(per[mode])
         res["top1_201"] = {g: float(np.nanmean([t for t, p in zip(top1, pairs) if p["group"] == g]))
-                           for g in realpairs.GROUPS}
+                           for g in groups}
         res["top1_201"]["all"] = float(np.nanmean(top1))
         res["pairs"] = records
         res["seconds"] = round(time.time() - t0, 1)

@@ -27,6 +27,11 @@ source px for s source px per view px, blended between precomputed blur levels),
 zoomed-out view or the far side of a tilted one is not aliased. Photometric changes,
 independently per view: data._photometric (gain, gamma, sometimes blur, noise), then u8.
 
+A second set, :func:`degradation_pairs`, tests what the homography groups do not: ``blur``
+(defocus disc of radius 2–5 px or motion blur of 9–21 px), ``jpeg`` (quality 5–20) and
+``illumination`` (gain, gamma, colour cast and a strong shading ramp), each in view B only, over
+a near-identity similarity (zoom within ×1.1, rotation within ±5°).
+
 Photos come from the manifest's ``val`` split at a long side of ``VAL_LONG_SIDE`` px (so the
 zoomed-in view of a ×3 pair still samples the photo at about 1 photo px per view px); pair ``i``
 uses photo ``perm[i mod n]`` for a seeded permutation, so each photo serves one or two pairs.
@@ -244,9 +249,9 @@ def val_photos() -> List[corpus.CorpusPhoto]:
     return [p for p in corpus.photos("val") if p.width * p.height >= MIN_PHOTO_PIXELS]
 
 
-def _cache_file(n: int, seed: int, o: RealPairOptions, photos: Sequence[corpus.CorpusPhoto]) -> Path:
+def _cache_file(n: int, seed: int, o: RealPairOptions, photos: Sequence[corpus.CorpusPhoto], prefix: str = "") -> Path:
     key = hashlib.sha256(repr((VERSION, n, seed, o, [p.sha256 for p in photos], data.DATA_VERSION)).encode()).hexdigest()[:16]
-    return corpus.cache_dir() / "realpairs" / f"v{VERSION}-n{n}-seed{seed}-{key}.npz"
+    return corpus.cache_dir() / "realpairs" / f"{prefix}v{VERSION}-n{n}-seed{seed}-{key}.npz"
 
 
 def validation_pairs(n: int = 48, seed: int = DEFAULT_SEED, options: Optional[RealPairOptions] = None,
@@ -272,6 +277,105 @@ def validation_pairs(n: int = 48, seed: int = DEFAULT_SEED, options: Optional[Re
         src, stack = stacks[p.name]
         rng = np.random.default_rng([seed, 1, i])
         pairs.append(make_pair(rng, GROUPS[i % 3], p.name, src, stack, o))
+    if cache:
+        _save(path, pairs)
+    return pairs
+
+
+# ---------------------------------------------------------------------------------------------
+# Degradation pairs
+
+DEGRADATION_GROUPS = ("blur", "jpeg", "illumination")
+DEGRADATION_SEED = DEFAULT_SEED + 1
+DEGRADATION_VERSION = 2  # bump whenever the degradation pairs a (seed, n) produces change
+# The views' relative geometry: a near-identity similarity, so the set measures the degradation
+# (HPatches-style blur / JPEG / illumination sequences barely move the camera).
+DEGRADATION_ZOOM = 1.1
+DEGRADATION_ROT_DEG = 5.0
+
+
+def _degrade_b(rng: np.random.Generator, group: str, img: np.ndarray) -> Tuple[np.ndarray, Dict]:
+    """View B of a degradation pair: ``group``'s change, strong, on top of the usual photometric
+    jitter; float RGB in, u8 out (JPEG needs the bytes)."""
+    import train_pairs
+
+    out = data._photometric(rng, img)
+    params: Dict = {}
+    if group == "blur":
+        if rng.uniform() < 0.5:
+            r = float(rng.uniform(2.0, 5.0))
+            out = train_pairs._convolve(out, train_pairs._disc_kernel(r))
+            params = dict(blur="defocus", radius=r)
+        else:
+            length, angle = float(rng.uniform(9.0, 21.0)), float(rng.uniform(0, np.pi))
+            out = train_pairs._convolve(out, train_pairs._motion_kernel(length, angle))
+            params = dict(blur="motion", length=length, angle_deg=float(np.rad2deg(angle)))
+    elif group == "illumination":
+        h, w = img.shape[:2]
+        yy, xx = np.mgrid[0:h, 0:w] / max(h, w) - 0.5
+        a = rng.uniform(0, 2 * np.pi)
+        ramp = np.exp(rng.uniform(0.8, 1.6) * rng.choice([-1, 1]) * (np.cos(a) * xx + np.sin(a) * yy) * 2)
+        gain = float(np.exp(rng.uniform(-1.0, 0.5)))
+        gamma = float(np.exp(rng.uniform(-0.6, 0.6)))
+        cast = np.exp(rng.normal(0, 0.15, 3))
+        out = (np.clip(out, 0, 1) ** gamma) * gain * cast * ramp[..., None]
+        params = dict(gain=gain, gamma=gamma)
+    u8 = data._to_u8(out)
+    if group == "jpeg":
+        from PIL import Image
+        import io
+
+        q = int(rng.integers(5, 21))
+        buf = io.BytesIO()
+        Image.fromarray(u8).save(buf, format="JPEG", quality=q)
+        u8 = np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB")).copy()
+        params = dict(jpeg_quality=q)
+    return u8, params
+
+
+def make_degradation_pair(rng: np.random.Generator, group: str, name: str, src: np.ndarray,
+                          stack: Optional[BlurStack] = None, options: Optional[RealPairOptions] = None) -> Dict:
+    """One pair of ``group`` (blur, jpeg, illumination): a near-identity similarity (zoom within
+    ×``DEGRADATION_ZOOM`` either way, rotation within ±``DEGRADATION_ROT_DEG``°) so the views are
+    not pixel-aligned, A with the usual photometric jitter, B degraded by ``group``."""
+    o = options or RealPairOptions()
+    mild = RealPairOptions(width=o.width, height=o.height, zoom_rot=(1.0, DEGRADATION_ZOOM),
+                           max_rot_deg=DEGRADATION_ROT_DEG, zoomed_out_footprint=o.zoomed_out_footprint)
+    stack = stack or BlurStack(src)
+    for _ in range(200):
+        got = _draw(rng, "zoom_rot", src.shape, mild)
+        if got is not None:
+            break
+    else:
+        raise RuntimeError(f"no {group} pair fits photo {name} {src.shape[1]}x{src.shape[0]}")
+    a, b, params = got
+    img1 = data._to_u8(data._photometric(rng, render_view(stack, a, o.width, o.height)))
+    img2, degradation = _degrade_b(rng, group, render_view(stack, b, o.width, o.height))
+    hab = np.linalg.inv(b) @ a
+    return dict(image1=img1, image2=img2, h=hab / hab[2, 2], group=group, source=name,
+                params={**params, **degradation})
+
+
+def degradation_pairs(n: int = 24, seed: int = DEGRADATION_SEED, options: Optional[RealPairOptions] = None,
+                      cache: bool = True) -> List[Dict]:
+    """The degradation validation set: ``n`` pairs of the held-out photos (``n // 3`` per group of
+    ``DEGRADATION_GROUPS``, interleaved), deterministic from ``seed``, cached like
+    :func:`validation_pairs`; the issue's blur / JPEG / illumination columns, which the
+    homography set does not test."""
+    o = options or RealPairOptions()
+    photos = val_photos()
+    if not photos:
+        raise FileNotFoundError("no validation photos in the manifest")
+    path = _cache_file(n, seed, o, photos, prefix=f"degradation{DEGRADATION_VERSION}-")
+    if cache and path.exists():
+        return _load(path)
+    perm = np.random.default_rng([seed, 0]).permutation(len(photos))
+    pairs = []
+    for i in range(n):
+        p = photos[perm[i % len(photos)]]
+        src = corpus.load_float(p, VAL_LONG_SIDE)
+        rng = np.random.default_rng([seed, 1, i])
+        pairs.append(make_degradation_pair(rng, DEGRADATION_GROUPS[i % 3], p.name, src, BlurStack(src), o))
     if cache:
         _save(path, pairs)
     return pairs

@@ -193,25 +193,29 @@ def model_describer(model) -> Callable[[np.ndarray], np.ndarray]:
     return lambda im: baselines.describe(model, im)
 
 
-def real_validation(describe: Callable[[np.ndarray], np.ndarray], n: int = 48, step: int = 8) -> Dict:
+def real_validation(describe: Callable[[np.ndarray], np.ndarray], n: int = 48, step: int = 8,
+                    pair_set: str = "homography") -> Dict:
     """eval.py's whole-image protocol on realpairs.py's held-out corpus pairs (the committed
-    validation of issue 16), L2-normalised descriptors: MMA@1/2/3/5 and mutual share per group
-    and over all pairs, plus top1_201 on the same pairs."""
+    validation of issue 16; ``pair_set`` "degradation": its blur / JPEG / illumination set),
+    L2-normalised descriptors: MMA@1/2/3/5 and mutual share per group and over all pairs, plus
+    top1_201 on the same pairs."""
     import eval as ev
-    import realpairs
 
-    pairs = _real_pairs(n)
+    pairs = _real_pairs(n, pair_set)
     r = ev.evaluate_real({"m": describe}, pairs, step=step)["m"]
+    groups = list(dict.fromkeys(p["group"] for p in pairs))
     out = {g: {k: round(v, 4) for k, v in r["normalized"][g].items() if k not in ("pairs", "points")}
-           for g in list(realpairs.GROUPS) + ["all"]}
+           for g in groups + ["all"]}
     out["top1_201"] = round(r["top1_201"]["all"], 4)
     return out
 
 
 @functools.lru_cache(maxsize=2)
-def _real_pairs(n: int):
+def _real_pairs(n: int, pair_set: str = "homography"):
     import realpairs
 
+    if pair_set == "degradation":
+        return realpairs.degradation_pairs(n)
     return realpairs.validation_pairs(n)
 
 
@@ -221,6 +225,9 @@ def main(argv=None) -> int:
     ap.add_argument("--protocol", choices=["real", "skimage"], default="real",
                     help="real: eval.py's 48 held-out corpus pairs (realpairs.py); skimage: this file's 18 pairs")
     ap.add_argument("--step", type=int, default=8, help="grid step (real protocol)")
+    ap.add_argument("--set", dest="pair_set", choices=["homography", "degradation"], default="homography",
+                    help="real protocol: the 48 homography pairs, or the 24 blur / JPEG / illumination pairs")
+    ap.add_argument("--pairs", type=int, default=0, help="real protocol: pairs (default 48 homography, 24 degradation)")
     ap.add_argument("--ncc", action="store_true", help="also NCC 9×9")
     ap.add_argument("--raw", action="store_true", help="skimage protocol: raw inner products (no L2 normalisation)")
     ap.add_argument("--json", default="")
@@ -242,7 +249,8 @@ def main(argv=None) -> int:
     results = {}
     for name, fn in methods.items():
         if args.protocol == "real":
-            results[name] = real_validation(fn, step=args.step)
+            n = args.pairs or (24 if args.pair_set == "degradation" else 48)
+            results[name] = real_validation(fn, n=n, step=args.step, pair_set=args.pair_set)
             print(name, json.dumps(results[name]), flush=True)
         else:
             r = evaluate(fn, normalize=not args.raw)
