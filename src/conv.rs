@@ -27,15 +27,35 @@ use crate::plan::{Interval, Rect};
 #[allow(unsafe_code)]
 mod vnni;
 
+/// Compiled into every x86-64 build; used where [`Avx2::detect`] finds AVX2 at run time.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod avx2;
+
 /// [`ConvKernel::Pairs`]: 2 output channels × 2 pixels over words of four i16 taps.
 mod pairs;
 
 pub(crate) use pairs::{prepare as pairs_prepare, prepared_words as pairs_prepared_words};
 
 #[cfg(target_arch = "x86_64")]
+pub use avx2::Avx2;
+#[cfg(target_arch = "x86_64")]
+pub(crate) use avx2::{prepare as avx2_prepare, prepared_words as avx2_prepared_words};
+#[cfg(target_arch = "x86_64")]
 pub use vnni::Avx512Vnni;
 #[cfg(target_arch = "x86_64")]
 pub(crate) use vnni::{prepare as vnni_prepare, prepared_words as vnni_prepared_words};
+
+/// The maps of one call of a vector kernel (shapes already checked by [`conv`]).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+pub(crate) struct Maps<'a, 'b> {
+    pub(crate) input: &'a [i8],
+    pub(crate) in_frame: &'a Frame,
+    pub(crate) output: &'b mut [i8],
+    pub(crate) out_frame: &'a Frame,
+    pub(crate) map_w: usize,
+    pub(crate) map_h: usize,
+}
 
 /// A stored rectangle of a map: pixel `(x, y)` (map coordinates) starts at element
 /// `(row·width + (x − x0))·channels`, with `row = y − y0` — or, in a ring frame (the rolling
@@ -258,16 +278,29 @@ pub enum ConvKernel {
     /// strided convs run [`ConvKernel::Block8`].
     #[cfg(target_arch = "x86_64")]
     Vnni512(Avx512Vnni),
+    /// x86-64 AVX2 (`conv/avx2.rs`, `vpmaddwd`, i16 × i16 in pairs): activations stored as
+    /// `x − z_in` in i16, weights widened to i16 and packed in input-channel pairs once per
+    /// model by [`crate::prepare`] (or per call without it), 6 pixels × 16 output channels of
+    /// register accumulators, vectorised requantization where per-layer bounds show it cannot
+    /// saturate (scalar [`crate::numerics`] otherwise). Only [`Avx2::detect`] makes the token.
+    /// Layers beyond its budgets (3×3 with more than 64 channels in or out), strided convs and
+    /// depthwise layers run [`ConvKernel::Block8`].
+    #[cfg(target_arch = "x86_64")]
+    Avx2(Avx2),
 }
 
 impl ConvKernel {
-    /// The fastest kernel this CPU runs, chosen at run time: `Vnni512` where cpuid reports
-    /// AVX-512 VNNI (and the OS saves its registers), [`ConvKernel::Pairs`] on 32-bit Arm,
-    /// [`ConvKernel::Block8`] elsewhere.
+    /// The fastest kernel this CPU runs, chosen at run time: on x86-64 `Vnni512` where cpuid
+    /// reports AVX-512 VNNI (and the OS saves its registers), else `Avx2` where it reports
+    /// AVX2; [`ConvKernel::Pairs`] on 32-bit Arm; [`ConvKernel::Block8`] elsewhere.
     pub fn detect() -> ConvKernel {
         #[cfg(target_arch = "x86_64")]
         if let Some(token) = Avx512Vnni::detect() {
             return ConvKernel::Vnni512(token);
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(token) = Avx2::detect() {
+            return ConvKernel::Avx2(token);
         }
         if cfg!(target_arch = "arm") {
             ConvKernel::Pairs
@@ -277,7 +310,7 @@ impl ConvKernel {
     }
 
     /// Every kernel this CPU can run (tests compare them all).
-    pub fn available() -> heapless::Vec<ConvKernel, 3> {
+    pub fn available() -> heapless::Vec<ConvKernel, 6> {
         let mut all = heapless::Vec::new();
         let _ = all.push(ConvKernel::Block8);
         let _ = all.push(ConvKernel::Pairs);
@@ -285,10 +318,14 @@ impl ConvKernel {
         if let Some(token) = Avx512Vnni::detect() {
             let _ = all.push(ConvKernel::Vnni512(token));
         }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(token) = Avx2::detect() {
+            let _ = all.push(ConvKernel::Avx2(token));
+        }
         all
     }
 
-    /// The kernel named `name` (`block8`, `pairs`, `vnni512`), if this CPU runs it: for
+    /// The kernel named `name` (`block8`, `pairs`, `vnni512`, `avx2`), if this CPU runs it: for
     /// forcing a kernel from a command line or an environment variable.
     pub fn by_name(name: &str) -> Option<ConvKernel> {
         ConvKernel::available()
@@ -303,6 +340,8 @@ impl ConvKernel {
             ConvKernel::Pairs => "pairs",
             #[cfg(target_arch = "x86_64")]
             ConvKernel::Vnni512(_) => "vnni512",
+            #[cfg(target_arch = "x86_64")]
+            ConvKernel::Avx2(_) => "avx2",
         }
     }
 }
@@ -365,7 +404,7 @@ pub fn conv(
     #[cfg(target_arch = "x86_64")]
     let kernel = match kernel {
         ConvKernel::Vnni512(token) if stride == 1 => {
-            let maps = vnni::Maps {
+            let maps = Maps {
                 input,
                 in_frame,
                 output: &mut *output,
@@ -378,7 +417,21 @@ pub fn conv(
             }
             ConvKernel::Block8
         }
-        ConvKernel::Vnni512(_) => ConvKernel::Block8,
+        ConvKernel::Avx2(token) if stride == 1 => {
+            let maps = Maps {
+                input,
+                in_frame,
+                output: &mut *output,
+                out_frame,
+                map_w,
+                map_h,
+            };
+            if avx2::conv(token, layer, params.prepared, maps, region) {
+                return Ok(());
+            }
+            ConvKernel::Block8
+        }
+        ConvKernel::Vnni512(_) | ConvKernel::Avx2(_) => ConvKernel::Block8,
         other => other,
     };
     if kernel == ConvKernel::Pairs {
@@ -511,9 +564,8 @@ impl Ctx<'_, '_> {
                 ConvKernel::Block8 => {
                     acc[..4].copy_from_slice(&dot_block::<4>(wide, padded, patch, n))
                 }
-                ConvKernel::Pairs => acc = dot_block::<8>(wide, padded, patch, n),
-                #[cfg(target_arch = "x86_64")]
-                ConvKernel::Vnni512(_) => acc = dot_block::<8>(wide, padded, patch, n),
+                // The vector kernels reach this loop only as Block8 (their fallback).
+                _ => acc = dot_block::<8>(wide, padded, patch, n),
             }
             for (j, &a) in acc.iter().enumerate().take(n) {
                 let at = out_frame.index(x + j, y) + o;

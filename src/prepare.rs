@@ -40,6 +40,8 @@ fn layer_words(kernel: ConvKernel, layer: &crate::format::Layer<'_>) -> usize {
     match kernel {
         #[cfg(target_arch = "x86_64")]
         ConvKernel::Vnni512(_) => crate::conv::vnni_prepared_words(layer).unwrap_or(0),
+        #[cfg(target_arch = "x86_64")]
+        ConvKernel::Avx2(_) => crate::conv::avx2_prepared_words(layer).unwrap_or(0),
         ConvKernel::Pairs => crate::conv::pairs_prepared_words(layer).unwrap_or(0),
         ConvKernel::Block8 => 0,
     }
@@ -51,6 +53,8 @@ fn prepare_layer(kernel: ConvKernel, layer: &crate::format::Layer<'_>, dst: &mut
     match kernel {
         #[cfg(target_arch = "x86_64")]
         ConvKernel::Vnni512(_) => crate::conv::vnni_prepare(layer, dst),
+        #[cfg(target_arch = "x86_64")]
+        ConvKernel::Avx2(_) => crate::conv::avx2_prepare(layer, dst),
         ConvKernel::Pairs => crate::conv::pairs_prepare(layer, dst),
         ConvKernel::Block8 => false,
     }

@@ -24,7 +24,7 @@ use core::arch::x86_64::*;
 use crate::format::Layer;
 use crate::plan::Rect;
 
-use super::{Frame, PreparedLayer};
+use super::{Maps, PreparedLayer};
 
 mod pack;
 
@@ -78,19 +78,13 @@ impl Avx512Vnni {
     }
 }
 
+/// XCR0, the state components the OS saves (also used by [`super::avx2::Avx2::detect`]).
+///
+/// # Safety
+/// The CPU must report OSXSAVE (cpuid leaf 1, ecx bit 27).
 #[target_feature(enable = "xsave")]
-unsafe fn xcr0() -> u64 {
+pub(super) unsafe fn xcr0() -> u64 {
     _xgetbv(0)
-}
-
-/// The maps of one call (shapes already checked by [`super::conv`]).
-pub(super) struct Maps<'a, 'b> {
-    pub(super) input: &'a [i8],
-    pub(super) in_frame: &'a Frame,
-    pub(super) output: &'b mut [i8],
-    pub(super) out_frame: &'a Frame,
-    pub(super) map_w: usize,
-    pub(super) map_h: usize,
 }
 
 /// Runs a stride-1 conv and returns `true`, or returns `false` without writing anything when

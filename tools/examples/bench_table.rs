@@ -2,13 +2,16 @@
 //!
 //! ```text
 //! bench_table --blob M.asq [--weights M.safetensors --config M.json] [--runs N]
-//!             [--label BUILD] IMAGE.png...
+//!             [--label BUILD] [--kernel NAME] [--one-thread] IMAGE.png...
 //! ```
 //! For every image: the int8 engine untiled and with the default 32×32 tiles (one thread), the
 //! f32 reference (threads as rayon's pool has them: `RAYON_NUM_THREADS=1` for one), and two
 //! pictures at once on two threads as `autoscaler match` runs them. Prints one JSON object per
 //! line with the median wall and CPU time of `N` runs and the exact MAC counts (`Plan::macs`);
 //! without `--weights`/`--config` the f32 reference is skipped. `BUILD` labels the rows.
+//! `--kernel` forces a conv kernel (`block8`, `pairs`, `vnni512`, `avx2`, … as
+//! `ConvKernel::by_name` takes them; `AUTOSCALER_KERNEL` does the same), else the engine detects
+//! one; the rows name the kernel. `--one-thread` skips the two-picture row.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -61,6 +64,8 @@ struct Args {
     config: Option<PathBuf>,
     runs: usize,
     label: String,
+    kernel: Option<String>,
+    one_thread: bool,
     images: Vec<PathBuf>,
 }
 
@@ -68,6 +73,7 @@ fn parse_args() -> Result<Args, String> {
     let mut it = std::env::args().skip(1);
     let (mut blob, mut weights, mut config, mut runs, mut images) = (None, None, None, 5, vec![]);
     let mut label = String::from("default");
+    let (mut kernel, mut one_thread) = (None, false);
     while let Some(a) = it.next() {
         let mut value = || it.next().ok_or(format!("{a} needs a value"));
         match a.as_str() {
@@ -76,6 +82,8 @@ fn parse_args() -> Result<Args, String> {
             "--config" => config = Some(PathBuf::from(value()?)),
             "--runs" => runs = value()?.parse().map_err(|e| format!("--runs: {e}"))?,
             "--label" => label = value()?,
+            "--kernel" => kernel = Some(value()?),
+            "--one-thread" => one_thread = true,
             _ if a.starts_with("--") => return Err(format!("unknown flag {a}")),
             _ => images.push(PathBuf::from(a)),
         }
@@ -86,6 +94,8 @@ fn parse_args() -> Result<Args, String> {
         config,
         runs: runs.max(1),
         label,
+        kernel,
+        one_thread,
         images,
     })
 }
@@ -103,7 +113,15 @@ fn run() -> Result<(), String> {
         autoscaler::InputKind::Rgb => PixelFormat::Rgb8,
     };
     let channels = if fmt == PixelFormat::Gray8 { 1 } else { 3 };
+    let kernel = match &args.kernel {
+        Some(name) => autoscaler::conv::ConvKernel::by_name(name)
+            .ok_or(format!("--kernel {name}: not a kernel this CPU runs"))?,
+        None => autoscaler_tools::cli::backend::kernel_from_env().map_err(|e| e.to_string())?,
+    };
     let label = &args.label;
+    let untiled = ExtractConfig::untiled().with_kernel(Some(kernel));
+    let tiled = ExtractConfig::default().with_kernel(Some(kernel));
+    let kernel = kernel.name();
     for path in &args.images {
         let image = load_image(Path::new(path)).map_err(|e| e.to_string())?;
         let (w, h) = (image.width(), image.height());
@@ -133,17 +151,20 @@ fn run() -> Result<(), String> {
                 "null".into()
             };
             println!(
-                "{{\"runtime\":\"{name}\",\"build\":\"{label}\",\"width\":{w},\"height\":{h},\"threads\":{threads},\
+                "{{\"runtime\":\"{name}\",\"build\":\"{label}\",\"kernel\":\"{kernel}\",\"width\":{w},\"height\":{h},\"threads\":{threads},\
                  \"median_s\":{m},\"cpu_median_s\":{cpu},\"times_s\":{t:?},\
                  \"macs_executed\":{macs},\"macs_model\":{untiled_macs}}}"
             );
         };
-        let (m, t, c, macs) = engine(&ExtractConfig::untiled())?;
+        let (m, t, c, macs) = engine(&untiled)?;
         print("engine-int8-untiled", 1, m, &t, c, macs);
-        let (m, t, c, macs) = engine(&ExtractConfig::default())?;
+        let (m, t, c, macs) = engine(&tiled)?;
         print("engine-int8-tiles32", 1, m, &t, c, macs);
+        if args.one_thread {
+            continue;
+        }
         // Two pictures on two threads, one per core, the way `autoscaler match` extracts A and B.
-        let cfg = ExtractConfig::untiled();
+        let cfg = untiled;
         let plan = Plan::new(&model, w, h, &cfg).map_err(|e| e.to_string())?;
         let (m, t, _) = timed(args.runs, || {
             std::thread::scope(|s| {

@@ -1,0 +1,574 @@
+//! The AVX2 conv kernel ([`super::ConvKernel::Avx2`]), compiled into every x86-64 build and run
+//! where [`Avx2::detect`] finds the feature at run time (most x86-64 CPUs since 2013–2015): the
+//! kernel's functions carry `#[target_feature(enable = "avx2")]`, and the token that proves
+//! detection is the only way to reach them.
+//!
+//! Same integers as the portable kernels: activations are stored as `x − z_in` in i16
+//! (`[−255, 255]`; padding taps are 0, as in the portable im2col), weights are widened to i16
+//! once per model by [`crate::prepare`] and packed in input-channel pairs, and `vpmaddwd`
+//! multiplies a broadcast pair of activations by 8 output channels' pairs of weights and adds
+//! each pair into an i32 lane — exact, since `|2·255·128| < 2³¹` and `vpmaddwd` saturates only
+//! for two products of −32768·−32768. (`vpmaddubsw`, u8 × i8 into i16, would do twice the MACs
+//! per instruction but saturates for `u = x + 128` with full-range weights; splitting the
+//! activations into 7-bit halves to avoid that costs more instructions than it saves.)
+//!
+//! Register blocking: 6 (or 3) adjacent output pixels × 16 (or 8) output channels of i32
+//! accumulators; each weight vector serves 6 pixels, each broadcast activation pair 2 weight
+//! vectors. Requantization runs on i32/i64 lanes where per-layer bounds prove that no step of
+//! NUMERICS.md §8 can saturate (see [`pack::prepare`]); other layers, and output-channel tails
+//! that do not fill 8 lanes, go through the scalar [`crate::numerics`] functions.
+//!
+//! Strided convs and depthwise layers run [`super::ConvKernel::Block8`] (the caller falls back
+//! when [`conv`] returns `false`), as do layers beyond the budgets below.
+//!
+//! `unsafe` here: cpuid/xgetbv for the detection, calling the `#[target_feature]` functions
+//! (sound because an [`Avx2`] token exists only where detection found the feature) and the
+//! unaligned vector loads/stores, each of whose bounds is checked in safe code first (see each
+//! `SAFETY:`).
+
+use core::arch::x86_64::*;
+
+use crate::format::Layer;
+use crate::numerics::{clamp_i8, requantize};
+use crate::plan::Rect;
+
+use super::{Maps, Params, PreparedLayer};
+
+mod pack;
+
+use pack::{as_i16, as_i32, shift_constants, Shape, CONSTANT_ROWS, WORDS_MAX};
+pub(crate) use pack::{prepare, prepared_words};
+
+/// Packed-weight budget in i16 (`k²·⌈C_in/2⌉·2·⌈C_out/8⌉·8`): every 3×3 layer up to
+/// C_in = C_out = 64, 1×1 layers up to 256 × 144. Wider layers use the portable kernel.
+const PACK_MAX: usize = 9 * 64 * 64;
+/// Most output channels handled (per-channel constants live on the stack).
+const COUT_MAX: usize = 256;
+/// Pixels per register block.
+const BLOCK: usize = 6;
+/// Input strip budget in i16: `k` rows × `(BLOCK + k − 1)` pixels × `⌈C_in/2⌉·2`.
+const STRIP_MAX: usize = 3 * (BLOCK + 2) * 64;
+
+/// Proof that this CPU has AVX2 and that the OS saves the AVX registers: made only by
+/// [`Avx2::detect`], it is what makes [`super::ConvKernel::Avx2`] safe to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Avx2(());
+
+impl Avx2 {
+    /// The token, if cpuid reports `avx` and `avx2` and XCR0 shows the OS saving the SSE and
+    /// AVX state. Costs a few cpuid instructions (slow under a hypervisor): callers detect once
+    /// per run.
+    pub fn detect() -> Option<Self> {
+        // SAFETY: cpuid exists on every x86-64 CPU; leaf 7 is read only when leaf 0 reports it.
+        #[allow(unused_unsafe)]
+        let (max_leaf, leaf1, leaf7) = unsafe {
+            let max = __cpuid(0).eax;
+            let l7 = if max >= 7 {
+                __cpuid_count(7, 0)
+            } else {
+                __cpuid(0)
+            };
+            (max, __cpuid(1), l7)
+        };
+        let osxsave = leaf1.ecx & (1 << 27) != 0;
+        let avx = leaf1.ecx & (1 << 28) != 0;
+        if max_leaf < 7 || !osxsave || !avx {
+            return None;
+        }
+        let avx2 = leaf7.ebx & (1 << 5) != 0;
+        // SAFETY: OSXSAVE (checked above) means xgetbv is available and enabled.
+        let xcr0 = unsafe { super::vnni::xcr0() };
+        // SSE (bit 1) and AVX (bit 2) state.
+        let os_saves = xcr0 & 0x6 == 0x6;
+        (avx2 && os_saves).then_some(Avx2(()))
+    }
+}
+
+/// Runs a stride-1 conv and returns `true`, or returns `false` without writing anything when
+/// the layer is outside this kernel's budgets: the caller then uses the portable kernel.
+/// `prepared` is the layer's [`prepare`]d form, or empty: then the layer is prepared on the
+/// stack for this call.
+pub(super) fn conv(
+    token: Avx2,
+    layer: &Layer<'_>,
+    prepared: PreparedLayer<'_>,
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> bool {
+    let Some(words) = prepared_words(layer) else {
+        return false;
+    };
+    if prepared.0.len() == words {
+        // SAFETY: the token exists only where `detect` found AVX2.
+        unsafe { conv_avx2(layer, prepared.0, maps, region) }
+    } else {
+        conv_unprepared(token, layer, words, maps, region)
+    }
+}
+
+/// [`conv`] with the layer prepared into a stack buffer first (kept out of line so that the
+/// prepared path does not zero the buffer).
+#[inline(never)]
+fn conv_unprepared(
+    token: Avx2,
+    layer: &Layer<'_>,
+    words: usize,
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> bool {
+    let _ = token;
+    let mut stack = [0i64; WORDS_MAX];
+    let Some(form) = stack.get_mut(..words) else {
+        return false;
+    };
+    if !prepare(layer, form) {
+        return false;
+    }
+    // SAFETY: the token exists only where `detect` found AVX2.
+    unsafe { conv_avx2(layer, form, maps, region) }
+}
+
+#[target_feature(enable = "avx2")]
+fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+    let Some(g) = Shape::of(layer) else {
+        return false;
+    };
+    let rec = &layer.record;
+    let Maps {
+        input,
+        in_frame,
+        output,
+        out_frame,
+        map_w,
+        map_h,
+    } = maps;
+    let (k, half) = (g.k, g.k / 2);
+    let (cin, cout, cin2, n8) = (g.cin, g.cout, g.cin2, g.cout8);
+    let kk = k * k;
+    let pairs = cin2 / 2;
+    let z_in = i16::from(rec.input_zero);
+    let row = |r: usize| form.get(r * n8..(r + 1) * n8).unwrap_or(&[]);
+    let bias_mult = as_i32(row(3));
+    let fast_ok = form.get(CONSTANT_ROWS * n8).copied() == Some(1);
+    let packed = as_i16(form.get(CONSTANT_ROWS * n8 + 1..).unwrap_or(&[]));
+    if packed.len() < g.packed_len() || bias_mult.len() < 2 * n8 {
+        return false;
+    }
+    let packed = &packed[..g.packed_len()];
+    let residual = rec.residual.then(|| {
+        let (round, shift, correction) = shift_constants(rec.residual_shift.clamp(1, 62));
+        Residual {
+            zero: i32::from(rec.residual_zero),
+            mult: rec.residual_multiplier,
+            round,
+            shift,
+            correction,
+        }
+    });
+    let requant = Requant {
+        params: Params::of(layer),
+        residual_zero: rec.residual_zero,
+        residual_mult: rec.residual_multiplier,
+        residual_shift: rec.residual_shift,
+        residual: rec.residual,
+        z_out: rec.output_zero,
+        lo: if rec.relu { rec.output_zero } else { -128 },
+        cout,
+        fast: fast_ok.then_some(Fast {
+            round: row(0),
+            shift: row(1),
+            correction: row(2),
+            bias: &bias_mult[..n8],
+            mult: &bias_mult[n8..2 * n8],
+            residual,
+        }),
+    };
+    let strip_w = BLOCK + k - 1;
+    let mut strip = [0i16; STRIP_MAX];
+    let geometry = Geometry {
+        k,
+        strip_w,
+        cin2,
+        pairs,
+    };
+    for y in region.y.start..region.y.end {
+        let mut x = region.x.start;
+        while x < region.x.end {
+            let n = BLOCK.min(region.x.end - x);
+            // Rows y−half..y+half, columns x−half..x+n+half, as x − z_in; padding and the
+            // columns past the block's n pixels hold 0.
+            let used = n + k - 1;
+            let q0 = half.saturating_sub(x);
+            let q1 = used.min(map_w + half - x);
+            for r in 0..k {
+                let iy = (y + r).wrapping_sub(half);
+                let row = &mut strip[r * strip_w * cin2..(r + 1) * strip_w * cin2];
+                if iy >= map_h {
+                    row.fill(0);
+                    continue;
+                }
+                if q0 > 0 {
+                    row[..q0 * cin2].fill(0);
+                }
+                if q1 < strip_w {
+                    row[q1 * cin2..].fill(0);
+                }
+                let at = in_frame.index(x + q0 - half, iy);
+                let dst = &mut row[q0 * cin2..q1 * cin2];
+                if cin == cin2 {
+                    // Adjacent pixels are adjacent in the frame: one contiguous run.
+                    let src = &input[at..at + (q1 - q0) * cin];
+                    for (d, &s) in dst.iter_mut().zip(src) {
+                        *d = i16::from(s) - z_in;
+                    }
+                } else {
+                    for (q, d) in dst.chunks_exact_mut(cin2).enumerate() {
+                        let src = &input[at + q * cin..at + (q + 1) * cin];
+                        for (d, &s) in d.iter_mut().zip(src) {
+                            *d = i16::from(s) - z_in;
+                        }
+                        d[cin..].fill(0);
+                    }
+                }
+            }
+            let strip = &strip[..k * strip_w * cin2];
+            let at = |j: usize| out_frame.index(x + j, y);
+            let mut cb = 0;
+            while cb * 8 < cout {
+                let wb = &packed[cb * kk * pairs * 16..];
+                if cout - cb * 8 > 8 {
+                    if n > 3 {
+                        block::<6, 2>(strip, wb, &geometry, &requant, cb * 8, n, output, at);
+                    } else {
+                        block::<3, 2>(strip, wb, &geometry, &requant, cb * 8, n, output, at);
+                    }
+                    cb += 2;
+                } else {
+                    if n > 3 {
+                        block::<6, 1>(strip, wb, &geometry, &requant, cb * 8, n, output, at);
+                    } else {
+                        block::<3, 1>(strip, wb, &geometry, &requant, cb * 8, n, output, at);
+                    }
+                    cb += 1;
+                }
+            }
+            x += n;
+        }
+    }
+    true
+}
+
+/// Strip and packed-weight geometry of one call.
+struct Geometry {
+    k: usize,
+    strip_w: usize,
+    cin2: usize,
+    pairs: usize,
+}
+
+/// How accumulators become output bytes.
+struct Requant<'a> {
+    params: Params<'a>,
+    residual: bool,
+    residual_zero: i8,
+    residual_mult: i32,
+    residual_shift: u8,
+    z_out: i8,
+    lo: i8,
+    cout: usize,
+    fast: Option<Fast<'a>>,
+}
+
+/// Constants of the vectorised requantization, used when bounds computed from the layer's
+/// weights, biases and multipliers show that no step of NUMERICS.md §8 can saturate:
+/// `acc + bias`, `rq(·)`, `z_out + rq + rq_res` all fit i32, so 8 channels go through i32
+/// lanes with only the final clamp (the multiply and shift run on even/odd i64 lanes).
+struct Fast<'a> {
+    /// Per 8-channel block, the 4 even channels then the 4 odd ones: `2ⁿ⁻¹ ⊕ 2⁶³`.
+    round: &'a [i64],
+    /// `n`, laid out as `round`.
+    shift: &'a [i64],
+    /// `2⁶³⁻ⁿ`, laid out as `round`.
+    correction: &'a [i64],
+    /// Bias, per channel.
+    bias: &'a [i32],
+    /// `M`, per channel.
+    mult: &'a [i32],
+    residual: Option<Residual>,
+}
+
+/// The residual term's constants (NUMERICS.md §9), as [`Fast`] has them.
+#[derive(Clone, Copy)]
+struct Residual {
+    zero: i32,
+    mult: i32,
+    round: i64,
+    shift: i64,
+    correction: i64,
+}
+
+/// `P` pixels × `NV`·8 output channels starting at channel `c0`: accumulate over the strip,
+/// requantize, store the first `n` pixels' valid channels at `output[at(j) + c0..]`.
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+fn block<const P: usize, const NV: usize>(
+    strip: &[i16],
+    packed: &[i16],
+    g: &Geometry,
+    rq: &Requant<'_>,
+    c0: usize,
+    n: usize,
+    output: &mut [i8],
+    at: impl Fn(usize) -> usize,
+) {
+    let (k, strip_w, cin2, pairs) = (g.k, g.strip_w, g.cin2, g.pairs);
+    let kk = k * k;
+    // Bounds for the unchecked loads below, checked once: strip pairs up to pixel
+    // (P − 1 + k − 1) of row k − 1, pair `pairs − 1`; weights of NV channel blocks.
+    // `conv_avx2` sizes both so that this always holds; were it ever violated, the block is
+    // left unwritten rather than read out of bounds or panic.
+    if !(P + k - 1 <= strip_w
+        && strip.len() >= k * strip_w * cin2
+        && packed.len() >= NV * kk * pairs * 16)
+    {
+        return;
+    }
+    let mut acc = [[_mm256_setzero_si256(); NV]; P];
+    let sp = strip.as_ptr();
+    let wp = packed.as_ptr();
+    for ky in 0..k {
+        for kx in 0..k {
+            let t = ky * k + kx;
+            for gi in 0..pairs {
+                let wv: [__m256i; NV] = core::array::from_fn(|v| {
+                    let off = ((v * kk + t) * pairs + gi) * 16;
+                    // SAFETY: off + 16 ≤ NV·kk·pairs·16 ≤ packed.len() (checked above).
+                    unsafe { _mm256_loadu_si256(wp.add(off).cast()) }
+                });
+                for (p, a) in acc.iter_mut().enumerate() {
+                    let off = (ky * strip_w + p + kx) * cin2 + 2 * gi;
+                    // SAFETY: off + 2 ≤ k·strip_w·cin2 ≤ strip.len() since p + kx < strip_w,
+                    // ky < k and 2·gi + 2 ≤ cin2 (checked above); read_unaligned needs no
+                    // alignment.
+                    let word = unsafe { sp.add(off).cast::<i32>().read_unaligned() };
+                    let b = _mm256_set1_epi32(word);
+                    for v in 0..NV {
+                        a[v] = _mm256_add_epi32(a[v], _mm256_madd_epi16(b, wv[v]));
+                    }
+                }
+            }
+        }
+    }
+    if let Some(fast) = &rq.fast {
+        if c0 + 8 * NV <= rq.cout {
+            let bases: [usize; P] = core::array::from_fn(&at);
+            store_fast::<P, NV>(&acc, fast, rq, c0, n, output, &bases);
+            return;
+        }
+    }
+    for (j, a) in acc.iter().enumerate().take(n) {
+        let base = at(j);
+        for (v, &sum) in a.iter().enumerate() {
+            let mut lanes = [0i32; 8];
+            // SAFETY: `lanes` is 8 writable i32 (32 bytes); the store writes all of them.
+            unsafe { _mm256_storeu_si256(lanes.as_mut_ptr().cast(), sum) };
+            let c = c0 + 8 * v;
+            for (l, &acc) in lanes.iter().enumerate() {
+                if c + l < rq.cout {
+                    let d = &mut output[base + c + l];
+                    *d = requantize_scalar(acc, rq, c + l, *d);
+                }
+            }
+        }
+    }
+}
+
+/// NUMERICS.md §8 output of channel `o` from its accumulator, exactly as the portable kernel
+/// computes it (`r` is the residual input stored in place).
+#[inline]
+fn requantize_scalar(acc: i32, rq: &Requant<'_>, o: usize, r: i8) -> i8 {
+    let p = &rq.params;
+    let mut v = i32::from(rq.z_out).saturating_add(requantize(
+        acc.saturating_add(p.bias(o)),
+        p.multiplier(o),
+        p.shift(o),
+    ));
+    if rq.residual {
+        let r = i32::from(r) - i32::from(rq.residual_zero);
+        v = v.saturating_add(requantize(r, rq.residual_mult, rq.residual_shift));
+    }
+    clamp_i8(v, rq.lo)
+}
+
+/// `(x·m + 2ⁿ⁻¹) >> n` per i32 lane (the caller guarantees the results fit i32): even lanes by
+/// `vpmuldq` directly, odd lanes shifted down first; the arithmetic 64-bit shift AVX2 lacks is
+/// a logical one on `x ⊕ 2⁶³` minus `2⁶³⁻ⁿ` (see [`shift_constants`]). Each pair holds the even
+/// lanes' constants, then the odd lanes'.
+#[target_feature(enable = "avx2")]
+#[inline]
+fn mul_round_shift(
+    x: __m256i,
+    m: __m256i,
+    round: (__m256i, __m256i),
+    shift: (__m256i, __m256i),
+    correction: (__m256i, __m256i),
+) -> __m256i {
+    let even = _mm256_add_epi64(_mm256_mul_epi32(x, m), round.0);
+    let even = _mm256_sub_epi64(_mm256_srlv_epi64(even, shift.0), correction.0);
+    let odd = _mm256_mul_epi32(_mm256_srli_epi64::<32>(x), _mm256_srli_epi64::<32>(m));
+    let odd = _mm256_add_epi64(odd, round.1);
+    let odd = _mm256_sub_epi64(_mm256_srlv_epi64(odd, shift.1), correction.1);
+    _mm256_blend_epi32::<0xAA>(even, _mm256_slli_epi64::<32>(odd))
+}
+
+/// The vectorised requantization for a whole block whose `NV`·8 channels are all valid: the
+/// per-channel constants are loaded once, then every pixel `j < n` is requantized and stored
+/// at `output[bases[j] + c0..]` (residual read from there first).
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+fn store_fast<const P: usize, const NV: usize>(
+    acc: &[[__m256i; NV]; P],
+    fast: &Fast<'_>,
+    rq: &Requant<'_>,
+    c0: usize,
+    n: usize,
+    output: &mut [i8],
+    bases: &[usize; P],
+) {
+    let z_out = _mm256_set1_epi32(i32::from(rq.z_out));
+    let lo = _mm256_set1_epi32(i32::from(rq.lo));
+    let hi = _mm256_set1_epi32(127);
+    // Gathers byte 0 of each i32 lane after the two packs: dwords 0 and 4.
+    let gather = _mm256_setr_epi32(0, 4, 0, 4, 0, 4, 0, 4);
+    let res = fast.residual.map(|r| {
+        (
+            _mm256_set1_epi32(r.zero),
+            _mm256_set1_epi32(r.mult),
+            _mm256_set1_epi64x(r.round),
+            _mm256_set1_epi64x(r.shift),
+            _mm256_set1_epi64x(r.correction),
+        )
+    });
+    for v in 0..NV {
+        let c = c0 + 8 * v;
+        let bias = lanes32(fast.bias, c);
+        let mult = lanes32(fast.mult, c);
+        let round = (lanes64(fast.round, c), lanes64(fast.round, c + 4));
+        let shift = (lanes64(fast.shift, c), lanes64(fast.shift, c + 4));
+        let corr = (lanes64(fast.correction, c), lanes64(fast.correction, c + 4));
+        for j in 0..n.min(P) {
+            let Some((dst, _)) = output[bases[j] + c..].split_first_chunk_mut::<8>() else {
+                continue;
+            };
+            let s = _mm256_add_epi32(acc[j][v], bias);
+            let mut y = _mm256_add_epi32(mul_round_shift(s, mult, round, shift, corr), z_out);
+            if let Some((zero, m, r_round, r_shift, r_corr)) = res {
+                // SAFETY: `dst` is 8 readable bytes; the load reads 8.
+                let r8 = unsafe { _mm_loadl_epi64(dst.as_ptr().cast()) };
+                let x = _mm256_sub_epi32(_mm256_cvtepi8_epi32(r8), zero);
+                y = _mm256_add_epi32(
+                    y,
+                    mul_round_shift(
+                        x,
+                        m,
+                        (r_round, r_round),
+                        (r_shift, r_shift),
+                        (r_corr, r_corr),
+                    ),
+                );
+            }
+            let y = _mm256_min_epi32(_mm256_max_epi32(y, lo), hi);
+            // In [−128, 127] already: the saturating packs keep the values.
+            let y = _mm256_packs_epi32(y, y);
+            let y = _mm256_packs_epi16(y, y);
+            let y = _mm256_permutevar8x32_epi32(y, gather);
+            // SAFETY: `dst` is 8 writable bytes; the store writes 8.
+            unsafe { _mm_storel_epi64(dst.as_mut_ptr().cast(), _mm256_castsi256_si128(y)) };
+        }
+    }
+}
+
+/// Loads 8 i32 lanes from `s[c..c + 8]`.
+#[target_feature(enable = "avx2")]
+#[inline]
+fn lanes32(s: &[i32], c: usize) -> __m256i {
+    let s = &s[c..c + 8];
+    // SAFETY: `s` has exactly 8 i32 (32 bytes), checked by the slice above.
+    unsafe { _mm256_loadu_si256(s.as_ptr().cast()) }
+}
+
+/// Loads 4 i64 lanes from `s[c..c + 4]`.
+#[target_feature(enable = "avx2")]
+#[inline]
+fn lanes64(s: &[i64], c: usize) -> __m256i {
+    let s = &s[c..c + 4];
+    // SAFETY: `s` has exactly 4 i64 (32 bytes), checked by the slice above.
+    unsafe { _mm256_loadu_si256(s.as_ptr().cast()) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The logical-shift form of the arithmetic shift with rounding equals `requantize` at the
+    /// extremes of every valid shift, on all 8 lanes (even and odd use different constants).
+    #[test]
+    fn mul_round_shift_matches_requantize() {
+        let Some(_token) = Avx2::detect() else {
+            return;
+        };
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for case in 0..4000 {
+            let n: [u8; 8] = core::array::from_fn(|_| 1 + (next() % 62) as u8);
+            let m: [i32; 8] = core::array::from_fn(|_| match next() % 3 {
+                0 => i32::MAX,
+                1 => 0,
+                _ => (1 << 30) + (next() >> 34) as i32,
+            });
+            let x: [i32; 8] = core::array::from_fn(|_| match next() % 4 {
+                0 => i32::MIN,
+                1 => i32::MAX,
+                _ => next() as i32,
+            });
+            let mut c = [[0i64; 8]; 3];
+            for o in 0..8 {
+                let at = pack::lane_order(o);
+                (c[0][at], c[1][at], c[2][at]) = shift_constants(n[o]);
+            }
+            // Where the true result does not fit i32 the kernel never runs this path: compare
+            // the i64 results' low halves with the unclamped formula instead.
+            let want: [i32; 8] = core::array::from_fn(|o| {
+                ((i64::from(x[o]) * i64::from(m[o]) + (1i64 << (n[o] - 1))) >> n[o]) as i32
+            });
+            // SAFETY: the token shows AVX2; the loads read 32 bytes from 8-lane arrays.
+            let got = unsafe {
+                let v = |s: &[i64], at: usize| _mm256_loadu_si256(s[at..at + 4].as_ptr().cast());
+                let r = mul_round_shift(
+                    _mm256_loadu_si256(x.as_ptr().cast()),
+                    _mm256_loadu_si256(m.as_ptr().cast()),
+                    (v(&c[0], 0), v(&c[0], 4)),
+                    (v(&c[1], 0), v(&c[1], 4)),
+                    (v(&c[2], 0), v(&c[2], 4)),
+                );
+                let mut out = [0i32; 8];
+                _mm256_storeu_si256(out.as_mut_ptr().cast(), r);
+                out
+            };
+            assert_eq!(got, want, "case {case}");
+            for o in 0..8 {
+                let exact = requantize(x[o], m[o], n[o]);
+                if i64::from(exact)
+                    == ((i64::from(x[o]) * i64::from(m[o]) + (1i64 << (n[o] - 1))) >> n[o])
+                {
+                    assert_eq!(got[o], exact, "case {case} lane {o}");
+                }
+            }
+        }
+    }
+}
