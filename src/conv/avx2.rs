@@ -36,18 +36,24 @@ use super::{Maps, Params, PreparedLayer};
 
 mod pack;
 
-use pack::{as_i16, as_i32, shift_constants, Shape, CONSTANT_ROWS, WORDS_MAX};
+use pack::{as_i16, as_i32, shift_constants, Shape, CONSTANT_ROWS, WINOGRAD_TAPS, WORDS_MAX};
 pub(crate) use pack::{prepare, prepared_words};
 
-/// Packed-weight budget in i16 (`k²·⌈C_in/2⌉·2·⌈C_out/8⌉·8`): every 3×3 layer up to
-/// C_in = C_out = 64, 1×1 layers up to 256 × 144. Wider layers use the portable kernel.
-const PACK_MAX: usize = 9 * 64 * 64;
+/// Packed-weight budget in i16 (`taps·⌈C_in/2⌉·2·⌈C_out/8⌉·8`, 12 taps for 3×3, 1 for
+/// 1×1): every 3×3 layer up to C_in = C_out = 64, 1×1 layers up to 256 × 192. Wider layers use
+/// the portable kernel. (The Winograd sums' i32 bound below also needs C_in ≤ 64 for 3×3.)
+const PACK_MAX: usize = 12 * 64 * 64;
 /// Most output channels handled (per-channel constants live on the stack).
 const COUT_MAX: usize = 256;
 /// Pixels per register block.
 const BLOCK: usize = 6;
 /// Input strip budget in i16: `k` rows × `(BLOCK + k − 1)` pixels × `⌈C_in/2⌉·2`.
 const STRIP_MAX: usize = 3 * (BLOCK + 2) * 64;
+/// Winograd-transformed strip: 3 rows × `BLOCK/2` pixel pairs × 4 transformed columns, each
+/// of [`TROW`] i16 (`C_in` ≤ 64 used), so that every load offset is a constant.
+const TSTRIP_MAX: usize = 3 * (BLOCK / 2) * 4 * TROW;
+/// One transformed column's stride in the Winograd strip, in i16.
+const TROW: usize = 64;
 
 /// Proof that this CPU has AVX2 and that the OS saves the AVX registers: made only by
 /// [`Avx2::detect`], it is what makes [`super::ConvKernel::Avx2`] safe to run.
@@ -185,6 +191,10 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     };
     let strip_w = BLOCK + k - 1;
     let mut strip = [0i16; STRIP_MAX];
+    let mut tstrip = [0i16; TSTRIP_MAX];
+    if k == 3 && cin2 > TROW {
+        return false;
+    }
     let geometry = Geometry {
         k,
         strip_w,
@@ -233,6 +243,49 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
             }
             let strip = &strip[..k * strip_w * cin2];
             let at = |j: usize| out_frame.index(x + j, y);
+            if k == 3 {
+                // Winograd F(2, 3) along x: per pixel pair q and kernel row, the 4 transformed
+                // inputs (d₀ − d₂, d₁ + d₂, d₂ − d₁, d₁ − d₃) of strip columns 2q..2q + 3.
+                let q_n = n.div_ceil(2);
+                for ky in 0..3 {
+                    for q in 0..q_n {
+                        let col = |i: usize| {
+                            let a = (ky * strip_w + 2 * q + i) * cin2;
+                            &strip[a..a + cin2]
+                        };
+                        let (d0, d1, d2, d3) = (col(0), col(1), col(2), col(3));
+                        let at = (ky * q_n + q) * 4 * TROW;
+                        let t = &mut tstrip[at..at + 4 * TROW];
+                        let (t0, t) = t.split_at_mut(TROW);
+                        let (t1, t) = t.split_at_mut(TROW);
+                        let (t2, t3) = t.split_at_mut(TROW);
+                        let (t0, t1, t2, t3) = (
+                            &mut t0[..cin2],
+                            &mut t1[..cin2],
+                            &mut t2[..cin2],
+                            &mut t3[..cin2],
+                        );
+                        let (d0, d1, d2, d3) = (&d0[..cin2], &d1[..cin2], &d2[..cin2], &d3[..cin2]);
+                        for c in 0..cin2 {
+                            t0[c] = d0[c] - d2[c];
+                            t1[c] = d1[c] + d2[c];
+                            t2[c] = d2[c] - d1[c];
+                            t3[c] = d1[c] - d3[c];
+                        }
+                    }
+                }
+                let tstrip = &tstrip[..3 * q_n * 4 * TROW];
+                for cb in 0..n8 / 8 {
+                    let wb = &packed[cb * WINOGRAD_TAPS * pairs * 16..];
+                    match q_n {
+                        3 => winograd::<3, 6>(tstrip, wb, pairs, &requant, cb * 8, n, output, at),
+                        2 => winograd::<2, 4>(tstrip, wb, pairs, &requant, cb * 8, n, output, at),
+                        _ => winograd::<1, 2>(tstrip, wb, pairs, &requant, cb * 8, n, output, at),
+                    }
+                }
+                x += n;
+                continue;
+            }
             let mut cb = 0;
             while cb * 8 < cout {
                 let wb = &packed[cb * kk * pairs * 16..];
@@ -359,10 +412,92 @@ fn block<const P: usize, const NV: usize>(
             }
         }
     }
+    // SAFETY: this function is compiled for AVX2, so the CPU has it.
+    unsafe { store::<P, NV>(&acc, rq, c0, n, output, at) };
+}
+
+/// A 3×3 conv of `2Q = P` pixels (`Q` pairs) × 8 output channels starting at channel `c0` by
+/// Winograd F(2, 3) along x: per pair, kernel row and input channel, 4 products
+/// `t_j · G_j` (transformed inputs `tstrip`, transformed weights `packed`, see
+/// [`pack::prepare`]) instead of 6, summed into 4 accumulators `m_j`; then
+/// `2y₀ = m₀ + m₁ + m₂` and `2y₁ = m₁ − m₂ − m₃`, halved exactly (both are even).
+///
+/// No i32 overflow: `|t| ≤ 510`, `|G| ≤ 384`, so with C_in ≤ 64 each `|m_j| ≤ 3·64·195 840`
+/// and `|2y| < 2²⁷`; `vpmaddwd` saturates only for −32768·−32768 pairs.
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+fn winograd<const Q: usize, const P: usize>(
+    tstrip: &[i16],
+    packed: &[i16],
+    pairs: usize,
+    rq: &Requant<'_>,
+    c0: usize,
+    n: usize,
+    output: &mut [i8],
+    at: impl Fn(usize) -> usize,
+) {
+    // Bounds for the unchecked loads below, checked once (`conv_avx2` sizes both so that this
+    // always holds; were it ever violated, the block is left unwritten).
+    if !(P == 2 * Q
+        && 2 * pairs <= TROW
+        && tstrip.len() >= 3 * Q * 4 * TROW
+        && packed.len() >= WINOGRAD_TAPS * pairs * 16)
+    {
+        return;
+    }
+    let mut m = [[_mm256_setzero_si256(); 4]; Q];
+    for ky in 0..3 {
+        // SAFETY (both): in bounds by the check above, ky < 3.
+        let tp = unsafe { tstrip.as_ptr().add(ky * Q * 4 * TROW) };
+        let wp = unsafe { packed.as_ptr().add(ky * pairs * 64) };
+        for gi in 0..pairs {
+            let wv: [__m256i; 4] = core::array::from_fn(|j| {
+                // SAFETY: (ky·pairs + gi)·64 + j·16 + 16 ≤ 3·pairs·64 ≤ packed.len().
+                unsafe { _mm256_loadu_si256(wp.add(gi * 64 + j * 16).cast()) }
+            });
+            for (q, mq) in m.iter_mut().enumerate() {
+                for j in 0..4 {
+                    let off = (q * 4 + j) * TROW + 2 * gi;
+                    // SAFETY: ky·Q·4·TROW + off + 2 ≤ 3·Q·4·TROW ≤ tstrip.len() since q < Q,
+                    // j < 4 and 2·gi + 2 ≤ TROW (checked above).
+                    let word = unsafe { tp.add(off).cast::<i32>().read_unaligned() };
+                    let b = _mm256_set1_epi32(word);
+                    mq[j] = _mm256_add_epi32(mq[j], _mm256_madd_epi16(b, wv[j]));
+                }
+            }
+        }
+    }
+    let mut acc = [[_mm256_setzero_si256(); 1]; P];
+    for (q, mq) in m.iter().enumerate() {
+        let y0 = _mm256_add_epi32(_mm256_add_epi32(mq[0], mq[1]), mq[2]);
+        let y1 = _mm256_sub_epi32(_mm256_sub_epi32(mq[1], mq[2]), mq[3]);
+        acc[2 * q][0] = _mm256_srai_epi32::<1>(y0);
+        acc[2 * q + 1][0] = _mm256_srai_epi32::<1>(y1);
+    }
+    // SAFETY: this function is compiled for AVX2, so the CPU has it.
+    unsafe { store::<P, 1>(&acc, rq, c0, n, output, at) };
+}
+
+/// Requantizes `P` pixels × `NV`·8 channels of accumulators (channels `c0..`) and stores the
+/// first `n` pixels' valid channels at `output[at(j) + c0..]`.
+///
+/// # Safety
+/// The CPU must have AVX2. (Not a `#[target_feature]` function so that it can be
+/// `#[inline(always)]`: inlined into its AVX2 callers, which then inline [`store_fast`].)
+#[inline(always)]
+unsafe fn store<const P: usize, const NV: usize>(
+    acc: &[[__m256i; NV]; P],
+    rq: &Requant<'_>,
+    c0: usize,
+    n: usize,
+    output: &mut [i8],
+    at: impl Fn(usize) -> usize,
+) {
     if let Some(fast) = &rq.fast {
         if c0 + 8 * NV <= rq.cout {
             let bases: [usize; P] = core::array::from_fn(&at);
-            store_fast::<P, NV>(&acc, fast, rq, c0, n, output, &bases);
+            // SAFETY: the caller guarantees AVX2.
+            unsafe { store_fast::<P, NV>(acc, fast, rq, c0, n, output, &bases) };
             return;
         }
     }
@@ -370,7 +505,8 @@ fn block<const P: usize, const NV: usize>(
         let base = at(j);
         for (v, &sum) in a.iter().enumerate() {
             let mut lanes = [0i32; 8];
-            // SAFETY: `lanes` is 8 writable i32 (32 bytes); the store writes all of them.
+            // SAFETY: `lanes` is 8 writable i32 (32 bytes); the store writes all of them (AVX,
+            // which the caller guarantees).
             unsafe { _mm256_storeu_si256(lanes.as_mut_ptr().cast(), sum) };
             let c = c0 + 8 * v;
             for (l, &acc) in lanes.iter().enumerate() {
@@ -415,7 +551,12 @@ fn mul_round_shift(
 ) -> __m256i {
     let even = _mm256_add_epi64(_mm256_mul_epi32(x, m), round.0);
     let even = _mm256_sub_epi64(_mm256_srlv_epi64(even, shift.0), correction.0);
-    let odd = _mm256_mul_epi32(_mm256_srli_epi64::<32>(x), _mm256_srli_epi64::<32>(m));
+    // vpmuldq reads the low i32 of each i64 lane: move the odd lanes there (a shuffle, not a
+    // shift, so that LLVM keeps the signed multiply).
+    let odd = _mm256_mul_epi32(
+        _mm256_shuffle_epi32::<0xF5>(x),
+        _mm256_shuffle_epi32::<0xF5>(m),
+    );
     let odd = _mm256_add_epi64(odd, round.1);
     let odd = _mm256_sub_epi64(_mm256_srlv_epi64(odd, shift.1), correction.1);
     _mm256_blend_epi32::<0xAA>(even, _mm256_slli_epi64::<32>(odd))
@@ -425,6 +566,7 @@ fn mul_round_shift(
 /// per-channel constants are loaded once, then every pixel `j < n` is requantized and stored
 /// at `output[bases[j] + c0..]` (residual read from there first).
 #[target_feature(enable = "avx2")]
+#[inline]
 #[allow(clippy::too_many_arguments)]
 fn store_fast<const P: usize, const NV: usize>(
     acc: &[[__m256i; NV]; P],

@@ -40,7 +40,7 @@ impl Shape {
         let ok = cin > 0
             && cout > 0
             && cout <= COUT_MAX
-            && k * k * cin2 * cout8 <= PACK_MAX
+            && if k == 3 { WINOGRAD_TAPS } else { 1 } * cin2 * cout8 <= PACK_MAX
             && k * (BLOCK + k - 1) * cin2 <= STRIP_MAX;
         ok.then_some(Shape {
             k,
@@ -50,11 +50,23 @@ impl Shape {
             cout8,
         })
     }
-    /// Packed weights, in i16.
+    /// Packed weights, in i16: 3×3 layers hold 4 Winograd taps per kernel row (see
+    /// [`prepare`]), 1×1 layers their single tap.
     pub(super) fn packed_len(&self) -> usize {
-        self.k * self.k * self.cin2 * self.cout8
+        self.taps() * self.cin2 * self.cout8
+    }
+    /// Packed taps per input channel: `3·4` (Winograd) or 1.
+    pub(super) fn taps(&self) -> usize {
+        if self.k == 3 {
+            WINOGRAD_TAPS
+        } else {
+            1
+        }
     }
 }
+
+/// Packed taps of a 3×3 layer: 4 transformed taps per kernel row.
+pub(super) const WINOGRAD_TAPS: usize = 3 * 4;
 
 /// Rows of `cout8` words of per-channel constants ahead of the flag word and the packed
 /// weights: fast round (`2ⁿ⁻¹ ⊕ 2⁶³`), shift `n` and sign correction `2⁶³⁻ⁿ` (i64, in
@@ -102,7 +114,10 @@ pub(super) fn shift_constants(n: u8) -> (i64, i64, i64) {
 
 /// Writes the layer's form for this kernel into `words` (exactly [`prepared_words`] long):
 /// weights widened to i16 in `[co/8][tap][ci/2][co%8][ci%2]`, zero where co ≥ C_out or
-/// ci ≥ C_in, and the per-channel constants. The flag word says whether bounds computed from
+/// ci ≥ C_in, and the per-channel constants. A 3×3 layer's taps are the Winograd F(2, 3)
+/// transform of each kernel row `(g₀, g₁, g₂)`: `(2g₀, g₀ + g₁ + g₂, g₀ − g₁ + g₂, 2g₂)`, so
+/// tap `ky·4 + j` (all integers: the usual ½ is left out and taken back by the kernel's
+/// final exact halving). The flag word says whether bounds computed from
 /// the weights, biases and multipliers prove that no step of NUMERICS.md §8 can saturate (the
 /// vectorised requantization is then exact); otherwise every output goes through the scalar
 /// [`crate::numerics`] functions. Returns `false`, writing nothing meaningful, for a layer
@@ -142,14 +157,34 @@ pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
     for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
         let (cb, lane) = (o / 8, o % 8);
         let mut sum_abs = 0i64;
-        for (t, src) in w.chunks_exact(g.cin).enumerate() {
-            sum_abs += src
-                .iter()
-                .map(|&b| i64::from((b as i8).unsigned_abs()))
-                .sum::<i64>();
-            for (ci, &b) in src.iter().enumerate() {
-                let at = ((cb * kk + t) * pairs + ci / 2) * 16 + lane * 2 + ci % 2;
-                packed[at] = i16::from(b as i8);
+        let taps_out = g.taps();
+        // [co/8][ky][ci/2][j][co%8][ci%2] for 3×3 (t = 4·ky + j), [co/8][ci/2][co%8][ci%2]
+        // for 1×1: per kernel row and input pair, the 4 transformed taps are adjacent.
+        let mut put = |t: usize, ci: usize, v: i16| {
+            let per_row = taps_out.min(4);
+            let (ky, j) = (t / per_row, t % per_row);
+            let at = (((cb * (taps_out / per_row) + ky) * pairs + ci / 2) * per_row + j) * 16;
+            packed[at + lane * 2 + ci % 2] = v;
+        };
+        sum_abs += w
+            .iter()
+            .map(|&b| i64::from((b as i8).unsigned_abs()))
+            .sum::<i64>();
+        if g.k == 3 {
+            let tap =
+                |ky: usize, kx: usize, ci: usize| i16::from(w[(ky * 3 + kx) * g.cin + ci] as i8);
+            for ky in 0..3 {
+                for ci in 0..g.cin {
+                    let (g0, g1, g2) = (tap(ky, 0, ci), tap(ky, 1, ci), tap(ky, 2, ci));
+                    put(ky * 4, ci, 2 * g0);
+                    put(ky * 4 + 1, ci, g0 + g1 + g2);
+                    put(ky * 4 + 2, ci, g0 - g1 + g2);
+                    put(ky * 4 + 3, ci, 2 * g2);
+                }
+            }
+        } else {
+            for (ci, &b) in w.iter().enumerate().take(g.cin) {
+                put(0, ci, i16::from(b as i8));
             }
         }
         bias[o] = params.bias(o);
