@@ -32,6 +32,12 @@ mod vnni;
 #[allow(unsafe_code)]
 mod avx2;
 
+/// Compiled into every AArch64 build: NEON (baseline) and `sdot` (where [`Sdot::detect`]
+/// finds the dotprod extension).
+#[cfg(target_arch = "aarch64")]
+#[allow(unsafe_code)]
+mod neon;
+
 /// [`ConvKernel::Pairs`]: 2 output channels × 2 pixels over words of four i16 taps.
 mod pairs;
 
@@ -41,13 +47,20 @@ pub(crate) use pairs::{prepare as pairs_prepare, prepared_words as pairs_prepare
 pub use avx2::Avx2;
 #[cfg(target_arch = "x86_64")]
 pub(crate) use avx2::{prepare as avx2_prepare, prepared_words as avx2_prepared_words};
+#[cfg(target_arch = "aarch64")]
+pub(crate) use neon::{prepare as neon_prepare, prepared_words as neon_prepared_words, NeonForm};
+#[cfg(target_arch = "aarch64")]
+pub use neon::{Neon, Sdot};
 #[cfg(target_arch = "x86_64")]
 pub use vnni::Avx512Vnni;
 #[cfg(target_arch = "x86_64")]
 pub(crate) use vnni::{prepare as vnni_prepare, prepared_words as vnni_prepared_words};
 
 /// The maps of one call of a vector kernel (shapes already checked by [`conv`]).
-#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+#[cfg_attr(
+    not(any(target_arch = "x86_64", target_arch = "aarch64")),
+    allow(dead_code)
+)]
 pub(crate) struct Maps<'a, 'b> {
     pub(crate) input: &'a [i8],
     pub(crate) in_frame: &'a Frame,
@@ -287,13 +300,35 @@ pub enum ConvKernel {
     /// depthwise layers run [`ConvKernel::Block8`].
     #[cfg(target_arch = "x86_64")]
     Avx2(Avx2),
+    /// AArch64 NEON (`conv/neon.rs`, `smlal` on i16, the AArch64 baseline): activations as
+    /// `x − z_in` in i16, weights widened once per model by [`crate::prepare`], 4 pixels × 16
+    /// output channels of register accumulators, scalar [`crate::numerics`] requantization.
+    /// Strided convs, depthwise layers and 3×3 layers with more than 64 channels in or out run
+    /// [`ConvKernel::Block8`].
+    #[cfg(target_arch = "aarch64")]
+    Neon(Neon),
+    /// AArch64 dotprod (`conv/neon.rs`, `sdot`, 4 × i8 per lane): raw i8 activations with the
+    /// exact correction `z_in·Σw` prepared once per model, otherwise as [`ConvKernel::Neon`].
+    /// Only [`Sdot::detect`] makes the token (run time on Linux/Android, else the build's
+    /// target features).
+    #[cfg(target_arch = "aarch64")]
+    Sdot(Sdot),
 }
 
 impl ConvKernel {
     /// The fastest kernel this CPU runs, chosen at run time: on x86-64 `Vnni512` where cpuid
     /// reports AVX-512 VNNI (and the OS saves its registers), else `Avx2` where it reports
-    /// AVX2; [`ConvKernel::Pairs`] on 32-bit Arm; [`ConvKernel::Block8`] elsewhere.
+    /// AVX2; on AArch64 `Sdot` where the CPU has the dotprod extension, else `Neon`;
+    /// [`ConvKernel::Pairs`] on 32-bit Arm; [`ConvKernel::Block8`] elsewhere.
     pub fn detect() -> ConvKernel {
+        #[cfg(target_arch = "aarch64")]
+        if let Some(token) = Sdot::detect() {
+            return ConvKernel::Sdot(token);
+        }
+        #[cfg(target_arch = "aarch64")]
+        if let Some(token) = Neon::detect() {
+            return ConvKernel::Neon(token);
+        }
         #[cfg(target_arch = "x86_64")]
         if let Some(token) = Avx512Vnni::detect() {
             return ConvKernel::Vnni512(token);
@@ -322,10 +357,19 @@ impl ConvKernel {
         if let Some(token) = Avx2::detect() {
             let _ = all.push(ConvKernel::Avx2(token));
         }
+        #[cfg(target_arch = "aarch64")]
+        if let Some(token) = Neon::detect() {
+            let _ = all.push(ConvKernel::Neon(token));
+        }
+        #[cfg(target_arch = "aarch64")]
+        if let Some(token) = Sdot::detect() {
+            let _ = all.push(ConvKernel::Sdot(token));
+        }
         all
     }
 
-    /// The kernel named `name` (`block8`, `pairs`, `vnni512`, `avx2`), if this CPU runs it: for
+    /// The kernel named `name` (`block8`, `pairs`; `vnni512`, `avx2` on x86-64; `neon`, `sdot`
+    /// on AArch64), if this CPU runs it: for
     /// forcing a kernel from a command line or an environment variable.
     pub fn by_name(name: &str) -> Option<ConvKernel> {
         ConvKernel::available()
@@ -342,6 +386,10 @@ impl ConvKernel {
             ConvKernel::Vnni512(_) => "vnni512",
             #[cfg(target_arch = "x86_64")]
             ConvKernel::Avx2(_) => "avx2",
+            #[cfg(target_arch = "aarch64")]
+            ConvKernel::Neon(_) => "neon",
+            #[cfg(target_arch = "aarch64")]
+            ConvKernel::Sdot(_) => "sdot",
         }
     }
 }
@@ -433,6 +481,32 @@ pub fn conv(
         }
         ConvKernel::Vnni512(_) | ConvKernel::Avx2(_) => ConvKernel::Block8,
         other => other,
+    };
+    #[cfg(target_arch = "aarch64")]
+    let kernel = {
+        let token = match kernel {
+            ConvKernel::Neon(t) => Some(neon::Token::Neon(t)),
+            ConvKernel::Sdot(t) => Some(neon::Token::Sdot(t)),
+            _ => None,
+        };
+        match token {
+            Some(token) if stride == 1 => {
+                let maps = Maps {
+                    input,
+                    in_frame,
+                    output: &mut *output,
+                    out_frame,
+                    map_w,
+                    map_h,
+                };
+                if neon::conv(token, layer, params.prepared, maps, region) {
+                    return Ok(());
+                }
+                ConvKernel::Block8
+            }
+            Some(_) => ConvKernel::Block8,
+            None => kernel,
+        }
     };
     if kernel == ConvKernel::Pairs {
         let call = pairs::Call {

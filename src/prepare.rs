@@ -42,6 +42,14 @@ fn layer_words(kernel: ConvKernel, layer: &crate::format::Layer<'_>) -> usize {
         ConvKernel::Vnni512(_) => crate::conv::vnni_prepared_words(layer).unwrap_or(0),
         #[cfg(target_arch = "x86_64")]
         ConvKernel::Avx2(_) => crate::conv::avx2_prepared_words(layer).unwrap_or(0),
+        #[cfg(target_arch = "aarch64")]
+        ConvKernel::Neon(_) => {
+            crate::conv::neon_prepared_words(layer, crate::conv::NeonForm::Widened).unwrap_or(0)
+        }
+        #[cfg(target_arch = "aarch64")]
+        ConvKernel::Sdot(_) => {
+            crate::conv::neon_prepared_words(layer, crate::conv::NeonForm::Dot).unwrap_or(0)
+        }
         ConvKernel::Pairs => crate::conv::pairs_prepared_words(layer).unwrap_or(0),
         ConvKernel::Block8 => 0,
     }
@@ -55,6 +63,12 @@ fn prepare_layer(kernel: ConvKernel, layer: &crate::format::Layer<'_>, dst: &mut
         ConvKernel::Vnni512(_) => crate::conv::vnni_prepare(layer, dst),
         #[cfg(target_arch = "x86_64")]
         ConvKernel::Avx2(_) => crate::conv::avx2_prepare(layer, dst),
+        #[cfg(target_arch = "aarch64")]
+        ConvKernel::Neon(_) => {
+            crate::conv::neon_prepare(layer, crate::conv::NeonForm::Widened, dst)
+        }
+        #[cfg(target_arch = "aarch64")]
+        ConvKernel::Sdot(_) => crate::conv::neon_prepare(layer, crate::conv::NeonForm::Dot, dst),
         ConvKernel::Pairs => crate::conv::pairs_prepare(layer, dst),
         ConvKernel::Block8 => false,
     }

@@ -10,7 +10,7 @@ use autoscaler::ops::MapRef;
 use autoscaler::plan::{Interval, Rect};
 use autoscaler::pyramid::pyramid_region;
 use autoscaler::{
-    prepared_len, Error, ImageView, LayerRole, Model, PixelFormat, Prepared, Variant,
+    prepared_len, seal, Error, ImageView, LayerRole, Model, PixelFormat, Prepared, Variant,
 };
 use engine_common::{random_blob, random_image, ref_conv, ref_pyramid, Rng, Spec};
 
@@ -351,13 +351,108 @@ fn conv_region_wide_channels_use_smaller_pixel_blocks() {
 
 #[test]
 fn every_kernel_shape_gives_identical_results() {
-    // ConvKernel::available() includes the AVX-512 VNNI kernel on CPUs that have it.
+    // ConvKernel::available() includes the vector kernels this CPU runs (AVX-512 VNNI, AVX2;
+    // NEON, sdot).
     let mut rng = Rng::new(16);
     for case in 0..40 {
         let c = 1 + rng.below(40) as u16;
-        let blob = random_blob(&Spec::single(c, 1), &mut rng);
-        let model = Model::parse(&blob).unwrap();
         let (w, h) = (1 + rng.below(19) as usize, 1 + rng.below(6) as usize);
+        every_kernel_matches_reference(&mut rng, case, c, w, h);
+    }
+}
+
+/// The vector kernels' edges: channel counts around their vector widths (4, 8, 16) and their
+/// budgets (64 channels for 3×3; 65 falls back to the portable kernel), odd and even widths
+/// (the AVX2 kernel pairs pixels), every width of a pixel block.
+#[test]
+fn vector_kernels_match_at_channel_and_width_edges() {
+    let mut rng = Rng::new(61);
+    let channels = [
+        1u16, 2, 3, 4, 5, 7, 8, 9, 15, 16, 17, 24, 31, 32, 33, 48, 63, 64, 65,
+    ];
+    for (case, &c) in channels.iter().enumerate() {
+        let w = 1 + case % 13;
+        let h = 1 + rng.below(4) as usize;
+        every_kernel_matches_reference(&mut rng, case, c, w, h);
+    }
+}
+
+/// A forced kernel is found by name wherever the CPU runs it (what `AUTOSCALER_KERNEL`
+/// does), and the engine's own detection agrees with `std`'s.
+#[test]
+fn kernels_are_found_by_name_where_the_cpu_has_them() {
+    for kernel in ConvKernel::available() {
+        assert_eq!(ConvKernel::by_name(kernel.name()), Some(kernel));
+    }
+    assert_eq!(ConvKernel::by_name("block8"), Some(ConvKernel::Block8));
+    assert_eq!(ConvKernel::by_name("no-such-kernel"), None);
+    #[cfg(target_arch = "x86_64")]
+    {
+        let avx2 = ConvKernel::by_name("avx2");
+        assert_eq!(avx2.is_some(), std::arch::is_x86_feature_detected!("avx2"));
+        if let Some(k) = avx2 {
+            assert_eq!(k.name(), "avx2");
+        }
+        let vnni = std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512vnni");
+        assert_eq!(ConvKernel::by_name("vnni512").is_some(), vnni);
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        assert!(ConvKernel::by_name("neon").is_some());
+        let dotprod = std::arch::is_aarch64_feature_detected!("dotprod");
+        assert_eq!(ConvKernel::by_name("sdot").is_some(), dotprod);
+        eprintln!(
+            "aarch64 kernels: {:?} (std reports dotprod: {dotprod})",
+            ConvKernel::available()
+        );
+    }
+}
+
+/// Layers whose biases, multipliers and shifts make NUMERICS.md §8's saturations happen (the
+/// vector kernels then leave their unclamped fast requantization for the exact general one):
+/// every kernel still gives the reference's bytes.
+#[test]
+fn every_kernel_matches_where_requantization_saturates() {
+    let mut rng = Rng::new(77);
+    for case in 0..12 {
+        let c = [8u16, 16, 32, 5, 33, 64][case % 6];
+        let (w, h) = (1 + rng.below(12) as usize, 1 + rng.below(4) as usize);
+        let mut blob = random_blob(&Spec::single(c, 1), &mut rng);
+        let model = Model::parse(&blob).unwrap();
+        let records: Vec<_> = model.layer_records().to_vec();
+        for r in &records {
+            let n = usize::from(r.out_channels);
+            for o in 0..n {
+                let big = (rng.below(1 << 31) as i64 - (1 << 30)) as i32;
+                let bias = if o % 3 == 0 {
+                    big.saturating_mul(2)
+                } else {
+                    big / 64
+                };
+                let at = r.bias_offset as usize + 4 * o;
+                blob[at..at + 4].copy_from_slice(&bias.to_le_bytes());
+                let m = (1u32 << 30) + rng.below(1 << 30) as u32;
+                let at = r.multiplier_offset as usize + 4 * o;
+                blob[at..at + 4].copy_from_slice(&m.to_le_bytes());
+                blob[r.shift_offset as usize + o] =
+                    1 + rng.below(if o % 2 == 0 { 8 } else { 40 }) as u8;
+            }
+        }
+        seal(&mut blob);
+        every_kernel_matches_blob(&mut rng, case, &blob, w, h);
+    }
+}
+
+fn every_kernel_matches_reference(rng: &mut Rng, case: usize, c: u16, w: usize, h: usize) {
+    let blob = random_blob(&Spec::single(c, 1), rng);
+    every_kernel_matches_blob(rng, case, &blob, w, h);
+}
+
+fn every_kernel_matches_blob(rng: &mut Rng, case: usize, blob: &[u8], w: usize, h: usize) {
+    {
+        let model = Model::parse(blob).unwrap();
         for index in 0..model.layer_count() {
             let layer = model.layer(index).unwrap();
             let cin = usize::from(layer.record.in_channels);

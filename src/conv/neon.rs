@@ -1,0 +1,520 @@
+//! The AArch64 conv kernels, compiled into every AArch64 build:
+//!
+//! - [`super::ConvKernel::Neon`] (NEON, part of the AArch64 baseline): activations stored as
+//!   `x − z_in` in i16 (padding 0), weights widened to i16 once per model by
+//!   [`crate::prepare`], `smlal`/`smlal2` of 8 output channels' weights by one activation into
+//!   i32 lanes (`|255·128| · 9·256 < 2³¹`: nothing wraps).
+//! - [`super::ConvKernel::Sdot`] (the dotprod extension, Armv8.2+: Cortex-A55/A76 and later,
+//!   Apple M1, Neoverse): `sdot` of four i8 activations by four i8 weights into each i32 lane,
+//!   on the raw activations `x` with the exact correction `Σ w·(x − z) = Σ w·x − z·Σ w` (the
+//!   `z·Σw` per channel prepared once); padding taps hold `x = z`, so they contribute exactly
+//!   0, as in the portable kernels. `sdot` is emitted by `asm!` (the Rust intrinsic is not
+//!   stable).
+//!
+//! Both: 4 adjacent output pixels × 16 output channels of register accumulators over an input
+//! strip, then requantization through the scalar [`crate::numerics`] functions (the
+//! accumulation is the bulk of the work; the requantization is not vectorised here, so the
+//! bytes are those of the portable code by construction). Strided convs, depthwise layers and
+//! layers beyond the budgets below run [`super::ConvKernel::Block8`].
+//!
+//! Detection: NEON is baseline (the token is made wherever the build has the `neon` target
+//! feature, i.e. every AArch64 Rust target). `sdot` is found at run time without `std` on
+//! Linux and Android: `getauxval(AT_HWCAP)` from the C library (which every Linux program
+//! links) has `HWCAP_ASIMDDP`, the kernel's report of the feature; elsewhere only a build
+//! that enables `dotprod` (`-C target-feature=+dotprod`, or a target that has it, such as
+//! `aarch64-apple-darwin`) makes the token.
+//!
+//! `unsafe` here: the auxiliary-vector call, calling the `#[target_feature]` functions (sound
+//! because the tokens exist only where the features are), the `sdot` `asm!`, and the vector
+//! loads, each of whose bounds is checked in safe code first (see each `SAFETY:`).
+
+use core::arch::aarch64::*;
+
+use crate::format::Layer;
+use crate::numerics::{clamp_i8, requantize};
+use crate::plan::Rect;
+
+use super::{Maps, Params, PreparedLayer};
+
+mod pack;
+
+pub(crate) use pack::Form as NeonForm;
+use pack::{as_i16, as_i32, as_i8, Form, Shape, WORDS_MAX};
+pub(crate) use pack::{prepare, prepared_words};
+
+/// Packed-weight budget in elements (`k²·⌈C_in/4⌉·4·⌈C_out/8⌉·8`): every 3×3 layer up to
+/// C_in = C_out = 64. Wider layers use the portable kernel.
+const PACK_MAX: usize = 9 * 64 * 64;
+/// Most output channels handled.
+const COUT_MAX: usize = 256;
+/// Pixels per register block.
+const BLOCK: usize = 4;
+/// Input strip budget in elements: `k` rows × `(BLOCK + k − 1)` pixels × `⌈C_in/4⌉·4`.
+const STRIP_MAX: usize = 3 * (BLOCK + 2) * 64;
+
+/// Proof that this CPU has NEON (every AArch64 CPU a Rust target builds for): made only by
+/// [`Neon::detect`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Neon(());
+
+impl Neon {
+    /// The token, where the build targets NEON (the AArch64 default).
+    pub fn detect() -> Option<Self> {
+        cfg!(target_feature = "neon").then_some(Neon(()))
+    }
+}
+
+/// Proof that this CPU has NEON and the dotprod extension (`sdot`): made only by
+/// [`Sdot::detect`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sdot(());
+
+#[cfg(any(target_os = "linux", target_os = "android"))]
+extern "C" {
+    /// The C library's auxiliary-vector lookup (glibc ≥ 2.16, musl, bionic).
+    fn getauxval(kind: core::ffi::c_ulong) -> core::ffi::c_ulong;
+}
+
+impl Sdot {
+    /// The token, if the build enables `dotprod` or (Linux, Android) the kernel reports
+    /// `HWCAP_ASIMDDP`. Cheap, but callers detect once per run all the same.
+    pub fn detect() -> Option<Self> {
+        if !cfg!(target_feature = "neon") {
+            return None;
+        }
+        if cfg!(target_feature = "dotprod") {
+            return Some(Sdot(()));
+        }
+        #[cfg(any(target_os = "linux", target_os = "android"))]
+        {
+            const AT_HWCAP: core::ffi::c_ulong = 16;
+            const HWCAP_ASIMDDP: core::ffi::c_ulong = 1 << 20;
+            // SAFETY: getauxval has no preconditions; it returns 0 for unknown entries.
+            let hwcap = unsafe { getauxval(AT_HWCAP) };
+            if hwcap & HWCAP_ASIMDDP != 0 {
+                return Some(Sdot(()));
+            }
+        }
+        None
+    }
+}
+
+/// Which kernel a call runs: a token of one of the two.
+#[derive(Clone, Copy)]
+pub(super) enum Token {
+    Neon(Neon),
+    Sdot(Sdot),
+}
+
+impl Token {
+    fn form(self) -> Form {
+        match self {
+            Token::Neon(_) => Form::Widened,
+            Token::Sdot(_) => Form::Dot,
+        }
+    }
+}
+
+/// Runs a stride-1 conv and returns `true`, or returns `false` without writing anything when
+/// the layer is outside this kernel's budgets: the caller then uses the portable kernel.
+/// `prepared` is the layer's [`prepare`]d form for this kernel, or empty: then the layer is
+/// prepared on the stack for this call.
+pub(super) fn conv(
+    token: Token,
+    layer: &Layer<'_>,
+    prepared: PreparedLayer<'_>,
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> bool {
+    let Some(words) = prepared_words(layer, token.form()) else {
+        return false;
+    };
+    if prepared.0.len() == words {
+        run(token, layer, prepared.0, maps, region)
+    } else {
+        conv_unprepared(token, layer, words, maps, region)
+    }
+}
+
+/// [`conv`] with the layer prepared into a stack buffer first (out of line, so that the
+/// prepared path does not zero the buffer).
+#[inline(never)]
+fn conv_unprepared(
+    token: Token,
+    layer: &Layer<'_>,
+    words: usize,
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> bool {
+    let mut stack = [0i64; WORDS_MAX];
+    let Some(form) = stack.get_mut(..words) else {
+        return false;
+    };
+    if !prepare(layer, token.form(), form) {
+        return false;
+    }
+    run(token, layer, form, maps, region)
+}
+
+fn run(token: Token, layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+    match token {
+        // SAFETY: the token exists only where the build has NEON.
+        Token::Neon(_) => unsafe { conv_neon(layer, form, maps, region) },
+        // SAFETY: the token exists only where the CPU has NEON and dotprod.
+        Token::Sdot(_) => unsafe { conv_sdot(layer, form, maps, region) },
+    }
+}
+
+/// How accumulators become output bytes (NUMERICS.md §8), with the per-channel constants read
+/// from the blob.
+struct Requant<'a> {
+    params: Params<'a>,
+    residual: bool,
+    residual_zero: i8,
+    residual_mult: i32,
+    residual_shift: u8,
+    z_out: i8,
+    lo: i8,
+    cout: usize,
+}
+
+impl<'a> Requant<'a> {
+    fn of(layer: &Layer<'a>) -> Self {
+        let rec = &layer.record;
+        Requant {
+            params: Params::of(layer),
+            residual: rec.residual,
+            residual_zero: rec.residual_zero,
+            residual_mult: rec.residual_multiplier,
+            residual_shift: rec.residual_shift,
+            z_out: rec.output_zero,
+            lo: if rec.relu { rec.output_zero } else { -128 },
+            cout: usize::from(rec.out_channels),
+        }
+    }
+
+    /// Channel `o`'s output byte from its accumulator, exactly as the portable kernel computes
+    /// it (`r` is the residual input stored in place).
+    #[inline]
+    fn byte(&self, acc: i32, o: usize, r: i8) -> i8 {
+        let p = &self.params;
+        let mut v = i32::from(self.z_out).saturating_add(requantize(
+            acc.saturating_add(p.bias(o)),
+            p.multiplier(o),
+            p.shift(o),
+        ));
+        if self.residual {
+            let r = i32::from(r) - i32::from(self.residual_zero);
+            v = v.saturating_add(requantize(r, self.residual_mult, self.residual_shift));
+        }
+        clamp_i8(v, self.lo)
+    }
+
+    /// Stores channels `c0..c0 + 8·NV` (those below C_out) of the first `n` pixels, whose
+    /// accumulators minus `corr[c]` (or 0 without `corr`) are in `acc`.
+    fn store<const P: usize, const NV: usize>(
+        &self,
+        acc: &[[[i32; 8]; NV]; P],
+        corr: Option<&[i32]>,
+        c0: usize,
+        n: usize,
+        output: &mut [i8],
+        at: impl Fn(usize) -> usize,
+    ) {
+        for (j, a) in acc.iter().enumerate().take(n) {
+            let base = at(j);
+            for (v, lanes) in a.iter().enumerate() {
+                for (l, &sum) in lanes.iter().enumerate() {
+                    let c = c0 + 8 * v + l;
+                    if c < self.cout {
+                        let sum = match corr {
+                            // Exact: the true accumulator fits i32 (NUMERICS.md §8 bounds).
+                            Some(corr) => sum.wrapping_sub(corr.get(c).copied().unwrap_or(0)),
+                            None => sum,
+                        };
+                        let d = &mut output[base + c];
+                        *d = self.byte(sum, c, *d);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Fills `strip` (`k` rows × `strip_w` pixels × `stride` elements) with the input around the
+/// `n` output pixels from `(x, y)`: `f(x)` for taps inside the map, `pad` for padding and past
+/// the block, `tail` for the elements past C_in of each pixel.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn fill_strip<T: Copy>(
+    strip: &mut [T],
+    maps: &Maps<'_, '_>,
+    (x, y, n, k): (usize, usize, usize, usize),
+    strip_w: usize,
+    (cin, stride): (usize, usize),
+    pad: T,
+    tail: T,
+    f: impl Fn(i8) -> T,
+) {
+    let half = k / 2;
+    let used = n + k - 1;
+    let q0 = half.saturating_sub(x);
+    let q1 = used.min(maps.map_w + half - x);
+    for r in 0..k {
+        let iy = (y + r).wrapping_sub(half);
+        let row = &mut strip[r * strip_w * stride..(r + 1) * strip_w * stride];
+        if iy >= maps.map_h {
+            row.fill(pad);
+            continue;
+        }
+        row[..q0 * stride].fill(pad);
+        row[q1 * stride..].fill(pad);
+        let at = maps.in_frame.index(x + q0 - half, iy);
+        let dst = &mut row[q0 * stride..q1 * stride];
+        if cin == stride {
+            let src = &maps.input[at..at + (q1 - q0) * cin];
+            for (d, &s) in dst.iter_mut().zip(src) {
+                *d = f(s);
+            }
+        } else {
+            for (q, d) in dst.chunks_exact_mut(stride).enumerate() {
+                let src = &maps.input[at + q * cin..at + (q + 1) * cin];
+                for (d, &s) in d.iter_mut().zip(src) {
+                    *d = f(s);
+                }
+                d[cin..].fill(tail);
+            }
+        }
+    }
+}
+
+/// [`super::ConvKernel::Neon`]: see the module documentation.
+#[target_feature(enable = "neon")]
+fn conv_neon(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+    let Some(g) = Shape::of(layer) else {
+        return false;
+    };
+    let (k, cin) = (g.k, g.cin);
+    let kk = k * k;
+    let packed = as_i16(form);
+    if packed.len() < g.packed_len(Form::Widened) {
+        return false;
+    }
+    let z_in = i16::from(layer.record.input_zero);
+    let rq = Requant::of(layer);
+    let strip_w = BLOCK + k - 1;
+    let mut strip = [0i16; STRIP_MAX];
+    let mut output = maps.output;
+    let maps = Maps {
+        output: &mut [],
+        ..maps
+    };
+    for y in region.y.start..region.y.end {
+        let mut x = region.x.start;
+        while x < region.x.end {
+            let n = BLOCK.min(region.x.end - x);
+            let s = &mut strip[..k * strip_w * cin];
+            fill_strip(s, &maps, (x, y, n, k), strip_w, (cin, cin), 0, 0, |v| {
+                i16::from(v) - z_in
+            });
+            let at = |j: usize| maps.out_frame.index(x + j, y);
+            let mut cb = 0;
+            while cb * 8 < g.cout {
+                let wb = &packed[cb * kk * cin * 8..];
+                if g.cout - cb * 8 > 8 {
+                    let acc = dot_neon::<BLOCK, 2>(s, wb, k, strip_w, cin);
+                    rq.store(&acc, None, cb * 8, n, &mut output, at);
+                    cb += 2;
+                } else {
+                    let acc = dot_neon::<BLOCK, 1>(s, wb, k, strip_w, cin);
+                    rq.store(&acc, None, cb * 8, n, &mut output, at);
+                    cb += 1;
+                }
+            }
+            x += n;
+        }
+    }
+    true
+}
+
+/// `P` pixels × `NV`·8 channels of `Σ w·(x − z_in)` over the i16 strip, by `smlal`/`smlal2`.
+/// All zeros if the buffers are shorter than the geometry needs (never: the caller sizes them).
+#[target_feature(enable = "neon")]
+fn dot_neon<const P: usize, const NV: usize>(
+    strip: &[i16],
+    packed: &[i16],
+    k: usize,
+    strip_w: usize,
+    cin: usize,
+) -> [[[i32; 8]; NV]; P] {
+    let kk = k * k;
+    let mut out = [[[0i32; 8]; NV]; P];
+    if !(P + k - 1 <= strip_w
+        && strip.len() >= k * strip_w * cin
+        && packed.len() >= NV * kk * cin * 8)
+    {
+        return out;
+    }
+    let mut acc = [[[vdupq_n_s32(0); 2]; NV]; P];
+    let sp = strip.as_ptr();
+    let wp = packed.as_ptr();
+    for ky in 0..k {
+        for kx in 0..k {
+            let t = ky * k + kx;
+            for ci in 0..cin {
+                let wv: [int16x8_t; NV] = core::array::from_fn(|v| {
+                    // SAFETY: ((v·kk + t)·cin + ci)·8 + 8 ≤ NV·kk·cin·8 ≤ packed.len().
+                    unsafe { vld1q_s16(wp.add(((v * kk + t) * cin + ci) * 8)) }
+                });
+                for (p, a) in acc.iter_mut().enumerate() {
+                    // SAFETY: (ky·strip_w + p + kx)·cin + ci < k·strip_w·cin ≤ strip.len()
+                    // since p + kx < strip_w and ky < k (checked above).
+                    let xv = unsafe { *sp.add((ky * strip_w + p + kx) * cin + ci) };
+                    for v in 0..NV {
+                        a[v][0] = vmlal_n_s16(a[v][0], vget_low_s16(wv[v]), xv);
+                        a[v][1] = vmlal_high_n_s16(a[v][1], wv[v], xv);
+                    }
+                }
+            }
+        }
+    }
+    for (o, a) in out.iter_mut().zip(&acc) {
+        for (o, a) in o.iter_mut().zip(a) {
+            let (lo, hi) = o.split_at_mut(4);
+            // SAFETY: `lo` and `hi` are 4 writable i32 each; each store writes 4.
+            unsafe {
+                vst1q_s32(lo.as_mut_ptr(), a[0]);
+                vst1q_s32(hi.as_mut_ptr(), a[1]);
+            }
+        }
+    }
+    out
+}
+
+/// [`super::ConvKernel::Sdot`]: see the module documentation.
+#[target_feature(enable = "neon,dotprod")]
+fn conv_sdot(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+    let Some(g) = Shape::of(layer) else {
+        return false;
+    };
+    let (k, cin, cin4) = (g.k, g.cin, g.cin4);
+    let kk = k * k;
+    let groups = cin4 / 4;
+    let (corr, packed) = form.split_at(g.correction_words(Form::Dot).min(form.len()));
+    let (corr, packed) = (as_i32(corr), as_i8(packed));
+    if packed.len() < g.packed_len(Form::Dot) || corr.len() < g.cout8 {
+        return false;
+    }
+    let z_in = layer.record.input_zero;
+    let rq = Requant::of(layer);
+    let strip_w = BLOCK + k - 1;
+    let mut strip = [0i8; STRIP_MAX];
+    let mut output = maps.output;
+    let maps = Maps {
+        output: &mut [],
+        ..maps
+    };
+    for y in region.y.start..region.y.end {
+        let mut x = region.x.start;
+        while x < region.x.end {
+            let n = BLOCK.min(region.x.end - x);
+            let s = &mut strip[..k * strip_w * cin4];
+            // Padding taps hold z_in (w·(z_in − z_in) = 0 after the correction); the channels
+            // past C_in meet zero weights.
+            fill_strip(s, &maps, (x, y, n, k), strip_w, (cin, cin4), z_in, 0, |v| v);
+            let at = |j: usize| maps.out_frame.index(x + j, y);
+            let mut cb = 0;
+            while cb * 8 < g.cout {
+                let wb = &packed[cb * kk * groups * 32..];
+                if g.cout - cb * 8 > 8 {
+                    let acc = dot_sdot::<BLOCK, 2>(s, wb, k, strip_w, groups);
+                    rq.store(&acc, Some(corr), cb * 8, n, &mut output, at);
+                    cb += 2;
+                } else {
+                    let acc = dot_sdot::<BLOCK, 1>(s, wb, k, strip_w, groups);
+                    rq.store(&acc, Some(corr), cb * 8, n, &mut output, at);
+                    cb += 1;
+                }
+            }
+            x += n;
+        }
+    }
+    true
+}
+
+/// `acc + Σ_{i<4} w[4l + i]·x[4l + i]` in each i32 lane `l`: one `sdot`.
+#[target_feature(enable = "neon,dotprod")]
+#[inline]
+fn sdot(acc: int32x4_t, w: int8x16_t, x: int8x16_t) -> int32x4_t {
+    let mut acc = acc;
+    // SAFETY: `sdot` (dotprod, which this function requires) reads and writes registers only.
+    unsafe {
+        core::arch::asm!(
+            "sdot {acc:v}.4s, {w:v}.16b, {x:v}.16b",
+            acc = inout(vreg) acc,
+            w = in(vreg) w,
+            x = in(vreg) x,
+            options(pure, nomem, nostack, preserves_flags)
+        );
+    }
+    acc
+}
+
+/// `P` pixels × `NV`·8 channels of `Σ w·x` over the i8 strip, by `sdot` on groups of 4 input
+/// channels. All zeros if the buffers are shorter than the geometry needs (never).
+#[target_feature(enable = "neon,dotprod")]
+fn dot_sdot<const P: usize, const NV: usize>(
+    strip: &[i8],
+    packed: &[i8],
+    k: usize,
+    strip_w: usize,
+    groups: usize,
+) -> [[[i32; 8]; NV]; P] {
+    let kk = k * k;
+    let cin4 = 4 * groups;
+    let mut out = [[[0i32; 8]; NV]; P];
+    if !(P + k - 1 <= strip_w
+        && strip.len() >= k * strip_w * cin4
+        && packed.len() >= NV * kk * groups * 32)
+    {
+        return out;
+    }
+    let mut acc = [[[vdupq_n_s32(0); 2]; NV]; P];
+    let sp = strip.as_ptr();
+    let wp = packed.as_ptr();
+    for ky in 0..k {
+        for kx in 0..k {
+            let t = ky * k + kx;
+            for gi in 0..groups {
+                let wv: [[int8x16_t; 2]; NV] = core::array::from_fn(|v| {
+                    let off = ((v * kk + t) * groups + gi) * 32;
+                    // SAFETY: off + 32 ≤ NV·kk·groups·32 ≤ packed.len() (checked above).
+                    unsafe { [vld1q_s8(wp.add(off)), vld1q_s8(wp.add(off + 16))] }
+                });
+                for (p, a) in acc.iter_mut().enumerate() {
+                    let off = (ky * strip_w + p + kx) * cin4 + 4 * gi;
+                    // SAFETY: off + 4 ≤ k·strip_w·cin4 ≤ strip.len() since p + kx < strip_w,
+                    // ky < k and 4·gi + 4 ≤ cin4 (checked above); read_unaligned needs no
+                    // alignment.
+                    let word = unsafe { sp.add(off).cast::<i32>().read_unaligned() };
+                    let xb = vreinterpretq_s8_s32(vdupq_n_s32(word));
+                    for v in 0..NV {
+                        a[v][0] = sdot(a[v][0], wv[v][0], xb);
+                        a[v][1] = sdot(a[v][1], wv[v][1], xb);
+                    }
+                }
+            }
+        }
+    }
+    for (o, a) in out.iter_mut().zip(&acc) {
+        for (o, a) in o.iter_mut().zip(a) {
+            let (lo, hi) = o.split_at_mut(4);
+            // SAFETY: `lo` and `hi` are 4 writable i32 each; each store writes 4.
+            unsafe {
+                vst1q_s32(lo.as_mut_ptr(), a[0]);
+                vst1q_s32(hi.as_mut_ptr(), a[1]);
+            }
+        }
+    }
+    out
+}
