@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Runs every test of the project: the Rust workspace, the training data code (numpy only, no
-# torch), the no_std cross-build and the emulated firmware run. It modifies no tracked file.
+# torch), the no_std cross-build, the emulated firmware run and the AArch64 kernel tests under
+# qemu user mode. It modifies no tracked file.
 #
 #   tools/scripts/test-all.sh
 #
@@ -41,8 +42,9 @@ fi
 step "cargo test --workspace"
 cargo test --workspace --release
 
-# The AVX-512 VNNI conv kernel exists only in builds enabling those features: test it against
-# the portable kernels with this machine's features (portable-only on CPUs without them).
+# The vector kernels are chosen at run time in every build (the workspace tests above already
+# compare each one this CPU runs with the portable kernels); this also tests them compiled with
+# this machine's features, as the benchmark's native build runs them.
 step "engine kernel tests, -C target-cpu=native"
 RUSTFLAGS="-C target-cpu=native" CARGO_TARGET_DIR=target/native \
     cargo test --release -p autoscaler --lib --test engine_kernels --test engine_tiling
@@ -88,3 +90,8 @@ target/release/convert-weights --weights tests/data/random/random-graph-c8.safet
     --config tests/data/random/random-graph-c8.json --calibration tests/data/calibration \
     --output "$graph_blob" >/dev/null
 AUTOSCALER_CROSS=debian AUTOSCALER_FW_MODEL=$graph_blob tests/firmware/run.sh
+
+# The AArch64 kernels (NEON, sdot) against the portable ones, under qemu user mode; installs
+# the rustup target, the cross linker and qemu-user when missing (tools/scripts/aarch64-test.sh).
+step "aarch64 kernel tests under qemu-aarch64 (NEON + sdot, then NEON only)"
+tools/scripts/aarch64-test.sh
