@@ -10,10 +10,18 @@
 //! `[out][ky][kx][in]`) — of `w · (x − z_in)` with both factors in i16 range and an i32
 //! accumulator: the shape LLVM turns into `pmaddwd` on x86 and SMLAD pairs on Cortex-M.
 //!
-//! On x86-64 CPUs with `avx512f`, `avx512bw` and `avx512vnni` (a recent Xeon, found at run time
-//! by [`ConvKernel::detect`]) there is also `ConvKernel::Vnni512` (`conv/vnni.rs`, the only
-//! `unsafe` in the crate): `vpdpbusd` on u8-offset activations with an exact per-channel
-//! correction, register-blocked, same integers (BENCHMARKS.md has the speed-up).
+//! Vector kernels, each in its own module with a token type that only its run-time detection
+//! makes (the only `unsafe` in the crate; [`ConvKernel::detect`] picks the fastest):
+//! - x86-64 `avx512f`, `avx512bw`, `avx512vnni` (a recent Xeon): `ConvKernel::Vnni512`
+//!   (`conv/vnni.rs`), `vpdpbusd` on u8-offset activations with an exact per-channel
+//!   correction, register-blocked;
+//! - x86-64 AVX2 (most x86-64 CPUs since 2013–2015): `ConvKernel::Avx2` (`conv/avx2.rs`),
+//!   `vpmaddwd` on i16, 3×3 layers by an exact integer Winograd F(2, 3) along x;
+//! - AArch64: `ConvKernel::Neon` (`smlal` on i16) and, with the dotprod extension,
+//!   `ConvKernel::Sdot` (`conv/neon.rs`).
+//!
+//! All give the same integers (tests compare every kernel the CPU runs; BENCHMARKS.md has the
+//! speeds).
 
 use crate::error::Error;
 use crate::format::{Layer, LayerKind};

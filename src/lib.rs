@@ -1,5 +1,6 @@
 //! AutoScaler int8 engine for microcontrollers: `#![no_std]`, no heap, no `unsafe` (except the
-//! optional x86-64 AVX-512 VNNI conv kernel in `src/conv/vnni.rs`, see the anti-goals below).
+//! vector conv kernels chosen at run time, `src/conv/{vnni,avx2,neon}.rs`, see the anti-goals
+//! below).
 //!
 //! AutoScaler (Wang et al., CVPR 2017) computes a dense descriptor map — C int8 values per pixel
 //! whose inner products are highest between corresponding pixels of two images — from a feature
@@ -21,10 +22,12 @@
 //! # Anti-goals
 //! - No float inference (the f32 reference lives in `autoscaler-tools`), no training, no
 //!   matching (inner products over descriptors are the caller's, NUMERICS.md §10).
-//! - No threads, no allocation, no global state; no `unsafe` outside `src/conv/vnni.rs` (vector
-//!   loads/stores of the AVX-512 VNNI kernel, run only where cpuid reports `avx512f`,
-//!   `avx512bw` and `avx512vnni` ([`conv::ConvKernel::detect`]); each use states its
-//!   invariant and the kernel is tested bit-identical to the portable one).
+//! - No threads, no allocation, no global state; no `unsafe` outside the vector kernels
+//!   `src/conv/vnni.rs` (AVX-512 VNNI), `src/conv/avx2.rs` (AVX2) and `src/conv/neon.rs`
+//!   (AArch64 NEON and `sdot`): feature detection, calls of `#[target_feature]` functions made
+//!   reachable only by a detected token ([`conv::ConvKernel::detect`]), and vector
+//!   loads/stores; each use states its invariant and every kernel is tested bit-identical to
+//!   the portable one.
 //! - No image decoding or colour conversion beyond [`numerics::luma`]: a gray model takes a
 //!   [`PixelFormat::Gray8`] view, an RGB model an [`PixelFormat::Rgb8`] view.
 //!

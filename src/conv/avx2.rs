@@ -49,9 +49,13 @@ const COUT_MAX: usize = 256;
 const BLOCK: usize = 6;
 /// Input strip budget in i16: `k` rows × `(BLOCK + k − 1)` pixels × `⌈C_in/2⌉·2`.
 const STRIP_MAX: usize = 3 * (BLOCK + 2) * 64;
-/// Winograd-transformed strip: 3 rows × `BLOCK/2` pixel pairs × 4 transformed columns, each
-/// of [`TROW`] i16 (`C_in` ≤ 64 used), so that every load offset is a constant.
-const TSTRIP_MAX: usize = 3 * (BLOCK / 2) * 4 * TROW;
+/// The strip of a 3×3 pair of output rows: 4 input rows.
+const STRIP2_MAX: usize = 4 * (BLOCK + 2) * 64;
+/// Inputs transformed along x: 4 rows × `BLOCK/2` pixel pairs × 4 × [`TROW`].
+const TX_MAX: usize = 4 * (BLOCK / 2) * 4 * TROW;
+/// Winograd-transformed tiles: `BLOCK/2` pixel pairs × 4 × 4 transformed inputs, each of
+/// [`TROW`] i16 (`C_in` ≤ 64 used), so that every load offset is a constant.
+const TSTRIP_MAX: usize = (BLOCK / 2) * 16 * TROW;
 /// One transformed column's stride in the Winograd strip, in i16.
 const TROW: usize = 64;
 
@@ -189,10 +193,14 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
             residual,
         }),
     };
+    // 3×3 layers: two output rows at a time (4 input rows); a last single row computes a
+    // phantom second row that is not stored (its extra input row is taken as 0).
+    let (rows_out, rows_in) = if k == 3 { (2, 4) } else { (1, 1) };
     let strip_w = BLOCK + k - 1;
-    let mut strip = [0i16; STRIP_MAX];
+    let mut strip = [0i16; STRIP2_MAX];
+    let mut tx = [0i16; TX_MAX];
     let mut tstrip = [0i16; TSTRIP_MAX];
-    if k == 3 && cin2 > TROW {
+    if (k == 3 && cin2 > TROW) || rows_in * strip_w * cin2 > STRIP2_MAX {
         return false;
     }
     let geometry = Geometry {
@@ -201,19 +209,22 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
         cin2,
         pairs,
     };
-    for y in region.y.start..region.y.end {
+    let mut y = region.y.start;
+    while y < region.y.end {
+        let pair_rows = k == 3 && y + 1 < region.y.end;
         let mut x = region.x.start;
         while x < region.x.end {
             let n = BLOCK.min(region.x.end - x);
-            // Rows y−half..y+half, columns x−half..x+n+half, as x − z_in; padding and the
-            // columns past the block's n pixels hold 0.
+            // Input rows y−half.. (rows_in of them), columns x−half..x+n+half, as x − z_in;
+            // padding, the columns past the block's n pixels and a phantom row's extra input
+            // row hold 0.
             let used = n + k - 1;
             let q0 = half.saturating_sub(x);
             let q1 = used.min(map_w + half - x);
-            for r in 0..k {
+            for r in 0..rows_in {
                 let iy = (y + r).wrapping_sub(half);
                 let row = &mut strip[r * strip_w * cin2..(r + 1) * strip_w * cin2];
-                if iy >= map_h {
+                if iy >= map_h || (r == 3 && !pair_rows) {
                     row.fill(0);
                     continue;
                 }
@@ -241,51 +252,55 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
                     }
                 }
             }
-            let strip = &strip[..k * strip_w * cin2];
             let at = |j: usize| out_frame.index(x + j, y);
             if k == 3 {
-                // Winograd F(2, 3) along x: per pixel pair q and kernel row, the 4 transformed
-                // inputs (d₀ − d₂, d₁ + d₂, d₂ − d₁, d₁ − d₃) of strip columns 2q..2q + 3.
                 let q_n = n.div_ceil(2);
-                for ky in 0..3 {
+                // Winograd F(2×2, 3×3), Bᵀ d B of each 4×4 input tile (pixel pair q): along x
+                // per input row, (d₀ − d₂, d₁ + d₂, d₂ − d₁, d₁ − d₃) of columns 2q..2q + 3 ...
+                for r in 0..4 {
                     for q in 0..q_n {
                         let col = |i: usize| {
-                            let a = (ky * strip_w + 2 * q + i) * cin2;
+                            let a = (r * strip_w + 2 * q + i) * cin2;
                             &strip[a..a + cin2]
                         };
-                        let (d0, d1, d2, d3) = (col(0), col(1), col(2), col(3));
-                        let at = (ky * q_n + q) * 4 * TROW;
-                        let t = &mut tstrip[at..at + 4 * TROW];
-                        let (t0, t) = t.split_at_mut(TROW);
-                        let (t1, t) = t.split_at_mut(TROW);
-                        let (t2, t3) = t.split_at_mut(TROW);
-                        let (t0, t1, t2, t3) = (
-                            &mut t0[..cin2],
-                            &mut t1[..cin2],
-                            &mut t2[..cin2],
-                            &mut t3[..cin2],
-                        );
-                        let (d0, d1, d2, d3) = (&d0[..cin2], &d1[..cin2], &d2[..cin2], &d3[..cin2]);
-                        for c in 0..cin2 {
-                            t0[c] = d0[c] - d2[c];
-                            t1[c] = d1[c] + d2[c];
-                            t2[c] = d2[c] - d1[c];
-                            t3[c] = d1[c] - d3[c];
-                        }
+                        let at = (r * q_n + q) * 4 * TROW;
+                        let t = &mut tx[at..at + 4 * TROW];
+                        transform4(t, [col(0), col(1), col(2), col(3)], cin2);
                     }
                 }
-                let tstrip = &tstrip[..3 * q_n * 4 * TROW];
+                // ... then along y, the same combination of the 4 rows, into
+                // tstrip[q][i][j][c].
+                for q in 0..q_n {
+                    for j in 0..4 {
+                        let row = |r: usize| {
+                            let a = ((r * q_n + q) * 4 + j) * TROW;
+                            &tx[a..a + cin2]
+                        };
+                        // Rows i = 0..4 of the destination are 4·TROW apart.
+                        let a = (q * 16 + j) * TROW;
+                        let u = &mut tstrip[a..a + 16 * TROW - 3 * TROW];
+                        let (u0, u) = u.split_at_mut(4 * TROW);
+                        let (u1, u) = u.split_at_mut(4 * TROW);
+                        let (u2, u3) = u.split_at_mut(4 * TROW);
+                        transform4_rows([u0, u1, u2, u3], [row(0), row(1), row(2), row(3)], cin2);
+                    }
+                }
+                let tstrip = &tstrip[..q_n * 16 * TROW];
+                let at1 = |j: usize| out_frame.index(x + j, y + 1);
+                let rows = if pair_rows { 2 } else { 1 };
                 for cb in 0..n8 / 8 {
                     let wb = &packed[cb * WINOGRAD_TAPS * pairs * 16..];
+                    let out = (&requant, cb * 8, n, rows);
                     match q_n {
-                        3 => winograd::<3, 6>(tstrip, wb, pairs, &requant, cb * 8, n, output, at),
-                        2 => winograd::<2, 4>(tstrip, wb, pairs, &requant, cb * 8, n, output, at),
-                        _ => winograd::<1, 2>(tstrip, wb, pairs, &requant, cb * 8, n, output, at),
+                        3 => winograd::<3, 6>(tstrip, wb, pairs, out, output, at, at1),
+                        2 => winograd::<2, 4>(tstrip, wb, pairs, out, output, at, at1),
+                        _ => winograd::<1, 2>(tstrip, wb, pairs, out, output, at, at1),
                     }
                 }
                 x += n;
                 continue;
             }
+            let strip = &strip[..strip_w * cin2];
             let mut cb = 0;
             while cb * 8 < cout {
                 let wb = &packed[cb * kk * pairs * 16..];
@@ -307,8 +322,50 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
             }
             x += n;
         }
+        y += if pair_rows { rows_out } else { 1 };
     }
     true
+}
+
+/// `(d₀ − d₂, d₁ + d₂, d₂ − d₁, d₁ − d₃)` of four columns of `cin2` channels into the four
+/// [`TROW`]-strided rows of `t` (Winograd F(2, 3)'s Bᵀ d).
+#[inline(always)]
+fn transform4(t: &mut [i16], d: [&[i16]; 4], cin2: usize) {
+    let (t0, t) = t.split_at_mut(TROW);
+    let (t1, t) = t.split_at_mut(TROW);
+    let (t2, t3) = t.split_at_mut(TROW);
+    let (t0, t1, t2, t3) = (
+        &mut t0[..cin2],
+        &mut t1[..cin2],
+        &mut t2[..cin2],
+        &mut t3[..cin2],
+    );
+    let (d0, d1, d2, d3) = (&d[0][..cin2], &d[1][..cin2], &d[2][..cin2], &d[3][..cin2]);
+    for c in 0..cin2 {
+        t0[c] = d0[c] - d2[c];
+        t1[c] = d1[c] + d2[c];
+        t2[c] = d2[c] - d1[c];
+        t3[c] = d1[c] - d3[c];
+    }
+}
+
+/// [`transform4`] into four separate rows.
+#[inline(always)]
+fn transform4_rows(u: [&mut [i16]; 4], d: [&[i16]; 4], cin2: usize) {
+    let [u0, u1, u2, u3] = u;
+    let (u0, u1, u2, u3) = (
+        &mut u0[..cin2],
+        &mut u1[..cin2],
+        &mut u2[..cin2],
+        &mut u3[..cin2],
+    );
+    let (d0, d1, d2, d3) = (&d[0][..cin2], &d[1][..cin2], &d[2][..cin2], &d[3][..cin2]);
+    for c in 0..cin2 {
+        u0[c] = d0[c] - d2[c];
+        u1[c] = d1[c] + d2[c];
+        u2[c] = d2[c] - d1[c];
+        u3[c] = d1[c] - d3[c];
+    }
 }
 
 /// Strip and packed-weight geometry of one call.
@@ -416,66 +473,83 @@ fn block<const P: usize, const NV: usize>(
     unsafe { store::<P, NV>(&acc, rq, c0, n, output, at) };
 }
 
-/// A 3×3 conv of `2Q = P` pixels (`Q` pairs) × 8 output channels starting at channel `c0` by
-/// Winograd F(2, 3) along x: per pair, kernel row and input channel, 4 products
-/// `t_j · G_j` (transformed inputs `tstrip`, transformed weights `packed`, see
-/// [`pack::prepare`]) instead of 6, summed into 4 accumulators `m_j`; then
-/// `2y₀ = m₀ + m₁ + m₂` and `2y₁ = m₁ − m₂ − m₃`, halved exactly (both are even).
+/// A 3×3 conv of `2Q = P` pixels (`Q` pairs) × 2 rows × 8 output channels starting at channel
+/// `c0` by Winograd F(2×2, 3×3): per 4×4 input tile and input channel, the 16 products
+/// `U_ij · W_ij` (transformed inputs `tstrip[q][i][j]`, transformed weights `packed`, see
+/// [`pack::prepare`]) instead of 36, summed per position into `m_ij` (4 positions at a time,
+/// so that 12 accumulators stay in registers); then `4Y = Aᵀ m A` (`Aᵀ = [1 1 1 0; 0 1 −1 −1]`),
+/// divided exactly by 4. `rows` (1 or 2) output rows are stored: row `y` at `at`, `y + 1` at
+/// `at1`.
 ///
-/// No i32 overflow: `|t| ≤ 510`, `|G| ≤ 384`, so with C_in ≤ 64 each `|m_j| ≤ 3·64·195 840`
-/// and `|2y| < 2²⁷`; `vpmaddwd` saturates only for −32768·−32768 pairs.
+/// No i32 overflow: `|U| ≤ 4·255`, `|W| ≤ 9·128`, so with C_in ≤ 64 each
+/// `|m_ij| ≤ 64·1020·1152 < 2²⁷` and `|4Y| ≤ 9·that < 2³¹`; `vpmaddwd` saturates only for
+/// −32768·−32768 pairs.
 #[target_feature(enable = "avx2")]
 #[allow(clippy::too_many_arguments)]
 fn winograd<const Q: usize, const P: usize>(
     tstrip: &[i16],
     packed: &[i16],
     pairs: usize,
-    rq: &Requant<'_>,
-    c0: usize,
-    n: usize,
+    (rq, c0, n, rows): (&Requant<'_>, usize, usize, usize),
     output: &mut [i8],
     at: impl Fn(usize) -> usize,
+    at1: impl Fn(usize) -> usize,
 ) {
     // Bounds for the unchecked loads below, checked once (`conv_avx2` sizes both so that this
     // always holds; were it ever violated, the block is left unwritten).
     if !(P == 2 * Q
         && 2 * pairs <= TROW
-        && tstrip.len() >= 3 * Q * 4 * TROW
+        && tstrip.len() >= Q * 16 * TROW
         && packed.len() >= WINOGRAD_TAPS * pairs * 16)
     {
         return;
     }
-    let mut m = [[_mm256_setzero_si256(); 4]; Q];
-    for ky in 0..3 {
-        // SAFETY (both): in bounds by the check above, ky < 3.
-        let tp = unsafe { tstrip.as_ptr().add(ky * Q * 4 * TROW) };
-        let wp = unsafe { packed.as_ptr().add(ky * pairs * 64) };
+    let mut m = [[[_mm256_setzero_si256(); 4]; 4]; Q];
+    for i in 0..4 {
+        let mut acc = [[_mm256_setzero_si256(); 4]; Q];
+        // SAFETY (both): in bounds by the check above, i < 4.
+        let tp = unsafe { tstrip.as_ptr().add(i * 4 * TROW) };
+        let wp = unsafe { packed.as_ptr().add(i * 64) };
         for gi in 0..pairs {
             let wv: [__m256i; 4] = core::array::from_fn(|j| {
-                // SAFETY: (ky·pairs + gi)·64 + j·16 + 16 ≤ 3·pairs·64 ≤ packed.len().
-                unsafe { _mm256_loadu_si256(wp.add(gi * 64 + j * 16).cast()) }
+                // SAFETY: gi·256 + i·64 + j·16 + 16 ≤ pairs·256 ≤ packed.len().
+                unsafe { _mm256_loadu_si256(wp.add(gi * 256 + j * 16).cast()) }
             });
-            for (q, mq) in m.iter_mut().enumerate() {
+            for (q, aq) in acc.iter_mut().enumerate() {
                 for j in 0..4 {
-                    let off = (q * 4 + j) * TROW + 2 * gi;
-                    // SAFETY: ky·Q·4·TROW + off + 2 ≤ 3·Q·4·TROW ≤ tstrip.len() since q < Q,
-                    // j < 4 and 2·gi + 2 ≤ TROW (checked above).
+                    let off = (q * 16 + j) * TROW + 2 * gi;
+                    // SAFETY: i·4·TROW + off + 2 ≤ Q·16·TROW ≤ tstrip.len() since q < Q,
+                    // i, j < 4 and 2·gi + 2 ≤ TROW (checked above).
                     let word = unsafe { tp.add(off).cast::<i32>().read_unaligned() };
                     let b = _mm256_set1_epi32(word);
-                    mq[j] = _mm256_add_epi32(mq[j], _mm256_madd_epi16(b, wv[j]));
+                    aq[j] = _mm256_add_epi32(aq[j], _mm256_madd_epi16(b, wv[j]));
                 }
             }
         }
+        for (mq, aq) in m.iter_mut().zip(&acc) {
+            mq[i] = *aq;
+        }
     }
-    let mut acc = [[_mm256_setzero_si256(); 1]; P];
+    let mut y0 = [[_mm256_setzero_si256(); 1]; P];
+    let mut y1 = [[_mm256_setzero_si256(); 1]; P];
+    let add = |a, b| _mm256_add_epi32(a, b);
+    let sub = |a, b| _mm256_sub_epi32(a, b);
     for (q, mq) in m.iter().enumerate() {
-        let y0 = _mm256_add_epi32(_mm256_add_epi32(mq[0], mq[1]), mq[2]);
-        let y1 = _mm256_sub_epi32(_mm256_sub_epi32(mq[1], mq[2]), mq[3]);
-        acc[2 * q][0] = _mm256_srai_epi32::<1>(y0);
-        acc[2 * q + 1][0] = _mm256_srai_epi32::<1>(y1);
+        // Along x: a_i (left output column), b_i (right).
+        let a: [__m256i; 4] = core::array::from_fn(|i| add(add(mq[i][0], mq[i][1]), mq[i][2]));
+        let b: [__m256i; 4] = core::array::from_fn(|i| sub(sub(mq[i][1], mq[i][2]), mq[i][3]));
+        // Along y, then the exact division by 4.
+        y0[2 * q][0] = _mm256_srai_epi32::<2>(add(add(a[0], a[1]), a[2]));
+        y0[2 * q + 1][0] = _mm256_srai_epi32::<2>(add(add(b[0], b[1]), b[2]));
+        y1[2 * q][0] = _mm256_srai_epi32::<2>(sub(sub(a[1], a[2]), a[3]));
+        y1[2 * q + 1][0] = _mm256_srai_epi32::<2>(sub(sub(b[1], b[2]), b[3]));
     }
     // SAFETY: this function is compiled for AVX2, so the CPU has it.
-    unsafe { store::<P, 1>(&acc, rq, c0, n, output, at) };
+    unsafe { store::<P, 1>(&y0, rq, c0, n, output, at) };
+    if rows == 2 {
+        // SAFETY: as above.
+        unsafe { store::<P, 1>(&y1, rq, c0, n, output, at1) };
+    }
 }
 
 /// Requantizes `P` pixels × `NV`·8 channels of accumulators (channels `c0..`) and stores the

@@ -8,8 +8,11 @@
 # - ONNX Runtime f32 and int8 (QDQ) on the PyTorch model exported to ONNX (tools/bench/ort_bench.py,
 #   which first checks ORT's output against PyTorch), intra_op_num_threads = 1;
 # - the int8 engine (untiled, default 32×32 tiles, and two pictures on two threads) built twice:
-#   portable (the default x86-64 target: SSE2, ConvKernel::Block8) and with
-#   RUSTFLAGS="-C target-cpu=native" (ConvKernel::Vnni512 where the CPU has AVX-512 VNNI);
+#   the default x86-64 target with the portable kernel forced (`--kernel block8`: SSE2,
+#   ConvKernel::Block8) and with RUSTFLAGS="-C target-cpu=native" (the kernel the engine detects:
+#   ConvKernel::Vnni512 where the CPU has AVX-512 VNNI);
+# - the default build with the AVX2 kernel forced (`--kernel avx2`, one thread, untiled and
+#   tiles), where the CPU has AVX2: what a laptop without AVX-512 runs;
 # - the f32 reference with RAYON_NUM_THREADS=1.
 # Model: the shipped model-weights/autoscaler-x4-c32 if its float weights exist, else a
 # random-init x4-c32 (tools/train/export.py --random: same architecture, same MACs) converted
@@ -63,9 +66,14 @@ echo "== int8 engine (native) and f32 reference" >&2
 RAYON_NUM_THREADS=1 target/native/release/examples/bench_table --blob "$blob" \
     --weights "$weights" --config "$config" --runs "$runs" --label "target-cpu=native" \
     "${images[@]}" | tee -a "$raw" >&2
+if grep -qw avx2 /proc/cpuinfo; then
+    echo "== int8 engine (default build, AVX2 kernel forced)" >&2
+    target/release/examples/bench_table --blob "$blob" --runs "$runs" --kernel avx2 --one-thread \
+        --label "default x86-64, avx2 forced" "${images[@]}" | tee -a "$raw" >&2
+fi
 echo "== int8 engine (portable)" >&2
-target/release/examples/bench_table --blob "$blob" --runs "$(( runs < 3 ? runs : 3 ))" --label "portable x86-64" \
-    "${images[@]}" | tee -a "$raw" >&2
+target/release/examples/bench_table --blob "$blob" --runs "$(( runs < 3 ? runs : 3 ))" --kernel block8 \
+    --label "portable x86-64 (block8 forced)" "${images[@]}" | tee -a "$raw" >&2
 
 echo "Model: $model. CPU: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //'), $(nproc) cores; load average at the end: $(cut -d' ' -f1-3 /proc/loadavg). $runs runs per row."
 "$py" tools/bench/table.py < "$raw"

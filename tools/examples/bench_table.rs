@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! bench_table --blob M.asq [--weights M.safetensors --config M.json] [--runs N]
-//!             [--label BUILD] [--kernel NAME] [--one-thread] IMAGE.png...
+//!             [--label BUILD] [--kernel NAME] [--one-thread] [--prepared] IMAGE.png...
 //! ```
 //! For every image: the int8 engine untiled and with the default 32×32 tiles (one thread), the
 //! f32 reference (threads as rayon's pool has them: `RAYON_NUM_THREADS=1` for one), and two
@@ -11,7 +11,10 @@
 //! without `--weights`/`--config` the f32 reference is skipped. `BUILD` labels the rows.
 //! `--kernel` forces a conv kernel (`block8`, `pairs`, `vnni512`, `avx2`, … as
 //! `ConvKernel::by_name` takes them; `AUTOSCALER_KERNEL` does the same), else the engine detects
-//! one; the rows name the kernel. `--one-thread` skips the two-picture row.
+//! one; the rows name the kernel. `--one-thread` skips the two-picture row. `--prepared`
+//! prepares the model for the kernel once (`autoscaler::Prepared`, as the CLI does) and times
+//! `extract_prepared`; without it each run calls `extract_into` on the unprepared model (the
+//! vector kernels then pack each layer's weights per call and tile).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -66,6 +69,7 @@ struct Args {
     label: String,
     kernel: Option<String>,
     one_thread: bool,
+    prepared: bool,
     images: Vec<PathBuf>,
 }
 
@@ -73,7 +77,7 @@ fn parse_args() -> Result<Args, String> {
     let mut it = std::env::args().skip(1);
     let (mut blob, mut weights, mut config, mut runs, mut images) = (None, None, None, 5, vec![]);
     let mut label = String::from("default");
-    let (mut kernel, mut one_thread) = (None, false);
+    let (mut kernel, mut one_thread, mut prepared) = (None, false, false);
     while let Some(a) = it.next() {
         let mut value = || it.next().ok_or(format!("{a} needs a value"));
         match a.as_str() {
@@ -84,6 +88,7 @@ fn parse_args() -> Result<Args, String> {
             "--label" => label = value()?,
             "--kernel" => kernel = Some(value()?),
             "--one-thread" => one_thread = true,
+            "--prepared" => prepared = true,
             _ if a.starts_with("--") => return Err(format!("unknown flag {a}")),
             _ => images.push(PathBuf::from(a)),
         }
@@ -96,6 +101,7 @@ fn parse_args() -> Result<Args, String> {
         label,
         kernel,
         one_thread,
+        prepared,
         images,
     })
 }
@@ -121,7 +127,11 @@ fn run() -> Result<(), String> {
     let label = &args.label;
     let untiled = ExtractConfig::untiled().with_kernel(Some(kernel));
     let tiled = ExtractConfig::default().with_kernel(Some(kernel));
+    let mut memory = vec![0i64; autoscaler::prepared_len(&model, kernel)];
+    let prepared =
+        autoscaler::Prepared::new(&model, kernel, &mut memory).map_err(|e| e.to_string())?;
     let kernel = kernel.name();
+    let prepared = args.prepared.then_some(&prepared);
     for path in &args.images {
         let image = load_image(Path::new(path)).map_err(|e| e.to_string())?;
         let (w, h) = (image.width(), image.height());
@@ -137,8 +147,26 @@ fn run() -> Result<(), String> {
             let mut desc = vec![0i8; w * h * model.descriptor_channels()];
             let mut fail = None;
             let (m, t, c) = timed(args.runs, || {
-                if let Err(e) = extract_into(&model, &view, cfg, &mut scratch, &mut desc, None) {
-                    fail = Some(e.to_string());
+                let result = match prepared {
+                    Some(p) => {
+                        let dc = model.descriptor_channels();
+                        let mut sink = |tile: &autoscaler::DescriptorTile<'_>| {
+                            let row = tile.width * dc;
+                            for r in 0..tile.height {
+                                let at = ((tile.y + r) * w + tile.x) * dc;
+                                desc[at..at + row]
+                                    .copy_from_slice(&tile.descriptors[r * row..(r + 1) * row]);
+                            }
+                            Ok::<(), std::convert::Infallible>(())
+                        };
+                        autoscaler::extract_prepared(p, &view, cfg, &mut scratch, &mut sink)
+                            .map_err(|e| e.to_string())
+                    }
+                    None => extract_into(&model, &view, cfg, &mut scratch, &mut desc, None)
+                        .map_err(|e| e.to_string()),
+                };
+                if let Err(e) = result {
+                    fail = Some(e);
                 }
             });
             fail.map_or(Ok((m, t, c, plan.macs().tiled)), Err)
@@ -151,9 +179,10 @@ fn run() -> Result<(), String> {
                 "null".into()
             };
             println!(
-                "{{\"runtime\":\"{name}\",\"build\":\"{label}\",\"kernel\":\"{kernel}\",\"width\":{w},\"height\":{h},\"threads\":{threads},\
+                "{{\"runtime\":\"{name}\",\"build\":\"{label}\",\"kernel\":\"{kernel}\",\"prepared\":{},\"width\":{w},\"height\":{h},\"threads\":{threads},\
                  \"median_s\":{m},\"cpu_median_s\":{cpu},\"times_s\":{t:?},\
-                 \"macs_executed\":{macs},\"macs_model\":{untiled_macs}}}"
+                 \"macs_executed\":{macs},\"macs_model\":{untiled_macs}}}",
+                prepared.is_some() && name.starts_with("engine") && threads == 1
             );
         };
         let (m, t, c, macs) = engine(&untiled)?;

@@ -65,8 +65,8 @@ impl Shape {
     }
 }
 
-/// Packed taps of a 3×3 layer: 4 transformed taps per kernel row.
-pub(super) const WINOGRAD_TAPS: usize = 3 * 4;
+/// Packed taps of a 3×3 layer: the 4 × 4 Winograd F(2×2, 3×3) transformed taps.
+pub(super) const WINOGRAD_TAPS: usize = 16;
 
 /// Rows of `cout8` words of per-channel constants ahead of the flag word and the packed
 /// weights: fast round (`2ⁿ⁻¹ ⊕ 2⁶³`), shift `n` and sign correction `2⁶³⁻ⁿ` (i64, in
@@ -113,11 +113,10 @@ pub(super) fn shift_constants(n: u8) -> (i64, i64, i64) {
 }
 
 /// Writes the layer's form for this kernel into `words` (exactly [`prepared_words`] long):
-/// weights widened to i16 in `[co/8][tap][ci/2][co%8][ci%2]`, zero where co ≥ C_out or
-/// ci ≥ C_in, and the per-channel constants. A 3×3 layer's taps are the Winograd F(2, 3)
-/// transform of each kernel row `(g₀, g₁, g₂)`: `(2g₀, g₀ + g₁ + g₂, g₀ − g₁ + g₂, 2g₂)`, so
-/// tap `ky·4 + j` (all integers: the usual ½ is left out and taken back by the kernel's
-/// final exact halving). The flag word says whether bounds computed from
+/// weights widened to i16 in `[co/8][ci/2][tap][co%8][ci%2]`, zero where co ≥ C_out or
+/// ci ≥ C_in, and the per-channel constants. A 3×3 layer's 16 taps are the Winograd
+/// F(2×2, 3×3) transform `G g Gᵀ` of each 3×3 filter, with `G`'s halves left out (all
+/// integers, `|·| ≤ 9·128`; the kernel's final exact division by 4 takes them back). The flag word says whether bounds computed from
 /// the weights, biases and multipliers prove that no step of NUMERICS.md §8 can saturate (the
 /// vectorised requantization is then exact); otherwise every output goes through the scalar
 /// [`crate::numerics`] functions. Returns `false`, writing nothing meaningful, for a layer
@@ -157,29 +156,29 @@ pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
     for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
         let (cb, lane) = (o / 8, o % 8);
         let mut sum_abs = 0i64;
-        let taps_out = g.taps();
-        // [co/8][ky][ci/2][j][co%8][ci%2] for 3×3 (t = 4·ky + j), [co/8][ci/2][co%8][ci%2]
-        // for 1×1: per kernel row and input pair, the 4 transformed taps are adjacent.
-        let mut put = |t: usize, ci: usize, v: i16| {
-            let per_row = taps_out.min(4);
-            let (ky, j) = (t / per_row, t % per_row);
-            let at = (((cb * (taps_out / per_row) + ky) * pairs + ci / 2) * per_row + j) * 16;
-            packed[at + lane * 2 + ci % 2] = v;
-        };
         sum_abs += w
             .iter()
             .map(|&b| i64::from((b as i8).unsigned_abs()))
             .sum::<i64>();
+        // [co/8][ci/2][tap][co%8][ci%2]: per input pair, the taps of 8 channels are adjacent.
+        let taps_out = g.taps();
+        let mut put = |t: usize, ci: usize, v: i16| {
+            packed[((cb * pairs + ci / 2) * taps_out + t) * 16 + lane * 2 + ci % 2] = v;
+        };
         if g.k == 3 {
+            // G g Gᵀ with G = [2 0 0; 1 1 1; 1 −1 1; 0 0 2] (Winograd's G times 2): the kernel
+            // divides the result by 4.
             let tap =
                 |ky: usize, kx: usize, ci: usize| i16::from(w[(ky * 3 + kx) * g.cin + ci] as i8);
-            for ky in 0..3 {
-                for ci in 0..g.cin {
-                    let (g0, g1, g2) = (tap(ky, 0, ci), tap(ky, 1, ci), tap(ky, 2, ci));
-                    put(ky * 4, ci, 2 * g0);
-                    put(ky * 4 + 1, ci, g0 + g1 + g2);
-                    put(ky * 4 + 2, ci, g0 - g1 + g2);
-                    put(ky * 4 + 3, ci, 2 * g2);
+            let gt = |v: [i16; 3]| [2 * v[0], v[0] + v[1] + v[2], v[0] - v[1] + v[2], 2 * v[2]];
+            for ci in 0..g.cin {
+                let h: [[i16; 4]; 3] =
+                    core::array::from_fn(|ky| gt([tap(ky, 0, ci), tap(ky, 1, ci), tap(ky, 2, ci)]));
+                for j in 0..4 {
+                    let col = gt([h[0][j], h[1][j], h[2][j]]);
+                    for (i, &v) in col.iter().enumerate() {
+                        put(i * 4 + j, ci, v);
+                    }
                 }
             }
         } else {
