@@ -49,10 +49,9 @@ const COUT_MAX: usize = 256;
 const BLOCK: usize = 6;
 /// Input strip budget in i16: `k` rows × `(BLOCK + k − 1)` pixels × `⌈C_in/2⌉·2`.
 const STRIP_MAX: usize = 3 * (BLOCK + 2) * 64;
-/// The strip of a 3×3 pair of output rows: 4 input rows.
-const STRIP2_MAX: usize = 4 * (BLOCK + 2) * 64;
-/// Inputs transformed along x: 4 rows × `BLOCK/2` pixel pairs × 4 × [`TROW`].
-const TX_MAX: usize = 4 * (BLOCK / 2) * 4 * TROW;
+/// The strip of a 3×3 pair of output rows: 4 input rows (and room for the 16-lane loads of
+/// [`winograd_input`] past the last channel).
+const STRIP2_MAX: usize = 4 * (BLOCK + 2) * 64 + 16;
 /// Winograd-transformed tiles: `BLOCK/2` pixel pairs × 4 × 4 transformed inputs, each of
 /// [`TROW`] i16 (`C_in` ≤ 64 used), so that every load offset is a constant.
 const TSTRIP_MAX: usize = (BLOCK / 2) * 16 * TROW;
@@ -198,7 +197,6 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     let (rows_out, rows_in) = if k == 3 { (2, 4) } else { (1, 1) };
     let strip_w = BLOCK + k - 1;
     let mut strip = [0i16; STRIP2_MAX];
-    let mut tx = [0i16; TX_MAX];
     let mut tstrip = [0i16; TSTRIP_MAX];
     if (k == 3 && cin2 > TROW) || rows_in * strip_w * cin2 > STRIP2_MAX {
         return false;
@@ -255,36 +253,7 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
             let at = |j: usize| out_frame.index(x + j, y);
             if k == 3 {
                 let q_n = n.div_ceil(2);
-                // Winograd F(2×2, 3×3), Bᵀ d B of each 4×4 input tile (pixel pair q): along x
-                // per input row, (d₀ − d₂, d₁ + d₂, d₂ − d₁, d₁ − d₃) of columns 2q..2q + 3 ...
-                for r in 0..4 {
-                    for q in 0..q_n {
-                        let col = |i: usize| {
-                            let a = (r * strip_w + 2 * q + i) * cin2;
-                            &strip[a..a + cin2]
-                        };
-                        let at = (r * q_n + q) * 4 * TROW;
-                        let t = &mut tx[at..at + 4 * TROW];
-                        transform4(t, [col(0), col(1), col(2), col(3)], cin2);
-                    }
-                }
-                // ... then along y, the same combination of the 4 rows, into
-                // tstrip[q][i][j][c].
-                for q in 0..q_n {
-                    for j in 0..4 {
-                        let row = |r: usize| {
-                            let a = ((r * q_n + q) * 4 + j) * TROW;
-                            &tx[a..a + cin2]
-                        };
-                        // Rows i = 0..4 of the destination are 4·TROW apart.
-                        let a = (q * 16 + j) * TROW;
-                        let u = &mut tstrip[a..a + 16 * TROW - 3 * TROW];
-                        let (u0, u) = u.split_at_mut(4 * TROW);
-                        let (u1, u) = u.split_at_mut(4 * TROW);
-                        let (u2, u3) = u.split_at_mut(4 * TROW);
-                        transform4_rows([u0, u1, u2, u3], [row(0), row(1), row(2), row(3)], cin2);
-                    }
-                }
+                winograd_input(&strip, strip_w, cin2, q_n, &mut tstrip);
                 let tstrip = &tstrip[..q_n * 16 * TROW];
                 let at1 = |j: usize| out_frame.index(x + j, y + 1);
                 let rows = if pair_rows { 2 } else { 1 };
@@ -327,44 +296,53 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     true
 }
 
-/// `(d₀ − d₂, d₁ + d₂, d₂ − d₁, d₁ − d₃)` of four columns of `cin2` channels into the four
-/// [`TROW`]-strided rows of `t` (Winograd F(2, 3)'s Bᵀ d).
-#[inline(always)]
-fn transform4(t: &mut [i16], d: [&[i16]; 4], cin2: usize) {
-    let (t0, t) = t.split_at_mut(TROW);
-    let (t1, t) = t.split_at_mut(TROW);
-    let (t2, t3) = t.split_at_mut(TROW);
-    let (t0, t1, t2, t3) = (
-        &mut t0[..cin2],
-        &mut t1[..cin2],
-        &mut t2[..cin2],
-        &mut t3[..cin2],
-    );
-    let (d0, d1, d2, d3) = (&d[0][..cin2], &d[1][..cin2], &d[2][..cin2], &d[3][..cin2]);
-    for c in 0..cin2 {
-        t0[c] = d0[c] - d2[c];
-        t1[c] = d1[c] + d2[c];
-        t2[c] = d2[c] - d1[c];
-        t3[c] = d1[c] - d3[c];
+/// Winograd F(2×2, 3×3)'s input transform `Bᵀ d B` of the 4×4 tile of each pixel pair
+/// `q < q_n` (input rows 0..4, columns 2q..2q + 3 of `strip`, `cin2` channels per pixel) into
+/// `tstrip[q][i][j][c]` ([`TROW`]-strided rows): along x and then along y,
+/// `(d₀ − d₂, d₁ + d₂, d₂ − d₁, d₁ − d₃)`. 16 channels at a time; lanes past `cin2` hold
+/// whatever follows in the strip and are never read.
+#[target_feature(enable = "avx2")]
+fn winograd_input(strip: &[i16], strip_w: usize, cin2: usize, q_n: usize, tstrip: &mut [i16]) {
+    // Bounds of the unchecked loads and stores below, checked once: the last load starts at
+    // pixel 3·strip_w + 2·q_n + 1 and ends at its channel cin2 rounded up to 16; the last store
+    // ends at pair q_n − 1, row 15, lane TROW.
+    let last = (3 * strip_w + 2 * q_n + 1) * cin2 + cin2.div_ceil(16) * 16;
+    if !(cin2 <= TROW && q_n >= 1 && 2 * q_n + 2 <= strip_w && last <= strip.len())
+        || tstrip.len() < q_n * 16 * TROW
+    {
+        return;
     }
-}
-
-/// [`transform4`] into four separate rows.
-#[inline(always)]
-fn transform4_rows(u: [&mut [i16]; 4], d: [&[i16]; 4], cin2: usize) {
-    let [u0, u1, u2, u3] = u;
-    let (u0, u1, u2, u3) = (
-        &mut u0[..cin2],
-        &mut u1[..cin2],
-        &mut u2[..cin2],
-        &mut u3[..cin2],
-    );
-    let (d0, d1, d2, d3) = (&d[0][..cin2], &d[1][..cin2], &d[2][..cin2], &d[3][..cin2]);
-    for c in 0..cin2 {
-        u0[c] = d0[c] - d2[c];
-        u1[c] = d1[c] + d2[c];
-        u2[c] = d2[c] - d1[c];
-        u3[c] = d1[c] - d3[c];
+    let combine = |d: [__m256i; 4]| {
+        [
+            _mm256_sub_epi16(d[0], d[2]),
+            _mm256_add_epi16(d[1], d[2]),
+            _mm256_sub_epi16(d[2], d[1]),
+            _mm256_sub_epi16(d[1], d[3]),
+        ]
+    };
+    let (sp, tp) = (strip.as_ptr(), tstrip.as_mut_ptr());
+    for q in 0..q_n {
+        let mut c = 0;
+        while c < cin2 {
+            let t: [[__m256i; 4]; 4] = core::array::from_fn(|r| {
+                combine(core::array::from_fn(|i| {
+                    let a = (r * strip_w + 2 * q + i) * cin2 + c;
+                    // SAFETY: a + 16 ≤ `last` ≤ strip.len() (r ≤ 3, i ≤ 3, q < q_n,
+                    // c < cin2 in steps of 16; checked above).
+                    unsafe { _mm256_loadu_si256(sp.add(a).cast()) }
+                }))
+            });
+            for j in 0..4 {
+                let u = combine([t[0][j], t[1][j], t[2][j], t[3][j]]);
+                for (i, &u) in u.iter().enumerate() {
+                    let a = ((q * 4 + i) * 4 + j) * TROW + c;
+                    // SAFETY: a + 16 ≤ (q·16 + 15)·TROW + TROW ≤ tstrip.len() since c + 16 ≤
+                    // TROW (c < cin2 ≤ TROW, both multiples of 16 or c + 16 ≤ 64 = TROW).
+                    unsafe { _mm256_storeu_si256(tp.add(a).cast(), u) };
+                }
+            }
+            c += 16;
+        }
     }
 }
 
