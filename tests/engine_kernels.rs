@@ -445,6 +445,37 @@ fn every_kernel_matches_where_requantization_saturates() {
     }
 }
 
+/// Shifts on both sides of 32 without saturation (the vector kernels' fast requantizations
+/// split their 64-bit products there): every kernel gives the reference's bytes.
+#[test]
+fn every_kernel_matches_with_shifts_around_32() {
+    let mut rng = Rng::new(78);
+    for case in 0..12 {
+        let c = [8u16, 16, 32, 5, 33, 64][case % 6];
+        let (w, h) = (1 + rng.below(12) as usize, 1 + rng.below(4) as usize);
+        let mut blob = random_blob(&Spec::single(c, 1), &mut rng);
+        let model = Model::parse(&blob).unwrap();
+        let records: Vec<_> = model.layer_records().to_vec();
+        for (li, r) in records.iter().enumerate() {
+            for o in 0..usize::from(r.out_channels) {
+                let bias = rng.below(1 << 13) as i32 - (1 << 12);
+                let at = r.bias_offset as usize + 4 * o;
+                blob[at..at + 4].copy_from_slice(&bias.to_le_bytes());
+                // Even cases: some shifts below 32; odd cases: all at least 32.
+                let n = if case % 2 == 0 {
+                    29 + rng.below(8)
+                } else {
+                    32 + rng.below(8)
+                } as u8;
+                let n = n + (li % 3) as u8;
+                blob[r.shift_offset as usize + o] = n;
+            }
+        }
+        seal(&mut blob);
+        every_kernel_matches_blob(&mut rng, case, &blob, w, h);
+    }
+}
+
 fn every_kernel_matches_reference(rng: &mut Rng, case: usize, c: u16, w: usize, h: usize) {
     let blob = random_blob(&Spec::single(c, 1), rng);
     every_kernel_matches_blob(rng, case, &blob, w, h);
