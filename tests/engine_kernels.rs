@@ -377,6 +377,31 @@ fn vector_kernels_match_at_channel_and_width_edges() {
     }
 }
 
+/// The vector kernels take every 3×3 layer of up to 64 channels (their budgets) rather than
+/// falling back to the portable kernel: each prepares a form for it.
+#[test]
+fn vector_kernels_take_layers_up_to_64_channels() {
+    let mut rng = Rng::new(62);
+    for c in [32u16, 48, 64] {
+        let blob = random_blob(&Spec::single(c, 1), &mut rng);
+        let model = Model::parse(&blob).unwrap();
+        for kernel in ConvKernel::available() {
+            if matches!(kernel.name(), "vnni512" | "avx2" | "neon" | "sdot") {
+                let index = (0..model.layer_count())
+                    .find(|&i| {
+                        let r = model.layer(i).unwrap().record;
+                        r.in_channels == c && r.out_channels == c
+                    })
+                    .expect("a C → C layer");
+                let mut memory = vec![0i64; prepared_len(&model, kernel)];
+                let prepared = Prepared::new(&model, kernel, &mut memory).unwrap();
+                let form = format!("{:?}", prepared.layer(index));
+                assert_ne!(form, "PreparedLayer(0 words)", "{kernel:?}, C = {c}");
+            }
+        }
+    }
+}
+
 /// A forced kernel is found by name wherever the CPU runs it (what `AUTOSCALER_KERNEL`
 /// does), and the engine's own detection agrees with `std`'s.
 #[test]

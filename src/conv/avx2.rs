@@ -12,11 +12,16 @@
 //! per instruction but saturates for `u = x + 128` with full-range weights; splitting the
 //! activations into 7-bit halves to avoid that costs more instructions than it saves.)
 //!
-//! Register blocking: 6 (or 3) adjacent output pixels × 16 (or 8) output channels of i32
-//! accumulators; each weight vector serves 6 pixels, each broadcast activation pair 2 weight
-//! vectors. Requantization runs on i32/i64 lanes where per-layer bounds prove that no step of
-//! NUMERICS.md §8 can saturate (see [`pack::prepare`]); other layers, and output-channel tails
-//! that do not fill 8 lanes, go through the scalar [`crate::numerics`] functions.
+//! 3×3 layers (the bulk of every model) run an exact integer Winograd F(2×2, 3×3): per 4×4
+//! input tile (2 × 2 output pixels) and input channel, 16 products of transformed inputs
+//! `U = Bᵀ d B` (`|U| ≤ 4·255`) by transformed weights `W = G g Gᵀ` (`G` without its halves,
+//! `|W| ≤ 9·128`, prepared once) instead of 36, then `4Y = Aᵀ m A`, divided exactly by 4 —
+//! 2.25× fewer `vpmaddwd`, the same integers (bounds in [`winograd`]). Blocks of 8 × 2 output
+//! pixels × 8 channels, two of the 16 tile positions at a time (8 accumulators in registers).
+//! 1×1 layers run a direct loop over 6 pixels × 16 channels. Requantization runs on i32/i64
+//! lanes where per-layer bounds prove that no step of NUMERICS.md §8 can saturate (see
+//! [`pack::prepare`]); other layers, and output-channel tails that do not fill 8 lanes, go
+//! through the scalar [`crate::numerics`] functions.
 //!
 //! Strided convs and depthwise layers run [`super::ConvKernel::Block8`] (the caller falls back
 //! when [`conv`] returns `false`), as do layers beyond the budgets below.
@@ -39,22 +44,24 @@ mod pack;
 use pack::{as_i16, as_i32, shift_constants, Shape, CONSTANT_ROWS, WINOGRAD_TAPS, WORDS_MAX};
 pub(crate) use pack::{prepare, prepared_words};
 
-/// Packed-weight budget in i16 (`taps·⌈C_in/2⌉·2·⌈C_out/8⌉·8`, 12 taps for 3×3, 1 for
-/// 1×1): every 3×3 layer up to C_in = C_out = 64, 1×1 layers up to 256 × 192. Wider layers use
-/// the portable kernel. (The Winograd sums' i32 bound below also needs C_in ≤ 64 for 3×3.)
-const PACK_MAX: usize = 12 * 64 * 64;
+/// Packed-weight budget in i16 (`taps·⌈C_in/2⌉·2·⌈C_out/8⌉·8`, 16 taps for 3×3, 1 for
+/// 1×1): every 3×3 layer up to C_in = C_out = 64, 1×1 layers up to 256 × 256. Wider layers
+/// use the portable kernel. (The Winograd sums' i32 bound also needs C_in ≤ 64 for 3×3.)
+const PACK_MAX: usize = 16 * 64 * 64;
 /// Most output channels handled (per-channel constants live on the stack).
 const COUT_MAX: usize = 256;
-/// Pixels per register block.
+/// Pixels per register block (1×1 layers).
 const BLOCK: usize = 6;
+/// Pixels per row of a Winograd block (3×3 layers: 4 pixel pairs × 2 rows).
+const WBLOCK: usize = 8;
 /// Input strip budget in i16: `k` rows × `(BLOCK + k − 1)` pixels × `⌈C_in/2⌉·2`.
 const STRIP_MAX: usize = 3 * (BLOCK + 2) * 64;
 /// The strip of a 3×3 pair of output rows: 4 input rows (and room for the 16-lane loads of
 /// [`winograd_input`] past the last channel).
-const STRIP2_MAX: usize = 4 * (BLOCK + 2) * 64 + 16;
-/// Winograd-transformed tiles: `BLOCK/2` pixel pairs × 4 × 4 transformed inputs, each of
+const STRIP2_MAX: usize = 4 * (WBLOCK + 2) * 64 + 16;
+/// Winograd-transformed tiles: `WBLOCK/2` pixel pairs × 4 × 4 transformed inputs, each of
 /// [`TROW`] i16 (`C_in` ≤ 64 used), so that every load offset is a constant.
-const TSTRIP_MAX: usize = (BLOCK / 2) * 16 * TROW;
+const TSTRIP_MAX: usize = (WBLOCK / 2) * 16 * TROW;
 /// One transformed column's stride in the Winograd strip, in i16.
 const TROW: usize = 64;
 
@@ -195,7 +202,8 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     // 3×3 layers: two output rows at a time (4 input rows); a last single row computes a
     // phantom second row that is not stored (its extra input row is taken as 0).
     let (rows_out, rows_in) = if k == 3 { (2, 4) } else { (1, 1) };
-    let strip_w = BLOCK + k - 1;
+    let block_w = if k == 3 { WBLOCK } else { BLOCK };
+    let strip_w = block_w + k - 1;
     let mut strip = [0i16; STRIP2_MAX];
     let mut tstrip = [0i16; TSTRIP_MAX];
     if (k == 3 && cin2 > TROW) || rows_in * strip_w * cin2 > STRIP2_MAX {
@@ -212,7 +220,7 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
         let pair_rows = k == 3 && y + 1 < region.y.end;
         let mut x = region.x.start;
         while x < region.x.end {
-            let n = BLOCK.min(region.x.end - x);
+            let n = block_w.min(region.x.end - x);
             // Input rows y−half.. (rows_in of them), columns x−half..x+n+half, as x − z_in;
             // padding, the columns past the block's n pixels and a phantom row's extra input
             // row hold 0.
@@ -261,6 +269,7 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
                     let wb = &packed[cb * WINOGRAD_TAPS * pairs * 16..];
                     let out = (&requant, cb * 8, n, rows);
                     match q_n {
+                        4 => winograd::<4, 8>(tstrip, wb, pairs, out, output, at, at1),
                         3 => winograd::<3, 6>(tstrip, wb, pairs, out, output, at, at1),
                         2 => winograd::<2, 4>(tstrip, wb, pairs, out, output, at, at1),
                         _ => winograd::<1, 2>(tstrip, wb, pairs, out, output, at, at1),
@@ -483,21 +492,23 @@ fn winograd<const Q: usize, const P: usize>(
         return;
     }
     let mut m = [[[_mm256_setzero_si256(); 4]; 4]; Q];
-    for i in 0..4 {
-        let mut acc = [[_mm256_setzero_si256(); 4]; Q];
-        // SAFETY (both): in bounds by the check above, i < 4.
-        let tp = unsafe { tstrip.as_ptr().add(i * 4 * TROW) };
-        let wp = unsafe { packed.as_ptr().add(i * 64) };
+    // Two of the 16 positions at a time: 2·Q ≤ 8 accumulators, 2 weight vectors and a
+    // broadcast stay in registers.
+    for ij in (0..16).step_by(2) {
+        let mut acc = [[_mm256_setzero_si256(); 2]; Q];
+        // SAFETY (both): in bounds by the check above, ij < 16.
+        let tp = unsafe { tstrip.as_ptr().add(ij * TROW) };
+        let wp = unsafe { packed.as_ptr().add(ij * 16) };
         for gi in 0..pairs {
-            let wv: [__m256i; 4] = core::array::from_fn(|j| {
-                // SAFETY: gi·256 + i·64 + j·16 + 16 ≤ pairs·256 ≤ packed.len().
+            let wv: [__m256i; 2] = core::array::from_fn(|j| {
+                // SAFETY: gi·256 + (ij + j)·16 + 16 ≤ pairs·256 ≤ packed.len().
                 unsafe { _mm256_loadu_si256(wp.add(gi * 256 + j * 16).cast()) }
             });
             for (q, aq) in acc.iter_mut().enumerate() {
-                for j in 0..4 {
+                for j in 0..2 {
                     let off = (q * 16 + j) * TROW + 2 * gi;
-                    // SAFETY: i·4·TROW + off + 2 ≤ Q·16·TROW ≤ tstrip.len() since q < Q,
-                    // i, j < 4 and 2·gi + 2 ≤ TROW (checked above).
+                    // SAFETY: ij·TROW + off + 2 ≤ Q·16·TROW ≤ tstrip.len() since q < Q,
+                    // ij + j < 16 and 2·gi + 2 ≤ TROW (checked above).
                     let word = unsafe { tp.add(off).cast::<i32>().read_unaligned() };
                     let b = _mm256_set1_epi32(word);
                     aq[j] = _mm256_add_epi32(aq[j], _mm256_madd_epi16(b, wv[j]));
@@ -505,7 +516,8 @@ fn winograd<const Q: usize, const P: usize>(
             }
         }
         for (mq, aq) in m.iter_mut().zip(&acc) {
-            mq[i] = *aq;
+            mq[ij / 4][ij % 4] = aq[0];
+            mq[ij / 4][ij % 4 + 1] = aq[1];
         }
     }
     let mut y0 = [[_mm256_setzero_si256(); 1]; P];
