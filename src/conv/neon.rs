@@ -304,7 +304,7 @@ fn conv_neon(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     let rq = Requant::of(layer);
     let strip_w = BLOCK + k - 1;
     let mut strip = [0i16; STRIP_MAX];
-    let mut output = maps.output;
+    let output = maps.output;
     let maps = Maps {
         output: &mut [],
         ..maps
@@ -323,11 +323,11 @@ fn conv_neon(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
                 let wb = &packed[cb * kk * cin * 8..];
                 if g.cout - cb * 8 > 8 {
                     let acc = dot_neon::<BLOCK, 2>(s, wb, k, strip_w, cin);
-                    rq.store(&acc, None, cb * 8, n, &mut output, at);
+                    rq.store(&acc, None, cb * 8, n, output, at);
                     cb += 2;
                 } else {
                     let acc = dot_neon::<BLOCK, 1>(s, wb, k, strip_w, cin);
-                    rq.store(&acc, None, cb * 8, n, &mut output, at);
+                    rq.store(&acc, None, cb * 8, n, output, at);
                     cb += 1;
                 }
             }
@@ -409,7 +409,7 @@ fn conv_sdot(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     let rq = Requant::of(layer);
     let strip_w = BLOCK + k - 1;
     let mut strip = [0i8; STRIP_MAX];
-    let mut output = maps.output;
+    let output = maps.output;
     let maps = Maps {
         output: &mut [],
         ..maps
@@ -428,11 +428,11 @@ fn conv_sdot(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
                 let wb = &packed[cb * kk * groups * 32..];
                 if g.cout - cb * 8 > 8 {
                     let acc = dot_sdot::<BLOCK, 2>(s, wb, k, strip_w, groups);
-                    rq.store(&acc, Some(corr), cb * 8, n, &mut output, at);
+                    rq.store(&acc, Some(corr), cb * 8, n, output, at);
                     cb += 2;
                 } else {
                     let acc = dot_sdot::<BLOCK, 1>(s, wb, k, strip_w, groups);
-                    rq.store(&acc, Some(corr), cb * 8, n, &mut output, at);
+                    rq.store(&acc, Some(corr), cb * 8, n, output, at);
                     cb += 1;
                 }
             }
