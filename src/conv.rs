@@ -52,9 +52,12 @@ mod pairs;
 pub(crate) use pairs::{prepare as pairs_prepare, prepared_words as pairs_prepared_words};
 
 #[cfg(target_arch = "x86_64")]
-pub use avx2::Avx2;
+pub(crate) use avx2::{
+    prepare as avx2_prepare, prepare_vnni as avxvnni_prepare,
+    prepared_words as avx2_prepared_words, vnni_prepared_words as avxvnni_prepared_words,
+};
 #[cfg(target_arch = "x86_64")]
-pub(crate) use avx2::{prepare as avx2_prepare, prepared_words as avx2_prepared_words};
+pub use avx2::{Avx2, AvxVnni};
 #[cfg(target_arch = "aarch64")]
 pub(crate) use neon::{prepare as neon_prepare, prepared_words as neon_prepared_words, NeonForm};
 #[cfg(target_arch = "aarch64")]
@@ -308,6 +311,14 @@ pub enum ConvKernel {
     /// depthwise layers run [`ConvKernel::Block8`].
     #[cfg(target_arch = "x86_64")]
     Avx2(Avx2),
+    /// x86-64 AVX-VNNI (`conv/avx2.rs`, `vpdpbusd` on ymm: Alder Lake and later client CPUs,
+    /// which lack AVX-512): the AVX-512 VNNI kernel's arithmetic (u8-offset activations, exact
+    /// `(z_in + 128)·Σw` correction, weights packed once per model in its layout) on 256-bit
+    /// vectors, 6 pixels × 16 output channels, the AVX2 kernel's requantization. Only
+    /// [`AvxVnni::detect`] makes the token. Layers beyond its budgets (3×3 with more than 64
+    /// channels in or out), strided convs and depthwise layers run [`ConvKernel::Block8`].
+    #[cfg(target_arch = "x86_64")]
+    AvxVnni(AvxVnni),
     /// AArch64 NEON (`conv/neon.rs`, `smlal` on i16, the AArch64 baseline): activations as
     /// `x − z_in` in i16, weights widened once per model by [`crate::prepare`], 4 pixels × 16
     /// output channels of register accumulators, scalar [`crate::numerics`] requantization.
@@ -325,8 +336,8 @@ pub enum ConvKernel {
 
 impl ConvKernel {
     /// The fastest kernel this CPU runs, chosen at run time: on x86-64 `Vnni512` where cpuid
-    /// reports AVX-512 VNNI (and the OS saves its registers), else `Avx2` where it reports
-    /// AVX2; on AArch64 `Sdot` where the CPU has the dotprod extension, else `Neon`;
+    /// reports AVX-512 VNNI (and the OS saves its registers), else `AvxVnni` where it reports
+    /// AVX-VNNI, else `Avx2` where it reports AVX2; on AArch64 `Sdot` where the CPU has the dotprod extension, else `Neon`;
     /// [`ConvKernel::Pairs`] on 32-bit Arm; [`ConvKernel::Block8`] elsewhere.
     pub fn detect() -> ConvKernel {
         #[cfg(target_arch = "aarch64")]
@@ -340,6 +351,10 @@ impl ConvKernel {
         #[cfg(target_arch = "x86_64")]
         if let Some(token) = Avx512Vnni::detect() {
             return ConvKernel::Vnni512(token);
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(token) = AvxVnni::detect() {
+            return ConvKernel::AvxVnni(token);
         }
         #[cfg(target_arch = "x86_64")]
         if let Some(token) = Avx2::detect() {
@@ -362,6 +377,10 @@ impl ConvKernel {
             let _ = all.push(ConvKernel::Vnni512(token));
         }
         #[cfg(target_arch = "x86_64")]
+        if let Some(token) = AvxVnni::detect() {
+            let _ = all.push(ConvKernel::AvxVnni(token));
+        }
+        #[cfg(target_arch = "x86_64")]
         if let Some(token) = Avx2::detect() {
             let _ = all.push(ConvKernel::Avx2(token));
         }
@@ -376,7 +395,8 @@ impl ConvKernel {
         all
     }
 
-    /// The kernel named `name` (`block8`, `pairs`; `vnni512`, `avx2` on x86-64; `neon`, `sdot`
+    /// The kernel named `name` (`block8`, `pairs`; `vnni512`, `avxvnni`, `avx2` on x86-64;
+    /// `neon`, `sdot`
     /// on AArch64), if this CPU runs it: for
     /// forcing a kernel from a command line or an environment variable.
     pub fn by_name(name: &str) -> Option<ConvKernel> {
@@ -394,6 +414,8 @@ impl ConvKernel {
             ConvKernel::Vnni512(_) => "vnni512",
             #[cfg(target_arch = "x86_64")]
             ConvKernel::Avx2(_) => "avx2",
+            #[cfg(target_arch = "x86_64")]
+            ConvKernel::AvxVnni(_) => "avxvnni",
             #[cfg(target_arch = "aarch64")]
             ConvKernel::Neon(_) => "neon",
             #[cfg(target_arch = "aarch64")]
@@ -487,7 +509,21 @@ pub fn conv(
             }
             ConvKernel::Block8
         }
-        ConvKernel::Vnni512(_) | ConvKernel::Avx2(_) => ConvKernel::Block8,
+        ConvKernel::AvxVnni(token) if stride == 1 => {
+            let maps = Maps {
+                input,
+                in_frame,
+                output: &mut *output,
+                out_frame,
+                map_w,
+                map_h,
+            };
+            if avx2::conv_vnni(token, layer, params.prepared, maps, region) {
+                return Ok(());
+            }
+            ConvKernel::Block8
+        }
+        ConvKernel::Vnni512(_) | ConvKernel::Avx2(_) | ConvKernel::AvxVnni(_) => ConvKernel::Block8,
         other => other,
     };
     #[cfg(target_arch = "aarch64")]

@@ -42,6 +42,8 @@ fn layer_words(kernel: ConvKernel, layer: &crate::format::Layer<'_>) -> usize {
         ConvKernel::Vnni512(_) => crate::conv::vnni_prepared_words(layer).unwrap_or(0),
         #[cfg(target_arch = "x86_64")]
         ConvKernel::Avx2(_) => crate::conv::avx2_prepared_words(layer).unwrap_or(0),
+        #[cfg(target_arch = "x86_64")]
+        ConvKernel::AvxVnni(_) => crate::conv::avxvnni_prepared_words(layer).unwrap_or(0),
         #[cfg(target_arch = "aarch64")]
         ConvKernel::Neon(_) => {
             crate::conv::neon_prepared_words(layer, crate::conv::NeonForm::Widened).unwrap_or(0)
@@ -63,6 +65,8 @@ fn prepare_layer(kernel: ConvKernel, layer: &crate::format::Layer<'_>, dst: &mut
         ConvKernel::Vnni512(_) => crate::conv::vnni_prepare(layer, dst),
         #[cfg(target_arch = "x86_64")]
         ConvKernel::Avx2(_) => crate::conv::avx2_prepare(layer, dst),
+        #[cfg(target_arch = "x86_64")]
+        ConvKernel::AvxVnni(_) => crate::conv::avxvnni_prepare(layer, dst),
         #[cfg(target_arch = "aarch64")]
         ConvKernel::Neon(_) => {
             crate::conv::neon_prepare(layer, crate::conv::NeonForm::Widened, dst)

@@ -386,7 +386,10 @@ fn vector_kernels_take_layers_up_to_64_channels() {
         let blob = random_blob(&Spec::single(c, 1), &mut rng);
         let model = Model::parse(&blob).unwrap();
         for kernel in ConvKernel::available() {
-            if matches!(kernel.name(), "vnni512" | "avx2" | "neon" | "sdot") {
+            if matches!(
+                kernel.name(),
+                "vnni512" | "avxvnni" | "avx2" | "neon" | "sdot"
+            ) {
                 let index = (0..model.layer_count())
                     .find(|&i| {
                         let r = model.layer(i).unwrap().record;
@@ -422,6 +425,10 @@ fn kernels_are_found_by_name_where_the_cpu_has_them() {
             && std::arch::is_x86_feature_detected!("avx512bw")
             && std::arch::is_x86_feature_detected!("avx512vnni");
         assert_eq!(ConvKernel::by_name("vnni512").is_some(), vnni);
+        let avx_vnni = std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("avxvnni");
+        assert_eq!(ConvKernel::by_name("avxvnni").is_some(), avx_vnni);
+        eprintln!("x86-64 kernels: {:?}", ConvKernel::available());
     }
     #[cfg(target_arch = "aarch64")]
     {

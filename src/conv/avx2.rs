@@ -41,8 +41,11 @@ use super::{Maps, Params, PreparedLayer};
 
 mod pack;
 
-use pack::{as_i16, as_i32, shift_constants, Shape, CONSTANT_ROWS, WINOGRAD_TAPS, WORDS_MAX};
-pub(crate) use pack::{prepare, prepared_words};
+use pack::{
+    as_i16, as_i32, as_i8, shift_constants, Shape, VnniShape, CONSTANT_ROWS, VNNI_WORDS_MAX,
+    WINOGRAD_TAPS, WORDS_MAX,
+};
+pub(crate) use pack::{prepare, prepare_vnni, prepared_words, vnni_prepared_words};
 
 /// Packed-weight budget in i16 (`taps·⌈C_in/2⌉·2·⌈C_out/8⌉·8`, 16 taps for 3×3, 1 for
 /// 1×1): every 3×3 layer up to C_in = C_out = 64, 1×1 layers up to 256 × 256. Wider layers
@@ -97,6 +100,30 @@ impl Avx2 {
         // SSE (bit 1) and AVX (bit 2) state.
         let os_saves = xcr0 & 0x6 == 0x6;
         (avx2 && os_saves).then_some(Avx2(()))
+    }
+}
+
+/// Proof that this CPU has AVX2 and AVX-VNNI (`vpdpbusd` on ymm, VEX-encoded: Alder Lake and
+/// later client CPUs, Sapphire Rapids, Zen 5) and that the OS saves the AVX registers: made
+/// only by [`AvxVnni::detect`], it is what makes [`super::ConvKernel::AvxVnni`] safe to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AvxVnni(());
+
+impl AvxVnni {
+    /// The token, if [`Avx2::detect`] finds AVX2 and cpuid leaf 7 sub-leaf 1 reports AVX-VNNI.
+    pub fn detect() -> Option<Self> {
+        Avx2::detect()?;
+        // SAFETY: cpuid exists on every x86-64 CPU; leaf 7 exists (Avx2::detect read it), and
+        // sub-leaf 1 is read only when sub-leaf 0 reports it.
+        #[allow(unused_unsafe)]
+        let sub1 = unsafe {
+            if __cpuid_count(7, 0).eax >= 1 {
+                __cpuid_count(7, 1).eax
+            } else {
+                0
+            }
+        };
+        (sub1 & (1 << 4) != 0).then_some(AvxVnni(()))
     }
 }
 
@@ -163,42 +190,14 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     let kk = k * k;
     let pairs = cin2 / 2;
     let z_in = i16::from(rec.input_zero);
-    let row = |r: usize| form.get(r * n8..(r + 1) * n8).unwrap_or(&[]);
-    let bias_mult = as_i32(row(3));
-    let fast_ok = form.get(CONSTANT_ROWS * n8).copied() == Some(1);
+    let Some(requant) = requant_of(layer, form, n8, None) else {
+        return false;
+    };
     let packed = as_i16(form.get(CONSTANT_ROWS * n8 + 1..).unwrap_or(&[]));
-    if packed.len() < g.packed_len() || bias_mult.len() < 2 * n8 {
+    if packed.len() < g.packed_len() {
         return false;
     }
     let packed = &packed[..g.packed_len()];
-    let residual = rec.residual.then(|| {
-        let (round, shift, correction) = shift_constants(rec.residual_shift.clamp(1, 62));
-        Residual {
-            zero: i32::from(rec.residual_zero),
-            mult: rec.residual_multiplier,
-            round,
-            shift,
-            correction,
-        }
-    });
-    let requant = Requant {
-        params: Params::of(layer),
-        residual_zero: rec.residual_zero,
-        residual_mult: rec.residual_multiplier,
-        residual_shift: rec.residual_shift,
-        residual: rec.residual,
-        z_out: rec.output_zero,
-        lo: if rec.relu { rec.output_zero } else { -128 },
-        cout,
-        fast: fast_ok.then_some(Fast {
-            round: row(0),
-            shift: row(1),
-            correction: row(2),
-            bias: &bias_mult[..n8],
-            mult: &bias_mult[n8..2 * n8],
-            residual,
-        }),
-    };
     // 3×3 layers: two output rows at a time (4 input rows); a last single row computes a
     // phantom second row that is not stored (its extra input row is taken as 0).
     let (rows_out, rows_in) = if k == 3 { (2, 4) } else { (1, 1) };
@@ -355,6 +354,259 @@ fn winograd_input(strip: &[i16], strip_w: usize, cin2: usize, q_n: usize, tstrip
     }
 }
 
+/// The requantization of `layer` from its constant rows and flag (the first
+/// `CONSTANT_ROWS·n8 + 1` words of `form`); `None` if `form` is shorter.
+fn requant_of<'a>(
+    layer: &Layer<'a>,
+    form: &'a [i64],
+    n8: usize,
+    correction: Option<&'a [i32]>,
+) -> Option<Requant<'a>> {
+    let rec = &layer.record;
+    let row = |r: usize| form.get(r * n8..(r + 1) * n8);
+    let bias_mult = as_i32(row(3)?);
+    let fast_ok = *form.get(CONSTANT_ROWS * n8)? == 1;
+    let residual = rec.residual.then(|| {
+        let (round, shift, correction) = shift_constants(rec.residual_shift.clamp(1, 62));
+        Residual {
+            zero: i32::from(rec.residual_zero),
+            mult: rec.residual_multiplier,
+            round,
+            shift,
+            correction,
+        }
+    });
+    let fast = if fast_ok {
+        Some(Fast {
+            round: row(0)?,
+            shift: row(1)?,
+            correction: row(2)?,
+            bias: bias_mult.get(..n8)?,
+            mult: bias_mult.get(n8..2 * n8)?,
+            residual,
+        })
+    } else {
+        None
+    };
+    Some(Requant {
+        params: Params::of(layer),
+        correction,
+        residual_zero: rec.residual_zero,
+        residual_mult: rec.residual_multiplier,
+        residual_shift: rec.residual_shift,
+        residual: rec.residual,
+        z_out: rec.output_zero,
+        lo: if rec.relu { rec.output_zero } else { -128 },
+        cout: usize::from(rec.out_channels),
+        fast,
+    })
+}
+
+/// [`conv`] for [`super::ConvKernel::AvxVnni`]: `prepared` is the layer's [`prepare_vnni`]d
+/// form, or empty (then it is prepared on the stack for this call).
+pub(super) fn conv_vnni(
+    token: AvxVnni,
+    layer: &Layer<'_>,
+    prepared: PreparedLayer<'_>,
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> bool {
+    let Some(words) = vnni_prepared_words(layer) else {
+        return false;
+    };
+    if prepared.0.len() == words {
+        // SAFETY: the token exists only where `detect` found AVX2 and AVX-VNNI.
+        unsafe { conv_avxvnni(layer, prepared.0, maps, region) }
+    } else {
+        conv_vnni_unprepared(token, layer, words, maps, region)
+    }
+}
+
+/// [`conv_vnni`] with the layer prepared into a stack buffer first.
+#[inline(never)]
+fn conv_vnni_unprepared(
+    token: AvxVnni,
+    layer: &Layer<'_>,
+    words: usize,
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> bool {
+    let _ = token;
+    let mut stack = [0i64; VNNI_WORDS_MAX];
+    let Some(form) = stack.get_mut(..words) else {
+        return false;
+    };
+    if !prepare_vnni(layer, form) {
+        return false;
+    }
+    // SAFETY: the token exists only where `detect` found AVX2 and AVX-VNNI.
+    unsafe { conv_avxvnni(layer, form, maps, region) }
+}
+
+/// The AVX-VNNI kernel: the AVX-512 VNNI kernel's arithmetic on ymm — `vpdpbusd` of four
+/// `u = x + 128` (u8) by four i8 weights into each i32 lane, the correction `−(z_in + 128)·Σw`
+/// folded into the bias — over an input strip, 6 pixels × 16 channels of accumulators, then
+/// the AVX2 kernel's requantization.
+#[target_feature(enable = "avx2,avxvnni")]
+fn conv_avxvnni(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+    let Some(g) = VnniShape::of(layer) else {
+        return false;
+    };
+    let rec = &layer.record;
+    let Maps {
+        input,
+        in_frame,
+        output,
+        out_frame,
+        map_w,
+        map_h,
+    } = maps;
+    let (k, half) = (g.k, g.k / 2);
+    let (cin, cout, cin4, n8) = (g.cin, g.cout, g.cin4, g.cout8);
+    let kk = k * k;
+    let groups = cin4 / 4;
+    let head = CONSTANT_ROWS * n8 + 1;
+    let corr = as_i32(form.get(head..head + n8 / 2).unwrap_or(&[]));
+    let packed = as_i8(form.get(head + n8 / 2..).unwrap_or(&[]));
+    if corr.len() < n8 || packed.len() < g.packed_len() {
+        return false;
+    }
+    let Some(requant) = requant_of(layer, form, n8, Some(corr)) else {
+        return false;
+    };
+    let pad = (i32::from(rec.input_zero) + 128) as u8;
+    let strip_w = BLOCK + k - 1;
+    let mut strip = [0u8; 2 * STRIP_MAX];
+    if k * strip_w * cin4 > strip.len() {
+        return false;
+    }
+    for y in region.y.start..region.y.end {
+        let mut x = region.x.start;
+        while x < region.x.end {
+            let n = BLOCK.min(region.x.end - x);
+            // As the AVX-512 VNNI kernel's strip: u = x + 128, padding and the columns past
+            // the block hold `pad` (w·(pad − z_in − 128) = 0), channels past C_in 0.
+            let used = n + k - 1;
+            let q0 = half.saturating_sub(x);
+            let q1 = used.min(map_w + half - x);
+            for r in 0..k {
+                let iy = (y + r).wrapping_sub(half);
+                let row = &mut strip[r * strip_w * cin4..(r + 1) * strip_w * cin4];
+                if iy >= map_h {
+                    row.fill(pad);
+                    continue;
+                }
+                if q0 > 0 {
+                    row[..q0 * cin4].fill(pad);
+                }
+                if q1 < strip_w {
+                    row[q1 * cin4..].fill(pad);
+                }
+                let at = in_frame.index(x + q0 - half, iy);
+                let dst = &mut row[q0 * cin4..q1 * cin4];
+                if cin == cin4 {
+                    let src = &input[at..at + (q1 - q0) * cin];
+                    for (d, &s) in dst.iter_mut().zip(src) {
+                        *d = (s as u8) ^ 0x80;
+                    }
+                } else {
+                    for (q, d) in dst.chunks_exact_mut(cin4).enumerate() {
+                        let src = &input[at + q * cin..at + (q + 1) * cin];
+                        for (d, &s) in d.iter_mut().zip(src) {
+                            *d = (s as u8) ^ 0x80;
+                        }
+                        d[cin..].fill(0);
+                    }
+                }
+            }
+            let strip = &strip[..k * strip_w * cin4];
+            let at = |j: usize| out_frame.index(x + j, y);
+            let geometry = Geometry {
+                k,
+                strip_w,
+                cin2: cin4,
+                pairs: groups,
+            };
+            let mut c0 = 0;
+            while c0 < cout {
+                let wb = &packed[c0 / 16 * kk * groups * 64..];
+                // A whole 16-channel weight block, or its low 8 channels.
+                if cout - c0 > 8 {
+                    if n > 3 {
+                        block_vnni::<6, 2>(strip, wb, &geometry, &requant, c0, n, output, at);
+                    } else {
+                        block_vnni::<3, 2>(strip, wb, &geometry, &requant, c0, n, output, at);
+                    }
+                } else if n > 3 {
+                    block_vnni::<6, 1>(strip, wb, &geometry, &requant, c0, n, output, at);
+                } else {
+                    block_vnni::<3, 1>(strip, wb, &geometry, &requant, c0, n, output, at);
+                }
+                c0 += 16;
+            }
+            x += n;
+        }
+    }
+    true
+}
+
+/// `P` pixels × `NV`·8 channels from `c0` (a multiple of 16) of `Σ w·u` by `vpdpbusd` over the
+/// u8 strip (`g.cin2` is C_in rounded up to 4, `g.pairs` the groups of 4), then
+/// [`store`]. `packed` starts at the channels' 16-channel block.
+#[target_feature(enable = "avx2,avxvnni")]
+#[allow(clippy::too_many_arguments)]
+fn block_vnni<const P: usize, const NV: usize>(
+    strip: &[u8],
+    packed: &[i8],
+    g: &Geometry,
+    rq: &Requant<'_>,
+    c0: usize,
+    n: usize,
+    output: &mut [i8],
+    at: impl Fn(usize) -> usize,
+) {
+    let (k, strip_w, cin4, groups) = (g.k, g.strip_w, g.cin2, g.pairs);
+    let kk = k * k;
+    // Bounds for the unchecked loads below, checked once (`conv_avxvnni` sizes both so that
+    // this always holds; were it ever violated, the block is left unwritten).
+    if !(NV <= 2
+        && P + k - 1 <= strip_w
+        && cin4 == 4 * groups
+        && strip.len() >= k * strip_w * cin4
+        && packed.len() >= kk * groups * 64)
+    {
+        return;
+    }
+    let mut acc = [[_mm256_setzero_si256(); NV]; P];
+    let sp = strip.as_ptr();
+    let wp = packed.as_ptr();
+    for ky in 0..k {
+        for kx in 0..k {
+            let t = ky * k + kx;
+            for gi in 0..groups {
+                let wv: [__m256i; NV] = core::array::from_fn(|v| {
+                    let off = (t * groups + gi) * 64 + 32 * v;
+                    // SAFETY: off + 32 ≤ kk·groups·64 ≤ packed.len() (v < NV ≤ 2, checked above).
+                    unsafe { _mm256_loadu_si256(wp.add(off).cast()) }
+                });
+                for (p, a) in acc.iter_mut().enumerate() {
+                    let off = (ky * strip_w + p + kx) * cin4 + 4 * gi;
+                    // SAFETY: off + 4 ≤ k·strip_w·cin4 ≤ strip.len() since p + kx < strip_w,
+                    // ky < k and 4·gi + 4 ≤ cin4 (checked above); read_unaligned needs no
+                    // alignment.
+                    let word = unsafe { sp.add(off).cast::<i32>().read_unaligned() };
+                    let b = _mm256_set1_epi32(word);
+                    for v in 0..NV {
+                        a[v] = _mm256_dpbusd_avx_epi32(a[v], b, wv[v]);
+                    }
+                }
+            }
+        }
+    }
+    // SAFETY: this function is compiled for AVX2, so the CPU has it.
+    unsafe { store::<P, NV>(&acc, rq, c0, n, output, at) };
+}
+
 /// Strip and packed-weight geometry of one call.
 struct Geometry {
     k: usize,
@@ -366,6 +618,9 @@ struct Geometry {
 /// How accumulators become output bytes.
 struct Requant<'a> {
     params: Params<'a>,
+    /// Added (wrapping) to an accumulator before the scalar requantization: the AVX-VNNI
+    /// kernel's `−(z_in + 128)·Σw` (its accumulators are `Σ w·u`).
+    correction: Option<&'a [i32]>,
     residual: bool,
     residual_zero: i8,
     residual_mult: i32,
@@ -588,6 +843,11 @@ unsafe fn store<const P: usize, const NV: usize>(
 #[inline]
 fn requantize_scalar(acc: i32, rq: &Requant<'_>, o: usize, r: i8) -> i8 {
     let p = &rq.params;
+    // Exact: the true accumulator fits i32 (|acc| ≤ 255·9·256·128).
+    let acc = match rq.correction {
+        Some(c) => acc.wrapping_add(c.get(o).copied().unwrap_or(0)),
+        None => acc,
+    };
     let mut v = i32::from(rq.z_out).saturating_add(requantize(
         acc.saturating_add(p.bias(o)),
         p.multiplier(o),

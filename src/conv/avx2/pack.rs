@@ -129,37 +129,15 @@ pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
         return false;
     }
     words.fill(0);
-    let rec = &layer.record;
-    let params = Params::of(layer);
     let n8 = g.cout8;
-    let kk = g.k * g.k;
     let pairs = g.cin2 / 2;
     let weights = layer.weight_bytes();
-    let taps = kk * g.cin;
-    let (constants, rest) = words.split_at_mut(CONSTANT_ROWS * n8);
-    let (flag, packed) = rest.split_at_mut(1);
+    let taps = g.k * g.k * g.cin;
+    let (constants, packed) = words.split_at_mut(CONSTANT_ROWS * n8 + 1);
+    write_constants(layer, g.cout, n8, constants, |_| 0);
     let packed = as_i16_mut(packed);
-    let (round, constants) = constants.split_at_mut(n8);
-    let (shift, constants) = constants.split_at_mut(n8);
-    let (correction, constants) = constants.split_at_mut(n8);
-    let (bias, mult) = as_i32_mut(constants).split_at_mut(n8);
-    let shift_ok = |n: u8| (1..=62).contains(&n);
-    let residual_bound = if rec.residual && shift_ok(rec.residual_shift) {
-        // |rq(r − z_res)| for |r − z_res| ≤ 255, plus 1 for the floor of negative values.
-        ((255 * i128::from(rec.residual_multiplier).abs() + (1i128 << (rec.residual_shift - 1)))
-            >> rec.residual_shift)
-            + 1
-    } else {
-        0
-    };
-    let mut fast_ok = !rec.residual || shift_ok(rec.residual_shift);
     for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
         let (cb, lane) = (o / 8, o % 8);
-        let mut sum_abs = 0i64;
-        sum_abs += w
-            .iter()
-            .map(|&b| i64::from((b as i8).unsigned_abs()))
-            .sum::<i64>();
         // [co/8][ci/2][tap][co%8][ci%2]: per input pair, the taps of 8 channels are adjacent.
         let taps_out = g.taps();
         let mut put = |t: usize, ci: usize, v: i16| {
@@ -186,7 +164,47 @@ pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
                 put(0, ci, i16::from(b as i8));
             }
         }
-        bias[o] = params.bias(o);
+    }
+    true
+}
+
+/// The constant rows and the flag word (`constants`, `CONSTANT_ROWS·n8 + 1` words) of a layer
+/// whose accumulators are `acc + correction(o)` (wrapping; `acc` the portable kernel's): the
+/// bias row holds `bias + correction(o)`, so that the vectorised requantization adds it to the
+/// raw accumulator. The fast flag is set where bounds computed from the weights, biases and
+/// multipliers prove that no step of NUMERICS.md §8 can saturate.
+pub(super) fn write_constants(
+    layer: &Layer<'_>,
+    cout: usize,
+    n8: usize,
+    constants: &mut [i64],
+    correction_of: impl Fn(usize) -> i32,
+) {
+    let rec = &layer.record;
+    let params = Params::of(layer);
+    let weights = layer.weight_bytes();
+    let taps = rec.weights_len() / cout.max(1);
+    let (constants, flag) = constants.split_at_mut(CONSTANT_ROWS * n8);
+    let (round, constants) = constants.split_at_mut(n8);
+    let (shift, constants) = constants.split_at_mut(n8);
+    let (correction, constants) = constants.split_at_mut(n8);
+    let (bias, mult) = as_i32_mut(constants).split_at_mut(n8);
+    let shift_ok = |n: u8| (1..=62).contains(&n);
+    let residual_bound = if rec.residual && shift_ok(rec.residual_shift) {
+        // |rq(r − z_res)| for |r − z_res| ≤ 255, plus 1 for the floor of negative values.
+        ((255 * i128::from(rec.residual_multiplier).abs() + (1i128 << (rec.residual_shift - 1)))
+            >> rec.residual_shift)
+            + 1
+    } else {
+        0
+    };
+    let mut fast_ok = taps > 0 && (!rec.residual || shift_ok(rec.residual_shift));
+    for (o, w) in weights.chunks_exact(taps.max(1)).take(cout).enumerate() {
+        let sum_abs = w
+            .iter()
+            .map(|&b| i64::from((b as i8).unsigned_abs()))
+            .sum::<i64>();
+        bias[o] = params.bias(o).wrapping_add(correction_of(o));
         mult[o] = params.multiplier(o);
         let n = params.shift(o);
         if !shift_ok(n) {
@@ -194,7 +212,8 @@ pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
             continue;
         }
         // |acc| ≤ 255·Σ|w| (|x − z_in| ≤ 255): with the bias it must fit i32 unsaturated, and
-        // so must z_out + rq(acc + bias) + rq_res(r − z_res).
+        // so must z_out + rq(acc + bias) + rq_res(r − z_res). (The wrapping sum of the raw
+        // accumulator and `bias + correction` is then the exact `acc + bias`.)
         let s_max = 255 * sum_abs + i64::from(params.bias(o)).abs();
         let rq_max = ((i128::from(s_max) * i128::from(params.multiplier(o)).abs()
             + (1i128 << (n - 1)))
@@ -205,6 +224,121 @@ pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
         let at = lane_order(o);
         (round[at], shift[at], correction[at]) = shift_constants(n);
     }
-    flag[0] = i64::from(fast_ok);
+    if let Some(f) = flag.first_mut() {
+        *f = i64::from(fast_ok);
+    }
+}
+
+/// Words of the AVX-VNNI form ([`prepare_vnni`]), `None` outside its budgets.
+pub(crate) fn vnni_prepared_words(layer: &Layer<'_>) -> Option<usize> {
+    let g = VnniShape::of(layer)?;
+    Some(CONSTANT_ROWS * g.cout8 + 1 + g.cout8 / 2 + g.packed_len().div_ceil(8))
+}
+
+/// Channel and tap counts for the AVX-VNNI kernel, `None` outside its budgets.
+pub(super) struct VnniShape {
+    pub(super) k: usize,
+    pub(super) cin: usize,
+    pub(super) cout: usize,
+    /// `C_in` rounded up to whole groups of 4.
+    pub(super) cin4: usize,
+    /// `C_out` rounded up to whole 8-lane vectors (constants).
+    pub(super) cout8: usize,
+    /// `C_out` rounded up to whole 16-channel weight blocks.
+    pub(super) cout16: usize,
+}
+
+impl VnniShape {
+    pub(super) fn of(layer: &Layer<'_>) -> Option<VnniShape> {
+        let rec = &layer.record;
+        let k = match rec.kind {
+            LayerKind::Conv3x3 => 3usize,
+            LayerKind::Conv1x1 => 1,
+            LayerKind::Depthwise3x3 => return None,
+        };
+        let cin = usize::from(rec.in_channels);
+        let cout = usize::from(rec.out_channels);
+        let (cin4, cout8, cout16) = (
+            cin.div_ceil(4) * 4,
+            cout.div_ceil(8) * 8,
+            cout.div_ceil(16) * 16,
+        );
+        let ok = cin > 0
+            && cout > 0
+            && cout <= COUT_MAX
+            && k * k * cin4 * cout16 <= VNNI_PACK_MAX
+            && k * (BLOCK + k - 1) * cin4 <= 2 * STRIP_MAX;
+        ok.then_some(VnniShape {
+            k,
+            cin,
+            cout,
+            cin4,
+            cout8,
+            cout16,
+        })
+    }
+    /// Packed weights, in bytes.
+    pub(super) fn packed_len(&self) -> usize {
+        self.k * self.k * self.cin4 * self.cout16
+    }
+}
+
+/// Packed-weight budget of the AVX-VNNI form in bytes: every 3×3 layer up to 64 × 64.
+pub(super) const VNNI_PACK_MAX: usize = 9 * 64 * 64;
+/// Largest AVX-VNNI form, the stack buffer of an unprepared call.
+pub(super) const VNNI_WORDS_MAX: usize =
+    CONSTANT_ROWS * COUT_MAX + 1 + COUT_MAX / 2 + VNNI_PACK_MAX / 8;
+
+/// Writes the layer's AVX-VNNI form into `words` (exactly [`vnni_prepared_words`] long): the
+/// constant rows for accumulators `Σ w·u` with `u = x + 128` (correction `−(z_in + 128)·Σw`,
+/// folded into the bias row and kept in a row of its own for the scalar path), then the weights
+/// in `[co/16][tap][ci/4][co%16][ci%4]` (i8, zero past C_in and C_out: the AVX-512 VNNI
+/// kernel's layout, each 64-byte group two 8-channel halves). `false` outside the budgets.
+pub(crate) fn prepare_vnni(layer: &Layer<'_>, words: &mut [i64]) -> bool {
+    let (Some(g), Some(n_words)) = (VnniShape::of(layer), vnni_prepared_words(layer)) else {
+        return false;
+    };
+    if words.len() != n_words {
+        return false;
+    }
+    words.fill(0);
+    let kk = g.k * g.k;
+    let groups = g.cin4 / 4;
+    let taps = kk * g.cin;
+    let weights = layer.weight_bytes();
+    let z = i32::from(layer.record.input_zero) + 128;
+    let sum = |o: usize| -> i32 {
+        weights
+            .get(o * taps..(o + 1) * taps)
+            .map_or(0, |w| w.iter().map(|&b| i32::from(b as i8)).sum())
+    };
+    // |(z_in + 128)·Σw| ≤ 255·9·256·128 < 2³¹.
+    let correction = |o: usize| -z * sum(o);
+    let (constants, rest) = words.split_at_mut(CONSTANT_ROWS * g.cout8 + 1);
+    write_constants(layer, g.cout, g.cout8, constants, correction);
+    let (corr, packed) = rest.split_at_mut(g.cout8 / 2);
+    let corr = as_i32_mut(corr);
+    for (o, c) in corr.iter_mut().enumerate().take(g.cout) {
+        *c = correction(o);
+    }
+    let packed = as_i8_mut(packed);
+    for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
+        let (cb, lane) = (o / 16, o % 16);
+        for (t, src) in w.chunks_exact(g.cin).enumerate() {
+            for (ci, &b) in src.iter().enumerate() {
+                packed[((cb * kk + t) * groups + ci / 4) * 64 + lane * 4 + ci % 4] = b as i8;
+            }
+        }
+    }
     true
+}
+
+fn as_i8_mut(w: &mut [i64]) -> &mut [i8] {
+    // SAFETY: as `as_i32_mut`.
+    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i8>(), w.len() * 8) }
+}
+
+pub(super) fn as_i8(w: &[i64]) -> &[i8] {
+    // SAFETY: as `as_i32`.
+    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i8>(), w.len() * 8) }
 }
