@@ -15,8 +15,10 @@
 //! - x86-64 `avx512f`, `avx512bw`, `avx512vnni` (a recent Xeon): `ConvKernel::Vnni512`
 //!   (`conv/vnni.rs`), `vpdpbusd` on u8-offset activations with an exact per-channel
 //!   correction, register-blocked;
+//! - x86-64 AVX-VNNI without AVX-512 (Alder Lake and later client CPUs):
+//!   `ConvKernel::AvxVnni` (`conv/avx2.rs`), the same `vpdpbusd` arithmetic on 256-bit vectors;
 //! - x86-64 AVX2 (most x86-64 CPUs since 2013–2015): `ConvKernel::Avx2` (`conv/avx2.rs`),
-//!   `vpmaddwd` on i16, 3×3 layers by an exact integer Winograd F(2, 3) along x;
+//!   `vpmaddwd` on i16, 3×3 layers by an exact integer Winograd F(2×2, 3×3);
 //! - AArch64: `ConvKernel::Neon` (`smlal` on i16) and, with the dotprod extension,
 //!   `ConvKernel::Sdot` (`conv/neon.rs`).
 //!

@@ -23,7 +23,7 @@
 //! - No float inference (the f32 reference lives in `autoscaler-tools`), no training, no
 //!   matching (inner products over descriptors are the caller's, NUMERICS.md §10).
 //! - No threads, no allocation, no global state; no `unsafe` outside the vector kernels
-//!   `src/conv/vnni.rs` (AVX-512 VNNI), `src/conv/avx2.rs` (AVX2) and `src/conv/neon.rs`
+//!   `src/conv/vnni.rs` (AVX-512 VNNI), `src/conv/avx2.rs` (AVX2, AVX-VNNI) and `src/conv/neon.rs`
 //!   (AArch64 NEON and `sdot`): feature detection, calls of `#[target_feature]` functions made
 //!   reachable only by a detected token ([`conv::ConvKernel::detect`]), and vector
 //!   loads/stores; each use states its invariant and every kernel is tested bit-identical to

@@ -7,6 +7,12 @@
 //!   the bias folded with the zero-point correction `(z_in + 128)·Σw`, and the requantization
 //!   constants in vector-lane order, per conv layer within its budgets. Without preparation the
 //!   kernel does this on the stack for every layer × scale × tile.
+//! - `ConvKernel::Avx2` (x86-64): weights widened to i16 in input-channel pairs, 3×3 layers
+//!   as their Winograd F(2×2, 3×3) transform (16 taps per filter), and the requantization
+//!   constants in vector-lane order; `ConvKernel::AvxVnni`: the VNNI weight layout with the
+//!   same constants, the zero-point correction folded into the bias.
+//! - `ConvKernel::Neon` / `ConvKernel::Sdot` (AArch64): weights by 8 output channels, widened
+//!   to i16 (NEON) or in groups of 4 inputs with the `z_in·Σw` correction (`sdot`).
 //! - [`ConvKernel::Pairs`] (the Cortex-M kernel): each dense conv layer's filters widened to
 //!   i16 and interleaved by output-channel pair, four taps per word (`conv/pairs.rs`), so
 //!   the inner loop loads every register once for two multiply-accumulates and nothing is

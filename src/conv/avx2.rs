@@ -1,7 +1,9 @@
 //! The AVX2 conv kernel ([`super::ConvKernel::Avx2`]), compiled into every x86-64 build and run
 //! where [`Avx2::detect`] finds the feature at run time (most x86-64 CPUs since 2013–2015): the
 //! kernel's functions carry `#[target_feature(enable = "avx2")]`, and the token that proves
-//! detection is the only way to reach them.
+//! detection is the only way to reach them. Also the AVX-VNNI kernel
+//! ([`super::ConvKernel::AvxVnni`], [`conv_vnni`]): `vpdpbusd` on ymm for CPUs with AVX-VNNI
+//! but no AVX-512, sharing this kernel's requantization.
 //!
 //! Same integers as the portable kernels: activations are stored as `x − z_in` in i16
 //! (`[−255, 255]`; padding taps are 0, as in the portable im2col), weights are widened to i16

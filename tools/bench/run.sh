@@ -11,8 +11,8 @@
 #   the default x86-64 target with the portable kernel forced (`--kernel block8`: SSE2,
 #   ConvKernel::Block8) and with RUSTFLAGS="-C target-cpu=native" (the kernel the engine detects:
 #   ConvKernel::Vnni512 where the CPU has AVX-512 VNNI);
-# - the default build with the AVX2 kernel forced (`--kernel avx2`, one thread, untiled and
-#   tiles), where the CPU has AVX2: what a laptop without AVX-512 runs;
+# - the default build with the AVX2 and the AVX-VNNI kernels forced (`--kernel avx2|avxvnni`,
+#   one thread, untiled and tiles), where the CPU has them: what laptops without AVX-512 run;
 # - the f32 reference with RAYON_NUM_THREADS=1.
 # Model: the shipped model-weights/autoscaler-x4-c32 if its float weights exist, else a
 # random-init x4-c32 (tools/train/export.py --random: same architecture, same MACs) converted
@@ -66,11 +66,14 @@ echo "== int8 engine (native) and f32 reference" >&2
 RAYON_NUM_THREADS=1 target/native/release/examples/bench_table --blob "$blob" \
     --weights "$weights" --config "$config" --runs "$runs" --label "target-cpu=native" \
     "${images[@]}" | tee -a "$raw" >&2
-if grep -qw avx2 /proc/cpuinfo; then
-    echo "== int8 engine (default build, AVX2 kernel forced)" >&2
-    target/release/examples/bench_table --blob "$blob" --runs "$runs" --kernel avx2 --one-thread \
-        --label "default x86-64, avx2 forced" "${images[@]}" | tee -a "$raw" >&2
-fi
+for k in avx2 avx_vnni; do
+    if grep -qw "$k" /proc/cpuinfo; then
+        name=${k//_/}
+        echo "== int8 engine (default build, $name kernel forced)" >&2
+        target/release/examples/bench_table --blob "$blob" --runs "$runs" --kernel "$name" \
+            --one-thread --label "default x86-64, $name forced" "${images[@]}" | tee -a "$raw" >&2
+    fi
+done
 echo "== int8 engine (portable)" >&2
 target/release/examples/bench_table --blob "$blob" --runs "$(( runs < 3 ? runs : 3 ))" --kernel block8 \
     --label "portable x86-64 (block8 forced)" "${images[@]}" | tee -a "$raw" >&2

@@ -9,7 +9,7 @@
 //! pictures at once on two threads as `autoscaler match` runs them. Prints one JSON object per
 //! line with the median wall and CPU time of `N` runs and the exact MAC counts (`Plan::macs`);
 //! without `--weights`/`--config` the f32 reference is skipped. `BUILD` labels the rows.
-//! `--kernel` forces a conv kernel (`block8`, `pairs`, `vnni512`, `avx2`, … as
+//! `--kernel` forces a conv kernel (`block8`, `pairs`, `vnni512`, `avxvnni`, `avx2`, … as
 //! `ConvKernel::by_name` takes them; `AUTOSCALER_KERNEL` does the same), else the engine detects
 //! one; the rows name the kernel. `--one-thread` skips the two-picture row. `--prepared`
 //! prepares the model for the kernel once (`autoscaler::Prepared`, as the CLI does) and times

@@ -341,7 +341,7 @@ pub fn all_cores() -> usize {
 }
 
 /// The conv kernel the int8 engine runs: `AUTOSCALER_KERNEL` (`block8`, `pairs`; `vnni512`,
-/// `avx2` on x86-64; `neon`, `sdot` on AArch64)
+/// `avxvnni`, `avx2` on x86-64; `neon`, `sdot` on AArch64)
 /// when set, for comparing kernels and testing each one, else [`ConvKernel::detect`]'s choice.
 /// Every kernel gives the same bytes.
 ///
