@@ -339,8 +339,9 @@ pub enum ConvKernel {
 impl ConvKernel {
     /// The fastest kernel this CPU runs, chosen at run time: on x86-64 `Vnni512` where cpuid
     /// reports AVX-512 VNNI (and the OS saves its registers), else `AvxVnni` where it reports
-    /// AVX-VNNI, else `Avx2` where it reports AVX2; on AArch64 `Sdot` where the CPU has the dotprod extension, else `Neon`;
-    /// [`ConvKernel::Pairs`] on 32-bit Arm; [`ConvKernel::Block8`] elsewhere.
+    /// AVX-VNNI, else `Avx2` where it reports AVX2; on AArch64 `Sdot` where the CPU has the
+    /// dotprod extension, else `Neon`; [`ConvKernel::Pairs`] on 32-bit Arm;
+    /// [`ConvKernel::Block8`] elsewhere.
     pub fn detect() -> ConvKernel {
         #[cfg(target_arch = "aarch64")]
         if let Some(token) = Sdot::detect() {
@@ -398,9 +399,8 @@ impl ConvKernel {
     }
 
     /// The kernel named `name` (`block8`, `pairs`; `vnni512`, `avxvnni`, `avx2` on x86-64;
-    /// `neon`, `sdot`
-    /// on AArch64), if this CPU runs it: for
-    /// forcing a kernel from a command line or an environment variable.
+    /// `neon`, `sdot` on AArch64), if this CPU runs it: for forcing a kernel from a command
+    /// line or an environment variable.
     pub fn by_name(name: &str) -> Option<ConvKernel> {
         ConvKernel::available()
             .into_iter()
@@ -684,7 +684,8 @@ impl Ctx<'_, '_> {
                 ConvKernel::Block8 => {
                     acc[..4].copy_from_slice(&dot_block::<4>(wide, padded, patch, n))
                 }
-                // The vector kernels reach this loop only as Block8 (their fallback).
+                // Pairs for the layers its own loop does not take (the vector kernels reach
+                // this loop only as Block8, their fallback).
                 _ => acc = dot_block::<8>(wide, padded, patch, n),
             }
             for (j, &a) in acc.iter().enumerate().take(n) {
