@@ -116,11 +116,12 @@ pub(super) fn shift_constants(n: u8) -> (i64, i64, i64) {
 /// weights widened to i16 in `[co/8][ci/2][tap][co%8][ci%2]`, zero where co ≥ C_out or
 /// ci ≥ C_in, and the per-channel constants. A 3×3 layer's 16 taps are the Winograd
 /// F(2×2, 3×3) transform `G g Gᵀ` of each 3×3 filter, with `G`'s halves left out (all
-/// integers, `|·| ≤ 9·128`; the kernel's final exact division by 4 takes them back). The flag word says whether bounds computed from
-/// the weights, biases and multipliers prove that no step of NUMERICS.md §8 can saturate (the
-/// vectorised requantization is then exact); otherwise every output goes through the scalar
-/// [`crate::numerics`] functions. Returns `false`, writing nothing meaningful, for a layer
-/// outside the budgets.
+/// integers, `|·| ≤ 9·128`; the kernel's final exact division by 4 takes them back). The
+/// flag word says whether bounds computed from the weights, biases and multipliers prove that
+/// no step of NUMERICS.md §8 can saturate (the vectorised requantization is then exact);
+/// otherwise every output goes through the scalar [`crate::numerics`] functions (see
+/// [`write_constants`]). Returns `false`, writing nothing meaningful, for a layer outside the
+/// budgets.
 pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
     let (Some(g), Some(n_words)) = (Shape::of(layer), prepared_words(layer)) else {
         return false;
