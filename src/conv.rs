@@ -10,10 +10,20 @@
 //! `[out][ky][kx][in]`) — of `w · (x − z_in)` with both factors in i16 range and an i32
 //! accumulator: the shape LLVM turns into `pmaddwd` on x86 and SMLAD pairs on Cortex-M.
 //!
-//! On x86-64 CPUs with `avx512f`, `avx512bw` and `avx512vnni` (a recent Xeon, found at run time
-//! by [`ConvKernel::detect`]) there is also `ConvKernel::Vnni512` (`conv/vnni.rs`, the only
-//! `unsafe` in the crate): `vpdpbusd` on u8-offset activations with an exact per-channel
-//! correction, register-blocked, same integers (BENCHMARKS.md has the speed-up).
+//! Vector kernels, each in its own module with a token type that only its run-time detection
+//! makes (the only `unsafe` in the crate; [`ConvKernel::detect`] picks the fastest):
+//! - x86-64 `avx512f`, `avx512bw`, `avx512vnni` (a recent Xeon): `ConvKernel::Vnni512`
+//!   (`conv/vnni.rs`), `vpdpbusd` on u8-offset activations with an exact per-channel
+//!   correction, register-blocked;
+//! - x86-64 AVX-VNNI without AVX-512 (Alder Lake and later client CPUs):
+//!   `ConvKernel::AvxVnni` (`conv/avx2.rs`), the same `vpdpbusd` arithmetic on 256-bit vectors;
+//! - x86-64 AVX2 (most x86-64 CPUs since 2013–2015): `ConvKernel::Avx2` (`conv/avx2.rs`),
+//!   `vpmaddwd` on i16, 3×3 layers by an exact integer Winograd F(2×2, 3×3);
+//! - AArch64: `ConvKernel::Neon` (`smlal` on i16) and, with the dotprod extension,
+//!   `ConvKernel::Sdot` (`conv/neon.rs`).
+//!
+//! All give the same integers (tests compare every kernel the CPU runs; BENCHMARKS.md has the
+//! speeds).
 
 use crate::error::Error;
 use crate::format::{Layer, LayerKind};
@@ -27,6 +37,17 @@ use crate::plan::{Interval, Rect};
 #[allow(unsafe_code)]
 mod vnni;
 
+/// Compiled into every x86-64 build; used where [`Avx2::detect`] finds AVX2 at run time.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod avx2;
+
+/// Compiled into every AArch64 build: NEON (baseline) and `sdot` (where [`Sdot::detect`]
+/// finds the dotprod extension).
+#[cfg(target_arch = "aarch64")]
+#[allow(unsafe_code)]
+mod neon;
+
 /// [`ConvKernel::Pairs`]: 2 output channels × 2 pixels over words of four i16 taps.
 mod pairs;
 
@@ -36,9 +57,34 @@ mod depthwise;
 pub(crate) use pairs::{prepare as pairs_prepare, prepared_words as pairs_prepared_words};
 
 #[cfg(target_arch = "x86_64")]
+pub(crate) use avx2::{
+    prepare as avx2_prepare, prepare_vnni as avxvnni_prepare,
+    prepared_words as avx2_prepared_words, vnni_prepared_words as avxvnni_prepared_words,
+};
+#[cfg(target_arch = "x86_64")]
+pub use avx2::{Avx2, AvxVnni};
+#[cfg(target_arch = "aarch64")]
+pub(crate) use neon::{prepare as neon_prepare, prepared_words as neon_prepared_words, NeonForm};
+#[cfg(target_arch = "aarch64")]
+pub use neon::{Neon, Sdot};
+#[cfg(target_arch = "x86_64")]
 pub use vnni::Avx512Vnni;
 #[cfg(target_arch = "x86_64")]
 pub(crate) use vnni::{prepare as vnni_prepare, prepared_words as vnni_prepared_words};
+
+/// The maps of one call of a vector kernel (shapes already checked by [`conv`]).
+#[cfg_attr(
+    not(any(target_arch = "x86_64", target_arch = "aarch64")),
+    allow(dead_code)
+)]
+pub(crate) struct Maps<'a, 'b> {
+    pub(crate) input: &'a [i8],
+    pub(crate) in_frame: &'a Frame,
+    pub(crate) output: &'b mut [i8],
+    pub(crate) out_frame: &'a Frame,
+    pub(crate) map_w: usize,
+    pub(crate) map_h: usize,
+}
 
 /// A stored rectangle of a map: pixel `(x, y)` (map coordinates) starts at element
 /// `(row·width + (x − x0))·channels`, with `row = y − y0` — or, in a ring frame (the rolling
@@ -261,16 +307,64 @@ pub enum ConvKernel {
     /// strided convs run [`ConvKernel::Block8`].
     #[cfg(target_arch = "x86_64")]
     Vnni512(Avx512Vnni),
+    /// x86-64 AVX2 (`conv/avx2.rs`, `vpmaddwd`, i16 × i16 in pairs): activations stored as
+    /// `x − z_in` in i16, weights widened to i16 and packed in input-channel pairs once per
+    /// model by [`crate::prepare`] (or per call without it), 6 pixels × 16 output channels of
+    /// register accumulators, vectorised requantization where per-layer bounds show it cannot
+    /// saturate (scalar [`crate::numerics`] otherwise). Only [`Avx2::detect`] makes the token.
+    /// Layers beyond its budgets (3×3 with more than 64 channels in or out), strided convs and
+    /// depthwise layers run [`ConvKernel::Block8`].
+    #[cfg(target_arch = "x86_64")]
+    Avx2(Avx2),
+    /// x86-64 AVX-VNNI (`conv/avx2.rs`, `vpdpbusd` on ymm: Alder Lake and later client CPUs,
+    /// which lack AVX-512): the AVX-512 VNNI kernel's arithmetic (u8-offset activations, exact
+    /// `(z_in + 128)·Σw` correction, weights packed once per model in its layout) on 256-bit
+    /// vectors, 6 pixels × 16 output channels, the AVX2 kernel's requantization. Only
+    /// [`AvxVnni::detect`] makes the token. Layers beyond its budgets (3×3 with more than 64
+    /// channels in or out), strided convs and depthwise layers run [`ConvKernel::Block8`].
+    #[cfg(target_arch = "x86_64")]
+    AvxVnni(AvxVnni),
+    /// AArch64 NEON (`conv/neon.rs`, `smlal` on i16, the AArch64 baseline): activations as
+    /// `x − z_in` in i16, weights widened once per model by [`crate::prepare`], 4 pixels × 16
+    /// output channels of register accumulators, scalar [`crate::numerics`] requantization.
+    /// Strided convs, depthwise layers and 3×3 layers with more than 64 channels in or out run
+    /// [`ConvKernel::Block8`].
+    #[cfg(target_arch = "aarch64")]
+    Neon(Neon),
+    /// AArch64 dotprod (`conv/neon.rs`, `sdot`, 4 × i8 per lane): raw i8 activations with the
+    /// exact correction `z_in·Σw` prepared once per model, otherwise as [`ConvKernel::Neon`].
+    /// Only [`Sdot::detect`] makes the token (run time on Linux/Android, else the build's
+    /// target features).
+    #[cfg(target_arch = "aarch64")]
+    Sdot(Sdot),
 }
 
 impl ConvKernel {
-    /// The fastest kernel this CPU runs, chosen at run time: `Vnni512` where cpuid reports
-    /// AVX-512 VNNI (and the OS saves its registers), [`ConvKernel::Pairs`] on 32-bit Arm,
+    /// The fastest kernel this CPU runs, chosen at run time: on x86-64 `Vnni512` where cpuid
+    /// reports AVX-512 VNNI (and the OS saves its registers), else `AvxVnni` where it reports
+    /// AVX-VNNI, else `Avx2` where it reports AVX2; on AArch64 `Sdot` where the CPU has the
+    /// dotprod extension, else `Neon`; [`ConvKernel::Pairs`] on 32-bit Arm;
     /// [`ConvKernel::Block8`] elsewhere.
     pub fn detect() -> ConvKernel {
+        #[cfg(target_arch = "aarch64")]
+        if let Some(token) = Sdot::detect() {
+            return ConvKernel::Sdot(token);
+        }
+        #[cfg(target_arch = "aarch64")]
+        if let Some(token) = Neon::detect() {
+            return ConvKernel::Neon(token);
+        }
         #[cfg(target_arch = "x86_64")]
         if let Some(token) = Avx512Vnni::detect() {
             return ConvKernel::Vnni512(token);
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(token) = AvxVnni::detect() {
+            return ConvKernel::AvxVnni(token);
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(token) = Avx2::detect() {
+            return ConvKernel::Avx2(token);
         }
         if cfg!(target_arch = "arm") {
             ConvKernel::Pairs
@@ -280,7 +374,7 @@ impl ConvKernel {
     }
 
     /// Every kernel this CPU can run (tests compare them all).
-    pub fn available() -> heapless::Vec<ConvKernel, 3> {
+    pub fn available() -> heapless::Vec<ConvKernel, 6> {
         let mut all = heapless::Vec::new();
         let _ = all.push(ConvKernel::Block8);
         let _ = all.push(ConvKernel::Pairs);
@@ -288,11 +382,28 @@ impl ConvKernel {
         if let Some(token) = Avx512Vnni::detect() {
             let _ = all.push(ConvKernel::Vnni512(token));
         }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(token) = AvxVnni::detect() {
+            let _ = all.push(ConvKernel::AvxVnni(token));
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(token) = Avx2::detect() {
+            let _ = all.push(ConvKernel::Avx2(token));
+        }
+        #[cfg(target_arch = "aarch64")]
+        if let Some(token) = Neon::detect() {
+            let _ = all.push(ConvKernel::Neon(token));
+        }
+        #[cfg(target_arch = "aarch64")]
+        if let Some(token) = Sdot::detect() {
+            let _ = all.push(ConvKernel::Sdot(token));
+        }
         all
     }
 
-    /// The kernel named `name` (`block8`, `pairs`, `vnni512`), if this CPU runs it: for
-    /// forcing a kernel from a command line or an environment variable.
+    /// The kernel named `name` (`block8`, `pairs`; `vnni512`, `avxvnni`, `avx2` on x86-64;
+    /// `neon`, `sdot` on AArch64), if this CPU runs it: for forcing a kernel from a command
+    /// line or an environment variable.
     pub fn by_name(name: &str) -> Option<ConvKernel> {
         ConvKernel::available()
             .into_iter()
@@ -306,6 +417,14 @@ impl ConvKernel {
             ConvKernel::Pairs => "pairs",
             #[cfg(target_arch = "x86_64")]
             ConvKernel::Vnni512(_) => "vnni512",
+            #[cfg(target_arch = "x86_64")]
+            ConvKernel::Avx2(_) => "avx2",
+            #[cfg(target_arch = "x86_64")]
+            ConvKernel::AvxVnni(_) => "avxvnni",
+            #[cfg(target_arch = "aarch64")]
+            ConvKernel::Neon(_) => "neon",
+            #[cfg(target_arch = "aarch64")]
+            ConvKernel::Sdot(_) => "sdot",
         }
     }
 }
@@ -368,7 +487,7 @@ pub fn conv(
     #[cfg(target_arch = "x86_64")]
     let kernel = match kernel {
         ConvKernel::Vnni512(token) if stride == 1 => {
-            let maps = vnni::Maps {
+            let maps = Maps {
                 input,
                 in_frame,
                 output: &mut *output,
@@ -381,8 +500,62 @@ pub fn conv(
             }
             ConvKernel::Block8
         }
-        ConvKernel::Vnni512(_) => ConvKernel::Block8,
+        ConvKernel::Avx2(token) if stride == 1 => {
+            let maps = Maps {
+                input,
+                in_frame,
+                output: &mut *output,
+                out_frame,
+                map_w,
+                map_h,
+            };
+            if avx2::conv(token, layer, params.prepared, maps, region) {
+                return Ok(());
+            }
+            ConvKernel::Block8
+        }
+        ConvKernel::AvxVnni(token) if stride == 1 => {
+            let maps = Maps {
+                input,
+                in_frame,
+                output: &mut *output,
+                out_frame,
+                map_w,
+                map_h,
+            };
+            if avx2::conv_vnni(token, layer, params.prepared, maps, region) {
+                return Ok(());
+            }
+            ConvKernel::Block8
+        }
+        ConvKernel::Vnni512(_) | ConvKernel::Avx2(_) | ConvKernel::AvxVnni(_) => ConvKernel::Block8,
         other => other,
+    };
+    #[cfg(target_arch = "aarch64")]
+    let kernel = {
+        let token = match kernel {
+            ConvKernel::Neon(t) => Some(neon::Token::Neon(t)),
+            ConvKernel::Sdot(t) => Some(neon::Token::Sdot(t)),
+            _ => None,
+        };
+        match token {
+            Some(token) if stride == 1 => {
+                let maps = Maps {
+                    input,
+                    in_frame,
+                    output: &mut *output,
+                    out_frame,
+                    map_w,
+                    map_h,
+                };
+                if neon::conv(token, layer, params.prepared, maps, region) {
+                    return Ok(());
+                }
+                ConvKernel::Block8
+            }
+            Some(_) => ConvKernel::Block8,
+            None => kernel,
+        }
     };
     if kernel == ConvKernel::Pairs {
         let call = pairs::Call {
@@ -514,9 +687,9 @@ impl Ctx<'_, '_> {
                 ConvKernel::Block8 => {
                     acc[..4].copy_from_slice(&dot_block::<4>(wide, padded, patch, n))
                 }
-                ConvKernel::Pairs => acc = dot_block::<8>(wide, padded, patch, n),
-                #[cfg(target_arch = "x86_64")]
-                ConvKernel::Vnni512(_) => acc = dot_block::<8>(wide, padded, patch, n),
+                // Pairs for the layers its own loop does not take (the vector kernels reach
+                // this loop only as Block8, their fallback).
+                _ => acc = dot_block::<8>(wide, padded, patch, n),
             }
             for (j, &a) in acc.iter().enumerate().take(n) {
                 let at = out_frame.index(x + j, y) + o;

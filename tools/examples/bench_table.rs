@@ -2,13 +2,19 @@
 //!
 //! ```text
 //! bench_table --blob M.asq [--weights M.safetensors --config M.json] [--runs N]
-//!             [--label BUILD] IMAGE.png...
+//!             [--label BUILD] [--kernel NAME] [--one-thread] [--prepared] IMAGE.png...
 //! ```
 //! For every image: the int8 engine untiled and with the default 32×32 tiles (one thread), the
 //! f32 reference (threads as rayon's pool has them: `RAYON_NUM_THREADS=1` for one), and two
 //! pictures at once on two threads as `autoscaler match` runs them. Prints one JSON object per
 //! line with the median wall and CPU time of `N` runs and the exact MAC counts (`Plan::macs`);
 //! without `--weights`/`--config` the f32 reference is skipped. `BUILD` labels the rows.
+//! `--kernel` forces a conv kernel (`block8`, `pairs`, `vnni512`, `avxvnni`, `avx2`, … as
+//! `ConvKernel::by_name` takes them; `AUTOSCALER_KERNEL` does the same), else the engine detects
+//! one; the rows name the kernel. `--one-thread` skips the two-picture row. `--prepared`
+//! prepares the model for the kernel once (`autoscaler::Prepared`, as the CLI does) and times
+//! `extract_prepared`; without it each run calls `extract_into` on the unprepared model (the
+//! vector kernels then pack each layer's weights per call and tile).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -61,6 +67,9 @@ struct Args {
     config: Option<PathBuf>,
     runs: usize,
     label: String,
+    kernel: Option<String>,
+    one_thread: bool,
+    prepared: bool,
     images: Vec<PathBuf>,
 }
 
@@ -68,6 +77,7 @@ fn parse_args() -> Result<Args, String> {
     let mut it = std::env::args().skip(1);
     let (mut blob, mut weights, mut config, mut runs, mut images) = (None, None, None, 5, vec![]);
     let mut label = String::from("default");
+    let (mut kernel, mut one_thread, mut prepared) = (None, false, false);
     while let Some(a) = it.next() {
         let mut value = || it.next().ok_or(format!("{a} needs a value"));
         match a.as_str() {
@@ -76,6 +86,9 @@ fn parse_args() -> Result<Args, String> {
             "--config" => config = Some(PathBuf::from(value()?)),
             "--runs" => runs = value()?.parse().map_err(|e| format!("--runs: {e}"))?,
             "--label" => label = value()?,
+            "--kernel" => kernel = Some(value()?),
+            "--one-thread" => one_thread = true,
+            "--prepared" => prepared = true,
             _ if a.starts_with("--") => return Err(format!("unknown flag {a}")),
             _ => images.push(PathBuf::from(a)),
         }
@@ -86,6 +99,9 @@ fn parse_args() -> Result<Args, String> {
         config,
         runs: runs.max(1),
         label,
+        kernel,
+        one_thread,
+        prepared,
         images,
     })
 }
@@ -103,7 +119,19 @@ fn run() -> Result<(), String> {
         autoscaler::InputKind::Rgb => PixelFormat::Rgb8,
     };
     let channels = if fmt == PixelFormat::Gray8 { 1 } else { 3 };
+    let kernel = match &args.kernel {
+        Some(name) => autoscaler::conv::ConvKernel::by_name(name)
+            .ok_or(format!("--kernel {name}: not a kernel this CPU runs"))?,
+        None => autoscaler_tools::cli::backend::kernel_from_env().map_err(|e| e.to_string())?,
+    };
     let label = &args.label;
+    let untiled = ExtractConfig::untiled().with_kernel(Some(kernel));
+    let tiled = ExtractConfig::default().with_kernel(Some(kernel));
+    let mut memory = vec![0i64; autoscaler::prepared_len(&model, kernel)];
+    let prepared =
+        autoscaler::Prepared::new(&model, kernel, &mut memory).map_err(|e| e.to_string())?;
+    let kernel = kernel.name();
+    let prepared = args.prepared.then_some(&prepared);
     for path in &args.images {
         let image = load_image(Path::new(path)).map_err(|e| e.to_string())?;
         let (w, h) = (image.width(), image.height());
@@ -119,8 +147,26 @@ fn run() -> Result<(), String> {
             let mut desc = vec![0i8; w * h * model.descriptor_channels()];
             let mut fail = None;
             let (m, t, c) = timed(args.runs, || {
-                if let Err(e) = extract_into(&model, &view, cfg, &mut scratch, &mut desc, None) {
-                    fail = Some(e.to_string());
+                let result = match prepared {
+                    Some(p) => {
+                        let dc = model.descriptor_channels();
+                        let mut sink = |tile: &autoscaler::DescriptorTile<'_>| {
+                            let row = tile.width * dc;
+                            for r in 0..tile.height {
+                                let at = ((tile.y + r) * w + tile.x) * dc;
+                                desc[at..at + row]
+                                    .copy_from_slice(&tile.descriptors[r * row..(r + 1) * row]);
+                            }
+                            Ok::<(), std::convert::Infallible>(())
+                        };
+                        autoscaler::extract_prepared(p, &view, cfg, &mut scratch, &mut sink)
+                            .map_err(|e| e.to_string())
+                    }
+                    None => extract_into(&model, &view, cfg, &mut scratch, &mut desc, None)
+                        .map_err(|e| e.to_string()),
+                };
+                if let Err(e) = result {
+                    fail = Some(e);
                 }
             });
             fail.map_or(Ok((m, t, c, plan.macs().tiled)), Err)
@@ -133,17 +179,21 @@ fn run() -> Result<(), String> {
                 "null".into()
             };
             println!(
-                "{{\"runtime\":\"{name}\",\"build\":\"{label}\",\"width\":{w},\"height\":{h},\"threads\":{threads},\
+                "{{\"runtime\":\"{name}\",\"build\":\"{label}\",\"kernel\":\"{kernel}\",\"prepared\":{},\"width\":{w},\"height\":{h},\"threads\":{threads},\
                  \"median_s\":{m},\"cpu_median_s\":{cpu},\"times_s\":{t:?},\
-                 \"macs_executed\":{macs},\"macs_model\":{untiled_macs}}}"
+                 \"macs_executed\":{macs},\"macs_model\":{untiled_macs}}}",
+                prepared.is_some() && name.starts_with("engine") && threads == 1
             );
         };
-        let (m, t, c, macs) = engine(&ExtractConfig::untiled())?;
+        let (m, t, c, macs) = engine(&untiled)?;
         print("engine-int8-untiled", 1, m, &t, c, macs);
-        let (m, t, c, macs) = engine(&ExtractConfig::default())?;
+        let (m, t, c, macs) = engine(&tiled)?;
         print("engine-int8-tiles32", 1, m, &t, c, macs);
+        if args.one_thread {
+            continue;
+        }
         // Two pictures on two threads, one per core, the way `autoscaler match` extracts A and B.
-        let cfg = ExtractConfig::untiled();
+        let cfg = untiled;
         let plan = Plan::new(&model, w, h, &cfg).map_err(|e| e.to_string())?;
         let (m, t, _) = timed(args.runs, || {
             std::thread::scope(|s| {

@@ -1,0 +1,345 @@
+//! The AVX2 kernel's form of a layer: weights widened to i16 and packed in input-channel pairs
+//! for `vpmaddwd`, and the constants of the vectorised requantization, made once per model by
+//! [`crate::prepare`] or per call on the stack.
+
+use crate::format::{Layer, LayerKind};
+
+use super::super::Params;
+use super::{BLOCK, COUT_MAX, PACK_MAX, STRIP_MAX};
+
+/// Words of [`prepare`]d form per layer, `None` when the layer is outside this kernel's budgets
+/// (it then runs the portable kernel and needs no preparation).
+pub(crate) fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+    let g = Shape::of(layer)?;
+    Some(CONSTANT_ROWS * g.cout8 + 1 + g.packed_len().div_ceil(4))
+}
+
+/// Channel and tap counts of a layer, `None` outside the budgets.
+pub(super) struct Shape {
+    pub(super) k: usize,
+    pub(super) cin: usize,
+    pub(super) cout: usize,
+    /// `C_in` rounded up to a whole pair.
+    pub(super) cin2: usize,
+    /// `C_out` rounded up to whole 8-lane vectors.
+    pub(super) cout8: usize,
+}
+
+impl Shape {
+    pub(super) fn of(layer: &Layer<'_>) -> Option<Shape> {
+        let rec = &layer.record;
+        let k = match rec.kind {
+            LayerKind::Conv3x3 => 3usize,
+            LayerKind::Conv1x1 => 1,
+            LayerKind::Depthwise3x3 => return None,
+        };
+        let cin = usize::from(rec.in_channels);
+        let cout = usize::from(rec.out_channels);
+        let cin2 = cin.div_ceil(2) * 2;
+        let cout8 = cout.div_ceil(8) * 8;
+        let ok = cin > 0
+            && cout > 0
+            && cout <= COUT_MAX
+            && if k == 3 { WINOGRAD_TAPS } else { 1 } * cin2 * cout8 <= PACK_MAX
+            && k * (BLOCK + k - 1) * cin2 <= STRIP_MAX;
+        ok.then_some(Shape {
+            k,
+            cin,
+            cout,
+            cin2,
+            cout8,
+        })
+    }
+    /// Packed weights, in i16: 3×3 layers hold 4 Winograd taps per kernel row (see
+    /// [`prepare`]), 1×1 layers their single tap.
+    pub(super) fn packed_len(&self) -> usize {
+        self.taps() * self.cin2 * self.cout8
+    }
+    /// Packed taps per input channel: `3·4` (Winograd) or 1.
+    pub(super) fn taps(&self) -> usize {
+        if self.k == 3 {
+            WINOGRAD_TAPS
+        } else {
+            1
+        }
+    }
+}
+
+/// Packed taps of a 3×3 layer: the 4 × 4 Winograd F(2×2, 3×3) transformed taps.
+pub(super) const WINOGRAD_TAPS: usize = 16;
+
+/// Rows of `cout8` words of per-channel constants ahead of the flag word and the packed
+/// weights: fast round (`2ⁿ⁻¹ ⊕ 2⁶³`), shift `n` and sign correction `2⁶³⁻ⁿ` (i64, in
+/// `vpmuldq` lane order: per 8 channels the 4 even ones, then the 4 odd ones), then bias and
+/// multiplier (i32, channel order, one row of words for both).
+pub(super) const CONSTANT_ROWS: usize = 4;
+/// Largest prepared form, the stack buffer of an unprepared call.
+pub(super) const WORDS_MAX: usize = CONSTANT_ROWS * COUT_MAX + 1 + PACK_MAX / 4;
+
+pub(super) fn as_i32(w: &[i64]) -> &[i32] {
+    // SAFETY: i32 has a smaller alignment than i64 and every bit pattern is valid; the view
+    // covers exactly the same bytes and borrows them for as long as `w`.
+    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i32>(), w.len() * 2) }
+}
+
+fn as_i32_mut(w: &mut [i64]) -> &mut [i32] {
+    // SAFETY: as `as_i32`, with the unique borrow carried over.
+    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i32>(), w.len() * 2) }
+}
+
+pub(super) fn as_i16(w: &[i64]) -> &[i16] {
+    // SAFETY: as `as_i32`.
+    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i16>(), w.len() * 4) }
+}
+
+fn as_i16_mut(w: &mut [i64]) -> &mut [i16] {
+    // SAFETY: as `as_i32_mut`.
+    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i16>(), w.len() * 4) }
+}
+
+/// The position of channel `o`'s i64 constant in a fast row: per 8 channels, the even
+/// channels first, then the odd ones (the lanes `vpmuldq` multiplies).
+pub(super) fn lane_order(o: usize) -> usize {
+    o / 8 * 8 + (o % 2) * 4 + (o % 8) / 2
+}
+
+/// `(2ⁿ⁻¹ ⊕ 2⁶³, n, 2⁶³⁻ⁿ)`: with them `(x + 2ⁿ⁻¹) >> n` (arithmetic) is
+/// `((x + round) >>> n) − correction` (logical shift, wrapping add and subtract), for every i64
+/// `x` for which `x + 2ⁿ⁻¹` does not overflow. AVX2 has no 64-bit arithmetic shift.
+pub(super) fn shift_constants(n: u8) -> (i64, i64, i64) {
+    let n = u32::from(n);
+    let round = (1u64 << (n - 1)) ^ (1u64 << 63);
+    (round as i64, i64::from(n), (1u64 << (63 - n)) as i64)
+}
+
+/// Writes the layer's form for this kernel into `words` (exactly [`prepared_words`] long):
+/// weights widened to i16 in `[co/8][ci/2][tap][co%8][ci%2]`, zero where co ≥ C_out or
+/// ci ≥ C_in, and the per-channel constants. A 3×3 layer's 16 taps are the Winograd
+/// F(2×2, 3×3) transform `G g Gᵀ` of each 3×3 filter, with `G`'s halves left out (all
+/// integers, `|·| ≤ 9·128`; the kernel's final exact division by 4 takes them back). The
+/// flag word says whether bounds computed from the weights, biases and multipliers prove that
+/// no step of NUMERICS.md §8 can saturate (the vectorised requantization is then exact);
+/// otherwise every output goes through the scalar [`crate::numerics`] functions (see
+/// [`write_constants`]). Returns `false`, writing nothing meaningful, for a layer outside the
+/// budgets.
+pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
+    let (Some(g), Some(n_words)) = (Shape::of(layer), prepared_words(layer)) else {
+        return false;
+    };
+    if words.len() != n_words {
+        return false;
+    }
+    words.fill(0);
+    let n8 = g.cout8;
+    let pairs = g.cin2 / 2;
+    let weights = layer.weight_bytes();
+    let taps = g.k * g.k * g.cin;
+    let (constants, packed) = words.split_at_mut(CONSTANT_ROWS * n8 + 1);
+    write_constants(layer, g.cout, n8, constants, |_| 0);
+    let packed = as_i16_mut(packed);
+    for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
+        let (cb, lane) = (o / 8, o % 8);
+        // [co/8][ci/2][tap][co%8][ci%2]: per input pair, the taps of 8 channels are adjacent.
+        let taps_out = g.taps();
+        let mut put = |t: usize, ci: usize, v: i16| {
+            packed[((cb * pairs + ci / 2) * taps_out + t) * 16 + lane * 2 + ci % 2] = v;
+        };
+        if g.k == 3 {
+            // G g Gᵀ with G = [2 0 0; 1 1 1; 1 −1 1; 0 0 2] (Winograd's G times 2): the kernel
+            // divides the result by 4.
+            let tap =
+                |ky: usize, kx: usize, ci: usize| i16::from(w[(ky * 3 + kx) * g.cin + ci] as i8);
+            let gt = |v: [i16; 3]| [2 * v[0], v[0] + v[1] + v[2], v[0] - v[1] + v[2], 2 * v[2]];
+            for ci in 0..g.cin {
+                let h: [[i16; 4]; 3] =
+                    core::array::from_fn(|ky| gt([tap(ky, 0, ci), tap(ky, 1, ci), tap(ky, 2, ci)]));
+                for j in 0..4 {
+                    let col = gt([h[0][j], h[1][j], h[2][j]]);
+                    for (i, &v) in col.iter().enumerate() {
+                        put(i * 4 + j, ci, v);
+                    }
+                }
+            }
+        } else {
+            for (ci, &b) in w.iter().enumerate().take(g.cin) {
+                put(0, ci, i16::from(b as i8));
+            }
+        }
+    }
+    true
+}
+
+/// The constant rows and the flag word (`constants`, `CONSTANT_ROWS·n8 + 1` words) of a layer
+/// whose accumulators are `acc + correction(o)` (wrapping; `acc` the portable kernel's): the
+/// bias row holds `bias + correction(o)`, so that the vectorised requantization adds it to the
+/// raw accumulator. The fast flag is set where bounds computed from the weights, biases and
+/// multipliers prove that no step of NUMERICS.md §8 can saturate.
+pub(super) fn write_constants(
+    layer: &Layer<'_>,
+    cout: usize,
+    n8: usize,
+    constants: &mut [i64],
+    correction_of: impl Fn(usize) -> i32,
+) {
+    let rec = &layer.record;
+    let params = Params::of(layer);
+    let weights = layer.weight_bytes();
+    let taps = rec.weights_len() / cout.max(1);
+    let (constants, flag) = constants.split_at_mut(CONSTANT_ROWS * n8);
+    let (round, constants) = constants.split_at_mut(n8);
+    let (shift, constants) = constants.split_at_mut(n8);
+    let (correction, constants) = constants.split_at_mut(n8);
+    let (bias, mult) = as_i32_mut(constants).split_at_mut(n8);
+    let shift_ok = |n: u8| (1..=62).contains(&n);
+    let residual_bound = if rec.residual && shift_ok(rec.residual_shift) {
+        // |rq(r − z_res)| for |r − z_res| ≤ 255, plus 1 for the floor of negative values.
+        ((255 * i128::from(rec.residual_multiplier).abs() + (1i128 << (rec.residual_shift - 1)))
+            >> rec.residual_shift)
+            + 1
+    } else {
+        0
+    };
+    let mut fast_ok = taps > 0 && (!rec.residual || shift_ok(rec.residual_shift));
+    for (o, w) in weights.chunks_exact(taps.max(1)).take(cout).enumerate() {
+        let sum_abs = w
+            .iter()
+            .map(|&b| i64::from((b as i8).unsigned_abs()))
+            .sum::<i64>();
+        bias[o] = params.bias(o).wrapping_add(correction_of(o));
+        mult[o] = params.multiplier(o);
+        let n = params.shift(o);
+        if !shift_ok(n) {
+            fast_ok = false;
+            continue;
+        }
+        // |acc| ≤ 255·Σ|w| (|x − z_in| ≤ 255): with the bias it must fit i32 unsaturated, and
+        // so must z_out + rq(acc + bias) + rq_res(r − z_res). (The wrapping sum of the raw
+        // accumulator and `bias + correction` is then the exact `acc + bias`.)
+        let s_max = 255 * sum_abs + i64::from(params.bias(o)).abs();
+        let rq_max = ((i128::from(s_max) * i128::from(params.multiplier(o)).abs()
+            + (1i128 << (n - 1)))
+            >> n)
+            + 1;
+        fast_ok &= s_max <= i64::from(i32::MAX)
+            && i128::from(rec.output_zero).abs() + rq_max + residual_bound <= i128::from(i32::MAX);
+        let at = lane_order(o);
+        (round[at], shift[at], correction[at]) = shift_constants(n);
+    }
+    if let Some(f) = flag.first_mut() {
+        *f = i64::from(fast_ok);
+    }
+}
+
+/// Words of the AVX-VNNI form ([`prepare_vnni`]), `None` outside its budgets.
+pub(crate) fn vnni_prepared_words(layer: &Layer<'_>) -> Option<usize> {
+    let g = VnniShape::of(layer)?;
+    Some(CONSTANT_ROWS * g.cout8 + 1 + g.cout8 / 2 + g.packed_len().div_ceil(8))
+}
+
+/// Channel and tap counts for the AVX-VNNI kernel, `None` outside its budgets.
+pub(super) struct VnniShape {
+    pub(super) k: usize,
+    pub(super) cin: usize,
+    pub(super) cout: usize,
+    /// `C_in` rounded up to whole groups of 4.
+    pub(super) cin4: usize,
+    /// `C_out` rounded up to whole 8-lane vectors (constants).
+    pub(super) cout8: usize,
+    /// `C_out` rounded up to whole 16-channel weight blocks.
+    pub(super) cout16: usize,
+}
+
+impl VnniShape {
+    pub(super) fn of(layer: &Layer<'_>) -> Option<VnniShape> {
+        let rec = &layer.record;
+        let k = match rec.kind {
+            LayerKind::Conv3x3 => 3usize,
+            LayerKind::Conv1x1 => 1,
+            LayerKind::Depthwise3x3 => return None,
+        };
+        let cin = usize::from(rec.in_channels);
+        let cout = usize::from(rec.out_channels);
+        let (cin4, cout8, cout16) = (
+            cin.div_ceil(4) * 4,
+            cout.div_ceil(8) * 8,
+            cout.div_ceil(16) * 16,
+        );
+        let ok = cin > 0
+            && cout > 0
+            && cout <= COUT_MAX
+            && k * k * cin4 * cout16 <= VNNI_PACK_MAX
+            && k * (BLOCK + k - 1) * cin4 <= 2 * STRIP_MAX;
+        ok.then_some(VnniShape {
+            k,
+            cin,
+            cout,
+            cin4,
+            cout8,
+            cout16,
+        })
+    }
+    /// Packed weights, in bytes.
+    pub(super) fn packed_len(&self) -> usize {
+        self.k * self.k * self.cin4 * self.cout16
+    }
+}
+
+/// Packed-weight budget of the AVX-VNNI form in bytes: every 3×3 layer up to 64 × 64.
+pub(super) const VNNI_PACK_MAX: usize = 9 * 64 * 64;
+/// Largest AVX-VNNI form, the stack buffer of an unprepared call.
+pub(super) const VNNI_WORDS_MAX: usize =
+    CONSTANT_ROWS * COUT_MAX + 1 + COUT_MAX / 2 + VNNI_PACK_MAX / 8;
+
+/// Writes the layer's AVX-VNNI form into `words` (exactly [`vnni_prepared_words`] long): the
+/// constant rows for accumulators `Σ w·u` with `u = x + 128` (correction `−(z_in + 128)·Σw`,
+/// folded into the bias row and kept in a row of its own for the scalar path), then the weights
+/// in `[co/16][tap][ci/4][co%16][ci%4]` (i8, zero past C_in and C_out: the AVX-512 VNNI
+/// kernel's layout, each 64-byte group two 8-channel halves). `false` outside the budgets.
+pub(crate) fn prepare_vnni(layer: &Layer<'_>, words: &mut [i64]) -> bool {
+    let (Some(g), Some(n_words)) = (VnniShape::of(layer), vnni_prepared_words(layer)) else {
+        return false;
+    };
+    if words.len() != n_words {
+        return false;
+    }
+    words.fill(0);
+    let kk = g.k * g.k;
+    let groups = g.cin4 / 4;
+    let taps = kk * g.cin;
+    let weights = layer.weight_bytes();
+    let z = i32::from(layer.record.input_zero) + 128;
+    let sum = |o: usize| -> i32 {
+        weights
+            .get(o * taps..(o + 1) * taps)
+            .map_or(0, |w| w.iter().map(|&b| i32::from(b as i8)).sum())
+    };
+    // |(z_in + 128)·Σw| ≤ 255·9·256·128 < 2³¹.
+    let correction = |o: usize| -z * sum(o);
+    let (constants, rest) = words.split_at_mut(CONSTANT_ROWS * g.cout8 + 1);
+    write_constants(layer, g.cout, g.cout8, constants, correction);
+    let (corr, packed) = rest.split_at_mut(g.cout8 / 2);
+    let corr = as_i32_mut(corr);
+    for (o, c) in corr.iter_mut().enumerate().take(g.cout) {
+        *c = correction(o);
+    }
+    let packed = as_i8_mut(packed);
+    for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
+        let (cb, lane) = (o / 16, o % 16);
+        for (t, src) in w.chunks_exact(g.cin).enumerate() {
+            for (ci, &b) in src.iter().enumerate() {
+                packed[((cb * kk + t) * groups + ci / 4) * 64 + lane * 4 + ci % 4] = b as i8;
+            }
+        }
+    }
+    true
+}
+
+fn as_i8_mut(w: &mut [i64]) -> &mut [i8] {
+    // SAFETY: as `as_i32_mut`.
+    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i8>(), w.len() * 8) }
+}
+
+pub(super) fn as_i8(w: &[i64]) -> &[i8] {
+    // SAFETY: as `as_i32`.
+    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i8>(), w.len() * 8) }
+}
