@@ -16,6 +16,7 @@ LABELS = {
     "engine-int8-untiled": "int8 engine, untiled",
     "engine-int8-tiles32": "int8 engine, 32×32 tiles (default)",
     "engine-int8-untiled-2pictures": "int8 engine, untiled, 2 pictures on 2 threads",
+    "engine-int8-tiles32-2threads": "int8 engine, 32×32 tiles, 1 picture on 2 threads",
     "reference-f32": "f32 reference (tools/src/reference.rs)",
 }
 

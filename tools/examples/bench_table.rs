@@ -5,13 +5,14 @@
 //!             [--label BUILD] [--kernel NAME] [--one-thread] [--prepared] IMAGE.png...
 //! ```
 //! For every image: the int8 engine untiled and with the default 32×32 tiles (one thread), the
-//! f32 reference (threads as rayon's pool has them: `RAYON_NUM_THREADS=1` for one), and two
-//! pictures at once on two threads as `autoscaler match` runs them. Prints one JSON object per
+//! f32 reference (threads as rayon's pool has them: `RAYON_NUM_THREADS=1` for one), two
+//! pictures at once on two threads as `autoscaler match` runs them, and one picture's tiles in
+//! two parts on two threads as `autoscaler extract --threads 2` runs them. Prints one JSON object per
 //! line with the median wall and CPU time of `N` runs and the exact MAC counts (`Plan::macs`);
 //! without `--weights`/`--config` the f32 reference is skipped. `BUILD` labels the rows.
 //! `--kernel` forces a conv kernel (`block8`, `pairs`, `vnni512`, `avxvnni`, `avx2`, … as
 //! `ConvKernel::by_name` takes them; `AUTOSCALER_KERNEL` does the same), else the engine detects
-//! one; the rows name the kernel. `--one-thread` skips the two-picture row. `--prepared`
+//! one; the rows name the kernel. `--one-thread` skips the two-thread rows. `--prepared`
 //! prepares the model for the kernel once (`autoscaler::Prepared`, as the CLI does) and times
 //! `extract_prepared`; without it each run calls `extract_into` on the unprepared model (the
 //! vector kernels then pack each layer's weights per call and tile).
@@ -214,6 +215,34 @@ fn run() -> Result<(), String> {
             &t,
             f64::NAN,
             2 * untiled_macs,
+        );
+        // One picture on two threads, as `autoscaler extract --threads 2` runs it: the default
+        // tiles' rows in two parts (`ExtractConfig::with_part`), each part its own scratch.
+        let parts: Vec<ExtractConfig> = (0..2).map(|i| tiled.with_part(i, 2)).collect();
+        let tiled_macs = Plan::new(&model, w, h, &tiled)
+            .map_err(|e| e.to_string())?
+            .macs()
+            .tiled;
+        let (m, t, _) = timed(args.runs, || {
+            std::thread::scope(|s| {
+                for cfg in &parts {
+                    s.spawn(|| {
+                        let plan = Plan::new(&model, w, h, cfg).expect("planned above");
+                        let mut scratch = vec![0i8; plan.scratch_len()];
+                        let mut desc = vec![0i8; w * h * model.descriptor_channels()];
+                        extract_into(&model, &view, cfg, &mut scratch, &mut desc, None)
+                            .expect("same call succeeded single-threaded");
+                    });
+                }
+            })
+        });
+        print(
+            "engine-int8-tiles32-2threads",
+            2,
+            m,
+            &t,
+            f64::NAN,
+            tiled_macs,
         );
         if let Some(float) = &float {
             let r = Reference::new(float);
