@@ -11,6 +11,8 @@
 #   the default x86-64 target with the portable kernel forced (`--kernel block8`: SSE2,
 #   ConvKernel::Block8) and with RUSTFLAGS="-C target-cpu=native" (the kernel the engine detects:
 #   ConvKernel::Vnni512 where the CPU has AVX-512 VNNI);
+# - the default build as users get it (no RUSTFLAGS, kernel detected at run time), one and two
+#   threads, beside the native build;
 # - the default build with the AVX2 and the AVX-VNNI kernels forced (`--kernel avx2|avxvnni`,
 #   one thread, untiled and tiles), where the CPU has them: what laptops without AVX-512 run;
 # - the f32 reference with RAYON_NUM_THREADS=1.
@@ -66,6 +68,9 @@ echo "== int8 engine (native) and f32 reference" >&2
 RAYON_NUM_THREADS=1 target/native/release/examples/bench_table --blob "$blob" \
     --weights "$weights" --config "$config" --runs "$runs" --label "target-cpu=native" \
     "${images[@]}" | tee -a "$raw" >&2
+echo "== int8 engine (default build, kernel detected)" >&2
+target/release/examples/bench_table --blob "$blob" --runs "$runs" \
+    --label "default x86-64 (kernel detected)" "${images[@]}" | tee -a "$raw" >&2
 for k in avx2 avx_vnni; do
     if grep -qw "$k" /proc/cpuinfo; then
         name=${k//_/}
