@@ -1,7 +1,8 @@
 //! Embeds the default model into the `autoscaler` binary.
 //!
-//! The quantized blob is the shipped `model-weights/autoscaler-mcu-c32.asq` (the best model at
-//! or under 26,000 MACs per pixel on the real-pair validation, MODEL_CARD.md). While it does not
+//! The quantized blob is the shipped `model-weights/autoscaler-mid-c64.asq` (the best model at
+//! or under 26,000 MACs per pixel on the real-pair validation, MODEL_CARD.md; the firmware
+//! example runs the MCU model instead, `tests/firmware/`). While it does not
 //! exist yet (it is produced by training + `convert-weights`), the build falls back to the
 //! only `model-weights/*.asq`, then to the random-init test blob
 //! `tests/data/random/random-x4-c8.asq`, with a cargo warning; if none exists the binary has no
@@ -14,7 +15,7 @@ use std::fmt::Write as _;
 use std::fs;
 use std::path::{Path, PathBuf};
 
-const SHIPPED_STEM: &str = "autoscaler-mcu-c32";
+const SHIPPED_STEM: &str = "autoscaler-mid-c64";
 const TEST_STEM: &str = "tests/data/random/random-x4-c8";
 
 fn sibling(blob: &Path, extension: &str) -> Option<PathBuf> {
