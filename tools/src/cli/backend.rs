@@ -18,9 +18,16 @@ use super::embedded::{EMBEDDED_BLOB, EMBEDDED_FLOAT};
 use super::input::InputImage;
 use super::{CliError, ModelArgs};
 
-/// Default output tile edge of the int8 engine on the host: larger than the engine's firmware
-/// default (32) because host memory is plentiful and bigger tiles recompute fewer halos.
+/// Output tile edge of the int8 engine on the host when full-width bands do not fit
+/// [`BAND_SCRATCH_BUDGET`]: larger than the engine's firmware default (32) because host memory
+/// is plentiful and bigger tiles recompute fewer halos.
 pub const DEFAULT_TILE: usize = 128;
+
+/// Most scratch, in bytes over all threads, the default schedule may take: one full-width band
+/// of `⌈H / threads⌉` rows per thread (untiled on one thread), which recomputes halos only where
+/// two bands meet. Past it (x4 beyond about 1600×1200 on one thread) the default is
+/// [`DEFAULT_TILE`] tiles.
+pub const BAND_SCRATCH_BUDGET: usize = 1 << 30;
 
 /// Dense descriptors of one picture, and its attention weights when asked for.
 pub struct Extraction {
@@ -40,8 +47,9 @@ pub enum Backend {
         blob: Cow<'static, [u8]>,
         /// Whether this is a random-init test model rather than the trained one.
         untrained: bool,
-        /// Output tile edge in pixels.
-        tile: usize,
+        /// Output tile edge in pixels; `None`: full-width bands, one per thread, where they fit
+        /// [`BAND_SCRATCH_BUDGET`], else [`DEFAULT_TILE`].
+        tile: Option<usize>,
     },
     /// The f32 reference.
     Float {
@@ -100,8 +108,8 @@ impl Backend {
                 }
             };
         }
-        let tile = args.tile.unwrap_or(DEFAULT_TILE);
-        if tile == 0 {
+        let tile = args.tile;
+        if tile == Some(0) {
             return Err(CliError("--tile must be at least 1".into()));
         }
         let (name, blob, untrained) = match &args.model {
@@ -156,8 +164,12 @@ impl Backend {
                 name, blob, tile, ..
             } => {
                 let model = Self::model(blob);
+                let schedule = match tile {
+                    Some(t) => format!("{t}×{t} tiles"),
+                    None => "a full-width band per thread".to_string(),
+                };
                 format!(
-                    "{name} (int8 engine, {} scales, C={}, {tile}×{tile} tiles)",
+                    "{name} (int8 engine, {} scales, C={}, {schedule})",
                     model.scales().len(),
                     model.descriptor_channels()
                 )
@@ -232,9 +244,30 @@ impl Backend {
                 let mut prepared_memory = vec![0i64; autoscaler::prepared_len(&model, kernel)];
                 let prepared = autoscaler::Prepared::new(&model, kernel, &mut prepared_memory)
                     .map_err(|e| CliError(format!("int8 engine: {e}")))?;
-                let config = ExtractConfig::new(*tile, *tile).with_attention(attention);
-                let plan = Plan::new(&model, width, height, &config)
-                    .map_err(|e| CliError(format!("int8 engine: {e}")))?;
+                let plan_of = |config: &ExtractConfig| {
+                    Plan::new(&model, width, height, config)
+                        .map_err(|e| CliError(format!("int8 engine: {e}")))
+                };
+                let (config, plan) = match *tile {
+                    Some(t) => {
+                        let config = ExtractConfig::new(t, t).with_attention(attention);
+                        (config, plan_of(&config)?)
+                    }
+                    None => {
+                        let rows = height.div_ceil(threads.max(1)).max(1);
+                        let bands =
+                            ExtractConfig::new(width.max(1), rows).with_attention(attention);
+                        let plan = plan_of(&bands)?;
+                        let total = plan.scratch_len().saturating_mul(plan.tiles_y());
+                        if total <= BAND_SCRATCH_BUDGET {
+                            (bands, plan)
+                        } else {
+                            let config = ExtractConfig::new(DEFAULT_TILE, DEFAULT_TILE)
+                                .with_attention(attention);
+                            (config, plan_of(&config)?)
+                        }
+                    }
+                };
                 let tiles = (plan.tiles_x() * plan.tiles_y()) as u64;
                 let c = model.descriptor_channels();
                 let k = model.scales().len();

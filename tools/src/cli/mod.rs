@@ -87,8 +87,9 @@ pub struct ModelArgs {
     /// Float config (.json) for --float [default: beside --weights].
     #[arg(long, value_name = "M.json", requires = "float")]
     pub config: Option<PathBuf>,
-    /// Output tile edge of the int8 engine in pixels [default: 128]; the output is the same
-    /// for every tile size, only memory and time change.
+    /// Output tile edge of the int8 engine in pixels [default: a full-width band per thread,
+    /// or 128 where bands would take over 1 GiB of scratch]; the output is the same for every
+    /// tile size, only memory and time change.
     #[arg(long, value_name = "N", conflicts_with = "float")]
     pub tile: Option<usize>,
 }
