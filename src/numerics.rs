@@ -34,16 +34,38 @@ pub fn requantize(acc: i32, multiplier: i32, shift: u8) -> i32 {
 }
 
 /// [`requantize`] by one `(M, n)` applied to many sums, exactly, with its short path chosen
-/// once: for `32 ≤ n ≤ 62` and `0 ≤ M < 2³¹` the rounded `(acc·M + 2^(n−1)) >> n` has magnitude
-/// at most `|acc|·2^(31−n) + 1/2`, so it fits `i32` (no clamp) and is the high word of the
-/// 64-bit sum shifted by `n − 32`: SMLAL and one ASR on Cortex-M instead of a 64-bit shift and
-/// clamp. Real layers' `n` is about 40 (§8: `M ∈ [2³⁰, 2³¹)` times a scale ratio well below 1).
+/// once: for `33 ≤ n ≤ 62` and `0 ≤ M < 2³¹` the rounded `(acc·M + 2^(n−1)) >> n` has magnitude
+/// at most `|acc|·2^(31−n) + 1/2`, so it fits `i32` (no clamp), and since the rounding term
+/// `2^(n−1) = 2^(n−33)·2³²` only adds to the high word, it equals
+/// `((acc·M >> 32) + 2^(n−33)) >> (n − 32)`: SMULL (or SMMLA), an add and one ASR on Cortex-M
+/// instead of a 64-bit shift and clamp, and one constant register fewer than a 64-bit rounding
+/// term. Real layers' `n` is about 40 (§8: `M ∈ [2³⁰, 2³¹)` times a scale ratio well below 1).
 #[derive(Debug, Clone, Copy)]
 pub struct Rescale {
     multiplier: i32,
     shift: u8,
-    /// `2^(n−1)` when the short path applies.
-    round: Option<i64>,
+    short: Option<ShortRescale>,
+}
+
+/// [`Rescale`]'s short path, `(acc·M + 2^(n−1)) >> n` as the high word of the 64-bit sum
+/// shifted by `n − 32`, held apart so a loop that has checked for it once runs it without the
+/// check.
+#[derive(Debug, Clone, Copy)]
+pub struct ShortRescale {
+    multiplier: i32,
+    /// `2^(n−33)`, the rounding term's part in the high word.
+    round_high: i32,
+    high_shift: u32,
+}
+
+impl ShortRescale {
+    /// [`requantize`]`(acc, M, n)` for the `(M, n)` it was made from.
+    #[inline(always)]
+    pub fn apply(&self, acc: i32) -> i32 {
+        // |acc·M >> 32| ≤ 2³⁰ and round_high ≤ 2²⁹: the add cannot overflow.
+        let high = ((i64::from(acc) * i64::from(self.multiplier)) >> 32) as i32;
+        (high + self.round_high) >> self.high_shift
+    }
 }
 
 impl Rescale {
@@ -53,18 +75,25 @@ impl Rescale {
         Rescale {
             multiplier,
             shift,
-            round: ((32..=62).contains(&shift) && multiplier >= 0).then(|| 1i64 << (shift - 1)),
+            short: ((33..=62).contains(&shift) && multiplier >= 0).then(|| ShortRescale {
+                multiplier,
+                round_high: 1 << (shift - 33),
+                high_shift: u32::from(shift - 32),
+            }),
         }
+    }
+
+    /// Its short path, where `(M, n)` allows it.
+    #[inline(always)]
+    pub fn short(&self) -> Option<ShortRescale> {
+        self.short
     }
 
     /// [`requantize`]`(acc, M, n)`.
     #[inline(always)]
     pub fn apply(&self, acc: i32) -> i32 {
-        match self.round {
-            Some(round) => {
-                let sum = i64::from(acc) * i64::from(self.multiplier) + round;
-                ((sum >> 32) as i32) >> (self.shift - 32)
-            }
+        match self.short {
+            Some(short) => short.apply(acc),
             None => requantize(acc, self.multiplier, self.shift),
         }
     }
@@ -297,7 +326,9 @@ pub fn fuse_term(acc: i32, attention_q15: u16, up_q4: i32) -> i32 {
 /// ReLU, −128 without).
 #[inline]
 pub fn clamp_i8(v: i32, lo: i8) -> i8 {
-    v.clamp(i32::from(lo), 127) as i8
+    // The same as `v.clamp(lo, 127)`: saturating to int8 first is one SSAT on Armv7E-M, and
+    // the lower end then needs no second constant register.
+    (v.clamp(-128, 127) as i8).max(lo)
 }
 
 /// `floor(sqrt(v))`, exact, by the bit-by-bit method (no floats: the same on every target).

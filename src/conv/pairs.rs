@@ -40,6 +40,10 @@ const LANES: usize = 4;
 /// 128 input channels. Wider layers run [`ConvKernel::Block8`](super::ConvKernel::Block8).
 const MAX_TAPS: usize = PATCH / 2;
 
+/// Accumulators per block: 8 pixels of 64 channels, 4 pixels of 128, 2 of 256 (the blob's
+/// most); 2 KiB of stack.
+const ACCUMULATORS: usize = 512;
+
 /// Im2col column words per block: two maximal patches, so every block holds at least one pixel
 /// pair. 4.5 KiB of stack, plus 2.25 KiB for one pixel's i16 patch.
 const COLUMNS: usize = 2 * MAX_TAPS / LANES;
@@ -215,8 +219,14 @@ fn unprepared(call: &Call<'_, '_, '_>, output: &mut [i8], region: &Rect) -> bool
     rows(call, output, region, Filters::Packed(&mut buffer))
 }
 
-/// Every block of up to 8 pixels of `region`, row by row: gather the im2col columns, then every
-/// channel pair against every pixel pair.
+/// Every block of up to 8 pixels of `region`, row by row: gather the im2col columns, every
+/// channel pair against every pixel pair into the block's accumulators, then the output stage
+/// one channel at a time.
+///
+/// Why the output stage runs channel-outer over a block: its constants (bias, multiplier,
+/// shift, zero points, the residual's) then stay in registers for all the block's pixels, and
+/// the multiply-accumulate loop keeps only its four sums live. Storing each 2×2 result straight
+/// away re-read two channels' constants per pixel pair and spilled them around the inner loop.
 #[inline(always)]
 fn rows(
     call: &Call<'_, '_, '_>,
@@ -231,13 +241,23 @@ fn rows(
     let (cin, cout) = (usize::from(rec.in_channels), usize::from(rec.out_channels));
     let words = padded / LANES;
     let pair = 2 * words;
-    let block = (COLUMNS / words).min(8) & !1;
+    // A block's accumulators are `[channel][pixel]` (channels rounded up to even so a channel
+    // pair's four sums always have their slots): one channel's sums are consecutive for the
+    // output stage.
+    let block = (COLUMNS / words)
+        .min(8)
+        .min(ACCUMULATORS / cout.next_multiple_of(2))
+        & !1;
+    if block == 0 {
+        return false;
+    }
     let params = Params::of(call.layer);
     let out = Out::of(call.layer);
     let z_in = i16::from(rec.input_zero);
     let stride = call.dims.stride;
     let mut patch = [0i16; MAX_TAPS];
     let mut columns = [0i64; COLUMNS];
+    let mut sums = [0i32; ACCUMULATORS];
     for y in region.y.start..region.y.end {
         // Output pixels of a row are consecutive in its frame (a ring frame too): one index
         // per row, not one division and multiply per output.
@@ -284,18 +304,29 @@ fn rows(
                 if w.len() != pair {
                     return false;
                 }
-                let channels = [2 * q, 2 * q + 1].map(|o| Channel::of(&params, o));
-                for r in 0..n.div_ceil(2) {
-                    let s = dot2x2(w, &columns[r * pair..(r + 1) * pair]);
-                    for (i, &a) in s.iter().enumerate() {
-                        let (j, px) = (i / 2, 2 * r + i % 2);
-                        let o = 2 * q + j;
-                        if o < cout && px < n {
-                            let at = row_at + (x + px - region.x.start) * cout + o;
-                            out.store(&channels[j], a, output, at);
-                        }
+                for (r, p) in columns[..n.div_ceil(2) * pair]
+                    .chunks_exact(pair)
+                    .enumerate()
+                {
+                    let s = dot2x2(w, p);
+                    let at = 2 * q * block + 2 * r;
+                    if let Some(d) = sums.get_mut(at..at + block + 2) {
+                        d[0] = s[0];
+                        d[1] = s[1];
+                        d[block] = s[2];
+                        d[block + 1] = s[3];
                     }
                 }
+            }
+            let at = row_at + (x - region.x.start) * cout;
+            let Some(dst) = output.get_mut(at..at + n * cout) else {
+                return false;
+            };
+            for o in 0..cout {
+                let ch = Channel::of(&params, o);
+                let sums = sums.get(o * block..o * block + n).unwrap_or(&[]);
+                let dst = dst.get_mut(o..).unwrap_or(&mut []);
+                out.store_strided(&ch, Strided::new(sums, dst, cout));
             }
             x += n;
         }
@@ -394,6 +425,31 @@ impl Channel {
     }
 }
 
+/// One channel's outputs in a block: sum `k` (consecutive) goes to `dst[k·dst_step]`.
+pub(super) struct Strided<'s, 'd> {
+    sums: &'s [i32],
+    dst: &'d mut [i8],
+    dst_step: usize,
+}
+
+impl<'s, 'd> Strided<'s, 'd> {
+    pub(super) fn new(sums: &'s [i32], dst: &'d mut [i8], dst_step: usize) -> Self {
+        Strided {
+            sums,
+            dst,
+            dst_step,
+        }
+    }
+
+    /// `dst[k] = f(sum k, dst[k])` for every sum that has an output.
+    #[inline(always)]
+    fn each(self, f: impl Fn(i32, i8) -> i8) {
+        for (d, &acc) in self.dst.iter_mut().step_by(self.dst_step).zip(self.sums) {
+            *d = f(acc, *d);
+        }
+    }
+}
+
 /// What every output of a layer shares in NUMERICS.md §8's output stage: `z_out`, the clamp's
 /// lower end, and the residual term's constants.
 pub(super) struct Out {
@@ -434,16 +490,31 @@ impl Out {
         }
     }
 
-    /// NUMERICS.md §8's requantization, residual and clamp of one output's sum `acc`, written
-    /// to `output[at]` (which holds the block input `r` of a residual layer, §9).
-    #[inline(always)]
-    fn store(&self, ch: &Channel, acc: i32, output: &mut [i8], at: usize) {
-        if let Some(d) = output.get_mut(at) {
-            self.store_to(ch, acc, d);
+    /// [`Out::store_to`] for every sum of `block`, in its own frame with each case's test done
+    /// once: inlined into the kernel's loop nest, the output stage's constants were spilled to
+    /// the stack and reloaded for every output.
+    #[inline(never)]
+    pub(super) fn store_strided(&self, ch: &Channel, block: Strided<'_, '_>) {
+        let (z, lo, bias) = (self.z_out, self.lo, ch.bias);
+        match (ch.rescale.short(), self.residual) {
+            (Some(scale), None) => block.each(move |acc, _| {
+                clamp_i8(z.saturating_add(scale.apply(acc.saturating_add(bias))), lo)
+            }),
+            (Some(scale), Some((zero, m, n, Some(round)))) => block.each(move |acc, r| {
+                let r = i64::from(i32::from(r) - zero) * i64::from(m) + round;
+                let v = z.saturating_add(scale.apply(acc.saturating_add(bias)));
+                clamp_i8(v.saturating_add((r >> n) as i32), lo)
+            }),
+            _ => block.each(move |acc, r| {
+                let mut d = r;
+                self.store_to(ch, acc, &mut d);
+                d
+            }),
         }
     }
 
-    /// [`Out::store`] into `d`.
+    /// NUMERICS.md §8's requantization, residual and clamp of one output's sum `acc`, written
+    /// to `d` (which holds the block input `r` of a residual layer, §9).
     #[inline(always)]
     pub(super) fn store_to(&self, ch: &Channel, acc: i32, d: &mut i8) {
         let mut v = self
