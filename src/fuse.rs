@@ -6,10 +6,10 @@ use crate::conv::Frame;
 use crate::error::Error;
 use crate::format::{FusionRecord, Variant};
 use crate::numerics::{
-    bilinear_weights, clamp_i8, fuse_term, upsample_q4, Rescale, MAX_SCALES, Q15_ONE,
+    bilinear_weights, clamp_i8, fuse_term, upsample_q4, Rescale, Tap, TapWalk, MAX_SCALES, Q15_ONE,
 };
 use crate::plan::Rect;
-use crate::pyramid::tap;
+use crate::pyramid::{second_tap, tap};
 
 /// Most feature channels [`fuse_tile`] handles (a valid model has at most 256).
 const MAX_FUSE_CHANNELS: usize = 256;
@@ -27,15 +27,89 @@ pub struct ScaleFeatures<'a> {
     pub level_h: usize,
 }
 
-/// Element offsets of the four bilinear corners of one output pixel in one scale's frame, and
-/// their Q20 weights ([`bilinear_weights`]).
+/// One scale's two source rows for an output row: element offsets of their first stored
+/// column, and the row weight `λy`.
 #[derive(Clone, Copy, Default)]
-struct Corners {
-    i00: usize,
-    i01: usize,
-    i10: usize,
-    i11: usize,
-    w: [i32; 4],
+struct Rows {
+    top: usize,
+    bottom: usize,
+    ly: u32,
+}
+
+/// `acc[c] (+)= a · u_c` for one scale (NUMERICS.md §5, §7), `u_c = upsample_q4(Σ w·v) − 16·z_F`
+/// over the four corners' channel rows; `first` starts the sum (no zeroing pass).
+///
+/// Why its own frame, and the cases: inlined into the per-pixel loop nest, the channel loop's
+/// weights and pointers were spilled and reloaded per value. At a scale whose level is the output
+/// size the taps are the identity (`w = [2²⁰, 0, 0, 0]`) and along a source row the bottom
+/// weights are 0: one or two corners instead of four, the same integers.
+#[inline(never)]
+fn add_scale(acc: &mut [i32], first: bool, a: u16, corners: [&[i8]; 4], w: [i32; 4], z_q4: i32) {
+    let [w00, w01, w10, w11] = w;
+    if w == [1 << 20, 0, 0, 0] {
+        // upsample_q4(2²⁰·v) = 16·v exactly.
+        each(acc, first, a, corners, |v, _, _, _| {
+            16 * i32::from(v) - z_q4
+        });
+    } else if w10 == 0 && w11 == 0 {
+        each(acc, first, a, corners, |v00, v01, _, _| {
+            let sample = w00 * i32::from(v00) + w01 * i32::from(v01);
+            upsample_q4(sample).wrapping_sub(z_q4)
+        });
+    } else {
+        each(acc, first, a, corners, |v00, v01, v10, v11| {
+            // §5 samples `F − z_F`; with weights summing to 2²⁰ that is the sample of the
+            // stored values minus `z_F·2²⁰`, which `upsample_q4`'s `>> 16` turns into an
+            // exact `− 16·z_F`: one multiply-accumulate per corner, no per-value offset.
+            let sample = w00 * i32::from(v00)
+                + w01 * i32::from(v01)
+                + w10 * i32::from(v10)
+                + w11 * i32::from(v11);
+            upsample_q4(sample).wrapping_sub(z_q4)
+        });
+    }
+}
+
+/// [`add_scale`]'s channel loop for one way of sampling `u`.
+#[inline(always)]
+fn each(
+    acc: &mut [i32],
+    first: bool,
+    a: u16,
+    [r00, r01, r10, r11]: [&[i8]; 4],
+    u: impl Fn(i8, i8, i8, i8) -> i32,
+) {
+    let values = acc.iter_mut().zip(r00).zip(r01).zip(r10).zip(r11);
+    // All terms are wrapping i32 (NUMERICS.md §5, §7): the same integers in any order.
+    if first {
+        for ((((t, &v00), &v01), &v10), &v11) in values {
+            crate::keep_rolled();
+            *t = fuse_term(0, a, u(v00, v01, v10, v11));
+        }
+    } else {
+        for ((((t, &v00), &v01), &v10), &v11) in values {
+            crate::keep_rolled();
+            *t = fuse_term(*t, a, u(v00, v01, v10, v11));
+        }
+    }
+}
+
+/// `D = clamp(rq(acc, M_D, n_D), −128, 127)` of a pixel's sums into `d`.
+#[inline(never)]
+fn requantize_into(d: &mut [i8], acc: &[i32], rescale: &Rescale) {
+    match rescale.short() {
+        Some(short) => {
+            for (o, &t) in d.iter_mut().zip(acc) {
+                crate::keep_rolled();
+                *o = clamp_i8(short.apply(t), -128);
+            }
+        }
+        None => {
+            for (o, &t) in d.iter_mut().zip(acc) {
+                *o = clamp_i8(rescale.apply(t), -128);
+            }
+        }
+    }
 }
 
 /// Fuses the tile `tile` of a `width × height` output (NUMERICS.md §7) into `out`
@@ -99,83 +173,60 @@ pub fn fuse_tile(
             }
         }
     }
-    let z_f = i32::from(fusion.feature_zero);
+    let z_q4 = 16 * i32::from(fusion.feature_zero);
     let rescale = Rescale::new(fusion.multiplier, fusion.shift);
-    let mut corners = [Corners::default(); MAX_SCALES];
-    let mut a = [Q15_ONE as u16; MAX_SCALES];
-    let mut pixel = 0;
     let mut acc_buf = [0i32; MAX_FUSE_CHANNELS];
+    let acc = acc_buf.get_mut(..channels).ok_or(Error::KernelShape)?;
+    let mut rows = [Rows::default(); MAX_SCALES];
+    let mut walks: [Option<TapWalk>; MAX_SCALES] = Default::default();
+    let mut pixel = 0;
     for y in tile.y.start..tile.y.end {
-        for x in tile.x.start..tile.x.end {
+        for (k, s) in scales.iter().enumerate() {
+            let ty = tap(y, s.level_h, height);
+            let f = &s.frame;
+            rows[k] = Rows {
+                top: f.index(f.x0, ty.i0),
+                bottom: f.index(f.x0, ty.i1),
+                ly: ty.lambda10,
+            };
+            walks[k] = Some(TapWalk::new(tile.x.start, s.level_w, width));
+        }
+        for _ in tile.x.start..tile.x.end {
+            let d = out
+                .get_mut(pixel * dc..(pixel + 1) * dc)
+                .ok_or(Error::KernelShape)?;
             for (k, s) in scales.iter().enumerate() {
-                let tx = tap(x, s.level_w, width);
-                let ty = tap(y, s.level_h, height);
-                let f = &s.frame;
-                corners[k] = Corners {
-                    i00: f.index(tx.i0, ty.i0),
-                    i01: f.index(tx.i1, ty.i0),
-                    i10: f.index(tx.i0, ty.i1),
-                    i11: f.index(tx.i1, ty.i1),
-                    w: bilinear_weights(tx.lambda10, ty.lambda10),
-                };
-                if variant == Variant::Attention {
-                    a[k] = weight_at(attention, pixel * k_count + k);
-                }
-            }
-            let d = &mut out[pixel * dc..(pixel + 1) * dc];
-            let rq = |acc: i32| clamp_i8(rescale.apply(acc), -128);
-            // Channels innermost over contiguous slices of the four corners, so the loop
-            // vectorises; all terms are wrapping i32 (NUMERICS.md §5, §7), the same integers
-            // in any order.
-            let acc = acc_buf.get_mut(..channels).ok_or(Error::KernelShape)?;
-            for k in 0..k_count {
-                let (s, q) = (&scales[k], &corners[k]);
-                let row = |i: usize| &s.data[i..i + channels];
-                let (r00, r01, r10, r11) = (row(q.i00), row(q.i01), row(q.i10), row(q.i11));
-                let ak = match variant {
-                    Variant::Attention => a[k],
-                    Variant::Single | Variant::Concat => Q15_ONE as u16,
-                };
-                let terms = acc
-                    .iter_mut()
-                    .zip(r00)
-                    .zip(r01)
-                    .zip(r10)
-                    .zip(r11)
-                    .map(|((((t, &v00), &v01), &v10), &v11)| (t, v00, v01, v10, v11));
-                // §5 samples `F − z_F`; with weights summing to 2²⁰ that is the sample of the
-                // stored values minus `z_F·2²⁰`, which `upsample_q4`'s `>> 16` turns into an
-                // exact `− 16·z_F`: one multiply-accumulate per corner, no per-value offset.
-                let [w00, w01, w10, w11] = q.w;
-                let z_q4 = 16 * z_f;
-                for (t, v00, v01, v10, v11) in terms {
-                    let v = |w: i32, x: i8| w.wrapping_mul(i32::from(x));
-                    let sample = v(w00, v00)
-                        .wrapping_add(v(w01, v01))
-                        .wrapping_add(v(w10, v10))
-                        .wrapping_add(v(w11, v11));
-                    let up = upsample_q4(sample).wrapping_sub(z_q4);
-                    // The first scale starts the sum (no zeroing pass over the buffer).
-                    let start = if variant == Variant::Attention && k > 0 {
-                        *t
-                    } else {
-                        0
-                    };
-                    *t = fuse_term(start, ak, up);
-                }
-                if variant != Variant::Attention {
-                    for (o, &t) in d[k * channels..(k + 1) * channels]
-                        .iter_mut()
-                        .zip(acc.iter())
-                    {
-                        *o = rq(t);
+                let tx = walks[k].as_mut().and_then(Iterator::next).map_or(
+                    Tap {
+                        i0: 0,
+                        i1: 0,
+                        lambda10: 0,
+                    },
+                    second_tap,
+                );
+                let (r, c) = (&rows[k], channels);
+                let (x0, x1) = ((tx.i0 - s.frame.x0) * c, (tx.i1 - s.frame.x0) * c);
+                let corner = |i: usize| s.data.get(i..i + c).ok_or(Error::KernelShape);
+                let corners = [
+                    corner(r.top + x0)?,
+                    corner(r.top + x1)?,
+                    corner(r.bottom + x0)?,
+                    corner(r.bottom + x1)?,
+                ];
+                let weights = bilinear_weights(tx.lambda10, r.ly);
+                match variant {
+                    Variant::Attention => {
+                        let a = weight_at(attention, pixel * k_count + k);
+                        add_scale(acc, k == 0, a, corners, weights, z_q4);
+                    }
+                    Variant::Single | Variant::Concat => {
+                        add_scale(acc, true, Q15_ONE as u16, corners, weights, z_q4);
+                        requantize_into(&mut d[k * c..(k + 1) * c], acc, &rescale);
                     }
                 }
             }
             if variant == Variant::Attention {
-                for (o, &t) in d.iter_mut().zip(acc.iter()) {
-                    *o = rq(t);
-                }
+                requantize_into(d, acc, &rescale);
             }
             pixel += 1;
         }

@@ -134,3 +134,23 @@ impl From<FormatError> for Error {
         Error::Model(e)
     }
 }
+
+/// Placed in a loop body, keeps the loop rolled on M-profile Arm cores, and does nothing
+/// elsewhere.
+///
+/// Why: LLVM's Arm backend runtime-unrolls small call-free loops by 4 on M-class cores, and
+/// for the channel loops of the output stages, up-sampling and fusion, whose bodies already
+/// keep 4–8 pointers and constants live, the unrolled copies do not fit the 13 registers: they
+/// spill and reload every pointer and constant, about twice the instructions of the rolled
+/// loop (measured under qemu, `tests/firmware`). The backend leaves a loop that contains an
+/// inline-asm statement rolled; this one is empty, reads and writes nothing, and keeps the
+/// flags.
+#[inline(always)]
+pub(crate) fn keep_rolled() {
+    #[cfg(autoscaler_mclass)]
+    #[allow(unsafe_code)]
+    // SAFETY: an empty asm statement: no instructions, no registers, no memory, no flags.
+    unsafe {
+        core::arch::asm!("", options(nomem, nostack, preserves_flags));
+    }
+}

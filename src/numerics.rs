@@ -182,25 +182,118 @@ pub fn resample_tap(d: usize, n_in: usize, n_out: usize) -> Option<Tap> {
                 .checked_mul(1024)?;
             Some(num / den)
         });
-    let src = match narrow {
-        Some(q) => u128::from(q),
-        None => match (2 * d as u64 + 1)
-            .checked_mul(n_in as u64)
-            .and_then(|v| v.checked_mul(1024))
-        {
-            Some(num) => u128::from(num / (2 * n_out as u64)),
-            None => ((2 * d as u128 + 1) * n_in as u128 * 1024) / (2 * n_out as u128),
-        },
-    }
-    .saturating_sub(512);
-    // src < 1024·n_in (NUMERICS.md §3), so i0 ≤ n_in − 1 and the casts are lossless.
-    let i0 = (src >> 10) as usize;
-    let i0 = i0.min(n_in - 1);
+    let Some(q) = narrow else {
+        return Some(resample_tap_wide(d, n_in, n_out));
+    };
+    let src = q.saturating_sub(512) as usize;
+    // src < 1024·n_in (NUMERICS.md §3), so i0 ≤ n_in − 1.
+    let i0 = (src >> 10).min(n_in - 1);
     Some(Tap {
         i0,
         i1: (i0 + 1).min(n_in - 1),
         lambda10: (src & 1023) as u32,
     })
+}
+
+/// [`resample_tap`] for `d = start, start + 1, …` without a division per tap: `src₁₀`'s
+/// numerator grows by `2·n_in·1024` per step, so quotient and remainder by `2·n_out` step by
+/// fixed amounts (a carry when the remainder passes the divisor). The same taps exactly; sizes
+/// past 32 bits fall back to [`resample_tap`] per step. Yields nothing past `n_out − 1`.
+#[derive(Debug, Clone)]
+pub struct TapWalk {
+    d: usize,
+    n_in: usize,
+    n_out: usize,
+    /// `(quotient, remainder, step quotient, step remainder, divisor)` of the 32-bit walk.
+    narrow: Option<(u32, u32, u32, u32, u32)>,
+}
+
+impl TapWalk {
+    /// The walk from output index `start`.
+    pub fn new(start: usize, n_in: usize, n_out: usize) -> TapWalk {
+        let narrow = (|| {
+            let last = u32::try_from(n_out).ok()?.checked_sub(1)?;
+            let (n_in32, den) = (
+                u32::try_from(n_in).ok()?,
+                u32::try_from(n_out).ok()?.checked_mul(2)?,
+            );
+            // The largest numerator the walk reaches must fit, as in resample_tap's u32 path.
+            last.checked_mul(2)?
+                .checked_add(1)?
+                .checked_mul(n_in32)?
+                .checked_mul(1024)?;
+            let num = u32::try_from(start)
+                .ok()?
+                .min(last)
+                .checked_mul(2)?
+                .checked_add(1)?;
+            let num = num.checked_mul(n_in32)?.checked_mul(1024)?;
+            let step = n_in32.checked_mul(2048)?;
+            Some((num / den, num % den, step / den, step % den, den))
+        })();
+        TapWalk {
+            d: start,
+            n_in,
+            n_out,
+            narrow: if n_in == 0 { None } else { narrow },
+        }
+    }
+}
+
+impl Iterator for TapWalk {
+    type Item = Tap;
+
+    #[inline]
+    fn next(&mut self) -> Option<Tap> {
+        if self.d >= self.n_out {
+            return None;
+        }
+        let tap = match &mut self.narrow {
+            Some((q, r, step_q, step_r, den)) => {
+                let src = q.saturating_sub(512) as usize;
+                let i0 = (src >> 10).min(self.n_in - 1);
+                let tap = Tap {
+                    i0,
+                    i1: (i0 + 1).min(self.n_in - 1),
+                    lambda10: (src & 1023) as u32,
+                };
+                // Cannot overflow: the numerator stays below the last tap's, checked in `new`.
+                *q += *step_q;
+                *r += *step_r;
+                if *r >= *den {
+                    *r -= *den;
+                    *q += 1;
+                }
+                tap
+            }
+            None => resample_tap(self.d, self.n_in, self.n_out)?,
+        };
+        self.d += 1;
+        Some(tap)
+    }
+}
+
+/// [`resample_tap`] past 32 bits (checked arguments): u64 for every size the engine plans
+/// (≤ 2¹⁸ per axis), u128 beyond. Kept apart so the 32-bit path, which runs per output pixel
+/// on a microcontroller, carries no 128-bit arithmetic (it cost ~200 instructions a tap there).
+#[inline(never)]
+fn resample_tap_wide(d: usize, n_in: usize, n_out: usize) -> Tap {
+    let src = match (2 * d as u64 + 1)
+        .checked_mul(n_in as u64)
+        .and_then(|v| v.checked_mul(1024))
+    {
+        Some(num) => u128::from(num / (2 * n_out as u64)),
+        None => ((2 * d as u128 + 1) * n_in as u128 * 1024) / (2 * n_out as u128),
+    }
+    .saturating_sub(512);
+    // src < 1024·n_in (NUMERICS.md §3), so i0 ≤ n_in − 1 and the casts are lossless.
+    let i0 = (src >> 10) as usize;
+    let i0 = i0.min(n_in - 1);
+    Tap {
+        i0,
+        i1: (i0 + 1).min(n_in - 1),
+        lambda10: (src & 1023) as u32,
+    }
 }
 
 /// 2-D bilinear sample in Q20 (NUMERICS.md §3): x first, then y,
@@ -380,6 +473,32 @@ pub fn normalize_descriptor(d: &mut [i8]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tap_walk_is_resample_tap() {
+        for n_in in (1usize..40).chain([63, 64, 160, 320, 641, 4000]) {
+            for n_out in (1usize..40).chain([48, 120, 160, 240, 480, 640, 1023, 4096]) {
+                for start in [0, 1, n_out / 2, n_out.saturating_sub(1), n_out, n_out + 3] {
+                    let mut walk = TapWalk::new(start, n_in, n_out);
+                    for d in start..n_out {
+                        assert_eq!(
+                            walk.next(),
+                            resample_tap(d, n_in, n_out),
+                            "{n_in} -> {n_out} at {d}"
+                        );
+                    }
+                    assert_eq!(walk.next(), None);
+                }
+            }
+        }
+        // Past 32 bits the walk is resample_tap per step.
+        let (n_in, n_out) = (1 << 22, 3);
+        let mut walk = TapWalk::new(0, n_in, n_out);
+        for d in 0..n_out {
+            assert_eq!(walk.next(), resample_tap(d, n_in, n_out));
+        }
+        assert_eq!(TapWalk::new(0, 0, 5).next(), None);
+    }
 
     /// Small deterministic PRNG for property tests (xorshift64*).
     struct Rng(u64);

@@ -109,6 +109,7 @@ pub fn upsample_region(
             let [w00, w01, w10, w11] = bilinear_weights(tx.lambda10, ty.lambda10);
             let corners = v00.iter().zip(v01).zip(v10).zip(v11);
             for (d, (((&a, &b), &p), &q)) in dst.iter_mut().zip(corners) {
+                crate::keep_rolled();
                 // §3 on `q − z` with weights summing to 2²⁰ is the sample of the stored values
                 // minus `z·2²⁰`, which the rounding shift turns into an exact `− z`.
                 let s = w00 * i32::from(a)

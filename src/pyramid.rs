@@ -10,11 +10,16 @@ use crate::numerics::{bilinear_q20, input_pixel, pyramid_pixel, resample_tap, Ta
 /// never depends on a pixel beyond the one it lands on.
 #[inline]
 pub(crate) fn tap(d: usize, n_in: usize, n_out: usize) -> Tap {
-    let mut t = resample_tap(d, n_in, n_out).unwrap_or(Tap {
+    second_tap(resample_tap(d, n_in, n_out).unwrap_or(Tap {
         i0: 0,
         i1: 0,
         lambda10: 0,
-    });
+    }))
+}
+
+/// [`tap`]'s rule on a tap from [`resample_tap`] or a [`crate::numerics::TapWalk`].
+#[inline]
+pub(crate) fn second_tap(mut t: Tap) -> Tap {
     if t.lambda10 == 0 {
         t.i1 = t.i0;
     }
