@@ -46,7 +46,8 @@ struct Rows {
 #[inline(never)]
 fn add_scale(acc: &mut [i32], first: bool, a: u16, corners: [&[i8]; 4], w: [i32; 4], z_q4: i32) {
     let [w00, w01, w10, w11] = w;
-    if w == [1 << 20, 0, 0, 0] {
+    // Element by element: an array `==` became a `memcmp` call on Cortex-M.
+    if w00 == 1 << 20 && w01 == 0 && w10 == 0 && w11 == 0 {
         // upsample_q4(2²⁰·v) = 16·v exactly.
         each(acc, first, a, corners, |v, _, _, _| {
             16 * i32::from(v) - z_q4

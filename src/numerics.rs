@@ -448,31 +448,90 @@ pub fn isqrt_u64(v: u64) -> u64 {
 /// (NUMERICS.md §12): `S = Σ q²`, `r = isqrt(S·2¹⁶)`,
 /// `y = sign(q)·((2·|q|·127·2⁸ + r) div (2r))` clamped to ±127; all zero stays all zero.
 pub fn normalize_descriptor(d: &mut [i8]) {
-    let s: u64 = d
-        .iter()
-        .map(|&q| (i64::from(q) * i64::from(q)) as u64)
-        .sum();
+    // In u32 below 2¹⁸ channels (Σ q² ≤ 2¹⁴ per channel), and then the root in u32 too
+    // (`isqrt_shifted16`): 64-bit arithmetic is two to four instructions per step on Cortex-M.
+    let (s, r) = if d.len() < 1 << 18 {
+        let s: u32 = d
+            .iter()
+            .map(|&q| (i32::from(q) * i32::from(q)) as u32)
+            .sum();
+        (u64::from(s), u64::from(isqrt_shifted16(s)))
+    } else {
+        let s: u64 = d.iter().map(|&q| u64::from(q.unsigned_abs()).pow(2)).sum();
+        (s, isqrt_u64(s << 16))
+    };
     if s == 0 {
         return;
     }
-    let r = isqrt_u64(s << 16);
     // For up to 2¹⁶ channels 2r < 2²⁶ and the numerator < 2²⁶, so the per-channel quotient is
     // a u32 division (one UDIV on Cortex-M, not a u64 library call per value).
-    let narrow = u32::try_from(2 * r).ok().zip(u32::try_from(r).ok());
-    for q in d.iter_mut() {
-        let m = u32::from(q.unsigned_abs());
-        let y = match narrow {
-            Some((den, r)) => u64::from((2 * m * 127 * 256 + r) / den),
-            None => (2 * u64::from(m) * 127 * 256 + r) / (2 * r),
-        };
+    let sign = |q: i8, y: u64| {
         let y = y.min(127) as i8;
-        *q = if *q < 0 { -y } else { y };
+        if q < 0 {
+            -y
+        } else {
+            y
+        }
+    };
+    match u32::try_from(2 * r).ok().zip(u32::try_from(r).ok()) {
+        Some((den, r)) => {
+            for q in d.iter_mut() {
+                let m = u32::from(q.unsigned_abs());
+                *q = sign(*q, u64::from((2 * m * 127 * 256 + r) / den));
+            }
+        }
+        None => {
+            for q in d.iter_mut() {
+                let m = u64::from(q.unsigned_abs());
+                *q = sign(*q, (2 * m * 127 * 256 + r) / (2 * r));
+            }
+        }
     }
+}
+
+/// [`isqrt_u64`]`(s·2¹⁶)` for a u32 `s`, in u32 arithmetic: the same digit-by-digit method on
+/// `s`'s 16 bit pairs and then 8 zero pairs, whose partial root stays below 2²⁴ and whose
+/// remainder below 2²⁵.
+pub fn isqrt_shifted16(s: u32) -> u32 {
+    let (mut root, mut rem) = (0u32, 0u32);
+    // Leading zero pairs leave root and remainder 0: start at s's highest non-zero pair.
+    let pairs = (32 - s.leading_zeros()).div_ceil(2) + 8;
+    for i in (0..pairs).rev() {
+        // The next pair of bits of s·2¹⁶ (zeros past s's 16 pairs).
+        let pair = if i >= 8 { (s >> (2 * (i - 8))) & 3 } else { 0 };
+        rem = (rem << 2) | pair;
+        let trial = (root << 2) | 1;
+        root <<= 1;
+        if rem >= trial {
+            rem -= trial;
+            root |= 1;
+        }
+    }
+    root
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn isqrt_shifted16_is_isqrt_u64() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let edges = (0..70_000u32).chain([u32::MAX, u32::MAX - 1, 1 << 31, (1 << 31) - 1]);
+        let random = (0..200_000).map(|_| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> (state % 32)) as u32
+        });
+        for s in edges.chain(random) {
+            assert_eq!(
+                u64::from(isqrt_shifted16(s)),
+                isqrt_u64(u64::from(s) << 16),
+                "{s}"
+            );
+        }
+    }
 
     #[test]
     fn tap_walk_is_resample_tap() {

@@ -7,7 +7,7 @@
 use crate::conv::{Frame, MapMut};
 use crate::error::Error;
 use crate::graph::Requant;
-use crate::numerics::{bilinear_weights, clamp_i8, requantize};
+use crate::numerics::{bilinear_weights, clamp_i8, requantize, Rescale};
 use crate::plan::Rect;
 use crate::pyramid::tap;
 
@@ -160,19 +160,27 @@ pub fn concat_region(
     }
     let z_out = i32::from(zeros.2);
     let value = |x: i8, z_x: i8, q: Requant| clamp_i8(to_output(x, z_x, q, z_out), -128);
-    // Each value's result depends on its byte alone: past 256 values per input a table of all
-    // 256 is cheaper than a 64-bit requantization per value (most of a Cortex-M concat).
-    let tabled = region.area().saturating_mul(ca.min(cb)) >= 256;
-    let table = |z_x: i8, q: Requant| {
+    // Each value's result depends on its byte alone: past 320 values of an input a table of
+    // all 256 is cheaper than a 64-bit requantization per value (most of a Cortex-M concat,
+    // which runs one row at a time). Decided per input: a table for a 4-channel input of a
+    // 64-channel concat cost more than it saved.
+    let table = |values: usize, z_x: i8, q: Requant| {
         let mut t = [0i8; 256];
+        let tabled = values > 320;
         if tabled {
+            let rescale = Rescale::new(q.multiplier, q.shift);
             for (i, t) in t.iter_mut().enumerate() {
-                *t = value(i as u8 as i8, z_x, q);
+                let x = i32::from(i as u8 as i8) - i32::from(z_x);
+                *t = clamp_i8(z_out.saturating_add(rescale.apply(x)), -128);
             }
         }
-        t
+        (tabled, t)
     };
-    let (ta, tb) = (table(zeros.0, requant[0]), table(zeros.1, requant[1]));
+    let area = region.area();
+    let (ta, tb) = (
+        table(area.saturating_mul(ca), zeros.0, requant[0]),
+        table(area.saturating_mul(cb), zeros.1, requant[1]),
+    );
     for y in region.y.start..region.y.end {
         for x in region.x.start..region.x.end {
             let at = out_frame.index(x, y);
@@ -181,19 +189,18 @@ pub fn concat_region(
             let (da, db) = dst.split_at_mut(ca);
             let sa = a.data.get(ia..ia + ca).ok_or(Error::KernelShape)?;
             let sb = b.data.get(ib..ib + cb).ok_or(Error::KernelShape)?;
-            if tabled {
-                for (d, &v) in da.iter_mut().zip(sa) {
-                    *d = ta[usize::from(v as u8)];
-                }
-                for (d, &v) in db.iter_mut().zip(sb) {
-                    *d = tb[usize::from(v as u8)];
-                }
-            } else {
-                for (d, &v) in da.iter_mut().zip(sa) {
-                    *d = value(v, zeros.0, requant[0]);
-                }
-                for (d, &v) in db.iter_mut().zip(sb) {
-                    *d = value(v, zeros.1, requant[1]);
+            for (part, src, (tabled, t), z_x, q) in [
+                (da, sa, &ta, zeros.0, requant[0]),
+                (db, sb, &tb, zeros.1, requant[1]),
+            ] {
+                if *tabled {
+                    for (d, &v) in part.iter_mut().zip(src) {
+                        *d = t[usize::from(v as u8)];
+                    }
+                } else {
+                    for (d, &v) in part.iter_mut().zip(src) {
+                        *d = value(v, z_x, q);
+                    }
                 }
             }
         }

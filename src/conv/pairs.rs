@@ -441,8 +441,10 @@ impl<'s, 'd> Strided<'s, 'd> {
         }
     }
 
-    /// `dst[k] = f(sum k, dst[k])` for every sum that has an output.
-    #[inline(always)]
+    /// `dst[k] = f(sum k, dst[k])` for every sum that has an output. Each output stage case is
+    /// its own function: sharing one frame, the cases' register allocation spilled the plain
+    /// case's constants too.
+    #[inline(never)]
     fn each(self, f: impl Fn(i32, i8) -> i8) {
         for (d, &acc) in self.dst.iter_mut().step_by(self.dst_step).zip(self.sums) {
             *d = f(acc, *d);
