@@ -11,8 +11,10 @@
 //! at no more than 16 loads per basic block. The words also let the prepared form live in
 //! [`Prepared`](crate::Prepared)'s `i64` memory without `unsafe`.
 //!
-//! Layouts (one word = 4 taps of the `[ky][kx][ci]` patch order, tap `4k + t` in bits
-//! `16t..16t + 16`, zero past the layer's taps):
+//! Layouts (one word = 4 taps of the `[ky][kx][ci]` patch order, taps `4k, 4k + 2, 4k + 1,
+//! 4k + 3` in bits `0..16, 16..32, 32..48, 48..64`, zero past the layer's taps; the order is
+//! SXTB16's, which widens bytes 0 and 2, then 1 and 3, of a loaded word, and since weights and
+//! columns share it every dot product is unchanged):
 //! - weights, prepared once per model ([`prepare`](crate::conv::pairs::prepare)) or per block
 //!   without it: channel pair `q` (channels `2q`, `2q + 1`; a missing last channel is zeros)
 //!   is `2·W` words, word `2k + j` holding word `k` of channel `2q + j` (`W` = padded taps / 4);
@@ -69,11 +71,12 @@ pub(crate) fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
     Some(usize::from(layer.record.out_channels).div_ceil(2) * 2 * (padded / LANES))
 }
 
-/// Four i16 values as one word, the first in the low bits.
+/// Four consecutive taps as one word, in the module doc's lane order (`v[0], v[2]` in the low
+/// half, `v[1], v[3]` in the high half).
 #[inline(always)]
 fn word(v: [i16; 4]) -> i64 {
     let half = |a: i16, b: i16| u32::from(a as u16) | (u32::from(b as u16) << 16);
-    (u64::from(half(v[0], v[1])) | (u64::from(half(v[2], v[3])) << 32)) as i64
+    (u64::from(half(v[0], v[2])) | (u64::from(half(v[1], v[3])) << 32)) as i64
 }
 
 /// Channel pair `q`'s interleaved filter words into `dst` (`2·padded/4` words).
@@ -158,7 +161,8 @@ fn mac4(acc: i32, a: i64, b: i64) -> i32 {
 }
 
 /// `[Σ w₀·p₀, Σ w₀·p₁, Σ w₁·p₀, Σ w₁·p₁]` over a channel pair's and a pixel pair's interleaved
-/// words: the inner loop, 4 loads per 16 multiply-accumulates.
+/// words: the inner loop, 4 loads per 16 multiply-accumulates. (Two pixels' words through two
+/// pointers instead cost the loop 5 more instructions per 32 multiply-accumulates.)
 #[inline(always)]
 fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
     let mut s = [0i32; 4];
@@ -258,10 +262,18 @@ fn rows(
     let mut patch = [0i16; MAX_TAPS];
     let mut columns = [0i64; COLUMNS];
     let mut sums = [0i32; ACCUMULATORS];
+    let z_pair = u32::from(z_in as u16) * 0x1_0001;
+    let in_x = (call.in_frame.x0, call.dims.in_w);
     for y in region.y.start..region.y.end {
         // Output pixels of a row are consecutive in its frame (a ring frame too): one index
-        // per row, not one division and multiply per output.
+        // per row, not one division and multiply per output; so are the input rows' pixels.
         let row_at = call.out_frame.index(region.x.start, y);
+        let mut in_rows = [None; 3];
+        for (ky, row) in in_rows.iter_mut().enumerate().take(kernel) {
+            let iy = (stride * y + ky).wrapping_sub(kernel / 2);
+            *row = (iy < call.dims.in_h).then(|| call.in_frame.index(call.in_frame.x0, iy));
+        }
+        let in_rows = &in_rows[..kernel];
         let mut x = region.x.start;
         while x < region.x.end {
             let n = block.min(region.x.end - x);
@@ -269,7 +281,7 @@ fn rows(
                 let cols = &mut columns[(j / 2) * pair..(j / 2 + 1) * pair];
                 let (ix, iy) = (stride * (x + j), stride * y);
                 if cin % LANES == 0 {
-                    column(cols, j & 1, call, ix, iy, kernel, z_in);
+                    column(cols, j & 1, call.input, in_rows, ix, in_x, cin, z_pair);
                     continue;
                 }
                 let p = &mut patch[..padded];
@@ -335,49 +347,86 @@ fn rows(
 }
 
 /// Four input bytes (4 channels of one tap) as the word of `x − z_in` [`word`] makes: one
-/// 32-bit load, the bytes sign-extended in place.
+/// 32-bit load, SXTB16 twice and SSUB16 twice on Armv7E-M (each lane's `x − z` is in
+/// `[−255, 255]`, so the halfword subtraction is exact), the same lanes portably elsewhere.
 #[inline(always)]
-fn word_of_bytes(b: &[i8], z: i32) -> i64 {
+fn word_of_bytes(b: &[i8], z_pair: u32) -> i64 {
     let v = match *b {
-        [a, b, c, d] => i32::from_le_bytes([a as u8, b as u8, c as u8, d as u8]),
+        [a, b, c, d] => u32::from_le_bytes([a as u8, b as u8, c as u8, d as u8]),
         _ => return 0,
     };
-    let lane = |t: i32| t - z;
-    let lo = (lane((v << 24) >> 24) & 0xffff) | (lane((v << 16) >> 24) << 16);
-    let hi = (lane((v << 8) >> 24) & 0xffff) | (lane(v >> 24) << 16);
-    (u64::from(lo as u32) | (u64::from(hi as u32) << 32)) as i64
+    let (even, odd) = widen_pairs(v, z_pair);
+    (u64::from(even) | (u64::from(odd) << 32)) as i64
+}
+
+/// Bytes 0 and 2 of `v`, then bytes 1 and 3, sign-extended to halfwords, each less the
+/// halfwords of `z_pair` (`z` in both).
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+#[allow(unsafe_code)]
+fn widen_pairs(v: u32, z_pair: u32) -> (u32, u32) {
+    let (even, odd): (u32, u32);
+    // SAFETY: SXTB16 and SSUB16 read and write registers only; SSUB16 sets the GE flags, which
+    // nothing reads (no `preserves_flags`).
+    unsafe {
+        core::arch::asm!(
+            "sxtb16 {e}, {v}",
+            "sxtb16 {o}, {v}, ror #8",
+            "ssub16 {e}, {e}, {z}",
+            "ssub16 {o}, {o}, {z}",
+            v = in(reg) v,
+            z = in(reg) z_pair,
+            e = out(reg) even,
+            o = out(reg) odd,
+            options(pure, nomem, nostack),
+        );
+    }
+    (even, odd)
+}
+
+/// [`widen_pairs`] without the DSP instructions.
+#[cfg(not(autoscaler_smlad))]
+#[inline(always)]
+fn widen_pairs(v: u32, z_pair: u32) -> (u32, u32) {
+    let z = i32::from(z_pair as u16 as i16);
+    let lane = |shift: u32| (i32::from((v >> shift) as u8 as i8) - z) as u32 & 0xffff;
+    (lane(0) | (lane(16) << 16), lane(8) | (lane(24) << 16))
 }
 
 /// Slot `j` (0 or 1) of a pixel pair's interleaved column words straight from the input bytes,
 /// for `C_in` a multiple of 4 (each word then holds 4 channels of one tap): the same words as
-/// [`gather`] and [`word`] give for the patch centred on input pixel `(x, y)`.
+/// [`gather`] and [`word`] give for the patch centred on input column `x` of the rows whose
+/// element offsets (of the frame's first column) are `rows` (`None`: outside the map).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn column(
     cols: &mut [i64],
     j: usize,
-    call: &Call<'_, '_, '_>,
+    input: &[i8],
+    rows: &[Option<usize>],
     x: usize,
-    y: usize,
-    k: usize,
-    z: i16,
+    (x0, in_w): (usize, usize),
+    cin: usize,
+    z_pair: u32,
 ) {
-    let cin = usize::from(call.layer.record.in_channels);
-    let (half, per_tap, z) = (k / 2, cin / LANES, i32::from(z));
+    let k = rows.len();
+    let (half, per_tap) = (k / 2, cin / LANES);
     let mut at = 0;
-    for ky in 0..k {
-        let iy = (y + ky).wrapping_sub(half);
+    for &row in rows {
         for kx in 0..k {
             let ix = (x + kx).wrapping_sub(half);
             let dst = cols.get_mut(2 * at..2 * (at + per_tap)).unwrap_or(&mut []);
-            let src = if iy < call.dims.in_h && ix < call.dims.in_w {
-                let i = call.in_frame.index(ix, iy);
-                call.input.get(i..i + cin)
-            } else {
-                None
+            let src = match row {
+                Some(row) if ix < in_w => {
+                    let i = row + (ix - x0) * cin;
+                    input.get(i..i + cin)
+                }
+                _ => None,
             };
             match src {
                 Some(src) => {
                     for (d, b) in dst.chunks_exact_mut(2).zip(src.chunks_exact(LANES)) {
-                        d[j & 1] = word_of_bytes(b, z);
+                        d[j & 1] = word_of_bytes(b, z_pair);
                     }
                 }
                 None => {
