@@ -114,34 +114,9 @@ pub(crate) fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
     true
 }
 
-/// `lo(a)·lo(b) + hi(a)·hi(b)` added to `acc`, wrapping (which the i32 sums never need,
-/// see the module doc): one SMLAD on Armv7E-M (`build.rs` sets `autoscaler_smlad` for
-/// `thumbv7em-*` targets, whose DSP extension is architectural). Inline asm because
-/// `core::arch::arm::__smlad` is unstable and LLVM forms SMLAD only from paired i16 loads (module
-/// doc); SMLAD's wrapping sum is exactly this function's portable body, which every other
-/// target runs and the host tests compare against the other kernels.
-#[cfg(autoscaler_smlad)]
-#[inline(always)]
-#[allow(unsafe_code)]
-fn mac2(acc: i32, a: i32, b: i32) -> i32 {
-    let out: i32;
-    // SAFETY: SMLAD reads two registers and an accumulator and writes one register; it touches
-    // no memory and no stack, and changes only the sticky Q flag, which nothing reads.
-    unsafe {
-        core::arch::asm!(
-            "smlad {out}, {a}, {b}, {acc}",
-            out = lateout(reg) out,
-            a = in(reg) a,
-            b = in(reg) b,
-            acc = in(reg) acc,
-            options(pure, nomem, nostack),
-        );
-    }
-    out
-}
-
-/// `lo(a)·lo(b) + hi(a)·hi(b)` added to `acc`, wrapping: one SMLABB and one SMLATT on Arm
-/// cores without SMLAD's guarantee, a pair of `pmaddwd`-shaped multiplies elsewhere.
+/// `lo(a)·lo(b) + hi(a)·hi(b)` added to `acc`, wrapping (which the i32 sums never need, see
+/// the module doc): SMLAD's result, computed portably (SMLABB + SMLATT on Arm cores without
+/// the DSP extension, a pair of `pmaddwd`-shaped multiplies elsewhere).
 #[cfg(not(autoscaler_smlad))]
 #[inline(always)]
 fn mac2(acc: i32, a: i32, b: i32) -> i32 {
@@ -151,6 +126,7 @@ fn mac2(acc: i32, a: i32, b: i32) -> i32 {
 }
 
 /// The four products of one word of taps, added to `acc`.
+#[cfg(not(autoscaler_smlad))]
 #[inline(always)]
 fn mac4(acc: i32, a: i64, b: i64) -> i32 {
     mac2(
@@ -161,14 +137,13 @@ fn mac4(acc: i32, a: i64, b: i64) -> i32 {
 }
 
 /// `[Σ w₀·p₀, Σ w₀·p₁, Σ w₁·p₀, Σ w₁·p₁]` over a channel pair's and a pixel pair's interleaved
-/// words: the inner loop, 4 loads per 16 multiply-accumulates. (Two pixels' words through two
-/// pointers instead cost the loop 5 more instructions per 32 multiply-accumulates.)
+/// words: the inner loop, 4 loads per 16 multiply-accumulates.
+#[cfg(not(autoscaler_smlad))]
 #[inline(always)]
 fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
     let mut s = [0i32; 4];
     // Two words of taps per iteration: padded taps are a multiple of 8, so a channel pair's
-    // 2·W words split into fours exactly, and the loop's compare and branch (LLVM does not
-    // unroll around the inline SMLADs) are paid per 32 multiply-accumulates, not per 16.
+    // 2·W words split into fours exactly.
     for (w, p) in w.chunks_exact(4).zip(p.chunks_exact(4)) {
         for t in [0, 2] {
             s[0] = mac4(s[0], w[t], p[t]);
@@ -178,6 +153,96 @@ fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
         }
     }
     s
+}
+
+/// [`dot2x2`] on Armv7E-M: each step of 8 taps is one asm block of 8 LDRD and 16 SMLAD, 28
+/// instructions per 32 multiply-accumulates with the pointer adds and the loop branch.
+///
+/// Why asm for the whole step: with SMLAD alone in asm, LLVM splits each 64-bit word load into
+/// two LDRs (34 instructions); with LDRD in asm too, its scheduler hoisted the loads and spilled
+/// accumulators around them. The block names the order: three words (six registers) live at a
+/// time, with the four sums and two pointers twelve registers, which [`channel_pair`]'s frame has.
+/// SMLAD's wrapping sum is [`mac2`]'s portable body, which the host tests compare with the
+/// other kernels; the firmware run compares this one's digest with the host's.
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+#[allow(unsafe_code)]
+fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
+    let steps = (w.len() / 4).min(p.len() / 4);
+    let (mut wp, mut pp) = (w.as_ptr(), p.as_ptr());
+    let [mut s0, mut s1, mut s2, mut s3] = [0i32; 4];
+    for _ in 0..steps {
+        // SAFETY: reads the 4 words (32 bytes) at `wp` and at `pp`, which lie inside `w` and
+        // `p` (`steps` whole chunks of 4 from their starts) and are 8-byte aligned (LDRD needs
+        // 4); advances both pointers by those 4 words; writes only its register operands and
+        // the sticky Q flag, which nothing reads.
+        unsafe {
+            core::arch::asm!(
+                "ldrd {a0}, {a1}, [{w}]",
+                "ldrd {b0}, {b1}, [{p}]",
+                "smlad {s0}, {a0}, {b0}, {s0}",
+                "smlad {s0}, {a1}, {b1}, {s0}",
+                "ldrd {c0}, {c1}, [{p}, #8]",
+                "smlad {s1}, {a0}, {c0}, {s1}",
+                "smlad {s1}, {a1}, {c1}, {s1}",
+                "ldrd {a0}, {a1}, [{w}, #8]",
+                "smlad {s2}, {a0}, {b0}, {s2}",
+                "smlad {s2}, {a1}, {b1}, {s2}",
+                "smlad {s3}, {a0}, {c0}, {s3}",
+                "smlad {s3}, {a1}, {c1}, {s3}",
+                "ldrd {a0}, {a1}, [{w}, #16]",
+                "ldrd {b0}, {b1}, [{p}, #16]",
+                "smlad {s0}, {a0}, {b0}, {s0}",
+                "smlad {s0}, {a1}, {b1}, {s0}",
+                "ldrd {c0}, {c1}, [{p}, #24]",
+                "smlad {s1}, {a0}, {c0}, {s1}",
+                "smlad {s1}, {a1}, {c1}, {s1}",
+                "ldrd {a0}, {a1}, [{w}, #24]",
+                "smlad {s2}, {a0}, {b0}, {s2}",
+                "smlad {s2}, {a1}, {b1}, {s2}",
+                "smlad {s3}, {a0}, {c0}, {s3}",
+                "smlad {s3}, {a1}, {c1}, {s3}",
+                "adds {w}, #32",
+                "adds {p}, #32",
+                w = inout(reg) wp,
+                p = inout(reg) pp,
+                s0 = inout(reg) s0,
+                s1 = inout(reg) s1,
+                s2 = inout(reg) s2,
+                s3 = inout(reg) s3,
+                a0 = out(reg) _,
+                a1 = out(reg) _,
+                b0 = out(reg) _,
+                b1 = out(reg) _,
+                c0 = out(reg) _,
+                c1 = out(reg) _,
+                options(readonly, nostack),
+            );
+        }
+    }
+    [s0, s1, s2, s3]
+}
+
+/// One channel pair against every pixel pair of a block's `columns`: the sums of channel
+/// `2q` for the block's pixels, then those of `2q + 1`, into `sums` (`2·block` long).
+///
+/// Its own frame on Armv7E-M, where [`dot2x2`]'s asm wants twelve registers: inlined into the
+/// loop nest it would spill the nest's state around every step instead of once per pixel pair.
+#[cfg_attr(autoscaler_smlad, inline(never))]
+#[cfg_attr(not(autoscaler_smlad), inline(always))]
+fn channel_pair(w: &[i64], columns: &[i64], sums: &mut [i32]) {
+    let block = sums.len() / 2;
+    let (first, second) = sums.split_at_mut(block);
+    for (r, p) in columns.chunks_exact(w.len().max(1)).enumerate() {
+        let s = dot2x2(w, p);
+        if let (Some(a), Some(b)) = (
+            first.get_mut(2 * r..2 * r + 2),
+            second.get_mut(2 * r..2 * r + 2),
+        ) {
+            a.copy_from_slice(&s[..2]);
+            b.copy_from_slice(&s[2..]);
+        }
+    }
 }
 
 /// What one conv call's blocks share.
@@ -316,18 +381,9 @@ fn rows(
                 if w.len() != pair {
                     return false;
                 }
-                for (r, p) in columns[..n.div_ceil(2) * pair]
-                    .chunks_exact(pair)
-                    .enumerate()
-                {
-                    let s = dot2x2(w, p);
-                    let at = 2 * q * block + 2 * r;
-                    if let Some(d) = sums.get_mut(at..at + block + 2) {
-                        d[0] = s[0];
-                        d[1] = s[1];
-                        d[block] = s[2];
-                        d[block + 1] = s[3];
-                    }
+                let at = 2 * q * block;
+                if let Some(sums) = sums.get_mut(at..at + 2 * block) {
+                    channel_pair(w, &columns[..n.div_ceil(2) * pair], sums);
                 }
             }
             let at = row_at + (x - region.x.start) * cout;
