@@ -54,6 +54,11 @@ mod pairs;
 /// Depthwise 3×3, one channel along one output row at a time (every kernel runs it).
 mod depthwise;
 
+/// What the vector kernels share.
+mod vector;
+
+pub(crate) use vector::PackShape;
+
 pub(crate) use pairs::{prepare as pairs_prepare, prepared_words as pairs_prepared_words};
 
 #[cfg(target_arch = "x86_64")]

@@ -44,8 +44,8 @@ use super::{Maps, Params, PreparedLayer};
 mod pack;
 
 use pack::{
-    as_i16, as_i32, as_i8, shift_constants, Shape, VnniShape, CONSTANT_ROWS, VNNI_WORDS_MAX,
-    WINOGRAD_TAPS, WORDS_MAX,
+    as_i16, as_i32, as_i8, packed_len, shape, shift_constants, vnni_packed_len, vnni_shape,
+    CONSTANT_ROWS, VNNI_WORDS_MAX, WINOGRAD_TAPS, WORDS_MAX,
 };
 pub(crate) use pack::{prepare, prepare_vnni, prepared_words, vnni_prepared_words};
 
@@ -175,7 +175,7 @@ fn conv_unprepared(
 
 #[target_feature(enable = "avx2")]
 fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
-    let Some(g) = Shape::of(layer) else {
+    let Some(g) = shape(layer) else {
         return false;
     };
     let rec = &layer.record;
@@ -188,7 +188,7 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
         map_h,
     } = maps;
     let (k, half) = (g.k, g.k / 2);
-    let (cin, cout, cin2, n8) = (g.cin, g.cout, g.cin2, g.cout8);
+    let (cin, cout, cin2, n8) = (g.cin, g.cout, g.cin_padded, g.cout_to(8));
     let kk = k * k;
     let pairs = cin2 / 2;
     let z_in = i16::from(rec.input_zero);
@@ -196,10 +196,10 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
         return false;
     };
     let packed = as_i16(form.get(CONSTANT_ROWS * n8 + 1..).unwrap_or(&[]));
-    if packed.len() < g.packed_len() {
+    if packed.len() < packed_len(&g) {
         return false;
     }
-    let packed = &packed[..g.packed_len()];
+    let packed = &packed[..packed_len(&g)];
     // 3×3 layers: two output rows at a time (4 input rows); a last single row computes a
     // phantom second row that is not stored (its extra input row is taken as 0).
     let (rows_out, rows_in) = if k == 3 { (2, 4) } else { (1, 1) };
@@ -451,7 +451,7 @@ fn conv_vnni_unprepared(
 /// the AVX2 kernel's requantization.
 #[target_feature(enable = "avx2,avxvnni")]
 fn conv_avxvnni(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
-    let Some(g) = VnniShape::of(layer) else {
+    let Some(g) = vnni_shape(layer) else {
         return false;
     };
     let rec = &layer.record;
@@ -464,13 +464,13 @@ fn conv_avxvnni(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Re
         map_h,
     } = maps;
     let (k, half) = (g.k, g.k / 2);
-    let (cin, cout, cin4, n8) = (g.cin, g.cout, g.cin4, g.cout8);
+    let (cin, cout, cin4, n8) = (g.cin, g.cout, g.cin_padded, g.cout_to(8));
     let kk = k * k;
     let groups = cin4 / 4;
     let head = CONSTANT_ROWS * n8 + 1;
     let corr = as_i32(form.get(head..head + n8 / 2).unwrap_or(&[]));
     let packed = as_i8(form.get(head + n8 / 2..).unwrap_or(&[]));
-    if corr.len() < n8 || packed.len() < g.packed_len() {
+    if corr.len() < n8 || packed.len() < vnni_packed_len(&g) {
         return false;
     }
     let Some(requant) = requant_of(layer, form, n8, Some(corr)) else {

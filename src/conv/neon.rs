@@ -39,7 +39,7 @@ use super::{Maps, Params, PreparedLayer};
 mod pack;
 
 pub(crate) use pack::Form as NeonForm;
-use pack::{as_i16, as_i32, as_i8, Form, Shape, WORDS_MAX};
+use pack::{as_i16, as_i32, as_i8, correction_words, packed_len, shape, Form, WORDS_MAX};
 pub(crate) use pack::{prepare, prepared_words};
 
 /// Packed-weight budget in elements (`k²·⌈C_in/4⌉·4·⌈C_out/8⌉·8`): every 3×3 layer up to
@@ -291,13 +291,13 @@ fn fill_strip<T: Copy>(
 /// [`super::ConvKernel::Neon`]: see the module documentation.
 #[target_feature(enable = "neon")]
 fn conv_neon(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
-    let Some(g) = Shape::of(layer) else {
+    let Some(g) = shape(layer) else {
         return false;
     };
     let (k, cin) = (g.k, g.cin);
     let kk = k * k;
     let packed = as_i16(form);
-    if packed.len() < g.packed_len(Form::Widened) {
+    if packed.len() < packed_len(&g, Form::Widened) {
         return false;
     }
     let z_in = i16::from(layer.record.input_zero);
@@ -394,15 +394,15 @@ fn dot_neon<const P: usize, const NV: usize>(
 /// [`super::ConvKernel::Sdot`]: see the module documentation.
 #[target_feature(enable = "neon,dotprod")]
 fn conv_sdot(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
-    let Some(g) = Shape::of(layer) else {
+    let Some(g) = shape(layer) else {
         return false;
     };
-    let (k, cin, cin4) = (g.k, g.cin, g.cin4);
+    let (k, cin, cin4) = (g.k, g.cin, g.cin_padded);
     let kk = k * k;
     let groups = cin4 / 4;
-    let (corr, packed) = form.split_at(g.correction_words(Form::Dot).min(form.len()));
+    let (corr, packed) = form.split_at(correction_words(&g, Form::Dot).min(form.len()));
     let (corr, packed) = (as_i32(corr), as_i8(packed));
-    if packed.len() < g.packed_len(Form::Dot) || corr.len() < g.cout8 {
+    if packed.len() < packed_len(&g, Form::Dot) || corr.len() < g.cout_to(8) {
         return false;
     }
     let z_in = layer.record.input_zero;

@@ -28,7 +28,7 @@ use super::{Maps, PreparedLayer};
 
 mod pack;
 
-use pack::{as_i32, as_i8, Shape, CONSTANT_ROWS, WORDS_MAX};
+use pack::{as_i32, as_i8, shape, CONSTANT_ROWS, WORDS_MAX};
 pub(crate) use pack::{prepare, prepared_words};
 
 /// Packed-weight budget in bytes (`k²·⌈C_in/4⌉·4·⌈C_out/16⌉·16`): every 3×3 layer up to
@@ -117,7 +117,7 @@ pub(super) fn conv(
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
-    let Some(g) = Shape::of(layer) else {
+    let Some(g) = shape(layer) else {
         return false;
     };
     let rec = &layer.record;
@@ -130,7 +130,7 @@ unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, regio
         map_h,
     } = maps;
     let (k, half) = (g.k, g.k / 2);
-    let (cin, cout, cin4, cout16) = (g.cin, g.cout, g.cin4, g.cout16);
+    let (cin, cout, cin4, cout16) = (g.cin, g.cout, g.cin_padded, g.cout_to(16));
     let kk = k * k;
     let groups = cin4 / 4;
     let z_in = i32::from(rec.input_zero);

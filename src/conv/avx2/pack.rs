@@ -2,66 +2,37 @@
 //! for `vpmaddwd`, and the constants of the vectorised requantization, made once per model by
 //! [`crate::prepare`] or per call on the stack.
 
-use crate::format::{Layer, LayerKind};
+use crate::format::Layer;
 
-use super::super::Params;
+use super::super::{PackShape, Params};
 use super::{BLOCK, COUT_MAX, PACK_MAX, STRIP_MAX};
 
 /// Words of [`prepare`]d form per layer, `None` when the layer is outside this kernel's budgets
 /// (it then runs the portable kernel and needs no preparation).
 pub(crate) fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
-    let g = Shape::of(layer)?;
-    Some(CONSTANT_ROWS * g.cout8 + 1 + g.packed_len().div_ceil(4))
+    let g = shape(layer)?;
+    Some(CONSTANT_ROWS * g.cout_to(8) + 1 + packed_len(&g).div_ceil(4))
 }
 
-/// Channel and tap counts of a layer, `None` outside the budgets.
-pub(super) struct Shape {
-    pub(super) k: usize,
-    pub(super) cin: usize,
-    pub(super) cout: usize,
-    /// `C_in` rounded up to a whole pair.
-    pub(super) cin2: usize,
-    /// `C_out` rounded up to whole 8-lane vectors.
-    pub(super) cout8: usize,
+/// The layer's counts (`C_in` padded to whole pairs), `None` outside the budgets.
+pub(super) fn shape(layer: &Layer<'_>) -> Option<PackShape> {
+    let g = PackShape::of(layer, 2)?;
+    (g.cout <= COUT_MAX && packed_len(&g) <= PACK_MAX && g.strip_len(BLOCK) <= STRIP_MAX)
+        .then_some(g)
 }
 
-impl Shape {
-    pub(super) fn of(layer: &Layer<'_>) -> Option<Shape> {
-        let rec = &layer.record;
-        let k = match rec.kind {
-            LayerKind::Conv3x3 => 3usize,
-            LayerKind::Conv1x1 => 1,
-            LayerKind::Depthwise3x3 => return None,
-        };
-        let cin = usize::from(rec.in_channels);
-        let cout = usize::from(rec.out_channels);
-        let cin2 = cin.div_ceil(2) * 2;
-        let cout8 = cout.div_ceil(8) * 8;
-        let ok = cin > 0
-            && cout > 0
-            && cout <= COUT_MAX
-            && if k == 3 { WINOGRAD_TAPS } else { 1 } * cin2 * cout8 <= PACK_MAX
-            && k * (BLOCK + k - 1) * cin2 <= STRIP_MAX;
-        ok.then_some(Shape {
-            k,
-            cin,
-            cout,
-            cin2,
-            cout8,
-        })
-    }
-    /// Packed weights, in i16: 3×3 layers hold 4 Winograd taps per kernel row (see
-    /// [`prepare`]), 1×1 layers their single tap.
-    pub(super) fn packed_len(&self) -> usize {
-        self.taps() * self.cin2 * self.cout8
-    }
-    /// Packed taps per input channel: `3·4` (Winograd) or 1.
-    pub(super) fn taps(&self) -> usize {
-        if self.k == 3 {
-            WINOGRAD_TAPS
-        } else {
-            1
-        }
+/// Packed weights, in i16: 3×3 layers hold the 16 Winograd taps (see [`prepare`]), 1×1 layers
+/// their single tap, per input pair and 8-channel block.
+pub(super) fn packed_len(g: &PackShape) -> usize {
+    packed_taps(g) * g.cin_padded * g.cout_to(8)
+}
+
+/// Packed taps per input channel: [`WINOGRAD_TAPS`] or 1.
+pub(super) fn packed_taps(g: &PackShape) -> usize {
+    if g.k == 3 {
+        WINOGRAD_TAPS
+    } else {
+        1
     }
 }
 
@@ -123,15 +94,15 @@ pub(super) fn shift_constants(n: u8) -> (i64, i64, i64) {
 /// [`write_constants`]). Returns `false`, writing nothing meaningful, for a layer outside the
 /// budgets.
 pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
-    let (Some(g), Some(n_words)) = (Shape::of(layer), prepared_words(layer)) else {
+    let (Some(g), Some(n_words)) = (shape(layer), prepared_words(layer)) else {
         return false;
     };
     if words.len() != n_words {
         return false;
     }
     words.fill(0);
-    let n8 = g.cout8;
-    let pairs = g.cin2 / 2;
+    let n8 = g.cout_to(8);
+    let pairs = g.cin_padded / 2;
     let weights = layer.weight_bytes();
     let taps = g.k * g.k * g.cin;
     let (constants, packed) = words.split_at_mut(CONSTANT_ROWS * n8 + 1);
@@ -140,7 +111,7 @@ pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
     for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
         let (cb, lane) = (o / 8, o % 8);
         // [co/8][ci/2][tap][co%8][ci%2]: per input pair, the taps of 8 channels are adjacent.
-        let taps_out = g.taps();
+        let taps_out = packed_taps(&g);
         let mut put = |t: usize, ci: usize, v: i16| {
             packed[((cb * pairs + ci / 2) * taps_out + t) * 16 + lane * 2 + ci % 2] = v;
         };
@@ -232,56 +203,25 @@ pub(super) fn write_constants(
 
 /// Words of the AVX-VNNI form ([`prepare_vnni`]), `None` outside its budgets.
 pub(crate) fn vnni_prepared_words(layer: &Layer<'_>) -> Option<usize> {
-    let g = VnniShape::of(layer)?;
-    Some(CONSTANT_ROWS * g.cout8 + 1 + g.cout8 / 2 + g.packed_len().div_ceil(8))
+    let g = vnni_shape(layer)?;
+    let n8 = g.cout_to(8);
+    Some(CONSTANT_ROWS * n8 + 1 + n8 / 2 + vnni_packed_len(&g).div_ceil(8))
 }
 
-/// Channel and tap counts for the AVX-VNNI kernel, `None` outside its budgets.
-pub(super) struct VnniShape {
-    pub(super) k: usize,
-    pub(super) cin: usize,
-    pub(super) cout: usize,
-    /// `C_in` rounded up to whole groups of 4.
-    pub(super) cin4: usize,
-    /// `C_out` rounded up to whole 8-lane vectors (constants).
-    pub(super) cout8: usize,
-    /// `C_out` rounded up to whole 16-channel weight blocks.
-    pub(super) cout16: usize,
+/// The layer's counts for the AVX-VNNI kernel (`C_in` padded to whole groups of 4), `None`
+/// outside its budgets.
+pub(super) fn vnni_shape(layer: &Layer<'_>) -> Option<PackShape> {
+    let g = PackShape::of(layer, 4)?;
+    (g.cout <= COUT_MAX
+        && vnni_packed_len(&g) <= VNNI_PACK_MAX
+        && g.strip_len(BLOCK) <= 2 * STRIP_MAX)
+        .then_some(g)
 }
 
-impl VnniShape {
-    pub(super) fn of(layer: &Layer<'_>) -> Option<VnniShape> {
-        let rec = &layer.record;
-        let k = match rec.kind {
-            LayerKind::Conv3x3 => 3usize,
-            LayerKind::Conv1x1 => 1,
-            LayerKind::Depthwise3x3 => return None,
-        };
-        let cin = usize::from(rec.in_channels);
-        let cout = usize::from(rec.out_channels);
-        let (cin4, cout8, cout16) = (
-            cin.div_ceil(4) * 4,
-            cout.div_ceil(8) * 8,
-            cout.div_ceil(16) * 16,
-        );
-        let ok = cin > 0
-            && cout > 0
-            && cout <= COUT_MAX
-            && k * k * cin4 * cout16 <= VNNI_PACK_MAX
-            && k * (BLOCK + k - 1) * cin4 <= 2 * STRIP_MAX;
-        ok.then_some(VnniShape {
-            k,
-            cin,
-            cout,
-            cin4,
-            cout8,
-            cout16,
-        })
-    }
-    /// Packed weights, in bytes.
-    pub(super) fn packed_len(&self) -> usize {
-        self.k * self.k * self.cin4 * self.cout16
-    }
+/// Packed AVX-VNNI weights, in bytes: per tap and group of 4 input channels, whole
+/// 16-channel blocks.
+pub(super) fn vnni_packed_len(g: &PackShape) -> usize {
+    g.k * g.k * g.cin_padded * g.cout_to(16)
 }
 
 /// Packed-weight budget of the AVX-VNNI form in bytes: every 3×3 layer up to 64 × 64.
@@ -296,7 +236,7 @@ pub(super) const VNNI_WORDS_MAX: usize =
 /// in `[co/16][tap][ci/4][co%16][ci%4]` (i8, zero past C_in and C_out: the AVX-512 VNNI
 /// kernel's layout, each 64-byte group two 8-channel halves). `false` outside the budgets.
 pub(crate) fn prepare_vnni(layer: &Layer<'_>, words: &mut [i64]) -> bool {
-    let (Some(g), Some(n_words)) = (VnniShape::of(layer), vnni_prepared_words(layer)) else {
+    let (Some(g), Some(n_words)) = (vnni_shape(layer), vnni_prepared_words(layer)) else {
         return false;
     };
     if words.len() != n_words {
@@ -304,7 +244,8 @@ pub(crate) fn prepare_vnni(layer: &Layer<'_>, words: &mut [i64]) -> bool {
     }
     words.fill(0);
     let kk = g.k * g.k;
-    let groups = g.cin4 / 4;
+    let groups = g.cin_padded / 4;
+    let n8 = g.cout_to(8);
     let taps = kk * g.cin;
     let weights = layer.weight_bytes();
     let z = i32::from(layer.record.input_zero) + 128;
@@ -315,9 +256,9 @@ pub(crate) fn prepare_vnni(layer: &Layer<'_>, words: &mut [i64]) -> bool {
     };
     // |(z_in + 128)·Σw| ≤ 255·9·256·128 < 2³¹.
     let correction = |o: usize| -z * sum(o);
-    let (constants, rest) = words.split_at_mut(CONSTANT_ROWS * g.cout8 + 1);
-    write_constants(layer, g.cout, g.cout8, constants, correction);
-    let (corr, packed) = rest.split_at_mut(g.cout8 / 2);
+    let (constants, rest) = words.split_at_mut(CONSTANT_ROWS * n8 + 1);
+    write_constants(layer, g.cout, n8, constants, correction);
+    let (corr, packed) = rest.split_at_mut(n8 / 2);
     let corr = as_i32_mut(corr);
     for (o, c) in corr.iter_mut().enumerate().take(g.cout) {
         *c = correction(o);

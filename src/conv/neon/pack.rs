@@ -3,8 +3,9 @@
 //! for [`super::Sdot`] the weights in `[co/8][tap][ci/4][co%8][ci%4]` (i8, zero past C_in)
 //! after one row of per-channel corrections `z_in·Σw` (i32).
 
-use crate::format::{Layer, LayerKind};
+use crate::format::Layer;
 
+use super::super::PackShape;
 use super::{BLOCK, COUT_MAX, PACK_MAX, STRIP_MAX};
 
 /// Which of the two kernels a form is for.
@@ -16,58 +17,32 @@ pub(crate) enum Form {
     Dot,
 }
 
-/// Channel and tap counts of a layer, `None` outside the budgets.
-pub(super) struct Shape {
-    pub(super) k: usize,
-    pub(super) cin: usize,
-    pub(super) cout: usize,
-    /// `C_in` rounded up to whole groups of 4 (the `sdot` form; the i16 form uses `cin`).
-    pub(super) cin4: usize,
-    /// `C_out` rounded up to whole groups of 8.
-    pub(super) cout8: usize,
+/// The layer's counts (`C_in` padded to whole groups of 4, as the `sdot` form packs it; the
+/// i16 form keeps `C_in`), `None` outside the budgets.
+pub(super) fn shape(layer: &Layer<'_>) -> Option<PackShape> {
+    let g = PackShape::of(layer, 4)?;
+    (g.cout <= COUT_MAX
+        && g.k * g.k * g.cin_padded * g.cout_to(8) <= PACK_MAX
+        && g.strip_len(BLOCK) <= STRIP_MAX)
+        .then_some(g)
 }
 
-impl Shape {
-    pub(super) fn of(layer: &Layer<'_>) -> Option<Shape> {
-        let rec = &layer.record;
-        let k = match rec.kind {
-            LayerKind::Conv3x3 => 3usize,
-            LayerKind::Conv1x1 => 1,
-            LayerKind::Depthwise3x3 => return None,
-        };
-        let cin = usize::from(rec.in_channels);
-        let cout = usize::from(rec.out_channels);
-        let cin4 = cin.div_ceil(4) * 4;
-        let cout8 = cout.div_ceil(8) * 8;
-        let ok = cin > 0
-            && cout > 0
-            && cout <= COUT_MAX
-            && k * k * cin4 * cout8 <= PACK_MAX
-            && k * (BLOCK + k - 1) * cin4 <= STRIP_MAX;
-        ok.then_some(Shape {
-            k,
-            cin,
-            cout,
-            cin4,
-            cout8,
-        })
-    }
-    /// Packed weights (i16 for [`Form::Widened`], i8 for [`Form::Dot`]).
-    pub(super) fn packed_len(&self, form: Form) -> usize {
-        let cin = if form == Form::Dot {
-            self.cin4
-        } else {
-            self.cin
-        };
-        self.k * self.k * cin * self.cout8
-    }
-    /// Words of the correction row ([`Form::Dot`] only).
-    pub(super) fn correction_words(&self, form: Form) -> usize {
-        if form == Form::Dot {
-            self.cout8 / 2
-        } else {
-            0
-        }
+/// Packed weights (i16 for [`Form::Widened`], i8 for [`Form::Dot`]).
+pub(super) fn packed_len(g: &PackShape, form: Form) -> usize {
+    let cin = if form == Form::Dot {
+        g.cin_padded
+    } else {
+        g.cin
+    };
+    g.k * g.k * cin * g.cout_to(8)
+}
+
+/// Words of the correction row ([`Form::Dot`] only).
+pub(super) fn correction_words(g: &PackShape, form: Form) -> usize {
+    if form == Form::Dot {
+        g.cout_to(8) / 2
+    } else {
+        0
     }
 }
 
@@ -77,9 +52,9 @@ pub(super) const WORDS_MAX: usize = COUT_MAX / 2 + PACK_MAX / 4;
 /// Words of [`prepare`]d form per layer, `None` when the layer is outside the budgets (it then
 /// runs the portable kernel and needs no preparation).
 pub(crate) fn prepared_words(layer: &Layer<'_>, form: Form) -> Option<usize> {
-    let g = Shape::of(layer)?;
+    let g = shape(layer)?;
     let per_word = if form == Form::Dot { 8 } else { 4 };
-    Some(g.correction_words(form) + g.packed_len(form).div_ceil(per_word))
+    Some(correction_words(&g, form) + packed_len(&g, form).div_ceil(per_word))
 }
 
 pub(super) fn as_i32(w: &[i64]) -> &[i32] {
@@ -116,7 +91,7 @@ fn as_i8_mut(w: &mut [i64]) -> &mut [i8] {
 /// Writes the layer's `form` into `words` (exactly [`prepared_words`] long). Returns `false`,
 /// writing nothing meaningful, for a layer outside the budgets.
 pub(crate) fn prepare(layer: &Layer<'_>, form: Form, words: &mut [i64]) -> bool {
-    let (Some(g), Some(n_words)) = (Shape::of(layer), prepared_words(layer, form)) else {
+    let (Some(g), Some(n_words)) = (shape(layer), prepared_words(layer, form)) else {
         return false;
     };
     if words.len() != n_words {
@@ -127,7 +102,7 @@ pub(crate) fn prepare(layer: &Layer<'_>, form: Form, words: &mut [i64]) -> bool 
     let taps = kk * g.cin;
     let weights = layer.weight_bytes();
     let z_in = i32::from(layer.record.input_zero);
-    let (corr, packed) = words.split_at_mut(g.correction_words(form));
+    let (corr, packed) = words.split_at_mut(correction_words(&g, form));
     let corr = as_i32_mut(corr);
     match form {
         Form::Widened => {
@@ -143,7 +118,7 @@ pub(crate) fn prepare(layer: &Layer<'_>, form: Form, words: &mut [i64]) -> bool 
         }
         Form::Dot => {
             let packed = as_i8_mut(packed);
-            let groups = g.cin4 / 4;
+            let groups = g.cin_padded / 4;
             for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
                 let (cb, lane) = (o / 8, o % 8);
                 let mut sum = 0i32;

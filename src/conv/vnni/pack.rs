@@ -1,59 +1,32 @@
 //! The VNNI kernel's form of a layer: weights packed for `vpdpbusd` and the per-channel
 //! constants, made once per model by [`crate::prepare`] or per call on the stack.
 
-use crate::format::{Layer, LayerKind};
+use crate::format::Layer;
 
-use super::super::Params;
+use super::super::{PackShape, Params};
 use super::{BLOCK, COUT_MAX, PACK_MAX, STRIP_MAX};
 
 /// Words of [`prepare`]d form per layer, `None` when the layer is outside this kernel's budgets
 /// (it then runs the portable kernel and needs no preparation).
 pub(crate) fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
-    let g = Shape::of(layer)?;
+    let g = shape(layer)?;
     let params = Params::of(layer);
     let rec = &layer.record;
     let shifts_ok = (0..g.cout).all(|o| (1..=62).contains(&params.shift(o)))
         && (!rec.residual || (1..=62).contains(&rec.residual_shift));
-    shifts_ok.then(|| CONSTANT_ROWS * g.cout16 + 1 + g.packed_len().div_ceil(8))
+    shifts_ok.then(|| CONSTANT_ROWS * g.cout_to(16) + 1 + packed_len(&g).div_ceil(8))
 }
 
-/// Channel and tap counts of a layer, `None` outside the budgets.
-pub(super) struct Shape {
-    pub(super) k: usize,
-    pub(super) cin: usize,
-    pub(super) cout: usize,
-    pub(super) cin4: usize,
-    pub(super) cout16: usize,
+/// The layer's counts (`C_in` padded to whole groups of 4), `None` outside the budgets.
+pub(super) fn shape(layer: &Layer<'_>) -> Option<PackShape> {
+    let g = PackShape::of(layer, 4)?;
+    (g.cout <= COUT_MAX && packed_len(&g) <= PACK_MAX && g.strip_len(BLOCK) <= STRIP_MAX)
+        .then_some(g)
 }
 
-impl Shape {
-    pub(super) fn of(layer: &Layer<'_>) -> Option<Shape> {
-        let rec = &layer.record;
-        let k = match rec.kind {
-            LayerKind::Conv3x3 => 3usize,
-            LayerKind::Conv1x1 => 1,
-            LayerKind::Depthwise3x3 => return None,
-        };
-        let cin = usize::from(rec.in_channels);
-        let cout = usize::from(rec.out_channels);
-        let cin4 = cin.div_ceil(4) * 4;
-        let cout16 = cout.div_ceil(16) * 16;
-        let ok = cin > 0
-            && cout > 0
-            && cout <= COUT_MAX
-            && k * k * cin4 * cout16 <= PACK_MAX
-            && k * (BLOCK + k - 1) * cin4 <= STRIP_MAX;
-        ok.then_some(Shape {
-            k,
-            cin,
-            cout,
-            cin4,
-            cout16,
-        })
-    }
-    pub(super) fn packed_len(&self) -> usize {
-        self.k * self.k * self.cin4 * self.cout16
-    }
+/// Packed weights, in bytes: per tap and group of 4 input channels, whole 16-channel blocks.
+pub(super) fn packed_len(g: &PackShape) -> usize {
+    g.k * g.k * g.cin_padded * g.cout_to(16)
 }
 
 /// Rows of `cout16` words of per-channel constants ahead of the flag word and the packed
@@ -89,7 +62,7 @@ fn as_i8_mut(w: &mut [i64]) -> &mut [i8] {
 /// and the per-channel constants, which fold the bias and the zero-point correction. Returns
 /// `false`, writing nothing meaningful, for a layer outside the budgets.
 pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
-    let (Some(g), Some(n_words)) = (Shape::of(layer), prepared_words(layer)) else {
+    let (Some(g), Some(n_words)) = (shape(layer), prepared_words(layer)) else {
         return false;
     };
     if words.len() != n_words {
@@ -98,9 +71,9 @@ pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
     words.fill(0);
     let rec = &layer.record;
     let params = Params::of(layer);
-    let n16 = g.cout16;
+    let n16 = g.cout_to(16);
     let kk = g.k * g.k;
-    let groups = g.cin4 / 4;
+    let groups = g.cin_padded / 4;
     let z_in = i32::from(rec.input_zero);
     let weights = layer.weight_bytes();
     let taps = kk * g.cin;
