@@ -57,6 +57,7 @@ mod depthwise;
 /// What the vector kernels share.
 mod vector;
 
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 pub(crate) use vector::PackShape;
 
 pub(crate) use pairs::{prepare as pairs_prepare, prepared_words as pairs_prepared_words};
@@ -489,78 +490,21 @@ pub fn conv(
     if taps == 0 || padded > PATCH {
         return Err(Error::KernelShape);
     }
-    #[cfg(target_arch = "x86_64")]
-    let kernel = match kernel {
-        ConvKernel::Vnni512(token) if stride == 1 => {
-            let maps = Maps {
-                input,
-                in_frame,
-                output: &mut *output,
-                out_frame,
-                map_w,
-                map_h,
-            };
-            if vnni::conv(token, layer, params.prepared, maps, region) {
-                return Ok(());
-            }
-            ConvKernel::Block8
-        }
-        ConvKernel::Avx2(token) if stride == 1 => {
-            let maps = Maps {
-                input,
-                in_frame,
-                output: &mut *output,
-                out_frame,
-                map_w,
-                map_h,
-            };
-            if avx2::conv(token, layer, params.prepared, maps, region) {
-                return Ok(());
-            }
-            ConvKernel::Block8
-        }
-        ConvKernel::AvxVnni(token) if stride == 1 => {
-            let maps = Maps {
-                input,
-                in_frame,
-                output: &mut *output,
-                out_frame,
-                map_w,
-                map_h,
-            };
-            if avx2::conv_vnni(token, layer, params.prepared, maps, region) {
-                return Ok(());
-            }
-            ConvKernel::Block8
-        }
-        ConvKernel::Vnni512(_) | ConvKernel::Avx2(_) | ConvKernel::AvxVnni(_) => ConvKernel::Block8,
-        other => other,
+    let maps = Maps {
+        input,
+        in_frame,
+        output: &mut *output,
+        out_frame,
+        map_w,
+        map_h,
     };
-    #[cfg(target_arch = "aarch64")]
-    let kernel = {
-        let token = match kernel {
-            ConvKernel::Neon(t) => Some(neon::Token::Neon(t)),
-            ConvKernel::Sdot(t) => Some(neon::Token::Sdot(t)),
-            _ => None,
-        };
-        match token {
-            Some(token) if stride == 1 => {
-                let maps = Maps {
-                    input,
-                    in_frame,
-                    output: &mut *output,
-                    out_frame,
-                    map_w,
-                    map_h,
-                };
-                if neon::conv(token, layer, params.prepared, maps, region) {
-                    return Ok(());
-                }
-                ConvKernel::Block8
-            }
-            Some(_) => ConvKernel::Block8,
-            None => kernel,
-        }
+    if vector::conv(kernel, params, maps, region) {
+        return Ok(());
+    }
+    // The vector kernels' fallback for what they do not take.
+    let kernel = match kernel {
+        ConvKernel::Pairs => ConvKernel::Pairs,
+        _ => ConvKernel::Block8,
     };
     if kernel == ConvKernel::Pairs {
         let call = pairs::Call {
