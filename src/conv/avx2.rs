@@ -39,6 +39,7 @@ use crate::format::Layer;
 use crate::numerics::{clamp_i8, requantize};
 use crate::plan::Rect;
 
+use super::vector::{for_each_channel_block, run_blocks, with_form, Strip};
 use super::{Maps, Params, PreparedLayer};
 
 mod pack;
@@ -140,37 +141,14 @@ pub(super) fn conv(
     maps: Maps<'_, '_>,
     region: &Rect,
 ) -> bool {
+    let _ = token;
     let Some(words) = prepared_words(layer) else {
         return false;
     };
-    if prepared.0.len() == words {
+    with_form::<WORDS_MAX>(layer, prepared, words, prepare, |form| {
         // SAFETY: the token exists only where `detect` found AVX2.
-        unsafe { conv_avx2(layer, prepared.0, maps, region) }
-    } else {
-        conv_unprepared(token, layer, words, maps, region)
-    }
-}
-
-/// [`conv`] with the layer prepared into a stack buffer first (kept out of line so that the
-/// prepared path does not zero the buffer).
-#[inline(never)]
-fn conv_unprepared(
-    token: Avx2,
-    layer: &Layer<'_>,
-    words: usize,
-    maps: Maps<'_, '_>,
-    region: &Rect,
-) -> bool {
-    let _ = token;
-    let mut stack = [0i64; WORDS_MAX];
-    let Some(form) = stack.get_mut(..words) else {
-        return false;
-    };
-    if !prepare(layer, form) {
-        return false;
-    }
-    // SAFETY: the token exists only where `detect` found AVX2.
-    unsafe { conv_avx2(layer, form, maps, region) }
+        unsafe { conv_avx2(layer, form, maps, region) }
+    })
 }
 
 #[target_feature(enable = "avx2")]
@@ -178,20 +156,10 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     let Some(g) = shape(layer) else {
         return false;
     };
-    let rec = &layer.record;
-    let Maps {
-        input,
-        in_frame,
-        output,
-        out_frame,
-        map_w,
-        map_h,
-    } = maps;
-    let (k, half) = (g.k, g.k / 2);
-    let (cin, cout, cin2, n8) = (g.cin, g.cout, g.cin_padded, g.cout_to(8));
+    let (k, cin2, n8) = (g.k, g.cin_padded, g.cout_to(8));
     let kk = k * k;
     let pairs = cin2 / 2;
-    let z_in = i16::from(rec.input_zero);
+    let z_in = i16::from(layer.record.input_zero);
     let Some(requant) = requant_of(layer, form, n8, None) else {
         return false;
     };
@@ -201,13 +169,20 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     }
     let packed = &packed[..packed_len(&g)];
     // 3×3 layers: two output rows at a time (4 input rows); a last single row computes a
-    // phantom second row that is not stored (its extra input row is taken as 0).
-    let (rows_out, rows_in) = if k == 3 { (2, 4) } else { (1, 1) };
-    let block_w = if k == 3 { WBLOCK } else { BLOCK };
-    let strip_w = block_w + k - 1;
+    // phantom second row that is not stored (its extra input row is 0).
+    let layout = Strip {
+        k,
+        rows: if k == 3 { 2 } else { 1 },
+        width: if k == 3 { WBLOCK } else { BLOCK },
+        cin: g.cin,
+        stride: cin2,
+        pad: 0,
+        tail: 0,
+    };
+    let strip_w = layout.strip_w();
     let mut strip = [0i16; STRIP2_MAX];
     let mut tstrip = [0i16; TSTRIP_MAX];
-    if (k == 3 && cin2 > TROW) || rows_in * strip_w * cin2 > STRIP2_MAX {
+    if k == 3 && cin2 > TROW {
         return false;
     }
     let geometry = Geometry {
@@ -216,94 +191,38 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
         cin2,
         pairs,
     };
-    let mut y = region.y.start;
-    while y < region.y.end {
-        let pair_rows = k == 3 && y + 1 < region.y.end;
-        let mut x = region.x.start;
-        while x < region.x.end {
-            let n = block_w.min(region.x.end - x);
-            // Input rows y−half.. (rows_in of them), columns x−half..x+n+half, as x − z_in;
-            // padding, the columns past the block's n pixels and a phantom row's extra input
-            // row hold 0.
-            let used = n + k - 1;
-            let q0 = half.saturating_sub(x);
-            let q1 = used.min(map_w + half - x);
-            for r in 0..rows_in {
-                let iy = (y + r).wrapping_sub(half);
-                let row = &mut strip[r * strip_w * cin2..(r + 1) * strip_w * cin2];
-                if iy >= map_h || (r == 3 && !pair_rows) {
-                    row.fill(0);
-                    continue;
-                }
-                if q0 > 0 {
-                    row[..q0 * cin2].fill(0);
-                }
-                if q1 < strip_w {
-                    row[q1 * cin2..].fill(0);
-                }
-                let at = in_frame.index(x + q0 - half, iy);
-                let dst = &mut row[q0 * cin2..q1 * cin2];
-                if cin == cin2 {
-                    // Adjacent pixels are adjacent in the frame: one contiguous run.
-                    let src = &input[at..at + (q1 - q0) * cin];
-                    for (d, &s) in dst.iter_mut().zip(src) {
-                        *d = i16::from(s) - z_in;
-                    }
-                } else {
-                    for (q, d) in dst.chunks_exact_mut(cin2).enumerate() {
-                        let src = &input[at + q * cin..at + (q + 1) * cin];
-                        for (d, &s) in d.iter_mut().zip(src) {
-                            *d = i16::from(s) - z_in;
-                        }
-                        d[cin..].fill(0);
-                    }
+    let out_frame = maps.out_frame;
+    let to = |v: i8| i16::from(v) - z_in;
+    run_blocks(maps, region, &mut strip, &layout, to, |strip, b, output| {
+        let at = |j: usize| out_frame.index(b.x + j, b.y);
+        if k == 3 {
+            let q_n = b.n.div_ceil(2);
+            winograd_input(strip, strip_w, cin2, q_n, &mut tstrip);
+            let tstrip = &tstrip[..q_n * 16 * TROW];
+            let at1 = |j: usize| out_frame.index(b.x + j, b.y + 1);
+            for cb in 0..n8 / 8 {
+                let wb = &packed[cb * WINOGRAD_TAPS * pairs * 16..];
+                let out = (&requant, cb * 8, b.n, b.rows);
+                match q_n {
+                    4 => winograd::<4, 8>(tstrip, wb, pairs, out, output, at, at1),
+                    3 => winograd::<3, 6>(tstrip, wb, pairs, out, output, at, at1),
+                    2 => winograd::<2, 4>(tstrip, wb, pairs, out, output, at, at1),
+                    _ => winograd::<1, 2>(tstrip, wb, pairs, out, output, at, at1),
                 }
             }
-            let at = |j: usize| out_frame.index(x + j, y);
-            if k == 3 {
-                let q_n = n.div_ceil(2);
-                winograd_input(&strip, strip_w, cin2, q_n, &mut tstrip);
-                let tstrip = &tstrip[..q_n * 16 * TROW];
-                let at1 = |j: usize| out_frame.index(x + j, y + 1);
-                let rows = if pair_rows { 2 } else { 1 };
-                for cb in 0..n8 / 8 {
-                    let wb = &packed[cb * WINOGRAD_TAPS * pairs * 16..];
-                    let out = (&requant, cb * 8, n, rows);
-                    match q_n {
-                        4 => winograd::<4, 8>(tstrip, wb, pairs, out, output, at, at1),
-                        3 => winograd::<3, 6>(tstrip, wb, pairs, out, output, at, at1),
-                        2 => winograd::<2, 4>(tstrip, wb, pairs, out, output, at, at1),
-                        _ => winograd::<1, 2>(tstrip, wb, pairs, out, output, at, at1),
-                    }
+        } else {
+            for_each_channel_block(g.cout, 8, |c0, wide| {
+                let wb = &packed[c0 / 8 * kk * pairs * 16..];
+                let (geo, rq, n) = (&geometry, &requant, b.n);
+                match (wide, n > 3) {
+                    (true, true) => block::<6, 2>(strip, wb, geo, rq, c0, n, output, at),
+                    (true, false) => block::<3, 2>(strip, wb, geo, rq, c0, n, output, at),
+                    (false, true) => block::<6, 1>(strip, wb, geo, rq, c0, n, output, at),
+                    (false, false) => block::<3, 1>(strip, wb, geo, rq, c0, n, output, at),
                 }
-                x += n;
-                continue;
-            }
-            let strip = &strip[..strip_w * cin2];
-            let mut cb = 0;
-            while cb * 8 < cout {
-                let wb = &packed[cb * kk * pairs * 16..];
-                if cout - cb * 8 > 8 {
-                    if n > 3 {
-                        block::<6, 2>(strip, wb, &geometry, &requant, cb * 8, n, output, at);
-                    } else {
-                        block::<3, 2>(strip, wb, &geometry, &requant, cb * 8, n, output, at);
-                    }
-                    cb += 2;
-                } else {
-                    if n > 3 {
-                        block::<6, 1>(strip, wb, &geometry, &requant, cb * 8, n, output, at);
-                    } else {
-                        block::<3, 1>(strip, wb, &geometry, &requant, cb * 8, n, output, at);
-                    }
-                    cb += 1;
-                }
-            }
-            x += n;
+            });
         }
-        y += if pair_rows { rows_out } else { 1 };
-    }
-    true
+    })
 }
 
 /// Winograd F(2×2, 3×3)'s input transform `Bᵀ d B` of the 4×4 tile of each pixel pair
@@ -413,36 +332,14 @@ pub(super) fn conv_vnni(
     maps: Maps<'_, '_>,
     region: &Rect,
 ) -> bool {
+    let _ = token;
     let Some(words) = vnni_prepared_words(layer) else {
         return false;
     };
-    if prepared.0.len() == words {
+    with_form::<VNNI_WORDS_MAX>(layer, prepared, words, prepare_vnni, |form| {
         // SAFETY: the token exists only where `detect` found AVX2 and AVX-VNNI.
-        unsafe { conv_avxvnni(layer, prepared.0, maps, region) }
-    } else {
-        conv_vnni_unprepared(token, layer, words, maps, region)
-    }
-}
-
-/// [`conv_vnni`] with the layer prepared into a stack buffer first.
-#[inline(never)]
-fn conv_vnni_unprepared(
-    token: AvxVnni,
-    layer: &Layer<'_>,
-    words: usize,
-    maps: Maps<'_, '_>,
-    region: &Rect,
-) -> bool {
-    let _ = token;
-    let mut stack = [0i64; VNNI_WORDS_MAX];
-    let Some(form) = stack.get_mut(..words) else {
-        return false;
-    };
-    if !prepare_vnni(layer, form) {
-        return false;
-    }
-    // SAFETY: the token exists only where `detect` found AVX2 and AVX-VNNI.
-    unsafe { conv_avxvnni(layer, form, maps, region) }
+        unsafe { conv_avxvnni(layer, form, maps, region) }
+    })
 }
 
 /// The AVX-VNNI kernel: the AVX-512 VNNI kernel's arithmetic on ymm — `vpdpbusd` of four
@@ -454,17 +351,7 @@ fn conv_avxvnni(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Re
     let Some(g) = vnni_shape(layer) else {
         return false;
     };
-    let rec = &layer.record;
-    let Maps {
-        input,
-        in_frame,
-        output,
-        out_frame,
-        map_w,
-        map_h,
-    } = maps;
-    let (k, half) = (g.k, g.k / 2);
-    let (cin, cout, cin4, n8) = (g.cin, g.cout, g.cin_padded, g.cout_to(8));
+    let (k, cin4, n8) = (g.k, g.cin_padded, g.cout_to(8));
     let kk = k * k;
     let groups = cin4 / 4;
     let head = CONSTANT_ROWS * n8 + 1;
@@ -476,80 +363,40 @@ fn conv_avxvnni(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Re
     let Some(requant) = requant_of(layer, form, n8, Some(corr)) else {
         return false;
     };
-    let pad = (i32::from(rec.input_zero) + 128) as u8;
-    let strip_w = BLOCK + k - 1;
+    // As the AVX-512 VNNI kernel's strip: u = x + 128, padding and the columns past the block
+    // hold `pad` (w·(pad − z_in − 128) = 0), channels past C_in 0.
+    let layout = Strip {
+        k,
+        rows: 1,
+        width: BLOCK,
+        cin: g.cin,
+        stride: cin4,
+        pad: (i32::from(layer.record.input_zero) + 128) as u8,
+        tail: 0,
+    };
+    let geometry = Geometry {
+        k,
+        strip_w: layout.strip_w(),
+        cin2: cin4,
+        pairs: groups,
+    };
     let mut strip = [0u8; 2 * STRIP_MAX];
-    if k * strip_w * cin4 > strip.len() {
-        return false;
-    }
-    for y in region.y.start..region.y.end {
-        let mut x = region.x.start;
-        while x < region.x.end {
-            let n = BLOCK.min(region.x.end - x);
-            // As the AVX-512 VNNI kernel's strip: u = x + 128, padding and the columns past
-            // the block hold `pad` (w·(pad − z_in − 128) = 0), channels past C_in 0.
-            let used = n + k - 1;
-            let q0 = half.saturating_sub(x);
-            let q1 = used.min(map_w + half - x);
-            for r in 0..k {
-                let iy = (y + r).wrapping_sub(half);
-                let row = &mut strip[r * strip_w * cin4..(r + 1) * strip_w * cin4];
-                if iy >= map_h {
-                    row.fill(pad);
-                    continue;
-                }
-                if q0 > 0 {
-                    row[..q0 * cin4].fill(pad);
-                }
-                if q1 < strip_w {
-                    row[q1 * cin4..].fill(pad);
-                }
-                let at = in_frame.index(x + q0 - half, iy);
-                let dst = &mut row[q0 * cin4..q1 * cin4];
-                if cin == cin4 {
-                    let src = &input[at..at + (q1 - q0) * cin];
-                    for (d, &s) in dst.iter_mut().zip(src) {
-                        *d = (s as u8) ^ 0x80;
-                    }
-                } else {
-                    for (q, d) in dst.chunks_exact_mut(cin4).enumerate() {
-                        let src = &input[at + q * cin..at + (q + 1) * cin];
-                        for (d, &s) in d.iter_mut().zip(src) {
-                            *d = (s as u8) ^ 0x80;
-                        }
-                        d[cin..].fill(0);
-                    }
-                }
+    let out_frame = maps.out_frame;
+    let to = |v: i8| (v as u8) ^ 0x80;
+    run_blocks(maps, region, &mut strip, &layout, to, |strip, b, output| {
+        let at = |j: usize| out_frame.index(b.x + j, b.y);
+        for_each_channel_block(g.cout, 8, |c0, wide| {
+            // A whole 16-channel weight block, or its low 8 channels.
+            let wb = &packed[c0 / 16 * kk * groups * 64..];
+            let (geo, rq, n) = (&geometry, &requant, b.n);
+            match (wide, n > 3) {
+                (true, true) => block_vnni::<6, 2>(strip, wb, geo, rq, c0, n, output, at),
+                (true, false) => block_vnni::<3, 2>(strip, wb, geo, rq, c0, n, output, at),
+                (false, true) => block_vnni::<6, 1>(strip, wb, geo, rq, c0, n, output, at),
+                (false, false) => block_vnni::<3, 1>(strip, wb, geo, rq, c0, n, output, at),
             }
-            let strip = &strip[..k * strip_w * cin4];
-            let at = |j: usize| out_frame.index(x + j, y);
-            let geometry = Geometry {
-                k,
-                strip_w,
-                cin2: cin4,
-                pairs: groups,
-            };
-            let mut c0 = 0;
-            while c0 < cout {
-                let wb = &packed[c0 / 16 * kk * groups * 64..];
-                // A whole 16-channel weight block, or its low 8 channels.
-                if cout - c0 > 8 {
-                    if n > 3 {
-                        block_vnni::<6, 2>(strip, wb, &geometry, &requant, c0, n, output, at);
-                    } else {
-                        block_vnni::<3, 2>(strip, wb, &geometry, &requant, c0, n, output, at);
-                    }
-                } else if n > 3 {
-                    block_vnni::<6, 1>(strip, wb, &geometry, &requant, c0, n, output, at);
-                } else {
-                    block_vnni::<3, 1>(strip, wb, &geometry, &requant, c0, n, output, at);
-                }
-                c0 += 16;
-            }
-            x += n;
-        }
-    }
-    true
+        });
+    })
 }
 
 /// `P` pixels × `NV`·8 channels from `c0` (a multiple of 16) of `Σ w·u` by `vpdpbusd` over the

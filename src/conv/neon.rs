@@ -34,6 +34,7 @@ use crate::format::Layer;
 use crate::numerics::{clamp_i8, requantize};
 use crate::plan::Rect;
 
+use super::vector::{for_each_channel_block, run_blocks, with_form, Strip};
 use super::{Maps, Params, PreparedLayer};
 
 mod pack;
@@ -126,34 +127,14 @@ pub(super) fn conv(
     maps: Maps<'_, '_>,
     region: &Rect,
 ) -> bool {
-    let Some(words) = prepared_words(layer, token.form()) else {
+    let form = token.form();
+    let Some(words) = prepared_words(layer, form) else {
         return false;
     };
-    if prepared.0.len() == words {
-        run(token, layer, prepared.0, maps, region)
-    } else {
-        conv_unprepared(token, layer, words, maps, region)
-    }
-}
-
-/// [`conv`] with the layer prepared into a stack buffer first (out of line, so that the
-/// prepared path does not zero the buffer).
-#[inline(never)]
-fn conv_unprepared(
-    token: Token,
-    layer: &Layer<'_>,
-    words: usize,
-    maps: Maps<'_, '_>,
-    region: &Rect,
-) -> bool {
-    let mut stack = [0i64; WORDS_MAX];
-    let Some(form) = stack.get_mut(..words) else {
-        return false;
-    };
-    if !prepare(layer, token.form(), form) {
-        return false;
-    }
-    run(token, layer, form, maps, region)
+    let pack = |layer: &Layer<'_>, words: &mut [i64]| prepare(layer, form, words);
+    with_form::<WORDS_MAX>(layer, prepared, words, pack, |packed| {
+        run(token, layer, packed, maps, region)
+    })
 }
 
 fn run(token: Token, layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
@@ -241,53 +222,6 @@ impl<'a> Requant<'a> {
     }
 }
 
-/// Fills `strip` (`k` rows × `strip_w` pixels × `stride` elements) with the input around the
-/// `n` output pixels from `(x, y)`: `f(x)` for taps inside the map, `pad` for padding and past
-/// the block, `tail` for the elements past C_in of each pixel.
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn fill_strip<T: Copy>(
-    strip: &mut [T],
-    maps: &Maps<'_, '_>,
-    (x, y, n, k): (usize, usize, usize, usize),
-    strip_w: usize,
-    (cin, stride): (usize, usize),
-    pad: T,
-    tail: T,
-    f: impl Fn(i8) -> T,
-) {
-    let half = k / 2;
-    let used = n + k - 1;
-    let q0 = half.saturating_sub(x);
-    let q1 = used.min(maps.map_w + half - x);
-    for r in 0..k {
-        let iy = (y + r).wrapping_sub(half);
-        let row = &mut strip[r * strip_w * stride..(r + 1) * strip_w * stride];
-        if iy >= maps.map_h {
-            row.fill(pad);
-            continue;
-        }
-        row[..q0 * stride].fill(pad);
-        row[q1 * stride..].fill(pad);
-        let at = maps.in_frame.index(x + q0 - half, iy);
-        let dst = &mut row[q0 * stride..q1 * stride];
-        if cin == stride {
-            let src = &maps.input[at..at + (q1 - q0) * cin];
-            for (d, &s) in dst.iter_mut().zip(src) {
-                *d = f(s);
-            }
-        } else {
-            for (q, d) in dst.chunks_exact_mut(stride).enumerate() {
-                let src = &maps.input[at + q * cin..at + (q + 1) * cin];
-                for (d, &s) in d.iter_mut().zip(src) {
-                    *d = f(s);
-                }
-                d[cin..].fill(tail);
-            }
-        }
-    }
-}
-
 /// [`super::ConvKernel::Neon`]: see the module documentation.
 #[target_feature(enable = "neon")]
 fn conv_neon(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
@@ -302,39 +236,32 @@ fn conv_neon(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     }
     let z_in = i16::from(layer.record.input_zero);
     let rq = Requant::of(layer);
-    let strip_w = BLOCK + k - 1;
-    let mut strip = [0i16; STRIP_MAX];
-    let output = maps.output;
-    let maps = Maps {
-        output: &mut [],
-        ..maps
+    let layout = Strip {
+        k,
+        rows: 1,
+        width: BLOCK,
+        cin,
+        stride: cin,
+        pad: 0,
+        tail: 0,
     };
-    for y in region.y.start..region.y.end {
-        let mut x = region.x.start;
-        while x < region.x.end {
-            let n = BLOCK.min(region.x.end - x);
-            let s = &mut strip[..k * strip_w * cin];
-            fill_strip(s, &maps, (x, y, n, k), strip_w, (cin, cin), 0, 0, |v| {
-                i16::from(v) - z_in
-            });
-            let at = |j: usize| maps.out_frame.index(x + j, y);
-            let mut cb = 0;
-            while cb * 8 < g.cout {
-                let wb = &packed[cb * kk * cin * 8..];
-                if g.cout - cb * 8 > 8 {
-                    let acc = dot_neon::<BLOCK, 2>(s, wb, k, strip_w, cin);
-                    rq.store(&acc, None, cb * 8, n, output, at);
-                    cb += 2;
-                } else {
-                    let acc = dot_neon::<BLOCK, 1>(s, wb, k, strip_w, cin);
-                    rq.store(&acc, None, cb * 8, n, output, at);
-                    cb += 1;
-                }
+    let strip_w = layout.strip_w();
+    let mut strip = [0i16; STRIP_MAX];
+    let out_frame = maps.out_frame;
+    let to = |v: i8| i16::from(v) - z_in;
+    run_blocks(maps, region, &mut strip, &layout, to, |strip, b, output| {
+        let at = |j: usize| out_frame.index(b.x + j, b.y);
+        for_each_channel_block(g.cout, 8, |c0, wide| {
+            let wb = &packed[c0 * kk * cin..];
+            if wide {
+                let acc = dot_neon::<BLOCK, 2>(strip, wb, k, strip_w, cin);
+                rq.store(&acc, None, c0, b.n, output, at);
+            } else {
+                let acc = dot_neon::<BLOCK, 1>(strip, wb, k, strip_w, cin);
+                rq.store(&acc, None, c0, b.n, output, at);
             }
-            x += n;
-        }
-    }
-    true
+        });
+    })
 }
 
 /// `P` pixels × `NV`·8 channels of `Σ w·(x − z_in)` over the i16 strip, by `smlal`/`smlal2`.
@@ -348,12 +275,11 @@ fn dot_neon<const P: usize, const NV: usize>(
     cin: usize,
 ) -> [[[i32; 8]; NV]; P] {
     let kk = k * k;
-    let mut out = [[[0i32; 8]; NV]; P];
     if !(P + k - 1 <= strip_w
         && strip.len() >= k * strip_w * cin
         && packed.len() >= NV * kk * cin * 8)
     {
-        return out;
+        return [[[0; 8]; NV]; P];
     }
     let mut acc = [[[vdupq_n_s32(0); 2]; NV]; P];
     let sp = strip.as_ptr();
@@ -378,17 +304,7 @@ fn dot_neon<const P: usize, const NV: usize>(
             }
         }
     }
-    for (o, a) in out.iter_mut().zip(&acc) {
-        for (o, a) in o.iter_mut().zip(a) {
-            let (lo, hi) = o.split_at_mut(4);
-            // SAFETY: `lo` and `hi` are 4 writable i32 each; each store writes 4.
-            unsafe {
-                vst1q_s32(lo.as_mut_ptr(), a[0]);
-                vst1q_s32(hi.as_mut_ptr(), a[1]);
-            }
-        }
-    }
-    out
+    spill(&acc)
 }
 
 /// [`super::ConvKernel::Sdot`]: see the module documentation.
@@ -397,7 +313,7 @@ fn conv_sdot(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     let Some(g) = shape(layer) else {
         return false;
     };
-    let (k, cin, cin4) = (g.k, g.cin, g.cin_padded);
+    let (k, cin4) = (g.k, g.cin_padded);
     let kk = k * k;
     let groups = cin4 / 4;
     let (corr, packed) = form.split_at(correction_words(&g, Form::Dot).min(form.len()));
@@ -405,41 +321,41 @@ fn conv_sdot(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     if packed.len() < packed_len(&g, Form::Dot) || corr.len() < g.cout_to(8) {
         return false;
     }
-    let z_in = layer.record.input_zero;
     let rq = Requant::of(layer);
-    let strip_w = BLOCK + k - 1;
-    let mut strip = [0i8; STRIP_MAX];
-    let output = maps.output;
-    let maps = Maps {
-        output: &mut [],
-        ..maps
+    // Padding taps hold z_in (w·(z_in − z_in) = 0 after the correction); the channels past
+    // C_in meet zero weights.
+    let layout = Strip {
+        k,
+        rows: 1,
+        width: BLOCK,
+        cin: g.cin,
+        stride: cin4,
+        pad: layer.record.input_zero,
+        tail: 0,
     };
-    for y in region.y.start..region.y.end {
-        let mut x = region.x.start;
-        while x < region.x.end {
-            let n = BLOCK.min(region.x.end - x);
-            let s = &mut strip[..k * strip_w * cin4];
-            // Padding taps hold z_in (w·(z_in − z_in) = 0 after the correction); the channels
-            // past C_in meet zero weights.
-            fill_strip(s, &maps, (x, y, n, k), strip_w, (cin, cin4), z_in, 0, |v| v);
-            let at = |j: usize| maps.out_frame.index(x + j, y);
-            let mut cb = 0;
-            while cb * 8 < g.cout {
-                let wb = &packed[cb * kk * groups * 32..];
-                if g.cout - cb * 8 > 8 {
-                    let acc = dot_sdot::<BLOCK, 2>(s, wb, k, strip_w, groups);
-                    rq.store(&acc, Some(corr), cb * 8, n, output, at);
-                    cb += 2;
+    let strip_w = layout.strip_w();
+    let mut strip = [0i8; STRIP_MAX];
+    let out_frame = maps.out_frame;
+    run_blocks(
+        maps,
+        region,
+        &mut strip,
+        &layout,
+        |v| v,
+        |strip, b, output| {
+            let at = |j: usize| out_frame.index(b.x + j, b.y);
+            for_each_channel_block(g.cout, 8, |c0, wide| {
+                let wb = &packed[c0 / 8 * kk * groups * 32..];
+                if wide {
+                    let acc = dot_sdot::<BLOCK, 2>(strip, wb, k, strip_w, groups);
+                    rq.store(&acc, Some(corr), c0, b.n, output, at);
                 } else {
-                    let acc = dot_sdot::<BLOCK, 1>(s, wb, k, strip_w, groups);
-                    rq.store(&acc, Some(corr), cb * 8, n, output, at);
-                    cb += 1;
+                    let acc = dot_sdot::<BLOCK, 1>(strip, wb, k, strip_w, groups);
+                    rq.store(&acc, Some(corr), c0, b.n, output, at);
                 }
-            }
-            x += n;
-        }
-    }
-    true
+            });
+        },
+    )
 }
 
 /// `acc + Σ_{i<4} w[4l + i]·x[4l + i]` in each i32 lane `l`: one `sdot`.
@@ -472,12 +388,11 @@ fn dot_sdot<const P: usize, const NV: usize>(
 ) -> [[[i32; 8]; NV]; P] {
     let kk = k * k;
     let cin4 = 4 * groups;
-    let mut out = [[[0i32; 8]; NV]; P];
     if !(P + k - 1 <= strip_w
         && strip.len() >= k * strip_w * cin4
         && packed.len() >= NV * kk * groups * 32)
     {
-        return out;
+        return [[[0; 8]; NV]; P];
     }
     let mut acc = [[[vdupq_n_s32(0); 2]; NV]; P];
     let sp = strip.as_ptr();
@@ -506,10 +421,19 @@ fn dot_sdot<const P: usize, const NV: usize>(
             }
         }
     }
-    for (o, a) in out.iter_mut().zip(&acc) {
+    spill(&acc)
+}
+
+/// The output stage of both kernels' accumulation: `P` pixels × `NV`·8 channels of i32 lanes
+/// (two vectors per 8 channels) stored to the arrays [`Requant::store`] reads.
+#[inline(always)]
+fn spill<const P: usize, const NV: usize>(acc: &[[[int32x4_t; 2]; NV]; P]) -> [[[i32; 8]; NV]; P] {
+    let mut out = [[[0i32; 8]; NV]; P];
+    for (o, a) in out.iter_mut().zip(acc) {
         for (o, a) in o.iter_mut().zip(a) {
             let (lo, hi) = o.split_at_mut(4);
-            // SAFETY: `lo` and `hi` are 4 writable i32 each; each store writes 4.
+            // SAFETY: `lo` and `hi` are 4 writable i32 each; each store writes 4 (NEON, the
+            // AArch64 baseline).
             unsafe {
                 vst1q_s32(lo.as_mut_ptr(), a[0]);
                 vst1q_s32(hi.as_mut_ptr(), a[1]);

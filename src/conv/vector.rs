@@ -14,7 +14,7 @@
 use crate::format::{Layer, LayerKind};
 use crate::plan::Rect;
 
-use super::{ConvKernel, ConvParams, Maps};
+use super::{ConvKernel, ConvParams, Maps, PreparedLayer};
 
 /// Runs `kernel`'s vector loop where it has one and takes the call (stride 1, the layer inside
 /// its budgets) and returns `true`; otherwise returns `false` without writing anything, and
@@ -100,5 +100,199 @@ impl PackShape {
     /// `k` rows × `block + k − 1` pixels × the padded `C_in`.
     pub(crate) fn strip_len(&self, block: usize) -> usize {
         self.k * (block + self.k - 1) * self.cin_padded
+    }
+}
+/// Runs `run` on the layer's form for a kernel: `prepared` where it is one (`words` long), else
+/// one that `prepare` writes into a stack buffer of `N` words for this call. `false` where
+/// `prepare` refuses the layer or `run` does.
+#[inline(always)]
+pub(crate) fn with_form<const N: usize>(
+    layer: &Layer<'_>,
+    prepared: PreparedLayer<'_>,
+    words: usize,
+    prepare: impl FnOnce(&Layer<'_>, &mut [i64]) -> bool,
+    run: impl FnOnce(&[i64]) -> bool,
+) -> bool {
+    if prepared.0.len() == words {
+        run(prepared.0)
+    } else {
+        with_stack_form::<N>(layer, words, prepare, run)
+    }
+}
+
+/// [`with_form`] for an unprepared call, out of line so that the prepared path does not zero
+/// the buffer.
+#[inline(never)]
+fn with_stack_form<const N: usize>(
+    layer: &Layer<'_>,
+    words: usize,
+    prepare: impl FnOnce(&Layer<'_>, &mut [i64]) -> bool,
+    run: impl FnOnce(&[i64]) -> bool,
+) -> bool {
+    let mut stack = [0i64; N];
+    let Some(form) = stack.get_mut(..words) else {
+        return false;
+    };
+    prepare(layer, form) && run(form)
+}
+
+/// How a kernel lays out the input of a register block: the strip of input rows and pixels its
+/// inner loop reads with constant strides.
+pub(crate) struct Strip<T> {
+    /// Kernel size.
+    pub(crate) k: usize,
+    /// Output rows per block (each adds one input row to the strip).
+    pub(crate) rows: usize,
+    /// Output pixels per block along a row (each adds one input pixel).
+    pub(crate) width: usize,
+    /// Channels per input pixel, `C_in`.
+    pub(crate) cin: usize,
+    /// Elements per strip pixel: `C_in`, or `C_in` rounded up to the kernel's channel group.
+    pub(crate) stride: usize,
+    /// What padding taps, and the pixels past a short block, hold.
+    pub(crate) pad: T,
+    /// What the elements past `C_in` of a pixel hold.
+    pub(crate) tail: T,
+}
+
+impl<T> Strip<T> {
+    /// Pixels per strip row: the block's and the kernel's halo.
+    pub(crate) fn strip_w(&self) -> usize {
+        self.width + self.k - 1
+    }
+    /// Elements a block's strip fills.
+    pub(crate) fn len(&self) -> usize {
+        (self.k + self.rows - 1) * self.strip_w() * self.stride
+    }
+}
+
+/// One register block of output pixels: `n` pixels from `(x, y)` along each of `rows` rows.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Block {
+    pub(crate) x: usize,
+    pub(crate) y: usize,
+    pub(crate) n: usize,
+    pub(crate) rows: usize,
+}
+
+/// The driver of a register-blocked kernel: over `region` in blocks of up to `layout.rows` ×
+/// `layout.width` output pixels (left to right, then down; the last ones smaller), fills
+/// `strip` with the block's input (`to` of each activation, see [`Strip`]) and calls
+/// `run(strip, block, output)`. The strip passed is the whole buffer (its first
+/// `layout.len()` elements filled; vector loads may run past them). Returns `false`, writing
+/// nothing, if the buffer is shorter than a block's strip.
+#[inline(always)]
+pub(crate) fn run_blocks<T: Copy>(
+    maps: Maps<'_, '_>,
+    region: &Rect,
+    strip: &mut [T],
+    layout: &Strip<T>,
+    to: impl Fn(i8) -> T,
+    mut run: impl FnMut(&[T], Block, &mut [i8]),
+) -> bool {
+    if strip.len() < layout.len() {
+        return false;
+    }
+    let Maps {
+        input,
+        in_frame,
+        output,
+        map_w,
+        map_h,
+        ..
+    } = maps;
+    let input = InputSide {
+        input,
+        in_frame,
+        map_w,
+        map_h,
+    };
+    let mut y = region.y.start;
+    while y < region.y.end {
+        let rows = layout.rows.min(region.y.end - y);
+        let mut x = region.x.start;
+        while x < region.x.end {
+            let n = layout.width.min(region.x.end - x);
+            let block = Block { x, y, n, rows };
+            fill_strip(strip, &input, layout, block, &to);
+            run(strip, block, output);
+            x += n;
+        }
+        y += rows;
+    }
+    true
+}
+
+/// The channel blocks of a layer with `cout` output channels: `run(c0, wide)` from channel
+/// `c0` for two vectors of `lanes` channels (`wide`) while more than one vector's worth remain,
+/// then for the last one alone.
+#[inline(always)]
+pub(crate) fn for_each_channel_block(cout: usize, lanes: usize, mut run: impl FnMut(usize, bool)) {
+    let mut c0 = 0;
+    while c0 < cout {
+        let wide = cout - c0 > lanes;
+        run(c0, wide);
+        c0 += if wide { 2 * lanes } else { lanes };
+    }
+}
+
+/// The part of [`Maps`] a strip reads.
+struct InputSide<'a> {
+    input: &'a [i8],
+    in_frame: &'a super::Frame,
+    map_w: usize,
+    map_h: usize,
+}
+
+/// Fills `strip` with the input around `block`: input rows from `y − k/2` (one per kernel row
+/// and per output row past the first), pixels from `x − k/2`. Rows and columns outside the map,
+/// the columns past the block's `n` pixels and the rows past its `rows` hold `pad`. Explicit
+/// lengths and the guarded fills keep the copies inline (no memset/memcpy calls for a few
+/// bytes).
+#[inline(always)]
+fn fill_strip<T: Copy>(
+    strip: &mut [T],
+    maps: &InputSide<'_>,
+    layout: &Strip<T>,
+    block: Block,
+    to: &impl Fn(i8) -> T,
+) {
+    let Block { x, y, n, rows } = block;
+    let (k, cin, stride, pad) = (layout.k, layout.cin, layout.stride, layout.pad);
+    let half = k / 2;
+    let strip_w = layout.strip_w();
+    let used = n + k - 1;
+    let q0 = half.saturating_sub(x);
+    let q1 = used.min(maps.map_w + half - x);
+    for r in 0..k + layout.rows - 1 {
+        let iy = (y + r).wrapping_sub(half);
+        let row = &mut strip[r * strip_w * stride..(r + 1) * strip_w * stride];
+        if iy >= maps.map_h || r >= k + rows - 1 {
+            row.fill(pad);
+            continue;
+        }
+        if q0 > 0 {
+            row[..q0 * stride].fill(pad);
+        }
+        if q1 < strip_w {
+            row[q1 * stride..].fill(pad);
+        }
+        let at = maps.in_frame.index(x + q0 - half, iy);
+        let dst = &mut row[q0 * stride..q1 * stride];
+        if cin == stride {
+            // Adjacent pixels are adjacent in the frame: one contiguous run.
+            let src = &maps.input[at..at + (q1 - q0) * cin];
+            for (d, &s) in dst.iter_mut().zip(src) {
+                *d = to(s);
+            }
+        } else {
+            for (q, d) in dst.chunks_exact_mut(stride).enumerate() {
+                let src = &maps.input[at + q * cin..at + (q + 1) * cin];
+                for (d, &s) in d.iter_mut().zip(src) {
+                    *d = to(s);
+                }
+                d[cin..].fill(layout.tail);
+            }
+        }
     }
 }

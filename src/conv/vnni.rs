@@ -24,6 +24,7 @@ use core::arch::x86_64::*;
 use crate::format::Layer;
 use crate::plan::Rect;
 
+use super::vector::{for_each_channel_block, run_blocks, with_form, Strip};
 use super::{Maps, PreparedLayer};
 
 mod pack;
@@ -102,17 +103,11 @@ pub(super) fn conv(
     let Some(words) = prepared_words(layer) else {
         return false;
     };
-    let mut stack = [0i64; WORDS_MAX];
-    let form = if prepared.0.len() == words {
-        prepared.0
-    } else {
-        if !prepare(layer, &mut stack[..words]) {
-            return false;
-        }
-        &stack[..words]
-    };
-    // SAFETY: the token exists only where `detect` found every feature `conv_avx512` enables.
-    unsafe { conv_avx512(layer, form, maps, region) }
+    with_form::<WORDS_MAX>(layer, prepared, words, prepare, |form| {
+        // SAFETY: the token exists only where `detect` found every feature `conv_avx512`
+        // enables.
+        unsafe { conv_avx512(layer, form, maps, region) }
+    })
 }
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
@@ -121,15 +116,7 @@ unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, regio
         return false;
     };
     let rec = &layer.record;
-    let Maps {
-        input,
-        in_frame,
-        output,
-        out_frame,
-        map_w,
-        map_h,
-    } = maps;
-    let (k, half) = (g.k, g.k / 2);
+    let k = g.k;
     let (cin, cout, cin4, cout16) = (g.cin, g.cout, g.cin_padded, g.cout_to(16));
     let kk = k * k;
     let groups = cin4 / 4;
@@ -168,84 +155,40 @@ unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, regio
             shift: row(5),
         }),
     };
-    let pad = (z_in + 128) as u8;
-    let strip_w = BLOCK + k - 1;
+    // Rows y−half..y+half, columns x−half..x+n+half, as u = x + 128; padding and the columns
+    // past the block's n pixels hold `pad`, channels past C_in 0.
+    let layout = Strip {
+        k,
+        rows: 1,
+        width: BLOCK,
+        cin,
+        stride: cin4,
+        pad: (z_in + 128) as u8,
+        tail: 0,
+    };
+    let geometry = Geometry {
+        k,
+        strip_w: layout.strip_w(),
+        cin4,
+        groups,
+    };
     let mut strip = [0u8; STRIP_MAX];
-    for y in region.y.start..region.y.end {
-        let mut x = region.x.start;
-        while x < region.x.end {
-            let n = BLOCK.min(region.x.end - x);
-            // Rows y−half..y+half, columns x−half..x+n+half, as u = x + 128; padding and the
-            // columns past the block's n pixels hold `pad`. Explicit lengths keep the fills
-            // and copies inline (no memset/memcpy calls for a few bytes).
-            let used = n + k - 1;
-            let q0 = half.saturating_sub(x);
-            let q1 = used.min(map_w + half - x);
-            for r in 0..k {
-                let iy = (y + r).wrapping_sub(half);
-                let row = &mut strip[r * strip_w * cin4..(r + 1) * strip_w * cin4];
-                if iy >= map_h {
-                    row.fill(pad);
-                    continue;
-                }
-                if q0 > 0 {
-                    row[..q0 * cin4].fill(pad);
-                }
-                if q1 < strip_w {
-                    row[q1 * cin4..].fill(pad);
-                }
-                let at = in_frame.index(x + q0 - half, iy);
-                let dst = &mut row[q0 * cin4..q1 * cin4];
-                if cin == cin4 {
-                    // Adjacent pixels are adjacent in the frame: one contiguous run.
-                    let src = &input[at..at + (q1 - q0) * cin];
-                    for (d, &s) in dst.iter_mut().zip(src) {
-                        *d = (s as u8) ^ 0x80;
-                    }
-                } else {
-                    for (q, d) in dst.chunks_exact_mut(cin4).enumerate() {
-                        let src = &input[at + q * cin..at + (q + 1) * cin];
-                        for (d, &s) in d.iter_mut().zip(src) {
-                            *d = (s as u8) ^ 0x80;
-                        }
-                        d[cin..].fill(0);
-                    }
-                }
+    let out_frame = maps.out_frame;
+    let to = |v: i8| (v as u8) ^ 0x80;
+    run_blocks(maps, region, &mut strip, &layout, to, |strip, b, output| {
+        let at = |j: usize| out_frame.index(b.x + j, b.y);
+        // `block` needs the features this function is compiled with: a safe call.
+        for_each_channel_block(cout, 16, |c0, wide| {
+            let wb = &packed[c0 / 16 * kk * groups * 64..];
+            let (geo, rq, n) = (&geometry, &requant, b.n);
+            match (wide, n > 4) {
+                (true, true) => block::<8, 2>(strip, wb, geo, rq, c0, n, output, at),
+                (true, false) => block::<4, 2>(strip, wb, geo, rq, c0, n, output, at),
+                (false, true) => block::<8, 1>(strip, wb, geo, rq, c0, n, output, at),
+                (false, false) => block::<4, 1>(strip, wb, geo, rq, c0, n, output, at),
             }
-            let strip = &strip[..k * strip_w * cin4];
-            let geometry = Geometry {
-                k,
-                strip_w,
-                cin4,
-                groups,
-            };
-            let mut cb = 0;
-            while cb * 16 < cout {
-                let wb = &packed[cb * kk * groups * 64..];
-                let at = |j: usize| out_frame.index(x + j, y);
-                // `block` needs the features this function is compiled with: a safe call.
-                {
-                    if cout - cb * 16 > 16 {
-                        if n > 4 {
-                            block::<8, 2>(strip, wb, &geometry, &requant, cb * 16, n, output, at);
-                        } else {
-                            block::<4, 2>(strip, wb, &geometry, &requant, cb * 16, n, output, at);
-                        }
-                        cb += 2;
-                    } else {
-                        if n > 4 {
-                            block::<8, 1>(strip, wb, &geometry, &requant, cb * 16, n, output, at);
-                        } else {
-                            block::<4, 1>(strip, wb, &geometry, &requant, cb * 16, n, output, at);
-                        }
-                        cb += 1;
-                    }
-                }
-            }
-            x += n;
-        }
-    }
-    true
+        });
+    })
 }
 
 /// Strip and packed-weight geometry of one call.
