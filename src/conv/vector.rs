@@ -102,6 +102,7 @@ impl PackShape {
         self.k * (block + self.k - 1) * self.cin_padded
     }
 }
+
 /// Runs `run` on the layer's form for a kernel: `prepared` where it is one (`words` long), else
 /// one that `prepare` writes into a stack buffer of `N` words for this call. `false` where
 /// `prepare` refuses the layer or `run` does.
@@ -252,7 +253,7 @@ struct InputSide<'a> {
 #[inline(always)]
 fn fill_strip<T: Copy>(
     strip: &mut [T],
-    maps: &InputSide<'_>,
+    from: &InputSide<'_>,
     layout: &Strip<T>,
     block: Block,
     to: &impl Fn(i8) -> T,
@@ -263,11 +264,11 @@ fn fill_strip<T: Copy>(
     let strip_w = layout.strip_w();
     let used = n + k - 1;
     let q0 = half.saturating_sub(x);
-    let q1 = used.min(maps.map_w + half - x);
+    let q1 = used.min(from.map_w + half - x);
     for r in 0..k + layout.rows - 1 {
         let iy = (y + r).wrapping_sub(half);
         let row = &mut strip[r * strip_w * stride..(r + 1) * strip_w * stride];
-        if iy >= maps.map_h || r >= k + rows - 1 {
+        if iy >= from.map_h || r >= k + rows - 1 {
             row.fill(pad);
             continue;
         }
@@ -277,17 +278,17 @@ fn fill_strip<T: Copy>(
         if q1 < strip_w {
             row[q1 * stride..].fill(pad);
         }
-        let at = maps.in_frame.index(x + q0 - half, iy);
+        let at = from.in_frame.index(x + q0 - half, iy);
         let dst = &mut row[q0 * stride..q1 * stride];
         if cin == stride {
             // Adjacent pixels are adjacent in the frame: one contiguous run.
-            let src = &maps.input[at..at + (q1 - q0) * cin];
+            let src = &from.input[at..at + (q1 - q0) * cin];
             for (d, &s) in dst.iter_mut().zip(src) {
                 *d = to(s);
             }
         } else {
             for (q, d) in dst.chunks_exact_mut(stride).enumerate() {
-                let src = &maps.input[at + q * cin..at + (q + 1) * cin];
+                let src = &from.input[at + q * cin..at + (q + 1) * cin];
                 for (d, &s) in d.iter_mut().zip(src) {
                     *d = to(s);
                 }
