@@ -187,12 +187,6 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     if k == 3 && cin2 > TROW {
         return false;
     }
-    let geometry = Geometry {
-        k,
-        strip_w,
-        cin2,
-        pairs,
-    };
     let out_frame = maps.out_frame;
     let to = |v: i8| i16::from(v) - z_in;
     run_blocks(maps, region, &mut strip, &layout, to, |strip, b, output| {
@@ -215,12 +209,12 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
         } else {
             for_each_channel_block(g.cout, 8, |c0, wide| {
                 let wb = &packed[c0 / 8 * kk * pairs * 16..];
-                let (geo, rq, n) = (&geometry, &requant, b.n);
+                let (layout, rq, n) = (&layout, &requant, b.n);
                 match (wide, n > 3) {
-                    (true, true) => block::<6, 2>(strip, wb, geo, rq, c0, n, output, at),
-                    (true, false) => block::<3, 2>(strip, wb, geo, rq, c0, n, output, at),
-                    (false, true) => block::<6, 1>(strip, wb, geo, rq, c0, n, output, at),
-                    (false, false) => block::<3, 1>(strip, wb, geo, rq, c0, n, output, at),
+                    (true, true) => block::<6, 2>(strip, wb, layout, rq, c0, n, output, at),
+                    (true, false) => block::<3, 2>(strip, wb, layout, rq, c0, n, output, at),
+                    (false, true) => block::<6, 1>(strip, wb, layout, rq, c0, n, output, at),
+                    (false, false) => block::<3, 1>(strip, wb, layout, rq, c0, n, output, at),
                 }
             });
         }
@@ -328,12 +322,6 @@ fn conv_avxvnni(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Re
         pad: (i32::from(layer.record.input_zero) + 128) as u8,
         tail: 0,
     };
-    let geometry = Geometry {
-        k,
-        strip_w: layout.strip_w(),
-        cin2: cin4,
-        pairs: groups,
-    };
     let mut strip = [0u8; 2 * STRIP_MAX];
     let out_frame = maps.out_frame;
     let to = |v: i8| (v as u8) ^ 0x80;
@@ -342,33 +330,33 @@ fn conv_avxvnni(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Re
         for_each_channel_block(g.cout, 8, |c0, wide| {
             // A whole 16-channel weight block, or its low 8 channels.
             let wb = &packed[c0 / 16 * kk * groups * 64..];
-            let (geo, rq, n) = (&geometry, &requant, b.n);
+            let (layout, rq, n) = (&layout, &requant, b.n);
             match (wide, n > 3) {
-                (true, true) => block_vnni::<6, 2>(strip, wb, geo, rq, c0, n, output, at),
-                (true, false) => block_vnni::<3, 2>(strip, wb, geo, rq, c0, n, output, at),
-                (false, true) => block_vnni::<6, 1>(strip, wb, geo, rq, c0, n, output, at),
-                (false, false) => block_vnni::<3, 1>(strip, wb, geo, rq, c0, n, output, at),
+                (true, true) => block_vnni::<6, 2>(strip, wb, layout, rq, c0, n, output, at),
+                (true, false) => block_vnni::<3, 2>(strip, wb, layout, rq, c0, n, output, at),
+                (false, true) => block_vnni::<6, 1>(strip, wb, layout, rq, c0, n, output, at),
+                (false, false) => block_vnni::<3, 1>(strip, wb, layout, rq, c0, n, output, at),
             }
         });
     })
 }
 
 /// `P` pixels × `NV`·8 channels from `c0` (a multiple of 16) of `Σ w·u` by `vpdpbusd` over the
-/// u8 strip (`g.cin2` is C_in rounded up to 4, `g.pairs` the groups of 4), then
-/// [`store`]. `packed` starts at the channels' 16-channel block.
+/// u8 strip (`layout.stride` is C_in rounded up to 4), then [`store`]. `packed` starts at the channels' 16-channel block.
 #[target_feature(enable = "avx2,avxvnni")]
 #[allow(clippy::too_many_arguments)]
 fn block_vnni<const P: usize, const NV: usize>(
     strip: &[u8],
     packed: &[i8],
-    g: &Geometry,
+    layout: &Strip<u8>,
     rq: &Requant<'_>,
     c0: usize,
     n: usize,
     output: &mut [i8],
     at: impl Fn(usize) -> usize,
 ) {
-    let (k, strip_w, cin4, groups) = (g.k, g.strip_w, g.cin2, g.pairs);
+    let (k, strip_w, cin4) = (layout.k, layout.strip_w(), layout.stride);
+    let groups = cin4 / 4;
     let kk = k * k;
     // Bounds for the unchecked loads below, checked once (`conv_avxvnni` sizes both so that
     // this always holds; were it ever violated, the block is left unwritten).
@@ -410,14 +398,6 @@ fn block_vnni<const P: usize, const NV: usize>(
     unsafe { store::<P, NV>(&acc, rq, c0, n, output, at) };
 }
 
-/// Strip and packed-weight geometry of one call.
-struct Geometry {
-    k: usize,
-    strip_w: usize,
-    cin2: usize,
-    pairs: usize,
-}
-
 /// `P` pixels × `NV`·8 output channels starting at channel `c0`: accumulate over the strip,
 /// requantize, store the first `n` pixels' valid channels at `output[at(j) + c0..]`.
 #[target_feature(enable = "avx2")]
@@ -425,14 +405,15 @@ struct Geometry {
 fn block<const P: usize, const NV: usize>(
     strip: &[i16],
     packed: &[i16],
-    g: &Geometry,
+    layout: &Strip<i16>,
     rq: &Requant<'_>,
     c0: usize,
     n: usize,
     output: &mut [i8],
     at: impl Fn(usize) -> usize,
 ) {
-    let (k, strip_w, cin2, pairs) = (g.k, g.strip_w, g.cin2, g.pairs);
+    let (k, strip_w, cin2) = (layout.k, layout.strip_w(), layout.stride);
+    let pairs = cin2 / 2;
     let kk = k * k;
     // Bounds for the unchecked loads below, checked once: strip pairs up to pixel
     // (P − 1 + k − 1) of row k − 1, pair `pairs − 1`; weights of NV channel blocks.

@@ -168,12 +168,6 @@ unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, regio
         pad: (z_in + 128) as u8,
         tail: 0,
     };
-    let geometry = Geometry {
-        k,
-        strip_w: layout.strip_w(),
-        cin4,
-        groups,
-    };
     let mut strip = [0u8; STRIP_MAX];
     let out_frame = maps.out_frame;
     let to = |v: i8| (v as u8) ^ 0x80;
@@ -182,23 +176,15 @@ unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, regio
         // `block` needs the features this function is compiled with: a safe call.
         for_each_channel_block(cout, 16, |c0, wide| {
             let wb = &packed[c0 / 16 * kk * groups * 64..];
-            let (geo, rq, n) = (&geometry, &requant, b.n);
+            let (layout, rq, n) = (&layout, &requant, b.n);
             match (wide, n > 4) {
-                (true, true) => block::<8, 2>(strip, wb, geo, rq, c0, n, output, at),
-                (true, false) => block::<4, 2>(strip, wb, geo, rq, c0, n, output, at),
-                (false, true) => block::<8, 1>(strip, wb, geo, rq, c0, n, output, at),
-                (false, false) => block::<4, 1>(strip, wb, geo, rq, c0, n, output, at),
+                (true, true) => block::<8, 2>(strip, wb, layout, rq, c0, n, output, at),
+                (true, false) => block::<4, 2>(strip, wb, layout, rq, c0, n, output, at),
+                (false, true) => block::<8, 1>(strip, wb, layout, rq, c0, n, output, at),
+                (false, false) => block::<4, 1>(strip, wb, layout, rq, c0, n, output, at),
             }
         });
     })
-}
-
-/// Strip and packed-weight geometry of one call.
-struct Geometry {
-    k: usize,
-    strip_w: usize,
-    cin4: usize,
-    groups: usize,
 }
 
 /// `P` pixels × `NV`·16 output channels starting at channel `c0`: accumulate over the strip,
@@ -208,14 +194,15 @@ struct Geometry {
 fn block<const P: usize, const NV: usize>(
     strip: &[u8],
     packed: &[i8],
-    g: &Geometry,
+    layout: &Strip<u8>,
     rq: &Requant<'_>,
     c0: usize,
     n: usize,
     output: &mut [i8],
     at: impl Fn(usize) -> usize,
 ) {
-    let (k, strip_w, cin4, groups) = (g.k, g.strip_w, g.cin4, g.groups);
+    let (k, strip_w, cin4) = (layout.k, layout.strip_w(), layout.stride);
+    let groups = cin4 / 4;
     let kk = k * k;
     // Bounds for the unchecked loads below, checked once: strip words up to pixel
     // (P − 1 + k − 1) of row k − 1, group `groups − 1`; weights of NV channel blocks.
