@@ -39,7 +39,7 @@ pub(super) fn packed_taps(g: &PackShape) -> usize {
 /// Packed taps of a 3×3 layer: the 4 × 4 Winograd F(2×2, 3×3) transformed taps.
 pub(super) const WINOGRAD_TAPS: usize = 16;
 
-/// Rows of `cout8` words of per-channel constants ahead of the flag word and the packed
+/// Rows of `cout_to(8)` words of per-channel constants ahead of the flag word and the packed
 /// weights: fast round (`2ⁿ⁻¹ ⊕ 2⁶³`), shift `n` and sign correction `2⁶³⁻ⁿ` (i64, in
 /// `vpmuldq` lane order: per 8 channels the 4 even ones, then the 4 odd ones), then bias and
 /// multiplier (i32, channel order, one row of words for both).

@@ -29,7 +29,7 @@ pub(super) fn packed_len(g: &PackShape) -> usize {
     g.k * g.k * g.cin_padded * g.cout_to(16)
 }
 
-/// Rows of `cout16` words of per-channel constants ahead of the flag word and the packed
+/// Rows of `cout_to(16)` words of per-channel constants ahead of the flag word and the packed
 /// weights: offset, mult, round, shift (general requantization, i64), fast round and shift
 /// (i64, vpmuldq lane order), fast offset and mult (i32, one row of words for both).
 pub(super) const CONSTANT_ROWS: usize = 7;
