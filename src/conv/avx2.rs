@@ -342,7 +342,8 @@ fn conv_avxvnni(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Re
 }
 
 /// `P` pixels × `NV`·8 channels from `c0` (a multiple of 16) of `Σ w·u` by `vpdpbusd` over the
-/// u8 strip (`layout.stride` is C_in rounded up to 4), then [`store`]. `packed` starts at the channels' 16-channel block.
+/// u8 strip (`layout.stride` is C_in rounded up to 4), then [`store`]. `packed` starts at the
+/// channels' 16-channel block.
 #[target_feature(enable = "avx2,avxvnni")]
 #[allow(clippy::too_many_arguments)]
 fn block_vnni<const P: usize, const NV: usize>(
