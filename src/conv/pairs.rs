@@ -233,15 +233,13 @@ fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
 fn channel_pair(w: &[i64], columns: &[i64], sums: &mut [i32]) {
     let block = sums.len() / 2;
     let (first, second) = sums.split_at_mut(block);
-    for (r, p) in columns.chunks_exact(w.len().max(1)).enumerate() {
+    let pairs = first.chunks_exact_mut(2).zip(second.chunks_exact_mut(2));
+    for ((a, b), p) in pairs.zip(columns.chunks_exact(w.len().max(1))) {
         let s = dot2x2(w, p);
-        if let (Some(a), Some(b)) = (
-            first.get_mut(2 * r..2 * r + 2),
-            second.get_mut(2 * r..2 * r + 2),
-        ) {
-            a.copy_from_slice(&s[..2]);
-            b.copy_from_slice(&s[2..]);
-        }
+        a[0] = s[0];
+        a[1] = s[1];
+        b[0] = s[2];
+        b[1] = s[3];
     }
 }
 
@@ -322,6 +320,7 @@ fn rows(
     }
     let params = Params::of(call.layer);
     let out = Out::of(call.layer);
+    let residuals = out.residual_table();
     let z_in = i16::from(rec.input_zero);
     let stride = call.dims.stride;
     let mut patch = [0i16; MAX_TAPS];
@@ -394,7 +393,7 @@ fn rows(
                 let ch = Channel::of(&params, o);
                 let sums = sums.get(o * block..o * block + n).unwrap_or(&[]);
                 let dst = dst.get_mut(o..).unwrap_or(&mut []);
-                out.store_strided(&ch, Strided::new(sums, dst, cout));
+                out.store_strided(&ch, residuals.as_ref(), Strided::new(sums, dst, cout));
             }
             x += n;
         }
@@ -557,6 +556,21 @@ impl<'s, 'd> Strided<'s, 'd> {
     }
 }
 
+/// A residual layer's term `requantize(r − z_res, M_res, n_res)` for each of the 256 values of
+/// the block input `r`, made once per conv call.
+///
+/// Why: the term depends on the input byte alone, and computed per output it kept a 64-bit
+/// multiply, rounding and shift with their six constants in the output loop, which spilled them
+/// on Cortex-M (33 instructions an output; 17 with the table's load). 512 bytes of stack.
+pub(super) struct ResidualTable([i16; 256]);
+
+impl ResidualTable {
+    #[inline(always)]
+    fn term(&self, r: i8) -> i32 {
+        i32::from(self.0[usize::from(r as u8)])
+    }
+}
+
 /// What every output of a layer shares in NUMERICS.md §8's output stage: `z_out`, the clamp's
 /// lower end, and the residual term's constants.
 pub(super) struct Out {
@@ -601,13 +615,22 @@ impl Out {
     /// once: inlined into the kernel's loop nest, the output stage's constants were spilled to
     /// the stack and reloaded for every output.
     #[inline(never)]
-    pub(super) fn store_strided(&self, ch: &Channel, block: Strided<'_, '_>) {
+    pub(super) fn store_strided(
+        &self,
+        ch: &Channel,
+        residuals: Option<&ResidualTable>,
+        block: Strided<'_, '_>,
+    ) {
         let (z, lo, bias) = (self.z_out, self.lo, ch.bias);
-        match (ch.rescale.short(), self.residual) {
-            (Some(scale), None) => block.each(move |acc, _| {
+        match (ch.rescale.short(), self.residual, residuals) {
+            (Some(scale), Some(_), Some(table)) => block.each(move |acc, r| {
+                let v = z.saturating_add(scale.apply(acc.saturating_add(bias)));
+                clamp_i8(v.saturating_add(table.term(r)), lo)
+            }),
+            (Some(scale), None, _) => block.each(move |acc, _| {
                 clamp_i8(z.saturating_add(scale.apply(acc.saturating_add(bias))), lo)
             }),
-            (Some(scale), Some((zero, m, n, Some(round)))) => block.each(move |acc, r| {
+            (Some(scale), Some((zero, m, n, Some(round))), None) => block.each(move |acc, r| {
                 let r = i64::from(i32::from(r) - zero) * i64::from(m) + round;
                 let v = z.saturating_add(scale.apply(acc.saturating_add(bias)));
                 clamp_i8(v.saturating_add((r >> n) as i32), lo)
@@ -618,6 +641,16 @@ impl Out {
                 d
             }),
         }
+    }
+
+    /// A residual layer's term for every block input byte, when each fits i16.
+    pub(super) fn residual_table(&self) -> Option<ResidualTable> {
+        let residual = self.residual?;
+        let mut terms = [0i16; 256];
+        for (b, t) in terms.iter_mut().enumerate() {
+            *t = i16::try_from(Out::residual(b as u8 as i8, residual)).ok()?;
+        }
+        Some(ResidualTable(terms))
     }
 
     /// NUMERICS.md §8's requantization, residual and clamp of one output's sum `acc`, written
