@@ -122,18 +122,21 @@ impl Taps<'_, '_> {
     ) {
         let z = self.z_in;
         let (c, o) = (self.c, self.o);
+        // Σ w·(x − z) as Σ w·x − z·Σw: the offset leaves the per-output loop. Taps outside the
+        // map read x = z (so contribute w·z − w·z = 0) and rows outside have zero weights.
+        let correction = z.wrapping_mul(w.iter().sum::<i32>());
         let column = |k: usize| {
             self.rows[k]
                 .get(o..)
                 .unwrap_or(&[])
                 .iter()
                 .step_by(c)
-                .map(move |&v| i32::from(v) - z)
+                .map(|&v| i32::from(v))
         };
         let mut cols = [column(0), column(1), column(2)];
-        // Past the map's right edge a tap reads x = z_in, i.e. 0 after the offset.
-        let mut next = |k: usize| cols[k].next().unwrap_or(0);
-        let mut left = [0i32; 3];
+        // Past the map's right edge a tap reads x = z_in.
+        let mut next = |k: usize| cols[k].next().unwrap_or(z);
+        let mut left = [z; 3];
         if !self.left_pad {
             left = [next(0), next(1), next(2)];
         }
@@ -146,9 +149,11 @@ impl Taps<'_, '_> {
                 mid = [next(0), next(1), next(2)];
             }
             let right = [next(0), next(1), next(2)];
-            let mut acc = 0i32;
+            let mut acc = correction.wrapping_neg();
             for k in 0..3 {
-                acc += w[3 * k] * left[k] + w[3 * k + 1] * mid[k] + w[3 * k + 2] * right[k];
+                acc = acc.wrapping_add(
+                    w[3 * k] * left[k] + w[3 * k + 1] * mid[k] + w[3 * k + 2] * right[k],
+                );
             }
             out.store_to(ch, acc, d);
             if S == 1 {
