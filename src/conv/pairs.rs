@@ -5,7 +5,8 @@
 //!
 //! Why words, not `&[i16]`: the halves of an `i32` word `a` are `(a << 16) >> 16` and
 //! `a >> 16`, and one word pair feeds `acc + lo(a)·lo(b) + hi(a)·hi(b)`: one SMLAD on Armv7E-M
-//! (inline asm, [`mac2`]), SMLABB + SMLATT on other Arm cores. LLVM would form SMLAD only in its
+//! (inline asm with LDRD, [`dot2x2`]), SMLABB + SMLATT on other Arm cores ([`mac2`]). LLVM
+//! would form SMLAD only in its
 //! ARMParallelDSP pass, which pairs i16 loads, gives each loaded pair to at most one SMLAD (a
 //! register shared by two output channels or two pixels falls back to SMLABB/SMLATT) and looks
 //! at no more than 16 loads per basic block. The words also let the prepared form live in
