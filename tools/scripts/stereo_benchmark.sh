@@ -9,8 +9,9 @@
 #   tools/scripts/stereo_benchmark.sh [N] ["FLAGS" ...]     (default: N = 6; "" and the
 #                                                            filters of docs/CLI.md)
 # Env: PHOTOS (default ~/.cache/autoscaler-corpus/photos-1600), BIN (default the release
-# autoscaler, built here), WORK (default: a temp dir, removed). Needs jq. Writes nothing in the
-# repository.
+# autoscaler, built here), MODEL (a .asq for `extract --model`; default the CLI's embedded
+# model), WORK (default: a temp dir, removed; descriptors are cached there per model). Needs jq.
+# Writes nothing in the repository.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 n=${1:-6}
@@ -31,9 +32,12 @@ ids=("${ids[@]:0:$n}")
 for entry in "${ids[@]}"; do
     id=${entry%%:*}
     d=$work/$id
-    if [ ! -f "$d/right.npy" ]; then
-        target/release/examples/stereo_pair "$photos/$id.png" "$d" >/dev/null
-        for side in left right; do "$bin" -q extract "$d/$side.png" -o "$d/$side.npy"; done
+    tag=$(basename "${MODEL:-embedded}" .asq)
+    [ -f "$d/disp.pfm" ] || target/release/examples/stereo_pair "$photos/$id.png" "$d" >/dev/null
+    if [ ! -f "$d/right-$tag.npy" ]; then
+        for side in left right; do
+            "$bin" -q extract "$d/$side.png" ${MODEL:+--model "$MODEL"} -o "$d/$side-$tag.npy"
+        done
     fi
 done
 echo "| flags | $(for e in "${ids[@]}"; do printf '%s | ' "${e#*:}"; done)"
@@ -43,7 +47,8 @@ for flags in "$@"; do
     for entry in "${ids[@]}"; do
         d=$work/${entry%%:*}
         # shellcheck disable=SC2086
-        if "$bin" -q match "$d/left.npy" "$d/right.npy" --radius 80 --radius-y 0 --step 2 \
+        tag=$(basename "${MODEL:-embedded}" .asq)
+        if "$bin" -q match "$d/left-$tag.npy" "$d/right-$tag.npy" --radius 80 --radius-y 0 --step 2 \
             -o "$d/m.json" $flags 2>/dev/null; then
             count=$(jq '.matches | length' "$d/m.json")
             share=$("$bin" eval --matches "$d/m.json" --gt "$d/disp.pfm" --json \
