@@ -5,12 +5,5 @@
 # Usage: tools/train/train_mcu.sh [PYTHON] [extra train.py flags, e.g. --stop-at N]
 PY=${1:-python}
 [ $# -gt 0 ] && shift
-RUN=tools/train/runs/mcu-c32
-RESUME=
-[ -f $RUN/checkpoint.pt ] && RESUME=--resume
-exec nice -n 10 "$PY" tools/train/train.py --config tools/train/configs/mcu-c32.json --run-dir $RUN \
-    --iterations 5200 --optimizer adam --lr-schedule 0:0.001,4600:0.0002,5000:0.00004 \
-    --textured --crop 192 --pairs 2 --pairs-source real \
-    --loss matching --temperature 0.07 --w-window 1 --w-dense 1 --dense-stride 4 --dense-points 256 \
-    --threads 1 --checkpoint-every 100 --keep-every 1000 --log-every 10 \
-    --val-every 1000 --val-pairs 16 --val-mma-every 1000 $RESUME "$@"
+exec sh tools/train/matching_recipe.sh "$PY" tools/train/runs/mcu-c32 tools/train/configs/mcu-c32.json \
+    5200 0:0.001,4600:0.0002,5000:0.00004 "$@"
