@@ -16,7 +16,9 @@ use crate::image::ImageView;
 use crate::numerics::normalize_descriptor;
 use crate::numerics::MAX_SCALES;
 use crate::ops::{add_region, concat_region, upsample_region, MapRef};
-use crate::plan::{AxisRegions, ExtractConfig, Interval, Plan, Rect, Schedule, StreamDone};
+use crate::plan::{
+    AxisRegions, ExtractConfig, Interval, Plan, Rect, Schedule, StreamDone, StreamStep,
+};
 use crate::prepare::Prepared;
 
 /// One finished tile of the descriptor map.
@@ -411,37 +413,11 @@ impl Run<'_, '_> {
     ) -> Result<(), Error> {
         let (graph, geo, sizes) = (self.graph, &self.plan.geometry, &self.plan.rings);
         let (rx, ry) = self.plan.regions(graph, k, tile);
-        let step = geo.stream_step(graph, k, &ry, done);
         let (level, ops_rings) = rings
             .split_at_mut_checked(sizes.level_bytes[k])
             .ok_or(Error::KernelShape)?;
         let cin = geo.in_channels;
-        let p_frame = Frame::ring(
-            rx.pyramid,
-            step.pyramid_resident.start,
-            sizes.level_rows[k],
-            cin,
-        );
-        let row_len = rx.pyramid.len() * cin;
-        for y in step.pyramid_new.start..step.pyramid_new.end {
-            let row = Rect {
-                x: rx.pyramid,
-                y: Interval {
-                    start: y,
-                    end: y + 1,
-                },
-            };
-            let at = p_frame.index(rx.pyramid.start, y);
-            let dst = level.get_mut(at..at + row_len).ok_or(Error::KernelShape)?;
-            crate::pyramid::pyramid_region(
-                self.image,
-                rx.level,
-                ry.level,
-                &Frame::of(&row, cin),
-                dst,
-            )?;
-        }
-        let ring_of = |i: usize| {
+        let ring_of = |i: usize, step: &StreamStep| {
             let op = &graph.ops()[i];
             Frame::ring(
                 rx.ops[i],
@@ -456,41 +432,72 @@ impl Run<'_, '_> {
             *o = at;
             at = at.checked_add(n).ok_or(Error::KernelShape)?;
         }
-        for (i, op) in graph.ops().iter().enumerate() {
-            let new = step.new[i];
-            if !geo.runs(op.net, k) || new.is_empty() {
-                continue;
+        let wave = |step: &StreamStep| -> Result<(), Error> {
+            let p_frame = Frame::ring(
+                rx.pyramid,
+                step.pyramid_resident.start,
+                sizes.level_rows[k],
+                cin,
+            );
+            let row_len = rx.pyramid.len() * cin;
+            for y in step.pyramid_new.start..step.pyramid_new.end {
+                let row = Rect {
+                    x: rx.pyramid,
+                    y: Interval {
+                        start: y,
+                        end: y + 1,
+                    },
+                };
+                let at = p_frame.index(rx.pyramid.start, y);
+                let dst = level.get_mut(at..at + row_len).ok_or(Error::KernelShape)?;
+                crate::pyramid::pyramid_region(
+                    self.image,
+                    rx.level,
+                    ry.level,
+                    &Frame::of(&row, cin),
+                    dst,
+                )?;
             }
-            let region = Rect {
-                x: rx.ops[i],
-                y: new,
-            };
-            // Inputs come before the op in the graph's order, so they lie in `before`.
-            let (before, rest) = ops_rings
-                .split_at_mut_checked(offset[i])
-                .ok_or(Error::KernelShape)?;
-            let dst = rest
-                .get_mut(..sizes.bytes[k][i])
-                .ok_or(Error::KernelShape)?;
-            let map = |j: usize| {
-                let data = before
-                    .get(offset[j]..offset[j] + sizes.bytes[k][j])
-                    .unwrap_or(&[]);
-                op_map(data, ring_of(j), &rx, &ry, j)
-            };
-            let input = match op.input {
-                Input::Op(j) => map(j),
-                Input::Level => MapRef {
-                    data: &level[..],
-                    frame: p_frame,
-                    width: rx.level,
-                    height: ry.level,
-                },
-            };
-            let second = op.second().map(map);
-            let mut output = op_map_mut(dst, ring_of(i), &rx, &ry, i);
-            self.op(op, &input, second.as_ref(), &mut output, &region, false)?;
-        }
+            for (i, op) in graph.ops().iter().enumerate() {
+                let new = step.new[i];
+                if !geo.runs(op.net, k) || new.is_empty() {
+                    continue;
+                }
+                let region = Rect {
+                    x: rx.ops[i],
+                    y: new,
+                };
+                // Inputs come before the op in the graph's order, so they lie in `before`.
+                let (before, rest) = ops_rings
+                    .split_at_mut_checked(offset[i])
+                    .ok_or(Error::KernelShape)?;
+                let dst = rest
+                    .get_mut(..sizes.bytes[k][i])
+                    .ok_or(Error::KernelShape)?;
+                let map = |j: usize| {
+                    let data = before
+                        .get(offset[j]..offset[j] + sizes.bytes[k][j])
+                        .unwrap_or(&[]);
+                    op_map(data, ring_of(j, step), &rx, &ry, j)
+                };
+                let input = match op.input {
+                    Input::Op(j) => map(j),
+                    Input::Level => MapRef {
+                        data: &level[..],
+                        frame: p_frame,
+                        width: rx.level,
+                        height: ry.level,
+                    },
+                };
+                let second = op.second().map(map);
+                let mut output = op_map_mut(dst, ring_of(i, step), &rx, &ry, i);
+                self.op(op, &input, second.as_ref(), &mut output, &region, false)?;
+            }
+            Ok(())
+        };
+        let mut last = StreamStep::NONE;
+        geo.stream_strip(graph, k, &ry, done, &mut last, wave)?;
+        let ring_of = |i: usize| ring_of(i, &last);
         let view = |i: usize| {
             ops_rings
                 .get(offset[i]..offset[i] + sizes.bytes[k][i])

@@ -24,7 +24,7 @@ use crate::numerics::{resample_tap, MAX_SCALES};
 mod stream;
 
 use stream::stream_summary;
-pub(crate) use stream::StreamDone;
+pub(crate) use stream::{StreamDone, StreamStep};
 
 /// Half-open interval `[start, end)` on one axis of a map.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -3,13 +3,12 @@
 
 use crate::graph::{Graph, Input, Net, OpKind, MAX_OPS};
 
-use super::{conv_reads, hull, resample_reads, AxisRegions, AxisSummary, Geometry, Interval};
+use super::{conv_reads, resample_reads, AxisRegions, AxisSummary, Geometry, Interval};
 
-/// The rows one strip of a streamed band ([`Schedule::Rows`]) computes and keeps, at one
-/// scale: for every op the rows no earlier strip of the band computed, and the window of rows
-/// that must be in its ring while the strip runs (what its consumers read for their new rows,
-/// and its own new rows). The same function sizes the rings (the plan) and places them (the
-/// run), so the two cannot disagree.
+/// The rows one wave of a strip of a streamed band ([`Schedule::Rows`]) computes at one scale,
+/// and the window of rows each op's ring (and the level's) must hold while it runs: from the
+/// first row any consumer still reads to the op's last computed row. The same waves size the
+/// rings (the plan) and place them (the run), so the two cannot disagree.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct StreamStep {
     pub new: [Interval; MAX_OPS],
@@ -18,100 +17,166 @@ pub(crate) struct StreamStep {
     pub pyramid_resident: Interval,
 }
 
-/// What a band has computed so far at one scale: the end of every op's rows and the level's.
+impl StreamStep {
+    pub const NONE: StreamStep = StreamStep {
+        new: [Interval { start: 0, end: 0 }; MAX_OPS],
+        resident: [Interval { start: 0, end: 0 }; MAX_OPS],
+        pyramid_new: Interval { start: 0, end: 0 },
+        pyramid_resident: Interval { start: 0, end: 0 },
+    };
+}
+
+/// What a band has computed so far at one scale: the end of every op's rows and the level's,
+/// and the first row of each that a consumer still reads (as of the last wave).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct StreamDone {
     pub ops: [usize; MAX_OPS],
     pub pyramid: usize,
+    low: [usize; MAX_OPS],
+    pyramid_low: usize,
 }
 
 impl StreamDone {
     pub const START: StreamDone = StreamDone {
         ops: [0; MAX_OPS],
         pyramid: 0,
+        low: [0; MAX_OPS],
+        pyramid_low: 0,
     };
 }
 
-fn after(need: Interval, done: usize) -> Interval {
-    if need.end <= done || need.is_empty() {
-        Interval::default()
-    } else {
-        Interval {
-            start: need.start.max(done),
-            end: need.end,
-        }
-    }
-}
-
-fn window(reads: Interval, new: Interval, need: Interval) -> Interval {
-    let first = hull(reads, new);
-    if first.is_empty() {
-        Interval::default()
-    } else {
-        Interval {
-            start: first.start,
-            end: need.end,
-        }
-    }
-}
-
 impl Geometry {
-    /// The strip whose needs are `cur` (its [`Geometry::axis`] on y), after `done`; `done` is
-    /// advanced past it.
-    pub fn stream_step(
+    /// Runs one strip whose needs are `cur` (its [`Geometry::axis`] on y) in waves, calling
+    /// `wave` with each; `done` is advanced past it. Returns the windows after the last wave
+    /// (what the strip's fusion and softmax read from F and the head).
+    ///
+    /// A wave computes at most one new row of the level and of every op, in graph order, each
+    /// as soon as its inputs hold the rows it reads. Why waves: computing a strip's new rows op
+    /// by op made the first strip of a band compute the whole lookahead of the deepest path at
+    /// once, and every ring was sized for it (the MCU model's e0 ring held 21 rows where 4 do);
+    /// row by row, a ring holds what its consumers still read. Which op computes which row
+    /// does not change the values.
+    pub fn stream_strip<E>(
         &self,
         graph: &Graph,
         k: usize,
         cur: &AxisRegions,
         done: &mut StreamDone,
-    ) -> StreamStep {
+        step: &mut StreamStep,
+        mut wave: impl FnMut(&StreamStep) -> Result<(), E>,
+    ) -> Result<(), E> {
         let ops = graph.ops();
-        let mut step = StreamStep {
-            new: [Interval::default(); MAX_OPS],
-            resident: [Interval::default(); MAX_OPS],
-            pyramid_new: after(cur.pyramid, done.pyramid),
-            pyramid_resident: Interval::default(),
+        loop {
+            let mut any = false;
+            let next = done.pyramid.max(cur.pyramid.start);
+            step.pyramid_new = Interval::default();
+            if next < cur.pyramid.end {
+                step.pyramid_new = Interval {
+                    start: next,
+                    end: next + 1,
+                };
+                done.pyramid = next + 1;
+                any = true;
+            }
+            for (i, op) in ops.iter().enumerate() {
+                step.new[i] = Interval::default();
+                if !self.runs(op.net, k) {
+                    continue;
+                }
+                let r = done.ops[i].max(cur.ops[i].start);
+                if r >= cur.ops[i].end {
+                    continue;
+                }
+                let have = match op.input {
+                    Input::Op(j) => done.ops[j],
+                    Input::Level => done.pyramid,
+                };
+                let ready =
+                    reads(cur, op, i, r).end <= have && op.second().is_none_or(|b| done.ops[b] > r);
+                if ready {
+                    step.new[i] = Interval {
+                        start: r,
+                        end: r + 1,
+                    };
+                    done.ops[i] = r + 1;
+                    any = true;
+                }
+            }
+            self.windows(graph, k, cur, done, step);
+            if !any {
+                return Ok(());
+            }
+            wave(step)?;
+        }
+    }
+
+    /// `step`'s resident windows after a wave: from the first row any consumer reads, in this
+    /// wave (`done`'s lows from the last one) or a later one (the lows now), to the last
+    /// computed row; `done`'s lows become the ones now.
+    fn windows(
+        &self,
+        graph: &Graph,
+        k: usize,
+        cur: &AxisRegions,
+        done: &mut StreamDone,
+        step: &mut StreamStep,
+    ) {
+        let ops = graph.ops();
+        let mut low = [usize::MAX; MAX_OPS];
+        let mut pyramid_low = usize::MAX;
+        for (c, op) in ops.iter().enumerate() {
+            if !self.runs(op.net, k) {
+                continue;
+            }
+            let r = done.ops[c].max(cur.ops[c].start);
+            if r >= cur.maps[c] {
+                continue;
+            }
+            let first = reads(cur, op, c, r).start;
+            match op.input {
+                Input::Op(j) => low[j] = low[j].min(first),
+                Input::Level => pyramid_low = pyramid_low.min(first),
+            }
+            if let Some(b) = op.second() {
+                low[b] = low[b].min(r);
+            }
+        }
+        let f = graph.features();
+        if !cur.q.is_empty() {
+            low[f] = low[f].min(cur.q.start);
+        }
+        if let Some(h) = graph.head().filter(|_| self.runs(Net::Attention, k)) {
+            if !cur.ops[h].is_empty() {
+                low[h] = low[h].min(cur.ops[h].start);
+            }
+        }
+        let window = |earlier: usize, now: usize, end: usize| Interval {
+            start: earlier.min(now).min(end),
+            end,
         };
         for (i, op) in ops.iter().enumerate() {
             if self.runs(op.net, k) {
-                step.new[i] = after(cur.ops[i], done.ops[i]);
+                step.resident[i] = window(done.low[i], low[i], done.ops[i]);
+                done.low[i] = low[i].min(done.ops[i]);
             }
         }
-        let mut reads = [Interval::default(); MAX_OPS];
-        let mut level_reads = Interval::default();
-        let f = graph.features();
-        reads[f] = cur.q;
-        if let Some(h) = graph.head().filter(|_| self.runs(Net::Attention, k)) {
-            reads[h] = cur.ops[h];
-        }
-        for (i, op) in ops.iter().enumerate() {
-            let new = step.new[i];
-            if new.is_empty() {
-                continue;
-            }
-            let input = cur.input_map(op);
-            let read = match op.kind {
-                OpKind::Conv { kernel, stride, .. } => conv_reads(new, kernel, stride, input),
-                OpKind::Upsample { .. } => resample_reads(new.start, new.end, input, cur.maps[i]),
-                _ => new,
-            };
-            match op.input {
-                Input::Op(j) => reads[j] = hull(reads[j], read),
-                Input::Level => level_reads = hull(level_reads, read),
-            }
-            if let Some(b) = op.second() {
-                reads[b] = hull(reads[b], new);
-            }
-        }
-        for (i, op) in ops.iter().enumerate() {
-            if self.runs(op.net, k) {
-                step.resident[i] = window(reads[i], step.new[i], cur.ops[i]);
-                done.ops[i] = done.ops[i].max(cur.ops[i].end);
-            }
-        }
-        step.pyramid_resident = window(level_reads, step.pyramid_new, cur.pyramid);
-        done.pyramid = done.pyramid.max(cur.pyramid.end);
-        step
+        step.pyramid_resident = window(done.pyramid_low, pyramid_low, done.pyramid);
+        done.pyramid_low = pyramid_low.min(done.pyramid);
+    }
+}
+
+/// The rows of its input op `c` reads for its row `r`: a conv's through its taps and stride,
+/// an up-sampling's through its resampling taps, anything else's row `r`.
+fn reads(cur: &AxisRegions, op: &crate::graph::Op, c: usize, r: usize) -> Interval {
+    let row = Interval {
+        start: r,
+        end: r + 1,
+    };
+    let input = cur.input_map(op);
+    match op.kind {
+        OpKind::Conv { kernel, stride, .. } => conv_reads(row, kernel, stride, input),
+        OpKind::Upsample { .. } => resample_reads(r, r + 1, input, cur.maps[c]),
+        _ => row,
     }
 }
 
@@ -132,15 +197,21 @@ pub(super) fn stream_summary(
         sum_len: [0; MAX_OPS],
     };
     let mut done = StreamDone::START;
+    let mut step = StreamStep::NONE;
     for (t0, t1) in super::pieces(n, strip) {
         let cur = geo.axis(graph, k, n, level, t0, t1);
-        let step = geo.stream_step(graph, k, &cur, &mut done);
         s.max_q = s.max_q.max(cur.q.len());
-        s.max_pyramid = s.max_pyramid.max(step.pyramid_resident.len());
-        for i in 0..graph.ops().len() {
-            s.sum_len[i] += step.new[i].len() as u64;
-            s.max_frame[i] = s.max_frame[i].max(step.resident[i].len());
-        }
+        let mut take = |step: &StreamStep| {
+            s.max_pyramid = s.max_pyramid.max(step.pyramid_resident.len());
+            for i in 0..graph.ops().len() {
+                s.sum_len[i] += step.new[i].len() as u64;
+                s.max_frame[i] = s.max_frame[i].max(step.resident[i].len());
+            }
+            Ok::<(), core::convert::Infallible>(())
+        };
+        let Ok(()) = geo.stream_strip(graph, k, &cur, &mut done, &mut step, &mut take);
+        // The windows after the last wave: what the fusion and softmax read.
+        let Ok(()) = take(&step);
     }
     s
 }
