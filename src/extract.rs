@@ -400,9 +400,10 @@ impl Run<'_, '_> {
         Ok(())
     }
 
-    /// Scale `k` of one strip of a streamed band ([`Schedule::Rows`]): the new rows of the
-    /// level and of every op into their rings in `rings` (the level's, then one per op), F_k's
-    /// fusion region kept, the softmax.
+    /// Scale `k` of one strip of a streamed band ([`Schedule::Rows`]): wave by wave
+    /// ([`crate::plan::Geometry::stream_strip`]), the new rows of the level and of every op
+    /// into their rings in `rings` (the level's, then one per op); then F_k's fusion region
+    /// kept, the softmax.
     fn strip_scale(
         &self,
         k: usize,

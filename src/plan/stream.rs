@@ -1,5 +1,5 @@
-//! The streamed schedule's rows ([`super::Schedule::Rows`]): per strip of a band, the rows every
-//! op computes anew and the window its ring must hold.
+//! The streamed schedule's rows ([`super::Schedule::Rows`]): per strip of a band, the waves of
+//! rows every op computes anew and the window its ring must hold in each.
 
 use crate::graph::{Graph, Input, Net, OpKind, MAX_OPS};
 
