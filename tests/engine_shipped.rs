@@ -132,3 +132,49 @@ fn prepared_models_reproduce_the_pinned_digests_with_every_kernel() {
         }
     }
 }
+
+/// The streamed schedule (full-width bands, 1-row strips) of every shipped model gives the
+/// pinned bytes, and the MCU model's scratch is what its waves size (the rings hold what their
+/// consumers still read; `src/plan/stream.rs`): exact figures, so that a scheduling change that
+/// sizes rings for a strip's whole lookahead again shows up here and in tests/firmware/MODELS.md.
+#[test]
+fn streamed_runs_reproduce_the_pins_and_the_mcu_scratch() {
+    for blob_path in shipped_blobs() {
+        let blob = std::fs::read(&blob_path).unwrap();
+        let model = Model::parse(&blob).unwrap();
+        let pins = std::fs::read_to_string(blob_path.with_extension("digests")).unwrap();
+        let image = "tests/data/images/coffee.png";
+        let expected = pins
+            .lines()
+            .find_map(|l| l.strip_prefix(&format!("{image} 0 ")))
+            .map(|d| u64::from_str_radix(d.trim(), 16).unwrap())
+            .expect("an untiled pin for coffee.png");
+        let (pixels, w, h, format) = view_of(&model, &root().join(image));
+        let view = ImageView::packed(&pixels, w, h, format).unwrap();
+        for config in [
+            ExtractConfig::streamed(w, 1),
+            ExtractConfig::streamed(24, 3),
+        ] {
+            let (descriptors, _) = run_engine(&model, &view, &config, false);
+            assert_eq!(
+                digest_map(&descriptors, w, model.descriptor_channels()),
+                expected,
+                "{} streamed {config:?}",
+                blob_path.display()
+            );
+        }
+    }
+    let blob = std::fs::read(root().join("model-weights/autoscaler-mcu-c32.asq")).unwrap();
+    let model = Model::parse(&blob).unwrap();
+    for ((w, h), bytes) in [
+        ((64, 48), 137_296),
+        ((160, 120), 364_520),
+        ((640, 480), 1_471_040),
+    ] {
+        assert_eq!(
+            scratch_len(&model, w, h, &ExtractConfig::streamed(w, 1)),
+            Ok(bytes),
+            "mcu-c32 streamed at {w}x{h}"
+        );
+    }
+}
