@@ -47,9 +47,8 @@ pub struct Rescale {
     short: Option<ShortRescale>,
 }
 
-/// [`Rescale`]'s short path, `(acc·M + 2^(n−1)) >> n` as the high word of the 64-bit sum
-/// shifted by `n − 32`, held apart so a loop that has checked for it once runs it without the
-/// check.
+/// [`Rescale`]'s short path, `(acc·M + 2^(n−1)) >> n` as `((acc·M >> 32) + 2^(n−33)) >>
+/// (n − 32)`, held apart so a loop that has checked for it once runs it without the check.
 #[derive(Debug, Clone, Copy)]
 pub struct ShortRescale {
     multiplier: i32,
