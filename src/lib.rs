@@ -138,13 +138,13 @@ impl From<FormatError> for Error {
 /// Placed in a loop body, keeps the loop rolled on M-profile Arm cores, and does nothing
 /// elsewhere.
 ///
-/// Why: LLVM's Arm backend runtime-unrolls small call-free loops by 4 on M-class cores, and
-/// for the channel loops of the output stages, up-sampling and fusion, whose bodies already
-/// keep 4–8 pointers and constants live, the unrolled copies do not fit the 13 registers: they
-/// spill and reload every pointer and constant, about twice the instructions of the rolled
-/// loop (measured under qemu, `tests/firmware`). The backend leaves a loop that contains an
-/// inline-asm statement rolled; this one is empty, reads and writes nothing, and keeps the
-/// flags.
+/// Why: LLVM's Arm backend runtime-unrolls small call-free loops by 4 on M-class cores. For the
+/// channel loops of up-sampling and fusion, whose bodies already keep 6–10 pointers and
+/// constants live, the unrolled copies do not fit the 13 registers and reload pointers and
+/// weights from the stack; rolled, up-sampling's loop is 17 instructions a value (measured under
+/// qemu, `tests/firmware`), a few percent under the unrolled one. The backend leaves a loop that
+/// contains an inline-asm statement rolled; this one is empty, reads and writes nothing, and
+/// keeps the flags.
 #[inline(always)]
 pub(crate) fn keep_rolled() {
     #[cfg(autoscaler_mclass)]
