@@ -562,7 +562,7 @@ impl<'s, 'd> Strided<'s, 'd> {
 ///
 /// Why: the term depends on the input byte alone, and computed per output it kept a 64-bit
 /// multiply, rounding and shift with their six constants in the output loop, which spilled them
-/// on Cortex-M (33 instructions an output; 17 with the table's load). 512 bytes of stack.
+/// on Cortex-M (33 instructions an output; 20 with the table). 512 bytes of stack.
 pub(super) struct ResidualTable([i16; 256]);
 
 impl ResidualTable {
