@@ -218,6 +218,47 @@ fn points_file_selects_the_sources() {
 }
 
 #[test]
+fn neighbour_support_keeps_a_coherent_shift_and_drops_lone_points() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = write_pair(dir.path());
+    let points = dir.path().join("points.txt");
+    // A 3×3 block of sources, all moving by (3, −2), and one source on its own.
+    let mut text = String::new();
+    for y in 6..9 {
+        for x in 6..9 {
+            text.push_str(&format!("{x} {y}\n"));
+        }
+    }
+    text.push_str("18 14\n");
+    std::fs::write(&points, text).unwrap();
+    let json = dir.path().join("m.json");
+    let stdout = assert_ok(&autoscaler(&[
+        "match",
+        &a,
+        &b,
+        "--points",
+        points.to_str().unwrap(),
+        "--radius",
+        "4",
+        "--support",
+        "8",
+        "--support-radius",
+        "1",
+        "--no-subpixel",
+        "-o",
+        json.to_str().unwrap(),
+    ]));
+    assert!(stdout.contains("support >= 8 within 1 px"), "{stdout}");
+    let document: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let matches = document["matches"].as_array().unwrap();
+    // Only the block's centre has all 8 neighbours.
+    assert_eq!(matches.len(), 1, "{matches:?}");
+    assert_eq!(matches[0]["x"], 7.0);
+    assert_eq!(matches[0]["y"], 7.0);
+}
+
+#[test]
 fn error_cases_leave_no_output() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b) = write_pair(dir.path());
@@ -274,6 +315,22 @@ fn error_cases_leave_no_output() {
     );
     assert_fails_with(&autoscaler(&["match", &a, &b, "--step", "0"]), "step");
     assert_fails_with(&autoscaler(&["match", &a, &b, "--ratio", "1.5"]), "ratio");
+    assert_fails_with(
+        &autoscaler(&["match", &a, &b, "--support", "0"]),
+        "neighbour support",
+    );
+    assert_fails_with(
+        &autoscaler(&[
+            "match",
+            &a,
+            &b,
+            "--support",
+            "2",
+            "--support-tolerance",
+            "nan",
+        ]),
+        "neighbour support",
+    );
     let points = dir.path().join("points.txt");
     std::fs::write(&points, "30 1\n").unwrap();
     assert_fails_with(

@@ -10,7 +10,7 @@ use crate::flow_io::write_flo;
 use crate::matching::{
     grid_points, match_points, matches_to_flow, read_points, write_matches, DescriptorElement,
     DescriptorMap, GeometryKind, GeometryOptions, MatchOptions, MatchResult, MatchesDocument,
-    Similarity,
+    Similarity, SupportOptions,
 };
 use crate::npy::{read_descriptors, AnyDescriptorMap};
 use crate::viz;
@@ -135,6 +135,17 @@ pub struct SearchArgs {
     /// Keep integer matches (no parabola sub-pixel refinement).
     #[arg(long)]
     pub no_subpixel: bool,
+    /// Neighbour support: keep a match only if at least K other matches within
+    /// --support-radius px of its source move within --support-tolerance px as it does
+    /// (after sub-pixel refinement).
+    #[arg(long, value_name = "K")]
+    pub support: Option<usize>,
+    /// Neighbourhood of --support: sources within this many pixels on each axis.
+    #[arg(long, value_name = "PX", default_value_t = 8, requires = "support")]
+    pub support_radius: usize,
+    /// Displacement tolerance of --support in pixels.
+    #[arg(long, value_name = "PX", default_value_t = 1.0, requires = "support")]
+    pub support_tolerance: f32,
     /// Verify the matches with a robust geometric model (LO-RANSAC) and keep its inliers.
     #[arg(long, value_enum)]
     pub geometry: Option<GeometryArg>,
@@ -262,6 +273,11 @@ pub(crate) fn match_options(args: &SearchArgs) -> MatchOptions {
         min_score: args.min_score,
         ratio: args.ratio,
         subpixel: !args.no_subpixel,
+        support: args.support.map(|min_neighbours| SupportOptions {
+            min_neighbours,
+            radius: args.support_radius,
+            tolerance: args.support_tolerance,
+        }),
         geometry,
     }
 }

@@ -1,9 +1,9 @@
 //! The filters between the forward search and the output, each recording how many matches
-//! it kept: minimum score, ratio test, forward-backward consistency, mutual nearest, and the
-//! parabola sub-pixel refinement of the survivors.
+//! it kept: minimum score, ratio test, forward-backward consistency, mutual nearest, the
+//! parabola sub-pixel refinement of the survivors, and neighbour support.
 
 use super::descriptor::{DescriptorElement, DescriptorMap};
-use super::io::StageCount;
+use super::io::{Match, StageCount};
 use super::search::Best;
 
 /// A source point and its best match in B.
@@ -112,6 +112,86 @@ pub(crate) fn refine<T: DescriptorElement>(
     (bx as f32 + dx, by as f32 + dy)
 }
 
+/// How many neighbouring matches must agree with a match for it to stay
+/// ([`neighbour_support`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SupportOptions {
+    /// Agreeing neighbours needed, at least 1.
+    pub min_neighbours: usize,
+    /// Neighbours are the other matches whose source lies within this many pixels of the
+    /// match's source on each axis (a `(2r + 1)²` square).
+    pub radius: usize,
+    /// A neighbour agrees when its displacement is within this many pixels (Euclidean) of the
+    /// match's displacement.
+    pub tolerance: f32,
+}
+
+/// Neighbour support: keep a match only if at least `min_neighbours` other matches within
+/// `radius` px of its source move within `tolerance` px as it does.
+///
+/// True matches on one surface move alike and support each other; a wrong match — an
+/// ambiguous texture, a false peak in an occlusion — rarely has a neighbour that erred the same
+/// way. This is the local motion-coherence test of grid-based match filtering (Bian et al.,
+/// "GMS", CVPR 2017) with displacements in place of cell pairs. Every match is judged against
+/// the set that came in, so the result does not depend on the order of the matches.
+pub(crate) fn neighbour_support(
+    matches: Vec<Match>,
+    support: &SupportOptions,
+    stages: &mut Vec<StageCount>,
+) -> Vec<Match> {
+    let r = support.radius as i64;
+    let tolerance2 = f64::from(support.tolerance) * f64::from(support.tolerance);
+    // Sources are integer pixels of A; a sorted index finds each square's rows.
+    let key = |m: &Match| (m.y as i64, m.x as i64);
+    let mut order: Vec<usize> = (0..matches.len()).collect();
+    order.sort_by_key(|&i| key(&matches[i]));
+    let keys: Vec<(i64, i64)> = order.iter().map(|&i| key(&matches[i])).collect();
+    let displacement = |m: &Match| {
+        (
+            f64::from(m.x2) - f64::from(m.x),
+            f64::from(m.y2) - f64::from(m.y),
+        )
+    };
+    let supported: Vec<bool> = matches
+        .iter()
+        .enumerate()
+        .map(|(i, m)| {
+            let (x, y) = (m.x as i64, m.y as i64);
+            let (u, v) = displacement(m);
+            let mut agreeing = 0usize;
+            for ny in y - r..=y + r {
+                let start = keys.partition_point(|&k| k < (ny, x - r));
+                let end = keys.partition_point(|&k| k <= (ny, x + r));
+                for &j in &order[start..end] {
+                    if j == i {
+                        continue;
+                    }
+                    let (nu, nv) = displacement(&matches[j]);
+                    if (nu - u) * (nu - u) + (nv - v) * (nv - v) <= tolerance2 {
+                        agreeing += 1;
+                    }
+                }
+                if agreeing >= support.min_neighbours {
+                    return true;
+                }
+            }
+            false
+        })
+        .collect();
+    let mut flags = supported.iter();
+    let mut matches = matches;
+    matches.retain(|_| *flags.next().expect("one flag per match"));
+    push(
+        stages,
+        format!(
+            "support >= {} within {} px",
+            support.min_neighbours, support.radius
+        ),
+        matches.len(),
+    );
+    matches
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -145,5 +225,49 @@ mod tests {
         assert_eq!(kept.len(), 1);
         assert_eq!(stages[0].remaining, 2);
         assert_eq!(stages[1].remaining, 1);
+    }
+
+    fn moved(x: f32, y: f32, u: f32, v: f32) -> Match {
+        Match {
+            x,
+            y,
+            x2: x + u,
+            y2: y + v,
+            score: 1.0,
+        }
+    }
+
+    #[test]
+    fn neighbour_support_drops_the_isolated_outlier() {
+        // A 5×5 grid (step 2) moving by (−10, 0) with sub-pixel noise, one match off by 7 px
+        // in its middle and one far away on its own.
+        let mut matches = Vec::new();
+        for gy in 0..5 {
+            for gx in 0..5 {
+                let u = if (gx, gy) == (2, 2) {
+                    -17.0
+                } else {
+                    -10.0 + 0.1 * gx as f32
+                };
+                matches.push(moved(2.0 * gx as f32, 2.0 * gy as f32, u, 0.0));
+            }
+        }
+        matches.push(moved(40.0, 40.0, -10.0, 0.0));
+        let options = SupportOptions {
+            min_neighbours: 2,
+            radius: 2,
+            tolerance: 1.0,
+        };
+        let mut stages = Vec::new();
+        let kept = neighbour_support(matches.clone(), &options, &mut stages);
+        assert_eq!(kept.len(), 24);
+        assert!(kept.iter().all(|m| (m.x2 - m.x + 10.0).abs() < 1.0));
+        assert_eq!(stages[0].remaining, 24);
+        // The order of the input does not change which matches stay.
+        let mut reversed = matches;
+        reversed.reverse();
+        let mut kept_reversed = neighbour_support(reversed, &options, &mut stages);
+        kept_reversed.reverse();
+        assert_eq!(kept, kept_reversed);
     }
 }

@@ -21,8 +21,10 @@
 //!
 //! then sub-pixel refinement of the survivors (a parabola through the best score and its two
 //! neighbours on each axis, in B; on x only for a row-only search, `radius_y = 0`, whose
-//! matches stay on the source row), and optionally a robust geometric model ([`geometry`]) whose
-//! inliers are kept. The result does not depend on the thread count.
+//! matches stay on the source row), optionally neighbour support on the refined displacements
+//! (`support`: enough nearby matches must move alike, [`filters::neighbour_support`]), and
+//! optionally a robust geometric model ([`geometry`]) whose inliers are kept. The result does
+//! not depend on the thread count.
 
 pub mod descriptor;
 pub mod filters;
@@ -45,6 +47,7 @@ pub use io::{
 };
 
 use filters::Candidate;
+pub use filters::SupportOptions;
 use search::{search_whole, search_window, Best};
 
 /// How descriptors are compared.
@@ -84,13 +87,15 @@ pub struct MatchOptions {
     pub ratio: Option<f64>,
     /// Refine the surviving matches to sub-pixel precision.
     pub subpixel: bool,
+    /// Keep only matches that enough neighbouring matches agree with; `None` skips it.
+    pub support: Option<SupportOptions>,
     /// Fit a geometric model to the survivors and keep its inliers.
     pub geometry: Option<GeometryOptions>,
 }
 
 impl Default for MatchOptions {
     /// R = 32 window, raw inner product, t = 3 px (the paper's), no mutual / score / ratio
-    /// filter, sub-pixel on, no geometry.
+    /// filter, sub-pixel on, no neighbour support, no geometry.
     fn default() -> Self {
         MatchOptions {
             radius: 32,
@@ -103,6 +108,7 @@ impl Default for MatchOptions {
             min_score: None,
             ratio: None,
             subpixel: true,
+            support: None,
             geometry: None,
         }
     }
@@ -154,6 +160,17 @@ pub enum MatchError {
         /// The value given.
         value: f64,
     },
+    /// Neighbour support asks for no neighbours, or its tolerance is negative or not finite.
+    #[error(
+        "neighbour support needs at least 1 neighbour and a non-negative tolerance \
+         (got {min_neighbours} and {tolerance} px)"
+    )]
+    Support {
+        /// Neighbours asked for.
+        min_neighbours: usize,
+        /// Tolerance given.
+        tolerance: f32,
+    },
     /// Geometric verification failed.
     #[error(transparent)]
     Geometry(#[from] GeometryError),
@@ -187,6 +204,14 @@ fn validate<T: DescriptorElement>(
     if let Some(r) = options.ratio {
         if !(r > 0.0 && r <= 1.0) {
             return Err(MatchError::Ratio { value: r });
+        }
+    }
+    if let Some(s) = options.support {
+        if s.min_neighbours == 0 || !(s.tolerance >= 0.0 && s.tolerance.is_finite()) {
+            return Err(MatchError::Support {
+                min_neighbours: s.min_neighbours,
+                tolerance: s.tolerance,
+            });
         }
     }
     Ok(())
@@ -348,6 +373,9 @@ pub fn match_points<T: DescriptorElement>(
             }
         })
         .collect();
+    if let Some(support) = &options.support {
+        matches = filters::neighbour_support(matches, support, &mut stages);
+    }
 
     let geometry = match &options.geometry {
         None => None,
