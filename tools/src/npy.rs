@@ -2,12 +2,13 @@
 //! `(H, W, C)`, dtype `|i1` (int8 engine) or `<f4` (f32 reference). Built on the `npyz` crate.
 
 use std::io::{self, Read};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use npyz::WriterBuilder;
+use thiserror::Error;
 
 use crate::atomic::write_atomic;
-use crate::matching::DescriptorMap;
+use crate::matching::{DescriptorError, DescriptorMap};
 
 /// A descriptor map of either element type, as stored in a `.npy`.
 #[derive(Clone, Debug, PartialEq)]
@@ -67,48 +68,119 @@ pub fn write_descriptors(path: &Path, map: &AnyDescriptorMap) -> io::Result<()> 
     }
 }
 
+/// Why a `.npy` descriptor map could not be read; every case names the file.
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum NpyError {
+    /// The file could not be read.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: io::Error,
+    },
+    /// The bytes are not a `.npy` file, or its data is cut short.
+    #[error("{}: not a .npy file: {source}", path.display())]
+    Malformed {
+        /// The file.
+        path: PathBuf,
+        /// What `npyz` reported.
+        source: io::Error,
+    },
+    /// The array is not three-dimensional.
+    #[error("{}: descriptors must have shape (H, W, C), this array has shape {shape:?}", path.display())]
+    Shape {
+        /// The file.
+        path: PathBuf,
+        /// The array's shape.
+        shape: Vec<u64>,
+    },
+    /// The array is in Fortran order.
+    #[error("{}: descriptors must be in C order", path.display())]
+    FortranOrder {
+        /// The file.
+        path: PathBuf,
+    },
+    /// The dtype is neither int8 nor little-endian float32.
+    #[error("{}: descriptors must be int8 (|i1) or float32 (<f4), not {dtype}", path.display())]
+    Dtype {
+        /// The file.
+        path: PathBuf,
+        /// The dtype's descriptor string.
+        dtype: String,
+    },
+    /// A float descriptor is NaN or infinite.
+    #[error("{}: descriptors contain non-finite values", path.display())]
+    NonFinite {
+        /// The file.
+        path: PathBuf,
+    },
+    /// The map was refused (a zero dimension).
+    #[error("{}: {source}", path.display())]
+    Map {
+        /// The file.
+        path: PathBuf,
+        /// Why the map was refused.
+        source: DescriptorError,
+    },
+}
+
 /// Reads a `(H, W, C)` `.npy` of dtype int8 or float32 (C order).
 ///
 /// # Errors
-/// I/O errors, a malformed file, another shape rank, Fortran order or another dtype, as a
-/// message naming the path.
-pub fn read_descriptors(path: &Path) -> Result<AnyDescriptorMap, String> {
-    let fail = |message: String| format!("{}: {message}", path.display());
+/// I/O errors, a malformed file, another shape rank, Fortran order, another dtype, non-finite
+/// floats or a zero dimension ([`NpyError`], naming the path).
+pub fn read_descriptors(path: &Path) -> Result<AnyDescriptorMap, NpyError> {
+    let path_buf = || path.to_path_buf();
     let mut bytes = Vec::new();
     std::fs::File::open(path)
         .and_then(|mut f| f.read_to_end(&mut bytes))
-        .map_err(|e| fail(e.to_string()))?;
-    let file = npyz::NpyFile::new(&bytes[..]).map_err(|e| fail(format!("not a .npy file: {e}")))?;
+        .map_err(|source| NpyError::Io {
+            path: path_buf(),
+            source,
+        })?;
+    let malformed = |source| NpyError::Malformed {
+        path: path_buf(),
+        source,
+    };
+    let map_error = |source| NpyError::Map {
+        path: path_buf(),
+        source,
+    };
+    let file = npyz::NpyFile::new(&bytes[..]).map_err(malformed)?;
     let shape = file.shape().to_vec();
     let [h, w, c] = shape[..] else {
-        return Err(fail(format!(
-            "descriptors must have shape (H, W, C), this array has shape {shape:?}"
-        )));
+        return Err(NpyError::Shape {
+            path: path_buf(),
+            shape,
+        });
     };
     if file.order() != npyz::Order::C {
-        return Err(fail("descriptors must be in C order".into()));
+        return Err(NpyError::FortranOrder { path: path_buf() });
     }
     let (h, w, c) = (h as usize, w as usize, c as usize);
     let descr = file.dtype().descr();
     match descr.as_str() {
         "'|i1'" => {
-            let data: Vec<i8> = file.into_vec().map_err(|e| fail(e.to_string()))?;
+            let data: Vec<i8> = file.into_vec().map_err(malformed)?;
             DescriptorMap::new(w, h, c, data)
                 .map(AnyDescriptorMap::Int8)
-                .map_err(|e| fail(e.to_string()))
+                .map_err(map_error)
         }
         "'<f4'" => {
-            let data: Vec<f32> = file.into_vec().map_err(|e| fail(e.to_string()))?;
+            let data: Vec<f32> = file.into_vec().map_err(malformed)?;
             if data.iter().any(|v| !v.is_finite()) {
-                return Err(fail("descriptors contain non-finite values".into()));
+                return Err(NpyError::NonFinite { path: path_buf() });
             }
             DescriptorMap::new(w, h, c, data)
                 .map(AnyDescriptorMap::Float)
-                .map_err(|e| fail(e.to_string()))
+                .map_err(map_error)
         }
-        other => Err(fail(format!(
-            "descriptors must be int8 (|i1) or float32 (<f4), not {other}"
-        ))),
+        other => Err(NpyError::Dtype {
+            path: path_buf(),
+            dtype: other.to_string(),
+        }),
     }
 }
 
@@ -155,9 +227,16 @@ mod tests {
 
         let flat = dir.path().join("flat.npy");
         npyz::to_file_1d(&flat, vec![1i8, 2, 3]).unwrap();
-        assert!(read_descriptors(&flat).unwrap_err().contains("shape"));
+        let error = read_descriptors(&flat).unwrap_err();
+        assert!(
+            matches!(&error, NpyError::Shape { shape, .. } if shape == &[3]),
+            "{error:?}"
+        );
+        assert!(error.to_string().contains("flat.npy"), "{error}");
         let wrong = dir.path().join("wrong.npy");
         std::fs::write(&wrong, b"not numpy").unwrap();
-        assert!(read_descriptors(&wrong).unwrap_err().contains("not a .npy"));
+        let error = read_descriptors(&wrong).unwrap_err();
+        assert!(matches!(error, NpyError::Malformed { .. }), "{error:?}");
+        assert!(error.to_string().contains("not a .npy"), "{error}");
     }
 }

@@ -5,9 +5,10 @@
 //! encode the displacement direction (hue) so consistent motion shows as one colour.
 
 use std::io::Cursor;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use image::{DynamicImage, ImageFormat, Rgb, RgbImage};
+use thiserror::Error;
 
 use crate::atomic::write_bytes_atomic;
 use crate::matching::Match;
@@ -250,16 +251,44 @@ pub fn flow_arrows(a: &RgbImage, matches: &[Match], max_arrows: usize, zoom: u32
     canvas
 }
 
+/// Why a picture could not be written; names the file.
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum VizError {
+    /// PNG encoding failed.
+    #[error("{}: PNG encoding failed: {source}", path.display())]
+    Encode {
+        /// The file.
+        path: PathBuf,
+        /// The encoder's error.
+        source: image::ImageError,
+    },
+    /// The file could not be written.
+    #[error("{}: {source}", path.display())]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+}
+
 /// Encodes `image` as PNG and writes it atomically.
 ///
 /// # Errors
-/// Encoding or I/O errors, as text naming the path.
-pub fn write_png(path: &Path, image: &RgbImage) -> Result<(), String> {
+/// Encoding or I/O errors ([`VizError`], naming the path).
+pub fn write_png(path: &Path, image: &RgbImage) -> Result<(), VizError> {
     let mut bytes = Vec::new();
     DynamicImage::ImageRgb8(image.clone())
         .write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png)
-        .map_err(|e| format!("{}: PNG encoding failed: {e}", path.display()))?;
-    write_bytes_atomic(path, &bytes).map_err(|e| format!("{}: {e}", path.display()))
+        .map_err(|source| VizError::Encode {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    write_bytes_atomic(path, &bytes).map_err(|source| VizError::Write {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 #[cfg(test)]

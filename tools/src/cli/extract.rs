@@ -91,7 +91,7 @@ pub(crate) fn run_extract(args: &ExtractArgs, reporter: &Reporter) -> Result<(),
     write_descriptors(&args.output, &extraction.descriptors)
         .map_err(|e| CliError(format!("{}: {e}", args.output.display())))?;
     if let (Some(path), Some(picture)) = (&args.attention, &picture) {
-        viz::write_png(path, picture).map_err(CliError)?;
+        viz::write_png(path, picture).map_err(|e| CliError(e.to_string()))?;
     }
     let (w, h, c) = extraction.descriptors.shape();
     let scale = backend

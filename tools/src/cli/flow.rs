@@ -178,7 +178,7 @@ pub(crate) fn run_flow(args: &FlowArgs, reporter: &Reporter) -> Result<(), CliEr
     write_bytes_atomic(&args.output, &bytes)
         .map_err(|e| CliError(format!("{}: {e}", args.output.display())))?;
     if let (Some(path), Some(picture)) = (&args.viz, &picture) {
-        viz::write_png(path, picture).map_err(CliError)?;
+        viz::write_png(path, picture).map_err(|e| CliError(e.to_string()))?;
     }
     for path in std::iter::once(&args.output).chain(&args.viz) {
         reporter.note(&format!("wrote {}", path.display()));

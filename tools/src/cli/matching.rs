@@ -185,8 +185,8 @@ fn load_match_inputs(
                     "{what} needs pictures as inputs, not .npy descriptors"
                 )));
             }
-            let a = read_descriptors(a_path).map_err(CliError)?;
-            let b = read_descriptors(b_path).map_err(CliError)?;
+            let a = read_descriptors(a_path).map_err(|e| CliError(e.to_string()))?;
+            let b = read_descriptors(b_path).map_err(|e| CliError(e.to_string()))?;
             Ok(MatchInputs {
                 a,
                 b,
@@ -435,7 +435,7 @@ pub(crate) fn run_match(args: &MatchArgs, reporter: &Reporter) -> Result<(), Cli
         write_flo(path, flow).map_err(|e| CliError(e.to_string()))?;
     }
     if let (Some(path), Some(picture)) = (&args.viz, &picture) {
-        viz::write_png(path, picture).map_err(CliError)?;
+        viz::write_png(path, picture).map_err(|e| CliError(e.to_string()))?;
     }
     for path in [&args.output, &args.flo, &args.viz].into_iter().flatten() {
         reporter.note(&format!("wrote {}", path.display()));
