@@ -2,6 +2,7 @@
 their MACs per output pixel (NUMERICS.md §11, at 320×240).
 
     python tools/train/make_configs.py            # writes tools/train/configs/{mcu,mid}-*.json
+                                                  # and the paper models' *-c32-v2.json
 
 Every model keeps AutoScaler's structure: one feature net shared by every pyramid level, fused
 by a per-pixel softmax attention over the levels. The feature net is a small U-net:
@@ -107,6 +108,34 @@ def graph_config(feature: List[Dict], scales: Sequence[float], att_width: int, n
     return d
 
 
+def paper_blocks(prefix: str, src: str, width: int, n: int) -> List[Dict]:
+    """The paper's residual blocks (NUMERICS.md §4): ``y = ReLU?(x + conv(ReLU(conv(x))))``, two
+    3×3 convs each (BN folded at export); the last block has no final ReLU."""
+    layers = []
+    for i in range(n):
+        a, b = f"{prefix}{i}a", f"{prefix}{i}b"
+        layers += [conv(a, src, width), conv(b, a, width, residual=src, relu=i < n - 1)]
+        src = b
+    return layers
+
+
+def paper_config(width: int, scales: Sequence[float], feature_blocks: int, attention_blocks: int) -> Dict:
+    """The paper's single / x2 / x4 (version-1 ``AutoScaler``) as a version-2 graph with the
+    descriptor normalisation, so that they train with the whole-image matching recipe and
+    the engine emits normalised descriptors (issue 16): a 3×3 stem and ``feature_blocks``
+    residual blocks; the attention net reads ReLU(F_1) through ``attention_blocks`` blocks into
+    the 1×1 head. Same weights and MACs as the version-1 model of the same size."""
+    feature = [conv("stem", "input", width)] + paper_blocks("fb", "stem", width, feature_blocks)
+    d = {"format": "autoscaler-float", "version": 2, "input_channels": 3, "scales": list(map(float, scales)),
+         "bn_eps": 1e-5, "normalize": True, "feature": feature}
+    if len(scales) > 1:
+        att = [{"name": "r", "op": "relu", "in": "input"}]
+        att += paper_blocks("ab", "r", width, attention_blocks)
+        att.append(conv("head", att[-1]["name"], len(scales), k=1, relu=False, bias=True))
+        d["attention"] = att
+    return d
+
+
 MODELS = {
     # ≤ 6 000 MACs per output pixel.
     "mcu-c32": graph_config(
@@ -116,6 +145,11 @@ MODELS = {
     "mid-c64": graph_config(
         unet_feature(full=24, widths=(48, 96, 128), blocks=(1, 3, 3), dec=(64, 96), out=64),
         scales=(1.0, 2.0, 4.0), att_width=32),
+    # The paper's Table 1 models, retrained with the matching recipe (same sizes as configs/
+    # single-c32.json, x2-c32.json, x4-c32.json).
+    "single-c32-v2": paper_config(32, (1.0,), feature_blocks=5, attention_blocks=0),
+    "x2-c32-v2": paper_config(32, (1.0, 2.0), feature_blocks=5, attention_blocks=4),
+    "x4-c32-v2": paper_config(32, (0.5, 1.0, 1.5, 2.0), feature_blocks=5, attention_blocks=4),
 }
 
 
