@@ -134,7 +134,7 @@ pub struct SupportOptions {
 /// way. This is the local motion-coherence test of grid-based match filtering (Bian et al.,
 /// "GMS", CVPR 2017) with displacements in place of cell pairs. Every match is judged against
 /// the set that came in, so the result does not depend on the order of the matches.
-pub(crate) fn neighbour_support(
+pub fn neighbour_support(
     matches: Vec<Match>,
     support: &SupportOptions,
     stages: &mut Vec<StageCount>,
