@@ -270,6 +270,11 @@ mod tests {
     /// the scalar NUMERICS.md §8 formula, saturations included.
     #[test]
     fn requantize8_matches_scalar_at_the_extremes() {
+        // The vector code needs AVX-512 F and BW: on a CPU without them there is nothing to
+        // compare (the engine never dispatches there either).
+        let Some(_token) = super::super::Avx512Vnni::detect() else {
+            return;
+        };
         let mut state = 0x9e37_79b9_7f4a_7c15u64;
         let mut next = move || {
             state ^= state << 13;
@@ -334,7 +339,7 @@ mod tests {
             let r: [i8; 8] = core::array::from_fn(|_| next() as i8);
             // SAFETY: `x` is 8 readable i64 (64 bytes).
             let xv = unsafe { _mm512_loadu_si512(x.as_ptr().cast()) };
-            // SAFETY: the build enables avx512f and avx512bw (this module's cfg).
+            // SAFETY: `detect` found avx512f and avx512bw (and the OS saving their state).
             let got = unsafe { requantize8(xv, &rq, 0, &r) };
             for i in 0..8 {
                 // Each lane sees only its own channel's constants: evaluate lane i scalar.
@@ -349,6 +354,11 @@ mod tests {
     /// residuals, on all 16 lanes (even and odd channels use different constants).
     #[test]
     fn fast_requantization_matches_the_general_one() {
+        // The vector code needs AVX-512 F and BW: on a CPU without them there is nothing to
+        // compare (the engine never dispatches there either).
+        let Some(_token) = super::super::Avx512Vnni::detect() else {
+            return;
+        };
         let mut state = 0x2545_f491_4f6c_dd1du64;
         let mut next = move || {
             state ^= state << 13;
@@ -412,7 +422,7 @@ mod tests {
             let resid: [i8; 16] = core::array::from_fn(|_| next() as i8);
             // SAFETY: `dot_u` is 16 readable i32 (64 bytes).
             let sum = unsafe { _mm512_loadu_si512(dot_u.as_ptr().cast()) };
-            // SAFETY: the build enables avx512f and avx512bw (this module's cfg).
+            // SAFETY: `detect` found avx512f and avx512bw (and the OS saving their state).
             let (want, got) = unsafe {
                 (
                     requantize16(sum, &general, 0, &resid),
