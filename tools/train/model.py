@@ -150,6 +150,26 @@ def resize_bilinear(x: torch.Tensor, size: Tuple[int, int]) -> torch.Tensor:
     return F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=False)
 
 
+def fuse(att: torch.Tensor, ups: Sequence[torch.Tensor]) -> torch.Tensor:
+    """NUMERICS.md §7 fusion ``Σ_k a_k · F_k`` (``att`` ``[N, K, H, W]``, each ``F_k`` at W×H).
+
+    One product, then one ``addcmul`` per further scale: a Python ``sum`` of products adds a
+    ``0 +`` and materialises every product, which on a CPU costs a tenth of a small model's
+    training step."""
+    desc = att[:, 0:1] * ups[0]
+    for k in range(1, len(ups)):
+        desc = torch.addcmul(desc, att[:, k : k + 1], ups[k])
+    return desc
+
+
+def l2_normalize(desc: torch.Tensor) -> torch.Tensor:
+    """NUMERICS.md §12 in float: ``d / max(‖d‖, 1e-12)`` over the channel axis, i.e.
+    ``F.normalize(desc, dim=1, eps=1e-12)`` to within rounding, as ``d · rsqrt(max(Σd², 1e-24))``:
+    on a CPU a sum of squares is several times faster than ``linalg.vector_norm`` across the
+    channels of an NCHW tensor."""
+    return desc * torch.rsqrt((desc * desc).sum(1, keepdim=True).clamp_min(1e-24))
+
+
 class ConvBN(nn.Module):
     """3×3 conv (no bias, zero padding 1) followed by BN: the stem of NUMERICS.md §4."""
 
@@ -248,7 +268,7 @@ class AutoScaler(nn.Module):
             return torch.cat(ups, dim=1), None  # NUMERICS.md §7
         logits = self.attention(f1)  # NUMERICS.md §6
         att = torch.softmax(logits, dim=1)
-        desc = sum(att[:, k : k + 1] * ups[k] for k in range(len(ups)))  # NUMERICS.md §7
+        desc = fuse(att, ups)  # NUMERICS.md §7
         return desc, att
 
 
@@ -614,9 +634,9 @@ class GraphNet(nn.Module):
         else:
             logits = resize_bilinear(self.attention(f1), (h, w))  # NUMERICS.md §11
             att = torch.softmax(logits, dim=1)
-            desc = sum(att[:, k : k + 1] * ups[k] for k in range(len(ups)))
+            desc = fuse(att, ups)  # NUMERICS.md §7
         if self.config.normalize:
-            desc = F.normalize(desc, dim=1, eps=1e-12)  # NUMERICS.md §12
+            desc = l2_normalize(desc)  # NUMERICS.md §12
         return desc, att
 
 
