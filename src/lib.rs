@@ -126,7 +126,7 @@ pub use format::{
     LayerShape, Model, Scale, Variant,
 };
 pub use image::{ImageView, PixelFormat, MAX_DIMENSION};
-pub use plan::{scratch_len, ExtractConfig, Macs, Plan, Schedule, ScratchLayout};
+pub use plan::{scratch_len, ExtractConfig, Macs, Plan, RingSize, Schedule, ScratchLayout};
 pub use prepare::{extract_prepared, prepared_len, Prepared};
 
 impl From<FormatError> for Error {

@@ -489,6 +489,16 @@ fn scale_macs(model: &Model<'_>, x: &AxisSummary, y: &AxisSummary) -> u64 {
     total
 }
 
+/// One ring buffer of a streamed run ([`Plan::level_ring`], [`Plan::op_ring`]): the rows it
+/// holds at its map's width (the band's, with its halo) and its bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RingSize {
+    /// Rows held.
+    pub rows: usize,
+    /// Bytes (rows × width × channels).
+    pub bytes: usize,
+}
+
 /// Ring buffer sizes of a streamed run ([`Schedule::Rows`]), per scale: rows and bytes of the
 /// level's ring and of every op's.
 #[derive(Debug, Clone, Copy)]
@@ -520,6 +530,8 @@ pub struct Plan {
     schedule: Schedule,
     part: (usize, usize),
     pub(crate) rings: Rings,
+    /// Ops of the model's graph.
+    ops: usize,
     layout: ScratchLayout,
     scratch_len: usize,
     macs: Macs,
@@ -635,6 +647,7 @@ impl Plan {
             schedule: config.schedule,
             part: config.part,
             rings,
+            ops: graph.ops().len(),
             layout,
             scratch_len,
             macs,
@@ -648,6 +661,26 @@ impl Plan {
     /// The scratch split.
     pub fn scratch_layout(&self) -> &ScratchLayout {
         &self.layout
+    }
+    /// [`Schedule::Rows`]: the ring of scale `k`'s pyramid level (`None` for tiles or a scale
+    /// the model lacks). With [`Plan::op_ring`] of every op it makes up
+    /// [`ScratchLayout::streams`]`[k]`: where a streamed run's scratch goes.
+    pub fn level_ring(&self, k: usize) -> Option<RingSize> {
+        (self.schedule == Schedule::Rows && k < self.geometry.scales).then(|| RingSize {
+            rows: self.rings.level_rows[k],
+            bytes: self.rings.level_bytes[k],
+        })
+    }
+    /// [`Schedule::Rows`]: the ring of graph op `op` ([`crate::graph::Graph::ops`]) at scale
+    /// `k` (`None` for tiles, or a scale or op the model lacks; 0 bytes for an op that does not
+    /// run at that scale).
+    pub fn op_ring(&self, k: usize, op: usize) -> Option<RingSize> {
+        (self.schedule == Schedule::Rows && k < self.geometry.scales && op < self.ops).then(|| {
+            RingSize {
+                rows: self.rings.rows[k][op],
+                bytes: self.rings.bytes[k][op],
+            }
+        })
     }
     /// MAC counts, tiled and untiled (the halo-recompute figure of NUMERICS.md §9).
     pub fn macs(&self) -> Macs {

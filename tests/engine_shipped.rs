@@ -14,7 +14,7 @@ use autoscaler::digest::DigestSink;
 use autoscaler::numerics::luma;
 use autoscaler::{
     extract_prepared, prepared_len, scratch_len, ExtractConfig, ImageView, InputKind, Model,
-    PixelFormat, Prepared,
+    PixelFormat, Plan, Prepared,
 };
 use engine_common::run_engine;
 
@@ -176,5 +176,29 @@ fn streamed_runs_reproduce_the_pins_and_the_mcu_scratch() {
             Ok(bytes),
             "mcu-c32 streamed at {w}x{h}"
         );
+        // The ring report adds up to the rings' part of the scratch, scale by scale.
+        let plan = Plan::new(&model, w, h, &ExtractConfig::streamed(w, 1)).unwrap();
+        let ops = model.graph().ops().len();
+        for k in 0..model.scales().len() {
+            let rings: usize = plan.level_ring(k).unwrap().bytes
+                + (0..ops)
+                    .map(|i| plan.op_ring(k, i).unwrap().bytes)
+                    .sum::<usize>();
+            assert_eq!(
+                rings,
+                plan.scratch_layout().streams[k],
+                "scale {k} at {w}x{h}"
+            );
+        }
+        assert_eq!(plan.op_ring(0, ops), None);
+        assert_eq!(plan.level_ring(model.scales().len()), None);
     }
+    // At 160×120 the feature net's output F at scale 0 waits 10 rows for the attention net's
+    // lookahead, the skip e0b0pw (op 3) 19 rows for the decoder: the report names them.
+    let plan = Plan::new(&model, 160, 120, &ExtractConfig::streamed(160, 1)).unwrap();
+    assert_eq!(plan.op_ring(0, 22).map(|r| r.rows), Some(10));
+    assert_eq!(plan.op_ring(0, 3).map(|r| r.rows), Some(19));
+    let tiled = Plan::new(&model, 160, 120, &ExtractConfig::new(16, 16)).unwrap();
+    assert_eq!(tiled.level_ring(0), None);
+    assert_eq!(tiled.op_ring(0, 0), None);
 }
