@@ -16,6 +16,7 @@ use crate::image::ImageView;
 use crate::numerics::normalize_descriptor;
 use crate::numerics::MAX_SCALES;
 use crate::ops::{add_region, concat_region, upsample_region, MapRef};
+use crate::plan::stream_reads;
 use crate::plan::{
     AxisRegions, ExtractConfig, Interval, Plan, Rect, Schedule, StreamDone, StreamStep,
 };
@@ -401,9 +402,10 @@ impl Run<'_, '_> {
     }
 
     /// Scale `k` of one strip of a streamed band ([`Schedule::Rows`]): wave by wave
-    /// ([`crate::plan::Geometry::stream_strip`]), the new rows of the level and of every op
-    /// into their rings in `rings` (the level's, then one per op); then F_k's fusion region
-    /// kept, the softmax.
+    /// ([`crate::plan::Geometry::stream_strip`]), the new rows of every op into their rings in
+    /// `rings` (first the level's: one window per op that reads the level, refilled from the
+    /// image as that op advances; then one ring per op); then F_k's fusion region kept, the
+    /// softmax.
     fn strip_scale(
         &self,
         k: usize,
@@ -433,32 +435,17 @@ impl Run<'_, '_> {
             *o = at;
             at = at.checked_add(n).ok_or(Error::KernelShape)?;
         }
+        // Each reader of the level keeps its own window of it (`level_windows` rows, one after
+        // the other), refilled from the image as it advances (plan/stream.rs says why).
+        let row_len = rx.pyramid.len() * cin;
+        let mut level_at = [0usize; MAX_OPS];
+        let mut at = 0usize;
+        for (o, &rows) in level_at.iter_mut().zip(&sizes.level_windows[k]) {
+            *o = at;
+            at = at.checked_add(rows * row_len).ok_or(Error::KernelShape)?;
+        }
+        let mut level_end = done.level_end;
         let wave = |step: &StreamStep| -> Result<(), Error> {
-            let p_frame = Frame::ring(
-                rx.pyramid,
-                step.pyramid_resident.start,
-                sizes.level_rows[k],
-                cin,
-            );
-            let row_len = rx.pyramid.len() * cin;
-            for y in step.pyramid_new.start..step.pyramid_new.end {
-                let row = Rect {
-                    x: rx.pyramid,
-                    y: Interval {
-                        start: y,
-                        end: y + 1,
-                    },
-                };
-                let at = p_frame.index(rx.pyramid.start, y);
-                let dst = level.get_mut(at..at + row_len).ok_or(Error::KernelShape)?;
-                crate::pyramid::pyramid_region(
-                    self.image,
-                    rx.level,
-                    ry.level,
-                    &Frame::of(&row, cin),
-                    dst,
-                )?;
-            }
             for (i, op) in graph.ops().iter().enumerate() {
                 let new = step.new[i];
                 if !geo.runs(op.net, k) || new.is_empty() {
@@ -483,12 +470,46 @@ impl Run<'_, '_> {
                 };
                 let input = match op.input {
                     Input::Op(j) => map(j),
-                    Input::Level => MapRef {
-                        data: &level[..],
-                        frame: p_frame,
-                        width: rx.level,
-                        height: ry.level,
-                    },
+                    Input::Level => {
+                        let rows = sizes.level_windows[k][i];
+                        let window = level
+                            .get_mut(level_at[i]..level_at[i] + rows * row_len)
+                            .ok_or(Error::KernelShape)?;
+                        // The rows this op's new rows read; the ones before `level_end` are
+                        // still in the window (rows advance, and a window holds all one row
+                        // reads).
+                        let needed = stream_reads(&ry, op, i, new.start);
+                        let needed = Interval {
+                            start: needed.start,
+                            end: stream_reads(&ry, op, i, new.end - 1).end,
+                        };
+                        let frame = Frame::ring(rx.pyramid, needed.start, rows, cin);
+                        for y in needed.start.max(level_end[i])..needed.end {
+                            let row = Rect {
+                                x: rx.pyramid,
+                                y: Interval {
+                                    start: y,
+                                    end: y + 1,
+                                },
+                            };
+                            let at = frame.index(rx.pyramid.start, y);
+                            let dst = window.get_mut(at..at + row_len).ok_or(Error::KernelShape)?;
+                            crate::pyramid::pyramid_region(
+                                self.image,
+                                rx.level,
+                                ry.level,
+                                &Frame::of(&row, cin),
+                                dst,
+                            )?;
+                        }
+                        level_end[i] = level_end[i].max(needed.end);
+                        MapRef {
+                            data: &*window,
+                            frame,
+                            width: rx.level,
+                            height: ry.level,
+                        }
+                    }
                 };
                 let second = op.second().map(map);
                 let mut output = op_map_mut(dst, ring_of(i, step), &rx, &ry, i);
@@ -498,6 +519,7 @@ impl Run<'_, '_> {
         };
         let mut last = StreamStep::NONE;
         geo.stream_strip(graph, k, &ry, done, &mut last, wave)?;
+        done.level_end = level_end;
         let ring_of = |i: usize| ring_of(i, &last);
         let view = |i: usize| {
             ops_rings

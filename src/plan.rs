@@ -24,7 +24,7 @@ use crate::numerics::{resample_tap, MAX_SCALES};
 mod stream;
 
 use stream::stream_summary;
-pub(crate) use stream::{StreamDone, StreamStep};
+pub(crate) use stream::{reads as stream_reads, StreamDone, StreamStep};
 
 /// Half-open interval `[start, end)` on one axis of a map.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -396,8 +396,9 @@ pub struct ScratchLayout {
     /// The activation buffers, one per graph slot ([`crate::graph::Op::slot`]); unused
     /// entries are 0. [`Schedule::Rows`] uses none (nor `pyramid`).
     pub activations: [usize; MAX_SLOTS],
-    /// [`Schedule::Rows`]: the ring buffers of each scale — its level's, then one per op (ops
-    /// never share one: every op's rows outlive the strip).
+    /// [`Schedule::Rows`]: the ring buffers of each scale — its level's (a window of the rows
+    /// one row reads for each op that reads the level, remade from the image as it advances),
+    /// then one per op (ops never share one: every op's rows outlive the strip).
     pub streams: [usize; MAX_SCALES],
     /// Kept feature regions `Q_k` for fusion, per scale.
     pub features: [usize; MAX_SCALES],
@@ -431,6 +432,9 @@ struct AxisSummary {
     max_frame: [usize; MAX_OPS],
     /// Σ over tiles of each op's output interval length.
     sum_len: [u64; MAX_OPS],
+    /// Streamed: rows of the level window of each op that reads the level (0 for the others
+    /// and for tiles).
+    level_windows: [usize; MAX_OPS],
 }
 
 fn summarize(
@@ -447,6 +451,7 @@ fn summarize(
         max_pyramid: 0,
         max_frame: [0; MAX_OPS],
         sum_len: [0; MAX_OPS],
+        level_windows: [0; MAX_OPS],
     };
     for (t0, t1) in pieces(n, tile) {
         let r = geo.axis(graph, k, n, level, t0, t1);
@@ -500,11 +505,13 @@ pub struct RingSize {
 }
 
 /// Ring buffer sizes of a streamed run ([`Schedule::Rows`]), per scale: rows and bytes of the
-/// level's ring and of every op's.
+/// level's ring (the windows of the level's readers, one after the other: `level_windows`
+/// rows each) and of every op's.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Rings {
     pub level_rows: [usize; MAX_SCALES],
     pub level_bytes: [usize; MAX_SCALES],
+    pub level_windows: [[usize; MAX_OPS]; MAX_SCALES],
     pub rows: [[usize; MAX_OPS]; MAX_SCALES],
     pub bytes: [[usize; MAX_OPS]; MAX_SCALES],
 }
@@ -513,6 +520,7 @@ impl Rings {
     const NONE: Rings = Rings {
         level_rows: [0; MAX_SCALES],
         level_bytes: [0; MAX_SCALES],
+        level_windows: [[0; MAX_OPS]; MAX_SCALES],
         rows: [[0; MAX_OPS]; MAX_SCALES],
         bytes: [[0; MAX_OPS]; MAX_SCALES],
     };
@@ -595,6 +603,7 @@ impl Plan {
             if streamed {
                 rings.level_rows[k] = ys.max_pyramid;
                 rings.level_bytes[k] = level;
+                rings.level_windows[k] = ys.level_windows;
             } else {
                 pyramid = pyramid.max(level);
             }
@@ -662,8 +671,8 @@ impl Plan {
     pub fn scratch_layout(&self) -> &ScratchLayout {
         &self.layout
     }
-    /// [`Schedule::Rows`]: the ring of scale `k`'s pyramid level (`None` for tiles or a scale
-    /// the model lacks). With [`Plan::op_ring`] of every op it makes up
+    /// [`Schedule::Rows`]: the ring of scale `k`'s pyramid level, all its readers' windows
+    /// together (`None` for tiles or a scale the model lacks). With [`Plan::op_ring`] of every op it makes up
     /// [`ScratchLayout::streams`]`[k]`: where a streamed run's scratch goes.
     pub fn level_ring(&self, k: usize) -> Option<RingSize> {
         (self.schedule == Schedule::Rows && k < self.geometry.scales).then(|| RingSize {

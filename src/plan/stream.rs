@@ -6,34 +6,38 @@ use crate::graph::{Graph, Input, Net, OpKind, MAX_OPS};
 use super::{conv_reads, resample_reads, AxisRegions, AxisSummary, Geometry, Interval};
 
 /// The rows one wave of a strip of a streamed band ([`Schedule::Rows`]) computes at one scale,
-/// and the window of rows each op's ring (and the level's) must hold while it runs: from the
-/// first row any consumer still reads to the op's last computed row. The same waves size the
-/// rings (the plan) and place them (the run), so the two cannot disagree.
+/// and the window of rows each op's ring must hold while it runs: from the first row any
+/// consumer still reads to the op's last computed row. The same waves size the rings (the
+/// plan) and place them (the run), so the two cannot disagree.
+///
+/// The level has no such window: its rows are cheap to make again from the caller's image, so
+/// each op that reads the level keeps its own window of only the rows one of its rows reads
+/// ([`reads`]), refilled as it advances. Holding the level for its slowest reader cost
+/// the MCU model 32 KB of its 365 KB at 160×120 (scale 0's level held 39 rows: the `full`
+/// path reads it 30 rows behind the encoder).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct StreamStep {
     pub new: [Interval; MAX_OPS],
     pub resident: [Interval; MAX_OPS],
-    pub pyramid_new: Interval,
-    pub pyramid_resident: Interval,
 }
 
 impl StreamStep {
     pub const NONE: StreamStep = StreamStep {
         new: [Interval { start: 0, end: 0 }; MAX_OPS],
         resident: [Interval { start: 0, end: 0 }; MAX_OPS],
-        pyramid_new: Interval { start: 0, end: 0 },
-        pyramid_resident: Interval { start: 0, end: 0 },
     };
 }
 
-/// What a band has computed so far at one scale: the end of every op's rows and the level's,
-/// and the first row of each that a consumer still reads (as of the last wave).
+/// What a band has computed so far at one scale: the end of every op's rows and the level's
+/// (the pace at which the level's readers may go), the first row of each op that a consumer
+/// still reads (as of the last wave), and, for each op that reads the level, the end of the
+/// level rows its window holds (the run's).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct StreamDone {
     pub ops: [usize; MAX_OPS],
     pub pyramid: usize,
     low: [usize; MAX_OPS],
-    pyramid_low: usize,
+    pub level_end: [usize; MAX_OPS],
 }
 
 impl StreamDone {
@@ -41,7 +45,7 @@ impl StreamDone {
         ops: [0; MAX_OPS],
         pyramid: 0,
         low: [0; MAX_OPS],
-        pyramid_low: 0,
+        level_end: [0; MAX_OPS],
     };
 }
 
@@ -68,13 +72,10 @@ impl Geometry {
         let ops = graph.ops();
         loop {
             let mut any = false;
+            // The level advances one row a wave, as if it were computed: that paces its
+            // readers (the run makes their rows when they read them).
             let next = done.pyramid.max(cur.pyramid.start);
-            step.pyramid_new = Interval::default();
             if next < cur.pyramid.end {
-                step.pyramid_new = Interval {
-                    start: next,
-                    end: next + 1,
-                };
                 done.pyramid = next + 1;
                 any = true;
             }
@@ -112,7 +113,8 @@ impl Geometry {
 
     /// `step`'s resident windows after a wave: from the first row any consumer reads, in this
     /// wave (`done`'s lows from the last one) or a later one (the lows now), to the last
-    /// computed row; `done`'s lows become the ones now.
+    /// computed row; `done`'s lows become the ones now. (The level's readers keep their own
+    /// windows: [`reads`].)
     fn windows(
         &self,
         graph: &Graph,
@@ -123,7 +125,6 @@ impl Geometry {
     ) {
         let ops = graph.ops();
         let mut low = [usize::MAX; MAX_OPS];
-        let mut pyramid_low = usize::MAX;
         for (c, op) in ops.iter().enumerate() {
             if !self.runs(op.net, k) {
                 continue;
@@ -132,10 +133,8 @@ impl Geometry {
             if r >= cur.maps[c] {
                 continue;
             }
-            let first = reads(cur, op, c, r).start;
-            match op.input {
-                Input::Op(j) => low[j] = low[j].min(first),
-                Input::Level => pyramid_low = pyramid_low.min(first),
+            if let Input::Op(j) = op.input {
+                low[j] = low[j].min(reads(cur, op, c, r).start);
             }
             if let Some(b) = op.second() {
                 low[b] = low[b].min(r);
@@ -160,14 +159,13 @@ impl Geometry {
                 done.low[i] = low[i].min(done.ops[i]);
             }
         }
-        step.pyramid_resident = window(done.pyramid_low, pyramid_low, done.pyramid);
-        done.pyramid_low = pyramid_low.min(done.pyramid);
     }
 }
 
 /// The rows of its input op `c` reads for its row `r`: a conv's through its taps and stride,
-/// an up-sampling's through its resampling taps, anything else's row `r`.
-fn reads(cur: &AxisRegions, op: &crate::graph::Op, c: usize, r: usize) -> Interval {
+/// an up-sampling's through its resampling taps, anything else's row `r`. For a reader of the
+/// level, the window its copy of the level must hold for that row.
+pub(crate) fn reads(cur: &AxisRegions, op: &crate::graph::Op, c: usize, r: usize) -> Interval {
     let row = Interval {
         start: r,
         end: r + 1,
@@ -180,8 +178,9 @@ fn reads(cur: &AxisRegions, op: &crate::graph::Op, c: usize, r: usize) -> Interv
     }
 }
 
-/// Ring rows of every op (and of the level) that the strips of an axis of length `n` cut into
-/// strips of `strip` rows need at scale `k`, and the rows each op computes in all (Σ of new).
+/// Ring rows of every op that the strips of an axis of length `n` cut into strips of `strip`
+/// rows need at scale `k`, the rows each op computes in all (Σ of new), and the level window
+/// of each op that reads the level (`level_windows`; `max_pyramid` is their sum).
 pub(super) fn stream_summary(
     geo: &Geometry,
     graph: &Graph,
@@ -195,6 +194,7 @@ pub(super) fn stream_summary(
         max_pyramid: 0,
         max_frame: [0; MAX_OPS],
         sum_len: [0; MAX_OPS],
+        level_windows: [0; MAX_OPS],
     };
     let mut done = StreamDone::START;
     let mut step = StreamStep::NONE;
@@ -202,10 +202,15 @@ pub(super) fn stream_summary(
         let cur = geo.axis(graph, k, n, level, t0, t1);
         s.max_q = s.max_q.max(cur.q.len());
         let mut take = |step: &StreamStep| {
-            s.max_pyramid = s.max_pyramid.max(step.pyramid_resident.len());
-            for i in 0..graph.ops().len() {
+            for (i, op) in graph.ops().iter().enumerate() {
                 s.sum_len[i] += step.new[i].len() as u64;
                 s.max_frame[i] = s.max_frame[i].max(step.resident[i].len());
+                if op.input == Input::Level {
+                    for r in step.new[i].start..step.new[i].end {
+                        let rows = reads(&cur, op, i, r).len();
+                        s.level_windows[i] = s.level_windows[i].max(rows);
+                    }
+                }
             }
             Ok::<(), core::convert::Infallible>(())
         };
@@ -213,5 +218,6 @@ pub(super) fn stream_summary(
         // The windows after the last wave: what the fusion and softmax read.
         let Ok(()) = take(&step);
     }
+    s.max_pyramid = s.level_windows.iter().sum();
     s
 }
