@@ -557,8 +557,13 @@ pub fn conv(
 }
 
 /// Writes the im2col patch centred on input pixel `(x, y)` (`stride ×` the output pixel):
-/// `x − z_in` for taps in the `map_w × map_h` input map, 0 for padding and for the round-up
-/// tail, in `[ky][kx][ci]` order (the weights' order).
+/// `x − z_in` for taps in the `map_w × map_h` input map, 0 for padding, in `[ky][kx][ci]` order
+/// (the weights' order). The round-up tail past the `k·k·C_in` taps is not written: both
+/// callers' patch buffers are zeroed once per conv call and only this writes them.
+///
+/// Why no `fill` of empty ranges: on Cortex-M each `fill` is a `memset` call (about 15
+/// instructions even when empty), and for the 3-channel first layers this runs per output
+/// pixel; the border ranges are empty away from the map's edges.
 #[allow(clippy::too_many_arguments)]
 #[inline]
 fn gather(
@@ -575,7 +580,6 @@ fn gather(
     z: i16,
 ) {
     let row = kernel * cin;
-    p[kernel * row..].fill(0);
     for ky in 0..kernel {
         let dst = &mut p[ky * row..(ky + 1) * row];
         let iy = (y + ky).wrapping_sub(half);
@@ -585,8 +589,12 @@ fn gather(
         }
         let kx0 = half.saturating_sub(x);
         let kx1 = (kernel - 1).min(map_w - 1 + half - x);
-        dst[..kx0 * cin].fill(0);
-        dst[(kx1 + 1) * cin..].fill(0);
+        if kx0 > 0 {
+            dst[..kx0 * cin].fill(0);
+        }
+        if kx1 + 1 < kernel {
+            dst[(kx1 + 1) * cin..].fill(0);
+        }
         let at = frame.index(x + kx0 - half, iy);
         let src = &input[at..at + (kx1 + 1 - kx0) * cin];
         for (d, &v) in dst[kx0 * cin..(kx1 + 1) * cin].iter_mut().zip(src) {

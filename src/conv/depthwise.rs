@@ -4,15 +4,23 @@
 //! Why channel-outer: a depthwise output reads 9 inputs of its own channel and nothing else, so
 //! the loop walks one channel along one output row at a time. Its 9 weights and its
 //! requantization constants stay in registers, each row tap keeps a sliding window of three
-//! inputs, and an output costs 3 loads (stride 1; 6 at stride 2), 9 multiply-accumulates and
-//! the output stage. The previous loop (taps outermost, one i32 accumulator per channel in
-//! memory) spent a load, a store and a widening per multiply-accumulate.
+//! inputs, and an output costs 3 loads (stride 1; 6 at stride 2) and 9 multiply-accumulates into
+//! a block of sums, which the dense kernel's output stage ([`Out::store_strided`]) then
+//! requantizes in its own frame, with each case's test done once.
+//!
+//! Measured on Cortex-M with `tests/firmware/profile.py` (MCU model, 64×48): the previous loop
+//! (taps outermost, one i32 accumulator per channel in memory) spent a load, a store and a
+//! widening per multiply-accumulate; reading the rows through `step_by` iterators and
+//! requantizing inside the tap loop cost about 100 instructions an output, this about 58. Nine
+//! weights, nine window values and three row pointers still do not fit the 13 registers; one
+//! pass per tap row (three weights each) fits them but spent more on the sums' loads and stores
+//! and the passes' set-up (69).
 //!
 //! Borders: a tap row outside the map gets zero weights and reads the centre row (always inside:
 //! the output map is `⌈input / stride⌉`), a tap column outside it reads the value `z_in`, so
 //! both contribute exactly 0, as §11's "taps inside the map" requires.
 
-use super::pairs::{Channel, Out};
+use super::pairs::{Channel, Out, Strided};
 use super::{ConvDims, Frame, Params};
 
 use crate::error::Error;
@@ -21,6 +29,9 @@ use crate::plan::Rect;
 
 /// Most channels a depthwise layer may have: the blob's channel bound.
 const MAX: usize = crate::format::MAX_CHANNELS as usize;
+
+/// Outputs per block of sums: 256 bytes of stack.
+const BLOCK: usize = 64;
 
 /// The depthwise conv of `layer` over `region` of the output map; the caller has checked the
 /// shapes ([`super::check_shapes`]), this checks the slices it cuts.
@@ -45,6 +56,8 @@ pub(super) fn depthwise(
     let weights = layer.weight_bytes();
     let params = Params::of(layer);
     let out = Out::of(layer);
+    let residuals = out.residual_table();
+    let mut sums = [0i32; BLOCK];
     let z_in = i32::from(rec.input_zero);
     let stride = dims.stride;
     let (x0, x1) = (region.x.start, region.x.end);
@@ -71,91 +84,101 @@ pub(super) fn depthwise(
             .get_mut(at..at + n_out * c)
             .ok_or(Error::KernelShape)?;
         for o in 0..c {
-            let mut w = [0i32; 9];
-            for (t, w) in w.iter_mut().enumerate() {
-                // Weights are `[c][ky][kx]`: tap `t` of channel `o` is byte `9·o + t`.
-                if inside[t / 3] {
-                    *w = i32::from(weights.get(9 * o + t).copied().unwrap_or(0) as i8);
-                }
-            }
+            // Weights are `[c][ky][kx]`: tap `t` of channel `o` is byte `9·o + t`. (Built whole,
+            // not zeroed then filled: the zeroing was a `memset` call per channel and row.)
+            let w: [i32; 9] = core::array::from_fn(|t| match weights.get(9 * o + t) {
+                Some(&b) if inside[t / 3] => i32::from(b as i8),
+                _ => 0,
+            });
             let ch = Channel::new(params.bias(o), params.multiplier(o), params.shift(o));
-            let taps = Taps {
+            let mut taps = Taps {
                 rows: &rows,
                 c,
-                o,
                 z_in,
-                left_pad: first.is_none(),
+                at: o,
+                window: [[z_in; 3]; 2],
             };
-            let dst = out_row
-                .get_mut(o..)
-                .unwrap_or(&mut [])
-                .iter_mut()
-                .step_by(c);
-            match stride {
-                1 => taps.run::<1>(&w, &ch, &out, dst),
-                _ => taps.run::<2>(&w, &ch, &out, dst),
+            taps.start(stride, first.is_none());
+            let mut done = 0;
+            while done < n_out {
+                let n = (n_out - done).min(BLOCK);
+                let block = &mut sums[..n];
+                match stride {
+                    1 => taps.sums::<1>(&w, block),
+                    _ => taps.sums::<2>(&w, block),
+                }
+                let dst = out_row.get_mut(done * c + o..).unwrap_or(&mut []);
+                out.store_strided(&ch, residuals.as_ref(), Strided::new(block, dst, c));
+                done += n;
             }
         }
     }
     Ok(())
 }
 
-/// One channel of one output row's three input rows.
+/// One channel of one output row's three input rows, and where its sliding window stands.
 struct Taps<'r, 'i> {
     rows: &'r [&'i [i8]; 3],
     c: usize,
-    o: usize,
     z_in: i32,
-    /// Whether the first output's left tap column is outside the map.
-    left_pad: bool,
+    /// Offset of the next input column's byte of this channel in each row.
+    at: usize,
+    /// The last two columns read (left, then middle), one value per tap row.
+    window: [[i32; 3]; 2],
 }
 
 impl Taps<'_, '_> {
-    /// Every output of `dst` (channel `o`, consecutive pixels) at stride `S`.
+    /// The next input column, one value per tap row; past the map's right edge a tap reads
+    /// `x = z_in`.
+    ///
+    /// Why one shared offset, not `step_by` iterators over the rows: each `step_by(c).next()`
+    /// cost about 20 instructions on Cortex-M. The rows are cut to one length, so a column is
+    /// one compare and three loads.
     #[inline(always)]
-    fn run<'d, const S: usize>(
-        &self,
-        w: &[i32; 9],
-        ch: &Channel,
-        out: &Out,
-        dst: impl Iterator<Item = &'d mut i8>,
-    ) {
-        let z = self.z_in;
-        let (c, o) = (self.c, self.o);
+    fn next(&mut self) -> [i32; 3] {
+        let at = self.at;
+        self.at += self.c;
+        let [r0, r1, r2] = *self.rows;
+        let n = r0.len().min(r1.len()).min(r2.len());
+        match (r0.get(..n), r1.get(..n), r2.get(..n)) {
+            (Some(r0), Some(r1), Some(r2)) if at < n => {
+                [i32::from(r0[at]), i32::from(r1[at]), i32::from(r2[at])]
+            }
+            _ => [self.z_in; 3],
+        }
+    }
+
+    /// Fills the window for the first output: its left column is outside the map (`z_in`)
+    /// when `left_pad`; at stride 1 the middle column is read ahead too.
+    fn start(&mut self, stride: usize, left_pad: bool) {
+        if !left_pad {
+            self.window[0] = self.next();
+        }
+        if stride == 1 {
+            self.window[1] = self.next();
+        }
+    }
+
+    /// The sums `Σ_t w[t]·(x_t − z_in)` of the next `sums.len()` outputs at stride `S`, in
+    /// their own frame: the weights, the window and the offset are the loop's whole state.
+    #[inline(never)]
+    fn sums<const S: usize>(&mut self, w: &[i32; 9], sums: &mut [i32]) {
         // Σ w·(x − z) as Σ w·x − z·Σw: the offset leaves the per-output loop. Taps outside the
         // map read x = z (so contribute w·z − w·z = 0) and rows outside have zero weights.
-        let correction = z.wrapping_mul(w.iter().sum::<i32>());
-        let column = |k: usize| {
-            self.rows[k]
-                .get(o..)
-                .unwrap_or(&[])
-                .iter()
-                .step_by(c)
-                .map(|&v| i32::from(v))
-        };
-        let mut cols = [column(0), column(1), column(2)];
-        // Past the map's right edge a tap reads x = z_in.
-        let mut next = |k: usize| cols[k].next().unwrap_or(z);
-        let mut left = [z; 3];
-        if !self.left_pad {
-            left = [next(0), next(1), next(2)];
-        }
-        let mut mid = [0i32; 3];
-        if S == 1 {
-            mid = [next(0), next(1), next(2)];
-        }
-        for d in dst {
+        let correction = self.z_in.wrapping_mul(w.iter().sum::<i32>()).wrapping_neg();
+        let [mut left, mut mid] = self.window;
+        for s in sums.iter_mut() {
             if S == 2 {
-                mid = [next(0), next(1), next(2)];
+                mid = self.next();
             }
-            let right = [next(0), next(1), next(2)];
-            let mut acc = correction.wrapping_neg();
+            let right = self.next();
+            let mut acc = correction;
             for k in 0..3 {
                 acc = acc.wrapping_add(
                     w[3 * k] * left[k] + w[3 * k + 1] * mid[k] + w[3 * k + 2] * right[k],
                 );
             }
-            out.store_to(ch, acc, d);
+            *s = acc;
             if S == 1 {
                 left = mid;
                 mid = right;
@@ -163,5 +186,6 @@ impl Taps<'_, '_> {
                 left = right;
             }
         }
+        self.window = [left, mid];
     }
 }
