@@ -287,7 +287,7 @@ fn unprepared(call: &Call<'_, '_, '_>, output: &mut [i8], region: &Rect) -> bool
     rows(call, output, region, Filters::Packed(&mut buffer))
 }
 
-/// Every block of up to 8 pixels of `region`, row by row: gather the im2col columns, every
+/// Every block of up to 16 pixels of `region`, row by row: gather the im2col columns, every
 /// channel pair against every pixel pair into the block's accumulators, then the output stage
 /// one channel at a time.
 ///
@@ -311,9 +311,11 @@ fn rows(
     let pair = 2 * words;
     // A block's accumulators are `[channel][pixel]` (channels rounded up to even so a channel
     // pair's four sums always have their slots): one channel's sums are consecutive for the
-    // output stage.
+    // output stage. Up to 16 pixels: each block pays the channels' constants and one output
+    // stage call per channel, and 16 spent 3.3 % fewer instructions than 8 on the M7 for the
+    // MCU model (32: 0.4 % more than 16; `tests/firmware/profile.py`).
     let block = (COLUMNS / words)
-        .min(8)
+        .min(16)
         .min(ACCUMULATORS / cout.next_multiple_of(2))
         & !1;
     if block == 0 {
