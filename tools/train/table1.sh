@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # The paper's Table 1 on our validation pairs: trains every learned row for the same budget on
 # the same data stream, then evaluates them all (tools/train/table1.py) into
-# model-weights/RESULTS.md and model-weights/table1.json, and ships the Single and AutoScaler x2
-# rows as model-weights/autoscaler-{single,x2}-c32.* (tools/scripts/ship-model.sh).
+# model-weights/RESULTS.md and model-weights/table1.json, and ships the AutoScaler x2 row as
+# model-weights/autoscaler-x2-c32.* (tools/scripts/ship-model.sh). The shipped single-c32 is no
+# longer this study's row: it is the version-2 retrain (tools/train/train_table1.sh single), and
+# x2 and x4 follow it when their retrains finish.
 #   tools/train/table1.sh [PYTHON]
 # Resumable. The AutoScaler x4 row is the shipped run's checkpoint at the same iteration
 # (tools/train/reproduce.sh trains it; its learning rate is constant until after that point).
@@ -25,6 +27,6 @@ done
 cargo build --release -q -p autoscaler-tools --bin autoscaler --bin convert-weights
 "$PY" tools/train/table1.py --iteration $ITERATIONS --json model-weights/table1.json \
     --markdown model-weights/RESULTS.md
-for v in single x2; do
+for v in x2; do
     tools/scripts/ship-model.sh tools/train/runs/table1-$v-c32/checkpoint-$ITERATIONS.pt autoscaler-$v-c32 "$PY"
 done
