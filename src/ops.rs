@@ -181,14 +181,26 @@ pub fn concat_region(
         table(area.saturating_mul(ca), zeros.0, requant[0]),
         table(area.saturating_mul(cb), zeros.1, requant[1]),
     );
+    // A row's pixels are consecutive in every frame (ring frames too): one index per row and
+    // map, then each pixel's channels by chunks (per-pixel indexing was a third of the op on
+    // Cortex-M).
+    let (x0, n) = (region.x.start, region.x.len());
     for y in region.y.start..region.y.end {
-        for x in region.x.start..region.x.end {
-            let at = out_frame.index(x, y);
-            let (ia, ib) = (a.frame.index(x, y), b.frame.index(x, y));
-            let dst = output.get_mut(at..at + ca + cb).ok_or(Error::KernelShape)?;
+        let row = |frame: &Frame, c: usize| {
+            let at = frame.index(x0, y);
+            at..at + n * c
+        };
+        let dst = output
+            .get_mut(row(out_frame, ca + cb))
+            .ok_or(Error::KernelShape)?;
+        let sa = a.data.get(row(&a.frame, ca)).ok_or(Error::KernelShape)?;
+        let sb = b.data.get(row(&b.frame, cb)).ok_or(Error::KernelShape)?;
+        let pixels = dst
+            .chunks_exact_mut(ca + cb)
+            .zip(sa.chunks_exact(ca.max(1)))
+            .zip(sb.chunks_exact(cb.max(1)));
+        for ((dst, sa), sb) in pixels {
             let (da, db) = dst.split_at_mut(ca);
-            let sa = a.data.get(ia..ia + ca).ok_or(Error::KernelShape)?;
-            let sb = b.data.get(ib..ib + cb).ok_or(Error::KernelShape)?;
             for (part, src, (tabled, t), z_x, q) in [
                 (da, sa, &ta, zeros.0, requant[0]),
                 (db, sb, &tb, zeros.1, requant[1]),
