@@ -159,11 +159,17 @@ pub fn concat_region(
         return Err(Error::KernelShape);
     }
     let z_out = i32::from(zeros.2);
-    let value = |x: i8, z_x: i8, q: Requant| clamp_i8(to_output(x, z_x, q, z_out), -128);
+    // `Rescale`'s short path where it applies (the same integers as `requantize`, without its
+    // 64-bit shift and clamp per value: most of a small call on Cortex-M).
+    let rescales = requant.map(|q| Rescale::new(q.multiplier, q.shift));
+    let value = |x: i8, z_x: i8, r: &Rescale| {
+        clamp_i8(z_out.saturating_add(r.apply(i32::from(x) - i32::from(z_x))), -128)
+    };
     // Each value's result depends on its byte alone: past 320 values of an input a table of
-    // all 256 is cheaper than a 64-bit requantization per value (most of a Cortex-M concat,
-    // which runs one row at a time). Decided per input: a table for a 4-channel input of a
-    // 64-channel concat cost more than it saved.
+    // all 256 is cheaper than a requantization per value (a Cortex-M concat runs one row at a
+    // time). Decided per input: a table for a 4-channel input of a 64-channel concat cost more
+    // than it saved. (With the short path per value, 160 and 512 measured within 0.6 % of 320
+    // for the whole MCU model on the M7.)
     let table = |values: usize, z_x: i8, q: Requant| {
         let mut t = [0i8; 256];
         let tabled = values > 320;
@@ -201,9 +207,9 @@ pub fn concat_region(
             .zip(sb.chunks_exact(cb.max(1)));
         for ((dst, sa), sb) in pixels {
             let (da, db) = dst.split_at_mut(ca);
-            for (part, src, (tabled, t), z_x, q) in [
-                (da, sa, &ta, zeros.0, requant[0]),
-                (db, sb, &tb, zeros.1, requant[1]),
+            for (part, src, (tabled, t), z_x, r) in [
+                (da, sa, &ta, zeros.0, &rescales[0]),
+                (db, sb, &tb, zeros.1, &rescales[1]),
             ] {
                 if *tabled {
                     for (d, &v) in part.iter_mut().zip(src) {
@@ -211,7 +217,7 @@ pub fn concat_region(
                     }
                 } else {
                     for (d, &v) in part.iter_mut().zip(src) {
-                        *d = value(v, z_x, q);
+                        *d = value(v, z_x, r);
                     }
                 }
             }
