@@ -106,21 +106,27 @@ pub fn upsample_region(
             let (x0, x1) = (tx.i0 - fx0, tx.i1 - fx0);
             let (v00, v01) = (pixel(top, x0, c)?, pixel(top, x1, c)?);
             let (v10, v11) = (pixel(bottom, x0, c)?, pixel(bottom, x1, c)?);
-            let [w00, w01, w10, w11] = bilinear_weights(tx.lambda10, ty.lambda10);
-            let corners = v00.iter().zip(v01).zip(v10).zip(v11);
-            for (d, (((&a, &b), &p), &q)) in dst.iter_mut().zip(corners) {
-                crate::keep_rolled();
-                // §3 on `q − z` with weights summing to 2²⁰ is the sample of the stored values
-                // minus `z·2²⁰`, which the rounding shift turns into an exact `− z`.
-                let s = w00 * i32::from(a)
-                    + w01 * i32::from(b)
-                    + w10 * i32::from(p)
-                    + w11 * i32::from(q);
-                *d = clamp_i8((s + (1 << 19)) >> 20, -128);
-            }
+            let w = bilinear_weights(tx.lambda10, ty.lambda10);
+            blend(dst, [v00, v01, v10, v11], w);
         }
     }
     Ok(())
+}
+
+/// One output pixel's channels from its four corners' (NUMERICS.md §3 on `q − z`).
+///
+/// Its own frame: inlined into the pixel loop, the weights were spilled and reloaded for every
+/// value (17 instructions a value on Cortex-M).
+#[inline(never)]
+fn blend(dst: &mut [i8], [v00, v01, v10, v11]: [&[i8]; 4], [w00, w01, w10, w11]: [i32; 4]) {
+    let corners = v00.iter().zip(v01).zip(v10).zip(v11);
+    for (d, (((&a, &b), &p), &q)) in dst.iter_mut().zip(corners) {
+        crate::keep_rolled();
+        // §3 on `q − z` with weights summing to 2²⁰ is the sample of the stored values
+        // minus `z·2²⁰`, which the rounding shift turns into an exact `− z`.
+        let s = w00 * i32::from(a) + w01 * i32::from(b) + w10 * i32::from(p) + w11 * i32::from(q);
+        *d = clamp_i8((s + (1 << 19)) >> 20, -128);
+    }
 }
 
 /// Requantizes one value to the output's parameters: `z_out + rq(x − z_x, M, n)` (unclamped).
@@ -163,7 +169,10 @@ pub fn concat_region(
     // 64-bit shift and clamp per value: most of a small call on Cortex-M).
     let rescales = requant.map(|q| Rescale::new(q.multiplier, q.shift));
     let value = |x: i8, z_x: i8, r: &Rescale| {
-        clamp_i8(z_out.saturating_add(r.apply(i32::from(x) - i32::from(z_x))), -128)
+        clamp_i8(
+            z_out.saturating_add(r.apply(i32::from(x) - i32::from(z_x))),
+            -128,
+        )
     };
     // Each value's result depends on its byte alone: past 320 values of an input a table of
     // all 256 is cheaper than a requantization per value (a Cortex-M concat runs one row at a

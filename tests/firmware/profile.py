@@ -37,7 +37,7 @@ STAGES = [
     ("conv: im2col columns, per-block set-up", ["conv::pairs::"]),
     ("conv: patch gather (C_in not a multiple of 4)", ["conv::gather"]),
     ("conv: ReLU of the input, other", ["conv::"]),
-    ("up-sampling op", ["ops::upsample_region"]),
+    ("up-sampling op", ["ops::upsample_region", "ops::blend"]),
     ("concat op (requantize to the output's scale)", ["ops::concat_region"]),
     ("pyramid levels", ["pyramid::pyramid_region", "extract::copy_region"]),
     ("attention softmax", ["attention::"]),
