@@ -52,22 +52,28 @@ fn add_scale(acc: &mut [i32], first: bool, a: u16, corners: [&[i8]; 4], w: [i32;
         each(acc, first, a, corners, |v, _, _, _| {
             16 * i32::from(v) - z_q4
         });
-    } else if w10 == 0 && w11 == 0 {
-        each(acc, first, a, corners, |v00, v01, _, _| {
-            let sample = w00 * i32::from(v00) + w01 * i32::from(v01);
-            upsample_q4(sample).wrapping_sub(z_q4)
-        });
     } else {
-        each(acc, first, a, corners, |v00, v01, v10, v11| {
-            // §5 samples `F − z_F`; with weights summing to 2²⁰ that is the sample of the
-            // stored values minus `z_F·2²⁰`, which `upsample_q4`'s `>> 16` turns into an
-            // exact `− 16·z_F`: one multiply-accumulate per corner, no per-value offset.
-            let sample = w00 * i32::from(v00)
-                + w01 * i32::from(v01)
-                + w10 * i32::from(v10)
-                + w11 * i32::from(v11);
-            upsample_q4(sample).wrapping_sub(z_q4)
-        });
+        // `upsample_q4(V) − z_q4 = (V + 2¹⁵ − z_q4·2¹⁶) >> 16` exactly (the subtracted term is
+        // a multiple of 2¹⁶, and |V| ≤ 2²⁷, |z_q4·2¹⁶| ≤ 2²⁷ cannot overflow): one constant
+        // register for both, where two were one more than the loop's registers on Cortex-M.
+        let round = (1 << 15) - (z_q4 << 16);
+        debug_assert_eq!(upsample_q4(0).wrapping_sub(z_q4), round >> 16);
+        if w10 == 0 && w11 == 0 {
+            each(acc, first, a, corners, |v00, v01, _, _| {
+                (w00 * i32::from(v00) + w01 * i32::from(v01) + round) >> 16
+            });
+        } else {
+            each(acc, first, a, corners, |v00, v01, v10, v11| {
+                // §5 samples `F − z_F`; with weights summing to 2²⁰ that is the sample of the
+                // stored values minus `z_F·2²⁰`, which the `>> 16` turns into an exact
+                // `− 16·z_F`: one multiply-accumulate per corner, no per-value offset.
+                let sample = w00 * i32::from(v00)
+                    + w01 * i32::from(v01)
+                    + w10 * i32::from(v10)
+                    + w11 * i32::from(v11);
+                (sample + round) >> 16
+            });
+        }
     }
 }
 
