@@ -167,6 +167,8 @@ pub struct Graph {
     features: usize,
     head: Option<usize>,
     slots: usize,
+    /// Bit `i`: op `i` is a projection the streamed schedule runs ahead ([`Graph::runs_ahead`]).
+    ahead: u64,
 }
 
 /// The graph-level error of op `op`.
@@ -243,8 +245,10 @@ impl Graph {
             features,
             head,
             slots: 0,
+            ahead: 0,
         };
         graph.assign_slots()?;
+        graph.mark_ahead();
         Some(graph)
     }
 
@@ -535,6 +539,7 @@ impl Graph {
             features,
             head,
             slots: 0,
+            ahead: 0,
         };
         graph.assign_slots().ok_or(op_error(
             n,
@@ -542,6 +547,7 @@ impl Graph {
             MAX_SLOTS as i64,
             MAX_SLOTS as i64 + 1,
         ))?;
+        graph.mark_ahead();
         Ok(graph)
     }
 
@@ -581,6 +587,37 @@ impl Graph {
     }
 
     /// The ops that read op `i`'s output, as main or second input.
+    /// Whether the streamed schedule computes op `i`'s rows as soon as its input holds them,
+    /// not when a consumer first needs them: a 1×1 conv (no look-ahead) of the same net with
+    /// fewer channels than its input, where that input has another consumer too — a skip
+    /// connection's projection. Why: the projection is read late (by a decoder concat), so run
+    /// on demand it kept its wider input for all of that lag; run ahead, the input is freed as
+    /// soon as its other readers pass, and the lag is held at the projection's width. A model
+    /// with a 24→8 projection on its first skip held 18 rows of 24 channels; ahead, 3 of them
+    /// and 19 of 8 (−33 KB of 295 KB at 160×120). Which op computes a row when does not change
+    /// any value.
+    pub fn runs_ahead(&self, i: usize) -> bool {
+        i < MAX_OPS && self.ahead >> i & 1 == 1
+    }
+
+    fn mark_ahead(&mut self) {
+        let mut ahead = 0u64;
+        for (i, op) in self.ops.iter().enumerate() {
+            let OpKind::Conv { kernel: 1, .. } = op.kind else {
+                continue;
+            };
+            let Input::Op(j) = op.input else {
+                continue;
+            };
+            let input = &self.ops[j];
+            if input.net == op.net && op.channels < input.channels && self.consumers(j).count() >= 2
+            {
+                ahead |= 1 << i;
+            }
+        }
+        self.ahead = ahead;
+    }
+
     fn consumers(&self, i: usize) -> impl Iterator<Item = usize> + '_ {
         self.ops.iter().enumerate().filter_map(move |(j, op)| {
             (op.input == Input::Op(i) || op.second() == Some(i)).then_some(j)

@@ -14,7 +14,7 @@ use autoscaler::numerics::{
     bilinear_q20, clamp_i8, normalize_descriptor, quantize_multiplier, requantize, resample_tap,
     softmax_exp_table, softmax_q15, upsample_q4,
 };
-use autoscaler::{seal, ExtractConfig, FormatError, ImageView, Model, PixelFormat};
+use autoscaler::{seal, ExtractConfig, FormatError, ImageView, Model, PixelFormat, Plan};
 use engine_common::{random_image, ref_pyramid, run_engine, Rng};
 
 /// One op of the test graph, by index: what `OpRecord` says plus the layer shape of a conv.
@@ -63,25 +63,28 @@ fn graph() -> (Vec<T>, usize) {
         }, // 2 depthwise
         conv(2, 1, 1, 6, true, 1), // 3 pointwise + residual e0
         conv(3, 3, 2, 8, true, L), // 4 e1, quarter resolution
-        T::Upsample(4, 3),         // 5 back to e0's map
-        T::Concat(5, 3),           // 6: 14 channels
-        conv(6, 1, 1, 6, true, L), // 7
-        T::Upsample(7, 0),         // 8 back to full resolution
-        T::Add(8, 0, true),        // 9
-        conv(9, 1, 1, F_CHANNELS, false, L), // 10 F
-        T::Relu(L),                // 11 attention: ReLU(F_1)
+        // 5 the skip's projection, 6 → 4 channels: its input has a second reader (e1), so the
+        // streamed schedule runs it ahead (`Graph::runs_ahead`).
+        conv(3, 1, 1, 4, true, L),
+        T::Upsample(4, 3),                    // 6 back to e0's map
+        T::Concat(6, 5),                      // 7: 12 channels
+        conv(7, 1, 1, 6, true, L),            // 8
+        T::Upsample(8, 0),                    // 9 back to full resolution
+        T::Add(9, 0, true),                   // 10
+        conv(10, 1, 1, F_CHANNELS, false, L), // 11 F
+        T::Relu(L),                           // 12 attention: ReLU(F_1)
         T::Conv {
-            input: 11,
+            input: 12,
             k: 3,
             stride: 2,
             depthwise: true,
             out: F_CHANNELS,
             relu: true,
             residual: L,
-        }, // 12
-        conv(12, 1, 1, 2, false, L), // 13 head: K = 2 logits at half resolution
+        }, // 13
+        conv(13, 1, 1, 2, false, L),          // 14 head: K = 2 logits at half resolution
     ];
-    (ops, 11) // the attention net starts at op 11
+    (ops, 12) // the attention net starts at op 12
 }
 
 fn requant(rng: &mut Rng) -> (i32, u8) {
@@ -98,7 +101,7 @@ fn random_graph_blob(rng: &mut Rng, normalize: bool) -> Vec<u8> {
     let input_of = |i: u16, channels: &[u16], zeros: &[i8], att: bool| -> (u16, i8) {
         match (i, att) {
             (L, false) => (3, 0),
-            (L, true) => (channels[10], zeros[10]),
+            (L, true) => (channels[11], zeros[11]),
             (j, _) => (channels[j as usize], zeros[j as usize]),
         }
     };
@@ -277,7 +280,7 @@ fn random_graph_blob(rng: &mut Rng, normalize: bool) -> Vec<u8> {
     let f = FusionRecord {
         multiplier: m,
         shift: n,
-        feature_zero: zeros[10],
+        feature_zero: zeros[11],
         feature_scale: 0.05,
         descriptor_scale: 0.05,
     };
@@ -553,7 +556,12 @@ fn graph_model_matches_reference_for_every_tiling() {
         let mut rng = Rng::new(seed);
         let blob = random_graph_blob(&mut rng, normalize);
         let model = Model::parse(&blob).expect("graph blob parses");
-        assert_eq!(model.graph().ops().len(), 14);
+        assert_eq!(model.graph().ops().len(), 15);
+        let ahead: Vec<usize> = (0..15).filter(|&i| model.graph().runs_ahead(i)).collect();
+        assert_eq!(ahead, [5], "only the skip projection runs ahead");
+        // Run ahead, the projection leaves its input (op 3) only to e1's 3×3 stride-2 reads.
+        let plan = Plan::new(&model, 64, 64, &ExtractConfig::streamed(64, 1)).unwrap();
+        assert!(plan.op_ring(0, 3).unwrap().rows <= 3);
         for (w, h) in [(1, 1), (2, 3), (9, 7), (17, 12), (23, 16)] {
             let pixels = random_image(w, h, PixelFormat::Rgb8, &mut rng);
             let img = ImageView::packed(&pixels, w, h, PixelFormat::Rgb8).unwrap();
@@ -643,20 +651,20 @@ fn graph_blob_errors_are_named() {
             ..
         } | FormatError::InvalidLayer { .. }
     ));
-    // Concat operands on different maps: op 6 = concat(up1, e1) instead of concat(up1, pw).
+    // Concat operands on different maps: op 7 = concat(up1, e1) instead of concat(up1, proj).
     assert!(matches!(
-        mutate(&|b| b[op(6) + 6..op(6) + 8].copy_from_slice(&4u16.to_le_bytes())),
+        mutate(&|b| b[op(7) + 6..op(7) + 8].copy_from_slice(&4u16.to_le_bytes())),
         FormatError::InvalidOp {
-            op: 6,
+            op: 7,
             field: "input b",
             ..
         }
     ));
     // An upsample whose zero point is not its input's.
     assert!(matches!(
-        mutate(&|b| b[op(5) + 10] = b[op(5) + 10].wrapping_add(1)),
+        mutate(&|b| b[op(6) + 10] = b[op(6) + 10].wrapping_add(1)),
         FormatError::InvalidOp {
-            op: 5,
+            op: 6,
             field: "output zero point",
             ..
         }

@@ -55,7 +55,8 @@ impl Geometry {
     /// (what the strip's fusion and softmax read from F and the head).
     ///
     /// A wave computes at most one new row of the level and of every op, in graph order, each
-    /// as soon as its inputs hold the rows it reads. Why waves: computing a strip's new rows op
+    /// as soon as its inputs hold the rows it reads and the strip needs it (a projection that
+    /// [runs ahead](Graph::runs_ahead): as soon as its input holds them). Why waves: computing a strip's new rows op
     /// by op made the first strip of a band compute the whole lookahead of the deepest path at
     /// once, and every ring was sized for it (the MCU model's e0 ring held 21 rows where 4 do);
     /// row by row, a ring holds what its consumers still read. Which op computes which row
@@ -85,7 +86,14 @@ impl Geometry {
                     continue;
                 }
                 let r = done.ops[i].max(cur.ops[i].start);
-                if r >= cur.ops[i].end {
+                // A projection that runs ahead may compute past this strip's needs, up to its map
+                // ([`Graph::runs_ahead`]).
+                let end = if graph.runs_ahead(i) {
+                    cur.maps[i]
+                } else {
+                    cur.ops[i].end
+                };
+                if r >= end {
                     continue;
                 }
                 let have = match op.input {
