@@ -167,8 +167,10 @@ pub struct Graph {
     features: usize,
     head: Option<usize>,
     slots: usize,
-    /// Bit `i`: op `i` is a projection the streamed schedule runs ahead ([`Graph::runs_ahead`]).
-    ahead: u64,
+    /// Whether op `i` is a projection the streamed schedule runs ahead ([`Graph::runs_ahead`]);
+    /// bytes, not bits of a `u64`: the schedule asks per op and wave, and a 64-bit shift is
+    /// several instructions on Cortex-M.
+    ahead: [bool; MAX_OPS],
 }
 
 /// The graph-level error of op `op`.
@@ -245,7 +247,7 @@ impl Graph {
             features,
             head,
             slots: 0,
-            ahead: 0,
+            ahead: [false; MAX_OPS],
         };
         graph.assign_slots()?;
         graph.mark_ahead();
@@ -539,7 +541,7 @@ impl Graph {
             features,
             head,
             slots: 0,
-            ahead: 0,
+            ahead: [false; MAX_OPS],
         };
         graph.assign_slots().ok_or(op_error(
             n,
@@ -597,11 +599,11 @@ impl Graph {
     /// and 19 of 8 (−33 KB of 295 KB at 160×120). Which op computes a row when does not change
     /// any value.
     pub fn runs_ahead(&self, i: usize) -> bool {
-        i < MAX_OPS && self.ahead >> i & 1 == 1
+        self.ahead.get(i).copied().unwrap_or(false)
     }
 
     fn mark_ahead(&mut self) {
-        let mut ahead = 0u64;
+        let mut ahead = [false; MAX_OPS];
         for (i, op) in self.ops.iter().enumerate() {
             let OpKind::Conv { kernel: 1, .. } = op.kind else {
                 continue;
@@ -612,7 +614,7 @@ impl Graph {
             let input = &self.ops[j];
             if input.net == op.net && op.channels < input.channels && self.consumers(j).count() >= 2
             {
-                ahead |= 1 << i;
+                ahead[i] = true;
             }
         }
         self.ahead = ahead;
