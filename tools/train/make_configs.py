@@ -84,6 +84,63 @@ def unet_feature(full: int, widths: Sequence[int], blocks: Sequence[int], dec: S
     return layers
 
 
+def stream_feature(full: int, widths: Sequence[int], blocks: Sequence[int], dec: Sequence[int], out: int,
+                   skips: Sequence[int]) -> List[Dict]:
+    """``unet_feature`` shaped for the streamed schedule (issue 17): each skip goes through a 1×1
+    projection to ``skips[i]`` channels (the engine runs it ahead of the decoder, so the lag is
+    held at the projection's width: ``Graph::runs_ahead``), and the deepest stage's blocks are
+    1×1 only (each 3×3 at ⅛ resolution added 8 rows of look-ahead at full resolution)."""
+    layers = [conv("full", "input", full)]
+    enc, src = [], "input"
+    deepest = len(widths) - 1
+    for i, (w, n) in enumerate(zip(widths, blocks)):
+        layers.append(conv(f"e{i}", src, w, stride=2))
+        src = f"e{i}"
+        for b in range(n):
+            if i == deepest:
+                layers.append(conv(f"e{i}b{b}pw", src, w, k=1, residual=src))
+                src = f"e{i}b{b}pw"
+            else:
+                bl, src = sep_blocks(f"e{i}b{b}", src, w, 1)
+                for layer in bl:  # sep_blocks names its one block "<prefix>b0..."
+                    layer["name"] = layer["name"].replace(f"e{i}b{b}b0", f"e{i}b{b}")
+                    if layer["in"].startswith(f"e{i}b{b}b0"):
+                        layer["in"] = layer["in"].replace(f"e{i}b{b}b0", f"e{i}b{b}")
+                src = bl[-1]["name"]
+                layers += bl
+        if i < deepest:
+            layers.append(conv(f"s{i}", src, skips[i], k=1))
+            enc.append(f"s{i}")
+        else:
+            enc.append(src)
+    top = enc[-1]
+    for i in range(len(widths) - 2, -1, -1):
+        layers += [
+            {"name": f"u{i}", "op": "upsample", "in": top, "to": enc[i]},
+            {"name": f"c{i}", "op": "concat", "in": [f"u{i}", enc[i]]},
+            conv(f"d{i}", f"c{i}", dec[i], k=1),
+        ]
+        top = f"d{i}"
+    layers += [
+        {"name": "up", "op": "upsample", "in": top, "to": "full"},
+        {"name": "cat", "op": "concat", "in": ["up", "full"]},
+        conv("f", "cat", out, k=1, relu=False),
+    ]
+    return layers
+
+
+def stream_attention(width: int, k: int, out: int) -> List[Dict]:
+    """One stride-2 stage on F itself (no ReLU copy of F to hold), a depthwise-separable block
+    and the head: F's look-ahead is one stage, not two."""
+    return [
+        conv("a0dw", "input", out, stride=2, depthwise=True),
+        conv("a0", "a0dw", width, k=1),
+        conv("a1dw", "a0", width, depthwise=True),
+        conv("a1", "a1dw", width, k=1, residual="a0"),
+        conv("head", "a1", k, k=1, relu=False, bias=True),
+    ]
+
+
 def attention(width: int, k: int) -> List[Dict]:
     return [
         {"name": "r", "op": "relu", "in": "input"},
@@ -141,6 +198,13 @@ MODELS = {
     "mcu-c32": graph_config(
         unet_feature(full=12, widths=(24, 40, 64), blocks=(1, 2, 2), dec=(32, 40), out=32),
         scales=(1.0, 2.0, 4.0), att_width=16),
+    # The same budget, shaped for the streamed schedule (issue 17): skip projections, a
+    # pointwise deepest stage and a one-stage attention net; 35 % less streamed scratch.
+    "mcu-stream-c32": dict(
+        graph_config(
+            stream_feature(full=12, widths=(24, 40, 64), blocks=(1, 2, 2), dec=(32, 40), out=32, skips=(8, 16)),
+            scales=(1.0, 2.0, 4.0), att_width=16),
+        attention=stream_attention(16, 3, 32)),
     # ≤ 26 000 MACs per output pixel.
     "mid-c64": graph_config(
         unet_feature(full=24, widths=(48, 96, 128), blocks=(1, 3, 3), dec=(64, 96), out=64),
