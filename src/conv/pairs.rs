@@ -327,6 +327,8 @@ fn rows(
     let z_in = i16::from(rec.input_zero);
     let stride = call.dims.stride;
     let mut patch = [0i16; MAX_TAPS];
+    // `rgb_column`'s patch bytes; its round-up tail stays `z_in` (a zero tap) for the call.
+    let mut rgb = [rec.input_zero; RGB_PATCH];
     let mut columns = [0i64; COLUMNS];
     let mut sums = [0i32; ACCUMULATORS];
     let z_pair = u32::from(z_in as u16) * 0x1_0001;
@@ -349,6 +351,10 @@ fn rows(
                 let (ix, iy) = (stride * (x + j), stride * y);
                 if cin % LANES == 0 {
                     column(cols, j & 1, call.input, in_rows, ix, in_x, cin, z_pair);
+                    continue;
+                }
+                if kernel == 3 && cin == 3 && padded == RGB_PATCH {
+                    rgb_column(cols, j & 1, call.input, in_rows, ix, in_x, &mut rgb, z_pair);
                     continue;
                 }
                 let p = &mut patch[..padded];
@@ -449,6 +455,58 @@ fn widen_pairs(v: u32, z_pair: u32) -> (u32, u32) {
     let z = i32::from(z_pair as u16 as i16);
     let lane = |shift: u32| (i32::from((v >> shift) as u8 as i8) - z) as u32 & 0xffff;
     (lane(0) | (lane(16) << 16), lane(8) | (lane(24) << 16))
+}
+
+/// Padded taps of a 3×3 patch of 3 channels (an RGB first layer): 27 rounded up to [`CHUNK`].
+const RGB_PATCH: usize = 32;
+
+/// [`column`] for a 3×3 conv of 3 input channels (the first layers of an RGB model): the patch's
+/// 27 bytes, 9 per tap row (contiguous in the input row), are assembled in `bytes` (taps outside
+/// the map read `z_in`, as does the tail past 27), then widened four at a time like
+/// [`column`]'s words: the same words as [`gather`] and [`word`] give.
+///
+/// Why: through the i16 [`gather`] the patch cost about 400 instructions a pixel on Cortex-M
+/// (an element loop per row and `memset` calls for the borders), 3 % of the MCU model.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn rgb_column(
+    cols: &mut [i64],
+    j: usize,
+    input: &[i8],
+    rows: &[Option<usize>],
+    x: usize,
+    (x0, in_w): (usize, usize),
+    bytes: &mut [i8; RGB_PATCH],
+    z_pair: u32,
+) {
+    let z = z_pair as u16 as i8;
+    for (ky, &row) in rows.iter().enumerate().take(3) {
+        let dst = &mut bytes[9 * ky..9 * ky + 9];
+        let whole = x.checked_sub(1).filter(|&l| l + 3 <= in_w);
+        match (row, whole) {
+            (Some(row), Some(left)) => {
+                let at = row + (left - x0) * 3;
+                match input.get(at..at + 9) {
+                    Some(src) => dst.copy_from_slice(src),
+                    None => dst.fill(z),
+                }
+            }
+            (Some(row), None) => {
+                for (kx, tap) in dst.chunks_exact_mut(3).enumerate() {
+                    let ix = (x + kx).wrapping_sub(1);
+                    let at = row + ix.wrapping_sub(x0) * 3;
+                    match input.get(at..at + 3).filter(|_| ix < in_w) {
+                        Some(src) => tap.copy_from_slice(src),
+                        None => tap.fill(z),
+                    }
+                }
+            }
+            (None, _) => dst.fill(z),
+        }
+    }
+    for (d, b) in cols.chunks_exact_mut(2).zip(bytes.chunks_exact(LANES)) {
+        d[j & 1] = word_of_bytes(b, z_pair);
+    }
 }
 
 /// Slot `j` (0 or 1) of a pixel pair's interleaved column words straight from the input bytes,
