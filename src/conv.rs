@@ -561,9 +561,9 @@ pub fn conv(
 /// (the weights' order). The round-up tail past the `k·k·C_in` taps is not written: both
 /// callers' patch buffers are zeroed once per conv call and only this writes them.
 ///
-/// Why no `fill` of empty ranges: on Cortex-M each `fill` is a `memset` call (about 15
-/// instructions even when empty), and for the 3-channel first layers this runs per output
-/// pixel; the border ranges are empty away from the map's edges.
+/// The border ranges are empty away from the map's edges; LLVM still calls `memset` for them on
+/// Cortex-M (it drops the emptiness tests), which is why the 3×3 RGB layers of the Cortex-M
+/// kernel take their own path (`pairs::rgb_column`).
 #[allow(clippy::too_many_arguments)]
 #[inline]
 fn gather(
