@@ -65,6 +65,20 @@ impl ShortRescale {
         let high = ((i64::from(acc) * i64::from(self.multiplier)) >> 32) as i32;
         (high + self.round_high) >> self.high_shift
     }
+
+    /// The same rescale with `z` added to its result, `z + apply(acc)` exactly, where the sum's
+    /// parts stay in range: `(h + r) >> s + z = (h + r + z·2^s) >> s` for integers, so `z`
+    /// joins the rounding term and an output stage saves its add (`|h| ≤ 2³⁰`, so the folded
+    /// term must stay below 2³⁰ in magnitude for the add to be exact in `i32`). `None` where it
+    /// does not (`z·2^s` too large: `n − 32` above about 22).
+    #[inline(always)]
+    pub fn plus(self, z: i32) -> Option<ShortRescale> {
+        let term = i64::from(self.round_high) + (i64::from(z) << self.high_shift);
+        let round_high = i32::try_from(term)
+            .ok()
+            .filter(|t| t.unsigned_abs() < 1 << 30)?;
+        Some(ShortRescale { round_high, ..self })
+    }
 }
 
 impl Rescale {
@@ -419,8 +433,9 @@ pub fn fuse_term(acc: i32, attention_q15: u16, up_q4: i32) -> i32 {
 #[inline]
 pub fn clamp_i8(v: i32, lo: i8) -> i8 {
     // The same as `v.clamp(lo, 127)`: saturating to int8 first is one SSAT on Armv7E-M, and
-    // the lower end then needs no second constant register.
-    (v.clamp(-128, 127) as i8).max(lo)
+    // the lower end then needs no second constant register; taking it in i32, on SSAT's
+    // sign-extended result, needs no SXTB before the store.
+    v.clamp(-128, 127).max(i32::from(lo)) as i8
 }
 
 /// `floor(sqrt(v))`, exact, by the bit-by-bit method (no floats: the same on every target).

@@ -611,8 +611,14 @@ impl<'s, 'd> Strided<'s, 'd> {
     /// case's constants too.
     #[inline(never)]
     fn each(self, f: impl Fn(i32, i8) -> i8) {
-        for (d, &acc) in self.dst.iter_mut().step_by(self.dst_step).zip(self.sums) {
+        let mut at = 0;
+        for &acc in self.sums {
+            crate::keep_rolled();
+            let Some(d) = self.dst.get_mut(at) else {
+                break;
+            };
             *d = f(acc, *d);
+            at += self.dst_step;
         }
     }
 }
@@ -677,6 +683,39 @@ impl Out {
     /// the stack and reloaded for every output.
     #[inline(never)]
     pub(super) fn store_strided(
+        &self,
+        ch: &Channel,
+        residuals: Option<&ResidualTable>,
+        block: Strided<'_, '_>,
+    ) {
+        let (z, lo, bias) = (self.z_out, self.lo, ch.bias);
+        // `z_out` folded into the rescale's rounding term where it fits: the same integers,
+        // since the unfolded sum cannot saturate then (`ShortRescale::plus`).
+        let folded = ch.rescale.short().and_then(|scale| scale.plus(z));
+        // After ReLU the calibrated range starts at 0, so `z_out = lo = −128` (NUMERICS.md §8)
+        // and the clamp is the saturation alone: a literal bound drops the `max`.
+        match (folded, self.residual, residuals) {
+            (Some(scale), Some(_), Some(table)) if lo == -128 => block.each(move |acc, r| {
+                let v = scale.apply(acc.saturating_add(bias));
+                clamp_i8(v.saturating_add(table.term(r)), -128)
+            }),
+            (Some(scale), None, _) if lo == -128 => block.each(move |acc, _| {
+                clamp_i8(scale.apply(acc.saturating_add(bias)), -128)
+            }),
+            (Some(scale), Some(_), Some(table)) => block.each(move |acc, r| {
+                let v = scale.apply(acc.saturating_add(bias));
+                clamp_i8(v.saturating_add(table.term(r)), lo)
+            }),
+            (Some(scale), None, _) => {
+                block.each(move |acc, _| clamp_i8(scale.apply(acc.saturating_add(bias)), lo))
+            }
+            _ => self.store_unfolded(ch, residuals, block),
+        }
+    }
+
+    /// [`Out::store_strided`] where `z_out` cannot join the rounding term.
+    #[inline(never)]
+    fn store_unfolded(
         &self,
         ch: &Channel,
         residuals: Option<&ResidualTable>,
@@ -752,6 +791,16 @@ mod tests {
                         requantize(acc, m, shift),
                         "{acc} {m} {shift}"
                     );
+                    // The output stage's fold of `z_out` into the rounding term.
+                    for z in [-128, -1, 0, 1, 127] {
+                        if let Some(folded) = ch.rescale.short().and_then(|s| s.plus(z)) {
+                            assert_eq!(
+                                folded.apply(acc),
+                                z + requantize(acc, m, shift),
+                                "{acc} {m} {shift} {z}"
+                            );
+                        }
+                    }
                 }
                 for r in i8::MIN..=i8::MAX {
                     for zero in [-128, -1, 0, 5, 127] {
