@@ -464,6 +464,50 @@ pub fn conv(
     output: &mut MapMut<'_>,
     region: &Rect,
 ) -> Result<(), Error> {
+    conv_in(kernel, params, input, output, region, None)
+}
+
+/// Working arrays that [`conv_with`] reuses from call to call (about 9 KiB; for
+/// [`ConvKernel::Pairs`] only): a caller that runs many convs keeps one, where [`conv`] makes
+/// and zeroes its own each call.
+pub struct ConvBuffers(pairs::Buffers);
+
+impl ConvBuffers {
+    /// Zeroed buffers.
+    pub const fn new() -> ConvBuffers {
+        ConvBuffers(pairs::Buffers::new())
+    }
+}
+
+impl Default for ConvBuffers {
+    fn default() -> Self {
+        ConvBuffers::new()
+    }
+}
+
+/// [`conv`] on `buffers`: the same integers, without zeroing the working arrays per call.
+///
+/// # Errors
+/// As [`conv`].
+pub fn conv_with(
+    kernel: ConvKernel,
+    params: &ConvParams<'_, '_>,
+    input: &MapRef<'_>,
+    output: &mut MapMut<'_>,
+    region: &Rect,
+    buffers: &mut ConvBuffers,
+) -> Result<(), Error> {
+    conv_in(kernel, params, input, output, region, Some(&mut buffers.0))
+}
+
+fn conv_in(
+    kernel: ConvKernel,
+    params: &ConvParams<'_, '_>,
+    input: &MapRef<'_>,
+    output: &mut MapMut<'_>,
+    region: &Rect,
+    buffers: Option<&mut pairs::Buffers>,
+) -> Result<(), Error> {
     let dims = ConvDims {
         in_w: input.width,
         in_h: input.height,
@@ -514,7 +558,7 @@ pub fn conv(
             in_frame,
             out_frame,
         };
-        if pairs::conv(&call, params.prepared, output, region) {
+        if pairs::conv(&call, params.prepared, output, region, buffers) {
             return Ok(());
         }
     }

@@ -7,7 +7,9 @@
 //! own ring buffer and the rows earlier strips computed are reused.
 
 use crate::attention::{softmax_tile, weight_at};
-use crate::conv::{conv, relu_in_place, ConvKernel, ConvParams, Frame, MapMut, PreparedLayer};
+use crate::conv::{
+    conv_with, relu_in_place, ConvBuffers, ConvKernel, ConvParams, Frame, MapMut, PreparedLayer,
+};
 use crate::error::{Error, ExtractError};
 use crate::format::{Model, Variant};
 use crate::fuse::{fuse_tile, ScaleFeatures};
@@ -218,13 +220,15 @@ pub(crate) fn extract_with<S: DescriptorSink>(
         frames: [Frame::of(&Rect::default(), plan.geometry.channels); MAX_SCALES],
         feature_maps: [(0, 0); MAX_SCALES],
     };
+    // Reused by every conv of the run (`ConvBuffers`: not zeroed per call).
+    let mut buffers = ConvBuffers::new();
     match plan.schedule() {
         Schedule::Tiles => {
             for row in plan.part_range() {
                 for col in 0..plan.tiles_x() {
                     let tile = plan.tile_rect(col, row);
                     for k in 0..plan.geometry.scales {
-                        run.tile_scale(k, &tile, pyr, &mut slots, &mut out)?;
+                        run.tile_scale(k, &tile, pyr, &mut slots, &mut out, &mut buffers)?;
                     }
                     run.finish(&tile, &mut out, sink)?;
                 }
@@ -236,7 +240,7 @@ pub(crate) fn extract_with<S: DescriptorSink>(
                 for row in 0..plan.tiles_y() {
                     let tile = plan.tile_rect(col, row);
                     for (k, ring) in streams.iter_mut().enumerate().take(plan.geometry.scales) {
-                        run.strip_scale(k, &tile, &mut done[k], ring, &mut out)?;
+                        run.strip_scale(k, &tile, &mut done[k], ring, &mut out, &mut buffers)?;
                     }
                     run.finish(&tile, &mut out, sink)?;
                 }
@@ -279,6 +283,7 @@ impl Run<'_, '_> {
         output: &mut MapMut<'_>,
         region: &Rect,
         in_place: bool,
+        buffers: &mut ConvBuffers,
     ) -> Result<(), Error> {
         let zero_of = |j: usize| self.graph.ops().get(j).map_or(0, |o| o.zero);
         let second_zero = op.second().map_or(0, zero_of);
@@ -299,7 +304,7 @@ impl Run<'_, '_> {
                     stride,
                     prepared,
                 };
-                conv(self.kernel, &params, input, output, region)
+                conv_with(self.kernel, &params, input, output, region, buffers)
             }
             OpKind::Relu => {
                 if !in_place {
@@ -330,6 +335,7 @@ impl Run<'_, '_> {
         pyr: &mut [i8],
         slots: &mut [&mut [i8]; MAX_SLOTS],
         out: &mut Outputs<'_>,
+        buffers: &mut ConvBuffers,
     ) -> Result<(), Error> {
         let (graph, geo) = (self.graph, &self.plan.geometry);
         let (rx, ry) = self.plan.regions(graph, k, tile);
@@ -384,7 +390,15 @@ impl Run<'_, '_> {
             let second = op.second().filter(|_| !in_place);
             let second = second.map(map);
             let mut output = op_map_mut(&mut *dst, frame_of(i), &rx, &ry, i);
-            let done = self.op(op, &input, second.as_ref(), &mut output, &region, in_place);
+            let done = self.op(
+                op,
+                &input,
+                second.as_ref(),
+                &mut output,
+                &region,
+                in_place,
+                buffers,
+            );
             slots[op.slot] = dst;
             done?;
             if i == graph.features() {
@@ -413,6 +427,7 @@ impl Run<'_, '_> {
         done: &mut StreamDone,
         rings: &mut [i8],
         out: &mut Outputs<'_>,
+        buffers: &mut ConvBuffers,
     ) -> Result<(), Error> {
         let (graph, geo, sizes) = (self.graph, &self.plan.geometry, &self.plan.rings);
         let (rx, ry) = self.plan.regions(graph, k, tile);
@@ -513,7 +528,15 @@ impl Run<'_, '_> {
                 };
                 let second = op.second().map(map);
                 let mut output = op_map_mut(dst, ring_of(i, step), &rx, &ry, i);
-                self.op(op, &input, second.as_ref(), &mut output, &region, false)?;
+                self.op(
+                    op,
+                    &input,
+                    second.as_ref(),
+                    &mut output,
+                    &region,
+                    false,
+                    buffers,
+                )?;
             }
             Ok(())
         };

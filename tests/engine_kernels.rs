@@ -4,7 +4,10 @@
 mod engine_common;
 
 use autoscaler::attention::softmax_tile;
-use autoscaler::conv::{conv, relu_in_place, ConvKernel, ConvParams, Frame, MapMut, PreparedLayer};
+use autoscaler::conv::{
+    conv, conv_with, relu_in_place, ConvBuffers, ConvKernel, ConvParams, Frame, MapMut,
+    PreparedLayer,
+};
 use autoscaler::numerics::softmax_q15;
 use autoscaler::ops::MapRef;
 use autoscaler::plan::{Interval, Rect};
@@ -144,6 +147,89 @@ fn conv_region_matches_plain_conv_on_random_shapes() {
                     ),
                     Err(Error::KernelShape)
                 );
+            }
+        }
+    }
+}
+
+#[test]
+fn conv_with_reused_buffers_matches_conv() {
+    // One ConvBuffers through layers of every shape in turn, prepared and not: whatever an
+    // earlier call left in it (a wider patch's tail, more columns, other sums) must not show.
+    let mut rng = Rng::new(12);
+    let mut buffers = ConvBuffers::new();
+    for case in 0..40 {
+        let c = 1 + rng.below(12) as u16;
+        let spec = Spec::attention(c, 1 + rng.below(2) as u8, 1, &[(1, 1), (2, 1)]);
+        let spec = if case % 2 == 0 { spec.gray() } else { spec };
+        let blob = random_blob(&spec, &mut rng);
+        let model = Model::parse(&blob).unwrap();
+        let (w, h) = (1 + rng.below(20) as usize, 1 + rng.below(6) as usize);
+        for kernel in ConvKernel::available() {
+            let mut memory = vec![0i64; prepared_len(&model, kernel)];
+            let prepared = Prepared::new(&model, kernel, &mut memory).unwrap();
+            for index in (0..model.layer_count()).rev() {
+                let layer = model.layer(index).unwrap();
+                let cin = usize::from(layer.record.in_channels);
+                let cout = usize::from(layer.record.out_channels);
+                let input: Vec<i8> = rng
+                    .bytes(w * h * cin)
+                    .into_iter()
+                    .map(|b| b as i8)
+                    .collect();
+                let resid: Vec<i8> = rng
+                    .bytes(w * h * cout)
+                    .into_iter()
+                    .map(|b| b as i8)
+                    .collect();
+                let full = Rect {
+                    x: Interval { start: 0, end: w },
+                    y: Interval { start: 0, end: h },
+                };
+                for params in [
+                    ConvParams::of(&layer),
+                    ConvParams {
+                        prepared: prepared.layer(index),
+                        ..ConvParams::of(&layer)
+                    },
+                ] {
+                    let input = MapRef {
+                        data: &input,
+                        frame: Frame::of(&full, cin),
+                        width: w,
+                        height: h,
+                    };
+                    let (mut want, mut got) = (resid.clone(), resid.clone());
+                    let frame = Frame::of(&full, cout);
+                    conv(
+                        kernel,
+                        &params,
+                        &input,
+                        &mut MapMut {
+                            data: &mut want,
+                            frame,
+                            width: w,
+                            height: h,
+                        },
+                        &full,
+                    )
+                    .unwrap();
+                    conv_with(
+                        kernel,
+                        &params,
+                        &input,
+                        &mut MapMut {
+                            data: &mut got,
+                            frame,
+                            width: w,
+                            height: h,
+                        },
+                        &full,
+                        &mut buffers,
+                    )
+                    .unwrap();
+                    assert_eq!(got, want, "case {case} layer {index} {kernel:?}");
+                }
             }
         }
     }

@@ -261,30 +261,78 @@ enum Filters<'w> {
     Packed(&'w mut [i64]),
 }
 
+/// A conv call's working arrays: one pixel's i16 patch, a block's im2col columns and its
+/// accumulators (8.75 KiB).
+///
+/// Why they outlive a call: zeroing them, which safe Rust does for every stack array, was a
+/// `memset` of 8,960 bytes per call, about 1 % of the MCU model's instructions on the M7 with
+/// one call per op and strip (`tests/firmware/profile.sh`). Nothing is read before this call
+/// wrote it, except the patch's round-up tail, which [`rows`] zeroes.
+pub(crate) struct Buffers {
+    patch: [i16; MAX_TAPS],
+    columns: [i64; COLUMNS],
+    sums: [i32; ACCUMULATORS],
+}
+
+impl Buffers {
+    pub(crate) const fn new() -> Buffers {
+        Buffers {
+            patch: [0; MAX_TAPS],
+            columns: [0; COLUMNS],
+            sums: [0; ACCUMULATORS],
+        }
+    }
+}
+
 /// The dense conv of `call` over `region` (checked by the caller), with `prepared` when it is
 /// this kernel's form of the layer and channel pairs packed per block otherwise; `false` (and
-/// nothing written) for a layer this kernel does not run.
+/// nothing written) for a layer this kernel does not run. Without `buffers`, its own.
 pub(super) fn conv(
     call: &Call<'_, '_, '_>,
     prepared: PreparedLayer<'_>,
     output: &mut [i8],
     region: &Rect,
+    buffers: Option<&mut Buffers>,
 ) -> bool {
-    match prepared_words(call.layer) {
-        Some(n) if prepared.0.len() == n => {
-            rows(call, output, region, Filters::Prepared(prepared.0))
+    let Some(n) = prepared_words(call.layer) else {
+        return false;
+    };
+    match buffers {
+        Some(buffers) if prepared.0.len() == n => {
+            rows(call, output, region, Filters::Prepared(prepared.0), buffers)
         }
-        Some(_) => unprepared(call, output, region),
-        None => false,
+        _ => with_buffers(call, prepared, n, output, region),
     }
 }
 
-/// [`conv`] without a prepared form: each channel pair is packed into a stack buffer per block
-/// (4.5 KiB more stack, in this frame only).
+/// [`conv`] on buffers of its own frame, and without a prepared form each channel pair packed
+/// into a stack buffer per block (4.5 KiB more stack, in this frame only).
 #[inline(never)]
-fn unprepared(call: &Call<'_, '_, '_>, output: &mut [i8], region: &Rect) -> bool {
-    let mut buffer = [0i64; COLUMNS];
-    rows(call, output, region, Filters::Packed(&mut buffer))
+fn with_buffers(
+    call: &Call<'_, '_, '_>,
+    prepared: PreparedLayer<'_>,
+    words: usize,
+    output: &mut [i8],
+    region: &Rect,
+) -> bool {
+    let mut buffers = Buffers::new();
+    if prepared.0.len() == words {
+        return rows(
+            call,
+            output,
+            region,
+            Filters::Prepared(prepared.0),
+            &mut buffers,
+        );
+    }
+    let mut packed = [0i64; COLUMNS];
+    rows(
+        call,
+        output,
+        region,
+        Filters::Packed(&mut packed),
+        &mut buffers,
+    )
 }
 
 /// Every block of up to 16 pixels of `region`, row by row: gather the im2col columns, every
@@ -301,6 +349,7 @@ fn rows(
     output: &mut [i8],
     region: &Rect,
     mut filters: Filters<'_>,
+    buffers: &mut Buffers,
 ) -> bool {
     let Some((kernel, taps, padded)) = geometry(call.layer) else {
         return false;
@@ -326,11 +375,15 @@ fn rows(
     let residuals = out.residual_table();
     let z_in = i16::from(rec.input_zero);
     let stride = call.dims.stride;
-    let mut patch = [0i16; MAX_TAPS];
+    let Buffers {
+        patch,
+        columns,
+        sums,
+    } = buffers;
+    // `gather` writes the taps, not the round-up tail, which must be a zero tap.
+    patch.get_mut(taps..padded).unwrap_or(&mut []).fill(0);
     // `rgb_column`'s patch bytes; its round-up tail stays `z_in` (a zero tap) for the call.
     let mut rgb = [rec.input_zero; RGB_PATCH];
-    let mut columns = [0i64; COLUMNS];
-    let mut sums = [0i32; ACCUMULATORS];
     let z_pair = u32::from(z_in as u16) * 0x1_0001;
     let in_x = (call.in_frame.x0, call.dims.in_w);
     for y in region.y.start..region.y.end {
@@ -699,9 +752,9 @@ impl Out {
                 let v = scale.apply(acc.saturating_add(bias));
                 clamp_i8(v.saturating_add(table.term(r)), -128)
             }),
-            (Some(scale), None, _) if lo == -128 => block.each(move |acc, _| {
-                clamp_i8(scale.apply(acc.saturating_add(bias)), -128)
-            }),
+            (Some(scale), None, _) if lo == -128 => {
+                block.each(move |acc, _| clamp_i8(scale.apply(acc.saturating_add(bias)), -128))
+            }
             (Some(scale), Some(_), Some(table)) => block.each(move |acc, r| {
                 let v = scale.apply(acc.saturating_add(bias));
                 clamp_i8(v.saturating_add(table.term(r)), lo)
