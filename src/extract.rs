@@ -275,6 +275,7 @@ impl Run<'_, '_> {
     /// Op `op` over `region` into `output` from `input` and, for concat, add and a residual
     /// conv, `second`. An in-place op's output already holds the tensor it consumes (the tiled
     /// schedule's shared slots); otherwise that tensor's `region` is copied there first.
+    #[allow(clippy::too_many_arguments)]
     fn op(
         &self,
         op: &Op,
