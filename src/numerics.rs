@@ -58,6 +58,13 @@ pub struct ShortRescale {
 }
 
 impl ShortRescale {
+    /// The rescale by 0: every sum to 0.
+    pub const ZERO: ShortRescale = ShortRescale {
+        multiplier: 0,
+        round_high: 0,
+        high_shift: 0,
+    };
+
     /// [`requantize`]`(acc, M, n)` for the `(M, n)` it was made from.
     #[inline(always)]
     pub fn apply(&self, acc: i32) -> i32 {

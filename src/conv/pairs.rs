@@ -33,7 +33,7 @@
 use super::{gather, ConvDims, Frame, Params, PreparedLayer, CHUNK, PATCH};
 
 use crate::format::{Layer, LayerKind};
-use crate::numerics::{clamp_i8, requantize, Rescale};
+use crate::numerics::{clamp_i8, requantize, Rescale, ShortRescale};
 use crate::plan::Rect;
 
 /// Taps per word.
@@ -272,16 +272,33 @@ pub(crate) struct Buffers {
     patch: [i16; MAX_TAPS],
     columns: [i64; COLUMNS],
     sums: [i32; ACCUMULATORS],
+    stages: [Stage; MAX_CHANNELS],
 }
 
 impl Buffers {
     pub(crate) const fn new() -> Buffers {
+        const ZERO: Stage = Stage {
+            bias: 0,
+            scale: ShortRescale::ZERO,
+        };
         Buffers {
             patch: [0; MAX_TAPS],
             columns: [0; COLUMNS],
             sums: [0; ACCUMULATORS],
+            stages: [ZERO; MAX_CHANNELS],
         }
     }
+}
+
+/// Output channels a layer may have (FORMAT.md: at most 256).
+const MAX_CHANNELS: usize = 256;
+
+/// One output channel's output stage with `z_out` folded into the rescale
+/// ([`ShortRescale::plus`]): `v = scale(acc + bias)` is `z_out + rq(acc + bias, M, n)`.
+#[derive(Clone, Copy)]
+pub(super) struct Stage {
+    bias: i32,
+    scale: ShortRescale,
 }
 
 /// The dense conv of `call` over `region` (checked by the caller), with `prepared` when it is
@@ -379,7 +396,11 @@ fn rows(
         patch,
         columns,
         sums,
+        stages,
     } = buffers;
+    // Every channel's constants once per call, where all fold (`Out::stages`); per block and
+    // channel otherwise.
+    let stages = out.stages(&params, stages.get_mut(..cout).unwrap_or(&mut []));
     // `gather` writes the taps, not the round-up tail, which must be a zero tap.
     patch.get_mut(taps..padded).unwrap_or(&mut []).fill(0);
     // `rgb_column`'s patch bytes; its round-up tail stays `z_in` (a zero tap) for the call.
@@ -451,6 +472,11 @@ fn rows(
             let Some(dst) = output.get_mut(at..at + n * cout) else {
                 return false;
             };
+            if let Some(stages) = stages {
+                out.store_block(stages, residuals.as_ref(), sums, block, n, dst);
+                x += n;
+                continue;
+            }
             for o in 0..cout {
                 let ch = Channel::of(&params, o);
                 let sums = sums.get(o * block..o * block + n).unwrap_or(&[]);
@@ -676,6 +702,42 @@ impl<'s, 'd> Strided<'s, 'd> {
     }
 }
 
+/// A block's sums and outputs for [`Out::store_block`]: `C = stages.len()` channels.
+struct Blocks<'b> {
+    stages: &'b [Stage],
+    sums: &'b [i32],
+    block: usize,
+    n: usize,
+    dst: &'b mut [i8],
+}
+
+impl Blocks<'_> {
+    /// `dst[j·C + o] = f(stage o, sum j of channel o, dst[j·C + o])`, channel by channel: each
+    /// channel's constants stay in registers for its pixels.
+    #[inline(never)]
+    fn each(self, f: impl Fn(&Stage, i32, i8) -> i8) {
+        let step = self.stages.len();
+        for (o, &stage) in self.stages.iter().enumerate() {
+            let sums = self
+                .sums
+                .get(o * self.block..o * self.block + self.n)
+                .unwrap_or(&[]);
+            let Some(dst) = self.dst.get_mut(o..) else {
+                return;
+            };
+            let mut at = 0;
+            for &acc in sums {
+                crate::keep_rolled();
+                let Some(d) = dst.get_mut(at) else {
+                    break;
+                };
+                *d = f(&stage, acc, *d);
+                at += step;
+            }
+        }
+    }
+}
+
 /// A residual layer's term `requantize(r − z_res, M_res, n_res)` for each of the 256 values of
 /// the block input `r`, made once per conv call.
 ///
@@ -792,6 +854,67 @@ impl Out {
                 let mut d = r;
                 self.store_to(ch, acc, &mut d);
                 d
+            }),
+        }
+    }
+
+    /// Every channel's [`Stage`] into `stages` (one per output channel), if each channel's
+    /// rescale takes the short path and `z_out` folds into it, as for real layers (§8).
+    pub(super) fn stages<'s>(
+        &self,
+        params: &Params<'_>,
+        stages: &'s mut [Stage],
+    ) -> Option<&'s [Stage]> {
+        for (o, stage) in stages.iter_mut().enumerate() {
+            let ch = Channel::of(params, o);
+            *stage = Stage {
+                bias: ch.bias,
+                scale: ch.rescale.short()?.plus(self.z_out)?,
+            };
+        }
+        Some(stages)
+    }
+
+    /// The output stage of a whole block: sum `j` of channel `o`, `sums[o·block + j]`, to
+    /// `dst[j·C + o]` for the block's `n` pixels, with `stages` (one per channel, from
+    /// [`Out::stages`]). The case (residual or not, clamp) is chosen once per block, each a
+    /// loop nest of its own.
+    pub(super) fn store_block(
+        &self,
+        stages: &[Stage],
+        residuals: Option<&ResidualTable>,
+        sums: &[i32],
+        block: usize,
+        n: usize,
+        dst: &mut [i8],
+    ) {
+        let lo = self.lo;
+        let blocks = Blocks {
+            stages,
+            sums,
+            block,
+            n,
+            dst,
+        };
+        // After ReLU the calibrated range starts at 0, so `z_out = lo = −128` (NUMERICS.md §8)
+        // and the clamp is the saturation alone: a literal bound drops the `max`.
+        match (self.residual, residuals) {
+            (None, _) if lo == -128 => {
+                blocks.each(|s, acc, _| clamp_i8(s.scale.apply(acc.saturating_add(s.bias)), -128))
+            }
+            (None, _) => blocks
+                .each(move |s, acc, _| clamp_i8(s.scale.apply(acc.saturating_add(s.bias)), lo)),
+            (Some(_), Some(table)) if lo == -128 => blocks.each(move |s, acc, r| {
+                let v = s.scale.apply(acc.saturating_add(s.bias));
+                clamp_i8(v.saturating_add(table.term(r)), -128)
+            }),
+            (Some(_), Some(table)) => blocks.each(move |s, acc, r| {
+                let v = s.scale.apply(acc.saturating_add(s.bias));
+                clamp_i8(v.saturating_add(table.term(r)), lo)
+            }),
+            (Some(residual), None) => blocks.each(move |s, acc, r| {
+                let v = s.scale.apply(acc.saturating_add(s.bias));
+                clamp_i8(v.saturating_add(Out::residual(r, residual)), lo)
             }),
         }
     }
