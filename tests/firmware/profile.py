@@ -32,7 +32,7 @@ INSN = re.compile(r"^0x([0-9a-f]+):\s")
 STAGES = [
     ("harness (stack paint, calibration, timer)", ["autoscaler_firmware::"]),
     ("conv: dense inner loop (`dot2x2`, `channel_pair`)", ["conv::pairs::dot2x2", "conv::pairs::channel_pair"]),
-    ("conv: output stage (requantize, residual, clamp)", ["Strided", "store_strided", "residual_table", "store_to"]),
+    ("conv: output stage (requantize, residual, clamp)", ["Strided", "store_strided", "store_block", "Blocks", "Out::stages", "residual_table", "store_to"]),
     ("conv: depthwise taps", ["conv::depthwise"]),
     ("conv: im2col columns, per-block set-up", ["conv::pairs::"]),
     ("conv: patch gather (C_in not a multiple of 4)", ["conv::gather"]),
