@@ -494,14 +494,24 @@ pub fn normalize_descriptor(d: &mut [i8]) {
             y
         }
     };
-    match u32::try_from(2 * r).ok().zip(u32::try_from(r).ok()) {
-        Some((den, r)) => {
+    match i32::try_from(2 * r).ok().zip(i32::try_from(r).ok()) {
+        // `r ≥ 1` here (S ≥ 1), so the divisor is positive: no zero or overflow case.
+        Some((den, r)) if den > 0 => {
             for q in d.iter_mut() {
-                let m = u32::from(q.unsigned_abs());
-                *q = sign(*q, u64::from((2 * m * 127 * 256 + r) / den));
+                // The same quotient signed: `q·65024 ± r` (the sign of q; `r ^ s − s` is
+                // `−r` for negative q) divided truncating toward zero is
+                // `sign(q)·((2·|q|·127·2⁸ + r) div 2r)`, |numerator| < 2²⁴ + 2²⁴. No abs and
+                // sign-restore steps around the division.
+                let v = i32::from(*q);
+                let s = v >> 31;
+                let y = (v * (2 * 127 * 256) + ((r ^ s) - s)) / den;
+                // r ≥ 256·|q| (S ≥ q²), so |y| ≤ 32512·|q|/r + 1/2 < 128: the saturation is
+                // the ±127 clamp (one SSAT), never −128.
+                debug_assert!((-127..=127).contains(&y));
+                *q = y.clamp(-128, 127) as i8;
             }
         }
-        None => {
+        Some(_) | None => {
             for q in d.iter_mut() {
                 let m = u64::from(q.unsigned_abs());
                 *q = sign(*q, (2 * m * 127 * 256 + r) / (2 * r));
@@ -937,10 +947,15 @@ mod tests {
     fn normalization_is_the_u64_rule_literally() {
         let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
         for len in [1usize, 3, 32, 64, 256] {
-            for _ in 0..200 {
+            for case in 0..260 {
                 let mut d = [0i8; 256];
                 for q in d[..len].iter_mut() {
                     *q = rng.next() as i8;
+                }
+                // The quotient's extremes: one non-zero channel (r = 256·|q| exactly), all −128.
+                if case >= 200 {
+                    d[..len].fill(if case < 230 { 0 } else { -128 });
+                    d[case % len] = (case as u8).wrapping_mul(37) as i8;
                 }
                 let s: u64 = d[..len]
                     .iter()
