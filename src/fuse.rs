@@ -11,7 +11,13 @@ use crate::numerics::{
 use crate::plan::Rect;
 use crate::pyramid::{second_tap, tap};
 
-/// Most feature channels [`fuse_tile`] handles (a valid model has at most 256).
+/// Sums of a run of pixels: 16 pixels of 32 channels, 2 of the 256 a valid model may have.
+const RUN_SUMS: usize = 512;
+
+/// Most pixels in a run.
+const MAX_RUN: usize = 16;
+
+/// Most feature channels (a valid model has at most 256).
 const MAX_FUSE_CHANNELS: usize = 256;
 
 /// One scale's kept features for a tile: the region `Q_k` of `F_k` and the level size.
@@ -39,10 +45,9 @@ struct Rows {
 /// `acc[c] (+)= a · u_c` for one scale (NUMERICS.md §5, §7), `u_c = upsample_q4(Σ w·v) − 16·z_F`
 /// over the four corners' channel rows; `first` starts the sum (no zeroing pass).
 ///
-/// Why its own frame, and the cases: inlined into the per-pixel loop nest, the channel loop's
-/// weights and pointers were spilled and reloaded per value. At a scale whose level is the output
-/// size the taps are the identity (`w = [2²⁰, 0, 0, 0]`) and along a source row the bottom
-/// weights are 0: one or two corners instead of four, the same integers.
+/// The cases: at a scale whose level is the output size the taps are the identity
+/// (`w = [2²⁰, 0, 0, 0]`) and along a source row the bottom weights are 0: one or two corners
+/// instead of four, the same integers.
 #[inline(never)]
 fn add_scale(acc: &mut [i32], first: bool, a: u16, corners: [&[i8]; 4], w: [i32; 4], z_q4: i32) {
     let [w00, w01, w10, w11] = w;
@@ -99,6 +104,118 @@ fn each(
             *t = fuse_term(*t, a, u(v00, v01, v10, v11));
         }
     }
+}
+
+/// One scale's row of a tile, as [`add_scale_run`] walks it.
+struct ScaleRow<'a, 'f> {
+    scale: &'a ScaleFeatures<'f>,
+    rows: Rows,
+    /// The scale's taps along the row, from the run's first pixel on.
+    walk: &'a mut TapWalk,
+}
+
+/// [`add_scale`] for consecutive output pixels of a row: pixel `p`'s sums are
+/// `acc[p·C..(p + 1)·C]`, its attention weight the Q15 weight number `at + p·step` of
+/// `weights = (attention, at, step)` (`None`: 1.0). `columns` is room for the run's
+/// vertically blended source columns.
+///
+/// Why a run per call: called per pixel and scale, the taps, the four corner slices and the
+/// weights went through memory as arguments, with the call's own frame and checks, about 200
+/// instructions per pixel and scale on Cortex-M.
+///
+/// Why in two passes where the scale is up-sampled: the corner weights are products,
+/// `w = (1024 − λx, λx) ⊗ (1024 − λy, λy)`, so the sample is exactly
+/// `(1024 − λx)·V[i0] + λx·V[i1]` with `V[j] = (1024 − λy)·top[j] + λy·bottom[j]` (|V| ≤ 2¹⁷, no
+/// rounding between): each source column is blended vertically once for the two or four
+/// output pixels that read it, and the per-value loop has two corners to load, not four
+/// (19 instructions a value on the M7, with spills, before; `tests/firmware/profile.sh`).
+#[inline(never)]
+fn add_scale_run(
+    acc: &mut [i32],
+    channels: usize,
+    first: bool,
+    weights: Option<(&[i8], usize, usize)>,
+    row: ScaleRow<'_, '_>,
+    z_q4: i32,
+    columns: &mut [i32],
+) -> Result<(), Error> {
+    let (s, r, c) = (row.scale, row.rows, channels);
+    let zero = Tap {
+        i0: 0,
+        i1: 0,
+        lambda10: 0,
+    };
+    let mut taps = [zero; MAX_RUN];
+    let n = (acc.len() / c.max(1)).min(MAX_RUN);
+    for t in taps.iter_mut().take(n) {
+        *t = row.walk.next().map_or(zero, second_tap);
+    }
+    let taps = &taps[..n];
+    let (Some(first_tap), Some(last_tap)) = (taps.first(), taps.last()) else {
+        return Ok(());
+    };
+    let weight = |p: usize| match weights {
+        Some((attention, at, step)) => weight_at(attention, at + p * step),
+        None => Q15_ONE as u16,
+    };
+    let local = |x: usize| x.checked_sub(s.frame.x0).ok_or(Error::KernelShape);
+    let (j0, j1) = (first_tap.i0, last_tap.i1);
+    let span = (j1 + 1).saturating_sub(j0) * c;
+    let identity = r.ly == 0 && taps.iter().all(|t| t.lambda10 == 0);
+    if !identity && span <= columns.len() && j1 >= j0 {
+        let at = local(j0)? * c;
+        let top = s
+            .data
+            .get(r.top + at..r.top + at + span)
+            .ok_or(Error::KernelShape)?;
+        let bottom = s
+            .data
+            .get(r.bottom + at..r.bottom + at + span)
+            .ok_or(Error::KernelShape)?;
+        let ly = r.ly.min(1024) as i32;
+        let columns = &mut columns[..span];
+        for ((v, &t), &b) in columns.iter_mut().zip(top).zip(bottom) {
+            crate::keep_rolled();
+            *v = (1024 - ly) * i32::from(t) + ly * i32::from(b);
+        }
+        // As in `add_scale`: `upsample_q4(V) − z_q4 = (V + 2¹⁵ − z_q4·2¹⁶) >> 16` exactly.
+        let round = (1 << 15) - (z_q4 << 16);
+        for (p, (acc, t)) in acc.chunks_exact_mut(c).zip(taps).enumerate() {
+            let column = |i: usize| {
+                let at = i.checked_sub(j0).ok_or(Error::KernelShape)? * c;
+                columns.get(at..at + c).ok_or(Error::KernelShape)
+            };
+            let (v0, v1) = (column(t.i0)?, column(t.i1)?);
+            let lx = t.lambda10.min(1024) as i32;
+            let (w0, w1, a) = (1024 - lx, lx, weight(p));
+            let values = acc.iter_mut().zip(v0).zip(v1);
+            if first {
+                for ((sum, &v0), &v1) in values {
+                    crate::keep_rolled();
+                    *sum = fuse_term(0, a, (w0 * v0 + w1 * v1 + round) >> 16);
+                }
+            } else {
+                for ((sum, &v0), &v1) in values {
+                    crate::keep_rolled();
+                    *sum = fuse_term(*sum, a, (w0 * v0 + w1 * v1 + round) >> 16);
+                }
+            }
+        }
+        return Ok(());
+    }
+    for (p, (acc, t)) in acc.chunks_exact_mut(c).zip(taps).enumerate() {
+        let (x0, x1) = (local(t.i0)? * c, local(t.i1)? * c);
+        let corner = |i: usize| s.data.get(i..i + c).ok_or(Error::KernelShape);
+        let corners = [
+            corner(r.top + x0)?,
+            corner(r.top + x1)?,
+            corner(r.bottom + x0)?,
+            corner(r.bottom + x1)?,
+        ];
+        let w = bilinear_weights(t.lambda10, r.ly);
+        add_scale(acc, first, weight(p), corners, w, z_q4);
+    }
+    Ok(())
 }
 
 /// `D = clamp(rq(acc, M_D, n_D), −128, 127)` of a pixel's sums into `d`.
@@ -182,10 +299,13 @@ pub fn fuse_tile(
     }
     let z_q4 = 16 * i32::from(fusion.feature_zero);
     let rescale = Rescale::new(fusion.multiplier, fusion.shift);
-    let mut acc_buf = [0i32; MAX_FUSE_CHANNELS];
-    let acc = acc_buf.get_mut(..channels).ok_or(Error::KernelShape)?;
+    let mut acc_buf = [0i32; RUN_SUMS];
+    // A run's source columns: at most one more than its pixels at an up-sampled scale.
+    let mut columns = [0i32; RUN_SUMS + MAX_FUSE_CHANNELS];
+    // Pixels per run: every scale's contribution to a run of pixels is one call.
+    let run = (RUN_SUMS / channels).clamp(1, MAX_RUN);
     let mut rows = [Rows::default(); MAX_SCALES];
-    let mut walks: [Option<TapWalk>; MAX_SCALES] = Default::default();
+    let mut walks: [TapWalk; MAX_SCALES] = core::array::from_fn(|_| TapWalk::new(0, 0, 0));
     let mut pixel = 0;
     for y in tile.y.start..tile.y.end {
         for (k, s) in scales.iter().enumerate() {
@@ -196,46 +316,45 @@ pub fn fuse_tile(
                 bottom: f.index(f.x0, ty.i1),
                 ly: ty.lambda10,
             };
-            walks[k] = Some(TapWalk::new(tile.x.start, s.level_w, width));
+            walks[k] = TapWalk::new(tile.x.start, s.level_w, width);
         }
-        for _ in tile.x.start..tile.x.end {
+        let mut x = tile.x.start;
+        while x < tile.x.end {
+            let n = run.min(tile.x.end - x);
+            let acc = acc_buf.get_mut(..n * channels).ok_or(Error::KernelShape)?;
             let d = out
-                .get_mut(pixel * dc..(pixel + 1) * dc)
+                .get_mut(pixel * dc..(pixel + n) * dc)
                 .ok_or(Error::KernelShape)?;
-            for (k, s) in scales.iter().enumerate() {
-                let tx = walks[k].as_mut().and_then(Iterator::next).map_or(
-                    Tap {
-                        i0: 0,
-                        i1: 0,
-                        lambda10: 0,
-                    },
-                    second_tap,
-                );
-                let (r, c) = (&rows[k], channels);
-                let (x0, x1) = ((tx.i0 - s.frame.x0) * c, (tx.i1 - s.frame.x0) * c);
-                let corner = |i: usize| s.data.get(i..i + c).ok_or(Error::KernelShape);
-                let corners = [
-                    corner(r.top + x0)?,
-                    corner(r.top + x1)?,
-                    corner(r.bottom + x0)?,
-                    corner(r.bottom + x1)?,
-                ];
-                let weights = bilinear_weights(tx.lambda10, r.ly);
+            for (k, (s, walk)) in scales.iter().zip(walks.iter_mut()).enumerate() {
+                let row = ScaleRow {
+                    scale: s,
+                    rows: rows[k],
+                    walk,
+                };
                 match variant {
                     Variant::Attention => {
-                        let a = weight_at(attention, pixel * k_count + k);
-                        add_scale(acc, k == 0, a, corners, weights, z_q4);
+                        let weights = Some((attention, pixel * k_count + k, k_count));
+                        add_scale_run(acc, channels, k == 0, weights, row, z_q4, &mut columns)?;
                     }
                     Variant::Single | Variant::Concat => {
-                        add_scale(acc, true, Q15_ONE as u16, corners, weights, z_q4);
-                        requantize_into(&mut d[k * c..(k + 1) * c], acc, &rescale);
+                        add_scale_run(acc, channels, true, None, row, z_q4, &mut columns)?;
+                        for (d, acc) in d.chunks_exact_mut(dc).zip(acc.chunks_exact(channels)) {
+                            requantize_into(
+                                &mut d[k * channels..(k + 1) * channels],
+                                acc,
+                                &rescale,
+                            );
+                        }
                     }
                 }
             }
             if variant == Variant::Attention {
-                requantize_into(d, acc, &rescale);
+                for (d, acc) in d.chunks_exact_mut(dc).zip(acc.chunks_exact(channels)) {
+                    requantize_into(d, acc, &rescale);
+                }
             }
-            pixel += 1;
+            x += n;
+            pixel += n;
         }
     }
     Ok(())
