@@ -33,36 +33,43 @@ pub fn softmax_tile(
     {
         return Err(Error::KernelShape);
     }
-    // One upsampling pass into a K-channel pixel at a time: the same rule as the upsample op.
-    let mut px = [0i8; MAX_SCALES];
+    // One upsampling pass per run of up to 64 pixels of a row, the same rule as the upsample
+    // op (per pixel, its set-up was about 500 instructions on Cortex-M).
+    const RUN: usize = 64;
+    let mut run = [0i8; RUN * MAX_SCALES];
     let mut weights = [0u16; MAX_SCALES];
     let mut at = 0;
     for y in tile.y.start..tile.y.end {
-        for x in tile.x.start..tile.x.end {
-            let one = Rect {
+        let mut x = tile.x.start;
+        while x < tile.x.end {
+            let n = RUN.min(tile.x.end - x);
+            let pixels = Rect {
                 x: Interval {
                     start: x,
-                    end: x + 1,
+                    end: x + n,
                 },
                 y: Interval {
                     start: y,
                     end: y + 1,
                 },
             };
-            let mut pixel = MapMut {
-                data: &mut px[..k],
-                frame: Frame::of(&one, k),
+            let mut map = MapMut {
+                data: &mut run[..n * k],
+                frame: Frame::of(&pixels, k),
                 width,
                 height,
             };
-            upsample_region(logits, &mut pixel, &one)?;
-            softmax_q15(&px[..k], table, &mut weights[..k]);
-            for &a in &weights[..k] {
-                let [lo, hi] = a.to_le_bytes();
-                out[at] = lo as i8;
-                out[at + 1] = hi as i8;
-                at += 2;
+            upsample_region(logits, &mut map, &pixels)?;
+            for px in run[..n * k].chunks_exact(k.max(1)) {
+                softmax_q15(px, table, &mut weights[..k]);
+                for &a in &weights[..k] {
+                    let [lo, hi] = a.to_le_bytes();
+                    out[at] = lo as i8;
+                    out[at + 1] = hi as i8;
+                    at += 2;
+                }
             }
+            x += n;
         }
     }
     Ok(())

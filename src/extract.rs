@@ -220,15 +220,16 @@ pub(crate) fn extract_with<S: DescriptorSink>(
         frames: [Frame::of(&Rect::default(), plan.geometry.channels); MAX_SCALES],
         feature_maps: [(0, 0); MAX_SCALES],
     };
-    // Reused by every conv of the run (`ConvBuffers`: not zeroed per call).
-    let mut buffers = ConvBuffers::new();
+    let mut work = Working {
+        conv: ConvBuffers::new(),
+    };
     match plan.schedule() {
         Schedule::Tiles => {
             for row in plan.part_range() {
                 for col in 0..plan.tiles_x() {
                     let tile = plan.tile_rect(col, row);
                     for k in 0..plan.geometry.scales {
-                        run.tile_scale(k, &tile, pyr, &mut slots, &mut out, &mut buffers)?;
+                        run.tile_scale(k, &tile, pyr, &mut slots, &mut out, &mut work)?;
                     }
                     run.finish(&tile, &mut out, sink)?;
                 }
@@ -240,7 +241,7 @@ pub(crate) fn extract_with<S: DescriptorSink>(
                 for row in 0..plan.tiles_y() {
                     let tile = plan.tile_rect(col, row);
                     for (k, ring) in streams.iter_mut().enumerate().take(plan.geometry.scales) {
-                        run.strip_scale(k, &tile, &mut done[k], ring, &mut out, &mut buffers)?;
+                        run.strip_scale(k, &tile, &mut done[k], ring, &mut out, &mut work)?;
                     }
                     run.finish(&tile, &mut out, sink)?;
                 }
@@ -248,6 +249,12 @@ pub(crate) fn extract_with<S: DescriptorSink>(
         }
     }
     Ok(())
+}
+
+/// Working memory every op of a run reuses: zeroed once, not per call (a `memset` per op and
+/// strip was 2–3 % of the MCU model's instructions on the M7).
+struct Working {
+    conv: ConvBuffers,
 }
 
 /// What every step of a run shares.
@@ -284,7 +291,7 @@ impl Run<'_, '_> {
         output: &mut MapMut<'_>,
         region: &Rect,
         in_place: bool,
-        buffers: &mut ConvBuffers,
+        work: &mut Working,
     ) -> Result<(), Error> {
         let zero_of = |j: usize| self.graph.ops().get(j).map_or(0, |o| o.zero);
         let second_zero = op.second().map_or(0, zero_of);
@@ -305,7 +312,7 @@ impl Run<'_, '_> {
                     stride,
                     prepared,
                 };
-                conv_with(self.kernel, &params, input, output, region, buffers)
+                conv_with(self.kernel, &params, input, output, region, &mut work.conv)
             }
             OpKind::Relu => {
                 if !in_place {
@@ -336,7 +343,7 @@ impl Run<'_, '_> {
         pyr: &mut [i8],
         slots: &mut [&mut [i8]; MAX_SLOTS],
         out: &mut Outputs<'_>,
-        buffers: &mut ConvBuffers,
+        work: &mut Working,
     ) -> Result<(), Error> {
         let (graph, geo) = (self.graph, &self.plan.geometry);
         let (rx, ry) = self.plan.regions(graph, k, tile);
@@ -398,7 +405,7 @@ impl Run<'_, '_> {
                 &mut output,
                 &region,
                 in_place,
-                buffers,
+                work,
             );
             slots[op.slot] = dst;
             done?;
@@ -428,7 +435,7 @@ impl Run<'_, '_> {
         done: &mut StreamDone,
         rings: &mut [i8],
         out: &mut Outputs<'_>,
-        buffers: &mut ConvBuffers,
+        work: &mut Working,
     ) -> Result<(), Error> {
         let (graph, geo, sizes) = (self.graph, &self.plan.geometry, &self.plan.rings);
         let (rx, ry) = self.plan.regions(graph, k, tile);
@@ -536,7 +543,7 @@ impl Run<'_, '_> {
                     &mut output,
                     &region,
                     false,
-                    buffers,
+                    work,
                 )?;
             }
             Ok(())

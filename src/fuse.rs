@@ -6,7 +6,8 @@ use crate::conv::Frame;
 use crate::error::Error;
 use crate::format::{FusionRecord, Variant};
 use crate::numerics::{
-    bilinear_weights, clamp_i8, fuse_term, upsample_q4, Rescale, Tap, TapWalk, MAX_SCALES, Q15_ONE,
+    bilinear_weights, blend_rows, clamp_i8, fuse_term, upsample_q4, Rescale, Tap, TapWalk,
+    MAX_SCALES, Q15_ONE,
 };
 use crate::plan::Rect;
 use crate::pyramid::{second_tap, tap};
@@ -172,12 +173,8 @@ fn add_scale_run(
             .data
             .get(r.bottom + at..r.bottom + at + span)
             .ok_or(Error::KernelShape)?;
-        let ly = r.ly.min(1024) as i32;
         let columns = &mut columns[..span];
-        for ((v, &t), &b) in columns.iter_mut().zip(top).zip(bottom) {
-            crate::keep_rolled();
-            *v = (1024 - ly) * i32::from(t) + ly * i32::from(b);
-        }
+        blend_rows(columns, top, bottom, r.ly);
         // As in `add_scale`: `upsample_q4(V) − z_q4 = (V + 2¹⁵ − z_q4·2¹⁶) >> 16` exactly.
         let round = (1 << 15) - (z_q4 << 16);
         for (p, (acc, t)) in acc.chunks_exact_mut(c).zip(taps).enumerate() {

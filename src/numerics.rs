@@ -352,6 +352,19 @@ pub fn bilinear_weights(lx: u32, ly: u32) -> [i32; 4] {
     ]
 }
 
+/// The vertical half of [`bilinear_weights`]'s sample, for a row of source values at once:
+/// `v[j] = (1024 − λy)·top[j] + λy·bottom[j]` (|v| ≤ 2¹⁷). The weights are products, so a
+/// sample is exactly `(1024 − λx)·v[i0] + λx·v[i1]` of these: callers that resample many
+/// pixels blend each source column once, then two columns per value instead of four corners.
+#[inline(never)]
+pub(crate) fn blend_rows(v: &mut [i32], top: &[i8], bottom: &[i8], ly: u32) {
+    let ly = ly.min(1024) as i32;
+    for ((v, &t), &b) in v.iter_mut().zip(top).zip(bottom) {
+        crate::keep_rolled();
+        *v = (1024 - ly) * i32::from(t) + ly * i32::from(b);
+    }
+}
+
 /// Image pyramid value from a Q20 sample of u8 pixels: `q = ((V + 2¹⁹) >> 20) − 128`
 /// (NUMERICS.md §3), the int8 input of §1.
 #[inline]
