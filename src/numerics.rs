@@ -73,6 +73,13 @@ impl ShortRescale {
         (high + self.round_high) >> self.high_shift
     }
 
+    /// `(M, 2^(n−33) (+ a folded offset), n − 32)`, for a kernel that computes
+    /// [`ShortRescale::apply`] itself: `((acc·M >> 32) + round) >> shift`.
+    #[inline(always)]
+    pub fn parts(&self) -> (i32, i32, u32) {
+        (self.multiplier, self.round_high, self.high_shift)
+    }
+
     /// The same rescale with `z` added to its result, `z + apply(acc)` exactly, where the sum's
     /// parts stay in range: `(h + r) >> s + z = (h + r + z·2^s) >> s` for integers, so `z`
     /// joins the rounding term and an output stage saves its add (`|h| ≤ 2³⁰`, so the folded

@@ -738,6 +738,92 @@ impl Blocks<'_> {
     }
 }
 
+impl Blocks<'_> {
+    /// [`Blocks::each`] of the plain case after ReLU, `dst = sat8(scale(acc + bias))`, the
+    /// output stage of most outputs, with [`saturated_run`] per channel.
+    #[inline(never)]
+    fn saturated(self) {
+        let step = self.stages.len();
+        for (o, stage) in self.stages.iter().enumerate() {
+            let sums = self
+                .sums
+                .get(o * self.block..o * self.block + self.n)
+                .unwrap_or(&[]);
+            let Some(dst) = self.dst.get_mut(o..) else {
+                return;
+            };
+            saturated_run(stage, sums, dst, step);
+        }
+    }
+}
+
+/// `dst[k·step] = sat8(scale(sums[k] + bias))` for every sum whose output `dst` holds.
+#[cfg(not(autoscaler_smlad))]
+#[inline(always)]
+fn saturated_run(stage: &Stage, sums: &[i32], dst: &mut [i8], step: usize) {
+    saturated_checked(stage, sums, dst, step);
+}
+
+/// [`saturated_run`]'s portable loop.
+#[inline(always)]
+fn saturated_checked(stage: &Stage, sums: &[i32], dst: &mut [i8], step: usize) {
+    let mut at = 0;
+    for &acc in sums {
+        let Some(d) = dst.get_mut(at) else {
+            break;
+        };
+        *d = clamp_i8(stage.scale.apply(acc.saturating_add(stage.bias)), -128);
+        at += step;
+    }
+}
+
+/// [`saturated_run`] on Armv7E-M: one asm loop of 9 instructions an output (QADD, SMMLA, ASR,
+/// SSAT, the store and its stride; Thumb has no register post-index), where the compiled one
+/// took 11 with a bounds test per store. The same integers: QADD is `saturating_add`, SMMLA the high word of the product
+/// plus the rounding term ([`ShortRescale::apply`]), SSAT #8 the clamp to int8.
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+#[allow(unsafe_code)]
+fn saturated_run(stage: &Stage, sums: &[i32], dst: &mut [i8], step: usize) {
+    // Every store in bounds: output `k` goes to `dst[k·step]`, so `n` outputs need
+    // `(n − 1)·step + 1` bytes (a block's always hold them).
+    let n = sums.len();
+    let fits = (n.wrapping_sub(1))
+        .checked_mul(step)
+        .is_some_and(|last| last < dst.len());
+    if n == 0 || !fits {
+        return saturated_checked(stage, sums, dst, step);
+    }
+    let (multiplier, round, shift) = stage.scale.parts();
+    // SAFETY: reads the `n = sums.len() ≥ 1` words of `sums` and writes `n` bytes at `dst`
+    // with stride `step`, the last at `(n − 1)·step < dst.len()` (checked above); both
+    // pointers and the count are the asm's own registers; no stack; flags clobbered (SUBS).
+    unsafe {
+        core::arch::asm!(
+            "2:",
+            "ldr {acc}, [{sums}], #4",
+            "qadd {acc}, {acc}, {bias}",
+            "smmla {acc}, {m}, {acc}, {round}",
+            "asr {acc}, {acc}, {shift}",
+            "ssat {acc}, #8, {acc}",
+            "strb {acc}, [{dst}]",
+            "add {dst}, {dst}, {step}",
+            "subs {n}, {n}, #1",
+            "bne 2b",
+            sums = inout(reg) sums.as_ptr() => _,
+            dst = inout(reg) dst.as_mut_ptr() => _,
+            n = inout(reg) n => _,
+            acc = out(reg) _,
+            bias = in(reg) stage.bias,
+            m = in(reg) multiplier,
+            round = in(reg) round,
+            shift = in(reg) shift,
+            step = in(reg) step,
+            options(nostack),
+        );
+    }
+}
+
 /// A residual layer's term `requantize(r − z_res, M_res, n_res)` for each of the 256 values of
 /// the block input `r`, made once per conv call.
 ///
@@ -899,9 +985,7 @@ impl Out {
         // After ReLU the calibrated range starts at 0, so `z_out = lo = −128` (NUMERICS.md §8)
         // and the clamp is the saturation alone: a literal bound drops the `max`.
         match (self.residual, residuals) {
-            (None, _) if lo == -128 => {
-                blocks.each(|s, acc, _| clamp_i8(s.scale.apply(acc.saturating_add(s.bias)), -128))
-            }
+            (None, _) if lo == -128 => blocks.saturated(),
             (None, _) => blocks
                 .each(move |s, acc, _| clamp_i8(s.scale.apply(acc.saturating_add(s.bias)), lo)),
             (Some(_), Some(table)) if lo == -128 => blocks.each(move |s, acc, r| {
