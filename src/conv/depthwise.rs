@@ -3,18 +3,19 @@
 //!
 //! Why channel-outer: a depthwise output reads 9 inputs of its own channel and nothing else, so
 //! the loop walks one channel along one output row at a time. Its 9 weights and its
-//! requantization constants stay in registers, each row tap keeps a sliding window of three
-//! inputs, and an output costs 3 loads (stride 1; 6 at stride 2) and 9 multiply-accumulates into
+//! requantization constants stay in registers, each input column is summed into the outputs
+//! that read it as it is read, and an output costs 3 loads (stride 1; 6 at stride 2) and 9 multiply-accumulates into
 //! a block of sums, which the dense kernel's output stage ([`Out::store_strided`]) then
 //! requantizes in its own frame, with each case's test done once.
 //!
 //! Measured on Cortex-M with `tests/firmware/profile.py` (MCU model, 64×48): the previous loop
 //! (taps outermost, one i32 accumulator per channel in memory) spent a load, a store and a
 //! widening per multiply-accumulate; reading the rows through `step_by` iterators and
-//! requantizing inside the tap loop cost about 100 instructions an output, this about 58. Nine
-//! weights, nine window values and three row pointers still do not fit the 13 registers; one
-//! pass per tap row (three weights each) fits them but spent more on the sums' loads and stores
-//! and the passes' set-up (69).
+//! requantizing inside the tap loop cost about 100 instructions an output, a window of the last
+//! three input columns about 58, pending column sums (`Taps::sums`) fewer. Nine weights, the
+//! window and three row pointers did not fit the 13 registers; one pass per tap row (three
+//! weights each) fits them but spent more on the sums' loads and stores and the passes' set-up
+//! (69).
 //!
 //! Borders: a tap row outside the map gets zero weights and reads the centre row (always inside:
 //! the output map is `⌈input / stride⌉`), a tap column outside it reads the value `z_in`, so
@@ -96,9 +97,9 @@ pub(super) fn depthwise(
                 c,
                 z_in,
                 at: o,
-                window: [[z_in; 3]; 2],
+                pending: [0; 2],
             };
-            taps.start(stride, first.is_none());
+            taps.start(&w, stride, first.is_none());
             let mut done = 0;
             while done < n_out {
                 let n = (n_out - done).min(BLOCK);
@@ -123,8 +124,9 @@ struct Taps<'r, 'i> {
     z_in: i32,
     /// Offset of the next input column's byte of this channel in each row.
     at: usize,
-    /// The last two columns read (left, then middle), one value per tap row.
-    window: [[i32; 3]; 2],
+    /// The sums so far of the next outputs: at stride 1 the next one's left and middle
+    /// columns and the one after's left column; at stride 2 the next one's left column.
+    pending: [i32; 2],
 }
 
 impl Taps<'_, '_> {
@@ -148,44 +150,55 @@ impl Taps<'_, '_> {
         }
     }
 
-    /// Fills the window for the first output: its left column is outside the map (`z_in`)
-    /// when `left_pad`; at stride 1 the middle column is read ahead too.
-    fn start(&mut self, stride: usize, left_pad: bool) {
-        if !left_pad {
-            self.window[0] = self.next();
-        }
+    /// Reads the first output's left column (outside the map, `z_in`, when `left_pad`) and at
+    /// stride 1 its middle column, into the pending sums.
+    fn start(&mut self, w: &[i32; 9], stride: usize, left_pad: bool) {
+        let left = if left_pad {
+            [self.z_in; 3]
+        } else {
+            self.next()
+        };
         if stride == 1 {
-            self.window[1] = self.next();
+            let mid = self.next();
+            self.pending = [column(w, 0, left) + column(w, 1, mid), column(w, 0, mid)];
+        } else {
+            self.pending = [column(w, 0, left), 0];
         }
     }
 
     /// The sums `Σ_t w[t]·(x_t − z_in)` of the next `sums.len()` outputs at stride `S`, in
-    /// their own frame: the weights, the window and the offset are the loop's whole state.
+    /// their own frame.
+    ///
+    /// Why pending column sums, not a window of inputs: an input column's three taps enter
+    /// up to three outputs, as kernel columns 2, 1 and 0; summing each column into the outputs
+    /// as it is read leaves two partial sums live instead of six inputs, so the nine weights
+    /// fit the registers with them.
     #[inline(never)]
     fn sums<const S: usize>(&mut self, w: &[i32; 9], sums: &mut [i32]) {
         // Σ w·(x − z) as Σ w·x − z·Σw: the offset leaves the per-output loop. Taps outside the
         // map read x = z (so contribute w·z − w·z = 0) and rows outside have zero weights.
+        // Every partial sum is exact in i32 (nine products of int8 values).
         let correction = self.z_in.wrapping_mul(w.iter().sum::<i32>()).wrapping_neg();
-        let [mut left, mut mid] = self.window;
+        let [mut a, mut b] = self.pending;
         for s in sums.iter_mut() {
-            if S == 2 {
-                mid = self.next();
-            }
-            let right = self.next();
-            let mut acc = correction;
-            for k in 0..3 {
-                acc = acc.wrapping_add(
-                    w[3 * k] * left[k] + w[3 * k + 1] * mid[k] + w[3 * k + 2] * right[k],
-                );
-            }
-            *s = acc;
             if S == 1 {
-                left = mid;
-                mid = right;
+                let right = self.next();
+                *s = correction + a + column(w, 2, right);
+                a = b + column(w, 1, right);
+                b = column(w, 0, right);
             } else {
-                left = right;
+                let mid = self.next();
+                let right = self.next();
+                *s = correction + a + column(w, 1, mid) + column(w, 2, right);
+                a = column(w, 0, right);
             }
         }
-        self.window = [left, mid];
+        self.pending = [a, b];
     }
+}
+
+/// Kernel column `j`'s three taps on one input column `x` (top to bottom).
+#[inline(always)]
+fn column(w: &[i32; 9], j: usize, x: [i32; 3]) -> i32 {
+    w[j] * x[0] + w[3 + j] * x[1] + w[6 + j] * x[2]
 }
