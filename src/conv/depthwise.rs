@@ -4,9 +4,9 @@
 //! Why channel-outer: a depthwise output reads 9 inputs of its own channel and nothing else, so
 //! the loop walks one channel along one output row at a time. Its 9 weights and its
 //! requantization constants stay in registers, each input column is summed into the outputs
-//! that read it as it is read, and an output costs 3 loads (stride 1; 6 at stride 2) and 9 multiply-accumulates into
-//! a block of sums, which the dense kernel's output stage ([`Out::store_strided`]) then
-//! requantizes in its own frame, with each case's test done once.
+//! that read it as it is read, and an output costs 3 loads (stride 1; 6 at stride 2) and 9
+//! multiply-accumulates into a block of sums, which the dense kernel's output stage
+//! ([`Out::store_strided`]) then requantizes in its own frame, with each case's test done once.
 //!
 //! Measured on Cortex-M with `tests/firmware/profile.py` (MCU model, 64×48): the previous loop
 //! (taps outermost, one i32 accumulator per channel in memory) spent a load, a store and a
@@ -117,7 +117,7 @@ pub(super) fn depthwise(
     Ok(())
 }
 
-/// One channel of one output row's three input rows, and where its sliding window stands.
+/// One channel of one output row's three input rows, where its walk stands and its pending sums.
 struct Taps<'r, 'i> {
     rows: &'r [&'i [i8]; 3],
     c: usize,
