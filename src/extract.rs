@@ -17,7 +17,7 @@ use crate::graph::{Graph, Input, Net, Op, OpKind, MAX_OPS, MAX_SLOTS};
 use crate::image::ImageView;
 use crate::numerics::normalize_descriptor;
 use crate::numerics::MAX_SCALES;
-use crate::ops::{add_region, concat_region, upsample_region, MapRef};
+use crate::ops::{add_region, concat_region_with, upsample_region, MapRef, RequantTables};
 use crate::plan::stream_reads;
 use crate::plan::{
     AxisRegions, ExtractConfig, Interval, Plan, Rect, Schedule, StreamDone, StreamStep,
@@ -222,6 +222,7 @@ pub(crate) fn extract_with<S: DescriptorSink>(
     };
     let mut work = Working {
         conv: ConvBuffers::new(),
+        tables: RequantTables::new(),
     };
     match plan.schedule() {
         Schedule::Tiles => {
@@ -255,6 +256,7 @@ pub(crate) fn extract_with<S: DescriptorSink>(
 /// strip was 2–3 % of the MCU model's instructions on the M7).
 struct Working {
     conv: ConvBuffers,
+    tables: RequantTables,
 }
 
 /// What every step of a run shares.
@@ -324,7 +326,7 @@ impl Run<'_, '_> {
             OpKind::Concat { requant, .. } => {
                 let b = second.ok_or(Error::KernelShape)?;
                 let zeros = (input_zero(self.graph, op), second_zero, op.zero);
-                concat_region(input, b, requant, zeros, output, region)
+                concat_region_with(input, b, requant, zeros, output, region, &mut work.tables)
             }
             OpKind::Add { requant, relu, .. } => {
                 let b = second.ok_or(Error::KernelShape)?;

@@ -154,6 +154,107 @@ pub fn concat_region(
     output: &mut MapMut<'_>,
     region: &Rect,
 ) -> Result<(), Error> {
+    concat(a, b, requant, zeros, output, region, None)
+}
+
+/// Requantization tables of concat inputs (256 values each) that [`concat_region_with`] keeps
+/// from call to call: eight, each found again by its `(M, n, z_x, z_out)` (2.1 KiB).
+pub struct RequantTables {
+    keys: [Option<(i32, u8, i8, i8)>; TABLES],
+    tables: [[i8; 256]; TABLES],
+    next: usize,
+}
+
+/// Tables [`RequantTables`] keeps: two per concat op of a model with four.
+const TABLES: usize = 8;
+
+impl RequantTables {
+    /// No tables yet.
+    pub const fn new() -> RequantTables {
+        RequantTables {
+            keys: [None; TABLES],
+            tables: [[0; 256]; TABLES],
+            next: 0,
+        }
+    }
+
+    /// The table of `z_out + rq(x − z_x, M, n)` clamped, made where it is not kept yet (in
+    /// place of the oldest).
+    fn get(&mut self, q: Requant, z_x: i8, z_out: i8) -> &[i8; 256] {
+        let key = Some((q.multiplier, q.shift, z_x, z_out));
+        let slot = match self.keys.iter().position(|k| *k == key) {
+            Some(slot) => slot,
+            None => {
+                let slot = self.next % TABLES;
+                self.next = slot + 1;
+                self.keys[slot] = key;
+                fill_table(&mut self.tables[slot], q, z_x, z_out);
+                slot
+            }
+        };
+        &self.tables[slot]
+    }
+}
+
+impl Default for RequantTables {
+    fn default() -> Self {
+        RequantTables::new()
+    }
+}
+
+/// `t[x] = clamp(z_out + rq(x − z_x, M, n), −128, 127)` for every int8 `x` (NUMERICS.md §11's
+/// concat requantization).
+fn fill_table(t: &mut [i8; 256], q: Requant, z_x: i8, z_out: i8) {
+    let rescale = Rescale::new(q.multiplier, q.shift);
+    for (i, t) in t.iter_mut().enumerate() {
+        let x = i32::from(i as u8 as i8) - i32::from(z_x);
+        *t = clamp_i8(i32::from(z_out).saturating_add(rescale.apply(x)), -128);
+    }
+}
+
+/// [`concat_region`] with its inputs' tables kept in `tables`, the same bytes: every value is
+/// one table lookup, four at a time.
+///
+/// # Errors
+/// As [`concat_region`].
+pub fn concat_region_with(
+    a: &MapRef<'_>,
+    b: &MapRef<'_>,
+    requant: [Requant; 2],
+    zeros: (i8, i8, i8),
+    output: &mut MapMut<'_>,
+    region: &Rect,
+    tables: &mut RequantTables,
+) -> Result<(), Error> {
+    concat(a, b, requant, zeros, output, region, Some(tables))
+}
+
+/// Each value of `src` through `t` into `dst`, four at a time (one word load and store).
+#[inline(always)]
+fn look_up(dst: &mut [i8], src: &[i8], t: &[i8; 256]) {
+    let at = |v: u32, byte: u32| t[((v >> (8 * byte)) & 0xff) as usize] as u8;
+    let mut d4 = dst.chunks_exact_mut(4);
+    let mut s4 = src.chunks_exact(4);
+    for (d, s) in d4.by_ref().zip(s4.by_ref()) {
+        let v = u32::from_le_bytes([s[0] as u8, s[1] as u8, s[2] as u8, s[3] as u8]);
+        let [p, q, r, w] = [at(v, 0), at(v, 1), at(v, 2), at(v, 3)];
+        d.copy_from_slice(&[p as i8, q as i8, r as i8, w as i8]);
+    }
+    for (d, &v) in d4.into_remainder().iter_mut().zip(s4.remainder()) {
+        *d = t[usize::from(v as u8)];
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn concat(
+    a: &MapRef<'_>,
+    b: &MapRef<'_>,
+    requant: [Requant; 2],
+    zeros: (i8, i8, i8),
+    output: &mut MapMut<'_>,
+    region: &Rect,
+    tables: Option<&mut RequantTables>,
+) -> Result<(), Error> {
     let out_frame = &output.frame;
     let output = &mut *output.data;
     let (ca, cb) = (a.frame.channels, b.frame.channels);
@@ -163,6 +264,32 @@ pub fn concat_region(
         || !writable(output, out_frame, region)
     {
         return Err(Error::KernelShape);
+    }
+    if let Some(tables) = tables {
+        let ta = *tables.get(requant[0], zeros.0, zeros.2);
+        let tb = tables.get(requant[1], zeros.1, zeros.2);
+        let (x0, n) = (region.x.start, region.x.len());
+        for y in region.y.start..region.y.end {
+            let row = |frame: &Frame, c: usize| {
+                let at = frame.index(x0, y);
+                at..at + n * c
+            };
+            let dst = output
+                .get_mut(row(out_frame, ca + cb))
+                .ok_or(Error::KernelShape)?;
+            let sa = a.data.get(row(&a.frame, ca)).ok_or(Error::KernelShape)?;
+            let sb = b.data.get(row(&b.frame, cb)).ok_or(Error::KernelShape)?;
+            let pixels = dst
+                .chunks_exact_mut(ca + cb)
+                .zip(sa.chunks_exact(ca.max(1)))
+                .zip(sb.chunks_exact(cb.max(1)));
+            for ((dst, sa), sb) in pixels {
+                let (da, db) = dst.split_at_mut(ca);
+                look_up(da, sa, &ta);
+                look_up(db, sb, tb);
+            }
+        }
+        return Ok(());
     }
     let z_out = i32::from(zeros.2);
     // `Rescale`'s short path where it applies (the same integers as `requantize`, without its

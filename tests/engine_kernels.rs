@@ -8,8 +8,9 @@ use autoscaler::conv::{
     conv, conv_with, relu_in_place, ConvBuffers, ConvKernel, ConvParams, Frame, MapMut,
     PreparedLayer,
 };
+use autoscaler::graph::Requant;
 use autoscaler::numerics::softmax_q15;
-use autoscaler::ops::MapRef;
+use autoscaler::ops::{concat_region, concat_region_with, MapRef, RequantTables};
 use autoscaler::plan::{Interval, Rect};
 use autoscaler::pyramid::pyramid_region;
 use autoscaler::{
@@ -232,6 +233,65 @@ fn conv_with_reused_buffers_matches_conv() {
                 }
             }
         }
+    }
+}
+
+#[test]
+fn concat_with_kept_tables_matches_concat() {
+    // One RequantTables through more distinct requantizations than it keeps (evictions), on
+    // random shapes, channel counts not multiples of 4, and shifts on both sides of 32.
+    let mut rng = Rng::new(13);
+    let mut tables = RequantTables::new();
+    for case in 0..300 {
+        let (w, h) = (1 + rng.below(9) as usize, 1 + rng.below(4) as usize);
+        let (ca, cb) = (1 + rng.below(13) as usize, 1 + rng.below(13) as usize);
+        let requant = |rng: &mut Rng| Requant {
+            multiplier: (1 << 30) + rng.below(1 << 30) as i32,
+            shift: 20 + rng.below(24) as u8,
+        };
+        let req = [requant(&mut rng), requant(&mut rng)];
+        let zeros = (
+            rng.range(-128, 127) as i8,
+            rng.range(-128, 127) as i8,
+            rng.range(-128, 127) as i8,
+        );
+        let full = Rect {
+            x: Interval { start: 0, end: w },
+            y: Interval { start: 0, end: h },
+        };
+        let region = rand_rect(&mut rng, w, h);
+        let a: Vec<i8> = rng.bytes(w * h * ca).into_iter().map(|b| b as i8).collect();
+        let b: Vec<i8> = rng.bytes(w * h * cb).into_iter().map(|b| b as i8).collect();
+        let before: Vec<i8> = rng
+            .bytes(w * h * (ca + cb))
+            .into_iter()
+            .map(|b| b as i8)
+            .collect();
+        let (mut want, mut got) = (before.clone(), before);
+        let frame = Frame::of(&full, ca + cb);
+        let out = |data: &mut [i8], tables: Option<&mut RequantTables>| {
+            let mut out = MapMut {
+                data,
+                frame,
+                width: w,
+                height: h,
+            };
+            let map = |data, c| MapRef {
+                data,
+                frame: Frame::of(&full, c),
+                width: w,
+                height: h,
+            };
+            let (a, b) = (map(&a[..], ca), map(&b[..], cb));
+            match tables {
+                Some(t) => concat_region_with(&a, &b, req, zeros, &mut out, &region, t),
+                None => concat_region(&a, &b, req, zeros, &mut out, &region),
+            }
+            .unwrap();
+        };
+        out(&mut want, None);
+        out(&mut got, Some(&mut tables));
+        assert_eq!(got, want, "case {case}");
     }
 }
 
