@@ -540,17 +540,16 @@ pub fn normalize_descriptor(d: &mut [i8]) {
     }
 }
 
-/// [`isqrt_u64`]`(s·2¹⁶)` for a u32 `s`, in u32 arithmetic: the same digit-by-digit method on
-/// `s`'s 16 bit pairs and then 8 zero pairs, whose partial root stays below 2²⁴ and whose
-/// remainder below 2²⁵.
+/// [`isqrt_u64`]`(s·2¹⁶)` for a u32 `s`, in u32 arithmetic: the digit-by-digit method on the
+/// 8 zero bit pairs past `s`, from the state it has after `s`'s own pairs — root `a =
+/// ⌊√s⌋` and remainder `s − a²` — with `a` found by Newton's iteration (a handful of UDIVs
+/// where `s`'s 16 pairs took about 170 instructions on Cortex-M). The partial root stays
+/// below 2²⁴ and the remainder below 2²⁵.
 pub fn isqrt_shifted16(s: u32) -> u32 {
-    let (mut root, mut rem) = (0u32, 0u32);
-    // Leading zero pairs leave root and remainder 0: start at s's highest non-zero pair.
-    let pairs = (32 - s.leading_zeros()).div_ceil(2) + 8;
-    for i in (0..pairs).rev() {
-        // The next pair of bits of s·2¹⁶ (zeros past s's 16 pairs).
-        let pair = if i >= 8 { (s >> (2 * (i - 8))) & 3 } else { 0 };
-        rem = (rem << 2) | pair;
+    let mut root = isqrt_u32(s);
+    let mut rem = s - root * root;
+    for _ in 0..8 {
+        rem <<= 2;
         let trial = (root << 2) | 1;
         root <<= 1;
         if rem >= trial {
@@ -559,6 +558,23 @@ pub fn isqrt_shifted16(s: u32) -> u32 {
         }
     }
     root
+}
+
+/// `⌊√s⌋`, exact: Newton's iteration from a power of two at or above the root, which decreases
+/// to the floor and stops there.
+fn isqrt_u32(s: u32) -> u32 {
+    if s < 2 {
+        return s;
+    }
+    // 2^⌈bits/2⌉ ≥ √s.
+    let mut x = 1u32 << (32 - s.leading_zeros()).div_ceil(2);
+    loop {
+        let next = (x + s / x) >> 1;
+        if next >= x {
+            return x;
+        }
+        x = next;
+    }
 }
 
 #[cfg(test)]
