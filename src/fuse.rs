@@ -200,6 +200,28 @@ fn add_scale_run(
         }
         return Ok(());
     }
+    // A scale at the output's size: each pixel's features are the next ones of one row.
+    if identity && taps.iter().enumerate().all(|(p, t)| t.i0 == j0 + p) {
+        let at = r.top + local(j0)? * c;
+        let src = s.data.get(at..at + n * c).ok_or(Error::KernelShape)?;
+        for (p, (acc, src)) in acc.chunks_exact_mut(c).zip(src.chunks_exact(c)).enumerate() {
+            let a = weight(p);
+            // upsample_q4(2²⁰·v) = 16·v exactly (`add_scale`'s identity case).
+            let values = acc.iter_mut().zip(src);
+            if first {
+                for (sum, &v) in values {
+                    crate::keep_rolled();
+                    *sum = fuse_term(0, a, 16 * i32::from(v) - z_q4);
+                }
+            } else {
+                for (sum, &v) in values {
+                    crate::keep_rolled();
+                    *sum = fuse_term(*sum, a, 16 * i32::from(v) - z_q4);
+                }
+            }
+        }
+        return Ok(());
+    }
     for (p, (acc, t)) in acc.chunks_exact_mut(c).zip(taps).enumerate() {
         let (x0, x1) = (local(t.i0)? * c, local(t.i1)? * c);
         let corner = |i: usize| s.data.get(i..i + c).ok_or(Error::KernelShape);
