@@ -180,7 +180,66 @@ impl Taps<'_, '_> {
         // Every partial sum is exact in i32 (nine products of int8 values).
         let correction = self.z_in.wrapping_mul(w.iter().sum::<i32>()).wrapping_neg();
         let [mut a, mut b] = self.pending;
-        for s in sums.iter_mut() {
+        // The rows as locals of one length (one bounds test a column), and the outputs whose
+        // columns all lie inside the map apart: no `z_in` case in their loop.
+        let [r0, r1, r2] = *self.rows;
+        let n = r0.len().min(r1.len()).min(r2.len());
+        let (r0, r1, r2) = (&r0[..n], &r1[..n], &r2[..n]);
+        let (c, mut at) = (self.c.max(1), self.at);
+        let columns = n.saturating_sub(at).div_ceil(c);
+        let inside = match S {
+            1 => columns,
+            _ => columns / 2,
+        }
+        .min(sums.len());
+        let (head, tail) = sums.split_at_mut(inside);
+        let z = self.z_in;
+        let read = |at: usize| match (r0.get(at), r1.get(at), r2.get(at)) {
+            (Some(&x0), Some(&x1), Some(&x2)) => [i32::from(x0), i32::from(x1), i32::from(x2)],
+            _ => [z; 3],
+        };
+        #[cfg(autoscaler_smlad)]
+        let head = match S {
+            1 => {
+                let done = head.len();
+                match stride1_inside([r0, r1, r2], at, c, w, correction, [a, b], &mut *head) {
+                    Some(pending) => {
+                        [a, b] = pending;
+                        at += done * c;
+                        &mut head[done..]
+                    }
+                    None => head,
+                }
+            }
+            _ => {
+                let done = head.len();
+                match stride2_inside([r0, r1, r2], at, c, w, correction, a, &mut *head) {
+                    Some(pending) => {
+                        a = pending;
+                        at += 2 * done * c;
+                        &mut head[done..]
+                    }
+                    None => head,
+                }
+            }
+        };
+        for s in head.iter_mut() {
+            crate::keep_rolled();
+            if S == 1 {
+                let right = read(at);
+                at += c;
+                *s = correction + a + column(w, 2, right);
+                a = b + column(w, 1, right);
+                b = column(w, 0, right);
+            } else {
+                let (mid, right) = (read(at), read(at + c));
+                at += 2 * c;
+                *s = correction + a + column(w, 1, mid) + column(w, 2, right);
+                a = column(w, 0, right);
+            }
+        }
+        self.at = at;
+        for s in tail.iter_mut() {
             if S == 1 {
                 let right = self.next();
                 *s = correction + a + column(w, 2, right);
@@ -195,6 +254,172 @@ impl Taps<'_, '_> {
         }
         self.pending = [a, b];
     }
+}
+
+/// [`Taps::sums`] at stride 1 for outputs whose input columns lie inside the map, on
+/// Armv7E-M: one asm loop of 21 instructions an output, where the compiled loop reloaded the
+/// weights and row pointers from the stack (about 40). Each input column's top two taps are
+/// packed into one word (PKHBT) and meet a kernel column's top two weights in one SMLAD; the
+/// bottom taps take SMLABB/SMLABT/MLA. The same integers: every product and sum is exact
+/// (int8 values, at most nine products). Returns the pending sums after the last output.
+///
+/// Outputs `k < sums.len()` read column `at + k·c` of each row; `None` (nothing written) unless
+/// the last lies inside all three rows.
+#[cfg(autoscaler_smlad)]
+#[allow(unsafe_code)]
+fn stride1_inside(
+    rows: [&[i8]; 3],
+    at: usize,
+    c: usize,
+    w: &[i32; 9],
+    correction: i32,
+    pending: [i32; 2],
+    sums: &mut [i32],
+) -> Option<[i32; 2]> {
+    let n = sums.len();
+    let last = n.checked_sub(1).map(|k| at + k * c);
+    let last = last.filter(|&l| rows.iter().all(|r| l < r.len()))?;
+    debug_assert!(last < rows[0].len());
+    let packed = packed_weights(w, correction);
+    let [mut a, mut b] = pending;
+    // SAFETY: reads `rows[r][at + k·c]` for `k < n`, the last at `last`, inside every row
+    // (checked above); writes the `n` words of `sums`; reads the six words of `packed`. The
+    // pointers, offset and count are the asm's own registers; no stack; flags clobbered (SUBS).
+    unsafe {
+        core::arch::asm!(
+            "2:",
+            "ldrsb {x0}, [{r0}, {at}]",
+            "ldrsb {x1}, [{r1}, {at}]",
+            "ldrsb {x2}, [{r2}, {at}]",
+            "add {at}, {at}, {c}",
+            "pkhbt {x0}, {x0}, {x1}, lsl #16",
+            // The output: a + kernel column 2 + the correction.
+            "ldr {x1}, [{w}, #8]",
+            "smlad {x1}, {x0}, {x1}, {a}",
+            "ldr {a}, [{w}, #16]",
+            "mla {x1}, {x2}, {a}, {x1}",
+            "ldr {a}, [{w}, #20]",
+            "add {x1}, {x1}, {a}",
+            "str {x1}, [{sums}], #4",
+            // a' = b + kernel column 1.
+            "ldr {x1}, [{w}, #4]",
+            "smlad {a}, {x0}, {x1}, {b}",
+            "ldr {x1}, [{w}, #12]",
+            "smlabt {a}, {x2}, {x1}, {a}",
+            // b' = kernel column 0.
+            "ldr {b}, [{w}]",
+            "smuad {b}, {x0}, {b}",
+            "smlabb {b}, {x2}, {x1}, {b}",
+            "subs {n}, {n}, #1",
+            "bne 2b",
+            r0 = in(reg) rows[0].as_ptr(),
+            r1 = in(reg) rows[1].as_ptr(),
+            r2 = in(reg) rows[2].as_ptr(),
+            at = inout(reg) at => _,
+            c = in(reg) c,
+            w = in(reg) packed.as_ptr(),
+            a = inout(reg) a,
+            b = inout(reg) b,
+            sums = inout(reg) sums.as_mut_ptr() => _,
+            n = inout(reg) n => _,
+            x0 = out(reg) _,
+            x1 = out(reg) _,
+            x2 = out(reg) _,
+            options(nostack),
+        );
+    }
+    Some([a, b])
+}
+
+/// [`stride1_inside`] at stride 2: output `k` reads columns `at + 2k·c` (middle) and
+/// `at + (2k + 1)·c` (right), 27 instructions an output (about 56 compiled). Returns the
+/// pending sum after the last output; `None` (nothing written) unless the last column lies
+/// inside all three rows.
+#[cfg(autoscaler_smlad)]
+#[allow(unsafe_code)]
+fn stride2_inside(
+    rows: [&[i8]; 3],
+    at: usize,
+    c: usize,
+    w: &[i32; 9],
+    correction: i32,
+    pending: i32,
+    sums: &mut [i32],
+) -> Option<i32> {
+    let n = sums.len();
+    let last = n.checked_sub(1).map(|k| at + (2 * k + 1) * c);
+    let last = last.filter(|&l| rows.iter().all(|r| l < r.len()))?;
+    debug_assert!(last < rows[0].len());
+    let packed = packed_weights(w, correction);
+    let mut a = pending;
+    // SAFETY: reads `rows[r][at + j·c]` for `j < 2n`, the last at `last`, inside every row
+    // (checked above); writes the `n` words of `sums`; reads the six words of `packed`. The
+    // pointers, offset and count are the asm's own registers; no stack; flags clobbered (SUBS).
+    unsafe {
+        core::arch::asm!(
+            "2:",
+            // The middle column: a + kernel column 1.
+            "ldrsb {x0}, [{r0}, {at}]",
+            "ldrsb {x1}, [{r1}, {at}]",
+            "ldrsb {x2}, [{r2}, {at}]",
+            "add {at}, {at}, {c}",
+            "pkhbt {x0}, {x0}, {x1}, lsl #16",
+            "ldr {x1}, [{w}, #4]",
+            "smlad {out}, {x0}, {x1}, {a}",
+            "ldr {x1}, [{w}, #12]",
+            "smlabt {out}, {x2}, {x1}, {out}",
+            // The right column: kernel column 2, the correction, the store.
+            "ldrsb {x0}, [{r0}, {at}]",
+            "ldrsb {x1}, [{r1}, {at}]",
+            "ldrsb {x2}, [{r2}, {at}]",
+            "add {at}, {at}, {c}",
+            "pkhbt {x0}, {x0}, {x1}, lsl #16",
+            "ldr {x1}, [{w}, #8]",
+            "smlad {out}, {x0}, {x1}, {out}",
+            "ldr {x1}, [{w}, #16]",
+            "mla {out}, {x2}, {x1}, {out}",
+            "ldr {x1}, [{w}, #20]",
+            "add {out}, {out}, {x1}",
+            "str {out}, [{sums}], #4",
+            // a' = the right column as the next output's kernel column 0.
+            "ldr {a}, [{w}]",
+            "smuad {a}, {x0}, {a}",
+            "ldr {x1}, [{w}, #12]",
+            "smlabb {a}, {x2}, {x1}, {a}",
+            "subs {n}, {n}, #1",
+            "bne 2b",
+            r0 = in(reg) rows[0].as_ptr(),
+            r1 = in(reg) rows[1].as_ptr(),
+            r2 = in(reg) rows[2].as_ptr(),
+            at = inout(reg) at => _,
+            c = in(reg) c,
+            w = in(reg) packed.as_ptr(),
+            a = inout(reg) a,
+            sums = inout(reg) sums.as_mut_ptr() => _,
+            n = inout(reg) n => _,
+            x0 = out(reg) _,
+            x1 = out(reg) _,
+            x2 = out(reg) _,
+            out = out(reg) _,
+            options(nostack),
+        );
+    }
+    Some(a)
+}
+
+/// The asm loops' weights: `p_j = (w[j], w[3 + j])` (kernel column j's top two taps, i16
+/// halves), `(w[6], w[7])`, `w[8]` and the correction.
+#[cfg(autoscaler_smlad)]
+fn packed_weights(w: &[i32; 9], correction: i32) -> [i32; 6] {
+    let half = |lo: i32, hi: i32| (lo & 0xffff) | (hi << 16);
+    [
+        half(w[0], w[3]),
+        half(w[1], w[4]),
+        half(w[2], w[5]),
+        half(w[6], w[7]),
+        w[8],
+        correction,
+    ]
 }
 
 /// Kernel column `j`'s three taps on one input column `x` (top to bottom).
