@@ -1,6 +1,6 @@
 //! AutoScaler int8 engine for microcontrollers: `#![no_std]`, no heap, no `unsafe` (except the
-//! vector conv kernels chosen at run time, `src/conv/{vnni,avx2,neon}.rs`, see the anti-goals
-//! below).
+//! vector conv kernels chosen at run time, `src/conv/{vnni,avx2,neon}.rs`, and the Armv7E-M
+//! `asm!` loops; see the anti-goals below).
 //!
 //! AutoScaler (Wang et al., CVPR 2017) computes a dense descriptor map — C int8 values per pixel
 //! whose inner products are highest between corresponding pixels of two images — from a feature
@@ -27,7 +27,10 @@
 //!   (AArch64 NEON and `sdot`): feature detection, calls of `#[target_feature]` functions made
 //!   reachable only by a detected token ([`conv::ConvKernel::detect`]), and vector
 //!   loads/stores; each use states its invariant and every kernel is tested bit-identical to
-//!   the portable one.
+//!   the portable one. On Armv7E-M (Cortex-M4/M7), the DSP inner loops of `src/conv/pairs.rs`
+//!   (SMLAD dot products, the output stage) and `src/conv/depthwise.rs` are `asm!` blocks over
+//!   ranges checked before them, compared with the host by the firmware's digests
+//!   (`tests/firmware/run.sh`); `keep_rolled` below is an empty one.
 //! - No image decoding or colour conversion beyond [`numerics::luma`]: a gray model takes a
 //!   [`PixelFormat::Gray8`] view, an RGB model an [`PixelFormat::Rgb8`] view.
 //!

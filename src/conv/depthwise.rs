@@ -17,6 +17,12 @@
 //! weights each) fits them but spent more on the sums' loads and stores and the passes' set-up
 //! (69).
 //!
+//! On Armv7E-M the outputs of a row whose columns lie inside the map run in an `asm!` loop
+//! (`stride1_inside`, `stride2_inside`): the compiled loop kept the weights and row pointers on
+//! the stack; the asm keeps the rows and pending sums in registers, packs each column's top
+//! two taps for one SMLAD, and reads the packed weights from one small array (21 and 27
+//! instructions an output at stride 1 and 2, about 40 and 56 compiled).
+//!
 //! Borders: a tap row outside the map gets zero weights and reads the centre row (always inside:
 //! the output map is `⌈input / stride⌉`), a tap column outside it reads the value `z_in`, so
 //! both contribute exactly 0, as §11's "taps inside the map" requires.
