@@ -757,6 +757,102 @@ impl Blocks<'_> {
     }
 }
 
+impl Blocks<'_> {
+    /// [`Blocks::saturated`] for a residual layer: `dst = sat8(scale(acc + bias) + term(dst))`
+    /// with the block input's term from `table`, [`residual_run`] per channel.
+    #[inline(never)]
+    fn residual_saturated(self, table: &ResidualTable) {
+        let step = self.stages.len();
+        for (o, stage) in self.stages.iter().enumerate() {
+            let sums = self
+                .sums
+                .get(o * self.block..o * self.block + self.n)
+                .unwrap_or(&[]);
+            let Some(dst) = self.dst.get_mut(o..) else {
+                return;
+            };
+            residual_run(stage, table, sums, dst, step);
+        }
+    }
+}
+
+/// [`residual_run`]'s portable loop.
+#[inline(always)]
+fn residual_checked(
+    stage: &Stage,
+    table: &ResidualTable,
+    sums: &[i32],
+    dst: &mut [i8],
+    step: usize,
+) {
+    let mut at = 0;
+    for &acc in sums {
+        let Some(d) = dst.get_mut(at) else {
+            break;
+        };
+        let v = stage.scale.apply(acc.saturating_add(stage.bias));
+        *d = clamp_i8(v.saturating_add(table.term(*d)), -128);
+        at += step;
+    }
+}
+
+/// `dst[k·step] = sat8(scale(sums[k] + bias) + term(dst[k·step]))` for every sum whose output
+/// `dst` holds.
+#[cfg(not(autoscaler_smlad))]
+#[inline(always)]
+fn residual_run(stage: &Stage, table: &ResidualTable, sums: &[i32], dst: &mut [i8], step: usize) {
+    residual_checked(stage, table, sums, dst, step);
+}
+
+/// [`residual_run`] on Armv7E-M: [`saturated_run`]'s loop with the block input's byte read
+/// before the store and its term looked up (LDRB, LDRSH, QADD), 12 instructions an output
+/// where the compiled one took 16.
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+#[allow(unsafe_code)]
+fn residual_run(stage: &Stage, table: &ResidualTable, sums: &[i32], dst: &mut [i8], step: usize) {
+    let n = sums.len();
+    let fits = (n.wrapping_sub(1))
+        .checked_mul(step)
+        .is_some_and(|last| last < dst.len());
+    if n == 0 || !fits {
+        return residual_checked(stage, table, sums, dst, step);
+    }
+    let (multiplier, round, shift) = stage.scale.parts();
+    // SAFETY: as `saturated_run`'s (the same `n` reads of `sums`, `n` strided reads and writes
+    // of `dst`, the last at `(n − 1)·step < dst.len()`), plus reads of `table`'s 256 halfwords
+    // at an unsigned byte index (LDRB: 0..=255).
+    unsafe {
+        core::arch::asm!(
+            "2:",
+            "ldr {acc}, [{sums}], #4",
+            "qadd {acc}, {acc}, {bias}",
+            "smmla {acc}, {m}, {acc}, {round}",
+            "asr {acc}, {acc}, {shift}",
+            "ldrb {r}, [{dst}]",
+            "ldrsh {r}, [{table}, {r}, lsl #1]",
+            "qadd {acc}, {acc}, {r}",
+            "ssat {acc}, #8, {acc}",
+            "strb {acc}, [{dst}]",
+            "add {dst}, {dst}, {step}",
+            "subs {n}, {n}, #1",
+            "bne 2b",
+            sums = inout(reg) sums.as_ptr() => _,
+            dst = inout(reg) dst.as_mut_ptr() => _,
+            n = inout(reg) n => _,
+            acc = out(reg) _,
+            r = out(reg) _,
+            bias = in(reg) stage.bias,
+            m = in(reg) multiplier,
+            round = in(reg) round,
+            shift = in(reg) shift,
+            step = in(reg) step,
+            table = in(reg) table.0.as_ptr(),
+            options(nostack),
+        );
+    }
+}
+
 /// `dst[k·step] = sat8(scale(sums[k] + bias))` for every sum whose output `dst` holds.
 #[cfg(not(autoscaler_smlad))]
 #[inline(always)]
@@ -988,10 +1084,7 @@ impl Out {
             (None, _) if lo == -128 => blocks.saturated(),
             (None, _) => blocks
                 .each(move |s, acc, _| clamp_i8(s.scale.apply(acc.saturating_add(s.bias)), lo)),
-            (Some(_), Some(table)) if lo == -128 => blocks.each(move |s, acc, r| {
-                let v = s.scale.apply(acc.saturating_add(s.bias));
-                clamp_i8(v.saturating_add(table.term(r)), -128)
-            }),
+            (Some(_), Some(table)) if lo == -128 => blocks.residual_saturated(table),
             (Some(_), Some(table)) => blocks.each(move |s, acc, r| {
                 let v = s.scale.apply(acc.saturating_add(s.bias));
                 clamp_i8(v.saturating_add(table.term(r)), lo)
