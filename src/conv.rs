@@ -789,9 +789,53 @@ pub fn relu_in_place(data: &mut [i8], frame: &Frame, region: &Rect, z: i8) -> Re
     for y in region.y.start..region.y.end {
         let a = frame.index(region.x.start, y);
         let b = a + region.x.len() * c;
-        for v in &mut data[a..b] {
-            *v = (*v).max(z);
-        }
+        relu_row(&mut data[a..b], z);
     }
     Ok(())
+}
+
+/// `x = max(x, z)` for every value of `row`.
+#[cfg(not(autoscaler_smlad))]
+#[inline(always)]
+fn relu_row(row: &mut [i8], z: i8) {
+    for v in row {
+        *v = (*v).max(z);
+    }
+}
+
+/// [`relu_row`] on Armv7E-M four values at a time: SSUB8 sets a GE flag per byte lane where
+/// `x ≥ z`, SEL keeps those lanes and takes `z` in the others, a signed byte max (1.5
+/// instructions a value, where the compiled loop took 7.8). Words are loaded and stored
+/// unaligned (LDR/STR allow it on M-profile cores; the trap is off by default).
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+#[allow(unsafe_code)]
+fn relu_row(row: &mut [i8], z: i8) {
+    let words = row.len() / 4;
+    let zz = u32::from(z as u8) * 0x0101_0101;
+    if words > 0 {
+        // SAFETY: reads and writes the first `4·words ≤ row.len()` bytes of `row`, a word at a
+        // time; the pointer and count are the asm's own registers; no stack; flags and the
+        // GE bits clobbered (SUBS, SSUB8).
+        unsafe {
+            core::arch::asm!(
+                "2:",
+                "ldr {x}, [{p}]",
+                "ssub8 {t}, {x}, {zz}",
+                "sel {x}, {x}, {zz}",
+                "str {x}, [{p}], #4",
+                "subs {n}, {n}, #1",
+                "bne 2b",
+                p = inout(reg) row.as_mut_ptr() => _,
+                n = inout(reg) words => _,
+                x = out(reg) _,
+                t = out(reg) _,
+                zz = in(reg) zz,
+                options(nostack),
+            );
+        }
+    }
+    for v in row.iter_mut().skip(4 * words) {
+        *v = (*v).max(z);
+    }
 }

@@ -28,7 +28,8 @@
 //!   reachable only by a detected token ([`conv::ConvKernel::detect`]), and vector
 //!   loads/stores; each use states its invariant and every kernel is tested bit-identical to
 //!   the portable one. On Armv7E-M (Cortex-M4/M7), the DSP inner loops of `src/conv/pairs.rs`
-//!   (SMLAD dot products, the output stage) and `src/conv/depthwise.rs` are `asm!` blocks over
+//!   (SMLAD dot products, the output stage), `src/conv/depthwise.rs` and the ReLU of
+//!   `src/conv.rs` (SSUB8/SEL) are `asm!` blocks over
 //!   ranges checked before them, compared with the host by the firmware's digests
 //!   (`tests/firmware/run.sh`); `keep_rolled` below is an empty one.
 //! - No image decoding or colour conversion beyond [`numerics::luma`]: a gray model takes a
