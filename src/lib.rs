@@ -27,9 +27,10 @@
 //!   (AArch64 NEON and `sdot`): feature detection, calls of `#[target_feature]` functions made
 //!   reachable only by a detected token ([`conv::ConvKernel::detect`]), and vector
 //!   loads/stores; each use states its invariant and every kernel is tested bit-identical to
-//!   the portable one. On Armv7E-M (Cortex-M4/M7), the DSP inner loops of `src/conv/pairs.rs`
-//!   (SMLAD dot products, the output stage), `src/conv/depthwise.rs` and the ReLU of
-//!   `src/conv.rs` (SSUB8/SEL) are `asm!` blocks over
+//!   the portable one. On Armv7E-M (Cortex-M4/M7), a few DSP inner loops are `asm!`
+//!   blocks (`cfg(autoscaler_smlad)`, next to the portable loop they replace): the SMLAD dot
+//!   products and output stages of `src/conv/pairs.rs`, the depthwise loops, the ReLU of
+//!   `src/conv.rs` (SSUB8/SEL) and the descriptor norm's sum of squares; each runs over
 //!   ranges checked before them, compared with the host by the firmware's digests
 //!   (`tests/firmware/run.sh`); `keep_rolled` below is an empty one.
 //! - No image decoding or colour conversion beyond [`numerics::luma`]: a gray model takes a

@@ -492,10 +492,7 @@ pub fn normalize_descriptor(d: &mut [i8]) {
     // In u32 below 2¹⁸ channels (Σ q² ≤ 2¹⁴ per channel), and then the root in u32 too
     // (`isqrt_shifted16`): 64-bit arithmetic is two to four instructions per step on Cortex-M.
     let (s, r) = if d.len() < 1 << 18 {
-        let s: u32 = d
-            .iter()
-            .map(|&q| (i32::from(q) * i32::from(q)) as u32)
-            .sum();
+        let s = sum_of_squares(d);
         (u64::from(s), u64::from(isqrt_shifted16(s)))
     } else {
         let s: u64 = d.iter().map(|&q| u64::from(q.unsigned_abs()).pow(2)).sum();
@@ -538,6 +535,51 @@ pub fn normalize_descriptor(d: &mut [i8]) {
             }
         }
     }
+}
+
+/// `Σ q²` over `d` (below 2¹⁸ values, so it fits u32).
+#[cfg(not(autoscaler_smlad))]
+fn sum_of_squares(d: &[i8]) -> u32 {
+    d.iter()
+        .map(|&q| (i32::from(q) * i32::from(q)) as u32)
+        .sum()
+}
+
+/// [`sum_of_squares`] on Armv7E-M: each word's four values widened in two SXTB16s and squared
+/// and summed in pairs by two SMLADs (7 instructions per 4 values, where the compiled loop took
+/// 14). SMLAD adds in wrapping i32, whose bits are the u32 sum's (below 2³²).
+#[cfg(autoscaler_smlad)]
+#[allow(unsafe_code)]
+fn sum_of_squares(d: &[i8]) -> u32 {
+    let words = d.len() / 4;
+    let mut sum = 0u32;
+    if words > 0 {
+        // SAFETY: reads the first `4·words ≤ d.len()` bytes of `d` a word at a time (unaligned
+        // LDR is allowed on M-profile cores); the pointer and count are the asm's own
+        // registers; no stack; flags clobbered (SUBS).
+        unsafe {
+            core::arch::asm!(
+                "2:",
+                "ldr {x}, [{p}], #4",
+                "sxtb16 {a}, {x}",
+                "sxtb16 {b}, {x}, ror #8",
+                "smlad {s}, {a}, {a}, {s}",
+                "smlad {s}, {b}, {b}, {s}",
+                "subs {n}, {n}, #1",
+                "bne 2b",
+                p = inout(reg) d.as_ptr() => _,
+                n = inout(reg) words => _,
+                s = inout(reg) sum,
+                x = out(reg) _,
+                a = out(reg) _,
+                b = out(reg) _,
+                options(nostack, readonly),
+            );
+        }
+    }
+    d[4 * words..].iter().fold(sum, |s, &q| {
+        s.wrapping_add((i32::from(q) * i32::from(q)) as u32)
+    })
 }
 
 /// [`isqrt_u64`]`(s·2¹⁶)` for a u32 `s`, in u32 arithmetic: the digit-by-digit method on the
