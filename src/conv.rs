@@ -477,6 +477,12 @@ impl ConvBuffers {
     pub const fn new() -> ConvBuffers {
         ConvBuffers(pairs::Buffers::new())
     }
+
+    /// The accumulators (512 words), free between conv calls: working memory another op may
+    /// use meanwhile (the run's up-sampling, [`crate::ops::upsample_region_with`]).
+    pub fn spare_words(&mut self) -> &mut [i32] {
+        self.0.sums_mut()
+    }
 }
 
 impl Default for ConvBuffers {

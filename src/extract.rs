@@ -17,7 +17,7 @@ use crate::graph::{Graph, Input, Net, Op, OpKind, MAX_OPS, MAX_SLOTS};
 use crate::image::ImageView;
 use crate::numerics::normalize_descriptor;
 use crate::numerics::MAX_SCALES;
-use crate::ops::{add_region, concat_region_with, upsample_region, MapRef, RequantTables};
+use crate::ops::{add_region, concat_region_with, upsample_region_with, MapRef, RequantTables};
 use crate::plan::stream_reads;
 use crate::plan::{
     AxisRegions, ExtractConfig, Interval, Plan, Rect, Schedule, StreamDone, StreamStep,
@@ -322,7 +322,9 @@ impl Run<'_, '_> {
                 }
                 relu_in_place(output.data, &output.frame, region, op.zero)
             }
-            OpKind::Upsample { .. } => upsample_region(input, output, region),
+            OpKind::Upsample { .. } => {
+                upsample_region_with(input, output, region, work.conv.spare_words())
+            }
             OpKind::Concat { requant, .. } => {
                 let b = second.ok_or(Error::KernelShape)?;
                 let zeros = (input_zero(self.graph, op), second_zero, op.zero);

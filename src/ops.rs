@@ -7,9 +7,9 @@
 use crate::conv::{Frame, MapMut};
 use crate::error::Error;
 use crate::graph::Requant;
-use crate::numerics::{bilinear_weights, clamp_i8, requantize, Rescale};
+use crate::numerics::{bilinear_weights, blend_rows, clamp_i8, requantize, Rescale, TapWalk};
 use crate::plan::Rect;
-use crate::pyramid::tap;
+use crate::pyramid::{second_tap, tap};
 
 /// A stored region of a map and the map's size.
 #[derive(Debug, Clone, Copy)]
@@ -51,6 +51,23 @@ pub fn upsample_region(
     output: &mut MapMut<'_>,
     region: &Rect,
 ) -> Result<(), Error> {
+    upsample_region_with(input, output, region, &mut [])
+}
+
+/// [`upsample_region`] with working memory for runs of pixels, the same bytes: each run's
+/// source columns are blended vertically once into `columns` ([`blend_rows`]), then each
+/// value takes two of them instead of four corners. A run is as many pixels (up to 16) as
+/// `columns` holds source columns for, less one; with room for fewer than two columns (an
+/// empty slice) every pixel takes its four corners.
+///
+/// # Errors
+/// As [`upsample_region`].
+pub fn upsample_region_with(
+    input: &MapRef<'_>,
+    output: &mut MapMut<'_>,
+    region: &Rect,
+    columns: &mut [i32],
+) -> Result<(), Error> {
     let (out_frame, out_w, out_h) = (&output.frame, output.width, output.height);
     let output = &mut *output.data;
     let c = out_frame.channels;
@@ -87,6 +104,8 @@ pub fn upsample_region(
     fn pixel(row: &[i8], x: usize, c: usize) -> Result<&[i8], Error> {
         row.get(x * c..x * c + c).ok_or(Error::KernelShape)
     }
+    // Pixels per run: one source column more than pixels fits `columns` when up-sampling.
+    let run = (columns.len() / c.max(1)).saturating_sub(1).min(MAX_RUN);
     for y in region.y.start..region.y.end {
         let ty = tap(y, input.height, out_h);
         let row = |iy: usize| {
@@ -101,16 +120,72 @@ pub fn upsample_region(
         let out_row = output
             .get_mut(at..at + region.x.len() * c)
             .ok_or(Error::KernelShape)?;
-        for (x, dst) in (region.x.start..region.x.end).zip(out_row.chunks_exact_mut(c)) {
-            let tx = tap(x, input.width, out_w);
-            let (x0, x1) = (tx.i0 - fx0, tx.i1 - fx0);
-            let (v00, v01) = (pixel(top, x0, c)?, pixel(top, x1, c)?);
-            let (v10, v11) = (pixel(bottom, x0, c)?, pixel(bottom, x1, c)?);
-            let w = bilinear_weights(tx.lambda10, ty.lambda10);
-            blend(dst, [v00, v01, v10, v11], w);
+        if run < 1 {
+            for (x, dst) in (region.x.start..region.x.end).zip(out_row.chunks_exact_mut(c)) {
+                let tx = tap(x, input.width, out_w);
+                let (x0, x1) = (tx.i0 - fx0, tx.i1 - fx0);
+                let (v00, v01) = (pixel(top, x0, c)?, pixel(top, x1, c)?);
+                let (v10, v11) = (pixel(bottom, x0, c)?, pixel(bottom, x1, c)?);
+                let w = bilinear_weights(tx.lambda10, ty.lambda10);
+                blend(dst, [v00, v01, v10, v11], w);
+            }
+            continue;
+        }
+        // One division per row for the taps, which then step by fixed amounts.
+        let mut walk = TapWalk::new(region.x.start, input.width, out_w);
+        let mut x = region.x.start;
+        for out_run in out_row.chunks_mut(run * c) {
+            let n = out_run.len() / c;
+            // The run's source columns: from its first pixel's first tap to its last's second.
+            let first = second_tap(walk.clone().next().ok_or(Error::KernelShape)?);
+            let last = tap(x + n - 1, input.width, out_w);
+            x += n;
+            let (j0, j1) = (first.i0 - fx0, last.i1 - fx0);
+            let span = (j1 + 1).saturating_sub(j0) * c;
+            if span > columns.len() {
+                // Not an up-sampling (a map resampled to a smaller size): corner by corner.
+                for dst in out_run.chunks_exact_mut(c) {
+                    let t = second_tap(walk.next().ok_or(Error::KernelShape)?);
+                    let (x0, x1) = (t.i0 - fx0, t.i1 - fx0);
+                    let (v00, v01) = (pixel(top, x0, c)?, pixel(top, x1, c)?);
+                    let (v10, v11) = (pixel(bottom, x0, c)?, pixel(bottom, x1, c)?);
+                    let w = bilinear_weights(t.lambda10, ty.lambda10);
+                    blend(dst, [v00, v01, v10, v11], w);
+                }
+                continue;
+            }
+            let source = j0 * c..j0 * c + span;
+            let (Some(t), Some(b)) = (top.get(source.clone()), bottom.get(source)) else {
+                return Err(Error::KernelShape);
+            };
+            let v = &mut columns[..span];
+            blend_rows(v, t, b, ty.lambda10);
+            for dst in out_run.chunks_exact_mut(c) {
+                let t = second_tap(walk.next().ok_or(Error::KernelShape)?);
+                let column = |i: usize| {
+                    let at = i.checked_sub(fx0 + j0).ok_or(Error::KernelShape)? * c;
+                    v.get(at..at + c).ok_or(Error::KernelShape)
+                };
+                blend_columns(dst, column(t.i0)?, column(t.i1)?, t.lambda10);
+            }
         }
     }
     Ok(())
+}
+
+/// Most pixels in one run of [`upsample_region_with`].
+const MAX_RUN: usize = 16;
+
+/// One output pixel's channels from two vertically blended source columns
+/// ([`blend_rows`]): `(s + 2¹⁹) >> 20` of the sample `s = (1024 − λx)·v0 + λx·v1`, which is
+/// [`blend`]'s four-corner sample exactly.
+#[inline(never)]
+fn blend_columns(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: u32) {
+    let lx = lx.min(1024) as i32;
+    for ((d, &a), &b) in dst.iter_mut().zip(v0).zip(v1) {
+        crate::keep_rolled();
+        *d = clamp_i8(((1024 - lx) * a + lx * b + (1 << 19)) >> 20, -128);
+    }
 }
 
 /// One output pixel's channels from its four corners' (NUMERICS.md §3 on `q − z`).

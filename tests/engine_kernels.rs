@@ -10,7 +10,9 @@ use autoscaler::conv::{
 };
 use autoscaler::graph::Requant;
 use autoscaler::numerics::softmax_q15;
-use autoscaler::ops::{concat_region, concat_region_with, MapRef, RequantTables};
+use autoscaler::ops::{
+    concat_region, concat_region_with, upsample_region, upsample_region_with, MapRef, RequantTables,
+};
 use autoscaler::plan::{Interval, Rect};
 use autoscaler::pyramid::pyramid_region;
 use autoscaler::{
@@ -233,6 +235,58 @@ fn conv_with_reused_buffers_matches_conv() {
                 }
             }
         }
+    }
+}
+
+#[test]
+fn upsample_in_runs_matches_corner_by_corner() {
+    // Up-sampling, down-sampling and equal sizes, channel counts up to 70, working memory from
+    // none to more than a run needs: the same bytes as four corners a pixel.
+    let mut rng = Rng::new(14);
+    for case in 0..200 {
+        let c = 1 + rng.below(70) as usize;
+        let (iw, ih) = (1 + rng.below(12) as usize, 1 + rng.below(6) as usize);
+        let (ow, oh) = (1 + rng.below(30) as usize, 1 + rng.below(8) as usize);
+        let input: Vec<i8> = rng
+            .bytes(iw * ih * c)
+            .into_iter()
+            .map(|b| b as i8)
+            .collect();
+        let before: Vec<i8> = rng
+            .bytes(ow * oh * c)
+            .into_iter()
+            .map(|b| b as i8)
+            .collect();
+        let whole = |w, h| Rect {
+            x: Interval { start: 0, end: w },
+            y: Interval { start: 0, end: h },
+        };
+        let region = rand_rect(&mut rng, ow, oh);
+        let mut columns = vec![0i32; [0, 1, c, 3 * c, 512, 4096][case % 6]];
+        let (mut want, mut got) = (before.clone(), before);
+        for (data, columns) in [(&mut want, None), (&mut got, Some(&mut columns[..]))] {
+            let input = MapRef {
+                data: &input,
+                frame: Frame::of(&whole(iw, ih), c),
+                width: iw,
+                height: ih,
+            };
+            let mut output = MapMut {
+                data: &mut data[..],
+                frame: Frame::of(&whole(ow, oh), c),
+                width: ow,
+                height: oh,
+            };
+            match columns {
+                Some(columns) => upsample_region_with(&input, &mut output, &region, columns),
+                None => upsample_region(&input, &mut output, &region),
+            }
+            .unwrap();
+        }
+        assert_eq!(
+            got, want,
+            "case {case}: {c} channels, {iw}x{ih} -> {ow}x{oh}"
+        );
     }
 }
 

@@ -276,6 +276,10 @@ pub(crate) struct Buffers {
 }
 
 impl Buffers {
+    pub(crate) fn sums_mut(&mut self) -> &mut [i32] {
+        &mut self.sums
+    }
+
     pub(crate) const fn new() -> Buffers {
         const ZERO: Stage = Stage {
             bias: 0,
