@@ -577,8 +577,12 @@ fn rgb_column(
             (Some(row), None) => {
                 for (kx, tap) in dst.chunks_exact_mut(3).enumerate() {
                     let ix = (x + kx).wrapping_sub(1);
-                    let at = row + ix.wrapping_sub(x0) * 3;
-                    match input.get(at..at + 3).filter(|_| ix < in_w) {
+                    // Left of the map `ix` wraps past `in_w`: no tap.
+                    let src = ix.checked_sub(x0).filter(|_| ix < in_w).and_then(|d| {
+                        let at = row + d * 3;
+                        input.get(at..at + 3)
+                    });
+                    match src {
                         Some(src) => tap.copy_from_slice(src),
                         None => tap.fill(z),
                     }
