@@ -42,6 +42,7 @@ STAGES = [
     ("pyramid levels", ["pyramid::pyramid_region", "extract::copy_region"]),
     ("attention softmax", ["attention::"]),
     ("fusion (up-sample each scale, weigh, sum)", ["fuse::"]),
+    ("vertical blend of source rows (up-sampling op and fusion)", ["numerics::blend_rows"]),
     ("descriptor normalisation", ["normalize_descriptor"]),
     ("sink (the example's digest)", ["digest::"]),
     ("parse, prepare (once per model)", ["Model::parse", "format::", "prepare", "pack_pair"]),
