@@ -1000,12 +1000,17 @@ impl Out {
         // After ReLU the calibrated range starts at 0, so `z_out = lo = −128` (NUMERICS.md §8)
         // and the clamp is the saturation alone: a literal bound drops the `max`.
         match (folded, self.residual, residuals) {
-            (Some(scale), Some(_), Some(table)) if lo == -128 => block.each(move |acc, r| {
-                let v = scale.apply(acc.saturating_add(bias));
-                clamp_i8(v.saturating_add(table.term(r)), -128)
-            }),
+            (Some(scale), Some(_), Some(table)) if lo == -128 => {
+                let stage = Stage { bias, scale };
+                residual_run(&stage, table, block.sums, block.dst, block.dst_step);
+            }
             (Some(scale), None, _) if lo == -128 => {
-                block.each(move |acc, _| clamp_i8(scale.apply(acc.saturating_add(bias)), -128))
+                saturated_run(
+                    &Stage { bias, scale },
+                    block.sums,
+                    block.dst,
+                    block.dst_step,
+                );
             }
             (Some(scale), Some(_), Some(table)) => block.each(move |acc, r| {
                 let v = scale.apply(acc.saturating_add(bias));
