@@ -55,7 +55,7 @@ pub fn upsample_region(
 }
 
 /// [`upsample_region`] with working memory for runs of pixels, the same bytes: each run's
-/// source columns are blended vertically once into `columns` ([`blend_rows`]), then each
+/// source columns are blended vertically once into `columns`, then each
 /// value takes two of them instead of four corners. A run is as many pixels (up to 16) as
 /// `columns` holds source columns for, less one; with room for fewer than two columns (an
 /// empty slice) every pixel takes its four corners.
