@@ -7,15 +7,17 @@ Input: `llvm-objdump -d --no-show-raw-insn` output. Looks at the functions of th
 `autoscaler::conv` (the kernels are inlined into whichever of them the compiler keeps), takes
 their innermost loops (backward branches whose body holds
 no other loop) and prints each distinct one that multiply-accumulates, most MACs first, one line each:
-instructions in its body, MACs (SMLAD/SMLADX count 2, SMLAxy 1; MLA/MUL are index arithmetic
-here), instructions per MAC, and its multiply/load/store opcodes. Used by run.sh for RESULTS.md.
+instructions in its body, MACs (SMLAD/SMLADX/SMUAD count 2, SMLAxy 1; MLA counts 1 in a loop
+with dual MACs, the depthwise loops' third tap row, and is index arithmetic elsewhere, as is
+MUL), instructions per MAC, and its multiply/load/store opcodes. Used by run.sh for RESULTS.md.
 """
 import re
 import sys
 
 INSN = re.compile(r"^\s*([0-9a-f]+):\s+(\S+)\s*(.*)$")
 TARGET = re.compile(r"0x([0-9a-f]+) <")
-MAC_OPS = ("smlad", "smladx", "smlabb", "smlabt", "smlatb", "smlatt")
+DUAL_OPS = ("smlad", "smladx", "smuad", "smuadx")
+MAC_OPS = DUAL_OPS + ("smlabb", "smlabt", "smlatb", "smlatt")
 BRANCH = re.compile(r"^b(eq|ne|lo|hs|lt|ge|gt|le|hi|ls|mi|pl|cc|cs)?(\.w)?$")
 
 
@@ -43,7 +45,9 @@ def main(path):
     found = []
     for start, end in innermost:
         ops = [o for _, o, _ in body[start : end + 1]]
-        macs = sum(2 if o in ("smlad", "smladx") else 1 for o in ops if o in MAC_OPS)
+        macs = sum(2 if o in DUAL_OPS else 1 for o in ops if o in MAC_OPS)
+        if any(o in DUAL_OPS for o in ops):
+            macs += sum(1 for o in ops if o == "mla")
         if macs:
             found.append((ops, macs))
     if not found:
