@@ -320,10 +320,24 @@ pub(super) fn conv(
     };
     match buffers {
         Some(buffers) if prepared.0.len() == n => {
-            rows(call, output, region, Filters::Prepared(prepared.0), buffers)
+            prepared_rows(call, prepared, output, region, buffers)
         }
         _ => with_buffers(call, prepared, n, output, region),
     }
+}
+
+/// [`conv`]'s run path (prepared filters, the run's buffers) in a frame of its own: inlined
+/// into the engine's op dispatch, the im2col loop's register allocation changed with unrelated
+/// edits to other ops.
+#[inline(never)]
+fn prepared_rows(
+    call: &Call<'_, '_, '_>,
+    prepared: PreparedLayer<'_>,
+    output: &mut [i8],
+    region: &Rect,
+    buffers: &mut Buffers,
+) -> bool {
+    rows(call, output, region, Filters::Prepared(prepared.0), buffers)
 }
 
 /// [`conv`] on buffers of its own frame, and without a prepared form each channel pair packed
