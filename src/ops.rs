@@ -221,6 +221,8 @@ fn to_output(x: i8, z_x: i8, q: Requant, z_out: i32) -> i32 {
 /// # Errors
 /// [`Error::KernelShape`] if an input frame lacks `region`, the output frame does, or the
 /// output's channels are not the sum of the inputs'.
+///
+/// One requantization a value: the reference of [`concat_region_with`], which the engine calls.
 pub fn concat_region(
     a: &MapRef<'_>,
     b: &MapRef<'_>,
@@ -229,7 +231,9 @@ pub fn concat_region(
     output: &mut MapMut<'_>,
     region: &Rect,
 ) -> Result<(), Error> {
-    concat(a, b, requant, zeros, output, region, None)
+    let part_a = rescaled(requant[0], zeros.0, zeros.2);
+    let part_b = rescaled(requant[1], zeros.1, zeros.2);
+    concat(a, b, output, region, part_a, part_b)
 }
 
 /// Requantization tables of concat inputs (256 values each) that [`concat_region_with`] keeps
@@ -280,11 +284,8 @@ impl Default for RequantTables {
 /// `t[x] = clamp(z_out + rq(x − z_x, M, n), −128, 127)` for every int8 `x` (NUMERICS.md §11's
 /// concat requantization).
 fn fill_table(t: &mut [i8; 256], q: Requant, z_x: i8, z_out: i8) {
-    let rescale = Rescale::new(q.multiplier, q.shift);
-    for (i, t) in t.iter_mut().enumerate() {
-        let x = i32::from(i as u8 as i8) - i32::from(z_x);
-        *t = clamp_i8(i32::from(z_out).saturating_add(rescale.apply(x)), -128);
-    }
+    let every_value: [i8; 256] = core::array::from_fn(|i| i as u8 as i8);
+    rescaled(q, z_x, z_out)(t, &every_value);
 }
 
 /// [`concat_region`] with its inputs' tables kept in `tables`, the same bytes: every value is
@@ -301,7 +302,10 @@ pub fn concat_region_with(
     region: &Rect,
     tables: &mut RequantTables,
 ) -> Result<(), Error> {
-    concat(a, b, requant, zeros, output, region, Some(tables))
+    let ta = *tables.get(requant[0], zeros.0, zeros.2);
+    let tb = tables.get(requant[1], zeros.1, zeros.2);
+    let part_b = |d: &mut [i8], s: &[i8]| look_up(d, s, tb);
+    concat(a, b, output, region, |d, s| look_up(d, s, &ta), part_b)
 }
 
 /// Each value of `src` through `t` into `dst`, four at a time (one word load and store).
@@ -320,15 +324,28 @@ fn look_up(dst: &mut [i8], src: &[i8], t: &[i8; 256]) {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// `clamp(z_out + rq(x − z_x, M, n))` for each value, by `Rescale`'s short path where it
+/// applies (the same integers as `requantize`).
+fn rescaled(q: Requant, z_x: i8, z_out: i8) -> impl Fn(&mut [i8], &[i8]) {
+    let rescale = Rescale::new(q.multiplier, q.shift);
+    let z_out = i32::from(z_out);
+    move |dst, src| {
+        for (d, &v) in dst.iter_mut().zip(src) {
+            let x = i32::from(v) - i32::from(z_x);
+            *d = clamp_i8(z_out.saturating_add(rescale.apply(x)), -128);
+        }
+    }
+}
+
+/// The row walk of both concats; `convert_a` and `convert_b` turn one pixel's channels of each
+/// input into the output's (a closure each, so that the table path compiles to its own loop).
 fn concat(
     a: &MapRef<'_>,
     b: &MapRef<'_>,
-    requant: [Requant; 2],
-    zeros: (i8, i8, i8),
     output: &mut MapMut<'_>,
     region: &Rect,
-    tables: Option<&mut RequantTables>,
+    convert_a: impl Fn(&mut [i8], &[i8]),
+    convert_b: impl Fn(&mut [i8], &[i8]),
 ) -> Result<(), Error> {
     let out_frame = &output.frame;
     let output = &mut *output.data;
@@ -340,64 +357,6 @@ fn concat(
     {
         return Err(Error::KernelShape);
     }
-    if let Some(tables) = tables {
-        let ta = *tables.get(requant[0], zeros.0, zeros.2);
-        let tb = tables.get(requant[1], zeros.1, zeros.2);
-        let (x0, n) = (region.x.start, region.x.len());
-        for y in region.y.start..region.y.end {
-            let row = |frame: &Frame, c: usize| {
-                let at = frame.index(x0, y);
-                at..at + n * c
-            };
-            let dst = output
-                .get_mut(row(out_frame, ca + cb))
-                .ok_or(Error::KernelShape)?;
-            let sa = a.data.get(row(&a.frame, ca)).ok_or(Error::KernelShape)?;
-            let sb = b.data.get(row(&b.frame, cb)).ok_or(Error::KernelShape)?;
-            let pixels = dst
-                .chunks_exact_mut(ca + cb)
-                .zip(sa.chunks_exact(ca.max(1)))
-                .zip(sb.chunks_exact(cb.max(1)));
-            for ((dst, sa), sb) in pixels {
-                let (da, db) = dst.split_at_mut(ca);
-                look_up(da, sa, &ta);
-                look_up(db, sb, tb);
-            }
-        }
-        return Ok(());
-    }
-    let z_out = i32::from(zeros.2);
-    // `Rescale`'s short path where it applies (the same integers as `requantize`, without its
-    // 64-bit shift and clamp per value: most of a small call on Cortex-M).
-    let rescales = requant.map(|q| Rescale::new(q.multiplier, q.shift));
-    let value = |x: i8, z_x: i8, r: &Rescale| {
-        clamp_i8(
-            z_out.saturating_add(r.apply(i32::from(x) - i32::from(z_x))),
-            -128,
-        )
-    };
-    // Each value's result depends on its byte alone: past 320 values of an input a table of
-    // all 256 is cheaper than a requantization per value (a Cortex-M concat runs one row at a
-    // time). Decided per input: a table for a 4-channel input of a 64-channel concat cost more
-    // than it saved. (With the short path per value, 160 and 512 measured within 0.6 % of 320
-    // for the whole MCU model on the M7.)
-    let table = |values: usize, z_x: i8, q: Requant| {
-        let mut t = [0i8; 256];
-        let tabled = values > 320;
-        if tabled {
-            let rescale = Rescale::new(q.multiplier, q.shift);
-            for (i, t) in t.iter_mut().enumerate() {
-                let x = i32::from(i as u8 as i8) - i32::from(z_x);
-                *t = clamp_i8(z_out.saturating_add(rescale.apply(x)), -128);
-            }
-        }
-        (tabled, t)
-    };
-    let area = region.area();
-    let (ta, tb) = (
-        table(area.saturating_mul(ca), zeros.0, requant[0]),
-        table(area.saturating_mul(cb), zeros.1, requant[1]),
-    );
     // A row's pixels are consecutive in every frame (ring frames too): one index per row and
     // map, then each pixel's channels by chunks (per-pixel indexing was a third of the op on
     // Cortex-M).
@@ -418,20 +377,8 @@ fn concat(
             .zip(sb.chunks_exact(cb.max(1)));
         for ((dst, sa), sb) in pixels {
             let (da, db) = dst.split_at_mut(ca);
-            for (part, src, (tabled, t), z_x, r) in [
-                (da, sa, &ta, zeros.0, &rescales[0]),
-                (db, sb, &tb, zeros.1, &rescales[1]),
-            ] {
-                if *tabled {
-                    for (d, &v) in part.iter_mut().zip(src) {
-                        *d = t[usize::from(v as u8)];
-                    }
-                } else {
-                    for (d, &v) in part.iter_mut().zip(src) {
-                        *d = value(v, z_x, r);
-                    }
-                }
-            }
+            convert_a(da, sa);
+            convert_b(db, sb);
         }
     }
     Ok(())
