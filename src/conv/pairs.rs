@@ -712,15 +712,21 @@ impl<'s, 'd> Strided<'s, 'd> {
     /// case's constants too.
     #[inline(never)]
     fn each(self, f: impl Fn(i32, i8) -> i8) {
-        let mut at = 0;
-        for &acc in self.sums {
-            crate::keep_rolled();
-            let Some(d) = self.dst.get_mut(at) else {
-                break;
-            };
-            *d = f(acc, *d);
-            at += self.dst_step;
-        }
+        strided_each(self.sums, self.dst, self.dst_step, f);
+    }
+}
+
+/// `dst[k·step] = f(sums[k], dst[k·step])` for every sum whose output `dst` holds.
+#[inline(always)]
+fn strided_each(sums: &[i32], dst: &mut [i8], step: usize, f: impl Fn(i32, i8) -> i8) {
+    let mut at = 0;
+    for &acc in sums {
+        crate::keep_rolled();
+        let Some(d) = dst.get_mut(at) else {
+            break;
+        };
+        *d = f(acc, *d);
+        at += step;
     }
 }
 
@@ -734,75 +740,54 @@ struct Blocks<'b> {
 }
 
 impl Blocks<'_> {
-    /// `dst[j·C + o] = f(stage o, sum j of channel o, dst[j·C + o])`, channel by channel: each
-    /// channel's constants stay in registers for its pixels.
+    /// `run(stage o, sums of channel o, dst[o..], C)` for each channel `o`: output `j` of
+    /// channel `o` goes to `dst[j·C + o]`, and each channel's constants stay in registers for
+    /// its pixels. Each case below is its own function (as [`Strided::each`]'s).
+    #[inline(always)]
+    fn channels(self, run: impl Fn(&Stage, &[i32], &mut [i8], usize)) {
+        let step = self.stages.len();
+        for (o, stage) in self.stages.iter().enumerate() {
+            let sums = self
+                .sums
+                .get(o * self.block..o * self.block + self.n)
+                .unwrap_or(&[]);
+            let Some(dst) = self.dst.get_mut(o..) else {
+                return;
+            };
+            run(stage, sums, dst, step);
+        }
+    }
+
+    /// `dst[j·C + o] = f(stage o, sum j of channel o, dst[j·C + o])`.
     #[inline(never)]
     fn each(self, f: impl Fn(&Stage, i32, i8) -> i8) {
-        let step = self.stages.len();
-        for (o, &stage) in self.stages.iter().enumerate() {
-            let sums = self
-                .sums
-                .get(o * self.block..o * self.block + self.n)
-                .unwrap_or(&[]);
-            let Some(dst) = self.dst.get_mut(o..) else {
-                return;
-            };
-            let mut at = 0;
-            for &acc in sums {
-                crate::keep_rolled();
-                let Some(d) = dst.get_mut(at) else {
-                    break;
-                };
-                *d = f(&stage, acc, *d);
-                at += step;
-            }
-        }
+        self.channels(|stage, sums, dst, step| {
+            strided_each(sums, dst, step, |acc, d| f(stage, acc, d));
+        });
     }
-}
 
-impl Blocks<'_> {
-    /// [`Blocks::each`] of the plain case after ReLU, `dst = sat8(scale(acc + bias))`, the
-    /// output stage of most outputs, with [`saturated_run`] per channel.
+    /// The plain case after ReLU, `dst = sat8(scale(acc + bias))`, the output stage of most
+    /// outputs ([`saturated_run`]).
     #[inline(never)]
     fn saturated(self) {
-        let step = self.stages.len();
-        for (o, stage) in self.stages.iter().enumerate() {
-            let sums = self
-                .sums
-                .get(o * self.block..o * self.block + self.n)
-                .unwrap_or(&[]);
-            let Some(dst) = self.dst.get_mut(o..) else {
-                return;
-            };
-            saturated_run(stage, sums, dst, step);
-        }
+        self.channels(|stage, sums, dst, step| saturated_run(stage, None, sums, dst, step));
     }
-}
 
-impl Blocks<'_> {
     /// [`Blocks::saturated`] for a residual layer: `dst = sat8(scale(acc + bias) + term(dst))`
-    /// with the block input's term from `table`, [`residual_run`] per channel.
+    /// with the block input's term from `table`.
     #[inline(never)]
     fn residual_saturated(self, table: &ResidualTable) {
-        let step = self.stages.len();
-        for (o, stage) in self.stages.iter().enumerate() {
-            let sums = self
-                .sums
-                .get(o * self.block..o * self.block + self.n)
-                .unwrap_or(&[]);
-            let Some(dst) = self.dst.get_mut(o..) else {
-                return;
-            };
-            residual_run(stage, table, sums, dst, step);
-        }
+        self.channels(|stage, sums, dst, step| {
+            saturated_run(stage, Some(table), sums, dst, step);
+        });
     }
 }
 
-/// [`residual_run`]'s portable loop.
+/// [`saturated_run`]'s portable loop.
 #[inline(always)]
-fn residual_checked(
+fn saturated_checked(
     stage: &Stage,
-    table: &ResidualTable,
+    residual: Option<&ResidualTable>,
     sums: &[i32],
     dst: &mut [i8],
     step: usize,
@@ -813,37 +798,102 @@ fn residual_checked(
             break;
         };
         let v = stage.scale.apply(acc.saturating_add(stage.bias));
-        *d = clamp_i8(v.saturating_add(table.term(*d)), -128);
+        let v = match residual {
+            Some(table) => v.saturating_add(table.term(*d)),
+            None => v,
+        };
+        *d = clamp_i8(v, -128);
         at += step;
     }
 }
 
-/// `dst[k·step] = sat8(scale(sums[k] + bias) + term(dst[k·step]))` for every sum whose output
-/// `dst` holds.
+/// `dst[k·step] = sat8(scale(sums[k] + bias) + term(dst[k·step]))`, the term from `residual`
+/// (none: 0), for every sum whose output `dst` holds.
 #[cfg(not(autoscaler_smlad))]
 #[inline(always)]
-fn residual_run(stage: &Stage, table: &ResidualTable, sums: &[i32], dst: &mut [i8], step: usize) {
-    residual_checked(stage, table, sums, dst, step);
+fn saturated_run(
+    stage: &Stage,
+    residual: Option<&ResidualTable>,
+    sums: &[i32],
+    dst: &mut [i8],
+    step: usize,
+) {
+    saturated_checked(stage, residual, sums, dst, step);
 }
 
-/// [`residual_run`] on Armv7E-M: [`saturated_run`]'s loop with the block input's byte read
-/// before the store and its term looked up (LDRB, LDRSH, QADD), 12 instructions an output
-/// where the compiled one took 16.
+/// Whether `n ≥ 1` outputs at stride `step` all fit in `len` bytes: output `k` goes to
+/// `dst[k·step]`, so they need `(n − 1)·step + 1` (a block's always have them).
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+fn run_fits(n: usize, step: usize, len: usize) -> bool {
+    n != 0 && (n - 1).checked_mul(step).is_some_and(|last| last < len)
+}
+
+/// [`saturated_run`] on Armv7E-M: one asm loop of 9 instructions an output (QADD, SMMLA, ASR,
+/// SSAT, the store and its stride; Thumb has no register post-index), where the compiled one
+/// took 11 with a bounds test per store. The same integers: QADD is `saturating_add`, SMMLA
+/// the high word of the product plus the rounding term ([`ShortRescale::apply`]), SSAT #8 the
+/// clamp to int8. A residual has a loop of its own ([`residual_run`]).
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+#[allow(unsafe_code)]
+fn saturated_run(
+    stage: &Stage,
+    residual: Option<&ResidualTable>,
+    sums: &[i32],
+    dst: &mut [i8],
+    step: usize,
+) {
+    let n = sums.len();
+    if let Some(table) = residual {
+        return residual_run(stage, table, sums, dst, step);
+    }
+    if !run_fits(n, step, dst.len()) {
+        return saturated_checked(stage, None, sums, dst, step);
+    }
+    let (multiplier, round, shift) = stage.scale.parts();
+    // SAFETY: reads the `n = sums.len() ≥ 1` words of `sums` and writes `n` bytes at `dst`
+    // with stride `step`, the last at `(n − 1)·step < dst.len()` (`run_fits`); both pointers
+    // and the count are the asm's own registers; no stack; flags clobbered (SUBS).
+    unsafe {
+        core::arch::asm!(
+            "2:",
+            "ldr {acc}, [{sums}], #4",
+            "qadd {acc}, {acc}, {bias}",
+            "smmla {acc}, {m}, {acc}, {round}",
+            "asr {acc}, {acc}, {shift}",
+            "ssat {acc}, #8, {acc}",
+            "strb {acc}, [{dst}]",
+            "add {dst}, {dst}, {step}",
+            "subs {n}, {n}, #1",
+            "bne 2b",
+            sums = inout(reg) sums.as_ptr() => _,
+            dst = inout(reg) dst.as_mut_ptr() => _,
+            n = inout(reg) n => _,
+            acc = out(reg) _,
+            bias = in(reg) stage.bias,
+            m = in(reg) multiplier,
+            round = in(reg) round,
+            shift = in(reg) shift,
+            step = in(reg) step,
+            options(nostack),
+        );
+    }
+}
+
+/// [`saturated_run`]'s loop with the block input's byte read before the store and its term
+/// looked up (LDRB, LDRSH, QADD): 12 instructions an output, where the compiled one took 16.
 #[cfg(autoscaler_smlad)]
 #[inline(always)]
 #[allow(unsafe_code)]
 fn residual_run(stage: &Stage, table: &ResidualTable, sums: &[i32], dst: &mut [i8], step: usize) {
     let n = sums.len();
-    let fits = (n.wrapping_sub(1))
-        .checked_mul(step)
-        .is_some_and(|last| last < dst.len());
-    if n == 0 || !fits {
-        return residual_checked(stage, table, sums, dst, step);
+    if !run_fits(n, step, dst.len()) {
+        return saturated_checked(stage, Some(table), sums, dst, step);
     }
     let (multiplier, round, shift) = stage.scale.parts();
-    // SAFETY: as `saturated_run`'s (the same `n` reads of `sums`, `n` strided reads and writes
-    // of `dst`, the last at `(n − 1)·step < dst.len()`), plus reads of `table`'s 256 halfwords
-    // at an unsigned byte index (LDRB: 0..=255).
+    // SAFETY: as `saturated_run`'s, plus reads of `table`'s 256 halfwords at an unsigned byte
+    // index (LDRB: 0..=255).
     unsafe {
         core::arch::asm!(
             "2:",
@@ -870,73 +920,6 @@ fn residual_run(stage: &Stage, table: &ResidualTable, sums: &[i32], dst: &mut [i
             shift = in(reg) shift,
             step = in(reg) step,
             table = in(reg) table.0.as_ptr(),
-            options(nostack),
-        );
-    }
-}
-
-/// `dst[k·step] = sat8(scale(sums[k] + bias))` for every sum whose output `dst` holds.
-#[cfg(not(autoscaler_smlad))]
-#[inline(always)]
-fn saturated_run(stage: &Stage, sums: &[i32], dst: &mut [i8], step: usize) {
-    saturated_checked(stage, sums, dst, step);
-}
-
-/// [`saturated_run`]'s portable loop.
-#[inline(always)]
-fn saturated_checked(stage: &Stage, sums: &[i32], dst: &mut [i8], step: usize) {
-    let mut at = 0;
-    for &acc in sums {
-        let Some(d) = dst.get_mut(at) else {
-            break;
-        };
-        *d = clamp_i8(stage.scale.apply(acc.saturating_add(stage.bias)), -128);
-        at += step;
-    }
-}
-
-/// [`saturated_run`] on Armv7E-M: one asm loop of 9 instructions an output (QADD, SMMLA, ASR,
-/// SSAT, the store and its stride; Thumb has no register post-index), where the compiled one
-/// took 11 with a bounds test per store. The same integers: QADD is `saturating_add`, SMMLA the high word of the product
-/// plus the rounding term ([`ShortRescale::apply`]), SSAT #8 the clamp to int8.
-#[cfg(autoscaler_smlad)]
-#[inline(always)]
-#[allow(unsafe_code)]
-fn saturated_run(stage: &Stage, sums: &[i32], dst: &mut [i8], step: usize) {
-    // Every store in bounds: output `k` goes to `dst[k·step]`, so `n` outputs need
-    // `(n − 1)·step + 1` bytes (a block's always hold them).
-    let n = sums.len();
-    let fits = (n.wrapping_sub(1))
-        .checked_mul(step)
-        .is_some_and(|last| last < dst.len());
-    if n == 0 || !fits {
-        return saturated_checked(stage, sums, dst, step);
-    }
-    let (multiplier, round, shift) = stage.scale.parts();
-    // SAFETY: reads the `n = sums.len() ≥ 1` words of `sums` and writes `n` bytes at `dst`
-    // with stride `step`, the last at `(n − 1)·step < dst.len()` (checked above); both
-    // pointers and the count are the asm's own registers; no stack; flags clobbered (SUBS).
-    unsafe {
-        core::arch::asm!(
-            "2:",
-            "ldr {acc}, [{sums}], #4",
-            "qadd {acc}, {acc}, {bias}",
-            "smmla {acc}, {m}, {acc}, {round}",
-            "asr {acc}, {acc}, {shift}",
-            "ssat {acc}, #8, {acc}",
-            "strb {acc}, [{dst}]",
-            "add {dst}, {dst}, {step}",
-            "subs {n}, {n}, #1",
-            "bne 2b",
-            sums = inout(reg) sums.as_ptr() => _,
-            dst = inout(reg) dst.as_mut_ptr() => _,
-            n = inout(reg) n => _,
-            acc = out(reg) _,
-            bias = in(reg) stage.bias,
-            m = in(reg) multiplier,
-            round = in(reg) round,
-            shift = in(reg) shift,
-            step = in(reg) step,
             options(nostack),
         );
     }
@@ -1016,11 +999,12 @@ impl Out {
         match (folded, self.residual, residuals) {
             (Some(scale), Some(_), Some(table)) if lo == -128 => {
                 let stage = Stage { bias, scale };
-                residual_run(&stage, table, block.sums, block.dst, block.dst_step);
+                saturated_run(&stage, Some(table), block.sums, block.dst, block.dst_step);
             }
             (Some(scale), None, _) if lo == -128 => {
                 saturated_run(
                     &Stage { bias, scale },
+                    None,
                     block.sums,
                     block.dst,
                     block.dst_step,
