@@ -185,7 +185,6 @@ impl Taps<'_, '_> {
         // map read x = z (so contribute w·z − w·z = 0) and rows outside have zero weights.
         // Every partial sum is exact in i32 (nine products of int8 values).
         let correction = self.z_in.wrapping_mul(w.iter().sum::<i32>()).wrapping_neg();
-        let [mut a, mut b] = self.pending;
         // The rows as locals of one length (one bounds test a column), and the outputs whose
         // columns all lie inside the map apart: no `z_in` case in their loop.
         let [r0, r1, r2] = *self.rows;
@@ -204,61 +203,61 @@ impl Taps<'_, '_> {
             (Some(&x0), Some(&x1), Some(&x2)) => [i32::from(x0), i32::from(x1), i32::from(x2)],
             _ => [z; 3],
         };
+        let [mut a, mut b] = self.pending;
         #[cfg(autoscaler_smlad)]
-        let head = match S {
-            1 => {
-                let done = head.len();
-                match stride1_inside([r0, r1, r2], at, c, w, correction, [a, b], &mut *head) {
-                    Some(pending) => {
-                        [a, b] = pending;
-                        at += done * c;
-                        &mut head[done..]
-                    }
-                    None => head,
+        let head = {
+            let inside_asm = match S {
+                1 => stride1_inside,
+                _ => stride2_inside,
+            };
+            let done = head.len();
+            match inside_asm([r0, r1, r2], at, c, w, correction, [a, b], &mut *head) {
+                Some(after) => {
+                    [a, b] = after;
+                    at += S * done * c;
+                    &mut head[done..]
                 }
-            }
-            _ => {
-                let done = head.len();
-                match stride2_inside([r0, r1, r2], at, c, w, correction, a, &mut *head) {
-                    Some(pending) => {
-                        a = pending;
-                        at += 2 * done * c;
-                        &mut head[done..]
-                    }
-                    None => head,
-                }
+                None => head,
             }
         };
         for s in head.iter_mut() {
             crate::keep_rolled();
-            if S == 1 {
-                let right = read(at);
+            *s = output::<S>(w, correction, &mut a, &mut b, || {
+                let x = read(at);
                 at += c;
-                *s = correction + a + column(w, 2, right);
-                a = b + column(w, 1, right);
-                b = column(w, 0, right);
-            } else {
-                let (mid, right) = (read(at), read(at + c));
-                at += 2 * c;
-                *s = correction + a + column(w, 1, mid) + column(w, 2, right);
-                a = column(w, 0, right);
-            }
+                x
+            });
         }
         self.at = at;
         for s in tail.iter_mut() {
-            if S == 1 {
-                let right = self.next();
-                *s = correction + a + column(w, 2, right);
-                a = b + column(w, 1, right);
-                b = column(w, 0, right);
-            } else {
-                let mid = self.next();
-                let right = self.next();
-                *s = correction + a + column(w, 1, mid) + column(w, 2, right);
-                a = column(w, 0, right);
-            }
+            *s = output::<S>(w, correction, &mut a, &mut b, || self.next());
         }
         self.pending = [a, b];
+    }
+}
+
+/// The next output's sum at stride `S` from the pending sums ([`Taps::pending`]), which it
+/// advances, reading its new input columns (one at stride 1, two at stride 2) with `next`.
+#[inline(always)]
+fn output<const S: usize>(
+    w: &[i32; 9],
+    correction: i32,
+    a: &mut i32,
+    b: &mut i32,
+    mut next: impl FnMut() -> [i32; 3],
+) -> i32 {
+    if S == 1 {
+        let right = next();
+        let sum = correction + *a + column(w, 2, right);
+        *a = *b + column(w, 1, right);
+        *b = column(w, 0, right);
+        sum
+    } else {
+        let mid = next();
+        let right = next();
+        let sum = correction + *a + column(w, 1, mid) + column(w, 2, right);
+        *a = column(w, 0, right);
+        sum
     }
 }
 
@@ -283,10 +282,7 @@ fn stride1_inside(
     sums: &mut [i32],
 ) -> Option<[i32; 2]> {
     let n = sums.len();
-    let last = n.checked_sub(1).map(|k| at + k * c);
-    let last = last.filter(|&l| rows.iter().all(|r| l < r.len()))?;
-    debug_assert!(last < rows[0].len());
-    let packed = packed_weights(w, correction);
+    let packed = asm_weights(&rows, at, c, n, w, correction)?;
     let [mut a, mut b] = pending;
     // SAFETY: reads `rows[r][at + k·c]` for `k < n`, the last at `last`, inside every row
     // (checked above); writes the `n` words of `sums`; reads the six words of `packed`. The
@@ -338,9 +334,9 @@ fn stride1_inside(
 }
 
 /// [`stride1_inside`] at stride 2: output `k` reads columns `at + 2k·c` (middle) and
-/// `at + (2k + 1)·c` (right), 27 instructions an output (about 56 compiled). Returns the
-/// pending sum after the last output; `None` (nothing written) unless the last column lies
-/// inside all three rows.
+/// `at + (2k + 1)·c` (right), 27 instructions an output (about 56 compiled). Only the first
+/// pending sum is live at stride 2; returns both after the last output, `None` (nothing
+/// written) unless the last column lies inside all three rows.
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn stride2_inside(
@@ -349,14 +345,11 @@ fn stride2_inside(
     c: usize,
     w: &[i32; 9],
     correction: i32,
-    pending: i32,
+    [pending, b]: [i32; 2],
     sums: &mut [i32],
-) -> Option<i32> {
+) -> Option<[i32; 2]> {
     let n = sums.len();
-    let last = n.checked_sub(1).map(|k| at + (2 * k + 1) * c);
-    let last = last.filter(|&l| rows.iter().all(|r| l < r.len()))?;
-    debug_assert!(last < rows[0].len());
-    let packed = packed_weights(w, correction);
+    let packed = asm_weights(&rows, at, c, 2 * n, w, correction)?;
     let mut a = pending;
     // SAFETY: reads `rows[r][at + j·c]` for `j < 2n`, the last at `last`, inside every row
     // (checked above); writes the `n` words of `sums`; reads the six words of `packed`. The
@@ -410,7 +403,28 @@ fn stride2_inside(
             options(nostack),
         );
     }
-    Some(a)
+    Some([a, b])
+}
+
+/// The asm loops' packed weights ([`packed_weights`]), if the last of the `columns` input
+/// columns they read from `at` (one every `c` bytes) lies inside all three rows.
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+fn asm_weights(
+    rows: &[&[i8]; 3],
+    at: usize,
+    c: usize,
+    columns: usize,
+    w: &[i32; 9],
+    correction: i32,
+) -> Option<[i32; 6]> {
+    // No overflow: `Taps::sums` passes at most the columns from `at` to its rows' end (its
+    // `inside` outputs), so `last` is below a row's length. Checked multiplies cost 0.1 % of
+    // the MCU model on the M7 (one call per channel and row).
+    let last = at + columns.checked_sub(1)? * c;
+    rows.iter()
+        .all(|r| last < r.len())
+        .then(|| packed_weights(w, correction))
 }
 
 /// The asm loops' weights: `p_j = (w[j], w[3 + j])` (kernel column j's top two taps, i16
