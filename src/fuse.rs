@@ -146,6 +146,9 @@ fn add_scale_run(
         i1: 0,
         lambda10: 0,
     };
+    // The run's taps in an array: taking them from the walk as the pixel loops go, with the
+    // first and last found ahead by cloned walks (as `upsample_region_with` does), measured
+    // 0.7 % more for the MCU model on the M7 than this array and its zeroing.
     let mut taps = [zero; MAX_RUN];
     let n = (acc.len() / c.max(1)).min(MAX_RUN);
     for t in taps.iter_mut().take(n) {
@@ -222,6 +225,8 @@ fn add_scale_run(
         }
         return Ok(());
     }
+    // A level larger than the output (a factor `num/den < 1`): a run may read more source
+    // columns than `columns` holds, so corner by corner.
     for (p, (acc, t)) in acc.chunks_exact_mut(c).zip(taps).enumerate() {
         let (x0, x1) = (local(t.i0)? * c, local(t.i1)? * c);
         let corner = |i: usize| s.data.get(i..i + c).ok_or(Error::KernelShape);
