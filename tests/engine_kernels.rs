@@ -31,6 +31,34 @@ fn rand_rect(rng: &mut Rng, w: usize, h: usize) -> Rect {
     }
 }
 
+/// The whole `w × h` map.
+fn whole(w: usize, h: usize) -> Rect {
+    Rect {
+        x: Interval { start: 0, end: w },
+        y: Interval { start: 0, end: h },
+    }
+}
+
+/// The `frame` part of a `w × h` map stored in `data`.
+fn view(data: &[i8], frame: Frame, (width, height): (usize, usize)) -> MapRef<'_> {
+    MapRef {
+        data,
+        frame,
+        width,
+        height,
+    }
+}
+
+/// [`view`], writable.
+fn view_mut(data: &mut [i8], frame: Frame, (width, height): (usize, usize)) -> MapMut<'_> {
+    MapMut {
+        data,
+        frame,
+        width,
+        height,
+    }
+}
+
 /// Copies the `frame` part of a whole `w`-wide map.
 fn crop(map: &[i8], w: usize, frame: &Frame) -> Vec<i8> {
     let mut out = vec![0i8; frame.len().unwrap()];
@@ -87,18 +115,8 @@ fn conv_region_matches_plain_conv_on_random_shapes() {
             conv(
                 ConvKernel::detect(),
                 &ConvParams::of(&layer),
-                &MapRef {
-                    data: &in_data,
-                    frame: in_frame,
-                    width: w,
-                    height: h,
-                },
-                &mut MapMut {
-                    data: &mut out_data,
-                    frame: out_frame,
-                    width: w,
-                    height: h,
-                },
+                &view(&in_data, in_frame, (w, h)),
+                &mut view_mut(&mut out_data, out_frame, (w, h)),
                 &region,
             )
             .unwrap();
@@ -134,18 +152,8 @@ fn conv_region_matches_plain_conv_on_random_shapes() {
                     conv(
                         ConvKernel::detect(),
                         &ConvParams::of(&layer),
-                        &MapRef {
-                            data: &d,
-                            frame: f,
-                            width: w,
-                            height: h
-                        },
-                        &mut MapMut {
-                            data: &mut out_data,
-                            frame: out_frame,
-                            width: w,
-                            height: h
-                        },
+                        &view(&d, f, (w, h)),
+                        &mut view_mut(&mut out_data, out_frame, (w, h)),
                         &region,
                     ),
                     Err(Error::KernelShape)
@@ -185,10 +193,7 @@ fn conv_with_reused_buffers_matches_conv() {
                     .into_iter()
                     .map(|b| b as i8)
                     .collect();
-                let full = Rect {
-                    x: Interval { start: 0, end: w },
-                    y: Interval { start: 0, end: h },
-                };
+                let full = whole(w, h);
                 for params in [
                     ConvParams::of(&layer),
                     ConvParams {
@@ -196,24 +201,14 @@ fn conv_with_reused_buffers_matches_conv() {
                         ..ConvParams::of(&layer)
                     },
                 ] {
-                    let input = MapRef {
-                        data: &input,
-                        frame: Frame::of(&full, cin),
-                        width: w,
-                        height: h,
-                    };
+                    let input = view(&input, Frame::of(&full, cin), (w, h));
                     let (mut want, mut got) = (resid.clone(), resid.clone());
                     let frame = Frame::of(&full, cout);
                     conv(
                         kernel,
                         &params,
                         &input,
-                        &mut MapMut {
-                            data: &mut want,
-                            frame,
-                            width: w,
-                            height: h,
-                        },
+                        &mut view_mut(&mut want, frame, (w, h)),
                         &full,
                     )
                     .unwrap();
@@ -221,12 +216,7 @@ fn conv_with_reused_buffers_matches_conv() {
                         kernel,
                         &params,
                         &input,
-                        &mut MapMut {
-                            data: &mut got,
-                            frame,
-                            width: w,
-                            height: h,
-                        },
+                        &mut view_mut(&mut got, frame, (w, h)),
                         &full,
                         &mut buffers,
                     )
@@ -257,26 +247,12 @@ fn upsample_in_runs_matches_corner_by_corner() {
             .into_iter()
             .map(|b| b as i8)
             .collect();
-        let whole = |w, h| Rect {
-            x: Interval { start: 0, end: w },
-            y: Interval { start: 0, end: h },
-        };
         let region = rand_rect(&mut rng, ow, oh);
         let mut columns = vec![0i32; [0, 1, c, 3 * c, 512, 4096][case % 6]];
         let (mut want, mut got) = (before.clone(), before);
         for (data, columns) in [(&mut want, None), (&mut got, Some(&mut columns[..]))] {
-            let input = MapRef {
-                data: &input,
-                frame: Frame::of(&whole(iw, ih), c),
-                width: iw,
-                height: ih,
-            };
-            let mut output = MapMut {
-                data: &mut data[..],
-                frame: Frame::of(&whole(ow, oh), c),
-                width: ow,
-                height: oh,
-            };
+            let input = view(&input, Frame::of(&whole(iw, ih), c), (iw, ih));
+            let mut output = view_mut(&mut data[..], Frame::of(&whole(ow, oh), c), (ow, oh));
             match columns {
                 Some(columns) => upsample_region_with(&input, &mut output, &region, columns),
                 None => upsample_region(&input, &mut output, &region),
@@ -309,10 +285,7 @@ fn concat_with_kept_tables_matches_concat() {
             rng.range(-128, 127) as i8,
             rng.range(-128, 127) as i8,
         );
-        let full = Rect {
-            x: Interval { start: 0, end: w },
-            y: Interval { start: 0, end: h },
-        };
+        let full = whole(w, h);
         let region = rand_rect(&mut rng, w, h);
         let a: Vec<i8> = rng.bytes(w * h * ca).into_iter().map(|b| b as i8).collect();
         let b: Vec<i8> = rng.bytes(w * h * cb).into_iter().map(|b| b as i8).collect();
@@ -324,18 +297,8 @@ fn concat_with_kept_tables_matches_concat() {
         let (mut want, mut got) = (before.clone(), before);
         let frame = Frame::of(&full, ca + cb);
         let out = |data: &mut [i8], tables: Option<&mut RequantTables>| {
-            let mut out = MapMut {
-                data,
-                frame,
-                width: w,
-                height: h,
-            };
-            let map = |data, c| MapRef {
-                data,
-                frame: Frame::of(&full, c),
-                width: w,
-                height: h,
-            };
+            let mut out = view_mut(data, frame, (w, h));
+            let map = |data, c| view(data, Frame::of(&full, c), (w, h));
             let (a, b) = (map(&a[..], ca), map(&b[..], cb));
             match tables {
                 Some(t) => concat_region_with(&a, &b, req, zeros, &mut out, &region, t),
@@ -412,27 +375,12 @@ fn head_conv_then_softmax_matches_plain_head_and_softmax() {
         conv(
             ConvKernel::detect(),
             &ConvParams::of(&head),
-            &MapRef {
-                data: &data,
-                frame,
-                width: w,
-                height: h,
-            },
-            &mut MapMut {
-                data: &mut logits_buf,
-                frame: logits_frame,
-                width: w,
-                height: h,
-            },
+            &view(&data, frame, (w, h)),
+            &mut view_mut(&mut logits_buf, logits_frame, (w, h)),
             &tile,
         )
         .unwrap();
-        let map = MapRef {
-            data: &logits_buf,
-            frame: logits_frame,
-            width: w,
-            height: h,
-        };
+        let map = view(&logits_buf, logits_frame, (w, h));
         softmax_tile(&map, &tile, w, h, &table, &mut out).unwrap();
         let mut i = 0;
         for y in tile.y.start..tile.y.end {
@@ -520,27 +468,14 @@ fn conv_region_wide_channels_use_smaller_pixel_blocks() {
         let n = usize::from(c);
         let input: Vec<i8> = rng.bytes(w * h * n).into_iter().map(|b| b as i8).collect();
         let want = ref_conv(&model, 1, &input, w, h, None);
-        let map = Rect {
-            x: Interval { start: 0, end: w },
-            y: Interval { start: 0, end: h },
-        };
+        let map = whole(w, h);
         let frame = Frame::of(&map, n);
         let mut out = vec![0i8; w * h * n];
         conv(
             ConvKernel::detect(),
             &ConvParams::of(&layer),
-            &MapRef {
-                data: &input,
-                frame,
-                width: w,
-                height: h,
-            },
-            &mut MapMut {
-                data: &mut out,
-                frame,
-                width: w,
-                height: h,
-            },
+            &view(&input, frame, (w, h)),
+            &mut view_mut(&mut out, frame, (w, h)),
             &map,
         )
         .unwrap();
@@ -730,10 +665,7 @@ fn every_kernel_matches_blob(rng: &mut Rng, case: usize, blob: &[u8], w: usize, 
                 .map(|b| b as i8)
                 .collect();
             let want = ref_conv(&model, index, &input, w, h, Some(&resid));
-            let map = Rect {
-                x: Interval { start: 0, end: w },
-                y: Interval { start: 0, end: h },
-            };
+            let map = whole(w, h);
             for kernel in ConvKernel::available() {
                 // Unprepared, and with the layer's form from `Prepared` (VNNI packs weights).
                 let mut memory = vec![0i64; prepared_len(&model, kernel)];
@@ -745,18 +677,8 @@ fn every_kernel_matches_blob(rng: &mut Rng, case: usize, blob: &[u8], w: usize, 
                         stride: 1,
                         prepared: form,
                     };
-                    let input = MapRef {
-                        data: &input,
-                        frame: Frame::of(&map, cin),
-                        width: w,
-                        height: h,
-                    };
-                    let mut output = MapMut {
-                        data: &mut out,
-                        frame: Frame::of(&map, cout),
-                        width: w,
-                        height: h,
-                    };
+                    let input = view(&input, Frame::of(&map, cin), (w, h));
+                    let mut output = view_mut(&mut out, Frame::of(&map, cout), (w, h));
                     conv(kernel, &params, &input, &mut output, &map).unwrap();
                     assert_eq!(out, want, "case {case} layer {index} {kernel:?} {form:?}");
                 }
