@@ -58,6 +58,26 @@ def sep_blocks(prefix: str, src: str, width: int, n: int) -> (List[Dict], str):
     return layers, src
 
 
+def decoder(enc: Sequence[str], dec: Sequence[int], out: int) -> List[Dict]:
+    """The U-Net decoder over the encoder stages' outputs ``enc`` (finest first): from the
+    coarsest up, each stage up-sampled to the next finer one, concatenated with it and mixed by
+    a 1×1 to ``dec[i]``; last, up-sampled to full resolution, concatenated with ``full`` and a
+    1×1 to the ``out`` feature channels."""
+    layers, top = [], enc[-1]
+    for i in range(len(enc) - 2, -1, -1):
+        layers += [
+            {"name": f"u{i}", "op": "upsample", "in": top, "to": enc[i]},
+            {"name": f"c{i}", "op": "concat", "in": [f"u{i}", enc[i]]},
+            conv(f"d{i}", f"c{i}", dec[i], k=1),
+        ]
+        top = f"d{i}"
+    return layers + [
+        {"name": "up", "op": "upsample", "in": top, "to": "full"},
+        {"name": "cat", "op": "concat", "in": ["up", "full"]},
+        conv("f", "cat", out, k=1, relu=False),
+    ]
+
+
 def unet_feature(full: int, widths: Sequence[int], blocks: Sequence[int], dec: Sequence[int], out: int) -> List[Dict]:
     """The feature list: ``widths``/``blocks`` per encoder stage (1/2, 1/4, ...), ``dec`` the
     decoder width per stage (same order; the coarsest stage's decoder is its encoder output)."""
@@ -68,20 +88,7 @@ def unet_feature(full: int, widths: Sequence[int], blocks: Sequence[int], dec: S
         bl, src = sep_blocks(f"e{i}", f"e{i}", w, n)
         layers += bl
         enc.append(src)
-    top = enc[-1]
-    for i in range(len(widths) - 2, -1, -1):
-        layers += [
-            {"name": f"u{i}", "op": "upsample", "in": top, "to": enc[i]},
-            {"name": f"c{i}", "op": "concat", "in": [f"u{i}", enc[i]]},
-            conv(f"d{i}", f"c{i}", dec[i], k=1),
-        ]
-        top = f"d{i}"
-    layers += [
-        {"name": "up", "op": "upsample", "in": top, "to": "full"},
-        {"name": "cat", "op": "concat", "in": ["up", "full"]},
-        conv("f", "cat", out, k=1, relu=False),
-    ]
-    return layers
+    return layers + decoder(enc, dec, out)
 
 
 def stream_feature(full: int, widths: Sequence[int], blocks: Sequence[int], dec: Sequence[int], out: int,
@@ -113,20 +120,7 @@ def stream_feature(full: int, widths: Sequence[int], blocks: Sequence[int], dec:
             enc.append(f"s{i}")
         else:
             enc.append(src)
-    top = enc[-1]
-    for i in range(len(widths) - 2, -1, -1):
-        layers += [
-            {"name": f"u{i}", "op": "upsample", "in": top, "to": enc[i]},
-            {"name": f"c{i}", "op": "concat", "in": [f"u{i}", enc[i]]},
-            conv(f"d{i}", f"c{i}", dec[i], k=1),
-        ]
-        top = f"d{i}"
-    layers += [
-        {"name": "up", "op": "upsample", "in": top, "to": "full"},
-        {"name": "cat", "op": "concat", "in": ["up", "full"]},
-        conv("f", "cat", out, k=1, relu=False),
-    ]
-    return layers
+    return layers + decoder(enc, dec, out)
 
 
 def stream_attention(width: int, k: int, out: int) -> List[Dict]:
