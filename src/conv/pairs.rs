@@ -605,6 +605,13 @@ fn rgb_column(
             (None, _) => dst.fill(z),
         }
     }
+    widen_into(cols, j, bytes, z_pair);
+}
+
+/// Slot `j` (0 or 1) of each pixel-pair word pair of `cols` from the next 4 of `bytes`
+/// ([`word_of_bytes`]), for as many as both hold.
+#[inline(always)]
+fn widen_into(cols: &mut [i64], j: usize, bytes: &[i8], z_pair: u32) {
     for (d, b) in cols.chunks_exact_mut(2).zip(bytes.chunks_exact(LANES)) {
         d[j & 1] = word_of_bytes(b, z_pair);
     }
@@ -641,11 +648,7 @@ fn column(
                 _ => None,
             };
             match src {
-                Some(src) => {
-                    for (d, b) in dst.chunks_exact_mut(2).zip(src.chunks_exact(LANES)) {
-                        d[j & 1] = word_of_bytes(b, z_pair);
-                    }
-                }
+                Some(src) => widen_into(dst, j, src, z_pair),
                 None => {
                     for d in dst.chunks_exact_mut(2) {
                         d[j & 1] = 0;
