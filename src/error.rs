@@ -358,6 +358,9 @@ pub enum Error {
         /// Elements given.
         provided: usize,
     },
+    /// The plan given to [`crate::extract_planned`] was made for another model or image size
+    /// ([`crate::Plan::is_for`]).
+    PlanMismatch,
     /// A size computation overflowed `usize`.
     SizeOverflow,
     /// A kernel was called with buffers, frames or a layer that do not fit together.
@@ -412,6 +415,7 @@ impl fmt::Display for Error {
                 f,
                 "output buffer holds {provided} elements, the image needs {needed}"
             ),
+            PlanMismatch => f.write_str("the plan was made for another model or image size"),
             SizeOverflow => f.write_str("size computation overflows usize"),
             KernelShape => f.write_str("kernel buffers, frames and layer do not fit together"),
         }

@@ -170,14 +170,38 @@ pub(crate) fn extract_with<S: DescriptorSink>(
     scratch: &mut [i8],
     sink: &mut S,
 ) -> Result<(), ExtractError<S::Error>> {
-    if !image.format().matches(model.input()) {
-        return Err(Error::InputMismatch {
+    check_input(model, image)?;
+    let plan = Plan::new(model, image.width(), image.height(), config)?;
+    let kernel = match prepared {
+        Some(p) => p.kernel(),
+        None => config.kernel.unwrap_or_else(ConvKernel::detect),
+    };
+    run_planned(model, prepared, kernel, &plan, image, scratch, sink)
+}
+
+/// [`Error::InputMismatch`] unless `image`'s pixel format is the model's input kind.
+pub(crate) fn check_input(model: &Model<'_>, image: &ImageView<'_>) -> Result<(), Error> {
+    if image.format().matches(model.input()) {
+        Ok(())
+    } else {
+        Err(Error::InputMismatch {
             model_channels: model.input().channels(),
             image_channels: image.format().bytes_per_pixel(),
-        }
-        .into());
+        })
     }
-    let plan = Plan::new(model, image.width(), image.height(), config)?;
+}
+
+/// The run of `plan` (made for `model` and `image`'s size, and `image` of the model's input
+/// kind: the callers check) with `kernel`.
+pub(crate) fn run_planned<S: DescriptorSink>(
+    model: &Model<'_>,
+    prepared: Option<&Prepared<'_, '_>>,
+    kernel: ConvKernel,
+    plan: &Plan,
+    image: &ImageView<'_>,
+    scratch: &mut [i8],
+    sink: &mut S,
+) -> Result<(), ExtractError<S::Error>> {
     if scratch.len() < plan.scratch_len() {
         return Err(Error::ScratchTooSmall {
             needed: plan.scratch_len(),
@@ -206,11 +230,8 @@ pub(crate) fn extract_with<S: DescriptorSink>(
         model,
         graph: model.graph(),
         prepared,
-        kernel: match prepared {
-            Some(p) => p.kernel(),
-            None => config.kernel.unwrap_or_else(ConvKernel::detect),
-        },
-        plan: &plan,
+        kernel,
+        plan,
         image,
     };
     let mut out = Outputs {

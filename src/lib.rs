@@ -92,7 +92,9 @@
 //! ([`conv::ConvKernel::Pairs`]) stores i16 filters interleaved by channel pair (about twice
 //! the conv weight bytes, in RAM); [`conv::ConvKernel::Block8`] reads the blob as it is.
 //! Without preparation each kernel derives its form per call (per 8-pixel block for the
-//! Cortex-M kernel).
+//! Cortex-M kernel). The plan too can be made once: [`Plan::new`] for the image size and
+//! configuration, then [`extract_planned`] for every frame (planning walks the schedule's
+//! strips to size the rings, about 2 % of a 160×120 frame of the MCU model on the M7).
 //!
 //! # Modules, in pipeline order
 //! [`format`] (blob and parser; format 1 fixes the layout by block counts, format 2 stores an
@@ -132,7 +134,7 @@ pub use format::{
 };
 pub use image::{ImageView, PixelFormat, MAX_DIMENSION};
 pub use plan::{scratch_len, ExtractConfig, Macs, Plan, RingSize, Schedule, ScratchLayout};
-pub use prepare::{extract_prepared, prepared_len, Prepared};
+pub use prepare::{extract_planned, extract_prepared, prepared_len, Prepared};
 
 impl From<FormatError> for Error {
     fn from(e: FormatError) -> Self {

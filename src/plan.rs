@@ -543,6 +543,9 @@ pub struct Plan {
     layout: ScratchLayout,
     scratch_len: usize,
     macs: Macs,
+    /// The blob's length and stored CRC-32 ([`crate::Model::parse`] checked it): which model
+    /// the plan is for.
+    model: (usize, u32),
 }
 
 impl Plan {
@@ -660,7 +663,14 @@ impl Plan {
             layout,
             scratch_len,
             macs,
+            model: model_key(model),
         })
+    }
+
+    /// Whether the plan was made for `model` (the same blob bytes, by length and checksum) and
+    /// an image of `width × height`: what [`crate::extract_planned`] checks before it runs.
+    pub fn is_for(&self, model: &Model<'_>, width: usize, height: usize) -> bool {
+        self.model == model_key(model) && (self.width, self.height) == (width, height)
     }
 
     /// Exact scratch bytes the run uses.
@@ -782,6 +792,16 @@ impl Plan {
 /// and the model (for tiles smaller than the image).
 ///
 /// # Errors
+/// A model's blob length and its stored CRC-32 (its last 4 bytes, little-endian).
+fn model_key(model: &Model<'_>) -> (usize, u32) {
+    let bytes = model.bytes();
+    let crc = match bytes.len().checked_sub(4).and_then(|at| bytes.get(at..)) {
+        Some(&[a, b, c, d]) => u32::from_le_bytes([a, b, c, d]),
+        _ => 0,
+    };
+    (bytes.len(), crc)
+}
+
 /// As [`Plan::new`].
 pub fn scratch_len(
     model: &Model<'_>,

@@ -28,10 +28,10 @@
 
 use crate::conv::{ConvKernel, PreparedLayer};
 use crate::error::{Error, ExtractError};
-use crate::extract::{extract_with, DescriptorSink};
+use crate::extract::{check_input, extract_with, run_planned, DescriptorSink};
 use crate::format::{Model, MAX_LAYERS};
 use crate::image::ImageView;
-use crate::plan::ExtractConfig;
+use crate::plan::{ExtractConfig, Plan};
 
 /// Persistent memory [`Prepared::new`] needs for `model` and `kernel`, in `i64` words (0 for
 /// kernels that prepare nothing).
@@ -172,3 +172,30 @@ pub fn extract_prepared<S: DescriptorSink>(
 ) -> Result<(), ExtractError<S::Error>> {
     extract_with(prepared.model, Some(prepared), image, config, scratch, sink)
 }
+
+/// [`extract_prepared`] on a plan made once ([`Plan::new`] for the model, the image size and
+/// the configuration): the same bytes, without planning per call. Planning walks every strip
+/// of the schedule to size the rings: for the MCU model streamed at 160×120 it is about 2 % of
+/// an extraction on the Cortex-M7 (`tests/firmware/RESULTS.md`), spent once instead of per
+/// frame.
+///
+/// # Errors
+/// [`Error::PlanMismatch`] if `plan` was made for another model or image size
+/// ([`Plan::is_for`]); otherwise as [`crate::extract()`] (its planning errors were `plan`'s to
+/// return).
+pub fn extract_planned<S: DescriptorSink>(
+    prepared: &Prepared<'_, '_>,
+    plan: &Plan,
+    image: &ImageView<'_>,
+    scratch: &mut [i8],
+    sink: &mut S,
+) -> Result<(), ExtractError<S::Error>> {
+    let model = prepared.model;
+    if !plan.is_for(model, image.width(), image.height()) {
+        return Err(Error::PlanMismatch.into());
+    }
+    check_input(model, image)?;
+    let kernel = prepared.kernel();
+    run_planned(model, Some(prepared), kernel, plan, image, scratch, sink)
+}
+

@@ -176,3 +176,58 @@ fn mac_counts() {
         .macs();
     assert!(one.tiled > tiled.tiled);
 }
+
+/// Plan once, extract many (`extract_planned`): the bytes of `extract_prepared` on every
+/// schedule, frame after frame on one plan, and a clear error for a plan made for another
+/// image size or model, or for scratch the plan does not fit.
+#[test]
+fn a_plan_made_once_runs_every_frame_and_is_checked() {
+    use autoscaler::conv::ConvKernel;
+    use autoscaler::digest::DigestSink;
+    use autoscaler::{extract_planned, extract_prepared, prepared_len, Prepared};
+    let spec = Spec::attention(8, 1, 1, &[(1, 1), (2, 1)]);
+    let (blob, pixels) = setup(&spec, 23, 17, 41);
+    let (other_blob, _) = setup(&spec, 23, 17, 42);
+    let model = Model::parse(&blob).unwrap();
+    let other = Model::parse(&other_blob).unwrap();
+    let image = ImageView::packed(&pixels, 23, 17, PixelFormat::Rgb8).unwrap();
+    let kernel = ConvKernel::detect();
+    let mut memory = vec![0i64; prepared_len(&model, kernel)];
+    let prepared = Prepared::new(&model, kernel, &mut memory).unwrap();
+    for config in [
+        ExtractConfig::new(8, 8),
+        ExtractConfig::streamed(23, 1),
+        ExtractConfig::streamed(9, 2),
+        ExtractConfig::untiled(),
+    ] {
+        let plan = Plan::new(&model, 23, 17, &config).unwrap();
+        assert!(plan.is_for(&model, 23, 17));
+        let mut scratch = vec![0i8; plan.scratch_len()];
+        let mut want = DigestSink::new(23);
+        extract_prepared(&prepared, &image, &config, &mut scratch, &mut want).unwrap();
+        for frame in 0..2 {
+            let mut got = DigestSink::new(23);
+            extract_planned(&prepared, &plan, &image, &mut scratch, &mut got).unwrap();
+            assert_eq!(got.value(), want.value(), "{config:?} frame {frame}");
+        }
+        let short = &mut scratch[..plan.scratch_len() - 1];
+        let mut sink = DigestSink::new(23);
+        assert_eq!(
+            extract_planned(&prepared, &plan, &image, short, &mut sink),
+            Err(ExtractError::Engine(Error::ScratchTooSmall {
+                needed: plan.scratch_len(),
+                provided: plan.scratch_len() - 1,
+            }))
+        );
+        let smaller = Plan::new(&model, 22, 17, &config).unwrap();
+        let foreign = Plan::new(&other, 23, 17, &config).unwrap();
+        assert!(!smaller.is_for(&model, 23, 17) && !foreign.is_for(&model, 23, 17));
+        for plan in [&smaller, &foreign] {
+            let mut sink = DigestSink::new(23);
+            assert_eq!(
+                extract_planned(&prepared, plan, &image, &mut scratch, &mut sink),
+                Err(ExtractError::Engine(Error::PlanMismatch))
+            );
+        }
+    }
+}

@@ -214,6 +214,7 @@ trap 'rm -f "$tmp"' EXIT
     row "instructions per MAC" "${ipm[m7]}" "${ipm[m4]}"
     row "instructions for \`Model::parse\` (validation + CRC-32)" "$(field m7 parse_instructions)" "$(field m4 parse_instructions)"
     row "instructions for \`Prepared::new\` (once per model)" "$(field m7 prepare_instructions)" "$(field m4 prepare_instructions)"
+    row "instructions for \`Plan::new\` (once per image size; \`extract_planned\` runs the plan)" "$(field m7 plan_instructions)" "$(field m4 plan_instructions)"
     row "descriptor digest" "\`$(field m7 digest)\`" "\`$(field m4 digest)\`"
     echo
     echo "Host digest (examples/digest.rs, untiled): \`$host_digest\` — $([ "$status" -eq 0 ] && echo "both cores match bit for bit" || echo "MISMATCH")."

@@ -15,7 +15,7 @@ use core::ptr::addr_of_mut;
 use autoscaler::conv::ConvKernel;
 use autoscaler::digest::DigestSink;
 use autoscaler::{
-    extract_prepared, prepared_len, ExtractConfig, ExtractError, ImageView, Model, Plan, Prepared,
+    extract_planned, prepared_len, ExtractConfig, ExtractError, ImageView, Model, Plan, Prepared,
 };
 use cortex_m_rt::entry;
 use cortex_m_semihosting::{debug, hprintln};
@@ -61,7 +61,10 @@ fn main() -> ! {
         Some((band, strip)) => ExtractConfig::streamed(band, strip),
         None => ExtractConfig::new(TILE, TILE),
     };
+    // Planned once (for this image size), as a camera loop would: every frame then runs it.
+    let t0 = timer.now();
     let plan = Plan::new(&model, WIDTH, HEIGHT, &config).unwrap_or_else(|e| fail("plan", &e));
+    let plan_ticks = measure::ticks_between(t0, timer.now());
     // The host computed SCRATCH_LEN with the same engine; the target must agree.
     if plan.scratch_len() != SCRATCH_LEN {
         fail(
@@ -87,7 +90,7 @@ fn main() -> ! {
 
     let depth_at_call = measure::paint_stack();
     let t0 = timer.now();
-    let result = extract_prepared(&prepared, &image, &config, scratch, &mut sink);
+    let result = extract_planned(&prepared, &plan, &image, scratch, &mut sink);
     let t1 = timer.now();
     let high_water = measure::stack_high_water();
     if let Err(ExtractError::Engine(e)) = result {
@@ -127,6 +130,10 @@ fn main() -> ! {
     hprintln!(
         "prepare_instructions: {}",
         u64::from(prepare_ticks) * measure::INSTRUCTIONS_PER_TICK
+    );
+    hprintln!(
+        "plan_instructions: {}",
+        u64::from(plan_ticks) * measure::INSTRUCTIONS_PER_TICK
     );
     hprintln!("prepared_bytes: {}", 8 * PREPARED_LEN);
     hprintln!("kernel: {}", kernel.name());
