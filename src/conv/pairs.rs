@@ -832,11 +832,12 @@ fn run_fits(n: usize, step: usize, len: usize) -> bool {
     n != 0 && (n - 1).checked_mul(step).is_some_and(|last| last < len)
 }
 
-/// [`saturated_run`] on Armv7E-M: one asm loop of 9 instructions an output (QADD, SMMLA, ASR,
-/// SSAT, the store and its stride; Thumb has no register post-index), where the compiled one
-/// took 11 with a bounds test per store. The same integers: QADD is `saturating_add`, SMMLA
-/// the high word of the product plus the rounding term ([`ShortRescale::apply`]), SSAT #8 the
-/// clamp to int8. A residual has a loop of its own ([`residual_run`]).
+/// [`saturated_run`] on Armv7E-M: one asm loop over pairs of outputs, 7 instructions an
+/// output (LDRD, then for each QADD, SMMLA, ASR, SSAT and the store; one stride add, the
+/// count), where the compiled one took 11 with a bounds test per store and one output a pass
+/// took 9. The same integers: QADD is `saturating_add`, SMMLA the high word of the product
+/// plus the rounding term ([`ShortRescale::apply`]), SSAT #8 the clamp to int8. A residual
+/// has a loop of its own ([`residual_run`]).
 #[cfg(autoscaler_smlad)]
 #[inline(always)]
 #[allow(unsafe_code)]
@@ -855,25 +856,45 @@ fn saturated_run(
         return saturated_checked(stage, None, sums, dst, step);
     }
     let (multiplier, round, shift) = stage.scale.parts();
-    // SAFETY: reads the `n = sums.len() ≥ 1` words of `sums` and writes `n` bytes at `dst`
-    // with stride `step`, the last at `(n − 1)·step < dst.len()` (`run_fits`); both pointers
-    // and the count are the asm's own registers; no stack; flags clobbered (SUBS).
+    // SAFETY: reads the `n = sums.len() ≥ 1` words of `sums` (one first when `n` is odd, then
+    // two a pass) and writes `n` bytes at `dst` with stride `step`, the last at
+    // `(n − 1)·step < dst.len()` (`run_fits`); pointers and the count are the asm's own
+    // registers; no stack; flags clobbered (LSRS, SUBS; nothing between LSRS and BEQ sets
+    // them: QADD and SSAT set only Q, ASR and ADD here are the non-flag-setting forms).
     unsafe {
         core::arch::asm!(
-            "2:",
-            "ldr {acc}, [{sums}], #4",
-            "qadd {acc}, {acc}, {bias}",
-            "smmla {acc}, {m}, {acc}, {round}",
-            "asr {acc}, {acc}, {shift}",
-            "ssat {acc}, #8, {acc}",
-            "strb {acc}, [{dst}]",
+            "lsrs {n}, {n}, #1",
+            "bcc 3f",
+            "ldr {a}, [{sums}], #4",
+            "qadd {a}, {a}, {bias}",
+            "smmla {a}, {m}, {a}, {round}",
+            "asr {a}, {a}, {shift}",
+            "ssat {a}, #8, {a}",
+            "strb {a}, [{dst}]",
             "add {dst}, {dst}, {step}",
+            "3:",
+            "beq 4f",
+            "2:",
+            "ldrd {a}, {b}, [{sums}], #8",
+            "qadd {a}, {a}, {bias}",
+            "qadd {b}, {b}, {bias}",
+            "smmla {a}, {m}, {a}, {round}",
+            "smmla {b}, {m}, {b}, {round}",
+            "asr {a}, {a}, {shift}",
+            "asr {b}, {b}, {shift}",
+            "ssat {a}, #8, {a}",
+            "ssat {b}, #8, {b}",
+            "strb {a}, [{dst}]",
+            "strb {b}, [{dst}, {step}]",
+            "add {dst}, {dst}, {step}, lsl #1",
             "subs {n}, {n}, #1",
             "bne 2b",
+            "4:",
             sums = inout(reg) sums.as_ptr() => _,
             dst = inout(reg) dst.as_mut_ptr() => _,
             n = inout(reg) n => _,
-            acc = out(reg) _,
+            a = out(reg) _,
+            b = out(reg) _,
             bias = in(reg) stage.bias,
             m = in(reg) multiplier,
             round = in(reg) round,
