@@ -906,7 +906,8 @@ fn saturated_run(
 }
 
 /// [`saturated_run`]'s loop with the block input's byte read before the store and its term
-/// looked up (LDRB, LDRSH, QADD): 12 instructions an output, where the compiled one took 16.
+/// looked up (LDRB, LDRSH, QADD), two outputs a pass: 10 instructions an output, where the
+/// compiled one took 16 and one output a pass 12.
 #[cfg(autoscaler_smlad)]
 #[inline(always)]
 #[allow(unsafe_code)]
@@ -916,28 +917,56 @@ fn residual_run(stage: &Stage, table: &ResidualTable, sums: &[i32], dst: &mut [i
         return saturated_checked(stage, Some(table), sums, dst, step);
     }
     let (multiplier, round, shift) = stage.scale.parts();
-    // SAFETY: as `saturated_run`'s, plus reads of `table`'s 256 halfwords at an unsigned byte
-    // index (LDRB: 0..=255).
+    // SAFETY: reads the `n = sums.len() ≥ 1` words of `sums` (one first when `n` is odd, then
+    // two a pass), reads and writes `n` bytes at `dst` with stride `step`, the last at
+    // `(n − 1)·step < dst.len()` (`run_fits`), and reads `table`'s 256 halfwords at an
+    // unsigned byte index (LDRB: 0..=255); pointers and the count are the asm's own
+    // registers; no stack; flags clobbered (LSRS, SUBS; nothing between LSRS and BEQ sets
+    // them, as in `saturated_run`).
     unsafe {
         core::arch::asm!(
-            "2:",
-            "ldr {acc}, [{sums}], #4",
-            "qadd {acc}, {acc}, {bias}",
-            "smmla {acc}, {m}, {acc}, {round}",
-            "asr {acc}, {acc}, {shift}",
-            "ldrb {r}, [{dst}]",
-            "ldrsh {r}, [{table}, {r}, lsl #1]",
-            "qadd {acc}, {acc}, {r}",
-            "ssat {acc}, #8, {acc}",
-            "strb {acc}, [{dst}]",
+            "lsrs {n}, {n}, #1",
+            "bcc 3f",
+            "ldr {a}, [{sums}], #4",
+            "qadd {a}, {a}, {bias}",
+            "smmla {a}, {m}, {a}, {round}",
+            "asr {a}, {a}, {shift}",
+            "ldrb {t}, [{dst}]",
+            "ldrsh {t}, [{table}, {t}, lsl #1]",
+            "qadd {a}, {a}, {t}",
+            "ssat {a}, #8, {a}",
+            "strb {a}, [{dst}]",
             "add {dst}, {dst}, {step}",
+            "3:",
+            "beq 4f",
+            "2:",
+            "ldrd {a}, {b}, [{sums}], #8",
+            "qadd {a}, {a}, {bias}",
+            "smmla {a}, {m}, {a}, {round}",
+            "asr {a}, {a}, {shift}",
+            "ldrb {t}, [{dst}]",
+            "ldrsh {t}, [{table}, {t}, lsl #1]",
+            "qadd {a}, {a}, {t}",
+            "ssat {a}, #8, {a}",
+            "strb {a}, [{dst}]",
+            "qadd {b}, {b}, {bias}",
+            "smmla {b}, {m}, {b}, {round}",
+            "asr {b}, {b}, {shift}",
+            "ldrb {t}, [{dst}, {step}]",
+            "ldrsh {t}, [{table}, {t}, lsl #1]",
+            "qadd {b}, {b}, {t}",
+            "ssat {b}, #8, {b}",
+            "strb {b}, [{dst}, {step}]",
+            "add {dst}, {dst}, {step}, lsl #1",
             "subs {n}, {n}, #1",
             "bne 2b",
+            "4:",
             sums = inout(reg) sums.as_ptr() => _,
             dst = inout(reg) dst.as_mut_ptr() => _,
             n = inout(reg) n => _,
-            acc = out(reg) _,
-            r = out(reg) _,
+            a = out(reg) _,
+            b = out(reg) _,
+            t = out(reg) _,
             bias = in(reg) stage.bias,
             m = in(reg) multiplier,
             round = in(reg) round,
