@@ -778,6 +778,19 @@ impl<'a> Params<'a> {
     pub(crate) fn shift(&self, o: usize) -> u8 {
         self.shift.get(o).copied().unwrap_or(0)
     }
+    /// Every channel's `(bias, multiplier, shift)` in order, for as many as all three hold.
+    #[inline(always)]
+    pub(crate) fn channels(&self) -> impl Iterator<Item = (i32, i32, u8)> + 'a {
+        let word = |b: &[u8]| match *b {
+            [a, b, c, d] => i32::from_le_bytes([a, b, c, d]),
+            _ => 0,
+        };
+        let bias = self.bias.chunks_exact(4).map(word);
+        let multiplier = self.multiplier.chunks_exact(4).map(word);
+        bias.zip(multiplier)
+            .zip(self.shift.iter().copied())
+            .map(|((b, m), n)| (b, m, n))
+    }
 }
 
 /// ReLU on stored int8 values in place: `x = max(x, z)` over `region` of `frame`

@@ -1111,12 +1111,13 @@ impl Out {
         params: &Params<'_>,
         stages: &'s mut [Stage],
     ) -> Option<&'s [Stage]> {
-        for (o, stage) in stages.iter_mut().enumerate() {
-            let ch = Channel::of(params, o);
-            *stage = Stage {
-                bias: ch.bias,
-                scale: ch.rescale.short()?.plus(self.z_out)?,
-            };
+        // By iterators over the parameter bytes, not `Channel::of` per index: its bounds test
+        // per word was half of this set-up, which runs once per conv call (per strip row).
+        let mut channels = params.channels();
+        for stage in stages.iter_mut() {
+            let (bias, multiplier, shift) = channels.next()?;
+            let scale = Rescale::new(multiplier, shift).short()?.plus(self.z_out)?;
+            *stage = Stage { bias, scale };
         }
         Some(stages)
     }
