@@ -16,8 +16,9 @@
 //! - [`ConvKernel::Pairs`] (the Cortex-M kernel): each dense conv layer's filters widened to
 //!   i16 and interleaved by output-channel pair, four taps per word (`conv/pairs.rs`), so
 //!   the inner loop loads every register once for two multiply-accumulates and nothing is
-//!   widened per tile. Twice the weight bytes, in RAM; the per-channel requantization
-//!   constants stay in the blob. Depthwise layers are read from the blob.
+//!   widened per tile; a residual layer's table of the 256 block-input terms (512 B), which
+//!   was 256 requantizations per conv call. Twice the weight bytes, in RAM; the per-channel
+//!   requantization constants stay in the blob. Depthwise layers are read from the blob.
 //! - [`ConvKernel::Block8`]: nothing (`prepared_len` is 0); it reads weights and per-channel
 //!   parameters straight from the blob and widens each filter per 8-pixel block.
 //!

@@ -65,11 +65,35 @@ fn geometry(layer: &Layer<'_>) -> Option<(usize, usize, usize)> {
     (taps > 0 && padded <= MAX_TAPS).then_some((k, taps, padded))
 }
 
-/// Words [`prepare`] writes for `layer`: `⌈C_out / 2⌉ · 2 · padded / 4`; `None` when the kernel
-/// prepares nothing for it (depthwise).
+/// Words [`prepare`] writes for `layer`: its filters, `⌈C_out / 2⌉ · 2 · padded / 4`, and for a
+/// residual layer a flag word and its [`ResidualTable`] ([`RESIDUAL_WORDS`]); `None` when the
+/// kernel prepares nothing for it (depthwise).
 pub(crate) fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+    let residual = if layer.record.residual {
+        1 + RESIDUAL_WORDS
+    } else {
+        0
+    };
+    Some(filter_words(layer)? + residual)
+}
+
+/// The filter words of [`prepared_words`].
+fn filter_words(layer: &Layer<'_>) -> Option<usize> {
     let (_, _, padded) = geometry(layer)?;
     Some(usize::from(layer.record.out_channels).div_ceil(2) * 2 * (padded / LANES))
+}
+
+/// A residual layer's prepared [`ResidualTable`] (after its filters in `prepared`), if it has
+/// one: the flag word is 1 where every term fits i16 ([`Out::residual_table`]).
+fn prepared_residuals(prepared: &[i64], filters: usize) -> Option<ResidualTable> {
+    match prepared.get(filters..)? {
+        [1, words @ ..] => {
+            let mut table = ResidualTable([0; RESIDUAL_WORDS]);
+            table.0.copy_from_slice(words.get(..RESIDUAL_WORDS)?);
+            Some(table)
+        }
+        _ => None,
+    }
 }
 
 /// Four consecutive taps as one word, in the module doc's lane order (`v[0], v[2]` in the low
@@ -108,9 +132,17 @@ pub(crate) fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
     if dst.len() != n {
         return false;
     }
+    let (filters, residual) = dst.split_at_mut(filter_words(layer).unwrap_or(n));
     let pair = 2 * (padded / LANES);
-    for (q, d) in dst.chunks_exact_mut(pair).enumerate() {
+    for (q, d) in filters.chunks_exact_mut(pair).enumerate() {
         pack_pair(layer, taps, q, d);
+    }
+    if let [flag, words @ ..] = residual {
+        *flag = 0;
+        if let Some(table) = Out::of(layer).residual_table() {
+            *flag = 1;
+            words.copy_from_slice(&table.0);
+        }
     }
     true
 }
@@ -407,7 +439,11 @@ fn rows(
     }
     let params = Params::of(call.layer);
     let out = Out::of(call.layer);
-    let residuals = out.residual_table();
+    // Prepared: a copy of 64 words, where making the table is 256 requantizations per call.
+    let residuals = match &filters {
+        Filters::Prepared(all) => filter_words(call.layer).and_then(|n| prepared_residuals(all, n)),
+        Filters::Packed(_) => out.residual_table(),
+    };
     let z_in = i16::from(rec.input_zero);
     let stride = call.dims.stride;
     let Buffers {
@@ -972,24 +1008,38 @@ fn residual_run(stage: &Stage, table: &ResidualTable, sums: &[i32], dst: &mut [i
             round = in(reg) round,
             shift = in(reg) shift,
             step = in(reg) step,
-            table = in(reg) table.0.as_ptr(),
+            table = in(reg) table.halfwords(),
             options(nostack),
         );
     }
 }
 
 /// A residual layer's term `requantize(r − z_res, M_res, n_res)` for each of the 256 values of
-/// the block input `r`, made once per conv call.
+/// the block input `r`, as i16, four to a word (term `b` in bits `16·(b mod 4)` of word
+/// `b / 4`: in memory, halfword `b` of the table on a little-endian core). Made at prepare
+/// time for a prepared layer ([`prepare`]), once per conv call otherwise.
 ///
 /// Why: the term depends on the input byte alone, and computed per output it kept a 64-bit
 /// multiply, rounding and shift with their six constants in the output loop, which spilled them
 /// on Cortex-M (33 instructions an output; 20 with the table). 512 bytes of stack.
-pub(super) struct ResidualTable([i16; 256]);
+pub(super) struct ResidualTable([i64; RESIDUAL_WORDS]);
+
+/// Words of a [`ResidualTable`].
+const RESIDUAL_WORDS: usize = 64;
 
 impl ResidualTable {
     #[inline(always)]
     fn term(&self, r: i8) -> i32 {
-        i32::from(self.0[usize::from(r as u8)])
+        let b = usize::from(r as u8);
+        i32::from((self.0[b / 4] >> (16 * (b % 4))) as i16)
+    }
+
+    /// Halfword `b` is term `b` where the core is little-endian (every Cortex-M this crate
+    /// targets): what the asm output stage reads.
+    #[cfg(autoscaler_smlad)]
+    #[inline(always)]
+    fn halfwords(&self) -> *const i16 {
+        self.0.as_ptr().cast::<i16>()
     }
 }
 
@@ -1164,11 +1214,15 @@ impl Out {
     /// A residual layer's term for every block input byte, when each fits i16.
     pub(super) fn residual_table(&self) -> Option<ResidualTable> {
         let residual = self.residual?;
-        let mut terms = [0i16; 256];
-        for (b, t) in terms.iter_mut().enumerate() {
-            *t = i16::try_from(Out::residual(b as u8 as i8, residual)).ok()?;
+        let mut words = [0i64; RESIDUAL_WORDS];
+        for (k, word) in words.iter_mut().enumerate() {
+            for j in 0..4 {
+                let r = (4 * k + j) as u8 as i8;
+                let term = i16::try_from(Out::residual(r, residual)).ok()?;
+                *word |= i64::from(term as u16) << (16 * j);
+            }
         }
-        Some(ResidualTable(terms))
+        Some(ResidualTable(words))
     }
 
     /// NUMERICS.md §8's requantization, residual and clamp of one output's sum `acc`, written
