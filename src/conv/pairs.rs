@@ -808,17 +808,61 @@ impl Blocks<'_> {
     /// The plain case after ReLU, `dst = sat8(scale(acc + bias))`, the output stage of most
     /// outputs ([`saturated_run`]).
     #[inline(never)]
-    fn saturated(self) {
+    #[cfg_attr(not(autoscaler_smlad), allow(unused_mut))]
+    fn saturated(mut self) {
+        #[cfg(autoscaler_smlad)]
+        if self.asm_runs(None) {
+            return;
+        }
         self.channels(|stage, sums, dst, step| saturated_run(stage, None, sums, dst, step));
     }
 
     /// [`Blocks::saturated`] for a residual layer: `dst = sat8(scale(acc + bias) + term(dst))`
     /// with the block input's term from `table`.
     #[inline(never)]
-    fn residual_saturated(self, table: &ResidualTable) {
+    #[cfg_attr(not(autoscaler_smlad), allow(unused_mut))]
+    fn residual_saturated(mut self, table: &ResidualTable) {
+        #[cfg(autoscaler_smlad)]
+        if self.asm_runs(Some(table)) {
+            return;
+        }
         self.channels(|stage, sums, dst, step| {
             saturated_run(stage, Some(table), sums, dst, step);
         });
+    }
+
+    /// Every channel's run by the asm loops ([`saturated_asm`], [`residual_asm`]) with one
+    /// bounds check for the block, where [`saturated_run`] checks each channel's slices and
+    /// run (about 12 instructions a channel and block); `false` (nothing written) if the
+    /// block's runs do not all fit.
+    #[cfg(autoscaler_smlad)]
+    #[inline(always)]
+    #[allow(unsafe_code)]
+    fn asm_runs(&mut self, residual: Option<&ResidualTable>) -> bool {
+        let (c, block, n) = (self.stages.len(), self.block, self.n);
+        // Channel `o` reads `sums[o·block..o·block + n]` and writes `dst[o + j·C]`, `j < n`:
+        // the last channel's are the furthest.
+        let sums_fit = (c.wrapping_sub(1))
+            .checked_mul(block)
+            .and_then(|at| at.checked_add(n))
+            .is_some_and(|end| end <= self.sums.len());
+        let dst_fit = run_fits(n, c, self.dst.len().saturating_sub(c.wrapping_sub(1)));
+        if c == 0 || n > block || !sums_fit || !dst_fit {
+            return false;
+        }
+        let (sums, dst) = (self.sums.as_ptr(), self.dst.as_mut_ptr());
+        for (o, stage) in self.stages.iter().enumerate() {
+            // SAFETY: `n ≥ 1` (`run_fits`); channel `o`'s `n` sums from `o·block` and its `n`
+            // outputs from `o` at stride `C` lie inside `sums` and `dst` (checked above).
+            unsafe {
+                let (sums, dst) = (sums.add(o * block), dst.add(o));
+                match residual {
+                    None => saturated_asm(stage, sums, dst, n, c),
+                    Some(table) => residual_asm(stage, table, sums, dst, n, c),
+                }
+            }
+        }
+        true
     }
 }
 
@@ -891,12 +935,21 @@ fn saturated_run(
     if !run_fits(n, step, dst.len()) {
         return saturated_checked(stage, None, sums, dst, step);
     }
+    // SAFETY: `n ≥ 1` sums, and `n` outputs at stride `step` inside `dst` (`run_fits`).
+    unsafe { saturated_asm(stage, sums.as_ptr(), dst.as_mut_ptr(), n, step) }
+}
+
+/// [`saturated_run`]'s asm loop on `n` sums from `sums` to `n` outputs from `dst`, stride
+/// `step`.
+///
+/// # Safety
+/// `n ≥ 1`; `sums` is valid for `n` reads of `i32` and `dst.add(k·step)` for a read and a
+/// write for each `k < n`.
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+#[allow(unsafe_code)]
+unsafe fn saturated_asm(stage: &Stage, sums: *const i32, dst: *mut i8, n: usize, step: usize) {
     let (multiplier, round, shift) = stage.scale.parts();
-    // SAFETY: reads the `n = sums.len() ≥ 1` words of `sums` (one first when `n` is odd, then
-    // two a pass) and writes `n` bytes at `dst` with stride `step`, the last at
-    // `(n − 1)·step < dst.len()` (`run_fits`); pointers and the count are the asm's own
-    // registers; no stack; flags clobbered (LSRS, SUBS; nothing between LSRS and BEQ sets
-    // them: QADD and SSAT set only Q, ASR and ADD here are the non-flag-setting forms).
     unsafe {
         core::arch::asm!(
             "lsrs {n}, {n}, #1",
@@ -926,8 +979,8 @@ fn saturated_run(
             "subs {n}, {n}, #1",
             "bne 2b",
             "4:",
-            sums = inout(reg) sums.as_ptr() => _,
-            dst = inout(reg) dst.as_mut_ptr() => _,
+            sums = inout(reg) sums => _,
+            dst = inout(reg) dst => _,
             n = inout(reg) n => _,
             a = out(reg) _,
             b = out(reg) _,
@@ -952,13 +1005,31 @@ fn residual_run(stage: &Stage, table: &ResidualTable, sums: &[i32], dst: &mut [i
     if !run_fits(n, step, dst.len()) {
         return saturated_checked(stage, Some(table), sums, dst, step);
     }
+    // SAFETY: `n ≥ 1` sums, and `n` outputs at stride `step` inside `dst` (`run_fits`).
+    unsafe { residual_asm(stage, table, sums.as_ptr(), dst.as_mut_ptr(), n, step) }
+}
+
+/// [`residual_run`]'s asm loop, on the terms of [`saturated_asm`].
+///
+/// # Safety
+/// As [`saturated_asm`]'s.
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+#[allow(unsafe_code)]
+unsafe fn residual_asm(
+    stage: &Stage,
+    table: &ResidualTable,
+    sums: *const i32,
+    dst: *mut i8,
+    n: usize,
+    step: usize,
+) {
     let (multiplier, round, shift) = stage.scale.parts();
-    // SAFETY: reads the `n = sums.len() ≥ 1` words of `sums` (one first when `n` is odd, then
-    // two a pass), reads and writes `n` bytes at `dst` with stride `step`, the last at
-    // `(n − 1)·step < dst.len()` (`run_fits`), and reads `table`'s 256 halfwords at an
-    // unsigned byte index (LDRB: 0..=255); pointers and the count are the asm's own
-    // registers; no stack; flags clobbered (LSRS, SUBS; nothing between LSRS and BEQ sets
-    // them, as in `saturated_run`).
+    // SAFETY: reads the `n ≥ 1` words at `sums` (one first when `n` is odd, then two a pass),
+    // reads and writes `n` bytes from `dst` with stride `step` (the caller's contract), and
+    // reads `table`'s 256 halfwords at an unsigned byte index (LDRB: 0..=255); pointers and
+    // the count are the asm's own registers; no stack; flags clobbered (LSRS, SUBS; nothing
+    // between LSRS and BEQ sets them, as in `saturated_asm`).
     unsafe {
         core::arch::asm!(
             "lsrs {n}, {n}, #1",
@@ -997,8 +1068,8 @@ fn residual_run(stage: &Stage, table: &ResidualTable, sums: &[i32], dst: &mut [i
             "subs {n}, {n}, #1",
             "bne 2b",
             "4:",
-            sums = inout(reg) sums.as_ptr() => _,
-            dst = inout(reg) dst.as_mut_ptr() => _,
+            sums = inout(reg) sums => _,
+            dst = inout(reg) dst => _,
             n = inout(reg) n => _,
             a = out(reg) _,
             b = out(reg) _,
