@@ -188,15 +188,18 @@ fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
     s
 }
 
-/// [`dot2x2`] on Armv7E-M: each step of 8 taps is one asm block of 8 LDRD and 16 SMLAD, 28
-/// instructions per 32 multiply-accumulates with the pointer adds and the loop branch.
+/// [`dot2x2`] on Armv7E-M: each step of 8 taps is one asm block of 2 LDM, 4 LDRD and 16
+/// SMLAD, 24 instructions per 32 multiply-accumulates with the loop's count and branch.
 ///
 /// Why asm for the whole step: with SMLAD alone in asm, LLVM splits each 64-bit word load into
 /// two LDRs (34 instructions); with LDRD in asm too, its scheduler hoisted the loads and spilled
-/// accumulators around them. The block names the order: three words (six registers) live at a
-/// time, with the four sums and two pointers twelve registers, which [`channel_pair`]'s frame has.
-/// SMLAD's wrapping sum is [`mac2`]'s portable body, which the host tests compare with the
-/// other kernels; the firmware run compares this one's digest with the host's.
+/// accumulators around them. Why LDM: a pixel pair's words for 4 taps are 4 consecutive
+/// registers' worth, one LDM with write-back (its registers named in ascending order, so
+/// fixed: r0–r3), and the filter words come by post-indexed LDRD: no pointer adds (28
+/// instructions with LDRD alone). Four column registers, two filter registers, the four sums
+/// and two pointers are twelve, which [`channel_pair`]'s frame has. SMLAD's wrapping sum is
+/// [`mac2`]'s portable body, which the host tests compare with the other kernels; the
+/// firmware run compares this one's digest with the host's.
 #[cfg(autoscaler_smlad)]
 #[inline(always)]
 #[allow(unsafe_code)]
@@ -206,37 +209,33 @@ fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
     let [mut s0, mut s1, mut s2, mut s3] = [0i32; 4];
     for _ in 0..steps {
         // SAFETY: reads the 4 words (32 bytes) at `wp` and at `pp`, which lie inside `w` and
-        // `p` (`steps` whole chunks of 4 from their starts) and are 8-byte aligned (LDRD needs
-        // 4); advances both pointers by those 4 words; writes only its register operands and
-        // the sticky Q flag, which nothing reads.
+        // `p` (`steps` whole chunks of 4 from their starts) and are 8-byte aligned (LDRD and
+        // LDM need 4); advances both pointers by those 4 words; writes only its register
+        // operands and the sticky Q flag, which nothing reads.
         unsafe {
             core::arch::asm!(
-                "ldrd {a0}, {a1}, [{w}]",
-                "ldrd {b0}, {b1}, [{p}]",
-                "smlad {s0}, {a0}, {b0}, {s0}",
-                "smlad {s0}, {a1}, {b1}, {s0}",
-                "ldrd {c0}, {c1}, [{p}, #8]",
-                "smlad {s1}, {a0}, {c0}, {s1}",
-                "smlad {s1}, {a1}, {c1}, {s1}",
-                "ldrd {a0}, {a1}, [{w}, #8]",
-                "smlad {s2}, {a0}, {b0}, {s2}",
-                "smlad {s2}, {a1}, {b1}, {s2}",
-                "smlad {s3}, {a0}, {c0}, {s3}",
-                "smlad {s3}, {a1}, {c1}, {s3}",
-                "ldrd {a0}, {a1}, [{w}, #16]",
-                "ldrd {b0}, {b1}, [{p}, #16]",
-                "smlad {s0}, {a0}, {b0}, {s0}",
-                "smlad {s0}, {a1}, {b1}, {s0}",
-                "ldrd {c0}, {c1}, [{p}, #24]",
-                "smlad {s1}, {a0}, {c0}, {s1}",
-                "smlad {s1}, {a1}, {c1}, {s1}",
-                "ldrd {a0}, {a1}, [{w}, #24]",
-                "smlad {s2}, {a0}, {b0}, {s2}",
-                "smlad {s2}, {a1}, {b1}, {s2}",
-                "smlad {s3}, {a0}, {c0}, {s3}",
-                "smlad {s3}, {a1}, {c1}, {s3}",
-                "adds {w}, #32",
-                "adds {p}, #32",
+                "ldm {p}!, {{r0, r1, r2, r3}}",
+                "ldrd {a0}, {a1}, [{w}], #8",
+                "smlad {s0}, {a0}, r0, {s0}",
+                "smlad {s0}, {a1}, r1, {s0}",
+                "smlad {s1}, {a0}, r2, {s1}",
+                "smlad {s1}, {a1}, r3, {s1}",
+                "ldrd {a0}, {a1}, [{w}], #8",
+                "smlad {s2}, {a0}, r0, {s2}",
+                "smlad {s2}, {a1}, r1, {s2}",
+                "smlad {s3}, {a0}, r2, {s3}",
+                "smlad {s3}, {a1}, r3, {s3}",
+                "ldm {p}!, {{r0, r1, r2, r3}}",
+                "ldrd {a0}, {a1}, [{w}], #8",
+                "smlad {s0}, {a0}, r0, {s0}",
+                "smlad {s0}, {a1}, r1, {s0}",
+                "smlad {s1}, {a0}, r2, {s1}",
+                "smlad {s1}, {a1}, r3, {s1}",
+                "ldrd {a0}, {a1}, [{w}], #8",
+                "smlad {s2}, {a0}, r0, {s2}",
+                "smlad {s2}, {a1}, r1, {s2}",
+                "smlad {s3}, {a0}, r2, {s3}",
+                "smlad {s3}, {a1}, r3, {s3}",
                 w = inout(reg) wp,
                 p = inout(reg) pp,
                 s0 = inout(reg) s0,
@@ -245,10 +244,10 @@ fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
                 s3 = inout(reg) s3,
                 a0 = out(reg) _,
                 a1 = out(reg) _,
-                b0 = out(reg) _,
-                b1 = out(reg) _,
-                c0 = out(reg) _,
-                c1 = out(reg) _,
+                out("r0") _,
+                out("r1") _,
+                out("r2") _,
+                out("r3") _,
                 options(readonly, nostack),
             );
         }
