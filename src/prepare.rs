@@ -199,4 +199,3 @@ pub fn extract_planned<S: DescriptorSink>(
     let kernel = prepared.kernel();
     run_planned(model, Some(prepared), kernel, plan, image, scratch, sink)
 }
-

@@ -188,8 +188,8 @@ fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
     s
 }
 
-/// [`dot2x2`] on Armv7E-M: each step of 8 taps is one asm block of 2 LDM, 4 LDRD and 16
-/// SMLAD, 24 instructions per 32 multiply-accumulates with the loop's count and branch.
+/// [`dot2x2`] on Armv7E-M: each step of 8 taps is 2 LDM, 4 LDRD and 16 SMLAD, two steps an
+/// asm block: 46 instructions per 64 multiply-accumulates with the loop's count and branch.
 ///
 /// Why asm for the whole step: with SMLAD alone in asm, LLVM splits each 64-bit word load into
 /// two LDRs (34 instructions); with LDRD in asm too, its scheduler hoisted the loads and spilled
@@ -204,40 +204,72 @@ fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
 #[inline(always)]
 #[allow(unsafe_code)]
 fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
+    // One step: 8 taps of the channel pair against the pixel pair.
+    macro_rules! step {
+        () => {
+            concat!(
+                "ldm {p}!, {{r0, r1, r2, r3}}\n",
+                "ldrd {a0}, {a1}, [{w}], #8\n",
+                "smlad {s0}, {a0}, r0, {s0}\n",
+                "smlad {s0}, {a1}, r1, {s0}\n",
+                "smlad {s1}, {a0}, r2, {s1}\n",
+                "smlad {s1}, {a1}, r3, {s1}\n",
+                "ldrd {a0}, {a1}, [{w}], #8\n",
+                "smlad {s2}, {a0}, r0, {s2}\n",
+                "smlad {s2}, {a1}, r1, {s2}\n",
+                "smlad {s3}, {a0}, r2, {s3}\n",
+                "smlad {s3}, {a1}, r3, {s3}\n",
+                "ldm {p}!, {{r0, r1, r2, r3}}\n",
+                "ldrd {a0}, {a1}, [{w}], #8\n",
+                "smlad {s0}, {a0}, r0, {s0}\n",
+                "smlad {s0}, {a1}, r1, {s0}\n",
+                "smlad {s1}, {a0}, r2, {s1}\n",
+                "smlad {s1}, {a1}, r3, {s1}\n",
+                "ldrd {a0}, {a1}, [{w}], #8\n",
+                "smlad {s2}, {a0}, r0, {s2}\n",
+                "smlad {s2}, {a1}, r1, {s2}\n",
+                "smlad {s3}, {a0}, r2, {s3}\n",
+                "smlad {s3}, {a1}, r3, {s3}\n",
+            )
+        };
+    }
     let steps = (w.len() / 4).min(p.len() / 4);
     let (mut wp, mut pp) = (w.as_ptr(), p.as_ptr());
     let [mut s0, mut s1, mut s2, mut s3] = [0i32; 4];
-    for _ in 0..steps {
-        // SAFETY: reads the 4 words (32 bytes) at `wp` and at `pp`, which lie inside `w` and
-        // `p` (`steps` whole chunks of 4 from their starts) and are 8-byte aligned (LDRD and
-        // LDM need 4); advances both pointers by those 4 words; writes only its register
-        // operands and the sticky Q flag, which nothing reads.
+    // Two steps a pass (the loop's count and branch once per 64 multiply-accumulates), then
+    // the odd one.
+    for _ in 0..steps / 2 {
+        // SAFETY: reads the 8 words (64 bytes) at `wp` and at `pp`, which lie inside `w` and
+        // `p` (whole chunks of 4 from their starts, two of the `steps`) and are 8-byte aligned
+        // (LDRD and LDM need 4); advances both pointers by those 8 words; writes only its
+        // register operands and the sticky Q flag, which nothing reads.
         unsafe {
             core::arch::asm!(
-                "ldm {p}!, {{r0, r1, r2, r3}}",
-                "ldrd {a0}, {a1}, [{w}], #8",
-                "smlad {s0}, {a0}, r0, {s0}",
-                "smlad {s0}, {a1}, r1, {s0}",
-                "smlad {s1}, {a0}, r2, {s1}",
-                "smlad {s1}, {a1}, r3, {s1}",
-                "ldrd {a0}, {a1}, [{w}], #8",
-                "smlad {s2}, {a0}, r0, {s2}",
-                "smlad {s2}, {a1}, r1, {s2}",
-                "smlad {s3}, {a0}, r2, {s3}",
-                "smlad {s3}, {a1}, r3, {s3}",
-                "ldm {p}!, {{r0, r1, r2, r3}}",
-                "ldrd {a0}, {a1}, [{w}], #8",
-                "smlad {s0}, {a0}, r0, {s0}",
-                "smlad {s0}, {a1}, r1, {s0}",
-                "smlad {s1}, {a0}, r2, {s1}",
-                "smlad {s1}, {a1}, r3, {s1}",
-                "ldrd {a0}, {a1}, [{w}], #8",
-                "smlad {s2}, {a0}, r0, {s2}",
-                "smlad {s2}, {a1}, r1, {s2}",
-                "smlad {s3}, {a0}, r2, {s3}",
-                "smlad {s3}, {a1}, r3, {s3}",
+                step!(),
+                step!(),
                 w = inout(reg) wp,
                 p = inout(reg) pp,
+                s0 = inout(reg) s0,
+                s1 = inout(reg) s1,
+                s2 = inout(reg) s2,
+                s3 = inout(reg) s3,
+                a0 = out(reg) _,
+                a1 = out(reg) _,
+                out("r0") _,
+                out("r1") _,
+                out("r2") _,
+                out("r3") _,
+                options(readonly, nostack),
+            );
+        }
+    }
+    if steps % 2 == 1 {
+        // SAFETY: as above, for the last 4 words of each.
+        unsafe {
+            core::arch::asm!(
+                step!(),
+                w = inout(reg) wp => _,
+                p = inout(reg) pp => _,
                 s0 = inout(reg) s0,
                 s1 = inout(reg) s1,
                 s2 = inout(reg) s2,
