@@ -787,11 +787,6 @@ impl Plan {
     }
 }
 
-/// Exact scratch bytes a run of `model` on a `width × height` image with `config` needs
-/// (the same as [`Plan::scratch_len`]). Does not grow with the image, only with the tile size
-/// and the model (for tiles smaller than the image).
-///
-/// # Errors
 /// A model's blob length and its stored CRC-32 (its last 4 bytes, little-endian).
 fn model_key(model: &Model<'_>) -> (usize, u32) {
     let bytes = model.bytes();
@@ -802,6 +797,11 @@ fn model_key(model: &Model<'_>) -> (usize, u32) {
     (bytes.len(), crc)
 }
 
+/// Exact scratch bytes a run of `model` on a `width × height` image with `config` needs
+/// (the same as [`Plan::scratch_len`]). Does not grow with the image, only with the tile size
+/// and the model (for tiles smaller than the image).
+///
+/// # Errors
 /// As [`Plan::new`].
 pub fn scratch_len(
     model: &Model<'_>,

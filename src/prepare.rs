@@ -177,8 +177,8 @@ pub fn extract_prepared<S: DescriptorSink>(
 /// [`extract_prepared`] on a plan made once ([`Plan::new`] for the model, the image size and
 /// the configuration): the same bytes, without planning per call. Planning walks every strip
 /// of the schedule to size the rings: for the MCU model streamed at 160×120 it is about 2 % of
-/// an extraction on the Cortex-M7 (`tests/firmware/RESULTS.md`), spent once instead of per
-/// frame.
+/// an extraction on the Cortex-M7 (`plan_instructions` of `tests/firmware/run.sh`), spent once
+/// instead of per frame.
 ///
 /// # Errors
 /// [`Error::PlanMismatch`] if `plan` was made for another model or image size
