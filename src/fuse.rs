@@ -187,19 +187,7 @@ fn add_scale_run(
             };
             let (v0, v1) = (column(t.i0)?, column(t.i1)?);
             let lx = t.lambda10.min(1024) as i32;
-            let (w0, w1, a) = (1024 - lx, lx, weight(p));
-            let values = acc.iter_mut().zip(v0).zip(v1);
-            if first {
-                for ((sum, &v0), &v1) in values {
-                    crate::keep_rolled();
-                    *sum = fuse_term(0, a, (w0 * v0 + w1 * v1 + round) >> 16);
-                }
-            } else {
-                for ((sum, &v0), &v1) in values {
-                    crate::keep_rolled();
-                    *sum = fuse_term(*sum, a, (w0 * v0 + w1 * v1 + round) >> 16);
-                }
-            }
+            add_columns(acc, v0, v1, (1024 - lx, lx, round), weight(p), first);
         }
         return Ok(());
     }
@@ -240,6 +228,126 @@ fn add_scale_run(
         add_scale(acc, first, weight(p), corners, w, z_q4);
     }
     Ok(())
+}
+
+/// One pixel's channels from two vertically blended source columns `v0`, `v1` with
+/// `(w0, w1, round)`: `acc (+)= a · ((w0·v0 + w1·v1 + round) >> 16)` (`first` starts the sum).
+#[inline(always)]
+fn add_columns(
+    acc: &mut [i32],
+    v0: &[i32],
+    v1: &[i32],
+    (w0, w1, round): (i32, i32, i32),
+    a: u16,
+    first: bool,
+) {
+    let n = acc.len().min(v0.len()).min(v1.len());
+    let (acc, v0, v1) = (&mut acc[..n], &v0[..n], &v1[..n]);
+    #[cfg(autoscaler_smlad)]
+    let done = add_columns_by_2(acc, v0, v1, (w0, w1, round), i32::from(a), first);
+    #[cfg(not(autoscaler_smlad))]
+    let done = 0;
+    let values = acc[done..].iter_mut().zip(&v0[done..]).zip(&v1[done..]);
+    if first {
+        for ((sum, &v0), &v1) in values {
+            crate::keep_rolled();
+            *sum = fuse_term(0, a, (w0 * v0 + w1 * v1 + round) >> 16);
+        }
+    } else {
+        for ((sum, &v0), &v1) in values {
+            crate::keep_rolled();
+            *sum = fuse_term(*sum, a, (w0 * v0 + w1 * v1 + round) >> 16);
+        }
+    }
+}
+
+/// [`add_columns`] on Armv7E-M for the first `2·⌊n/2⌋` of its `n` values (returned): two a
+/// pass, by LDRD/STRD, MLA and ASR, 7 instructions a value where the compiled loop took 10.
+/// The same integers: MLA is the wrapping multiply-add of [`fuse_term`] and the sample's
+/// exact i32 sum (|w·v| ≤ 2²⁷).
+#[cfg(autoscaler_smlad)]
+#[allow(unsafe_code)]
+fn add_columns_by_2(
+    acc: &mut [i32],
+    v0: &[i32],
+    v1: &[i32],
+    (w0, w1, round): (i32, i32, i32),
+    a: i32,
+    first: bool,
+) -> usize {
+    let pairs = acc.len().min(v0.len()).min(v1.len()) / 2;
+    if pairs == 0 {
+        return 0;
+    }
+    // SAFETY (both blocks): reads `2·pairs` words of `v0`, `v1` (and of `acc` without
+    // `first`) and writes `2·pairs` words of `acc`, all within the slices (`pairs` is half the
+    // shortest, ≥ 1) and word-aligned (LDRD/STRD need 4); the pointers and the count are the
+    // asm's own registers; no stack; flags clobbered (SUBS).
+    unsafe {
+        if first {
+            core::arch::asm!(
+                "2:",
+                "ldrd {x0}, {x1}, [{v0}], #8",
+                "ldrd {y0}, {y1}, [{v1}], #8",
+                "mla {x0}, {x0}, {w0}, {round}",
+                "mla {x1}, {x1}, {w0}, {round}",
+                "mla {x0}, {y0}, {w1}, {x0}",
+                "mla {x1}, {y1}, {w1}, {x1}",
+                "asr {x0}, {x0}, #16",
+                "asr {x1}, {x1}, #16",
+                "mul {x0}, {x0}, {a}",
+                "mul {x1}, {x1}, {a}",
+                "strd {x0}, {x1}, [{acc}], #8",
+                "subs {n}, {n}, #1",
+                "bne 2b",
+                acc = inout(reg) acc.as_mut_ptr() => _,
+                v0 = inout(reg) v0.as_ptr() => _,
+                v1 = inout(reg) v1.as_ptr() => _,
+                n = inout(reg) pairs => _,
+                w0 = in(reg) w0,
+                w1 = in(reg) w1,
+                round = in(reg) round,
+                a = in(reg) a,
+                x0 = out(reg) _,
+                x1 = out(reg) _,
+                y0 = out(reg) _,
+                y1 = out(reg) _,
+                options(nostack),
+            );
+        } else {
+            core::arch::asm!(
+                "2:",
+                "ldrd {x0}, {x1}, [{v0}], #8",
+                "ldrd {y0}, {y1}, [{v1}], #8",
+                "mla {x0}, {x0}, {w0}, {round}",
+                "mla {x1}, {x1}, {w0}, {round}",
+                "mla {x0}, {y0}, {w1}, {x0}",
+                "mla {x1}, {y1}, {w1}, {x1}",
+                "ldrd {y0}, {y1}, [{acc}]",
+                "asr {x0}, {x0}, #16",
+                "asr {x1}, {x1}, #16",
+                "mla {y0}, {x0}, {a}, {y0}",
+                "mla {y1}, {x1}, {a}, {y1}",
+                "strd {y0}, {y1}, [{acc}], #8",
+                "subs {n}, {n}, #1",
+                "bne 2b",
+                acc = inout(reg) acc.as_mut_ptr() => _,
+                v0 = inout(reg) v0.as_ptr() => _,
+                v1 = inout(reg) v1.as_ptr() => _,
+                n = inout(reg) pairs => _,
+                w0 = in(reg) w0,
+                w1 = in(reg) w1,
+                round = in(reg) round,
+                a = in(reg) a,
+                x0 = out(reg) _,
+                x1 = out(reg) _,
+                y0 = out(reg) _,
+                y1 = out(reg) _,
+                options(nostack),
+            );
+        }
+    }
+    2 * pairs
 }
 
 /// `D = clamp(rq(acc, M_D, n_D), −128, 127)` of a pixel's sums into `d`.
