@@ -182,10 +182,62 @@ const MAX_RUN: usize = 16;
 #[inline(never)]
 fn blend_columns(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: u32) {
     let lx = lx.min(1024) as i32;
-    for ((d, &a), &b) in dst.iter_mut().zip(v0).zip(v1) {
+    let n = dst.len().min(v0.len()).min(v1.len());
+    let (dst, v0, v1) = (&mut dst[..n], &v0[..n], &v1[..n]);
+    #[cfg(autoscaler_smlad)]
+    let done = blend_columns_by_2(dst, v0, v1, lx);
+    #[cfg(not(autoscaler_smlad))]
+    let done = 0;
+    for ((d, &a), &b) in dst[done..].iter_mut().zip(&v0[done..]).zip(&v1[done..]) {
         crate::keep_rolled();
         *d = clamp_i8(((1024 - lx) * a + lx * b + (1 << 19)) >> 20, -128);
     }
+}
+
+/// [`blend_columns`] on Armv7E-M for the first `2·⌊n/2⌋` of its `n` values (returned): two a
+/// pass, by LDRD, MLA with the rounding term as its first addend, and SSAT with the shift: 6
+/// instructions a value where the compiled loop took 9. The same integers (|(1024 − λx)·v0 +
+/// λx·v1| ≤ 2²⁷: no wrap).
+#[cfg(autoscaler_smlad)]
+#[allow(unsafe_code)]
+fn blend_columns_by_2(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: i32) -> usize {
+    let pairs = dst.len().min(v0.len()).min(v1.len()) / 2;
+    if pairs == 0 {
+        return 0;
+    }
+    // SAFETY: reads `2·pairs` words of `v0` and `v1` (word-aligned, as LDRD needs) and writes
+    // `2·pairs` bytes of `dst`, all within the slices (`pairs` is half the shortest, ≥ 1); the
+    // pointers and the count are the asm's own registers; no stack; flags clobbered (SUBS).
+    unsafe {
+        core::arch::asm!(
+            "2:",
+            "ldrd {a0}, {a1}, [{v0}], #8",
+            "ldrd {b0}, {b1}, [{v1}], #8",
+            "mla {a0}, {a0}, {w0}, {round}",
+            "mla {a1}, {a1}, {w0}, {round}",
+            "mla {a0}, {b0}, {w1}, {a0}",
+            "mla {a1}, {b1}, {w1}, {a1}",
+            "ssat {a0}, #8, {a0}, asr #20",
+            "ssat {a1}, #8, {a1}, asr #20",
+            "strb {a1}, [{dst}, #1]",
+            "strb {a0}, [{dst}], #2",
+            "subs {n}, {n}, #1",
+            "bne 2b",
+            dst = inout(reg) dst.as_mut_ptr() => _,
+            v0 = inout(reg) v0.as_ptr() => _,
+            v1 = inout(reg) v1.as_ptr() => _,
+            n = inout(reg) pairs => _,
+            w0 = in(reg) 1024 - lx,
+            w1 = in(reg) lx,
+            round = in(reg) 1i32 << 19,
+            a0 = out(reg) _,
+            a1 = out(reg) _,
+            b0 = out(reg) _,
+            b1 = out(reg) _,
+            options(nostack),
+        );
+    }
+    2 * pairs
 }
 
 /// One output pixel's channels from its four corners' (NUMERICS.md §3 on `q − z`).
