@@ -126,6 +126,12 @@ def short(func):
                  ("$C$", ","), ("$RF$", "&"), ("..", "::")):
         func = func.replace(a, b)
     func = re.sub(r"^_<", "<", func)
+    # v0 mangling (Debian's rustc) writes an inherent method as `<path::Type>::method`, where
+    # legacy mangling writes `path::Type::method`: the same name for the stage patterns. (A trait
+    # impl, `<T as Trait>::method`, stays qualified.)
+    m = re.match(r"^<([^<>]*(?:<[^<>]*>[^<>]*)*)>::(.*)$", func)
+    if m and " as " not in m.group(1):
+        func = m.group(1) + "::" + m.group(2)
     func = re.sub(r"<[^<>]*(<[^<>]*>[^<>]*)*>", "<>", func)
     return func
 
