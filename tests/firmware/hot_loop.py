@@ -9,7 +9,7 @@ their innermost loops (backward branches whose body holds
 no other loop) and prints each distinct one that multiply-accumulates, most MACs first, one line each:
 instructions in its body, MACs (SMLAD/SMLADX/SMUAD count 2, SMLAxy 1; MLA counts 1 in a loop
 with dual MACs, the depthwise loops' third tap row, and is index arithmetic elsewhere, as is
-MUL), instructions per MAC, and its multiply/load/store opcodes. Used by run.sh for RESULTS.md.
+MUL), instructions per MAC, and its multiply/load/store opcodes (LDM/STM included). Used by run.sh for RESULTS.md.
 """
 import re
 import sys
@@ -65,7 +65,7 @@ def main(path):
 def describe(ops, macs):
     counts = {}
     for o in ops:
-        if re.match(r"^(sml|smu|mla|mul|ldr|str)", o):
+        if re.match(r"^(sml|smu|mla|mul|ldr|ldm|str|stm)", o):
             counts[o] = counts.get(o, 0) + 1
     summary = ", ".join(f"{o} ×{n}" for o, n in sorted(counts.items()))
     return f"{len(ops)} instructions for {macs} MACs ({len(ops) / macs:.2f} per MAC): {summary}"
