@@ -196,20 +196,7 @@ fn add_scale_run(
         let at = r.top + local(j0)? * c;
         let src = s.data.get(at..at + n * c).ok_or(Error::KernelShape)?;
         for (p, (acc, src)) in acc.chunks_exact_mut(c).zip(src.chunks_exact(c)).enumerate() {
-            let a = weight(p);
-            // upsample_q4(2²⁰·v) = 16·v exactly (`add_scale`'s identity case).
-            let values = acc.iter_mut().zip(src);
-            if first {
-                for (sum, &v) in values {
-                    crate::keep_rolled();
-                    *sum = fuse_term(0, a, 16 * i32::from(v) - z_q4);
-                }
-            } else {
-                for (sum, &v) in values {
-                    crate::keep_rolled();
-                    *sum = fuse_term(*sum, a, 16 * i32::from(v) - z_q4);
-                }
-            }
+            add_level(acc, src, z_q4, weight(p), first);
         }
         return Ok(());
     }
@@ -228,6 +215,96 @@ fn add_scale_run(
         add_scale(acc, first, weight(p), corners, w, z_q4);
     }
     Ok(())
+}
+
+/// One pixel's channels of a scale at the output's size: `acc (+)= a · (16·v − z_q4)`, since
+/// `upsample_q4(2²⁰·v) = 16·v` exactly (`add_scale`'s identity case); `first` starts the sum.
+#[inline(always)]
+fn add_level(acc: &mut [i32], src: &[i8], z_q4: i32, a: u16, first: bool) {
+    let n = acc.len().min(src.len());
+    let (acc, src) = (&mut acc[..n], &src[..n]);
+    #[cfg(autoscaler_smlad)]
+    let done = add_level_by_2(acc, src, z_q4, i32::from(a), first);
+    #[cfg(not(autoscaler_smlad))]
+    let done = 0;
+    let values = acc[done..].iter_mut().zip(&src[done..]);
+    if first {
+        for (sum, &v) in values {
+            crate::keep_rolled();
+            *sum = fuse_term(0, a, 16 * i32::from(v) - z_q4);
+        }
+    } else {
+        for (sum, &v) in values {
+            crate::keep_rolled();
+            *sum = fuse_term(*sum, a, 16 * i32::from(v) - z_q4);
+        }
+    }
+}
+
+/// [`add_level`] on Armv7E-M for the first `2·⌊n/2⌋` of its `n` values (returned): two a
+/// pass, by LDRSB, RSB with the shift, MUL or MLA and LDRD/STRD, 4.5 and 5 instructions a
+/// value where the compiled loops took 6 and 7. The same integers (MUL and MLA wrap as
+/// [`fuse_term`] does).
+#[cfg(autoscaler_smlad)]
+#[allow(unsafe_code)]
+fn add_level_by_2(acc: &mut [i32], src: &[i8], z_q4: i32, a: i32, first: bool) -> usize {
+    let pairs = acc.len().min(src.len()) / 2;
+    if pairs == 0 {
+        return 0;
+    }
+    // SAFETY (both blocks): reads `2·pairs` bytes of `src` (and words of `acc` without
+    // `first`) and writes `2·pairs` words of `acc`, all within the slices (`pairs` is half the
+    // shorter, ≥ 1; `acc` word-aligned, as LDRD/STRD need); the pointers and the count are
+    // the asm's own registers; no stack; flags clobbered (SUBS).
+    unsafe {
+        if first {
+            core::arch::asm!(
+                "2:",
+                "ldrsb {x0}, [{src}], #1",
+                "ldrsb {x1}, [{src}], #1",
+                "rsb {x0}, {z}, {x0}, lsl #4",
+                "rsb {x1}, {z}, {x1}, lsl #4",
+                "mul {x0}, {x0}, {a}",
+                "mul {x1}, {x1}, {a}",
+                "strd {x0}, {x1}, [{acc}], #8",
+                "subs {n}, {n}, #1",
+                "bne 2b",
+                acc = inout(reg) acc.as_mut_ptr() => _,
+                src = inout(reg) src.as_ptr() => _,
+                n = inout(reg) pairs => _,
+                z = in(reg) z_q4,
+                a = in(reg) a,
+                x0 = out(reg) _,
+                x1 = out(reg) _,
+                options(nostack),
+            );
+        } else {
+            core::arch::asm!(
+                "2:",
+                "ldrsb {x0}, [{src}], #1",
+                "ldrsb {x1}, [{src}], #1",
+                "ldrd {s0}, {s1}, [{acc}]",
+                "rsb {x0}, {z}, {x0}, lsl #4",
+                "rsb {x1}, {z}, {x1}, lsl #4",
+                "mla {s0}, {x0}, {a}, {s0}",
+                "mla {s1}, {x1}, {a}, {s1}",
+                "strd {s0}, {s1}, [{acc}], #8",
+                "subs {n}, {n}, #1",
+                "bne 2b",
+                acc = inout(reg) acc.as_mut_ptr() => _,
+                src = inout(reg) src.as_ptr() => _,
+                n = inout(reg) pairs => _,
+                z = in(reg) z_q4,
+                a = in(reg) a,
+                x0 = out(reg) _,
+                x1 = out(reg) _,
+                s0 = out(reg) _,
+                s1 = out(reg) _,
+                options(nostack),
+            );
+        }
+    }
+    2 * pairs
 }
 
 /// One pixel's channels from two vertically blended source columns `v0`, `v1` with
