@@ -217,6 +217,49 @@ fn add_scale_run(
     Ok(())
 }
 
+/// [`requantize_into`]'s short path on Armv7E-M for the first `2·⌊n/2⌋` of its `n` values
+/// (returned): two a pass, by LDRD, SMMLA with the rounding term, ASR and SSAT, 5.5
+/// instructions a value where the compiled loop took 7. The same integers
+/// ([`ShortRescale::apply`](crate::numerics::ShortRescale::apply)).
+#[cfg(autoscaler_smlad)]
+#[allow(unsafe_code)]
+fn requantize_by_2(d: &mut [i8], acc: &[i32], short: &crate::numerics::ShortRescale) -> usize {
+    let pairs = d.len().min(acc.len()) / 2;
+    if pairs == 0 {
+        return 0;
+    }
+    let (multiplier, round, shift) = short.parts();
+    // SAFETY: reads `2·pairs` words of `acc` (word-aligned, as LDRD needs) and writes
+    // `2·pairs` bytes of `d`, all within the slices (`pairs` is half the shorter, ≥ 1); the
+    // pointers and the count are the asm's own registers; no stack; flags clobbered (SUBS).
+    unsafe {
+        core::arch::asm!(
+            "2:",
+            "ldrd {a}, {b}, [{acc}], #8",
+            "smmla {a}, {m}, {a}, {round}",
+            "smmla {b}, {m}, {b}, {round}",
+            "asr {a}, {a}, {shift}",
+            "asr {b}, {b}, {shift}",
+            "ssat {a}, #8, {a}",
+            "ssat {b}, #8, {b}",
+            "strb {b}, [{d}, #1]",
+            "strb {a}, [{d}], #2",
+            "subs {n}, {n}, #1",
+            "bne 2b",
+            acc = inout(reg) acc.as_ptr() => _,
+            d = inout(reg) d.as_mut_ptr() => _,
+            n = inout(reg) pairs => _,
+            m = in(reg) multiplier,
+            round = in(reg) round,
+            shift = in(reg) shift,
+            a = out(reg) _,
+            b = out(reg) _,
+            options(nostack),
+        );
+    }
+    2 * pairs
+}
+
 /// One pixel's channels of a scale at the output's size: `acc (+)= a · (16·v − z_q4)`, since
 /// `upsample_q4(2²⁰·v) = 16·v` exactly (`add_scale`'s identity case); `first` starts the sum.
 #[inline(always)]
@@ -432,7 +475,12 @@ fn add_columns_by_2(
 fn requantize_into(d: &mut [i8], acc: &[i32], rescale: &Rescale) {
     match rescale.short() {
         Some(short) => {
-            for (o, &t) in d.iter_mut().zip(acc) {
+            let n = d.len().min(acc.len());
+            #[cfg(autoscaler_smlad)]
+            let done = requantize_by_2(&mut d[..n], &acc[..n], &short);
+            #[cfg(not(autoscaler_smlad))]
+            let done = 0;
+            for (o, &t) in d[done..n].iter_mut().zip(&acc[done..n]) {
                 crate::keep_rolled();
                 *o = clamp_i8(short.apply(t), -128);
             }
