@@ -30,10 +30,10 @@
 //!   the portable one. On Armv7E-M (Cortex-M4/M7), a few DSP inner loops are `asm!`
 //!   blocks (`cfg(autoscaler_smlad)`, next to the portable loop they replace): the SMLAD dot
 //!   products and output stages of `src/conv/pairs.rs`, the depthwise loops, the ReLU of
-//!   `src/conv.rs` (SSUB8/SEL), the descriptor norm's sum of squares and the vertical row
-//!   blend of up-sampling and fusion (`numerics::blend_rows`); each runs over ranges checked
-//!   before them (a block's output stage once for the block), compared with the host by the
-//!   firmware's digests
+//!   `src/conv.rs` (SSUB8/SEL), the descriptor norm's sum of squares, the row and column
+//!   blends of up-sampling (`numerics::blend_rows`, `ops.rs`), and fusion's per-value loops
+//!   and requantization (`fuse.rs`); each runs over ranges checked before them (a block's
+//!   output stage once for the block), compared with the host by the firmware's digests
 //!   (`tests/firmware/run.sh`); `keep_rolled` below is an empty one.
 //! - No image decoding or colour conversion beyond [`numerics::luma`]: a gray model takes a
 //!   [`PixelFormat::Gray8`] view, an RGB model an [`PixelFormat::Rgb8`] view.
