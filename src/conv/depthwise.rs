@@ -27,7 +27,7 @@
 //! the output map is `⌈input / stride⌉`), a tap column outside it reads the value `z_in`, so
 //! both contribute exactly 0, as §11's "taps inside the map" requires.
 
-use super::pairs::{Channel, Out, Strided};
+use super::pairs::{Channel, Out, ResidualTable, Strided};
 use super::{ConvDims, Frame, Params};
 
 use crate::error::Error;
@@ -63,7 +63,8 @@ pub(super) fn depthwise(
     let weights = layer.weight_bytes();
     let params = Params::of(layer);
     let out = Out::of(layer);
-    let residuals = out.residual_table();
+    let residual_words = out.residual_words();
+    let residuals = residual_words.as_ref().map(ResidualTable);
     let mut sums = [0i32; BLOCK];
     let z_in = i32::from(rec.input_zero);
     let stride = dims.stride;

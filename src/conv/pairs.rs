@@ -85,13 +85,11 @@ fn filter_words(layer: &Layer<'_>) -> Option<usize> {
 
 /// A residual layer's prepared [`ResidualTable`] (after its filters in `prepared`), if it has
 /// one: the flag word is 1 where every term fits i16 ([`Out::residual_table`]).
-fn prepared_residuals(prepared: &[i64], filters: usize) -> Option<ResidualTable> {
+fn prepared_residuals(prepared: &[i64], filters: usize) -> Option<ResidualTable<'_>> {
     match prepared.get(filters..)? {
-        [1, words @ ..] => {
-            let mut table = ResidualTable([0; RESIDUAL_WORDS]);
-            table.0.copy_from_slice(words.get(..RESIDUAL_WORDS)?);
-            Some(table)
-        }
+        [1, words @ ..] => words
+            .first_chunk::<RESIDUAL_WORDS>()
+            .map(ResidualTable),
         _ => None,
     }
 }
@@ -139,9 +137,9 @@ pub(crate) fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
     }
     if let [flag, words @ ..] = residual {
         *flag = 0;
-        if let Some(table) = Out::of(layer).residual_table() {
+        if let Some(table) = Out::of(layer).residual_words() {
             *flag = 1;
-            words.copy_from_slice(&table.0);
+            words.copy_from_slice(&table);
         }
     }
     true
@@ -470,10 +468,18 @@ fn rows(
     }
     let params = Params::of(call.layer);
     let out = Out::of(call.layer);
-    // Prepared: a copy of 64 words, where making the table is 256 requantizations per call.
+    // Prepared: read where `prepare` put it, where making it is 256 requantizations per call
+    // (and 512 bytes of this frame, which the prepared path then does not have).
+    let made;
     let residuals = match &filters {
-        Filters::Prepared(all) => filter_words(call.layer).and_then(|n| prepared_residuals(all, n)),
-        Filters::Packed(_) => out.residual_table(),
+        Filters::Prepared(all) => {
+            let all: &[i64] = all;
+            filter_words(call.layer).and_then(|n| prepared_residuals(all, n))
+        }
+        Filters::Packed(_) => {
+            made = out.residual_words();
+            made.as_ref().map(ResidualTable)
+        }
     };
     let z_in = i16::from(rec.input_zero);
     let stride = call.dims.stride;
@@ -1118,18 +1124,20 @@ unsafe fn residual_asm(
 
 /// A residual layer's term `requantize(r − z_res, M_res, n_res)` for each of the 256 values of
 /// the block input `r`, as i16, four to a word (term `b` in bits `16·(b mod 4)` of word
-/// `b / 4`: in memory, halfword `b` of the table on a little-endian core). Made at prepare
-/// time for a prepared layer ([`prepare`]), once per conv call otherwise.
+/// `b / 4`: in memory, halfword `b` of the table on a little-endian core), borrowed: from the
+/// prepared memory of a prepared layer ([`prepare`]), else from words made once per conv call
+/// ([`Out::residual_words`], 512 bytes of stack).
 ///
 /// Why: the term depends on the input byte alone, and computed per output it kept a 64-bit
 /// multiply, rounding and shift with their six constants in the output loop, which spilled them
-/// on Cortex-M (33 instructions an output; 20 with the table). 512 bytes of stack.
-pub(super) struct ResidualTable([i64; RESIDUAL_WORDS]);
+/// on Cortex-M (33 instructions an output; 20 with the table).
+#[derive(Clone, Copy)]
+pub(super) struct ResidualTable<'t>(pub(super) &'t [i64; RESIDUAL_WORDS]);
 
 /// Words of a [`ResidualTable`].
 const RESIDUAL_WORDS: usize = 64;
 
-impl ResidualTable {
+impl ResidualTable<'_> {
     #[inline(always)]
     fn term(&self, r: i8) -> i32 {
         let b = usize::from(r as u8);
@@ -1313,8 +1321,9 @@ impl Out {
         }
     }
 
-    /// A residual layer's term for every block input byte, when each fits i16.
-    pub(super) fn residual_table(&self) -> Option<ResidualTable> {
+    /// A residual layer's term for every block input byte, when each fits i16: the words of a
+    /// [`ResidualTable`].
+    pub(super) fn residual_words(&self) -> Option<[i64; RESIDUAL_WORDS]> {
         let residual = self.residual?;
         let mut words = [0i64; RESIDUAL_WORDS];
         for (k, word) in words.iter_mut().enumerate() {
@@ -1324,7 +1333,7 @@ impl Out {
                 *word |= i64::from(term as u16) << (16 * j);
             }
         }
-        Some(ResidualTable(words))
+        Some(words)
     }
 
     /// NUMERICS.md §8's requantization, residual and clamp of one output's sum `acc`, written
