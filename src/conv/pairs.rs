@@ -84,12 +84,10 @@ fn filter_words(layer: &Layer<'_>) -> Option<usize> {
 }
 
 /// A residual layer's prepared [`ResidualTable`] (after its filters in `prepared`), if it has
-/// one: the flag word is 1 where every term fits i16 ([`Out::residual_table`]).
+/// one: the flag word is 1 where every term fits i16 ([`Out::residual_words`]).
 fn prepared_residuals(prepared: &[i64], filters: usize) -> Option<ResidualTable<'_>> {
     match prepared.get(filters..)? {
-        [1, words @ ..] => words
-            .first_chunk::<RESIDUAL_WORDS>()
-            .map(ResidualTable),
+        [1, words @ ..] => words.first_chunk::<RESIDUAL_WORDS>().map(ResidualTable),
         _ => None,
     }
 }
