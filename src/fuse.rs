@@ -224,40 +224,37 @@ fn add_scale_run(
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn requantize_by_2(d: &mut [i8], acc: &[i32], short: &crate::numerics::ShortRescale) -> usize {
-    let pairs = d.len().min(acc.len()) / 2;
-    if pairs == 0 {
-        return 0;
-    }
     let (multiplier, round, shift) = short.parts();
-    // SAFETY: reads `2·pairs` words of `acc` (word-aligned, as LDRD needs) and writes
-    // `2·pairs` bytes of `d`, all within the slices (`pairs` is half the shorter, ≥ 1); the
-    // pointers and the count are the asm's own registers; no stack; flags clobbered (SUBS).
-    unsafe {
-        core::arch::asm!(
-            "2:",
-            "ldrd {a}, {b}, [{acc}], #8",
-            "smmla {a}, {m}, {a}, {round}",
-            "smmla {b}, {m}, {b}, {round}",
-            "asr {a}, {a}, {shift}",
-            "asr {b}, {b}, {shift}",
-            "ssat {a}, #8, {a}",
-            "ssat {b}, #8, {b}",
-            "strb {b}, [{d}, #1]",
-            "strb {a}, [{d}], #2",
-            "subs {n}, {n}, #1",
-            "bne 2b",
-            acc = inout(reg) acc.as_ptr() => _,
-            d = inout(reg) d.as_mut_ptr() => _,
-            n = inout(reg) pairs => _,
-            m = in(reg) multiplier,
-            round = in(reg) round,
-            shift = in(reg) shift,
-            a = out(reg) _,
-            b = out(reg) _,
-            options(nostack),
-        );
-    }
-    2 * pairs
+    crate::in_groups(d.len().min(acc.len()), 2, |pairs| {
+        // SAFETY: reads `2·pairs` words of `acc` (word-aligned, as LDRD needs) and writes
+        // `2·pairs` bytes of `d`, all within the slices (`pairs ≥ 1` is half the shorter); the
+        // pointers and the count are the asm's own registers; no stack; flags clobbered (SUBS).
+        unsafe {
+            core::arch::asm!(
+                "2:",
+                "ldrd {a}, {b}, [{acc}], #8",
+                "smmla {a}, {m}, {a}, {round}",
+                "smmla {b}, {m}, {b}, {round}",
+                "asr {a}, {a}, {shift}",
+                "asr {b}, {b}, {shift}",
+                "ssat {a}, #8, {a}",
+                "ssat {b}, #8, {b}",
+                "strb {b}, [{d}, #1]",
+                "strb {a}, [{d}], #2",
+                "subs {n}, {n}, #1",
+                "bne 2b",
+                acc = inout(reg) acc.as_ptr() => _,
+                d = inout(reg) d.as_mut_ptr() => _,
+                n = inout(reg) pairs => _,
+                m = in(reg) multiplier,
+                round = in(reg) round,
+                shift = in(reg) shift,
+                a = out(reg) _,
+                b = out(reg) _,
+                options(nostack),
+            );
+        }
+    })
 }
 
 /// One pixel's channels of a scale at the output's size: `acc (+)= a · (16·v − z_q4)`, since
@@ -291,52 +288,24 @@ fn add_level(acc: &mut [i32], src: &[i8], z_q4: i32, a: u16, first: bool) {
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn add_level_by_2(acc: &mut [i32], src: &[i8], z_q4: i32, a: i32, first: bool) -> usize {
-    let pairs = acc.len().min(src.len()) / 2;
-    if pairs == 0 {
-        return 0;
-    }
-    // SAFETY (both blocks): reads `2·pairs` bytes of `src` (and words of `acc` without
-    // `first`) and writes `2·pairs` words of `acc`, all within the slices (`pairs` is half the
-    // shorter, ≥ 1; `acc` word-aligned, as LDRD/STRD need); the pointers and the count are
-    // the asm's own registers; no stack; flags clobbered (SUBS).
-    unsafe {
-        if first {
+    // The loop, with `$load` (the running sums into `s0`, `s1`) and `$sum` (the terms `x0`,
+    // `x1` into them) for the first scale or the others.
+    macro_rules! pairs_loop {
+        ($pairs:expr, [$($load:literal),*], [$($sum:literal),*]) => {
             core::arch::asm!(
                 "2:",
                 "ldrsb {x0}, [{src}], #1",
                 "ldrsb {x1}, [{src}], #1",
+                $($load,)*
                 "rsb {x0}, {z}, {x0}, lsl #4",
                 "rsb {x1}, {z}, {x1}, lsl #4",
-                "mul {x0}, {x0}, {a}",
-                "mul {x1}, {x1}, {a}",
-                "strd {x0}, {x1}, [{acc}], #8",
-                "subs {n}, {n}, #1",
-                "bne 2b",
-                acc = inout(reg) acc.as_mut_ptr() => _,
-                src = inout(reg) src.as_ptr() => _,
-                n = inout(reg) pairs => _,
-                z = in(reg) z_q4,
-                a = in(reg) a,
-                x0 = out(reg) _,
-                x1 = out(reg) _,
-                options(nostack),
-            );
-        } else {
-            core::arch::asm!(
-                "2:",
-                "ldrsb {x0}, [{src}], #1",
-                "ldrsb {x1}, [{src}], #1",
-                "ldrd {s0}, {s1}, [{acc}]",
-                "rsb {x0}, {z}, {x0}, lsl #4",
-                "rsb {x1}, {z}, {x1}, lsl #4",
-                "mla {s0}, {x0}, {a}, {s0}",
-                "mla {s1}, {x1}, {a}, {s1}",
+                $($sum,)*
                 "strd {s0}, {s1}, [{acc}], #8",
                 "subs {n}, {n}, #1",
                 "bne 2b",
                 acc = inout(reg) acc.as_mut_ptr() => _,
                 src = inout(reg) src.as_ptr() => _,
-                n = inout(reg) pairs => _,
+                n = inout(reg) $pairs => _,
                 z = in(reg) z_q4,
                 a = in(reg) a,
                 x0 = out(reg) _,
@@ -344,10 +313,26 @@ fn add_level_by_2(acc: &mut [i32], src: &[i8], z_q4: i32, a: i32, first: bool) -
                 s0 = out(reg) _,
                 s1 = out(reg) _,
                 options(nostack),
-            );
-        }
+            )
+        };
     }
-    2 * pairs
+    crate::in_groups(acc.len().min(src.len()), 2, |pairs| {
+        // SAFETY (both loops): reads `2·pairs` bytes of `src` (and words of `acc` without
+        // `first`) and writes `2·pairs` words of `acc`, all within the slices (`pairs ≥ 1` is
+        // half the shorter; `acc` word-aligned, as LDRD/STRD need); the pointers and the count
+        // are the asm's own registers; no stack; flags clobbered (SUBS).
+        unsafe {
+            if first {
+                pairs_loop!(pairs, [], ["mul {s0}, {x0}, {a}", "mul {s1}, {x1}, {a}"]);
+            } else {
+                pairs_loop!(
+                    pairs,
+                    ["ldrd {s0}, {s1}, [{acc}]"],
+                    ["mla {s0}, {x0}, {a}, {s0}", "mla {s1}, {x1}, {a}, {s1}"]
+                );
+            }
+        }
+    })
 }
 
 /// One pixel's channels from two vertically blended source columns `v0`, `v1` with
@@ -395,16 +380,10 @@ fn add_columns_by_2(
     a: i32,
     first: bool,
 ) -> usize {
-    let pairs = acc.len().min(v0.len()).min(v1.len()) / 2;
-    if pairs == 0 {
-        return 0;
-    }
-    // SAFETY (both blocks): reads `2·pairs` words of `v0`, `v1` (and of `acc` without
-    // `first`) and writes `2·pairs` words of `acc`, all within the slices (`pairs` is half the
-    // shortest, ≥ 1) and word-aligned (LDRD/STRD need 4); the pointers and the count are the
-    // asm's own registers; no stack; flags clobbered (SUBS).
-    unsafe {
-        if first {
+    // The loop, with `$load` (the running sums into `y0`, `y1` once the sample no longer needs
+    // them) and `$sum` (the terms `a·x0`, `a·x1` into them) for the first scale or the others.
+    macro_rules! pairs_loop {
+        ($pairs:expr, [$($load:literal),*], [$($sum:literal),*]) => {
             core::arch::asm!(
                 "2:",
                 "ldrd {x0}, {x1}, [{v0}], #8",
@@ -413,48 +392,17 @@ fn add_columns_by_2(
                 "mla {x1}, {x1}, {w0}, {round}",
                 "mla {x0}, {y0}, {w1}, {x0}",
                 "mla {x1}, {y1}, {w1}, {x1}",
+                $($load,)*
                 "asr {x0}, {x0}, #16",
                 "asr {x1}, {x1}, #16",
-                "mul {x0}, {x0}, {a}",
-                "mul {x1}, {x1}, {a}",
-                "strd {x0}, {x1}, [{acc}], #8",
-                "subs {n}, {n}, #1",
-                "bne 2b",
-                acc = inout(reg) acc.as_mut_ptr() => _,
-                v0 = inout(reg) v0.as_ptr() => _,
-                v1 = inout(reg) v1.as_ptr() => _,
-                n = inout(reg) pairs => _,
-                w0 = in(reg) w0,
-                w1 = in(reg) w1,
-                round = in(reg) round,
-                a = in(reg) a,
-                x0 = out(reg) _,
-                x1 = out(reg) _,
-                y0 = out(reg) _,
-                y1 = out(reg) _,
-                options(nostack),
-            );
-        } else {
-            core::arch::asm!(
-                "2:",
-                "ldrd {x0}, {x1}, [{v0}], #8",
-                "ldrd {y0}, {y1}, [{v1}], #8",
-                "mla {x0}, {x0}, {w0}, {round}",
-                "mla {x1}, {x1}, {w0}, {round}",
-                "mla {x0}, {y0}, {w1}, {x0}",
-                "mla {x1}, {y1}, {w1}, {x1}",
-                "ldrd {y0}, {y1}, [{acc}]",
-                "asr {x0}, {x0}, #16",
-                "asr {x1}, {x1}, #16",
-                "mla {y0}, {x0}, {a}, {y0}",
-                "mla {y1}, {x1}, {a}, {y1}",
+                $($sum,)*
                 "strd {y0}, {y1}, [{acc}], #8",
                 "subs {n}, {n}, #1",
                 "bne 2b",
                 acc = inout(reg) acc.as_mut_ptr() => _,
                 v0 = inout(reg) v0.as_ptr() => _,
                 v1 = inout(reg) v1.as_ptr() => _,
-                n = inout(reg) pairs => _,
+                n = inout(reg) $pairs => _,
                 w0 = in(reg) w0,
                 w1 = in(reg) w1,
                 round = in(reg) round,
@@ -464,10 +412,26 @@ fn add_columns_by_2(
                 y0 = out(reg) _,
                 y1 = out(reg) _,
                 options(nostack),
-            );
-        }
+            )
+        };
     }
-    2 * pairs
+    crate::in_groups(acc.len().min(v0.len()).min(v1.len()), 2, |pairs| {
+        // SAFETY (both loops): reads `2·pairs` words of `v0`, `v1` (and of `acc` without
+        // `first`) and writes `2·pairs` words of `acc`, all within the slices (`pairs ≥ 1` is
+        // half the shortest) and word-aligned (LDRD/STRD need 4); the pointers and the count
+        // are the asm's own registers; no stack; flags clobbered (SUBS).
+        unsafe {
+            if first {
+                pairs_loop!(pairs, [], ["mul {y0}, {x0}, {a}", "mul {y1}, {x1}, {a}"]);
+            } else {
+                pairs_loop!(
+                    pairs,
+                    ["ldrd {y0}, {y1}, [{acc}]"],
+                    ["mla {y0}, {x0}, {a}, {y0}", "mla {y1}, {x1}, {a}, {y1}"]
+                );
+            }
+        }
+    })
 }
 
 /// `D = clamp(rq(acc, M_D, n_D), −128, 127)` of a pixel's sums into `d`.

@@ -144,6 +144,20 @@ impl From<FormatError> for Error {
     }
 }
 
+/// `body(count)` for the first `count = ⌊n/group⌋` groups of `n` values, if any; returns the
+/// `group·count` values done, for the portable loop to finish the rest. The frame every
+/// Armv7E-M asm loop that takes `group` values a pass shares (its count register must not
+/// start at 0).
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+pub(crate) fn in_groups(n: usize, group: usize, body: impl FnOnce(usize)) -> usize {
+    let count = n / group;
+    if count > 0 {
+        body(count);
+    }
+    group * count
+}
+
 /// Placed in a loop body, keeps the loop rolled on M-profile Arm cores, and does nothing
 /// elsewhere.
 ///

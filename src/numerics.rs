@@ -387,53 +387,50 @@ pub(crate) fn blend_rows(v: &mut [i32], top: &[i8], bottom: &[i8], ly: u32) {
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn blend_rows_by_4(v: &mut [i32], top: &[i8], bottom: &[i8], ly: i32) -> usize {
-    let words = v.len().min(top.len()).min(bottom.len()) / 4;
-    if words == 0 {
-        return 0;
-    }
     let w = ((1024 - ly) & 0xffff) | (ly << 16);
-    // SAFETY: reads `4·words` bytes of `top` and of `bottom` and writes `4·words` values of
-    // `v`, all within the slices (`words` is the shortest's quarter, ≥ 1); unaligned word
-    // loads from the byte rows are allowed on Armv7E-M; the pointers and the count are the
-    // asm's own registers; no stack; flags clobbered (SUBS).
-    unsafe {
-        core::arch::asm!(
-            "2:",
-            "ldr {t}, [{top}], #4",
-            "ldr {b}, [{bottom}], #4",
-            "sxtb16 {te}, {t}",
-            "sxtb16 {t}, {t}, ror #8",
-            "sxtb16 {be}, {b}",
-            "sxtb16 {b}, {b}, ror #8",
-            // Values 1, 2, 3, then 0 with the pointer's step.
-            "pkhbt {x}, {t}, {b}, lsl #16",
-            "smuad {x}, {x}, {w}",
-            "str {x}, [{v}, #4]",
-            "pkhtb {x}, {be}, {te}, asr #16",
-            "smuad {x}, {x}, {w}",
-            "str {x}, [{v}, #8]",
-            "pkhtb {x}, {b}, {t}, asr #16",
-            "smuad {x}, {x}, {w}",
-            "str {x}, [{v}, #12]",
-            "pkhbt {x}, {te}, {be}, lsl #16",
-            "smuad {x}, {x}, {w}",
-            "str {x}, [{v}], #16",
-            "subs {n}, {n}, #1",
-            "bne 2b",
-            top = inout(reg) top.as_ptr() => _,
-            bottom = inout(reg) bottom.as_ptr() => _,
-            v = inout(reg) v.as_mut_ptr() => _,
-            n = inout(reg) words => _,
-            w = in(reg) w,
-            t = out(reg) _,
-            b = out(reg) _,
-            te = out(reg) _,
-            be = out(reg) _,
-            x = out(reg) _,
-            options(nostack),
-        );
-    }
-    4 * words
+    crate::in_groups(v.len().min(top.len()).min(bottom.len()), 4, |words| {
+        // SAFETY: reads `4·words` bytes of `top` and of `bottom` and writes `4·words` values
+        // of `v`, all within the slices (`words ≥ 1` is the shortest's quarter); unaligned
+        // word loads from the byte rows are allowed on Armv7E-M; the pointers and the count
+        // are the asm's own registers; no stack; flags clobbered (SUBS).
+        unsafe {
+            core::arch::asm!(
+                "2:",
+                "ldr {t}, [{top}], #4",
+                "ldr {b}, [{bottom}], #4",
+                "sxtb16 {te}, {t}",
+                "sxtb16 {t}, {t}, ror #8",
+                "sxtb16 {be}, {b}",
+                "sxtb16 {b}, {b}, ror #8",
+                // Values 1, 2, 3, then 0 with the pointer's step.
+                "pkhbt {x}, {t}, {b}, lsl #16",
+                "smuad {x}, {x}, {w}",
+                "str {x}, [{v}, #4]",
+                "pkhtb {x}, {be}, {te}, asr #16",
+                "smuad {x}, {x}, {w}",
+                "str {x}, [{v}, #8]",
+                "pkhtb {x}, {b}, {t}, asr #16",
+                "smuad {x}, {x}, {w}",
+                "str {x}, [{v}, #12]",
+                "pkhbt {x}, {te}, {be}, lsl #16",
+                "smuad {x}, {x}, {w}",
+                "str {x}, [{v}], #16",
+                "subs {n}, {n}, #1",
+                "bne 2b",
+                top = inout(reg) top.as_ptr() => _,
+                bottom = inout(reg) bottom.as_ptr() => _,
+                v = inout(reg) v.as_mut_ptr() => _,
+                n = inout(reg) words => _,
+                w = in(reg) w,
+                t = out(reg) _,
+                b = out(reg) _,
+                te = out(reg) _,
+                be = out(reg) _,
+                x = out(reg) _,
+                options(nostack),
+            );
+        }
+    })
 }
 
 /// Image pyramid value from a Q20 sample of u8 pixels: `q = ((V + 2¹⁹) >> 20) − 128`

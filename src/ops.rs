@@ -201,43 +201,41 @@ fn blend_columns(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: u32) {
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn blend_columns_by_2(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: i32) -> usize {
-    let pairs = dst.len().min(v0.len()).min(v1.len()) / 2;
-    if pairs == 0 {
-        return 0;
-    }
-    // SAFETY: reads `2·pairs` words of `v0` and `v1` (word-aligned, as LDRD needs) and writes
-    // `2·pairs` bytes of `dst`, all within the slices (`pairs` is half the shortest, ≥ 1); the
-    // pointers and the count are the asm's own registers; no stack; flags clobbered (SUBS).
-    unsafe {
-        core::arch::asm!(
-            "2:",
-            "ldrd {a0}, {a1}, [{v0}], #8",
-            "ldrd {b0}, {b1}, [{v1}], #8",
-            "mla {a0}, {a0}, {w0}, {round}",
-            "mla {a1}, {a1}, {w0}, {round}",
-            "mla {a0}, {b0}, {w1}, {a0}",
-            "mla {a1}, {b1}, {w1}, {a1}",
-            "ssat {a0}, #8, {a0}, asr #20",
-            "ssat {a1}, #8, {a1}, asr #20",
-            "strb {a1}, [{dst}, #1]",
-            "strb {a0}, [{dst}], #2",
-            "subs {n}, {n}, #1",
-            "bne 2b",
-            dst = inout(reg) dst.as_mut_ptr() => _,
-            v0 = inout(reg) v0.as_ptr() => _,
-            v1 = inout(reg) v1.as_ptr() => _,
-            n = inout(reg) pairs => _,
-            w0 = in(reg) 1024 - lx,
-            w1 = in(reg) lx,
-            round = in(reg) 1i32 << 19,
-            a0 = out(reg) _,
-            a1 = out(reg) _,
-            b0 = out(reg) _,
-            b1 = out(reg) _,
-            options(nostack),
-        );
-    }
-    2 * pairs
+    crate::in_groups(dst.len().min(v0.len()).min(v1.len()), 2, |pairs| {
+        // SAFETY: reads `2·pairs` words of `v0` and `v1` (word-aligned, as LDRD needs) and
+        // writes `2·pairs` bytes of `dst`, all within the slices (`pairs ≥ 1` is half the
+        // shortest); the pointers and the count are the asm's own registers; no stack; flags
+        // clobbered (SUBS).
+        unsafe {
+            core::arch::asm!(
+                "2:",
+                "ldrd {a0}, {a1}, [{v0}], #8",
+                "ldrd {b0}, {b1}, [{v1}], #8",
+                "mla {a0}, {a0}, {w0}, {round}",
+                "mla {a1}, {a1}, {w0}, {round}",
+                "mla {a0}, {b0}, {w1}, {a0}",
+                "mla {a1}, {b1}, {w1}, {a1}",
+                "ssat {a0}, #8, {a0}, asr #20",
+                "ssat {a1}, #8, {a1}, asr #20",
+                "strb {a1}, [{dst}, #1]",
+                "strb {a0}, [{dst}], #2",
+                "subs {n}, {n}, #1",
+                "bne 2b",
+                dst = inout(reg) dst.as_mut_ptr() => _,
+                v0 = inout(reg) v0.as_ptr() => _,
+                v1 = inout(reg) v1.as_ptr() => _,
+                n = inout(reg) pairs => _,
+                w0 = in(reg) 1024 - lx,
+                w1 = in(reg) lx,
+                round = in(reg) 1i32 << 19,
+                a0 = out(reg) _,
+                a1 = out(reg) _,
+                b0 = out(reg) _,
+                b1 = out(reg) _,
+                options(nostack),
+            );
+        }
+    })
 }
 
 /// One output pixel's channels from its four corners' (NUMERICS.md §3 on `q − z`).
