@@ -200,38 +200,68 @@ fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
 #[inline(always)]
 #[allow(unsafe_code)]
 fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
-    // One step: 8 taps of the channel pair against the pixel pair.
-    macro_rules! step {
+    // Four taps: the pixel pair's four words by LDM, then each channel's two filter words by
+    // LDRD against them.
+    macro_rules! taps4 {
         () => {
             concat!(
                 "ldm {p}!, {{r0, r1, r2, r3}}\n",
+                channel!("s0", "s1"),
+                channel!("s2", "s3"),
+            )
+        };
+    }
+    macro_rules! channel {
+        ($first:literal, $second:literal) => {
+            concat!(
                 "ldrd {a0}, {a1}, [{w}], #8\n",
-                "smlad {s0}, {a0}, r0, {s0}\n",
-                "smlad {s0}, {a1}, r1, {s0}\n",
-                "smlad {s1}, {a0}, r2, {s1}\n",
-                "smlad {s1}, {a1}, r3, {s1}\n",
-                "ldrd {a0}, {a1}, [{w}], #8\n",
-                "smlad {s2}, {a0}, r0, {s2}\n",
-                "smlad {s2}, {a1}, r1, {s2}\n",
-                "smlad {s3}, {a0}, r2, {s3}\n",
-                "smlad {s3}, {a1}, r3, {s3}\n",
-                "ldm {p}!, {{r0, r1, r2, r3}}\n",
-                "ldrd {a0}, {a1}, [{w}], #8\n",
-                "smlad {s0}, {a0}, r0, {s0}\n",
-                "smlad {s0}, {a1}, r1, {s0}\n",
-                "smlad {s1}, {a0}, r2, {s1}\n",
-                "smlad {s1}, {a1}, r3, {s1}\n",
-                "ldrd {a0}, {a1}, [{w}], #8\n",
-                "smlad {s2}, {a0}, r0, {s2}\n",
-                "smlad {s2}, {a1}, r1, {s2}\n",
-                "smlad {s3}, {a0}, r2, {s3}\n",
-                "smlad {s3}, {a1}, r3, {s3}\n",
+                "smlad {",
+                $first,
+                "}, {a0}, r0, {",
+                $first,
+                "}\n",
+                "smlad {",
+                $first,
+                "}, {a1}, r1, {",
+                $first,
+                "}\n",
+                "smlad {",
+                $second,
+                "}, {a0}, r2, {",
+                $second,
+                "}\n",
+                "smlad {",
+                $second,
+                "}, {a1}, r3, {",
+                $second,
+                "}\n",
             )
         };
     }
     let steps = (w.len() / 4).min(p.len() / 4);
     let (mut wp, mut pp) = (w.as_ptr(), p.as_ptr());
     let [mut s0, mut s1, mut s2, mut s3] = [0i32; 4];
+    // One asm block of the given taps, the advanced pointers into `$w_end`, `$p_end`.
+    macro_rules! steps {
+        ($w_end:tt, $p_end:tt; $($step:expr),+) => {
+            core::arch::asm!(
+                $($step,)+
+                w = inout(reg) wp => $w_end,
+                p = inout(reg) pp => $p_end,
+                s0 = inout(reg) s0,
+                s1 = inout(reg) s1,
+                s2 = inout(reg) s2,
+                s3 = inout(reg) s3,
+                a0 = out(reg) _,
+                a1 = out(reg) _,
+                out("r0") _,
+                out("r1") _,
+                out("r2") _,
+                out("r3") _,
+                options(readonly, nostack),
+            )
+        };
+    }
     // Two steps a pass (the loop's count and branch once per 64 multiply-accumulates), then
     // the odd one.
     for _ in 0..steps / 2 {
@@ -240,44 +270,13 @@ fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
         // (LDRD and LDM need 4); advances both pointers by those 8 words; writes only its
         // register operands and the sticky Q flag, which nothing reads.
         unsafe {
-            core::arch::asm!(
-                step!(),
-                step!(),
-                w = inout(reg) wp,
-                p = inout(reg) pp,
-                s0 = inout(reg) s0,
-                s1 = inout(reg) s1,
-                s2 = inout(reg) s2,
-                s3 = inout(reg) s3,
-                a0 = out(reg) _,
-                a1 = out(reg) _,
-                out("r0") _,
-                out("r1") _,
-                out("r2") _,
-                out("r3") _,
-                options(readonly, nostack),
-            );
+            steps!(wp, pp; taps4!(), taps4!(), taps4!(), taps4!());
         }
     }
     if steps % 2 == 1 {
         // SAFETY: as above, for the last 4 words of each.
         unsafe {
-            core::arch::asm!(
-                step!(),
-                w = inout(reg) wp => _,
-                p = inout(reg) pp => _,
-                s0 = inout(reg) s0,
-                s1 = inout(reg) s1,
-                s2 = inout(reg) s2,
-                s3 = inout(reg) s3,
-                a0 = out(reg) _,
-                a1 = out(reg) _,
-                out("r0") _,
-                out("r1") _,
-                out("r2") _,
-                out("r3") _,
-                options(readonly, nostack),
-            );
+            steps!(_, _; taps4!(), taps4!());
         }
     }
     [s0, s1, s2, s3]
