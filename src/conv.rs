@@ -568,9 +568,6 @@ fn conv_in(
             return Ok(());
         }
     }
-    let block = (PATCH / padded).min(8);
-    let mut patch = [0i16; PATCH];
-    let mut wide = [0i16; PATCH];
     let ctx = Ctx {
         kernel,
         layer,
@@ -578,31 +575,15 @@ fn conv_in(
         taps,
         padded,
     };
-    let z_in = i16::from(rec.input_zero);
-    for y in region.y.start..region.y.end {
-        let mut x = region.x.start;
-        while x < region.x.end {
-            let n = block.min(region.x.end - x);
-            for j in 0..n {
-                let p = &mut patch[j * padded..(j + 1) * padded];
-                gather(
-                    p,
-                    input,
-                    in_frame,
-                    stride * (x + j),
-                    stride * y,
-                    kernel_size,
-                    half,
-                    map_w,
-                    map_h,
-                    cin,
-                    z_in,
-                );
-            }
-            ctx.run(&mut wide, &patch[..n * padded], n, output, out_frame, x, y);
-            x += n;
-        }
-    }
+    let maps = Maps {
+        input,
+        in_frame,
+        output,
+        out_frame,
+        map_w,
+        map_h,
+    };
+    ctx.rows(maps, stride, (kernel_size, half), region);
     Ok(())
 }
 
@@ -663,6 +644,61 @@ struct Ctx<'l, 'a> {
 }
 
 impl Ctx<'_, '_> {
+    /// [`conv_in`]'s portable im2col loop, for the kernels and layers no other loop takes:
+    /// blocks of up to 8 pixels' i16 patches against each widened filter.
+    ///
+    /// Its own frame: its two patch buffers are 9 KiB of stack, which, inlined into the
+    /// engine's op dispatch, every op paid for, on Cortex-M too, where no shipped layer comes
+    /// here.
+    #[inline(never)]
+    fn rows(
+        &self,
+        maps: Maps<'_, '_>,
+        stride: usize,
+        (kernel, half): (usize, usize),
+        region: &Rect,
+    ) {
+        let padded = self.padded;
+        let rec = &self.layer.record;
+        let cin = usize::from(rec.in_channels);
+        let z_in = i16::from(rec.input_zero);
+        let block = (PATCH / padded).min(8);
+        let mut patch = [0i16; PATCH];
+        let mut wide = [0i16; PATCH];
+        for y in region.y.start..region.y.end {
+            let mut x = region.x.start;
+            while x < region.x.end {
+                let n = block.min(region.x.end - x);
+                for j in 0..n {
+                    let p = &mut patch[j * padded..(j + 1) * padded];
+                    gather(
+                        p,
+                        maps.input,
+                        maps.in_frame,
+                        stride * (x + j),
+                        stride * y,
+                        kernel,
+                        half,
+                        maps.map_w,
+                        maps.map_h,
+                        cin,
+                        z_in,
+                    );
+                }
+                self.run(
+                    &mut wide,
+                    &patch[..n * padded],
+                    n,
+                    maps.output,
+                    maps.out_frame,
+                    x,
+                    y,
+                );
+                x += n;
+            }
+        }
+    }
+
     /// All output channels of the `n ≤ 8` pixels `(x..x+n, y)` from their patches.
     #[inline]
     #[allow(clippy::too_many_arguments)]
