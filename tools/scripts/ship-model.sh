@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Ships a trained checkpoint as the model in model-weights/ and regenerates everything derived
-# from it: the float files, the quantized blob and its conversion report, the pinned descriptor
-# digests the tests check, the validation metrics (float and int8) for the model card, and, for
-# the model the binaries and the firmware embed (autoscaler-mcu-c32), the firmware table.
+# Ships a trained checkpoint as the model in model-weights/: exports the float files, then
+# tools/scripts/convert-model.sh regenerates everything derived from them (the quantized blob
+# and its conversion report, the pinned descriptor digests the tests check, the validation
+# metrics for the model card and, for autoscaler-mcu-c32, the firmware table).
 #
 #   tools/scripts/ship-model.sh CHECKPOINT [NAME] [PYTHON]
 #     CHECKPOINT  a train.py checkpoint, e.g. tools/train/runs/x4-c32/checkpoint.pt
@@ -21,38 +21,5 @@ out="model-weights/$name"
 echo "==> export $ck -> $out.{safetensors,json}"
 "$py" tools/train/export.py --checkpoint "$ck" --out "$out" --no-golden
 
-echo "==> convert (calibration: tests/data/calibration; fidelity: tests/data/images)"
-cargo build --release -q -p autoscaler-tools --bin convert-weights
-cargo build --release -q -p autoscaler --example digest
-cargo build --release -q -p autoscaler-tools --bin autoscaler
-target/release/convert-weights --weights "$out.safetensors" --config "$out.json" \
-    --calibration tests/data/calibration --eval-images tests/data/images \
-    --output "$out.asq" --report "$out.report.json"
-
-echo "==> pinned digests -> $out.digests"
-tmp="$(mktemp "$out.digests.XXXXXX")"
-chmod 644 "$tmp"
-trap 'rm -f "$tmp"' EXIT
-{
-    echo "# image tile digest — int8 descriptors of $name.asq (autoscaler::digest), checked by tests/engine_shipped.rs"
-    for img in tests/data/images/*.png; do
-        for tile in 0 16; do
-            if [ "$tile" = 0 ]; then d=$(target/release/examples/digest "$out.asq" "$img" | sed -n 's/^digest: //p')
-            else d=$(target/release/examples/digest "$out.asq" "$img" --tile "$tile" | sed -n 's/^digest: //p'); fi
-            echo "$img $tile $d"
-        done
-    done
-} > "$tmp"
-mv "$tmp" "$out.digests"
-trap - EXIT
-
-echo "==> validation metrics -> $out.eval.json"
-"$py" tools/train/eval.py --weights "$out.safetensors" --config "$out.json" --blob "$out.asq" \
-    --json "$out.eval.json" ${EVAL_FLAGS:-}
-
-if [ "$name" = autoscaler-mcu-c32 ] && [ -x tests/firmware/run.sh ]; then
-    cargo build --release -q -p autoscaler-tools --bin autoscaler  # re-embed the new blob
-    echo "==> firmware table"
-    AUTOSCALER_CROSS=debian tests/firmware/run.sh --update-docs
-fi
+"$root/tools/scripts/convert-model.sh" "$name" "$py"
 echo "shipped $name from $ck"

@@ -58,6 +58,18 @@ impl std::fmt::Display for ConvertError {
 
 impl std::error::Error for ConvertError {}
 
+/// `model` as `convert-weights` quantizes it unless told `--as-trained`: the same float
+/// function with each decoder conv split around its up-sampling (NUMERICS.md §11,
+/// [`crate::model_file::Network::with_low_resolution_decoders`]), and a line per split.
+pub fn int8_graph(model: &FloatModel) -> (FloatModel, Vec<String>) {
+    let (net, rewrites) = model.net.with_low_resolution_decoders();
+    let model = FloatModel {
+        config: model.config.clone(),
+        net,
+    };
+    (model, rewrites)
+}
+
 /// Calibrates `model` on `images`, writes the blob, and compares the int8 engine running it with
 /// the f32 reference on the calibration images and on `eval_images` (if any; these should be
 /// images calibration did not see).

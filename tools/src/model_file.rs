@@ -20,6 +20,7 @@ use safetensors::SafeTensors;
 mod config;
 mod layers;
 mod network;
+mod rewrite;
 
 pub use config::*;
 use layers::*;

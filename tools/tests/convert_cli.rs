@@ -153,6 +153,60 @@ fn report_json_has_every_layer() {
     }
 }
 
+/// The shipped MCU model's three decoder convs are split by default (NUMERICS.md §11), each
+/// named on stdout and in the report; `--as-trained` keeps the graph and writes another blob.
+#[test]
+fn decoder_convs_are_split_unless_as_trained() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = repo().join("model-weights/autoscaler-mcu-c32");
+    let run = |extra: &[&str], name: &str| {
+        let out = dir.path().join(format!("{name}.asq"));
+        let report = dir.path().join(format!("{name}.json"));
+        let r = Command::new(env!("CARGO_BIN_EXE_convert-weights"))
+            .arg("--weights")
+            .arg(model.with_extension("safetensors"))
+            .arg("--config")
+            .arg(model.with_extension("json"))
+            .arg("--output")
+            .arg(&out)
+            .arg("--report")
+            .arg(&report)
+            .arg("--calibration")
+            .arg(calibration_dir().join("rocket.png"))
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        let v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+        let stdout = String::from_utf8_lossy(&r.stdout).into_owned();
+        (std::fs::read(&out).unwrap(), v, stdout)
+    };
+    let (split, report, stdout) = run(&[], "split");
+    let rewrites = report["rewrites"].as_array().unwrap();
+    assert_eq!(rewrites.len(), 3, "{rewrites:?}");
+    for conv in ["feature.d1", "feature.d0", "feature.f"] {
+        assert!(
+            stdout.contains(&format!("rewrite: {conv}: 1x1 over concat")),
+            "{stdout}"
+        );
+    }
+    let names: Vec<&str> = report["layers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l["name"].as_str().unwrap())
+        .collect();
+    assert!(
+        names.contains(&"feature.f.low") && !names.contains(&"feature.cat"),
+        "{names:?}"
+    );
+    let (kept, report, stdout) = run(&["--as-trained"], "kept");
+    assert!(report["rewrites"].as_array().unwrap().is_empty());
+    assert!(!stdout.contains("rewrite:"), "{stdout}");
+    assert_ne!(split, kept);
+}
+
 #[test]
 fn missing_tensor_is_named() {
     let dir = tempfile::tempdir().unwrap();

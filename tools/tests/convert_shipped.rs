@@ -1,11 +1,12 @@
 //! Every shipped float model `model-weights/NAME.safetensors` has its quantized blob
 //! `model-weights/NAME.asq`, and reconverting it the way `tools/scripts/convert-shipped.sh`
-//! does (calibration: tests/data/calibration, MSE clipping) gives the same bytes.
+//! does (the default graph rewrites, calibration: tests/data/calibration, MSE clipping) gives
+//! the same bytes.
 
 use std::path::PathBuf;
 
 use autoscaler_tools::calibrate::{load_images, Clipping};
-use autoscaler_tools::convert::convert;
+use autoscaler_tools::convert::{convert, int8_graph};
 use autoscaler_tools::model_file::FloatModel;
 
 fn repo() -> PathBuf {
@@ -23,7 +24,7 @@ fn shipped_blobs_reconvert_byte_identically() {
     weights.sort();
     for w in &weights {
         let (config, blob) = (w.with_extension("json"), w.with_extension("asq"));
-        let model = FloatModel::load(w, &config).unwrap();
+        let (model, _) = int8_graph(&FloatModel::load(w, &config).unwrap());
         let calibration = load_images(
             &[repo().join("tests/data/calibration")],
             model.config.input_channels,

@@ -12,7 +12,7 @@ use clap::{Parser, ValueEnum};
 
 use autoscaler_tools::atomic::write_bytes_atomic;
 use autoscaler_tools::calibrate::{load_images, Clipping};
-use autoscaler_tools::convert::convert;
+use autoscaler_tools::convert::{convert, int8_graph};
 use autoscaler_tools::model_file::FloatModel;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -49,6 +49,12 @@ struct Args {
     /// How activation ranges are chosen.
     #[arg(long, value_enum, default_value = "mse")]
     clipping: ClippingArg,
+    /// Quantize the graph as trained. By default each 1×1 conv over `concat(upsample(a), b)`
+    /// is split into a conv of `a` at its lower resolution, up-sampled, and added as the
+    /// residual of a conv of `b`: the same float function at a fraction of the MACs
+    /// (docs/NUMERICS.md §11).
+    #[arg(long)]
+    as_trained: bool,
 }
 
 /// Fails early, before the long calibration, if `path` cannot be created where it is.
@@ -79,6 +85,14 @@ fn run(args: Args) -> Result<(), String> {
         check_writable_destination(r)?;
     }
     let model = FloatModel::load(&args.weights, &args.config).map_err(|e| e.to_string())?;
+    let (model, rewrites) = if args.as_trained {
+        (model, Vec::new())
+    } else {
+        int8_graph(&model)
+    };
+    for line in &rewrites {
+        println!("rewrite: {line}");
+    }
     let images = load_images(&args.calibration, model.config.input_channels)
         .map_err(|e| format!("calibration: {e}"))?;
     let eval_images = if args.eval_images.is_empty() {
@@ -96,8 +110,9 @@ fn run(args: Args) -> Result<(), String> {
     write_bytes_atomic(&args.output, &conversion.quantized.blob)
         .map_err(|e| format!("cannot write {}: {e}", args.output.display()))?;
     if let Some(r) = &args.report {
-        let mut text = serde_json::to_string_pretty(&conversion.report_json())
-            .map_err(|e| format!("report: {e}"))?;
+        let mut report = conversion.report_json();
+        report["rewrites"] = serde_json::json!(rewrites);
+        let mut text = serde_json::to_string_pretty(&report).map_err(|e| format!("report: {e}"))?;
         text.push('\n');
         if let Err(e) = write_bytes_atomic(r, text.as_bytes()) {
             // No half-done conversion: the blob goes too if its report cannot be written.

@@ -1,0 +1,242 @@
+//! Rewrites of [`Network`] that keep its float function and cut its int8 cost.
+//!
+//! One so far, for the U-Net decoders of the strided models: a 1×1 conv over
+//! `concat(upsample(a), b)` is `conv_b(b) + upsample(conv_a(a))`, because bilinear
+//! up-sampling is a per-pixel affine combination with weights summing to 1 (NUMERICS.md §3)
+//! and a 1×1 conv is linear per pixel: both commute. The rewritten graph computes the `a`
+//! half of the conv at `a`'s lower resolution, up-samples its `C_out` channels instead of
+//! `a`'s, and adds them as the conv's residual, which is applied before the ReLU as the
+//! original conv's sum was. The concat goes. Every op the rewrite emits is one the engine
+//! already runs; only the int8 rounding points move (the low-resolution conv's output is
+//! quantized once, where the original quantized `a`'s up-sampled copy and the concat).
+
+use super::*;
+
+impl Network {
+    /// The network with every 1×1 conv over `concat(upsample(a), b)` split as the module doc
+    /// says, and a line per split naming it; the same network and no lines when none applies.
+    ///
+    /// A conv is split when it is 1×1, stride 1, dense, without a residual; its one input is a
+    /// concat of two tensors that only it reads; and one of those is an upsample op that only
+    /// the concat reads. The op list keeps its length and order, so `features`, `head` and
+    /// every other op's references stay valid: the upsample's place takes the low-resolution
+    /// conv (named after the split conv, `.low`), the concat's the new upsample (the old one's
+    /// name), and the conv keeps its place and name. Convs are renumbered in op order.
+    pub fn with_low_resolution_decoders(&self) -> (Network, Vec<String>) {
+        let mut readers = vec![0usize; self.ops.len()];
+        for op in &self.ops {
+            for s in op.references() {
+                if let Src::Op(j) = s {
+                    readers[j] += 1;
+                }
+            }
+        }
+        let only_read_once = |s: Src| match s {
+            Src::Op(j) => readers[j] == 1 && j != self.features && Some(j) != self.head,
+            Src::Input => false,
+        };
+        let mut ops = self.ops.clone();
+        // Per op, the conv it runs (taken out of `self.convs` or split), in op order.
+        let mut convs: Vec<Option<Conv>> = vec![None; ops.len()];
+        for (i, op) in self.ops.iter().enumerate() {
+            if let OpKind::Conv { layer, .. } = op.kind {
+                convs[i] = Some(self.convs[layer].clone());
+            }
+        }
+        let mut lines = Vec::new();
+        for (c, op) in self.ops.iter().enumerate() {
+            let OpKind::Conv {
+                layer,
+                residual: None,
+                relu,
+            } = op.kind
+            else {
+                continue;
+            };
+            let conv = &self.convs[layer];
+            let (&[Src::Op(k)], true) = (
+                &op.inputs[..],
+                conv.kernel == 1 && conv.stride == 1 && !conv.depthwise,
+            ) else {
+                continue;
+            };
+            let concat = &self.ops[k];
+            if concat.kind != OpKind::Concat
+                || concat.inputs.len() != 2
+                || !only_read_once(Src::Op(k))
+            {
+                continue;
+            }
+            let upsampled = concat.inputs.iter().position(|&s| {
+                only_read_once(s)
+                    && matches!(s, Src::Op(u) if matches!(self.ops[u].kind, OpKind::Upsample { .. }))
+            });
+            let Some(p) = upsampled else {
+                continue;
+            };
+            let Src::Op(u) = concat.inputs[p] else {
+                continue;
+            };
+            let (up, other) = (&self.ops[u], concat.inputs[1 - p]);
+            let OpKind::Upsample { to } = up.kind else {
+                continue;
+            };
+            let low_input = up.inputs[0];
+            let cu = up.channels;
+            let cb = concat.channels - cu;
+            // The conv's input channels of each part: the concat's order.
+            let (up_at, other_at) = if p == 0 { (0, cu) } else { (cb, 0) };
+            let part = |at: usize, n: usize, bias: Vec<f32>| Conv {
+                kernel: 1,
+                stride: 1,
+                depthwise: false,
+                in_channels: n,
+                out_channels: conv.out_channels,
+                weights: (0..conv.out_channels)
+                    .flat_map(|o| conv.channel_weights(o)[at..at + n].iter().copied())
+                    .collect(),
+                bias,
+            };
+            let low_name = format!("{}.low", op.name);
+            ops[u] = Op {
+                name: low_name.clone(),
+                net: op.net,
+                kind: OpKind::Conv {
+                    layer: 0,
+                    residual: None,
+                    relu: false,
+                },
+                inputs: vec![low_input],
+                channels: conv.out_channels,
+            };
+            convs[u] = Some(part(up_at, cu, vec![0.0; conv.out_channels]));
+            ops[k] = Op {
+                name: up.name.clone(),
+                net: op.net,
+                kind: OpKind::Upsample { to },
+                inputs: vec![Src::Op(u)],
+                channels: conv.out_channels,
+            };
+            convs[k] = None;
+            ops[c] = Op {
+                kind: OpKind::Conv {
+                    layer: 0,
+                    residual: Some(Src::Op(k)),
+                    relu,
+                },
+                inputs: vec![other],
+                ..op.clone()
+            };
+            convs[c] = Some(part(other_at, cb, conv.bias.clone()));
+            lines.push(format!(
+                "{}: 1x1 over concat({}, {}) split: {low_name} ({cu} -> {} channels at the low \
+                 resolution), then {} of its output as {}'s residual",
+                op.name,
+                if p == 0 { &up.name } else { "…" },
+                if p == 0 { "…" } else { &up.name },
+                conv.out_channels,
+                up.name,
+                op.name,
+            ));
+        }
+        let mut table = Vec::new();
+        for (op, conv) in ops.iter_mut().zip(convs) {
+            if let (OpKind::Conv { layer, .. }, Some(conv)) = (&mut op.kind, conv) {
+                *layer = table.len();
+                table.push(conv);
+            }
+        }
+        let net = Network {
+            ops,
+            convs: table,
+            features: self.features,
+            head: self.head,
+        };
+        (net, lines)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reference::{ImageView, Reference, Tensor};
+
+    /// The shipped MCU model, whose decoder has three splittable convs.
+    fn mcu() -> FloatModel {
+        let root = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../model-weights/autoscaler-mcu-c32"
+        );
+        FloatModel::load(
+            Path::new(&format!("{root}.safetensors")),
+            Path::new(&format!("{root}.json")),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn splits_each_decoder_conv_and_keeps_the_rest() {
+        let model = mcu();
+        let (net, lines) = model.net.with_low_resolution_decoders();
+        assert_eq!(lines.len(), 3, "{lines:#?}");
+        assert_eq!(net.ops.len(), model.net.ops.len());
+        assert_eq!(net.convs.len(), model.net.convs.len() + 3);
+        assert!(!net.ops.iter().any(|op| op.kind == OpKind::Concat));
+        let f = &net.ops[net.features];
+        assert_eq!(f.name, "feature.f");
+        let OpKind::Conv {
+            residual: Some(Src::Op(r)),
+            relu: false,
+            layer,
+        } = f.kind
+        else {
+            panic!("{f:?}")
+        };
+        assert!(matches!(net.ops[r].kind, OpKind::Upsample { .. }));
+        // F's own part reads `full` (12 channels); the 32 up-sampled ones moved to the low conv.
+        assert_eq!(net.convs[layer].in_channels, 12);
+        // Renumbered in op order.
+        let layers: Vec<usize> = net.conv_ops().map(|(i, _)| i).collect();
+        for (n, &i) in layers.iter().enumerate() {
+            assert!(matches!(net.ops[i].kind, OpKind::Conv { layer, .. } if layer == n));
+        }
+        // Nothing to split a second time.
+        let (again, more) = net.with_low_resolution_decoders();
+        assert!(more.is_empty());
+        assert_eq!(again, net);
+    }
+
+    #[test]
+    fn the_split_network_computes_the_same_descriptors() {
+        let model = mcu();
+        let (net, _) = model.net.with_low_resolution_decoders();
+        let split = FloatModel {
+            config: model.config.clone(),
+            net,
+        };
+        let (w, h) = (61, 45);
+        let image: Vec<u8> = (0..w * h * 3)
+            .map(|i| ((i * 7919 + (i / 3) * 31) % 251) as u8)
+            .collect();
+        let view = ImageView {
+            width: w,
+            height: h,
+            channels: 3,
+            pixels: &image,
+        };
+        let a = Reference::new(&model).run(view).unwrap();
+        let b = Reference::new(&split).run(view).unwrap();
+        let worst = |a: &Tensor, b: &Tensor| {
+            assert_eq!(
+                (a.height, a.width, a.channels),
+                (b.height, b.width, b.channels)
+            );
+            let d = a.data.iter().zip(&b.data).map(|(x, y)| (x - y).abs());
+            d.fold(0f32, f32::max)
+        };
+        let attention = worst(a.attention.as_ref().unwrap(), b.attention.as_ref().unwrap());
+        assert!(attention < 1e-5, "largest attention difference {attention}");
+        let worst = worst(&a.descriptors, &b.descriptors);
+        assert!(worst < 1e-4, "largest difference {worst}");
+    }
+}
