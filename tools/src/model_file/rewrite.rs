@@ -128,13 +128,23 @@ impl Network {
                 ..op.clone()
             };
             convs[c] = Some(part(other_at, cb, conv.bias.clone()));
+            let name = |s: Src| match s {
+                Src::Input => "input".to_string(),
+                Src::Op(j) => self.ops[j].name.clone(),
+            };
+            let parts = if p == 0 {
+                [up.name.clone(), name(other)]
+            } else {
+                [name(other), up.name.clone()]
+            };
             lines.push(format!(
-                "{}: 1x1 over concat({}, {}) split: {low_name} ({cu} -> {} channels at the low \
-                 resolution), then {} of its output as {}'s residual",
+                "{}: 1x1 over concat({}, {}) split: {low_name} ({cu} -> {} channels) at the \
+                 resolution of {}, up-sampled by {}, added as {}'s residual",
                 op.name,
-                if p == 0 { &up.name } else { "…" },
-                if p == 0 { "…" } else { &up.name },
+                parts[0],
+                parts[1],
                 conv.out_channels,
+                name(low_input),
                 up.name,
                 op.name,
             ));
