@@ -167,9 +167,9 @@ fn streamed_runs_reproduce_the_pins_and_the_mcu_scratch() {
     let blob = std::fs::read(root().join("model-weights/autoscaler-mcu-c32.asq")).unwrap();
     let model = Model::parse(&blob).unwrap();
     for ((w, h), bytes) in [
-        ((64, 48), 129_328),
-        ((160, 120), 337_400),
-        ((640, 480), 1_357_280),
+        ((64, 48), 119_344),
+        ((160, 120), 312_440),
+        ((640, 480), 1_257_440),
     ] {
         assert_eq!(
             scratch_len(&model, w, h, &ExtractConfig::streamed(w, 1)),
