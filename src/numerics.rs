@@ -575,7 +575,11 @@ pub fn normalize_descriptor(d: &mut [i8]) {
     match i32::try_from(2 * r).ok().zip(i32::try_from(r).ok()) {
         // `r ≥ 1` here (S ≥ 1), so the divisor is positive: no zero or overflow case.
         Some((den, r)) if den > 0 => {
-            for q in d.iter_mut() {
+            #[cfg(autoscaler_smlad)]
+            let done = divide_by_2(d, r, den);
+            #[cfg(not(autoscaler_smlad))]
+            let done = 0;
+            for q in d[done..].iter_mut() {
                 // The same quotient signed: `q·65024 ± r` (the sign of q; `r ^ s − s` is
                 // `−r` for negative q) divided truncating toward zero is
                 // `sign(q)·((2·|q|·127·2⁸ + r) div 2r)`, |numerator| < 2²⁴ + 2²⁴. No abs and
@@ -596,6 +600,50 @@ pub fn normalize_descriptor(d: &mut [i8]) {
             }
         }
     }
+}
+
+/// [`normalize_descriptor`]'s quotients on Armv7E-M for the first `2·⌊n/2⌋` of its `n`
+/// values (returned), two a pass: the signed numerator `q·65024 + ((r ^ s) − s)` by EOR, MLA
+/// and ADD with the sign bit (`−s` is `q >> 31` unsigned), SDIV, and the byte stored without
+/// SSAT, since `|y| ≤ 127` (the bound in the portable loop): 7 instructions a value, where the
+/// compiled loop took 9.25. The same integers.
+#[cfg(autoscaler_smlad)]
+#[allow(unsafe_code)]
+fn divide_by_2(d: &mut [i8], r: i32, den: i32) -> usize {
+    crate::in_groups(d.len(), 2, |pairs| {
+        // SAFETY: reads and writes the first `2·pairs ≤ d.len()` bytes of `d` (`pairs ≥ 1`);
+        // `den > 0` (the caller's match), so SDIV neither divides by zero nor overflows; the
+        // pointer and the count are the asm's own registers; no stack; flags clobbered (SUBS).
+        unsafe {
+            core::arch::asm!(
+                "2:",
+                "ldrsb {q0}, [{p}]",
+                "ldrsb {q1}, [{p}, #1]",
+                "eor {t0}, {r}, {q0}, asr #31",
+                "eor {t1}, {r}, {q1}, asr #31",
+                "mla {t0}, {q0}, {k}, {t0}",
+                "mla {t1}, {q1}, {k}, {t1}",
+                "add {t0}, {t0}, {q0}, lsr #31",
+                "add {t1}, {t1}, {q1}, lsr #31",
+                "sdiv {t0}, {t0}, {den}",
+                "sdiv {t1}, {t1}, {den}",
+                "strb {t1}, [{p}, #1]",
+                "strb {t0}, [{p}], #2",
+                "subs {n}, {n}, #1",
+                "bne 2b",
+                p = inout(reg) d.as_mut_ptr() => _,
+                n = inout(reg) pairs => _,
+                r = in(reg) r,
+                k = in(reg) 2 * 127 * 256,
+                den = in(reg) den,
+                q0 = out(reg) _,
+                q1 = out(reg) _,
+                t0 = out(reg) _,
+                t1 = out(reg) _,
+                options(nostack),
+            );
+        }
+    })
 }
 
 /// `Σ q²` over `d` (below 2¹⁸ values, so it fits u32).
@@ -651,6 +699,21 @@ fn sum_of_squares(d: &[i8]) -> u32 {
 pub fn isqrt_shifted16(s: u32) -> u32 {
     let mut root = isqrt_u32(s);
     let mut rem = s - root * root;
+    if s < 1 << 26 {
+        // The root is `256·a + d` with `d` the largest in 0..=255 such that `(256·a + d)² ≤
+        // s·2¹⁶`, i.e. `512·a·d + d² ≤ rem·2¹⁶`; dropping `d²` bounds it by `rem·128 / a`, and
+        // counting down from there takes a step or two once `a` is past a few dozen (one
+        // division where the 8 digit steps took about 56 instructions). Below 2²⁶ every term
+        // fits u32: `a < 2¹³`, `rem ≤ 2a`.
+        if root == 0 {
+            return 0;
+        }
+        let mut d = (rem * 128 / root).min(255);
+        while 512 * root * d + d * d > rem << 16 {
+            d -= 1;
+        }
+        return 256 * root + d;
+    }
     for _ in 0..8 {
         rem <<= 2;
         let trial = (root << 2) | 1;
@@ -687,7 +750,12 @@ mod tests {
     #[test]
     fn isqrt_shifted16_is_isqrt_u64() {
         let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let edges = (0..70_000u32).chain([u32::MAX, u32::MAX - 1, 1 << 31, (1 << 31) - 1]);
+        // Every value to 70,000, a sweep of the descriptor range (below 2²¹), the edge of the
+        // counting-down path (2²⁶) and of u32.
+        let edges = (0..70_000u32)
+            .chain((70_000..1 << 21).step_by(7))
+            .chain((1 << 26) - 3..(1 << 26) + 3)
+            .chain([u32::MAX, u32::MAX - 1, 1 << 31, (1 << 31) - 1]);
         let random = (0..200_000).map(|_| {
             state ^= state << 13;
             state ^= state >> 7;
