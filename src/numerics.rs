@@ -80,6 +80,16 @@ impl ShortRescale {
         (self.multiplier, self.round_high, self.high_shift)
     }
 
+    /// The rescale whose [`ShortRescale::parts`] these are (prepared memory's copy of one).
+    #[inline(always)]
+    pub(crate) fn from_parts(multiplier: i32, round_high: i32, high_shift: u32) -> ShortRescale {
+        ShortRescale {
+            multiplier,
+            round_high,
+            high_shift,
+        }
+    }
+
     /// The same rescale with `z` added to its result, `z + apply(acc)` exactly, where the sum's
     /// parts stay in range: `(h + r) >> s + z = (h + r + z·2^s) >> s` for integers, so `z`
     /// joins the rounding term and an output stage saves its add (`|h| ≤ 2³⁰`, so the folded

@@ -65,16 +65,39 @@ fn geometry(layer: &Layer<'_>) -> Option<(usize, usize, usize)> {
     (taps > 0 && padded <= MAX_TAPS).then_some((k, taps, padded))
 }
 
-/// Words [`prepare`] writes for `layer`: its filters, `⌈C_out / 2⌉ · 2 · padded / 4`, and for a
-/// residual layer a flag word and its [`ResidualTable`] ([`RESIDUAL_WORDS`]); `None` when the
-/// kernel prepares nothing for it (depthwise).
+/// Words [`prepare`] writes for `layer`: its filters, `⌈C_out / 2⌉ · 2 · padded / 4`; for a
+/// residual layer a flag word and its [`ResidualTable`] ([`RESIDUAL_WORDS`]); then a flag word
+/// and every channel's [`Stage`] ([`STAGE_WORDS`] each). `None` when the kernel prepares
+/// nothing for it (depthwise).
 pub(crate) fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
-    let residual = if layer.record.residual {
+    Some(filter_words(layer)? + residual_words_of(layer) + stage_words(layer))
+}
+
+/// The residual part of [`prepared_words`].
+fn residual_words_of(layer: &Layer<'_>) -> usize {
+    if layer.record.residual {
         1 + RESIDUAL_WORDS
     } else {
         0
-    };
-    Some(filter_words(layer)? + residual)
+    }
+}
+
+/// The stages' part of [`prepared_words`].
+fn stage_words(layer: &Layer<'_>) -> usize {
+    1 + STAGE_WORDS * usize::from(layer.record.out_channels)
+}
+
+/// Words of one prepared [`Stage`].
+const STAGE_WORDS: usize = 2;
+
+/// A layer's prepared stages (after its filters and residual table in `prepared`), if
+/// [`Out::stages`] made them at prepare time: the flag word is 1.
+fn prepared_stages<'p>(prepared: &'p [i64], layer: &Layer<'_>) -> Option<&'p [[i64; STAGE_WORDS]]> {
+    let at = filter_words(layer)? + residual_words_of(layer);
+    match prepared.get(at..)? {
+        [1, words @ ..] => Some(words.as_chunks::<STAGE_WORDS>().0),
+        _ => None,
+    }
 }
 
 /// The filter words of [`prepared_words`].
@@ -128,16 +151,30 @@ pub(crate) fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
     if dst.len() != n {
         return false;
     }
-    let (filters, residual) = dst.split_at_mut(filter_words(layer).unwrap_or(n));
+    let (filters, rest) = dst.split_at_mut(filter_words(layer).unwrap_or(n));
+    let (residual, stages) = rest.split_at_mut(residual_words_of(layer));
     let pair = 2 * (padded / LANES);
     for (q, d) in filters.chunks_exact_mut(pair).enumerate() {
         pack_pair(layer, taps, q, d);
     }
+    let out = Out::of(layer);
     if let [flag, words @ ..] = residual {
         *flag = 0;
-        if let Some(table) = Out::of(layer).residual_words() {
+        if let Some(table) = out.residual_words() {
             *flag = 1;
             words.copy_from_slice(&table);
+        }
+    }
+    if let [flag, words @ ..] = stages {
+        // Every channel's, or none (flag 0: the run path then takes the per-channel one, as
+        // `Out::stages` would fail the same way).
+        *flag = 1;
+        let mut channels = Params::of(layer).channels();
+        for w in words.as_chunks_mut::<STAGE_WORDS>().0 {
+            match channels.next().and_then(|c| out.stage(c)) {
+                Some(stage) => *w = stage.words(),
+                None => *flag = 0,
+            }
         }
     }
     true
@@ -339,15 +376,11 @@ impl Buffers {
     }
 
     pub(crate) const fn new() -> Buffers {
-        const ZERO: Stage = Stage {
-            bias: 0,
-            scale: ShortRescale::ZERO,
-        };
         Buffers {
             patch: [0; MAX_TAPS],
             columns: [0; COLUMNS],
             sums: [0; ACCUMULATORS],
-            stages: [ZERO; MAX_CHANNELS],
+            stages: [Stage::ZERO; MAX_CHANNELS],
         }
     }
 }
@@ -361,6 +394,30 @@ const MAX_CHANNELS: usize = 256;
 pub(super) struct Stage {
     bias: i32,
     scale: ShortRescale,
+}
+
+impl Stage {
+    const ZERO: Stage = Stage {
+        bias: 0,
+        scale: ShortRescale::ZERO,
+    };
+
+    /// As prepared memory holds it ([`prepared_stages`]): bias and multiplier, then the
+    /// rounding term and shift, each pair low word first.
+    fn words(&self) -> [i64; STAGE_WORDS] {
+        let (multiplier, round, shift) = self.scale.parts();
+        let pair = |lo: i32, hi: u32| (u64::from(lo as u32) | (u64::from(hi) << 32)) as i64;
+        [pair(self.bias, multiplier as u32), pair(round, shift)]
+    }
+
+    /// The stage [`Stage::words`] wrote.
+    #[inline(always)]
+    fn from_words([a, b]: &[i64; STAGE_WORDS]) -> Stage {
+        Stage {
+            bias: *a as i32,
+            scale: ShortRescale::from_parts((*a >> 32) as i32, *b as i32, (*b >> 32) as u32),
+        }
+    }
 }
 
 /// The dense conv of `call` over `region` (checked by the caller), with `prepared` when it is
@@ -486,9 +543,19 @@ fn rows(
         sums,
         stages,
     } = buffers;
-    // Every channel's constants once per call, where all fold (`Out::stages`); per block and
-    // channel otherwise.
-    let stages = out.stages(&params, stages.get_mut(..cout).unwrap_or(&mut []));
+    // Every channel's constants once per call, where all fold (`Out::stages`; prepared, they
+    // are copied: making them was about 1 % of the MCU model's instructions on the M7); per
+    // block and channel otherwise.
+    let stages = stages.get_mut(..cout).unwrap_or(&mut []);
+    let stages = match &filters {
+        Filters::Prepared(all) => prepared_stages(all, call.layer).map(|words| {
+            for (stage, w) in stages.iter_mut().zip(words) {
+                *stage = Stage::from_words(w);
+            }
+            &*stages
+        }),
+        Filters::Packed(_) => out.stages(&params, stages),
+    };
     // `gather` writes the taps, not the round-up tail, which must be a zero tap.
     patch.get_mut(taps..padded).unwrap_or(&mut []).fill(0);
     // `rgb_column`'s patch bytes; its round-up tail stays `z_in` (a zero tap) for the call.
@@ -1272,11 +1339,17 @@ impl Out {
         // per word was half of this set-up, which runs once per conv call (per strip row).
         let mut channels = params.channels();
         for stage in stages.iter_mut() {
-            let (bias, multiplier, shift) = channels.next()?;
-            let scale = Rescale::new(multiplier, shift).short()?.plus(self.z_out)?;
-            *stage = Stage { bias, scale };
+            *stage = self.stage(channels.next()?)?;
         }
         Some(stages)
+    }
+
+    /// One channel's [`Stage`] from its `(bias, multiplier, shift)`, if its rescale takes the
+    /// short path and `z_out` folds into it.
+    #[inline(always)]
+    fn stage(&self, (bias, multiplier, shift): (i32, i32, u8)) -> Option<Stage> {
+        let scale = Rescale::new(multiplier, shift).short()?.plus(self.z_out)?;
+        Some(Stage { bias, scale })
     }
 
     /// The output stage of a whole block: sum `j` of channel `o`, `sums[o·block + j]`, to
