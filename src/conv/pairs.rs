@@ -546,16 +546,17 @@ fn rows(
     // Every channel's constants once per call, where all fold (`Out::stages`; prepared, they
     // are copied: making them was about 1 % of the MCU model's instructions on the M7); per
     // block and channel otherwise.
-    let stages = stages.get_mut(..cout).unwrap_or(&mut []);
-    let stages = match &filters {
-        Filters::Prepared(all) => prepared_stages(all, call.layer).map(|words| {
-            for (stage, w) in stages.iter_mut().zip(words) {
-                *stage = Stage::from_words(w);
-            }
-            &*stages
-        }),
-        Filters::Packed(_) => out.stages(&params, stages),
+    let prepared = match &filters {
+        Filters::Prepared(all) => Some(&**all),
+        Filters::Packed(_) => None,
     };
+    let stages = call_stages(
+        call.layer,
+        &out,
+        &params,
+        prepared,
+        stages.get_mut(..cout).unwrap_or(&mut []),
+    );
     // `gather` writes the taps, not the round-up tail, which must be a zero tap.
     patch.get_mut(taps..padded).unwrap_or(&mut []).fill(0);
     // `rgb_column`'s patch bytes; its round-up tail stays `z_in` (a zero tap) for the call.
@@ -642,6 +643,30 @@ fn rows(
         }
     }
     true
+}
+
+/// [`rows`]' stages for one call: copied from `prepared` where [`prepare`] made them, made
+/// by [`Out::stages`] otherwise.
+///
+/// Its own frame: inlined, the choice changed the register allocation of [`rows`]' im2col
+/// loop, which cost x4 0.6 % more instructions on the M7.
+#[inline(never)]
+fn call_stages<'s>(
+    layer: &Layer<'_>,
+    out: &Out,
+    params: &Params<'_>,
+    prepared: Option<&[i64]>,
+    stages: &'s mut [Stage],
+) -> Option<&'s [Stage]> {
+    match prepared {
+        Some(all) => prepared_stages(all, layer).map(|words| {
+            for (stage, w) in stages.iter_mut().zip(words) {
+                *stage = Stage::from_words(w);
+            }
+            &*stages
+        }),
+        None => out.stages(params, stages),
+    }
 }
 
 /// Four input bytes (4 channels of one tap) as the word of `x − z_in` [`word`] makes: one
