@@ -81,15 +81,20 @@ for path in "${paths[@]}"; do
 done
 
 # A format-2 model with every op kind of the graph (NUMERICS.md §11-§12), converted here by
-# convert-weights from the committed random-init float model.
+# convert-weights from the committed random-init float model: as trained, which keeps its
+# concat, and with the default decoder split (an upsample feeding a residual conv).
 step "firmware: the format-2 graph test model (every op kind) on Cortex-M7 and Cortex-M4"
-graph_blob=tests/firmware/target/random-graph-c8.asq
 mkdir -p tests/firmware/target
 cargo build -q --release -p autoscaler-tools --bin convert-weights
-target/release/convert-weights --weights tests/data/random/random-graph-c8.safetensors \
-    --config tests/data/random/random-graph-c8.json --calibration tests/data/calibration \
-    --output "$graph_blob" >/dev/null
-AUTOSCALER_CROSS=debian AUTOSCALER_FW_MODEL=$graph_blob tests/firmware/run.sh
+for graph in as-trained split; do
+    graph_blob=tests/firmware/target/random-graph-c8-$graph.asq
+    flags=()
+    if [ "$graph" = as-trained ]; then flags=(--as-trained); fi
+    target/release/convert-weights --weights tests/data/random/random-graph-c8.safetensors \
+        --config tests/data/random/random-graph-c8.json --calibration tests/data/calibration \
+        "${flags[@]}" --output "$graph_blob" >/dev/null
+    AUTOSCALER_CROSS=debian AUTOSCALER_FW_MODEL=$graph_blob tests/firmware/run.sh
+done
 
 # The AArch64 kernels (NEON, sdot) against the portable ones, under qemu user mode; installs
 # the rustup target, the cross linker and qemu-user when missing (tools/scripts/aarch64-test.sh).
