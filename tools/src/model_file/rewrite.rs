@@ -216,6 +216,86 @@ mod tests {
         assert_eq!(again, net);
     }
 
+    /// The committed random graph model: its `mix` is a 1×1 conv over `concat(up, full)`.
+    fn graph_model() -> FloatModel {
+        let root = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../tests/data/random/random-graph-c8"
+        );
+        FloatModel::load(
+            Path::new(&format!("{root}.safetensors")),
+            Path::new(&format!("{root}.json")),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn splits_only_where_nothing_else_reads_the_concat_or_the_upsample() {
+        let model = graph_model();
+        let (_, lines) = model.net.with_low_resolution_decoders();
+        assert_eq!(lines.len(), 1, "{lines:?}");
+        assert!(lines[0].starts_with("feature.mix: 1x1 over concat(feature.up, feature.full)"));
+        let find = |name: &str| model.net.ops.iter().position(|o| o.name == name).unwrap();
+        let (cat, up) = (find("feature.cat"), find("feature.up"));
+        // A second reader of the concat, or of the upsample, keeps the graph as it is.
+        for read in [cat, up] {
+            let mut net = model.net.clone();
+            let channels = net.ops[read].channels;
+            let extra = Op {
+                name: "feature.extra".into(),
+                net: Net::Feature,
+                kind: OpKind::Relu,
+                inputs: vec![Src::Op(read)],
+                channels,
+            };
+            net.ops.insert(net.features, extra);
+            net.features += 1;
+            // Ops after the insertion point moved by one.
+            for op in &mut net.ops[net.features + 1..] {
+                for s in op.inputs.iter_mut() {
+                    if let Src::Op(j) = s {
+                        if *j >= net.features - 1 {
+                            *j += 1;
+                        }
+                    }
+                }
+            }
+            net.head = net.head.map(|h| h + 1);
+            let (same, lines) = net.with_low_resolution_decoders();
+            assert!(lines.is_empty(), "{lines:?}");
+            assert_eq!(same, net);
+        }
+    }
+
+    #[test]
+    fn the_split_graph_model_computes_the_same_descriptors() {
+        let model = graph_model();
+        let (net, _) = model.net.with_low_resolution_decoders();
+        let split = FloatModel {
+            config: model.config.clone(),
+            net,
+        };
+        let (w, h) = (23, 17);
+        let image: Vec<u8> = (0..w * h * 3)
+            .map(|i| ((i * 131 + 7) % 253) as u8)
+            .collect();
+        let view = ImageView {
+            width: w,
+            height: h,
+            channels: 3,
+            pixels: &image,
+        };
+        let a = Reference::new(&model).run(view).unwrap().descriptors;
+        let b = Reference::new(&split).run(view).unwrap().descriptors;
+        let worst = a
+            .data
+            .iter()
+            .zip(&b.data)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 1e-4, "largest difference {worst}");
+    }
+
     #[test]
     fn the_split_network_computes_the_same_descriptors() {
         let model = mcu();
