@@ -169,19 +169,58 @@ impl Network {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::reference::{ImageView, Reference, Tensor};
+    use crate::reference::{ImageView, Reference, ReferenceOutput, Tensor};
 
-    /// The shipped MCU model, whose decoder has three splittable convs.
-    fn mcu() -> FloatModel {
-        let root = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../model-weights/autoscaler-mcu-c32"
-        );
+    /// A committed float model, by its path from the repository root without the extension.
+    fn load(stem: &str) -> FloatModel {
+        let root = format!("{}/../{stem}", env!("CARGO_MANIFEST_DIR"));
         FloatModel::load(
             Path::new(&format!("{root}.safetensors")),
             Path::new(&format!("{root}.json")),
         )
         .unwrap()
+    }
+
+    /// The shipped MCU model, whose decoder has three splittable convs.
+    fn mcu() -> FloatModel {
+        load("model-weights/autoscaler-mcu-c32")
+    }
+
+    /// The committed random graph model: its `mix` is a 1×1 conv over `concat(up, full)`.
+    fn graph_model() -> FloatModel {
+        load("tests/data/random/random-graph-c8")
+    }
+
+    /// The largest difference between `a` and `b`, which must have the same shape.
+    fn largest_difference(a: &Tensor, b: &Tensor) -> f32 {
+        assert_eq!(
+            (a.height, a.width, a.channels),
+            (b.height, b.width, b.channels)
+        );
+        let d = a.data.iter().zip(&b.data).map(|(x, y)| (x - y).abs());
+        d.fold(0f32, f32::max)
+    }
+
+    /// The reference's outputs for `model` and for its split form on a `w`×`h` image whose
+    /// pixels `pixel(i)` makes.
+    fn run_both(
+        model: &FloatModel,
+        (w, h): (usize, usize),
+        pixel: impl Fn(usize) -> u8,
+    ) -> [ReferenceOutput; 2] {
+        let (net, _) = model.net.with_low_resolution_decoders();
+        let split = FloatModel {
+            config: model.config.clone(),
+            net,
+        };
+        let image: Vec<u8> = (0..w * h * 3).map(pixel).collect();
+        let view = ImageView {
+            width: w,
+            height: h,
+            channels: 3,
+            pixels: &image,
+        };
+        [model, &split].map(|m| Reference::new(m).run(view).unwrap())
     }
 
     #[test]
@@ -214,19 +253,6 @@ mod tests {
         let (again, more) = net.with_low_resolution_decoders();
         assert!(more.is_empty());
         assert_eq!(again, net);
-    }
-
-    /// The committed random graph model: its `mix` is a 1×1 conv over `concat(up, full)`.
-    fn graph_model() -> FloatModel {
-        let root = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../tests/data/random/random-graph-c8"
-        );
-        FloatModel::load(
-            Path::new(&format!("{root}.safetensors")),
-            Path::new(&format!("{root}.json")),
-        )
-        .unwrap()
     }
 
     #[test]
@@ -269,64 +295,20 @@ mod tests {
 
     #[test]
     fn the_split_graph_model_computes_the_same_descriptors() {
-        let model = graph_model();
-        let (net, _) = model.net.with_low_resolution_decoders();
-        let split = FloatModel {
-            config: model.config.clone(),
-            net,
-        };
-        let (w, h) = (23, 17);
-        let image: Vec<u8> = (0..w * h * 3)
-            .map(|i| ((i * 131 + 7) % 253) as u8)
-            .collect();
-        let view = ImageView {
-            width: w,
-            height: h,
-            channels: 3,
-            pixels: &image,
-        };
-        let a = Reference::new(&model).run(view).unwrap().descriptors;
-        let b = Reference::new(&split).run(view).unwrap().descriptors;
-        let worst = a
-            .data
-            .iter()
-            .zip(&b.data)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0f32, f32::max);
+        let [a, b] = run_both(&graph_model(), (23, 17), |i| ((i * 131 + 7) % 253) as u8);
+        let worst = largest_difference(&a.descriptors, &b.descriptors);
         assert!(worst < 1e-4, "largest difference {worst}");
     }
 
     #[test]
     fn the_split_network_computes_the_same_descriptors() {
-        let model = mcu();
-        let (net, _) = model.net.with_low_resolution_decoders();
-        let split = FloatModel {
-            config: model.config.clone(),
-            net,
-        };
-        let (w, h) = (61, 45);
-        let image: Vec<u8> = (0..w * h * 3)
-            .map(|i| ((i * 7919 + (i / 3) * 31) % 251) as u8)
-            .collect();
-        let view = ImageView {
-            width: w,
-            height: h,
-            channels: 3,
-            pixels: &image,
-        };
-        let a = Reference::new(&model).run(view).unwrap();
-        let b = Reference::new(&split).run(view).unwrap();
-        let worst = |a: &Tensor, b: &Tensor| {
-            assert_eq!(
-                (a.height, a.width, a.channels),
-                (b.height, b.width, b.channels)
-            );
-            let d = a.data.iter().zip(&b.data).map(|(x, y)| (x - y).abs());
-            d.fold(0f32, f32::max)
-        };
-        let attention = worst(a.attention.as_ref().unwrap(), b.attention.as_ref().unwrap());
+        let [a, b] = run_both(&mcu(), (61, 45), |i| {
+            ((i * 7919 + (i / 3) * 31) % 251) as u8
+        });
+        let attention =
+            largest_difference(a.attention.as_ref().unwrap(), b.attention.as_ref().unwrap());
         assert!(attention < 1e-5, "largest attention difference {attention}");
-        let worst = worst(&a.descriptors, &b.descriptors);
+        let worst = largest_difference(&a.descriptors, &b.descriptors);
         assert!(worst < 1e-4, "largest difference {worst}");
     }
 }
