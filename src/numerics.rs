@@ -670,9 +670,8 @@ fn sum_of_squares(d: &[i8]) -> u32 {
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn sum_of_squares(d: &[i8]) -> u32 {
-    let words = d.len() / 4;
     let mut sum = 0u32;
-    if words > 0 {
+    let done = crate::in_groups(d.len(), 4, |words| {
         // SAFETY: reads the first `4·words ≤ d.len()` bytes of `d` a word at a time (unaligned
         // LDR is allowed on M-profile cores); the pointer and count are the asm's own
         // registers; no stack; flags clobbered (SUBS).
@@ -695,8 +694,8 @@ fn sum_of_squares(d: &[i8]) -> u32 {
                 options(nostack, readonly),
             );
         }
-    }
-    d[4 * words..].iter().fold(sum, |s, &q| {
+    });
+    d[done..].iter().fold(sum, |s, &q| {
         s.wrapping_add((i32::from(q) * i32::from(q)) as u32)
     })
 }
