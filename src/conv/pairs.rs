@@ -669,9 +669,10 @@ fn call_stages<'s>(
     }
 }
 
-/// Four input bytes (4 channels of one tap) as the word of `x − z_in` [`word`] makes: one
-/// 32-bit load, SXTB16 twice and SSUB16 twice on Armv7E-M (each lane's `x − z` is in
-/// `[−255, 255]`, so the halfword subtraction is exact), the same lanes portably elsewhere.
+/// Four input bytes (4 channels of one tap) as the word of `x − z_in` [`word`] makes (each
+/// lane's `x − z` is in `[−255, 255]`, so a halfword holds it exactly). Armv7E-M widens whole
+/// runs of words in [`widen_into`]'s asm instead.
+#[cfg(not(autoscaler_smlad))]
 #[inline(always)]
 fn word_of_bytes(b: &[i8], z_pair: u32) -> i64 {
     let v = match *b {
@@ -683,31 +684,7 @@ fn word_of_bytes(b: &[i8], z_pair: u32) -> i64 {
 }
 
 /// Bytes 0 and 2 of `v`, then bytes 1 and 3, sign-extended to halfwords, each less the
-/// halfwords of `z_pair` (`z` in both).
-#[cfg(autoscaler_smlad)]
-#[inline(always)]
-#[allow(unsafe_code)]
-fn widen_pairs(v: u32, z_pair: u32) -> (u32, u32) {
-    let (even, odd): (u32, u32);
-    // SAFETY: SXTB16 and SSUB16 read and write registers only; SSUB16 sets the GE flags, which
-    // nothing reads (no `preserves_flags`).
-    unsafe {
-        core::arch::asm!(
-            "sxtb16 {e}, {v}",
-            "sxtb16 {o}, {v}, ror #8",
-            "ssub16 {e}, {e}, {z}",
-            "ssub16 {o}, {o}, {z}",
-            v = in(reg) v,
-            z = in(reg) z_pair,
-            e = out(reg) even,
-            o = out(reg) odd,
-            options(pure, nomem, nostack),
-        );
-    }
-    (even, odd)
-}
-
-/// [`widen_pairs`] without the DSP instructions.
+/// halfwords of `z_pair` (`z` in both): what SXTB16 (plain and `ror #8`) and SSUB16 compute.
 #[cfg(not(autoscaler_smlad))]
 #[inline(always)]
 fn widen_pairs(v: u32, z_pair: u32) -> (u32, u32) {
@@ -772,10 +749,49 @@ fn rgb_column(
 
 /// Slot `j` (0 or 1) of each pixel-pair word pair of `cols` from the next 4 of `bytes`
 /// ([`word_of_bytes`]), for as many as both hold.
+#[cfg(not(autoscaler_smlad))]
 #[inline(always)]
 fn widen_into(cols: &mut [i64], j: usize, bytes: &[i8], z_pair: u32) {
     for (d, b) in cols.chunks_exact_mut(2).zip(bytes.chunks_exact(LANES)) {
         d[j & 1] = word_of_bytes(b, z_pair);
+    }
+}
+
+/// [`widen_into`] on Armv7E-M: one loop of 8 instructions a word (a load, two SXTB16, two
+/// SSUB16, one STRD into the slot), where the compiled one took 10 and its iterator set-up more
+/// again per call: the im2col columns were about 10 % of the MCU model's instructions.
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+#[allow(unsafe_code)]
+fn widen_into(cols: &mut [i64], j: usize, bytes: &[i8], z_pair: u32) {
+    let words = (cols.len() / 2).min(bytes.len() / LANES);
+    if words == 0 {
+        return;
+    }
+    // SAFETY: reads `4·words ≤ bytes.len()` bytes of `bytes` a word at a time (unaligned LDR is
+    // allowed on M-profile cores) and writes the 8-byte slot `j & 1` of `words ≤ cols.len() / 2`
+    // pairs of `cols` (STRD of an 8-aligned i64, 16 bytes a pair); the pointers and count are
+    // the asm's own registers; no stack; flags clobbered (SUBS; SSUB16's GE bits).
+    unsafe {
+        core::arch::asm!(
+            "2:",
+            "ldr {x}, [{src}], #4",
+            "sxtb16 {e}, {x}",
+            "sxtb16 {o}, {x}, ror #8",
+            "ssub16 {e}, {e}, {z}",
+            "ssub16 {o}, {o}, {z}",
+            "strd {e}, {o}, [{dst}], #16",
+            "subs {n}, {n}, #1",
+            "bne 2b",
+            src = inout(reg) bytes.as_ptr() => _,
+            dst = inout(reg) cols.as_mut_ptr().add(j & 1) => _,
+            n = inout(reg) words => _,
+            z = in(reg) z_pair,
+            x = out(reg) _,
+            e = out(reg) _,
+            o = out(reg) _,
+            options(nostack),
+        );
     }
 }
 
@@ -799,6 +815,19 @@ fn column(
     let (half, per_tap) = (k / 2, cin / LANES);
     let mut at = 0;
     for &row in rows {
+        // A patch row inside the map is `k·C_in` consecutive input bytes: one widening run.
+        if let Some(row) = row {
+            let whole = x.checked_sub(half).filter(|&left| left + k <= in_w);
+            if let Some(left) = whole {
+                let i = row + (left - x0) * cin;
+                let dst = cols.get_mut(2 * at..2 * (at + k * per_tap));
+                if let (Some(dst), Some(src)) = (dst, input.get(i..i + k * cin)) {
+                    widen_into(dst, j, src, z_pair);
+                    at += k * per_tap;
+                    continue;
+                }
+            }
+        }
         for kx in 0..k {
             let ix = (x + kx).wrapping_sub(half);
             let dst = cols.get_mut(2 * at..2 * (at + per_tap)).unwrap_or(&mut []);
