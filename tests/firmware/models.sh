@@ -90,6 +90,8 @@ trap 'rm -f "$tmp"' EXIT
     echo
     echo "Streamed schedule (\`ExtractConfig::streamed\`, full-width bands, 1-row strips), kernel \`pairs\`, weights prepared once (\`Prepared::new\`). Each row is one \`tests/firmware/run.sh\` run, whose M7 and M4 digests matched the host engine's. Cells with two figures are M7 / M4."
     echo
+    echo "Instructions per frame are the engine's: \`extract_planned\` less the test's sink (the descriptor digest, timed per tile; each run's run.sh table, as in \`RESULTS.md\`, gives both)."
+    echo
     echo "| model | image | instructions per frame | instructions per MAC | MACs executed (recompute ×) | scratch, bytes | prepared, bytes | stack, bytes | flash: code + blob, bytes | frames/s at 480 MHz (upper bound) | digest |"
     echo "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"
     printf '%s\n' "${rows[@]}"

@@ -29,7 +29,9 @@
 # Instruction counts: qemu runs with `-icount shift=0` (every instruction advances virtual time by
 # exactly 1 ns) and the firmware reads the CMSDK timer (25 MHz, 40 ns a tick) before and after the
 # extraction, so instructions = ticks × 40, to ±40. A known 2,000,000-instruction loop is
-# measured the same way on every run and must come out within ±80 of that.
+# measured the same way on every run and must come out within ±80 of that. The sink (the
+# descriptor digest) is timed around each tile it takes; the tables give the engine's figure,
+# the extraction less the sink's.
 set -euo pipefail
 fw="$(cd "$(dirname "$0")" && pwd)"
 root="$(cd "$fw/../.." && pwd)"
@@ -138,7 +140,7 @@ field() { printf '%s\n' "${out[$1]}" | sed -n "s/^$2: //p" | head -1; }
 for core in m7 m4; do
     d=$(field "$core" digest)
     if [ "$d" = "$host_digest" ]; then
-        say "$core digest $d matches the host"
+        say "$core digest $d matches the host; engine $(($(field "$core" instructions) - $(field "$core" sink_instructions))) instructions"
     else
         say "$core digest '${d}' DIFFERS from the host's $host_digest"
         status=1
@@ -155,7 +157,7 @@ done
 # statics in .rodata whose sizes the firmware prints.
 section() { llvm-size-22 -A "$1" | awk -v s="$2" '$1 == s { print $2; f = 1 } END { if (!f) print 0 }'; }
 row() { printf '| %s | %s | %s |\n' "$1" "$2" "$3"; }
-declare -A code rodata ram model_len image_len scratch prepared stack instr macs ipm
+declare -A code rodata ram model_len image_len scratch prepared stack instr sink macs ipm
 for core in m7 m4; do
     e=${elf[$core]}
     code[$core]=$(($(section "$e" .vector_table) + $(section "$e" .text)))
@@ -166,7 +168,10 @@ for core in m7 m4; do
     scratch[$core]=$(field "$core" scratch_bytes)
     prepared[$core]=$(field "$core" prepared_bytes)
     stack[$core]=$(field "$core" stack_high_water)
-    instr[$core]=$(field "$core" instructions)
+    # The engine's instructions: the extraction's call less what its sink (the test's digest,
+    # timed in the firmware's TimedSink) spent.
+    instr[$core]=$(($(field "$core" instructions) - $(field "$core" sink_instructions)))
+    sink[$core]=$(field "$core" sink_instructions)
     macs[$core]=$(field "$core" macs)
     ipm[$core]=$(awk -v i="${instr[$core]}" -v m="${macs[$core]}" 'BEGIN { printf "%.2f", (m > 0 ? i / m : 0) }')
 done
@@ -208,7 +213,8 @@ trap 'rm -f "$tmp"' EXIT
     row "  of which scratch (\`scratch_len\`), bytes" "${scratch[m7]}" "${scratch[m4]}"
     row "  of which prepared conv layers (\`prepared_len\`, kernel \`$(field m7 kernel)\`), bytes" "${prepared[m7]}" "${prepared[m4]}"
     row "stack high-water mark (painted), bytes" "${stack[m7]}" "${stack[m4]}"
-    row "instructions for the extraction (±40)" "${instr[m7]}" "${instr[m4]}"
+    row "instructions for the extraction, engine only (the call less its sink)" "${instr[m7]}" "${instr[m4]}"
+    row "instructions in the sink (the test's descriptor digest; inside the call, not above)" "${sink[m7]}" "${sink[m4]}"
     row "MACs (\`Plan::macs\`, tiled)" "${macs[m7]}" "${macs[m4]}"
     row "MACs untiled (tiling's halo recomputation ×)" "$(field m7 macs_untiled) (×$(awk -v t="${macs[m7]}" -v u="$(field m7 macs_untiled)" 'BEGIN { printf "%.2f", t / u }'))" "$(field m4 macs_untiled)"
     row "instructions per MAC" "${ipm[m7]}" "${ipm[m4]}"
@@ -219,7 +225,7 @@ trap 'rm -f "$tmp"' EXIT
     echo
     echo "Host digest (examples/digest.rs, untiled): \`$host_digest\` — $([ "$status" -eq 0 ] && echo "both cores match bit for bit" || echo "MISMATCH")."
     echo
-    echo "Instructions are counted by qemu, not cycles: \`-icount shift=0\` makes each instruction 1 ns of virtual time and the CMSDK timer ticks every 40 ns, so instructions = ticks × 40 (resolution 40; a 2,000,000-instruction calibration loop reads exactly 2,000,000). Real M7/M4 cycle counts differ (dual issue on M7, wait states, memory)."
+    echo "Instructions are counted by qemu, not cycles: \`-icount shift=0\` makes each instruction 1 ns of virtual time and the CMSDK timer ticks every 40 ns, so instructions = ticks × 40 (resolution 40; a 2,000,000-instruction calibration loop reads exactly 2,000,000). The sink, the test's digest of the descriptors, is timed around each tile it takes (to ±40 a tile) and left out of the engine's figure and its instructions per MAC. Real M7/M4 cycle counts differ (dual issue on M7, wait states, memory)."
     echo "The stack is painted from the end of .bss to the stack pointer before the run and scanned after it; the figure is the deepest use from the top of RAM, including the start-up code and \`main\`."
     echo
     echo "Inner loops of the conv kernels, \`autoscaler::conv\` (innermost loops with multiply-accumulates; \`tests/firmware/hot_loop.py\`):"

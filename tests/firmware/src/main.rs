@@ -15,7 +15,8 @@ use core::ptr::addr_of_mut;
 use autoscaler::conv::ConvKernel;
 use autoscaler::digest::DigestSink;
 use autoscaler::{
-    extract_planned, prepared_len, ExtractConfig, ExtractError, ImageView, Model, Plan, Prepared,
+    extract_planned, prepared_len, DescriptorSink, DescriptorTile, ExtractConfig, ExtractError,
+    ImageView, Model, Plan, Prepared,
 };
 use cortex_m_rt::entry;
 use cortex_m_semihosting::{debug, hprintln};
@@ -38,6 +39,28 @@ static mut SCRATCH: [i8; SCRATCH_LEN] = [0; SCRATCH_LEN];
 /// The model's conv layers in the kernel's form (`Prepared::new`, once per model): exactly
 /// `prepared_len` words (build.rs).
 static mut PREPARED: [i64; PREPARED_LEN] = [0; PREPARED_LEN];
+
+/// The digest sink, timed: the ticks spent in it are the test's, not the engine's, and are
+/// reported apart (`sink_instructions`) so that the engine's figure is the extraction's less
+/// them. Each tile costs two timer reads (a few instructions, counted as the sink's).
+struct TimedSink<'t> {
+    timer: &'t measure::Timer,
+    digest: DigestSink,
+    ticks: u32,
+}
+
+impl DescriptorSink for TimedSink<'_> {
+    type Error = core::convert::Infallible;
+
+    fn write_tile(&mut self, tile: &DescriptorTile<'_>) -> Result<(), Self::Error> {
+        let t0 = self.timer.now();
+        let result = self.digest.write_tile(tile);
+        self.ticks = self
+            .ticks
+            .wrapping_add(measure::ticks_between(t0, self.timer.now()));
+        result
+    }
+}
 
 /// Prints the reason and leaves qemu with a failure status.
 fn fail(what: &str, error: &dyn core::fmt::Display) -> ! {
@@ -86,7 +109,11 @@ fn main() -> ! {
     let t0 = timer.now();
     let prepared = Prepared::new(&model, kernel, memory).unwrap_or_else(|e| fail("prepare", &e));
     let prepare_ticks = measure::ticks_between(t0, timer.now());
-    let mut sink = DigestSink::new(WIDTH);
+    let mut sink = TimedSink {
+        timer: &timer,
+        digest: DigestSink::new(WIDTH),
+        ticks: 0,
+    };
 
     let depth_at_call = measure::paint_stack();
     let t0 = timer.now();
@@ -99,8 +126,8 @@ fn main() -> ! {
 
     let ticks = measure::ticks_between(t0, t1);
     let macs = plan.macs();
-    hprintln!("digest: {:016x}", sink.value());
-    hprintln!("pixels: {}", sink.digest().pixels());
+    hprintln!("digest: {:016x}", sink.digest.value());
+    hprintln!("pixels: {}", sink.digest.digest().pixels());
     hprintln!(
         "model_desc: {}, {:?}, C={}, {} scales, {} descriptor channels",
         MODEL_NAME,
@@ -122,6 +149,10 @@ fn main() -> ! {
     hprintln!(
         "instructions: {}",
         u64::from(ticks) * measure::INSTRUCTIONS_PER_TICK
+    );
+    hprintln!(
+        "sink_instructions: {}",
+        u64::from(sink.ticks) * measure::INSTRUCTIONS_PER_TICK
     );
     hprintln!(
         "parse_instructions: {}",
