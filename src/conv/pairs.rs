@@ -563,6 +563,17 @@ fn rows(
     let mut rgb = [rec.input_zero; RGB_PATCH];
     let z_pair = u32::from(z_in as u16) * 0x1_0001;
     let in_x = (call.in_frame.x0, call.dims.in_w);
+    // [`pointwise_columns`] writes a 1×1 conv's channel words only: its round-up tail words
+    // are zero taps, set once here for the whole call.
+    if kernel == 1 {
+        for p in columns
+            .get_mut(..(block / 2) * pair)
+            .unwrap_or(&mut [])
+            .chunks_exact_mut(pair)
+        {
+            p.get_mut(2 * (cin / LANES)..).unwrap_or(&mut []).fill(0);
+        }
+    }
     for y in region.y.start..region.y.end {
         // Output pixels of a row are consecutive in its frame (a ring frame too): one index
         // per row, not one division and multiply per output; so are the input rows' pixels.
@@ -576,7 +587,24 @@ fn rows(
         let mut x = region.x.start;
         while x < region.x.end {
             let n = block.min(region.x.end - x);
-            for j in 0..n {
+            let pointwise = match in_rows {
+                [Some(row)] if cin % LANES == 0 => {
+                    let first =
+                        row.wrapping_add((stride * x).wrapping_sub(in_x.0).wrapping_mul(cin));
+                    pointwise_columns(
+                        columns,
+                        pair,
+                        call.input,
+                        first,
+                        stride * cin,
+                        cin,
+                        n,
+                        z_pair,
+                    )
+                }
+                _ => false,
+            };
+            for j in (0..n).filter(|_| !pointwise) {
                 let cols = &mut columns[(j / 2) * pair..(j / 2 + 1) * pair];
                 let (ix, iy) = (stride * (x + j), stride * y);
                 if cin % LANES == 0 {
@@ -793,6 +821,43 @@ fn widen_into(cols: &mut [i64], j: usize, bytes: &[i8], z_pair: u32) {
             options(nostack),
         );
     }
+}
+
+/// The columns of a block of `n` pixels of a 1×1 conv, `C_in` a multiple of 4, whose inputs
+/// start at `first` in `input`, one every `step` bytes: each pixel's `C_in / 4` channel words
+/// ([`widen_into`]); the tail words past them are the caller's (zero for the call). `false`,
+/// with nothing written, unless every input lies inside `input`.
+///
+/// Why apart from [`column`]: a 1×1 conv's patch is one run of bytes that always lies inside
+/// the map, and most of the MCU model's dense layers are 1×1; the tap loop's tests and index
+/// arithmetic cost more than the widening itself for their 12 to 64 channels.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn pointwise_columns(
+    columns: &mut [i64],
+    pair: usize,
+    input: &[i8],
+    first: usize,
+    step: usize,
+    cin: usize,
+    n: usize,
+    z_pair: u32,
+) -> bool {
+    let end = (n - 1)
+        .checked_mul(step)
+        .and_then(|last| first.checked_add(last)?.checked_add(cin));
+    let Some(src) = end.and_then(|end| input.get(first..end)) else {
+        return false;
+    };
+    let words = 2 * (cin / LANES);
+    if n.div_ceil(2) * pair > columns.len() || words > pair {
+        return false;
+    }
+    for (j, at) in (0..n).zip((0..).step_by(step)) {
+        let p = (j / 2) * pair;
+        widen_into(&mut columns[p..p + words], j, &src[at..at + cin], z_pair);
+    }
+    true
 }
 
 /// Slot `j` (0 or 1) of a pixel pair's interleaved column words straight from the input bytes,
