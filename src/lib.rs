@@ -158,6 +158,75 @@ pub(crate) fn in_groups(n: usize, group: usize, body: impl FnOnce(usize)) -> usi
     group * count
 }
 
+/// `dst.copy_from_slice(src)` for the slices' common length: rows of maps between buffers (a
+/// residual conv's input into its output, F into the fusion's buffer).
+///
+/// Why not `copy_from_slice` on Armv7E-M: it calls compiler-builtins' `memcpy`, one word a
+/// pass, about 2 instructions a byte for these rows (2 % of the MCU model on the M7); word-
+/// aligned rows take LDM/STM of 16 bytes in 4 instructions here, others two unaligned LDR/STR
+/// pairs a pass (the cores allow unaligned single-word access, not LDM/LDRD).
+#[inline(always)]
+pub(crate) fn copy_bytes(dst: &mut [i8], src: &[i8]) {
+    let n = dst.len().min(src.len());
+    #[cfg(autoscaler_smlad)]
+    #[allow(unsafe_code)]
+    let done = {
+        let (d, s) = (dst.as_mut_ptr(), src.as_ptr());
+        if (d as usize | s as usize) & 3 == 0 {
+            in_groups(n, 16, |blocks| {
+                // SAFETY: reads `16·blocks ≤ n` bytes from `s` and writes as many at `d`, both
+                // word-aligned (tested above) and inside their slices; the slices do not
+                // overlap (one is borrowed mutably); pointers and count are the asm's own
+                // registers, r2–r5 its data; no stack; flags clobbered (SUBS).
+                unsafe {
+                    core::arch::asm!(
+                        "2:",
+                        "ldm {s}!, {{r2, r3, r4, r5}}",
+                        "stm {d}!, {{r2, r3, r4, r5}}",
+                        "subs {n}, {n}, #1",
+                        "bne 2b",
+                        s = inout(reg) s => _,
+                        d = inout(reg) d => _,
+                        n = inout(reg) blocks => _,
+                        out("r2") _,
+                        out("r3") _,
+                        out("r4") _,
+                        out("r5") _,
+                        options(nostack),
+                    );
+                }
+            })
+        } else {
+            in_groups(n, 8, |pairs| {
+                // SAFETY: as above for `8·pairs ≤ n` bytes, a word at a time (unaligned LDR
+                // and STR are allowed on M-profile cores).
+                unsafe {
+                    core::arch::asm!(
+                        "2:",
+                        "ldr {a}, [{s}], #4",
+                        "ldr {b}, [{s}], #4",
+                        "str {a}, [{d}], #4",
+                        "str {b}, [{d}], #4",
+                        "subs {n}, {n}, #1",
+                        "bne 2b",
+                        s = inout(reg) s => _,
+                        d = inout(reg) d => _,
+                        n = inout(reg) pairs => _,
+                        a = out(reg) _,
+                        b = out(reg) _,
+                        options(nostack),
+                    );
+                }
+            })
+        }
+    };
+    #[cfg(not(autoscaler_smlad))]
+    let done = 0;
+    if let (Some(d), Some(s)) = (dst.get_mut(done..n), src.get(done..n)) {
+        d.copy_from_slice(s);
+    }
+}
+
 /// Placed in a loop body, keeps the loop rolled on M-profile Arm cores, and does nothing
 /// elsewhere.
 ///
