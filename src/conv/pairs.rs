@@ -30,7 +30,7 @@
 //! ([`Channel::scale`](crate::conv::pairs::Channel::scale),
 //! [`Out::residual`](crate::conv::pairs::Out::residual)).
 
-use super::{gather, ConvDims, Frame, Params, PreparedLayer, CHUNK, PATCH};
+use super::{gather, ConvDims, Frame, Params, PreparedLayer, PATCH};
 
 use crate::format::{Layer, LayerKind};
 use crate::numerics::{clamp_i8, requantize, Rescale, ShortRescale};
@@ -51,7 +51,9 @@ const ACCUMULATORS: usize = 512;
 /// pair. 4.5 KiB of stack, plus 2.25 KiB for one pixel's i16 patch.
 const COLUMNS: usize = 2 * MAX_TAPS / LANES;
 
-/// A dense conv layer's geometry: kernel edge, `k·k·C_in`, and that rounded up to [`CHUNK`];
+/// A dense conv layer's geometry: kernel edge, `k·k·C_in`, and that rounded up to whole words
+/// ([`LANES`]: the portable kernels pad to 8, which cost the MCU model's 12-channel F layer a
+/// quarter of its multiply-accumulates on zero taps);
 /// `None` for depthwise layers (their own loop) and patches beyond [`MAX_TAPS`].
 fn geometry(layer: &Layer<'_>) -> Option<(usize, usize, usize)> {
     let rec = &layer.record;
@@ -61,7 +63,7 @@ fn geometry(layer: &Layer<'_>) -> Option<(usize, usize, usize)> {
         LayerKind::Depthwise3x3 => return None,
     };
     let taps = k * k * usize::from(rec.in_channels);
-    let padded = taps.div_ceil(CHUNK) * CHUNK;
+    let padded = taps.div_ceil(LANES) * LANES;
     (taps > 0 && padded <= MAX_TAPS).then_some((k, taps, padded))
 }
 
@@ -208,21 +210,19 @@ fn mac4(acc: i32, a: i64, b: i64) -> i32 {
 #[inline(always)]
 fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
     let mut s = [0i32; 4];
-    // Two words of taps per iteration: padded taps are a multiple of 8, so a channel pair's
-    // 2·W words split into fours exactly.
-    for (w, p) in w.chunks_exact(4).zip(p.chunks_exact(4)) {
-        for t in [0, 2] {
-            s[0] = mac4(s[0], w[t], p[t]);
-            s[1] = mac4(s[1], w[t], p[t + 1]);
-            s[2] = mac4(s[2], w[t + 1], p[t]);
-            s[3] = mac4(s[3], w[t + 1], p[t + 1]);
-        }
+    // A channel pair's (and a pixel pair's) `2·W` words two at a time: one word of taps each.
+    for (w, p) in w.chunks_exact(2).zip(p.chunks_exact(2)) {
+        s[0] = mac4(s[0], w[0], p[0]);
+        s[1] = mac4(s[1], w[0], p[1]);
+        s[2] = mac4(s[2], w[1], p[0]);
+        s[3] = mac4(s[3], w[1], p[1]);
     }
     s
 }
 
 /// [`dot2x2`] on Armv7E-M: each step of 8 taps is 2 LDM, 4 LDRD and 16 SMLAD, two steps an
-/// asm block: 46 instructions per 64 multiply-accumulates with the loop's count and branch.
+/// asm block: 46 instructions per 64 multiply-accumulates with the loop's count and branch (an
+/// odd step, then an odd word of 4 taps, after the loop).
 ///
 /// Why asm for the whole step: with SMLAD alone in asm, LLVM splits each 64-bit word load into
 /// two LDRs (34 instructions); with LDRD in asm too, its scheduler hoisted the loads and spilled
@@ -311,9 +311,15 @@ fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
         }
     }
     if steps % 2 == 1 {
-        // SAFETY: as above, for the last 4 words of each.
+        // SAFETY: as above, for the next 4 words of each.
         unsafe {
-            steps!(_, _; taps4!(), taps4!());
+            steps!(wp, pp; taps4!(), taps4!());
+        }
+    }
+    if (w.len() / 2).min(p.len() / 2) % 2 == 1 {
+        // SAFETY: as above, for the last 2 words of each (an odd word count: 4 taps).
+        unsafe {
+            steps!(_, _; taps4!());
         }
     }
     [s0, s1, s2, s3]
@@ -721,8 +727,8 @@ fn widen_pairs(v: u32, z_pair: u32) -> (u32, u32) {
     (lane(0) | (lane(16) << 16), lane(8) | (lane(24) << 16))
 }
 
-/// Padded taps of a 3×3 patch of 3 channels (an RGB first layer): 27 rounded up to [`CHUNK`].
-const RGB_PATCH: usize = 32;
+/// Padded taps of a 3×3 patch of 3 channels (an RGB first layer): 27 rounded up to a word.
+const RGB_PATCH: usize = 28;
 
 /// [`column`] for a 3×3 conv of 3 input channels (the first layers of an RGB model): the patch's
 /// 27 bytes, 9 per tap row (contiguous in the input row), are assembled in `bytes` (taps outside
