@@ -502,6 +502,26 @@ pub fn softmax_q15(logits: &[i8], table: &[u32; 256], out: &mut [u16]) {
     let Some(&m) = logits.iter().max() else {
         return;
     };
+    // Up to MAX_SCALES entries, each `e ≤ 2¹⁶` (any valid table): every term fits u32 (`S ≤
+    // 2¹⁸`, `(e << 15) + S/2 < 2³²`), so the same quotients come from u32 arithmetic with each
+    // `e` looked up once: on the M7, 30 instructions a pixel fewer than the u64 path.
+    if n <= MAX_SCALES {
+        let mut e = [0u32; MAX_SCALES];
+        let mut sum = 0u32;
+        let mut fits = true;
+        for (e, &l) in e.iter_mut().zip(logits) {
+            *e = table[(i16::from(m) - i16::from(l)) as usize];
+            fits &= *e <= SOFTMAX_ONE;
+            sum = sum.wrapping_add(*e);
+        }
+        if fits {
+            for (a, &e) in out.iter_mut().zip(&e[..n]) {
+                let q = ((e << 15) + sum / 2).checked_div(sum).unwrap_or(0);
+                *a = q.min(u32::from(u16::MAX)) as u16;
+            }
+            return;
+        }
+    }
     let mut sum: u64 = 0;
     for &l in logits {
         sum += u64::from(table[(i16::from(m) - i16::from(l)) as usize]);
@@ -1098,6 +1118,37 @@ mod tests {
             }
         }
         softmax_q15(&[], &t, &mut a);
+    }
+
+    /// NUMERICS.md §6 in u64, as written: what the u32 path must equal.
+    fn softmax_by_definition(l: &[i8], t: &[u32; 256]) -> [u16; 4] {
+        let m = *l.iter().max().unwrap();
+        let e = |x: i8| u64::from(t[(i16::from(m) - i16::from(x)) as usize]);
+        let sum: u64 = l.iter().map(|&x| e(x)).sum();
+        let mut a = [0u16; 4];
+        for (a, &x) in a.iter_mut().zip(l) {
+            let q = ((e(x) << 15) + sum / 2).checked_div(sum).unwrap_or(0);
+            *a = q.min(u64::from(u16::MAX)) as u16;
+        }
+        a
+    }
+
+    #[test]
+    fn softmax_q15_is_its_definition_for_any_table() {
+        let mut rng = Rng(11);
+        for case in 0..4000 {
+            let t: [u32; 256] = match case % 3 {
+                0 => softmax_exp_table(rng.below(1000) as f32 / 500.0),
+                // Not valid: entries past 2¹⁶ (the u64 path), zeros (S = 0), anything.
+                1 => core::array::from_fn(|_| rng.next() as u32),
+                _ => core::array::from_fn(|i| if i % 2 == 0 { 0 } else { 1 << 16 }),
+            };
+            let k = 1 + rng.below(4) as usize;
+            let l: [i8; 4] = core::array::from_fn(|_| rng.next() as i8);
+            let mut a = [0u16; 4];
+            softmax_q15(&l[..k], &t, &mut a[..k]);
+            assert_eq!(a, softmax_by_definition(&l[..k], &t), "{l:?} {case}");
+        }
     }
 
     #[test]
