@@ -750,6 +750,19 @@ fn rgb_column(
     z_pair: u32,
 ) {
     let z = z_pair as u16 as i8;
+    #[cfg(autoscaler_smlad)]
+    if let (&[Some(r0), Some(r1), Some(r2)], Some(left)) =
+        (rows, x.checked_sub(1).filter(|&l| l + 3 <= in_w))
+    {
+        let at = (left - x0) * 3;
+        let row = |r: usize| input.get(r + at..r + at + 9);
+        if let (Some(a), Some(b), Some(c)) = (row(r0), row(r1), row(r2)) {
+            if cols.len() >= 2 * RGB_PATCH / LANES {
+                rgb_inside(cols, j, [a, b, c], z_pair);
+                return;
+            }
+        }
+    }
     for (ky, &row) in rows.iter().enumerate().take(3) {
         let dst = &mut bytes[9 * ky..9 * ky + 9];
         let whole = x.checked_sub(1).filter(|&l| l + 3 <= in_w);
@@ -779,6 +792,70 @@ fn rgb_column(
         }
     }
     widen_into(cols, j, bytes, z_pair);
+}
+
+/// [`rgb_column`] for a patch inside the map on Armv7E-M: its 7 words straight from the 9
+/// bytes of each tap row (word-sized loads, unaligned where they fall; the words that span two
+/// rows joined by ORR and PKHBT; the tail tap `z_in`), each widened into slot `j` as
+/// [`widen_into`] does: 49 instructions a pixel, where assembling the 28 bytes first took
+/// about 130.
+#[cfg(autoscaler_smlad)]
+#[inline(always)]
+#[allow(unsafe_code)]
+fn rgb_inside(cols: &mut [i64], j: usize, [a, b, c]: [&[i8]; 3], z_pair: u32) {
+    if cols.len() < 2 * RGB_PATCH / LANES || a.len() < 9 || b.len() < 9 || c.len() < 9 {
+        return;
+    }
+    macro_rules! widen {
+        () => {
+            concat!(
+                "sxtb16 {e}, {x}\n",
+                "sxtb16 {o}, {x}, ror #8\n",
+                "ssub16 {e}, {e}, {z}\n",
+                "ssub16 {o}, {o}, {z}\n",
+                "strd {e}, {o}, [{dst}], #16\n",
+            )
+        };
+    }
+    // SAFETY: reads bytes 0..9 of `a`, `b` and `c` (each at least 9 long: tested above; LDR
+    // and LDRH may be unaligned on M-profile cores) and writes the 8-byte slot `j & 1` of the
+    // first 7 word pairs of `cols` (at least 14 words: tested above); registers only
+    // otherwise; no stack; flags clobbered (SSUB16's GE bits).
+    unsafe {
+        core::arch::asm!(
+            "ldr {x}, [{a}]",
+            widen!(),
+            "ldr {x}, [{a}, #4]",
+            widen!(),
+            "ldrb {x}, [{a}, #8]",
+            "ldr {t}, [{b}]",
+            "orr {x}, {x}, {t}, lsl #8",
+            widen!(),
+            "ldr {x}, [{b}, #3]",
+            widen!(),
+            "ldrh {x}, [{b}, #7]",
+            "ldrh {t}, [{c}]",
+            "pkhbt {x}, {x}, {t}, lsl #16",
+            widen!(),
+            "ldr {x}, [{c}, #2]",
+            widen!(),
+            "ldrh {x}, [{c}, #6]",
+            "ldrb {t}, [{c}, #8]",
+            "orr {x}, {x}, {t}, lsl #16",
+            "orr {x}, {x}, {z}, lsl #24",
+            widen!(),
+            a = in(reg) a.as_ptr(),
+            b = in(reg) b.as_ptr(),
+            c = in(reg) c.as_ptr(),
+            dst = inout(reg) cols.as_mut_ptr().add(j & 1) => _,
+            z = in(reg) z_pair,
+            x = out(reg) _,
+            t = out(reg) _,
+            e = out(reg) _,
+            o = out(reg) _,
+            options(nostack),
+        );
+    }
 }
 
 /// Slot `j` (0 or 1) of each pixel-pair word pair of `cols` from the next 4 of `bytes`
