@@ -91,13 +91,28 @@ pub(super) fn depthwise(
         let out_row = output
             .get_mut(at..at + n_out * c)
             .ok_or(Error::KernelShape)?;
+        // A tap row outside the map weighs 0: each weight times its row's 0 or 1.
+        let keep = inside.map(i32::from);
         for o in 0..c {
-            // Weights are `[c][ky][kx]`: tap `t` of channel `o` is byte `9·o + t`. (Built whole,
-            // not zeroed then filled: the zeroing was a `memset` call per channel and row.)
-            let w: [i32; 9] = core::array::from_fn(|t| match weights.get(9 * o + t) {
-                Some(&b) if inside[t / 3] => i32::from(b as i8),
-                _ => 0,
-            });
+            // Weights are `[c][ky][kx]`: tap `t` of channel `o` is byte `9·o + t`. (One slice
+            // of 9 and the nine products written out: built by `array::from_fn` with a test
+            // per tap, they cost about 100 instructions per channel and row on Cortex-M.)
+            let wb: &[u8; 9] = weights
+                .get(9 * o..9 * o + 9)
+                .and_then(|b| b.try_into().ok())
+                .ok_or(Error::KernelShape)?;
+            let tap = |t: usize| i32::from(wb[t] as i8) * keep[t / 3];
+            let w = [
+                tap(0),
+                tap(1),
+                tap(2),
+                tap(3),
+                tap(4),
+                tap(5),
+                tap(6),
+                tap(7),
+                tap(8),
+            ];
             let ch = Channel::new(params.bias(o), params.multiplier(o), params.shift(o));
             let mut taps = Taps {
                 rows: &rows,
