@@ -571,7 +571,7 @@ fn rows(
     let in_x = (call.in_frame.x0, call.dims.in_w);
     // [`pointwise_columns`] writes a 1×1 conv's channel words only: its round-up tail words
     // are zero taps, set once here for the whole call.
-    if kernel == 1 {
+    if kernel == 1 && words > cin / LANES {
         for p in columns
             .get_mut(..(block / 2) * pair)
             .unwrap_or(&mut [])
