@@ -185,7 +185,7 @@ pub fn pyramid_size(len: usize, num: u32, den: u32) -> Option<usize> {
 
 /// One axis tap of the fixed-point bilinear rule (NUMERICS.md §3): output index `d` reads input
 /// indices `i0` and `i1` with weights `1024 − lambda10` and `lambda10`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Tap {
     /// First source index, `src₁₀ >> 10`.
     pub i0: usize,
@@ -274,6 +274,46 @@ impl TapWalk {
             n_out,
             narrow: if n_in == 0 { None } else { narrow },
         }
+    }
+}
+
+impl TapWalk {
+    /// The next taps into `out`, as many as it holds or the walk has left; returns how many.
+    /// The same taps as [`Iterator::next`] one by one, with the walk's state in locals for the
+    /// loop: stepped through `&mut self`, each tap stored and reloaded the state (fusion's
+    /// taps: about 45 instructions a tap on the M7, 30 through this with its set-up).
+    pub fn fill(&mut self, out: &mut [Tap]) -> usize {
+        let n = match self.n_in {
+            0 => 0,
+            _ => out.len().min(self.n_out.saturating_sub(self.d)),
+        };
+        let Some((mut q, mut r, step_q, step_r, den)) = self.narrow else {
+            for (i, t) in out[..n].iter_mut().enumerate() {
+                *t = resample_tap(self.d + i, self.n_in, self.n_out).unwrap_or_default();
+            }
+            self.d += n;
+            return n;
+        };
+        let last = self.n_in.saturating_sub(1);
+        for t in &mut out[..n] {
+            let src = q.saturating_sub(512) as usize;
+            let i0 = (src >> 10).min(last);
+            *t = Tap {
+                i0,
+                i1: (i0 + 1).min(last),
+                lambda10: (src & 1023) as u32,
+            };
+            // Cannot overflow: the numerator stays below the last tap's, checked in `new`.
+            q += step_q;
+            r += step_r;
+            if r >= den {
+                r -= den;
+                q += 1;
+            }
+        }
+        self.narrow = Some((q, r, step_q, step_r, den));
+        self.d += n;
+        n
     }
 }
 
@@ -824,6 +864,32 @@ mod tests {
             assert_eq!(walk.next(), resample_tap(d, n_in, n_out));
         }
         assert_eq!(TapWalk::new(0, 0, 5).next(), None);
+    }
+
+    #[test]
+    fn tap_walk_fill_is_next() {
+        let cases = (1usize..24).flat_map(|n_in| (1usize..50).map(move |n_out| (n_in, n_out)));
+        for (n_in, n_out) in cases.chain([(80, 160), (40, 160), (1 << 22, 3), (0, 5)]) {
+            for start in [0, 1, n_out / 3, n_out.saturating_sub(1), n_out + 2] {
+                for chunk in [1, 3, 16] {
+                    let (mut one, mut filled) = (
+                        TapWalk::new(start, n_in, n_out),
+                        TapWalk::new(start, n_in, n_out),
+                    );
+                    loop {
+                        let mut out = [Tap::default(); 16];
+                        let n = filled.fill(&mut out[..chunk]);
+                        for t in &out[..n] {
+                            assert_eq!(Some(*t), one.next(), "{n_in} -> {n_out} from {start}");
+                        }
+                        if n < chunk {
+                            assert_eq!(one.next(), None);
+                            break;
+                        }
+                    }
+                }
+            }
+        }
     }
 
     /// Small deterministic PRNG for property tests (xorshift64*).
