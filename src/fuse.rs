@@ -181,6 +181,23 @@ fn add_scale_run(
         blend_rows(columns, top, bottom, r.ly);
         // As in `add_scale`: `upsample_q4(V) − z_q4 = (V + 2¹⁵ − z_q4·2¹⁶) >> 16` exactly.
         let round = (1 << 15) - (z_q4 << 16);
+        #[cfg(autoscaler_smlad)]
+        if c % 2 == 0 && acc.len() >= n * c {
+            // Each record's columns tested once: `j0 ≤ i0 ≤ i1` and `i1`'s inside the span.
+            let (base, held) = (columns.as_ptr() as usize, columns.len() / c);
+            let mut records = [[0i32; 5]; MAX_RUN];
+            for (p, (rec, t)) in records.iter_mut().zip(taps).enumerate() {
+                let (d0, d1) = (t.i0.wrapping_sub(j0), t.i1.wrapping_sub(j0));
+                if d0 > d1 || d1 >= held {
+                    return Err(Error::KernelShape);
+                }
+                let at = |d: usize| (base + 4 * c * d) as i32;
+                let lx = t.lambda10.min(1024) as i32;
+                *rec = [at(d0), at(d1), 1024 - lx, lx, i32::from(weight(p))];
+            }
+            add_columns_run(&mut acc[..n * c], &records[..n], c / 2, round, first);
+            return Ok(());
+        }
         for (p, (acc, t)) in acc.chunks_exact_mut(c).zip(taps).enumerate() {
             let column = |i: usize| {
                 let at = i.checked_sub(j0).ok_or(Error::KernelShape)? * c;
@@ -196,6 +213,25 @@ fn add_scale_run(
     if identity && taps.iter().enumerate().all(|(p, t)| t.i0 == j0 + p) {
         let at = r.top + local(j0)? * c;
         let src = s.data.get(at..at + n * c).ok_or(Error::KernelShape)?;
+        #[cfg(autoscaler_smlad)]
+        if let Some((attention, at, step)) = weights {
+            // Every pixel's weight inside `attention`: the last one's two bytes.
+            let last = (n - 1).checked_mul(step).and_then(|d| d.checked_add(at));
+            let fits = last.is_some_and(|last| last < attention.len() / 2);
+            if c % 2 == 0 && acc.len() >= n * c && fits {
+                let weights = &attention[2 * at..];
+                add_level_run(
+                    &mut acc[..n * c],
+                    src,
+                    weights,
+                    2 * step,
+                    c / 2,
+                    z_q4,
+                    first,
+                );
+                return Ok(());
+            }
+        }
         for (p, (acc, src)) in acc.chunks_exact_mut(c).zip(src.chunks_exact(c)).enumerate() {
             add_level(acc, src, z_q4, weight(p), first);
         }
@@ -433,6 +469,166 @@ fn add_columns_by_2(
             }
         }
     })
+}
+
+/// [`add_columns`] for a run of pixels on Armv7E-M, one asm loop nest: pixel `p`'s `2·pairs`
+/// sums are the next ones of `acc`, its two source columns, weights and attention the record
+/// `[v0, v1, 1024 − λx, λx, a]` (the columns by address, each `2·pairs` words of the run's
+/// blended columns). The per-value loop is [`add_columns_by_2`]'s; a pixel costs 9
+/// instructions more (its record by one LDM, the counts on the stack), where a call per pixel
+/// cost about 70 on the M7 in slicing, checks and operand set-up.
+#[cfg(autoscaler_smlad)]
+#[allow(unsafe_code)]
+fn add_columns_run(acc: &mut [i32], records: &[[i32; 5]], pairs: usize, round: i32, first: bool) {
+    let pixels = records.len();
+    if pixels == 0 || pairs == 0 || acc.len() < pixels * 2 * pairs {
+        return;
+    }
+    // The nest, with `$load` (the running sums into r12, lr once the sample no longer needs
+    // them) and `$sum` (the terms into them) for the first scale or the others. Registers:
+    // r0, r1 the columns, r2, r3 their weights, r4 the attention (the record, by LDM, which
+    // names ascending registers), r5 the count, r8 the sums, r9 the rounding term, r10–r12
+    // and lr the values; the record pointer and both counts live in 12 bytes of stack.
+    macro_rules! nest {
+        ([$($load:literal),*], [$($sum:literal),*]) => {
+            core::arch::asm!(
+                "sub sp, sp, #16",
+                "str r5, [sp]",
+                "str r0, [sp, #4]",
+                "str r1, [sp, #8]",
+                "3:",
+                "ldr r5, [sp]",
+                "ldm r5!, {{r0, r1, r2, r3, r4}}",
+                "str r5, [sp]",
+                "ldr r5, [sp, #8]",
+                "2:",
+                "ldrd r10, r11, [r0], #8",
+                "ldrd r12, lr, [r1], #8",
+                "mla r10, r10, r2, r9",
+                "mla r11, r11, r2, r9",
+                "mla r10, r12, r3, r10",
+                "mla r11, lr, r3, r11",
+                $($load,)*
+                "asr r10, r10, #16",
+                "asr r11, r11, #16",
+                $($sum,)*
+                "strd r12, lr, [r8], #8",
+                "subs r5, r5, #1",
+                "bne 2b",
+                "ldr r5, [sp, #4]",
+                "subs r5, r5, #1",
+                "str r5, [sp, #4]",
+                "bne 3b",
+                "add sp, sp, #16",
+                inout("r5") records.as_ptr() => _,
+                inout("r0") pixels => _,
+                inout("r1") pairs => _,
+                inout("r8") acc.as_mut_ptr() => _,
+                in("r9") round,
+                out("r2") _,
+                out("r3") _,
+                out("r4") _,
+                out("r10") _,
+                out("r11") _,
+                out("r12") _,
+                out("lr") _,
+            )
+        };
+    }
+    // SAFETY: `pixels ≥ 1` records and `pairs ≥ 1`: reads each record's five words (the
+    // slice), then `2·pairs` words at each of its column addresses (the caller's: inside the
+    // run's blended columns, word-aligned) and, without `first`, as many of `acc`, and writes
+    // `pixels·2·pairs ≤ acc.len()` words of `acc` (word-aligned, as LDRD/STRD need); the
+    // 16 bytes below the stack pointer are its own and restored; flags clobbered (SUBS).
+    unsafe {
+        if first {
+            nest!([], ["mul r12, r10, r4", "mul lr, r11, r4"]);
+        } else {
+            nest!(
+                ["ldrd r12, lr, [r8]"],
+                ["mla r12, r10, r4, r12", "mla lr, r11, r4, lr"]
+            );
+        }
+    }
+}
+
+/// [`add_level`] for a run of pixels on Armv7E-M, one asm loop nest: pixel `p`'s `2·pairs`
+/// sums are the next ones of `acc`, its features the next `2·pairs` bytes of `src`, its Q15
+/// attention the halfword at byte `p·weight_step` of `weights`. The per-value loop is
+/// [`add_level_by_2`]'s; a pixel costs 6 instructions more, where a call per pixel cost about
+/// 40 on the M7.
+#[cfg(autoscaler_smlad)]
+#[allow(unsafe_code)]
+fn add_level_run(
+    acc: &mut [i32],
+    src: &[i8],
+    weights: &[i8],
+    weight_step: usize,
+    pairs: usize,
+    z_q4: i32,
+    first: bool,
+) {
+    let values = 2 * pairs;
+    let pixels = src.len().checked_div(values).unwrap_or(0);
+    let last = (pixels.max(1) - 1).checked_mul(weight_step);
+    if pixels == 0 || acc.len() < pixels * values || last.is_none_or(|l| l + 2 > weights.len()) {
+        return;
+    }
+    // The nest, with `$load` and `$sum` as in `add_level_by_2`. Registers: r0 the pixels left,
+    // r1 the features, r2 the weight step, r3 the weight pointer, r4 the weight, r5 the pairs
+    // left (reset from the stack), r8 the sums, r9 the zero point, r10–r12 and lr the values.
+    macro_rules! nest {
+        ([$($load:literal),*], [$($sum:literal),*]) => {
+            core::arch::asm!(
+                "sub sp, sp, #8",
+                "str r5, [sp]",
+                "3:",
+                "ldrh r4, [r3]",
+                "add r3, r3, r2",
+                "ldr r5, [sp]",
+                "2:",
+                "ldrsb r10, [r1], #1",
+                "ldrsb r11, [r1], #1",
+                $($load,)*
+                "rsb r10, r9, r10, lsl #4",
+                "rsb r11, r9, r11, lsl #4",
+                $($sum,)*
+                "strd r12, lr, [r8], #8",
+                "subs r5, r5, #1",
+                "bne 2b",
+                "subs r0, r0, #1",
+                "bne 3b",
+                "add sp, sp, #8",
+                inout("r0") pixels => _,
+                inout("r1") src.as_ptr() => _,
+                in("r2") weight_step,
+                inout("r3") weights.as_ptr() => _,
+                out("r4") _,
+                inout("r5") pairs => _,
+                inout("r8") acc.as_mut_ptr() => _,
+                in("r9") z_q4,
+                out("r10") _,
+                out("r11") _,
+                out("r12") _,
+                out("lr") _,
+            )
+        };
+    }
+    // SAFETY: `pixels ≥ 1` and `pairs ≥ 1`: reads `pixels·2·pairs ≤ src.len()` bytes of
+    // `src`, the halfword at `p·weight_step` of `weights` for each pixel `p` (the last one
+    // inside: tested above; LDRH may be unaligned) and, without `first`, the sums it writes:
+    // `pixels·2·pairs ≤ acc.len()` words of `acc` (word-aligned, as LDRD/STRD need); the 8
+    // bytes below the stack pointer are its own and restored; flags clobbered (SUBS).
+    unsafe {
+        if first {
+            nest!([], ["mul r12, r10, r4", "mul lr, r11, r4"]);
+        } else {
+            nest!(
+                ["ldrd r12, lr, [r8]"],
+                ["mla r12, r10, r4, r12", "mla lr, r11, r4, lr"]
+            );
+        }
+    }
 }
 
 /// `D = clamp(rq(acc, M_D, n_D), −128, 127)` of a pixel's sums into `d`.
