@@ -160,6 +160,24 @@ pub fn upsample_region_with(
             };
             let v = &mut columns[..span];
             blend_rows(v, t, b, ty.lambda10);
+            #[cfg(autoscaler_smlad)]
+            if c % 2 == 0 {
+                // Each record's columns tested once: `j0 ≤ i0 ≤ i1` and `i1`'s inside the span.
+                let (base, held) = (v.as_ptr() as usize, span / c);
+                let mut records = [[0i32; 4]; MAX_RUN];
+                for rec in records.iter_mut().take(n) {
+                    let t = second_tap(walk.next().ok_or(Error::KernelShape)?);
+                    let (d0, d1) = (t.i0.wrapping_sub(fx0 + j0), t.i1.wrapping_sub(fx0 + j0));
+                    if d0 > d1 || d1 >= held {
+                        return Err(Error::KernelShape);
+                    }
+                    let at = |d: usize| (base + 4 * c * d) as i32;
+                    let lx = t.lambda10.min(1024) as i32;
+                    *rec = [at(d0), at(d1), 1024 - lx, lx];
+                }
+                blend_columns_run(out_run, &records[..n], c / 2);
+                continue;
+            }
             for dst in out_run.chunks_exact_mut(c) {
                 let t = second_tap(walk.next().ok_or(Error::KernelShape)?);
                 let column = |i: usize| {
@@ -171,6 +189,67 @@ pub fn upsample_region_with(
         }
     }
     Ok(())
+}
+
+/// [`blend_columns`] for a run of pixels on Armv7E-M, one asm loop nest: pixel `p`'s `2·pairs`
+/// channels are the next bytes of `dst`, its two vertically blended source columns and their
+/// weights the record `[v0, v1, 1024 − λx, λx]` (the columns by address, each `2·pairs` words).
+/// The per-value loop is [`blend_columns_by_2`]'s; a pixel costs 9 instructions more (its
+/// record by one LDM, the counts on the stack), where a call per pixel cost about 60 on the M7.
+#[cfg(autoscaler_smlad)]
+#[allow(unsafe_code)]
+fn blend_columns_run(dst: &mut [i8], records: &[[i32; 4]], pairs: usize) {
+    let pixels = records.len();
+    if pixels == 0 || pairs == 0 || dst.len() < pixels * 2 * pairs {
+        return;
+    }
+    // SAFETY: `pixels ≥ 1` records and `pairs ≥ 1`: reads each record's four words (the
+    // slice), then `2·pairs` words at each of its column addresses (the caller's: inside the
+    // run's blended columns, word-aligned, as LDRD needs), and writes `pixels·2·pairs ≤
+    // dst.len()` bytes of `dst`. Registers: r0, r1 the columns, r2, r3 their weights (the
+    // record, by LDM, which names ascending registers), r4 the pairs left, r5 the record
+    // pointer, r8 the output, r9 the rounding term, r10–r12 and lr the values; both counts
+    // live in the 8 bytes below the stack pointer, its own and restored. Flags clobbered (SUBS).
+    unsafe {
+        core::arch::asm!(
+            "sub sp, sp, #8",
+            "str r0, [sp]",
+            "str r1, [sp, #4]",
+            "3:",
+            "ldm r5!, {{r0, r1, r2, r3}}",
+            "ldr r4, [sp, #4]",
+            "2:",
+            "ldrd r10, r11, [r0], #8",
+            "ldrd r12, lr, [r1], #8",
+            "mla r10, r10, r2, r9",
+            "mla r11, r11, r2, r9",
+            "mla r10, r12, r3, r10",
+            "mla r11, lr, r3, r11",
+            "ssat r10, #8, r10, asr #20",
+            "ssat r11, #8, r11, asr #20",
+            "strb r11, [r8, #1]",
+            "strb r10, [r8], #2",
+            "subs r4, r4, #1",
+            "bne 2b",
+            "ldr r4, [sp]",
+            "subs r4, r4, #1",
+            "str r4, [sp]",
+            "bne 3b",
+            "add sp, sp, #8",
+            inout("r0") pixels => _,
+            inout("r1") pairs => _,
+            out("r2") _,
+            out("r3") _,
+            out("r4") _,
+            inout("r5") records.as_ptr() => _,
+            inout("r8") dst.as_mut_ptr() => _,
+            in("r9") 1i32 << 19,
+            out("r10") _,
+            out("r11") _,
+            out("r12") _,
+            out("lr") _,
+        );
+    }
 }
 
 /// Most pixels in one run of [`upsample_region_with`].
