@@ -639,23 +639,29 @@ fn rows(
                     d[j % 2] = word([v[0], v[1], v[2], v[3]]);
                 }
             }
-            for q in 0..cout.div_ceil(2) {
-                let w: &[i64] = match &mut filters {
-                    Filters::Prepared(all) => all.get(q * pair..(q + 1) * pair).unwrap_or(&[]),
-                    Filters::Packed(buffer) => match buffer.get_mut(..pair) {
-                        Some(dst) => {
-                            pack_pair(call.layer, taps, q, dst);
-                            dst
-                        }
-                        None => &[],
-                    },
-                };
-                if w.len() != pair {
-                    return false;
+            let (cols, pairs) = (&columns[..n.div_ceil(2) * pair], cout.div_ceil(2));
+            match &mut filters {
+                // Every pair's words and sums tested once a block, not once a pair.
+                Filters::Prepared(all) => {
+                    if all.len() < pairs * pair || sums.len() < pairs * 2 * block {
+                        return false;
+                    }
+                    let each = all.chunks_exact(pair).zip(sums.chunks_exact_mut(2 * block));
+                    for (w, sums) in each.take(pairs) {
+                        channel_pair(w, cols, sums);
+                    }
                 }
-                let at = 2 * q * block;
-                if let Some(sums) = sums.get_mut(at..at + 2 * block) {
-                    channel_pair(w, &columns[..n.div_ceil(2) * pair], sums);
+                Filters::Packed(buffer) => {
+                    for q in 0..pairs {
+                        let Some(w) = buffer.get_mut(..pair) else {
+                            return false;
+                        };
+                        pack_pair(call.layer, taps, q, w);
+                        let at = 2 * q * block;
+                        if let Some(sums) = sums.get_mut(at..at + 2 * block) {
+                            channel_pair(w, cols, sums);
+                        }
+                    }
                 }
             }
             let at = row_at + (x - region.x.start) * cout;
