@@ -171,6 +171,10 @@ pub struct Graph {
     /// bytes, not bits of a `u64`: the schedule asks per op and wave, and a 64-bit shift is
     /// several instructions on Cortex-M.
     ahead: [bool; MAX_OPS],
+    /// For an op that reads the level and that the streamed schedule computes only when its
+    /// consumer is about to read its rows ([`Graph::on_demand`]), that consumer; `u8::MAX` for
+    /// the others.
+    on_demand: [u8; MAX_OPS],
 }
 
 /// The graph-level error of op `op`.
@@ -248,9 +252,10 @@ impl Graph {
             head,
             slots: 0,
             ahead: [false; MAX_OPS],
+            on_demand: [u8::MAX; MAX_OPS],
         };
         graph.assign_slots()?;
-        graph.mark_ahead();
+        graph.mark_streaming();
         Some(graph)
     }
 
@@ -542,6 +547,7 @@ impl Graph {
             head,
             slots: 0,
             ahead: [false; MAX_OPS],
+            on_demand: [u8::MAX; MAX_OPS],
         };
         graph.assign_slots().ok_or(op_error(
             n,
@@ -549,7 +555,7 @@ impl Graph {
             MAX_SLOTS as i64,
             MAX_SLOTS as i64 + 1,
         ))?;
-        graph.mark_ahead();
+        graph.mark_streaming();
         Ok(graph)
     }
 
@@ -588,7 +594,6 @@ impl Graph {
         }
     }
 
-    /// The ops that read op `i`'s output, as main or second input.
     /// Whether the streamed schedule computes op `i`'s rows as soon as its input holds them,
     /// not when a consumer first needs them: a 1×1 conv (no look-ahead) of the same net with
     /// fewer channels than its input, where that input has another consumer too — a skip
@@ -602,7 +607,41 @@ impl Graph {
         self.ahead.get(i).copied().unwrap_or(false)
     }
 
-    fn mark_ahead(&mut self) {
+    /// The consumer whose next row, once its other input is ready for it, is the only time the
+    /// streamed schedule computes op `i`'s rows (not as soon as the level holds them), if op `i`
+    /// is such an op: it reads the level alone (no second input), is neither F nor the head,
+    /// and has exactly one consumer. Why: its input is never held (each reader of the level
+    /// keeps its own window, made again from the caller's image), so computing late holds
+    /// nothing, while computing early held its output until a late consumer came: the MCU
+    /// model's `full` (3×3, 12 channels at full resolution) held 8 rows for the decoder conv
+    /// that reads it after the deep path, 13 KB of 312 KB at 160×120. One consumer, so the
+    /// test per wave is one lookup (with every consumer scanned it cost 0.4 % of the MCU
+    /// model's instructions on the M7). Which op computes a row when does not change any value.
+    pub fn on_demand(&self, i: usize) -> Option<usize> {
+        self.on_demand
+            .get(i)
+            .filter(|&&c| c != u8::MAX)
+            .map(|&c| usize::from(c))
+    }
+
+    /// Marks the ops the streamed schedule runs ahead ([`Graph::runs_ahead`]) and on demand
+    /// ([`Graph::on_demand`]).
+    fn mark_streaming(&mut self) {
+        let mut on_demand = [u8::MAX; MAX_OPS];
+        for (i, op) in self.ops.iter().enumerate() {
+            let mut consumers = self.consumers(i);
+            if let (Some(c), None) = (consumers.next(), consumers.next()) {
+                if op.input == Input::Level
+                    && op.second().is_none()
+                    && i != self.features
+                    && self.head != Some(i)
+                {
+                    // MAX_OPS ≤ 255: an op index fits u8 and is never u8::MAX.
+                    on_demand[i] = c as u8;
+                }
+            }
+        }
+        self.on_demand = on_demand;
         let mut ahead = [false; MAX_OPS];
         for (i, op) in self.ops.iter().enumerate() {
             let OpKind::Conv { kernel: 1, .. } = op.kind else {
@@ -620,7 +659,8 @@ impl Graph {
         self.ahead = ahead;
     }
 
-    fn consumers(&self, i: usize) -> impl Iterator<Item = usize> + '_ {
+    /// The ops that read op `i`'s output, as main or second input.
+    pub(crate) fn consumers(&self, i: usize) -> impl Iterator<Item = usize> + '_ {
         self.ops.iter().enumerate().filter_map(move |(j, op)| {
             (op.input == Input::Op(i) || op.second() == Some(i)).then_some(j)
         })

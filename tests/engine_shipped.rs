@@ -167,9 +167,9 @@ fn streamed_runs_reproduce_the_pins_and_the_mcu_scratch() {
     let blob = std::fs::read(root().join("model-weights/autoscaler-mcu-c32.asq")).unwrap();
     let model = Model::parse(&blob).unwrap();
     for ((w, h), bytes) in [
-        ((64, 48), 119_344),
-        ((160, 120), 312_440),
-        ((640, 480), 1_257_440),
+        ((64, 48), 114_480),
+        ((160, 120), 300_280),
+        ((640, 480), 1_208_800),
     ] {
         assert_eq!(
             scratch_len(&model, w, h, &ExtractConfig::streamed(w, 1)),
@@ -198,6 +198,10 @@ fn streamed_runs_reproduce_the_pins_and_the_mcu_scratch() {
     let plan = Plan::new(&model, 160, 120, &ExtractConfig::streamed(160, 1)).unwrap();
     assert_eq!(plan.op_ring(0, 22).map(|r| r.rows), Some(10));
     assert_eq!(plan.op_ring(0, 3).map(|r| r.rows), Some(19));
+    // `full` (op 0) reads only the level, so it runs on demand (`Graph::on_demand`): one row,
+    // where computed as soon as the level held its rows it waited 8 for the decoder.
+    assert_eq!(model.graph().on_demand(0), Some(22));
+    assert_eq!(plan.op_ring(0, 0).map(|r| r.rows), Some(1));
     let tiled = Plan::new(&model, 160, 120, &ExtractConfig::new(16, 16)).unwrap();
     assert_eq!(tiled.level_ring(0), None);
     assert_eq!(tiled.op_ring(0, 0), None);

@@ -100,8 +100,12 @@ impl Geometry {
                     Input::Op(j) => done.ops[j],
                     Input::Level => done.pyramid,
                 };
-                let ready =
-                    reads(cur, op, i, r).end <= have && op.second().is_none_or(|b| done.ops[b] > r);
+                let ready = reads(cur, op, i, r).end <= have
+                    && op.second().is_none_or(|b| done.ops[b] > r)
+                    && (op.input != Input::Level
+                        || graph
+                            .on_demand(i)
+                            .is_none_or(|c| pulled(graph, cur, done, i, c, r)));
                 if ready {
                     step.new[i] = Interval {
                         start: r,
@@ -167,6 +171,30 @@ impl Geometry {
                 done.low[i] = low[i].min(done.ops[i]);
             }
         }
+    }
+}
+
+/// Whether on-demand op `i`'s consumer `c` ([`Graph::on_demand`]) is about to read its row `r`:
+/// the consumer's next row reads it and the consumer's other input is ready for that row.
+fn pulled(
+    graph: &Graph,
+    cur: &AxisRegions,
+    done: &StreamDone,
+    i: usize,
+    c: usize,
+    r: usize,
+) -> bool {
+    let Some(op) = graph.ops().get(c) else {
+        return true;
+    };
+    let next = done.ops[c].max(cur.ops[c].start);
+    let main = reads(cur, op, c, next);
+    match op.input {
+        // `i` is the main input: the second (if any) holds row `next`.
+        Input::Op(j) if j == i => r < main.end && op.second().is_none_or(|b| done.ops[b] > next),
+        // `i` is the second input: the main input holds what row `next` reads.
+        Input::Op(j) => r <= next && main.end <= done.ops[j],
+        Input::Level => r <= next && main.end <= done.pyramid,
     }
 }
 
