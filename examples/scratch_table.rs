@@ -111,7 +111,10 @@ fn rings(model: &Model<'_>, width: usize, height: usize) -> Result<(), String> {
     let totals: Vec<String> = (0..scales).map(|k| grouped(layout.streams[k])).collect();
     println!("| **all rings** | | {} |", totals.join(" | "));
     let features: Vec<String> = (0..scales).map(|k| grouped(layout.features[k])).collect();
-    println!("| kept features (fusion) | | {} |", features.join(" | "));
+    println!(
+        "| kept features (fusion; streamed, none: it reads F in its ring) | | {} |",
+        features.join(" | ")
+    );
     println!(
         "| attention weights, descriptors | | {} + {} |{}",
         grouped(layout.attention),

@@ -240,6 +240,7 @@ pub(crate) fn run_planned<S: DescriptorSink>(
         desc,
         frames: [Frame::of(&Rect::default(), plan.geometry.channels); MAX_SCALES],
         feature_maps: [(0, 0); MAX_SCALES],
+        feature_rings: [None; MAX_SCALES],
     };
     let mut work = Working {
         conv: ConvBuffers::new(),
@@ -253,7 +254,7 @@ pub(crate) fn run_planned<S: DescriptorSink>(
                     for k in 0..plan.geometry.scales {
                         run.tile_scale(k, &tile, pyr, &mut slots, &mut out, &mut work)?;
                     }
-                    run.finish(&tile, &mut out, sink)?;
+                    run.finish(&tile, &mut out, &[], sink)?;
                 }
             }
         }
@@ -265,7 +266,7 @@ pub(crate) fn run_planned<S: DescriptorSink>(
                     for (k, ring) in streams.iter_mut().enumerate().take(plan.geometry.scales) {
                         run.strip_scale(k, &tile, &mut done[k], ring, &mut out, &mut work)?;
                     }
-                    run.finish(&tile, &mut out, sink)?;
+                    run.finish(&tile, &mut out, &streams, sink)?;
                 }
             }
         }
@@ -295,8 +296,12 @@ struct Outputs<'s> {
     feats: [&'s mut [i8]; MAX_SCALES],
     att: &'s mut [i8],
     desc: &'s mut [i8],
-    /// Where `feats[k]` holds F_k (the fusion region Q_k).
+    /// Where `feats[k]` holds F_k (the fusion region Q_k) — or, streamed, F_k's ring.
     frames: [Frame; MAX_SCALES],
+    /// Streamed: the bytes of scale `k`'s rings that are F_k's ring, which the fusion reads in
+    /// place (its windows keep the rows the fusion reads, so a copy of them held them twice:
+    /// 12,800 bytes for the MCU model at 160×120); `None` when `feats[k]` holds F_k.
+    feature_rings: [Option<(usize, usize)>; MAX_SCALES],
     /// F_k's map size.
     feature_maps: [(usize, usize); MAX_SCALES],
 }
@@ -583,7 +588,10 @@ impl Run<'_, '_> {
                 .unwrap_or(&[])
         };
         let f = graph.features();
-        self.keep_features(k, view(f), &ring_of(f), &rx, &ry, out)?;
+        let at = sizes.level_bytes[k] + offset[f];
+        out.feature_rings[k] = Some((at, at + sizes.bytes[k][f]));
+        out.frames[k] = ring_of(f);
+        out.feature_maps[k] = (rx.maps[f], ry.maps[f]);
         if let Some(h) = graph.head().filter(|_| geo.runs(Net::Attention, k)) {
             let logits = op_map(view(h), ring_of(h), &rx, &ry, h);
             self.softmax(&logits, tile, out)?;
@@ -621,10 +629,13 @@ impl Run<'_, '_> {
     }
 
     /// Fusion of the scales (NUMERICS.md §7), §12's normalisation, and the tile to the sink.
+    /// `rings`: the streamed schedule's rings of each scale, where `out.feature_rings` places
+    /// F_k (empty for tiles).
     fn finish<S: DescriptorSink>(
         &self,
         tile: &Rect,
         out: &mut Outputs<'_>,
+        rings: &[&mut [i8]],
         sink: &mut S,
     ) -> Result<(), ExtractError<S::Error>> {
         let geo = &self.plan.geometry;
@@ -635,8 +646,15 @@ impl Run<'_, '_> {
             level_h: 0,
         }; MAX_SCALES];
         for k in 0..geo.scales {
+            let data = match out.feature_rings[k] {
+                Some((a, b)) => rings
+                    .get(k)
+                    .and_then(|r| r.get(a..b))
+                    .ok_or(Error::KernelShape)?,
+                None => &out.feats[k][..],
+            };
             scales[k] = ScaleFeatures {
-                data: &out.feats[k][..],
+                data,
                 frame: out.frames[k],
                 level_w: out.feature_maps[k].0,
                 level_h: out.feature_maps[k].1,

@@ -400,7 +400,8 @@ pub struct ScratchLayout {
     /// one row reads for each op that reads the level, remade from the image as it advances),
     /// then one per op (ops never share one: every op's rows outlive the strip).
     pub streams: [usize; MAX_SCALES],
-    /// Kept feature regions `Q_k` for fusion, per scale.
+    /// Kept feature regions `Q_k` for fusion, per scale. [`Schedule::Rows`] uses none: the
+    /// fusion reads F_k in its ring, whose windows keep those rows.
     pub features: [usize; MAX_SCALES],
     /// Attention weights of a tile (2 bytes per Q15 value, K per pixel; attention models).
     pub attention: usize,
@@ -619,7 +620,12 @@ impl Plan {
                     *a = (*a).max(frame);
                 }
             }
-            features[k] = mul(mul(xs.max_q, ys.max_q)?, c)?;
+            // Streamed, the fusion reads F_k in its ring (whose windows keep those rows).
+            features[k] = if streamed {
+                0
+            } else {
+                mul(mul(xs.max_q, ys.max_q)?, c)?
+            };
             let ux = summarize(&geometry, graph, k, width, width, lw, false);
             let uy = summarize(&geometry, graph, k, height, height, lh, false);
             macs.tiled = macs.tiled.saturating_add(scale_macs(model, &xs, &ys));

@@ -167,9 +167,9 @@ fn streamed_runs_reproduce_the_pins_and_the_mcu_scratch() {
     let blob = std::fs::read(root().join("model-weights/autoscaler-mcu-c32.asq")).unwrap();
     let model = Model::parse(&blob).unwrap();
     for ((w, h), bytes) in [
-        ((64, 48), 114_480),
-        ((160, 120), 300_280),
-        ((640, 480), 1_208_800),
+        ((64, 48), 109_360),
+        ((160, 120), 287_480),
+        ((640, 480), 1_157_600),
     ] {
         assert_eq!(
             scratch_len(&model, w, h, &ExtractConfig::streamed(w, 1)),
