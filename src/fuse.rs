@@ -474,9 +474,9 @@ fn add_columns_by_2(
 /// [`add_columns`] for a run of pixels on Armv7E-M, one asm loop nest: pixel `p`'s `2·pairs`
 /// sums are the next ones of `acc`, its two source columns, weights and attention the record
 /// `[v0, v1, 1024 − λx, λx, a]` (the columns by address, each `2·pairs` words of the run's
-/// blended columns). The per-value loop is [`add_columns_by_2`]'s; a pixel costs 9
-/// instructions more (its record by one LDM, the counts on the stack), where a call per pixel
-/// cost about 70 on the M7 in slicing, checks and operand set-up.
+/// blended columns). The per-value loop is [`add_columns_by_2`]'s; a pixel costs 8
+/// instructions of the nest (its record by one LDM, the counts on the stack) besides making its
+/// record, where a call per pixel cost about 70 on the M7 in slicing, checks and operand set-up.
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn add_columns_run(acc: &mut [i32], records: &[[i32; 5]], pairs: usize, round: i32, first: bool) {
@@ -555,8 +555,8 @@ fn add_columns_run(acc: &mut [i32], records: &[[i32; 5]], pairs: usize, round: i
 /// [`add_level`] for a run of pixels on Armv7E-M, one asm loop nest: pixel `p`'s `2·pairs`
 /// sums are the next ones of `acc`, its features the next `2·pairs` bytes of `src`, its Q15
 /// attention the halfword at byte `p·weight_step` of `weights`. The per-value loop is
-/// [`add_level_by_2`]'s; a pixel costs 6 instructions more, where a call per pixel cost about
-/// 40 on the M7.
+/// [`add_level_by_2`]'s; a pixel costs 5 instructions of the nest, where a call per pixel cost
+/// about 40 on the M7.
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn add_level_run(

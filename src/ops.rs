@@ -194,8 +194,9 @@ pub fn upsample_region_with(
 /// [`blend_columns`] for a run of pixels on Armv7E-M, one asm loop nest: pixel `p`'s `2·pairs`
 /// channels are the next bytes of `dst`, its two vertically blended source columns and their
 /// weights the record `[v0, v1, 1024 − λx, λx]` (the columns by address, each `2·pairs` words).
-/// The per-value loop is [`blend_columns_by_2`]'s; a pixel costs 9 instructions more (its
-/// record by one LDM, the counts on the stack), where a call per pixel cost about 60 on the M7.
+/// The per-value loop is [`blend_columns_by_2`]'s; a pixel costs 6 instructions of the nest (its
+/// record by one LDM, the counts on the stack) besides making its record, where a call per pixel
+/// cost about 60 on the M7.
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn blend_columns_run(dst: &mut [i8], records: &[[i32; 4]], pairs: usize) {
