@@ -9,6 +9,8 @@ use crate::numerics::{
     bilinear_weights, blend_rows, clamp_i8, fuse_term, upsample_q4, Rescale, Tap, TapWalk,
     MAX_SCALES, Q15_ONE,
 };
+#[cfg(autoscaler_smlad)]
+use crate::ops::{column_run_nest, ColumnRecords};
 use crate::plan::Rect;
 use crate::pyramid::{second_tap, tap};
 
@@ -183,20 +185,8 @@ fn add_scale_run(
         let round = (1 << 15) - (z_q4 << 16);
         #[cfg(autoscaler_smlad)]
         if c % 2 == 0 && acc.len() >= n * c {
-            // Each record's columns tested once: `j0 ≤ i0 ≤ i1` and `i1`'s inside the span.
-            let (base, held) = (columns.as_ptr() as usize, columns.len() / c);
-            let mut records = [[0i32; 5]; MAX_RUN];
-            for (p, (rec, t)) in records.iter_mut().zip(taps).enumerate() {
-                let (d0, d1) = (t.i0.wrapping_sub(j0), t.i1.wrapping_sub(j0));
-                if d0 > d1 || d1 >= held {
-                    return Err(Error::KernelShape);
-                }
-                let at = |d: usize| (base + 4 * c * d) as i32;
-                let lx = t.lambda10.min(1024) as i32;
-                *rec = [at(d0), at(d1), 1024 - lx, lx, i32::from(weight(p))];
-            }
-            add_columns_run(&mut acc[..n * c], &records[..n], c / 2, round, first);
-            return Ok(());
+            let held = ColumnRecords::new(columns, c, j0);
+            return add_columns_run(&mut acc[..n * c], &held, taps, weight, c / 2, round, first);
         }
         for (p, (acc, t)) in acc.chunks_exact_mut(c).zip(taps).enumerate() {
             let column = |i: usize| {
@@ -471,75 +461,66 @@ fn add_columns_by_2(
     })
 }
 
-/// [`add_columns`] for a run of pixels on Armv7E-M, one asm loop nest: pixel `p`'s `2·pairs`
-/// sums are the next ones of `acc`, its two source columns, weights and attention the record
-/// `[v0, v1, 1024 − λx, λx, a]` (the columns by address, each `2·pairs` words of the run's
-/// blended columns). The per-value loop is [`add_columns_by_2`]'s; a pixel costs 8
-/// instructions of the nest (its record by one LDM, the counts on the stack) besides making its
+/// [`add_columns`] for a run of pixels on Armv7E-M, [`column_run_nest`]: pixel `p`'s `2·pairs`
+/// sums are the next ones of `acc`, its columns, weights and attention the record
+/// `[v0, v1, 1024 − λx, λx, a]` of `taps[p]` ([`ColumnRecords::record`]) and `a = weight(p)`. The per-value loop
+/// is [`add_columns_by_2`]'s; a pixel costs 8 instructions of the nest besides making its
 /// record, where a call per pixel cost about 70 on the M7 in slicing, checks and operand set-up.
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
-fn add_columns_run(acc: &mut [i32], records: &[[i32; 5]], pairs: usize, round: i32, first: bool) {
-    let pixels = records.len();
+#[inline(never)]
+fn add_columns_run(
+    acc: &mut [i32],
+    held: &ColumnRecords<'_>,
+    taps: &[Tap],
+    weight: impl Fn(usize) -> u16,
+    pairs: usize,
+    round: i32,
+    first: bool,
+) -> Result<(), Error> {
+    let mut records = [[0i32; 5]; MAX_RUN];
+    let pixels = taps.len().min(MAX_RUN);
+    for (p, (rec, &t)) in records.iter_mut().zip(&taps[..pixels]).enumerate() {
+        let [v0, v1, w0, w1] = held.record(t)?;
+        *rec = [v0, v1, w0, w1, i32::from(weight(p))];
+    }
     if pixels == 0 || pairs == 0 || acc.len() < pixels * 2 * pairs {
-        return;
+        return Ok(());
     }
     // The nest, with `$load` (the running sums into r12, lr once the sample no longer needs
-    // them) and `$sum` (the terms into them) for the first scale or the others. Registers:
-    // r0, r1 the columns, r2, r3 their weights, r4 the attention (the record, by LDM, which
-    // names ascending registers), r5 the count, r8 the sums, r9 the rounding term, r10–r12
-    // and lr the values; the record pointer and both counts live in 12 bytes of stack.
+    // them) and `$sum` (the terms into them) for the first scale or the others. Every register
+    // is taken (r4 the attention, r8 the sums, r9 the rounding term), so the record pointer
+    // lives at `[sp]`.
     macro_rules! nest {
         ([$($load:literal),*], [$($sum:literal),*]) => {
-            core::arch::asm!(
-                "sub sp, sp, #16",
-                "str r5, [sp]",
-                "str r0, [sp, #4]",
-                "str r1, [sp, #8]",
-                "3:",
-                "ldr r5, [sp]",
-                "ldm r5!, {{r0, r1, r2, r3, r4}}",
-                "str r5, [sp]",
-                "ldr r5, [sp, #8]",
-                "2:",
-                "ldrd r10, r11, [r0], #8",
-                "ldrd r12, lr, [r1], #8",
-                "mla r10, r10, r2, r9",
-                "mla r11, r11, r2, r9",
-                "mla r10, r12, r3, r10",
-                "mla r11, lr, r3, r11",
-                $($load,)*
-                "asr r10, r10, #16",
-                "asr r11, r11, #16",
-                $($sum,)*
-                "strd r12, lr, [r8], #8",
-                "subs r5, r5, #1",
-                "bne 2b",
-                "ldr r5, [sp, #4]",
-                "subs r5, r5, #1",
-                "str r5, [sp, #4]",
-                "bne 3b",
-                "add sp, sp, #16",
-                inout("r5") records.as_ptr() => _,
+            column_run_nest!(
+                record: [
+                    "ldr r5, [sp]",
+                    "ldm r5!, {{r0, r1, r2, r3, r4}}",
+                    "str r5, [sp]",
+                    "ldr r5, [sp, #8]"
+                ],
+                value: [
+                    $($load,)*
+                    "asr r10, r10, #16",
+                    "asr r11, r11, #16",
+                    $($sum,)*
+                    "strd r12, lr, [r8], #8"
+                ],
                 inout("r0") pixels => _,
                 inout("r1") pairs => _,
+                out("r4") _,
+                inout("r5") records.as_ptr() => _,
                 inout("r8") acc.as_mut_ptr() => _,
                 in("r9") round,
-                out("r2") _,
-                out("r3") _,
-                out("r4") _,
-                out("r10") _,
-                out("r11") _,
-                out("r12") _,
-                out("lr") _,
             )
         };
     }
-    // SAFETY: `pixels ≥ 1` records and `pairs ≥ 1`: reads each record's five words (the
-    // slice), then `2·pairs` words at each of its column addresses (the caller's: inside the
-    // run's blended columns, word-aligned) and, without `first`, as many of `acc`, and writes
-    // `pixels·2·pairs ≤ acc.len()` words of `acc` (word-aligned, as LDRD/STRD need); the
-    // 16 bytes below the stack pointer are its own and restored; flags clobbered (SUBS).
+    // SAFETY: `pixels ≥ 1` records and `pairs ≥ 1`: reads each record's five words (of
+    // `records`), then `2·pairs` words at each of its column addresses (inside the run's blended
+    // columns, word-aligned, as LDRD needs: `ColumnRecords`) and, without `first`, as many of
+    // `acc`, and writes `pixels·2·pairs ≤ acc.len()` words of `acc` (word-aligned, as
+    // LDRD/STRD need); the nest's stack is its own and restored; flags clobbered (SUBS).
     unsafe {
         if first {
             nest!([], ["mul r12, r10, r4", "mul lr, r11, r4"]);
@@ -550,6 +531,7 @@ fn add_columns_run(acc: &mut [i32], records: &[[i32; 5]], pairs: usize, round: i
             );
         }
     }
+    Ok(())
 }
 
 /// [`add_level`] for a run of pixels on Armv7E-M, one asm loop nest: pixel `p`'s `2·pairs`

@@ -162,20 +162,8 @@ pub fn upsample_region_with(
             blend_rows(v, t, b, ty.lambda10);
             #[cfg(autoscaler_smlad)]
             if c % 2 == 0 {
-                // Each record's columns tested once: `j0 ≤ i0 ≤ i1` and `i1`'s inside the span.
-                let (base, held) = (v.as_ptr() as usize, span / c);
-                let mut records = [[0i32; 4]; MAX_RUN];
-                for rec in records.iter_mut().take(n) {
-                    let t = second_tap(walk.next().ok_or(Error::KernelShape)?);
-                    let (d0, d1) = (t.i0.wrapping_sub(fx0 + j0), t.i1.wrapping_sub(fx0 + j0));
-                    if d0 > d1 || d1 >= held {
-                        return Err(Error::KernelShape);
-                    }
-                    let at = |d: usize| (base + 4 * c * d) as i32;
-                    let lx = t.lambda10.min(1024) as i32;
-                    *rec = [at(d0), at(d1), 1024 - lx, lx];
-                }
-                blend_columns_run(out_run, &records[..n], c / 2);
+                let held = ColumnRecords::new(v, c, fx0 + j0);
+                blend_columns_run(out_run, &held, &mut walk, n, c / 2)?;
                 continue;
             }
             for dst in out_run.chunks_exact_mut(c) {
@@ -191,34 +179,70 @@ pub fn upsample_region_with(
     Ok(())
 }
 
-/// [`blend_columns`] for a run of pixels on Armv7E-M, one asm loop nest: pixel `p`'s `2·pairs`
-/// channels are the next bytes of `dst`, its two vertically blended source columns and their
-/// weights the record `[v0, v1, 1024 − λx, λx]` (the columns by address, each `2·pairs` words).
-/// The per-value loop is [`blend_columns_by_2`]'s; a pixel costs 6 instructions of the nest (its
-/// record by one LDM, the counts on the stack) besides making its record, where a call per pixel
-/// cost about 60 on the M7.
+/// A run's vertically blended source columns ([`blend_rows`]) as the Armv7E-M run nests read
+/// them: `channels` words a column, from source index `first` on. Both run nests, this module's
+/// and fusion's, make their per-pixel records here.
 #[cfg(autoscaler_smlad)]
-#[allow(unsafe_code)]
-fn blend_columns_run(dst: &mut [i8], records: &[[i32; 4]], pairs: usize) {
-    let pixels = records.len();
-    if pixels == 0 || pairs == 0 || dst.len() < pixels * 2 * pairs {
-        return;
+pub(crate) struct ColumnRecords<'a> {
+    base: usize,
+    first: usize,
+    held: usize,
+    column_bytes: usize,
+    /// The records' addresses stay valid while the columns are borrowed.
+    columns: core::marker::PhantomData<&'a [i32]>,
+}
+
+#[cfg(autoscaler_smlad)]
+impl<'a> ColumnRecords<'a> {
+    /// The columns of `columns`, `channels` words each, the first one source index `first`'s.
+    #[inline]
+    pub(crate) fn new(columns: &'a [i32], channels: usize, first: usize) -> ColumnRecords<'a> {
+        ColumnRecords {
+            base: columns.as_ptr() as usize,
+            first,
+            held: columns.len().checked_div(channels).unwrap_or(0),
+            column_bytes: 4 * channels,
+            columns: core::marker::PhantomData,
+        }
     }
-    // SAFETY: `pixels ≥ 1` records and `pairs ≥ 1`: reads each record's four words (the
-    // slice), then `2·pairs` words at each of its column addresses (the caller's: inside the
-    // run's blended columns, word-aligned, as LDRD needs), and writes `pixels·2·pairs ≤
-    // dst.len()` bytes of `dst`. Registers: r0, r1 the columns, r2, r3 their weights (the
-    // record, by LDM, which names ascending registers), r4 the pairs left, r5 the record
-    // pointer, r8 the output, r9 the rounding term, r10–r12 and lr the values; both counts
-    // live in the 8 bytes below the stack pointer, its own and restored. Flags clobbered (SUBS).
-    unsafe {
+
+    /// The record `[v0, v1, 1024 − λx, λx]` of tap `t`: the addresses of its two columns and
+    /// their weights. Tested once here, so that the nest need not: `first ≤ i0 ≤ i1` and
+    /// `i1`'s column held.
+    ///
+    /// # Errors
+    /// [`Error::KernelShape`] if a column of the tap is not held.
+    #[inline]
+    pub(crate) fn record(&self, t: crate::numerics::Tap) -> Result<[i32; 4], Error> {
+        let (d0, d1) = (t.i0.wrapping_sub(self.first), t.i1.wrapping_sub(self.first));
+        if d0 > d1 || d1 >= self.held {
+            return Err(Error::KernelShape);
+        }
+        let at = |d: usize| (self.base + self.column_bytes * d) as i32;
+        let lx = t.lambda10.min(1024) as i32;
+        Ok([at(d0), at(d1), 1024 - lx, lx])
+    }
+}
+
+/// The Armv7E-M loop nest over a run of pixels by [`ColumnRecords`], which this module's
+/// up-sampling and fusion's up-sampled scales share: for each pixel, `$record` loads its record
+/// by one LDM into r0–r3 (columns, weights; fusion adds the attention in r4) and the pairs
+/// count into r5; then each pass over two values takes their bilinear samples
+/// `(1024 − λx)·v0 + λx·v1 + r9` into r10, r11 (r12, lr as temporaries), which `$value` turns
+/// into the op's output. The pixel count and the pairs live at `[sp, #4]` and `[sp, #8]` (r0,
+/// r1 on entry), `[sp]` holds r5 on entry for a `$record` that keeps its record pointer there;
+/// the 16 bytes are the nest's own and restored. r2, reloaded by the next LDM, counts the
+/// pixels down: 6 instructions a pixel with the record pointer in a register, 8 on the stack.
+#[cfg(autoscaler_smlad)]
+macro_rules! column_run_nest {
+    (record: [$($record:literal),*], value: [$($value:literal),*], $($operands:tt)*) => {
         core::arch::asm!(
-            "sub sp, sp, #8",
-            "str r0, [sp]",
-            "str r1, [sp, #4]",
+            "sub sp, sp, #16",
+            "str r5, [sp]",
+            "str r0, [sp, #4]",
+            "str r1, [sp, #8]",
             "3:",
-            "ldm r5!, {{r0, r1, r2, r3}}",
-            "ldr r4, [sp, #4]",
+            $($record,)*
             "2:",
             "ldrd r10, r11, [r0], #8",
             "ldrd r12, lr, [r1], #8",
@@ -226,31 +250,73 @@ fn blend_columns_run(dst: &mut [i8], records: &[[i32; 4]], pairs: usize) {
             "mla r11, r11, r2, r9",
             "mla r10, r12, r3, r10",
             "mla r11, lr, r3, r11",
-            "ssat r10, #8, r10, asr #20",
-            "ssat r11, #8, r11, asr #20",
-            "strb r11, [r8, #1]",
-            "strb r10, [r8], #2",
-            "subs r4, r4, #1",
+            $($value,)*
+            "subs r5, r5, #1",
             "bne 2b",
-            "ldr r4, [sp]",
-            "subs r4, r4, #1",
-            "str r4, [sp]",
+            "ldr r2, [sp, #4]",
+            "subs r2, r2, #1",
+            "str r2, [sp, #4]",
             "bne 3b",
-            "add sp, sp, #8",
-            inout("r0") pixels => _,
-            inout("r1") pairs => _,
+            "add sp, sp, #16",
             out("r2") _,
             out("r3") _,
-            out("r4") _,
-            inout("r5") records.as_ptr() => _,
-            inout("r8") dst.as_mut_ptr() => _,
-            in("r9") 1i32 << 19,
             out("r10") _,
             out("r11") _,
             out("r12") _,
             out("lr") _,
+            $($operands)*
+        )
+    };
+}
+#[cfg(autoscaler_smlad)]
+pub(crate) use column_run_nest;
+
+/// [`blend_columns`] for the next `pixels` of a run on Armv7E-M, [`column_run_nest`]: pixel
+/// `p`'s `2·pairs` channels are the next bytes of `dst`, its columns and weights the record of
+/// `walk`'s next tap ([`ColumnRecords::record`]). The per-value loop is [`blend_columns_by_2`]'s; a pixel costs 6
+/// instructions of the nest besides making its record, where a call per pixel cost about 60 on
+/// the M7.
+#[cfg(autoscaler_smlad)]
+#[allow(unsafe_code)]
+#[inline(never)]
+fn blend_columns_run(
+    dst: &mut [i8],
+    held: &ColumnRecords<'_>,
+    walk: &mut TapWalk,
+    pixels: usize,
+    pairs: usize,
+) -> Result<(), Error> {
+    let pixels = pixels.min(MAX_RUN);
+    let mut records = [[0i32; 4]; MAX_RUN];
+    for rec in &mut records[..pixels] {
+        *rec = held.record(second_tap(walk.next().ok_or(Error::KernelShape)?))?;
+    }
+    if pixels == 0 || pairs == 0 || dst.len() < pixels * 2 * pairs {
+        return Ok(());
+    }
+    // SAFETY: `pixels ≥ 1` records and `pairs ≥ 1`: reads each record's four words (of
+    // `records`), then `2·pairs` words at each of its column addresses (inside the run's blended
+    // columns, word-aligned, as LDRD needs: `ColumnRecords`), and writes `pixels·2·pairs ≤
+    // dst.len()` bytes of `dst`. r4 the record pointer, r8 the output, r9 the rounding term;
+    // the nest's stack is its own and restored; flags clobbered (SUBS).
+    unsafe {
+        column_run_nest!(
+            record: ["ldm r4!, {{r0, r1, r2, r3}}", "ldr r5, [sp, #8]"],
+            value: [
+                "ssat r10, #8, r10, asr #20",
+                "ssat r11, #8, r11, asr #20",
+                "strb r11, [r8, #1]",
+                "strb r10, [r8], #2"
+            ],
+            inout("r0") pixels => _,
+            inout("r1") pairs => _,
+            inout("r4") records.as_ptr() => _,
+            out("r5") _,
+            inout("r8") dst.as_mut_ptr() => _,
+            in("r9") 1i32 << 19,
         );
     }
+    Ok(())
 }
 
 /// Most pixels in one run of [`upsample_region_with`].
