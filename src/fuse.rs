@@ -153,10 +153,7 @@ fn add_scale_run(
     // 0.7 % more for the MCU model on the M7 than this array and its zeroing.
     let mut taps = [zero; MAX_RUN];
     let n = (acc.len() / c.max(1)).min(MAX_RUN);
-    let n = row.walk.fill(&mut taps[..n]);
-    for t in &mut taps[..n] {
-        *t = second_tap(*t);
-    }
+    let n = row.walk.fill(&mut taps[..n], second_tap);
     let taps = &taps[..n];
     let (Some(first_tap), Some(last_tap)) = (taps.first(), taps.last()) else {
         return Ok(());

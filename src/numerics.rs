@@ -278,18 +278,20 @@ impl TapWalk {
 }
 
 impl TapWalk {
-    /// The next taps into `out`, as many as it holds or the walk has left; returns how many.
-    /// The same taps as [`Iterator::next`] one by one, with the walk's state in locals for the
-    /// loop: stepped through `&mut self`, each tap stored and reloaded the state (fusion's
-    /// taps: about 45 instructions a tap on the M7, 30 through this with its set-up).
-    pub fn fill(&mut self, out: &mut [Tap]) -> usize {
+    /// The next taps, each passed through `map`, into `out`, as many as it holds or the walk
+    /// has left; returns how many. The same taps as [`Iterator::next`] one by one, with the
+    /// walk's state in locals for the loop: stepped through `&mut self`, each tap stored and
+    /// reloaded the state (fusion's taps: about 45 instructions a tap on the M7, 30 through
+    /// this with its set-up). `map` is applied as each tap is stored, where a pass of its own
+    /// over `out` would load and store every tap again (fusion's read rule, §3).
+    pub fn fill(&mut self, out: &mut [Tap], map: impl Fn(Tap) -> Tap) -> usize {
         let n = match self.n_in {
             0 => 0,
             _ => out.len().min(self.n_out.saturating_sub(self.d)),
         };
         let Some((mut q, mut r, step_q, step_r, den)) = self.narrow else {
             for (i, t) in out[..n].iter_mut().enumerate() {
-                *t = resample_tap(self.d + i, self.n_in, self.n_out).unwrap_or_default();
+                *t = map(resample_tap(self.d + i, self.n_in, self.n_out).unwrap_or_default());
             }
             self.d += n;
             return n;
@@ -298,11 +300,11 @@ impl TapWalk {
         for t in &mut out[..n] {
             let src = q.saturating_sub(512) as usize;
             let i0 = (src >> 10).min(last);
-            *t = Tap {
+            *t = map(Tap {
                 i0,
                 i1: (i0 + 1).min(last),
                 lambda10: (src & 1023) as u32,
-            };
+            });
             // Cannot overflow: the numerator stays below the last tap's, checked in `new`.
             q += step_q;
             r += step_r;
@@ -878,9 +880,11 @@ mod tests {
                     );
                     loop {
                         let mut out = [Tap::default(); 16];
-                        let n = filled.fill(&mut out[..chunk]);
+                        // A map that changes every tap: each one is passed through it once.
+                        let n = filled.fill(&mut out[..chunk], |t| Tap { i1: !t.i1, ..t });
                         for t in &out[..n] {
-                            assert_eq!(Some(*t), one.next(), "{n_in} -> {n_out} from {start}");
+                            let next = one.next().map(|t| Tap { i1: !t.i1, ..t });
+                            assert_eq!(Some(*t), next, "{n_in} -> {n_out} from {start}");
                         }
                         if n < chunk {
                             assert_eq!(one.next(), None);
