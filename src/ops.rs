@@ -273,9 +273,9 @@ pub(crate) use column_run_nest;
 
 /// [`blend_columns`] for the next `pixels` of a run on Armv7E-M, [`column_run_nest`]: pixel
 /// `p`'s `2·pairs` channels are the next bytes of `dst`, its columns and weights the record of
-/// `walk`'s next tap ([`ColumnRecords::record`]). The per-value loop is [`blend_columns_by_2`]'s; a pixel costs 6
-/// instructions of the nest besides making its record, where a call per pixel cost about 60 on
-/// the M7.
+/// `walk`'s next tap ([`ColumnRecords::record`]). The per-value loop is
+/// [`blend_columns_by_2`]'s; a pixel costs 6 instructions of the nest besides making its
+/// record, where a call per pixel cost about 60 on the M7.
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 #[inline(never)]
