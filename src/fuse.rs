@@ -460,9 +460,10 @@ fn add_columns_by_2(
 
 /// [`add_columns`] for a run of pixels on Armv7E-M, [`column_run_nest`]: pixel `p`'s `2·pairs`
 /// sums are the next ones of `acc`, its columns, weights and attention the record
-/// `[v0, v1, 1024 − λx, λx, a]` of `taps[p]` ([`ColumnRecords::record`]) and `a = weight(p)`. The per-value loop
-/// is [`add_columns_by_2`]'s; a pixel costs 8 instructions of the nest besides making its
-/// record, where a call per pixel cost about 70 on the M7 in slicing, checks and operand set-up.
+/// `[v0, v1, 1024 − λx, λx, a]` of `taps[p]` ([`ColumnRecords::record`]) and `a = weight(p)`.
+/// The per-value loop is [`add_columns_by_2`]'s; a pixel costs 8 instructions of the nest
+/// besides making its record, where a call per pixel cost about 70 on the M7 in slicing, checks
+/// and operand set-up.
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 #[inline(never)]
