@@ -31,30 +31,30 @@ use crate::numerics::{clamp_i8, requantize};
 use crate::ops::MapRef;
 use crate::plan::{Interval, Rect};
 
-/// Compiled into every x86-64 build; used where [`Avx512Vnni::detect`] finds the features at
-/// run time (cpuid, which `core` can execute).
+// Compiled into every x86-64 build; used where `Avx512Vnni::detect` finds the features at
+// run time (cpuid, which `core` can execute).
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod vnni;
 
-/// Compiled into every x86-64 build; used where [`Avx2::detect`] finds AVX2 at run time.
+// Compiled into every x86-64 build; used where `Avx2::detect` finds AVX2 at run time.
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx2;
 
-/// Compiled into every AArch64 build: NEON (baseline) and `sdot` (where [`Sdot::detect`]
-/// finds the dotprod extension).
+// Compiled into every AArch64 build: NEON (baseline) and `sdot` (where `Sdot::detect`
+// finds the dotprod extension).
 #[cfg(target_arch = "aarch64")]
 #[allow(unsafe_code)]
 mod neon;
 
-/// [`ConvKernel::Pairs`]: 2 output channels × 2 pixels over words of four i16 taps.
+// `ConvKernel::Pairs`: 2 output channels × 2 pixels over words of four i16 taps.
 mod pairs;
 
-/// Depthwise 3×3, one channel along one output row at a time (every kernel runs it).
+// Depthwise 3×3, one channel along one output row at a time (every kernel runs it).
 mod depthwise;
 
-/// What the vector kernels share.
+// What the vector kernels share.
 mod vector;
 
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]

@@ -3,10 +3,10 @@
 //! sized by [`prepared_len`], then used by every [`extract_prepared`] call and every tile.
 //!
 //! What a kernel prepares:
-//! - [`ConvKernel::Vnni512`]: weights packed into 4-input × 16-channel groups for `vpdpbusd`,
-//!   the bias folded with the zero-point correction `(z_in + 128)·Σw`, and the requantization
-//!   constants in vector-lane order, per conv layer within its budgets. Without preparation the
-//!   kernel does this on the stack for every layer × scale × tile.
+//! - `ConvKernel::Vnni512` (x86-64): weights packed into 4-input × 16-channel groups for
+//!   `vpdpbusd`, the bias folded with the zero-point correction `(z_in + 128)·Σw`, and the
+//!   requantization constants in vector-lane order, per conv layer within its budgets. Without
+//!   preparation the kernel does this on the stack for every layer × scale × tile.
 //! - `ConvKernel::Avx2` (x86-64): weights widened to i16 in input-channel pairs, 3×3 layers
 //!   as their Winograd F(2×2, 3×3) transform (16 taps per filter), and the requantization
 //!   constants in vector-lane order; `ConvKernel::AvxVnni`: the VNNI weight layout with the

@@ -5,7 +5,7 @@
 //!
 //! Why words, not `&[i16]`: the halves of an `i32` word `a` are `(a << 16) >> 16` and
 //! `a >> 16`, and one word pair feeds `acc + lo(a)·lo(b) + hi(a)·hi(b)`: one SMLAD on Armv7E-M
-//! (inline asm with LDRD, [`dot2x2`]), SMLABB + SMLATT on other Arm cores ([`mac2`]). LLVM
+//! (inline asm with LDRD, [`dot2x2`]), SMLABB + SMLATT on other Arm cores (`mac2`). LLVM
 //! would form SMLAD only in its
 //! ARMParallelDSP pass, which pairs i16 loads, gives each loaded pair to at most one SMLAD (a
 //! register shared by two output channels or two pixels falls back to SMLABB/SMLATT) and looks
@@ -16,19 +16,17 @@
 //! 4k + 3` in bits `0..16, 16..32, 32..48, 48..64`, zero past the layer's taps; the order is
 //! SXTB16's, which widens bytes 0 and 2, then 1 and 3, of a loaded word, and since weights and
 //! columns share it every dot product is unchanged):
-//! - weights, prepared once per model ([`prepare`](crate::conv::pairs::prepare)) or per block
-//!   without it: channel pair `q` (channels `2q`, `2q + 1`; a missing last channel is zeros)
-//!   is `2·W` words, word `2k + j` holding word `k` of channel `2q + j` (`W` = padded taps / 4);
+//! - weights, prepared once per model ([`prepare`]) or per block without it: channel pair `q`
+//!   (channels `2q`, `2q + 1`; a missing last channel is zeros) is `2·W` words, word `2k + j`
+//!   holding word `k` of channel `2q + j` (`W` = padded taps / 4);
 //! - im2col columns, per block: pixel pair `r` likewise, word `2k + j` holding word `k` of
 //!   pixel `2r + j`'s patch `x − z_in` (built from 4 input bytes at a time when `C_in` is a
 //!   multiple of 4, through the portable `gather` otherwise).
 //!
 //! Same integers as the other kernels (NUMERICS.md §8): every product is an exact i16 × i16 and
-//! the i32 sums cannot overflow for `k·k·C_in ≤ 1152`
-//! ([`MAX_TAPS`](crate::conv::pairs::MAX_TAPS)). The output stage takes exact short paths
-//! through the requantization where its operands allow
-//! ([`Channel::scale`](crate::conv::pairs::Channel::scale),
-//! [`Out::residual`](crate::conv::pairs::Out::residual)).
+//! the i32 sums cannot overflow for `k·k·C_in ≤ 1152` ([`MAX_TAPS`]). The output stage takes
+//! exact short paths through the requantization where its operands allow ([`Channel::scale`],
+//! [`Out::residual`]).
 
 use super::{gather, ConvDims, Frame, Params, PreparedLayer, PATCH};
 
@@ -231,7 +229,7 @@ fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
 /// fixed: r0–r3), and the filter words come by post-indexed LDRD: no pointer adds (28
 /// instructions with LDRD alone). Four column registers, two filter registers, the four sums
 /// and two pointers are twelve, which [`channel_pair`]'s frame has. SMLAD's wrapping sum is
-/// [`mac2`]'s portable body, which the host tests compare with the other kernels; the
+/// `mac2`'s portable body, which the host tests compare with the other kernels; the
 /// firmware run compares this one's digest with the host's.
 #[cfg(autoscaler_smlad)]
 #[inline(always)]
@@ -736,10 +734,10 @@ fn widen_pairs(v: u32, z_pair: u32) -> (u32, u32) {
 /// Padded taps of a 3×3 patch of 3 channels (an RGB first layer): 27 rounded up to a word.
 const RGB_PATCH: usize = 28;
 
-/// [`column`] for a 3×3 conv of 3 input channels (the first layers of an RGB model): the patch's
+/// [`column()`] for a 3×3 conv of 3 input channels (the first layers of an RGB model): the patch's
 /// 27 bytes, 9 per tap row (contiguous in the input row), are assembled in `bytes` (taps outside
-/// the map read `z_in`, as does the tail past 27), then widened four at a time like
-/// [`column`]'s words: the same words as [`gather`] and [`word`] give.
+/// the map read `z_in`, as does the tail past 27), then widened four at a time like [`column()`]'s
+/// words: the same words as [`gather`] and [`word`] give.
 ///
 /// Why: through the i16 [`gather`] the patch cost about 400 instructions a pixel on Cortex-M
 /// (an element loop per row and `memset` calls for the borders), 3 % of the MCU model.
@@ -917,8 +915,8 @@ fn widen_into(cols: &mut [i64], j: usize, bytes: &[i8], z_pair: u32) {
 /// ([`widen_into`]); the tail words past them are the caller's (zero for the call). `false`,
 /// with nothing written, unless every input lies inside `input`.
 ///
-/// Why apart from [`column`]: a 1×1 conv's patch is one run of bytes that always lies inside
-/// the map, and most of the MCU model's dense layers are 1×1; the tap loop's tests and index
+/// Why apart from [`column()`]: a 1×1 conv's patch is one run of bytes that always lies inside the
+/// map, and most of the MCU model's dense layers are 1×1; the tap loop's tests and index
 /// arithmetic cost more than the widening itself for their 12 to 64 channels.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]

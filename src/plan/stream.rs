@@ -5,10 +5,10 @@ use crate::graph::{Graph, Input, Net, OpKind, MAX_OPS};
 
 use super::{conv_reads, resample_reads, AxisRegions, AxisSummary, Geometry, Interval};
 
-/// The rows one wave of a strip of a streamed band ([`Schedule::Rows`]) computes at one scale,
-/// and the window of rows each op's ring must hold while it runs: from the first row any
-/// consumer still reads to the op's last computed row. The same waves size the rings (the
-/// plan) and place them (the run), so the two cannot disagree.
+/// The rows one wave of a strip of a streamed band ([`Schedule::Rows`](super::Schedule::Rows))
+/// computes at one scale, and the window of rows each op's ring must hold while it runs: from the
+/// first row any consumer still reads to the op's last computed row. The same waves size the rings
+/// (the plan) and place them (the run), so the two cannot disagree.
 ///
 /// The level has no such window: its rows are cheap to make again from the caller's image, so
 /// each op that reads the level keeps its own window of only the rows one of its rows reads

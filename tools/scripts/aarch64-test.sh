@@ -57,3 +57,8 @@ CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -L $sysroot" \
 step "aarch64 kernel tests under qemu-aarch64 -cpu cortex-a53 (NEON, no dotprod)"
 CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -cpu cortex-a53 -L $sysroot" \
     cargo test "${tests[@]}"
+
+# The NEON and sdot modules' docs link items that only AArch64 builds have, so only a
+# document-private-items run for this target sees a broken one.
+step "rustdoc of the engine's private items for $target (warnings are errors)"
+RUSTDOCFLAGS="-D warnings" cargo doc -q -p autoscaler --no-deps --document-private-items --target "$target"

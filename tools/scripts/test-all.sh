@@ -75,6 +75,13 @@ for path in "${paths[@]}"; do
     step "no_std cross-build (thumbv7em-none-eabihf, $path toolchain)"
     AUTOSCALER_CROSS=$path tools/scripts/cross-build.sh thumbv7em-none-eabihf
 done
+if [ "${paths[*]}" != debian ]; then
+    # Links to the Armv7E-M-only kernel items (SMLAD asm) resolve only in a document-private-items
+    # run for this target; rustdoc needs the rustup target's core.
+    step "rustdoc of the engine's private items for thumbv7em-none-eabihf (warnings are errors)"
+    RUSTDOCFLAGS="-D warnings" cargo doc -q -p autoscaler --no-deps --document-private-items \
+        --target thumbv7em-none-eabihf --target-dir target/doc-private
+fi
 for path in "${paths[@]}"; do
     step "firmware on emulated Cortex-M7 and Cortex-M4 ($path toolchain)"
     AUTOSCALER_CROSS=$path tests/firmware/run.sh
