@@ -7,6 +7,9 @@
 #   tests/firmware/models.sh                 table to tests/firmware/target/MODELS.md
 #   tests/firmware/models.sh --update-docs   also rewrites the committed tests/firmware/MODELS.md
 #
+# With FW_MODELS naming some of the shipped models (re-shipping one), the rows of the others are
+# kept from the committed tests/firmware/MODELS.md, so the table still has every model.
+#
 # Not part of the test command: x4 at 160×120 alone is about 20 G emulated instructions per core
 # (several minutes). Each run's full table stays in tests/firmware/target/models/.
 # Environment: AUTOSCALER_CROSS as for run.sh; FW_MODELS="a b" picks model stems
@@ -27,15 +30,16 @@ for arg in "$@"; do
     esac
 done
 
+shipped=()
+for order in mcu mid single x2 x4; do
+    for f in model-weights/autoscaler-"$order"-*.asq; do
+        [ -f "$f" ] && shipped+=("$(basename "$f" .asq)")
+    done
+done
 if [ -n "${FW_MODELS:-}" ]; then
     read -r -a stems <<<"$FW_MODELS"
 else
-    stems=()
-    for order in mcu mid single x2 x4; do
-        for f in model-weights/autoscaler-"$order"-*.asq; do
-            [ -f "$f" ] && stems+=("$(basename "$f" .asq)")
-        done
-    done
+    stems=("${shipped[@]}")
 fi
 [ "${#stems[@]}" -gt 0 ] || die "no model-weights/*.asq"
 sizes=("tests/data/images/astronaut.png:64" "examples/data/motorcycle-left.png:160")
@@ -47,7 +51,7 @@ cells() {
 }
 fps() { awk -v n="$1" 'BEGIN { printf "%.2f", 480e6 / n }'; }
 
-rows=()
+declare -A measured=()
 for stem in "${stems[@]}"; do
     model=model-weights/$stem.asq
     [ -f "$model" ] || die "$model not found"
@@ -76,8 +80,21 @@ for stem in "${stems[@]}"; do
         recompute=$(printf '%s\n' "$untiled" | sed -n 's/.*(×\([0-9.]*\)).*/\1/p')
         digest=$(cells "$out" "descriptor digest" | cut -d'|' -f1)
         size=$(sed -n 's/.*image `[^`]*` (\([0-9]*x[0-9]*\).*/\1/p' "$out" | head -1)
-        rows+=("| $stem | ${size/x/×} | $i7 / $i4 | $p7 / $p4 | $macs (×$recompute) | $scratch | $prepared | $s7 / $s4 | $code + $blob | $(fps "$i7") / $(fps "$i4") | $digest |")
+        measured[$stem]+="| $stem | ${size/x/×} | $i7 / $i4 | $p7 / $p4 | $macs (×$recompute) | $scratch | $prepared | $s7 / $s4 | $code + $blob | $(fps "$i7") / $(fps "$i4") | $digest |"$'\n'
     done
+done
+
+# Table order is the shipped order; a model not measured this time keeps its committed rows.
+rows=()
+for stem in "${shipped[@]}" "${stems[@]}"; do
+    if [ -n "${measured[$stem]+x}" ]; then
+        rows+=("${measured[$stem]%$'\n'}")
+        unset "measured[$stem]"
+    elif [[ " ${stems[*]} " != *" $stem "* ]]; then
+        kept=$(grep "^| $stem | " "$fw/MODELS.md" || true)
+        [ -n "$kept" ] || die "$stem has no rows in tests/firmware/MODELS.md (add it to FW_MODELS)"
+        rows+=("$kept")
+    fi
 done
 
 table="$fw/target/MODELS.md"
