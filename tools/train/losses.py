@@ -18,6 +18,12 @@ Terms, each a softmax cross-entropy with the positive as class 0, averaged over 
   grids of the *other* pairs' B images are negatives too (all of them: another scene). It
   teaches what whole-image nearest neighbour needs: the true point must beat every pixel of B,
   not only those within ±32 px.
+- ``distill`` (weight ``w_distill``, 0 unless a teacher is given): relational distillation from a
+  larger trained model's normalised descriptors of the same images. Over the dense term's
+  candidates (positive, B's grid, the other pairs' grids; the same exclusions), the student's
+  softmax is pulled towards the teacher's by ``KL(teacher ‖ student)``, both at the loss's scale.
+  The descriptors may differ in width: only the similarities are compared. It passes on which
+  negatives look alike to a model that tells them apart better, which the one-hot terms cannot.
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ class MatchingLoss(nn.Module):
         batch_negatives: bool = True,
         max_scale: float = 100.0,
         inputs_normalized: bool = False,
+        w_distill: float = 0.0,
     ):
         super().__init__()
         if temperature <= 0:
@@ -58,6 +65,7 @@ class MatchingLoss(nn.Module):
         self.max_scale = max_scale
         # True when the model ends in NUMERICS.md §12's normalisation (config "normalize").
         self.inputs_normalized = inputs_normalized
+        self.w_distill = w_distill
 
     @property
     def temperature(self) -> float:
@@ -73,9 +81,12 @@ class MatchingLoss(nn.Module):
         srcs: Sequence[np.ndarray],
         cands: Sequence[np.ndarray],
         gts: Sequence[np.ndarray],
+        teacher: Optional[tuple] = None,
     ):
         """``d1``, ``d2``: ``[B, C, H, W]`` (normalised here); per pair ``src`` ``[P, 2]``,
-        ``cand`` ``[P, K, 2]`` and the float GT ``gt`` ``[P, 2]`` (x, y in image 2).
+        ``cand`` ``[P, K, 2]`` and the float GT ``gt`` ``[P, 2]`` (x, y in image 2);
+        ``teacher``: the teacher's ``(t1, t2)`` for the distillation term (``[B, C', H, W]``,
+        normalised here, no gradient), needed when ``w_distill`` > 0.
 
         Returns (loss, stats): stats has each term's value, the 201-candidate train top-1 and
         the dense term's top-1 (positive above every negative of the grid).
@@ -106,14 +117,33 @@ class MatchingLoss(nn.Module):
             stats["loss_window"] = float(lw.detach())
             total = total + self.w_window * lw
 
+        if self.w_dense > 0 or self.w_distill > 0:
+            z, excluded = self._dense_logits(d1, d2, srcs, gts)
+            # Mask after scaling: -inf·scale would give the temperature a NaN gradient.
+            zs = (scale * z).masked_fill(excluded, float("-inf"))
         if self.w_dense > 0:
-            ld, acc = self._dense(d1, d2, srcs, gts, scale)
+            ld = F.cross_entropy(zs, torch.zeros(len(z), dtype=torch.long))
+            zm = z.masked_fill(excluded, float("-inf"))
             stats["loss_dense"] = float(ld.detach())
-            stats["top1_dense"] = acc
+            stats["top1_dense"] = float((zm[:, 0] > zm[:, 1:].max(dim=1).values).float().mean())
             total = total + self.w_dense * ld
+        if self.w_distill > 0:
+            if teacher is None:
+                raise ValueError("w_distill > 0 needs the teacher's descriptors")
+            with torch.no_grad():
+                t1, t2 = (F.normalize(t.detach(), dim=1) for t in teacher)
+                zt, _ = self._dense_logits(t1, t2, srcs, gts)
+                pt = F.softmax((scale.detach() * zt).masked_fill(excluded, float("-inf")), dim=1)
+            # KL(pt ‖ ps) without the teacher's entropy (no gradient); 0·log 0 = 0 at the excluded.
+            log_ps = F.log_softmax(zs, dim=1).masked_fill(excluded, 0.0)
+            lkd = -(pt * log_ps).sum(1).mean() - float(torch.special.entr(pt).sum(1).mean())
+            stats["loss_distill"] = float(lkd.detach())
+            total = total + self.w_distill * lkd
         return total, stats
 
-    def _dense(self, d1, d2, srcs, gts, scale):
+    def _dense_logits(self, d1, d2, srcs, gts):
+        """The dense term's cosines ``[sum P, 1 + G (+ (B-1) G)]``, positive first, and the mask
+        of the grid pixels it leaves out (too close to the GT to be negatives)."""
         n, c, h, w = d2.shape
         st = self.dense_stride
         gy = torch.arange(0, h, st)
@@ -145,11 +175,4 @@ class MatchingLoss(nn.Module):
                 masks.append(torch.zeros(p, others.shape[1], dtype=torch.bool))
             logits.append(torch.cat(parts, dim=1))
             keep_masks.append(torch.cat(masks, dim=1))
-        z = torch.cat(logits)
-        excluded = torch.cat(keep_masks)
-        # Mask after scaling: -inf·scale would give the temperature a NaN gradient.
-        zs = (scale * z).masked_fill(excluded, float("-inf"))
-        loss = F.cross_entropy(zs, torch.zeros(len(z), dtype=torch.long))
-        zm = z.masked_fill(excluded, float("-inf"))
-        acc = float((zm[:, 0] > zm[:, 1:].max(dim=1).values).float().mean())
-        return loss, acc
+        return torch.cat(logits), torch.cat(keep_masks)

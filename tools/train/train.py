@@ -249,6 +249,9 @@ def main(argv=None) -> int:
     ap.add_argument("--dense-points", type=int, default=256, help="matching: source pixels per pair in the whole-image term")
     ap.add_argument("--dense-exclude", type=float, default=3.0, help="matching: grid pixels closer than this (px) to the GT are not negatives")
     ap.add_argument("--no-batch-negatives", action="store_true", help="matching: no negatives from the other pairs' B")
+    ap.add_argument("--distill-from", default="", help="matching: a train.py checkpoint of a trained model, the frozen "
+                    "teacher of the distillation term (its descriptors of the same images)")
+    ap.add_argument("--w-distill", type=float, default=1.0, help="matching: weight of the distillation term (with --distill-from)")
     ap.add_argument("--val-mma-every", type=int, default=0,
                     help="every this many iterations, whole-image MMA validation (wholeval.py; 0: never)")
     ap.add_argument("--val-mma-protocol", choices=["real", "skimage"], default="real",
@@ -289,9 +292,17 @@ def main(argv=None) -> int:
             w_dense=args.w_dense, dense_stride=args.dense_stride, dense_points=args.dense_points,
             dense_exclude=args.dense_exclude, batch_negatives=not args.no_batch_negatives,
             inputs_normalized=bool(getattr(cfg, "normalize", False)),
+            w_distill=args.w_distill if args.distill_from else 0.0,
         )
         if args.learn_temperature:
             groups.append({"params": [matching.log_scale], "weight_decay": 0.0})
+    teacher = None
+    if args.distill_from:
+        if matching is None:
+            raise SystemExit("--distill-from needs --loss matching")
+        teacher, teacher_it = load_checkpoint(args.distill_from)
+        teacher.requires_grad_(False)
+        print(f"teacher: {args.distill_from} (iteration {teacher_it})", flush=True)
     if args.optimizer == "sgd":
         opt = torch.optim.SGD(groups, lr=args.lr, momentum=args.momentum, nesterov=True, weight_decay=args.weight_decay)
     else:
@@ -376,7 +387,12 @@ def main(argv=None) -> int:
                 loss, acc = siamese_loss(d1, d2, [b[2] for b in batch], [b[3] for b in batch], args.loss_reduction)
                 extra = {}
             else:
-                loss, extra = matching(d1, d2, [b[2] for b in batch], [b[3] for b in batch], [b[5] for b in batch])
+                taught = None
+                if teacher is not None:
+                    with torch.no_grad():
+                        t, _ = teacher(normalize(torch.cat([i1, i2])))
+                    taught = (t[: len(batch)], t[len(batch) :])
+                loss, extra = matching(d1, d2, [b[2] for b in batch], [b[3] for b in batch], [b[5] for b in batch], taught)
                 acc = extra.pop("top1_201")
             n_pts = sum(len(b[2]) for b in batch)
             per_pixel = float(loss.detach()) / (n_pts if args.loss_reduction == "sum" else 1)

@@ -143,3 +143,54 @@ def test_matching_loss_run_resumes_exactly(tmp_path):
     assert all("loss_dense" in r and "temperature" in r for r in recs)
     m, it = train.load_checkpoint(str(tmp_path / "full" / "checkpoint.pt"))
     assert it == 4 and type(m).__name__ == "GraphNet"
+
+
+def test_distillation_is_zero_when_the_teacher_is_the_student_and_a_kl_otherwise():
+    d1, d2, srcs, cands, gts = _toy()
+    plain = losses.MatchingLoss(temperature=0.1)
+    kd = losses.MatchingLoss(temperature=0.1, w_distill=1.0)
+    base, s0 = plain(d1, d2, srcs, cands, gts)
+    same, s1 = kd(d1, d2, srcs, cands, gts, (d1 * 3.0, d2))
+    torch.testing.assert_close(same, base)  # KL(p ‖ p) = 0, whatever the teacher's norms
+    assert abs(s1["loss_distill"]) < 1e-5 and "loss_distill" not in s0
+    # A teacher of another width: the term is KL(pt ‖ ps) over the dense candidates.
+    g = torch.Generator().manual_seed(5)
+    t1 = torch.randn(d1.shape[0], 7, *d1.shape[2:], generator=g)
+    t2 = torch.randn(d2.shape[0], 7, *d2.shape[2:], generator=g)
+    got, s2 = kd(d1, d2, srcs, cands, gts, (t1, t2))
+    zs, ex = kd._dense_logits(torch.nn.functional.normalize(d1, dim=1), torch.nn.functional.normalize(d2, dim=1), srcs, gts)
+    zt, ex_t = kd._dense_logits(torch.nn.functional.normalize(t1, dim=1), torch.nn.functional.normalize(t2, dim=1), srcs, gts)
+    assert torch.equal(ex, ex_t)
+    keep = ~ex
+    kls = []
+    for i in range(len(zs)):
+        ps = torch.log_softmax(zs[i][keep[i]] / 0.1, 0)
+        pt = torch.softmax(zt[i][keep[i]] / 0.1, 0)
+        kls.append((pt * (pt.log() - ps)).sum())
+    torch.testing.assert_close(torch.tensor(s2["loss_distill"]), torch.stack(kls).mean(), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(got, base + torch.stack(kls).mean(), rtol=1e-4, atol=1e-5)
+    # Only the student gets a gradient.
+    d1g = d1.clone().requires_grad_(True)
+    t1g = t1.clone().requires_grad_(True)
+    out, _ = kd(d1g, d2, srcs, cands, gts, (t1g, t2))
+    out.backward()
+    assert d1g.grad is not None and t1g.grad is None
+
+
+def test_distillation_needs_a_teacher():
+    d1, d2, srcs, cands, gts = _toy()
+    with pytest.raises(ValueError):
+        losses.MatchingLoss(w_distill=1.0)(d1, d2, srcs, cands, gts)
+
+
+def test_run_distilled_from_a_teacher_checkpoint_logs_the_term_and_resumes_exactly(tmp_path):
+    _run(tmp_path / "teacher", 2)
+    teacher = ("--distill-from", str(tmp_path / "teacher" / "checkpoint.pt"), "--w-distill", "0.5")
+    full = _run(tmp_path / "full", 4, extra=teacher)
+    _run(tmp_path / "part", 4, stop_at=2, extra=teacher)
+    resumed = _run(tmp_path / "part", 4, resume=True, extra=teacher)
+    for k, v in full["model"].items():
+        assert torch.equal(v, resumed["model"][k]), k
+    with open(tmp_path / "full" / "log.jsonl") as f:
+        recs = [json.loads(line) for line in f if "loss" in line]
+    assert recs and all("loss_distill" in r and r["loss_distill"] >= 0 for r in recs)
