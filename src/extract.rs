@@ -26,8 +26,8 @@ use crate::prepare::Prepared;
 
 /// One finished tile of the descriptor map.
 ///
-/// Descriptors are int8 with zero point 0; the real value is `s_D · q`
-/// ([`crate::FusionRecord::descriptor_scale`]).
+/// Descriptors are int8 with zero point 0; the real value is `scale · q` with
+/// [`crate::Model::descriptor_scale`] (1/127 for a normalising model).
 #[derive(Debug, Clone, Copy)]
 pub struct DescriptorTile<'a> {
     /// Column of the tile's first pixel in the image.

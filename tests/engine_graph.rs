@@ -556,6 +556,12 @@ fn graph_model_matches_reference_for_every_tiling() {
         let mut rng = Rng::new(seed);
         let blob = random_graph_blob(&mut rng, normalize);
         let model = Model::parse(&blob).expect("graph blob parses");
+        let step = if normalize {
+            1.0 / 127.0
+        } else {
+            model.fusion().descriptor_scale
+        };
+        assert_eq!(model.descriptor_scale(), step);
         assert_eq!(model.graph().ops().len(), 15);
         let ahead: Vec<usize> = (0..15).filter(|&i| model.graph().runs_ahead(i)).collect();
         assert_eq!(ahead, [5], "only the skip projection runs ahead");

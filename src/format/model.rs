@@ -396,6 +396,17 @@ impl<'a> Model<'a> {
     pub fn normalize(&self) -> bool {
         self.header.normalize
     }
+    /// The real value of one step of the int8 descriptors the engine emits (zero point 0):
+    /// 1/127 when the model normalises them (NUMERICS.md §12: `q·q'` ≈ 127²·cos), otherwise the
+    /// fusion record's `s_D` ([`FusionRecord::descriptor_scale`], NUMERICS.md §7), which for a
+    /// normalising model is the scale of the fused descriptors before the normalisation.
+    pub fn descriptor_scale(&self) -> f32 {
+        if self.normalize() {
+            1.0 / 127.0
+        } else {
+            self.fusion.descriptor_scale
+        }
+    }
     /// The scale factors, in the model's order (the order of logits and of concat channels).
     pub fn scales(&self) -> &[Scale] {
         &self.scales

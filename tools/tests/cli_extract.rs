@@ -385,3 +385,29 @@ fn every_thread_count_writes_the_same_npy() {
     assert_fails_with(&run, "--threads must be at least 1");
     assert!(!out.exists());
 }
+
+#[test]
+fn printed_scale_is_the_output_step_one_over_127_for_a_normalising_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("d.npy");
+    // The embedded default (autoscaler-mid-c64) normalises its descriptors (NUMERICS.md §12).
+    let run = autoscaler(&[
+        "extract",
+        test_image("astronaut.png").to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert_ok(&run);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        stderr.contains(&format!("(real value = {:e} · q)", 1.0f32 / 127.0)),
+        "{stderr}"
+    );
+    let bytes = std::fs::read(&out).unwrap();
+    let (_, shape, offset) = npy_header(&bytes);
+    let c = shape[2];
+    for px in bytes[offset..].chunks_exact(c) {
+        let norm2: i32 = px.iter().map(|&b| i32::from(b as i8).pow(2)).sum();
+        assert!((127 * 127 - 700..=127 * 127 + 700).contains(&norm2), "{norm2}");
+    }
+}

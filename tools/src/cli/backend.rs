@@ -196,11 +196,11 @@ impl Backend {
         }
     }
 
-    /// The real value of one int8 descriptor step, `s_D` (FORMAT.md §2 fusion record); `None`
-    /// for float descriptors.
+    /// The real value of one int8 descriptor step (`Model::descriptor_scale`: 1/127 for a
+    /// normalising model, else the fusion record's `s_D`); `None` for float descriptors.
     pub fn descriptor_scale(&self) -> Option<f32> {
         match self {
-            Backend::Int8 { blob, .. } => Some(Self::model(blob).fusion().descriptor_scale),
+            Backend::Int8 { blob, .. } => Some(Self::model(blob).descriptor_scale()),
             Backend::Float { .. } => None,
         }
     }
