@@ -2,7 +2,8 @@
 
 The images are written as PNG and run through ``autoscaler extract --model BLOB`` (the int8
 engine, docs/CLI.md); the ``.npy`` maps it writes are int8 ``[H, W, C]`` whose real value is
-``s_D · q`` with one scale for the whole map, so inner products rank candidates exactly as the
+``s · q`` with one scale for the whole map (``Model::descriptor_scale``: 1/127 for a normalising
+model), so inner products rank candidates exactly as the
 real values would (ties included: ties count as wrong, protocol.py).
 """
 
