@@ -301,6 +301,9 @@ def main(argv=None) -> int:
         if matching is None:
             raise SystemExit("--distill-from needs --loss matching")
         teacher, teacher_it = load_checkpoint(args.distill_from)
+        teacher_channels = getattr(getattr(teacher, "config", None), "input_channels", None)
+        if teacher_channels != cfg.input_channels:
+            raise SystemExit(f"{args.distill_from}: the teacher reads {teacher_channels} input channels, the model {cfg.input_channels}")
         teacher.requires_grad_(False)
         print(f"teacher: {args.distill_from} (iteration {teacher_it})", flush=True)
     if args.optimizer == "sgd":
