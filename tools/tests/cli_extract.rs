@@ -408,6 +408,9 @@ fn printed_scale_is_the_output_step_one_over_127_for_a_normalising_model() {
     let c = shape[2];
     for px in bytes[offset..].chunks_exact(c) {
         let norm2: i32 = px.iter().map(|&b| i32::from(b as i8).pow(2)).sum();
-        assert!((127 * 127 - 700..=127 * 127 + 700).contains(&norm2), "{norm2}");
+        assert!(
+            (127 * 127 - 700..=127 * 127 + 700).contains(&norm2),
+            "{norm2}"
+        );
     }
 }
