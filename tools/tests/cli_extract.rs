@@ -173,9 +173,25 @@ fn default_model_is_the_embedded_one() {
     match autoscaler_tools::cli::embedded::EMBEDDED_BLOB {
         Some(_) => {
             assert_ok(&run);
-            let (descr, shape, _) = npy_header(&std::fs::read(&out).unwrap());
+            let bytes = std::fs::read(&out).unwrap();
+            let (descr, shape, offset) = npy_header(&bytes);
             assert_eq!(descr, "|i1");
             assert_eq!(&shape[..2], &[29, 37]);
+            // The embedded default (autoscaler-mid-c64) normalises its descriptors
+            // (NUMERICS.md §12), so the printed step is the output's 1/127 and every
+            // pixel has unit length up to the rounding of its components.
+            let stderr = String::from_utf8_lossy(&run.stderr);
+            assert!(
+                stderr.contains(&format!("(real value = {:e} · q)", 1.0f32 / 127.0)),
+                "{stderr}"
+            );
+            for px in bytes[offset..].chunks_exact(shape[2]) {
+                let norm2: i32 = px.iter().map(|&b| i32::from(b as i8).pow(2)).sum();
+                assert!(
+                    (127 * 127 - 700..=127 * 127 + 700).contains(&norm2),
+                    "{norm2}"
+                );
+            }
         }
         None => {
             assert_fails_with(&run, "embeds no quantized model");
@@ -384,33 +400,4 @@ fn every_thread_count_writes_the_same_npy() {
     ]);
     assert_fails_with(&run, "--threads must be at least 1");
     assert!(!out.exists());
-}
-
-#[test]
-fn printed_scale_is_the_output_step_one_over_127_for_a_normalising_model() {
-    let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("d.npy");
-    // The embedded default (autoscaler-mid-c64) normalises its descriptors (NUMERICS.md §12).
-    let run = autoscaler(&[
-        "extract",
-        test_image("astronaut.png").to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-    ]);
-    assert_ok(&run);
-    let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(
-        stderr.contains(&format!("(real value = {:e} · q)", 1.0f32 / 127.0)),
-        "{stderr}"
-    );
-    let bytes = std::fs::read(&out).unwrap();
-    let (_, shape, offset) = npy_header(&bytes);
-    let c = shape[2];
-    for px in bytes[offset..].chunks_exact(c) {
-        let norm2: i32 = px.iter().map(|&b| i32::from(b as i8).pow(2)).sum();
-        assert!(
-            (127 * 127 - 700..=127 * 127 + 700).contains(&norm2),
-            "{norm2}"
-        );
-    }
 }
