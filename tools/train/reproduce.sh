@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
 # Reproduce the shipped x4-c32 model from scratch, then evaluate and ship it.
+# (Wave 1's recipe, also in tools/train/train_x4_wave1.sh; the version-2 retrain replaces it.)
 #   tools/train/reproduce.sh [PYTHON]
 # Resumable: rerun after an interruption and training continues from the last checkpoint.
 # The recipe is the one MODEL_CARD.md describes (Adam, texture-weighted source pixels, the lr

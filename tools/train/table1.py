@@ -15,7 +15,7 @@ iteration, 1000 textured source pixels per pair) for the same number of iteratio
 | Single | table1-single-c32 | configs/single-c32.json |
 | Concat x2 | table1-concat2-c32 | configs/concat2-c32.json |
 | AutoScaler x2 | table1-x2-c32 | configs/x2-c32.json |
-| AutoScaler x4 | x4-c32 (the shipped run) | configs/x4-c32.json |
+| AutoScaler x4 | x4-c32 (wave 1's x4 run, `train_x4_wave1.sh`) | configs/x4-c32.json |
 
 The x4 run's schedule keeps the learning rate constant up to its first drop (half of its longer
 budget), so its checkpoint at ITERATION saw exactly what a run stopped there would have: the rows
