@@ -13,7 +13,7 @@ fn info_reports_the_shipped_x4() {
     let blob = root("model-weights/autoscaler-x4-c32.asq");
     let out = assert_ok(&autoscaler(&["info", "--model", &blob, "--json"]));
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-    assert_eq!(v["format_version"], 1);
+    assert_eq!(v["format_version"], 2);
     assert_eq!(v["variant"], "attention");
     assert_eq!(v["ops"], 21);
     assert_eq!(v["layers"], 20);

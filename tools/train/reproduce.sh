@@ -1,20 +1,12 @@
 #!/usr/bin/env bash
 # Reproduce the shipped x4-c32 model from scratch, then evaluate and ship it.
-# (Wave 1's recipe, also in tools/train/train_x4_wave1.sh; the version-2 retrain replaces it.)
 #   tools/train/reproduce.sh [PYTHON]
 # Resumable: rerun after an interruption and training continues from the last checkpoint.
-# The recipe is the one MODEL_CARD.md describes (Adam, texture-weighted source pixels, the lr
-# schedule below: 1e-3, ÷5 at 1200, back to 1e-3 at 2700, ÷5 at 5300 and at 6300; the paper's
-# SGD recipe is train.py's default and is much slower here, see tools/train/README.md).
+# The recipe is the Table 1 retrain's (tools/train/train_table1.sh x4; MODEL_CARD.md): the
+# version-2 x4 graph, the whole-image matching loss on real-photo and texture pairs, Adam,
+# 4 000 iterations, lr 1e-3 ÷5 at 3 300 and 3 700. About 11 h on one core of a 2-core CPU.
 set -euo pipefail
 PY="${1:-python3}"
 cd "$(dirname "$0")/../.."
-RUN=tools/train/runs/x4-c32
-mkdir -p "$RUN"
-RESUME=""
-[ -f "$RUN/checkpoint.pt" ] && RESUME="--resume"
-nice -n 10 "$PY" tools/train/train.py --config tools/train/configs/x4-c32.json \
-    --run-dir "$RUN" --iterations 6700 --optimizer adam \
-    --lr-schedule 0:0.001,1200:0.0002,2700:0.001,5300:0.0002,6300:0.00004 \
-    --textured --data-cache tools/train/runs/cache --keep-every 500 --val-every 500 --seed 0 $RESUME
-tools/scripts/ship-model.sh "$RUN/checkpoint.pt" autoscaler-x4-c32 "$PY"
+sh tools/train/train_table1.sh x4 "$PY"
+tools/scripts/ship-model.sh tools/train/runs/x4-c32-v2/checkpoint-4000.pt autoscaler-x4-c32 "$PY"
