@@ -7,8 +7,10 @@
 # Resumable: rerun after an interruption and training continues from the last checkpoint.
 # The recipe: Adam, texture-weighted source pixels, lr 1e-3, ÷5 at 1200, back to 1e-3 at 2700,
 # ÷5 at 5300 and at 6300 (the paper's SGD recipe is train.py's default and is much slower here,
-# see tools/train/README.md). Export it under a name of its own, e.g.
-#   tools/scripts/ship-model.sh tools/train/runs/x4-c32/checkpoint.pt autoscaler-x4-c32-wave1
+# see tools/train/README.md). It is not shipped: ship-model.sh would add it to model-weights/, the
+# quality plot and the firmware table. Evaluate or export it on its own:
+#   python tools/train/eval.py --checkpoint tools/train/runs/x4-c32/checkpoint.pt --protocol real
+#   python tools/train/export.py --checkpoint tools/train/runs/x4-c32/checkpoint.pt --out DIR/NAME
 set -euo pipefail
 PY="${1:-python3}"
 cd "$(dirname "$0")/../.."
