@@ -182,6 +182,17 @@ mod tests {
     }
 
     #[test]
+    fn an_input_norm_the_engine_lacks_is_refused_not_ignored() {
+        let conv = r#"{"name":"a","op":"conv","in":"input","k":3,"out":4}"#;
+        assert!(v2(conv, r#""input_norm":"none","#).is_ok());
+        let e = v2(conv, r#""input_norm":"image","#).unwrap_err();
+        assert!(
+            e.to_string().contains("field `input_norm` is \"image\""),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn version_2_configs_validate_with_the_layer_named() {
         let ok = v2(
             r#"{"name":"a","op":"conv","in":"input","k":3,"stride":2,"out":4,"relu":true},

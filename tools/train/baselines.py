@@ -26,7 +26,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from model import AutoScaler, BN_EPS, ConvBN, ModelConfig, ResBlock, describe_u8, image_tensor_u8, normalize
+from model import AutoScaler, BN_EPS, ConvBN, ModelConfig, ResBlock, describe_u8, image_tensor_u8, model_input
 
 BASELINE_FORMAT = "autoscaler-baseline"
 # DAISY radii of the multi-scale rows (the "daisy" baseline of eval.py uses radius 15 alone).
@@ -154,5 +154,5 @@ def describe(model, image_u8: np.ndarray) -> np.ndarray:
     t = image_tensor_u8(image_u8, model.config.input_channels)
     daisy = daisy_tensor([daisy_stack(image_u8, model.config.daisy_radii)]) if model.needs_daisy else None
     with torch.no_grad():
-        d, _ = model(normalize(t), daisy)
+        d, _ = model(model_input(model, t), daisy)
     return d[0].permute(1, 2, 0).contiguous().numpy()

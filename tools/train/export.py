@@ -50,7 +50,7 @@ from model import (  # noqa: E402
     describe_u8,
     load_config,
     luma_u8,
-    normalize,
+    model_input,
 )
 
 REPO = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
@@ -237,7 +237,7 @@ def random_init(model, seed: int, calibration_dir: str) -> None:
         for im in ims:
             x = model_input_u8(model, im)
             t = torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))[None]
-            model(normalize(t))
+            model(model_input(model, t))
     for _, m in bns:
         m.momentum = 0.1
         with torch.no_grad():
@@ -252,7 +252,7 @@ def random_init(model, seed: int, calibration_dir: str) -> None:
             spread = []
             for im in ims:
                 x = model_input_u8(model, im)
-                t = normalize(torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))[None])
+                t = model_input(model, torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))[None])
                 logits = model.attention(model.features(t))
                 spread.append((logits - logits.mean(dim=1, keepdim=True)).std())
             head = _head_conv(model)

@@ -24,6 +24,13 @@ Terms, each a softmax cross-entropy with the positive as class 0, averaged over 
   softmax is pulled towards the teacher's by ``KL(teacher ‖ student)``, both at the loss's scale.
   The descriptors may differ in width: only the similarities are compared. It passes on which
   negatives look alike to a model that tells them apart better, which the one-hot terms cannot.
+- ``fine`` (weight ``w_fine``, 0 by default; issue 35): pixel precision. For up to
+  ``fine_points`` source pixels of each pair, every pixel of B within ±``fine_radius`` of the GT
+  at stride 1 is a candidate, and the target is the exact GT's bilinear weights on its four
+  neighbours (a soft label, so a GT between pixels does not punish the pixel next to it). The
+  window term meets a neighbour 1–2 px off in ~5 % of its negatives and the dense term excludes
+  them, so nothing else asks the descriptor to peak at the right pixel rather than next to it —
+  which winner-take-all stereo (bad1 / bad2) and MMA@1 measure.
 """
 
 from __future__ import annotations
@@ -51,6 +58,9 @@ class MatchingLoss(nn.Module):
         max_scale: float = 100.0,
         inputs_normalized: bool = False,
         w_distill: float = 0.0,
+        w_fine: float = 0.0,
+        fine_radius: int = 3,
+        fine_points: int = 256,
     ):
         super().__init__()
         if temperature <= 0:
@@ -66,6 +76,9 @@ class MatchingLoss(nn.Module):
         # True when the model ends in NUMERICS.md §12's normalisation (config "normalize").
         self.inputs_normalized = inputs_normalized
         self.w_distill = w_distill
+        self.w_fine = w_fine
+        self.fine_radius = fine_radius
+        self.fine_points = fine_points
 
     @property
     def temperature(self) -> float:
@@ -139,7 +152,50 @@ class MatchingLoss(nn.Module):
             lkd = -(pt * log_ps).sum(1).mean() - float(torch.special.entr(pt).sum(1).mean())
             stats["loss_distill"] = float(lkd.detach())
             total = total + self.w_distill * lkd
+        if self.w_fine > 0:
+            z, target = self._fine_logits(d1, d2, srcs, gts)
+            if len(z):
+                lf = -(target * F.log_softmax(scale * z, dim=1)).sum(1).mean()
+                stats["loss_fine"] = float(lf.detach())
+                stats["top1_fine"] = float((z.argmax(1) == target.argmax(1)).float().mean())
+                total = total + self.w_fine * lf
         return total, stats
+
+    def _fine_logits(self, d1, d2, srcs, gts):
+        """The fine term's cosines ``[sum P, (2r+1)²]`` over the stride-1 window around each
+        GT's floor pixel and the bilinear soft targets; sources whose window leaves B are
+        skipped."""
+        n, c, h, w = d2.shape
+        r = self.fine_radius
+        oy, ox = torch.meshgrid(torch.arange(-r, r + 2), torch.arange(-r, r + 2), indexing="ij")
+        oy, ox = oy.reshape(-1), ox.reshape(-1)  # offsets of a (2r+2)² block: the window around
+        # both floor and floor+1, so the four bilinear neighbours are always inside it
+        rows2 = d2.permute(0, 2, 3, 1).reshape(n, h * w, c)
+        logits, targets = [], []
+        for b, (src, gt) in enumerate(zip(srcs, gts)):
+            p = min(len(src), self.fine_points)
+            if p == 0:
+                continue
+            q = torch.from_numpy(np.asarray(gt[:p], np.float64))
+            fx, fy = torch.floor(q[:, 0]), torch.floor(q[:, 1])
+            ok = (fx - r >= 0) & (fx + r + 1 <= w - 1) & (fy - r >= 0) & (fy + r + 1 <= h - 1)
+            if not bool(ok.any()):
+                continue
+            s = torch.from_numpy(src[:p])[ok]
+            fx, fy, q = fx[ok].long(), fy[ok].long(), q[ok]
+            a = d1[b][:, s[:, 1], s[:, 0]].t()  # [P, C]
+            idx = (fy[:, None] + oy[None]) * w + (fx[:, None] + ox[None])  # [P, K]
+            cand = rows2[b][idx]  # [P, K, C]
+            logits.append(torch.bmm(cand, a.unsqueeze(2)).squeeze(2))
+            tx, ty = (q[:, 0] - fx).float(), (q[:, 1] - fy).float()
+            t = torch.zeros(len(q), len(oy))
+            k0 = (r * (2 * r + 2) + r)  # offset (0, 0) in the block
+            for dy, dx, wgt in ((0, 0, (1 - tx) * (1 - ty)), (0, 1, tx * (1 - ty)), (1, 0, (1 - tx) * ty), (1, 1, tx * ty)):
+                t[:, k0 + dy * (2 * r + 2) + dx] = wgt
+            targets.append(t)
+        if not logits:
+            return d1.new_zeros((0, 1)), d1.new_zeros((0, 1))
+        return torch.cat(logits), torch.cat(targets)
 
     def _dense_logits(self, d1, d2, srcs, gts):
         """The dense term's cosines ``[sum P, 1 + G (+ (B-1) G)]``, positive first, and the mask

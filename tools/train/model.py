@@ -23,6 +23,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from input_norm import INPUT_NORMS, apply_input_norm  # NUMERICS.md §13 (numpy only)
+
 BN_EPS = 1e-5
 
 DEFAULT_SCALES = {
@@ -130,6 +132,18 @@ def normalize(image_u8: torch.Tensor) -> torch.Tensor:
     if image_u8.dtype != torch.uint8:
         raise TypeError(f"normalize expects uint8 pixels, got {image_u8.dtype}")
     return (image_u8.to(torch.float32) - 128.0) / 128.0
+
+
+def model_input(model, images_u8: torch.Tensor) -> torch.Tensor:
+    """The float input of ``model`` for u8 images ``[N, C, H, W]``: §13's per-image
+    normalisation when the model's config asks for it (each image on its own), then §1."""
+    norm = getattr(getattr(model, "config", None), "input_norm", "none")
+    if norm != "none":
+        import numpy as np
+
+        x = images_u8.numpy()
+        images_u8 = torch.from_numpy(np.stack([apply_input_norm(im.transpose(1, 2, 0), norm).transpose(2, 0, 1) for im in x]))
+    return normalize(images_u8)
 
 
 def luma_u8(rgb):
@@ -315,7 +329,7 @@ def describe_u8(model: AutoScaler, image_hwc_u8) -> Tuple[torch.Tensor, Optional
     """
     t = image_tensor_u8(image_hwc_u8, model.config.input_channels)
     with torch.no_grad():
-        d, a = model(normalize(t))
+        d, a = model(model_input(model, t))
     d = d[0].permute(1, 2, 0).contiguous()
     a = None if a is None else a[0].permute(1, 2, 0).contiguous()
     return d, a
@@ -464,12 +478,15 @@ class GraphConfig:
     scales: List[float] = field(default_factory=lambda: [1.0])
     bn_eps: float = BN_EPS
     normalize: bool = False
+    input_norm: str = "none"
 
     variant = "graph"
 
     def __post_init__(self) -> None:
         if self.input_channels not in (1, 3):
             raise ValueError(f"input_channels must be 1 or 3, got {self.input_channels}")
+        if self.input_norm not in INPUT_NORMS:
+            raise ValueError(f"input_norm must be one of {INPUT_NORMS}, got {self.input_norm!r}")
         self.scales = [float(s) for s in self.scales]
         fractions = [scale_fraction(s) for s in self.scales]
         if not 1 <= len(fractions) <= 4:
@@ -512,6 +529,8 @@ class GraphConfig:
             "normalize": self.normalize,
             "feature": [dict(l) for l in self.feature],
         }
+        if self.input_norm != "none":  # absent in the configs that predate §13: their bytes stay
+            d["input_norm"] = self.input_norm
         if self.attention is not None:
             d["attention"] = [dict(l) for l in self.attention]
         return d
@@ -527,6 +546,7 @@ class GraphConfig:
             scales=list(d.get("scales", [1.0])),
             bn_eps=float(d.get("bn_eps", BN_EPS)),
             normalize=bool(d.get("normalize", False)),
+            input_norm=str(d.get("input_norm", "none")),
         )
 
     @classmethod

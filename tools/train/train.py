@@ -43,35 +43,36 @@ PREFETCH = 3
 CACHED_KEYS = ("image1", "image2", "flow", "valid")
 
 
-def _render_pair(seed, index, crop, source):
+def _render_pair(seed, index, crop, source, scale_share=0.0):
     if source == "synthetic":
         return data.train_pair(seed, index, data.PairOptions(size=crop))
     import train_pairs
 
-    return train_pairs.train_pair(seed, index, crop)
+    return train_pairs.train_pair(seed, index, crop, scale_share)
 
 
-def _cache_tag(source):
+def _cache_tag(source, seed=0, index=0, scale_share=0.0):
     if source == "synthetic":
         return f"v{data.DATA_VERSION}"
     import train_pairs
 
-    return f"real{train_pairs.PAIRS_VERSION}"
+    scale = "scale" if train_pairs.is_scale_pair(seed, index, scale_share) else ""
+    return f"real{train_pairs.PAIRS_VERSION}{scale}"
 
 
-def load_train_pair(seed, index, crop, cache_dir, source="synthetic"):
+def load_train_pair(seed, index, crop, cache_dir, source="synthetic", scale_share=0.0):
     """``data.train_pair`` (``source`` "synthetic") or ``train_pairs.train_pair`` ("real"),
     through an optional on-disk cache shared by concurrent runs (a pair is a pure function of
-    (data version, seed, index, crop), so the cache changes nothing)."""
+    (data version, seed, index, crop, its geometry), so the cache changes nothing)."""
     if not cache_dir:
-        return _render_pair(seed, index, crop, source)
-    path = os.path.join(cache_dir, f"{_cache_tag(source)}-s{seed}-c{crop}-{index}.npz")
+        return _render_pair(seed, index, crop, source, scale_share)
+    path = os.path.join(cache_dir, f"{_cache_tag(source, seed, index, scale_share)}-s{seed}-c{crop}-{index}.npz")
     try:
         with np.load(path) as z:
             return {k: z[k] for k in CACHED_KEYS}
     except (OSError, ValueError, KeyError):
         pass
-    p = _render_pair(seed, index, crop, source)
+    p = _render_pair(seed, index, crop, source, scale_share)
     os.makedirs(cache_dir, exist_ok=True)
     tmp = f"{path}.{os.getpid()}.tmp.npz"
     np.savez(tmp, **{k: p[k] for k in CACHED_KEYS})
@@ -81,10 +82,11 @@ def load_train_pair(seed, index, crop, cache_dir, source="synthetic"):
 
 def make_batch(args_tuple):
     """Pairs and protocol samples for one iteration (runs in the data worker; numpy only)."""
-    seed, it, pairs, crop, points, negatives, radius, gray, textured, cache_dir, daisy_radii, source = args_tuple
+    seed, it, pairs, crop, points, negatives, radius, gray, textured, cache_dir, daisy_radii, source = args_tuple[:12]
+    scale_share = args_tuple[12] if len(args_tuple) > 12 else 0.0
     out = []
     for b in range(pairs):
-        p = load_train_pair(seed, it * pairs + b, crop, cache_dir, source)
+        p = load_train_pair(seed, it * pairs + b, crop, cache_dir, source, scale_share)
         rng = np.random.default_rng([seed, it, b, 99])
         weight = protocol.texture_weight(p["image1"]) if textured else None
         src, gt, cand = protocol.pair_protocol(rng, p, points, negatives, radius, weight)
@@ -236,6 +238,8 @@ def main(argv=None) -> int:
                     help="mean over sampled pixels, or their sum (the paper's Eq. 1; diverges here with lr 0.002)")
     ap.add_argument("--loss-scale", type=float, default=1.0,
                     help="multiply the loss (a mean scaled by k = a sum over k pixel-equivalents)")
+    ap.add_argument("--scale-pairs", type=float, default=0.0,
+                    help="real pairs: this share of the pairs takes wave 1's scale-heavy geometry (train_pairs.py)")
     ap.add_argument("--pairs-source", choices=["synthetic", "real"], default="synthetic",
                     help="data.py's synthetic pairs, or train_pairs.py's real-photo pairs (corpus train split)")
     ap.add_argument("--loss", choices=["paper", "matching"], default="paper",
@@ -251,6 +255,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-batch-negatives", action="store_true", help="matching: no negatives from the other pairs' B")
     ap.add_argument("--distill-from", default="", help="matching: a train.py checkpoint of a trained model, the frozen "
                     "teacher of the distillation term (its descriptors of the same images)")
+    ap.add_argument("--w-fine", type=float, default=0.0, help="matching: weight of the pixel-precision term (losses.py)")
+    ap.add_argument("--fine-radius", type=int, default=3, help="matching: the fine term's candidates lie within ±this of the GT")
+    ap.add_argument("--fine-points", type=int, default=256, help="matching: source pixels per pair in the fine term")
     ap.add_argument("--w-distill", type=float, default=1.0, help="matching: weight of the distillation term (with --distill-from)")
     ap.add_argument("--val-mma-every", type=int, default=0,
                     help="every this many iterations, whole-image MMA validation (wholeval.py; 0: never)")
@@ -265,6 +272,11 @@ def main(argv=None) -> int:
     ap.add_argument("--val-pairs", type=int, default=16)
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--init-from", default="", help="a new run starts from this train.py checkpoint's state (model, "
+                    "optimizer, loss, iteration, torch RNG) — an A/B arm continuing a shipped run; its config may differ "
+                    "from --config only where the weights do not (input_norm)")
+    ap.add_argument("--input-norm", choices=["none", "image", "local"], default=None,
+                    help="override the config's input_norm (NUMERICS.md §13); version-2 configs only")
     ap.add_argument("--max-seconds", type=float, default=0, help="stop (with a checkpoint) after this long; 0 = no limit")
     ap.add_argument("--stop-at", type=int, default=0, help="stop (with a checkpoint) after this iteration; the lr schedule stays that of --iterations")
     args = ap.parse_args(argv)
@@ -281,7 +293,12 @@ def main(argv=None) -> int:
     log_path = os.path.join(args.run_dir, "log.jsonl")
 
     with open(args.config) as f:
-        model, cfg = build_model(json.load(f))
+        config_dict = json.load(f)
+    if args.input_norm is not None:
+        if config_dict.get("version") != 2:
+            raise SystemExit("--input-norm needs a version-2 config")
+        config_dict = {**config_dict, "input_norm": args.input_norm}
+    model, cfg = build_model(config_dict)
     matching = None
     groups = [{"params": list(model.parameters())}]
     if args.loss == "matching":
@@ -293,6 +310,7 @@ def main(argv=None) -> int:
             dense_exclude=args.dense_exclude, batch_negatives=not args.no_batch_negatives,
             inputs_normalized=bool(getattr(cfg, "normalize", False)),
             w_distill=args.w_distill if args.distill_from else 0.0,
+            w_fine=args.w_fine, fine_radius=args.fine_radius, fine_points=args.fine_points,
         )
         if args.learn_temperature:
             groups.append({"params": [matching.log_scale], "weight_decay": 0.0})
@@ -331,6 +349,19 @@ def main(argv=None) -> int:
         print(f"resumed at iteration {start}", flush=True)
     elif os.path.exists(ck_path):
         raise SystemExit(f"{ck_path} exists: pass --resume or use a new --run-dir")
+    elif args.init_from:
+        ck = torch.load(args.init_from, map_location="cpu", weights_only=False)
+        mine = {k: v for k, v in cfg.to_json_dict().items() if k != "input_norm"}
+        theirs = {k: v for k, v in ck["config"].items() if k != "input_norm"}
+        if mine != theirs:
+            raise SystemExit(f"{args.init_from}: its config differs from {args.config} beyond input_norm")
+        model.load_state_dict(ck["model"])
+        if matching is not None and "loss" in ck:
+            matching.load_state_dict(ck["loss"])
+        opt.load_state_dict(ck["optimizer"])
+        start = ck["iteration"]
+        torch.set_rng_state(ck["torch_rng"])
+        print(f"initialised from {args.init_from} at iteration {start}", flush=True)
     with open(os.path.join(args.run_dir, "args.json"), "w") as f:
         json.dump(vars(args), f, indent=2)
 
@@ -358,7 +389,7 @@ def main(argv=None) -> int:
 
     def job(it):
         return (args.seed, it, args.pairs, args.crop, args.points, args.negatives, args.radius, gray, args.textured, args.data_cache,
-                tuple(cfg.daisy_radii) if getattr(model, "needs_daisy", False) else (), args.pairs_source)
+                tuple(cfg.daisy_radii) if getattr(model, "needs_daisy", False) else (), args.pairs_source, args.scale_pairs)
 
     ctx = mp.get_context("fork")
     model.train()
@@ -379,12 +410,13 @@ def main(argv=None) -> int:
                 g["lr"] = lr
             i1 = to_tensor_u8([b[0] for b in batch])
             i2 = to_tensor_u8([b[1] for b in batch])
-            from model import normalize
+            from model import model_input
 
             daisy = None
             if getattr(model, "needs_daisy", False):
                 daisy = baselines.daisy_tensor([b[4][0] for b in batch] + [b[4][1] for b in batch])
-            d, _ = model(normalize(torch.cat([i1, i2])), daisy) if daisy is not None else model(normalize(torch.cat([i1, i2])))
+            x = model_input(model, torch.cat([i1, i2]))
+            d, _ = model(x, daisy) if daisy is not None else model(x)
             d1, d2 = d[: len(batch)], d[len(batch) :]
             if matching is None:
                 loss, acc = siamese_loss(d1, d2, [b[2] for b in batch], [b[3] for b in batch], args.loss_reduction)
@@ -393,7 +425,7 @@ def main(argv=None) -> int:
                 taught = None
                 if teacher is not None:
                     with torch.no_grad():
-                        t, _ = teacher(normalize(torch.cat([i1, i2])))
+                        t, _ = teacher(model_input(teacher, torch.cat([i1, i2])))
                     taught = (t[: len(batch)], t[len(batch) :])
                 loss, extra = matching(d1, d2, [b[2] for b in batch], [b[3] for b in batch], [b[5] for b in batch], taught)
                 acc = extra.pop("top1_201")

@@ -137,8 +137,36 @@ def _fits(h: np.ndarray, size: int, shape) -> bool:
     return bool(np.all(np.isfinite(sx)) and sx.min() >= 0 and sx.max() <= ws - 1 and sy.min() >= 0 and sy.max() <= hs - 1)
 
 
-def _relative_h(rng: np.random.Generator, size: int) -> np.ndarray:
-    """B px ← A px for one draw of zoom, rotation, viewpoint and shift."""
+# The scale-heavy geometry of wave 1's synthetic pairs (data.PairOptions: 40 % of pairs 2–3×
+# apart, the rest within ±√2×, rotation within ±0.08π, mild perspective), drawn on the corpus
+# photos for ``train_pair(..., scale_share=...)`` (issue 35): the wave-2 stream spreads its zoom
+# over ×1/3–3 *with* rotations of ±45° and viewpoint changes, and every wave-2 model lost wave 1's
+# moderate-zoom matches.
+SCALE_LARGE_SHARE = 0.4
+SCALE_LARGE = (2.0, 3.0)
+SCALE_MAX_ROTATION_DEG = 0.08 * 180.0
+
+
+def _scale_heavy_h(rng: np.random.Generator, size: int) -> np.ndarray:
+    """B px ← A px for one draw of wave 1's scale-heavy geometry (zoom either way)."""
+    if rng.uniform() < SCALE_LARGE_SHARE:
+        zoom = np.exp(rng.uniform(np.log(SCALE_LARGE[0]), np.log(SCALE_LARGE[1])))
+    else:
+        zoom = np.exp(rng.uniform(-0.5, 0.5) * np.log(2.0))
+    if rng.uniform() < 0.5:
+        zoom = 1.0 / zoom
+    rot = np.deg2rad(rng.uniform(-SCALE_MAX_ROTATION_DEG, SCALE_MAX_ROTATION_DEG))
+    theta = np.deg2rad(10.0) * rng.uniform()
+    v = viewpoint_h(theta, rng.uniform(0, np.pi), size, size * rng.uniform(1.0, 2.0))
+    shift = rng.uniform(-1, 1, 2) * size / 6
+    return similarity_h(1.0, 0.0, size, shift) @ v @ similarity_h(zoom, rot, size)
+
+
+def _relative_h(rng: np.random.Generator, size: int, geometry: str = "wave2") -> np.ndarray:
+    """B px ← A px for one draw of zoom, rotation, viewpoint and shift (``geometry`` "scale":
+    :func:`_scale_heavy_h`)."""
+    if geometry == "scale":
+        return _scale_heavy_h(rng, size)
     if rng.uniform() < 0.5:
         zoom = np.exp(rng.uniform(np.log(ZOOM_RANGE[0]), np.log(ZOOM_RANGE[1])))
     else:
@@ -213,10 +241,10 @@ def to_u8(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
 # Pairs
 
 
-def _draw_views(rng, size, src):
+def _draw_views(rng, size, src, geometry="wave2"):
     hs, ws = src.shape[:2]
     for attempt in range(60):
-        rel = _relative_h(rng, size) if attempt < 40 else similarity_h(np.exp(rng.uniform(-0.3, 0.3)), rng.uniform(-0.3, 0.3), size)
+        rel = _relative_h(rng, size, geometry) if attempt < 40 else similarity_h(np.exp(rng.uniform(-0.3, 0.3)), rng.uniform(-0.3, 0.3), size)
         # Scale view 1 so that the more zoomed-in view has MIN_SOURCE_SCALE..MAX_SOURCE_SCALE
         # photo px per px, capped where the more zoomed-out view would not fit the photo.
         z = data.local_scale(rel, size)  # B px per A px at the centre
@@ -240,12 +268,13 @@ def _draw_views(rng, size, src):
     return None
 
 
-def make_pair(rng: np.random.Generator, size: int = 192, occluders: bool = True, max_occluders: int = 3) -> Dict:
+def make_pair(rng: np.random.Generator, size: int = 192, occluders: bool = True, max_occluders: int = 3,
+              geometry: str = "wave2") -> Dict:
     """One training pair: the keys of data.make_pair (image1, image2, flow, valid, occluded,
     in_view, labels1, labels2, source, scale_ratio)."""
     for _ in range(20):
         name, src = pick_source(rng)
-        views = _draw_views(rng, size, src)
+        views = _draw_views(rng, size, src, geometry)
         if views is not None:
             break
     else:  # pragma: no cover - every source fits a mild pair
@@ -315,9 +344,17 @@ def make_pair(rng: np.random.Generator, size: int = 192, occluders: bool = True,
     )
 
 
-def train_pair(seed: int, index: int, size: int = 192) -> Dict:
-    """Training pair number ``index`` of the stream ``seed`` (deterministic)."""
-    return make_pair(np.random.default_rng([seed, index, 16]), size)
+def is_scale_pair(seed: int, index: int, scale_share: float) -> bool:
+    """Whether pair ``index`` of the stream takes the scale-heavy geometry: drawn from a stream
+    of its own, so the other pairs are those of ``scale_share = 0``."""
+    return scale_share > 0 and np.random.default_rng([seed, index, 17]).uniform() < scale_share
+
+
+def train_pair(seed: int, index: int, size: int = 192, scale_share: float = 0.0) -> Dict:
+    """Training pair number ``index`` of the stream ``seed`` (deterministic); with
+    ``scale_share`` that share of the pairs has wave 1's scale-heavy geometry instead."""
+    geometry = "scale" if is_scale_pair(seed, index, scale_share) else "wave2"
+    return make_pair(np.random.default_rng([seed, index, 16]), size, geometry=geometry)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,10 @@ pub(super) struct RawConfigV2 {
     bn_eps: f64,
     #[serde(default)]
     normalize: bool,
+    /// NUMERICS.md §13; the engine and the reference implement only `"none"` so far, so any
+    /// other value is refused rather than converted as if it were absent.
+    #[serde(default)]
+    input_norm: Option<String>,
     feature: Vec<Value>,
     #[serde(default)]
     attention: Option<Vec<Value>>,
@@ -35,6 +39,12 @@ impl RawConfigV2 {
         let bad = |msg: String| Err(ModelError::Config(msg));
         check_format(&self.format)?;
         check_common(self.input_channels, self.bn_eps)?;
+        if let Some(norm) = self.input_norm.as_deref().filter(|n| *n != "none") {
+            return bad(format!(
+                "field `input_norm` is {norm:?}: this version converts only \"none\" \
+                 (NUMERICS.md §13 is not in the engine yet)"
+            ));
+        }
         let scales = parse_scales(&self.scales)?;
         let k = scales.len();
         if !(1..=4).contains(&k) {

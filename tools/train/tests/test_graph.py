@@ -290,3 +290,22 @@ def test_every_committed_config_builds():
         m = M.build(d)
         assert type(m) is (M.GraphNet if d.get("version") == 2 else M.AutoScaler), f
         assert M.macs_per_pixel(d) > 0
+
+
+def test_input_norm_is_in_the_config_only_when_set_and_feeds_the_model_normalised_pixels():
+    plain = M.GraphConfig.from_json_dict(EXAMPLE)
+    assert "input_norm" not in plain.to_json_dict()  # configs that predate §13 keep their bytes
+    normed = M.GraphConfig.from_json_dict({**EXAMPLE, "input_norm": "image"})
+    assert normed.to_json_dict()["input_norm"] == "image"
+    with pytest.raises(ValueError):
+        M.GraphConfig.from_json_dict({**EXAMPLE, "input_norm": "histogram"})
+    torch.manual_seed(0)
+    m = M.build(normed).eval()
+    img = np.random.default_rng(0).integers(40, 120, (17, 23, 3), dtype=np.uint8)
+    x = M.model_input(m, torch.from_numpy(img.transpose(2, 0, 1).copy())[None])
+    want = (M.apply_input_norm(img, "image").astype(np.float32) - 128) / 128
+    assert np.array_equal(x[0].numpy().transpose(1, 2, 0), want)
+    brighter = (img.astype(np.int32) * 2).astype(np.uint8)  # exposure +1 EV, no clipping
+    d1, _ = M.describe_u8(m, img)
+    d2, _ = M.describe_u8(m, brighter)
+    assert float((d1 * d2).sum(-1).mean()) > 0.97  # nearly the same descriptors

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
+F = torch.nn.functional
 
 HERE = os.path.dirname(__file__)
 sys.path.insert(0, os.path.join(HERE, ".."))
@@ -194,3 +195,43 @@ def test_run_distilled_from_a_teacher_checkpoint_logs_the_term_and_resumes_exact
     with open(tmp_path / "full" / "log.jsonl") as f:
         recs = [json.loads(line) for line in f if "loss" in line]
     assert recs and all("loss_distill" in r and r["loss_distill"] >= 0 for r in recs)
+
+
+def test_fine_term_is_soft_cross_entropy_over_the_stride_one_window():
+    d1, d2, _, cands, _ = _toy(n=1, h=16, w=20, p=1)
+    srcs = [np.array([[4, 5]])]
+    gts = [np.array([[9.25, 7.5]])]
+    loss = losses.MatchingLoss(temperature=0.5, w_window=0, w_dense=0, w_fine=1, fine_radius=2)
+    value, stats = loss(d1, d2, srcs, [cands[0][:1]], gts)
+    n1, n2 = F.normalize(d1, dim=1), F.normalize(d2, dim=1)
+    a = n1[0, :, 5, 4]
+    # the (2r+2)² block around the floor pixel (9, 7): x 7..12, y 5..10
+    z = torch.stack([(a * n2[0, :, y, x]).sum() for y in range(5, 11) for x in range(7, 13)])
+    target = torch.zeros(36)
+    for (y, x), wgt in {(7, 9): 0.375, (7, 10): 0.125, (8, 9): 0.375, (8, 10): 0.125}.items():
+        target[(y - 5) * 6 + (x - 7)] = wgt
+    want = -(target * torch.log_softmax(z / 0.5, 0)).sum()
+    torch.testing.assert_close(value, want)
+    assert "loss_fine" in stats and "top1_fine" in stats
+
+
+def test_fine_term_skips_sources_whose_window_leaves_b():
+    d1, d2, _, cands, _ = _toy(n=1, h=12, w=12, p=1)
+    loss = losses.MatchingLoss(w_window=0, w_dense=0, w_fine=1, fine_radius=3)
+    value, stats = loss(d1, d2, [np.array([[2, 2]])], [cands[0][:1]], [np.array([[1.5, 10.0]])])
+    assert float(value) == 0.0 and "loss_fine" not in stats
+
+
+def test_init_from_continues_a_run_with_another_input_norm(tmp_path):
+    base = _run(tmp_path / "base", 2)
+    ck = str(tmp_path / "base" / "checkpoint.pt")
+    arm = _run(tmp_path / "arm", 4, extra=("--init-from", ck, "--input-norm", "image", "--w-fine", "0.5"))
+    assert arm["iteration"] == 4 and arm["config"]["input_norm"] == "image"
+    with open(tmp_path / "arm" / "log.jsonl") as f:
+        iters = [json.loads(line)["iter"] for line in f if "loss" in line]
+    assert iters == [3, 4]  # it went on from the state at 2
+    assert any(not torch.equal(v, base["model"][k]) for k, v in arm["model"].items())
+    resumed = _run(tmp_path / "arm", 4, resume=True, extra=("--input-norm", "image", "--w-fine", "0.5"))
+    assert resumed["iteration"] == 4
+    with pytest.raises(SystemExit):  # another architecture is not a continuation
+        _run(tmp_path / "other", 4, config=os.path.join(HERE, "..", "configs", "mid-c64.json"), extra=("--init-from", ck))

@@ -63,3 +63,24 @@ def test_geometry_spans_the_issue_ranges():
         rots.append(np.degrees(np.arctan2(a[1, 0] - a[0, 1], a[0, 0] + a[1, 1])))
     assert min(zooms) < 0.4 and max(zooms) > 2.5
     assert min(rots) < -35 and max(rots) > 35
+
+
+def test_scale_heavy_pairs_replace_only_their_share_of_the_stream():
+    chosen = [i for i in range(200) if T.is_scale_pair(0, i, 0.3)]
+    assert 40 < len(chosen) < 80 and not T.is_scale_pair(0, chosen[0], 0.0)
+    other = next(i for i in range(200) if i not in chosen)
+    assert np.array_equal(T.train_pair(0, other, 64, 0.3)["image1"], T.train_pair(0, other, 64)["image1"])
+    assert not np.array_equal(T.train_pair(0, chosen[0], 64, 0.3)["image1"], T.train_pair(0, chosen[0], 64)["image1"])
+
+
+def test_scale_heavy_geometry_is_wave_one_s():
+    rng = np.random.default_rng(0)
+    zooms, rots = [], []
+    for _ in range(400):
+        h = T._relative_h(rng, 192, "scale")
+        zooms.append(data.local_scale(h, 192))
+        a = h[:2, :2] / np.sqrt(abs(np.linalg.det(h[:2, :2])))
+        rots.append(abs(np.degrees(np.arctan2(a[1, 0] - a[0, 1], a[0, 0] + a[1, 1]))))
+    big = np.mean([max(z, 1 / z) > 1.9 for z in zooms])
+    assert 0.3 < big < 0.5 and min(zooms) < 0.4 and max(zooms) > 2.6
+    assert max(rots) < 18
