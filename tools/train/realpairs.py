@@ -333,22 +333,29 @@ def _degrade_b(rng: np.random.Generator, group: str, img: np.ndarray) -> Tuple[n
     return u8, params
 
 
+def degradation_views(rng: np.random.Generator, group: str, name: str, shape: Tuple[int, ...],
+                      options: Optional[RealPairOptions] = None) -> Tuple[np.ndarray, np.ndarray, Dict]:
+    """(A, B, params) view → photo homographies of a degradation pair: a near-identity similarity
+    (zoom within ×``DEGRADATION_ZOOM`` either way, rotation within ±``DEGRADATION_ROT_DEG``°) that
+    fits a photo of ``shape``. Shared with valsets.py's exposure group."""
+    o = options or RealPairOptions()
+    mild = RealPairOptions(width=o.width, height=o.height, zoom_rot=(1.0, DEGRADATION_ZOOM),
+                           max_rot_deg=DEGRADATION_ROT_DEG, zoomed_out_footprint=o.zoomed_out_footprint)
+    for _ in range(200):
+        got = _draw(rng, "zoom_rot", shape, mild)
+        if got is not None:
+            return got
+    raise RuntimeError(f"no {group} pair fits photo {name} {shape[1]}x{shape[0]}")
+
+
 def make_degradation_pair(rng: np.random.Generator, group: str, name: str, src: np.ndarray,
                           stack: Optional[BlurStack] = None, options: Optional[RealPairOptions] = None) -> Dict:
     """One pair of ``group`` (blur, jpeg, illumination): a near-identity similarity (zoom within
     ×``DEGRADATION_ZOOM`` either way, rotation within ±``DEGRADATION_ROT_DEG``°) so the views are
     not pixel-aligned, A with the usual photometric jitter, B degraded by ``group``."""
     o = options or RealPairOptions()
-    mild = RealPairOptions(width=o.width, height=o.height, zoom_rot=(1.0, DEGRADATION_ZOOM),
-                           max_rot_deg=DEGRADATION_ROT_DEG, zoomed_out_footprint=o.zoomed_out_footprint)
     stack = stack or BlurStack(src)
-    for _ in range(200):
-        got = _draw(rng, "zoom_rot", src.shape, mild)
-        if got is not None:
-            break
-    else:
-        raise RuntimeError(f"no {group} pair fits photo {name} {src.shape[1]}x{src.shape[0]}")
-    a, b, params = got
+    a, b, params = degradation_views(rng, group, name, src.shape, o)
     img1 = data._to_u8(data._photometric(rng, render_view(stack, a, o.width, o.height)))
     img2, degradation = _degrade_b(rng, group, render_view(stack, b, o.width, o.height))
     hab = np.linalg.inv(b) @ a
