@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import subprocess
 import tempfile
-from typing import Callable, Dict, List
+from typing import Callable, Dict, List, Optional
 
 import numpy as np
 
@@ -20,8 +20,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 DEFAULT_CLI = os.path.join(ROOT, "target", "release", "autoscaler")
 
 
-def engine_describer(blob: str, cli: str = DEFAULT_CLI) -> Callable[[np.ndarray], np.ndarray]:
-    """A function u8 image → int32 ``[H, W, C]`` engine descriptors of ``blob``."""
+def engine_describer(blob: str, cli: str = DEFAULT_CLI, threads: Optional[int] = None) -> Callable[[np.ndarray], np.ndarray]:
+    """A function u8 image → int32 ``[H, W, C]`` engine descriptors of ``blob`` (``threads``:
+    the engine's ``--threads``, default all cores; the output is the same for any count)."""
     if not os.path.isfile(cli):
         raise FileNotFoundError(f"{cli}: build it with `cargo build --release -p autoscaler-tools`")
     if not os.path.isfile(blob):
@@ -32,8 +33,10 @@ def engine_describer(blob: str, cli: str = DEFAULT_CLI) -> Callable[[np.ndarray]
         with tempfile.TemporaryDirectory() as d:
             png, npy = os.path.join(d, "in.png"), os.path.join(d, "out.npy")
             imsave(png, np.ascontiguousarray(image_u8), check_contrast=False)
-            r = subprocess.run([cli, "extract", "--quiet", "--model", blob, png, "-o", npy],
-                               capture_output=True, text=True)
+            cmd = [cli, "extract", "--quiet", "--model", blob, png, "-o", npy]
+            if threads:
+                cmd += ["--threads", str(threads)]
+            r = subprocess.run(cmd, capture_output=True, text=True)
             if r.returncode != 0:
                 raise RuntimeError(f"autoscaler extract failed ({r.returncode}): {r.stderr.strip()}")
             q = np.load(npy)

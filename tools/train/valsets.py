@@ -1115,7 +1115,7 @@ def main(argv=None) -> int:
     ap.add_argument("--groups", nargs="+", choices=GROUPS, help="default: all")
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED)
     ap.add_argument("--step", type=int, default=8, help="grid step in A for whole-image matching")
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads, and the engine's for --blob")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--update", action="store_true", help="merge into an existing --json (same pairs)")
     ap.add_argument("--markdown", action="store_true", help="print the table rows")
@@ -1123,8 +1123,17 @@ def main(argv=None) -> int:
     ap.add_argument("--ship-rule", nargs=2, metavar=("CANDIDATE", "SHIPPED"),
                     help="apply the ship rule to two result files (FILE.json or FILE.json:METHOD); exit 1 on fail")
     ap.add_argument("--ncc-result", metavar="NCC", help="with --ship-rule: NCC's result (the CLI-default condition)")
+    ap.add_argument("--report", metavar="JSON", help="print the markdown tables of a results file, evaluate nothing")
     args = ap.parse_args(argv)
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+
+    if args.report:
+        with open(args.report) as f:
+            results = json.load(f)["results"]
+        print("\n".join(markdown_rows(results)))
+        print()
+        print("\n".join(spread_rows(results)))
+        return 0
 
     if args.ship_rule:
         r = ship_rule(_pick(args.ship_rule[0]), _pick(args.ship_rule[1]),
@@ -1159,7 +1168,7 @@ def main(argv=None) -> int:
         from engine_eval import DEFAULT_CLI, engine_describer
 
         for b in args.blob:
-            methods[f"{os.path.basename(b).removesuffix('.asq')} int8"] = engine_describer(b, args.cli or DEFAULT_CLI)
+            methods[f"{os.path.basename(b).removesuffix('.asq')} int8"] = engine_describer(b, args.cli or DEFAULT_CLI, args.threads)
     if args.ncc or args.daisy:
         import eval as ev
 
