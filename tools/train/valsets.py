@@ -59,8 +59,10 @@ Groups (pairs):
   the idea of tools/examples/stereo_pair.rs in numpy): a slanted background plane (affine
   disparity 2–32 px) and 1–3 foreground layers (superellipses of random size, exponent and
   orientation; fronto-parallel or slanted; ordered back to front in disjoint disparity bands up to
-  the pair's maximum of 40–64 px), all cut from one held-out photo at different places, scales
-  and rotations. The right image is rendered by inverse mapping (the front-most surface wins at
+  a maximum drawn in 40–64 px; the largest GT disparity of the 8 pairs is 33–59 px), all cut from
+  one held-out photo at different places, scales and rotations, each surface the most textured
+  (band RMS at 2–8 px) of ``STEREO_CANDIDATES`` (6) random views of the photo that fit, since a
+  stereo scene is mostly surfaces with texture and these wallpapers have wide smooth skies. The right image is rendered by inverse mapping (the front-most surface wins at
   each right pixel: occlusions and disocclusions are exact), cubic-spline sampling; the right
   camera differs photometrically (gain, offset, gamma, colour, noise; per pair). GT: left pixel
   ``(x, y)`` is right pixel ``(x − d, y)``, valid where ``x − d ≥ 0``, occluded pixels included
@@ -134,6 +136,8 @@ TEXTURE_MIN_COVERAGE = 0.75
 PROCEDURAL_SIZE = (1280, 960)
 STEREO_MAX_DISP = (40.0, 64.0)
 STEREO_MARGIN = 16
+STEREO_CANDIDATES = 6  # each stereo surface is the most textured of this many random views
+STEREO_VERSION = 2  # bump whenever the stereo pairs change (1: surfaces not chosen by texture)
 BOOTSTRAP = 1000
 THRESHOLDS = (1, 2, 3, 5)
 
@@ -636,13 +640,23 @@ def make_stereo_pair(rng: np.random.Generator, name: str, src: np.ndarray, stack
     cw = width + 2 * margin
 
     def canvas(scale_range, angle):
+        """The most textured of STEREO_CANDIDATES views that fit (band RMS at 2–8 px)."""
         s_full = min((ws - 1) / (cw - 1), (hs - 1) / (height - 1))
+        best, best_rms, tried = None, -1.0, 0
         for _ in range(200):
             s = s_full * rng.uniform(*scale_range)
             c = (rng.uniform(0.2, 0.8) * (ws - 1), rng.uniform(0.2, 0.8) * (hs - 1))
             v = realpairs.similarity_view(c, s, angle, cw, height)
             if realpairs.fits(v, cw, height, src.shape):
-                return realpairs.render_view(stack, v, cw, height).astype(np.float64)
+                img = realpairs.render_view(stack, v, cw, height).astype(np.float64)
+                rms = texture_measure(img @ np.array([0.299, 0.587, 0.114]), band=(2.0, 8.0))[0]
+                if rms > best_rms:
+                    best, best_rms = img, rms
+                tried += 1
+                if tried == STEREO_CANDIDATES:
+                    return best
+        if best is not None:
+            return best
         raise RuntimeError(f"no stereo layer fits photo {name}")
 
     # Background plane: affine disparity from lo to hi across the image in a random direction.
@@ -731,6 +745,8 @@ def _group_key(group: str, n: int, seed: int, sources: Sequence[PhotoSource]) ->
         extra = (realpairs.VERSION,)
     elif group in ("blur", "jpeg"):
         extra = (realpairs.DEGRADATION_VERSION,)
+    elif group == "stereo":
+        extra = (STEREO_VERSION,)
     key = repr((VERSION, group, n, seed, [s[1] for s in sources], data.DATA_VERSION, extra))
     return hashlib.sha256(key.encode()).hexdigest()[:16]
 
@@ -1117,7 +1133,8 @@ def main(argv=None) -> int:
     ap.add_argument("--step", type=int, default=8, help="grid step in A for whole-image matching")
     ap.add_argument("--threads", type=int, default=1, help="torch threads, and the engine's for --blob")
     ap.add_argument("--json", help="write the results here")
-    ap.add_argument("--update", action="store_true", help="merge into an existing --json (same pairs)")
+    ap.add_argument("--update", action="store_true",
+                    help="merge into an existing --json (same seed and counts): methods added, a method's groups re-run replaced")
     ap.add_argument("--markdown", action="store_true", help="print the table rows")
     ap.add_argument("--pairs-only", action="store_true", help="build (and cache) the pairs, evaluate nothing")
     ap.add_argument("--ship-rule", nargs=2, metavar=("CANDIDATE", "SHIPPED"),
@@ -1192,19 +1209,40 @@ def main(argv=None) -> int:
     return 0
 
 
+def merge_results(old: Dict, new: Dict) -> Dict:
+    """``old`` with ``new``'s records replacing its records of the groups ``new`` covers (a
+    partial re-run, e.g. ``--groups stereo``), re-summarised; a method ``old`` lacks is added."""
+    groups = {r["group"] for r in new["pairs"]}
+    if old is None or groups >= {r["group"] for r in old["pairs"]}:
+        return new
+    recs = [r for r in old["pairs"] if r["group"] not in groups] + new["pairs"]
+    order = {g: i for i, g in enumerate(GROUPS)}
+    recs.sort(key=lambda r: (order[r["group"]], int(str(r["id"]).rsplit("/", 1)[1])))
+    res = summarize(recs)
+    res["pairs"] = recs
+    res["seconds"] = old.get("seconds")
+    res["updated"] = {**old.get("updated", {}), **{g: new.get("seconds") for g in sorted(groups)}}
+    return res
+
+
 def _write(args, pairs, results) -> None:
-    meta = {"version": VERSION, "seed": args.seed, "step": args.step, "size": [WIDTH, HEIGHT],
-            "groups": {g: sum(p["group"] == g for p in pairs) for g in GROUPS if any(p["group"] == g for p in pairs)},
-            "bootstrap": BOOTSTRAP, "stereo_margin": STEREO_MARGIN}
+    meta = {"version": VERSION, "stereo_version": STEREO_VERSION, "seed": args.seed, "step": args.step,
+            "size": [WIDTH, HEIGHT], "bootstrap": BOOTSTRAP, "stereo_margin": STEREO_MARGIN,
+            "groups": {g: sum(p["group"] == g for p in pairs) for g in GROUPS if any(p["group"] == g for p in pairs)}}
     old = {}
     if args.update and os.path.exists(args.json):
         with open(args.json) as f:
             prev = json.load(f)
-        if prev.get("meta", {}).get("groups") == meta["groups"] and prev["meta"].get("seed") == args.seed:
-            old = prev["results"]
-        else:
-            raise SystemExit(f"{args.json}: other pairs (groups / seed differ); not merged")
-    blob = json.dumps({"meta": meta, "results": {**old, **results}}, indent=1)
+        pm = prev.get("meta", {})
+        if pm.get("seed") != args.seed or any(pm.get("groups", {}).get(g, n) != n for g, n in meta["groups"].items()):
+            raise SystemExit(f"{args.json}: other pairs (seed or pair counts differ); not merged")
+        meta["groups"] = {g: n for g, n in {**pm.get("groups", {}), **meta["groups"]}.items()}
+        meta["groups"] = {g: meta["groups"][g] for g in GROUPS if g in meta["groups"]}
+        old = prev["results"]
+    merged = dict(old)
+    for name, r in results.items():
+        merged[name] = merge_results(old.get(name), r)
+    blob = json.dumps({"meta": meta, "results": merged}, indent=1)
     tmp = args.json + ".tmp"
     with open(tmp, "w") as f:
         f.write(blob + "\n")

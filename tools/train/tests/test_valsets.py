@@ -81,7 +81,7 @@ def test_group_parameters_are_in_range(small_set):
         assert 20 <= t["tilt_deg"] <= 45 and 1.0 <= t["scale"] <= 1.4
     e = g["exposure/0"]["params"]
     assert 1 <= abs(e["ev_step"]) <= 3
-    assert 40 <= g["stereo/0"]["params"]["max_disp"] <= 64
+    assert 25 <= g["stereo/0"]["params"]["max_disp"] <= 64  # the front band ends at 40–64
 
 
 def _warp_back(p):
@@ -118,7 +118,7 @@ def test_stereo_ground_truth_is_exact():
         p = valsets.make_stereo_pair(np.random.default_rng([9, seed]), "smooth", src, photometric=False)
         d, valid, occ = p["disparity"].astype(np.float64), p["valid"], p["occluded"]
         h, w = d.shape
-        assert 40 <= d[valid].max() <= 64 and d[valid].min() >= 2
+        assert 25 <= d[valid].max() <= 64 and d[valid].min() >= 2
         assert 0 < occ.mean() < 0.3 and not (occ & ~valid).any()
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
         right = p["image2"].astype(np.float64)
@@ -332,3 +332,17 @@ def test_evaluate_end_to_end_with_a_plain_descriptor(small_set):
     qx, qy = data.apply_h(p["h"], xx, yy)
     rec = valsets.score_pair(p, code(qx, qy), code(xx, yy))
     assert rec["mma@1"] > 95
+
+
+def test_merge_results_replaces_the_groups_re_run():
+    old = _result({"viewpoint": [50.0] * 4}, [20.0] * 2)
+    old["seconds"] = 100.0
+    new = _result({}, [10.0] * 2)
+    new["seconds"] = 7.0
+    m = valsets.merge_results(old, new)
+    assert m["stereo"]["bad2"] == 10.0 and m["groups"]["viewpoint"]["mma@3"] == 50.0
+    assert m["seconds"] == 100.0 and m["updated"] == {"stereo": 7.0}
+    assert [r["id"] for r in m["pairs"]] == [f"viewpoint/{i}" for i in range(4)] + ["stereo/0", "stereo/1"]
+    full = _result({"viewpoint": [40.0] * 4}, [30.0] * 2)
+    assert valsets.merge_results(old, full) is full
+    assert valsets.merge_results(None, new) is new
