@@ -35,9 +35,9 @@ Groups (pairs):
   * procedural textures for the rest (10 or more), cycling through five kinds no training data
     uses (:func:`procedural_texture`): ``brick`` (running-bond courses 7–12 px high, mortar
     1.5–2.5 px, per-brick shade), ``tiles`` (square tiles of 8–16 px, grout, per-tile colour),
-    ``fabric`` (plain or twill weave, thread period 3–6 px, warp and weft colours, slow thread
-    wander), ``text`` (lines of random words in PIL's default font at 8–14 px, paper and ink
-    colours), ``foliage`` (overlapping elongated leaves of 4–12 px in greens with a midrib).
+    ``fabric`` (plain or twill weave, thread period 3–6 px, warp and weft colours, a shade
+    per thread and per crossing, slow thread wander), ``text`` (lines of random words in PIL's
+    default font at 8–14 px, paper and ink colours), ``foliage`` (overlapping elongated leaves of 4–12 px in greens with a midrib).
     Each 1280×960, rendered at 2× and box-downsampled.
 - ``zoom_1.25-2`` / ``zoom_1.25-2_rot`` / ``zoom_2-3`` / ``zoom_2-3_rot`` (8 each): B zoomed
   ×z or ×1/z (either way, a coin flip) with z log-uniform in [1.25, 2] or [2, 3]; rotation
@@ -124,6 +124,7 @@ ZOOM_GROUPS = {"zoom_1.25-2": ((1.25, 2.0), False), "zoom_1.25-2_rot": ((1.25, 2
                "zoom_2-3": ((2.0, 3.0), False), "zoom_2-3_rot": ((2.0, 3.0), True)}
 ROT_RANGE_DEG = (15.0, 45.0)
 TEXTURE_KINDS = ("brick", "tiles", "fabric", "text", "foliage")
+TEXTURE_VERSION = 2  # bump whenever the texture pairs change (1: a fabric of identical threads)
 TEXTURE_PHOTO_PAIRS = 6
 TEXTURE_TILT_DEG = (20.0, 45.0)
 TEXTURE_SCALE = (1.0, 1.4)
@@ -290,6 +291,10 @@ def procedural_texture(kind: str, rng: np.random.Generator, size: Tuple[int, int
         warp, weft = rng.uniform(0.15, 0.9, 3), rng.uniform(0.15, 0.9, 3)
         ang = rng.uniform(-0.2, 0.2)
         wander = [_smooth_field(rng, 150.0, 3.0) for _ in range(2)]
+        # Yarn varies: a shade per warp and per weft thread, and per crossing (slubs), as in real
+        # cloth; a perfectly periodic weave would be unmatchable by any descriptor.
+        yarn_u, yarn_v = np.exp(rng.normal(0, 0.2, 4096)), np.exp(rng.normal(0, 0.2, 4096))
+        slub = np.exp(rng.normal(0, 0.12, (512, 512)))
 
         def draw(w, h, ss):
             yy, xx = np.mgrid[0:h, 0:w].astype(np.float64) / ss
@@ -301,8 +306,9 @@ def procedural_texture(kind: str, rng: np.random.Generator, size: Tuple[int, int
             over = ((iu + iv) % 2 == 0) if not twill else (((iu + iv) % 4) < 2)
             prof_warp = np.sin(np.pi * fu) ** 0.7  # thread cross-section across a warp thread
             prof_weft = np.sin(np.pi * fv) ** 0.7
+            yarn = np.where(over, yarn_u[iu % 4096], yarn_v[iv % 4096]) * slub[iu % 512, iv % 512]
             top = np.where(over[..., None], warp * prof_warp[..., None], weft * prof_weft[..., None])
-            return top * (0.6 + 0.4 * np.where(over, np.sin(np.pi * fv), np.sin(np.pi * fu)))[..., None]
+            return top * (yarn * (0.6 + 0.4 * np.where(over, np.sin(np.pi * fv), np.sin(np.pi * fu))))[..., None]
 
         img = _supersample(draw, width, height)
         grain = ndimage.gaussian_filter(rng.normal(0, 0.03, (height, width)), 0.6)
@@ -747,6 +753,8 @@ def _group_key(group: str, n: int, seed: int, sources: Sequence[PhotoSource]) ->
         extra = (realpairs.DEGRADATION_VERSION,)
     elif group == "stereo":
         extra = (STEREO_VERSION,)
+    elif group == "texture":
+        extra = (TEXTURE_VERSION,)
     key = repr((VERSION, group, n, seed, [s[1] for s in sources], data.DATA_VERSION, extra))
     return hashlib.sha256(key.encode()).hexdigest()[:16]
 
