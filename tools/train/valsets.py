@@ -907,7 +907,7 @@ def bootstrap_halfwidth(values: Sequence[float], n: int = BOOTSTRAP, seed: int =
     """Half the width of the central ``level`` interval of the mean of ``values`` over ``n``
     resamples with replacement (seeded); 0 for fewer than two values."""
     v = np.asarray([x for x in values if np.isfinite(x)], np.float64)
-    if len(v) < 2:
+    if len(v) < 2 or n < 1:
         return 0.0
     rng = np.random.default_rng(seed)
     means = v[rng.integers(0, len(v), (n, len(v)))].mean(axis=1)
@@ -979,11 +979,14 @@ def evaluate(describe_fns: Dict[str, Callable[[np.ndarray], np.ndarray]], pairs:
 
 
 def validate(describe: Callable[[np.ndarray], np.ndarray], groups: Optional[Sequence[str]] = None,
-             per_group: Optional[int] = 4, step: int = 8) -> Dict[str, float]:
+             per_group: Optional[int] = 4, step: int = 8, pairs: Optional[List[Dict]] = None) -> Dict[str, float]:
     """Fast validation for a training loop: the first ``per_group`` pairs of each group (all with
-    None) of the cached set; returns flat figures: ``all_mma@3``, ``all_mma@1``, each group's
-    score (MMA@3; ``stereo_bad1`` / ``stereo_bad2`` for stereo)."""
-    pairs = _cached_pairs(tuple(groups or GROUPS))
+    None) of the cached set (or of ``pairs``); returns flat figures: ``all_mma@3``, ``all_mma@1``,
+    each group's MMA@3, ``stereo_bad1`` / ``stereo_bad2``. No bootstrap."""
+    if pairs is None:
+        pairs = _cached_pairs(tuple(groups or GROUPS))
+    elif groups:
+        pairs = [p for p in pairs if p["group"] in groups]
     if per_group is not None:
         seen: Dict[str, int] = {}
         sub = []

@@ -346,3 +346,11 @@ def test_merge_results_replaces_the_groups_re_run():
     full = _result({"viewpoint": [40.0] * 4}, [30.0] * 2)
     assert valsets.merge_results(old, full) is full
     assert valsets.merge_results(None, new) is new
+
+
+def test_validate_is_the_fast_flat_summary(small_set):
+    _, _, pairs = small_set
+    r = valsets.validate(lambda im: im.astype(np.float32) - 128, pairs=pairs, per_group=1)
+    assert set(r) == {"all_mma@3", "all_mma@1", "stereo_bad1", "stereo_bad2"} | set(valsets.HOMOGRAPHY_GROUPS)
+    r = valsets.validate(lambda im: im.astype(np.float32) - 128, pairs=pairs, groups=["texture"], per_group=1)
+    assert set(r) == {"all_mma@3", "all_mma@1", "texture"}
