@@ -21,15 +21,19 @@ Groups (pairs):
   a camera turned by 20°–50° about an in-plane axis, roll ±10°, data._photometric per view.
 - ``texture`` (16): fine repetitive texture under a viewpoint change of 20°–45° (tilt uniform in
   that range, random axis, roll ±10°), views at 1.0–1.4 source px per view px so the texture's
-  2–6 px periods stay 2–6 px in the views. Sources, chosen before any model was run on them:
+  2–6 px periods stay 2–6 px in the views. Sources (the photo windows were chosen before any
+  model was run on them):
 
   * photo regions (up to ``TEXTURE_PHOTO_PAIRS`` = 6): every held-out photo at
     ``realpairs.VAL_LONG_SIDE`` is scanned in 320×240 windows (stride 160 px) by
     :func:`texture_measure`: ``band_rms``, the RMS luma contrast at wavelengths of 2–6 px (the
     Hann-windowed power spectrum's band 1/6–1/2 cycles / px, by Parseval), and ``side_peak``, the
-    highest local maximum of the band's normalised autocorrelation at lags of 3–24 px (a
-    repetitive texture has strong side peaks; noise and edges have none). A window qualifies when
-    ``band_rms ≥ 0.02`` and ``side_peak ≥ 0.25``; the photos are ranked by their best window's
+    highest local maximum of the band's normalised autocorrelation at lags of 3–24 px, counted by
+    as much as it exceeds the autocorrelation at half its lag (a repetitive texture has strong side
+    peaks, noise has none, and a straight edge is as correlated at half the lag), and
+    ``coverage``, the share of the window's 80×80 blocks with ``band_rms ≥ 0.02`` (a line or an
+    edge across a smooth window fills few). A window qualifies when ``band_rms ≥ 0.02``,
+    ``side_peak ≥ 0.25`` and ``coverage ≥ 0.75``; the photos are ranked by their best window's
     ``band_rms · side_peak`` and the best ``TEXTURE_PHOTO_PAIRS`` photos give one pair each,
     centred on that window (the next window of the photo if no tilt fits there);
   * procedural textures for the rest (10 or more), cycling through five kinds no training data
