@@ -7,6 +7,9 @@
 #   base         the shipped recipe, unchanged
 #   inorm-image  NUMERICS §13 per-image input normalisation (--input-norm image)
 #   inorm-local  NUMERICS §13 local input normalisation, 65×65 window (--input-norm local)
+#   fine         the pixel-precision term (losses.py) at weight 1, ±3 px
+#   scale        30 % of the pairs with wave 1's scale-heavy geometry (train_pairs.py)
+#   camera       30 % of the pairs through two cameras' exposures (train_pairs.camera_views)
 # Usage: tools/train/ab_v3.sh PYTHON ARM [END, default 21500] [extra train.py flags]
 # Resumes when runs/ab-v3-ARM holds a checkpoint.
 [ $# -ge 2 ] || { echo "usage: $0 PYTHON ARM [END] [flags]" >&2; exit 2; }
@@ -16,6 +19,9 @@ case $ARM in
     base) FLAGS= ;;
     inorm-image) FLAGS="--input-norm image" ;;
     inorm-local) FLAGS="--input-norm local" ;;
+    fine) FLAGS="--w-fine 1 --fine-radius 3" ;;
+    scale) FLAGS="--scale-pairs 0.3" ;;
+    camera) FLAGS="--camera-pairs 0.3" ;;
     *) echo "$0: unknown arm $ARM" >&2; exit 2 ;;
 esac
 RUN=tools/train/runs/ab-v3-$ARM

@@ -43,36 +43,36 @@ PREFETCH = 3
 CACHED_KEYS = ("image1", "image2", "flow", "valid")
 
 
-def _render_pair(seed, index, crop, source, scale_share=0.0):
+def _render_pair(seed, index, crop, source, mix=(0.0, 0.0)):
     if source == "synthetic":
         return data.train_pair(seed, index, data.PairOptions(size=crop))
     import train_pairs
 
-    return train_pairs.train_pair(seed, index, crop, scale_share)
+    return train_pairs.train_pair(seed, index, crop, *mix)
 
 
-def _cache_tag(source, seed=0, index=0, scale_share=0.0):
+def _cache_tag(source, seed=0, index=0, mix=(0.0, 0.0)):
     if source == "synthetic":
         return f"v{data.DATA_VERSION}"
     import train_pairs
 
-    scale = "scale" if train_pairs.is_scale_pair(seed, index, scale_share) else ""
-    return f"real{train_pairs.PAIRS_VERSION}{scale}"
+    return f"real{train_pairs.PAIRS_VERSION}{train_pairs.pair_tag(seed, index, *mix)}"
 
 
-def load_train_pair(seed, index, crop, cache_dir, source="synthetic", scale_share=0.0):
-    """``data.train_pair`` (``source`` "synthetic") or ``train_pairs.train_pair`` ("real"),
-    through an optional on-disk cache shared by concurrent runs (a pair is a pure function of
-    (data version, seed, index, crop, its geometry), so the cache changes nothing)."""
+def load_train_pair(seed, index, crop, cache_dir, source="synthetic", mix=(0.0, 0.0)):
+    """``data.train_pair`` (``source`` "synthetic") or ``train_pairs.train_pair`` ("real"; ``mix``
+    its scale-heavy and camera shares), through an optional on-disk cache shared by concurrent
+    runs (a pair is a pure function of (data version, seed, index, crop, its kind), so the cache
+    changes nothing)."""
     if not cache_dir:
-        return _render_pair(seed, index, crop, source, scale_share)
-    path = os.path.join(cache_dir, f"{_cache_tag(source, seed, index, scale_share)}-s{seed}-c{crop}-{index}.npz")
+        return _render_pair(seed, index, crop, source, mix)
+    path = os.path.join(cache_dir, f"{_cache_tag(source, seed, index, mix)}-s{seed}-c{crop}-{index}.npz")
     try:
         with np.load(path) as z:
             return {k: z[k] for k in CACHED_KEYS}
     except (OSError, ValueError, KeyError):
         pass
-    p = _render_pair(seed, index, crop, source, scale_share)
+    p = _render_pair(seed, index, crop, source, mix)
     os.makedirs(cache_dir, exist_ok=True)
     tmp = f"{path}.{os.getpid()}.tmp.npz"
     np.savez(tmp, **{k: p[k] for k in CACHED_KEYS})
@@ -83,10 +83,10 @@ def load_train_pair(seed, index, crop, cache_dir, source="synthetic", scale_shar
 def make_batch(args_tuple):
     """Pairs and protocol samples for one iteration (runs in the data worker; numpy only)."""
     seed, it, pairs, crop, points, negatives, radius, gray, textured, cache_dir, daisy_radii, source = args_tuple[:12]
-    scale_share = args_tuple[12] if len(args_tuple) > 12 else 0.0
+    mix = args_tuple[12] if len(args_tuple) > 12 else (0.0, 0.0)
     out = []
     for b in range(pairs):
-        p = load_train_pair(seed, it * pairs + b, crop, cache_dir, source, scale_share)
+        p = load_train_pair(seed, it * pairs + b, crop, cache_dir, source, mix)
         rng = np.random.default_rng([seed, it, b, 99])
         weight = protocol.texture_weight(p["image1"]) if textured else None
         src, gt, cand = protocol.pair_protocol(rng, p, points, negatives, radius, weight)
@@ -240,6 +240,8 @@ def main(argv=None) -> int:
                     help="multiply the loss (a mean scaled by k = a sum over k pixel-equivalents)")
     ap.add_argument("--scale-pairs", type=float, default=0.0,
                     help="real pairs: this share of the pairs takes wave 1's scale-heavy geometry (train_pairs.py)")
+    ap.add_argument("--camera-pairs", type=float, default=0.0,
+                    help="real pairs: this share of the pairs goes through two cameras' exposures (train_pairs.camera_views)")
     ap.add_argument("--pairs-source", choices=["synthetic", "real"], default="synthetic",
                     help="data.py's synthetic pairs, or train_pairs.py's real-photo pairs (corpus train split)")
     ap.add_argument("--loss", choices=["paper", "matching"], default="paper",
@@ -389,7 +391,8 @@ def main(argv=None) -> int:
 
     def job(it):
         return (args.seed, it, args.pairs, args.crop, args.points, args.negatives, args.radius, gray, args.textured, args.data_cache,
-                tuple(cfg.daisy_radii) if getattr(model, "needs_daisy", False) else (), args.pairs_source, args.scale_pairs)
+                tuple(cfg.daisy_radii) if getattr(model, "needs_daisy", False) else (), args.pairs_source,
+                (args.scale_pairs, args.camera_pairs))
 
     ctx = mp.get_context("fork")
     model.train()

@@ -268,10 +268,25 @@ def _draw_views(rng, size, src, geometry="wave2"):
     return None
 
 
+def camera_views(rng: np.random.Generator, img1: np.ndarray, img2: np.ndarray):
+    """Both float views through cameras of their own (camera.py): view 1 at an exposure within
+    ±0.5 EV of the photo, view 2 0.5–3 EV brighter or darker, half the steps partly an aperture
+    change (mild defocus on the wider aperture's view), the low-light view noisy."""
+    import camera
+
+    ev1 = float(rng.uniform(-0.5, 0.5))
+    step = float(rng.uniform(0.5, 3.0) * rng.choice([-1.0, 1.0]))
+    sigma = float(rng.uniform(0.3, 0.8)) if rng.uniform() < 0.5 else 0.0
+    cam1 = camera.draw_camera(rng, ev1, sigma if step < 0 else 0.0)
+    cam2 = camera.draw_camera(rng, ev1 + step, sigma if step > 0 else 0.0)
+    return camera.camera_pipeline(img1, cam1, rng), camera.camera_pipeline(img2, cam2, rng)
+
+
 def make_pair(rng: np.random.Generator, size: int = 192, occluders: bool = True, max_occluders: int = 3,
-              geometry: str = "wave2") -> Dict:
+              geometry: str = "wave2", camera_rng: Optional[np.random.Generator] = None) -> Dict:
     """One training pair: the keys of data.make_pair (image1, image2, flow, valid, occluded,
-    in_view, labels1, labels2, source, scale_ratio)."""
+    in_view, labels1, labels2, source, scale_ratio). With ``camera_rng`` both views first go
+    through :func:`camera_views` (drawn from that stream, so the rest of the pair is the same)."""
     for _ in range(20):
         name, src = pick_source(rng)
         views = _draw_views(rng, size, src, geometry)
@@ -324,6 +339,8 @@ def make_pair(rng: np.random.Generator, size: int = 192, occluders: bool = True,
     )
     occluded = in_view & ~same
     valid = in_view & same
+    if camera_rng is not None:
+        img1, img2 = camera_views(camera_rng, img1, img2)
     # Usually one view stays clean: both degraded in 40 % of pairs, one in 50 %.
     u = rng.uniform()
     if u < 0.4:
@@ -350,11 +367,25 @@ def is_scale_pair(seed: int, index: int, scale_share: float) -> bool:
     return scale_share > 0 and np.random.default_rng([seed, index, 17]).uniform() < scale_share
 
 
-def train_pair(seed: int, index: int, size: int = 192, scale_share: float = 0.0) -> Dict:
+def is_camera_pair(seed: int, index: int, camera_share: float) -> bool:
+    """Whether pair ``index`` goes through :func:`camera_views` (a stream of its own)."""
+    return camera_share > 0 and np.random.default_rng([seed, index, 18]).uniform() < camera_share
+
+
+def pair_tag(seed: int, index: int, scale_share: float = 0.0, camera_share: float = 0.0) -> str:
+    """What sets pair ``index`` apart from the plain stream ("", "scale", "camera" or both):
+    train.py's pair cache keeps each kind under its own name."""
+    return ("scale" if is_scale_pair(seed, index, scale_share) else "") + (
+        "camera" if is_camera_pair(seed, index, camera_share) else "")
+
+
+def train_pair(seed: int, index: int, size: int = 192, scale_share: float = 0.0, camera_share: float = 0.0) -> Dict:
     """Training pair number ``index`` of the stream ``seed`` (deterministic); with
-    ``scale_share`` that share of the pairs has wave 1's scale-heavy geometry instead."""
+    ``scale_share`` that share of the pairs has wave 1's scale-heavy geometry instead, with
+    ``camera_share`` that share goes through two cameras (:func:`camera_views`)."""
     geometry = "scale" if is_scale_pair(seed, index, scale_share) else "wave2"
-    return make_pair(np.random.default_rng([seed, index, 16]), size, geometry=geometry)
+    cam = np.random.default_rng([seed, index, 19]) if is_camera_pair(seed, index, camera_share) else None
+    return make_pair(np.random.default_rng([seed, index, 16]), size, geometry=geometry, camera_rng=cam)
 
 
 if __name__ == "__main__":

@@ -84,3 +84,15 @@ def test_scale_heavy_geometry_is_wave_one_s():
     big = np.mean([max(z, 1 / z) > 1.9 for z in zooms])
     assert 0.3 < big < 0.5 and min(zooms) < 0.4 and max(zooms) > 2.6
     assert max(rots) < 18
+
+
+def test_camera_pairs_change_only_the_exposure_of_their_share():
+    chosen = [i for i in range(100) if T.is_camera_pair(0, i, 0.5)]
+    assert 30 < len(chosen) < 70 and T.pair_tag(0, chosen[0], 0.0, 0.5).endswith("camera")
+    i = chosen[0]
+    a, b = T.train_pair(0, i, 64, camera_share=0.5), T.train_pair(0, i, 64)
+    for k in ("flow", "valid"):
+        assert np.array_equal(a[k], b[k]), k  # same geometry, same truth
+    assert not np.array_equal(a["image2"], b["image2"])
+    other = next(j for j in range(100) if j not in chosen)
+    assert np.array_equal(T.train_pair(0, other, 64, camera_share=0.5)["image2"], T.train_pair(0, other, 64)["image2"])
