@@ -263,8 +263,10 @@ def main(argv=None) -> int:
     ap.add_argument("--w-distill", type=float, default=1.0, help="matching: weight of the distillation term (with --distill-from)")
     ap.add_argument("--val-mma-every", type=int, default=0,
                     help="every this many iterations, whole-image MMA validation (wholeval.py; 0: never)")
-    ap.add_argument("--val-mma-protocol", choices=["real", "skimage"], default="real",
-                    help="real: eval.py's protocol on realpairs.py's 48 held-out corpus pairs; skimage: wholeval.py's 18")
+    ap.add_argument("--val-mma-protocol", choices=["real", "v3", "skimage"], default="real",
+                    help="real: eval.py's protocol on realpairs.py's 48 held-out corpus pairs; v3: valsets.py's groups (--val-v3-pairs each); skimage: wholeval.py's 18")
+    ap.add_argument("--val-v3-pairs", type=int, default=4,
+                    help="v3 protocol: the first this many pairs of each valsets.py group (0: all 104 + stereo)")
     ap.add_argument("--val-mma-step", type=int, default=8, help="grid step of the real-pair validation")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads; 1 is much faster than 2 when another process holds the other core")
@@ -473,7 +475,12 @@ def main(argv=None) -> int:
                 was = model.training
                 model.eval()
                 rec = {"iter": done}
-                if args.val_mma_protocol == "real":
+                if args.val_mma_protocol == "v3":
+                    import valsets
+
+                    r = valsets.validate(wholeval.model_describer(model), per_group=args.val_v3_pairs or None)
+                    rec.update({f"val_v3_{k}": v for k, v in r.items()})
+                elif args.val_mma_protocol == "real":
                     r = wholeval.real_validation(wholeval.model_describer(model), step=args.val_mma_step)
                     for g in ("viewpoint", "zoom", "zoom_rot"):
                         rec[f"val_real_{g}_mma3"] = r[g]["mma@3"]

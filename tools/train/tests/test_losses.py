@@ -235,3 +235,21 @@ def test_init_from_continues_a_run_with_another_input_norm(tmp_path):
     assert resumed["iteration"] == 4
     with pytest.raises(SystemExit):  # another architecture is not a continuation
         _run(tmp_path / "other", 4, config=os.path.join(HERE, "..", "configs", "mid-c64.json"), extra=("--init-from", ck))
+
+
+def test_v3_validation_in_the_run_logs_every_group(tmp_path, monkeypatch):
+    import valsets
+
+    seen = {}
+
+    def fake_validate(describe, per_group=None, **kw):
+        seen["per_group"] = per_group
+        out = describe(np.zeros((24, 32, 3), np.uint8))
+        assert out.shape[:2] == (24, 32)
+        return {"all_mma@3": 0.5, "viewpoint": 0.6, "stereo_bad2": 0.3}
+
+    monkeypatch.setattr(valsets, "validate", fake_validate)
+    _run(tmp_path / "v3", 2, extra=("--val-mma-every", "2", "--val-mma-protocol", "v3", "--val-v3-pairs", "2"))
+    with open(tmp_path / "v3" / "log.jsonl") as f:
+        recs = [json.loads(line) for line in f if "val_v3_all_mma@3" in line]
+    assert seen["per_group"] == 2 and recs and recs[-1]["val_v3_stereo_bad2"] == 0.3
