@@ -23,6 +23,7 @@ use crate::plan::{
     AxisRegions, ExtractConfig, Interval, Plan, Rect, Schedule, StreamDone, StreamStep,
 };
 use crate::prepare::Prepared;
+use crate::pyramid::InputTables;
 
 /// One finished tile of the descriptor map.
 ///
@@ -233,6 +234,7 @@ pub(crate) fn run_planned<S: DescriptorSink>(
         kernel,
         plan,
         image,
+        input: InputTables::for_model(model, image),
     };
     let mut out = Outputs {
         feats,
@@ -289,6 +291,8 @@ struct Run<'r, 'm> {
     kernel: ConvKernel,
     plan: &'r Plan,
     image: &'r ImageView<'r>,
+    /// NUMERICS.md §13's tables for `image`, measured once per call (models with §13).
+    input: Option<InputTables>,
 }
 
 /// Per-tile results every scale adds to, and the buffers fusion writes.
@@ -385,7 +389,7 @@ impl Run<'_, '_> {
             },
             geo.in_channels,
         );
-        crate::pyramid::pyramid_region(self.image, lw, lh, &p_frame, pyr)?;
+        crate::pyramid::pyramid_region(self.image, self.input.as_ref(), lw, lh, &p_frame, pyr)?;
         let frame_of = |i: usize| {
             let r = Rect {
                 x: rx.frame(graph, i),
@@ -549,6 +553,7 @@ impl Run<'_, '_> {
                             let dst = window.get_mut(at..at + row_len).ok_or(Error::KernelShape)?;
                             crate::pyramid::pyramid_region(
                                 self.image,
+                                self.input.as_ref(),
                                 rx.level,
                                 ry.level,
                                 &Frame::of(&row, cin),

@@ -103,6 +103,18 @@ impl InputKind {
     }
 }
 
+/// Input normalisation before the pyramid (NUMERICS.md §13; format version 2, header byte 21
+/// bit 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum InputNorm {
+    /// The picture as it is (every blob before §13).
+    #[default]
+    None,
+    /// Each channel mapped by a table from the whole picture's mean and spread
+    /// (`"input_norm": "image"`).
+    Image,
+}
+
 /// Layer kind (layer record byte 0).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LayerKind {
@@ -231,6 +243,7 @@ mod tests {
             softmax_offset: 2048,
             version: VERSION_1,
             normalize: false,
+            input_norm: InputNorm::None,
             op_count: 0,
             op_table_offset: 0,
         }

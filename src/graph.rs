@@ -718,7 +718,7 @@ impl Graph {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::format::InputKind;
+    use crate::format::{InputKind, InputNorm};
 
     fn header(variant: Variant, fb: u8, ab: u8, k: u8) -> Header {
         Header {
@@ -737,6 +737,7 @@ mod tests {
             softmax_offset: 0,
             version: crate::format::VERSION_1,
             normalize: false,
+            input_norm: InputNorm::None,
             op_count: 0,
             op_table_offset: 0,
         }

@@ -4,6 +4,10 @@
 //!
 //! All functions are total: no input makes them panic (degenerate inputs are documented).
 
+mod input_norm;
+
+pub use input_norm::{input_norm_table, ChannelSums, INPUT_NORM_MIN_STD, INPUT_NORM_TARGET};
+
 /// Largest number of scales a model has (FORMAT.md §2 header byte 20).
 pub const MAX_SCALES: usize = 4;
 
@@ -598,25 +602,41 @@ pub fn clamp_i8(v: i32, lo: i8) -> i8 {
     v.clamp(-128, 127).max(i32::from(lo)) as i8
 }
 
-/// `floor(sqrt(v))`, exact, by the bit-by-bit method (no floats: the same on every target).
-pub fn isqrt_u64(v: u64) -> u64 {
-    let mut rem = v;
-    let mut root = 0u64;
-    let mut bit = 1u64 << 62;
-    while bit > rem {
-        bit >>= 2;
-    }
-    while bit != 0 {
-        if rem >= root + bit {
-            rem -= root + bit;
-            root = (root >> 1) + bit;
-        } else {
-            root >>= 1;
+/// `floor(sqrt(v))`, exact, by the bit-by-bit method (no floats: the same on every target),
+/// for each unsigned width a rule needs.
+macro_rules! isqrt_exact {
+    ($(#[$doc:meta])* $name:ident, $t:ty) => {
+        $(#[$doc])*
+        pub fn $name(v: $t) -> $t {
+            let mut rem = v;
+            let mut root: $t = 0;
+            let mut bit: $t = 1 << (<$t>::BITS - 2);
+            while bit > rem {
+                bit >>= 2;
+            }
+            while bit != 0 {
+                if rem >= root + bit {
+                    rem -= root + bit;
+                    root = (root >> 1) + bit;
+                } else {
+                    root >>= 1;
+                }
+                bit >>= 2;
+            }
+            root
         }
-        bit >>= 2;
-    }
-    root
+    };
 }
+isqrt_exact!(
+    /// `floor(sqrt(v))`, exact, by the bit-by-bit method (no floats: the same on every target).
+    isqrt_u64,
+    u64
+);
+isqrt_exact!(
+    /// [`isqrt_u64`] for the u128 variances of NUMERICS.md §13.
+    isqrt_u128,
+    u128
+);
 
 /// Scales one int8 descriptor (zero point 0) to unit L2 norm at scale 1/127 in place
 /// (NUMERICS.md §12): `S = Σ q²`, `r = isqrt(S·2¹⁶)`,

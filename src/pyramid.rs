@@ -1,10 +1,60 @@
 //! The image pyramid (NUMERICS.md §2, §3): the int8 input of the feature net at each scale,
-//! resampled from the caller's u8 image on demand, region by region (no full level is stored).
+//! resampled from the caller's u8 image on demand, region by region (no full level is stored),
+//! with the model's input normalisation (§13) applied as the pixels are read.
 
 use crate::conv::Frame;
 use crate::error::Error;
+use crate::format::{InputNorm, Model};
 use crate::image::ImageView;
-use crate::numerics::{bilinear_q20, input_pixel, pyramid_pixel, resample_tap, Tap};
+use crate::numerics::{
+    bilinear_q20, input_norm_table, input_pixel, pyramid_pixel, resample_tap, ChannelSums, Tap,
+};
+
+/// NUMERICS.md §13 (`"image"`) for one picture: a table per channel from that channel's sums
+/// over the whole picture, which maps each u8 pixel to the value the model reads. 768 bytes:
+/// a run keeps it on the stack, so the picture is measured once per call and never copied.
+#[derive(Debug, Clone)]
+pub struct InputTables {
+    tables: [[u8; 256]; 3],
+}
+
+impl InputTables {
+    /// One pass over `image`: each channel's sums, then its table.
+    pub fn measure(image: &ImageView<'_>) -> Self {
+        let rows = (0..image.height()).filter_map(|y| image.row(y));
+        Self::from_rows(image.format().bytes_per_pixel(), rows)
+    }
+
+    /// [`InputTables::measure`] over pixel rows of `channels` interleaved channels (1 or 3; a
+    /// partial last pixel of a row is not read).
+    pub fn from_rows<'a>(channels: usize, rows: impl Iterator<Item = &'a [u8]>) -> Self {
+        let mut sums = [ChannelSums::default(); 3];
+        for row in rows {
+            for px in row.chunks_exact(channels.clamp(1, 3)) {
+                for (s, &p) in sums.iter_mut().zip(px) {
+                    s.add(p);
+                }
+            }
+        }
+        InputTables {
+            tables: sums.map(|s| input_norm_table(&s)),
+        }
+    }
+
+    /// The tables `model` asks for on `image`: `None` for a model without §13.
+    pub fn for_model(model: &Model<'_>, image: &ImageView<'_>) -> Option<Self> {
+        match model.input_norm() {
+            InputNorm::None => None,
+            InputNorm::Image => Some(Self::measure(image)),
+        }
+    }
+
+    /// Pixel value `p` of channel `channel` (0 for gray; R, G, B) as the model reads it.
+    #[inline]
+    pub fn map(&self, channel: usize, p: u8) -> u8 {
+        self.tables[channel % 3][usize::from(p)]
+    }
+}
 
 /// Second tap index actually read: with weight 0 the second tap is not read (§3), so a region
 /// never depends on a pixel beyond the one it lands on.
@@ -28,13 +78,41 @@ pub(crate) fn second_tap(mut t: Tap) -> Tap {
 
 /// Fills `out` (laid out as `frame`, one channel per image channel) with the int8 pyramid level
 /// of size `level_w × level_h` on `frame`'s rectangle: `q = ((V + 2¹⁹) >> 20) − 128` of the
-/// Q20 bilinear sample `V` of the u8 pixels (§3); at factor 1, `q = p − 128` (§1).
+/// Q20 bilinear sample `V` of the u8 pixels (§3); at factor 1, `q = p − 128` (§1). With
+/// `tables`, every pixel is read through them first (§13).
 ///
 /// # Errors
 /// [`Error::KernelShape`] if the frame's channels differ from the image's, the frame is outside
 /// the level or `out` is shorter than the frame.
 pub fn pyramid_region(
     image: &ImageView<'_>,
+    tables: Option<&InputTables>,
+    level_w: usize,
+    level_h: usize,
+    frame: &Frame,
+    out: &mut [i8],
+) -> Result<(), Error> {
+    // One loop nest, instantiated per source: a model without §13 reads the bytes as they are,
+    // with no table lookup in its inner loop.
+    match tables {
+        None => region_through(image, None, |_, p| p, level_w, level_h, frame, out),
+        Some(t) => region_through(
+            image,
+            Some(t),
+            |ch, p| t.map(ch, p),
+            level_w,
+            level_h,
+            frame,
+            out,
+        ),
+    }
+}
+
+#[inline(always)]
+fn region_through(
+    image: &ImageView<'_>,
+    tables: Option<&InputTables>,
+    read: impl Fn(usize, u8) -> u8,
     level_w: usize,
     level_h: usize,
     frame: &Frame,
@@ -59,8 +137,17 @@ pub fn pyramid_region(
         };
         if identity {
             let src = &row0[r.x.start * c..r.x.end * c];
-            for (o, &p) in out[at..at + src.len()].iter_mut().zip(src) {
-                *o = input_pixel(p);
+            let dst = &mut out[at..at + src.len()];
+            if tables.is_none() {
+                for (o, &p) in dst.iter_mut().zip(src) {
+                    *o = input_pixel(p);
+                }
+            } else {
+                for (o, px) in dst.chunks_exact_mut(c).zip(src.chunks_exact(c)) {
+                    for (ch, (o, &p)) in o.iter_mut().zip(px).enumerate() {
+                        *o = input_pixel(read(ch, p));
+                    }
+                }
             }
             at += src.len();
             continue;
@@ -70,10 +157,10 @@ pub fn pyramid_region(
             let (a, b) = (tx.i0 * c, tx.i1 * c);
             for ch in 0..c {
                 let v = bilinear_q20(
-                    row0[a + ch].into(),
-                    row0[b + ch].into(),
-                    row1[a + ch].into(),
-                    row1[b + ch].into(),
+                    read(ch, row0[a + ch]).into(),
+                    read(ch, row0[b + ch]).into(),
+                    read(ch, row1[a + ch]).into(),
+                    read(ch, row1[b + ch]).into(),
                     tx.lambda10,
                     ty.lambda10,
                 );

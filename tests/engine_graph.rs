@@ -7,13 +7,14 @@
 mod engine_common;
 
 use autoscaler::format::{
-    FusionRecord, Header, InputKind, LayerKind, LayerRecord, OpCode, OpRecord, Variant,
+    FusionRecord, Header, InputKind, InputNorm, LayerKind, LayerRecord, OpCode, OpRecord, Variant,
     FUSION_RECORD_LEN, HEADER_LEN, LAYER_RECORD_LEN, NET_INPUT, OP_RECORD_LEN, VERSION,
 };
 use autoscaler::numerics::{
     bilinear_q20, clamp_i8, normalize_descriptor, quantize_multiplier, requantize, resample_tap,
     softmax_exp_table, softmax_q15, upsample_q4,
 };
+use autoscaler::pyramid::InputTables;
 use autoscaler::{seal, ExtractConfig, FormatError, ImageView, Model, PixelFormat, Plan};
 use engine_common::{random_image, ref_pyramid, run_engine, Rng};
 
@@ -244,6 +245,7 @@ fn random_graph_blob(rng: &mut Rng, normalize: bool) -> Vec<u8> {
         softmax_offset: softmax as u32,
         version: VERSION,
         normalize,
+        input_norm: InputNorm::None,
         op_count: records.len() as u16,
         op_table_offset: op_table as u32,
     };
@@ -680,4 +682,77 @@ fn graph_blob_errors_are_named() {
         mutate(&|b| b[56..58].copy_from_slice(&10u16.to_le_bytes())),
         FormatError::InvalidOp { .. } | FormatError::InvalidField { .. }
     ));
+}
+
+/// `blob` with header flag bit 1 (NUMERICS.md §13, `"image"`) set, resealed.
+fn with_input_norm(blob: &[u8]) -> Vec<u8> {
+    let mut b = blob.to_vec();
+    b[21] |= 0b10;
+    seal(&mut b);
+    b
+}
+
+/// `pixels` (RGB) mapped through §13's tables of the whole picture.
+fn normalised(pixels: &[u8], w: usize, h: usize) -> Vec<u8> {
+    let img = ImageView::packed(pixels, w, h, PixelFormat::Rgb8).unwrap();
+    let t = InputTables::measure(&img);
+    pixels
+        .iter()
+        .enumerate()
+        .map(|(i, &p)| t.map(i % 3, p))
+        .collect()
+}
+
+/// A §13 model reads the picture through the whole picture's tables before the pyramid, and
+/// nothing else changes: its bytes are those of the same blob without the flag on the mapped
+/// picture, for every schedule (tiles and strips measure the whole picture, not their part).
+#[test]
+fn input_norm_image_reads_the_picture_through_the_whole_pictures_tables() {
+    let mut rng = Rng::new(4);
+    let plain_blob = random_graph_blob(&mut rng, true);
+    let norm_blob = with_input_norm(&plain_blob);
+    let plain = Model::parse(&plain_blob).unwrap();
+    let norm = Model::parse(&norm_blob).unwrap();
+    assert_eq!(plain.input_norm(), InputNorm::None);
+    assert_eq!(norm.input_norm(), InputNorm::Image);
+    for (w, h) in [(1, 1), (9, 7), (23, 16)] {
+        // Dark, so the tables stretch it (σ ≈ 14 grey levels, above §13's floor of 8).
+        let pixels: Vec<u8> = random_image(w, h, PixelFormat::Rgb8, &mut rng)
+            .iter()
+            .map(|&p| 20 + p / 2)
+            .collect();
+        let mapped = normalised(&pixels, w, h);
+        assert!(w * h == 1 || mapped != pixels);
+        let img = ImageView::packed(&pixels, w, h, PixelFormat::Rgb8).unwrap();
+        let img_mapped = ImageView::packed(&mapped, w, h, PixelFormat::Rgb8).unwrap();
+        let (want, want_a) = run_engine(&plain, &img_mapped, &ExtractConfig::untiled(), true);
+        for config in [
+            ExtractConfig::untiled(),
+            ExtractConfig::new(5, 3),
+            ExtractConfig::streamed(4, 2),
+        ] {
+            let (d, a) = run_engine(&norm, &img, &config, true);
+            assert_eq!(d, want, "{w}x{h} {config:?}");
+            assert_eq!(a, want_a, "{w}x{h} {config:?}");
+        }
+        // A gain and black-level change of the whole picture cancels, up to the rounding of
+        // the brighter copy's pixels and of the tables: the model sees the same picture.
+        let brighter: Vec<u8> = pixels.iter().map(|&p| p + p / 2 + 5).collect();
+        let off = normalised(&brighter, w, h)
+            .iter()
+            .zip(&mapped)
+            .map(|(&a, &b)| a.abs_diff(b))
+            .max();
+        assert!(off <= Some(2), "{w}x{h}: {off:?}");
+    }
+}
+
+#[test]
+fn header_flags_beyond_the_known_two_are_refused() {
+    let mut rng = Rng::new(5);
+    let mut blob = random_graph_blob(&mut rng, false);
+    blob[21] = 0b100;
+    seal(&mut blob);
+    let e = Model::parse(&blob).unwrap_err();
+    assert!(e.to_string().contains("flags"), "{e}");
 }

@@ -341,7 +341,7 @@ fn pyramid_region_matches_whole_level() {
         let region = rand_rect(&mut rng, lw, lh);
         let frame = Frame::of(&region, fmt.bytes_per_pixel());
         let mut out = vec![0i8; frame.len().unwrap()];
-        pyramid_region(&img, lw, lh, &frame, &mut out).unwrap();
+        pyramid_region(&img, None, lw, lh, &frame, &mut out).unwrap();
         assert_eq!(out, crop(&whole, lw, &frame), "{w}x{h} at {num}/{den}");
     }
 }

@@ -36,6 +36,8 @@ pub struct Header {
     pub version: u16,
     /// Version 2: descriptors are L2-normalised (NUMERICS.md §12). Always false in version 1.
     pub normalize: bool,
+    /// Version 2: the input normalisation (NUMERICS.md §13). Always none in version 1.
+    pub input_norm: InputNorm,
     /// Version 2: number of op records (0 in version 1).
     pub op_count: u16,
     /// Version 2: offset of the op table (0 in version 1).
@@ -75,7 +77,7 @@ impl Header {
             out[21] = self.feature_blocks;
             out[22] = self.attention_blocks;
         } else {
-            out[21] = u8::from(self.normalize);
+            out[21] = u8::from(self.normalize) | u8::from(self.input_norm == InputNorm::Image) << 1;
             wr(out, 56, &self.op_count.to_le_bytes());
             wr(out, 58, &(OP_RECORD_LEN as u16).to_le_bytes());
             wr(out, 60, &self.op_table_offset.to_le_bytes());
@@ -154,7 +156,7 @@ impl Header {
             return Err(invalid("number of scales", scale_count.into()));
         }
         // Version 1: block counts; version 2: flags, and the op table says the rest.
-        let (feature_blocks, attention_blocks, normalize) = if v1 {
+        let (feature_blocks, attention_blocks, normalize, input_norm) = if v1 {
             let feature_blocks = b[21];
             if !(1..=MAX_BLOCKS).contains(&feature_blocks) {
                 return Err(invalid("feature blocks", feature_blocks.into()));
@@ -167,13 +169,18 @@ impl Header {
             if !ab_ok {
                 return Err(invalid("attention blocks", attention_blocks.into()));
             }
-            (feature_blocks, attention_blocks, false)
+            (feature_blocks, attention_blocks, false, InputNorm::None)
         } else {
-            if b[21] & !1 != 0 {
+            if b[21] & !0b11 != 0 {
                 return Err(invalid("flags", b[21].into()));
             }
             check_zero(b, 22..23, Section::Header)?;
-            (0, 0, b[21] & 1 != 0)
+            let input_norm = if b[21] & 0b10 != 0 {
+                InputNorm::Image
+            } else {
+                InputNorm::None
+            };
+            (0, 0, b[21] & 1 != 0, input_norm)
         };
         let mut scale_num = [0u8; MAX_SCALES];
         let mut scale_den = [0u8; MAX_SCALES];
@@ -229,6 +236,7 @@ impl Header {
             softmax_offset: rd_u32(b, 52),
             version,
             normalize,
+            input_norm,
             op_count: if v1 { 0 } else { rd_u16(b, 56) },
             op_table_offset: if v1 { 0 } else { rd_u32(b, 60) },
         };

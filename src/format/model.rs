@@ -396,6 +396,11 @@ impl<'a> Model<'a> {
     pub fn normalize(&self) -> bool {
         self.header.normalize
     }
+    /// The input normalisation the engine applies to the picture before the pyramid
+    /// (NUMERICS.md §13; format version 2).
+    pub fn input_norm(&self) -> InputNorm {
+        self.header.input_norm
+    }
     /// The real value of one step of the int8 descriptors the engine emits (zero point 0):
     /// 1/127 when the model normalises them (NUMERICS.md §12: `q·q'` ≈ 127²·cos), otherwise the
     /// fusion record's `s_D` ([`FusionRecord::descriptor_scale`], NUMERICS.md §7), which for a

@@ -39,6 +39,8 @@ pub enum NetworkSpec<'a> {
     Ops {
         /// Header flag bit 0: normalise descriptors (NUMERICS.md §12).
         normalize: bool,
+        /// Header flag bit 1: the input normalisation (NUMERICS.md §13).
+        input_norm: InputNorm,
         /// The op records, feature ops then attention ops.
         ops: &'a [OpRecord],
     },
@@ -267,12 +269,23 @@ impl BlobSpec<'_> {
         blob.fill(0);
         // Every offset is below `total`, which fits u32 (checked by `sections`).
         let o32 = |v: usize| v as u32;
-        let (version, feature_blocks, attention_blocks, normalize) = match self.network {
+        let (version, feature_blocks, attention_blocks, normalize, input_norm) = match self.network
+        {
             NetworkSpec::Blocks {
                 feature_blocks,
                 attention_blocks,
-            } => (VERSION_1, feature_blocks, attention_blocks, false),
-            NetworkSpec::Ops { normalize, .. } => (VERSION, 0, 0, normalize),
+            } => (
+                VERSION_1,
+                feature_blocks,
+                attention_blocks,
+                false,
+                InputNorm::None,
+            ),
+            NetworkSpec::Ops {
+                normalize,
+                input_norm,
+                ..
+            } => (VERSION, 0, 0, normalize, input_norm),
         };
         let mut scale_num = [0u8; MAX_SCALES];
         let mut scale_den = [0u8; MAX_SCALES];
@@ -296,6 +309,7 @@ impl BlobSpec<'_> {
             softmax_offset: o32(s.softmax),
             version,
             normalize,
+            input_norm,
             op_count: self.op_count() as u16,
             op_table_offset: if version == VERSION_1 {
                 0

@@ -121,6 +121,7 @@ pub fn random_blob(spec: &Spec, rng: &mut Rng) -> Vec<u8> {
         softmax_offset: 0,
         version: autoscaler::format::VERSION_1,
         normalize: false,
+        input_norm: autoscaler::InputNorm::None,
         op_count: 0,
         op_table_offset: 0,
     };

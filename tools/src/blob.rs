@@ -10,8 +10,8 @@
 pub use autoscaler::format::{OpCode, OpRecord, OP_RECORD_LEN};
 
 use autoscaler::format::{
-    BlobSpec, FusionRecord, InputKind, LayerKind, LayerRecord, LayerTensors, NetworkSpec, Variant,
-    NET_INPUT, SOFTMAX_TABLE_LEN,
+    BlobSpec, FusionRecord, InputKind, InputNorm, LayerKind, LayerRecord, LayerTensors,
+    NetworkSpec, Variant, NET_INPUT, SOFTMAX_TABLE_LEN,
 };
 
 /// Layer record kind 2 (FORMAT.md §2.1): depthwise 3×3.
@@ -68,6 +68,8 @@ pub enum BlobGraph {
     Ops {
         /// Header flag bit 0: normalise descriptors (NUMERICS.md §12).
         normalize: bool,
+        /// Header flag bit 1: the input normalisation (NUMERICS.md §13).
+        input_norm: InputNorm,
         /// The op records, feature ops then attention ops.
         ops: Vec<OpRecord>,
     },
@@ -129,8 +131,13 @@ pub fn write_blob(c: &BlobContents) -> Result<Vec<u8>, BlobError> {
             feature_blocks: *feature_blocks,
             attention_blocks: *attention_blocks,
         },
-        BlobGraph::Ops { normalize, ops } => NetworkSpec::Ops {
+        BlobGraph::Ops {
+            normalize,
+            input_norm,
+            ops,
+        } => NetworkSpec::Ops {
             normalize: *normalize,
+            input_norm: *input_norm,
             ops,
         },
     };
@@ -198,6 +205,7 @@ mod tests {
             scales: vec![(1, 1)],
             graph: BlobGraph::Ops {
                 normalize: false,
+                input_norm: InputNorm::None,
                 ops: vec![OpRecord {
                     code: OpCode::Conv,
                     attention: false,

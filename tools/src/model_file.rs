@@ -15,6 +15,7 @@
 use std::fmt;
 use std::path::Path;
 
+use autoscaler::format::InputNorm;
 use safetensors::SafeTensors;
 
 mod config;
@@ -182,14 +183,23 @@ mod tests {
     }
 
     #[test]
-    fn an_input_norm_the_engine_lacks_is_refused_not_ignored() {
+    fn input_norm_image_is_read_and_one_the_engine_lacks_is_refused_not_ignored() {
         let conv = r#"{"name":"a","op":"conv","in":"input","k":3,"out":4}"#;
-        assert!(v2(conv, r#""input_norm":"none","#).is_ok());
-        let e = v2(conv, r#""input_norm":"image","#).unwrap_err();
-        assert!(
-            e.to_string().contains("field `input_norm` is \"image\""),
-            "{e}"
+        assert_eq!(v2(conv, "").unwrap().input_norm, InputNorm::None);
+        assert_eq!(
+            v2(conv, r#""input_norm":"none","#).unwrap().input_norm,
+            InputNorm::None
         );
+        let image = v2(conv, r#""input_norm":"image","#).unwrap();
+        assert_eq!(image.input_norm, InputNorm::Image);
+        for bad in ["local", "Image", ""] {
+            let e = v2(conv, &format!(r#""input_norm":"{bad}","#)).unwrap_err();
+            assert!(
+                e.to_string()
+                    .contains(&format!("field `input_norm` is \"{bad}\"")),
+                "{e}"
+            );
+        }
     }
 
     #[test]

@@ -366,6 +366,7 @@ pub fn quantize_model(
     let graph = if cfg.version == 2 {
         BlobGraph::Ops {
             normalize: cfg.normalize,
+            input_norm: cfg.input_norm,
             ops: op_records(model, params, &src_params)?,
         }
     } else {

@@ -11,6 +11,8 @@
 
 use std::fmt;
 
+use autoscaler::format::InputNorm;
+use autoscaler::pyramid::InputTables;
 use rayon::prelude::*;
 
 use crate::model_file::{Conv, FloatModel, Fusion, Net, OpKind, Src};
@@ -47,6 +49,21 @@ impl Tensor {
         assert!(y < self.height && x < self.width, "pixel outside the map");
         let i = (y * self.width + x) * self.channels;
         &self.data[i..i + self.channels]
+    }
+}
+
+/// NUMERICS.md §13's tables of `image` for a model with `norm` (`None` without §13): the
+/// engine's, so the reference sees the very pixels the int8 engine does.
+fn input_tables(norm: InputNorm, image: &ImageView<'_>) -> Option<InputTables> {
+    match norm {
+        InputNorm::None => None,
+        InputNorm::Image => {
+            let row = image.width * image.channels;
+            Some(InputTables::from_rows(
+                image.channels,
+                image.pixels.chunks_exact(row),
+            ))
+        }
     }
 }
 
@@ -379,15 +396,22 @@ impl<'m> Reference<'m> {
             });
         }
         let (h, w) = (image.height, image.width);
-        // NUMERICS.md §1: x = (p − 128) / 128, exact in f32.
+        // NUMERICS.md §13 with the engine's own tables (the rule is integer-exact), then §1:
+        // x = (p − 128) / 128, exact in f32.
+        let tables = input_tables(cfg.input_norm, &image);
+        let c = image.channels;
         let input = Tensor {
             height: h,
             width: w,
-            channels: image.channels,
+            channels: c,
             data: image
                 .pixels
                 .iter()
-                .map(|&p| (f32::from(p) - 128.0) / 128.0)
+                .enumerate()
+                .map(|(i, &p)| {
+                    let p = tables.as_ref().map_or(p, |t| t.map(i % c, p));
+                    (f32::from(p) - 128.0) / 128.0
+                })
                 .collect(),
         };
 

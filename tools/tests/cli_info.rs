@@ -60,6 +60,7 @@ fn info_of_a_graph_model_and_bad_input() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["format_version"], 2);
     assert_eq!(v["normalized"], true);
+    assert_eq!(v["input_norm"], "none");
     assert_eq!(v["ops"], 14);
 
     let missing = dir.join("missing.asq");

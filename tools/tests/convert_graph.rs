@@ -222,3 +222,50 @@ fn graph_model_int8_engine_tracks_the_f32_reference() {
     assert!(eval.mean_cosine >= 0.995, "{}", eval.mean_cosine);
     assert!(eval.attention_mae.unwrap() < 0.05);
 }
+
+/// A version-2 config with `"input_norm": "image"` (NUMERICS.md §13) converts: header flag
+/// bit 1, calibration and the fidelity check on normalised pictures (the reference reads
+/// through the engine's tables), and the engine's bytes are the same blob's without the flag on
+/// the picture mapped beforehand.
+#[test]
+fn an_input_normalising_model_converts_and_reads_pictures_through_its_tables() {
+    use autoscaler::format::InputNorm;
+    use autoscaler::pyramid::InputTables;
+    use autoscaler::{extract_into, scratch_len, ExtractConfig, ImageView, Model, PixelFormat};
+
+    let mut model = load();
+    model.config.input_norm = InputNorm::Image;
+    let conv = converted(&model);
+    let b = conv.quantized.blob.clone();
+    assert_eq!(b[21], 0b11, "flags: normalise descriptors, input norm");
+    let eval = conv.eval_fidelity.as_ref().unwrap();
+    assert!(eval.mean_cosine >= 0.995, "{}", eval.mean_cosine);
+
+    let norm = Model::parse(&b).unwrap();
+    assert_eq!(norm.input_norm(), InputNorm::Image);
+    let mut plain_blob = b.clone();
+    plain_blob[21] = 0b01;
+    autoscaler::seal(&mut plain_blob);
+    let plain = Model::parse(&plain_blob).unwrap();
+    let run = |m: &Model, px: &[u8], w: usize, h: usize| {
+        let img = ImageView::packed(px, w, h, PixelFormat::Rgb8).unwrap();
+        let cfg = ExtractConfig::untiled();
+        let mut scratch = vec![0i8; scratch_len(m, w, h, &cfg).unwrap()];
+        let mut d = vec![0i8; w * h * m.descriptor_channels()];
+        extract_into(m, &img, &cfg, &mut scratch, &mut d, None).unwrap();
+        d
+    };
+    let images = load_images(&[repo().join("tests/data/images")], 3).unwrap();
+    for im in &images {
+        let (w, h) = (im.width, im.height);
+        let t =
+            InputTables::measure(&ImageView::packed(&im.pixels, w, h, PixelFormat::Rgb8).unwrap());
+        let mapped: Vec<u8> = im
+            .pixels
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| t.map(i % 3, p))
+            .collect();
+        assert_eq!(run(&norm, &im.pixels, w, h), run(&plain, &mapped, w, h));
+    }
+}

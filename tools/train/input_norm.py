@@ -112,3 +112,47 @@ def apply_input_norm(image_hwc_u8, input_norm: str = "image"):
     if img.ndim == 2:
         return lut[0][img]
     return np.stack([lut[c][img[..., c]] for c in range(img.shape[2])], -1)
+
+
+# The pictures of tests/data/input_norm_tables.json, which pins the engine's tables
+# (tools/tests/input_norm_engine.rs) and these (tests/test_input_norm.py) to the same values.
+GOLDEN_CASES = (
+    dict(name="full range rgb", w=37, h=23, c=3, a=11, b=5, m=256, off=3, base=0),
+    dict(name="low contrast rgb", w=64, h=48, c=3, a=1, b=2, m=9, off=0, base=120),
+    dict(name="flat gray (the floor)", w=5, h=4, c=1, a=0, b=0, m=1, off=0, base=77),
+    dict(name="dark gray ramp", w=320, h=240, c=1, a=1, b=1, m=40, off=1, base=2),
+    dict(name="clipped highlights rgb", w=17, h=31, c=3, a=29, b=13, m=60, off=5, base=195),
+    dict(name="one pixel rgb", w=1, h=1, c=3, a=0, b=0, m=256, off=200, base=0),
+)
+
+
+def golden_picture(case):
+    """Picture ``case`` of the golden file: ``w × h × c`` u8 made by an integer formula both
+    languages evaluate, ``p = ((a·x + b·y + 7·ch² + off) mod m) + base``."""
+    w, h, c, a, b, m, off, base = (case[k] for k in ("w", "h", "c", "a", "b", "m", "off", "base"))
+    y, x, ch = np.meshgrid(np.arange(h), np.arange(w), np.arange(c), indexing="ij")
+    return (((a * x + b * y + 7 * ch * ch + off) % m) + base).astype(np.uint8)
+
+
+def write_golden(path):
+    """Writes the golden file (only when §13 changes: the engine's test reads it)."""
+    import json
+
+    cases = [dict(c, tables=input_norm_lut(golden_picture(c)).tolist()) for c in GOLDEN_CASES]
+    doc = {
+        "about": "NUMERICS.md §13 tables of tools/train/input_norm.py on the pictures of "
+        "input_norm.golden_picture; checked by tools/train/tests/test_input_norm.py and "
+        "tools/tests/input_norm_engine.rs. Regenerate only when §13 changes: "
+        "python tools/train/input_norm.py --write-golden tests/data/input_norm_tables.json",
+        "cases": cases,
+    }
+    with open(path, "w") as f:
+        f.write(json.dumps(doc, separators=(",", ":")) + "\n")
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--write-golden", metavar="JSON", required=True)
+    write_golden(ap.parse_args().write_golden)

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use autoscaler::{ExtractConfig, Model, Plan, Variant};
+use autoscaler::{ExtractConfig, InputNorm, Model, Plan, Variant};
 use clap::Args;
 use serde::Serialize;
 
@@ -49,6 +49,8 @@ pub struct ModelInfo {
     pub descriptor_channels: usize,
     /// Whether descriptors are L2-normalised (NUMERICS.md §12).
     pub normalized: bool,
+    /// The input normalisation (NUMERICS.md §13): `none` or `image`.
+    pub input_norm: &'static str,
     /// Multiply-accumulates per output pixel, untiled, at 320×240.
     pub macs_per_pixel: f64,
     /// Scratch bytes at 320×240 with 16×16 tiles.
@@ -97,6 +99,10 @@ impl ModelInfo {
             flash_bytes: model.bytes().len(),
             descriptor_channels: model.descriptor_channels(),
             normalized: model.normalize(),
+            input_norm: match model.input_norm() {
+                InputNorm::None => "none",
+                InputNorm::Image => "image",
+            },
             macs_per_pixel: untiled.macs().untiled as f64 / (INFO_WIDTH * INFO_HEIGHT) as f64,
             scratch_16: t16.scratch_len(),
             scratch_32: t32.scratch_len(),
@@ -117,6 +123,14 @@ impl ModelInfo {
                 scales.join(", "),
                 self.ops,
                 self.layers
+            ),
+            format!(
+                "input                 {}",
+                if self.input_norm == "image" {
+                    "each channel normalised by the picture's mean and spread (NUMERICS.md §13)"
+                } else {
+                    "as given"
+                }
             ),
             format!("params                {}", self.params),
             format!("flash (blob) bytes    {}", self.flash_bytes),

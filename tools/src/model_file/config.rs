@@ -181,6 +181,8 @@ pub struct ModelConfig {
     pub bn_eps: f64,
     /// Whether descriptors are L2-normalised (NUMERICS.md §12; version 2 only).
     pub normalize: bool,
+    /// The input normalisation before the pyramid (NUMERICS.md §13; version 2 only).
+    pub input_norm: InputNorm,
     /// The feature list (version 2; empty for version 1).
     pub feature: Vec<LayerSpec>,
     /// The attention list (version 2 with K > 1; empty otherwise).
@@ -361,6 +363,7 @@ impl RawConfig {
             attention_blocks: self.attention_blocks,
             bn_eps: self.bn_eps,
             normalize: false,
+            input_norm: InputNorm::None,
             feature: Vec::new(),
             attention: Vec::new(),
         })

@@ -17,8 +17,8 @@ pub(super) struct RawConfigV2 {
     bn_eps: f64,
     #[serde(default)]
     normalize: bool,
-    /// NUMERICS.md §13; the engine and the reference implement only `"none"` so far, so any
-    /// other value is refused rather than converted as if it were absent.
+    /// NUMERICS.md §13: `"none"` (absent) or `"image"`; `"local"`, which training also knows,
+    /// is refused rather than converted as if it were absent.
     #[serde(default)]
     input_norm: Option<String>,
     feature: Vec<Value>,
@@ -39,12 +39,16 @@ impl RawConfigV2 {
         let bad = |msg: String| Err(ModelError::Config(msg));
         check_format(&self.format)?;
         check_common(self.input_channels, self.bn_eps)?;
-        if let Some(norm) = self.input_norm.as_deref().filter(|n| *n != "none") {
-            return bad(format!(
-                "field `input_norm` is {norm:?}: this version converts only \"none\" \
-                 (NUMERICS.md §13 is not in the engine yet)"
-            ));
-        }
+        let input_norm = match self.input_norm.as_deref() {
+            None | Some("none") => InputNorm::None,
+            Some("image") => InputNorm::Image,
+            Some(norm) => {
+                return bad(format!(
+                    "field `input_norm` is {norm:?}: the engine implements NUMERICS.md §13's \
+                     \"none\" and \"image\" (the local variant lost its A/B and is not in it)"
+                ))
+            }
+        };
         let scales = parse_scales(&self.scales)?;
         let k = scales.len();
         if !(1..=4).contains(&k) {
@@ -88,6 +92,7 @@ impl RawConfigV2 {
             attention_blocks: 0,
             bn_eps: self.bn_eps,
             normalize: self.normalize,
+            input_norm,
             feature,
             attention,
         })

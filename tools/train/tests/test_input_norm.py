@@ -82,3 +82,22 @@ def test_local_cancels_a_shading_ramp():
     inner = (slice(8, -8), slice(8, -8))
     # local normalisation undoes the ramp far better than one statistic for the whole picture
     assert np.abs(a - b)[inner].mean() < 0.5 * np.abs(a - g)[inner].mean()
+
+
+# The cross-language check: `tools/tests/input_norm_engine.rs` runs the engine's tables
+# (autoscaler::pyramid::InputTables, which the int8 engine and the f32 reference use) on the
+# same pictures and compares them with the golden file's tables.
+GOLDEN = os.path.join(
+    os.path.dirname(__file__), "..", "..", "..", "tests", "data", "input_norm_tables.json"
+)
+
+
+def test_engine_golden_tables_are_this_rule():
+    import json
+
+    with open(GOLDEN) as f:
+        golden = json.load(f)
+    assert [c["name"] for c in golden["cases"]] == [c["name"] for c in input_norm.GOLDEN_CASES]
+    for case in golden["cases"]:
+        lut = input_norm.input_norm_lut(input_norm.golden_picture(case))
+        assert lut.tolist() == case["tables"], case["name"]
