@@ -11,12 +11,13 @@ use crate::conv::{
     conv_with, relu_in_place, ConvBuffers, ConvKernel, ConvParams, Frame, MapMut, PreparedLayer,
 };
 use crate::error::{Error, ExtractError};
+use crate::format::NormRounding;
 use crate::format::{Model, Variant};
 use crate::fuse::{fuse_tile, ScaleFeatures};
 use crate::graph::{Graph, Input, Net, Op, OpKind, MAX_OPS, MAX_SLOTS};
 use crate::image::ImageView;
-use crate::numerics::normalize_descriptor;
 use crate::numerics::MAX_SCALES;
+use crate::numerics::{correct_descriptor_norm, normalize_descriptor};
 use crate::ops::{add_region, concat_region_with, upsample_region_with, MapRef, RequantTables};
 use crate::plan::stream_reads;
 use crate::plan::{
@@ -680,8 +681,12 @@ impl Run<'_, '_> {
         )?;
         let n = tile.area() * geo.descriptor_channels;
         if self.model.normalize() {
+            let exact = self.model.norm_rounding() == NormRounding::NormExact;
             for px in out.desc[..n].chunks_exact_mut(geo.descriptor_channels) {
                 normalize_descriptor(px);
+                if exact {
+                    correct_descriptor_norm(px);
+                }
             }
         }
         let result = DescriptorTile {

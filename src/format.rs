@@ -115,6 +115,18 @@ pub enum InputNorm {
     Image,
 }
 
+/// How a normalising model rounds its unit descriptors (NUMERICS.md §12; format version 2,
+/// header byte 21 bit 2, which needs bit 0).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum NormRounding {
+    /// Each component to the nearest (every blob before the norm correction).
+    #[default]
+    Nearest,
+    /// Then up to two single steps towards `Σ y² = 127²`
+    /// ([`crate::numerics::correct_descriptor_norm`]).
+    NormExact,
+}
+
 /// Layer kind (layer record byte 0).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LayerKind {
@@ -244,6 +256,7 @@ mod tests {
             version: VERSION_1,
             normalize: false,
             input_norm: InputNorm::None,
+            norm_rounding: NormRounding::Nearest,
             op_count: 0,
             op_table_offset: 0,
         }

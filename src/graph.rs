@@ -718,7 +718,7 @@ impl Graph {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::format::{InputKind, InputNorm};
+    use crate::format::{InputKind, InputNorm, NormRounding};
 
     fn header(variant: Variant, fb: u8, ab: u8, k: u8) -> Header {
         Header {
@@ -738,6 +738,7 @@ mod tests {
             version: crate::format::VERSION_1,
             normalize: false,
             input_norm: InputNorm::None,
+            norm_rounding: NormRounding::Nearest,
             op_count: 0,
             op_table_offset: 0,
         }

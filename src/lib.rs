@@ -133,7 +133,7 @@ pub use error::{Error, ExtractError, FormatError, FormatErrorKind, Section};
 pub use extract::{extract, extract_into, DescriptorSink, DescriptorTile};
 pub use format::{
     crc32, seal, FusionRecord, Header, InputKind, InputNorm, Layer, LayerKind, LayerRecord,
-    LayerRole, LayerShape, Model, Scale, Variant,
+    LayerRole, LayerShape, Model, NormRounding, Scale, Variant,
 };
 pub use image::{ImageView, PixelFormat, MAX_DIMENSION};
 pub use plan::{scratch_len, ExtractConfig, Macs, Plan, RingSize, Schedule, ScratchLayout};

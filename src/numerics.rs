@@ -5,8 +5,10 @@
 //! All functions are total: no input makes them panic (degenerate inputs are documented).
 
 mod input_norm;
+mod norm_rounding;
 
 pub use input_norm::{input_norm_table, ChannelSums, INPUT_NORM_MIN_STD, INPUT_NORM_TARGET};
+pub use norm_rounding::{correct_descriptor_norm, NORM_STEPS};
 
 /// Largest number of scales a model has (FORMAT.md §2 header byte 20).
 pub const MAX_SCALES: usize = 4;

@@ -7,12 +7,13 @@
 mod engine_common;
 
 use autoscaler::format::{
-    FusionRecord, Header, InputKind, InputNorm, LayerKind, LayerRecord, OpCode, OpRecord, Variant,
-    FUSION_RECORD_LEN, HEADER_LEN, LAYER_RECORD_LEN, NET_INPUT, OP_RECORD_LEN, VERSION,
+    FusionRecord, Header, InputKind, InputNorm, LayerKind, LayerRecord, NormRounding, OpCode,
+    OpRecord, Variant, FUSION_RECORD_LEN, HEADER_LEN, LAYER_RECORD_LEN, NET_INPUT, OP_RECORD_LEN,
+    VERSION,
 };
 use autoscaler::numerics::{
-    bilinear_q20, clamp_i8, normalize_descriptor, quantize_multiplier, requantize, resample_tap,
-    softmax_exp_table, softmax_q15, upsample_q4,
+    bilinear_q20, clamp_i8, correct_descriptor_norm, normalize_descriptor, quantize_multiplier,
+    requantize, resample_tap, softmax_exp_table, softmax_q15, upsample_q4,
 };
 use autoscaler::pyramid::InputTables;
 use autoscaler::{seal, ExtractConfig, FormatError, ImageView, Model, PixelFormat, Plan};
@@ -246,6 +247,7 @@ fn random_graph_blob(rng: &mut Rng, normalize: bool) -> Vec<u8> {
         version: VERSION,
         normalize,
         input_norm: InputNorm::None,
+        norm_rounding: NormRounding::Nearest,
         op_count: records.len() as u16,
         op_table_offset: op_table as u32,
     };
@@ -751,8 +753,57 @@ fn input_norm_image_reads_the_picture_through_the_whole_pictures_tables() {
 fn header_flags_beyond_the_known_two_are_refused() {
     let mut rng = Rng::new(5);
     let mut blob = random_graph_blob(&mut rng, false);
-    blob[21] = 0b100;
-    seal(&mut blob);
-    let e = Model::parse(&blob).unwrap_err();
-    assert!(e.to_string().contains("flags"), "{e}");
+    // Bit 3 is unknown; bit 2 (the norm correction) is a way of normalising, so needs bit 0.
+    for flags in [0b1000, 0b100, 0b110] {
+        blob[21] = flags;
+        seal(&mut blob);
+        let e = Model::parse(&blob).unwrap_err();
+        assert!(e.to_string().contains("flags"), "{flags:#b}: {e}");
+    }
+    for flags in [0b101, 0b111, 0b011] {
+        blob[21] = flags;
+        seal(&mut blob);
+        assert!(Model::parse(&blob).is_ok(), "{flags:#b}");
+    }
+}
+
+/// A blob with header flag bit 2 (NUMERICS.md §12's norm correction) gives, for every
+/// schedule, the nearest-rounded blob's descriptors with `correct_descriptor_norm` applied to
+/// each, and their `Σ y²` closer to 127².
+#[test]
+fn norm_exact_blobs_correct_every_descriptor_norm() {
+    let mut rng = Rng::new(6);
+    let nearest_blob = random_graph_blob(&mut rng, true);
+    let mut exact_blob = nearest_blob.clone();
+    exact_blob[21] |= 0b100;
+    seal(&mut exact_blob);
+    let nearest = Model::parse(&nearest_blob).unwrap();
+    let exact = Model::parse(&exact_blob).unwrap();
+    assert_eq!(nearest.norm_rounding(), NormRounding::Nearest);
+    assert_eq!(exact.norm_rounding(), NormRounding::NormExact);
+    let c = usize::from(F_CHANNELS);
+    let (mut before, mut after) = (0i64, 0i64);
+    for (w, h) in [(1, 1), (9, 7), (23, 16)] {
+        let pixels = random_image(w, h, PixelFormat::Rgb8, &mut rng);
+        let img = ImageView::packed(&pixels, w, h, PixelFormat::Rgb8).unwrap();
+        let (mut want, _) = run_engine(&nearest, &img, &ExtractConfig::untiled(), false);
+        for px in want.chunks_exact(c) {
+            let e = px.iter().map(|&q| i32::from(q).pow(2)).sum::<i32>() - 127 * 127;
+            before += i64::from(e).pow(2);
+        }
+        want.chunks_exact_mut(c).for_each(correct_descriptor_norm);
+        for px in want.chunks_exact(c) {
+            let e = px.iter().map(|&q| i32::from(q).pow(2)).sum::<i32>() - 127 * 127;
+            after += i64::from(e).pow(2);
+        }
+        for config in [
+            ExtractConfig::untiled(),
+            ExtractConfig::new(5, 3),
+            ExtractConfig::streamed(4, 2),
+        ] {
+            let (d, _) = run_engine(&exact, &img, &config, false);
+            assert_eq!(d, want, "{w}x{h} {config:?}");
+        }
+    }
+    assert!(after * 4 < before, "Σ(Σy² − 127²)²: {before} → {after}");
 }

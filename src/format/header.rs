@@ -38,6 +38,8 @@ pub struct Header {
     pub normalize: bool,
     /// Version 2: the input normalisation (NUMERICS.md §13). Always none in version 1.
     pub input_norm: InputNorm,
+    /// Version 2, normalising: the rounding of the unit descriptors (NUMERICS.md §12).
+    pub norm_rounding: NormRounding,
     /// Version 2: number of op records (0 in version 1).
     pub op_count: u16,
     /// Version 2: offset of the op table (0 in version 1).
@@ -77,7 +79,9 @@ impl Header {
             out[21] = self.feature_blocks;
             out[22] = self.attention_blocks;
         } else {
-            out[21] = u8::from(self.normalize) | u8::from(self.input_norm == InputNorm::Image) << 1;
+            out[21] = u8::from(self.normalize)
+                | u8::from(self.input_norm == InputNorm::Image) << 1
+                | u8::from(self.norm_rounding == NormRounding::NormExact) << 2;
             wr(out, 56, &self.op_count.to_le_bytes());
             wr(out, 58, &(OP_RECORD_LEN as u16).to_le_bytes());
             wr(out, 60, &self.op_table_offset.to_le_bytes());
@@ -156,7 +160,7 @@ impl Header {
             return Err(invalid("number of scales", scale_count.into()));
         }
         // Version 1: block counts; version 2: flags, and the op table says the rest.
-        let (feature_blocks, attention_blocks, normalize, input_norm) = if v1 {
+        let (feature_blocks, attention_blocks, normalize, input_norm, norm_rounding) = if v1 {
             let feature_blocks = b[21];
             if !(1..=MAX_BLOCKS).contains(&feature_blocks) {
                 return Err(invalid("feature blocks", feature_blocks.into()));
@@ -169,9 +173,11 @@ impl Header {
             if !ab_ok {
                 return Err(invalid("attention blocks", attention_blocks.into()));
             }
-            (feature_blocks, attention_blocks, false, InputNorm::None)
+            let none = (InputNorm::None, NormRounding::Nearest);
+            (feature_blocks, attention_blocks, false, none.0, none.1)
         } else {
-            if b[21] & !0b11 != 0 {
+            // Bit 2 (the norm correction) is a way of normalising: only with bit 0.
+            if b[21] & !0b111 != 0 || b[21] & 0b101 == 0b100 {
                 return Err(invalid("flags", b[21].into()));
             }
             check_zero(b, 22..23, Section::Header)?;
@@ -180,7 +186,12 @@ impl Header {
             } else {
                 InputNorm::None
             };
-            (0, 0, b[21] & 1 != 0, input_norm)
+            let norm_rounding = if b[21] & 0b100 != 0 {
+                NormRounding::NormExact
+            } else {
+                NormRounding::Nearest
+            };
+            (0, 0, b[21] & 1 != 0, input_norm, norm_rounding)
         };
         let mut scale_num = [0u8; MAX_SCALES];
         let mut scale_den = [0u8; MAX_SCALES];
@@ -237,6 +248,7 @@ impl Header {
             version,
             normalize,
             input_norm,
+            norm_rounding,
             op_count: if v1 { 0 } else { rd_u16(b, 56) },
             op_table_offset: if v1 { 0 } else { rd_u32(b, 60) },
         };

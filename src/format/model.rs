@@ -396,6 +396,10 @@ impl<'a> Model<'a> {
     pub fn normalize(&self) -> bool {
         self.header.normalize
     }
+    /// How the unit descriptors of a normalising model are rounded (NUMERICS.md §12).
+    pub fn norm_rounding(&self) -> NormRounding {
+        self.header.norm_rounding
+    }
     /// The input normalisation the engine applies to the picture before the pyramid
     /// (NUMERICS.md §13; format version 2).
     pub fn input_norm(&self) -> InputNorm {

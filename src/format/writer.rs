@@ -41,6 +41,8 @@ pub enum NetworkSpec<'a> {
         normalize: bool,
         /// Header flag bit 1: the input normalisation (NUMERICS.md §13).
         input_norm: InputNorm,
+        /// Header flag bit 2 (with bit 0): the norm correction (NUMERICS.md §12).
+        norm_rounding: NormRounding,
         /// The op records, feature ops then attention ops.
         ops: &'a [OpRecord],
     },
@@ -95,6 +97,8 @@ pub enum WriteError {
     Softmax,
     /// The blob would be larger than 4 GiB.
     TooLarge,
+    /// A norm rounding other than the nearest for a model that does not normalise.
+    NormRoundingWithoutNormalize,
     /// The output buffer is shorter than the blob ([`BlobSpec::blob_len`] tells the size).
     BufferTooSmall {
         /// Bytes needed.
@@ -123,6 +127,9 @@ impl core::fmt::Display for WriteError {
                 f.write_str("a softmax table is present exactly when the variant is attention")
             }
             Self::TooLarge => f.write_str("the blob would exceed 4 GiB"),
+            Self::NormRoundingWithoutNormalize => f.write_str(
+                "a norm rounding is set but the descriptors are not normalised (NUMERICS.md §12)",
+            ),
             Self::BufferTooSmall { needed, provided } => write!(
                 f,
                 "blob buffer holds {provided} bytes, the blob needs {needed}"
@@ -176,6 +183,14 @@ impl BlobSpec<'_> {
         }
         if self.softmax.is_some() != (self.variant == Variant::Attention) {
             return Err(WriteError::Softmax);
+        }
+        if let NetworkSpec::Ops {
+            normalize: false,
+            norm_rounding: NormRounding::NormExact,
+            ..
+        } = self.network
+        {
+            return Err(WriteError::NormRoundingWithoutNormalize);
         }
         if let NetworkSpec::Ops { ops, .. } = self.network {
             if ops.is_empty() || ops.len() > MAX_OPS {
@@ -269,23 +284,21 @@ impl BlobSpec<'_> {
         blob.fill(0);
         // Every offset is below `total`, which fits u32 (checked by `sections`).
         let o32 = |v: usize| v as u32;
-        let (version, feature_blocks, attention_blocks, normalize, input_norm) = match self.network
-        {
+        let (version, feature_blocks, attention_blocks) = match self.network {
             NetworkSpec::Blocks {
                 feature_blocks,
                 attention_blocks,
-            } => (
-                VERSION_1,
-                feature_blocks,
-                attention_blocks,
-                false,
-                InputNorm::None,
-            ),
+            } => (VERSION_1, feature_blocks, attention_blocks),
+            NetworkSpec::Ops { .. } => (VERSION, 0, 0),
+        };
+        let (normalize, input_norm, norm_rounding) = match self.network {
+            NetworkSpec::Blocks { .. } => (false, InputNorm::None, NormRounding::Nearest),
             NetworkSpec::Ops {
                 normalize,
                 input_norm,
+                norm_rounding,
                 ..
-            } => (VERSION, 0, 0, normalize, input_norm),
+            } => (normalize, input_norm, norm_rounding),
         };
         let mut scale_num = [0u8; MAX_SCALES];
         let mut scale_den = [0u8; MAX_SCALES];
@@ -310,6 +323,7 @@ impl BlobSpec<'_> {
             version,
             normalize,
             input_norm,
+            norm_rounding,
             op_count: self.op_count() as u16,
             op_table_offset: if version == VERSION_1 {
                 0

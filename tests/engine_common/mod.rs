@@ -122,6 +122,7 @@ pub fn random_blob(spec: &Spec, rng: &mut Rng) -> Vec<u8> {
         version: autoscaler::format::VERSION_1,
         normalize: false,
         input_norm: autoscaler::InputNorm::None,
+        norm_rounding: autoscaler::format::NormRounding::Nearest,
         op_count: 0,
         op_table_offset: 0,
     };

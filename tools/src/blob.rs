@@ -11,7 +11,7 @@ pub use autoscaler::format::{OpCode, OpRecord, OP_RECORD_LEN};
 
 use autoscaler::format::{
     BlobSpec, FusionRecord, InputKind, InputNorm, LayerKind, LayerRecord, LayerTensors,
-    NetworkSpec, Variant, NET_INPUT, SOFTMAX_TABLE_LEN,
+    NetworkSpec, NormRounding, Variant, NET_INPUT, SOFTMAX_TABLE_LEN,
 };
 
 /// Layer record kind 2 (FORMAT.md §2.1): depthwise 3×3.
@@ -70,6 +70,8 @@ pub enum BlobGraph {
         normalize: bool,
         /// Header flag bit 1: the input normalisation (NUMERICS.md §13).
         input_norm: InputNorm,
+        /// Header flag bit 2: the norm correction (NUMERICS.md §12).
+        norm_rounding: NormRounding,
         /// The op records, feature ops then attention ops.
         ops: Vec<OpRecord>,
     },
@@ -134,10 +136,12 @@ pub fn write_blob(c: &BlobContents) -> Result<Vec<u8>, BlobError> {
         BlobGraph::Ops {
             normalize,
             input_norm,
+            norm_rounding,
             ops,
         } => NetworkSpec::Ops {
             normalize: *normalize,
             input_norm: *input_norm,
+            norm_rounding: *norm_rounding,
             ops,
         },
     };
@@ -206,6 +210,7 @@ mod tests {
             graph: BlobGraph::Ops {
                 normalize: false,
                 input_norm: InputNorm::None,
+                norm_rounding: NormRounding::Nearest,
                 ops: vec![OpRecord {
                     code: OpCode::Conv,
                     attention: false,

@@ -15,7 +15,7 @@
 use std::fmt;
 use std::path::Path;
 
-use autoscaler::format::InputNorm;
+use autoscaler::format::{InputNorm, NormRounding};
 use safetensors::SafeTensors;
 
 mod config;
@@ -200,6 +200,25 @@ mod tests {
                 "{e}"
             );
         }
+    }
+
+    #[test]
+    fn normalize_rounding_is_read_and_needs_normalize() {
+        let conv = r#"{"name":"a","op":"conv","in":"input","k":3,"out":4}"#;
+        assert_eq!(v2(conv, "").unwrap().norm_rounding, NormRounding::Nearest);
+        let with = |extra: &str| v2(conv, extra);
+        let exact = with(r#""normalize":true,"normalize_rounding":"norm-exact","#).unwrap();
+        assert_eq!(exact.norm_rounding, NormRounding::NormExact);
+        let near = with(r#""normalize":true,"normalize_rounding":"nearest","#).unwrap();
+        assert_eq!(near.norm_rounding, NormRounding::Nearest);
+        let e = with(r#""normalize_rounding":"norm-exact","#).unwrap_err();
+        assert!(e.to_string().contains("needs \"normalize\": true"), "{e}");
+        let e = with(r#""normalize":true,"normalize_rounding":"exact","#).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("field `normalize_rounding` is \"exact\""),
+            "{e}"
+        );
     }
 
     #[test]

@@ -367,6 +367,7 @@ pub fn quantize_model(
         BlobGraph::Ops {
             normalize: cfg.normalize,
             input_norm: cfg.input_norm,
+            norm_rounding: cfg.norm_rounding,
             ops: op_records(model, params, &src_params)?,
         }
     } else {

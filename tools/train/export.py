@@ -103,9 +103,15 @@ def float_state(model: AutoScaler) -> dict:
     return out
 
 
-def write_model(model: AutoScaler, out_prefix: str) -> None:
+def write_model(model: AutoScaler, out_prefix: str, normalize_rounding=None) -> None:
     state = float_state(model)
     cfg = model.config.to_json_dict()
+    if normalize_rounding is not None:
+        cfg.pop("normalize_rounding", None)
+        if normalize_rounding != "nearest":
+            if not cfg.get("normalize"):
+                raise SystemExit("--normalize-rounding needs a model that normalises its descriptors")
+            cfg["normalize_rounding"] = normalize_rounding
     _atomic_write_bytes(out_prefix + ".safetensors", lambda p: save_file(state, p, metadata={"format": "pt"}))
 
     def wj(p):
@@ -279,6 +285,9 @@ def main(argv=None) -> int:
     ap.add_argument("--random-sizes", default="", help="also golden random images of these sizes, e.g. 1x1,7x5 (HxW)")
     ap.add_argument("--calibration", default=DEFAULT_CALIBRATION, help="PNGs that set random BN statistics")
     ap.add_argument("--no-golden", action="store_true")
+    ap.add_argument("--normalize-rounding", choices=["nearest", "norm-exact"], default=None,
+                    help="the int8 engine's rounding of the unit descriptors (NUMERICS.md §12) in the "
+                    "exported config; the float model is the same either way (default: the checkpoint's)")
     args = ap.parse_args(argv)
 
     torch.set_num_threads(min(2, torch.get_num_threads()))
@@ -289,7 +298,7 @@ def main(argv=None) -> int:
         random_init(model, args.seed, args.calibration)
     else:
         model = load_checkpoint_model(args.checkpoint)
-    write_model(model, args.out)
+    write_model(model, args.out, args.normalize_rounding)
     print(f"wrote {args.out}.safetensors, {args.out}.json")
     if not args.no_golden:
         stats = write_golden(model, args.out, args.images, parse_sizes(args.random_sizes))

@@ -25,6 +25,8 @@ import torch.nn.functional as F
 
 from input_norm import INPUT_NORMS, apply_input_norm  # NUMERICS.md §13 (numpy only)
 
+NORMALIZE_ROUNDINGS = ("nearest", "norm-exact")  # NUMERICS.md §12's int8 rounding
+
 BN_EPS = 1e-5
 
 DEFAULT_SCALES = {
@@ -479,6 +481,9 @@ class GraphConfig:
     bn_eps: float = BN_EPS
     normalize: bool = False
     input_norm: str = "none"
+    # NUMERICS.md §12: how the int8 engine rounds the unit descriptors ("nearest" or
+    # "norm-exact"); the float model is the same either way, so export.py chooses it.
+    normalize_rounding: str = "nearest"
 
     variant = "graph"
 
@@ -487,6 +492,10 @@ class GraphConfig:
             raise ValueError(f"input_channels must be 1 or 3, got {self.input_channels}")
         if self.input_norm not in INPUT_NORMS:
             raise ValueError(f"input_norm must be one of {INPUT_NORMS}, got {self.input_norm!r}")
+        if self.normalize_rounding not in NORMALIZE_ROUNDINGS:
+            raise ValueError(f"normalize_rounding must be one of {NORMALIZE_ROUNDINGS}, got {self.normalize_rounding!r}")
+        if self.normalize_rounding != "nearest" and not self.normalize:
+            raise ValueError("normalize_rounding needs normalize")
         self.scales = [float(s) for s in self.scales]
         fractions = [scale_fraction(s) for s in self.scales]
         if not 1 <= len(fractions) <= 4:
@@ -531,6 +540,8 @@ class GraphConfig:
         }
         if self.input_norm != "none":  # absent in the configs that predate §13: their bytes stay
             d["input_norm"] = self.input_norm
+        if self.normalize_rounding != "nearest":  # likewise for §12's norm correction
+            d["normalize_rounding"] = self.normalize_rounding
         if self.attention is not None:
             d["attention"] = [dict(l) for l in self.attention]
         return d
@@ -547,6 +558,7 @@ class GraphConfig:
             bn_eps=float(d.get("bn_eps", BN_EPS)),
             normalize=bool(d.get("normalize", False)),
             input_norm=str(d.get("input_norm", "none")),
+            normalize_rounding=str(d.get("normalize_rounding", "nearest")),
         )
 
     @classmethod

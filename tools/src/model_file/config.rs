@@ -183,6 +183,8 @@ pub struct ModelConfig {
     pub normalize: bool,
     /// The input normalisation before the pyramid (NUMERICS.md §13; version 2 only).
     pub input_norm: InputNorm,
+    /// The int8 rounding of the unit descriptors (NUMERICS.md §12; normalising version 2).
+    pub norm_rounding: NormRounding,
     /// The feature list (version 2; empty for version 1).
     pub feature: Vec<LayerSpec>,
     /// The attention list (version 2 with K > 1; empty otherwise).
@@ -364,6 +366,7 @@ impl RawConfig {
             bn_eps: self.bn_eps,
             normalize: false,
             input_norm: InputNorm::None,
+            norm_rounding: NormRounding::Nearest,
             feature: Vec::new(),
             attention: Vec::new(),
         })

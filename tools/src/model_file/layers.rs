@@ -21,6 +21,10 @@ pub(super) struct RawConfigV2 {
     /// is refused rather than converted as if it were absent.
     #[serde(default)]
     input_norm: Option<String>,
+    /// NUMERICS.md §12's int8 rounding of a normalising model: `"nearest"` (absent: every
+    /// config before the norm correction, so their blobs keep their bytes) or `"norm-exact"`.
+    #[serde(default)]
+    normalize_rounding: Option<String>,
     feature: Vec<Value>,
     #[serde(default)]
     attention: Option<Vec<Value>>,
@@ -46,6 +50,18 @@ impl RawConfigV2 {
                 return bad(format!(
                     "field `input_norm` is {norm:?}: the engine implements NUMERICS.md §13's \
                      \"none\" and \"image\" (the local variant lost its A/B and is not in it)"
+                ))
+            }
+        };
+        let norm_rounding = match (self.normalize_rounding.as_deref(), self.normalize) {
+            (None | Some("nearest"), _) => NormRounding::Nearest,
+            (Some("norm-exact"), true) => NormRounding::NormExact,
+            (Some("norm-exact"), false) => {
+                return bad("field `normalize_rounding` needs \"normalize\": true".into())
+            }
+            (Some(r), _) => {
+                return bad(format!(
+                    "field `normalize_rounding` is {r:?}, expected \"nearest\" or \"norm-exact\""
                 ))
             }
         };
@@ -93,6 +109,7 @@ impl RawConfigV2 {
             bn_eps: self.bn_eps,
             normalize: self.normalize,
             input_norm,
+            norm_rounding,
             feature,
             attention,
         })

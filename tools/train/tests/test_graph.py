@@ -309,3 +309,15 @@ def test_input_norm_is_in_the_config_only_when_set_and_feeds_the_model_normalise
     d1, _ = M.describe_u8(m, img)
     d2, _ = M.describe_u8(m, brighter)
     assert float((d1 * d2).sum(-1).mean()) > 0.97  # nearly the same descriptors
+
+
+def test_normalize_rounding_is_in_the_config_only_when_set_and_needs_normalize():
+    plain = M.GraphConfig.from_json_dict(EXAMPLE)
+    assert plain.normalize_rounding == "nearest"
+    assert "normalize_rounding" not in plain.to_json_dict()  # the shipped configs keep their bytes
+    exact = M.GraphConfig.from_json_dict({**EXAMPLE, "normalize_rounding": "norm-exact"})
+    assert exact.to_json_dict()["normalize_rounding"] == "norm-exact"
+    with pytest.raises(ValueError):
+        M.GraphConfig.from_json_dict({**EXAMPLE, "normalize_rounding": "exact"})
+    with pytest.raises(ValueError):
+        M.GraphConfig.from_json_dict({**EXAMPLE, "normalize": False, "normalize_rounding": "norm-exact"})

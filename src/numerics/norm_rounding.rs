@@ -1,0 +1,120 @@
+//! NUMERICS.md §12's norm correction (`"normalize_rounding": "norm-exact"`): after the
+//! per-component rounding, up to two single steps bring `Σ y²` to the nearest reachable value
+//! of 127², so raw int8 inner products rank candidates as their cosines do.
+
+/// The target `Σ y²` of a normalised descriptor at scale 1/127.
+const TARGET: i32 = 127 * 127;
+/// The number of correction steps: the second takes most of what the first leaves (mcu-c32,
+/// 48 real pairs: the spread of `Σ y²` from ±88 to ±32 to ±12).
+pub const NORM_STEPS: usize = 2;
+
+/// [`super::normalize_descriptor`]'s output `d` with its norm corrected in place: up to
+/// [`NORM_STEPS`] times, `E = Σ y² − 127²`; for `E > 0` every nonzero `y_c` may step one
+/// towards zero (`Σ` changes by `1 − 2|y_c|`), for `E < 0` every `y_c` with `0 < |y_c| < 127`
+/// one away from it (by `2|y_c| + 1`); the step with the smallest `|E + δ|`, the lowest `c`
+/// among equals, is taken when `|E + δ| < |E|`. Zeros stay zero and no sign changes, so an
+/// all-zero descriptor stays all zero.
+pub fn correct_descriptor_norm(d: &mut [i8]) {
+    if d.len() > 1 << 16 {
+        // Σ y² would leave i32; no model has that many channels (MAX_CHANNELS is 256).
+        return;
+    }
+    let mut e = sum_of_squares(d) - TARGET;
+    for _ in 0..NORM_STEPS {
+        if e == 0 {
+            return;
+        }
+        let mut best: Option<(usize, i32)> = None;
+        let mut best_err = e.abs();
+        for (c, &y) in d.iter().enumerate() {
+            let m = i32::from(y.unsigned_abs());
+            let delta = match (e > 0, m) {
+                (_, 0) => continue,
+                (true, m) => 1 - 2 * m,
+                (false, 127..) => continue,
+                (false, m) => 2 * m + 1,
+            };
+            let err = (e + delta).abs();
+            if err < best_err {
+                best_err = err;
+                best = Some((c, delta));
+            }
+        }
+        let Some((c, delta)) = best else {
+            return;
+        };
+        let toward_zero = e > 0;
+        let y = &mut d[c];
+        *y = match (toward_zero, *y > 0) {
+            (true, true) | (false, false) => *y - 1,
+            (true, false) | (false, true) => *y + 1,
+        };
+        e += delta;
+    }
+}
+
+fn sum_of_squares(d: &[i8]) -> i32 {
+    d.iter().map(|&y| i32::from(y) * i32::from(y)).sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::numerics::normalize_descriptor;
+
+    fn norm2(d: &[i8]) -> i32 {
+        sum_of_squares(d)
+    }
+
+    #[test]
+    fn steps_take_the_component_that_lands_nearest_127_squared() {
+        // 126² + 15² + 3² + 5² = 127² + 6. Steps towards zero change Σ by −251, −29, −5, −9:
+        // 3 → 2 leaves 1; then no step (−251, −29, −3, −9) gets below |1|.
+        let mut v: [i8; 4] = [126, 15, 3, 5];
+        assert_eq!(norm2(&v) - TARGET, 6);
+        correct_descriptor_norm(&mut v);
+        assert_eq!(v, [126, 15, 2, 5]);
+        assert_eq!(norm2(&v) - TARGET, 1);
+        // Too long by 4: 1 → 0 (−1) leaves 3, and neither −251 nor −31 improves on that.
+        let mut w: [i8; 3] = [-126, 16, 1];
+        assert_eq!(norm2(&w) - TARGET, 4);
+        correct_descriptor_norm(&mut w);
+        assert_eq!(w, [-126, 16, 0]);
+        // Too short by 29 (14400 + 1600 + 100): +21 (10 → 11) leaves −8, then +3 is not
+        // there (no |y| = 1) and +81 (−40 → −41) overshoots: −8 stays.
+        let mut v = [-120i8, 0, -40, 10, 0];
+        assert_eq!(norm2(&v) - TARGET, -29);
+        correct_descriptor_norm(&mut v);
+        assert_eq!(v, [-120, 0, -40, 11, 0]);
+    }
+
+    #[test]
+    fn the_all_zero_descriptor_stays_all_zero() {
+        let mut z = [0i8; 8];
+        correct_descriptor_norm(&mut z);
+        assert_eq!(z, [0; 8]);
+    }
+
+    #[test]
+    fn the_spread_of_normalised_norms_shrinks() {
+        let mut seed = 7u64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        let (mut before, mut after) = (0i64, 0i64);
+        for _ in 0..2000 {
+            let mut d: [i8; 32] = core::array::from_fn(|_| (next() % 255) as i8);
+            normalize_descriptor(&mut d);
+            let e0 = norm2(&d) - TARGET;
+            correct_descriptor_norm(&mut d);
+            let e1 = norm2(&d) - TARGET;
+            assert!(e1.abs() <= e0.abs());
+            before += i64::from(e0 * e0);
+            after += i64::from(e1 * e1);
+        }
+        assert!(after * 20 < before, "mean square {before} → {after}");
+    }
+}
