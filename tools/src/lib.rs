@@ -10,6 +10,7 @@ pub mod evaluate;
 pub mod fidelity;
 pub mod flow;
 pub mod flow_io;
+pub mod identity;
 pub mod matching;
 pub mod model_file;
 pub mod npy;

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use npyz::WriterBuilder;
 use thiserror::Error;
 
-use crate::atomic::write_atomic;
+use crate::atomic::write_bytes_atomic;
 use crate::matching::{DescriptorError, DescriptorMap};
 
 /// A descriptor map of either element type, as stored in a `.npy`.
@@ -37,7 +37,7 @@ impl AnyDescriptorMap {
     }
 }
 
-fn write_map<T>(path: &Path, map: &DescriptorMap<T>) -> io::Result<()>
+fn encode_map<T>(map: &DescriptorMap<T>) -> io::Result<Vec<u8>>
 where
     T: crate::matching::DescriptorElement + npyz::AutoSerialize,
 {
@@ -46,26 +46,35 @@ where
         map.width() as u64,
         map.channels() as u64,
     ];
-    write_atomic(path, |w| {
-        let mut writer = npyz::WriteOptions::new()
-            .default_dtype()
-            .shape(&shape)
-            .writer(w)
-            .begin_nd()?;
-        writer.extend(map.data().iter().copied())?;
-        writer.finish()
-    })
+    let mut bytes = Vec::new();
+    let mut writer = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(&shape)
+        .writer(&mut bytes)
+        .begin_nd()?;
+    writer.extend(map.data().iter().copied())?;
+    writer.finish()?;
+    Ok(bytes)
 }
 
-/// Writes a descriptor map as `.npy`, atomically.
+/// The bytes of a descriptor map as `.npy` (what [`write_descriptors`] writes).
+///
+/// # Errors
+/// Errors of the encoder (none for an in-memory buffer in practice).
+pub fn encode_descriptors(map: &AnyDescriptorMap) -> io::Result<Vec<u8>> {
+    match map {
+        AnyDescriptorMap::Int8(m) => encode_map(m),
+        AnyDescriptorMap::Float(m) => encode_map(m),
+    }
+}
+
+/// Writes a descriptor map as `.npy`, atomically. `crate::identity::write_identified` also
+/// writes the sidecar with the model's identity, as `autoscaler extract` does.
 ///
 /// # Errors
 /// I/O errors.
 pub fn write_descriptors(path: &Path, map: &AnyDescriptorMap) -> io::Result<()> {
-    match map {
-        AnyDescriptorMap::Int8(m) => write_map(path, m),
-        AnyDescriptorMap::Float(m) => write_map(path, m),
-    }
+    write_bytes_atomic(path, &encode_descriptors(map)?)
 }
 
 /// Why a `.npy` descriptor map could not be read; every case names the file.
@@ -132,14 +141,23 @@ pub enum NpyError {
 /// I/O errors, a malformed file, another shape rank, Fortran order, another dtype, non-finite
 /// floats or a zero dimension ([`NpyError`], naming the path).
 pub fn read_descriptors(path: &Path) -> Result<AnyDescriptorMap, NpyError> {
-    let path_buf = || path.to_path_buf();
     let mut bytes = Vec::new();
     std::fs::File::open(path)
         .and_then(|mut f| f.read_to_end(&mut bytes))
         .map_err(|source| NpyError::Io {
-            path: path_buf(),
+            path: path.to_path_buf(),
             source,
         })?;
+    descriptors_from_bytes(&bytes, path)
+}
+
+/// Parses the bytes of a descriptor `.npy` read from `path` (named in the errors), as
+/// [`read_descriptors`] does.
+///
+/// # Errors
+/// As [`read_descriptors`], but for I/O.
+pub fn descriptors_from_bytes(bytes: &[u8], path: &Path) -> Result<AnyDescriptorMap, NpyError> {
+    let path_buf = || path.to_path_buf();
     let malformed = |source| NpyError::Malformed {
         path: path_buf(),
         source,
@@ -148,7 +166,7 @@ pub fn read_descriptors(path: &Path) -> Result<AnyDescriptorMap, NpyError> {
         path: path_buf(),
         source,
     };
-    let file = npyz::NpyFile::new(&bytes[..]).map_err(malformed)?;
+    let file = npyz::NpyFile::new(bytes).map_err(malformed)?;
     let shape = file.shape().to_vec();
     let [h, w, c] = shape[..] else {
         return Err(NpyError::Shape {

@@ -9,6 +9,7 @@ use std::sync::Mutex;
 use autoscaler::conv::ConvKernel;
 use autoscaler::{ExtractConfig, ImageView as EngineImage, InputKind, Model, PixelFormat, Plan};
 
+use crate::identity::ModelIdentity;
 use crate::matching::DescriptorMap;
 use crate::model_file::{FloatModel, ModelConfig};
 use crate::npy::AnyDescriptorMap;
@@ -57,6 +58,8 @@ pub enum Backend {
         name: String,
         /// The BN-folded float model.
         model: Box<FloatModel>,
+        /// `sha256:` digest of the weights followed by the config ([`ModelIdentity`]).
+        digest: String,
     },
 }
 
@@ -66,9 +69,13 @@ fn float_from_files(weights: &Path, config: &Path) -> Result<Backend, CliError> 
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
+    let read =
+        |path: &Path| std::fs::read(path).map_err(|e| CliError(format!("{}: {e}", path.display())));
+    let digest = ModelIdentity::of_parts(&name, &[&read(weights)?, &read(config)?]).digest;
     Ok(Backend::Float {
         name,
         model: Box::new(model),
+        digest,
     })
 }
 
@@ -97,6 +104,7 @@ impl Backend {
                                 .into(),
                         )
                     })?;
+                    let digest = ModelIdentity::of_parts(name, &[bytes, config.as_bytes()]).digest;
                     let config = ModelConfig::from_json(config)
                         .map_err(|e| CliError(format!("embedded float model: {e}")))?;
                     let model = FloatModel::from_bytes(config, bytes)
@@ -104,6 +112,7 @@ impl Backend {
                     Ok(Backend::Float {
                         name: name.to_string(),
                         model: Box::new(model),
+                        digest,
                     })
                 }
             };
@@ -141,6 +150,18 @@ impl Backend {
         })
     }
 
+    /// Which model this is: its name and the digest of its file(s), as every descriptor map
+    /// it computes carries them ([`crate::identity`]).
+    pub fn identity(&self) -> ModelIdentity {
+        match self {
+            Backend::Int8 { name, blob, .. } => ModelIdentity::of_parts(name, &[blob]),
+            Backend::Float { name, digest, .. } => ModelIdentity {
+                name: name.clone(),
+                digest: digest.clone(),
+            },
+        }
+    }
+
     /// Whether the model is a random-init test model (the shipped one was missing at build
     /// time), so its matches mean nothing.
     pub fn is_untrained(&self) -> bool {
@@ -174,7 +195,7 @@ impl Backend {
                     model.descriptor_channels()
                 )
             }
-            Backend::Float { name, model } => format!(
+            Backend::Float { name, model, .. } => format!(
                 "{name} (f32 reference, {}, C={})",
                 model.config.variant.name(),
                 model.config.channels

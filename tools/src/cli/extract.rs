@@ -6,7 +6,7 @@ use std::time::Instant;
 use clap::Args;
 use image::RgbImage;
 
-use crate::npy::write_descriptors;
+use crate::identity::{sidecar_path, write_identified};
 use crate::viz;
 
 use super::backend::{Backend, Extraction};
@@ -88,8 +88,14 @@ pub(crate) fn run_extract(args: &ExtractArgs, reporter: &Reporter) -> Result<(),
         )?),
         None => None,
     };
-    write_descriptors(&args.output, &extraction.descriptors)
-        .map_err(|e| CliError(format!("{}: {e}", args.output.display())))?;
+    // The .npy, then its sidecar with the model's name and digest (FORMAT.md §3.1).
+    write_identified(
+        &args.output,
+        &extraction.descriptors,
+        &backend.identity(),
+        backend.descriptor_scale(),
+    )
+    .map_err(CliError)?;
     if let (Some(path), Some(picture)) = (&args.attention, &picture) {
         viz::write_png(path, picture).map_err(|e| CliError(e.to_string()))?;
     }
@@ -99,11 +105,12 @@ pub(crate) fn run_extract(args: &ExtractArgs, reporter: &Reporter) -> Result<(),
         .map(|s| format!(" (real value = {s:e} · q)"))
         .unwrap_or_default();
     reporter.note(&format!(
-        "{}: ({h}, {w}, {c}) {} descriptors{scale} from {} in {:.2} s",
+        "{}: ({h}, {w}, {c}) {} descriptors{scale} from {} in {:.2} s; model identity in {}",
         args.output.display(),
         extraction.descriptors.dtype_name(),
         backend.describe(),
-        started.elapsed().as_secs_f64()
+        started.elapsed().as_secs_f64(),
+        sidecar_path(&args.output).display()
     ));
     Ok(())
 }

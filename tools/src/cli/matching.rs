@@ -7,12 +7,13 @@ use clap::{Args, ValueEnum};
 use indicatif::ProgressBar;
 
 use crate::flow_io::write_flo;
+use crate::identity::{check_same_model, read_identified, Provenance};
 use crate::matching::{
     grid_points, match_points, matches_to_flow, read_points, write_matches, DescriptorElement,
     DescriptorMap, GeometryKind, GeometryOptions, MatchOptions, MatchResult, MatchesDocument,
     Similarity, SupportOptions,
 };
-use crate::npy::{read_descriptors, AnyDescriptorMap};
+use crate::npy::AnyDescriptorMap;
 use crate::viz;
 
 use super::backend::Backend;
@@ -185,8 +186,27 @@ fn load_match_inputs(
                     "{what} needs pictures as inputs, not .npy descriptors"
                 )));
             }
-            let a = read_descriptors(a_path).map_err(|e| CliError(e.to_string()))?;
-            let b = read_descriptors(b_path).map_err(|e| CliError(e.to_string()))?;
+            let (a, provenance_a) = read_identified(a_path).map_err(|e| CliError(e.to_string()))?;
+            let (b, provenance_b) = read_identified(b_path).map_err(|e| CliError(e.to_string()))?;
+            // Descriptors of two different models must not be matched (FORMAT.md §3.1).
+            let (label_a, label_b) = (a_path.display().to_string(), b_path.display().to_string());
+            let warning = check_same_model(
+                provenance_a.model(),
+                provenance_b.model(),
+                &label_a,
+                &label_b,
+            )
+            .map_err(CliError)?;
+            if let Some(warning) = warning {
+                let reasons: Vec<String> = [&provenance_a, &provenance_b]
+                    .into_iter()
+                    .filter_map(|p| match p {
+                        Provenance::Unknown { reason } => Some(reason.clone()),
+                        Provenance::Known(_) => None,
+                    })
+                    .collect();
+                reporter.note(&format!("{warning} ({})", reasons.join("; ")));
+            }
             Ok(MatchInputs {
                 a,
                 b,
