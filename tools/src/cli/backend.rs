@@ -117,10 +117,6 @@ impl Backend {
                 }
             };
         }
-        let tile = args.tile;
-        if tile == Some(0) {
-            return Err(CliError("--tile must be at least 1".into()));
-        }
         let (name, blob, untrained) = match &args.model {
             Some(path) => {
                 let bytes = std::fs::read(path)
@@ -141,6 +137,23 @@ impl Backend {
                 (name.to_string(), Cow::Borrowed(bytes), !shipped)
             }
         };
+        Self::from_blob(name, blob, untrained, args.tile)
+    }
+
+    /// The int8 engine on `blob` (validated here), named `name`, with output tiles of `tile`
+    /// pixels (`None`: the default schedule).
+    ///
+    /// # Errors
+    /// A blob the engine refuses, or a zero tile.
+    pub fn from_blob(
+        name: String,
+        blob: Cow<'static, [u8]>,
+        untrained: bool,
+        tile: Option<usize>,
+    ) -> Result<Backend, CliError> {
+        if tile == Some(0) {
+            return Err(CliError("--tile must be at least 1".into()));
+        }
         Model::parse(&blob).map_err(|e| CliError(format!("model {name}: {e}")))?;
         Ok(Backend::Int8 {
             name,
@@ -247,8 +260,32 @@ impl Backend {
         threads: usize,
         on_tile: &(dyn Fn(u64, u64) + Sync),
     ) -> Result<Extraction, CliError> {
+        let tile = match self {
+            Backend::Int8 { tile, .. } => *tile,
+            Backend::Float { .. } => None,
+        };
+        self.extract_with_tile(image, want_attention, threads, tile, on_tile)
+    }
+
+    /// [`Backend::extract`] with output tiles of `tile` pixels instead of the backend's own
+    /// (`None`: the default schedule; unused by the f32 reference), so one loaded model can
+    /// serve calls with different tiles.
+    ///
+    /// # Errors
+    /// If the model refuses the picture, or a zero tile.
+    pub fn extract_with_tile(
+        &self,
+        image: &InputImage,
+        want_attention: bool,
+        threads: usize,
+        tile: Option<usize>,
+        on_tile: &(dyn Fn(u64, u64) + Sync),
+    ) -> Result<Extraction, CliError> {
+        if tile == Some(0) {
+            return Err(CliError("--tile must be at least 1".into()));
+        }
         match self {
-            Backend::Int8 { blob, tile, .. } => {
+            Backend::Int8 { blob, .. } => {
                 let model = Self::model(blob);
                 let gray = model.input() == InputKind::Gray;
                 let (channels, format) = if gray {
@@ -269,7 +306,7 @@ impl Backend {
                     Plan::new(&model, width, height, config)
                         .map_err(|e| CliError(format!("int8 engine: {e}")))
                 };
-                let (config, plan) = match *tile {
+                let (config, plan) = match tile {
                     Some(t) => {
                         let config = ExtractConfig::new(t, t).with_attention(attention);
                         (config, plan_of(&config)?)

@@ -269,7 +269,7 @@ fn run_matching<T: DescriptorElement>(
 }
 
 /// The matching options the flags ask for.
-pub(crate) fn match_options(args: &SearchArgs) -> MatchOptions {
+pub fn match_options(args: &SearchArgs) -> MatchOptions {
     let similarity = match (args.similarity, args.whole_image) {
         (Some(SimilarityArg::Cosine), _) | (None, true) => Similarity::Cosine,
         (Some(SimilarityArg::Dot), _) | (None, false) => Similarity::Dot,

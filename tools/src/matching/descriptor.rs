@@ -200,6 +200,11 @@ impl<T: DescriptorElement> DescriptorMap<T> {
         &self.data
     }
 
+    /// The values, shape `(height, width, channels)`, without a copy.
+    pub fn into_data(self) -> Vec<T> {
+        self.data
+    }
+
     /// The descriptor at `(x, y)`.
     ///
     /// # Panics
