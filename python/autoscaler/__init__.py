@@ -6,6 +6,7 @@ The int8 engine of the ``autoscaler`` Rust project (the same code, the same byte
     import autoscaler
     model = autoscaler.Model()                      # the embedded default model
     d = model.extract(image)                        # (H, W, 3) uint8 -> (H, W, C) int8
+    m = autoscaler.match(d, model.extract(image2))  # sparse matches, as `autoscaler match`
 
 Every descriptor array carries the identity of the model that computed it
 (:class:`Descriptors`: ``model_name``, ``model_digest``).
@@ -13,8 +14,10 @@ Every descriptor array carries the identity of the model that computed it
 
 from __future__ import annotations
 
+import json
 import os
-from typing import Any, Dict, NamedTuple, Optional, Union
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -30,12 +33,17 @@ from ._errors import (
 __all__ = [
     "AutoscalerError",
     "Descriptors",
+    "Geometry",
     "ImageError",
     "MatchError",
+    "Matches",
     "Model",
     "ModelError",
     "ModelIdentity",
     "ModelIdentityWarning",
+    "evaluate",
+    "flow",
+    "match",
     "read_image",
 ]
 
@@ -203,6 +211,249 @@ class Model:
 
     def __repr__(self) -> str:
         return repr(self._native)
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """The robust geometric model a match was verified with (``geometry=``)."""
+
+    kind: str
+    """``"homography"`` or ``"fundamental"``."""
+    matrix: np.ndarray
+    """``(3, 3)`` float64, mapping pixels of A to B (homography) or ``x_B^T F x_A = 0``."""
+    inliers: int
+    """Matches kept as its inliers (all of :attr:`Matches.a`)."""
+    threshold: float
+    """The inlier threshold in pixels."""
+
+
+@dataclass(frozen=True)
+class Matches:
+    """Sparse correspondences from image A to image B, as ``autoscaler match`` finds them.
+
+    Match ``i`` takes pixel ``a[i]`` of A (``x, y``) to ``b[i]`` of B (sub-pixel unless
+    ``subpixel=False``) with inner product ``scores[i]``.
+    """
+
+    a: np.ndarray
+    """``(N, 2)`` float32 source pixels ``(x, y)`` in A."""
+    b: np.ndarray
+    """``(N, 2)`` float32 target positions ``(x2, y2)`` in B."""
+    scores: np.ndarray
+    """``(N,)`` float64 inner products at the integer matches (raw i32 units for int8)."""
+    stages: List[Tuple[str, int]] = field(default_factory=list)
+    """Matches left after each stage of the pipeline, first the source points."""
+    geometry: Optional[Geometry] = None
+    """The fitted model with ``geometry=``, else ``None``."""
+    size: Tuple[int, int] = (0, 0)
+    """``(width, height)`` of A."""
+
+    def __len__(self) -> int:
+        return int(self.a.shape[0])
+
+    @property
+    def flow(self) -> np.ndarray:
+        """``(N, 2)`` displacements ``b − a``."""
+        return self.b - self.a
+
+
+def match(
+    a: np.ndarray,
+    b: np.ndarray,
+    *,
+    points: Optional[Union[np.ndarray, Sequence[Tuple[int, int]]]] = None,
+    step: int = 8,
+    whole_image: bool = False,
+    threads: Optional[int] = None,
+    similarity: Optional[str] = None,
+    radius: Optional[int] = None,
+    radius_y: Optional[int] = None,
+    fb_threshold: Optional[float] = None,
+    no_fb: bool = False,
+    mutual: bool = False,
+    min_score: Optional[float] = None,
+    ratio: Optional[float] = None,
+    subpixel: bool = True,
+    support: Optional[int] = None,
+    support_radius: Optional[int] = None,
+    support_tolerance: Optional[float] = None,
+    geometry: Optional[str] = None,
+    inlier_threshold: Optional[float] = None,
+    seed: Optional[int] = None,
+) -> Matches:
+    """Sparse matches from descriptor map ``a`` to ``b``: ``autoscaler match``'s pipeline
+    and options (docs/CLI.md), one keyword per flag.
+
+    ``a``, ``b``: ``(H, W, C)`` int8 or float32 arrays of equal ``C`` and dtype (any sizes,
+    any strides).
+
+    Source points: a grid centred in A (``step``, default 8) or ``points`` (``(N, 2)``
+    integer ``x, y``). Search: a window of ``radius`` (default 32; ``radius_y`` vertically, 0
+    for a rectified pair) or ``whole_image=True`` (mutual nearest neighbours over all of B,
+    cosine; ``threads``). ``similarity``: ``"cosine"`` or ``"dot"`` (default: cosine for
+    whole-image, dot otherwise). Filters in order: ``min_score``, ``ratio``, forward-backward
+    ``fb_threshold`` (default 3 px; ``no_fb=True`` skips it), ``mutual``; then sub-pixel
+    refinement (``subpixel``), neighbour ``support`` (``support_radius``,
+    ``support_tolerance``) and ``geometry`` (``"homography"`` or ``"fundamental"``, LO-RANSAC
+    with ``inlier_threshold`` px and ``seed``). Options that the CLI refuses together raise
+    :class:`ValueError`.
+
+    Returns :class:`Matches` (possibly empty: where the CLI reports that no match survived,
+    this returns zero matches).
+    """
+    point_array = None
+    if points is not None:
+        try:
+            point_array = np.ascontiguousarray(points, dtype=np.int64)
+        except (TypeError, ValueError) as e:
+            raise MatchError(f"points must be (N, 2) integers: {e}") from None
+        if point_array.ndim != 2 or point_array.shape[1] != 2:
+            raise MatchError(f"points must have shape (N, 2), got shape {point_array.shape}")
+        if point_array.shape[0] == 0:
+            raise MatchError("no source points to match")
+    result = _native.match_maps(
+        a,
+        b,
+        points=point_array,
+        step=step,
+        whole_image=whole_image,
+        threads=threads,
+        similarity=similarity,
+        radius=radius,
+        radius_y=radius_y,
+        fb_threshold=fb_threshold,
+        no_fb=no_fb,
+        mutual=mutual,
+        min_score=min_score,
+        ratio=ratio,
+        subpixel=subpixel,
+        support=support,
+        support_radius=support_radius,
+        support_tolerance=support_tolerance,
+        geometry=geometry,
+        inlier_threshold=inlier_threshold,
+        seed=seed,
+    )
+    g = result["geometry"]
+    return Matches(
+        a=result["a"],
+        b=result["b"],
+        scores=result["scores"],
+        stages=[(str(s), int(n)) for s, n in result["stages"]],
+        geometry=None if g is None else Geometry(g["kind"], g["matrix"], g["inliers"], g["threshold"]),
+        size=tuple(result["size"]),  # type: ignore[arg-type]
+    )
+
+
+def _match_arrays(matches: Any) -> Tuple[np.ndarray, np.ndarray]:
+    if isinstance(matches, Matches):
+        sources, targets = matches.a, matches.b
+    else:
+        try:
+            sources, targets = matches
+        except (TypeError, ValueError):
+            raise MatchError(
+                "matches must be autoscaler.Matches or a pair (sources, targets) of (N, 2) arrays"
+            ) from None
+    sources = np.ascontiguousarray(sources, dtype=np.float32)
+    targets = np.ascontiguousarray(targets, dtype=np.float32)
+    if sources.ndim != 2 or targets.ndim != 2:
+        raise MatchError(
+            f"matches need (N, 2) source and target points, got shapes {sources.shape} and {targets.shape}"
+        )
+    return sources, targets
+
+
+def flow(
+    image_a: np.ndarray,
+    matches: Union[Matches, Tuple[np.ndarray, np.ndarray]],
+    *,
+    interpolation: str = "affine",
+    neighbours: Optional[int] = None,
+    tau: Optional[float] = None,
+    edge_weight: Optional[float] = None,
+    ridge: Optional[float] = None,
+    edge_sigma: Optional[float] = None,
+    outlier_threshold: Optional[float] = None,
+    no_outlier_filter: bool = False,
+    bgr: bool = False,
+    return_report: bool = False,
+) -> Any:
+    """Dense flow of image A from its matches, as ``autoscaler flow``: the matches
+    interpolated along A's edges (EpicFlow-style).
+
+    ``image_a``: A as for :meth:`Model.extract` (its edges steer the interpolation).
+    ``matches``: :class:`Matches` from :func:`match`, or ``(sources, targets)`` ``(N, 2)``
+    arrays. ``interpolation``: ``"affine"`` (default), ``"nw"`` or ``"nearest"``; the other
+    keywords are the CLI's flags (``--neighbours``, ``--tau``, ``--edge-weight``, ``--ridge``,
+    ``--edge-sigma``, ``--outlier-threshold``, ``--no-outlier-filter``) with its defaults.
+
+    Returns the ``(H, W, 2)`` float32 flow ``(u, v)`` (pixel ``(x, y)`` of A goes to
+    ``(x + u, y + v)`` in B; NaN where there is none), and with ``return_report=True`` also
+    the counts (``seeds``, ``outliers``, ``affine_cells``, ``mean_cells``).
+    """
+    sources, targets = _match_arrays(matches)
+    field_, report = _native.flow(
+        image_a,
+        sources,
+        targets,
+        interpolation=interpolation,
+        neighbours=neighbours,
+        tau=tau,
+        edge_weight=edge_weight,
+        ridge=ridge,
+        edge_sigma=edge_sigma,
+        outlier_threshold=outlier_threshold,
+        no_outlier_filter=no_outlier_filter,
+        bgr=bgr,
+    )
+    return (field_, report) if return_report else field_
+
+
+def evaluate(
+    prediction: Union[Matches, np.ndarray],
+    *,
+    gt: Optional[Union[PathLike, np.ndarray]] = None,
+    homography: Optional[np.ndarray] = None,
+    disp_scale: Optional[float] = None,
+) -> Dict[str, Any]:
+    """Scores matches or a flow against ground truth: ``autoscaler eval --json``.
+
+    ``prediction``: :class:`Matches`, or an ``(H, W, 2)`` flow (NaN where none).
+    ``gt``: a ground-truth file (``.flo``, KITTI ``.png``, ``.pfm`` flow or disparity, gray
+    ``.png`` disparity with ``disp_scale``) or an array: an ``(H, W, 2)`` flow or an
+    ``(H, W)`` disparity (NaN / inf where unknown). ``homography``: instead of ``gt``, the
+    ``3×3`` homography from A to B (matches only; reports MMA@1/2/3/5 and, with a fitted
+    homography, the corner error).
+
+    Returns the CLI's report as a dict.
+    """
+    if isinstance(gt, (str, os.PathLike)):
+        gt = os.fspath(gt)
+    if isinstance(prediction, Matches):
+        fitted = None
+        if prediction.geometry is not None and prediction.geometry.kind == "homography":
+            fitted = np.ascontiguousarray(prediction.geometry.matrix, dtype=np.float64)
+        text = _native.evaluate_matches(
+            np.ascontiguousarray(prediction.a, dtype=np.float32),
+            np.ascontiguousarray(prediction.b, dtype=np.float32),
+            [float(s) for s in prediction.scores],
+            list(prediction.stages),
+            gt=gt,
+            homography=None
+            if homography is None
+            else np.ascontiguousarray(homography, dtype=np.float64),
+            disp_scale=disp_scale,
+            fitted=fitted,
+            size=prediction.size if prediction.size[0] > 0 else None,
+        )
+    else:
+        if homography is not None:
+            raise ValueError("homography scores matches (autoscaler.Matches), not a flow")
+        if gt is None:
+            raise ValueError("give gt: a ground-truth file, flow or disparity")
+        text = _native.evaluate_flow(prediction, gt, disp_scale)
+    return json.loads(text)
 
 
 def read_image(path: PathLike) -> np.ndarray:

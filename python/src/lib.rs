@@ -9,7 +9,9 @@
 //! package's exceptions with the library's messages.
 //!
 //! - `model`: `Model` (load, info, extract) and the CLI's picture reader;
+//! - `matching`: sparse matching, dense flow and evaluation on arrays;
 
+mod matching;
 mod model;
 
 use numpy::{
@@ -29,14 +31,17 @@ use autoscaler_tools::cli::input::InputImage;
 enum Kind {
     Model,
     Image,
+    Match,
 }
 
 fn raise(py: Python<'_>, kind: Kind, message: impl Into<String>) -> PyErr {
     static MODEL: PyOnceLock<Py<PyType>> = PyOnceLock::new();
     static IMAGE: PyOnceLock<Py<PyType>> = PyOnceLock::new();
+    static MATCH: PyOnceLock<Py<PyType>> = PyOnceLock::new();
     let (cell, name) = match kind {
         Kind::Model => (&MODEL, "ModelError"),
         Kind::Image => (&IMAGE, "ImageError"),
+        Kind::Match => (&MATCH, "MatchError"),
     };
     match cell.import(py, "autoscaler._errors", name) {
         Ok(class) => PyErr::from_type(class.clone(), message.into()),
@@ -186,6 +191,7 @@ fn json_to_py<'py>(py: Python<'py>, value: &serde_json::Value) -> PyResult<Bound
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     model::register(m)?;
+    matching::register(m)?;
     m.add("MAX_DIMENSION", autoscaler::MAX_DIMENSION)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
