@@ -9,13 +9,15 @@ The int8 engine of the ``autoscaler`` Rust project (the same code, the same byte
     m = autoscaler.match(d, model.extract(image2))  # sparse matches, as `autoscaler match`
 
 Every descriptor array carries the identity of the model that computed it
-(:class:`Descriptors`: ``model_name``, ``model_digest``).
+(:class:`Descriptors`: ``model_name``, ``model_digest``), :func:`save` writes it beside the
+``.npy`` as the CLI does, and :func:`match` refuses descriptors of two different models.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 
@@ -43,8 +45,10 @@ __all__ = [
     "ModelIdentityWarning",
     "evaluate",
     "flow",
+    "load",
     "match",
     "read_image",
+    "save",
 ]
 
 __version__: str = _native.__version__
@@ -115,6 +119,14 @@ class Descriptors(np.ndarray):
         if self.model_name is None or self.model_digest is None:
             return None
         return ModelIdentity(self.model_name, self.model_digest)
+
+
+def _identity_of(x: Any) -> Optional[Tuple[str, str]]:
+    name = getattr(x, "model_name", None)
+    digest = getattr(x, "model_digest", None)
+    if isinstance(name, str) and isinstance(digest, str):
+        return (name, digest)
+    return None
 
 
 class Model:
@@ -285,7 +297,9 @@ def match(
     and options (docs/CLI.md), one keyword per flag.
 
     ``a``, ``b``: ``(H, W, C)`` int8 or float32 arrays of equal ``C`` and dtype (any sizes,
-    any strides).
+    any strides). When both are :class:`Descriptors` of different models (different
+    digests) this raises :class:`MatchError`; when only one carries an identity it warns
+    (:class:`ModelIdentityWarning`).
 
     Source points: a grid centred in A (``step``, default 8) or ``points`` (``(N, 2)``
     integer ``x, y``). Search: a window of ``radius`` (default 32; ``radius_y`` vertically, 0
@@ -301,6 +315,13 @@ def match(
     Returns :class:`Matches` (possibly empty: where the CLI reports that no match survived,
     this returns zero matches).
     """
+    warning = _native.check_models(_identity_of(a), _identity_of(b), "A", "B")
+    if warning is not None:
+        warnings.warn(
+            warning.removeprefix("warning: "),
+            ModelIdentityWarning,
+            stacklevel=2,
+        )
     point_array = None
     if points is not None:
         try:
@@ -460,3 +481,32 @@ def read_image(path: PathLike) -> np.ndarray:
     """A picture file (8-bit gray or colour PNG / JPEG) as ``(H, W, 3)`` uint8 RGB, decoded
     exactly as the CLI decodes it (gray pictures give R = G = B). Raises :class:`ImageError`."""
     return _native.read_image(os.fspath(path))
+
+
+def save(path: PathLike, descriptors: np.ndarray) -> None:
+    """Writes descriptors as ``.npy`` (NumPy format 1.0, the bytes ``autoscaler extract``
+    writes) and, for :class:`Descriptors` with an identity, the sidecar ``path + ".json"``
+    that :func:`load` and ``autoscaler match`` check. Each file is written atomically
+    (temporary file, then rename), the ``.npy`` first."""
+    identity = _identity_of(descriptors)
+    scale = getattr(descriptors, "descriptor_scale", None)
+    _native.save(
+        os.fspath(path),
+        np.asarray(descriptors),
+        None if identity is None else identity[0],
+        None if identity is None else identity[1],
+        scale,
+    )
+
+
+def load(path: PathLike) -> Descriptors:
+    """Reads a descriptor ``.npy`` (from :func:`save` or ``autoscaler extract``) with its model
+    identity from the sidecar. Without a sidecar the identity is ``None``; a sidecar that
+    describes another version of the file is ignored with a :class:`ModelIdentityWarning`."""
+    array, identity, reason = _native.load(os.fspath(path))
+    if identity is None:
+        if reason is not None and not reason.startswith("no sidecar"):
+            warnings.warn(reason, ModelIdentityWarning, stacklevel=2)
+        return Descriptors(array)
+    name, digest, scale = identity
+    return Descriptors(array, name, digest, scale)

@@ -10,7 +10,9 @@
 //!
 //! - `model`: `Model` (load, info, extract) and the CLI's picture reader;
 //! - `matching`: sparse matching, dense flow and evaluation on arrays;
+//! - `files`: descriptor `.npy` files with their model identity, and the identity rule;
 
+mod files;
 mod matching;
 mod model;
 
@@ -46,6 +48,16 @@ fn raise(py: Python<'_>, kind: Kind, message: impl Into<String>) -> PyErr {
     match cell.import(py, "autoscaler._errors", name) {
         Ok(class) => PyErr::from_type(class.clone(), message.into()),
         Err(e) => e,
+    }
+}
+
+/// The OSError subclass Python raises for `kind` (FileNotFoundError, PermissionError, ...).
+fn io_error(kind: std::io::ErrorKind, message: String) -> PyErr {
+    use pyo3::exceptions::{PyFileNotFoundError, PyOSError, PyPermissionError};
+    match kind {
+        std::io::ErrorKind::NotFound => PyFileNotFoundError::new_err(message),
+        std::io::ErrorKind::PermissionDenied => PyPermissionError::new_err(message),
+        _ => PyOSError::new_err(message),
     }
 }
 
@@ -192,6 +204,7 @@ fn json_to_py<'py>(py: Python<'py>, value: &serde_json::Value) -> PyResult<Bound
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     model::register(m)?;
     matching::register(m)?;
+    files::register(m)?;
     m.add("MAX_DIMENSION", autoscaler::MAX_DIMENSION)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
