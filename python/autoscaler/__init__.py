@@ -104,7 +104,8 @@ class Descriptors(np.ndarray):
 
     def __reduce__(self) -> Any:
         # Pickle (and so Dask, multiprocessing) keeps the identity.
-        constructor, args, state = super().__reduce__()  # type: ignore[misc]
+        reduced: Any = super().__reduce__()
+        constructor, args, state = reduced[:3]
         identity = (self.model_name, self.model_digest, self.descriptor_scale)
         return constructor, args, (state, identity)
 
