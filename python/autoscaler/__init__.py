@@ -11,6 +11,7 @@ The int8 engine of the ``autoscaler`` Rust project (the same code, the same byte
 Every descriptor array carries the identity of the model that computed it
 (:class:`Descriptors`: ``model_name``, ``model_digest``), :func:`save` writes it beside the
 ``.npy`` as the CLI does, and :func:`match` refuses descriptors of two different models.
+:func:`batch` describes many images (a folder, a list) on a Dask cluster.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from ._errors import (
 
 __all__ = [
     "AutoscalerError",
+    "BatchReport",
     "Descriptors",
     "Geometry",
     "ImageError",
@@ -43,6 +45,7 @@ __all__ = [
     "ModelError",
     "ModelIdentity",
     "ModelIdentityWarning",
+    "batch",
     "evaluate",
     "flow",
     "load",
@@ -511,3 +514,6 @@ def load(path: PathLike) -> Descriptors:
         return Descriptors(array)
     name, digest, scale = identity
     return Descriptors(array, name, digest, scale)
+
+
+from ._batch import BatchReport, batch  # noqa: E402  (it uses Model and save)
