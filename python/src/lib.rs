@@ -11,7 +11,9 @@
 //! - `model`: `Model` (load, info, extract) and the CLI's picture reader;
 //! - `matching`: sparse matching, dense flow and evaluation on arrays;
 //! - `files`: descriptor `.npy` files with their model identity, and the identity rule;
+//! - `bench`: the engine's Rust API prepared once, for `bench/overhead.py`.
 
+mod bench;
 mod files;
 mod matching;
 mod model;
@@ -205,6 +207,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     model::register(m)?;
     matching::register(m)?;
     files::register(m)?;
+    bench::register(m)?;
     m.add("MAX_DIMENSION", autoscaler::MAX_DIMENSION)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
