@@ -9,6 +9,7 @@ use std::sync::Mutex;
 use autoscaler::conv::ConvKernel;
 use autoscaler::{ExtractConfig, ImageView as EngineImage, InputKind, Model, PixelFormat, Plan};
 
+use crate::identity::ModelIdentity;
 use crate::matching::DescriptorMap;
 use crate::model_file::{FloatModel, ModelConfig};
 use crate::npy::AnyDescriptorMap;
@@ -57,6 +58,8 @@ pub enum Backend {
         name: String,
         /// The BN-folded float model.
         model: Box<FloatModel>,
+        /// `sha256:` digest of the weights followed by the config ([`ModelIdentity`]).
+        digest: String,
     },
 }
 
@@ -66,9 +69,13 @@ fn float_from_files(weights: &Path, config: &Path) -> Result<Backend, CliError> 
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
+    let read =
+        |path: &Path| std::fs::read(path).map_err(|e| CliError(format!("{}: {e}", path.display())));
+    let digest = ModelIdentity::of_parts(&name, &[&read(weights)?, &read(config)?]).digest;
     Ok(Backend::Float {
         name,
         model: Box::new(model),
+        digest,
     })
 }
 
@@ -97,6 +104,7 @@ impl Backend {
                                 .into(),
                         )
                     })?;
+                    let digest = ModelIdentity::of_parts(name, &[bytes, config.as_bytes()]).digest;
                     let config = ModelConfig::from_json(config)
                         .map_err(|e| CliError(format!("embedded float model: {e}")))?;
                     let model = FloatModel::from_bytes(config, bytes)
@@ -104,13 +112,10 @@ impl Backend {
                     Ok(Backend::Float {
                         name: name.to_string(),
                         model: Box::new(model),
+                        digest,
                     })
                 }
             };
-        }
-        let tile = args.tile;
-        if tile == Some(0) {
-            return Err(CliError("--tile must be at least 1".into()));
         }
         let (name, blob, untrained) = match &args.model {
             Some(path) => {
@@ -132,6 +137,23 @@ impl Backend {
                 (name.to_string(), Cow::Borrowed(bytes), !shipped)
             }
         };
+        Self::from_blob(name, blob, untrained, args.tile)
+    }
+
+    /// The int8 engine on `blob` (validated here), named `name`, with output tiles of `tile`
+    /// pixels (`None`: the default schedule).
+    ///
+    /// # Errors
+    /// A blob the engine refuses, or a zero tile.
+    pub fn from_blob(
+        name: String,
+        blob: Cow<'static, [u8]>,
+        untrained: bool,
+        tile: Option<usize>,
+    ) -> Result<Backend, CliError> {
+        if tile == Some(0) {
+            return Err(CliError("--tile must be at least 1".into()));
+        }
         Model::parse(&blob).map_err(|e| CliError(format!("model {name}: {e}")))?;
         Ok(Backend::Int8 {
             name,
@@ -139,6 +161,18 @@ impl Backend {
             untrained,
             tile,
         })
+    }
+
+    /// Which model this is: its name and the digest of its file(s), as every descriptor map
+    /// it computes carries them ([`crate::identity`]).
+    pub fn identity(&self) -> ModelIdentity {
+        match self {
+            Backend::Int8 { name, blob, .. } => ModelIdentity::of_parts(name, &[blob]),
+            Backend::Float { name, digest, .. } => ModelIdentity {
+                name: name.clone(),
+                digest: digest.clone(),
+            },
+        }
     }
 
     /// Whether the model is a random-init test model (the shipped one was missing at build
@@ -174,7 +208,7 @@ impl Backend {
                     model.descriptor_channels()
                 )
             }
-            Backend::Float { name, model } => format!(
+            Backend::Float { name, model, .. } => format!(
                 "{name} (f32 reference, {}, C={})",
                 model.config.variant.name(),
                 model.config.channels
@@ -226,8 +260,32 @@ impl Backend {
         threads: usize,
         on_tile: &(dyn Fn(u64, u64) + Sync),
     ) -> Result<Extraction, CliError> {
+        let tile = match self {
+            Backend::Int8 { tile, .. } => *tile,
+            Backend::Float { .. } => None,
+        };
+        self.extract_with_tile(image, want_attention, threads, tile, on_tile)
+    }
+
+    /// [`Backend::extract`] with output tiles of `tile` pixels instead of the backend's own
+    /// (`None`: the default schedule; unused by the f32 reference), so one loaded model can
+    /// serve calls with different tiles.
+    ///
+    /// # Errors
+    /// If the model refuses the picture, or a zero tile.
+    pub fn extract_with_tile(
+        &self,
+        image: &InputImage,
+        want_attention: bool,
+        threads: usize,
+        tile: Option<usize>,
+        on_tile: &(dyn Fn(u64, u64) + Sync),
+    ) -> Result<Extraction, CliError> {
+        if tile == Some(0) {
+            return Err(CliError("--tile must be at least 1".into()));
+        }
         match self {
-            Backend::Int8 { blob, tile, .. } => {
+            Backend::Int8 { blob, .. } => {
                 let model = Self::model(blob);
                 let gray = model.input() == InputKind::Gray;
                 let (channels, format) = if gray {
@@ -248,7 +306,7 @@ impl Backend {
                     Plan::new(&model, width, height, config)
                         .map_err(|e| CliError(format!("int8 engine: {e}")))
                 };
-                let (config, plan) = match *tile {
+                let (config, plan) = match tile {
                     Some(t) => {
                         let config = ExtractConfig::new(t, t).with_attention(attention);
                         (config, plan_of(&config)?)
