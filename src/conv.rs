@@ -24,12 +24,23 @@
 //!
 //! All give the same integers (tests compare every kernel the CPU runs; BENCHMARKS.md has the
 //! speeds).
+//!
+//! Each kernel is described once, by its token type's `Kernel` implementation (name, detection,
+//! prepared size, preparation, run: `conv/kernel.rs`), and listed once, in the declaration of
+//! [`ConvKernel`] there, from which detection, [`ConvKernel::available`], names, dispatch and
+//! [`crate::prepare`] all come: a new kernel is a new module and one entry in that list.
+//! [`ConvKernel::Block8`] (`conv/block8.rs`) runs whatever call a kernel does not take.
 
 use crate::error::Error;
 use crate::format::{Layer, LayerKind};
-use crate::numerics::{clamp_i8, requantize};
 use crate::ops::MapRef;
 use crate::plan::{Interval, Rect};
+
+// The kernel trait and the one list of kernels.
+mod kernel;
+
+// `ConvKernel::Block8`: the portable im2col loop, and every kernel's fallback.
+mod block8;
 
 // Compiled into every x86-64 build; used where `Avx512Vnni::detect` finds the features at
 // run time (cpuid, which `core` can execute).
@@ -60,29 +71,16 @@ mod vector;
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 pub(crate) use vector::PackShape;
 
-pub(crate) use pairs::{prepare as pairs_prepare, prepared_words as pairs_prepared_words};
+pub use kernel::ConvKernel;
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use avx2::{
-    prepare as avx2_prepare, prepare_vnni as avxvnni_prepare,
-    prepared_words as avx2_prepared_words, vnni_prepared_words as avxvnni_prepared_words,
-};
-#[cfg(target_arch = "x86_64")]
 pub use avx2::{Avx2, AvxVnni};
-#[cfg(target_arch = "aarch64")]
-pub(crate) use neon::{prepare as neon_prepare, prepared_words as neon_prepared_words, NeonForm};
 #[cfg(target_arch = "aarch64")]
 pub use neon::{Neon, Sdot};
 #[cfg(target_arch = "x86_64")]
 pub use vnni::Avx512Vnni;
-#[cfg(target_arch = "x86_64")]
-pub(crate) use vnni::{prepare as vnni_prepare, prepared_words as vnni_prepared_words};
 
-/// The maps of one call of a vector kernel (shapes already checked by [`conv`]).
-#[cfg_attr(
-    not(any(target_arch = "x86_64", target_arch = "aarch64")),
-    allow(dead_code)
-)]
+/// The maps of one call of a kernel (shapes already checked by [`conv`]).
 pub(crate) struct Maps<'a, 'b> {
     pub(crate) input: &'a [i8],
     pub(crate) in_frame: &'a Frame,
@@ -90,6 +88,20 @@ pub(crate) struct Maps<'a, 'b> {
     pub(crate) out_frame: &'a Frame,
     pub(crate) map_w: usize,
     pub(crate) map_h: usize,
+}
+
+impl Maps<'_, '_> {
+    /// The same maps, the output borrowed for a shorter while.
+    pub(crate) fn reborrow(&mut self) -> Maps<'_, '_> {
+        Maps {
+            input: self.input,
+            in_frame: self.in_frame,
+            output: &mut *self.output,
+            out_frame: self.out_frame,
+            map_w: self.map_w,
+            map_h: self.map_h,
+        }
+    }
 }
 
 /// A stored rectangle of a map: pixel `(x, y)` (map coordinates) starts at element
@@ -229,7 +241,7 @@ pub struct MapMut<'b> {
 /// Map sizes and stride of one conv call (NUMERICS.md §11): output pixel `o` of the
 /// `out_w × out_h` map reads input pixels `stride·o − (k−1)/2 + t` of the `in_w × in_h` map.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct ConvDims {
+pub(crate) struct ConvDims {
     in_w: usize,
     in_h: usize,
     out_w: usize,
@@ -291,149 +303,6 @@ const PATCH: usize = 9 * 256;
 
 /// Patches are padded to a multiple of this many values (whole SIMD vectors of i16).
 const CHUNK: usize = 8;
-
-/// The inner loop of [`conv`]. Both give exactly the same integers; they
-/// differ only in what the compiler makes of them.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ConvKernel {
-    /// Up to 8 pixels per widened filter, one reduction per pixel over single taps: LLVM's loop
-    /// vectorizer turns it into `pmaddwd` on x86 (SSE2 and up).
-    Block8,
-    /// The Cortex-M kernel (`conv/pairs.rs`): 2 output channels × 2 pixels per inner loop over
-    /// 64-bit words of four i16 taps, each loaded register feeding two multiply-accumulates
-    /// (one SMLAD per word half on Cortex-M4/M7), filters packed once per model by [`crate::prepare`]
-    /// (or per block without it). Depthwise layers run their own loop.
-    Pairs,
-    /// x86-64 AVX-512 VNNI (`vpdpbusd`, u8 × i8 in groups of 4): activations offset to u8 with
-    /// an exact per-channel correction, weights packed once per model by [`crate::prepare`] (or per
-    /// call without it), 8 pixels × 32 output
-    /// channels of register accumulators, vectorised requantization. Only
-    /// [`Avx512Vnni::detect`] makes the token, so this variant exists only on CPUs that have
-    /// the features; layers beyond its budgets (3×3 with more than 64 channels in or out) and
-    /// strided convs run [`ConvKernel::Block8`].
-    #[cfg(target_arch = "x86_64")]
-    Vnni512(Avx512Vnni),
-    /// x86-64 AVX2 (`conv/avx2.rs`, `vpmaddwd`, i16 × i16 in pairs): activations stored as
-    /// `x − z_in` in i16, weights widened to i16 and packed in input-channel pairs once per
-    /// model by [`crate::prepare`] (or per call without it), 6 pixels × 16 output channels of
-    /// register accumulators, vectorised requantization where per-layer bounds show it cannot
-    /// saturate (scalar [`crate::numerics`] otherwise). Only [`Avx2::detect`] makes the token.
-    /// Layers beyond its budgets (3×3 with more than 64 channels in or out), strided convs and
-    /// depthwise layers run [`ConvKernel::Block8`].
-    #[cfg(target_arch = "x86_64")]
-    Avx2(Avx2),
-    /// x86-64 AVX-VNNI (`conv/avx2.rs`, `vpdpbusd` on ymm: Alder Lake and later client CPUs,
-    /// which lack AVX-512): the AVX-512 VNNI kernel's arithmetic (u8-offset activations, exact
-    /// `(z_in + 128)·Σw` correction, weights packed once per model in its layout) on 256-bit
-    /// vectors, 6 pixels × 16 output channels, the AVX2 kernel's requantization. Only
-    /// [`AvxVnni::detect`] makes the token. Layers beyond its budgets (3×3 with more than 64
-    /// channels in or out), strided convs and depthwise layers run [`ConvKernel::Block8`].
-    #[cfg(target_arch = "x86_64")]
-    AvxVnni(AvxVnni),
-    /// AArch64 NEON (`conv/neon.rs`, `smlal` on i16, the AArch64 baseline): activations as
-    /// `x − z_in` in i16, weights widened once per model by [`crate::prepare`], 4 pixels × 16
-    /// output channels of register accumulators, scalar [`crate::numerics`] requantization.
-    /// Strided convs, depthwise layers and 3×3 layers with more than 64 channels in or out run
-    /// [`ConvKernel::Block8`].
-    #[cfg(target_arch = "aarch64")]
-    Neon(Neon),
-    /// AArch64 dotprod (`conv/neon.rs`, `sdot`, 4 × i8 per lane): raw i8 activations with the
-    /// exact correction `z_in·Σw` prepared once per model, otherwise as [`ConvKernel::Neon`].
-    /// Only [`Sdot::detect`] makes the token (run time on Linux/Android, else the build's
-    /// target features).
-    #[cfg(target_arch = "aarch64")]
-    Sdot(Sdot),
-}
-
-impl ConvKernel {
-    /// The fastest kernel this CPU runs, chosen at run time: on x86-64 `Vnni512` where cpuid
-    /// reports AVX-512 VNNI (and the OS saves its registers), else `AvxVnni` where it reports
-    /// AVX-VNNI, else `Avx2` where it reports AVX2; on AArch64 `Sdot` where the CPU has the
-    /// dotprod extension, else `Neon`; [`ConvKernel::Pairs`] on 32-bit Arm;
-    /// [`ConvKernel::Block8`] elsewhere.
-    pub fn detect() -> ConvKernel {
-        #[cfg(target_arch = "aarch64")]
-        if let Some(token) = Sdot::detect() {
-            return ConvKernel::Sdot(token);
-        }
-        #[cfg(target_arch = "aarch64")]
-        if let Some(token) = Neon::detect() {
-            return ConvKernel::Neon(token);
-        }
-        #[cfg(target_arch = "x86_64")]
-        if let Some(token) = Avx512Vnni::detect() {
-            return ConvKernel::Vnni512(token);
-        }
-        #[cfg(target_arch = "x86_64")]
-        if let Some(token) = AvxVnni::detect() {
-            return ConvKernel::AvxVnni(token);
-        }
-        #[cfg(target_arch = "x86_64")]
-        if let Some(token) = Avx2::detect() {
-            return ConvKernel::Avx2(token);
-        }
-        if cfg!(target_arch = "arm") {
-            ConvKernel::Pairs
-        } else {
-            ConvKernel::Block8
-        }
-    }
-
-    /// Every kernel this CPU can run (tests compare them all).
-    pub fn available() -> heapless::Vec<ConvKernel, 6> {
-        let mut all = heapless::Vec::new();
-        let _ = all.push(ConvKernel::Block8);
-        let _ = all.push(ConvKernel::Pairs);
-        #[cfg(target_arch = "x86_64")]
-        if let Some(token) = Avx512Vnni::detect() {
-            let _ = all.push(ConvKernel::Vnni512(token));
-        }
-        #[cfg(target_arch = "x86_64")]
-        if let Some(token) = AvxVnni::detect() {
-            let _ = all.push(ConvKernel::AvxVnni(token));
-        }
-        #[cfg(target_arch = "x86_64")]
-        if let Some(token) = Avx2::detect() {
-            let _ = all.push(ConvKernel::Avx2(token));
-        }
-        #[cfg(target_arch = "aarch64")]
-        if let Some(token) = Neon::detect() {
-            let _ = all.push(ConvKernel::Neon(token));
-        }
-        #[cfg(target_arch = "aarch64")]
-        if let Some(token) = Sdot::detect() {
-            let _ = all.push(ConvKernel::Sdot(token));
-        }
-        all
-    }
-
-    /// The kernel named `name` (`block8`, `pairs`; `vnni512`, `avxvnni`, `avx2` on x86-64;
-    /// `neon`, `sdot` on AArch64), if this CPU runs it: for forcing a kernel from a command
-    /// line or an environment variable.
-    pub fn by_name(name: &str) -> Option<ConvKernel> {
-        ConvKernel::available()
-            .into_iter()
-            .find(|k| k.name() == name)
-    }
-
-    /// The kernel's name, as [`ConvKernel::by_name`] takes it.
-    pub fn name(&self) -> &'static str {
-        match self {
-            ConvKernel::Block8 => "block8",
-            ConvKernel::Pairs => "pairs",
-            #[cfg(target_arch = "x86_64")]
-            ConvKernel::Vnni512(_) => "vnni512",
-            #[cfg(target_arch = "x86_64")]
-            ConvKernel::Avx2(_) => "avx2",
-            #[cfg(target_arch = "x86_64")]
-            ConvKernel::AvxVnni(_) => "avxvnni",
-            #[cfg(target_arch = "aarch64")]
-            ConvKernel::Neon(_) => "neon",
-            #[cfg(target_arch = "aarch64")]
-            ConvKernel::Sdot(_) => "sdot",
-        }
-    }
-}
 
 /// Computes the conv of `params` at every pixel of `region` of the output map (NUMERICS.md §8,
 /// §11): `y = z_out + rq(bias + Σ w·(x − z_in), M[c], n[c])`, plus `rq(r − z_res, M_res,
@@ -525,66 +394,42 @@ fn conv_in(
     let (in_frame, out_frame) = (&input.frame, &output.frame);
     let (input, output) = (input.data, &mut *output.data);
     check_shapes(layer, &dims, input, in_frame, output, out_frame, region)?;
-    let rec = &layer.record;
-    if rec.kind == LayerKind::Depthwise3x3 {
+    if layer.record.kind == LayerKind::Depthwise3x3 {
         return depthwise::depthwise(layer, &dims, input, in_frame, output, out_frame, region);
     }
-    let (map_w, map_h, stride) = (dims.in_w, dims.in_h, dims.stride);
-    let cin = usize::from(rec.in_channels);
-    let (kernel_size, half): (usize, usize) = match rec.kind {
-        LayerKind::Conv3x3 | LayerKind::Depthwise3x3 => (3, 1),
-        LayerKind::Conv1x1 => (1, 0),
-    };
-    let taps = kernel_size * kernel_size * cin;
-    let padded = taps.div_ceil(CHUNK) * CHUNK;
-    if taps == 0 || padded > PATCH {
+    if block8::patch_len(layer).is_none() {
         return Err(Error::KernelShape);
     }
-    let maps = Maps {
-        input,
-        in_frame,
-        output: &mut *output,
-        out_frame,
-        map_w,
-        map_h,
-    };
-    if vector::conv(kernel, params, maps, region) {
-        return Ok(());
-    }
-    // The vector kernels' fallback for what they do not take.
-    let kernel = match kernel {
-        ConvKernel::Pairs => ConvKernel::Pairs,
-        _ => ConvKernel::Block8,
-    };
-    if kernel == ConvKernel::Pairs {
-        let call = pairs::Call {
-            layer,
-            dims: &dims,
-            input,
-            in_frame,
-            out_frame,
-        };
-        if pairs::conv(&call, params.prepared, output, region, buffers) {
-            return Ok(());
-        }
-    }
-    let ctx = Ctx {
-        kernel,
-        layer,
-        params: Params::of(layer),
-        taps,
-        padded,
-    };
-    let maps = Maps {
+    let mut maps = Maps {
         input,
         in_frame,
         output,
         out_frame,
-        map_w,
-        map_h,
+        map_w: dims.in_w,
+        map_h: dims.in_h,
     };
-    ctx.rows(maps, stride, (kernel_size, half), region);
-    Ok(())
+    let call = kernel::Call {
+        params,
+        dims: &dims,
+        maps: maps.reborrow(),
+        buffers,
+    };
+    if kernel.run(call, region) {
+        return Ok(());
+    }
+    // The portable loop for what the kernel does not take, reducing as the kernel would.
+    let short = kernel != ConvKernel::Pairs;
+    let call = kernel::Call {
+        params,
+        dims: &dims,
+        maps,
+        buffers: None,
+    };
+    if block8::rows(call, region, short) {
+        Ok(())
+    } else {
+        Err(Error::KernelShape)
+    }
 }
 
 /// Writes the im2col patch centred on input pixel `(x, y)` (`stride ×` the output pixel):
@@ -632,151 +477,6 @@ fn gather(
             *d = i16::from(v) - z;
         }
     }
-}
-
-/// What every block of one conv call shares.
-struct Ctx<'l, 'a> {
-    kernel: ConvKernel,
-    layer: &'l Layer<'a>,
-    params: Params<'a>,
-    taps: usize,
-    padded: usize,
-}
-
-impl Ctx<'_, '_> {
-    /// [`conv_in`]'s portable im2col loop, for the kernels and layers no other loop takes:
-    /// blocks of up to 8 pixels' i16 patches against each widened filter.
-    ///
-    /// Its own frame: its two patch buffers are 9 KiB of stack, which, inlined into the
-    /// engine's op dispatch, every op paid for, on Cortex-M too, where no shipped layer comes
-    /// here.
-    #[inline(never)]
-    fn rows(
-        &self,
-        maps: Maps<'_, '_>,
-        stride: usize,
-        (kernel, half): (usize, usize),
-        region: &Rect,
-    ) {
-        let padded = self.padded;
-        let rec = &self.layer.record;
-        let cin = usize::from(rec.in_channels);
-        let z_in = i16::from(rec.input_zero);
-        let block = (PATCH / padded).min(8);
-        let mut patch = [0i16; PATCH];
-        let mut wide = [0i16; PATCH];
-        for y in region.y.start..region.y.end {
-            let mut x = region.x.start;
-            while x < region.x.end {
-                let n = block.min(region.x.end - x);
-                for j in 0..n {
-                    let p = &mut patch[j * padded..(j + 1) * padded];
-                    gather(
-                        p,
-                        maps.input,
-                        maps.in_frame,
-                        stride * (x + j),
-                        stride * y,
-                        kernel,
-                        half,
-                        maps.map_w,
-                        maps.map_h,
-                        cin,
-                        z_in,
-                    );
-                }
-                self.run(
-                    &mut wide,
-                    &patch[..n * padded],
-                    n,
-                    maps.output,
-                    maps.out_frame,
-                    x,
-                    y,
-                );
-                x += n;
-            }
-        }
-    }
-
-    /// All output channels of the `n ≤ 8` pixels `(x..x+n, y)` from their patches.
-    #[inline]
-    #[allow(clippy::too_many_arguments)]
-    fn run(
-        &self,
-        wide: &mut [i16; PATCH],
-        patch: &[i16],
-        n: usize,
-        output: &mut [i8],
-        out_frame: &Frame,
-        x: usize,
-        y: usize,
-    ) {
-        let rec = &self.layer.record;
-        let (taps, padded) = (self.taps, self.padded);
-        let cout = usize::from(rec.out_channels);
-        let weights = self.layer.weight_bytes();
-        let lo = if rec.relu { rec.output_zero } else { -128 };
-        let z_out = i32::from(rec.output_zero);
-        for (o, w) in weights.chunks_exact(taps).take(cout).enumerate() {
-            // Widen this filter once for the whole block.
-            for (d, &s) in wide[..taps].iter_mut().zip(w) {
-                *d = i16::from(s as i8);
-            }
-            let wide = &wide[..padded];
-            let mut acc = [0i32; 8];
-            match self.kernel {
-                ConvKernel::Block8 if n > 4 => acc = dot_block::<8>(wide, padded, patch, n),
-                ConvKernel::Block8 => {
-                    acc[..4].copy_from_slice(&dot_block::<4>(wide, padded, patch, n))
-                }
-                // Pairs for the layers its own loop does not take (the vector kernels reach
-                // this loop only as Block8, their fallback).
-                _ => acc = dot_block::<8>(wide, padded, patch, n),
-            }
-            for (j, &a) in acc.iter().enumerate().take(n) {
-                let at = out_frame.index(x + j, y) + o;
-                let mut v = z_out.saturating_add(requantize(
-                    a.saturating_add(self.params.bias(o)),
-                    self.params.multiplier(o),
-                    self.params.shift(o),
-                ));
-                if rec.residual {
-                    let r = i32::from(output[at]) - i32::from(rec.residual_zero);
-                    v = v.saturating_add(requantize(
-                        r,
-                        rec.residual_multiplier,
-                        rec.residual_shift,
-                    ));
-                }
-                output[at] = clamp_i8(v, lo);
-            }
-        }
-    }
-}
-
-/// `Σ w·p_j` for `B` (4 or 8) patches of `padded` values each (one after the other) and i16
-/// weights `w` (zero past the layer's taps). Missing patches (blocks of fewer than `B` pixels)
-/// repeat patch 0; their sums are ignored.
-///
-/// One loop, `B` sign-extending i16 × i16 → i32 reductions sharing each weight load: the form
-/// LLVM's loop vectorizer turns into `pmaddwd` (x86) and that SMLAD pairs implement (Cortex-M).
-#[inline(always)]
-fn dot_block<const B: usize>(w: &[i16], padded: usize, patch: &[i16], n: usize) -> [i32; B] {
-    let len = w.len().min(padded);
-    let p: [&[i16]; B] = core::array::from_fn(|j| {
-        let at = if j < n { j * padded } else { 0 };
-        &patch[at..at + len]
-    });
-    let w = &w[..len];
-    let mut s = [0i32; B];
-    for i in 0..len {
-        let wi = i32::from(w[i]);
-        for j in 0..B {
-            s[j] += wi * i32::from(p[j][i]);
-        }
-    }
-    s
 }
 
 /// Per-output-channel parameters read straight from the blob (little-endian, unaligned).

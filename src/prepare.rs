@@ -39,50 +39,8 @@ use crate::plan::{ExtractConfig, Plan};
 pub fn prepared_len(model: &Model<'_>, kernel: ConvKernel) -> usize {
     (0..model.layer_count())
         .filter_map(|i| model.layer(i))
-        .map(|layer| layer_words(kernel, &layer))
+        .map(|layer| kernel.prepared_words(&layer))
         .sum()
-}
-
-fn layer_words(kernel: ConvKernel, layer: &crate::format::Layer<'_>) -> usize {
-    match kernel {
-        #[cfg(target_arch = "x86_64")]
-        ConvKernel::Vnni512(_) => crate::conv::vnni_prepared_words(layer).unwrap_or(0),
-        #[cfg(target_arch = "x86_64")]
-        ConvKernel::Avx2(_) => crate::conv::avx2_prepared_words(layer).unwrap_or(0),
-        #[cfg(target_arch = "x86_64")]
-        ConvKernel::AvxVnni(_) => crate::conv::avxvnni_prepared_words(layer).unwrap_or(0),
-        #[cfg(target_arch = "aarch64")]
-        ConvKernel::Neon(_) => {
-            crate::conv::neon_prepared_words(layer, crate::conv::NeonForm::Widened).unwrap_or(0)
-        }
-        #[cfg(target_arch = "aarch64")]
-        ConvKernel::Sdot(_) => {
-            crate::conv::neon_prepared_words(layer, crate::conv::NeonForm::Dot).unwrap_or(0)
-        }
-        ConvKernel::Pairs => crate::conv::pairs_prepared_words(layer).unwrap_or(0),
-        ConvKernel::Block8 => 0,
-    }
-}
-
-/// Writes `layer`'s form for `kernel` into `dst` (exactly [`layer_words`] long); `false` if
-/// the kernel prepares nothing for it.
-fn prepare_layer(kernel: ConvKernel, layer: &crate::format::Layer<'_>, dst: &mut [i64]) -> bool {
-    match kernel {
-        #[cfg(target_arch = "x86_64")]
-        ConvKernel::Vnni512(_) => crate::conv::vnni_prepare(layer, dst),
-        #[cfg(target_arch = "x86_64")]
-        ConvKernel::Avx2(_) => crate::conv::avx2_prepare(layer, dst),
-        #[cfg(target_arch = "x86_64")]
-        ConvKernel::AvxVnni(_) => crate::conv::avxvnni_prepare(layer, dst),
-        #[cfg(target_arch = "aarch64")]
-        ConvKernel::Neon(_) => {
-            crate::conv::neon_prepare(layer, crate::conv::NeonForm::Widened, dst)
-        }
-        #[cfg(target_arch = "aarch64")]
-        ConvKernel::Sdot(_) => crate::conv::neon_prepare(layer, crate::conv::NeonForm::Dot, dst),
-        ConvKernel::Pairs => crate::conv::pairs_prepare(layer, dst),
-        ConvKernel::Block8 => false,
-    }
 }
 
 /// A model prepared for one kernel: the model, the kernel and, per conv layer, its prepared
@@ -120,11 +78,11 @@ impl<'m, 'p> Prepared<'m, 'p> {
             let Some(layer) = model.layer(i) else {
                 continue;
             };
-            let n = layer_words(kernel, &layer);
+            let n = kernel.prepared_words(&layer);
             if n == 0 {
                 continue;
             }
-            if prepare_layer(kernel, &layer, &mut memory[at..at + n]) {
+            if kernel.prepare(&layer, &mut memory[at..at + n]) {
                 // needed ≤ memory.len(), and a slice never holds more than isize::MAX bytes.
                 *span = (at as u32, (at + n) as u32);
             }

@@ -2,7 +2,7 @@
 //! where [`Avx2::detect`] finds the feature at run time (most x86-64 CPUs since 2013–2015): the
 //! kernel's functions carry `#[target_feature(enable = "avx2")]`, and the token that proves
 //! detection is the only way to reach them. Also the AVX-VNNI kernel
-//! ([`super::ConvKernel::AvxVnni`], [`conv_vnni`]): `vpdpbusd` on ymm for CPUs with AVX-VNNI
+//! ([`super::ConvKernel::AvxVnni`], [`conv_avxvnni`]): `vpdpbusd` on ymm for CPUs with AVX-VNNI
 //! but no AVX-512, sharing this kernel's requantization.
 //!
 //! Same integers as the portable kernels: activations are stored as `x − z_in` in i16
@@ -26,7 +26,7 @@
 //! through the scalar [`crate::numerics`] functions.
 //!
 //! Strided convs and depthwise layers run [`super::ConvKernel::Block8`] (the caller falls back
-//! when [`conv`] returns `false`), as do layers beyond the budgets below.
+//! when [`Kernel::run`] returns `false`), as do layers beyond the budgets below.
 //!
 //! `unsafe` here: cpuid/xgetbv for the detection, calling the `#[target_feature]` functions
 //! (sound because an [`Avx2`] token exists only where detection found the feature) and the
@@ -38,8 +38,9 @@ use core::arch::x86_64::*;
 use crate::format::Layer;
 use crate::plan::Rect;
 
+use super::kernel::{Call, Kernel};
 use super::vector::{for_each_channel_block, run_blocks, with_form, Strip};
-use super::{Maps, PreparedLayer};
+use super::Maps;
 
 mod pack;
 mod requant;
@@ -50,7 +51,7 @@ use pack::{
     as_i16, as_i32, as_i8, packed_len, shape, vnni_packed_len, vnni_shape, CONSTANT_ROWS,
     VNNI_WORDS_MAX, WINOGRAD_TAPS, WORDS_MAX,
 };
-pub(crate) use pack::{prepare, prepare_vnni, prepared_words, vnni_prepared_words};
+use pack::{prepare, prepare_vnni, prepared_words, vnni_prepared_words};
 
 /// Packed-weight budget in i16 (`taps·⌈C_in/2⌉·2·⌈C_out/8⌉·8`, 16 taps for 3×3, 1 for
 /// 1×1): every 3×3 layer up to C_in = C_out = 64, 1×1 layers up to 256 × 256. Wider layers
@@ -132,25 +133,31 @@ impl AvxVnni {
     }
 }
 
-/// Runs a stride-1 conv and returns `true`, or returns `false` without writing anything when
-/// the layer is outside this kernel's budgets: the caller then uses the portable kernel.
-/// `prepared` is the layer's [`prepare`]d form, or empty: then the layer is prepared on the
-/// stack for this call.
-pub(super) fn conv(
-    token: Avx2,
-    layer: &Layer<'_>,
-    prepared: PreparedLayer<'_>,
-    maps: Maps<'_, '_>,
-    region: &Rect,
-) -> bool {
-    let _ = token;
-    let Some(words) = prepared_words(layer) else {
-        return false;
-    };
-    with_form::<WORDS_MAX>(layer, prepared, words, prepare, |form| {
-        // SAFETY: the token exists only where `detect` found AVX2.
-        unsafe { conv_avx2(layer, form, maps, region) }
-    })
+impl Kernel for Avx2 {
+    const NAME: &'static str = "avx2";
+    fn detect() -> Option<Self> {
+        Avx2::detect()
+    }
+    fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+        prepared_words(layer)
+    }
+    fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
+        prepare(layer, dst)
+    }
+    /// Runs a stride-1 conv; `false` (nothing written) for a strided one and a layer outside
+    /// this kernel's budgets. The call's prepared form is the layer's [`prepare`]d form, or
+    /// empty: then the layer is prepared on the stack for this call.
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
+        let layer = call.params.layer;
+        let Some(words) = prepared_words(layer).filter(|_| call.params.stride == 1) else {
+            return false;
+        };
+        let maps = call.maps;
+        with_form::<WORDS_MAX>(layer, call.params.prepared, words, prepare, |form| {
+            // SAFETY: the token exists only where `detect` found AVX2.
+            unsafe { conv_avx2(layer, form, maps, region) }
+        })
+    }
 }
 
 #[target_feature(enable = "avx2")]
@@ -271,23 +278,30 @@ fn winograd_input(strip: &[i16], strip_w: usize, cin2: usize, q_n: usize, tstrip
     }
 }
 
-/// [`conv`] for [`super::ConvKernel::AvxVnni`]: `prepared` is the layer's [`prepare_vnni`]d
-/// form, or empty (then it is prepared on the stack for this call).
-pub(super) fn conv_vnni(
-    token: AvxVnni,
-    layer: &Layer<'_>,
-    prepared: PreparedLayer<'_>,
-    maps: Maps<'_, '_>,
-    region: &Rect,
-) -> bool {
-    let _ = token;
-    let Some(words) = vnni_prepared_words(layer) else {
-        return false;
-    };
-    with_form::<VNNI_WORDS_MAX>(layer, prepared, words, prepare_vnni, |form| {
-        // SAFETY: the token exists only where `detect` found AVX2 and AVX-VNNI.
-        unsafe { conv_avxvnni(layer, form, maps, region) }
-    })
+impl Kernel for AvxVnni {
+    const NAME: &'static str = "avxvnni";
+    fn detect() -> Option<Self> {
+        AvxVnni::detect()
+    }
+    fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+        vnni_prepared_words(layer)
+    }
+    fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
+        prepare_vnni(layer, dst)
+    }
+    /// As [`Avx2`]'s: the call's prepared form is the layer's [`prepare_vnni`]d form, or empty
+    /// (then it is prepared on the stack for this call).
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
+        let layer = call.params.layer;
+        let Some(words) = vnni_prepared_words(layer).filter(|_| call.params.stride == 1) else {
+            return false;
+        };
+        let maps = call.maps;
+        with_form::<VNNI_WORDS_MAX>(layer, call.params.prepared, words, prepare_vnni, |form| {
+            // SAFETY: the token exists only where `detect` found AVX2 and AVX-VNNI.
+            unsafe { conv_avxvnni(layer, form, maps, region) }
+        })
+    }
 }
 
 /// The AVX-VNNI kernel: the AVX-512 VNNI kernel's arithmetic on ymm — `vpdpbusd` of four

@@ -34,14 +34,14 @@ use crate::format::Layer;
 use crate::numerics::{clamp_i8, requantize};
 use crate::plan::Rect;
 
+use super::kernel::{Call, Kernel};
 use super::vector::{for_each_channel_block, run_blocks, with_form, Strip};
-use super::{Maps, Params, PreparedLayer};
+use super::{Maps, Params};
 
 mod pack;
 
-pub(crate) use pack::Form as NeonForm;
 use pack::{as_i16, as_i32, as_i8, correction_words, packed_len, shape, Form, WORDS_MAX};
-pub(crate) use pack::{prepare, prepared_words};
+use pack::{prepare, prepared_words};
 
 /// Packed-weight budget in elements (`k²·⌈C_in/4⌉·4·⌈C_out/8⌉·8`): every 3×3 layer up to
 /// C_in = C_out = 64. Wider layers use the portable kernel.
@@ -100,50 +100,62 @@ impl Sdot {
     }
 }
 
-/// Which kernel a call runs: a token of one of the two.
-#[derive(Clone, Copy)]
-pub(super) enum Token {
-    Neon(Neon),
-    Sdot(Sdot),
-}
-
-impl Token {
-    fn form(self) -> Form {
-        match self {
-            Token::Neon(_) => Form::Widened,
-            Token::Sdot(_) => Form::Dot,
-        }
+impl Kernel for Neon {
+    const NAME: &'static str = "neon";
+    fn detect() -> Option<Self> {
+        Neon::detect()
+    }
+    fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+        prepared_words(layer, Form::Widened)
+    }
+    fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
+        prepare(layer, Form::Widened, dst)
+    }
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
+        with_layer_form(call, Form::Widened, |layer, form, maps| {
+            // SAFETY: the token exists only where the build has NEON.
+            unsafe { conv_neon(layer, form, maps, region) }
+        })
     }
 }
 
-/// Runs a stride-1 conv and returns `true`, or returns `false` without writing anything when
-/// the layer is outside this kernel's budgets: the caller then uses the portable kernel.
-/// `prepared` is the layer's [`prepare`]d form for this kernel, or empty: then the layer is
-/// prepared on the stack for this call.
-pub(super) fn conv(
-    token: Token,
-    layer: &Layer<'_>,
-    prepared: PreparedLayer<'_>,
-    maps: Maps<'_, '_>,
-    region: &Rect,
+impl Kernel for Sdot {
+    const NAME: &'static str = "sdot";
+    fn detect() -> Option<Self> {
+        Sdot::detect()
+    }
+    fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+        prepared_words(layer, Form::Dot)
+    }
+    fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
+        prepare(layer, Form::Dot, dst)
+    }
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
+        with_layer_form(call, Form::Dot, |layer, form, maps| {
+            // SAFETY: the token exists only where the CPU has NEON and dotprod.
+            unsafe { conv_sdot(layer, form, maps, region) }
+        })
+    }
+}
+
+/// Runs `run` on a stride-1 call's layer in `form` (the call's prepared form where it is one,
+/// else one made on the stack for this call); `false` (nothing written) for a strided call and
+/// a layer outside this kernel's budgets.
+#[inline(always)]
+fn with_layer_form(
+    call: Call<'_, '_>,
+    form: Form,
+    run: impl FnOnce(&Layer<'_>, &[i64], Maps<'_, '_>) -> bool,
 ) -> bool {
-    let form = token.form();
-    let Some(words) = prepared_words(layer, form) else {
+    let layer = call.params.layer;
+    let Some(words) = prepared_words(layer, form).filter(|_| call.params.stride == 1) else {
         return false;
     };
+    let maps = call.maps;
     let pack = |layer: &Layer<'_>, words: &mut [i64]| prepare(layer, form, words);
-    with_form::<WORDS_MAX>(layer, prepared, words, pack, |packed| {
-        run(token, layer, packed, maps, region)
+    with_form::<WORDS_MAX>(layer, call.params.prepared, words, pack, |packed| {
+        run(layer, packed, maps)
     })
-}
-
-fn run(token: Token, layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
-    match token {
-        // SAFETY: the token exists only where the build has NEON.
-        Token::Neon(_) => unsafe { conv_neon(layer, form, maps, region) },
-        // SAFETY: the token exists only where the CPU has NEON and dotprod.
-        Token::Sdot(_) => unsafe { conv_sdot(layer, form, maps, region) },
-    }
 }
 
 /// How accumulators become output bytes (NUMERICS.md §8), with the per-channel constants read

@@ -28,7 +28,8 @@
 //! exact short paths through the requantization where its operands allow ([`Channel::scale`],
 //! [`Out::residual`]).
 
-use super::{gather, ConvDims, Frame, Params, PreparedLayer, PATCH};
+use super::kernel::{Call, Kernel};
+use super::{gather, ConvDims, Frame, Maps, Params, PreparedLayer, PATCH};
 
 use crate::format::{Layer, LayerKind};
 use crate::numerics::{clamp_i8, requantize, Rescale, ShortRescale};
@@ -69,7 +70,7 @@ fn geometry(layer: &Layer<'_>) -> Option<(usize, usize, usize)> {
 /// residual layer a flag word and its [`ResidualTable`] ([`RESIDUAL_WORDS`]); then a flag word
 /// and every channel's [`Stage`] ([`STAGE_WORDS`] each). `None` when the kernel prepares
 /// nothing for it (depthwise).
-pub(crate) fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
     Some(filter_words(layer)? + residual_words_of(layer) + stage_words(layer))
 }
 
@@ -144,7 +145,7 @@ fn pack_pair(layer: &Layer<'_>, taps: usize, q: usize, dst: &mut [i64]) {
 
 /// Writes `layer`'s interleaved filter words into `dst` (exactly [`prepared_words`] long);
 /// `false` if the kernel prepares nothing for it.
-pub(crate) fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
+fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
     let (Some((_, taps, padded)), Some(n)) = (geometry(layer), prepared_words(layer)) else {
         return false;
     };
@@ -344,12 +345,12 @@ fn channel_pair(w: &[i64], columns: &[i64], sums: &mut [i32]) {
 }
 
 /// What one conv call's blocks share.
-pub(super) struct Call<'c, 'l, 'a> {
-    pub(super) layer: &'l Layer<'a>,
-    pub(super) dims: &'c ConvDims,
-    pub(super) input: &'c [i8],
-    pub(super) in_frame: &'c Frame,
-    pub(super) out_frame: &'c Frame,
+struct Shared<'c, 'l, 'a> {
+    layer: &'l Layer<'a>,
+    dims: &'c ConvDims,
+    input: &'c [i8],
+    in_frame: &'c Frame,
+    out_frame: &'c Frame,
 }
 
 /// Where a block's channel-pair filter words come from.
@@ -424,11 +425,47 @@ impl Stage {
     }
 }
 
+/// The token of [`super::ConvKernel::Pairs`]: every CPU runs it, and
+/// [`super::ConvKernel::detect`] picks it on 32-bit Arm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Pairs;
+
+impl Kernel for Pairs {
+    const NAME: &'static str = "pairs";
+    const PREFERRED: bool = cfg!(target_arch = "arm");
+    fn detect() -> Option<Self> {
+        Some(Pairs)
+    }
+    fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+        prepared_words(layer)
+    }
+    fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
+        prepare(layer, dst)
+    }
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
+        let Maps {
+            input,
+            in_frame,
+            output,
+            out_frame,
+            ..
+        } = call.maps;
+        let shared = Shared {
+            layer: call.params.layer,
+            dims: call.dims,
+            input,
+            in_frame,
+            out_frame,
+        };
+        conv(&shared, call.params.prepared, output, region, call.buffers)
+    }
+}
+
 /// The dense conv of `call` over `region` (checked by the caller), with `prepared` when it is
 /// this kernel's form of the layer and channel pairs packed per block otherwise; `false` (and
 /// nothing written) for a layer this kernel does not run. Without `buffers`, its own.
-pub(super) fn conv(
-    call: &Call<'_, '_, '_>,
+fn conv(
+    call: &Shared<'_, '_, '_>,
     prepared: PreparedLayer<'_>,
     output: &mut [i8],
     region: &Rect,
@@ -450,7 +487,7 @@ pub(super) fn conv(
 /// edits to other ops.
 #[inline(never)]
 fn prepared_rows(
-    call: &Call<'_, '_, '_>,
+    call: &Shared<'_, '_, '_>,
     prepared: PreparedLayer<'_>,
     output: &mut [i8],
     region: &Rect,
@@ -463,7 +500,7 @@ fn prepared_rows(
 /// into a stack buffer per block (4.5 KiB more stack, in this frame only).
 #[inline(never)]
 fn with_buffers(
-    call: &Call<'_, '_, '_>,
+    call: &Shared<'_, '_, '_>,
     prepared: PreparedLayer<'_>,
     words: usize,
     output: &mut [i8],
@@ -499,7 +536,7 @@ fn with_buffers(
 /// away re-read two channels' constants per pixel pair and spilled them around the inner loop.
 #[inline(always)]
 fn rows(
-    call: &Call<'_, '_, '_>,
+    call: &Shared<'_, '_, '_>,
     output: &mut [i8],
     region: &Rect,
     mut filters: Filters<'_>,

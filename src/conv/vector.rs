@@ -1,5 +1,5 @@
-//! What the vector kernels (`vnni.rs`, `avx2.rs`, `neon.rs`) share: the dispatch from
-//! [`super::conv`], a layer's counts as they pack it, its prepared form (or one made for the
+//! What the vector kernels (`vnni.rs`, `avx2.rs`, `neon.rs`) share: a layer's counts as they
+//! pack it, its prepared form (or one made for the
 //! call), and the driver loop over register blocks with its input strip.
 //!
 //! The helpers are generic and `#[inline(always)]`: each kernel's `#[target_feature]` function
@@ -14,51 +14,7 @@
 use crate::format::{Layer, LayerKind};
 use crate::plan::Rect;
 
-use super::{ConvKernel, ConvParams, Maps, PreparedLayer};
-
-/// Runs `kernel`'s vector loop where it has one and takes the call (stride 1, the layer inside
-/// its budgets) and returns `true`; otherwise returns `false` without writing anything, and
-/// the caller runs a portable loop.
-#[cfg_attr(
-    not(any(target_arch = "x86_64", target_arch = "aarch64")),
-    allow(unused_variables)
-)]
-pub(super) fn conv(
-    kernel: ConvKernel,
-    params: &ConvParams<'_, '_>,
-    maps: Maps<'_, '_>,
-    region: &Rect,
-) -> bool {
-    if params.stride != 1 {
-        return false;
-    }
-    let (layer, prepared) = (params.layer, params.prepared);
-    match kernel {
-        #[cfg(target_arch = "x86_64")]
-        ConvKernel::Vnni512(token) => super::vnni::conv(token, layer, prepared, maps, region),
-        #[cfg(target_arch = "x86_64")]
-        ConvKernel::Avx2(token) => super::avx2::conv(token, layer, prepared, maps, region),
-        #[cfg(target_arch = "x86_64")]
-        ConvKernel::AvxVnni(token) => super::avx2::conv_vnni(token, layer, prepared, maps, region),
-        #[cfg(target_arch = "aarch64")]
-        ConvKernel::Neon(token) => super::neon::conv(
-            super::neon::Token::Neon(token),
-            layer,
-            prepared,
-            maps,
-            region,
-        ),
-        #[cfg(target_arch = "aarch64")]
-        ConvKernel::Sdot(token) => super::neon::conv(
-            super::neon::Token::Sdot(token),
-            layer,
-            prepared,
-            maps,
-            region,
-        ),
-        _ => false,
-    }
-}
+use super::{Maps, PreparedLayer};
 
 /// A conv layer's counts as a vector kernel packs it. `C_in` is padded to the group of input
 /// channels its multiply takes at once (a pair for `vpmaddwd`, 4 for `vpdpbusd` and `sdot`):

@@ -24,14 +24,15 @@ use core::arch::x86_64::*;
 use crate::format::Layer;
 use crate::plan::Rect;
 
+use super::kernel::{Call, Kernel};
 use super::vector::{for_each_channel_block, run_blocks, with_form, Strip};
-use super::{Maps, PreparedLayer};
+use super::Maps;
 
 mod pack;
 mod requant;
 
 use pack::{as_i32, as_i8, shape, CONSTANT_ROWS, WORDS_MAX};
-pub(crate) use pack::{prepare, prepared_words};
+use pack::{prepare, prepared_words};
 use requant::{copy_tail, requantize16, store_fast, Fast, Requant, Residual};
 
 /// Packed-weight budget in bytes (`k²·⌈C_in/4⌉·4·⌈C_out/16⌉·16`): every 3×3 layer up to
@@ -90,26 +91,33 @@ pub(super) unsafe fn xcr0() -> u64 {
     _xgetbv(0)
 }
 
-/// Runs a stride-1 conv and returns `true`, or returns `false` without writing anything when
-/// the layer is outside this kernel's budgets (more than 64 input channels for 3×3, a shift
-/// outside `[1, 62]`): the caller then uses the portable kernel. `prepared` is the layer's
-/// [`prepare`]d form, or empty: then the layer is prepared on the stack for this call.
-pub(super) fn conv(
-    token: Avx512Vnni,
-    layer: &Layer<'_>,
-    prepared: PreparedLayer<'_>,
-    maps: Maps<'_, '_>,
-    region: &Rect,
-) -> bool {
-    let _ = token;
-    let Some(words) = prepared_words(layer) else {
-        return false;
-    };
-    with_form::<WORDS_MAX>(layer, prepared, words, prepare, |form| {
-        // SAFETY: the token exists only where `detect` found every feature `conv_avx512`
-        // enables.
-        unsafe { conv_avx512(layer, form, maps, region) }
-    })
+impl Kernel for Avx512Vnni {
+    const NAME: &'static str = "vnni512";
+    fn detect() -> Option<Self> {
+        Avx512Vnni::detect()
+    }
+    fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+        prepared_words(layer)
+    }
+    fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
+        prepare(layer, dst)
+    }
+    /// Runs a stride-1 conv; `false` (nothing written) for a strided one and a layer outside
+    /// this kernel's budgets (more than 64 input channels for 3×3, a shift outside `[1, 62]`).
+    /// The call's prepared form is the layer's [`prepare`]d form, or empty: then the layer is
+    /// prepared on the stack for this call.
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
+        let layer = call.params.layer;
+        let Some(words) = prepared_words(layer).filter(|_| call.params.stride == 1) else {
+            return false;
+        };
+        let maps = call.maps;
+        with_form::<WORDS_MAX>(layer, call.params.prepared, words, prepare, |form| {
+            // SAFETY: the token exists only where `detect` found every feature `conv_avx512`
+            // enables.
+            unsafe { conv_avx512(layer, form, maps, region) }
+        })
+    }
 }
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
