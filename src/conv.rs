@@ -68,6 +68,11 @@ mod depthwise;
 // What the vector kernels share.
 mod vector;
 
+// The vector kernels' view of prepared words as narrower integers.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+#[allow(unsafe_code)]
+mod words;
+
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 pub(crate) use vector::PackShape;
 

@@ -134,7 +134,7 @@ fn copy_region(
         let (Some(to), Some(from)) = (dst.get_mut(d..d + row), src.get(s..s + row)) else {
             return Err(Error::KernelShape);
         };
-        crate::copy_bytes(to, from);
+        crate::arch::copy_bytes(to, from);
     }
     Ok(())
 }

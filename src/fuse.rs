@@ -98,12 +98,12 @@ fn each(
     // All terms are wrapping i32 (NUMERICS.md §5, §7): the same integers in any order.
     if first {
         for ((((t, &v00), &v01), &v10), &v11) in values {
-            crate::keep_rolled();
+            crate::arch::keep_rolled();
             *t = fuse_term(0, a, u(v00, v01, v10, v11));
         }
     } else {
         for ((((t, &v00), &v01), &v10), &v11) in values {
-            crate::keep_rolled();
+            crate::arch::keep_rolled();
             *t = fuse_term(*t, a, u(v00, v01, v10, v11));
         }
     }
@@ -249,7 +249,7 @@ fn add_scale_run(
 #[allow(unsafe_code)]
 fn requantize_by_2(d: &mut [i8], acc: &[i32], short: &crate::numerics::ShortRescale) -> usize {
     let (multiplier, round, shift) = short.parts();
-    crate::in_groups(d.len().min(acc.len()), 2, |pairs| {
+    crate::arch::in_groups(d.len().min(acc.len()), 2, |pairs| {
         // SAFETY: reads `2·pairs` words of `acc` (word-aligned, as LDRD needs) and writes
         // `2·pairs` bytes of `d`, all within the slices (`pairs ≥ 1` is half the shorter); the
         // pointers and the count are the asm's own registers; no stack; flags clobbered (SUBS).
@@ -294,12 +294,12 @@ fn add_level(acc: &mut [i32], src: &[i8], z_q4: i32, a: u16, first: bool) {
     let values = acc[done..].iter_mut().zip(&src[done..]);
     if first {
         for (sum, &v) in values {
-            crate::keep_rolled();
+            crate::arch::keep_rolled();
             *sum = fuse_term(0, a, 16 * i32::from(v) - z_q4);
         }
     } else {
         for (sum, &v) in values {
-            crate::keep_rolled();
+            crate::arch::keep_rolled();
             *sum = fuse_term(*sum, a, 16 * i32::from(v) - z_q4);
         }
     }
@@ -340,7 +340,7 @@ fn add_level_by_2(acc: &mut [i32], src: &[i8], z_q4: i32, a: i32, first: bool) -
             )
         };
     }
-    crate::in_groups(acc.len().min(src.len()), 2, |pairs| {
+    crate::arch::in_groups(acc.len().min(src.len()), 2, |pairs| {
         // SAFETY (both loops): reads `2·pairs` bytes of `src` (and words of `acc` without
         // `first`) and writes `2·pairs` words of `acc`, all within the slices (`pairs ≥ 1` is
         // half the shorter; `acc` word-aligned, as LDRD/STRD need); the pointers and the count
@@ -379,12 +379,12 @@ fn add_columns(
     let values = acc[done..].iter_mut().zip(&v0[done..]).zip(&v1[done..]);
     if first {
         for ((sum, &v0), &v1) in values {
-            crate::keep_rolled();
+            crate::arch::keep_rolled();
             *sum = fuse_term(0, a, (w0 * v0 + w1 * v1 + round) >> 16);
         }
     } else {
         for ((sum, &v0), &v1) in values {
-            crate::keep_rolled();
+            crate::arch::keep_rolled();
             *sum = fuse_term(*sum, a, (w0 * v0 + w1 * v1 + round) >> 16);
         }
     }
@@ -439,7 +439,7 @@ fn add_columns_by_2(
             )
         };
     }
-    crate::in_groups(acc.len().min(v0.len()).min(v1.len()), 2, |pairs| {
+    crate::arch::in_groups(acc.len().min(v0.len()).min(v1.len()), 2, |pairs| {
         // SAFETY (both loops): reads `2·pairs` words of `v0`, `v1` (and of `acc` without
         // `first`) and writes `2·pairs` words of `acc`, all within the slices (`pairs ≥ 1` is
         // half the shortest) and word-aligned (LDRD/STRD need 4); the pointers and the count
@@ -622,7 +622,7 @@ fn requantize_into(d: &mut [i8], acc: &[i32], rescale: &Rescale) {
             #[cfg(not(autoscaler_smlad))]
             let done = 0;
             for (o, &t) in d[done..n].iter_mut().zip(&acc[done..n]) {
-                crate::keep_rolled();
+                crate::arch::keep_rolled();
                 *o = clamp_i8(short.apply(t), -128);
             }
         }

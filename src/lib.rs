@@ -1,6 +1,7 @@
 //! AutoScaler int8 engine for microcontrollers: `#![no_std]`, no heap, no `unsafe` (except the
-//! vector conv kernels chosen at run time, `src/conv/{vnni,avx2,neon}.rs`, and the Armv7E-M
-//! `asm!` loops; see the anti-goals below).
+//! vector conv kernels chosen at run time, `src/conv/{vnni,avx2,neon}.rs` with their x86-64
+//! detection `src/arch/x86.rs` and the cast of their prepared words `src/conv/words.rs`, and
+//! the Armv7E-M `asm!` loops; see the anti-goals below).
 //!
 //! AutoScaler (Wang et al., CVPR 2017) computes a dense descriptor map — C int8 values per pixel
 //! whose inner products are highest between corresponding pixels of two images — from a feature
@@ -24,7 +25,9 @@
 //!   matching (inner products over descriptors are the caller's, NUMERICS.md §10).
 //! - No threads, no allocation, no global state; no `unsafe` outside the vector kernels
 //!   `src/conv/vnni.rs` (AVX-512 VNNI), `src/conv/avx2.rs` (AVX2, AVX-VNNI) and `src/conv/neon.rs`
-//!   (AArch64 NEON and `sdot`): feature detection, calls of `#[target_feature]` functions made
+//!   (AArch64 NEON and `sdot`), with the x86-64 feature detection (`src/arch/x86.rs`, cpuid
+//!   and XCR0) and the one view of prepared `i64` words as narrower integers
+//!   (`src/conv/words.rs`): feature detection, calls of `#[target_feature]` functions made
 //!   reachable only by a detected token ([`conv::ConvKernel::detect`]), and vector
 //!   loads/stores; each use states its invariant and every kernel is tested bit-identical to
 //!   the portable one. On Armv7E-M (Cortex-M4/M7), a few DSP inner loops are `asm!`
@@ -114,6 +117,7 @@
 // Kernels index several parallel per-scale / per-layer arrays by one index; iterators would hide that.
 #![allow(clippy::needless_range_loop)]
 
+mod arch;
 pub mod attention;
 pub mod conv;
 pub mod digest;
@@ -142,108 +146,5 @@ pub use prepare::{extract_planned, extract_prepared, prepared_len, Prepared};
 impl From<FormatError> for Error {
     fn from(e: FormatError) -> Self {
         Error::Model(e)
-    }
-}
-
-/// `body(count)` for the first `count = ⌊n/group⌋` groups of `n` values, if any; returns the
-/// `group·count` values done, for the portable loop to finish the rest. The frame every
-/// Armv7E-M asm loop that takes `group` values a pass shares (its count register must not
-/// start at 0).
-#[cfg(autoscaler_smlad)]
-#[inline(always)]
-pub(crate) fn in_groups(n: usize, group: usize, body: impl FnOnce(usize)) -> usize {
-    let count = n / group;
-    if count > 0 {
-        body(count);
-    }
-    group * count
-}
-
-/// `dst.copy_from_slice(src)` for the slices' common length: rows of maps between buffers (a
-/// residual conv's input into its output, F into the fusion's buffer).
-///
-/// Why not `copy_from_slice` on Armv7E-M: it calls compiler-builtins' `memcpy`, one word a
-/// pass, about 2 instructions a byte for these rows (2 % of the MCU model on the M7); word-
-/// aligned rows take LDM/STM of 16 bytes in 4 instructions here, others two unaligned LDR/STR
-/// pairs a pass (the cores allow unaligned single-word access, not LDM/LDRD).
-#[inline(always)]
-pub(crate) fn copy_bytes(dst: &mut [i8], src: &[i8]) {
-    let n = dst.len().min(src.len());
-    #[cfg(autoscaler_smlad)]
-    #[allow(unsafe_code)]
-    let done = {
-        let (d, s) = (dst.as_mut_ptr(), src.as_ptr());
-        if (d as usize | s as usize) & 3 == 0 {
-            in_groups(n, 16, |blocks| {
-                // SAFETY: reads `16·blocks ≤ n` bytes from `s` and writes as many at `d`, both
-                // word-aligned (tested above) and inside their slices; the slices do not
-                // overlap (one is borrowed mutably); pointers and count are the asm's own
-                // registers, r2–r5 its data; no stack; flags clobbered (SUBS).
-                unsafe {
-                    core::arch::asm!(
-                        "2:",
-                        "ldm {s}!, {{r2, r3, r4, r5}}",
-                        "stm {d}!, {{r2, r3, r4, r5}}",
-                        "subs {n}, {n}, #1",
-                        "bne 2b",
-                        s = inout(reg) s => _,
-                        d = inout(reg) d => _,
-                        n = inout(reg) blocks => _,
-                        out("r2") _,
-                        out("r3") _,
-                        out("r4") _,
-                        out("r5") _,
-                        options(nostack),
-                    );
-                }
-            })
-        } else {
-            in_groups(n, 8, |pairs| {
-                // SAFETY: as above for `8·pairs ≤ n` bytes, a word at a time (unaligned LDR
-                // and STR are allowed on M-profile cores).
-                unsafe {
-                    core::arch::asm!(
-                        "2:",
-                        "ldr {a}, [{s}], #4",
-                        "ldr {b}, [{s}], #4",
-                        "str {a}, [{d}], #4",
-                        "str {b}, [{d}], #4",
-                        "subs {n}, {n}, #1",
-                        "bne 2b",
-                        s = inout(reg) s => _,
-                        d = inout(reg) d => _,
-                        n = inout(reg) pairs => _,
-                        a = out(reg) _,
-                        b = out(reg) _,
-                        options(nostack),
-                    );
-                }
-            })
-        }
-    };
-    #[cfg(not(autoscaler_smlad))]
-    let done = 0;
-    if let (Some(d), Some(s)) = (dst.get_mut(done..n), src.get(done..n)) {
-        d.copy_from_slice(s);
-    }
-}
-
-/// Placed in a loop body, keeps the loop rolled on M-profile Arm cores, and does nothing
-/// elsewhere.
-///
-/// Why: LLVM's Arm backend runtime-unrolls small call-free loops by 4 on M-class cores. For the
-/// channel loops of up-sampling and fusion, whose bodies already keep 6–10 pointers and
-/// constants live, the unrolled copies do not fit the 13 registers and reload pointers and
-/// weights from the stack; rolled, up-sampling's loop is 17 instructions a value (measured under
-/// qemu, `tests/firmware`), a few percent under the unrolled one. The backend leaves a loop that
-/// contains an inline-asm statement rolled; this one is empty, reads and writes nothing, and
-/// keeps the flags.
-#[inline(always)]
-pub(crate) fn keep_rolled() {
-    #[cfg(autoscaler_mclass)]
-    #[allow(unsafe_code)]
-    // SAFETY: an empty asm statement: no instructions, no registers, no memory, no flags.
-    unsafe {
-        core::arch::asm!("", options(nomem, nostack, preserves_flags));
     }
 }

@@ -426,7 +426,7 @@ pub(crate) fn blend_rows(v: &mut [i32], top: &[i8], bottom: &[i8], ly: u32) {
     let done = 0;
     let rest = v[done..].iter_mut().zip(&top[done..]).zip(&bottom[done..]);
     for ((v, &t), &b) in rest {
-        crate::keep_rolled();
+        crate::arch::keep_rolled();
         *v = (1024 - ly) * i32::from(t) + ly * i32::from(b);
     }
 }
@@ -440,7 +440,7 @@ pub(crate) fn blend_rows(v: &mut [i32], top: &[i8], bottom: &[i8], ly: u32) {
 #[allow(unsafe_code)]
 fn blend_rows_by_4(v: &mut [i32], top: &[i8], bottom: &[i8], ly: i32) -> usize {
     let w = ((1024 - ly) & 0xffff) | (ly << 16);
-    crate::in_groups(v.len().min(top.len()).min(bottom.len()), 4, |words| {
+    crate::arch::in_groups(v.len().min(top.len()).min(bottom.len()), 4, |words| {
         // SAFETY: reads `4·words` bytes of `top` and of `bottom` and writes `4·words` values
         // of `v`, all within the slices (`words ≥ 1` is the shortest's quarter); unaligned
         // word loads from the byte rows are allowed on Armv7E-M; the pointers and the count
@@ -682,7 +682,7 @@ pub fn normalize_descriptor(d: &mut [i8]) {
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn divide_by_2(d: &mut [i8], r: i32, den: i32) -> usize {
-    crate::in_groups(d.len(), 2, |pairs| {
+    crate::arch::in_groups(d.len(), 2, |pairs| {
         // SAFETY: reads and writes the first `2·pairs ≤ d.len()` bytes of `d` (`pairs ≥ 1`);
         // `den > 0` (the caller's match), so SDIV neither divides by zero nor overflows; the
         // pointer and the count are the asm's own registers; no stack; flags clobbered (SUBS).
@@ -733,7 +733,7 @@ fn sum_of_squares(d: &[i8]) -> u32 {
 #[allow(unsafe_code)]
 fn sum_of_squares(d: &[i8]) -> u32 {
     let mut sum = 0u32;
-    let done = crate::in_groups(d.len(), 4, |words| {
+    let done = crate::arch::in_groups(d.len(), 4, |words| {
         // SAFETY: reads the first `4·words ≤ d.len()` bytes of `d` a word at a time (unaligned
         // LDR is allowed on M-profile cores); the pointer and count are the asm's own
         // registers; no stack; flags clobbered (SUBS).

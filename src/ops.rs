@@ -335,7 +335,7 @@ fn blend_columns(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: u32) {
     #[cfg(not(autoscaler_smlad))]
     let done = 0;
     for ((d, &a), &b) in dst[done..].iter_mut().zip(&v0[done..]).zip(&v1[done..]) {
-        crate::keep_rolled();
+        crate::arch::keep_rolled();
         *d = clamp_i8(((1024 - lx) * a + lx * b + (1 << 19)) >> 20, -128);
     }
 }
@@ -347,7 +347,7 @@ fn blend_columns(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: u32) {
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn blend_columns_by_2(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: i32) -> usize {
-    crate::in_groups(dst.len().min(v0.len()).min(v1.len()), 2, |pairs| {
+    crate::arch::in_groups(dst.len().min(v0.len()).min(v1.len()), 2, |pairs| {
         // SAFETY: reads `2·pairs` words of `v0` and `v1` (word-aligned, as LDRD needs) and
         // writes `2·pairs` bytes of `dst`, all within the slices (`pairs ≥ 1` is half the
         // shortest); the pointers and the count are the asm's own registers; no stack; flags
@@ -392,7 +392,7 @@ fn blend_columns_by_2(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: i32) -> usize 
 fn blend(dst: &mut [i8], [v00, v01, v10, v11]: [&[i8]; 4], [w00, w01, w10, w11]: [i32; 4]) {
     let corners = v00.iter().zip(v01).zip(v10).zip(v11);
     for (d, (((&a, &b), &p), &q)) in dst.iter_mut().zip(corners) {
-        crate::keep_rolled();
+        crate::arch::keep_rolled();
         // §3 on `q − z` with weights summing to 2²⁰ is the sample of the stored values
         // minus `z·2²⁰`, which the rounding shift turns into an exact `− z`.
         let s = w00 * i32::from(a) + w01 * i32::from(b) + w10 * i32::from(p) + w11 * i32::from(q);

@@ -28,7 +28,7 @@
 //! Strided convs and depthwise layers run [`super::ConvKernel::Block8`] (the caller falls back
 //! when [`Kernel::run`] returns `false`), as do layers beyond the budgets below.
 //!
-//! `unsafe` here: cpuid/xgetbv for the detection, calling the `#[target_feature]` functions
+//! `unsafe` here (detection is `crate::arch::x86`'s): calling the `#[target_feature]` functions
 //! (sound because an [`Avx2`] token exists only where detection found the feature) and the
 //! unaligned vector loads/stores, each of whose bounds is checked in safe code first (see each
 //! `SAFETY:`).
@@ -47,9 +47,11 @@ mod requant;
 
 use requant::{requant_of, store, Requant};
 
+use super::words::view;
+
 use pack::{
-    as_i16, as_i32, as_i8, packed_len, shape, vnni_packed_len, vnni_shape, CONSTANT_ROWS,
-    VNNI_WORDS_MAX, WINOGRAD_TAPS, WORDS_MAX,
+    packed_len, shape, vnni_packed_len, vnni_shape, CONSTANT_ROWS, VNNI_WORDS_MAX, WINOGRAD_TAPS,
+    WORDS_MAX,
 };
 use pack::{prepare, prepare_vnni, prepared_words, vnni_prepared_words};
 
@@ -84,28 +86,9 @@ impl Avx2 {
     /// AVX state. Costs a few cpuid instructions (slow under a hypervisor): callers detect once
     /// per run.
     pub fn detect() -> Option<Self> {
-        // SAFETY: cpuid exists on every x86-64 CPU; leaf 7 is read only when leaf 0 reports it.
-        #[allow(unused_unsafe)]
-        let (max_leaf, leaf1, leaf7) = unsafe {
-            let max = __cpuid(0).eax;
-            let l7 = if max >= 7 {
-                __cpuid_count(7, 0)
-            } else {
-                __cpuid(0)
-            };
-            (max, __cpuid(1), l7)
-        };
-        let osxsave = leaf1.ecx & (1 << 27) != 0;
-        let avx = leaf1.ecx & (1 << 28) != 0;
-        if max_leaf < 7 || !osxsave || !avx {
-            return None;
-        }
-        let avx2 = leaf7.ebx & (1 << 5) != 0;
-        // SAFETY: OSXSAVE (checked above) means xgetbv is available and enabled.
-        let xcr0 = unsafe { super::vnni::xcr0() };
-        // SSE (bit 1) and AVX (bit 2) state.
-        let os_saves = xcr0 & 0x6 == 0x6;
-        (avx2 && os_saves).then_some(Avx2(()))
+        crate::arch::x86::Features::read()?
+            .avx2()
+            .then_some(Avx2(()))
     }
 }
 
@@ -118,18 +101,9 @@ pub struct AvxVnni(());
 impl AvxVnni {
     /// The token, if [`Avx2::detect`] finds AVX2 and cpuid leaf 7 sub-leaf 1 reports AVX-VNNI.
     pub fn detect() -> Option<Self> {
-        Avx2::detect()?;
-        // SAFETY: cpuid exists on every x86-64 CPU; leaf 7 exists (Avx2::detect read it), and
-        // sub-leaf 1 is read only when sub-leaf 0 reports it.
-        #[allow(unused_unsafe)]
-        let sub1 = unsafe {
-            if __cpuid_count(7, 0).eax >= 1 {
-                __cpuid_count(7, 1).eax
-            } else {
-                0
-            }
-        };
-        (sub1 & (1 << 4) != 0).then_some(AvxVnni(()))
+        crate::arch::x86::Features::read()?
+            .avx_vnni()
+            .then_some(AvxVnni(()))
     }
 }
 
@@ -172,7 +146,7 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     let Some(requant) = requant_of(layer, form, n8, None) else {
         return false;
     };
-    let packed = as_i16(form.get(CONSTANT_ROWS * n8 + 1..).unwrap_or(&[]));
+    let packed = view::<i16>(form.get(CONSTANT_ROWS * n8 + 1..).unwrap_or(&[]));
     if packed.len() < packed_len(&g) {
         return false;
     }
@@ -317,8 +291,8 @@ fn conv_avxvnni(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Re
     let kk = k * k;
     let groups = cin4 / 4;
     let head = CONSTANT_ROWS * n8 + 1;
-    let corr = as_i32(form.get(head..head + n8 / 2).unwrap_or(&[]));
-    let packed = as_i8(form.get(head + n8 / 2..).unwrap_or(&[]));
+    let corr = view::<i32>(form.get(head..head + n8 / 2).unwrap_or(&[]));
+    let packed = view::<i8>(form.get(head + n8 / 2..).unwrap_or(&[]));
     if corr.len() < n8 || packed.len() < vnni_packed_len(&g) {
         return false;
     }

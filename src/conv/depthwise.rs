@@ -237,7 +237,7 @@ impl Taps<'_, '_> {
             }
         };
         for s in head.iter_mut() {
-            crate::keep_rolled();
+            crate::arch::keep_rolled();
             *s = output::<S>(w, correction, &mut a, &mut b, || {
                 let x = read(at);
                 at += c;

@@ -40,7 +40,8 @@ use super::{Maps, Params};
 
 mod pack;
 
-use pack::{as_i16, as_i32, as_i8, correction_words, packed_len, shape, Form, WORDS_MAX};
+use super::words::view;
+use pack::{correction_words, packed_len, shape, Form, WORDS_MAX};
 use pack::{prepare, prepared_words};
 
 /// Packed-weight budget in elements (`k²·⌈C_in/4⌉·4·⌈C_out/8⌉·8`): every 3×3 layer up to
@@ -242,7 +243,7 @@ fn conv_neon(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     };
     let (k, cin) = (g.k, g.cin);
     let kk = k * k;
-    let packed = as_i16(form);
+    let packed = view::<i16>(form);
     if packed.len() < packed_len(&g, Form::Widened) {
         return false;
     }
@@ -329,7 +330,7 @@ fn conv_sdot(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     let kk = k * k;
     let groups = cin4 / 4;
     let (corr, packed) = form.split_at(correction_words(&g, Form::Dot).min(form.len()));
-    let (corr, packed) = (as_i32(corr), as_i8(packed));
+    let (corr, packed) = (view::<i32>(corr), view::<i8>(packed));
     if packed.len() < packed_len(&g, Form::Dot) || corr.len() < g.cout_to(8) {
         return false;
     }

@@ -1104,7 +1104,7 @@ impl<'s, 'd> Strided<'s, 'd> {
 fn strided_each(sums: &[i32], dst: &mut [i8], step: usize, f: impl Fn(i32, i8) -> i8) {
     let mut at = 0;
     for &acc in sums {
-        crate::keep_rolled();
+        crate::arch::keep_rolled();
         let Some(d) = dst.get_mut(at) else {
             break;
         };

@@ -14,7 +14,7 @@
 //! broadcast input word serves 2 weight vectors. Requantization runs on i64 lanes with the
 //! clamps of the portable code, so saturation behaves identically.
 //!
-//! `unsafe` here: cpuid/xgetbv for the detection, calling the `#[target_feature]` functions
+//! `unsafe` here (detection is `crate::arch::x86`'s): calling the `#[target_feature]` functions
 //! (sound because an [`Avx512Vnni`] token exists only where detection found the features) and
 //! the unaligned vector loads/stores, each of whose bounds is checked in safe code first (see
 //! each `SAFETY:`).
@@ -31,8 +31,9 @@ use super::Maps;
 mod pack;
 mod requant;
 
-use pack::{as_i32, as_i8, shape, CONSTANT_ROWS, WORDS_MAX};
+use super::words::view;
 use pack::{prepare, prepared_words};
+use pack::{shape, CONSTANT_ROWS, WORDS_MAX};
 use requant::{copy_tail, requantize16, store_fast, Fast, Requant, Residual};
 
 /// Packed-weight budget in bytes (`k²·⌈C_in/4⌉·4·⌈C_out/16⌉·16`): every 3×3 layer up to
@@ -56,39 +57,10 @@ impl Avx512Vnni {
     /// OS saving the SSE, AVX and AVX-512 state. Costs a few cpuid instructions (slow under a
     /// hypervisor): callers detect once per run.
     pub fn detect() -> Option<Self> {
-        // SAFETY: cpuid exists on every x86-64 CPU; leaf 7 is read only when leaf 0 reports it.
-        #[allow(unused_unsafe)]
-        let (max_leaf, leaf1, leaf7) = unsafe {
-            let max = __cpuid(0).eax;
-            let l7 = if max >= 7 {
-                __cpuid_count(7, 0)
-            } else {
-                __cpuid(0)
-            };
-            (max, __cpuid(1), l7)
-        };
-        let osxsave = leaf1.ecx & (1 << 27) != 0;
-        if max_leaf < 7 || !osxsave {
-            return None;
-        }
-        let f = leaf7.ebx & (1 << 16) != 0;
-        let bw = leaf7.ebx & (1 << 30) != 0;
-        let vnni = leaf7.ecx & (1 << 11) != 0;
-        // SAFETY: OSXSAVE (checked above) means xgetbv is available and enabled.
-        let xcr0 = unsafe { xcr0() };
-        // SSE (bit 1), AVX (2), opmask (5), ZMM_Hi256 (6), Hi16_ZMM (7).
-        let os_saves = xcr0 & 0xE6 == 0xE6;
-        (f && bw && vnni && os_saves).then_some(Avx512Vnni(()))
+        crate::arch::x86::Features::read()?
+            .avx512_vnni()
+            .then_some(Avx512Vnni(()))
     }
-}
-
-/// XCR0, the state components the OS saves (also used by [`super::avx2::Avx2::detect`]).
-///
-/// # Safety
-/// The CPU must report OSXSAVE (cpuid leaf 1, ecx bit 27).
-#[target_feature(enable = "xsave")]
-pub(super) unsafe fn xcr0() -> u64 {
-    _xgetbv(0)
 }
 
 impl Kernel for Avx512Vnni {
@@ -133,9 +105,9 @@ unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, regio
     let z_in = i32::from(rec.input_zero);
     let n16 = cout16;
     let row = |r: usize| form.get(r * n16..(r + 1) * n16).unwrap_or(&[]);
-    let fast32 = as_i32(row(6));
+    let fast32 = view::<i32>(row(6));
     let fast_ok = form.get(CONSTANT_ROWS * n16).copied() == Some(1);
-    let packed = as_i8(form.get(CONSTANT_ROWS * n16 + 1..).unwrap_or(&[]));
+    let packed = view::<i8>(form.get(CONSTANT_ROWS * n16 + 1..).unwrap_or(&[]));
     if packed.len() < kk * groups * cout16 * 4 || fast32.len() < 2 * n16 {
         return false;
     }

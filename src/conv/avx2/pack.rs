@@ -4,6 +4,8 @@
 
 use crate::format::Layer;
 
+use super::super::words::view_mut;
+
 use super::super::{PackShape, Params};
 use super::{BLOCK, COUT_MAX, PACK_MAX, STRIP_MAX};
 
@@ -47,27 +49,6 @@ pub(super) const CONSTANT_ROWS: usize = 4;
 /// Largest prepared form, the stack buffer of an unprepared call.
 pub(super) const WORDS_MAX: usize = CONSTANT_ROWS * COUT_MAX + 1 + PACK_MAX / 4;
 
-pub(super) fn as_i32(w: &[i64]) -> &[i32] {
-    // SAFETY: i32 has a smaller alignment than i64 and every bit pattern is valid; the view
-    // covers exactly the same bytes and borrows them for as long as `w`.
-    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i32>(), w.len() * 2) }
-}
-
-fn as_i32_mut(w: &mut [i64]) -> &mut [i32] {
-    // SAFETY: as `as_i32`, with the unique borrow carried over.
-    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i32>(), w.len() * 2) }
-}
-
-pub(super) fn as_i16(w: &[i64]) -> &[i16] {
-    // SAFETY: as `as_i32`.
-    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i16>(), w.len() * 4) }
-}
-
-fn as_i16_mut(w: &mut [i64]) -> &mut [i16] {
-    // SAFETY: as `as_i32_mut`.
-    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i16>(), w.len() * 4) }
-}
-
 /// The position of channel `o`'s i64 constant in a fast row: per 8 channels, the even
 /// channels first, then the odd ones (the lanes `vpmuldq` multiplies).
 pub(super) fn lane_order(o: usize) -> usize {
@@ -107,7 +88,7 @@ pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
     let taps = g.k * g.k * g.cin;
     let (constants, packed) = words.split_at_mut(CONSTANT_ROWS * n8 + 1);
     write_constants(layer, g.cout, n8, constants, |_| 0);
-    let packed = as_i16_mut(packed);
+    let packed = view_mut::<i16>(packed);
     for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
         let (cb, lane) = (o / 8, o % 8);
         // [co/8][ci/2][tap][co%8][ci%2]: per input pair, the taps of 8 channels are adjacent.
@@ -160,7 +141,7 @@ pub(super) fn write_constants(
     let (round, constants) = constants.split_at_mut(n8);
     let (shift, constants) = constants.split_at_mut(n8);
     let (correction, constants) = constants.split_at_mut(n8);
-    let (bias, mult) = as_i32_mut(constants).split_at_mut(n8);
+    let (bias, mult) = view_mut::<i32>(constants).split_at_mut(n8);
     let shift_ok = |n: u8| (1..=62).contains(&n);
     let residual_bound = if rec.residual && shift_ok(rec.residual_shift) {
         // |rq(r − z_res)| for |r − z_res| ≤ 255, plus 1 for the floor of negative values.
@@ -259,11 +240,11 @@ pub(crate) fn prepare_vnni(layer: &Layer<'_>, words: &mut [i64]) -> bool {
     let (constants, rest) = words.split_at_mut(CONSTANT_ROWS * n8 + 1);
     write_constants(layer, g.cout, n8, constants, correction);
     let (corr, packed) = rest.split_at_mut(n8 / 2);
-    let corr = as_i32_mut(corr);
+    let corr = view_mut::<i32>(corr);
     for (o, c) in corr.iter_mut().enumerate().take(g.cout) {
         *c = correction(o);
     }
-    let packed = as_i8_mut(packed);
+    let packed = view_mut::<i8>(packed);
     for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
         let (cb, lane) = (o / 16, o % 16);
         for (t, src) in w.chunks_exact(g.cin).enumerate() {
@@ -273,14 +254,4 @@ pub(crate) fn prepare_vnni(layer: &Layer<'_>, words: &mut [i64]) -> bool {
         }
     }
     true
-}
-
-fn as_i8_mut(w: &mut [i64]) -> &mut [i8] {
-    // SAFETY: as `as_i32_mut`.
-    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i8>(), w.len() * 8) }
-}
-
-pub(super) fn as_i8(w: &[i64]) -> &[i8] {
-    // SAFETY: as `as_i32`.
-    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i8>(), w.len() * 8) }
 }

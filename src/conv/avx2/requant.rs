@@ -7,8 +7,9 @@ use core::arch::x86_64::*;
 use crate::format::Layer;
 use crate::numerics::{clamp_i8, requantize};
 
+use super::super::words::view;
 use super::super::Params;
-use super::pack::{as_i32, shift_constants, CONSTANT_ROWS};
+use super::pack::{shift_constants, CONSTANT_ROWS};
 
 /// The requantization of `layer` from its constant rows and flag (the first
 /// `CONSTANT_ROWS·n8 + 1` words of `form`); `None` if `form` is shorter.
@@ -20,7 +21,7 @@ pub(super) fn requant_of<'a>(
 ) -> Option<Requant<'a>> {
     let rec = &layer.record;
     let row = |r: usize| form.get(r * n8..(r + 1) * n8);
-    let bias_mult = as_i32(row(3)?);
+    let bias_mult = view::<i32>(row(3)?);
     let fast_ok = *form.get(CONSTANT_ROWS * n8)? == 1;
     let residual = rec.residual.then(|| {
         let (round, shift, correction) = shift_constants(rec.residual_shift.clamp(1, 62));

@@ -5,6 +5,8 @@
 
 use crate::format::Layer;
 
+use super::super::words::view_mut;
+
 use super::super::PackShape;
 use super::{BLOCK, COUT_MAX, PACK_MAX, STRIP_MAX};
 
@@ -57,37 +59,6 @@ pub(crate) fn prepared_words(layer: &Layer<'_>, form: Form) -> Option<usize> {
     Some(correction_words(&g, form) + packed_len(&g, form).div_ceil(per_word))
 }
 
-pub(super) fn as_i32(w: &[i64]) -> &[i32] {
-    // SAFETY: i32 has a smaller alignment than i64 and every bit pattern is valid; the view
-    // covers exactly the same bytes and borrows them for as long as `w`.
-    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i32>(), w.len() * 2) }
-}
-
-fn as_i32_mut(w: &mut [i64]) -> &mut [i32] {
-    // SAFETY: as `as_i32`, with the unique borrow carried over.
-    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i32>(), w.len() * 2) }
-}
-
-pub(super) fn as_i16(w: &[i64]) -> &[i16] {
-    // SAFETY: as `as_i32`.
-    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i16>(), w.len() * 4) }
-}
-
-fn as_i16_mut(w: &mut [i64]) -> &mut [i16] {
-    // SAFETY: as `as_i32_mut`.
-    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i16>(), w.len() * 4) }
-}
-
-pub(super) fn as_i8(w: &[i64]) -> &[i8] {
-    // SAFETY: as `as_i32`.
-    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i8>(), w.len() * 8) }
-}
-
-fn as_i8_mut(w: &mut [i64]) -> &mut [i8] {
-    // SAFETY: as `as_i32_mut`.
-    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i8>(), w.len() * 8) }
-}
-
 /// Writes the layer's `form` into `words` (exactly [`prepared_words`] long). Returns `false`,
 /// writing nothing meaningful, for a layer outside the budgets.
 pub(crate) fn prepare(layer: &Layer<'_>, form: Form, words: &mut [i64]) -> bool {
@@ -103,10 +74,10 @@ pub(crate) fn prepare(layer: &Layer<'_>, form: Form, words: &mut [i64]) -> bool 
     let weights = layer.weight_bytes();
     let z_in = i32::from(layer.record.input_zero);
     let (corr, packed) = words.split_at_mut(correction_words(&g, form));
-    let corr = as_i32_mut(corr);
+    let corr = view_mut::<i32>(corr);
     match form {
         Form::Widened => {
-            let packed = as_i16_mut(packed);
+            let packed = view_mut::<i16>(packed);
             for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
                 let (cb, lane) = (o / 8, o % 8);
                 for (t, src) in w.chunks_exact(g.cin).enumerate() {
@@ -117,7 +88,7 @@ pub(crate) fn prepare(layer: &Layer<'_>, form: Form, words: &mut [i64]) -> bool 
             }
         }
         Form::Dot => {
-            let packed = as_i8_mut(packed);
+            let packed = view_mut::<i8>(packed);
             let groups = g.cin_padded / 4;
             for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
                 let (cb, lane) = (o / 8, o % 8);

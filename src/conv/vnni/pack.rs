@@ -3,6 +3,8 @@
 
 use crate::format::Layer;
 
+use super::super::words::view_mut;
+
 use super::super::{PackShape, Params};
 use super::{BLOCK, COUT_MAX, PACK_MAX, STRIP_MAX};
 
@@ -36,27 +38,6 @@ pub(super) const CONSTANT_ROWS: usize = 7;
 /// Largest prepared form, the stack buffer of an unprepared call.
 pub(super) const WORDS_MAX: usize = CONSTANT_ROWS * COUT_MAX + 1 + PACK_MAX / 8;
 
-pub(super) fn as_i32(w: &[i64]) -> &[i32] {
-    // SAFETY: i32 has a smaller alignment than i64 and every bit pattern is valid; the view
-    // covers exactly the same bytes and borrows them for as long as `w`.
-    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i32>(), w.len() * 2) }
-}
-
-fn as_i32_mut(w: &mut [i64]) -> &mut [i32] {
-    // SAFETY: as `as_i32`, with the unique borrow carried over.
-    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i32>(), w.len() * 2) }
-}
-
-pub(super) fn as_i8(w: &[i64]) -> &[i8] {
-    // SAFETY: as `as_i32`.
-    unsafe { core::slice::from_raw_parts(w.as_ptr().cast::<i8>(), w.len() * 8) }
-}
-
-fn as_i8_mut(w: &mut [i64]) -> &mut [i8] {
-    // SAFETY: as `as_i32_mut`.
-    unsafe { core::slice::from_raw_parts_mut(w.as_mut_ptr().cast::<i8>(), w.len() * 8) }
-}
-
 /// Writes the layer's form for this kernel into `words` (exactly [`prepared_words`] long):
 /// weights packed into `[co/16][tap][ci/4][co%16][ci%4]`, zero where co ≥ C_out or ci ≥ C_in,
 /// and the per-channel constants, which fold the bias and the zero-point correction. Returns
@@ -79,7 +60,7 @@ pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
     let taps = kk * g.cin;
     let (constants, rest) = words.split_at_mut(CONSTANT_ROWS * n16);
     let (flag, packed) = rest.split_at_mut(1);
-    let packed = as_i8_mut(packed);
+    let packed = view_mut::<i8>(packed);
     let (offset, constants) = constants.split_at_mut(n16);
     let (mult, constants) = constants.split_at_mut(n16);
     let (round, constants) = constants.split_at_mut(n16);
@@ -88,7 +69,7 @@ pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
     // saturation can happen; see `Fast`.
     let (fast_round, constants) = constants.split_at_mut(n16);
     let (fast_shift, fast32) = constants.split_at_mut(n16);
-    let (fast_offset, fast_mult) = as_i32_mut(fast32).split_at_mut(n16);
+    let (fast_offset, fast_mult) = view_mut::<i32>(fast32).split_at_mut(n16);
     let residual_bound = if rec.residual {
         // |rq(r − z_res)| for |r − z_res| ≤ 255, plus 1 for the floor of negative values.
         ((255 * i128::from(rec.residual_multiplier).abs() + (1i128 << (rec.residual_shift - 1)))
