@@ -65,6 +65,9 @@ mod pairs;
 // Depthwise 3×3, one channel along one output row at a time (every kernel runs it).
 mod depthwise;
 
+// The blocked output stage the Cortex-M loops share (Pairs, depthwise).
+mod output;
+
 // What the vector kernels share.
 mod vector;
 

@@ -27,7 +27,7 @@
 //! the output map is `⌈input / stride⌉`), a tap column outside it reads the value `z_in`, so
 //! both contribute exactly 0, as §11's "taps inside the map" requires.
 
-use super::pairs::{Channel, Out, ResidualTable, Strided};
+use super::output::{Channel, Out, ResidualTable, Strided};
 use super::{ConvDims, Frame, Params};
 
 use crate::error::Error;
