@@ -33,6 +33,7 @@
 
 use crate::error::Error;
 use crate::format::{Layer, LayerKind};
+use crate::numerics::OutputStage;
 use crate::ops::MapRef;
 use crate::plan::{Interval, Rect};
 
@@ -487,6 +488,17 @@ fn gather(
     }
 }
 
+/// The output stage of `layer` (NUMERICS.md §8): its output zero point, ReLU and residual.
+pub(crate) fn output_stage(layer: &Layer<'_>) -> OutputStage {
+    let rec = &layer.record;
+    let residual = (
+        rec.residual_zero,
+        rec.residual_multiplier,
+        rec.residual_shift,
+    );
+    OutputStage::new(rec.output_zero, rec.relu, rec.residual.then_some(residual))
+}
+
 /// Per-output-channel parameters read straight from the blob (little-endian, unaligned).
 pub(crate) struct Params<'a> {
     bias: &'a [u8],
@@ -521,6 +533,11 @@ impl<'a> Params<'a> {
     #[inline(always)]
     pub(crate) fn shift(&self, o: usize) -> u8 {
         self.shift.get(o).copied().unwrap_or(0)
+    }
+    /// Channel `o`'s `(bias, multiplier, shift)`, as [`OutputStage::apply`] takes them.
+    #[inline(always)]
+    pub(crate) fn channel(&self, o: usize) -> (i32, i32, u8) {
+        (self.bias(o), self.multiplier(o), self.shift(o))
     }
     /// Every channel's `(bias, multiplier, shift)` in order, for as many as all three hold.
     #[inline(always)]

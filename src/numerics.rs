@@ -8,7 +8,8 @@ mod requant;
 mod resample;
 
 pub use requant::{
-    clamp_i8, multiplier_is_valid, quantize_multiplier, requantize, Rescale, ShortRescale,
+    clamp_i8, multiplier_is_valid, quantize_multiplier, requantize, OutputStage, Rescale,
+    ShortRescale,
 };
 pub(crate) use resample::blend_rows;
 pub use resample::{
@@ -320,6 +321,48 @@ fn isqrt_u32(s: u32) -> u32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// NUMERICS.md §8 written out: the output stage is the saturating sum of the two
+    /// requantizations and the output zero point, clamped to `[lo, 127]`.
+    #[test]
+    fn output_stage_is_numerics_8() {
+        let accs = [i32::MIN, -1 << 20, -300, -1, 0, 1, 77, 1 << 20, i32::MAX];
+        let channels = [
+            (0, 0, 62),
+            (5, 1 << 30, 31),
+            (-9, i32::MAX, 40),
+            (i32::MAX, 1 << 30, 1),
+        ];
+        for relu in [false, true] {
+            for z_out in [-128i8, -3, 0, 12, 127] {
+                for residual in [None, Some((-7i8, 1 << 30, 31)), Some((100, i32::MAX, 1))] {
+                    let stage = OutputStage::new(z_out, relu, residual);
+                    let lo = if relu { z_out } else { -128 };
+                    assert_eq!((stage.z_out(), stage.lo()), (z_out, lo));
+                    for acc in accs {
+                        for (b, m, n) in channels {
+                            for r in [-128i8, -1, 0, 127] {
+                                let mut v = i32::from(z_out).saturating_add(requantize(
+                                    acc.saturating_add(b),
+                                    m,
+                                    n,
+                                ));
+                                if let Some((zr, mr, nr)) = residual {
+                                    v = v.saturating_add(requantize(
+                                        i32::from(r) - i32::from(zr),
+                                        mr,
+                                        nr,
+                                    ));
+                                }
+                                let want = v.clamp(i32::from(lo), 127) as i8;
+                                assert_eq!(stage.apply(acc, (b, m, n), r), want);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn isqrt_shifted16_is_isqrt_u64() {

@@ -6,11 +6,11 @@
 //! kernels do not take.
 
 use crate::format::{Layer, LayerKind};
-use crate::numerics::{clamp_i8, requantize};
+use crate::numerics::OutputStage;
 use crate::plan::Rect;
 
 use super::kernel::{Call, Kernel};
-use super::{gather, Frame, Maps, Params, CHUNK, PATCH};
+use super::{gather, output_stage, Frame, Maps, Params, CHUNK, PATCH};
 
 /// The token of [`super::ConvKernel::Block8`] (every CPU runs it).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -54,6 +54,7 @@ pub(super) fn rows(call: Call<'_, '_>, region: &Rect, short: bool) -> bool {
         short,
         layer,
         params: Params::of(layer),
+        stage: output_stage(layer),
         taps,
         padded,
     };
@@ -67,6 +68,7 @@ struct Ctx<'l, 'a> {
     short: bool,
     layer: &'l Layer<'a>,
     params: Params<'a>,
+    stage: OutputStage,
     taps: usize,
     padded: usize,
 }
@@ -144,8 +146,6 @@ impl Ctx<'_, '_> {
         let (taps, padded) = (self.taps, self.padded);
         let cout = usize::from(rec.out_channels);
         let weights = self.layer.weight_bytes();
-        let lo = if rec.relu { rec.output_zero } else { -128 };
-        let z_out = i32::from(rec.output_zero);
         for (o, w) in weights.chunks_exact(taps).take(cout).enumerate() {
             // Widen this filter once for the whole block.
             for (d, &s) in wide[..taps].iter_mut().zip(w) {
@@ -160,20 +160,7 @@ impl Ctx<'_, '_> {
             }
             for (j, &a) in acc.iter().enumerate().take(n) {
                 let at = out_frame.index(x + j, y) + o;
-                let mut v = z_out.saturating_add(requantize(
-                    a.saturating_add(self.params.bias(o)),
-                    self.params.multiplier(o),
-                    self.params.shift(o),
-                ));
-                if rec.residual {
-                    let r = i32::from(output[at]) - i32::from(rec.residual_zero);
-                    v = v.saturating_add(requantize(
-                        r,
-                        rec.residual_multiplier,
-                        rec.residual_shift,
-                    ));
-                }
-                output[at] = clamp_i8(v, lo);
+                output[at] = self.stage.apply(a, self.params.channel(o), output[at]);
             }
         }
     }

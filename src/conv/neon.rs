@@ -31,12 +31,12 @@
 use core::arch::aarch64::*;
 
 use crate::format::Layer;
-use crate::numerics::{clamp_i8, requantize};
+use crate::numerics::OutputStage;
 use crate::plan::Rect;
 
 use super::kernel::{Call, Kernel};
 use super::vector::{for_each_channel_block, run_blocks, with_form, Strip};
-use super::{Maps, Params};
+use super::{output_stage, Maps, Params};
 
 mod pack;
 
@@ -163,12 +163,7 @@ fn with_layer_form(
 /// from the blob.
 struct Requant<'a> {
     params: Params<'a>,
-    residual: bool,
-    residual_zero: i8,
-    residual_mult: i32,
-    residual_shift: u8,
-    z_out: i8,
-    lo: i8,
+    stage: OutputStage,
     cout: usize,
 }
 
@@ -177,12 +172,7 @@ impl<'a> Requant<'a> {
         let rec = &layer.record;
         Requant {
             params: Params::of(layer),
-            residual: rec.residual,
-            residual_zero: rec.residual_zero,
-            residual_mult: rec.residual_multiplier,
-            residual_shift: rec.residual_shift,
-            z_out: rec.output_zero,
-            lo: if rec.relu { rec.output_zero } else { -128 },
+            stage: output_stage(layer),
             cout: usize::from(rec.out_channels),
         }
     }
@@ -191,17 +181,7 @@ impl<'a> Requant<'a> {
     /// it (`r` is the residual input stored in place).
     #[inline]
     fn byte(&self, acc: i32, o: usize, r: i8) -> i8 {
-        let p = &self.params;
-        let mut v = i32::from(self.z_out).saturating_add(requantize(
-            acc.saturating_add(p.bias(o)),
-            p.multiplier(o),
-            p.shift(o),
-        ));
-        if self.residual {
-            let r = i32::from(r) - i32::from(self.residual_zero);
-            v = v.saturating_add(requantize(r, self.residual_mult, self.residual_shift));
-        }
-        clamp_i8(v, self.lo)
+        self.stage.apply(acc, self.params.channel(o), r)
     }
 
     /// Stores channels `c0..c0 + 8·NV` (those below C_out) of the first `n` pixels, whose

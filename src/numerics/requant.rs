@@ -169,3 +169,58 @@ pub fn clamp_i8(v: i32, lo: i8) -> i8 {
     // sign-extended result, needs no SXTB before the store.
     v.clamp(-128, 127).max(i32::from(lo)) as i8
 }
+
+/// NUMERICS.md §8's output stage, what all outputs of one conv layer share: the output zero
+/// point, the clamp's lower end (`z_out` after ReLU, −128 without) and, for a residual layer,
+/// the rescale of the block input `r` (§9), so that a channel's output from its accumulator
+/// is `y = clamp(z_out + rq(acc + bias, M, n) + rq(r − z_res, M_res, n_res), lo, 127)`, each
+/// add saturating.
+///
+/// The one scalar form of the stage: every kernel's output goes through
+/// [`OutputStage::apply`] where it does not run a vector or blocked form of it
+/// (`conv/output.rs`, the x86-64 kernels' lanes), and those are tested against it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OutputStage {
+    z_out: i32,
+    lo: i8,
+    /// `(z_res, M_res, n_res)` of a residual layer.
+    residual: Option<(i32, i32, u8)>,
+}
+
+impl OutputStage {
+    /// The stage of a layer with output zero point `z_out`, ReLU or not, and for a residual
+    /// layer the block input's `(z_res, M_res, n_res)`.
+    #[inline(always)]
+    pub fn new(z_out: i8, relu: bool, residual: Option<(i8, i32, u8)>) -> OutputStage {
+        OutputStage {
+            z_out: i32::from(z_out),
+            lo: if relu { z_out } else { -128 },
+            residual: residual.map(|(zero, m, n)| (i32::from(zero), m, n)),
+        }
+    }
+
+    /// The output zero point.
+    #[inline(always)]
+    pub fn z_out(&self) -> i8 {
+        self.z_out as i8
+    }
+
+    /// The clamp's lower end: `z_out` after ReLU, −128 without.
+    #[inline(always)]
+    pub fn lo(&self) -> i8 {
+        self.lo
+    }
+
+    /// One output from its accumulator `acc` and its channel's `(bias, M, n)`; `r` is the
+    /// block input at the same pixel and channel (read only for a residual layer).
+    #[inline(always)]
+    pub fn apply(&self, acc: i32, (bias, multiplier, shift): (i32, i32, u8), r: i8) -> i8 {
+        let mut v =
+            self.z_out
+                .saturating_add(requantize(acc.saturating_add(bias), multiplier, shift));
+        if let Some((zero, m, n)) = self.residual {
+            v = v.saturating_add(requantize(i32::from(r) - zero, m, n));
+        }
+        clamp_i8(v, self.lo)
+    }
+}

@@ -5,10 +5,10 @@
 use core::arch::x86_64::*;
 
 use crate::format::Layer;
-use crate::numerics::{clamp_i8, requantize};
+use crate::numerics::OutputStage;
 
 use super::super::words::view;
-use super::super::Params;
+use super::super::{output_stage, Params};
 use super::pack::{shift_constants, CONSTANT_ROWS};
 
 /// The requantization of `layer` from its constant rows and flag (the first
@@ -48,12 +48,7 @@ pub(super) fn requant_of<'a>(
     Some(Requant {
         params: Params::of(layer),
         correction,
-        residual_zero: rec.residual_zero,
-        residual_mult: rec.residual_multiplier,
-        residual_shift: rec.residual_shift,
-        residual: rec.residual,
-        z_out: rec.output_zero,
-        lo: if rec.relu { rec.output_zero } else { -128 },
+        stage: output_stage(layer),
         cout: usize::from(rec.out_channels),
         fast,
     })
@@ -65,12 +60,7 @@ pub(super) struct Requant<'a> {
     /// Added (wrapping) to an accumulator before the scalar requantization: the AVX-VNNI
     /// kernel's `−(z_in + 128)·Σw` (its accumulators are `Σ w·u`).
     correction: Option<&'a [i32]>,
-    residual: bool,
-    residual_zero: i8,
-    residual_mult: i32,
-    residual_shift: u8,
-    z_out: i8,
-    lo: i8,
+    stage: OutputStage,
     cout: usize,
     fast: Option<Fast<'a>>,
 }
@@ -148,22 +138,12 @@ pub(super) unsafe fn store<const P: usize, const NV: usize>(
 /// computes it (`r` is the residual input stored in place).
 #[inline]
 fn requantize_scalar(acc: i32, rq: &Requant<'_>, o: usize, r: i8) -> i8 {
-    let p = &rq.params;
     // Exact: the true accumulator fits i32 (|acc| ≤ 255·9·256·128).
     let acc = match rq.correction {
         Some(c) => acc.wrapping_add(c.get(o).copied().unwrap_or(0)),
         None => acc,
     };
-    let mut v = i32::from(rq.z_out).saturating_add(requantize(
-        acc.saturating_add(p.bias(o)),
-        p.multiplier(o),
-        p.shift(o),
-    ));
-    if rq.residual {
-        let r = i32::from(r) - i32::from(rq.residual_zero);
-        v = v.saturating_add(requantize(r, rq.residual_mult, rq.residual_shift));
-    }
-    clamp_i8(v, rq.lo)
+    rq.stage.apply(acc, rq.params.channel(o), r)
 }
 
 /// `(x·m + 2ⁿ⁻¹) >> n` per i32 lane (the caller guarantees the results fit i32): even lanes by
@@ -207,8 +187,8 @@ fn store_fast<const P: usize, const NV: usize>(
     output: &mut [i8],
     bases: &[usize; P],
 ) {
-    let z_out = _mm256_set1_epi32(i32::from(rq.z_out));
-    let lo = _mm256_set1_epi32(i32::from(rq.lo));
+    let z_out = _mm256_set1_epi32(i32::from(rq.stage.z_out()));
+    let lo = _mm256_set1_epi32(i32::from(rq.stage.lo()));
     let hi = _mm256_set1_epi32(127);
     // Gathers byte 0 of each i32 lane after the two packs: dwords 0 and 4.
     let gather = _mm256_setr_epi32(0, 4, 0, 4, 0, 4, 0, 4);
@@ -282,6 +262,7 @@ fn lanes64(s: &[i64], c: usize) -> __m256i {
 mod tests {
     use super::super::{pack, Avx2};
     use super::*;
+    use crate::numerics::requantize;
 
     /// The logical-shift form of the arithmetic shift with rounding equals `requantize` at the
     /// extremes of every valid shift, on all 8 lanes (even and odd use different constants).
