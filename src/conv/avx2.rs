@@ -39,7 +39,7 @@ use crate::format::Layer;
 use crate::plan::Rect;
 
 use super::kernel::{Call, Kernel};
-use super::vector::{for_each_channel_block, run_blocks, with_form, Strip};
+use super::vector::{for_each_channel_block, run_blocks, run_prepared, Strip};
 use super::Maps;
 
 mod pack;
@@ -122,12 +122,7 @@ impl Kernel for Avx2 {
     /// this kernel's budgets. The call's prepared form is the layer's [`prepare`]d form, or
     /// empty: then the layer is prepared on the stack for this call.
     fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
-        let layer = call.params.layer;
-        let Some(words) = prepared_words(layer).filter(|_| call.params.stride == 1) else {
-            return false;
-        };
-        let maps = call.maps;
-        with_form::<WORDS_MAX>(layer, call.params.prepared, words, prepare, |form| {
+        run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where `detect` found AVX2.
             unsafe { conv_avx2(layer, form, maps, region) }
         })
@@ -266,12 +261,7 @@ impl Kernel for AvxVnni {
     /// As [`Avx2`]'s: the call's prepared form is the layer's [`prepare_vnni`]d form, or empty
     /// (then it is prepared on the stack for this call).
     fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
-        let layer = call.params.layer;
-        let Some(words) = vnni_prepared_words(layer).filter(|_| call.params.stride == 1) else {
-            return false;
-        };
-        let maps = call.maps;
-        with_form::<VNNI_WORDS_MAX>(layer, call.params.prepared, words, prepare_vnni, |form| {
+        run_prepared::<Self, VNNI_WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where `detect` found AVX2 and AVX-VNNI.
             unsafe { conv_avxvnni(layer, form, maps, region) }
         })

@@ -35,7 +35,7 @@ use crate::numerics::OutputStage;
 use crate::plan::Rect;
 
 use super::kernel::{Call, Kernel};
-use super::vector::{for_each_channel_block, run_blocks, with_form, Strip};
+use super::vector::{for_each_channel_block, run_blocks, run_prepared, Strip};
 use super::{output_stage, Maps, Params};
 
 mod pack;
@@ -113,7 +113,7 @@ impl Kernel for Neon {
         prepare(layer, Form::Widened, dst)
     }
     fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
-        with_layer_form(call, Form::Widened, |layer, form, maps| {
+        run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where the build has NEON.
             unsafe { conv_neon(layer, form, maps, region) }
         })
@@ -132,31 +132,11 @@ impl Kernel for Sdot {
         prepare(layer, Form::Dot, dst)
     }
     fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
-        with_layer_form(call, Form::Dot, |layer, form, maps| {
+        run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where the CPU has NEON and dotprod.
             unsafe { conv_sdot(layer, form, maps, region) }
         })
     }
-}
-
-/// Runs `run` on a stride-1 call's layer in `form` (the call's prepared form where it is one,
-/// else one made on the stack for this call); `false` (nothing written) for a strided call and
-/// a layer outside this kernel's budgets.
-#[inline(always)]
-fn with_layer_form(
-    call: Call<'_, '_>,
-    form: Form,
-    run: impl FnOnce(&Layer<'_>, &[i64], Maps<'_, '_>) -> bool,
-) -> bool {
-    let layer = call.params.layer;
-    let Some(words) = prepared_words(layer, form).filter(|_| call.params.stride == 1) else {
-        return false;
-    };
-    let maps = call.maps;
-    let pack = |layer: &Layer<'_>, words: &mut [i64]| prepare(layer, form, words);
-    with_form::<WORDS_MAX>(layer, call.params.prepared, words, pack, |packed| {
-        run(layer, packed, maps)
-    })
 }
 
 /// How accumulators become output bytes (NUMERICS.md §8), with the per-channel constants read

@@ -14,6 +14,7 @@
 use crate::format::{Layer, LayerKind};
 use crate::plan::Rect;
 
+use super::kernel::{Call, Kernel};
 use super::{Maps, PreparedLayer};
 
 /// A conv layer's counts as a vector kernel packs it. `C_in` is padded to the group of input
@@ -59,11 +60,30 @@ impl PackShape {
     }
 }
 
+/// [`super::kernel::Kernel::run`] of a vector kernel `K` whose stack form is at most `N` words:
+/// `run(layer, form, maps)` for a stride-1 call of a layer `K` prepares, on the call's prepared
+/// form where it is `K`'s, else on one [`Kernel::prepare`] writes on the stack for this call;
+/// `false` (nothing written) for a strided call and a layer outside `K`'s budgets.
+#[inline(always)]
+pub(crate) fn run_prepared<K: Kernel, const N: usize>(
+    call: Call<'_, '_>,
+    run: impl FnOnce(&Layer<'_>, &[i64], Maps<'_, '_>) -> bool,
+) -> bool {
+    let layer = call.params.layer;
+    let Some(words) = K::prepared_words(layer).filter(|_| call.params.stride == 1) else {
+        return false;
+    };
+    let maps = call.maps;
+    with_form::<N>(layer, call.params.prepared, words, K::prepare, |form| {
+        run(layer, form, maps)
+    })
+}
+
 /// Runs `run` on the layer's form for a kernel: `prepared` where it is one (`words` long), else
 /// one that `prepare` writes into a stack buffer of `N` words for this call. `false` where
 /// `prepare` refuses the layer or `run` does.
 #[inline(always)]
-pub(crate) fn with_form<const N: usize>(
+fn with_form<const N: usize>(
     layer: &Layer<'_>,
     prepared: PreparedLayer<'_>,
     words: usize,

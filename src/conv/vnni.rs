@@ -25,7 +25,7 @@ use crate::format::Layer;
 use crate::plan::Rect;
 
 use super::kernel::{Call, Kernel};
-use super::vector::{for_each_channel_block, run_blocks, with_form, Strip};
+use super::vector::{for_each_channel_block, run_blocks, run_prepared, Strip};
 use super::Maps;
 
 mod pack;
@@ -79,12 +79,7 @@ impl Kernel for Avx512Vnni {
     /// The call's prepared form is the layer's [`prepare`]d form, or empty: then the layer is
     /// prepared on the stack for this call.
     fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
-        let layer = call.params.layer;
-        let Some(words) = prepared_words(layer).filter(|_| call.params.stride == 1) else {
-            return false;
-        };
-        let maps = call.maps;
-        with_form::<WORDS_MAX>(layer, call.params.prepared, words, prepare, |form| {
+        run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where `detect` found every feature `conv_avx512`
             // enables.
             unsafe { conv_avx512(layer, form, maps, region) }
