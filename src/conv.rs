@@ -11,7 +11,8 @@
 //! accumulator: the shape LLVM turns into `pmaddwd` on x86 and SMLAD pairs on Cortex-M.
 //!
 //! Vector kernels, each in its own module with a token type that only its run-time detection
-//! makes (the only `unsafe` in the crate; [`ConvKernel::detect`] picks the fastest):
+//! makes (their `unsafe` is listed with the crate's other uses in the crate docs;
+//! [`ConvKernel::detect`] picks the fastest):
 //! - x86-64 `avx512f`, `avx512bw`, `avx512vnni` (a recent Xeon): `ConvKernel::Vnni512`
 //!   (`conv/vnni.rs`), `vpdpbusd` on u8-offset activations with an exact per-channel
 //!   correction, register-blocked;

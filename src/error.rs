@@ -215,7 +215,7 @@ impl fmt::Display for FormatError {
             }
             BadMagic { found } => write!(f, "not an AutoScaler blob (magic {found:02x?})"),
             UnsupportedVersion { found } => {
-                write!(f, "unsupported blob format version {found} (this crate reads 1)")
+                write!(f, "unsupported blob format version {found} (this crate reads 1 and 2)")
             }
             BadRecordLength { section, found } => {
                 write!(f, "{section} declares length {found}, the format fixes another")

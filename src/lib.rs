@@ -1,7 +1,6 @@
-//! AutoScaler int8 engine for microcontrollers: `#![no_std]`, no heap, no `unsafe` (except the
-//! vector conv kernels chosen at run time, `src/conv/{vnni,avx2,neon}.rs` with their x86-64
-//! detection `src/arch/x86.rs` and the cast of their prepared words `src/conv/words.rs`, and
-//! the Armv7E-M `asm!` loops; see the anti-goals below).
+//! AutoScaler int8 engine for microcontrollers: `#![no_std]`, no heap, no `unsafe` outside the
+//! places listed under the anti-goals below (the vector conv kernels chosen at run time, their
+//! x86-64 detection and word views, and the Armv7E-M `asm!` loops).
 //!
 //! AutoScaler (Wang et al., CVPR 2017) computes a dense descriptor map — C int8 values per pixel
 //! whose inner products are highest between corresponding pixels of two images — from a feature
@@ -23,21 +22,26 @@
 //! # Anti-goals
 //! - No float inference (the f32 reference lives in `autoscaler-tools`), no training, no
 //!   matching (inner products over descriptors are the caller's, NUMERICS.md §10).
-//! - No threads, no allocation, no global state; no `unsafe` outside the vector kernels
-//!   `src/conv/vnni.rs` (AVX-512 VNNI), `src/conv/avx2.rs` (AVX2, AVX-VNNI) and `src/conv/neon.rs`
-//!   (AArch64 NEON and `sdot`), with the x86-64 feature detection (`src/arch/x86.rs`, cpuid
-//!   and XCR0) and the one view of prepared `i64` words as narrower integers
-//!   (`src/conv/words.rs`): feature detection, calls of `#[target_feature]` functions made
-//!   reachable only by a detected token ([`conv::ConvKernel::detect`]), and vector
-//!   loads/stores; each use states its invariant and every kernel is tested bit-identical to
-//!   the portable one. On Armv7E-M (Cortex-M4/M7), a few DSP inner loops are `asm!`
-//!   blocks (`cfg(autoscaler_smlad)`, next to the portable loop they replace): the SMLAD dot
-//!   products and output stages of `src/conv/pairs.rs`, the depthwise loops, the ReLU of
-//!   `src/conv.rs` (SSUB8/SEL), the descriptor norm's sum of squares, the row and column
-//!   blends of up-sampling (`numerics::blend_rows`, `ops.rs`), and fusion's per-value loops
-//!   and requantization (`fuse.rs`); each runs over ranges checked before them (a block's
+//! - No threads, no allocation, no global state; `#![deny(unsafe_code)]`, allowed only here:
+//!   - the vector kernels `src/conv/vnni.rs` (AVX-512 VNNI), `src/conv/avx2.rs` (AVX2,
+//!     AVX-VNNI) and `src/conv/neon.rs` (AArch64 NEON and `sdot`), with their submodules:
+//!     calls of `#[target_feature]` functions made reachable only by a detected token
+//!     ([`conv::ConvKernel::detect`]) and vector loads/stores;
+//!   - the x86-64 feature detection, `src/arch/x86.rs` (cpuid and XCR0), and the one view of
+//!     prepared `i64` words as narrower integers, `src/conv/words.rs`;
+//!   - on Armv7E-M (Cortex-M4/M7, `cfg(autoscaler_smlad)`), the DSP inner loops written as
+//!     `asm!` next to the portable loop they replace: the SMLAD dot products of
+//!     `src/conv/pairs.rs` and its im2col widening (`conv/pairs/columns.rs`), the blocked
+//!     output stage (`conv/output.rs`), the depthwise loops (`conv/depthwise.rs`), the ReLU
+//!     of `src/conv.rs` (SSUB8/SEL), the descriptor norm's sum of squares and division
+//!     (`numerics.rs`), the row and column blends of up-sampling (`numerics/resample.rs`,
+//!     `ops.rs`), fusion's per-value loops and requantization (`fuse.rs`), and the row copy
+//!     and the empty `keep_rolled` of `src/arch.rs`.
+//!
+//!   Each use states its invariant (`SAFETY:`); every vector kernel is tested bit-identical
+//!   to the portable one, and each asm loop runs over ranges checked before it (a block's
 //!   output stage once for the block), compared with the host by the firmware's digests
-//!   (`tests/firmware/run.sh`); `keep_rolled` below is an empty one.
+//!   (`tests/firmware/run.sh`).
 //! - No image decoding or colour conversion beyond [`numerics::luma`]: a gray model takes a
 //!   [`PixelFormat::Gray8`] view, an RGB model an [`PixelFormat::Rgb8`] view.
 //!

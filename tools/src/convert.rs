@@ -4,7 +4,6 @@
 
 use std::fmt::Write as _;
 
-use autoscaler::{FormatError, Model};
 use serde_json::{json, Value};
 
 use crate::calibrate::{calibrate, CalibrateError, Calibration, Clipping, ModelInput};
@@ -25,14 +24,10 @@ pub struct Conversion {
     /// For each calibrated op, its conv layer (index into [`QuantizedModel::weights`]), if it
     /// is a conv.
     pub layer_weights: Vec<Option<usize>>,
-    /// Int8 engine vs f32 reference on the calibration images (None when the engine cannot
-    /// read the blob's format version yet: see [`Conversion::fidelity_skipped`]).
-    pub calibration_fidelity: Option<Fidelity>,
-    /// Int8 engine vs f32 reference on the evaluation images (None when none were given or the
-    /// comparison was skipped).
+    /// Int8 engine vs f32 reference on the calibration images.
+    pub calibration_fidelity: Fidelity,
+    /// Int8 engine vs f32 reference on the evaluation images (None when none were given).
     pub eval_fidelity: Option<Fidelity>,
-    /// Why the engine comparison was skipped, if it was.
-    pub fidelity_skipped: Option<String>,
 }
 
 /// Why a conversion failed.
@@ -104,24 +99,11 @@ pub fn convert(
     let fid = |imgs: &[ModelInput]| {
         int8_vs_reference(&quantized.blob, &reference, imgs).map_err(ConvertError::Fidelity)
     };
-    // The int8 engine reads format version 2 once issue 15's engine side lands; until then a
-    // version-2 blob is written and checked by the tools alone.
-    let fidelity_skipped = match Model::parse(&quantized.blob) {
-        Err(e @ FormatError::UnsupportedVersion { .. }) => {
-            Some(format!("the int8 engine cannot run this blob yet ({e})"))
-        }
-        _ => None,
-    };
-    let (calibration_fidelity, eval_fidelity) = if fidelity_skipped.is_some() {
-        (None, None)
+    let calibration_fidelity = fid(images)?;
+    let eval_fidelity = if eval_images.is_empty() {
+        None
     } else {
-        let cal = fid(images)?;
-        let eval = if eval_images.is_empty() {
-            None
-        } else {
-            Some(fid(eval_images)?)
-        };
-        (Some(cal), eval)
+        Some(fid(eval_images)?)
     };
     Ok(Conversion {
         quantized,
@@ -130,7 +112,6 @@ pub fn convert(
         layer_weights,
         calibration_fidelity,
         eval_fidelity,
-        fidelity_skipped,
     })
 }
 
@@ -231,12 +212,7 @@ impl Conversion {
             db(d.sqnr_db),
             db(d.minmax_sqnr_db),
         );
-        if let Some(c) = &self.calibration_fidelity {
-            s.push_str(&fidelity_line("calibration", c));
-        }
-        if let Some(why) = &self.fidelity_skipped {
-            let _ = writeln!(s, "int8 engine vs f32 reference: skipped: {why}");
-        }
+        s.push_str(&fidelity_line("calibration", &self.calibration_fidelity));
         if let Some(e) = &self.eval_fidelity {
             s.push_str(&fidelity_line("evaluation", e));
         }
@@ -284,7 +260,7 @@ impl Conversion {
                 "sqnr_db": db_json(d.sqnr_db),
                 "minmax_sqnr_db": db_json(d.minmax_sqnr_db),
             },
-            "calibration_fidelity": self.calibration_fidelity.as_ref().map(fidelity_json),
+            "calibration_fidelity": fidelity_json(&self.calibration_fidelity),
             "eval_fidelity": self.eval_fidelity.as_ref().map(fidelity_json),
         })
     }

@@ -394,16 +394,17 @@ pub fn quantize_model(
         softmax,
     };
     let blob = write_blob(&contents)?;
-    match Model::parse(&blob) {
-        Ok(_) => {}
-        // The engine does not read format version 2 yet (issue 15): nothing to check against.
-        Err(FormatError::UnsupportedVersion { found: 2 }) if cfg.version == 2 => {}
-        Err(e) => return Err(e.into()),
-    }
+    check_written(&blob)?;
     Ok(QuantizedModel {
         blob,
         weights: weight_report,
     })
+}
+
+/// The engine's parse of a blob just written: every version the writer emits must load, so
+/// any [`FormatError`] (an unsupported version included) is a writer bug reported as one.
+fn check_written(blob: &[u8]) -> Result<(), QuantizeError> {
+    Model::parse(blob).map(drop).map_err(QuantizeError::Format)
 }
 
 /// The op table of a version-2 model (FORMAT.md §2.1).
@@ -503,6 +504,28 @@ mod tests {
         let p = QuantParams::asymmetric(0.5, 1.0); // widened to [0, 1]
         assert_eq!(p.zero, -128);
         assert_eq!(QuantParams::asymmetric(0.0, 0.0).scale, 1.0);
+    }
+
+    /// The check of a written blob passes a format-2 blob and names any version the engine
+    /// does not read (no version is waved through).
+    #[test]
+    fn written_blob_of_another_version_is_an_error() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../model-weights/autoscaler-mcu-c32.asq"
+        );
+        let mut blob = std::fs::read(path).unwrap();
+        assert_eq!(check_written(&blob), Ok(()));
+        for version in [0u16, 3] {
+            blob[8..10].copy_from_slice(&version.to_le_bytes());
+            autoscaler::seal(&mut blob);
+            assert_eq!(
+                check_written(&blob),
+                Err(QuantizeError::Format(FormatError::UnsupportedVersion {
+                    found: version
+                }))
+            );
+        }
     }
 
     #[test]

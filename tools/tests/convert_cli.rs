@@ -270,6 +270,24 @@ fn unknown_variant_is_named() {
     assert_failed(&r, &out, &["unknown variant \"x3\""]);
 }
 
+/// A config version other than 1 or 2 is named as such, whichever schema the rest of the file
+/// follows (the version picks the schema; no version is read as another).
+#[test]
+fn unknown_config_version_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, version) in [("random-x2-c8", 1), ("random-graph-c8", 2)] {
+        let (w, c) = random_model(name);
+        let text = std::fs::read_to_string(c).unwrap();
+        let from = format!("\"version\": {version}");
+        assert!(text.contains(&from), "{name}: no {from}");
+        let c2 = dir.path().join(format!("{name}.json"));
+        std::fs::write(&c2, text.replace(&from, "\"version\": 3")).unwrap();
+        let out = dir.path().join(format!("{name}.asq"));
+        let r = convert(&w, &c2, &[&calibration_dir()], &out);
+        assert_failed(&r, &out, &["field `version` is 3, expected 1 or 2"]);
+    }
+}
+
 #[test]
 fn empty_calibration_set_is_refused() {
     let dir = tempfile::tempdir().unwrap();

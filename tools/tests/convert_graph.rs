@@ -211,8 +211,7 @@ fn graph_model_writes_a_version_2_blob_field_by_field() {
 #[test]
 fn graph_model_int8_engine_tracks_the_f32_reference() {
     let conv = converted(&load());
-    assert_eq!(conv.fidelity_skipped, None, "the engine reads format 2");
-    let cal = conv.calibration_fidelity.as_ref().unwrap();
+    let cal = &conv.calibration_fidelity;
     let eval = conv.eval_fidelity.as_ref().unwrap();
     println!(
         "graph c8: cosine {:.4} (calibration), {:.4} (eval), attention MAE {:?}",

@@ -40,9 +40,7 @@ fn int8_engine_tracks_the_f32_reference_on_unseen_images() {
         let f = conv.eval_fidelity.as_ref().unwrap();
         println!(
             "{name}: eval mean cosine {:.4} (calibration {:.4}), attention error {:?}",
-            f.mean_cosine,
-            conv.calibration_fidelity.as_ref().unwrap().mean_cosine,
-            f.attention_mae
+            f.mean_cosine, conv.calibration_fidelity.mean_cosine, f.attention_mae
         );
         assert_eq!(f.images.len(), 3);
         assert!(f.mean_cosine >= 0.998, "{name}: {}", f.mean_cosine);
@@ -54,7 +52,7 @@ fn int8_engine_tracks_the_f32_reference_on_unseen_images() {
                 img.min_cosine
             );
         }
-        assert!(conv.calibration_fidelity.as_ref().unwrap().mean_cosine >= 0.998);
+        assert!(conv.calibration_fidelity.mean_cosine >= 0.998);
         match (model.config.variant.has_attention(), f.attention_mae) {
             (true, Some(e)) => assert!(e <= 0.04, "{name}: attention error {e}"),
             (false, None) => {}

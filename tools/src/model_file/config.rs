@@ -208,15 +208,20 @@ impl ModelConfig {
     pub fn from_json(text: &str) -> Result<Self, ModelError> {
         let cfg_err = |e: serde_json::Error| ModelError::Config(e.to_string());
         let value: Value = serde_json::from_str(text).map_err(cfg_err)?;
+        // The version picks the schema, so an unknown one is named before either schema's
+        // fields are (without a number, the version-1 schema names the field).
         match value.get("version").and_then(Value::as_u64) {
             Some(2) => {
                 let raw: RawConfigV2 = serde_json::from_value(value).map_err(cfg_err)?;
                 raw.validate()
             }
-            _ => {
+            Some(1) | None => {
                 let raw: RawConfig = serde_json::from_value(value).map_err(cfg_err)?;
                 raw.validate()
             }
+            Some(v) => Err(ModelError::Config(format!(
+                "field `version` is {v}, expected 1 or 2"
+            ))),
         }
     }
 }
