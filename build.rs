@@ -6,7 +6,7 @@
 //!
 //! `autoscaler_mclass`: the target is an M-profile Arm core (`thumbv6m-`, `thumbv7m-`,
 //! `thumbv7em-`, `thumbv8m.*`), whose LLVM backend unrolls small loops at run time; see
-//! `keep_rolled` in `src/lib.rs`.
+//! `keep_rolled` in `src/arch.rs`.
 fn main() {
     println!("cargo::rustc-check-cfg=cfg(autoscaler_smlad)");
     println!("cargo::rustc-check-cfg=cfg(autoscaler_mclass)");

@@ -335,7 +335,8 @@ const CHUNK: usize = 8;
 /// [`Error::KernelShape`] if the maps' channels differ from the layer's, a buffer is shorter
 /// than its frame, the map sizes do not fit the stride, `region` is not inside the output map
 /// and frame, the input frame lacks a tap inside the map, or `k·k·C_in` exceeds the patch
-/// buffer (never for valid blobs: C_in ≤ 256). Nothing is written then.
+/// buffer (never for valid blobs: C_in ≤ 256). Nothing is written then. [`Error::Internal`]
+/// if a bound a kernel's own sizing guarantees fails (a bug; part of `region` may be written).
 pub fn conv(
     kernel: ConvKernel,
     params: &ConvParams<'_, '_>,
@@ -424,7 +425,7 @@ fn conv_in(
         maps: maps.reborrow(),
         buffers,
     };
-    if kernel.run(call, region) {
+    if kernel.run(call, region)? {
         return Ok(());
     }
     // The portable loop for what the kernel does not take, reducing as the kernel would.

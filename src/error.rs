@@ -1,12 +1,17 @@
-//! Errors of the crate, embedded-hal style: every detailed error carries the offending values and
-//! maps to a small [`FormatErrorKind`] that firmware can match on without caring about details.
+//! Errors of the crate, embedded-hal 1.0 style: every detailed error carries the offending
+//! values and maps, by `kind()`, to a small kind ([`ErrorKind`], [`FormatErrorKind`]) that
+//! firmware can match on without caring about details. Every enum here is
+//! `#[non_exhaustive]`: a later version may add variants (a minor release; see the README's
+//! "Versioning"), so matches need a `_` arm.
 //!
 //! Nothing here allocates; `Display` writes fixed text plus numbers.
 
 use core::fmt;
+use core::panic::Location;
 
 /// Which part of a quantized blob an offset/length error is about (FORMAT.md §2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
 pub enum Section {
     /// The 64-byte header.
     Header,
@@ -47,6 +52,7 @@ impl fmt::Display for Section {
 /// Coarse classification of a [`FormatError`], for code that only needs to know what went wrong
 /// in general (like `embedded_hal::i2c::ErrorKind`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
 pub enum FormatErrorKind {
     /// The buffer is shorter than the blob claims or than a header.
     Truncated,
@@ -64,6 +70,7 @@ pub enum FormatErrorKind {
 
 /// Why [`crate::Model::parse`] rejected a blob. Each variant names the offending values.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
 pub enum FormatError {
     /// The buffer is shorter than the minimum a blob can be.
     TooShort {
@@ -286,9 +293,30 @@ impl fmt::Display for FormatError {
 
 impl core::error::Error for FormatError {}
 
+/// Coarse classification of an [`Error`] ([`Error::kind`]), for code that only needs to know
+/// what went wrong in general (like `embedded_hal::i2c::ErrorKind`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum ErrorKind {
+    /// The model blob was rejected ([`FormatError::kind`] says more).
+    Model,
+    /// The image view does not fit its buffer, or its pixel format not the model.
+    Image,
+    /// A tile size, part, plan or output request that does not fit the model or image.
+    Config,
+    /// A caller's buffer (scratch, prepared memory, output, a kernel's maps) is too small or
+    /// does not fit the call.
+    Buffer,
+    /// A size computation overflowed `usize`.
+    Overflow,
+    /// A bound inside the engine failed: a bug in this crate ([`Error::Internal`]).
+    Internal,
+}
+
 /// Why an extraction (or its planning) could not run. Produced by [`crate::Plan::new`],
 /// [`crate::scratch_len`], [`crate::extract()`] and the kernels; never by a panic.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
 pub enum Error {
     /// The model blob was rejected by [`crate::Model::parse`].
     Model(FormatError),
@@ -365,6 +393,57 @@ pub enum Error {
     SizeOverflow,
     /// A kernel was called with buffers, frames or a layer that do not fit together.
     KernelShape,
+    /// A bound the engine's own sizing guarantees failed inside a kernel: a bug in this crate,
+    /// reported instead of a panic or an unwritten output (debug builds panic at `site`).
+    Internal {
+        /// Where in the crate's source the bound failed.
+        site: &'static Location<'static>,
+    },
+}
+
+impl Error {
+    /// The coarse class of this error.
+    pub fn kind(&self) -> ErrorKind {
+        use Error::*;
+        match self {
+            Model(_) => ErrorKind::Model,
+            InvalidImageSize { .. }
+            | InvalidStride { .. }
+            | ImageBufferTooSmall { .. }
+            | InputMismatch { .. } => ErrorKind::Image,
+            InvalidTileSize { .. } | NoAttention | InvalidPart { .. } | PlanMismatch => {
+                ErrorKind::Config
+            }
+            ScratchTooSmall { .. }
+            | PreparedTooSmall { .. }
+            | OutputSizeMismatch { .. }
+            | KernelShape => ErrorKind::Buffer,
+            SizeOverflow => ErrorKind::Overflow,
+            Internal { .. } => ErrorKind::Internal,
+        }
+    }
+}
+
+/// `Ok(())` where `holds`, else [`internal`] at the caller's site: for the bounds a kernel's
+/// caller sizes so that they always hold.
+#[track_caller]
+#[inline(always)]
+pub(crate) fn ensure(holds: bool) -> Result<(), Error> {
+    if holds {
+        Ok(())
+    } else {
+        Err(internal())
+    }
+}
+
+/// [`Error::Internal`] at the caller's site; a panic there in debug builds (it is a bug).
+#[track_caller]
+#[cold]
+pub(crate) fn internal() -> Error {
+    debug_assert!(false, "internal bound failed");
+    Error::Internal {
+        site: Location::caller(),
+    }
 }
 
 impl fmt::Display for Error {
@@ -418,6 +497,12 @@ impl fmt::Display for Error {
             PlanMismatch => f.write_str("the plan was made for another model or image size"),
             SizeOverflow => f.write_str("size computation overflows usize"),
             KernelShape => f.write_str("kernel buffers, frames and layer do not fit together"),
+            Internal { site } => write!(
+                f,
+                "internal bound failed at {}:{} (a bug in autoscaler)",
+                site.file(),
+                site.line()
+            ),
         }
     }
 }

@@ -137,7 +137,7 @@ pub mod plan;
 pub mod prepare;
 pub mod pyramid;
 
-pub use error::{Error, ExtractError, FormatError, FormatErrorKind, Section};
+pub use error::{Error, ErrorKind, ExtractError, FormatError, FormatErrorKind, Section};
 pub use extract::{extract, extract_into, DescriptorSink, DescriptorTile};
 pub use format::{
     crc32, seal, FusionRecord, Header, InputKind, Layer, LayerKind, LayerRecord, LayerRole,

@@ -5,8 +5,8 @@ mod engine_common;
 
 use autoscaler::digest::{digest_map, Digest};
 use autoscaler::{
-    extract, extract_into, scratch_len, DescriptorTile, Error, ExtractConfig, ExtractError,
-    ImageView, Model, PixelFormat, Plan,
+    extract, extract_into, scratch_len, DescriptorTile, Error, ErrorKind, ExtractConfig,
+    ExtractError, FormatError, FormatErrorKind, ImageView, Model, PixelFormat, Plan,
 };
 use engine_common::{random_blob, random_image, run_engine, Rng, Spec};
 
@@ -230,4 +230,30 @@ fn a_plan_made_once_runs_every_frame_and_is_checked() {
             );
         }
     }
+}
+
+/// Every error has a coarse kind (embedded-hal 1.0 style); an internal one names its site.
+#[test]
+fn errors_have_a_kind() {
+    let short = FormatError::TooShort { len: 3, min: 64 };
+    assert_eq!(short.kind(), FormatErrorKind::Truncated);
+    assert_eq!(Error::from(short).kind(), ErrorKind::Model);
+    let scratch = Error::ScratchTooSmall {
+        needed: 2,
+        provided: 1,
+    };
+    assert_eq!(scratch.kind(), ErrorKind::Buffer);
+    assert_eq!(
+        Error::InvalidPart { index: 1, count: 1 }.kind(),
+        ErrorKind::Config
+    );
+    assert_eq!(Error::SizeOverflow.kind(), ErrorKind::Overflow);
+    let site = core::panic::Location::caller();
+    let internal = Error::Internal { site };
+    assert_eq!(internal.kind(), ErrorKind::Internal);
+    let text = internal.to_string();
+    assert!(
+        text.contains(site.file()) && text.contains("a bug"),
+        "{text}"
+    );
 }

@@ -35,6 +35,7 @@
 
 use core::arch::x86_64::*;
 
+use crate::error::{ensure, Error};
 use crate::format::Layer;
 use crate::plan::Rect;
 
@@ -121,7 +122,7 @@ impl Kernel for Avx2 {
     /// Runs a stride-1 conv; `false` (nothing written) for a strided one and a layer outside
     /// this kernel's budgets. The call's prepared form is the layer's [`prepare`]d form, or
     /// empty: then the layer is prepared on the stack for this call.
-    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
         run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where `detect` found AVX2.
             unsafe { conv_avx2(layer, form, maps, region) }
@@ -130,20 +131,25 @@ impl Kernel for Avx2 {
 }
 
 #[target_feature(enable = "avx2")]
-fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+fn conv_avx2(
+    layer: &Layer<'_>,
+    form: &[i64],
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> Result<bool, Error> {
     let Some(g) = shape(layer) else {
-        return false;
+        return Ok(false);
     };
     let (k, cin2, n8) = (g.k, g.cin_padded, g.cout_to(8));
     let kk = k * k;
     let pairs = cin2 / 2;
     let z_in = i16::from(layer.record.input_zero);
     let Some(requant) = requant_of(layer, form, n8, None) else {
-        return false;
+        return Ok(false);
     };
     let packed = view::<i16>(form.get(CONSTANT_ROWS * n8 + 1..).unwrap_or(&[]));
     if packed.len() < packed_len(&g) {
-        return false;
+        return Ok(false);
     }
     let packed = &packed[..packed_len(&g)];
     // 3×3 layers: two output rows at a time (4 input rows); a last single row computes a
@@ -161,7 +167,7 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     let mut strip = [0i16; STRIP2_MAX];
     let mut tstrip = [0i16; TSTRIP_MAX];
     if k == 3 && cin2 > TROW {
-        return false;
+        return Ok(false);
     }
     let out_frame = maps.out_frame;
     let to = |v: i8| i16::from(v) - z_in;
@@ -169,7 +175,7 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
         let at = |j: usize| out_frame.index(b.x + j, b.y);
         if k == 3 {
             let q_n = b.n.div_ceil(2);
-            winograd_input(strip, strip_w, cin2, q_n, &mut tstrip);
+            winograd_input(strip, strip_w, cin2, q_n, &mut tstrip)?;
             let tstrip = &tstrip[..q_n * 16 * TROW];
             let at1 = |j: usize| out_frame.index(b.x + j, b.y + 1);
             for cb in 0..n8 / 8 {
@@ -180,8 +186,9 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
                     3 => winograd::<3, 6>(tstrip, wb, pairs, out, output, at, at1),
                     2 => winograd::<2, 4>(tstrip, wb, pairs, out, output, at, at1),
                     _ => winograd::<1, 2>(tstrip, wb, pairs, out, output, at, at1),
-                }
+                }?;
             }
+            Ok(())
         } else {
             for_each_channel_block(g.cout, 8, |c0, wide| {
                 let wb = &packed[c0 / 8 * kk * pairs * 16..];
@@ -192,7 +199,7 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
                     (false, true) => block::<6, 1>(strip, wb, layout, rq, c0, n, output, at),
                     (false, false) => block::<3, 1>(strip, wb, layout, rq, c0, n, output, at),
                 }
-            });
+            })
         }
     })
 }
@@ -203,16 +210,24 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
 /// `(d₀ − d₂, d₁ + d₂, d₂ − d₁, d₁ − d₃)`. 16 channels at a time; lanes past `cin2` hold
 /// whatever follows in the strip and are never read.
 #[target_feature(enable = "avx2")]
-fn winograd_input(strip: &[i16], strip_w: usize, cin2: usize, q_n: usize, tstrip: &mut [i16]) {
+fn winograd_input(
+    strip: &[i16],
+    strip_w: usize,
+    cin2: usize,
+    q_n: usize,
+    tstrip: &mut [i16],
+) -> Result<(), Error> {
     // Bounds of the unchecked loads and stores below, checked once: the last load starts at
     // pixel 3·strip_w + 2·q_n + 1 and ends at its channel cin2 rounded up to 16; the last store
     // ends at pair q_n − 1, row 15, lane TROW.
     let last = (3 * strip_w + 2 * q_n + 1) * cin2 + cin2.div_ceil(16) * 16;
-    if !(cin2 <= TROW && q_n >= 1 && 2 * q_n + 2 <= strip_w && last <= strip.len())
-        || tstrip.len() < q_n * 16 * TROW
-    {
-        return;
-    }
+    ensure(
+        cin2 <= TROW
+            && q_n >= 1
+            && 2 * q_n + 2 <= strip_w
+            && last <= strip.len()
+            && tstrip.len() >= q_n * 16 * TROW,
+    )?;
     let combine = |d: [__m256i; 4]| {
         [
             _mm256_sub_epi16(d[0], d[2]),
@@ -245,6 +260,7 @@ fn winograd_input(strip: &[i16], strip_w: usize, cin2: usize, q_n: usize, tstrip
             c += 16;
         }
     }
+    Ok(())
 }
 
 impl Kernel for AvxVnni {
@@ -260,7 +276,7 @@ impl Kernel for AvxVnni {
     }
     /// As [`Avx2`]'s: the call's prepared form is the layer's [`prepare_vnni`]d form, or empty
     /// (then it is prepared on the stack for this call).
-    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
         run_prepared::<Self, VNNI_WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where `detect` found AVX2 and AVX-VNNI.
             unsafe { conv_avxvnni(layer, form, maps, region) }
@@ -273,9 +289,14 @@ impl Kernel for AvxVnni {
 /// folded into the bias — over an input strip, 6 pixels × 16 channels of accumulators, then
 /// the AVX2 kernel's requantization.
 #[target_feature(enable = "avx2,avxvnni")]
-fn conv_avxvnni(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+fn conv_avxvnni(
+    layer: &Layer<'_>,
+    form: &[i64],
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> Result<bool, Error> {
     let Some(g) = vnni_shape(layer) else {
-        return false;
+        return Ok(false);
     };
     let (k, cin4, n8) = (g.k, g.cin_padded, g.cout_to(8));
     let kk = k * k;
@@ -284,10 +305,10 @@ fn conv_avxvnni(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Re
     let corr = view::<i32>(form.get(head..head + n8 / 2).unwrap_or(&[]));
     let packed = view::<i8>(form.get(head + n8 / 2..).unwrap_or(&[]));
     if corr.len() < n8 || packed.len() < vnni_packed_len(&g) {
-        return false;
+        return Ok(false);
     }
     let Some(requant) = requant_of(layer, form, n8, Some(corr)) else {
-        return false;
+        return Ok(false);
     };
     // As the AVX-512 VNNI kernel's strip: u = x + 128, padding and the columns past the block
     // hold `pad` (w·(pad − z_in − 128) = 0), channels past C_in 0.
@@ -315,7 +336,7 @@ fn conv_avxvnni(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Re
                 (false, true) => block_vnni::<6, 1>(strip, wb, layout, rq, c0, n, output, at),
                 (false, false) => block_vnni::<3, 1>(strip, wb, layout, rq, c0, n, output, at),
             }
-        });
+        })
     })
 }
 
@@ -333,20 +354,19 @@ fn block_vnni<const P: usize, const NV: usize>(
     n: usize,
     output: &mut [i8],
     at: impl Fn(usize) -> usize,
-) {
+) -> Result<(), Error> {
     let (k, strip_w, cin4) = (layout.k, layout.strip_w(), layout.stride);
     let groups = cin4 / 4;
     let kk = k * k;
     // Bounds for the unchecked loads below, checked once (`conv_avxvnni` sizes both so that
-    // this always holds; were it ever violated, the block is left unwritten).
-    if !(NV <= 2
-        && P + k - 1 <= strip_w
-        && cin4 == 4 * groups
-        && strip.len() >= k * strip_w * cin4
-        && packed.len() >= kk * groups * 64)
-    {
-        return;
-    }
+    // this always holds).
+    ensure(
+        NV <= 2
+            && P + k - 1 <= strip_w
+            && cin4 == 4 * groups
+            && strip.len() >= k * strip_w * cin4
+            && packed.len() >= kk * groups * 64,
+    )?;
     let mut acc = [[_mm256_setzero_si256(); NV]; P];
     let sp = strip.as_ptr();
     let wp = packed.as_ptr();
@@ -375,6 +395,7 @@ fn block_vnni<const P: usize, const NV: usize>(
     }
     // SAFETY: this function is compiled for AVX2, so the CPU has it.
     unsafe { store::<P, NV>(&acc, rq, c0, n, output, at) };
+    Ok(())
 }
 
 /// `P` pixels × `NV`·8 output channels starting at channel `c0`: accumulate over the strip,
@@ -390,20 +411,18 @@ fn block<const P: usize, const NV: usize>(
     n: usize,
     output: &mut [i8],
     at: impl Fn(usize) -> usize,
-) {
+) -> Result<(), Error> {
     let (k, strip_w, cin2) = (layout.k, layout.strip_w(), layout.stride);
     let pairs = cin2 / 2;
     let kk = k * k;
     // Bounds for the unchecked loads below, checked once: strip pairs up to pixel
     // (P − 1 + k − 1) of row k − 1, pair `pairs − 1`; weights of NV channel blocks.
-    // `conv_avx2` sizes both so that this always holds; were it ever violated, the block is
-    // left unwritten rather than read out of bounds or panic.
-    if !(P + k - 1 <= strip_w
-        && strip.len() >= k * strip_w * cin2
-        && packed.len() >= NV * kk * pairs * 16)
-    {
-        return;
-    }
+    // `conv_avx2` sizes both so that this always holds.
+    ensure(
+        P + k - 1 <= strip_w
+            && strip.len() >= k * strip_w * cin2
+            && packed.len() >= NV * kk * pairs * 16,
+    )?;
     let mut acc = [[_mm256_setzero_si256(); NV]; P];
     let sp = strip.as_ptr();
     let wp = packed.as_ptr();
@@ -432,6 +451,7 @@ fn block<const P: usize, const NV: usize>(
     }
     // SAFETY: this function is compiled for AVX2, so the CPU has it.
     unsafe { store::<P, NV>(&acc, rq, c0, n, output, at) };
+    Ok(())
 }
 
 /// A 3×3 conv of `2Q = P` pixels (`Q` pairs) × 2 rows × 8 output channels starting at channel
@@ -455,16 +475,15 @@ fn winograd<const Q: usize, const P: usize>(
     output: &mut [i8],
     at: impl Fn(usize) -> usize,
     at1: impl Fn(usize) -> usize,
-) {
+) -> Result<(), Error> {
     // Bounds for the unchecked loads below, checked once (`conv_avx2` sizes both so that this
-    // always holds; were it ever violated, the block is left unwritten).
-    if !(P == 2 * Q
-        && 2 * pairs <= TROW
-        && tstrip.len() >= Q * 16 * TROW
-        && packed.len() >= WINOGRAD_TAPS * pairs * 16)
-    {
-        return;
-    }
+    // always holds).
+    ensure(
+        P == 2 * Q
+            && 2 * pairs <= TROW
+            && tstrip.len() >= Q * 16 * TROW
+            && packed.len() >= WINOGRAD_TAPS * pairs * 16,
+    )?;
     let mut m = [[[_mm256_setzero_si256(); 4]; 4]; Q];
     // Two of the 16 positions at a time: 2·Q ≤ 8 accumulators, 2 weight vectors and a
     // broadcast stay in registers.
@@ -514,4 +533,5 @@ fn winograd<const Q: usize, const P: usize>(
         // SAFETY: as above.
         unsafe { store::<P, 1>(&y1, rq, c0, n, output, at1) };
     }
+    Ok(())
 }

@@ -5,6 +5,7 @@
 //! about 9 KiB (patches + widened filter). It runs everywhere, and runs every call the other
 //! kernels do not take.
 
+use crate::error::Error;
 use crate::format::{Layer, LayerKind};
 use crate::numerics::OutputStage;
 use crate::plan::Rect;
@@ -21,8 +22,8 @@ impl Kernel for Block8 {
     fn detect() -> Option<Self> {
         Some(Block8)
     }
-    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
-        rows(call, region, true)
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
+        Ok(rows(call, region, true))
     }
 }
 

@@ -7,6 +7,7 @@
 //! entry in the list at the bottom of this file; nothing else names kernels. (TFLite Micro
 //! registers an op once, Init / Prepare / Eval; tract-linalg describes a kernel once.)
 
+use crate::error::Error;
 use crate::format::Layer;
 use crate::plan::Rect;
 
@@ -38,7 +39,10 @@ pub(crate) trait Kernel: Copy + Into<ConvKernel> {
     /// Runs the conv of `call` over `region` and returns `true`, or returns `false` without
     /// writing anything for a call the kernel does not take (a stride, a layer beyond its
     /// budgets): [`super::conv`] then runs the portable loop.
-    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool;
+    ///
+    /// # Errors
+    /// [`Error::Internal`] where a bound the kernel's own sizing guarantees fails (a bug).
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error>;
 }
 
 /// One dense conv call as a kernel receives it: shapes checked by [`super::conv`] (the maps'
@@ -298,11 +302,11 @@ impl ConvKernel {
     }
 
     /// Runs this kernel on `call` (see [`Kernel::run`]).
-    pub(crate) fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
+    pub(crate) fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
         struct Run<'a, 'b, 'r>(Call<'a, 'b>, &'r Rect);
         impl Visit for Run<'_, '_, '_> {
-            type Out = bool;
-            fn visit<K: Kernel>(self, kernel: K) -> bool {
+            type Out = Result<bool, Error>;
+            fn visit<K: Kernel>(self, kernel: K) -> Result<bool, Error> {
                 kernel.run(self.0, self.1)
             }
         }

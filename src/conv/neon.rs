@@ -30,6 +30,7 @@
 
 use core::arch::aarch64::*;
 
+use crate::error::{ensure, Error};
 use crate::format::Layer;
 use crate::numerics::OutputStage;
 use crate::plan::Rect;
@@ -112,7 +113,7 @@ impl Kernel for Neon {
     fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
         prepare(layer, Form::Widened, dst)
     }
-    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
         run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where the build has NEON.
             unsafe { conv_neon(layer, form, maps, region) }
@@ -131,7 +132,7 @@ impl Kernel for Sdot {
     fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
         prepare(layer, Form::Dot, dst)
     }
-    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
         run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where the CPU has NEON and dotprod.
             unsafe { conv_sdot(layer, form, maps, region) }
@@ -197,15 +198,20 @@ impl<'a> Requant<'a> {
 
 /// [`super::ConvKernel::Neon`]: see the module documentation.
 #[target_feature(enable = "neon")]
-fn conv_neon(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+fn conv_neon(
+    layer: &Layer<'_>,
+    form: &[i64],
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> Result<bool, Error> {
     let Some(g) = shape(layer) else {
-        return false;
+        return Ok(false);
     };
     let (k, cin) = (g.k, g.cin);
     let kk = k * k;
     let packed = view::<i16>(form);
     if packed.len() < packed_len(&g, Form::Widened) {
-        return false;
+        return Ok(false);
     }
     let z_in = i16::from(layer.record.input_zero);
     let rq = Requant::of(layer);
@@ -227,18 +233,20 @@ fn conv_neon(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
         for_each_channel_block(g.cout, 8, |c0, wide| {
             let wb = &packed[c0 * kk * cin..];
             if wide {
-                let acc = dot_neon::<BLOCK, 2>(strip, wb, k, strip_w, cin);
+                let acc = dot_neon::<BLOCK, 2>(strip, wb, k, strip_w, cin)?;
                 rq.store(&acc, None, c0, b.n, output, at);
             } else {
-                let acc = dot_neon::<BLOCK, 1>(strip, wb, k, strip_w, cin);
+                let acc = dot_neon::<BLOCK, 1>(strip, wb, k, strip_w, cin)?;
                 rq.store(&acc, None, c0, b.n, output, at);
             }
-        });
+            Ok(())
+        })
     })
 }
 
 /// `P` pixels × `NV`·8 channels of `Σ w·(x − z_in)` over the i16 strip, by `smlal`/`smlal2`.
-/// All zeros if the buffers are shorter than the geometry needs (never: the caller sizes them).
+/// [`Error::Internal`] if the buffers are shorter than the geometry needs (never: the caller
+/// sizes them).
 #[target_feature(enable = "neon")]
 fn dot_neon<const P: usize, const NV: usize>(
     strip: &[i16],
@@ -246,14 +254,13 @@ fn dot_neon<const P: usize, const NV: usize>(
     k: usize,
     strip_w: usize,
     cin: usize,
-) -> [[[i32; 8]; NV]; P] {
+) -> Result<[[[i32; 8]; NV]; P], Error> {
     let kk = k * k;
-    if !(P + k - 1 <= strip_w
-        && strip.len() >= k * strip_w * cin
-        && packed.len() >= NV * kk * cin * 8)
-    {
-        return [[[0; 8]; NV]; P];
-    }
+    ensure(
+        P + k - 1 <= strip_w
+            && strip.len() >= k * strip_w * cin
+            && packed.len() >= NV * kk * cin * 8,
+    )?;
     let mut acc = [[[vdupq_n_s32(0); 2]; NV]; P];
     let sp = strip.as_ptr();
     let wp = packed.as_ptr();
@@ -277,14 +284,19 @@ fn dot_neon<const P: usize, const NV: usize>(
             }
         }
     }
-    spill(&acc)
+    Ok(spill(&acc))
 }
 
 /// [`super::ConvKernel::Sdot`]: see the module documentation.
 #[target_feature(enable = "neon,dotprod")]
-fn conv_sdot(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+fn conv_sdot(
+    layer: &Layer<'_>,
+    form: &[i64],
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> Result<bool, Error> {
     let Some(g) = shape(layer) else {
-        return false;
+        return Ok(false);
     };
     let (k, cin4) = (g.k, g.cin_padded);
     let kk = k * k;
@@ -292,7 +304,7 @@ fn conv_sdot(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
     let (corr, packed) = form.split_at(correction_words(&g, Form::Dot).min(form.len()));
     let (corr, packed) = (view::<i32>(corr), view::<i8>(packed));
     if packed.len() < packed_len(&g, Form::Dot) || corr.len() < g.cout_to(8) {
-        return false;
+        return Ok(false);
     }
     let rq = Requant::of(layer);
     // Padding taps hold z_in (w·(z_in − z_in) = 0 after the correction); the channels past
@@ -320,13 +332,14 @@ fn conv_sdot(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
             for_each_channel_block(g.cout, 8, |c0, wide| {
                 let wb = &packed[c0 / 8 * kk * groups * 32..];
                 if wide {
-                    let acc = dot_sdot::<BLOCK, 2>(strip, wb, k, strip_w, groups);
+                    let acc = dot_sdot::<BLOCK, 2>(strip, wb, k, strip_w, groups)?;
                     rq.store(&acc, Some(corr), c0, b.n, output, at);
                 } else {
-                    let acc = dot_sdot::<BLOCK, 1>(strip, wb, k, strip_w, groups);
+                    let acc = dot_sdot::<BLOCK, 1>(strip, wb, k, strip_w, groups)?;
                     rq.store(&acc, Some(corr), c0, b.n, output, at);
                 }
-            });
+                Ok(())
+            })
         },
     )
 }
@@ -350,7 +363,7 @@ fn sdot(acc: int32x4_t, w: int8x16_t, x: int8x16_t) -> int32x4_t {
 }
 
 /// `P` pixels × `NV`·8 channels of `Σ w·x` over the i8 strip, by `sdot` on groups of 4 input
-/// channels. All zeros if the buffers are shorter than the geometry needs (never).
+/// channels. [`Error::Internal`] if the buffers are shorter than the geometry needs (never).
 #[target_feature(enable = "neon,dotprod")]
 fn dot_sdot<const P: usize, const NV: usize>(
     strip: &[i8],
@@ -358,15 +371,14 @@ fn dot_sdot<const P: usize, const NV: usize>(
     k: usize,
     strip_w: usize,
     groups: usize,
-) -> [[[i32; 8]; NV]; P] {
+) -> Result<[[[i32; 8]; NV]; P], Error> {
     let kk = k * k;
     let cin4 = 4 * groups;
-    if !(P + k - 1 <= strip_w
-        && strip.len() >= k * strip_w * cin4
-        && packed.len() >= NV * kk * groups * 32)
-    {
-        return [[[0; 8]; NV]; P];
-    }
+    ensure(
+        P + k - 1 <= strip_w
+            && strip.len() >= k * strip_w * cin4
+            && packed.len() >= NV * kk * groups * 32,
+    )?;
     let mut acc = [[[vdupq_n_s32(0); 2]; NV]; P];
     let sp = strip.as_ptr();
     let wp = packed.as_ptr();
@@ -394,7 +406,7 @@ fn dot_sdot<const P: usize, const NV: usize>(
             }
         }
     }
-    spill(&acc)
+    Ok(spill(&acc))
 }
 
 /// The output stage of both kernels' accumulation: `P` pixels × `NV`·8 channels of i32 lanes

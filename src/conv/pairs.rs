@@ -36,6 +36,7 @@ use super::kernel::{Call, Kernel};
 use super::output::{Channel, Out, ResidualTable, Stage, Strided, RESIDUAL_WORDS, STAGE_WORDS};
 use super::{gather, ConvDims, Frame, Maps, Params, PreparedLayer, PATCH};
 
+use crate::error::{ensure, internal, Error};
 use crate::format::{Layer, LayerKind};
 use crate::plan::Rect;
 
@@ -411,7 +412,7 @@ impl Kernel for Pairs {
     fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
         prepare(layer, dst)
     }
-    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
         let Maps {
             input,
             in_frame,
@@ -439,9 +440,9 @@ fn conv(
     output: &mut [i8],
     region: &Rect,
     buffers: Option<&mut Buffers>,
-) -> bool {
+) -> Result<bool, Error> {
     let Some(n) = prepared_words(call.layer) else {
-        return false;
+        return Ok(false);
     };
     match buffers {
         Some(buffers) if prepared.0.len() == n => {
@@ -461,7 +462,7 @@ fn prepared_rows(
     output: &mut [i8],
     region: &Rect,
     buffers: &mut Buffers,
-) -> bool {
+) -> Result<bool, Error> {
     rows(call, output, region, Filters::Prepared(prepared.0), buffers)
 }
 
@@ -474,7 +475,7 @@ fn with_buffers(
     words: usize,
     output: &mut [i8],
     region: &Rect,
-) -> bool {
+) -> Result<bool, Error> {
     let mut buffers = Buffers::new();
     if prepared.0.len() == words {
         return rows(
@@ -497,7 +498,8 @@ fn with_buffers(
 
 /// Every block of up to 16 pixels of `region`, row by row: gather the im2col columns, every
 /// channel pair against every pixel pair into the block's accumulators, then the output stage
-/// one channel at a time.
+/// one channel at a time. `false` (nothing written) for a layer it does not take;
+/// [`Error::Internal`] if a bound its buffers' sizing guarantees fails past the first block.
 ///
 /// Why the output stage runs channel-outer over a block: its constants (bias, multiplier,
 /// shift, zero points, the residual's) then stay in registers for all the block's pixels, and
@@ -510,9 +512,9 @@ fn rows(
     region: &Rect,
     mut filters: Filters<'_>,
     buffers: &mut Buffers,
-) -> bool {
+) -> Result<bool, Error> {
     let Some((kernel, taps, padded)) = geometry(call.layer) else {
-        return false;
+        return Ok(false);
     };
     let rec = &call.layer.record;
     let (cin, cout) = (usize::from(rec.in_channels), usize::from(rec.out_channels));
@@ -528,7 +530,7 @@ fn rows(
         .min(ACCUMULATORS / cout.next_multiple_of(2))
         & !1;
     if block == 0 {
-        return false;
+        return Ok(false);
     }
     let params = Params::of(call.layer);
     let out = Out::of(call.layer);
@@ -647,9 +649,7 @@ fn rows(
             match &mut filters {
                 // Every pair's words and sums tested once a block, not once a pair.
                 Filters::Prepared(all) => {
-                    if all.len() < pairs * pair || sums.len() < pairs * 2 * block {
-                        return false;
-                    }
+                    ensure(all.len() >= pairs * pair && sums.len() >= pairs * 2 * block)?;
                     let each = all.chunks_exact(pair).zip(sums.chunks_exact_mut(2 * block));
                     for (w, sums) in each.take(pairs) {
                         channel_pair(w, cols, sums);
@@ -658,7 +658,7 @@ fn rows(
                 Filters::Packed(buffer) => {
                     for q in 0..pairs {
                         let Some(w) = buffer.get_mut(..pair) else {
-                            return false;
+                            return Err(internal());
                         };
                         pack_pair(call.layer, taps, q, w);
                         let at = 2 * q * block;
@@ -670,7 +670,7 @@ fn rows(
             }
             let at = row_at + (x - region.x.start) * cout;
             let Some(dst) = output.get_mut(at..at + n * cout) else {
-                return false;
+                return Err(internal());
             };
             if let Some(stages) = stages {
                 out.store_block(stages, residuals.as_ref(), sums, block, n, dst);
@@ -686,7 +686,7 @@ fn rows(
             x += n;
         }
     }
-    true
+    Ok(true)
 }
 
 /// [`rows`]' stages for one call: copied from `prepared` where [`prepare`] made them, made

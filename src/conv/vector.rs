@@ -11,6 +11,7 @@
     allow(dead_code)
 )]
 
+use crate::error::Error;
 use crate::format::{Layer, LayerKind};
 use crate::plan::Rect;
 
@@ -67,11 +68,11 @@ impl PackShape {
 #[inline(always)]
 pub(crate) fn run_prepared<K: Kernel, const N: usize>(
     call: Call<'_, '_>,
-    run: impl FnOnce(&Layer<'_>, &[i64], Maps<'_, '_>) -> bool,
-) -> bool {
+    run: impl FnOnce(&Layer<'_>, &[i64], Maps<'_, '_>) -> Result<bool, Error>,
+) -> Result<bool, Error> {
     let layer = call.params.layer;
     let Some(words) = K::prepared_words(layer).filter(|_| call.params.stride == 1) else {
-        return false;
+        return Ok(false);
     };
     let maps = call.maps;
     with_form::<N>(layer, call.params.prepared, words, K::prepare, |form| {
@@ -88,8 +89,8 @@ fn with_form<const N: usize>(
     prepared: PreparedLayer<'_>,
     words: usize,
     prepare: impl FnOnce(&Layer<'_>, &mut [i64]) -> bool,
-    run: impl FnOnce(&[i64]) -> bool,
-) -> bool {
+    run: impl FnOnce(&[i64]) -> Result<bool, Error>,
+) -> Result<bool, Error> {
     if prepared.0.len() == words {
         run(prepared.0)
     } else {
@@ -104,13 +105,16 @@ fn with_stack_form<const N: usize>(
     layer: &Layer<'_>,
     words: usize,
     prepare: impl FnOnce(&Layer<'_>, &mut [i64]) -> bool,
-    run: impl FnOnce(&[i64]) -> bool,
-) -> bool {
+    run: impl FnOnce(&[i64]) -> Result<bool, Error>,
+) -> Result<bool, Error> {
     let mut stack = [0i64; N];
     let Some(form) = stack.get_mut(..words) else {
-        return false;
+        return Ok(false);
     };
-    prepare(layer, form) && run(form)
+    if !prepare(layer, form) {
+        return Ok(false);
+    }
+    run(form)
 }
 
 /// How a kernel lays out the input of a register block: the strip of input rows and pixels its
@@ -157,7 +161,7 @@ pub(crate) struct Block {
 /// `strip` with the block's input (`to` of each activation, see [`Strip`]) and calls
 /// `run(strip, block, output)`. The strip passed is the whole buffer (its first
 /// `layout.len()` elements filled; vector loads may run past them). Returns `false`, writing
-/// nothing, if the buffer is shorter than a block's strip.
+/// nothing, if the buffer is shorter than a block's strip; `run`'s first error.
 #[inline(always)]
 pub(crate) fn run_blocks<T: Copy>(
     maps: Maps<'_, '_>,
@@ -165,10 +169,10 @@ pub(crate) fn run_blocks<T: Copy>(
     strip: &mut [T],
     layout: &Strip<T>,
     to: impl Fn(i8) -> T,
-    mut run: impl FnMut(&[T], Block, &mut [i8]),
-) -> bool {
+    mut run: impl FnMut(&[T], Block, &mut [i8]) -> Result<(), Error>,
+) -> Result<bool, Error> {
     if strip.len() < layout.len() {
-        return false;
+        return Ok(false);
     }
     let Maps {
         input,
@@ -192,25 +196,30 @@ pub(crate) fn run_blocks<T: Copy>(
             let n = layout.width.min(region.x.end - x);
             let block = Block { x, y, n, rows };
             fill_strip(strip, &input, layout, block, &to);
-            run(strip, block, output);
+            run(strip, block, output)?;
             x += n;
         }
         y += rows;
     }
-    true
+    Ok(true)
 }
 
 /// The channel blocks of a layer with `cout` output channels: `run(c0, wide)` from channel
 /// `c0` for two vectors of `lanes` channels (`wide`) while more than one vector's worth remain,
-/// then for the last one alone.
+/// then for the last one alone; `run`'s first error.
 #[inline(always)]
-pub(crate) fn for_each_channel_block(cout: usize, lanes: usize, mut run: impl FnMut(usize, bool)) {
+pub(crate) fn for_each_channel_block(
+    cout: usize,
+    lanes: usize,
+    mut run: impl FnMut(usize, bool) -> Result<(), Error>,
+) -> Result<(), Error> {
     let mut c0 = 0;
     while c0 < cout {
         let wide = cout - c0 > lanes;
-        run(c0, wide);
+        run(c0, wide)?;
         c0 += if wide { 2 * lanes } else { lanes };
     }
+    Ok(())
 }
 
 /// The part of [`Maps`] a strip reads.

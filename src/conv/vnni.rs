@@ -21,6 +21,7 @@
 
 use core::arch::x86_64::*;
 
+use crate::error::{ensure, Error};
 use crate::format::Layer;
 use crate::plan::Rect;
 
@@ -78,7 +79,7 @@ impl Kernel for Avx512Vnni {
     /// this kernel's budgets (more than 64 input channels for 3×3, a shift outside `[1, 62]`).
     /// The call's prepared form is the layer's [`prepare`]d form, or empty: then the layer is
     /// prepared on the stack for this call.
-    fn run(self, call: Call<'_, '_>, region: &Rect) -> bool {
+    fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
         run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where `detect` found every feature `conv_avx512`
             // enables.
@@ -88,9 +89,14 @@ impl Kernel for Avx512Vnni {
 }
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+unsafe fn conv_avx512(
+    layer: &Layer<'_>,
+    form: &[i64],
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> Result<bool, Error> {
     let Some(g) = shape(layer) else {
-        return false;
+        return Ok(false);
     };
     let rec = &layer.record;
     let k = g.k;
@@ -104,7 +110,7 @@ unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, regio
     let fast_ok = form.get(CONSTANT_ROWS * n16).copied() == Some(1);
     let packed = view::<i8>(form.get(CONSTANT_ROWS * n16 + 1..).unwrap_or(&[]));
     if packed.len() < kk * groups * cout16 * 4 || fast32.len() < 2 * n16 {
-        return false;
+        return Ok(false);
     }
     let packed = &packed[..kk * groups * cout16 * 4];
     let requant = Requant {
@@ -158,7 +164,7 @@ unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, regio
                 (false, true) => block::<8, 1>(strip, wb, layout, rq, c0, n, output, at),
                 (false, false) => block::<4, 1>(strip, wb, layout, rq, c0, n, output, at),
             }
-        });
+        })
     })
 }
 
@@ -175,20 +181,18 @@ fn block<const P: usize, const NV: usize>(
     n: usize,
     output: &mut [i8],
     at: impl Fn(usize) -> usize,
-) {
+) -> Result<(), Error> {
     let (k, strip_w, cin4) = (layout.k, layout.strip_w(), layout.stride);
     let groups = cin4 / 4;
     let kk = k * k;
     // Bounds for the unchecked loads below, checked once: strip words up to pixel
     // (P − 1 + k − 1) of row k − 1, group `groups − 1`; weights of NV channel blocks.
-    // `conv_avx512` sizes both so that this always holds; were it ever violated, the block is
-    // left unwritten rather than read out of bounds or panic.
-    if !(P + k - 1 <= strip_w
-        && strip.len() >= k * strip_w * cin4
-        && packed.len() >= NV * kk * groups * 64)
-    {
-        return;
-    }
+    // `conv_avx512` sizes both so that this always holds.
+    ensure(
+        P + k - 1 <= strip_w
+            && strip.len() >= k * strip_w * cin4
+            && packed.len() >= NV * kk * groups * 64,
+    )?;
     let mut acc = [[_mm512_setzero_si512(); NV]; P];
     let sp = strip.as_ptr();
     let wp = packed.as_ptr();
@@ -219,7 +223,7 @@ fn block<const P: usize, const NV: usize>(
         if c0 + 16 * NV <= rq.cout {
             let bases: [usize; P] = core::array::from_fn(&at);
             store_fast::<P, NV>(&acc, rq, fast, c0, n, output, &bases);
-            return;
+            return Ok(());
         }
     }
     for (j, a) in acc.iter().enumerate().take(n) {
@@ -246,4 +250,5 @@ fn block<const P: usize, const NV: usize>(
             }
         }
     }
+    Ok(())
 }
