@@ -73,6 +73,11 @@ mod output;
 // What the vector kernels share.
 mod vector;
 
+// The vector kernels' one microkernel, over each one's `Lanes`.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+#[allow(unsafe_code)]
+mod mac;
+
 // The vector kernels' view of prepared words as narrower integers.
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 #[allow(unsafe_code)]

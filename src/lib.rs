@@ -27,7 +27,8 @@
 //!     AVX-VNNI) and `src/conv/neon.rs` (AArch64 NEON and `sdot`), with their submodules:
 //!     calls of `#[target_feature]` functions made reachable only by a detected token
 //!     ([`conv::ConvKernel::detect`]) and vector loads/stores;
-//!   - the x86-64 feature detection, `src/arch/x86.rs` (cpuid and XCR0), and the one view of
+//!   - their one microkernel, `src/conv/mac.rs` (unchecked strip and weight loads), the
+//!     x86-64 feature detection, `src/arch/x86.rs` (cpuid and XCR0), and the one view of
 //!     prepared `i64` words as narrower integers, `src/conv/words.rs`;
 //!   - on Armv7E-M (Cortex-M4/M7, `cfg(autoscaler_smlad)`), the DSP inner loops written as
 //!     `asm!` next to the portable loop they replace: the SMLAD dot products of

@@ -40,6 +40,7 @@ use crate::format::Layer;
 use crate::plan::Rect;
 
 use super::kernel::{Call, Kernel};
+use super::mac::{accumulate, Lanes, Order};
 use super::vector::{for_each_channel_block, run_blocks, run_prepared, Strip};
 use super::Maps;
 
@@ -204,6 +205,71 @@ fn conv_avx2(
     })
 }
 
+/// `vpmaddwd` of a broadcast pair of `x − z_in` (i16) by 8 output channels' pairs of i16
+/// weights, each pair summed into an i32 lane.
+impl Lanes for Avx2 {
+    type In = i16;
+    type W = i16;
+    type X = __m256i;
+    type Wv = __m256i;
+    type Acc = __m256i;
+    const GROUP: usize = 2;
+    const WIDTH: usize = 16;
+    // SAFETY (every intrinsic below): the token exists only where the CPU has AVX2.
+    #[inline(always)]
+    fn zero(self) -> __m256i {
+        unsafe { _mm256_setzero_si256() }
+    }
+    #[inline(always)]
+    unsafe fn input(self, p: *const i16) -> __m256i {
+        // SAFETY: `p` is valid for 2 i16 (the caller's contract); read_unaligned needs no
+        // alignment.
+        unsafe { _mm256_set1_epi32(p.cast::<i32>().read_unaligned()) }
+    }
+    #[inline(always)]
+    unsafe fn weights(self, p: *const i16) -> __m256i {
+        // SAFETY: `p` is valid for 16 i16 (the caller's contract), an unaligned load.
+        unsafe { _mm256_loadu_si256(p.cast()) }
+    }
+    #[inline(always)]
+    fn mac(self, acc: __m256i, x: __m256i, w: __m256i) -> __m256i {
+        unsafe { _mm256_add_epi32(acc, _mm256_madd_epi16(x, w)) }
+    }
+}
+
+/// `vpdpbusd` (VEX) of a broadcast group of four `u = x + 128` (u8) by 8 output channels'
+/// groups of four i8 weights into each i32 lane.
+impl Lanes for AvxVnni {
+    type In = u8;
+    type W = i8;
+    type X = __m256i;
+    type Wv = __m256i;
+    type Acc = __m256i;
+    const GROUP: usize = 4;
+    const WIDTH: usize = 32;
+    // SAFETY (every intrinsic below): the token exists only where the CPU has AVX2 and
+    // AVX-VNNI.
+    #[inline(always)]
+    fn zero(self) -> __m256i {
+        unsafe { _mm256_setzero_si256() }
+    }
+    #[inline(always)]
+    unsafe fn input(self, p: *const u8) -> __m256i {
+        // SAFETY: `p` is valid for 4 bytes (the caller's contract); read_unaligned needs no
+        // alignment.
+        unsafe { _mm256_set1_epi32(p.cast::<i32>().read_unaligned()) }
+    }
+    #[inline(always)]
+    unsafe fn weights(self, p: *const i8) -> __m256i {
+        // SAFETY: `p` is valid for 32 bytes (the caller's contract), an unaligned load.
+        unsafe { _mm256_loadu_si256(p.cast()) }
+    }
+    #[inline(always)]
+    fn mac(self, acc: __m256i, x: __m256i, w: __m256i) -> __m256i {
+        unsafe { _mm256_dpbusd_avx_epi32(acc, x, w) }
+    }
+}
+
 /// Winograd F(2×2, 3×3)'s input transform `Bᵀ d B` of the 4×4 tile of each pixel pair
 /// `q < q_n` (input rows 0..4, columns 2q..2q + 3 of `strip`, `cin2` channels per pixel) into
 /// `tstrip[q][i][j][c]` ([`TROW`]-strided rows): along x and then along y,
@@ -342,7 +408,7 @@ fn conv_avxvnni(
 
 /// `P` pixels × `NV`·8 channels from `c0` (a multiple of 16) of `Σ w·u` by `vpdpbusd` over the
 /// u8 strip (`layout.stride` is C_in rounded up to 4), then [`store`]. `packed` starts at the
-/// channels' 16-channel block.
+/// channels' 16-channel block, whose two 8-channel vectors are [`Order::Paired`].
 #[target_feature(enable = "avx2,avxvnni")]
 #[allow(clippy::too_many_arguments)]
 fn block_vnni<const P: usize, const NV: usize>(
@@ -355,44 +421,9 @@ fn block_vnni<const P: usize, const NV: usize>(
     output: &mut [i8],
     at: impl Fn(usize) -> usize,
 ) -> Result<(), Error> {
-    let (k, strip_w, cin4) = (layout.k, layout.strip_w(), layout.stride);
-    let groups = cin4 / 4;
-    let kk = k * k;
-    // Bounds for the unchecked loads below, checked once (`conv_avxvnni` sizes both so that
-    // this always holds).
-    ensure(
-        NV <= 2
-            && P + k - 1 <= strip_w
-            && cin4 == 4 * groups
-            && strip.len() >= k * strip_w * cin4
-            && packed.len() >= kk * groups * 64,
-    )?;
-    let mut acc = [[_mm256_setzero_si256(); NV]; P];
-    let sp = strip.as_ptr();
-    let wp = packed.as_ptr();
-    for ky in 0..k {
-        for kx in 0..k {
-            let t = ky * k + kx;
-            for gi in 0..groups {
-                let wv: [__m256i; NV] = core::array::from_fn(|v| {
-                    let off = (t * groups + gi) * 64 + 32 * v;
-                    // SAFETY: off + 32 ≤ kk·groups·64 ≤ packed.len() (v < NV ≤ 2, checked above).
-                    unsafe { _mm256_loadu_si256(wp.add(off).cast()) }
-                });
-                for (p, a) in acc.iter_mut().enumerate() {
-                    let off = (ky * strip_w + p + kx) * cin4 + 4 * gi;
-                    // SAFETY: off + 4 ≤ k·strip_w·cin4 ≤ strip.len() since p + kx < strip_w,
-                    // ky < k and 4·gi + 4 ≤ cin4 (checked above); read_unaligned needs no
-                    // alignment.
-                    let word = unsafe { sp.add(off).cast::<i32>().read_unaligned() };
-                    let b = _mm256_set1_epi32(word);
-                    for v in 0..NV {
-                        a[v] = _mm256_dpbusd_avx_epi32(a[v], b, wv[v]);
-                    }
-                }
-            }
-        }
-    }
+    // The token: this function is compiled for AVX-VNNI, and `AvxVnni::run` only reaches it
+    // where `AvxVnni::detect` found the features.
+    let acc = accumulate::<_, P, NV>(AvxVnni(()), strip, layout, packed, Order::Paired)?;
     // SAFETY: this function is compiled for AVX2, so the CPU has it.
     unsafe { store::<P, NV>(&acc, rq, c0, n, output, at) };
     Ok(())
@@ -412,43 +443,9 @@ fn block<const P: usize, const NV: usize>(
     output: &mut [i8],
     at: impl Fn(usize) -> usize,
 ) -> Result<(), Error> {
-    let (k, strip_w, cin2) = (layout.k, layout.strip_w(), layout.stride);
-    let pairs = cin2 / 2;
-    let kk = k * k;
-    // Bounds for the unchecked loads below, checked once: strip pairs up to pixel
-    // (P − 1 + k − 1) of row k − 1, pair `pairs − 1`; weights of NV channel blocks.
-    // `conv_avx2` sizes both so that this always holds.
-    ensure(
-        P + k - 1 <= strip_w
-            && strip.len() >= k * strip_w * cin2
-            && packed.len() >= NV * kk * pairs * 16,
-    )?;
-    let mut acc = [[_mm256_setzero_si256(); NV]; P];
-    let sp = strip.as_ptr();
-    let wp = packed.as_ptr();
-    for ky in 0..k {
-        for kx in 0..k {
-            let t = ky * k + kx;
-            for gi in 0..pairs {
-                let wv: [__m256i; NV] = core::array::from_fn(|v| {
-                    let off = ((v * kk + t) * pairs + gi) * 16;
-                    // SAFETY: off + 16 ≤ NV·kk·pairs·16 ≤ packed.len() (checked above).
-                    unsafe { _mm256_loadu_si256(wp.add(off).cast()) }
-                });
-                for (p, a) in acc.iter_mut().enumerate() {
-                    let off = (ky * strip_w + p + kx) * cin2 + 2 * gi;
-                    // SAFETY: off + 2 ≤ k·strip_w·cin2 ≤ strip.len() since p + kx < strip_w,
-                    // ky < k and 2·gi + 2 ≤ cin2 (checked above); read_unaligned needs no
-                    // alignment.
-                    let word = unsafe { sp.add(off).cast::<i32>().read_unaligned() };
-                    let b = _mm256_set1_epi32(word);
-                    for v in 0..NV {
-                        a[v] = _mm256_add_epi32(a[v], _mm256_madd_epi16(b, wv[v]));
-                    }
-                }
-            }
-        }
-    }
+    // The token: this function is compiled for AVX2, and `Avx2::run` only reaches it where
+    // `Avx2::detect` found the feature.
+    let acc = accumulate::<_, P, NV>(Avx2(()), strip, layout, packed, Order::Blocked)?;
     // SAFETY: this function is compiled for AVX2, so the CPU has it.
     unsafe { store::<P, NV>(&acc, rq, c0, n, output, at) };
     Ok(())

@@ -30,12 +30,13 @@
 
 use core::arch::aarch64::*;
 
-use crate::error::{ensure, Error};
+use crate::error::Error;
 use crate::format::Layer;
 use crate::numerics::OutputStage;
 use crate::plan::Rect;
 
 use super::kernel::{Call, Kernel};
+use super::mac::{accumulate, Lanes, Order};
 use super::vector::{for_each_channel_block, run_blocks, run_prepared, Strip};
 use super::{output_stage, Maps, Params};
 
@@ -224,7 +225,6 @@ fn conv_neon(
         pad: 0,
         tail: 0,
     };
-    let strip_w = layout.strip_w();
     let mut strip = [0i16; STRIP_MAX];
     let out_frame = maps.out_frame;
     let to = |v: i8| i16::from(v) - z_in;
@@ -233,10 +233,10 @@ fn conv_neon(
         for_each_channel_block(g.cout, 8, |c0, wide| {
             let wb = &packed[c0 * kk * cin..];
             if wide {
-                let acc = dot_neon::<BLOCK, 2>(strip, wb, k, strip_w, cin)?;
+                let acc = dot_neon::<BLOCK, 2>(strip, wb, &layout)?;
                 rq.store(&acc, None, c0, b.n, output, at);
             } else {
-                let acc = dot_neon::<BLOCK, 1>(strip, wb, k, strip_w, cin)?;
+                let acc = dot_neon::<BLOCK, 1>(strip, wb, &layout)?;
                 rq.store(&acc, None, c0, b.n, output, at);
             }
             Ok(())
@@ -245,46 +245,51 @@ fn conv_neon(
 }
 
 /// `P` pixels × `NV`·8 channels of `Σ w·(x − z_in)` over the i16 strip, by `smlal`/`smlal2`.
-/// [`Error::Internal`] if the buffers are shorter than the geometry needs (never: the caller
-/// sizes them).
 #[target_feature(enable = "neon")]
 fn dot_neon<const P: usize, const NV: usize>(
     strip: &[i16],
     packed: &[i16],
-    k: usize,
-    strip_w: usize,
-    cin: usize,
+    layout: &Strip<i16>,
 ) -> Result<[[[i32; 8]; NV]; P], Error> {
-    let kk = k * k;
-    ensure(
-        P + k - 1 <= strip_w
-            && strip.len() >= k * strip_w * cin
-            && packed.len() >= NV * kk * cin * 8,
-    )?;
-    let mut acc = [[[vdupq_n_s32(0); 2]; NV]; P];
-    let sp = strip.as_ptr();
-    let wp = packed.as_ptr();
-    for ky in 0..k {
-        for kx in 0..k {
-            let t = ky * k + kx;
-            for ci in 0..cin {
-                let wv: [int16x8_t; NV] = core::array::from_fn(|v| {
-                    // SAFETY: ((v·kk + t)·cin + ci)·8 + 8 ≤ NV·kk·cin·8 ≤ packed.len().
-                    unsafe { vld1q_s16(wp.add(((v * kk + t) * cin + ci) * 8)) }
-                });
-                for (p, a) in acc.iter_mut().enumerate() {
-                    // SAFETY: (ky·strip_w + p + kx)·cin + ci < k·strip_w·cin ≤ strip.len()
-                    // since p + kx < strip_w and ky < k (checked above).
-                    let xv = unsafe { *sp.add((ky * strip_w + p + kx) * cin + ci) };
-                    for v in 0..NV {
-                        a[v][0] = vmlal_n_s16(a[v][0], vget_low_s16(wv[v]), xv);
-                        a[v][1] = vmlal_high_n_s16(a[v][1], wv[v], xv);
-                    }
-                }
-            }
+    let acc = accumulate::<_, P, NV>(Neon(()), strip, layout, packed, Order::Blocked)?;
+    Ok(spill(&acc))
+}
+
+/// `smlal`/`smlal2` of one `x − z_in` (i16) by 8 output channels' i16 weights into two
+/// vectors of 4 i32 lanes.
+impl Lanes for Neon {
+    type In = i16;
+    type W = i16;
+    type X = i16;
+    type Wv = int16x8_t;
+    type Acc = [int32x4_t; 2];
+    const GROUP: usize = 1;
+    const WIDTH: usize = 8;
+    #[inline(always)]
+    fn zero(self) -> [int32x4_t; 2] {
+        // SAFETY: the token exists only where the CPU has NEON.
+        [unsafe { vdupq_n_s32(0) }; 2]
+    }
+    #[inline(always)]
+    unsafe fn input(self, p: *const i16) -> i16 {
+        // SAFETY: `p` is valid for one i16 (the caller's contract).
+        unsafe { *p }
+    }
+    #[inline(always)]
+    unsafe fn weights(self, p: *const i16) -> int16x8_t {
+        // SAFETY: `p` is valid for 8 i16 (the caller's contract).
+        unsafe { vld1q_s16(p) }
+    }
+    #[inline(always)]
+    fn mac(self, acc: [int32x4_t; 2], x: i16, w: int16x8_t) -> [int32x4_t; 2] {
+        // SAFETY: the token exists only where the CPU has NEON.
+        unsafe {
+            [
+                vmlal_n_s16(acc[0], vget_low_s16(w), x),
+                vmlal_high_n_s16(acc[1], w, x),
+            ]
         }
     }
-    Ok(spill(&acc))
 }
 
 /// [`super::ConvKernel::Sdot`]: see the module documentation.
@@ -318,7 +323,6 @@ fn conv_sdot(
         pad: layer.record.input_zero,
         tail: 0,
     };
-    let strip_w = layout.strip_w();
     let mut strip = [0i8; STRIP_MAX];
     let out_frame = maps.out_frame;
     run_blocks(
@@ -332,10 +336,10 @@ fn conv_sdot(
             for_each_channel_block(g.cout, 8, |c0, wide| {
                 let wb = &packed[c0 / 8 * kk * groups * 32..];
                 if wide {
-                    let acc = dot_sdot::<BLOCK, 2>(strip, wb, k, strip_w, groups)?;
+                    let acc = dot_sdot::<BLOCK, 2>(strip, wb, &layout)?;
                     rq.store(&acc, Some(corr), c0, b.n, output, at);
                 } else {
-                    let acc = dot_sdot::<BLOCK, 1>(strip, wb, k, strip_w, groups)?;
+                    let acc = dot_sdot::<BLOCK, 1>(strip, wb, &layout)?;
                     rq.store(&acc, Some(corr), c0, b.n, output, at);
                 }
                 Ok(())
@@ -363,50 +367,48 @@ fn sdot(acc: int32x4_t, w: int8x16_t, x: int8x16_t) -> int32x4_t {
 }
 
 /// `P` pixels × `NV`·8 channels of `Σ w·x` over the i8 strip, by `sdot` on groups of 4 input
-/// channels. [`Error::Internal`] if the buffers are shorter than the geometry needs (never).
+/// channels.
 #[target_feature(enable = "neon,dotprod")]
 fn dot_sdot<const P: usize, const NV: usize>(
     strip: &[i8],
     packed: &[i8],
-    k: usize,
-    strip_w: usize,
-    groups: usize,
+    layout: &Strip<i8>,
 ) -> Result<[[[i32; 8]; NV]; P], Error> {
-    let kk = k * k;
-    let cin4 = 4 * groups;
-    ensure(
-        P + k - 1 <= strip_w
-            && strip.len() >= k * strip_w * cin4
-            && packed.len() >= NV * kk * groups * 32,
-    )?;
-    let mut acc = [[[vdupq_n_s32(0); 2]; NV]; P];
-    let sp = strip.as_ptr();
-    let wp = packed.as_ptr();
-    for ky in 0..k {
-        for kx in 0..k {
-            let t = ky * k + kx;
-            for gi in 0..groups {
-                let wv: [[int8x16_t; 2]; NV] = core::array::from_fn(|v| {
-                    let off = ((v * kk + t) * groups + gi) * 32;
-                    // SAFETY: off + 32 ≤ NV·kk·groups·32 ≤ packed.len() (checked above).
-                    unsafe { [vld1q_s8(wp.add(off)), vld1q_s8(wp.add(off + 16))] }
-                });
-                for (p, a) in acc.iter_mut().enumerate() {
-                    let off = (ky * strip_w + p + kx) * cin4 + 4 * gi;
-                    // SAFETY: off + 4 ≤ k·strip_w·cin4 ≤ strip.len() since p + kx < strip_w,
-                    // ky < k and 4·gi + 4 ≤ cin4 (checked above); read_unaligned needs no
-                    // alignment.
-                    let word = unsafe { sp.add(off).cast::<i32>().read_unaligned() };
-                    let xb = vreinterpretq_s8_s32(vdupq_n_s32(word));
-                    for v in 0..NV {
-                        a[v][0] = sdot(a[v][0], wv[v][0], xb);
-                        a[v][1] = sdot(a[v][1], wv[v][1], xb);
-                    }
-                }
-            }
-        }
-    }
+    let acc = accumulate::<_, P, NV>(Sdot(()), strip, layout, packed, Order::Blocked)?;
     Ok(spill(&acc))
+}
+
+/// `sdot` of a broadcast group of four i8 by 8 output channels' groups of four i8 weights
+/// into two vectors of 4 i32 lanes.
+impl Lanes for Sdot {
+    type In = i8;
+    type W = i8;
+    type X = int8x16_t;
+    type Wv = [int8x16_t; 2];
+    type Acc = [int32x4_t; 2];
+    const GROUP: usize = 4;
+    const WIDTH: usize = 32;
+    #[inline(always)]
+    fn zero(self) -> [int32x4_t; 2] {
+        // SAFETY: the token exists only where the CPU has NEON.
+        [unsafe { vdupq_n_s32(0) }; 2]
+    }
+    #[inline(always)]
+    unsafe fn input(self, p: *const i8) -> int8x16_t {
+        // SAFETY: `p` is valid for 4 bytes (the caller's contract); read_unaligned needs no
+        // alignment; the token exists only where the CPU has NEON.
+        unsafe { vreinterpretq_s8_s32(vdupq_n_s32(p.cast::<i32>().read_unaligned())) }
+    }
+    #[inline(always)]
+    unsafe fn weights(self, p: *const i8) -> [int8x16_t; 2] {
+        // SAFETY: `p` is valid for 32 bytes (the caller's contract).
+        unsafe { [vld1q_s8(p), vld1q_s8(p.add(16))] }
+    }
+    #[inline(always)]
+    fn mac(self, acc: [int32x4_t; 2], x: int8x16_t, w: [int8x16_t; 2]) -> [int32x4_t; 2] {
+        // SAFETY: the token exists only where the CPU has NEON and dotprod.
+        unsafe { [sdot(acc[0], w[0], x), sdot(acc[1], w[1], x)] }
+    }
 }
 
 /// The output stage of both kernels' accumulation: `P` pixels × `NV`·8 channels of i32 lanes

@@ -1,6 +1,6 @@
 //! What the vector kernels (`vnni.rs`, `avx2.rs`, `neon.rs`) share: a layer's counts as they
-//! pack it, its prepared form (or one made for the
-//! call), and the driver loop over register blocks with its input strip.
+//! pack it, its prepared form (or one made for the call), and the driver loop over register
+//! blocks with its input strip (the microkernel those blocks run is `conv/mac.rs`).
 //!
 //! The helpers are generic and `#[inline(always)]`: each kernel's `#[target_feature]` function
 //! inlines them (and the closures it passes, which inherit its features), so the loops are

@@ -21,11 +21,12 @@
 
 use core::arch::x86_64::*;
 
-use crate::error::{ensure, Error};
+use crate::error::Error;
 use crate::format::Layer;
 use crate::plan::Rect;
 
 use super::kernel::{Call, Kernel};
+use super::mac::{accumulate, Lanes, Order};
 use super::vector::{for_each_channel_block, run_blocks, run_prepared, Strip};
 use super::Maps;
 
@@ -168,6 +169,39 @@ unsafe fn conv_avx512(
     })
 }
 
+/// `vpdpbusd` (EVEX) of a broadcast group of four `u = x + 128` (u8) by 16 output channels'
+/// groups of four i8 weights into each i32 lane.
+impl Lanes for Avx512Vnni {
+    type In = u8;
+    type W = i8;
+    type X = __m512i;
+    type Wv = __m512i;
+    type Acc = __m512i;
+    const GROUP: usize = 4;
+    const WIDTH: usize = 64;
+    // SAFETY (every intrinsic below): the token exists only where the CPU has AVX-512 F, BW
+    // and VNNI.
+    #[inline(always)]
+    fn zero(self) -> __m512i {
+        unsafe { _mm512_setzero_si512() }
+    }
+    #[inline(always)]
+    unsafe fn input(self, p: *const u8) -> __m512i {
+        // SAFETY: `p` is valid for 4 bytes (the caller's contract); read_unaligned needs no
+        // alignment.
+        unsafe { _mm512_set1_epi32(p.cast::<i32>().read_unaligned()) }
+    }
+    #[inline(always)]
+    unsafe fn weights(self, p: *const i8) -> __m512i {
+        // SAFETY: `p` is valid for 64 bytes (the caller's contract), an unaligned load.
+        unsafe { _mm512_loadu_si512(p.cast()) }
+    }
+    #[inline(always)]
+    fn mac(self, acc: __m512i, x: __m512i, w: __m512i) -> __m512i {
+        unsafe { _mm512_dpbusd_epi32(acc, x, w) }
+    }
+}
+
 /// `P` pixels × `NV`·16 output channels starting at channel `c0`: accumulate over the strip,
 /// requantize, store the first `n` pixels' valid channels at `output[at(j) + c0..]`.
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
@@ -182,43 +216,9 @@ fn block<const P: usize, const NV: usize>(
     output: &mut [i8],
     at: impl Fn(usize) -> usize,
 ) -> Result<(), Error> {
-    let (k, strip_w, cin4) = (layout.k, layout.strip_w(), layout.stride);
-    let groups = cin4 / 4;
-    let kk = k * k;
-    // Bounds for the unchecked loads below, checked once: strip words up to pixel
-    // (P − 1 + k − 1) of row k − 1, group `groups − 1`; weights of NV channel blocks.
-    // `conv_avx512` sizes both so that this always holds.
-    ensure(
-        P + k - 1 <= strip_w
-            && strip.len() >= k * strip_w * cin4
-            && packed.len() >= NV * kk * groups * 64,
-    )?;
-    let mut acc = [[_mm512_setzero_si512(); NV]; P];
-    let sp = strip.as_ptr();
-    let wp = packed.as_ptr();
-    for ky in 0..k {
-        for kx in 0..k {
-            let t = ky * k + kx;
-            for gi in 0..groups {
-                let wv: [__m512i; NV] = core::array::from_fn(|v| {
-                    let off = ((v * kk + t) * groups + gi) * 64;
-                    // SAFETY: off + 64 ≤ NV·kk·groups·64 ≤ packed.len() (asserted above).
-                    unsafe { _mm512_loadu_si512(wp.add(off).cast()) }
-                });
-                for (p, a) in acc.iter_mut().enumerate() {
-                    let off = (ky * strip_w + p + kx) * cin4 + 4 * gi;
-                    // SAFETY: off + 4 ≤ k·strip_w·cin4 ≤ strip.len() since p + kx < strip_w,
-                    // ky < k and 4·gi + 4 ≤ cin4 (asserted above); read_unaligned needs no
-                    // alignment.
-                    let word = unsafe { sp.add(off).cast::<i32>().read_unaligned() };
-                    let b = _mm512_set1_epi32(word);
-                    for v in 0..NV {
-                        a[v] = _mm512_dpbusd_epi32(a[v], b, wv[v]);
-                    }
-                }
-            }
-        }
-    }
+    // The token: this function is compiled for these features, and `Avx512Vnni::run` only
+    // reaches it where `Avx512Vnni::detect` found them.
+    let acc = accumulate::<_, P, NV>(Avx512Vnni(()), strip, layout, packed, Order::Blocked)?;
     if let Some(fast) = &rq.fast {
         if c0 + 16 * NV <= rq.cout {
             let bases: [usize; P] = core::array::from_fn(&at);
