@@ -40,8 +40,8 @@ use crate::format::Layer;
 use crate::plan::Rect;
 
 use super::kernel::{Call, Kernel};
-use super::mac::{accumulate, Lanes, Order};
-use super::vector::{for_each_channel_block, run_blocks, run_prepared, Strip};
+use super::mac::{Blocked, Lanes, Order};
+use super::vector::{run_blocks, run_prepared, Strip};
 use super::Maps;
 
 mod pack;
@@ -109,6 +109,13 @@ impl AvxVnni {
     }
 }
 
+/// AVX-VNNI implies AVX2 ([`AvxVnni::detect`] checks both).
+impl From<AvxVnni> for Avx2 {
+    fn from(_: AvxVnni) -> Avx2 {
+        Avx2(())
+    }
+}
+
 impl Kernel for Avx2 {
     const NAME: &'static str = "avx2";
     fn detect() -> Option<Self> {
@@ -126,13 +133,14 @@ impl Kernel for Avx2 {
     fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
         run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where `detect` found AVX2.
-            unsafe { conv_avx2(layer, form, maps, region) }
+            unsafe { conv_avx2(self, layer, form, maps, region) }
         })
     }
 }
 
 #[target_feature(enable = "avx2")]
 fn conv_avx2(
+    token: Avx2,
     layer: &Layer<'_>,
     form: &[i64],
     maps: Maps<'_, '_>,
@@ -142,66 +150,61 @@ fn conv_avx2(
         return Ok(false);
     };
     let (k, cin2, n8) = (g.k, g.cin_padded, g.cout_to(8));
-    let kk = k * k;
     let pairs = cin2 / 2;
     let z_in = i16::from(layer.record.input_zero);
     let Some(requant) = requant_of(layer, form, n8, None) else {
         return Ok(false);
     };
     let packed = view::<i16>(form.get(CONSTANT_ROWS * n8 + 1..).unwrap_or(&[]));
-    if packed.len() < packed_len(&g) {
+    if packed.len() < packed_len(&g) || (k == 3 && cin2 > TROW) {
         return Ok(false);
     }
     let packed = &packed[..packed_len(&g)];
-    // 3×3 layers: two output rows at a time (4 input rows); a last single row computes a
-    // phantom second row that is not stored (its extra input row is 0).
-    let layout = Strip {
+    let layout = |rows, width| Strip {
         k,
-        rows: if k == 3 { 2 } else { 1 },
-        width: if k == 3 { WBLOCK } else { BLOCK },
+        rows,
+        width,
         cin: g.cin,
         stride: cin2,
         pad: 0,
         tail: 0,
     };
-    let strip_w = layout.strip_w();
     let mut strip = [0i16; STRIP2_MAX];
-    let mut tstrip = [0i16; TSTRIP_MAX];
-    if k == 3 && cin2 > TROW {
-        return Ok(false);
-    }
-    let out_frame = maps.out_frame;
     let to = |v: i8| i16::from(v) - z_in;
+    if k == 1 {
+        let conv = Blocked {
+            lanes: token,
+            layout: layout(1, BLOCK),
+            packed,
+            order: Order::Blocked,
+            cout: g.cout,
+            store: requant,
+        };
+        return conv.run::<BLOCK, 3>(maps, region, &mut strip, to);
+    }
+    // 3×3 layers: two output rows at a time (4 input rows); a last single row computes a
+    // phantom second row that is not stored (its extra input row is 0).
+    let layout = layout(2, WBLOCK);
+    let strip_w = layout.strip_w();
+    let mut tstrip = [0i16; TSTRIP_MAX];
+    let out_frame = maps.out_frame;
     run_blocks(maps, region, &mut strip, &layout, to, |strip, b, output| {
         let at = |j: usize| out_frame.index(b.x + j, b.y);
-        if k == 3 {
-            let q_n = b.n.div_ceil(2);
-            winograd_input(strip, strip_w, cin2, q_n, &mut tstrip)?;
-            let tstrip = &tstrip[..q_n * 16 * TROW];
-            let at1 = |j: usize| out_frame.index(b.x + j, b.y + 1);
-            for cb in 0..n8 / 8 {
-                let wb = &packed[cb * WINOGRAD_TAPS * pairs * 16..];
-                let out = (&requant, cb * 8, b.n, b.rows);
-                match q_n {
-                    4 => winograd::<4, 8>(tstrip, wb, pairs, out, output, at, at1),
-                    3 => winograd::<3, 6>(tstrip, wb, pairs, out, output, at, at1),
-                    2 => winograd::<2, 4>(tstrip, wb, pairs, out, output, at, at1),
-                    _ => winograd::<1, 2>(tstrip, wb, pairs, out, output, at, at1),
-                }?;
-            }
-            Ok(())
-        } else {
-            for_each_channel_block(g.cout, 8, |c0, wide| {
-                let wb = &packed[c0 / 8 * kk * pairs * 16..];
-                let (layout, rq, n) = (&layout, &requant, b.n);
-                match (wide, n > 3) {
-                    (true, true) => block::<6, 2>(strip, wb, layout, rq, c0, n, output, at),
-                    (true, false) => block::<3, 2>(strip, wb, layout, rq, c0, n, output, at),
-                    (false, true) => block::<6, 1>(strip, wb, layout, rq, c0, n, output, at),
-                    (false, false) => block::<3, 1>(strip, wb, layout, rq, c0, n, output, at),
-                }
-            })
+        let at1 = |j: usize| out_frame.index(b.x + j, b.y + 1);
+        let q_n = b.n.div_ceil(2);
+        winograd_input(strip, strip_w, cin2, q_n, &mut tstrip)?;
+        let tstrip = &tstrip[..q_n * 16 * TROW];
+        for cb in 0..n8 / 8 {
+            let wb = &packed[cb * WINOGRAD_TAPS * pairs * 16..];
+            let out = (&requant, cb * 8, b.n, b.rows);
+            match q_n {
+                4 => winograd::<4, 8>(tstrip, wb, pairs, out, output, at, at1),
+                3 => winograd::<3, 6>(tstrip, wb, pairs, out, output, at, at1),
+                2 => winograd::<2, 4>(tstrip, wb, pairs, out, output, at, at1),
+                _ => winograd::<1, 2>(tstrip, wb, pairs, out, output, at, at1),
+            }?;
         }
+        Ok(())
     })
 }
 
@@ -215,6 +218,7 @@ impl Lanes for Avx2 {
     type Acc = __m256i;
     const GROUP: usize = 2;
     const WIDTH: usize = 16;
+    const CHANNELS: usize = 8;
     // SAFETY (every intrinsic below): the token exists only where the CPU has AVX2.
     #[inline(always)]
     fn zero(self) -> __m256i {
@@ -247,6 +251,7 @@ impl Lanes for AvxVnni {
     type Acc = __m256i;
     const GROUP: usize = 4;
     const WIDTH: usize = 32;
+    const CHANNELS: usize = 8;
     // SAFETY (every intrinsic below): the token exists only where the CPU has AVX2 and
     // AVX-VNNI.
     #[inline(always)]
@@ -345,7 +350,7 @@ impl Kernel for AvxVnni {
     fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
         run_prepared::<Self, VNNI_WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where `detect` found AVX2 and AVX-VNNI.
-            unsafe { conv_avxvnni(layer, form, maps, region) }
+            unsafe { conv_avxvnni(self, layer, form, maps, region) }
         })
     }
 }
@@ -356,6 +361,7 @@ impl Kernel for AvxVnni {
 /// the AVX2 kernel's requantization.
 #[target_feature(enable = "avx2,avxvnni")]
 fn conv_avxvnni(
+    token: AvxVnni,
     layer: &Layer<'_>,
     form: &[i64],
     maps: Maps<'_, '_>,
@@ -364,9 +370,7 @@ fn conv_avxvnni(
     let Some(g) = vnni_shape(layer) else {
         return Ok(false);
     };
-    let (k, cin4, n8) = (g.k, g.cin_padded, g.cout_to(8));
-    let kk = k * k;
-    let groups = cin4 / 4;
+    let n8 = g.cout_to(8);
     let head = CONSTANT_ROWS * n8 + 1;
     let corr = view::<i32>(form.get(head..head + n8 / 2).unwrap_or(&[]));
     let packed = view::<i8>(form.get(head + n8 / 2..).unwrap_or(&[]));
@@ -377,78 +381,26 @@ fn conv_avxvnni(
         return Ok(false);
     };
     // As the AVX-512 VNNI kernel's strip: u = x + 128, padding and the columns past the block
-    // hold `pad` (w·(pad − z_in − 128) = 0), channels past C_in 0.
-    let layout = Strip {
-        k,
-        rows: 1,
-        width: BLOCK,
-        cin: g.cin,
-        stride: cin4,
-        pad: (i32::from(layer.record.input_zero) + 128) as u8,
-        tail: 0,
+    // hold `pad` (w·(pad − z_in − 128) = 0), channels past C_in 0. Each 16-channel weight
+    // block holds its two 8-channel vectors side by side.
+    let conv = Blocked {
+        lanes: token,
+        layout: Strip {
+            k: g.k,
+            rows: 1,
+            width: BLOCK,
+            cin: g.cin,
+            stride: g.cin_padded,
+            pad: (i32::from(layer.record.input_zero) + 128) as u8,
+            tail: 0,
+        },
+        packed,
+        order: Order::Paired,
+        cout: g.cout,
+        store: requant,
     };
     let mut strip = [0u8; 2 * STRIP_MAX];
-    let out_frame = maps.out_frame;
-    let to = |v: i8| (v as u8) ^ 0x80;
-    run_blocks(maps, region, &mut strip, &layout, to, |strip, b, output| {
-        let at = |j: usize| out_frame.index(b.x + j, b.y);
-        for_each_channel_block(g.cout, 8, |c0, wide| {
-            // A whole 16-channel weight block, or its low 8 channels.
-            let wb = &packed[c0 / 16 * kk * groups * 64..];
-            let (layout, rq, n) = (&layout, &requant, b.n);
-            match (wide, n > 3) {
-                (true, true) => block_vnni::<6, 2>(strip, wb, layout, rq, c0, n, output, at),
-                (true, false) => block_vnni::<3, 2>(strip, wb, layout, rq, c0, n, output, at),
-                (false, true) => block_vnni::<6, 1>(strip, wb, layout, rq, c0, n, output, at),
-                (false, false) => block_vnni::<3, 1>(strip, wb, layout, rq, c0, n, output, at),
-            }
-        })
-    })
-}
-
-/// `P` pixels × `NV`·8 channels from `c0` (a multiple of 16) of `Σ w·u` by `vpdpbusd` over the
-/// u8 strip (`layout.stride` is C_in rounded up to 4), then [`store`]. `packed` starts at the
-/// channels' 16-channel block, whose two 8-channel vectors are [`Order::Paired`].
-#[target_feature(enable = "avx2,avxvnni")]
-#[allow(clippy::too_many_arguments)]
-fn block_vnni<const P: usize, const NV: usize>(
-    strip: &[u8],
-    packed: &[i8],
-    layout: &Strip<u8>,
-    rq: &Requant<'_>,
-    c0: usize,
-    n: usize,
-    output: &mut [i8],
-    at: impl Fn(usize) -> usize,
-) -> Result<(), Error> {
-    // The token: this function is compiled for AVX-VNNI, and `AvxVnni::run` only reaches it
-    // where `AvxVnni::detect` found the features.
-    let acc = accumulate::<_, P, NV>(AvxVnni(()), strip, layout, packed, Order::Paired)?;
-    // SAFETY: this function is compiled for AVX2, so the CPU has it.
-    unsafe { store::<P, NV>(&acc, rq, c0, n, output, at) };
-    Ok(())
-}
-
-/// `P` pixels × `NV`·8 output channels starting at channel `c0`: accumulate over the strip,
-/// requantize, store the first `n` pixels' valid channels at `output[at(j) + c0..]`.
-#[target_feature(enable = "avx2")]
-#[allow(clippy::too_many_arguments)]
-fn block<const P: usize, const NV: usize>(
-    strip: &[i16],
-    packed: &[i16],
-    layout: &Strip<i16>,
-    rq: &Requant<'_>,
-    c0: usize,
-    n: usize,
-    output: &mut [i8],
-    at: impl Fn(usize) -> usize,
-) -> Result<(), Error> {
-    // The token: this function is compiled for AVX2, and `Avx2::run` only reaches it where
-    // `Avx2::detect` found the feature.
-    let acc = accumulate::<_, P, NV>(Avx2(()), strip, layout, packed, Order::Blocked)?;
-    // SAFETY: this function is compiled for AVX2, so the CPU has it.
-    unsafe { store::<P, NV>(&acc, rq, c0, n, output, at) };
-    Ok(())
+    conv.run::<BLOCK, 3>(maps, region, &mut strip, |v| (v as u8) ^ 0x80)
 }
 
 /// A 3×3 conv of `2Q = P` pixels (`Q` pairs) × 2 rows × 8 output channels starting at channel

@@ -1,15 +1,19 @@
 //! The one vector microkernel of the conv kernels, [`accumulate`]: the multiply-accumulate loop
 //! nest over a register block's input strip, written once over the [`Lanes`] that each vector
 //! kernel's token implements (one instruction set's load, broadcast and multiply-accumulate),
-//! as RustFFT writes its AVX butterflies once over an `AvxVector` trait. Each kernel's
-//! `#[target_feature]` block function calls it and inlines it with its own instructions.
+//! as RustFFT writes its AVX butterflies once over an `AvxVector` trait; and [`Blocked`], the
+//! register-blocked conv that runs it for every block of pixels and channels and hands the
+//! sums to the kernel's [`Store`]. Each kernel's `#[target_feature]` function calls
+//! [`Blocked::run`] and inlines it all with its own instructions.
 //!
 //! `unsafe` here: the unchecked strip and weight loads, whose bounds [`accumulate`] checks once
 //! before its loops.
 
 use crate::error::{ensure, Error};
+use crate::plan::Rect;
 
-use super::vector::Strip;
+use super::vector::{for_each_channel_block, run_blocks, Strip};
+use super::Maps;
 
 /// One instruction set's multiply-accumulate, as [`accumulate`] runs it. A kernel's token
 /// implements it, so a value proves that the CPU has the features its methods use; each
@@ -29,6 +33,8 @@ pub(crate) trait Lanes: Copy {
     const GROUP: usize;
     /// Weights per weight vector.
     const WIDTH: usize;
+    /// Output channels per weight vector.
+    const CHANNELS: usize;
     /// Zero accumulators.
     fn zero(self) -> Self::Acc;
     /// The input group at `p`, broadcast.
@@ -93,11 +99,15 @@ pub(crate) fn accumulate<L: Lanes, const P: usize, const NV: usize>(
         for kx in 0..k {
             let t = ky * k + kx;
             for g in 0..groups {
-                let wv: [L::Wv; NV] = core::array::from_fn(|v| {
-                    // SAFETY: v·vector + (t·groups + g)·group + WIDTH ≤ weights_end ≤
-                    // packed.len() since v < NV, t < k² and g < groups (checked above).
-                    unsafe { lanes.weights(wp.add(v * vector + (t * groups + g) * group)) }
-                });
+                // Not `array::from_fn`: its closure, compiled without the kernel's features,
+                // is not always inlined, and then neither is the load in it.
+                let at = (t * groups + g) * group;
+                // SAFETY (both loads): v·vector + at + WIDTH ≤ weights_end ≤ packed.len()
+                // since v < NV, t < k² and g < groups (checked above).
+                let mut wv = [unsafe { lanes.weights(wp.add(at)) }; NV];
+                for (v, w) in wv.iter_mut().enumerate().skip(1) {
+                    *w = unsafe { lanes.weights(wp.add(v * vector + at)) };
+                }
                 for (p, a) in acc.iter_mut().enumerate() {
                     let at = (ky * strip_w + p + kx) * stride + L::GROUP * g;
                     // SAFETY: at + GROUP ≤ k·strip_w·stride ≤ strip.len() since p + kx <
@@ -111,4 +121,84 @@ pub(crate) fn accumulate<L: Lanes, const P: usize, const NV: usize>(
         }
     }
     Ok(acc)
+}
+
+/// How a kernel turns a register block's accumulators into output bytes (NUMERICS.md §8).
+pub(crate) trait Store<L: Lanes> {
+    /// Requantizes `P` pixels × `NV` vectors of accumulators of the channels from `c0` and
+    /// stores the first `n` pixels' channels below C_out at `output[at(j) + c..]` (a residual
+    /// layer's input is read there first).
+    fn store<const P: usize, const NV: usize>(
+        &self,
+        lanes: L,
+        acc: &[[L::Acc; NV]; P],
+        c0: usize,
+        n: usize,
+        output: &mut [i8],
+        at: impl Fn(usize) -> usize,
+    );
+}
+
+/// A dense conv as a register-blocked vector kernel runs it.
+pub(crate) struct Blocked<'a, L: Lanes, S> {
+    /// The kernel's token.
+    pub(crate) lanes: L,
+    /// The strip of a register block: `layout.width` pixels of one output row.
+    pub(crate) layout: Strip<L::In>,
+    /// The packed weights: `k²·layout.stride` per output channel, from channel 0.
+    pub(crate) packed: &'a [L::W],
+    /// The weight vectors' order within a block of channels.
+    pub(crate) order: Order,
+    /// Output channels.
+    pub(crate) cout: usize,
+    /// The requantization.
+    pub(crate) store: S,
+}
+
+impl<L: Lanes, S: Store<L>> Blocked<'_, L, S> {
+    /// The conv over `region` ([`run_blocks`], the strip in `strip`, each activation as `to`
+    /// makes it): for each register block of `P = layout.width` pixels (`Q` pixels'
+    /// accumulators where it has at most `Q`) and each block of two weight vectors of output
+    /// channels (one for the last), [`accumulate`] then [`Store::store`].
+    #[inline(always)]
+    pub(crate) fn run<const P: usize, const Q: usize>(
+        &self,
+        maps: Maps<'_, '_>,
+        region: &Rect,
+        strip: &mut [L::In],
+        to: impl Fn(i8) -> L::In,
+    ) -> Result<bool, Error> {
+        let layout = &self.layout;
+        let per_channel = layout.k * layout.k * layout.stride;
+        let out_frame = maps.out_frame;
+        run_blocks(maps, region, strip, layout, to, |strip, b, output| {
+            let at = |j: usize| out_frame.index(b.x + j, b.y);
+            for_each_channel_block(self.cout, L::CHANNELS, |c0, wide| {
+                let wb = self.packed.get(c0 * per_channel..).unwrap_or(&[]);
+                let n = b.n;
+                match (wide, n > Q) {
+                    (true, true) => self.block::<P, 2>(strip, wb, c0, n, output, at),
+                    (true, false) => self.block::<Q, 2>(strip, wb, c0, n, output, at),
+                    (false, true) => self.block::<P, 1>(strip, wb, c0, n, output, at),
+                    (false, false) => self.block::<Q, 1>(strip, wb, c0, n, output, at),
+                }
+            })
+        })
+    }
+
+    /// `P` pixels × `NV` weight vectors of channels from `c0` (`packed` from its first).
+    #[inline(always)]
+    fn block<const P: usize, const NV: usize>(
+        &self,
+        strip: &[L::In],
+        packed: &[L::W],
+        c0: usize,
+        n: usize,
+        output: &mut [i8],
+        at: impl Fn(usize) -> usize,
+    ) -> Result<(), Error> {
+        let acc = accumulate::<L, P, NV>(self.lanes, strip, &self.layout, packed, self.order)?;
+        self.store.store(self.lanes, &acc, c0, n, output, at);
+        Ok(())
+    }
 }

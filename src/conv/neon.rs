@@ -36,8 +36,8 @@ use crate::numerics::OutputStage;
 use crate::plan::Rect;
 
 use super::kernel::{Call, Kernel};
-use super::mac::{accumulate, Lanes, Order};
-use super::vector::{for_each_channel_block, run_blocks, run_prepared, Strip};
+use super::mac::{Blocked, Lanes, Order, Store};
+use super::vector::{run_prepared, Strip};
 use super::{output_stage, Maps, Params};
 
 mod pack;
@@ -103,6 +103,13 @@ impl Sdot {
     }
 }
 
+/// `sdot` implies NEON ([`Sdot::detect`] checks both).
+impl From<Sdot> for Neon {
+    fn from(_: Sdot) -> Neon {
+        Neon(())
+    }
+}
+
 impl Kernel for Neon {
     const NAME: &'static str = "neon";
     fn detect() -> Option<Self> {
@@ -117,7 +124,7 @@ impl Kernel for Neon {
     fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
         run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where the build has NEON.
-            unsafe { conv_neon(layer, form, maps, region) }
+            unsafe { conv_neon(self, layer, form, maps, region) }
         })
     }
 }
@@ -136,7 +143,7 @@ impl Kernel for Sdot {
     fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
         run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where the CPU has NEON and dotprod.
-            unsafe { conv_sdot(layer, form, maps, region) }
+            unsafe { conv_sdot(self, layer, form, maps, region) }
         })
     }
 }
@@ -147,49 +154,49 @@ struct Requant<'a> {
     params: Params<'a>,
     stage: OutputStage,
     cout: usize,
+    /// Subtracted from each accumulator first: `sdot`'s `z_in·Σw` (its sums are `Σ w·x`).
+    corr: Option<&'a [i32]>,
 }
 
 impl<'a> Requant<'a> {
-    fn of(layer: &Layer<'a>) -> Self {
-        let rec = &layer.record;
+    fn of(layer: &Layer<'a>, corr: Option<&'a [i32]>) -> Self {
         Requant {
             params: Params::of(layer),
             stage: output_stage(layer),
-            cout: usize::from(rec.out_channels),
+            cout: usize::from(layer.record.out_channels),
+            corr,
         }
     }
+}
 
-    /// Channel `o`'s output byte from its accumulator, exactly as the portable kernel computes
-    /// it (`r` is the residual input stored in place).
-    #[inline]
-    fn byte(&self, acc: i32, o: usize, r: i8) -> i8 {
-        self.stage.apply(acc, self.params.channel(o), r)
-    }
-
-    /// Stores channels `c0..c0 + 8·NV` (those below C_out) of the first `n` pixels, whose
-    /// accumulators minus `corr[c]` (or 0 without `corr`) are in `acc`.
+/// Stores channels `c0..c0 + 8·NV` (those below C_out) of the first `n` pixels through the
+/// scalar output stage, exactly as the portable kernel computes them (the residual input is
+/// read in place); the token of either kernel proves NEON.
+impl<L: Lanes<Acc = [int32x4_t; 2]> + Into<Neon>> Store<L> for Requant<'_> {
+    #[inline(always)]
     fn store<const P: usize, const NV: usize>(
         &self,
-        acc: &[[[i32; 8]; NV]; P],
-        corr: Option<&[i32]>,
+        lanes: L,
+        acc: &[[[int32x4_t; 2]; NV]; P],
         c0: usize,
         n: usize,
         output: &mut [i8],
         at: impl Fn(usize) -> usize,
     ) {
+        let acc = spill(lanes.into(), acc);
         for (j, a) in acc.iter().enumerate().take(n) {
             let base = at(j);
             for (v, lanes) in a.iter().enumerate() {
                 for (l, &sum) in lanes.iter().enumerate() {
                     let c = c0 + 8 * v + l;
                     if c < self.cout {
-                        let sum = match corr {
+                        let sum = match self.corr {
                             // Exact: the true accumulator fits i32 (NUMERICS.md §8 bounds).
                             Some(corr) => sum.wrapping_sub(corr.get(c).copied().unwrap_or(0)),
                             None => sum,
                         };
                         let d = &mut output[base + c];
-                        *d = self.byte(sum, c, *d);
+                        *d = self.stage.apply(sum, self.params.channel(c), *d);
                     }
                 }
             }
@@ -200,6 +207,7 @@ impl<'a> Requant<'a> {
 /// [`super::ConvKernel::Neon`]: see the module documentation.
 #[target_feature(enable = "neon")]
 fn conv_neon(
+    token: Neon,
     layer: &Layer<'_>,
     form: &[i64],
     maps: Maps<'_, '_>,
@@ -208,51 +216,29 @@ fn conv_neon(
     let Some(g) = shape(layer) else {
         return Ok(false);
     };
-    let (k, cin) = (g.k, g.cin);
-    let kk = k * k;
     let packed = view::<i16>(form);
     if packed.len() < packed_len(&g, Form::Widened) {
         return Ok(false);
     }
     let z_in = i16::from(layer.record.input_zero);
-    let rq = Requant::of(layer);
-    let layout = Strip {
-        k,
-        rows: 1,
-        width: BLOCK,
-        cin,
-        stride: cin,
-        pad: 0,
-        tail: 0,
+    let conv = Blocked {
+        lanes: token,
+        layout: Strip {
+            k: g.k,
+            rows: 1,
+            width: BLOCK,
+            cin: g.cin,
+            stride: g.cin,
+            pad: 0,
+            tail: 0,
+        },
+        packed,
+        order: Order::Blocked,
+        cout: g.cout,
+        store: Requant::of(layer, None),
     };
     let mut strip = [0i16; STRIP_MAX];
-    let out_frame = maps.out_frame;
-    let to = |v: i8| i16::from(v) - z_in;
-    run_blocks(maps, region, &mut strip, &layout, to, |strip, b, output| {
-        let at = |j: usize| out_frame.index(b.x + j, b.y);
-        for_each_channel_block(g.cout, 8, |c0, wide| {
-            let wb = &packed[c0 * kk * cin..];
-            if wide {
-                let acc = dot_neon::<BLOCK, 2>(strip, wb, &layout)?;
-                rq.store(&acc, None, c0, b.n, output, at);
-            } else {
-                let acc = dot_neon::<BLOCK, 1>(strip, wb, &layout)?;
-                rq.store(&acc, None, c0, b.n, output, at);
-            }
-            Ok(())
-        })
-    })
-}
-
-/// `P` pixels × `NV`·8 channels of `Σ w·(x − z_in)` over the i16 strip, by `smlal`/`smlal2`.
-#[target_feature(enable = "neon")]
-fn dot_neon<const P: usize, const NV: usize>(
-    strip: &[i16],
-    packed: &[i16],
-    layout: &Strip<i16>,
-) -> Result<[[[i32; 8]; NV]; P], Error> {
-    let acc = accumulate::<_, P, NV>(Neon(()), strip, layout, packed, Order::Blocked)?;
-    Ok(spill(&acc))
+    conv.run::<BLOCK, BLOCK>(maps, region, &mut strip, |v| i16::from(v) - z_in)
 }
 
 /// `smlal`/`smlal2` of one `x − z_in` (i16) by 8 output channels' i16 weights into two
@@ -265,6 +251,7 @@ impl Lanes for Neon {
     type Acc = [int32x4_t; 2];
     const GROUP: usize = 1;
     const WIDTH: usize = 8;
+    const CHANNELS: usize = 8;
     #[inline(always)]
     fn zero(self) -> [int32x4_t; 2] {
         // SAFETY: the token exists only where the CPU has NEON.
@@ -295,6 +282,7 @@ impl Lanes for Neon {
 /// [`super::ConvKernel::Sdot`]: see the module documentation.
 #[target_feature(enable = "neon,dotprod")]
 fn conv_sdot(
+    token: Sdot,
     layer: &Layer<'_>,
     form: &[i64],
     maps: Maps<'_, '_>,
@@ -303,49 +291,31 @@ fn conv_sdot(
     let Some(g) = shape(layer) else {
         return Ok(false);
     };
-    let (k, cin4) = (g.k, g.cin_padded);
-    let kk = k * k;
-    let groups = cin4 / 4;
     let (corr, packed) = form.split_at(correction_words(&g, Form::Dot).min(form.len()));
     let (corr, packed) = (view::<i32>(corr), view::<i8>(packed));
     if packed.len() < packed_len(&g, Form::Dot) || corr.len() < g.cout_to(8) {
         return Ok(false);
     }
-    let rq = Requant::of(layer);
     // Padding taps hold z_in (w·(z_in − z_in) = 0 after the correction); the channels past
     // C_in meet zero weights.
-    let layout = Strip {
-        k,
-        rows: 1,
-        width: BLOCK,
-        cin: g.cin,
-        stride: cin4,
-        pad: layer.record.input_zero,
-        tail: 0,
+    let conv = Blocked {
+        lanes: token,
+        layout: Strip {
+            k: g.k,
+            rows: 1,
+            width: BLOCK,
+            cin: g.cin,
+            stride: g.cin_padded,
+            pad: layer.record.input_zero,
+            tail: 0,
+        },
+        packed,
+        order: Order::Blocked,
+        cout: g.cout,
+        store: Requant::of(layer, Some(corr)),
     };
     let mut strip = [0i8; STRIP_MAX];
-    let out_frame = maps.out_frame;
-    run_blocks(
-        maps,
-        region,
-        &mut strip,
-        &layout,
-        |v| v,
-        |strip, b, output| {
-            let at = |j: usize| out_frame.index(b.x + j, b.y);
-            for_each_channel_block(g.cout, 8, |c0, wide| {
-                let wb = &packed[c0 / 8 * kk * groups * 32..];
-                if wide {
-                    let acc = dot_sdot::<BLOCK, 2>(strip, wb, &layout)?;
-                    rq.store(&acc, Some(corr), c0, b.n, output, at);
-                } else {
-                    let acc = dot_sdot::<BLOCK, 1>(strip, wb, &layout)?;
-                    rq.store(&acc, Some(corr), c0, b.n, output, at);
-                }
-                Ok(())
-            })
-        },
-    )
+    conv.run::<BLOCK, BLOCK>(maps, region, &mut strip, |v| v)
 }
 
 /// `acc + Σ_{i<4} w[4l + i]·x[4l + i]` in each i32 lane `l`: one `sdot`.
@@ -366,18 +336,6 @@ fn sdot(acc: int32x4_t, w: int8x16_t, x: int8x16_t) -> int32x4_t {
     acc
 }
 
-/// `P` pixels × `NV`·8 channels of `Σ w·x` over the i8 strip, by `sdot` on groups of 4 input
-/// channels.
-#[target_feature(enable = "neon,dotprod")]
-fn dot_sdot<const P: usize, const NV: usize>(
-    strip: &[i8],
-    packed: &[i8],
-    layout: &Strip<i8>,
-) -> Result<[[[i32; 8]; NV]; P], Error> {
-    let acc = accumulate::<_, P, NV>(Sdot(()), strip, layout, packed, Order::Blocked)?;
-    Ok(spill(&acc))
-}
-
 /// `sdot` of a broadcast group of four i8 by 8 output channels' groups of four i8 weights
 /// into two vectors of 4 i32 lanes.
 impl Lanes for Sdot {
@@ -388,6 +346,7 @@ impl Lanes for Sdot {
     type Acc = [int32x4_t; 2];
     const GROUP: usize = 4;
     const WIDTH: usize = 32;
+    const CHANNELS: usize = 8;
     #[inline(always)]
     fn zero(self) -> [int32x4_t; 2] {
         // SAFETY: the token exists only where the CPU has NEON.
@@ -412,15 +371,18 @@ impl Lanes for Sdot {
 }
 
 /// The output stage of both kernels' accumulation: `P` pixels × `NV`·8 channels of i32 lanes
-/// (two vectors per 8 channels) stored to the arrays [`Requant::store`] reads.
+/// (two vectors per 8 channels) stored to the arrays [`Requant`]'s store reads.
 #[inline(always)]
-fn spill<const P: usize, const NV: usize>(acc: &[[[int32x4_t; 2]; NV]; P]) -> [[[i32; 8]; NV]; P] {
+fn spill<const P: usize, const NV: usize>(
+    _: Neon,
+    acc: &[[[int32x4_t; 2]; NV]; P],
+) -> [[[i32; 8]; NV]; P] {
     let mut out = [[[0i32; 8]; NV]; P];
     for (o, a) in out.iter_mut().zip(acc) {
         for (o, a) in o.iter_mut().zip(a) {
             let (lo, hi) = o.split_at_mut(4);
-            // SAFETY: `lo` and `hi` are 4 writable i32 each; each store writes 4 (NEON, the
-            // AArch64 baseline).
+            // SAFETY: `lo` and `hi` are 4 writable i32 each; each store writes 4 (NEON, which
+            // the token proves).
             unsafe {
                 vst1q_s32(lo.as_mut_ptr(), a[0]);
                 vst1q_s32(hi.as_mut_ptr(), a[1]);

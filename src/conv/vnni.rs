@@ -26,8 +26,8 @@ use crate::format::Layer;
 use crate::plan::Rect;
 
 use super::kernel::{Call, Kernel};
-use super::mac::{accumulate, Lanes, Order};
-use super::vector::{for_each_channel_block, run_blocks, run_prepared, Strip};
+use super::mac::{Blocked, Lanes, Order, Store};
+use super::vector::{run_prepared, Strip};
 use super::Maps;
 
 mod pack;
@@ -84,13 +84,14 @@ impl Kernel for Avx512Vnni {
         run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
             // SAFETY: the token exists only where `detect` found every feature `conv_avx512`
             // enables.
-            unsafe { conv_avx512(layer, form, maps, region) }
+            unsafe { conv_avx512(self, layer, form, maps, region) }
         })
     }
 }
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 unsafe fn conv_avx512(
+    token: Avx512Vnni,
     layer: &Layer<'_>,
     form: &[i64],
     maps: Maps<'_, '_>,
@@ -141,32 +142,24 @@ unsafe fn conv_avx512(
     };
     // Rows y−half..y+half, columns x−half..x+n+half, as u = x + 128; padding and the columns
     // past the block's n pixels hold `pad`, channels past C_in 0.
-    let layout = Strip {
-        k,
-        rows: 1,
-        width: BLOCK,
-        cin,
-        stride: cin4,
-        pad: (z_in + 128) as u8,
-        tail: 0,
+    let conv = Blocked {
+        lanes: token,
+        layout: Strip {
+            k,
+            rows: 1,
+            width: BLOCK,
+            cin,
+            stride: cin4,
+            pad: (z_in + 128) as u8,
+            tail: 0,
+        },
+        packed,
+        order: Order::Blocked,
+        cout,
+        store: requant,
     };
     let mut strip = [0u8; STRIP_MAX];
-    let out_frame = maps.out_frame;
-    let to = |v: i8| (v as u8) ^ 0x80;
-    run_blocks(maps, region, &mut strip, &layout, to, |strip, b, output| {
-        let at = |j: usize| out_frame.index(b.x + j, b.y);
-        // `block` needs the features this function is compiled with: a safe call.
-        for_each_channel_block(cout, 16, |c0, wide| {
-            let wb = &packed[c0 / 16 * kk * groups * 64..];
-            let (layout, rq, n) = (&layout, &requant, b.n);
-            match (wide, n > 4) {
-                (true, true) => block::<8, 2>(strip, wb, layout, rq, c0, n, output, at),
-                (true, false) => block::<4, 2>(strip, wb, layout, rq, c0, n, output, at),
-                (false, true) => block::<8, 1>(strip, wb, layout, rq, c0, n, output, at),
-                (false, false) => block::<4, 1>(strip, wb, layout, rq, c0, n, output, at),
-            }
-        })
-    })
+    conv.run::<BLOCK, 4>(maps, region, &mut strip, |v| (v as u8) ^ 0x80)
 }
 
 /// `vpdpbusd` (EVEX) of a broadcast group of four `u = x + 128` (u8) by 16 output channels'
@@ -179,6 +172,7 @@ impl Lanes for Avx512Vnni {
     type Acc = __m512i;
     const GROUP: usize = 4;
     const WIDTH: usize = 64;
+    const CHANNELS: usize = 16;
     // SAFETY (every intrinsic below): the token exists only where the CPU has AVX-512 F, BW
     // and VNNI.
     #[inline(always)]
@@ -202,53 +196,57 @@ impl Lanes for Avx512Vnni {
     }
 }
 
-/// `P` pixels × `NV`·16 output channels starting at channel `c0`: accumulate over the strip,
-/// requantize, store the first `n` pixels' valid channels at `output[at(j) + c0..]`.
-#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-#[allow(clippy::too_many_arguments)]
-fn block<const P: usize, const NV: usize>(
-    strip: &[u8],
-    packed: &[i8],
-    layout: &Strip<u8>,
-    rq: &Requant<'_>,
-    c0: usize,
-    n: usize,
-    output: &mut [i8],
-    at: impl Fn(usize) -> usize,
-) -> Result<(), Error> {
-    // The token: this function is compiled for these features, and `Avx512Vnni::run` only
-    // reaches it where `Avx512Vnni::detect` found them.
-    let acc = accumulate::<_, P, NV>(Avx512Vnni(()), strip, layout, packed, Order::Blocked)?;
-    if let Some(fast) = &rq.fast {
-        if c0 + 16 * NV <= rq.cout {
-            let bases: [usize; P] = core::array::from_fn(&at);
-            store_fast::<P, NV>(&acc, rq, fast, c0, n, output, &bases);
-            return Ok(());
-        }
-    }
-    for (j, a) in acc.iter().enumerate().take(n) {
-        let base = at(j);
-        for (v, &sum) in a.iter().enumerate() {
-            let c = c0 + 16 * v;
-            if c >= rq.cout {
-                continue;
-            }
-            let valid = (rq.cout - c).min(16);
-            // The residual input r (NUMERICS.md §9) is the block input stored in place. The
-            // full 16-channel case uses fixed-size moves; the tail goes through an out-of-line
-            // copy so LLVM cannot merge both into one variable-length memcpy call.
-            if valid == 16 {
-                if let Some((dst, _)) = output[base + c..].split_first_chunk_mut::<16>() {
-                    *dst = requantize16(sum, rq, c, dst);
+/// Requantizes `P` pixels × `NV`·16 output channels starting at channel `c0` and stores the
+/// first `n` pixels' valid channels at `output[at(j) + c0..]`: 16 channels at a time, through
+/// [`store_fast`] where the layer allows it and the block's channels are all valid.
+impl Store<Avx512Vnni> for Requant<'_> {
+    #[inline(always)]
+    fn store<const P: usize, const NV: usize>(
+        &self,
+        _: Avx512Vnni,
+        acc: &[[__m512i; NV]; P],
+        c0: usize,
+        n: usize,
+        output: &mut [i8],
+        at: impl Fn(usize) -> usize,
+    ) {
+        if let Some(fast) = &self.fast {
+            if c0 + 16 * NV <= self.cout {
+                // Not `array::from_fn`, whose call of `at` is not always inlined.
+                let mut bases = [0; P];
+                for (j, b) in bases.iter_mut().enumerate() {
+                    *b = at(j);
                 }
-            } else {
-                let dst = &mut output[base + c..base + c + valid];
-                let mut r = [0i8; 16];
-                copy_tail(&mut r[..valid], dst);
-                let bytes = requantize16(sum, rq, c, &r);
-                copy_tail(dst, &bytes[..valid]);
+                // SAFETY: the token exists only where the CPU has AVX-512 F and BW.
+                unsafe { store_fast::<P, NV>(acc, self, fast, c0, n, output, &bases) };
+                return;
+            }
+        }
+        for (j, a) in acc.iter().enumerate().take(n) {
+            let base = at(j);
+            for (v, &sum) in a.iter().enumerate() {
+                let c = c0 + 16 * v;
+                if c >= self.cout {
+                    continue;
+                }
+                let valid = (self.cout - c).min(16);
+                // The residual input r (NUMERICS.md §9) is the block input stored in place.
+                // The full 16-channel case uses fixed-size moves; the tail goes through an
+                // out-of-line copy so LLVM cannot merge both into one variable-length memcpy
+                // call. SAFETY (both `requantize16`): the token exists only where the CPU has
+                // AVX-512 F and BW.
+                if valid == 16 {
+                    if let Some((dst, _)) = output[base + c..].split_first_chunk_mut::<16>() {
+                        *dst = unsafe { requantize16(sum, self, c, dst) };
+                    }
+                } else {
+                    let dst = &mut output[base + c..base + c + valid];
+                    let mut r = [0i8; 16];
+                    copy_tail(&mut r[..valid], dst);
+                    let bytes = unsafe { requantize16(sum, self, c, &r) };
+                    copy_tail(dst, &bytes[..valid]);
+                }
             }
         }
     }
-    Ok(())
 }

@@ -7,9 +7,11 @@ use core::arch::x86_64::*;
 use crate::format::Layer;
 use crate::numerics::OutputStage;
 
+use super::super::mac::{Lanes, Store};
 use super::super::words::view;
 use super::super::{output_stage, Params};
 use super::pack::{shift_constants, CONSTANT_ROWS};
+use super::Avx2;
 
 /// The requantization of `layer` from its constant rows and flag (the first
 /// `CONSTANT_ROWS·n8 + 1` words of `form`); `None` if `form` is shorter.
@@ -93,6 +95,24 @@ struct Residual {
     correction: i64,
 }
 
+/// [`store`], for [`super::super::mac::Blocked`]: the token of either kernel proves AVX2.
+impl<L: Lanes<Acc = __m256i> + Into<Avx2>> Store<L> for Requant<'_> {
+    #[inline(always)]
+    fn store<const P: usize, const NV: usize>(
+        &self,
+        lanes: L,
+        acc: &[[__m256i; NV]; P],
+        c0: usize,
+        n: usize,
+        output: &mut [i8],
+        at: impl Fn(usize) -> usize,
+    ) {
+        let _: Avx2 = lanes.into();
+        // SAFETY: an `Avx2` token exists only where the CPU has AVX2.
+        unsafe { store::<P, NV>(acc, self, c0, n, output, at) }
+    }
+}
+
 /// Requantizes `P` pixels × `NV`·8 channels of accumulators (channels `c0..`) and stores the
 /// first `n` pixels' valid channels at `output[at(j) + c0..]`.
 ///
@@ -110,7 +130,11 @@ pub(super) unsafe fn store<const P: usize, const NV: usize>(
 ) {
     if let Some(fast) = &rq.fast {
         if c0 + 8 * NV <= rq.cout {
-            let bases: [usize; P] = core::array::from_fn(&at);
+            // Not `array::from_fn`, whose call of `at` is not always inlined.
+            let mut bases = [0; P];
+            for (j, b) in bases.iter_mut().enumerate() {
+                *b = at(j);
+            }
             // SAFETY: the caller guarantees AVX2.
             unsafe { store_fast::<P, NV>(acc, fast, rq, c0, n, output, &bases) };
             return;
