@@ -26,7 +26,7 @@
 //! through the scalar [`crate::numerics`] functions.
 //!
 //! Strided convs and depthwise layers run [`super::ConvKernel::Block8`] (the caller falls back
-//! when [`Kernel::run`] returns `false`), as do layers beyond the budgets below.
+//! when [`super::kernel::Kernel::run`] returns `false`), as do layers beyond the budgets below.
 //!
 //! `unsafe` here (detection is `crate::arch::x86`'s): calling the `#[target_feature]` functions
 //! (sound because an [`Avx2`] token exists only where detection found the feature) and the
@@ -39,9 +39,8 @@ use crate::error::{ensure, Error};
 use crate::format::Layer;
 use crate::plan::Rect;
 
-use super::kernel::{Call, Kernel};
-use super::mac::{Blocked, Lanes, Order};
-use super::vector::{run_blocks, run_prepared, Strip};
+use super::mac::{x86_lanes, Blocked, Lanes, Order};
+use super::vector::{run_blocks, vector_kernel, Strip};
 use super::Maps;
 
 mod pack;
@@ -116,27 +115,7 @@ impl From<AvxVnni> for Avx2 {
     }
 }
 
-impl Kernel for Avx2 {
-    const NAME: &'static str = "avx2";
-    fn detect() -> Option<Self> {
-        Avx2::detect()
-    }
-    fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
-        prepared_words(layer)
-    }
-    fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
-        prepare(layer, dst)
-    }
-    /// Runs a stride-1 conv; `false` (nothing written) for a strided one and a layer outside
-    /// this kernel's budgets. The call's prepared form is the layer's [`prepare`]d form, or
-    /// empty: then the layer is prepared on the stack for this call.
-    fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
-        run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
-            // SAFETY: the token exists only where `detect` found AVX2.
-            unsafe { conv_avx2(self, layer, form, maps, region) }
-        })
-    }
-}
+vector_kernel!(Avx2, "avx2", WORDS_MAX, prepared_words, prepare, conv_avx2);
 
 #[target_feature(enable = "avx2")]
 fn conv_avx2(
@@ -208,72 +187,21 @@ fn conv_avx2(
     })
 }
 
-/// `vpmaddwd` of a broadcast pair of `x − z_in` (i16) by 8 output channels' pairs of i16
-/// weights, each pair summed into an i32 lane.
-impl Lanes for Avx2 {
-    type In = i16;
-    type W = i16;
-    type X = __m256i;
-    type Wv = __m256i;
-    type Acc = __m256i;
-    const GROUP: usize = 2;
-    const WIDTH: usize = 16;
-    const CHANNELS: usize = 8;
-    // SAFETY (every intrinsic below): the token exists only where the CPU has AVX2.
-    #[inline(always)]
-    fn zero(self) -> __m256i {
-        unsafe { _mm256_setzero_si256() }
-    }
-    #[inline(always)]
-    unsafe fn input(self, p: *const i16) -> __m256i {
-        // SAFETY: `p` is valid for 2 i16 (the caller's contract); read_unaligned needs no
-        // alignment.
-        unsafe { _mm256_set1_epi32(p.cast::<i32>().read_unaligned()) }
-    }
-    #[inline(always)]
-    unsafe fn weights(self, p: *const i16) -> __m256i {
-        // SAFETY: `p` is valid for 16 i16 (the caller's contract), an unaligned load.
-        unsafe { _mm256_loadu_si256(p.cast()) }
-    }
-    #[inline(always)]
-    fn mac(self, acc: __m256i, x: __m256i, w: __m256i) -> __m256i {
-        unsafe { _mm256_add_epi32(acc, _mm256_madd_epi16(x, w)) }
-    }
-}
+x86_lanes!(
+    /// `vpmaddwd` of a broadcast pair of `x − z_in` (i16) by 8 output channels' pairs of i16
+    /// weights, each pair summed into an i32 lane.
+    Avx2, __m256i, (i16, 2), (i16, 16), 8,
+    _mm256_setzero_si256, _mm256_set1_epi32, _mm256_loadu_si256,
+    |acc, x, w| _mm256_add_epi32(acc, _mm256_madd_epi16(x, w))
+);
 
-/// `vpdpbusd` (VEX) of a broadcast group of four `u = x + 128` (u8) by 8 output channels'
-/// groups of four i8 weights into each i32 lane.
-impl Lanes for AvxVnni {
-    type In = u8;
-    type W = i8;
-    type X = __m256i;
-    type Wv = __m256i;
-    type Acc = __m256i;
-    const GROUP: usize = 4;
-    const WIDTH: usize = 32;
-    const CHANNELS: usize = 8;
-    // SAFETY (every intrinsic below): the token exists only where the CPU has AVX2 and
-    // AVX-VNNI.
-    #[inline(always)]
-    fn zero(self) -> __m256i {
-        unsafe { _mm256_setzero_si256() }
-    }
-    #[inline(always)]
-    unsafe fn input(self, p: *const u8) -> __m256i {
-        // SAFETY: `p` is valid for 4 bytes (the caller's contract); read_unaligned needs no
-        // alignment.
-        unsafe { _mm256_set1_epi32(p.cast::<i32>().read_unaligned()) }
-    }
-    #[inline(always)]
-    unsafe fn weights(self, p: *const i8) -> __m256i {
-        // SAFETY: `p` is valid for 32 bytes (the caller's contract), an unaligned load.
-        unsafe { _mm256_loadu_si256(p.cast()) }
-    }
-    #[inline(always)]
-    fn mac(self, acc: __m256i, x: __m256i, w: __m256i) -> __m256i {
-        unsafe { _mm256_dpbusd_avx_epi32(acc, x, w) }
-    }
-}
+x86_lanes!(
+    /// `vpdpbusd` (VEX) of a broadcast group of four `u = x + 128` (u8) by 8 output channels'
+    /// groups of four i8 weights into each i32 lane.
+    AvxVnni, __m256i, (u8, 4), (i8, 32), 8,
+    _mm256_setzero_si256, _mm256_set1_epi32, _mm256_loadu_si256,
+    |acc, x, w| _mm256_dpbusd_avx_epi32(acc, x, w)
+);
 
 /// Winograd F(2×2, 3×3)'s input transform `Bᵀ d B` of the 4×4 tile of each pixel pair
 /// `q < q_n` (input rows 0..4, columns 2q..2q + 3 of `strip`, `cin2` channels per pixel) into
@@ -334,26 +262,14 @@ fn winograd_input(
     Ok(())
 }
 
-impl Kernel for AvxVnni {
-    const NAME: &'static str = "avxvnni";
-    fn detect() -> Option<Self> {
-        AvxVnni::detect()
-    }
-    fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
-        vnni_prepared_words(layer)
-    }
-    fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
-        prepare_vnni(layer, dst)
-    }
-    /// As [`Avx2`]'s: the call's prepared form is the layer's [`prepare_vnni`]d form, or empty
-    /// (then it is prepared on the stack for this call).
-    fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
-        run_prepared::<Self, VNNI_WORDS_MAX>(call, |layer, form, maps| {
-            // SAFETY: the token exists only where `detect` found AVX2 and AVX-VNNI.
-            unsafe { conv_avxvnni(self, layer, form, maps, region) }
-        })
-    }
-}
+vector_kernel!(
+    AvxVnni,
+    "avxvnni",
+    VNNI_WORDS_MAX,
+    vnni_prepared_words,
+    prepare_vnni,
+    conv_avxvnni
+);
 
 /// The AVX-VNNI kernel: the AVX-512 VNNI kernel's arithmetic on ymm — `vpdpbusd` of four
 /// `u = x + 128` (u8) by four i8 weights into each i32 lane, the correction `−(z_in + 128)·Σw`

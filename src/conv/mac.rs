@@ -52,6 +52,52 @@ pub(crate) trait Lanes: Copy {
     fn mac(self, acc: Self::Acc, x: Self::X, w: Self::Wv) -> Self::Acc;
 }
 
+/// [`Lanes`] for an x86-64 token whose vectors are `$v` (input groups, weight vectors and
+/// accumulators alike): input groups of `$group` × `$in` (4 bytes, broadcast by `$set1` of the
+/// i32), weight vectors of `$width` × `$w` (loaded by `$load`) for `$channels` output
+/// channels, and `mac(acc, x, w) = $mac`.
+#[cfg(target_arch = "x86_64")]
+macro_rules! x86_lanes {
+    (
+        $(#[doc = $doc:expr])*
+        $token:ty, $v:ty, ($in:ty, $group:literal), ($w:ty, $width:literal), $channels:literal,
+        $zero:ident, $set1:ident, $load:ident, |$acc:ident, $x:ident, $wv:ident| $mac:expr
+    ) => {
+        $(#[doc = $doc])*
+        impl Lanes for $token {
+            type In = $in;
+            type W = $w;
+            type X = $v;
+            type Wv = $v;
+            type Acc = $v;
+            const GROUP: usize = $group;
+            const WIDTH: usize = $width;
+            const CHANNELS: usize = $channels;
+            // SAFETY (every intrinsic below): the token exists only where the CPU has the
+            // features they need; `input` and `weights` read what their contract makes valid
+            // (4 bytes unaligned, a vector unaligned).
+            #[inline(always)]
+            fn zero(self) -> $v {
+                unsafe { $zero() }
+            }
+            #[inline(always)]
+            unsafe fn input(self, p: *const $in) -> $v {
+                unsafe { $set1(p.cast::<i32>().read_unaligned()) }
+            }
+            #[inline(always)]
+            unsafe fn weights(self, p: *const $w) -> $v {
+                unsafe { $load(p.cast()) }
+            }
+            #[inline(always)]
+            fn mac(self, $acc: $v, $x: $v, $wv: $v) -> $v {
+                unsafe { $mac }
+            }
+        }
+    };
+}
+#[cfg(target_arch = "x86_64")]
+pub(crate) use x86_lanes;
+
 /// How a kernel packs the weight vectors of a channel block: where [`accumulate`] finds
 /// vector `v` of tap `t`, input group `g`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -35,9 +35,8 @@ use crate::format::Layer;
 use crate::numerics::OutputStage;
 use crate::plan::Rect;
 
-use super::kernel::{Call, Kernel};
 use super::mac::{Blocked, Lanes, Order, Store};
-use super::vector::{run_prepared, Strip};
+use super::vector::{vector_kernel, Strip};
 use super::{output_stage, Maps, Params};
 
 mod pack;
@@ -110,43 +109,23 @@ impl From<Sdot> for Neon {
     }
 }
 
-impl Kernel for Neon {
-    const NAME: &'static str = "neon";
-    fn detect() -> Option<Self> {
-        Neon::detect()
-    }
-    fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
-        prepared_words(layer, Form::Widened)
-    }
-    fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
-        prepare(layer, Form::Widened, dst)
-    }
-    fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
-        run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
-            // SAFETY: the token exists only where the build has NEON.
-            unsafe { conv_neon(self, layer, form, maps, region) }
-        })
-    }
-}
+vector_kernel!(
+    Neon,
+    "neon",
+    WORDS_MAX,
+    |layer| prepared_words(layer, Form::Widened),
+    |layer, dst| prepare(layer, Form::Widened, dst),
+    conv_neon
+);
 
-impl Kernel for Sdot {
-    const NAME: &'static str = "sdot";
-    fn detect() -> Option<Self> {
-        Sdot::detect()
-    }
-    fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
-        prepared_words(layer, Form::Dot)
-    }
-    fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
-        prepare(layer, Form::Dot, dst)
-    }
-    fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
-        run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
-            // SAFETY: the token exists only where the CPU has NEON and dotprod.
-            unsafe { conv_sdot(self, layer, form, maps, region) }
-        })
-    }
-}
+vector_kernel!(
+    Sdot,
+    "sdot",
+    WORDS_MAX,
+    |layer| prepared_words(layer, Form::Dot),
+    |layer, dst| prepare(layer, Form::Dot, dst),
+    conv_sdot
+);
 
 /// How accumulators become output bytes (NUMERICS.md §8), with the per-channel constants read
 /// from the blob.

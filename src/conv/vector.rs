@@ -80,6 +80,38 @@ pub(crate) fn run_prepared<K: Kernel, const N: usize>(
     })
 }
 
+/// The [`Kernel`] of the vector kernel whose token is `$token`, named `$name`: prepared by
+/// `$words` and `$prepare` (on the stack, in at most `$max` words, where the call has no
+/// prepared form), run on stride-1 calls by [`run_prepared`] and the kernel's
+/// `#[target_feature]` function `$conv(token, layer, form, maps, region)`; `false` (nothing
+/// written) for a strided call and a layer outside the kernel's budgets.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+macro_rules! vector_kernel {
+    ($token:ident, $name:literal, $max:expr, $words:expr, $prepare:expr, $conv:ident) => {
+        impl super::kernel::Kernel for $token {
+            const NAME: &'static str = $name;
+            fn detect() -> Option<Self> {
+                $token::detect()
+            }
+            fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+                $words(layer)
+            }
+            fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
+                $prepare(layer, dst)
+            }
+            fn run(self, call: super::kernel::Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
+                super::vector::run_prepared::<Self, { $max }>(call, |layer, form, maps| {
+                    // SAFETY: the token exists only where its `detect` found every feature
+                    // that `$conv` enables.
+                    unsafe { $conv(self, layer, form, maps, region) }
+                })
+            }
+        }
+    };
+}
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+pub(crate) use vector_kernel;
+
 /// Runs `run` on the layer's form for a kernel: `prepared` where it is one (`words` long), else
 /// one that `prepare` writes into a stack buffer of `N` words for this call. `false` where
 /// `prepare` refuses the layer or `run` does.

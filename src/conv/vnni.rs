@@ -25,9 +25,8 @@ use crate::error::Error;
 use crate::format::Layer;
 use crate::plan::Rect;
 
-use super::kernel::{Call, Kernel};
-use super::mac::{Blocked, Lanes, Order, Store};
-use super::vector::{run_prepared, Strip};
+use super::mac::{x86_lanes, Blocked, Lanes, Order, Store};
+use super::vector::{vector_kernel, Strip};
 use super::Maps;
 
 mod pack;
@@ -65,29 +64,14 @@ impl Avx512Vnni {
     }
 }
 
-impl Kernel for Avx512Vnni {
-    const NAME: &'static str = "vnni512";
-    fn detect() -> Option<Self> {
-        Avx512Vnni::detect()
-    }
-    fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
-        prepared_words(layer)
-    }
-    fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
-        prepare(layer, dst)
-    }
-    /// Runs a stride-1 conv; `false` (nothing written) for a strided one and a layer outside
-    /// this kernel's budgets (more than 64 input channels for 3×3, a shift outside `[1, 62]`).
-    /// The call's prepared form is the layer's [`prepare`]d form, or empty: then the layer is
-    /// prepared on the stack for this call.
-    fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
-        run_prepared::<Self, WORDS_MAX>(call, |layer, form, maps| {
-            // SAFETY: the token exists only where `detect` found every feature `conv_avx512`
-            // enables.
-            unsafe { conv_avx512(self, layer, form, maps, region) }
-        })
-    }
-}
+vector_kernel!(
+    Avx512Vnni,
+    "vnni512",
+    WORDS_MAX,
+    prepared_words,
+    prepare,
+    conv_avx512
+);
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 unsafe fn conv_avx512(
@@ -162,39 +146,13 @@ unsafe fn conv_avx512(
     conv.run::<BLOCK, 4>(maps, region, &mut strip, |v| (v as u8) ^ 0x80)
 }
 
-/// `vpdpbusd` (EVEX) of a broadcast group of four `u = x + 128` (u8) by 16 output channels'
-/// groups of four i8 weights into each i32 lane.
-impl Lanes for Avx512Vnni {
-    type In = u8;
-    type W = i8;
-    type X = __m512i;
-    type Wv = __m512i;
-    type Acc = __m512i;
-    const GROUP: usize = 4;
-    const WIDTH: usize = 64;
-    const CHANNELS: usize = 16;
-    // SAFETY (every intrinsic below): the token exists only where the CPU has AVX-512 F, BW
-    // and VNNI.
-    #[inline(always)]
-    fn zero(self) -> __m512i {
-        unsafe { _mm512_setzero_si512() }
-    }
-    #[inline(always)]
-    unsafe fn input(self, p: *const u8) -> __m512i {
-        // SAFETY: `p` is valid for 4 bytes (the caller's contract); read_unaligned needs no
-        // alignment.
-        unsafe { _mm512_set1_epi32(p.cast::<i32>().read_unaligned()) }
-    }
-    #[inline(always)]
-    unsafe fn weights(self, p: *const i8) -> __m512i {
-        // SAFETY: `p` is valid for 64 bytes (the caller's contract), an unaligned load.
-        unsafe { _mm512_loadu_si512(p.cast()) }
-    }
-    #[inline(always)]
-    fn mac(self, acc: __m512i, x: __m512i, w: __m512i) -> __m512i {
-        unsafe { _mm512_dpbusd_epi32(acc, x, w) }
-    }
-}
+x86_lanes!(
+    /// `vpdpbusd` (EVEX) of a broadcast group of four `u = x + 128` (u8) by 16 output channels'
+    /// groups of four i8 weights into each i32 lane.
+    Avx512Vnni, __m512i, (u8, 4), (i8, 64), 16,
+    _mm512_setzero_si512, _mm512_set1_epi32, _mm512_loadu_si512,
+    |acc, x, w| _mm512_dpbusd_epi32(acc, x, w)
+);
 
 /// Requantizes `P` pixels × `NV`·16 output channels starting at channel `c0` and stores the
 /// first `n` pixels' valid channels at `output[at(j) + c0..]`: 16 channels at a time, through
