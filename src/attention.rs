@@ -1,11 +1,9 @@
 //! The fixed-point softmax over scales of the attention head's logits (NUMERICS.md §6, §11).
 
-use crate::conv::Frame;
-use crate::conv::MapMut;
 use crate::error::Error;
+use crate::map::{Frame, Interval, MapMut, MapRef, Rect};
 use crate::numerics::{softmax_q15, MAX_SCALES};
-use crate::ops::{upsample_region, MapRef};
-use crate::plan::{Interval, Rect};
+use crate::ops::upsample_region;
 
 /// For every pixel of `tile` of the `width × height` output, the Q15 softmax (NUMERICS.md §6)
 /// over the K logits of the head's output map `logits` (int8, scale `s_L`; the softmax and the

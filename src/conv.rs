@@ -34,9 +34,8 @@
 
 use crate::error::Error;
 use crate::format::{Layer, LayerKind};
+use crate::map::{Interval, MapRef, Rect};
 use crate::numerics::OutputStage;
-use crate::ops::MapRef;
-use crate::plan::{Interval, Rect};
 
 // The kernel trait and the one list of kernels.
 mod kernel;
@@ -95,6 +94,8 @@ pub use neon::{Neon, Sdot};
 #[cfg(target_arch = "x86_64")]
 pub use vnni::Avx512Vnni;
 
+pub use crate::map::{Frame, MapMut};
+
 /// The maps of one call of a kernel (shapes already checked by [`conv`]).
 pub(crate) struct Maps<'a, 'b> {
     pub(crate) input: &'a [i8],
@@ -116,85 +117,6 @@ impl Maps<'_, '_> {
             map_w: self.map_w,
             map_h: self.map_h,
         }
-    }
-}
-
-/// A stored rectangle of a map: pixel `(x, y)` (map coordinates) starts at element
-/// `(row·width + (x − x0))·channels`, with `row = y − y0` — or, in a ring frame (the rolling
-/// line buffers of the streamed schedule, [`crate::plan::Schedule::Rows`]), `row = y mod
-/// height`, so a row keeps its place while the window `[y0, y0 + height)` moves down.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Frame {
-    /// Map column of the first stored column.
-    pub x0: usize,
-    /// Map row of the first stored row.
-    pub y0: usize,
-    /// Stored columns.
-    pub width: usize,
-    /// Stored rows.
-    pub height: usize,
-    /// Channels per pixel.
-    pub channels: usize,
-    /// Rows are stored at `y mod height` instead of `y − y0`.
-    pub ring: bool,
-}
-
-impl Frame {
-    /// A frame covering `rect` with `channels` channels.
-    pub fn of(rect: &Rect, channels: usize) -> Frame {
-        Frame {
-            x0: rect.x.start,
-            y0: rect.y.start,
-            width: rect.x.len(),
-            height: rect.y.len(),
-            channels,
-            ring: false,
-        }
-    }
-    /// A ring frame of `rows` rows whose current window starts at `y0`, columns `x`.
-    pub fn ring(x: Interval, y0: usize, rows: usize, channels: usize) -> Frame {
-        Frame {
-            x0: x.start,
-            y0,
-            width: x.len(),
-            height: rows,
-            channels,
-            ring: true,
-        }
-    }
-    /// The rectangle this frame stores.
-    pub fn rect(&self) -> Rect {
-        Rect {
-            x: Interval {
-                start: self.x0,
-                end: self.x0 + self.width,
-            },
-            y: Interval {
-                start: self.y0,
-                end: self.y0 + self.height,
-            },
-        }
-    }
-    /// Elements stored (`width·height·channels`), `None` on overflow.
-    pub fn len(&self) -> Option<usize> {
-        self.width
-            .checked_mul(self.height)?
-            .checked_mul(self.channels)
-    }
-    /// Whether the frame stores nothing.
-    pub fn is_empty(&self) -> bool {
-        self.len() == Some(0)
-    }
-    /// Element index of channel 0 of map pixel `(x, y)`; the pixel must be in the frame.
-    #[inline]
-    pub fn index(&self, x: usize, y: usize) -> usize {
-        let row = if self.ring {
-            // A ring of 0 rows stores nothing; 0 keeps the index defined.
-            y.checked_rem(self.height).unwrap_or(0)
-        } else {
-            y - self.y0
-        };
-        (row * self.width + (x - self.x0)) * self.channels
     }
 }
 
@@ -240,19 +162,6 @@ impl PreparedLayer<'_> {
     pub const NONE: PreparedLayer<'static> = PreparedLayer(&[]);
 }
 
-/// A conv's output map: the mutable twin of [`MapRef`].
-#[derive(Debug)]
-pub struct MapMut<'b> {
-    /// The stored elements.
-    pub data: &'b mut [i8],
-    /// How they are laid out.
-    pub frame: Frame,
-    /// Map width.
-    pub width: usize,
-    /// Map height.
-    pub height: usize,
-}
-
 /// Map sizes and stride of one conv call (NUMERICS.md §11): output pixel `o` of the
 /// `out_w × out_h` map reads input pixels `stride·o − (k−1)/2 + t` of the `in_w × in_h` map.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -268,7 +177,7 @@ impl ConvDims {
     /// The input rectangle the outputs `region` read, clipped to the input map.
     fn reads(&self, region: &Rect, kernel: usize) -> Rect {
         let pad = kernel / 2;
-        let axis = |iv: crate::plan::Interval, n: usize| crate::plan::Interval {
+        let axis = |iv: Interval, n: usize| Interval {
             start: (self.stride * iv.start).saturating_sub(pad),
             end: (self.stride * iv.end.saturating_sub(1) + kernel - pad).min(n),
         };

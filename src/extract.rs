@@ -7,21 +7,18 @@
 //! own ring buffer and the rows earlier strips computed are reused.
 
 use crate::attention::{softmax_tile, weight_at};
-use crate::conv::{
-    conv_with, relu_in_place, ConvBuffers, ConvKernel, ConvParams, Frame, MapMut, PreparedLayer,
-};
+use crate::conv::{conv_with, relu_in_place, ConvBuffers, ConvKernel, ConvParams, PreparedLayer};
 use crate::error::{Error, ExtractError};
 use crate::format::{Model, Variant};
 use crate::fuse::{fuse_tile, ScaleFeatures};
 use crate::graph::{Graph, Input, Net, Op, OpKind, MAX_OPS, MAX_SLOTS};
 use crate::image::ImageView;
+use crate::map::{Frame, Interval, MapMut, MapRef, Rect};
 use crate::numerics::normalize_descriptor;
 use crate::numerics::MAX_SCALES;
-use crate::ops::{add_region, concat_region_with, upsample_region_with, MapRef, RequantTables};
+use crate::ops::{add_region, concat_region_with, upsample_region_with, RequantTables};
 use crate::plan::stream_reads;
-use crate::plan::{
-    AxisRegions, ExtractConfig, Interval, Plan, Rect, Schedule, StreamDone, StreamStep,
-};
+use crate::plan::{AxisRegions, ExtractConfig, Plan, Schedule, StreamDone, StreamStep};
 use crate::prepare::Prepared;
 
 /// One finished tile of the descriptor map.
@@ -162,7 +159,7 @@ pub fn extract<S: DescriptorSink>(
 }
 
 /// [`extract`], with the layers' prepared forms and kernel when `prepared` is given.
-pub(crate) fn extract_with<S: DescriptorSink>(
+fn extract_with<S: DescriptorSink>(
     model: &Model<'_>,
     prepared: Option<&Prepared<'_, '_>>,
     image: &ImageView<'_>,
@@ -180,7 +177,7 @@ pub(crate) fn extract_with<S: DescriptorSink>(
 }
 
 /// [`Error::InputMismatch`] unless `image`'s pixel format is the model's input kind.
-pub(crate) fn check_input(model: &Model<'_>, image: &ImageView<'_>) -> Result<(), Error> {
+fn check_input(model: &Model<'_>, image: &ImageView<'_>) -> Result<(), Error> {
     if image.format().matches(model.input()) {
         Ok(())
     } else {
@@ -193,7 +190,7 @@ pub(crate) fn check_input(model: &Model<'_>, image: &ImageView<'_>) -> Result<()
 
 /// The run of `plan` (made for `model` and `image`'s size, and `image` of the model's input
 /// kind: the callers check) with `kernel`.
-pub(crate) fn run_planned<S: DescriptorSink>(
+fn run_planned<S: DescriptorSink>(
     model: &Model<'_>,
     prepared: Option<&Prepared<'_, '_>>,
     kernel: ConvKernel,
@@ -803,4 +800,52 @@ pub fn extract_into(
     extract(model, image, &config, scratch, &mut sink).map_err(|e| match e {
         ExtractError::Engine(e) | ExtractError::Sink(e) => e,
     })
+}
+
+/// [`crate::extract()`] with the kernel and layer forms of `prepared` (the `kernel` field of
+/// `config` is ignored): the same bytes, without re-preparing layers per tile.
+///
+/// # Errors
+/// As [`crate::extract()`].
+pub fn extract_prepared<S: DescriptorSink>(
+    prepared: &Prepared<'_, '_>,
+    image: &ImageView<'_>,
+    config: &ExtractConfig,
+    scratch: &mut [i8],
+    sink: &mut S,
+) -> Result<(), ExtractError<S::Error>> {
+    extract_with(
+        prepared.model(),
+        Some(prepared),
+        image,
+        config,
+        scratch,
+        sink,
+    )
+}
+
+/// [`extract_prepared`] on a plan made once ([`Plan::new`] for the model, the image size and
+/// the configuration): the same bytes, without planning per call. Planning walks every strip
+/// of the schedule to size the rings: for the MCU model streamed at 160×120 it is about 2 % of
+/// an extraction on the Cortex-M7 (`plan_instructions` of `tests/firmware/run.sh`), spent once
+/// instead of per frame.
+///
+/// # Errors
+/// [`Error::PlanMismatch`] if `plan` was made for another model or image size
+/// ([`Plan::is_for`]); otherwise as [`crate::extract()`] (its planning errors were `plan`'s to
+/// return).
+pub fn extract_planned<S: DescriptorSink>(
+    prepared: &Prepared<'_, '_>,
+    plan: &Plan,
+    image: &ImageView<'_>,
+    scratch: &mut [i8],
+    sink: &mut S,
+) -> Result<(), ExtractError<S::Error>> {
+    let model = prepared.model();
+    if !plan.is_for(model, image.width(), image.height()) {
+        return Err(Error::PlanMismatch.into());
+    }
+    check_input(model, image)?;
+    let kernel = prepared.kernel();
+    run_planned(model, Some(prepared), kernel, plan, image, scratch, sink)
 }

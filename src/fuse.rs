@@ -2,16 +2,15 @@
 //! descriptors (NUMERICS.md §5, §7).
 
 use crate::attention::weight_at;
-use crate::conv::Frame;
 use crate::error::Error;
 use crate::format::{FusionRecord, Variant};
+use crate::map::{Frame, Interval, Rect};
 use crate::numerics::{
     bilinear_weights, blend_rows, clamp_i8, fuse_term, upsample_q4, Rescale, Tap, TapWalk,
     MAX_SCALES, Q15_ONE,
 };
 #[cfg(autoscaler_smlad)]
 use crate::ops::{column_run_nest, ColumnRecords};
-use crate::plan::Rect;
 use crate::pyramid::{second_tap, tap};
 
 /// Sums of a run of pixels: 16 pixels of 32 channels, 2 of the 256 a valid model may have.
@@ -684,7 +683,7 @@ pub fn fuse_tile(
         ] {
             let tx = tap(x, s.level_w, width);
             let ty = tap(y, s.level_h, height);
-            let inside = |v: usize, iv: &crate::plan::Interval| v >= iv.start && v < iv.end;
+            let inside = |v: usize, iv: &Interval| v >= iv.start && v < iv.end;
             if tile.area() != 0
                 && !(inside(tx.i0, &fr.x)
                     && inside(tx.i1, &fr.x)

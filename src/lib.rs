@@ -114,7 +114,8 @@
 //! scratch, MACs: the graph walked backwards) → [`pyramid`] →
 //! [`conv`] (3×3, 1×1, depthwise, stride 1 or 2) and [`ops`] (upsample, concat, add) →
 //! [`attention`] (softmax over the head's logits) → [`fuse`] (and §12's normalisation) →
-//! [`mod@extract`] (driver: the graph walked forwards); [`numerics`] holds every integer rule;
+//! [`mod@extract`] (driver: the graph walked forwards); [`numerics`] holds every integer rule,
+//! [`map`] the regions and frames every stage shares (a leaf: it imports nothing else);
 //! [`digest`] fingerprints descriptor maps; [`error`].
 #![no_std]
 #![deny(unsafe_code)]
@@ -132,6 +133,7 @@ pub mod format;
 pub mod fuse;
 pub mod graph;
 pub mod image;
+pub mod map;
 pub mod numerics;
 pub mod ops;
 pub mod plan;
@@ -139,14 +141,16 @@ pub mod prepare;
 pub mod pyramid;
 
 pub use error::{Error, ErrorKind, ExtractError, FormatError, FormatErrorKind, Section};
-pub use extract::{extract, extract_into, DescriptorSink, DescriptorTile};
+pub use extract::{
+    extract, extract_into, extract_planned, extract_prepared, DescriptorSink, DescriptorTile,
+};
 pub use format::{
     crc32, seal, FusionRecord, Header, InputKind, Layer, LayerKind, LayerRecord, LayerRole,
     LayerShape, Model, Scale, Variant,
 };
 pub use image::{ImageView, PixelFormat, MAX_DIMENSION};
 pub use plan::{scratch_len, ExtractConfig, Macs, Plan, RingSize, Schedule, ScratchLayout};
-pub use prepare::{extract_planned, extract_prepared, prepared_len, Prepared};
+pub use prepare::{prepared_len, Prepared};
 
 impl From<FormatError> for Error {
     fn from(e: FormatError) -> Self {

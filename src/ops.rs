@@ -4,33 +4,13 @@
 //! Like the conv kernels they compute exactly the region asked for, read only taps inside the
 //! input frames and return [`Error::KernelShape`] rather than touch anything outside a buffer.
 
-use crate::conv::{Frame, MapMut};
 use crate::error::Error;
 use crate::graph::Requant;
+use crate::map::{Frame, Interval, MapMut, Rect};
 use crate::numerics::{bilinear_weights, blend_rows, clamp_i8, requantize, Rescale, TapWalk};
-use crate::plan::Rect;
 use crate::pyramid::{second_tap, tap};
 
-/// A stored region of a map and the map's size.
-#[derive(Debug, Clone, Copy)]
-pub struct MapRef<'b> {
-    /// The stored elements.
-    pub data: &'b [i8],
-    /// How they are laid out.
-    pub frame: Frame,
-    /// Map width.
-    pub width: usize,
-    /// Map height.
-    pub height: usize,
-}
-
-impl MapRef<'_> {
-    fn holds(&self, rect: &Rect) -> bool {
-        rect.area() == 0
-            || (self.frame.rect().contains(rect)
-                && self.frame.len().is_some_and(|n| n <= self.data.len()))
-    }
-}
+pub use crate::map::MapRef;
 
 /// `out`'s layout check: `region` inside the frame and the buffer.
 fn writable(out: &[i8], frame: &Frame, region: &Rect) -> bool {
@@ -83,11 +63,11 @@ pub fn upsample_region_with(
         tap(region.y.end - 1, input.height, out_h),
     );
     let reads = Rect {
-        x: crate::plan::Interval {
+        x: Interval {
             start: first.0.i0,
             end: last.0.i1 + 1,
         },
-        y: crate::plan::Interval {
+        y: Interval {
             start: first.1.i0,
             end: last.1.i1 + 1,
         },

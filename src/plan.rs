@@ -26,63 +26,7 @@ mod stream;
 use stream::stream_summary;
 pub(crate) use stream::{reads as stream_reads, StreamDone, StreamStep};
 
-/// Half-open interval `[start, end)` on one axis of a map.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct Interval {
-    /// First index.
-    pub start: usize,
-    /// One past the last index.
-    pub end: usize,
-}
-
-impl Interval {
-    /// Number of indices.
-    pub fn len(&self) -> usize {
-        self.end.saturating_sub(self.start)
-    }
-    /// Whether the interval is empty.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-    /// Grown by `m` on both sides, clipped to `[0, n)`.
-    pub fn expand(self, m: usize, n: usize) -> Interval {
-        Interval {
-            start: self.start.saturating_sub(m),
-            end: self.end.saturating_add(m).min(n),
-        }
-    }
-    /// Whether `other` lies inside `self`.
-    pub fn contains(&self, other: &Interval) -> bool {
-        other.start >= self.start && other.end <= self.end
-    }
-}
-
-/// A rectangle of a map: columns `x`, rows `y`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct Rect {
-    /// Columns.
-    pub x: Interval,
-    /// Rows.
-    pub y: Interval,
-}
-
-impl Rect {
-    /// Number of pixels.
-    pub fn area(&self) -> usize {
-        self.x.len() * self.y.len()
-    }
-    /// Grown by `m` on every side, clipped to a `w × h` map.
-    pub fn expand(self, m: usize, w: usize, h: usize) -> Rect {
-        Rect {
-            x: self.x.expand(m, w),
-            y: self.y.expand(m, h),
-        }
-    }
-    /// Whether `other` lies inside `self`.
-    pub fn contains(&self, other: &Rect) -> bool {
-        self.x.contains(&other.x) && self.y.contains(&other.y)
-    }
-}
+pub use crate::map::{Interval, Rect};
 
 /// In what order the output is computed, and what is kept between steps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

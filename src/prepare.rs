@@ -1,6 +1,6 @@
 //! Prepare once, extract many (TFLite Micro's Prepare/Eval split): the form of a model's conv
 //! layers that one [`ConvKernel`] wants, computed once into caller-provided persistent memory
-//! sized by [`prepared_len`], then used by every [`extract_prepared`] call and every tile.
+//! sized by [`prepared_len`], then used by every [`crate::extract_prepared`] call and every tile.
 //!
 //! What a kernel prepares:
 //! - `ConvKernel::Vnni512` (x86-64): weights packed into 4-input × 16-channel groups for
@@ -28,11 +28,8 @@
 //! saves and costs.
 
 use crate::conv::{ConvKernel, PreparedLayer};
-use crate::error::{Error, ExtractError};
-use crate::extract::{check_input, extract_with, run_planned, DescriptorSink};
+use crate::error::Error;
 use crate::format::{Model, MAX_LAYERS};
-use crate::image::ImageView;
-use crate::plan::{ExtractConfig, Plan};
 
 /// Persistent memory [`Prepared::new`] needs for `model` and `kernel`, in `i64` words (0 for
 /// kernels that prepare nothing).
@@ -115,45 +112,4 @@ impl<'m, 'p> Prepared<'m, 'p> {
             _ => PreparedLayer::NONE,
         }
     }
-}
-
-/// [`crate::extract()`] with the kernel and layer forms of `prepared` (the `kernel` field of
-/// `config` is ignored): the same bytes, without re-preparing layers per tile.
-///
-/// # Errors
-/// As [`crate::extract()`].
-pub fn extract_prepared<S: DescriptorSink>(
-    prepared: &Prepared<'_, '_>,
-    image: &ImageView<'_>,
-    config: &ExtractConfig,
-    scratch: &mut [i8],
-    sink: &mut S,
-) -> Result<(), ExtractError<S::Error>> {
-    extract_with(prepared.model, Some(prepared), image, config, scratch, sink)
-}
-
-/// [`extract_prepared`] on a plan made once ([`Plan::new`] for the model, the image size and
-/// the configuration): the same bytes, without planning per call. Planning walks every strip
-/// of the schedule to size the rings: for the MCU model streamed at 160×120 it is about 2 % of
-/// an extraction on the Cortex-M7 (`plan_instructions` of `tests/firmware/run.sh`), spent once
-/// instead of per frame.
-///
-/// # Errors
-/// [`Error::PlanMismatch`] if `plan` was made for another model or image size
-/// ([`Plan::is_for`]); otherwise as [`crate::extract()`] (its planning errors were `plan`'s to
-/// return).
-pub fn extract_planned<S: DescriptorSink>(
-    prepared: &Prepared<'_, '_>,
-    plan: &Plan,
-    image: &ImageView<'_>,
-    scratch: &mut [i8],
-    sink: &mut S,
-) -> Result<(), ExtractError<S::Error>> {
-    let model = prepared.model;
-    if !plan.is_for(model, image.width(), image.height()) {
-        return Err(Error::PlanMismatch.into());
-    }
-    check_input(model, image)?;
-    let kernel = prepared.kernel();
-    run_planned(model, Some(prepared), kernel, plan, image, scratch, sink)
 }

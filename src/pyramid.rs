@@ -1,9 +1,9 @@
 //! The image pyramid (NUMERICS.md §2, §3): the int8 input of the feature net at each scale,
 //! resampled from the caller's u8 image on demand, region by region (no full level is stored).
 
-use crate::conv::Frame;
 use crate::error::Error;
 use crate::image::ImageView;
+use crate::map::Frame;
 use crate::numerics::{bilinear_q20, input_pixel, pyramid_pixel, resample_tap, Tap};
 
 /// Second tap index actually read: with weight 0 the second tap is not read (§3), so a region

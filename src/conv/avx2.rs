@@ -37,7 +37,7 @@ use core::arch::x86_64::*;
 
 use crate::error::{ensure, Error};
 use crate::format::Layer;
-use crate::plan::Rect;
+use crate::map::Rect;
 
 use super::mac::{x86_lanes, Blocked, Lanes, Order};
 use super::vector::{run_blocks, vector_kernel, Strip};

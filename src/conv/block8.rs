@@ -7,8 +7,8 @@
 
 use crate::error::Error;
 use crate::format::{Layer, LayerKind};
+use crate::map::Rect;
 use crate::numerics::OutputStage;
-use crate::plan::Rect;
 
 use super::kernel::{Call, Kernel};
 use super::{gather, output_stage, Frame, Maps, Params, CHUNK, PATCH};

@@ -32,7 +32,7 @@ use super::{ConvDims, Frame, Params};
 
 use crate::error::Error;
 use crate::format::Layer;
-use crate::plan::Rect;
+use crate::map::Rect;
 
 /// Most channels a depthwise layer may have: the blob's channel bound.
 const MAX: usize = crate::format::MAX_CHANNELS as usize;

@@ -9,7 +9,7 @@
 
 use crate::error::Error;
 use crate::format::Layer;
-use crate::plan::Rect;
+use crate::map::Rect;
 
 use super::{ConvDims, ConvParams, Maps};
 

@@ -10,7 +10,7 @@
 //! before its loops.
 
 use crate::error::{ensure, Error};
-use crate::plan::Rect;
+use crate::map::Rect;
 
 use super::vector::{for_each_channel_block, run_blocks, Strip};
 use super::Maps;

@@ -32,8 +32,8 @@ use core::arch::aarch64::*;
 
 use crate::error::Error;
 use crate::format::Layer;
+use crate::map::Rect;
 use crate::numerics::OutputStage;
-use crate::plan::Rect;
 
 use super::mac::{Blocked, Lanes, Order, Store};
 use super::vector::{vector_kernel, Strip};

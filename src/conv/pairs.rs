@@ -38,7 +38,7 @@ use super::{gather, ConvDims, Frame, Maps, Params, PreparedLayer, PATCH};
 
 use crate::error::{ensure, internal, Error};
 use crate::format::{Layer, LayerKind};
-use crate::plan::Rect;
+use crate::map::Rect;
 
 /// Taps per word.
 const LANES: usize = 4;

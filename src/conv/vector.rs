@@ -13,7 +13,7 @@
 
 use crate::error::Error;
 use crate::format::{Layer, LayerKind};
-use crate::plan::Rect;
+use crate::map::Rect;
 
 use super::kernel::{Call, Kernel};
 use super::{Maps, PreparedLayer};

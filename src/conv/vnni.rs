@@ -23,7 +23,7 @@ use core::arch::x86_64::*;
 
 use crate::error::Error;
 use crate::format::Layer;
-use crate::plan::Rect;
+use crate::map::Rect;
 
 use super::mac::{x86_lanes, Blocked, Lanes, Order, Store};
 use super::vector::{vector_kernel, Strip};
