@@ -1,6 +1,6 @@
-//! AutoScaler int8 engine for microcontrollers: `#![no_std]`, no heap, no `unsafe` (except the
-//! vector conv kernels chosen at run time, `src/conv/{vnni,avx2,neon}.rs`, and the Armv7E-M
-//! `asm!` loops; see the anti-goals below).
+//! AutoScaler int8 engine for microcontrollers: `#![no_std]`, no heap, no `unsafe` outside the
+//! places listed under the anti-goals below (the vector conv kernels chosen at run time, their
+//! x86-64 detection and word views, and the Armv7E-M `asm!` loops).
 //!
 //! AutoScaler (Wang et al., CVPR 2017) computes a dense descriptor map — C int8 values per pixel
 //! whose inner products are highest between corresponding pixels of two images — from a feature
@@ -22,19 +22,27 @@
 //! # Anti-goals
 //! - No float inference (the f32 reference lives in `autoscaler-tools`), no training, no
 //!   matching (inner products over descriptors are the caller's, NUMERICS.md §10).
-//! - No threads, no allocation, no global state; no `unsafe` outside the vector kernels
-//!   `src/conv/vnni.rs` (AVX-512 VNNI), `src/conv/avx2.rs` (AVX2, AVX-VNNI) and `src/conv/neon.rs`
-//!   (AArch64 NEON and `sdot`): feature detection, calls of `#[target_feature]` functions made
-//!   reachable only by a detected token ([`conv::ConvKernel::detect`]), and vector
-//!   loads/stores; each use states its invariant and every kernel is tested bit-identical to
-//!   the portable one. On Armv7E-M (Cortex-M4/M7), a few DSP inner loops are `asm!`
-//!   blocks (`cfg(autoscaler_smlad)`, next to the portable loop they replace): the SMLAD dot
-//!   products and output stages of `src/conv/pairs.rs`, the depthwise loops, the ReLU of
-//!   `src/conv.rs` (SSUB8/SEL), the descriptor norm's sum of squares, the row and column
-//!   blends of up-sampling (`numerics::blend_rows`, `ops.rs`), and fusion's per-value loops
-//!   and requantization (`fuse.rs`); each runs over ranges checked before them (a block's
+//! - No threads, no allocation, no global state; `#![deny(unsafe_code)]`, allowed only here:
+//!   - the vector kernels `src/conv/vnni.rs` (AVX-512 VNNI), `src/conv/avx2.rs` (AVX2,
+//!     AVX-VNNI) and `src/conv/neon.rs` (AArch64 NEON and `sdot`), with their submodules:
+//!     calls of `#[target_feature]` functions made reachable only by a detected token
+//!     ([`conv::ConvKernel::detect`]) and vector loads/stores;
+//!   - their one microkernel, `src/conv/mac.rs` (unchecked strip and weight loads), the
+//!     x86-64 feature detection, `src/arch/x86.rs` (cpuid and XCR0), and the one view of
+//!     prepared `i64` words as narrower integers, `src/conv/words.rs`;
+//!   - on Armv7E-M (Cortex-M4/M7, `cfg(autoscaler_smlad)`), the DSP inner loops written as
+//!     `asm!` next to the portable loop they replace: the SMLAD dot products of
+//!     `src/conv/pairs.rs` and its im2col widening (`conv/pairs/columns.rs`), the blocked
+//!     output stage (`conv/output.rs`), the depthwise loops (`conv/depthwise.rs`), the ReLU
+//!     of `src/conv.rs` (SSUB8/SEL), the descriptor norm's sum of squares and division
+//!     (`numerics.rs`), the row and column blends of up-sampling (`numerics/resample.rs`,
+//!     `ops.rs`), fusion's per-value loops and requantization (`fuse.rs`), and the row copy
+//!     and the empty `keep_rolled` of `src/arch.rs`.
+//!
+//!   Each use states its invariant (`SAFETY:`); every vector kernel is tested bit-identical
+//!   to the portable one, and each asm loop runs over ranges checked before it (a block's
 //!   output stage once for the block), compared with the host by the firmware's digests
-//!   (`tests/firmware/run.sh`); `keep_rolled` below is an empty one.
+//!   (`tests/firmware/run.sh`).
 //! - No image decoding or colour conversion beyond [`numerics::luma`]: a gray model takes a
 //!   [`PixelFormat::Gray8`] view, an RGB model an [`PixelFormat::Rgb8`] view.
 //!
@@ -106,7 +114,8 @@
 //! scratch, MACs: the graph walked backwards) → [`pyramid`] →
 //! [`conv`] (3×3, 1×1, depthwise, stride 1 or 2) and [`ops`] (upsample, concat, add) →
 //! [`attention`] (softmax over the head's logits) → [`fuse`] (and §12's normalisation) →
-//! [`mod@extract`] (driver: the graph walked forwards); [`numerics`] holds every integer rule;
+//! [`mod@extract`] (driver: the graph walked forwards); [`numerics`] holds every integer rule,
+//! [`map`] the regions and frames every stage shares (a leaf: it imports nothing else);
 //! [`digest`] fingerprints descriptor maps; [`error`].
 #![no_std]
 #![deny(unsafe_code)]
@@ -114,6 +123,7 @@
 // Kernels index several parallel per-scale / per-layer arrays by one index; iterators would hide that.
 #![allow(clippy::needless_range_loop)]
 
+mod arch;
 pub mod attention;
 pub mod conv;
 pub mod digest;
@@ -123,127 +133,27 @@ pub mod format;
 pub mod fuse;
 pub mod graph;
 pub mod image;
+pub mod map;
 pub mod numerics;
 pub mod ops;
 pub mod plan;
 pub mod prepare;
 pub mod pyramid;
 
-pub use error::{Error, ExtractError, FormatError, FormatErrorKind, Section};
-pub use extract::{extract, extract_into, DescriptorSink, DescriptorTile};
+pub use error::{Error, ErrorKind, ExtractError, FormatError, FormatErrorKind, Section};
+pub use extract::{
+    extract, extract_into, extract_planned, extract_prepared, DescriptorSink, DescriptorTile,
+};
 pub use format::{
     crc32, seal, FusionRecord, Header, InputKind, InputNorm, Layer, LayerKind, LayerRecord,
     LayerRole, LayerShape, Model, NormRounding, Scale, Variant,
 };
 pub use image::{ImageView, PixelFormat, MAX_DIMENSION};
 pub use plan::{scratch_len, ExtractConfig, Macs, Plan, RingSize, Schedule, ScratchLayout};
-pub use prepare::{extract_planned, extract_prepared, prepared_len, Prepared};
+pub use prepare::{prepared_len, Prepared};
 
 impl From<FormatError> for Error {
     fn from(e: FormatError) -> Self {
         Error::Model(e)
-    }
-}
-
-/// `body(count)` for the first `count = ⌊n/group⌋` groups of `n` values, if any; returns the
-/// `group·count` values done, for the portable loop to finish the rest. The frame every
-/// Armv7E-M asm loop that takes `group` values a pass shares (its count register must not
-/// start at 0).
-#[cfg(autoscaler_smlad)]
-#[inline(always)]
-pub(crate) fn in_groups(n: usize, group: usize, body: impl FnOnce(usize)) -> usize {
-    let count = n / group;
-    if count > 0 {
-        body(count);
-    }
-    group * count
-}
-
-/// `dst.copy_from_slice(src)` for the slices' common length: rows of maps between buffers (a
-/// residual conv's input into its output, F into the fusion's buffer).
-///
-/// Why not `copy_from_slice` on Armv7E-M: it calls compiler-builtins' `memcpy`, one word a
-/// pass, about 2 instructions a byte for these rows (2 % of the MCU model on the M7); word-
-/// aligned rows take LDM/STM of 16 bytes in 4 instructions here, others two unaligned LDR/STR
-/// pairs a pass (the cores allow unaligned single-word access, not LDM/LDRD).
-#[inline(always)]
-pub(crate) fn copy_bytes(dst: &mut [i8], src: &[i8]) {
-    let n = dst.len().min(src.len());
-    #[cfg(autoscaler_smlad)]
-    #[allow(unsafe_code)]
-    let done = {
-        let (d, s) = (dst.as_mut_ptr(), src.as_ptr());
-        if (d as usize | s as usize) & 3 == 0 {
-            in_groups(n, 16, |blocks| {
-                // SAFETY: reads `16·blocks ≤ n` bytes from `s` and writes as many at `d`, both
-                // word-aligned (tested above) and inside their slices; the slices do not
-                // overlap (one is borrowed mutably); pointers and count are the asm's own
-                // registers, r2–r5 its data; no stack; flags clobbered (SUBS).
-                unsafe {
-                    core::arch::asm!(
-                        "2:",
-                        "ldm {s}!, {{r2, r3, r4, r5}}",
-                        "stm {d}!, {{r2, r3, r4, r5}}",
-                        "subs {n}, {n}, #1",
-                        "bne 2b",
-                        s = inout(reg) s => _,
-                        d = inout(reg) d => _,
-                        n = inout(reg) blocks => _,
-                        out("r2") _,
-                        out("r3") _,
-                        out("r4") _,
-                        out("r5") _,
-                        options(nostack),
-                    );
-                }
-            })
-        } else {
-            in_groups(n, 8, |pairs| {
-                // SAFETY: as above for `8·pairs ≤ n` bytes, a word at a time (unaligned LDR
-                // and STR are allowed on M-profile cores).
-                unsafe {
-                    core::arch::asm!(
-                        "2:",
-                        "ldr {a}, [{s}], #4",
-                        "ldr {b}, [{s}], #4",
-                        "str {a}, [{d}], #4",
-                        "str {b}, [{d}], #4",
-                        "subs {n}, {n}, #1",
-                        "bne 2b",
-                        s = inout(reg) s => _,
-                        d = inout(reg) d => _,
-                        n = inout(reg) pairs => _,
-                        a = out(reg) _,
-                        b = out(reg) _,
-                        options(nostack),
-                    );
-                }
-            })
-        }
-    };
-    #[cfg(not(autoscaler_smlad))]
-    let done = 0;
-    if let (Some(d), Some(s)) = (dst.get_mut(done..n), src.get(done..n)) {
-        d.copy_from_slice(s);
-    }
-}
-
-/// Placed in a loop body, keeps the loop rolled on M-profile Arm cores, and does nothing
-/// elsewhere.
-///
-/// Why: LLVM's Arm backend runtime-unrolls small call-free loops by 4 on M-class cores. For the
-/// channel loops of up-sampling and fusion, whose bodies already keep 6–10 pointers and
-/// constants live, the unrolled copies do not fit the 13 registers and reload pointers and
-/// weights from the stack; rolled, up-sampling's loop is 17 instructions a value (measured under
-/// qemu, `tests/firmware`), a few percent under the unrolled one. The backend leaves a loop that
-/// contains an inline-asm statement rolled; this one is empty, reads and writes nothing, and
-/// keeps the flags.
-#[inline(always)]
-pub(crate) fn keep_rolled() {
-    #[cfg(autoscaler_mclass)]
-    #[allow(unsafe_code)]
-    // SAFETY: an empty asm statement: no instructions, no registers, no memory, no flags.
-    unsafe {
-        core::arch::asm!("", options(nomem, nostack, preserves_flags));
     }
 }

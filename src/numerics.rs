@@ -6,9 +6,21 @@
 
 mod input_norm;
 mod norm_rounding;
+mod requant;
+mod resample;
 
 pub use input_norm::{input_norm_table, ChannelSums, INPUT_NORM_MIN_STD, INPUT_NORM_TARGET};
 pub use norm_rounding::{correct_descriptor_norm, NORM_STEPS};
+
+pub use requant::{
+    clamp_i8, multiplier_is_valid, quantize_multiplier, requantize, OutputStage, Rescale,
+    ShortRescale,
+};
+pub(crate) use resample::blend_rows;
+pub use resample::{
+    bilinear_q20, bilinear_weights, input_pixel, luma, pyramid_pixel, pyramid_size, resample_tap,
+    upsample_q4, Tap, TapWalk,
+};
 
 /// Largest number of scales a model has (FORMAT.md §2 header byte 20).
 pub const MAX_SCALES: usize = 4;
@@ -18,505 +30,6 @@ pub const Q15_ONE: u32 = 1 << 15;
 
 /// `E[0]` of the softmax table (NUMERICS.md §6).
 pub const SOFTMAX_ONE: u32 = 1 << 16;
-
-/// Single-rounding requantization `rq(x, M, n) = ((x as i64)·M + 2ⁿ⁻¹) >> n` (NUMERICS.md §8).
-///
-/// The shift is arithmetic, so ties round towards +∞ (CMSIS-NN `CMSIS_NN_USE_SINGLE_ROUNDING`).
-/// The exact result can exceed `i32` only for multipliers far above 1; it is saturated to `i32`,
-/// which leaves every later clamp to int8 unchanged. A `shift` of 0 is treated as "no rounding
-/// term" and a shift above 63 as 63, so the function is total (valid blobs use 1..=62).
-#[inline]
-pub fn requantize(acc: i32, multiplier: i32, shift: u8) -> i32 {
-    let n = u32::from(shift.min(63));
-    if (1..=62).contains(&n) {
-        // |acc·M| ≤ 2⁶², plus 2⁶¹: no i64 overflow for every valid shift (the hot path).
-        let r = (i64::from(acc) * i64::from(multiplier) + (1i64 << (n - 1))) >> n;
-        return r.clamp(i64::from(i32::MIN), i64::from(i32::MAX)) as i32;
-    }
-    let prod = i128::from(acc) * i128::from(multiplier);
-    let round = if n == 0 { 0 } else { 1i128 << (n - 1) };
-    let r = (prod + round) >> n;
-    r.clamp(i128::from(i32::MIN), i128::from(i32::MAX)) as i32
-}
-
-/// [`requantize`] by one `(M, n)` applied to many sums, exactly, with its short path chosen
-/// once: for `33 ≤ n ≤ 62` and `0 ≤ M < 2³¹` the rounded `(acc·M + 2^(n−1)) >> n` has magnitude
-/// at most `|acc|·2^(31−n) + 1/2`, so it fits `i32` (no clamp), and since the rounding term
-/// `2^(n−1) = 2^(n−33)·2³²` only adds to the high word, it equals
-/// `((acc·M >> 32) + 2^(n−33)) >> (n − 32)`: SMULL (or SMMLA), an add and one ASR on Cortex-M
-/// instead of a 64-bit shift and clamp, and one constant register fewer than a 64-bit rounding
-/// term. Real layers' `n` is about 40 (§8: `M ∈ [2³⁰, 2³¹)` times a scale ratio well below 1).
-#[derive(Debug, Clone, Copy)]
-pub struct Rescale {
-    multiplier: i32,
-    shift: u8,
-    short: Option<ShortRescale>,
-}
-
-/// [`Rescale`]'s short path, `(acc·M + 2^(n−1)) >> n` as `((acc·M >> 32) + 2^(n−33)) >>
-/// (n − 32)`, held apart so a loop that has checked for it once runs it without the check.
-#[derive(Debug, Clone, Copy)]
-pub struct ShortRescale {
-    multiplier: i32,
-    /// `2^(n−33)`, the rounding term's part in the high word.
-    round_high: i32,
-    high_shift: u32,
-}
-
-impl ShortRescale {
-    /// The rescale by 0: every sum to 0.
-    pub const ZERO: ShortRescale = ShortRescale {
-        multiplier: 0,
-        round_high: 0,
-        high_shift: 0,
-    };
-
-    /// [`requantize`]`(acc, M, n)` for the `(M, n)` it was made from.
-    #[inline(always)]
-    pub fn apply(&self, acc: i32) -> i32 {
-        // |acc·M >> 32| ≤ 2³⁰ and round_high ≤ 2²⁹: the add cannot overflow.
-        let high = ((i64::from(acc) * i64::from(self.multiplier)) >> 32) as i32;
-        (high + self.round_high) >> self.high_shift
-    }
-
-    /// `(M, 2^(n−33) (+ a folded offset), n − 32)`, for a kernel that computes
-    /// [`ShortRescale::apply`] itself: `((acc·M >> 32) + round) >> shift`.
-    #[inline(always)]
-    pub fn parts(&self) -> (i32, i32, u32) {
-        (self.multiplier, self.round_high, self.high_shift)
-    }
-
-    /// The rescale whose [`ShortRescale::parts`] these are (prepared memory's copy of one).
-    #[inline(always)]
-    pub(crate) fn from_parts(multiplier: i32, round_high: i32, high_shift: u32) -> ShortRescale {
-        ShortRescale {
-            multiplier,
-            round_high,
-            high_shift,
-        }
-    }
-
-    /// The same rescale with `z` added to its result, `z + apply(acc)` exactly, where the sum's
-    /// parts stay in range: `(h + r) >> s + z = (h + r + z·2^s) >> s` for integers, so `z`
-    /// joins the rounding term and an output stage saves its add (`|h| ≤ 2³⁰`, so the folded
-    /// term must stay below 2³⁰ in magnitude for the add to be exact in `i32`). `None` where it
-    /// does not (`z·2^s` too large: `n − 32` above about 22).
-    #[inline(always)]
-    pub fn plus(self, z: i32) -> Option<ShortRescale> {
-        let term = i64::from(self.round_high) + (i64::from(z) << self.high_shift);
-        let round_high = i32::try_from(term)
-            .ok()
-            .filter(|t| t.unsigned_abs() < 1 << 30)?;
-        Some(ShortRescale { round_high, ..self })
-    }
-}
-
-impl Rescale {
-    /// The rescale by `(multiplier, shift)`.
-    #[inline(always)]
-    pub fn new(multiplier: i32, shift: u8) -> Rescale {
-        Rescale {
-            multiplier,
-            shift,
-            short: ((33..=62).contains(&shift) && multiplier >= 0).then(|| ShortRescale {
-                multiplier,
-                round_high: 1 << (shift - 33),
-                high_shift: u32::from(shift - 32),
-            }),
-        }
-    }
-
-    /// Its short path, where `(M, n)` allows it.
-    #[inline(always)]
-    pub fn short(&self) -> Option<ShortRescale> {
-        self.short
-    }
-
-    /// [`requantize`]`(acc, M, n)`.
-    #[inline(always)]
-    pub fn apply(&self, acc: i32) -> i32 {
-        match self.short {
-            Some(short) => short.apply(acc),
-            None => requantize(acc, self.multiplier, self.shift),
-        }
-    }
-}
-
-/// Whether `(multiplier, shift)` is a pair a valid blob may hold (NUMERICS.md §8, FORMAT.md §2):
-/// `shift ∈ [1, 62]` and `multiplier ∈ [2³⁰, 2³¹)`; or `multiplier = 0`; or, for a real factor
-/// too small for `n = 62`, `shift = 62` with `multiplier ∈ [0, 2³⁰)`.
-#[inline]
-pub fn multiplier_is_valid(multiplier: i32, shift: u8) -> bool {
-    if !(1..=62).contains(&shift) || multiplier < 0 {
-        return false;
-    }
-    multiplier >= (1 << 30) || multiplier == 0 || shift == 62
-}
-
-/// Converts a real multiplier `r` into `(M, n)` with `r ≈ M·2⁻ⁿ` (NUMERICS.md §8).
-///
-/// Picks the smallest `n ∈ [1, 62]` with `round(r·2ⁿ) ≥ 2³⁰` (round half away from zero); then
-/// `round(r·2ⁿ) < 2³¹`. Deterministic: only exact power-of-two scalings and one `libm::round`.
-/// Degenerate inputs: `r ≤ 0` or NaN gives `(0, 62)`; `r` too small for `n = 62` gives
-/// `(round(r·2⁶²), 62)`; `r ≥ 2³⁰` (not representable with `n ≥ 1`) saturates to `(2³¹−1, 1)`.
-pub fn quantize_multiplier(real: f64) -> (i32, u8) {
-    // NaN fails `real > 0.0`.
-    if real.is_nan() || real <= 0.0 {
-        return (0, 62);
-    }
-    let lo = f64::from(1u32 << 30);
-    let hi = f64::from(i32::MAX);
-    let mut scaled = real; // real · 2ⁿ, exact (power-of-two scaling) unless it overflows to ∞
-    for n in 1u8..=62 {
-        scaled *= 2.0;
-        let m = libm::round(scaled);
-        if m >= lo {
-            return if m > hi { (i32::MAX, n) } else { (m as i32, n) };
-        }
-    }
-    (libm::round(scaled) as i32, 62)
-}
-
-/// Size of an axis of length `len` at factor `num/den` (NUMERICS.md §2):
-/// `max(1, (2·len·den + num) div (2·num))`.
-///
-/// Returns `None` if `num == 0` or the result does not fit in `usize`.
-pub fn pyramid_size(len: usize, num: u32, den: u32) -> Option<usize> {
-    if num == 0 {
-        return None;
-    }
-    let v = (2 * len as u128 * u128::from(den) + u128::from(num)) / (2 * u128::from(num));
-    usize::try_from(v.max(1)).ok()
-}
-
-/// One axis tap of the fixed-point bilinear rule (NUMERICS.md §3): output index `d` reads input
-/// indices `i0` and `i1` with weights `1024 − lambda10` and `lambda10`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct Tap {
-    /// First source index, `src₁₀ >> 10`.
-    pub i0: usize,
-    /// Second source index, `min(i0 + 1, n_in − 1)`.
-    pub i1: usize,
-    /// Weight of `i1` in 1/1024, `src₁₀ & 1023`.
-    pub lambda10: u32,
-}
-
-/// The fixed-point source coordinate of output index `d` when an axis of `n_in` samples is
-/// resampled to `n_out` (NUMERICS.md §3):
-/// `src₁₀ = max(0, floor((2d + 1)·n_in·1024 / (2·n_out)) − 512)`, exact in integers.
-///
-/// Returns `None` if `n_in == 0`, `n_out == 0` or `d ≥ n_out`.
-pub fn resample_tap(d: usize, n_in: usize, n_out: usize) -> Option<Tap> {
-    if n_in == 0 || n_out == 0 || d >= n_out {
-        return None;
-    }
-    // u32 covers the sizes a microcontroller sees (one UDIV there; a u64 division is a
-    // library call of ~100 instructions, and this runs per output pixel), u64 every size the
-    // engine plans (≤ 2¹⁸ per axis), u128 keeps it exact beyond.
-    let narrow = u32::try_from(d)
-        .ok()
-        .zip(u32::try_from(n_in).ok())
-        .and_then(|(d, n_in)| {
-            let den = u32::try_from(n_out).ok()?.checked_mul(2)?;
-            let num = d
-                .checked_mul(2)?
-                .checked_add(1)?
-                .checked_mul(n_in)?
-                .checked_mul(1024)?;
-            Some(num / den)
-        });
-    let Some(q) = narrow else {
-        return Some(resample_tap_wide(d, n_in, n_out));
-    };
-    let src = q.saturating_sub(512) as usize;
-    // src < 1024·n_in (NUMERICS.md §3), so i0 ≤ n_in − 1.
-    let i0 = (src >> 10).min(n_in - 1);
-    Some(Tap {
-        i0,
-        i1: (i0 + 1).min(n_in - 1),
-        lambda10: (src & 1023) as u32,
-    })
-}
-
-/// [`resample_tap`] for `d = start, start + 1, …` without a division per tap: `src₁₀`'s
-/// numerator grows by `2·n_in·1024` per step, so quotient and remainder by `2·n_out` step by
-/// fixed amounts (a carry when the remainder passes the divisor). The same taps exactly; sizes
-/// past 32 bits fall back to [`resample_tap`] per step. Yields nothing past `n_out − 1`.
-#[derive(Debug, Clone)]
-pub struct TapWalk {
-    d: usize,
-    n_in: usize,
-    n_out: usize,
-    /// `(quotient, remainder, step quotient, step remainder, divisor)` of the 32-bit walk.
-    narrow: Option<(u32, u32, u32, u32, u32)>,
-}
-
-impl TapWalk {
-    /// The walk from output index `start`.
-    pub fn new(start: usize, n_in: usize, n_out: usize) -> TapWalk {
-        let narrow = (|| {
-            let last = u32::try_from(n_out).ok()?.checked_sub(1)?;
-            let (n_in32, den) = (
-                u32::try_from(n_in).ok()?,
-                u32::try_from(n_out).ok()?.checked_mul(2)?,
-            );
-            // The largest numerator the walk reaches must fit, as in resample_tap's u32 path.
-            last.checked_mul(2)?
-                .checked_add(1)?
-                .checked_mul(n_in32)?
-                .checked_mul(1024)?;
-            let num = u32::try_from(start)
-                .ok()?
-                .min(last)
-                .checked_mul(2)?
-                .checked_add(1)?;
-            let num = num.checked_mul(n_in32)?.checked_mul(1024)?;
-            let step = n_in32.checked_mul(2048)?;
-            Some((num / den, num % den, step / den, step % den, den))
-        })();
-        TapWalk {
-            d: start,
-            n_in,
-            n_out,
-            narrow: if n_in == 0 { None } else { narrow },
-        }
-    }
-}
-
-impl TapWalk {
-    /// The next taps, each passed through `map`, into `out`, as many as it holds or the walk
-    /// has left; returns how many. The same taps as [`Iterator::next`] one by one, with the
-    /// walk's state in locals for the loop: stepped through `&mut self`, each tap stored and
-    /// reloaded the state (fusion's taps: about 45 instructions a tap on the M7, 30 through
-    /// this with its set-up). `map` is applied as each tap is stored, where a pass of its own
-    /// over `out` would load and store every tap again (fusion's read rule, §3).
-    pub fn fill(&mut self, out: &mut [Tap], map: impl Fn(Tap) -> Tap) -> usize {
-        let n = match self.n_in {
-            0 => 0,
-            _ => out.len().min(self.n_out.saturating_sub(self.d)),
-        };
-        let Some((mut q, mut r, step_q, step_r, den)) = self.narrow else {
-            for (i, t) in out[..n].iter_mut().enumerate() {
-                *t = map(resample_tap(self.d + i, self.n_in, self.n_out).unwrap_or_default());
-            }
-            self.d += n;
-            return n;
-        };
-        let last = self.n_in.saturating_sub(1);
-        for t in &mut out[..n] {
-            let src = q.saturating_sub(512) as usize;
-            let i0 = (src >> 10).min(last);
-            *t = map(Tap {
-                i0,
-                i1: (i0 + 1).min(last),
-                lambda10: (src & 1023) as u32,
-            });
-            // Cannot overflow: the numerator stays below the last tap's, checked in `new`.
-            q += step_q;
-            r += step_r;
-            if r >= den {
-                r -= den;
-                q += 1;
-            }
-        }
-        self.narrow = Some((q, r, step_q, step_r, den));
-        self.d += n;
-        n
-    }
-}
-
-impl Iterator for TapWalk {
-    type Item = Tap;
-
-    #[inline]
-    fn next(&mut self) -> Option<Tap> {
-        if self.d >= self.n_out {
-            return None;
-        }
-        let tap = match &mut self.narrow {
-            Some((q, r, step_q, step_r, den)) => {
-                let src = q.saturating_sub(512) as usize;
-                let i0 = (src >> 10).min(self.n_in - 1);
-                let tap = Tap {
-                    i0,
-                    i1: (i0 + 1).min(self.n_in - 1),
-                    lambda10: (src & 1023) as u32,
-                };
-                // Cannot overflow: the numerator stays below the last tap's, checked in `new`.
-                *q += *step_q;
-                *r += *step_r;
-                if *r >= *den {
-                    *r -= *den;
-                    *q += 1;
-                }
-                tap
-            }
-            None => resample_tap(self.d, self.n_in, self.n_out)?,
-        };
-        self.d += 1;
-        Some(tap)
-    }
-}
-
-/// [`resample_tap`] past 32 bits (checked arguments): u64 for every size the engine plans
-/// (≤ 2¹⁸ per axis), u128 beyond. Kept apart so the 32-bit path, which runs per output pixel
-/// on a microcontroller, carries no 128-bit arithmetic (it cost ~200 instructions a tap there).
-#[inline(never)]
-fn resample_tap_wide(d: usize, n_in: usize, n_out: usize) -> Tap {
-    let src = match (2 * d as u64 + 1)
-        .checked_mul(n_in as u64)
-        .and_then(|v| v.checked_mul(1024))
-    {
-        Some(num) => u128::from(num / (2 * n_out as u64)),
-        None => ((2 * d as u128 + 1) * n_in as u128 * 1024) / (2 * n_out as u128),
-    }
-    .saturating_sub(512);
-    // src < 1024·n_in (NUMERICS.md §3), so i0 ≤ n_in − 1 and the casts are lossless.
-    let i0 = (src >> 10) as usize;
-    let i0 = i0.min(n_in - 1);
-    Tap {
-        i0,
-        i1: (i0 + 1).min(n_in - 1),
-        lambda10: (src & 1023) as u32,
-    }
-}
-
-/// 2-D bilinear sample in Q20 (NUMERICS.md §3): x first, then y,
-/// `V = (1024−λy)·((1024−λx)·v00 + λx·v01) + λy·((1024−λx)·v10 + λx·v11)`.
-///
-/// `v00, v01` are row `i0` (columns `i0`, `i1`), `v10, v11` row `i1`. For |v| ≤ 255 and
-/// λ ≤ 1023, |V| < 2²⁸, so the i32 arithmetic never overflows; larger inputs wrap (no panic).
-#[inline]
-pub fn bilinear_q20(v00: i32, v01: i32, v10: i32, v11: i32, lx: u32, ly: u32) -> i32 {
-    let lx = lx.min(1024) as i32;
-    let ly = ly.min(1024) as i32;
-    let top = (1024 - lx)
-        .wrapping_mul(v00)
-        .wrapping_add(lx.wrapping_mul(v01));
-    let bot = (1024 - lx)
-        .wrapping_mul(v10)
-        .wrapping_add(lx.wrapping_mul(v11));
-    (1024 - ly)
-        .wrapping_mul(top)
-        .wrapping_add(ly.wrapping_mul(bot))
-}
-
-/// §3's four Q20 corner weights `[(1024−λx)(1024−λy), λx(1024−λy), (1024−λx)λy, λx·λy]`, in the
-/// order `v00, v01, v10, v11`. They sum to 2²⁰, and `Σ w·v` is [`bilinear_q20`]'s `V` exactly
-/// for |v| ≤ 2¹¹ (no term wraps): one multiply-accumulate per corner, and a zero point `z`
-/// leaves the sum as `Σ w·q − z·2²⁰`, so kernels may sample the stored `q` and subtract it after.
-#[inline]
-pub fn bilinear_weights(lx: u32, ly: u32) -> [i32; 4] {
-    let lx = lx.min(1024) as i32;
-    let ly = ly.min(1024) as i32;
-    [
-        (1024 - lx) * (1024 - ly),
-        lx * (1024 - ly),
-        (1024 - lx) * ly,
-        lx * ly,
-    ]
-}
-
-/// The vertical half of [`bilinear_weights`]'s sample, for a row of source values at once:
-/// `v[j] = (1024 − λy)·top[j] + λy·bottom[j]` (|v| ≤ 2¹⁷). The weights are products, so a
-/// sample is exactly `(1024 − λx)·v[i0] + λx·v[i1]` of these: callers that resample many
-/// pixels blend each source column once, then two columns per value instead of four corners.
-#[inline(never)]
-pub(crate) fn blend_rows(v: &mut [i32], top: &[i8], bottom: &[i8], ly: u32) {
-    let ly = ly.min(1024) as i32;
-    let n = v.len().min(top.len()).min(bottom.len());
-    let (v, top, bottom) = (&mut v[..n], &top[..n], &bottom[..n]);
-    #[cfg(autoscaler_smlad)]
-    let done = blend_rows_by_4(v, top, bottom, ly);
-    #[cfg(not(autoscaler_smlad))]
-    let done = 0;
-    let rest = v[done..].iter_mut().zip(&top[done..]).zip(&bottom[done..]);
-    for ((v, &t), &b) in rest {
-        crate::keep_rolled();
-        *v = (1024 - ly) * i32::from(t) + ly * i32::from(b);
-    }
-}
-
-/// [`blend_rows`] on Armv7E-M for the first `4·⌊n/4⌋` values of its `n` (returned): per
-/// word of four top and four bottom bytes, SXTB16 widens each pair, PKHBT/PKHTB pair each
-/// top value with its bottom one, and one SMUAD against `(1024 − λy, λy)` makes each sum: 5
-/// instructions a value, where the compiled loop took 7. The same integers (every product
-/// and sum exact: |v| ≤ 2¹⁷).
-#[cfg(autoscaler_smlad)]
-#[allow(unsafe_code)]
-fn blend_rows_by_4(v: &mut [i32], top: &[i8], bottom: &[i8], ly: i32) -> usize {
-    let w = ((1024 - ly) & 0xffff) | (ly << 16);
-    crate::in_groups(v.len().min(top.len()).min(bottom.len()), 4, |words| {
-        // SAFETY: reads `4·words` bytes of `top` and of `bottom` and writes `4·words` values
-        // of `v`, all within the slices (`words ≥ 1` is the shortest's quarter); unaligned
-        // word loads from the byte rows are allowed on Armv7E-M; the pointers and the count
-        // are the asm's own registers; no stack; flags clobbered (SUBS).
-        unsafe {
-            core::arch::asm!(
-                "2:",
-                "ldr {t}, [{top}], #4",
-                "ldr {b}, [{bottom}], #4",
-                "sxtb16 {te}, {t}",
-                "sxtb16 {t}, {t}, ror #8",
-                "sxtb16 {be}, {b}",
-                "sxtb16 {b}, {b}, ror #8",
-                // Values 1, 2, 3, then 0 with the pointer's step.
-                "pkhbt {x}, {t}, {b}, lsl #16",
-                "smuad {x}, {x}, {w}",
-                "str {x}, [{v}, #4]",
-                "pkhtb {x}, {be}, {te}, asr #16",
-                "smuad {x}, {x}, {w}",
-                "str {x}, [{v}, #8]",
-                "pkhtb {x}, {b}, {t}, asr #16",
-                "smuad {x}, {x}, {w}",
-                "str {x}, [{v}, #12]",
-                "pkhbt {x}, {te}, {be}, lsl #16",
-                "smuad {x}, {x}, {w}",
-                "str {x}, [{v}], #16",
-                "subs {n}, {n}, #1",
-                "bne 2b",
-                top = inout(reg) top.as_ptr() => _,
-                bottom = inout(reg) bottom.as_ptr() => _,
-                v = inout(reg) v.as_mut_ptr() => _,
-                n = inout(reg) words => _,
-                w = in(reg) w,
-                t = out(reg) _,
-                b = out(reg) _,
-                te = out(reg) _,
-                be = out(reg) _,
-                x = out(reg) _,
-                options(nostack),
-            );
-        }
-    })
-}
-
-/// Image pyramid value from a Q20 sample of u8 pixels: `q = ((V + 2¹⁹) >> 20) − 128`
-/// (NUMERICS.md §3), the int8 input of §1.
-#[inline]
-pub fn pyramid_pixel(v_q20: i32) -> i8 {
-    let q = (v_q20.wrapping_add(1 << 19) >> 20) - 128;
-    q.clamp(-128, 127) as i8
-}
-
-/// Int8 input value of a u8 pixel at factor 1: `q = p − 128` (NUMERICS.md §1).
-#[inline]
-pub fn input_pixel(p: u8) -> i8 {
-    (i16::from(p) - 128) as i8
-}
-
-/// Upsampled feature in Q4 from a Q20 sample of `f = F − z_F`: `u = (V + 2¹⁵) >> 16`, arithmetic
-/// shift, i.e. round half up (NUMERICS.md §5).
-#[inline]
-pub fn upsample_q4(v_q20: i32) -> i32 {
-    v_q20.wrapping_add(1 << 15) >> 16
-}
-
-/// Luma of an RGB pixel: `Y = (77·R + 150·G + 29·B + 128) >> 8` (NUMERICS.md §1).
-#[inline]
-pub fn luma(r: u8, g: u8, b: u8) -> u8 {
-    ((77 * u32::from(r) + 150 * u32::from(g) + 29 * u32::from(b) + 128) >> 8) as u8
-}
 
 /// The softmax exponent table `E[i] = round(2¹⁶·exp(−i·s_L))`, i = 0..255, in f64 with `libm`
 /// so the bytes are the same on every host (NUMERICS.md §6). Round half away from zero; values
@@ -592,16 +105,6 @@ pub fn softmax_q15(logits: &[i8], table: &[u32; 256], out: &mut [u16]) {
 #[inline]
 pub fn fuse_term(acc: i32, attention_q15: u16, up_q4: i32) -> i32 {
     acc.wrapping_add(i32::from(attention_q15).wrapping_mul(up_q4))
-}
-
-/// Clamps a requantized value into an int8 range `[lo, 127]` (NUMERICS.md §8: `lo = z_out` after
-/// ReLU, −128 without).
-#[inline]
-pub fn clamp_i8(v: i32, lo: i8) -> i8 {
-    // The same as `v.clamp(lo, 127)`: saturating to int8 first is one SSAT on Armv7E-M, and
-    // the lower end then needs no second constant register; taking it in i32, on SSAT's
-    // sign-extended result, needs no SXTB before the store.
-    v.clamp(-128, 127).max(i32::from(lo)) as i8
 }
 
 /// `floor(sqrt(v))`, exact, by the bit-by-bit method (no floats: the same on every target),
@@ -704,7 +207,7 @@ pub fn normalize_descriptor(d: &mut [i8]) {
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn divide_by_2(d: &mut [i8], r: i32, den: i32) -> usize {
-    crate::in_groups(d.len(), 2, |pairs| {
+    crate::arch::in_groups(d.len(), 2, |pairs| {
         // SAFETY: reads and writes the first `2·pairs ≤ d.len()` bytes of `d` (`pairs ≥ 1`);
         // `den > 0` (the caller's match), so SDIV neither divides by zero nor overflows; the
         // pointer and the count are the asm's own registers; no stack; flags clobbered (SUBS).
@@ -755,7 +258,7 @@ fn sum_of_squares(d: &[i8]) -> u32 {
 #[allow(unsafe_code)]
 fn sum_of_squares(d: &[i8]) -> u32 {
     let mut sum = 0u32;
-    let done = crate::in_groups(d.len(), 4, |words| {
+    let done = crate::arch::in_groups(d.len(), 4, |words| {
         // SAFETY: reads the first `4·words ≤ d.len()` bytes of `d` a word at a time (unaligned
         // LDR is allowed on M-profile cores); the pointer and count are the asm's own
         // registers; no stack; flags clobbered (SUBS).
@@ -839,6 +342,48 @@ fn isqrt_u32(s: u32) -> u32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// NUMERICS.md §8 written out: the output stage is the saturating sum of the two
+    /// requantizations and the output zero point, clamped to `[lo, 127]`.
+    #[test]
+    fn output_stage_is_numerics_8() {
+        let accs = [i32::MIN, -1 << 20, -300, -1, 0, 1, 77, 1 << 20, i32::MAX];
+        let channels = [
+            (0, 0, 62),
+            (5, 1 << 30, 31),
+            (-9, i32::MAX, 40),
+            (i32::MAX, 1 << 30, 1),
+        ];
+        for relu in [false, true] {
+            for z_out in [-128i8, -3, 0, 12, 127] {
+                for residual in [None, Some((-7i8, 1 << 30, 31)), Some((100, i32::MAX, 1))] {
+                    let stage = OutputStage::new(z_out, relu, residual);
+                    let lo = if relu { z_out } else { -128 };
+                    assert_eq!((stage.z_out(), stage.lo()), (z_out, lo));
+                    for acc in accs {
+                        for (b, m, n) in channels {
+                            for r in [-128i8, -1, 0, 127] {
+                                let mut v = i32::from(z_out).saturating_add(requantize(
+                                    acc.saturating_add(b),
+                                    m,
+                                    n,
+                                ));
+                                if let Some((zr, mr, nr)) = residual {
+                                    v = v.saturating_add(requantize(
+                                        i32::from(r) - i32::from(zr),
+                                        mr,
+                                        nr,
+                                    ));
+                                }
+                                let want = v.clamp(i32::from(lo), 127) as i8;
+                                assert_eq!(stage.apply(acc, (b, m, n), r), want);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn isqrt_shifted16_is_isqrt_u64() {

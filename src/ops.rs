@@ -4,33 +4,13 @@
 //! Like the conv kernels they compute exactly the region asked for, read only taps inside the
 //! input frames and return [`Error::KernelShape`] rather than touch anything outside a buffer.
 
-use crate::conv::{Frame, MapMut};
 use crate::error::Error;
 use crate::graph::Requant;
+use crate::map::{Frame, Interval, MapMut, Rect};
 use crate::numerics::{bilinear_weights, blend_rows, clamp_i8, requantize, Rescale, TapWalk};
-use crate::plan::Rect;
 use crate::pyramid::{second_tap, tap};
 
-/// A stored region of a map and the map's size.
-#[derive(Debug, Clone, Copy)]
-pub struct MapRef<'b> {
-    /// The stored elements.
-    pub data: &'b [i8],
-    /// How they are laid out.
-    pub frame: Frame,
-    /// Map width.
-    pub width: usize,
-    /// Map height.
-    pub height: usize,
-}
-
-impl MapRef<'_> {
-    fn holds(&self, rect: &Rect) -> bool {
-        rect.area() == 0
-            || (self.frame.rect().contains(rect)
-                && self.frame.len().is_some_and(|n| n <= self.data.len()))
-    }
-}
+pub use crate::map::MapRef;
 
 /// `out`'s layout check: `region` inside the frame and the buffer.
 fn writable(out: &[i8], frame: &Frame, region: &Rect) -> bool {
@@ -83,11 +63,11 @@ pub fn upsample_region_with(
         tap(region.y.end - 1, input.height, out_h),
     );
     let reads = Rect {
-        x: crate::plan::Interval {
+        x: Interval {
             start: first.0.i0,
             end: last.0.i1 + 1,
         },
-        y: crate::plan::Interval {
+        y: Interval {
             start: first.1.i0,
             end: last.1.i1 + 1,
         },
@@ -335,7 +315,7 @@ fn blend_columns(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: u32) {
     #[cfg(not(autoscaler_smlad))]
     let done = 0;
     for ((d, &a), &b) in dst[done..].iter_mut().zip(&v0[done..]).zip(&v1[done..]) {
-        crate::keep_rolled();
+        crate::arch::keep_rolled();
         *d = clamp_i8(((1024 - lx) * a + lx * b + (1 << 19)) >> 20, -128);
     }
 }
@@ -347,7 +327,7 @@ fn blend_columns(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: u32) {
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn blend_columns_by_2(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: i32) -> usize {
-    crate::in_groups(dst.len().min(v0.len()).min(v1.len()), 2, |pairs| {
+    crate::arch::in_groups(dst.len().min(v0.len()).min(v1.len()), 2, |pairs| {
         // SAFETY: reads `2·pairs` words of `v0` and `v1` (word-aligned, as LDRD needs) and
         // writes `2·pairs` bytes of `dst`, all within the slices (`pairs ≥ 1` is half the
         // shortest); the pointers and the count are the asm's own registers; no stack; flags
@@ -392,7 +372,7 @@ fn blend_columns_by_2(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: i32) -> usize 
 fn blend(dst: &mut [i8], [v00, v01, v10, v11]: [&[i8]; 4], [w00, w01, w10, w11]: [i32; 4]) {
     let corners = v00.iter().zip(v01).zip(v10).zip(v11);
     for (d, (((&a, &b), &p), &q)) in dst.iter_mut().zip(corners) {
-        crate::keep_rolled();
+        crate::arch::keep_rolled();
         // §3 on `q − z` with weights summing to 2²⁰ is the sample of the stored values
         // minus `z·2²⁰`, which the rounding shift turns into an exact `− z`.
         let s = w00 * i32::from(a) + w01 * i32::from(b) + w10 * i32::from(p) + w11 * i32::from(q);

@@ -2,10 +2,10 @@
 //! resampled from the caller's u8 image on demand, region by region (no full level is stored),
 //! with the model's input normalisation (§13) applied as the pixels are read.
 
-use crate::conv::Frame;
 use crate::error::Error;
 use crate::format::{InputNorm, Model};
 use crate::image::ImageView;
+use crate::map::Frame;
 use crate::numerics::{
     bilinear_q20, input_norm_table, input_pixel, pyramid_pixel, resample_tap, ChannelSums, Tap,
 };

@@ -2,7 +2,7 @@
 //! where [`Avx2::detect`] finds the feature at run time (most x86-64 CPUs since 2013–2015): the
 //! kernel's functions carry `#[target_feature(enable = "avx2")]`, and the token that proves
 //! detection is the only way to reach them. Also the AVX-VNNI kernel
-//! ([`super::ConvKernel::AvxVnni`], [`conv_vnni`]): `vpdpbusd` on ymm for CPUs with AVX-VNNI
+//! ([`super::ConvKernel::AvxVnni`], [`conv_avxvnni`]): `vpdpbusd` on ymm for CPUs with AVX-VNNI
 //! but no AVX-512, sharing this kernel's requantization.
 //!
 //! Same integers as the portable kernels: activations are stored as `x − z_in` in i16
@@ -26,31 +26,35 @@
 //! through the scalar [`crate::numerics`] functions.
 //!
 //! Strided convs and depthwise layers run [`super::ConvKernel::Block8`] (the caller falls back
-//! when [`conv`] returns `false`), as do layers beyond the budgets below.
+//! when [`super::kernel::Kernel::run`] returns `false`), as do layers beyond the budgets below.
 //!
-//! `unsafe` here: cpuid/xgetbv for the detection, calling the `#[target_feature]` functions
+//! `unsafe` here (detection is `crate::arch::x86`'s): calling the `#[target_feature]` functions
 //! (sound because an [`Avx2`] token exists only where detection found the feature) and the
 //! unaligned vector loads/stores, each of whose bounds is checked in safe code first (see each
 //! `SAFETY:`).
 
 use core::arch::x86_64::*;
 
+use crate::error::{ensure, Error};
 use crate::format::Layer;
-use crate::plan::Rect;
+use crate::map::Rect;
 
-use super::vector::{for_each_channel_block, run_blocks, with_form, Strip};
-use super::{Maps, PreparedLayer};
+use super::mac::{x86_lanes, Blocked, Lanes, Order};
+use super::vector::{run_blocks, vector_kernel, Strip};
+use super::Maps;
 
 mod pack;
 mod requant;
 
 use requant::{requant_of, store, Requant};
 
+use super::words::view;
+
 use pack::{
-    as_i16, as_i32, as_i8, packed_len, shape, vnni_packed_len, vnni_shape, CONSTANT_ROWS,
-    VNNI_WORDS_MAX, WINOGRAD_TAPS, WORDS_MAX,
+    packed_len, shape, vnni_packed_len, vnni_shape, CONSTANT_ROWS, VNNI_WORDS_MAX, WINOGRAD_TAPS,
+    WORDS_MAX,
 };
-pub(crate) use pack::{prepare, prepare_vnni, prepared_words, vnni_prepared_words};
+use pack::{prepare, prepare_vnni, prepared_words, vnni_prepared_words};
 
 /// Packed-weight budget in i16 (`taps·⌈C_in/2⌉·2·⌈C_out/8⌉·8`, 16 taps for 3×3, 1 for
 /// 1×1): every 3×3 layer up to C_in = C_out = 64, 1×1 layers up to 256 × 256. Wider layers
@@ -83,28 +87,9 @@ impl Avx2 {
     /// AVX state. Costs a few cpuid instructions (slow under a hypervisor): callers detect once
     /// per run.
     pub fn detect() -> Option<Self> {
-        // SAFETY: cpuid exists on every x86-64 CPU; leaf 7 is read only when leaf 0 reports it.
-        #[allow(unused_unsafe)]
-        let (max_leaf, leaf1, leaf7) = unsafe {
-            let max = __cpuid(0).eax;
-            let l7 = if max >= 7 {
-                __cpuid_count(7, 0)
-            } else {
-                __cpuid(0)
-            };
-            (max, __cpuid(1), l7)
-        };
-        let osxsave = leaf1.ecx & (1 << 27) != 0;
-        let avx = leaf1.ecx & (1 << 28) != 0;
-        if max_leaf < 7 || !osxsave || !avx {
-            return None;
-        }
-        let avx2 = leaf7.ebx & (1 << 5) != 0;
-        // SAFETY: OSXSAVE (checked above) means xgetbv is available and enabled.
-        let xcr0 = unsafe { super::vnni::xcr0() };
-        // SSE (bit 1) and AVX (bit 2) state.
-        let os_saves = xcr0 & 0x6 == 0x6;
-        (avx2 && os_saves).then_some(Avx2(()))
+        crate::arch::x86::Features::read()?
+            .avx2()
+            .then_some(Avx2(()))
     }
 }
 
@@ -117,109 +102,106 @@ pub struct AvxVnni(());
 impl AvxVnni {
     /// The token, if [`Avx2::detect`] finds AVX2 and cpuid leaf 7 sub-leaf 1 reports AVX-VNNI.
     pub fn detect() -> Option<Self> {
-        Avx2::detect()?;
-        // SAFETY: cpuid exists on every x86-64 CPU; leaf 7 exists (Avx2::detect read it), and
-        // sub-leaf 1 is read only when sub-leaf 0 reports it.
-        #[allow(unused_unsafe)]
-        let sub1 = unsafe {
-            if __cpuid_count(7, 0).eax >= 1 {
-                __cpuid_count(7, 1).eax
-            } else {
-                0
-            }
-        };
-        (sub1 & (1 << 4) != 0).then_some(AvxVnni(()))
+        crate::arch::x86::Features::read()?
+            .avx_vnni()
+            .then_some(AvxVnni(()))
     }
 }
 
-/// Runs a stride-1 conv and returns `true`, or returns `false` without writing anything when
-/// the layer is outside this kernel's budgets: the caller then uses the portable kernel.
-/// `prepared` is the layer's [`prepare`]d form, or empty: then the layer is prepared on the
-/// stack for this call.
-pub(super) fn conv(
-    token: Avx2,
-    layer: &Layer<'_>,
-    prepared: PreparedLayer<'_>,
-    maps: Maps<'_, '_>,
-    region: &Rect,
-) -> bool {
-    let _ = token;
-    let Some(words) = prepared_words(layer) else {
-        return false;
-    };
-    with_form::<WORDS_MAX>(layer, prepared, words, prepare, |form| {
-        // SAFETY: the token exists only where `detect` found AVX2.
-        unsafe { conv_avx2(layer, form, maps, region) }
-    })
+/// AVX-VNNI implies AVX2 ([`AvxVnni::detect`] checks both).
+impl From<AvxVnni> for Avx2 {
+    fn from(_: AvxVnni) -> Avx2 {
+        Avx2(())
+    }
 }
 
+vector_kernel!(Avx2, "avx2", WORDS_MAX, prepared_words, prepare, conv_avx2);
+
 #[target_feature(enable = "avx2")]
-fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+fn conv_avx2(
+    token: Avx2,
+    layer: &Layer<'_>,
+    form: &[i64],
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> Result<bool, Error> {
     let Some(g) = shape(layer) else {
-        return false;
+        return Ok(false);
     };
     let (k, cin2, n8) = (g.k, g.cin_padded, g.cout_to(8));
-    let kk = k * k;
     let pairs = cin2 / 2;
     let z_in = i16::from(layer.record.input_zero);
     let Some(requant) = requant_of(layer, form, n8, None) else {
-        return false;
+        return Ok(false);
     };
-    let packed = as_i16(form.get(CONSTANT_ROWS * n8 + 1..).unwrap_or(&[]));
-    if packed.len() < packed_len(&g) {
-        return false;
+    let packed = view::<i16>(form.get(CONSTANT_ROWS * n8 + 1..).unwrap_or(&[]));
+    if packed.len() < packed_len(&g) || (k == 3 && cin2 > TROW) {
+        return Ok(false);
     }
     let packed = &packed[..packed_len(&g)];
-    // 3×3 layers: two output rows at a time (4 input rows); a last single row computes a
-    // phantom second row that is not stored (its extra input row is 0).
-    let layout = Strip {
+    let layout = |rows, width| Strip {
         k,
-        rows: if k == 3 { 2 } else { 1 },
-        width: if k == 3 { WBLOCK } else { BLOCK },
+        rows,
+        width,
         cin: g.cin,
         stride: cin2,
         pad: 0,
         tail: 0,
     };
-    let strip_w = layout.strip_w();
     let mut strip = [0i16; STRIP2_MAX];
-    let mut tstrip = [0i16; TSTRIP_MAX];
-    if k == 3 && cin2 > TROW {
-        return false;
-    }
-    let out_frame = maps.out_frame;
     let to = |v: i8| i16::from(v) - z_in;
+    if k == 1 {
+        let conv = Blocked {
+            lanes: token,
+            layout: layout(1, BLOCK),
+            packed,
+            order: Order::Blocked,
+            cout: g.cout,
+            store: requant,
+        };
+        return conv.run::<BLOCK, 3>(maps, region, &mut strip, to);
+    }
+    // 3×3 layers: two output rows at a time (4 input rows); a last single row computes a
+    // phantom second row that is not stored (its extra input row is 0).
+    let layout = layout(2, WBLOCK);
+    let strip_w = layout.strip_w();
+    let mut tstrip = [0i16; TSTRIP_MAX];
+    let out_frame = maps.out_frame;
     run_blocks(maps, region, &mut strip, &layout, to, |strip, b, output| {
         let at = |j: usize| out_frame.index(b.x + j, b.y);
-        if k == 3 {
-            let q_n = b.n.div_ceil(2);
-            winograd_input(strip, strip_w, cin2, q_n, &mut tstrip);
-            let tstrip = &tstrip[..q_n * 16 * TROW];
-            let at1 = |j: usize| out_frame.index(b.x + j, b.y + 1);
-            for cb in 0..n8 / 8 {
-                let wb = &packed[cb * WINOGRAD_TAPS * pairs * 16..];
-                let out = (&requant, cb * 8, b.n, b.rows);
-                match q_n {
-                    4 => winograd::<4, 8>(tstrip, wb, pairs, out, output, at, at1),
-                    3 => winograd::<3, 6>(tstrip, wb, pairs, out, output, at, at1),
-                    2 => winograd::<2, 4>(tstrip, wb, pairs, out, output, at, at1),
-                    _ => winograd::<1, 2>(tstrip, wb, pairs, out, output, at, at1),
-                }
-            }
-        } else {
-            for_each_channel_block(g.cout, 8, |c0, wide| {
-                let wb = &packed[c0 / 8 * kk * pairs * 16..];
-                let (layout, rq, n) = (&layout, &requant, b.n);
-                match (wide, n > 3) {
-                    (true, true) => block::<6, 2>(strip, wb, layout, rq, c0, n, output, at),
-                    (true, false) => block::<3, 2>(strip, wb, layout, rq, c0, n, output, at),
-                    (false, true) => block::<6, 1>(strip, wb, layout, rq, c0, n, output, at),
-                    (false, false) => block::<3, 1>(strip, wb, layout, rq, c0, n, output, at),
-                }
-            });
+        let at1 = |j: usize| out_frame.index(b.x + j, b.y + 1);
+        let q_n = b.n.div_ceil(2);
+        winograd_input(strip, strip_w, cin2, q_n, &mut tstrip)?;
+        let tstrip = &tstrip[..q_n * 16 * TROW];
+        for cb in 0..n8 / 8 {
+            let wb = &packed[cb * WINOGRAD_TAPS * pairs * 16..];
+            let out = (&requant, cb * 8, b.n, b.rows);
+            match q_n {
+                4 => winograd::<4, 8>(tstrip, wb, pairs, out, output, at, at1),
+                3 => winograd::<3, 6>(tstrip, wb, pairs, out, output, at, at1),
+                2 => winograd::<2, 4>(tstrip, wb, pairs, out, output, at, at1),
+                _ => winograd::<1, 2>(tstrip, wb, pairs, out, output, at, at1),
+            }?;
         }
+        Ok(())
     })
 }
+
+x86_lanes!(
+    /// `vpmaddwd` of a broadcast pair of `x − z_in` (i16) by 8 output channels' pairs of i16
+    /// weights, each pair summed into an i32 lane.
+    Avx2, __m256i, (i16, 2), (i16, 16), 8,
+    _mm256_setzero_si256, _mm256_set1_epi32, _mm256_loadu_si256,
+    |acc, x, w| _mm256_add_epi32(acc, _mm256_madd_epi16(x, w))
+);
+
+x86_lanes!(
+    /// `vpdpbusd` (VEX) of a broadcast group of four `u = x + 128` (u8) by 8 output channels'
+    /// groups of four i8 weights into each i32 lane.
+    AvxVnni, __m256i, (u8, 4), (i8, 32), 8,
+    _mm256_setzero_si256, _mm256_set1_epi32, _mm256_loadu_si256,
+    |acc, x, w| _mm256_dpbusd_avx_epi32(acc, x, w)
+);
 
 /// Winograd F(2×2, 3×3)'s input transform `Bᵀ d B` of the 4×4 tile of each pixel pair
 /// `q < q_n` (input rows 0..4, columns 2q..2q + 3 of `strip`, `cin2` channels per pixel) into
@@ -227,16 +209,24 @@ fn conv_avx2(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect)
 /// `(d₀ − d₂, d₁ + d₂, d₂ − d₁, d₁ − d₃)`. 16 channels at a time; lanes past `cin2` hold
 /// whatever follows in the strip and are never read.
 #[target_feature(enable = "avx2")]
-fn winograd_input(strip: &[i16], strip_w: usize, cin2: usize, q_n: usize, tstrip: &mut [i16]) {
+fn winograd_input(
+    strip: &[i16],
+    strip_w: usize,
+    cin2: usize,
+    q_n: usize,
+    tstrip: &mut [i16],
+) -> Result<(), Error> {
     // Bounds of the unchecked loads and stores below, checked once: the last load starts at
     // pixel 3·strip_w + 2·q_n + 1 and ends at its channel cin2 rounded up to 16; the last store
     // ends at pair q_n − 1, row 15, lane TROW.
     let last = (3 * strip_w + 2 * q_n + 1) * cin2 + cin2.div_ceil(16) * 16;
-    if !(cin2 <= TROW && q_n >= 1 && 2 * q_n + 2 <= strip_w && last <= strip.len())
-        || tstrip.len() < q_n * 16 * TROW
-    {
-        return;
-    }
+    ensure(
+        cin2 <= TROW
+            && q_n >= 1
+            && 2 * q_n + 2 <= strip_w
+            && last <= strip.len()
+            && tstrip.len() >= q_n * 16 * TROW,
+    )?;
     let combine = |d: [__m256i; 4]| {
         [
             _mm256_sub_epi16(d[0], d[2]),
@@ -269,191 +259,64 @@ fn winograd_input(strip: &[i16], strip_w: usize, cin2: usize, q_n: usize, tstrip
             c += 16;
         }
     }
+    Ok(())
 }
 
-/// [`conv`] for [`super::ConvKernel::AvxVnni`]: `prepared` is the layer's [`prepare_vnni`]d
-/// form, or empty (then it is prepared on the stack for this call).
-pub(super) fn conv_vnni(
-    token: AvxVnni,
-    layer: &Layer<'_>,
-    prepared: PreparedLayer<'_>,
-    maps: Maps<'_, '_>,
-    region: &Rect,
-) -> bool {
-    let _ = token;
-    let Some(words) = vnni_prepared_words(layer) else {
-        return false;
-    };
-    with_form::<VNNI_WORDS_MAX>(layer, prepared, words, prepare_vnni, |form| {
-        // SAFETY: the token exists only where `detect` found AVX2 and AVX-VNNI.
-        unsafe { conv_avxvnni(layer, form, maps, region) }
-    })
-}
+vector_kernel!(
+    AvxVnni,
+    "avxvnni",
+    VNNI_WORDS_MAX,
+    vnni_prepared_words,
+    prepare_vnni,
+    conv_avxvnni
+);
 
 /// The AVX-VNNI kernel: the AVX-512 VNNI kernel's arithmetic on ymm — `vpdpbusd` of four
 /// `u = x + 128` (u8) by four i8 weights into each i32 lane, the correction `−(z_in + 128)·Σw`
 /// folded into the bias — over an input strip, 6 pixels × 16 channels of accumulators, then
 /// the AVX2 kernel's requantization.
 #[target_feature(enable = "avx2,avxvnni")]
-fn conv_avxvnni(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+fn conv_avxvnni(
+    token: AvxVnni,
+    layer: &Layer<'_>,
+    form: &[i64],
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> Result<bool, Error> {
     let Some(g) = vnni_shape(layer) else {
-        return false;
+        return Ok(false);
     };
-    let (k, cin4, n8) = (g.k, g.cin_padded, g.cout_to(8));
-    let kk = k * k;
-    let groups = cin4 / 4;
+    let n8 = g.cout_to(8);
     let head = CONSTANT_ROWS * n8 + 1;
-    let corr = as_i32(form.get(head..head + n8 / 2).unwrap_or(&[]));
-    let packed = as_i8(form.get(head + n8 / 2..).unwrap_or(&[]));
+    let corr = view::<i32>(form.get(head..head + n8 / 2).unwrap_or(&[]));
+    let packed = view::<i8>(form.get(head + n8 / 2..).unwrap_or(&[]));
     if corr.len() < n8 || packed.len() < vnni_packed_len(&g) {
-        return false;
+        return Ok(false);
     }
     let Some(requant) = requant_of(layer, form, n8, Some(corr)) else {
-        return false;
+        return Ok(false);
     };
     // As the AVX-512 VNNI kernel's strip: u = x + 128, padding and the columns past the block
-    // hold `pad` (w·(pad − z_in − 128) = 0), channels past C_in 0.
-    let layout = Strip {
-        k,
-        rows: 1,
-        width: BLOCK,
-        cin: g.cin,
-        stride: cin4,
-        pad: (i32::from(layer.record.input_zero) + 128) as u8,
-        tail: 0,
+    // hold `pad` (w·(pad − z_in − 128) = 0), channels past C_in 0. Each 16-channel weight
+    // block holds its two 8-channel vectors side by side.
+    let conv = Blocked {
+        lanes: token,
+        layout: Strip {
+            k: g.k,
+            rows: 1,
+            width: BLOCK,
+            cin: g.cin,
+            stride: g.cin_padded,
+            pad: (i32::from(layer.record.input_zero) + 128) as u8,
+            tail: 0,
+        },
+        packed,
+        order: Order::Paired,
+        cout: g.cout,
+        store: requant,
     };
     let mut strip = [0u8; 2 * STRIP_MAX];
-    let out_frame = maps.out_frame;
-    let to = |v: i8| (v as u8) ^ 0x80;
-    run_blocks(maps, region, &mut strip, &layout, to, |strip, b, output| {
-        let at = |j: usize| out_frame.index(b.x + j, b.y);
-        for_each_channel_block(g.cout, 8, |c0, wide| {
-            // A whole 16-channel weight block, or its low 8 channels.
-            let wb = &packed[c0 / 16 * kk * groups * 64..];
-            let (layout, rq, n) = (&layout, &requant, b.n);
-            match (wide, n > 3) {
-                (true, true) => block_vnni::<6, 2>(strip, wb, layout, rq, c0, n, output, at),
-                (true, false) => block_vnni::<3, 2>(strip, wb, layout, rq, c0, n, output, at),
-                (false, true) => block_vnni::<6, 1>(strip, wb, layout, rq, c0, n, output, at),
-                (false, false) => block_vnni::<3, 1>(strip, wb, layout, rq, c0, n, output, at),
-            }
-        });
-    })
-}
-
-/// `P` pixels × `NV`·8 channels from `c0` (a multiple of 16) of `Σ w·u` by `vpdpbusd` over the
-/// u8 strip (`layout.stride` is C_in rounded up to 4), then [`store`]. `packed` starts at the
-/// channels' 16-channel block.
-#[target_feature(enable = "avx2,avxvnni")]
-#[allow(clippy::too_many_arguments)]
-fn block_vnni<const P: usize, const NV: usize>(
-    strip: &[u8],
-    packed: &[i8],
-    layout: &Strip<u8>,
-    rq: &Requant<'_>,
-    c0: usize,
-    n: usize,
-    output: &mut [i8],
-    at: impl Fn(usize) -> usize,
-) {
-    let (k, strip_w, cin4) = (layout.k, layout.strip_w(), layout.stride);
-    let groups = cin4 / 4;
-    let kk = k * k;
-    // Bounds for the unchecked loads below, checked once (`conv_avxvnni` sizes both so that
-    // this always holds; were it ever violated, the block is left unwritten).
-    if !(NV <= 2
-        && P + k - 1 <= strip_w
-        && cin4 == 4 * groups
-        && strip.len() >= k * strip_w * cin4
-        && packed.len() >= kk * groups * 64)
-    {
-        return;
-    }
-    let mut acc = [[_mm256_setzero_si256(); NV]; P];
-    let sp = strip.as_ptr();
-    let wp = packed.as_ptr();
-    for ky in 0..k {
-        for kx in 0..k {
-            let t = ky * k + kx;
-            for gi in 0..groups {
-                let wv: [__m256i; NV] = core::array::from_fn(|v| {
-                    let off = (t * groups + gi) * 64 + 32 * v;
-                    // SAFETY: off + 32 ≤ kk·groups·64 ≤ packed.len() (v < NV ≤ 2, checked above).
-                    unsafe { _mm256_loadu_si256(wp.add(off).cast()) }
-                });
-                for (p, a) in acc.iter_mut().enumerate() {
-                    let off = (ky * strip_w + p + kx) * cin4 + 4 * gi;
-                    // SAFETY: off + 4 ≤ k·strip_w·cin4 ≤ strip.len() since p + kx < strip_w,
-                    // ky < k and 4·gi + 4 ≤ cin4 (checked above); read_unaligned needs no
-                    // alignment.
-                    let word = unsafe { sp.add(off).cast::<i32>().read_unaligned() };
-                    let b = _mm256_set1_epi32(word);
-                    for v in 0..NV {
-                        a[v] = _mm256_dpbusd_avx_epi32(a[v], b, wv[v]);
-                    }
-                }
-            }
-        }
-    }
-    // SAFETY: this function is compiled for AVX2, so the CPU has it.
-    unsafe { store::<P, NV>(&acc, rq, c0, n, output, at) };
-}
-
-/// `P` pixels × `NV`·8 output channels starting at channel `c0`: accumulate over the strip,
-/// requantize, store the first `n` pixels' valid channels at `output[at(j) + c0..]`.
-#[target_feature(enable = "avx2")]
-#[allow(clippy::too_many_arguments)]
-fn block<const P: usize, const NV: usize>(
-    strip: &[i16],
-    packed: &[i16],
-    layout: &Strip<i16>,
-    rq: &Requant<'_>,
-    c0: usize,
-    n: usize,
-    output: &mut [i8],
-    at: impl Fn(usize) -> usize,
-) {
-    let (k, strip_w, cin2) = (layout.k, layout.strip_w(), layout.stride);
-    let pairs = cin2 / 2;
-    let kk = k * k;
-    // Bounds for the unchecked loads below, checked once: strip pairs up to pixel
-    // (P − 1 + k − 1) of row k − 1, pair `pairs − 1`; weights of NV channel blocks.
-    // `conv_avx2` sizes both so that this always holds; were it ever violated, the block is
-    // left unwritten rather than read out of bounds or panic.
-    if !(P + k - 1 <= strip_w
-        && strip.len() >= k * strip_w * cin2
-        && packed.len() >= NV * kk * pairs * 16)
-    {
-        return;
-    }
-    let mut acc = [[_mm256_setzero_si256(); NV]; P];
-    let sp = strip.as_ptr();
-    let wp = packed.as_ptr();
-    for ky in 0..k {
-        for kx in 0..k {
-            let t = ky * k + kx;
-            for gi in 0..pairs {
-                let wv: [__m256i; NV] = core::array::from_fn(|v| {
-                    let off = ((v * kk + t) * pairs + gi) * 16;
-                    // SAFETY: off + 16 ≤ NV·kk·pairs·16 ≤ packed.len() (checked above).
-                    unsafe { _mm256_loadu_si256(wp.add(off).cast()) }
-                });
-                for (p, a) in acc.iter_mut().enumerate() {
-                    let off = (ky * strip_w + p + kx) * cin2 + 2 * gi;
-                    // SAFETY: off + 2 ≤ k·strip_w·cin2 ≤ strip.len() since p + kx < strip_w,
-                    // ky < k and 2·gi + 2 ≤ cin2 (checked above); read_unaligned needs no
-                    // alignment.
-                    let word = unsafe { sp.add(off).cast::<i32>().read_unaligned() };
-                    let b = _mm256_set1_epi32(word);
-                    for v in 0..NV {
-                        a[v] = _mm256_add_epi32(a[v], _mm256_madd_epi16(b, wv[v]));
-                    }
-                }
-            }
-        }
-    }
-    // SAFETY: this function is compiled for AVX2, so the CPU has it.
-    unsafe { store::<P, NV>(&acc, rq, c0, n, output, at) };
+    conv.run::<BLOCK, 3>(maps, region, &mut strip, |v| (v as u8) ^ 0x80)
 }
 
 /// A 3×3 conv of `2Q = P` pixels (`Q` pairs) × 2 rows × 8 output channels starting at channel
@@ -477,16 +340,15 @@ fn winograd<const Q: usize, const P: usize>(
     output: &mut [i8],
     at: impl Fn(usize) -> usize,
     at1: impl Fn(usize) -> usize,
-) {
+) -> Result<(), Error> {
     // Bounds for the unchecked loads below, checked once (`conv_avx2` sizes both so that this
-    // always holds; were it ever violated, the block is left unwritten).
-    if !(P == 2 * Q
-        && 2 * pairs <= TROW
-        && tstrip.len() >= Q * 16 * TROW
-        && packed.len() >= WINOGRAD_TAPS * pairs * 16)
-    {
-        return;
-    }
+    // always holds).
+    ensure(
+        P == 2 * Q
+            && 2 * pairs <= TROW
+            && tstrip.len() >= Q * 16 * TROW
+            && packed.len() >= WINOGRAD_TAPS * pairs * 16,
+    )?;
     let mut m = [[[_mm256_setzero_si256(); 4]; 4]; Q];
     // Two of the 16 positions at a time: 2·Q ≤ 8 accumulators, 2 weight vectors and a
     // broadcast stay in registers.
@@ -536,4 +398,5 @@ fn winograd<const Q: usize, const P: usize>(
         // SAFETY: as above.
         unsafe { store::<P, 1>(&y1, rq, c0, n, output, at1) };
     }
+    Ok(())
 }

@@ -27,12 +27,12 @@
 //! the output map is `⌈input / stride⌉`), a tap column outside it reads the value `z_in`, so
 //! both contribute exactly 0, as §11's "taps inside the map" requires.
 
-use super::pairs::{Channel, Out, ResidualTable, Strided};
+use super::output::{Channel, Out, ResidualTable, Strided};
 use super::{ConvDims, Frame, Params};
 
 use crate::error::Error;
 use crate::format::Layer;
-use crate::plan::Rect;
+use crate::map::Rect;
 
 /// Most channels a depthwise layer may have: the blob's channel bound.
 const MAX: usize = crate::format::MAX_CHANNELS as usize;
@@ -237,7 +237,7 @@ impl Taps<'_, '_> {
             }
         };
         for s in head.iter_mut() {
-            crate::keep_rolled();
+            crate::arch::keep_rolled();
             *s = output::<S>(w, correction, &mut a, &mut b, || {
                 let x = read(at);
                 at += c;

@@ -30,18 +30,20 @@
 
 use core::arch::aarch64::*;
 
+use crate::error::Error;
 use crate::format::Layer;
-use crate::numerics::{clamp_i8, requantize};
-use crate::plan::Rect;
+use crate::map::Rect;
+use crate::numerics::OutputStage;
 
-use super::vector::{for_each_channel_block, run_blocks, with_form, Strip};
-use super::{Maps, Params, PreparedLayer};
+use super::mac::{Blocked, Lanes, Order, Store};
+use super::vector::{vector_kernel, Strip};
+use super::{output_stage, Maps, Params};
 
 mod pack;
 
-pub(crate) use pack::Form as NeonForm;
-use pack::{as_i16, as_i32, as_i8, correction_words, packed_len, shape, Form, WORDS_MAX};
-pub(crate) use pack::{prepare, prepared_words};
+use super::words::view;
+use pack::{correction_words, packed_len, shape, Form, WORDS_MAX};
+use pack::{prepare, prepared_words};
 
 /// Packed-weight budget in elements (`k²·⌈C_in/4⌉·4·⌈C_out/8⌉·8`): every 3×3 layer up to
 /// C_in = C_out = 64. Wider layers use the portable kernel.
@@ -100,121 +102,80 @@ impl Sdot {
     }
 }
 
-/// Which kernel a call runs: a token of one of the two.
-#[derive(Clone, Copy)]
-pub(super) enum Token {
-    Neon(Neon),
-    Sdot(Sdot),
-}
-
-impl Token {
-    fn form(self) -> Form {
-        match self {
-            Token::Neon(_) => Form::Widened,
-            Token::Sdot(_) => Form::Dot,
-        }
+/// `sdot` implies NEON ([`Sdot::detect`] checks both).
+impl From<Sdot> for Neon {
+    fn from(_: Sdot) -> Neon {
+        Neon(())
     }
 }
 
-/// Runs a stride-1 conv and returns `true`, or returns `false` without writing anything when
-/// the layer is outside this kernel's budgets: the caller then uses the portable kernel.
-/// `prepared` is the layer's [`prepare`]d form for this kernel, or empty: then the layer is
-/// prepared on the stack for this call.
-pub(super) fn conv(
-    token: Token,
-    layer: &Layer<'_>,
-    prepared: PreparedLayer<'_>,
-    maps: Maps<'_, '_>,
-    region: &Rect,
-) -> bool {
-    let form = token.form();
-    let Some(words) = prepared_words(layer, form) else {
-        return false;
-    };
-    let pack = |layer: &Layer<'_>, words: &mut [i64]| prepare(layer, form, words);
-    with_form::<WORDS_MAX>(layer, prepared, words, pack, |packed| {
-        run(token, layer, packed, maps, region)
-    })
-}
+vector_kernel!(
+    Neon,
+    "neon",
+    WORDS_MAX,
+    |layer| prepared_words(layer, Form::Widened),
+    |layer, dst| prepare(layer, Form::Widened, dst),
+    conv_neon
+);
 
-fn run(token: Token, layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
-    match token {
-        // SAFETY: the token exists only where the build has NEON.
-        Token::Neon(_) => unsafe { conv_neon(layer, form, maps, region) },
-        // SAFETY: the token exists only where the CPU has NEON and dotprod.
-        Token::Sdot(_) => unsafe { conv_sdot(layer, form, maps, region) },
-    }
-}
+vector_kernel!(
+    Sdot,
+    "sdot",
+    WORDS_MAX,
+    |layer| prepared_words(layer, Form::Dot),
+    |layer, dst| prepare(layer, Form::Dot, dst),
+    conv_sdot
+);
 
 /// How accumulators become output bytes (NUMERICS.md §8), with the per-channel constants read
 /// from the blob.
 struct Requant<'a> {
     params: Params<'a>,
-    residual: bool,
-    residual_zero: i8,
-    residual_mult: i32,
-    residual_shift: u8,
-    z_out: i8,
-    lo: i8,
+    stage: OutputStage,
     cout: usize,
+    /// Subtracted from each accumulator first: `sdot`'s `z_in·Σw` (its sums are `Σ w·x`).
+    corr: Option<&'a [i32]>,
 }
 
 impl<'a> Requant<'a> {
-    fn of(layer: &Layer<'a>) -> Self {
-        let rec = &layer.record;
+    fn of(layer: &Layer<'a>, corr: Option<&'a [i32]>) -> Self {
         Requant {
             params: Params::of(layer),
-            residual: rec.residual,
-            residual_zero: rec.residual_zero,
-            residual_mult: rec.residual_multiplier,
-            residual_shift: rec.residual_shift,
-            z_out: rec.output_zero,
-            lo: if rec.relu { rec.output_zero } else { -128 },
-            cout: usize::from(rec.out_channels),
+            stage: output_stage(layer),
+            cout: usize::from(layer.record.out_channels),
+            corr,
         }
     }
+}
 
-    /// Channel `o`'s output byte from its accumulator, exactly as the portable kernel computes
-    /// it (`r` is the residual input stored in place).
-    #[inline]
-    fn byte(&self, acc: i32, o: usize, r: i8) -> i8 {
-        let p = &self.params;
-        let mut v = i32::from(self.z_out).saturating_add(requantize(
-            acc.saturating_add(p.bias(o)),
-            p.multiplier(o),
-            p.shift(o),
-        ));
-        if self.residual {
-            let r = i32::from(r) - i32::from(self.residual_zero);
-            v = v.saturating_add(requantize(r, self.residual_mult, self.residual_shift));
-        }
-        clamp_i8(v, self.lo)
-    }
-
-    /// Stores channels `c0..c0 + 8·NV` (those below C_out) of the first `n` pixels, whose
-    /// accumulators minus `corr[c]` (or 0 without `corr`) are in `acc`.
+/// Stores channels `c0..c0 + 8·NV` (those below C_out) of the first `n` pixels through the
+/// scalar output stage, exactly as the portable kernel computes them (the residual input is
+/// read in place); the token of either kernel proves NEON.
+impl<L: Lanes<Acc = [int32x4_t; 2]> + Into<Neon>> Store<L> for Requant<'_> {
+    #[inline(always)]
     fn store<const P: usize, const NV: usize>(
         &self,
-        acc: &[[[i32; 8]; NV]; P],
-        corr: Option<&[i32]>,
+        lanes: L,
+        acc: &[[[int32x4_t; 2]; NV]; P],
         c0: usize,
         n: usize,
         output: &mut [i8],
         at: impl Fn(usize) -> usize,
     ) {
+        let acc = spill(lanes.into(), acc);
         for (j, a) in acc.iter().enumerate().take(n) {
             let base = at(j);
             for (v, lanes) in a.iter().enumerate() {
                 for (l, &sum) in lanes.iter().enumerate() {
                     let c = c0 + 8 * v + l;
                     if c < self.cout {
-                        let sum = match corr {
+                        let sum = match self.corr {
                             // Exact: the true accumulator fits i32 (NUMERICS.md §8 bounds).
                             Some(corr) => sum.wrapping_sub(corr.get(c).copied().unwrap_or(0)),
                             None => sum,
                         };
                         let d = &mut output[base + c];
-                        *d = self.byte(sum, c, *d);
+                        *d = self.stage.apply(sum, self.params.channel(c), *d);
                     }
                 }
             }
@@ -224,138 +185,116 @@ impl<'a> Requant<'a> {
 
 /// [`super::ConvKernel::Neon`]: see the module documentation.
 #[target_feature(enable = "neon")]
-fn conv_neon(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+fn conv_neon(
+    token: Neon,
+    layer: &Layer<'_>,
+    form: &[i64],
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> Result<bool, Error> {
     let Some(g) = shape(layer) else {
-        return false;
+        return Ok(false);
     };
-    let (k, cin) = (g.k, g.cin);
-    let kk = k * k;
-    let packed = as_i16(form);
+    let packed = view::<i16>(form);
     if packed.len() < packed_len(&g, Form::Widened) {
-        return false;
+        return Ok(false);
     }
     let z_in = i16::from(layer.record.input_zero);
-    let rq = Requant::of(layer);
-    let layout = Strip {
-        k,
-        rows: 1,
-        width: BLOCK,
-        cin,
-        stride: cin,
-        pad: 0,
-        tail: 0,
+    let conv = Blocked {
+        lanes: token,
+        layout: Strip {
+            k: g.k,
+            rows: 1,
+            width: BLOCK,
+            cin: g.cin,
+            stride: g.cin,
+            pad: 0,
+            tail: 0,
+        },
+        packed,
+        order: Order::Blocked,
+        cout: g.cout,
+        store: Requant::of(layer, None),
     };
-    let strip_w = layout.strip_w();
     let mut strip = [0i16; STRIP_MAX];
-    let out_frame = maps.out_frame;
-    let to = |v: i8| i16::from(v) - z_in;
-    run_blocks(maps, region, &mut strip, &layout, to, |strip, b, output| {
-        let at = |j: usize| out_frame.index(b.x + j, b.y);
-        for_each_channel_block(g.cout, 8, |c0, wide| {
-            let wb = &packed[c0 * kk * cin..];
-            if wide {
-                let acc = dot_neon::<BLOCK, 2>(strip, wb, k, strip_w, cin);
-                rq.store(&acc, None, c0, b.n, output, at);
-            } else {
-                let acc = dot_neon::<BLOCK, 1>(strip, wb, k, strip_w, cin);
-                rq.store(&acc, None, c0, b.n, output, at);
-            }
-        });
-    })
+    conv.run::<BLOCK, BLOCK>(maps, region, &mut strip, |v| i16::from(v) - z_in)
 }
 
-/// `P` pixels × `NV`·8 channels of `Σ w·(x − z_in)` over the i16 strip, by `smlal`/`smlal2`.
-/// All zeros if the buffers are shorter than the geometry needs (never: the caller sizes them).
-#[target_feature(enable = "neon")]
-fn dot_neon<const P: usize, const NV: usize>(
-    strip: &[i16],
-    packed: &[i16],
-    k: usize,
-    strip_w: usize,
-    cin: usize,
-) -> [[[i32; 8]; NV]; P] {
-    let kk = k * k;
-    if !(P + k - 1 <= strip_w
-        && strip.len() >= k * strip_w * cin
-        && packed.len() >= NV * kk * cin * 8)
-    {
-        return [[[0; 8]; NV]; P];
+/// `smlal`/`smlal2` of one `x − z_in` (i16) by 8 output channels' i16 weights into two
+/// vectors of 4 i32 lanes.
+impl Lanes for Neon {
+    type In = i16;
+    type W = i16;
+    type X = i16;
+    type Wv = int16x8_t;
+    type Acc = [int32x4_t; 2];
+    const GROUP: usize = 1;
+    const WIDTH: usize = 8;
+    const CHANNELS: usize = 8;
+    #[inline(always)]
+    fn zero(self) -> [int32x4_t; 2] {
+        // SAFETY: the token exists only where the CPU has NEON.
+        [unsafe { vdupq_n_s32(0) }; 2]
     }
-    let mut acc = [[[vdupq_n_s32(0); 2]; NV]; P];
-    let sp = strip.as_ptr();
-    let wp = packed.as_ptr();
-    for ky in 0..k {
-        for kx in 0..k {
-            let t = ky * k + kx;
-            for ci in 0..cin {
-                let wv: [int16x8_t; NV] = core::array::from_fn(|v| {
-                    // SAFETY: ((v·kk + t)·cin + ci)·8 + 8 ≤ NV·kk·cin·8 ≤ packed.len().
-                    unsafe { vld1q_s16(wp.add(((v * kk + t) * cin + ci) * 8)) }
-                });
-                for (p, a) in acc.iter_mut().enumerate() {
-                    // SAFETY: (ky·strip_w + p + kx)·cin + ci < k·strip_w·cin ≤ strip.len()
-                    // since p + kx < strip_w and ky < k (checked above).
-                    let xv = unsafe { *sp.add((ky * strip_w + p + kx) * cin + ci) };
-                    for v in 0..NV {
-                        a[v][0] = vmlal_n_s16(a[v][0], vget_low_s16(wv[v]), xv);
-                        a[v][1] = vmlal_high_n_s16(a[v][1], wv[v], xv);
-                    }
-                }
-            }
+    #[inline(always)]
+    unsafe fn input(self, p: *const i16) -> i16 {
+        // SAFETY: `p` is valid for one i16 (the caller's contract).
+        unsafe { *p }
+    }
+    #[inline(always)]
+    unsafe fn weights(self, p: *const i16) -> int16x8_t {
+        // SAFETY: `p` is valid for 8 i16 (the caller's contract).
+        unsafe { vld1q_s16(p) }
+    }
+    #[inline(always)]
+    fn mac(self, acc: [int32x4_t; 2], x: i16, w: int16x8_t) -> [int32x4_t; 2] {
+        // SAFETY: the token exists only where the CPU has NEON.
+        unsafe {
+            [
+                vmlal_n_s16(acc[0], vget_low_s16(w), x),
+                vmlal_high_n_s16(acc[1], w, x),
+            ]
         }
     }
-    spill(&acc)
 }
 
 /// [`super::ConvKernel::Sdot`]: see the module documentation.
 #[target_feature(enable = "neon,dotprod")]
-fn conv_sdot(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+fn conv_sdot(
+    token: Sdot,
+    layer: &Layer<'_>,
+    form: &[i64],
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> Result<bool, Error> {
     let Some(g) = shape(layer) else {
-        return false;
+        return Ok(false);
     };
-    let (k, cin4) = (g.k, g.cin_padded);
-    let kk = k * k;
-    let groups = cin4 / 4;
     let (corr, packed) = form.split_at(correction_words(&g, Form::Dot).min(form.len()));
-    let (corr, packed) = (as_i32(corr), as_i8(packed));
+    let (corr, packed) = (view::<i32>(corr), view::<i8>(packed));
     if packed.len() < packed_len(&g, Form::Dot) || corr.len() < g.cout_to(8) {
-        return false;
+        return Ok(false);
     }
-    let rq = Requant::of(layer);
     // Padding taps hold z_in (w·(z_in − z_in) = 0 after the correction); the channels past
     // C_in meet zero weights.
-    let layout = Strip {
-        k,
-        rows: 1,
-        width: BLOCK,
-        cin: g.cin,
-        stride: cin4,
-        pad: layer.record.input_zero,
-        tail: 0,
-    };
-    let strip_w = layout.strip_w();
-    let mut strip = [0i8; STRIP_MAX];
-    let out_frame = maps.out_frame;
-    run_blocks(
-        maps,
-        region,
-        &mut strip,
-        &layout,
-        |v| v,
-        |strip, b, output| {
-            let at = |j: usize| out_frame.index(b.x + j, b.y);
-            for_each_channel_block(g.cout, 8, |c0, wide| {
-                let wb = &packed[c0 / 8 * kk * groups * 32..];
-                if wide {
-                    let acc = dot_sdot::<BLOCK, 2>(strip, wb, k, strip_w, groups);
-                    rq.store(&acc, Some(corr), c0, b.n, output, at);
-                } else {
-                    let acc = dot_sdot::<BLOCK, 1>(strip, wb, k, strip_w, groups);
-                    rq.store(&acc, Some(corr), c0, b.n, output, at);
-                }
-            });
+    let conv = Blocked {
+        lanes: token,
+        layout: Strip {
+            k: g.k,
+            rows: 1,
+            width: BLOCK,
+            cin: g.cin,
+            stride: g.cin_padded,
+            pad: layer.record.input_zero,
+            tail: 0,
         },
-    )
+        packed,
+        order: Order::Blocked,
+        cout: g.cout,
+        store: Requant::of(layer, Some(corr)),
+    };
+    let mut strip = [0i8; STRIP_MAX];
+    conv.run::<BLOCK, BLOCK>(maps, region, &mut strip, |v| v)
 }
 
 /// `acc + Σ_{i<4} w[4l + i]·x[4l + i]` in each i32 lane `l`: one `sdot`.
@@ -376,64 +315,53 @@ fn sdot(acc: int32x4_t, w: int8x16_t, x: int8x16_t) -> int32x4_t {
     acc
 }
 
-/// `P` pixels × `NV`·8 channels of `Σ w·x` over the i8 strip, by `sdot` on groups of 4 input
-/// channels. All zeros if the buffers are shorter than the geometry needs (never).
-#[target_feature(enable = "neon,dotprod")]
-fn dot_sdot<const P: usize, const NV: usize>(
-    strip: &[i8],
-    packed: &[i8],
-    k: usize,
-    strip_w: usize,
-    groups: usize,
-) -> [[[i32; 8]; NV]; P] {
-    let kk = k * k;
-    let cin4 = 4 * groups;
-    if !(P + k - 1 <= strip_w
-        && strip.len() >= k * strip_w * cin4
-        && packed.len() >= NV * kk * groups * 32)
-    {
-        return [[[0; 8]; NV]; P];
+/// `sdot` of a broadcast group of four i8 by 8 output channels' groups of four i8 weights
+/// into two vectors of 4 i32 lanes.
+impl Lanes for Sdot {
+    type In = i8;
+    type W = i8;
+    type X = int8x16_t;
+    type Wv = [int8x16_t; 2];
+    type Acc = [int32x4_t; 2];
+    const GROUP: usize = 4;
+    const WIDTH: usize = 32;
+    const CHANNELS: usize = 8;
+    #[inline(always)]
+    fn zero(self) -> [int32x4_t; 2] {
+        // SAFETY: the token exists only where the CPU has NEON.
+        [unsafe { vdupq_n_s32(0) }; 2]
     }
-    let mut acc = [[[vdupq_n_s32(0); 2]; NV]; P];
-    let sp = strip.as_ptr();
-    let wp = packed.as_ptr();
-    for ky in 0..k {
-        for kx in 0..k {
-            let t = ky * k + kx;
-            for gi in 0..groups {
-                let wv: [[int8x16_t; 2]; NV] = core::array::from_fn(|v| {
-                    let off = ((v * kk + t) * groups + gi) * 32;
-                    // SAFETY: off + 32 ≤ NV·kk·groups·32 ≤ packed.len() (checked above).
-                    unsafe { [vld1q_s8(wp.add(off)), vld1q_s8(wp.add(off + 16))] }
-                });
-                for (p, a) in acc.iter_mut().enumerate() {
-                    let off = (ky * strip_w + p + kx) * cin4 + 4 * gi;
-                    // SAFETY: off + 4 ≤ k·strip_w·cin4 ≤ strip.len() since p + kx < strip_w,
-                    // ky < k and 4·gi + 4 ≤ cin4 (checked above); read_unaligned needs no
-                    // alignment.
-                    let word = unsafe { sp.add(off).cast::<i32>().read_unaligned() };
-                    let xb = vreinterpretq_s8_s32(vdupq_n_s32(word));
-                    for v in 0..NV {
-                        a[v][0] = sdot(a[v][0], wv[v][0], xb);
-                        a[v][1] = sdot(a[v][1], wv[v][1], xb);
-                    }
-                }
-            }
-        }
+    #[inline(always)]
+    unsafe fn input(self, p: *const i8) -> int8x16_t {
+        // SAFETY: `p` is valid for 4 bytes (the caller's contract); read_unaligned needs no
+        // alignment; the token exists only where the CPU has NEON.
+        unsafe { vreinterpretq_s8_s32(vdupq_n_s32(p.cast::<i32>().read_unaligned())) }
     }
-    spill(&acc)
+    #[inline(always)]
+    unsafe fn weights(self, p: *const i8) -> [int8x16_t; 2] {
+        // SAFETY: `p` is valid for 32 bytes (the caller's contract).
+        unsafe { [vld1q_s8(p), vld1q_s8(p.add(16))] }
+    }
+    #[inline(always)]
+    fn mac(self, acc: [int32x4_t; 2], x: int8x16_t, w: [int8x16_t; 2]) -> [int32x4_t; 2] {
+        // SAFETY: the token exists only where the CPU has NEON and dotprod.
+        unsafe { [sdot(acc[0], w[0], x), sdot(acc[1], w[1], x)] }
+    }
 }
 
 /// The output stage of both kernels' accumulation: `P` pixels × `NV`·8 channels of i32 lanes
-/// (two vectors per 8 channels) stored to the arrays [`Requant::store`] reads.
+/// (two vectors per 8 channels) stored to the arrays [`Requant`]'s store reads.
 #[inline(always)]
-fn spill<const P: usize, const NV: usize>(acc: &[[[int32x4_t; 2]; NV]; P]) -> [[[i32; 8]; NV]; P] {
+fn spill<const P: usize, const NV: usize>(
+    _: Neon,
+    acc: &[[[int32x4_t; 2]; NV]; P],
+) -> [[[i32; 8]; NV]; P] {
     let mut out = [[[0i32; 8]; NV]; P];
     for (o, a) in out.iter_mut().zip(acc) {
         for (o, a) in o.iter_mut().zip(a) {
             let (lo, hi) = o.split_at_mut(4);
-            // SAFETY: `lo` and `hi` are 4 writable i32 each; each store writes 4 (NEON, the
-            // AArch64 baseline).
+            // SAFETY: `lo` and `hi` are 4 writable i32 each; each store writes 4 (NEON, which
+            // the token proves).
             unsafe {
                 vst1q_s32(lo.as_mut_ptr(), a[0]);
                 vst1q_s32(hi.as_mut_ptr(), a[1]);

@@ -1,6 +1,6 @@
-//! What the vector kernels (`vnni.rs`, `avx2.rs`, `neon.rs`) share: the dispatch from
-//! [`super::conv`], a layer's counts as they pack it, its prepared form (or one made for the
-//! call), and the driver loop over register blocks with its input strip.
+//! What the vector kernels (`vnni.rs`, `avx2.rs`, `neon.rs`) share: a layer's counts as they
+//! pack it, its prepared form (or one made for the call), and the driver loop over register
+//! blocks with its input strip (the microkernel those blocks run is `conv/mac.rs`).
 //!
 //! The helpers are generic and `#[inline(always)]`: each kernel's `#[target_feature]` function
 //! inlines them (and the closures it passes, which inherit its features), so the loops are
@@ -11,54 +11,12 @@
     allow(dead_code)
 )]
 
+use crate::error::Error;
 use crate::format::{Layer, LayerKind};
-use crate::plan::Rect;
+use crate::map::Rect;
 
-use super::{ConvKernel, ConvParams, Maps, PreparedLayer};
-
-/// Runs `kernel`'s vector loop where it has one and takes the call (stride 1, the layer inside
-/// its budgets) and returns `true`; otherwise returns `false` without writing anything, and
-/// the caller runs a portable loop.
-#[cfg_attr(
-    not(any(target_arch = "x86_64", target_arch = "aarch64")),
-    allow(unused_variables)
-)]
-pub(super) fn conv(
-    kernel: ConvKernel,
-    params: &ConvParams<'_, '_>,
-    maps: Maps<'_, '_>,
-    region: &Rect,
-) -> bool {
-    if params.stride != 1 {
-        return false;
-    }
-    let (layer, prepared) = (params.layer, params.prepared);
-    match kernel {
-        #[cfg(target_arch = "x86_64")]
-        ConvKernel::Vnni512(token) => super::vnni::conv(token, layer, prepared, maps, region),
-        #[cfg(target_arch = "x86_64")]
-        ConvKernel::Avx2(token) => super::avx2::conv(token, layer, prepared, maps, region),
-        #[cfg(target_arch = "x86_64")]
-        ConvKernel::AvxVnni(token) => super::avx2::conv_vnni(token, layer, prepared, maps, region),
-        #[cfg(target_arch = "aarch64")]
-        ConvKernel::Neon(token) => super::neon::conv(
-            super::neon::Token::Neon(token),
-            layer,
-            prepared,
-            maps,
-            region,
-        ),
-        #[cfg(target_arch = "aarch64")]
-        ConvKernel::Sdot(token) => super::neon::conv(
-            super::neon::Token::Sdot(token),
-            layer,
-            prepared,
-            maps,
-            region,
-        ),
-        _ => false,
-    }
-}
+use super::kernel::{Call, Kernel};
+use super::{Maps, PreparedLayer};
 
 /// A conv layer's counts as a vector kernel packs it. `C_in` is padded to the group of input
 /// channels its multiply takes at once (a pair for `vpmaddwd`, 4 for `vpdpbusd` and `sdot`):
@@ -103,17 +61,68 @@ impl PackShape {
     }
 }
 
+/// [`super::kernel::Kernel::run`] of a vector kernel `K` whose stack form is at most `N` words:
+/// `run(layer, form, maps)` for a stride-1 call of a layer `K` prepares, on the call's prepared
+/// form where it is `K`'s, else on one [`Kernel::prepare`] writes on the stack for this call;
+/// `false` (nothing written) for a strided call and a layer outside `K`'s budgets.
+#[inline(always)]
+pub(crate) fn run_prepared<K: Kernel, const N: usize>(
+    call: Call<'_, '_>,
+    run: impl FnOnce(&Layer<'_>, &[i64], Maps<'_, '_>) -> Result<bool, Error>,
+) -> Result<bool, Error> {
+    let layer = call.params.layer;
+    let Some(words) = K::prepared_words(layer).filter(|_| call.params.stride == 1) else {
+        return Ok(false);
+    };
+    let maps = call.maps;
+    with_form::<N>(layer, call.params.prepared, words, K::prepare, |form| {
+        run(layer, form, maps)
+    })
+}
+
+/// The [`Kernel`] of the vector kernel whose token is `$token`, named `$name`: prepared by
+/// `$words` and `$prepare` (on the stack, in at most `$max` words, where the call has no
+/// prepared form), run on stride-1 calls by [`run_prepared`] and the kernel's
+/// `#[target_feature]` function `$conv(token, layer, form, maps, region)`; `false` (nothing
+/// written) for a strided call and a layer outside the kernel's budgets.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+macro_rules! vector_kernel {
+    ($token:ident, $name:literal, $max:expr, $words:expr, $prepare:expr, $conv:ident) => {
+        impl super::kernel::Kernel for $token {
+            const NAME: &'static str = $name;
+            fn detect() -> Option<Self> {
+                $token::detect()
+            }
+            fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
+                $words(layer)
+            }
+            fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
+                $prepare(layer, dst)
+            }
+            fn run(self, call: super::kernel::Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
+                super::vector::run_prepared::<Self, { $max }>(call, |layer, form, maps| {
+                    // SAFETY: the token exists only where its `detect` found every feature
+                    // that `$conv` enables.
+                    unsafe { $conv(self, layer, form, maps, region) }
+                })
+            }
+        }
+    };
+}
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+pub(crate) use vector_kernel;
+
 /// Runs `run` on the layer's form for a kernel: `prepared` where it is one (`words` long), else
 /// one that `prepare` writes into a stack buffer of `N` words for this call. `false` where
 /// `prepare` refuses the layer or `run` does.
 #[inline(always)]
-pub(crate) fn with_form<const N: usize>(
+fn with_form<const N: usize>(
     layer: &Layer<'_>,
     prepared: PreparedLayer<'_>,
     words: usize,
     prepare: impl FnOnce(&Layer<'_>, &mut [i64]) -> bool,
-    run: impl FnOnce(&[i64]) -> bool,
-) -> bool {
+    run: impl FnOnce(&[i64]) -> Result<bool, Error>,
+) -> Result<bool, Error> {
     if prepared.0.len() == words {
         run(prepared.0)
     } else {
@@ -128,13 +137,16 @@ fn with_stack_form<const N: usize>(
     layer: &Layer<'_>,
     words: usize,
     prepare: impl FnOnce(&Layer<'_>, &mut [i64]) -> bool,
-    run: impl FnOnce(&[i64]) -> bool,
-) -> bool {
+    run: impl FnOnce(&[i64]) -> Result<bool, Error>,
+) -> Result<bool, Error> {
     let mut stack = [0i64; N];
     let Some(form) = stack.get_mut(..words) else {
-        return false;
+        return Ok(false);
     };
-    prepare(layer, form) && run(form)
+    if !prepare(layer, form) {
+        return Ok(false);
+    }
+    run(form)
 }
 
 /// How a kernel lays out the input of a register block: the strip of input rows and pixels its
@@ -181,7 +193,7 @@ pub(crate) struct Block {
 /// `strip` with the block's input (`to` of each activation, see [`Strip`]) and calls
 /// `run(strip, block, output)`. The strip passed is the whole buffer (its first
 /// `layout.len()` elements filled; vector loads may run past them). Returns `false`, writing
-/// nothing, if the buffer is shorter than a block's strip.
+/// nothing, if the buffer is shorter than a block's strip; `run`'s first error.
 #[inline(always)]
 pub(crate) fn run_blocks<T: Copy>(
     maps: Maps<'_, '_>,
@@ -189,10 +201,10 @@ pub(crate) fn run_blocks<T: Copy>(
     strip: &mut [T],
     layout: &Strip<T>,
     to: impl Fn(i8) -> T,
-    mut run: impl FnMut(&[T], Block, &mut [i8]),
-) -> bool {
+    mut run: impl FnMut(&[T], Block, &mut [i8]) -> Result<(), Error>,
+) -> Result<bool, Error> {
     if strip.len() < layout.len() {
-        return false;
+        return Ok(false);
     }
     let Maps {
         input,
@@ -216,25 +228,30 @@ pub(crate) fn run_blocks<T: Copy>(
             let n = layout.width.min(region.x.end - x);
             let block = Block { x, y, n, rows };
             fill_strip(strip, &input, layout, block, &to);
-            run(strip, block, output);
+            run(strip, block, output)?;
             x += n;
         }
         y += rows;
     }
-    true
+    Ok(true)
 }
 
 /// The channel blocks of a layer with `cout` output channels: `run(c0, wide)` from channel
 /// `c0` for two vectors of `lanes` channels (`wide`) while more than one vector's worth remain,
-/// then for the last one alone.
+/// then for the last one alone; `run`'s first error.
 #[inline(always)]
-pub(crate) fn for_each_channel_block(cout: usize, lanes: usize, mut run: impl FnMut(usize, bool)) {
+pub(crate) fn for_each_channel_block(
+    cout: usize,
+    lanes: usize,
+    mut run: impl FnMut(usize, bool) -> Result<(), Error>,
+) -> Result<(), Error> {
     let mut c0 = 0;
     while c0 < cout {
         let wide = cout - c0 > lanes;
-        run(c0, wide);
+        run(c0, wide)?;
         c0 += if wide { 2 * lanes } else { lanes };
     }
+    Ok(())
 }
 
 /// The part of [`Maps`] a strip reads.

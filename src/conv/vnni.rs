@@ -14,24 +14,27 @@
 //! broadcast input word serves 2 weight vectors. Requantization runs on i64 lanes with the
 //! clamps of the portable code, so saturation behaves identically.
 //!
-//! `unsafe` here: cpuid/xgetbv for the detection, calling the `#[target_feature]` functions
+//! `unsafe` here (detection is `crate::arch::x86`'s): calling the `#[target_feature]` functions
 //! (sound because an [`Avx512Vnni`] token exists only where detection found the features) and
 //! the unaligned vector loads/stores, each of whose bounds is checked in safe code first (see
 //! each `SAFETY:`).
 
 use core::arch::x86_64::*;
 
+use crate::error::Error;
 use crate::format::Layer;
-use crate::plan::Rect;
+use crate::map::Rect;
 
-use super::vector::{for_each_channel_block, run_blocks, with_form, Strip};
-use super::{Maps, PreparedLayer};
+use super::mac::{x86_lanes, Blocked, Lanes, Order, Store};
+use super::vector::{vector_kernel, Strip};
+use super::Maps;
 
 mod pack;
 mod requant;
 
-use pack::{as_i32, as_i8, shape, CONSTANT_ROWS, WORDS_MAX};
-pub(crate) use pack::{prepare, prepared_words};
+use super::words::view;
+use pack::{prepare, prepared_words};
+use pack::{shape, CONSTANT_ROWS, WORDS_MAX};
 use requant::{copy_tail, requantize16, store_fast, Fast, Requant, Residual};
 
 /// Packed-weight budget in bytes (`k²·⌈C_in/4⌉·4·⌈C_out/16⌉·16`): every 3×3 layer up to
@@ -55,67 +58,31 @@ impl Avx512Vnni {
     /// OS saving the SSE, AVX and AVX-512 state. Costs a few cpuid instructions (slow under a
     /// hypervisor): callers detect once per run.
     pub fn detect() -> Option<Self> {
-        // SAFETY: cpuid exists on every x86-64 CPU; leaf 7 is read only when leaf 0 reports it.
-        #[allow(unused_unsafe)]
-        let (max_leaf, leaf1, leaf7) = unsafe {
-            let max = __cpuid(0).eax;
-            let l7 = if max >= 7 {
-                __cpuid_count(7, 0)
-            } else {
-                __cpuid(0)
-            };
-            (max, __cpuid(1), l7)
-        };
-        let osxsave = leaf1.ecx & (1 << 27) != 0;
-        if max_leaf < 7 || !osxsave {
-            return None;
-        }
-        let f = leaf7.ebx & (1 << 16) != 0;
-        let bw = leaf7.ebx & (1 << 30) != 0;
-        let vnni = leaf7.ecx & (1 << 11) != 0;
-        // SAFETY: OSXSAVE (checked above) means xgetbv is available and enabled.
-        let xcr0 = unsafe { xcr0() };
-        // SSE (bit 1), AVX (2), opmask (5), ZMM_Hi256 (6), Hi16_ZMM (7).
-        let os_saves = xcr0 & 0xE6 == 0xE6;
-        (f && bw && vnni && os_saves).then_some(Avx512Vnni(()))
+        crate::arch::x86::Features::read()?
+            .avx512_vnni()
+            .then_some(Avx512Vnni(()))
     }
 }
 
-/// XCR0, the state components the OS saves (also used by [`super::avx2::Avx2::detect`]).
-///
-/// # Safety
-/// The CPU must report OSXSAVE (cpuid leaf 1, ecx bit 27).
-#[target_feature(enable = "xsave")]
-pub(super) unsafe fn xcr0() -> u64 {
-    _xgetbv(0)
-}
-
-/// Runs a stride-1 conv and returns `true`, or returns `false` without writing anything when
-/// the layer is outside this kernel's budgets (more than 64 input channels for 3×3, a shift
-/// outside `[1, 62]`): the caller then uses the portable kernel. `prepared` is the layer's
-/// [`prepare`]d form, or empty: then the layer is prepared on the stack for this call.
-pub(super) fn conv(
-    token: Avx512Vnni,
-    layer: &Layer<'_>,
-    prepared: PreparedLayer<'_>,
-    maps: Maps<'_, '_>,
-    region: &Rect,
-) -> bool {
-    let _ = token;
-    let Some(words) = prepared_words(layer) else {
-        return false;
-    };
-    with_form::<WORDS_MAX>(layer, prepared, words, prepare, |form| {
-        // SAFETY: the token exists only where `detect` found every feature `conv_avx512`
-        // enables.
-        unsafe { conv_avx512(layer, form, maps, region) }
-    })
-}
+vector_kernel!(
+    Avx512Vnni,
+    "vnni512",
+    WORDS_MAX,
+    prepared_words,
+    prepare,
+    conv_avx512
+);
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, region: &Rect) -> bool {
+unsafe fn conv_avx512(
+    token: Avx512Vnni,
+    layer: &Layer<'_>,
+    form: &[i64],
+    maps: Maps<'_, '_>,
+    region: &Rect,
+) -> Result<bool, Error> {
     let Some(g) = shape(layer) else {
-        return false;
+        return Ok(false);
     };
     let rec = &layer.record;
     let k = g.k;
@@ -125,11 +92,11 @@ unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, regio
     let z_in = i32::from(rec.input_zero);
     let n16 = cout16;
     let row = |r: usize| form.get(r * n16..(r + 1) * n16).unwrap_or(&[]);
-    let fast32 = as_i32(row(6));
+    let fast32 = view::<i32>(row(6));
     let fast_ok = form.get(CONSTANT_ROWS * n16).copied() == Some(1);
-    let packed = as_i8(form.get(CONSTANT_ROWS * n16 + 1..).unwrap_or(&[]));
+    let packed = view::<i8>(form.get(CONSTANT_ROWS * n16 + 1..).unwrap_or(&[]));
     if packed.len() < kk * groups * cout16 * 4 || fast32.len() < 2 * n16 {
-        return false;
+        return Ok(false);
     }
     let packed = &packed[..kk * groups * cout16 * 4];
     let requant = Requant {
@@ -159,115 +126,84 @@ unsafe fn conv_avx512(layer: &Layer<'_>, form: &[i64], maps: Maps<'_, '_>, regio
     };
     // Rows y−half..y+half, columns x−half..x+n+half, as u = x + 128; padding and the columns
     // past the block's n pixels hold `pad`, channels past C_in 0.
-    let layout = Strip {
-        k,
-        rows: 1,
-        width: BLOCK,
-        cin,
-        stride: cin4,
-        pad: (z_in + 128) as u8,
-        tail: 0,
+    let conv = Blocked {
+        lanes: token,
+        layout: Strip {
+            k,
+            rows: 1,
+            width: BLOCK,
+            cin,
+            stride: cin4,
+            pad: (z_in + 128) as u8,
+            tail: 0,
+        },
+        packed,
+        order: Order::Blocked,
+        cout,
+        store: requant,
     };
     let mut strip = [0u8; STRIP_MAX];
-    let out_frame = maps.out_frame;
-    let to = |v: i8| (v as u8) ^ 0x80;
-    run_blocks(maps, region, &mut strip, &layout, to, |strip, b, output| {
-        let at = |j: usize| out_frame.index(b.x + j, b.y);
-        // `block` needs the features this function is compiled with: a safe call.
-        for_each_channel_block(cout, 16, |c0, wide| {
-            let wb = &packed[c0 / 16 * kk * groups * 64..];
-            let (layout, rq, n) = (&layout, &requant, b.n);
-            match (wide, n > 4) {
-                (true, true) => block::<8, 2>(strip, wb, layout, rq, c0, n, output, at),
-                (true, false) => block::<4, 2>(strip, wb, layout, rq, c0, n, output, at),
-                (false, true) => block::<8, 1>(strip, wb, layout, rq, c0, n, output, at),
-                (false, false) => block::<4, 1>(strip, wb, layout, rq, c0, n, output, at),
-            }
-        });
-    })
+    conv.run::<BLOCK, 4>(maps, region, &mut strip, |v| (v as u8) ^ 0x80)
 }
 
-/// `P` pixels × `NV`·16 output channels starting at channel `c0`: accumulate over the strip,
-/// requantize, store the first `n` pixels' valid channels at `output[at(j) + c0..]`.
-#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-#[allow(clippy::too_many_arguments)]
-fn block<const P: usize, const NV: usize>(
-    strip: &[u8],
-    packed: &[i8],
-    layout: &Strip<u8>,
-    rq: &Requant<'_>,
-    c0: usize,
-    n: usize,
-    output: &mut [i8],
-    at: impl Fn(usize) -> usize,
-) {
-    let (k, strip_w, cin4) = (layout.k, layout.strip_w(), layout.stride);
-    let groups = cin4 / 4;
-    let kk = k * k;
-    // Bounds for the unchecked loads below, checked once: strip words up to pixel
-    // (P − 1 + k − 1) of row k − 1, group `groups − 1`; weights of NV channel blocks.
-    // `conv_avx512` sizes both so that this always holds; were it ever violated, the block is
-    // left unwritten rather than read out of bounds or panic.
-    if !(P + k - 1 <= strip_w
-        && strip.len() >= k * strip_w * cin4
-        && packed.len() >= NV * kk * groups * 64)
-    {
-        return;
-    }
-    let mut acc = [[_mm512_setzero_si512(); NV]; P];
-    let sp = strip.as_ptr();
-    let wp = packed.as_ptr();
-    for ky in 0..k {
-        for kx in 0..k {
-            let t = ky * k + kx;
-            for gi in 0..groups {
-                let wv: [__m512i; NV] = core::array::from_fn(|v| {
-                    let off = ((v * kk + t) * groups + gi) * 64;
-                    // SAFETY: off + 64 ≤ NV·kk·groups·64 ≤ packed.len() (asserted above).
-                    unsafe { _mm512_loadu_si512(wp.add(off).cast()) }
-                });
-                for (p, a) in acc.iter_mut().enumerate() {
-                    let off = (ky * strip_w + p + kx) * cin4 + 4 * gi;
-                    // SAFETY: off + 4 ≤ k·strip_w·cin4 ≤ strip.len() since p + kx < strip_w,
-                    // ky < k and 4·gi + 4 ≤ cin4 (asserted above); read_unaligned needs no
-                    // alignment.
-                    let word = unsafe { sp.add(off).cast::<i32>().read_unaligned() };
-                    let b = _mm512_set1_epi32(word);
-                    for v in 0..NV {
-                        a[v] = _mm512_dpbusd_epi32(a[v], b, wv[v]);
+x86_lanes!(
+    /// `vpdpbusd` (EVEX) of a broadcast group of four `u = x + 128` (u8) by 16 output channels'
+    /// groups of four i8 weights into each i32 lane.
+    Avx512Vnni, __m512i, (u8, 4), (i8, 64), 16,
+    _mm512_setzero_si512, _mm512_set1_epi32, _mm512_loadu_si512,
+    |acc, x, w| _mm512_dpbusd_epi32(acc, x, w)
+);
+
+/// Requantizes `P` pixels × `NV`·16 output channels starting at channel `c0` and stores the
+/// first `n` pixels' valid channels at `output[at(j) + c0..]`: 16 channels at a time, through
+/// [`store_fast`] where the layer allows it and the block's channels are all valid.
+impl Store<Avx512Vnni> for Requant<'_> {
+    #[inline(always)]
+    fn store<const P: usize, const NV: usize>(
+        &self,
+        _: Avx512Vnni,
+        acc: &[[__m512i; NV]; P],
+        c0: usize,
+        n: usize,
+        output: &mut [i8],
+        at: impl Fn(usize) -> usize,
+    ) {
+        if let Some(fast) = &self.fast {
+            if c0 + 16 * NV <= self.cout {
+                // Not `array::from_fn`, whose call of `at` is not always inlined.
+                let mut bases = [0; P];
+                for (j, b) in bases.iter_mut().enumerate() {
+                    *b = at(j);
+                }
+                // SAFETY: the token exists only where the CPU has AVX-512 F and BW.
+                unsafe { store_fast::<P, NV>(acc, self, fast, c0, n, output, &bases) };
+                return;
+            }
+        }
+        for (j, a) in acc.iter().enumerate().take(n) {
+            let base = at(j);
+            for (v, &sum) in a.iter().enumerate() {
+                let c = c0 + 16 * v;
+                if c >= self.cout {
+                    continue;
+                }
+                let valid = (self.cout - c).min(16);
+                // The residual input r (NUMERICS.md §9) is the block input stored in place.
+                // The full 16-channel case uses fixed-size moves; the tail goes through an
+                // out-of-line copy so LLVM cannot merge both into one variable-length memcpy
+                // call. SAFETY (both `requantize16`): the token exists only where the CPU has
+                // AVX-512 F and BW.
+                if valid == 16 {
+                    if let Some((dst, _)) = output[base + c..].split_first_chunk_mut::<16>() {
+                        *dst = unsafe { requantize16(sum, self, c, dst) };
                     }
+                } else {
+                    let dst = &mut output[base + c..base + c + valid];
+                    let mut r = [0i8; 16];
+                    copy_tail(&mut r[..valid], dst);
+                    let bytes = unsafe { requantize16(sum, self, c, &r) };
+                    copy_tail(dst, &bytes[..valid]);
                 }
-            }
-        }
-    }
-    if let Some(fast) = &rq.fast {
-        if c0 + 16 * NV <= rq.cout {
-            let bases: [usize; P] = core::array::from_fn(&at);
-            store_fast::<P, NV>(&acc, rq, fast, c0, n, output, &bases);
-            return;
-        }
-    }
-    for (j, a) in acc.iter().enumerate().take(n) {
-        let base = at(j);
-        for (v, &sum) in a.iter().enumerate() {
-            let c = c0 + 16 * v;
-            if c >= rq.cout {
-                continue;
-            }
-            let valid = (rq.cout - c).min(16);
-            // The residual input r (NUMERICS.md §9) is the block input stored in place. The
-            // full 16-channel case uses fixed-size moves; the tail goes through an out-of-line
-            // copy so LLVM cannot merge both into one variable-length memcpy call.
-            if valid == 16 {
-                if let Some((dst, _)) = output[base + c..].split_first_chunk_mut::<16>() {
-                    *dst = requantize16(sum, rq, c, dst);
-                }
-            } else {
-                let dst = &mut output[base + c..base + c + valid];
-                let mut r = [0i8; 16];
-                copy_tail(&mut r[..valid], dst);
-                let bytes = requantize16(sum, rq, c, &r);
-                copy_tail(dst, &bytes[..valid]);
             }
         }
     }

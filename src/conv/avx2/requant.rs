@@ -5,10 +5,13 @@
 use core::arch::x86_64::*;
 
 use crate::format::Layer;
-use crate::numerics::{clamp_i8, requantize};
+use crate::numerics::OutputStage;
 
-use super::super::Params;
-use super::pack::{as_i32, shift_constants, CONSTANT_ROWS};
+use super::super::mac::{Lanes, Store};
+use super::super::words::view;
+use super::super::{output_stage, Params};
+use super::pack::{shift_constants, CONSTANT_ROWS};
+use super::Avx2;
 
 /// The requantization of `layer` from its constant rows and flag (the first
 /// `CONSTANT_ROWS·n8 + 1` words of `form`); `None` if `form` is shorter.
@@ -20,7 +23,7 @@ pub(super) fn requant_of<'a>(
 ) -> Option<Requant<'a>> {
     let rec = &layer.record;
     let row = |r: usize| form.get(r * n8..(r + 1) * n8);
-    let bias_mult = as_i32(row(3)?);
+    let bias_mult = view::<i32>(row(3)?);
     let fast_ok = *form.get(CONSTANT_ROWS * n8)? == 1;
     let residual = rec.residual.then(|| {
         let (round, shift, correction) = shift_constants(rec.residual_shift.clamp(1, 62));
@@ -47,12 +50,7 @@ pub(super) fn requant_of<'a>(
     Some(Requant {
         params: Params::of(layer),
         correction,
-        residual_zero: rec.residual_zero,
-        residual_mult: rec.residual_multiplier,
-        residual_shift: rec.residual_shift,
-        residual: rec.residual,
-        z_out: rec.output_zero,
-        lo: if rec.relu { rec.output_zero } else { -128 },
+        stage: output_stage(layer),
         cout: usize::from(rec.out_channels),
         fast,
     })
@@ -64,12 +62,7 @@ pub(super) struct Requant<'a> {
     /// Added (wrapping) to an accumulator before the scalar requantization: the AVX-VNNI
     /// kernel's `−(z_in + 128)·Σw` (its accumulators are `Σ w·u`).
     correction: Option<&'a [i32]>,
-    residual: bool,
-    residual_zero: i8,
-    residual_mult: i32,
-    residual_shift: u8,
-    z_out: i8,
-    lo: i8,
+    stage: OutputStage,
     cout: usize,
     fast: Option<Fast<'a>>,
 }
@@ -102,6 +95,24 @@ struct Residual {
     correction: i64,
 }
 
+/// [`store`], for [`super::super::mac::Blocked`]: the token of either kernel proves AVX2.
+impl<L: Lanes<Acc = __m256i> + Into<Avx2>> Store<L> for Requant<'_> {
+    #[inline(always)]
+    fn store<const P: usize, const NV: usize>(
+        &self,
+        lanes: L,
+        acc: &[[__m256i; NV]; P],
+        c0: usize,
+        n: usize,
+        output: &mut [i8],
+        at: impl Fn(usize) -> usize,
+    ) {
+        let _: Avx2 = lanes.into();
+        // SAFETY: an `Avx2` token exists only where the CPU has AVX2.
+        unsafe { store::<P, NV>(acc, self, c0, n, output, at) }
+    }
+}
+
 /// Requantizes `P` pixels × `NV`·8 channels of accumulators (channels `c0..`) and stores the
 /// first `n` pixels' valid channels at `output[at(j) + c0..]`.
 ///
@@ -119,7 +130,11 @@ pub(super) unsafe fn store<const P: usize, const NV: usize>(
 ) {
     if let Some(fast) = &rq.fast {
         if c0 + 8 * NV <= rq.cout {
-            let bases: [usize; P] = core::array::from_fn(&at);
+            // Not `array::from_fn`, whose call of `at` is not always inlined.
+            let mut bases = [0; P];
+            for (j, b) in bases.iter_mut().enumerate() {
+                *b = at(j);
+            }
             // SAFETY: the caller guarantees AVX2.
             unsafe { store_fast::<P, NV>(acc, fast, rq, c0, n, output, &bases) };
             return;
@@ -147,22 +162,12 @@ pub(super) unsafe fn store<const P: usize, const NV: usize>(
 /// computes it (`r` is the residual input stored in place).
 #[inline]
 fn requantize_scalar(acc: i32, rq: &Requant<'_>, o: usize, r: i8) -> i8 {
-    let p = &rq.params;
     // Exact: the true accumulator fits i32 (|acc| ≤ 255·9·256·128).
     let acc = match rq.correction {
         Some(c) => acc.wrapping_add(c.get(o).copied().unwrap_or(0)),
         None => acc,
     };
-    let mut v = i32::from(rq.z_out).saturating_add(requantize(
-        acc.saturating_add(p.bias(o)),
-        p.multiplier(o),
-        p.shift(o),
-    ));
-    if rq.residual {
-        let r = i32::from(r) - i32::from(rq.residual_zero);
-        v = v.saturating_add(requantize(r, rq.residual_mult, rq.residual_shift));
-    }
-    clamp_i8(v, rq.lo)
+    rq.stage.apply(acc, rq.params.channel(o), r)
 }
 
 /// `(x·m + 2ⁿ⁻¹) >> n` per i32 lane (the caller guarantees the results fit i32): even lanes by
@@ -206,8 +211,8 @@ fn store_fast<const P: usize, const NV: usize>(
     output: &mut [i8],
     bases: &[usize; P],
 ) {
-    let z_out = _mm256_set1_epi32(i32::from(rq.z_out));
-    let lo = _mm256_set1_epi32(i32::from(rq.lo));
+    let z_out = _mm256_set1_epi32(i32::from(rq.stage.z_out()));
+    let lo = _mm256_set1_epi32(i32::from(rq.stage.lo()));
     let hi = _mm256_set1_epi32(127);
     // Gathers byte 0 of each i32 lane after the two packs: dwords 0 and 4.
     let gather = _mm256_setr_epi32(0, 4, 0, 4, 0, 4, 0, 4);
@@ -281,6 +286,7 @@ fn lanes64(s: &[i64], c: usize) -> __m256i {
 mod tests {
     use super::super::{pack, Avx2};
     use super::*;
+    use crate::numerics::requantize;
 
     /// The logical-shift form of the arithmetic shift with rounding equals `requantize` at the
     /// extremes of every valid shift, on all 8 lanes (even and odd use different constants).
