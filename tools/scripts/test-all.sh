@@ -22,6 +22,7 @@ step() { printf '\n==> %s\n' "$*"; }
 # lld-22 to link), qemu for the emulated firmware and llvm-22 (llvm-size, llvm-objdump for its
 # table). Installed when missing and we are root; otherwise the missing ones are named and the
 # script stops.
+# Waits for the dpkg lock (up to 10 min): a fresh machine may be running unattended upgrades.
 need=(llvm-22 qemu-system-arm rustc-web rust-web-src lld-22)
 missing=()
 for pkg in "${need[@]}"; do
@@ -31,8 +32,8 @@ if [ "${#missing[@]}" -gt 0 ]; then
     if [ "$(id -u)" = 0 ]; then
         step "apt-get install ${missing[*]}"
         export DEBIAN_FRONTEND=noninteractive
-        apt-get update -qq
-        apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+        apt-get -o DPkg::Lock::Timeout=600 update -qq
+        apt-get -o DPkg::Lock::Timeout=600 install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
     else
         echo "test-all: missing Debian packages: ${missing[*]} (sudo apt-get install ${missing[*]})" >&2
         exit 1
