@@ -284,22 +284,23 @@ impl BlobSpec<'_> {
         blob.fill(0);
         // Every offset is below `total`, which fits u32 (checked by `sections`).
         let o32 = |v: usize| v as u32;
-        let (version, feature_blocks, attention_blocks) = match self.network {
-            NetworkSpec::Blocks {
-                feature_blocks,
-                attention_blocks,
-            } => (VERSION_1, feature_blocks, attention_blocks),
-            NetworkSpec::Ops { .. } => (VERSION, 0, 0),
-        };
-        let (normalize, input_norm, norm_rounding) = match self.network {
-            NetworkSpec::Blocks { .. } => (false, InputNorm::None, NormRounding::Nearest),
-            NetworkSpec::Ops {
-                normalize,
-                input_norm,
-                norm_rounding,
-                ..
-            } => (normalize, input_norm, norm_rounding),
-        };
+        // Version 1 has block counts and no flags; version 2 the flags and no block counts.
+        let ((version, feature_blocks, attention_blocks), (normalize, input_norm, norm_rounding)) =
+            match self.network {
+                NetworkSpec::Blocks {
+                    feature_blocks,
+                    attention_blocks,
+                } => (
+                    (VERSION_1, feature_blocks, attention_blocks),
+                    (false, InputNorm::None, NormRounding::Nearest),
+                ),
+                NetworkSpec::Ops {
+                    normalize,
+                    input_norm,
+                    norm_rounding,
+                    ..
+                } => ((VERSION, 0, 0), (normalize, input_norm, norm_rounding)),
+            };
         let mut scale_num = [0u8; MAX_SCALES];
         let mut scale_den = [0u8; MAX_SCALES];
         for (k, &(n, d)) in self.scales.iter().enumerate() {
