@@ -1,9 +1,9 @@
 //! The quantized model blob (`docs/FORMAT.md` §2, §2.1): layout types shared by the reader
 //! ([`Model::parse`], this crate) and the writer (`tools/convert-weights`), and the zero-copy,
 //! fully validating parser — one file per concern: `crc` (the trailer), `header`, `records`
-//! (layer and fusion records, and the roles of a format-1 layer table), `op_record` (format 2's
-//! op table), `writer` (the one blob writer, into a caller's buffer) and `model` (the parser,
-//! which builds the [`crate::graph::Graph`] every later stage walks).
+//! (layer and fusion records), `op_record` (format 2's op table), `lower` (op records → the
+//! [`crate::graph::Graph`] every later stage walks, and format 1's layout lowered to op
+//! records), `writer` (the one blob writer, into a caller's buffer) and `model` (the parser).
 //!
 //! Every record type has `encode(&self, &mut [u8; N])` and `decode(&[u8; N])`; `decode` checks
 //! everything that one record alone can violate, [`Model::parse`] checks the rest (bounds,
@@ -15,6 +15,7 @@
 
 mod crc;
 mod header;
+mod lower;
 mod model;
 mod op_record;
 mod records;
@@ -24,11 +25,11 @@ pub use crc::crc32;
 pub use header::Header;
 pub use model::{Layer, Model};
 pub use op_record::{OpCode, OpRecord, NET_INPUT, OP_RECORD_LEN};
-pub use records::{FusionRecord, LayerRecord, LayerRole, LayerShape};
+pub use records::{FusionRecord, LayerRecord};
 pub use writer::{seal, BlobSpec, LayerTensors, NetworkSpec, WriteError};
 
 use crate::error::{FormatError, Section};
-use crate::graph::{Graph, Input, OpKind, MAX_OPS};
+use crate::graph::{Graph, MAX_OPS};
 use crate::numerics::{multiplier_is_valid, MAX_SCALES, SOFTMAX_ONE};
 
 /// First 8 bytes of every blob.
@@ -323,18 +324,37 @@ mod tests {
         assert!(FusionRecord::decode(&b).is_err());
     }
 
+    /// What a format-1 table's layers must be: the stem from the input's channels, the second
+    /// conv of each net's last block without ReLU, a 1×1 head C → K, nothing past it.
     #[test]
-    fn roles_and_shapes() {
+    fn format_1_layer_shapes() {
         let h = header();
-        assert_eq!(LayerRole::of(&h, 0), Some(LayerRole::Stem));
-        assert_eq!(LayerRole::of(&h, 10), Some(LayerRole::FeatureConv2(4)));
-        assert_eq!(LayerRole::of(&h, 11), Some(LayerRole::AttentionConv1(0)));
-        assert_eq!(LayerRole::of(&h, 19), Some(LayerRole::Head));
-        assert_eq!(LayerRole::of(&h, 20), None);
-        assert!(!LayerRole::FeatureConv2(4).shape(&h).relu);
-        assert!(LayerRole::FeatureConv2(3).shape(&h).relu);
-        assert_eq!(LayerRole::Head.shape(&h).out_channels, 4);
-        assert_eq!(LayerRole::Stem.shape(&h).in_channels, 3);
+        let layer = |i| lower::v1_layer(&h, i).unwrap();
+        assert_eq!(layer(0).in_channels, 3);
+        assert!(layer(0).relu && !layer(0).residual);
+        assert!(
+            layer(9).relu && !layer(9).residual,
+            "feature block 4, conv 1"
+        );
+        assert!(
+            !layer(10).relu && layer(10).residual,
+            "feature block 4, conv 2"
+        );
+        assert!(
+            layer(8).relu && layer(8).residual,
+            "feature block 3, conv 2"
+        );
+        assert!(
+            layer(11).relu && !layer(11).residual,
+            "attention block 0, conv 1"
+        );
+        assert!(
+            !layer(18).relu && layer(18).residual,
+            "attention block 3, conv 2"
+        );
+        assert_eq!(layer(19).kind, LayerKind::Conv1x1);
+        assert_eq!((layer(19).out_channels, layer(19).relu), (4, false));
+        assert_eq!(lower::v1_layer(&h, 20), None);
     }
 
     #[test]
@@ -363,12 +383,9 @@ mod tests {
         let mut block_in = 0i8;
         let mut records = Vec::new();
         for i in 0..usize::from(cfg.layer_count) {
-            let role = LayerRole::of(&cfg, i).unwrap();
-            let s = role.shape(&cfg);
-            if matches!(
-                role,
-                LayerRole::FeatureConv1(_) | LayerRole::AttentionConv1(_)
-            ) {
+            let s = lower::v1_layer(&cfg, i).unwrap();
+            // Each block's first conv (odd indices before the head) reads the block input.
+            if i % 2 == 1 && s.kind == LayerKind::Conv3x3 {
                 block_in = prev;
             }
             let z_out = if s.relu { -128 } else { -(i as i8) };
@@ -449,7 +466,8 @@ mod tests {
         assert_eq!(m.descriptor_channels(), 4);
         assert_eq!(m.unit_scale(), Some(1));
         assert_eq!(m.softmax_table(), Some(t));
-        assert_eq!(m.layer(7).unwrap().role, Some(LayerRole::Head));
+        let head = m.graph().head().map(|h| m.graph().ops()[h].layer());
+        assert_eq!(head, Some(Some(7)));
         assert_eq!(m.layer(1).unwrap().multiplier(3), Some(1 << 30));
         // Any single flipped bit is caught (by the CRC at least), never a panic.
         for bit in 0..blob.len() * 8 {

@@ -145,8 +145,8 @@ pub use extract::{
     extract, extract_into, extract_planned, extract_prepared, DescriptorSink, DescriptorTile,
 };
 pub use format::{
-    crc32, seal, FusionRecord, Header, InputKind, Layer, LayerKind, LayerRecord, LayerRole,
-    LayerShape, Model, Scale, Variant,
+    crc32, seal, FusionRecord, Header, InputKind, Layer, LayerKind, LayerRecord, Model, Scale,
+    Variant,
 };
 pub use image::{ImageView, PixelFormat, MAX_DIMENSION};
 pub use plan::{scratch_len, ExtractConfig, Macs, Plan, RingSize, Schedule, ScratchLayout};

@@ -15,9 +15,7 @@ use autoscaler::ops::{
 };
 use autoscaler::plan::{Interval, Rect};
 use autoscaler::pyramid::pyramid_region;
-use autoscaler::{
-    prepared_len, seal, Error, ImageView, LayerRole, Model, PixelFormat, Prepared, Variant,
-};
+use autoscaler::{prepared_len, seal, Error, ImageView, Model, PixelFormat, Prepared, Variant};
 use engine_common::{random_blob, random_image, ref_conv, ref_pyramid, Rng, Spec};
 
 fn rand_rect(rng: &mut Rng, w: usize, h: usize) -> Rect {
@@ -357,7 +355,7 @@ fn head_conv_then_softmax_matches_plain_head_and_softmax() {
         let model = Model::parse(&blob).unwrap();
         assert_eq!(model.variant(), Variant::Attention);
         let head_index = model.layer_count() - 1;
-        let head = model.layer_by_role(LayerRole::Head).unwrap();
+        let head = model.layer(head_index).unwrap();
         let (w, h) = (1 + rng.below(9) as usize, 1 + rng.below(9) as usize);
         let input: Vec<i8> = rng
             .bytes(w * h * usize::from(c))

@@ -153,9 +153,13 @@ impl<'a> Model<'a> {
         })?)?;
 
         let graph = if header.version == VERSION_1 {
-            Self::graph_v1(bytes, &header, table, &mut layers)?
+            Self::layers_v1(bytes, &header, table, &mut layers)?;
+            let records = lower::v1_records(&header, &layers);
+            lower::graph(&header, records.iter().copied(), &layers)?
         } else {
-            Self::graph_v2(bytes, &header, table, &mut layers)?
+            Self::layers(bytes, &header, table, &mut layers)?;
+            let records = Self::op_records(bytes, &header)?;
+            lower::graph(&header, records.iter().copied(), &layers)?
         };
         let feature_zero = graph.ops()[graph.features()].zero;
         if fusion.feature_zero != feature_zero {
@@ -195,13 +199,13 @@ impl<'a> Model<'a> {
         })
     }
 
-    /// Format version 2: the layer records, then the op table checked against them.
-    fn graph_v2(
+    /// The layer records of format 2, each decoded and its tensors checked.
+    fn layers(
         bytes: &[u8],
         header: &Header,
         table: &[u8],
         layers: &mut heapless::Vec<LayerRecord, MAX_LAYERS>,
-    ) -> Result<Graph, FormatError> {
+    ) -> Result<(), FormatError> {
         for li in 0..usize::from(header.layer_count) {
             let raw =
                 record::<LAYER_RECORD_LEN>(table, li).ok_or(FormatError::SectionOutOfBounds {
@@ -216,6 +220,14 @@ impl<'a> Model<'a> {
                 value: header.layer_count.into(),
             })?;
         }
+        Ok(())
+    }
+
+    /// The op table of format 2, each record decoded.
+    fn op_records(
+        bytes: &[u8],
+        header: &Header,
+    ) -> Result<heapless::Vec<OpRecord, MAX_OPS>, FormatError> {
         let count = usize::from(header.op_count);
         let ops = section(
             bytes,
@@ -236,62 +248,34 @@ impl<'a> Model<'a> {
                 value: header.op_count.into(),
             })?;
         }
-        Graph::from_records(header, records.iter().copied(), layers)
+        Ok(records)
     }
 
-    /// Format version 1: the graph the header's block counts fix, each layer record checked
-    /// against its op.
-    fn graph_v1(
+    /// The layer records of format 1, each decoded and checked against what its place in the
+    /// layout requires ([`lower::v1_layer`]) before its tensors; the zero points along the
+    /// edges are the op graph's to check ([`lower::graph`]).
+    fn layers_v1(
         bytes: &[u8],
         header: &Header,
         table: &[u8],
         layers: &mut heapless::Vec<LayerRecord, MAX_LAYERS>,
-    ) -> Result<Graph, FormatError> {
-        // The graph fixes what each record must be; zero points are chained along its edges
-        // (NUMERICS.md §8: a layer's input parameters are its input tensor's, a residual's the
-        // block input's; ReLU keeps its input's).
-        let mut graph = Graph::from_header(header).ok_or(FormatError::InvalidField {
-            field: "layer count",
-            value: header.layer_count.into(),
-        })?;
-        let mut zeros = [0i8; MAX_OPS];
-        let zero_of = |input: Input, zeros: &[i8; MAX_OPS]| match input {
-            Input::Level => 0, // the input is (1/128, 0), NUMERICS.md §1
-            Input::Op(j) => zeros[j],
-        };
-        let mut records = table.chunks_exact(LAYER_RECORD_LEN);
-        for (i, op) in graph.ops().iter().enumerate() {
-            let (layer, kind, relu, residual) = match op.kind {
-                OpKind::Conv {
-                    layer,
-                    kernel,
-                    relu,
-                    residual,
-                    ..
-                } => {
-                    let kind = if kernel == 1 {
-                        LayerKind::Conv1x1
-                    } else {
-                        LayerKind::Conv3x3
-                    };
-                    (layer, kind, relu, residual)
-                }
-                _ => {
-                    zeros[i] = zero_of(op.input, &zeros);
-                    continue;
-                }
-            };
-            let li = layer as u16;
-            let count_error = FormatError::InvalidLayer {
+    ) -> Result<(), FormatError> {
+        for (i, raw) in table.chunks_exact(LAYER_RECORD_LEN).enumerate() {
+            let li = i as u16;
+            // Header::decode checked L against the block counts.
+            let want = lower::v1_layer(header, i).ok_or(FormatError::InvalidLayer {
                 layer: li,
                 field: "layer count",
                 expected: header.expected_layer_count().into(),
                 found: header.layer_count.into(),
-            };
-            let raw: &[u8; LAYER_RECORD_LEN] = records
-                .next()
-                .and_then(|chunk| chunk.try_into().ok())
-                .ok_or(count_error)?;
+            })?;
+            let raw: &[u8; LAYER_RECORD_LEN] =
+                raw.try_into()
+                    .map_err(|_| FormatError::SectionOutOfBounds {
+                        section: Section::LayerTable,
+                        offset: header.layer_table_offset,
+                        len: table.len() as u64,
+                    })?;
             let rec = LayerRecord::decode(raw, li)?;
             let mismatch = |field, expected: i64, found: i64| FormatError::InvalidLayer {
                 layer: li,
@@ -299,65 +283,30 @@ impl<'a> Model<'a> {
                 expected,
                 found,
             };
-            if rec.kind != kind {
-                return Err(mismatch("kind", kind as i64, rec.kind as i64));
-            }
-            let in_channels = graph.input_channels(op, header.input.channels());
-            if usize::from(rec.in_channels) != in_channels {
-                return Err(mismatch(
+            let checks = [
+                ("kind", want.kind as i64, rec.kind as i64),
+                (
                     "input channels",
-                    in_channels as i64,
+                    want.in_channels.into(),
                     rec.in_channels.into(),
-                ));
-            }
-            if usize::from(rec.out_channels) != op.channels {
-                return Err(mismatch(
+                ),
+                (
                     "output channels",
-                    op.channels as i64,
+                    want.out_channels.into(),
                     rec.out_channels.into(),
-                ));
+                ),
+                ("flags.relu", want.relu.into(), rec.relu.into()),
+                ("flags.residual", want.residual.into(), rec.residual.into()),
+            ];
+            if let Some(&(field, expected, found)) = checks.iter().find(|c| c.1 != c.2) {
+                return Err(mismatch(field, expected, found));
             }
-            if rec.relu != relu {
-                return Err(mismatch("flags.relu", relu.into(), rec.relu.into()));
-            }
-            if rec.residual != residual.is_some() {
-                return Err(mismatch(
-                    "flags.residual",
-                    residual.is_some().into(),
-                    rec.residual.into(),
-                ));
-            }
-            let input_zero = zero_of(op.input, &zeros);
-            if rec.input_zero != input_zero {
-                return Err(mismatch(
-                    "input zero point",
-                    input_zero.into(),
-                    rec.input_zero.into(),
-                ));
-            }
-            if let Some(r) = residual {
-                if rec.residual_zero != zeros[r] {
-                    return Err(mismatch(
-                        "residual zero point",
-                        zeros[r].into(),
-                        rec.residual_zero.into(),
-                    ));
-                }
-            }
-            zeros[i] = rec.output_zero;
-
             check_layer_tensors(bytes, li, &rec)?;
-            layers.push(rec).map_err(|_| FormatError::InvalidLayer {
-                layer: li,
-                field: "layer count",
-                expected: MAX_LAYERS as i64,
-                found: header.layer_count.into(),
-            })?;
+            layers
+                .push(rec)
+                .map_err(|_| mismatch("layer count", MAX_LAYERS as i64, i as i64))?;
         }
-        for i in 0..graph.ops().len() {
-            graph.set_zero(i, zeros[i]);
-        }
-        Ok(graph)
+        Ok(())
     }
 
     /// The op graph every consumer walks ([`crate::graph`]).
@@ -449,24 +398,11 @@ impl<'a> Model<'a> {
             self.bytes.get(s..s.checked_add(len)?)
         };
         Some(Layer {
-            role: if self.header.version == VERSION_1 {
-                Some(LayerRole::of(&self.header, index)?)
-            } else {
-                None
-            },
             record: rec,
             weights: get(rec.weights_offset, rec.weights_len())?,
             bias: get(rec.bias_offset, 4 * out)?,
             multiplier: get(rec.multiplier_offset, 4 * out)?,
             shift: get(rec.shift_offset, out)?,
-        })
-    }
-
-    /// The layer with `role`, if the model has it.
-    pub fn layer_by_role(&self, role: LayerRole) -> Option<Layer<'a>> {
-        (0..self.layers.len()).find_map(|i| {
-            let l = self.layer(i)?;
-            (l.role == Some(role)).then_some(l)
         })
     }
 
@@ -488,8 +424,6 @@ impl<'a> Model<'a> {
 /// One layer of a parsed model: its record and zero-copy views of its tensors.
 #[derive(Debug, Clone, Copy)]
 pub struct Layer<'a> {
-    /// Where the layer sits in a format-1 network (`None` in format 2, whose op graph says it).
-    pub role: Option<LayerRole>,
     /// The decoded record.
     pub record: LayerRecord,
     weights: &'a [u8],

@@ -4,7 +4,7 @@
 #![allow(dead_code)]
 
 use autoscaler::format::{
-    BlobSpec, FusionRecord, Header, InputKind, LayerRecord, LayerRole, LayerTensors, Model,
+    BlobSpec, FusionRecord, Header, InputKind, LayerKind, LayerRecord, LayerTensors, Model,
     NetworkSpec, Variant,
 };
 use autoscaler::numerics::{
@@ -98,6 +98,9 @@ impl Spec {
 
 /// A random but well-conditioned quantized model: weights uniform in ±127, multipliers chosen
 /// so activations spread over the int8 range rather than saturate.
+///
+/// Format 1 fixes the layer table's layout by the header's block counts: the stem; per
+/// feature block a 3×3 conv and a residual one; per attention block the same; the 1×1 head.
 pub fn random_blob(spec: &Spec, rng: &mut Rng) -> Vec<u8> {
     let mut num = [0u8; 4];
     let mut den = [0u8; 4];
@@ -138,15 +141,11 @@ pub fn random_blob(spec: &Spec, rng: &mut Rng) -> Vec<u8> {
     let mut block_in: i8 = 0;
     let mut feature_zero: i8 = 0;
     for i in 0..usize::from(h.layer_count) {
-        let role = LayerRole::of(&h, i).expect("valid spec");
-        let s = role.shape(&h);
-        if role == LayerRole::AttentionConv1(0) {
+        let s = v1_layer(&h, i);
+        if s.place == Place::AttentionStart {
             prev_zero = feature_zero;
         }
-        if matches!(
-            role,
-            LayerRole::FeatureConv1(_) | LayerRole::AttentionConv1(_)
-        ) {
+        if matches!(s.place, Place::BlockStart | Place::AttentionStart) {
             block_in = prev_zero;
         }
         let z_out: i8 = if s.relu {
@@ -175,7 +174,7 @@ pub fn random_blob(spec: &Spec, rng: &mut Rng) -> Vec<u8> {
             shift_offset: 0,
         };
         prev_zero = z_out;
-        if matches!(role, LayerRole::FeatureConv2(b) if b + 1 == h.feature_blocks) {
+        if s.place == Place::FeatureEnd {
             feature_zero = z_out;
         }
         let weights = rng
@@ -460,4 +459,72 @@ pub fn run_engine(
     )
     .unwrap();
     (desc, att)
+}
+
+/// Where a format-1 layer sits, as far as [`random_blob`]'s zero-point chain cares.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Place {
+    /// The first conv of a feature block.
+    BlockStart,
+    /// The first conv of the first attention block (reads ReLU(F), whose zero is F's).
+    AttentionStart,
+    /// The second conv of the feature net's last block: F.
+    FeatureEnd,
+    /// Anything else.
+    Other,
+}
+
+/// Layer `i` of a format-1 table (FORMAT.md §2's order): its shape, flags and place. Each
+/// net's last block has no final ReLU; the head is a 1×1 conv C → K without ReLU.
+struct V1Layer {
+    kind: LayerKind,
+    in_channels: u16,
+    out_channels: u16,
+    relu: bool,
+    residual: bool,
+    place: Place,
+}
+
+fn v1_layer(h: &Header, i: usize) -> V1Layer {
+    let (fb, ab) = (
+        usize::from(h.feature_blocks),
+        usize::from(h.attention_blocks),
+    );
+    let conv = |relu, residual, place| V1Layer {
+        kind: LayerKind::Conv3x3,
+        in_channels: h.channels,
+        out_channels: h.channels,
+        relu,
+        residual,
+        place,
+    };
+    if i == 0 {
+        return V1Layer {
+            in_channels: h.input.channels() as u16,
+            ..conv(true, false, Place::Other)
+        };
+    }
+    let j = i - 1;
+    if j < 2 * fb {
+        let last = j / 2 + 1 == fb;
+        return match j % 2 {
+            0 => conv(true, false, Place::BlockStart),
+            _ if last => conv(false, true, Place::FeatureEnd),
+            _ => conv(true, true, Place::Other),
+        };
+    }
+    let j = j - 2 * fb;
+    if j < 2 * ab {
+        let last = j / 2 + 1 == ab;
+        return match j % 2 {
+            0 if j == 0 => conv(true, false, Place::AttentionStart),
+            0 => conv(true, false, Place::BlockStart),
+            _ => conv(!last, true, Place::Other),
+        };
+    }
+    V1Layer {
+        kind: LayerKind::Conv1x1,
+        out_channels: u16::from(h.scale_count),
+        ..conv(false, false, Place::Other)
+    }
 }
