@@ -393,10 +393,10 @@ fn winograd<const Q: usize, const P: usize>(
         y1[2 * q + 1][0] = _mm256_srai_epi32::<2>(sub(sub(b[1], b[2]), b[3]));
     }
     // SAFETY: this function is compiled for AVX2, so the CPU has it.
-    unsafe { store::<P, 1>(&y0, rq, c0, n, output, at) };
+    unsafe { store::<P, 1>(&y0, rq, c0, n, output, at) }?;
     if rows == 2 {
         // SAFETY: as above.
-        unsafe { store::<P, 1>(&y1, rq, c0, n, output, at1) };
+        unsafe { store::<P, 1>(&y1, rq, c0, n, output, at1) }?;
     }
     Ok(())
 }

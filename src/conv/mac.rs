@@ -174,6 +174,10 @@ pub(crate) trait Store<L: Lanes> {
     /// Requantizes `P` pixels × `NV` vectors of accumulators of the channels from `c0` and
     /// stores the first `n` pixels' channels below C_out at `output[at(j) + c..]` (a residual
     /// layer's input is read there first).
+    ///
+    /// # Errors
+    /// [`Error::Internal`] if a pixel's channels do not fit `output` (never: the caller checked
+    /// the output frame).
     fn store<const P: usize, const NV: usize>(
         &self,
         lanes: L,
@@ -182,7 +186,7 @@ pub(crate) trait Store<L: Lanes> {
         n: usize,
         output: &mut [i8],
         at: impl Fn(usize) -> usize,
-    );
+    ) -> Result<(), Error>;
 }
 
 /// A dense conv as a register-blocked vector kernel runs it.
@@ -244,7 +248,6 @@ impl<L: Lanes, S: Store<L>> Blocked<'_, L, S> {
         at: impl Fn(usize) -> usize,
     ) -> Result<(), Error> {
         let acc = accumulate::<L, P, NV>(self.lanes, strip, &self.layout, packed, self.order)?;
-        self.store.store(self.lanes, &acc, c0, n, output, at);
-        Ok(())
+        self.store.store(self.lanes, &acc, c0, n, output, at)
     }
 }

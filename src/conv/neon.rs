@@ -161,7 +161,7 @@ impl<L: Lanes<Acc = [int32x4_t; 2]> + Into<Neon>> Store<L> for Requant<'_> {
         n: usize,
         output: &mut [i8],
         at: impl Fn(usize) -> usize,
-    ) {
+    ) -> Result<(), Error> {
         let acc = spill(lanes.into(), acc);
         for (j, a) in acc.iter().enumerate().take(n) {
             let base = at(j);
@@ -180,6 +180,7 @@ impl<L: Lanes<Acc = [int32x4_t; 2]> + Into<Neon>> Store<L> for Requant<'_> {
                 }
             }
         }
+        Ok(())
     }
 }
 

@@ -662,9 +662,10 @@ fn rows(
                         };
                         pack_pair(call.layer, taps, q, w);
                         let at = 2 * q * block;
-                        if let Some(sums) = sums.get_mut(at..at + 2 * block) {
-                            channel_pair(w, cols, sums);
-                        }
+                        let Some(sums) = sums.get_mut(at..at + 2 * block) else {
+                            return Err(internal());
+                        };
+                        channel_pair(w, cols, sums);
                     }
                 }
             }

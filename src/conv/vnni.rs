@@ -21,7 +21,7 @@
 
 use core::arch::x86_64::*;
 
-use crate::error::Error;
+use crate::error::{internal, Error};
 use crate::format::Layer;
 use crate::map::Rect;
 
@@ -167,7 +167,7 @@ impl Store<Avx512Vnni> for Requant<'_> {
         n: usize,
         output: &mut [i8],
         at: impl Fn(usize) -> usize,
-    ) {
+    ) -> Result<(), Error> {
         if let Some(fast) = &self.fast {
             if c0 + 16 * NV <= self.cout {
                 // Not `array::from_fn`, whose call of `at` is not always inlined.
@@ -176,8 +176,7 @@ impl Store<Avx512Vnni> for Requant<'_> {
                     *b = at(j);
                 }
                 // SAFETY: the token exists only where the CPU has AVX-512 F and BW.
-                unsafe { store_fast::<P, NV>(acc, self, fast, c0, n, output, &bases) };
-                return;
+                return unsafe { store_fast::<P, NV>(acc, self, fast, c0, n, output, &bases) };
             }
         }
         for (j, a) in acc.iter().enumerate().take(n) {
@@ -194,9 +193,10 @@ impl Store<Avx512Vnni> for Requant<'_> {
                 // call. SAFETY (both `requantize16`): the token exists only where the CPU has
                 // AVX-512 F and BW.
                 if valid == 16 {
-                    if let Some((dst, _)) = output[base + c..].split_first_chunk_mut::<16>() {
-                        *dst = unsafe { requantize16(sum, self, c, dst) };
-                    }
+                    let Some((dst, _)) = output[base + c..].split_first_chunk_mut::<16>() else {
+                        return Err(internal());
+                    };
+                    *dst = unsafe { requantize16(sum, self, c, dst) };
                 } else {
                     let dst = &mut output[base + c..base + c + valid];
                     let mut r = [0i8; 16];
@@ -206,5 +206,6 @@ impl Store<Avx512Vnni> for Requant<'_> {
                 }
             }
         }
+        Ok(())
     }
 }

@@ -4,6 +4,7 @@
 
 use core::arch::x86_64::*;
 
+use crate::error::{internal, Error};
 use crate::format::Layer;
 use crate::numerics::OutputStage;
 
@@ -106,7 +107,7 @@ impl<L: Lanes<Acc = __m256i> + Into<Avx2>> Store<L> for Requant<'_> {
         n: usize,
         output: &mut [i8],
         at: impl Fn(usize) -> usize,
-    ) {
+    ) -> Result<(), Error> {
         let _: Avx2 = lanes.into();
         // SAFETY: an `Avx2` token exists only where the CPU has AVX2.
         unsafe { store::<P, NV>(acc, self, c0, n, output, at) }
@@ -127,7 +128,7 @@ pub(super) unsafe fn store<const P: usize, const NV: usize>(
     n: usize,
     output: &mut [i8],
     at: impl Fn(usize) -> usize,
-) {
+) -> Result<(), Error> {
     if let Some(fast) = &rq.fast {
         if c0 + 8 * NV <= rq.cout {
             // Not `array::from_fn`, whose call of `at` is not always inlined.
@@ -136,8 +137,7 @@ pub(super) unsafe fn store<const P: usize, const NV: usize>(
                 *b = at(j);
             }
             // SAFETY: the caller guarantees AVX2.
-            unsafe { store_fast::<P, NV>(acc, fast, rq, c0, n, output, &bases) };
-            return;
+            return unsafe { store_fast::<P, NV>(acc, fast, rq, c0, n, output, &bases) };
         }
     }
     for (j, a) in acc.iter().enumerate().take(n) {
@@ -156,6 +156,7 @@ pub(super) unsafe fn store<const P: usize, const NV: usize>(
             }
         }
     }
+    Ok(())
 }
 
 /// NUMERICS.md §8 output of channel `o` from its accumulator, exactly as the portable kernel
@@ -210,7 +211,7 @@ fn store_fast<const P: usize, const NV: usize>(
     n: usize,
     output: &mut [i8],
     bases: &[usize; P],
-) {
+) -> Result<(), Error> {
     let z_out = _mm256_set1_epi32(i32::from(rq.stage.z_out()));
     let lo = _mm256_set1_epi32(i32::from(rq.stage.lo()));
     let hi = _mm256_set1_epi32(127);
@@ -234,7 +235,7 @@ fn store_fast<const P: usize, const NV: usize>(
         let corr = (lanes64(fast.correction, c), lanes64(fast.correction, c + 4));
         for j in 0..n.min(P) {
             let Some((dst, _)) = output[bases[j] + c..].split_first_chunk_mut::<8>() else {
-                continue;
+                return Err(internal());
             };
             let s = _mm256_add_epi32(acc[j][v], bias);
             let mut y = _mm256_add_epi32(mul_round_shift(s, mult, round, shift, corr), z_out);
@@ -262,6 +263,7 @@ fn store_fast<const P: usize, const NV: usize>(
             unsafe { _mm_storel_epi64(dst.as_mut_ptr().cast(), _mm256_castsi256_si128(y)) };
         }
     }
+    Ok(())
 }
 
 /// Loads 8 i32 lanes from `s[c..c + 8]`.

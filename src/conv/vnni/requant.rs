@@ -3,6 +3,8 @@
 
 use core::arch::x86_64::*;
 
+use crate::error::{internal, Error};
+
 /// The residual term's parameters (NUMERICS.md §9).
 #[derive(Clone, Copy)]
 pub(super) struct Residual {
@@ -68,7 +70,7 @@ pub(super) fn store_fast<const P: usize, const NV: usize>(
     n: usize,
     output: &mut [i8],
     bases: &[usize; P],
-) {
+) -> Result<(), Error> {
     let z_out = _mm512_set1_epi32(rq.z_out as i32);
     let lo = _mm512_set1_epi32(rq.lo as i32);
     let hi = _mm512_set1_epi32(127);
@@ -88,7 +90,7 @@ pub(super) fn store_fast<const P: usize, const NV: usize>(
         let shift = (lanes(fast.shift, c), lanes(fast.shift, c + 8));
         for j in 0..n.min(P) {
             let Some((dst, _)) = output[bases[j] + c..].split_first_chunk_mut::<16>() else {
-                continue;
+                return Err(internal());
             };
             let s = _mm512_add_epi32(acc[j][v], offset);
             let mut y = _mm512_add_epi32(mul_round_shift!(s, mult, round, shift), z_out);
@@ -106,6 +108,7 @@ pub(super) fn store_fast<const P: usize, const NV: usize>(
             unsafe { _mm_storeu_si128(dst.as_mut_ptr().cast(), _mm512_cvtepi32_epi8(y)) };
         }
     }
+    Ok(())
 }
 
 /// `dst.copy_from_slice(src)` kept out of line (see the caller).
