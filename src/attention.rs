@@ -14,7 +14,6 @@ use crate::ops::upsample_region;
 /// # Errors
 /// [`Error::KernelShape`] if K exceeds 4, a tap lies outside the logits frame or a buffer is
 /// too short.
-#[allow(clippy::too_many_arguments)]
 pub fn softmax_tile(
     logits: &MapRef<'_>,
     tile: &Rect,

@@ -331,7 +331,6 @@ fn conv_avxvnni(
 /// `|m_ij| ≤ 64·1020·1152 < 2²⁷` and `|4Y| ≤ 9·that < 2³¹`; `vpmaddwd` saturates only for
 /// −32768·−32768 pairs.
 #[target_feature(enable = "avx2")]
-#[allow(clippy::too_many_arguments)]
 fn winograd<const Q: usize, const P: usize>(
     tstrip: &[i16],
     packed: &[i16],

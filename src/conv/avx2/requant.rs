@@ -202,7 +202,6 @@ fn mul_round_shift(
 /// at `output[bases[j] + c0..]` (residual read from there first).
 #[target_feature(enable = "avx2")]
 #[inline]
-#[allow(clippy::too_many_arguments)]
 fn store_fast<const P: usize, const NV: usize>(
     acc: &[[__m256i; NV]; P],
     fast: &Fast<'_>,

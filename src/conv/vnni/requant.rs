@@ -61,7 +61,6 @@ macro_rules! mul_round_shift {
 /// call stays out of line, and the kernel runs at half speed.
 #[target_feature(enable = "avx512f,avx512bw")]
 #[inline]
-#[allow(clippy::too_many_arguments)]
 pub(super) fn store_fast<const P: usize, const NV: usize>(
     acc: &[[__m512i; NV]; P],
     rq: &Requant<'_>,
