@@ -183,8 +183,9 @@ class Model:
         Keys: ``name``, ``digest``, ``channels`` (descriptor channels), ``macs_per_pixel``
         (untiled, at ``info_size`` = 320×240), ``scratch_16`` / ``scratch_32`` (scratch bytes
         with 16×16 / 32×32 tiles at that size), ``recompute_16`` / ``recompute_32`` (their MACs
-        relative to an untiled run), ``descriptor_scale``, ``normalized``, ``input``
-        (``"rgb"`` or ``"gray"``), ``variant``, ``scales``, ``ops``, ``layers``, ``params``,
+        relative to an untiled run), ``descriptor_scale``, ``normalized``, ``norm_rounding``
+        (``"nearest"`` or ``"norm-exact"``, NUMERICS.md §12), ``input_norm`` (``"none"`` or
+        ``"image"``, §13), ``input`` (``"rgb"`` or ``"gray"``), ``variant``, ``scales``, ``ops``, ``layers``, ``params``,
         ``flash_bytes``, ``format_version``, ``untrained``.
         """
         return self._native.info()

@@ -15,6 +15,8 @@
 #   EVAL_FLAGS (environment) extra tools/train/eval.py flags, e.g. "--no-baselines --threads 2"
 #     when re-shipping a model whose card already has this validation set's baseline rows
 #   WHOLEVAL_FLAGS extra tools/train/wholeval.py flags for the degradation set, e.g. "--threads 2"
+#   EXPORT_FLAGS extra tools/train/export.py flags, e.g. "--normalize-rounding norm-exact" (the
+#     v3 models: NUMERICS.md §12's norm correction)
 #   SHIP_FIRMWARE=0 skips the firmware rows (emulating x4 at 160×120 takes several minutes)
 set -euo pipefail
 ck="${1:?usage: ship-model.sh CHECKPOINT [NAME] [PYTHON]}"
@@ -26,7 +28,8 @@ out="model-weights/$name"
 [ -f "$ck" ] || { echo "ship-model.sh: checkpoint $ck does not exist" >&2; exit 1; }
 
 echo "==> export $ck -> $out.{safetensors,json}"
-"$py" tools/train/export.py --checkpoint "$ck" --out "$out" --no-golden
+# shellcheck disable=SC2086
+"$py" tools/train/export.py --checkpoint "$ck" --out "$out" --no-golden ${EXPORT_FLAGS:-}
 
 "$root/tools/scripts/convert-model.sh" "$name" "$py"
 

@@ -61,6 +61,7 @@ fn info_of_a_graph_model_and_bad_input() {
     assert_eq!(v["format_version"], 2);
     assert_eq!(v["normalized"], true);
     assert_eq!(v["input_norm"], "none");
+    assert_eq!(v["norm_rounding"], "nearest");
     assert_eq!(v["ops"], 14);
 
     let missing = dir.join("missing.asq");

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use autoscaler::{ExtractConfig, InputNorm, Model, Plan, Variant};
+use autoscaler::{ExtractConfig, InputNorm, Model, NormRounding, Plan, Variant};
 use clap::Args;
 use serde::Serialize;
 
@@ -49,6 +49,9 @@ pub struct ModelInfo {
     pub descriptor_channels: usize,
     /// Whether descriptors are L2-normalised (NUMERICS.md §12).
     pub normalized: bool,
+    /// How the L2 normalisation rounds (NUMERICS.md §12): `nearest` or `norm-exact` (the norm
+    /// correction); `nearest` when descriptors are not normalised.
+    pub norm_rounding: &'static str,
     /// The input normalisation (NUMERICS.md §13): `none` or `image`.
     pub input_norm: &'static str,
     /// Multiply-accumulates per output pixel, untiled, at 320×240.
@@ -99,6 +102,10 @@ impl ModelInfo {
             flash_bytes: model.bytes().len(),
             descriptor_channels: model.descriptor_channels(),
             normalized: model.normalize(),
+            norm_rounding: match model.norm_rounding() {
+                NormRounding::Nearest => "nearest",
+                NormRounding::NormExact => "norm-exact",
+            },
             input_norm: match model.input_norm() {
                 InputNorm::None => "none",
                 InputNorm::Image => "image",
@@ -137,10 +144,10 @@ impl ModelInfo {
             format!(
                 "descriptors           {} channels{}",
                 self.descriptor_channels,
-                if self.normalized {
-                    ", L2-normalised"
-                } else {
-                    ""
+                match (self.normalized, self.norm_rounding) {
+                    (false, _) => "",
+                    (true, "norm-exact") => ", L2-normalised, norm correction (NUMERICS.md §12)",
+                    (true, _) => ", L2-normalised",
                 }
             ),
             format!(
