@@ -357,49 +357,62 @@ fn conv_in(
     }
 }
 
-/// Writes the im2col patch centred on input pixel `(x, y)` (`stride ×` the output pixel):
-/// `x − z_in` for taps in the `map_w × map_h` input map, 0 for padding, in `[ky][kx][ci]` order
-/// (the weights' order). The round-up tail past the `k·k·C_in` taps is not written: both
-/// callers' patch buffers are zeroed once per conv call and only this writes them.
-///
-/// The border ranges are empty away from the map's edges; LLVM still calls `memset` for them on
-/// Cortex-M (it drops the emptiness tests), which is why the 3×3 RGB layers of the Cortex-M
-/// kernel take their own path (`pairs::rgb_column`).
-#[allow(clippy::too_many_arguments)]
-#[inline]
-fn gather(
-    p: &mut [i16],
-    input: &[i8],
-    frame: &Frame,
-    x: usize,
-    y: usize,
-    kernel: usize,
-    half: usize,
-    map_w: usize,
-    map_h: usize,
-    cin: usize,
-    z: i16,
-) {
-    let row = kernel * cin;
-    for ky in 0..kernel {
-        let dst = &mut p[ky * row..(ky + 1) * row];
-        let iy = (y + ky).wrapping_sub(half);
-        if iy >= map_h {
-            dst.fill(0);
-            continue;
-        }
-        let kx0 = half.saturating_sub(x);
-        let kx1 = (kernel - 1).min(map_w - 1 + half - x);
-        if kx0 > 0 {
-            dst[..kx0 * cin].fill(0);
-        }
-        if kx1 + 1 < kernel {
-            dst[(kx1 + 1) * cin..].fill(0);
-        }
-        let at = frame.index(x + kx0 - half, iy);
-        let src = &input[at..at + (kx1 + 1 - kx0) * cin];
-        for (d, &v) in dst[kx0 * cin..(kx1 + 1) * cin].iter_mut().zip(src) {
-            *d = i16::from(v) - z;
+/// What [`Im2col::gather`] reads a conv call's patches from: the input map as stored
+/// (`frame`, `map_w × map_h` pixels of `cin` channels, input zero point `z`) and the kernel's
+/// edge and half-width. One per call; only the patch centre changes per pixel.
+pub(crate) struct Im2col<'a> {
+    pub(crate) input: &'a [i8],
+    pub(crate) frame: &'a Frame,
+    pub(crate) map_w: usize,
+    pub(crate) map_h: usize,
+    pub(crate) cin: usize,
+    pub(crate) z: i16,
+    pub(crate) kernel: usize,
+    pub(crate) half: usize,
+}
+
+impl Im2col<'_> {
+    /// Writes the im2col patch centred on input pixel `(x, y)` (`stride ×` the output pixel):
+    /// `x − z_in` for taps in the `map_w × map_h` input map, 0 for padding, in `[ky][kx][ci]`
+    /// order (the weights' order). The round-up tail past the `k·k·C_in` taps is not written:
+    /// both callers' patch buffers are zeroed once per conv call and only this writes them.
+    ///
+    /// The border ranges are empty away from the map's edges; LLVM still calls `memset` for
+    /// them on Cortex-M (it drops the emptiness tests), which is why the 3×3 RGB layers of the
+    /// Cortex-M kernel take their own path (`pairs::rgb_column`).
+    #[inline]
+    fn gather(&self, p: &mut [i16], x: usize, y: usize) {
+        let Im2col {
+            input,
+            frame,
+            map_w,
+            map_h,
+            cin,
+            z,
+            kernel,
+            half,
+        } = *self;
+        let row = kernel * cin;
+        for ky in 0..kernel {
+            let dst = &mut p[ky * row..(ky + 1) * row];
+            let iy = (y + ky).wrapping_sub(half);
+            if iy >= map_h {
+                dst.fill(0);
+                continue;
+            }
+            let kx0 = half.saturating_sub(x);
+            let kx1 = (kernel - 1).min(map_w - 1 + half - x);
+            if kx0 > 0 {
+                dst[..kx0 * cin].fill(0);
+            }
+            if kx1 + 1 < kernel {
+                dst[(kx1 + 1) * cin..].fill(0);
+            }
+            let at = frame.index(x + kx0 - half, iy);
+            let src = &input[at..at + (kx1 + 1 - kx0) * cin];
+            for (d, &v) in dst[kx0 * cin..(kx1 + 1) * cin].iter_mut().zip(src) {
+                *d = i16::from(v) - z;
+            }
         }
     }
 }

@@ -11,7 +11,7 @@ use crate::conv::{conv_with, relu_in_place, ConvBuffers, ConvKernel, ConvParams,
 use crate::error::{Error, ExtractError};
 use crate::format::NormRounding;
 use crate::format::{Model, Variant};
-use crate::fuse::{fuse_tile, ScaleFeatures};
+use crate::fuse::{fuse_tile, FuseInput, ScaleFeatures};
 use crate::graph::{Graph, Input, Net, Op, OpKind, MAX_OPS, MAX_SLOTS};
 use crate::image::ImageView;
 use crate::map::{Frame, Interval, MapMut, MapRef, Rect};
@@ -308,21 +308,31 @@ struct Outputs<'s> {
     feature_maps: [(usize, usize); MAX_SCALES],
 }
 
+/// The tensors an op reads: `input` and, for concat, add and a residual conv, `second`;
+/// `in_place`: the op's output already holds the tensor it consumes (the tiled schedule's
+/// shared slots), which is then not copied there first.
+struct Operands<'s, 'b> {
+    input: &'s MapRef<'b>,
+    second: Option<&'s MapRef<'b>>,
+    in_place: bool,
+}
+
 impl Run<'_, '_> {
-    /// Op `op` over `region` into `output` from `input` and, for concat, add and a residual
-    /// conv, `second`. An in-place op's output already holds the tensor it consumes (the tiled
-    /// schedule's shared slots); otherwise that tensor's `region` is copied there first.
-    #[allow(clippy::too_many_arguments)]
+    /// Op `op` over `region` into `output` from `operands`. Unless it runs in place, the
+    /// tensor it consumes is copied into `output`'s `region` first.
     fn op(
         &self,
         op: &Op,
-        input: &MapRef<'_>,
-        second: Option<&MapRef<'_>>,
+        operands: Operands<'_, '_>,
         output: &mut MapMut<'_>,
         region: &Rect,
-        in_place: bool,
         work: &mut Working,
     ) -> Result<(), Error> {
+        let Operands {
+            input,
+            second,
+            in_place,
+        } = operands;
         let zero_of = |j: usize| self.graph.ops().get(j).map_or(0, |o| o.zero);
         let second_zero = op.second().map_or(0, zero_of);
         let copy_in = |from: &MapRef<'_>, output: &mut MapMut<'_>| {
@@ -430,15 +440,12 @@ impl Run<'_, '_> {
             let second = op.second().filter(|_| !in_place);
             let second = second.map(map);
             let mut output = op_map_mut(&mut *dst, frame_of(i), &rx, &ry, i);
-            let done = self.op(
-                op,
-                &input,
-                second.as_ref(),
-                &mut output,
-                &region,
+            let operands = Operands {
+                input: &input,
+                second: second.as_ref(),
                 in_place,
-                work,
-            );
+            };
+            let done = self.op(op, operands, &mut output, &region, work);
             slots[op.slot] = dst;
             done?;
             if i == graph.features() {
@@ -569,15 +576,12 @@ impl Run<'_, '_> {
                 };
                 let second = op.second().map(map);
                 let mut output = op_map_mut(dst, ring_of(i, step), &rx, &ry, i);
-                self.op(
-                    op,
-                    &input,
-                    second.as_ref(),
-                    &mut output,
-                    &region,
-                    false,
-                    work,
-                )?;
+                let operands = Operands {
+                    input: &input,
+                    second: second.as_ref(),
+                    in_place: false,
+                };
+                self.op(op, operands, &mut output, &region, work)?;
             }
             Ok(())
         };
@@ -665,17 +669,16 @@ impl Run<'_, '_> {
         }
         let variant = self.model.variant();
         let (width, height) = (self.image.width(), self.image.height());
-        fuse_tile(
+        let input = FuseInput {
             variant,
-            &scales[..geo.scales],
-            geo.channels,
-            self.model.fusion(),
-            out.att,
+            scales: &scales[..geo.scales],
+            channels: geo.channels,
+            fusion: self.model.fusion(),
+            attention: out.att,
             width,
             height,
-            tile,
-            out.desc,
-        )?;
+        };
+        fuse_tile(&input, tile, out.desc)?;
         let n = tile.area() * geo.descriptor_channels;
         if self.model.normalize() {
             let exact = self.model.norm_rounding() == NormRounding::NormExact;

@@ -633,29 +633,46 @@ fn requantize_into(d: &mut [i8], acc: &[i32], rescale: &Rescale) {
     }
 }
 
+/// What [`fuse_tile`] fuses: `scales` (each one's kept features for the tile, `channels`
+/// channels), the model's `variant` and `fusion` record, the tile's `attention` and the output
+/// size `width × height`.
+#[derive(Debug, Clone, Copy)]
+pub struct FuseInput<'s, 'a> {
+    /// The model variant.
+    pub variant: Variant,
+    /// Every scale's kept features for the tile (at most [`MAX_SCALES`]).
+    pub scales: &'s [ScaleFeatures<'a>],
+    /// Feature channels `C` of each scale.
+    pub channels: usize,
+    /// The fusion record (`z_F`, `M_D`, `n_D`).
+    pub fusion: &'s FusionRecord,
+    /// K Q15 weights per tile pixel as written by [`crate::attention::softmax_tile`] (ignored
+    /// unless `variant` is attention).
+    pub attention: &'s [i8],
+    /// Output width.
+    pub width: usize,
+    /// Output height.
+    pub height: usize,
+}
+
 /// Fuses the tile `tile` of a `width × height` output (NUMERICS.md §7) into `out`
 /// (row-major over the tile, `descriptor channels` per pixel):
 /// `acc = Σ_k a_k · u_k` with `u_k = (V_k + 2¹⁵) >> 16` the Q4 up-sampled `F_k − z_F` and `a_k`
 /// the Q15 attention (`a = 32768` for single and concat, whose concat puts scale `k` in
 /// channels `k·C..(k+1)·C`), then `D = clamp(rq(acc, M_D, n_D), −128, 127)`.
 ///
-/// `attention` holds K Q15 weights per tile pixel as written by
-/// [`crate::attention::softmax_tile`] (ignored unless `variant` is attention).
-///
 /// # Errors
 /// [`Error::KernelShape`] if a scale's frame lacks a tap the tile needs or a buffer is short.
-#[allow(clippy::too_many_arguments)]
-pub fn fuse_tile(
-    variant: Variant,
-    scales: &[ScaleFeatures<'_>],
-    channels: usize,
-    fusion: &FusionRecord,
-    attention: &[i8],
-    width: usize,
-    height: usize,
-    tile: &Rect,
-    out: &mut [i8],
-) -> Result<(), Error> {
+pub fn fuse_tile(input: &FuseInput<'_, '_>, tile: &Rect, out: &mut [i8]) -> Result<(), Error> {
+    let FuseInput {
+        variant,
+        scales,
+        channels,
+        fusion,
+        attention,
+        width,
+        height,
+    } = *input;
     let k_count = scales.len();
     let dc = match variant {
         Variant::Concat => channels * k_count,

@@ -11,7 +11,7 @@ use crate::map::Rect;
 use crate::numerics::OutputStage;
 
 use super::kernel::{Call, Kernel};
-use super::{gather, output_stage, Frame, Maps, Params, CHUNK, PATCH};
+use super::{output_stage, Frame, Im2col, Maps, Params, CHUNK, PATCH};
 
 /// The token of [`super::ConvKernel::Block8`] (every CPU runs it).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -91,8 +91,16 @@ impl Ctx<'_, '_> {
     ) {
         let padded = self.padded;
         let rec = &self.layer.record;
-        let cin = usize::from(rec.in_channels);
-        let z_in = i16::from(rec.input_zero);
+        let im2col = Im2col {
+            input: maps.input,
+            frame: maps.in_frame,
+            map_w: maps.map_w,
+            map_h: maps.map_h,
+            cin: usize::from(rec.in_channels),
+            z: i16::from(rec.input_zero),
+            kernel,
+            half,
+        };
         let block = (PATCH / padded).min(8);
         let mut patch = [0i16; PATCH];
         let mut wide = [0i16; PATCH];
@@ -102,47 +110,35 @@ impl Ctx<'_, '_> {
                 let n = block.min(region.x.end - x);
                 for j in 0..n {
                     let p = &mut patch[j * padded..(j + 1) * padded];
-                    gather(
-                        p,
-                        maps.input,
-                        maps.in_frame,
-                        stride * (x + j),
-                        stride * y,
-                        kernel,
-                        half,
-                        maps.map_w,
-                        maps.map_h,
-                        cin,
-                        z_in,
-                    );
+                    im2col.gather(p, stride * (x + j), stride * y);
                 }
-                self.run(
-                    &mut wide,
-                    &patch[..n * padded],
+                let pixels = Pixels {
+                    patches: &patch[..n * padded],
                     n,
-                    maps.output,
-                    maps.out_frame,
                     x,
                     y,
-                );
+                };
+                self.run(&mut wide, &pixels, maps.output, maps.out_frame);
                 x += n;
             }
         }
     }
 
-    /// All output channels of the `n ≤ 8` pixels `(x..x+n, y)` from their patches.
+    /// All output channels of the block `pixels` (`n ≤ 8` pixels) from its patches.
     #[inline]
-    #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
         wide: &mut [i16; PATCH],
-        patch: &[i16],
-        n: usize,
+        pixels: &Pixels<'_>,
         output: &mut [i8],
         out_frame: &Frame,
-        x: usize,
-        y: usize,
     ) {
+        let Pixels {
+            patches: patch,
+            n,
+            x,
+            y,
+        } = *pixels;
         let rec = &self.layer.record;
         let (taps, padded) = (self.taps, self.padded);
         let cout = usize::from(rec.out_channels);
@@ -165,6 +161,16 @@ impl Ctx<'_, '_> {
             }
         }
     }
+}
+
+/// A block of `n ≤ 8` horizontally adjacent output pixels `(x..x+n, y)` and their im2col
+/// patches (`padded` values each, one after the other).
+#[derive(Clone, Copy)]
+struct Pixels<'p> {
+    patches: &'p [i16],
+    n: usize,
+    x: usize,
+    y: usize,
 }
 
 /// `Σ w·p_j` for `B` (4 or 8) patches of `padded` values each (one after the other) and i16

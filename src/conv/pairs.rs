@@ -30,11 +30,11 @@
 
 mod columns;
 
-use columns::{column, pointwise_columns, rgb_column, RGB_PATCH};
+use columns::{column, pointwise_columns, rgb_column, Pointwise, Source, RGB_PATCH};
 
 use super::kernel::{Call, Kernel};
 use super::output::{Channel, Out, ResidualTable, Stage, Strided, RESIDUAL_WORDS, STAGE_WORDS};
-use super::{gather, ConvDims, Frame, Maps, Params, PreparedLayer, PATCH};
+use super::{ConvDims, Frame, Im2col, Maps, Params, PreparedLayer, PATCH};
 
 use crate::error::{ensure, internal, Error};
 use crate::format::{Layer, LayerKind};
@@ -574,7 +574,16 @@ fn rows(
     // `rgb_column`'s patch bytes; its round-up tail stays `z_in` (a zero tap) for the call.
     let mut rgb = [rec.input_zero; RGB_PATCH];
     let z_pair = u32::from(z_in as u16) * 0x1_0001;
-    let in_x = (call.in_frame.x0, call.dims.in_w);
+    let im2col = Im2col {
+        input: call.input,
+        frame: call.in_frame,
+        map_w: call.dims.in_w,
+        map_h: call.dims.in_h,
+        cin,
+        z: z_in,
+        kernel,
+        half: kernel / 2,
+    };
     // [`pointwise_columns`] writes a 1×1 conv's channel words only: its round-up tail words
     // are zero taps, set once here for the whole call.
     if kernel == 1 && words > cin / LANES {
@@ -596,23 +605,27 @@ fn rows(
             *row = (iy < call.dims.in_h).then(|| call.in_frame.index(call.in_frame.x0, iy));
         }
         let in_rows = &in_rows[..kernel];
+        let src = Source {
+            input: call.input,
+            rows: in_rows,
+            x0: call.in_frame.x0,
+            in_w: call.dims.in_w,
+            z_pair,
+        };
         let mut x = region.x.start;
         while x < region.x.end {
             let n = block.min(region.x.end - x);
             let pointwise = match in_rows {
                 [Some(row)] if cin % LANES == 0 => {
                     let first =
-                        row.wrapping_add((stride * x).wrapping_sub(in_x.0).wrapping_mul(cin));
-                    pointwise_columns(
-                        columns,
-                        pair,
-                        call.input,
+                        row.wrapping_add((stride * x).wrapping_sub(src.x0).wrapping_mul(cin));
+                    let run = Pointwise {
                         first,
-                        stride * cin,
+                        step: stride * cin,
                         cin,
                         n,
-                        z_pair,
-                    )
+                    };
+                    pointwise_columns(columns, pair, call.input, run, z_pair)
                 }
                 _ => false,
             };
@@ -620,27 +633,15 @@ fn rows(
                 let cols = &mut columns[(j / 2) * pair..(j / 2 + 1) * pair];
                 let (ix, iy) = (stride * (x + j), stride * y);
                 if cin % LANES == 0 {
-                    column(cols, j & 1, call.input, in_rows, ix, in_x, cin, z_pair);
+                    column(cols, j & 1, &src, ix, cin);
                     continue;
                 }
                 if kernel == 3 && cin == 3 && padded == RGB_PATCH {
-                    rgb_column(cols, j & 1, call.input, in_rows, ix, in_x, &mut rgb, z_pair);
+                    rgb_column(cols, j & 1, &src, ix, &mut rgb);
                     continue;
                 }
                 let p = &mut patch[..padded];
-                gather(
-                    p,
-                    call.input,
-                    call.in_frame,
-                    ix,
-                    iy,
-                    kernel,
-                    kernel / 2,
-                    call.dims.in_w,
-                    call.dims.in_h,
-                    cin,
-                    z_in,
-                );
+                im2col.gather(p, ix, iy);
                 for (d, v) in cols.chunks_exact_mut(2).zip(p.chunks_exact(LANES)) {
                     d[j % 2] = word([v[0], v[1], v[2], v[3]]);
                 }

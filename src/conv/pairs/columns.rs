@@ -28,6 +28,18 @@ fn widen_pairs(v: u32, z_pair: u32) -> (u32, u32) {
     (lane(0) | (lane(16) << 16), lane(8) | (lane(24) << 16))
 }
 
+/// Where one output row's patches come from: the input bytes, the element offsets (of the
+/// frame's first column, `x0`) of the patch's input rows (`None`: outside the map), the map's
+/// width `in_w`, and `z_in` in both halfwords.
+#[derive(Clone, Copy)]
+pub(super) struct Source<'a> {
+    pub(super) input: &'a [i8],
+    pub(super) rows: &'a [Option<usize>],
+    pub(super) x0: usize,
+    pub(super) in_w: usize,
+    pub(super) z_pair: u32,
+}
+
 /// Padded taps of a 3×3 patch of 3 channels (an RGB first layer): 27 rounded up to a word.
 pub(super) const RGB_PATCH: usize = 28;
 
@@ -38,18 +50,21 @@ pub(super) const RGB_PATCH: usize = 28;
 ///
 /// Why: through the i16 [`gather`](super::super::gather) the patch cost about 400 instructions a pixel on Cortex-M
 /// (an element loop per row and `memset` calls for the borders), 3 % of the MCU model.
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 pub(super) fn rgb_column(
     cols: &mut [i64],
     j: usize,
-    input: &[i8],
-    rows: &[Option<usize>],
+    src: &Source<'_>,
     x: usize,
-    (x0, in_w): (usize, usize),
     bytes: &mut [i8; RGB_PATCH],
-    z_pair: u32,
 ) {
+    let Source {
+        input,
+        rows,
+        x0,
+        in_w,
+        z_pair,
+    } = *src;
     let z = z_pair as u16 as i8;
     #[cfg(autoscaler_smlad)]
     if let (&[Some(r0), Some(r1), Some(r2)], Some(left)) =
@@ -207,6 +222,16 @@ fn widen_into(cols: &mut [i64], j: usize, bytes: &[i8], z_pair: u32) {
     }
 }
 
+/// A block of `n` pixels of a 1×1 conv, `cin` channels each, whose inputs start at element
+/// `first`, one every `step`.
+#[derive(Clone, Copy)]
+pub(super) struct Pointwise {
+    pub(super) first: usize,
+    pub(super) step: usize,
+    pub(super) cin: usize,
+    pub(super) n: usize,
+}
+
 /// The columns of a block of `n` pixels of a 1×1 conv, `C_in` a multiple of 4, whose inputs
 /// start at `first` in `input`, one every `step` bytes: each pixel's `C_in / 4` channel words
 /// ([`widen_into`]); the tail words past them are the caller's (zero for the call). `false`,
@@ -215,18 +240,20 @@ fn widen_into(cols: &mut [i64], j: usize, bytes: &[i8], z_pair: u32) {
 /// Why apart from [`column()`]: a 1×1 conv's patch is one run of bytes that always lies inside the
 /// map, and most of the MCU model's dense layers are 1×1; the tap loop's tests and index
 /// arithmetic cost more than the widening itself for their 12 to 64 channels.
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 pub(super) fn pointwise_columns(
     columns: &mut [i64],
     pair: usize,
     input: &[i8],
-    first: usize,
-    step: usize,
-    cin: usize,
-    n: usize,
+    run: Pointwise,
     z_pair: u32,
 ) -> bool {
+    let Pointwise {
+        first,
+        step,
+        cin,
+        n,
+    } = run;
     let end = (n - 1)
         .checked_mul(step)
         .and_then(|last| first.checked_add(last)?.checked_add(cin));
@@ -248,18 +275,15 @@ pub(super) fn pointwise_columns(
 /// for `C_in` a multiple of 4 (each word then holds 4 channels of one tap): the same words as
 /// [`gather`](super::super::gather) and [`word`](super::word) give for the patch centred on input column `x` of the rows whose
 /// element offsets (of the frame's first column) are `rows` (`None`: outside the map).
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
-pub(super) fn column(
-    cols: &mut [i64],
-    j: usize,
-    input: &[i8],
-    rows: &[Option<usize>],
-    x: usize,
-    (x0, in_w): (usize, usize),
-    cin: usize,
-    z_pair: u32,
-) {
+pub(super) fn column(cols: &mut [i64], j: usize, src: &Source<'_>, x: usize, cin: usize) {
+    let Source {
+        input,
+        rows,
+        x0,
+        in_w,
+        z_pair,
+    } = *src;
     let k = rows.len();
     let (half, per_tap) = (k / 2, cin / LANES);
     let mut at = 0;
