@@ -2,6 +2,8 @@
 //! descriptors (NUMERICS.md §5, §7).
 
 use crate::attention::weight_at;
+#[cfg(autoscaler_smlad)]
+use crate::error::ensure;
 use crate::error::Error;
 use crate::format::{FusionRecord, Variant};
 use crate::map::{Frame, Interval, Rect};
@@ -206,7 +208,7 @@ fn add_scale_run(
             let fits = last.is_some_and(|last| last < attention.len() / 2);
             if c % 2 == 0 && acc.len() >= n * c && fits {
                 let weights = &attention[2 * at..];
-                add_level_run(
+                return add_level_run(
                     &mut acc[..n * c],
                     src,
                     weights,
@@ -215,7 +217,6 @@ fn add_scale_run(
                     z_q4,
                     first,
                 );
-                return Ok(());
             }
         }
         for (p, (acc, src)) in acc.chunks_exact_mut(c).zip(src.chunks_exact(c)).enumerate() {
@@ -481,9 +482,10 @@ fn add_columns_run(
         let [v0, v1, w0, w1] = held.record(t)?;
         *rec = [v0, v1, w0, w1, i32::from(weight(p))];
     }
-    if pixels == 0 || pairs == 0 || acc.len() < pixels * 2 * pairs {
+    if pixels == 0 || pairs == 0 {
         return Ok(());
     }
+    ensure(acc.len() >= pixels * 2 * pairs)?;
     // The nest, with `$load` (the running sums into r12, lr once the sample no longer needs
     // them) and `$sum` (the terms into them) for the first scale or the others. Every register
     // is taken (r4 the attention, r8 the sums, r9 the rounding term), so the record pointer
@@ -535,7 +537,8 @@ fn add_columns_run(
 /// sums are the next ones of `acc`, its features the next `2·pairs` bytes of `src`, its Q15
 /// attention the halfword at byte `p·weight_step` of `weights`. The per-value loop is
 /// [`add_level_by_2`]'s; a pixel costs 5 instructions of the nest, where a call per pixel cost
-/// about 40 on the M7.
+/// about 40 on the M7. [`Error::Internal`] if a pixel's sums or weight lie outside `acc` or
+/// `weights` (the caller tests that they do not).
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn add_level_run(
@@ -546,13 +549,15 @@ fn add_level_run(
     pairs: usize,
     z_q4: i32,
     first: bool,
-) {
+) -> Result<(), Error> {
     let values = 2 * pairs;
     let pixels = src.len().checked_div(values).unwrap_or(0);
-    let last = (pixels.max(1) - 1).checked_mul(weight_step);
-    if pixels == 0 || acc.len() < pixels * values || last.is_none_or(|l| l + 2 > weights.len()) {
-        return;
+    if pixels == 0 {
+        return Ok(());
     }
+    // The caller's run: every pixel's sums and its weight's two bytes inside.
+    let last = (pixels - 1).checked_mul(weight_step);
+    ensure(acc.len() >= pixels * values && last.is_some_and(|l| l + 2 <= weights.len()))?;
     // The nest, with `$load` and `$sum` as in `add_level_by_2`. Registers: r0 the pixels left,
     // r1 the features, r2 the weight step, r3 the weight pointer, r4 the weight, r5 the pairs
     // left (reset from the stack), r8 the sums, r9 the zero point, r10–r12 and lr the values.
@@ -608,6 +613,7 @@ fn add_level_run(
             );
         }
     }
+    Ok(())
 }
 
 /// `D = clamp(rq(acc, M_D, n_D), −128, 127)` of a pixel's sums into `d`.

@@ -5,6 +5,7 @@
 //! [`Out::residual`]), a residual layer's term looked up per block-input byte
 //! ([`ResidualTable`]), and on Armv7E-M the SMLAD-era asm loops of each.
 
+use crate::error::{ensure, Error};
 use crate::numerics::{clamp_i8, requantize, Rescale, ShortRescale};
 
 use crate::format::Layer;
@@ -120,7 +121,37 @@ struct Blocks<'b> {
     dst: &'b mut [i8],
 }
 
-impl Blocks<'_> {
+impl<'b> Blocks<'b> {
+    /// The block of `n ≤ block` pixels whose channel `o` has its sums at `sums[o·block..]` and
+    /// its outputs at `dst[j·C + o]`.
+    ///
+    /// # Errors
+    /// [`Error::Internal`] unless every channel's sums and outputs are inside `sums` and `dst`
+    /// (the kernel's block sizing guarantees it).
+    #[track_caller]
+    fn new(
+        stages: &'b [Stage],
+        sums: &'b [i32],
+        block: usize,
+        n: usize,
+        dst: &'b mut [i8],
+    ) -> Result<Self, Error> {
+        let c = stages.len();
+        let last_sum = c
+            .saturating_sub(1)
+            .checked_mul(block)
+            .and_then(|at| at.checked_add(n));
+        ensure(n <= block && last_sum.is_some_and(|end| end <= sums.len()))?;
+        ensure(n.checked_mul(c).is_some_and(|len| len <= dst.len()))?;
+        Ok(Blocks {
+            stages,
+            sums,
+            block,
+            n,
+            dst,
+        })
+    }
+
     /// `run(stage o, sums of channel o, dst[o..], C)` for each channel `o`: output `j` of
     /// channel `o` goes to `dst[j·C + o]`, and each channel's constants stay in registers for
     /// its pixels. Each case below is its own function (as [`Strided::each`]'s).
@@ -128,14 +159,12 @@ impl Blocks<'_> {
     fn channels(self, run: impl Fn(&Stage, &[i32], &mut [i8], usize)) {
         let step = self.stages.len();
         for (o, stage) in self.stages.iter().enumerate() {
-            let sums = self
-                .sums
-                .get(o * self.block..o * self.block + self.n)
-                .unwrap_or(&[]);
-            let Some(dst) = self.dst.get_mut(o..) else {
-                return;
-            };
-            run(stage, sums, dst, step);
+            let sums = self.sums.get(o * self.block..o * self.block + self.n);
+            // Both inside: [`Blocks::new`] tested the last channel's.
+            match (sums, self.dst.get_mut(o..)) {
+                (Some(sums), Some(dst)) => run(stage, sums, dst, step),
+                _ => debug_assert!(false, "a block's bounds failed after Blocks::new"),
+            }
         }
     }
 
@@ -597,6 +626,11 @@ impl Out {
     /// `dst[j·C + o]` for the block's `n` pixels, with `stages` (one per channel, from
     /// [`Out::stages`]). The case (residual or not, clamp) is chosen once per block, each a
     /// loop nest of its own.
+    ///
+    /// # Errors
+    /// [`Error::Internal`] if a channel's sums or outputs lie outside `sums` or `dst`
+    /// ([`Blocks::new`]).
+    #[track_caller]
     pub(super) fn store_block(
         &self,
         stages: &[Stage],
@@ -605,15 +639,9 @@ impl Out {
         block: usize,
         n: usize,
         dst: &mut [i8],
-    ) {
+    ) -> Result<(), Error> {
         let lo = self.lo;
-        let blocks = Blocks {
-            stages,
-            sums,
-            block,
-            n,
-            dst,
-        };
+        let blocks = Blocks::new(stages, sums, block, n, dst)?;
         // After ReLU the calibrated range starts at 0, so `z_out = lo = −128` (NUMERICS.md §8)
         // and the clamp is the saturation alone: a literal bound drops the `max`.
         match (self.residual, residuals) {
@@ -630,6 +658,7 @@ impl Out {
                 clamp_i8(v.saturating_add(Out::residual(r, residual)), lo)
             }),
         }
+        Ok(())
     }
 
     /// A residual layer's term for every block input byte, when each fits i16: the words of a

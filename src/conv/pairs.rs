@@ -633,11 +633,11 @@ fn rows(
                 let cols = &mut columns[(j / 2) * pair..(j / 2 + 1) * pair];
                 let (ix, iy) = (stride * (x + j), stride * y);
                 if cin % LANES == 0 {
-                    column(cols, j & 1, &src, ix, cin);
+                    column(cols, j & 1, &src, ix, cin)?;
                     continue;
                 }
                 if kernel == 3 && cin == 3 && padded == RGB_PATCH {
-                    rgb_column(cols, j & 1, &src, ix, &mut rgb);
+                    rgb_column(cols, j & 1, &src, ix, &mut rgb)?;
                     continue;
                 }
                 let p = &mut patch[..padded];
@@ -675,14 +675,14 @@ fn rows(
                 return Err(internal());
             };
             if let Some(stages) = stages {
-                out.store_block(stages, residuals.as_ref(), sums, block, n, dst);
+                out.store_block(stages, residuals.as_ref(), sums, block, n, dst)?;
                 x += n;
                 continue;
             }
             for o in 0..cout {
                 let ch = Channel::of(&params, o);
-                let sums = sums.get(o * block..o * block + n).unwrap_or(&[]);
-                let dst = dst.get_mut(o..).unwrap_or(&mut []);
+                let sums = sums.get(o * block..o * block + n).ok_or_else(internal)?;
+                let dst = dst.get_mut(o..).ok_or_else(internal)?;
                 out.store_strided(&ch, residuals.as_ref(), Strided::new(sums, dst, cout));
             }
             x += n;

@@ -4,16 +4,16 @@
 //! `C_in` is a multiple of 4; on Armv7E-M the widening in asm.
 
 use super::LANES;
+
+use crate::error::{internal, Error};
+
 /// Four input bytes (4 channels of one tap) as the word of `x − z_in` [`word`](super::word) makes (each
 /// lane's `x − z` is in `[−255, 255]`, so a halfword holds it exactly). Armv7E-M widens whole
 /// runs of words in [`widen_into`]'s asm instead.
 #[cfg(not(autoscaler_smlad))]
 #[inline(always)]
-fn word_of_bytes(b: &[i8], z_pair: u32) -> i64 {
-    let v = match *b {
-        [a, b, c, d] => u32::from_le_bytes([a as u8, b as u8, c as u8, d as u8]),
-        _ => return 0,
-    };
+fn word_of_bytes(&[a, b, c, d]: &[i8; LANES], z_pair: u32) -> i64 {
+    let v = u32::from_le_bytes([a as u8, b as u8, c as u8, d as u8]);
     let (even, odd) = widen_pairs(v, z_pair);
     (u64::from(even) | (u64::from(odd) << 32)) as i64
 }
@@ -40,8 +40,26 @@ pub(super) struct Source<'a> {
     pub(super) z_pair: u32,
 }
 
+impl<'a> Source<'a> {
+    /// The `len` input bytes from column `ix` (inside the map) of the row at element `row`,
+    /// `cin` channels a pixel.
+    ///
+    /// # Errors
+    /// [`Error::Internal`] where they are not all inside the frame's stored columns and the
+    /// input (the frame's sizing guarantees they are).
+    #[inline(always)]
+    fn bytes(&self, row: usize, ix: usize, cin: usize, len: usize) -> Result<&'a [i8], Error> {
+        let at = ix.checked_sub(self.x0).map(|dx| row + dx * cin);
+        at.and_then(|at| self.input.get(at..at + len))
+            .ok_or_else(internal)
+    }
+}
+
 /// Padded taps of a 3×3 patch of 3 channels (an RGB first layer): 27 rounded up to a word.
 pub(super) const RGB_PATCH: usize = 28;
+
+/// Column words of one pixel pair of an RGB first layer: both pixels' [`RGB_PATCH`] taps.
+const RGB_WORDS: usize = 2 * RGB_PATCH / LANES;
 
 /// [`column()`] for a 3×3 conv of 3 input channels (the first layers of an RGB model): the patch's
 /// 27 bytes, 9 per tap row (contiguous in the input row), are assembled in `bytes` (taps outside
@@ -50,6 +68,10 @@ pub(super) const RGB_PATCH: usize = 28;
 ///
 /// Why: through the i16 [`gather`](super::super::gather) the patch cost about 400 instructions a pixel on Cortex-M
 /// (an element loop per row and `memset` calls for the borders), 3 % of the MCU model.
+///
+/// # Errors
+/// [`Error::Internal`] if `cols` is not one pixel pair's words or a tap inside the map lies
+/// outside the input (the frame's sizing guarantees neither).
 #[inline(always)]
 pub(super) fn rgb_column(
     cols: &mut [i64],
@@ -57,57 +79,38 @@ pub(super) fn rgb_column(
     src: &Source<'_>,
     x: usize,
     bytes: &mut [i8; RGB_PATCH],
-) {
-    let Source {
-        input,
-        rows,
-        x0,
-        in_w,
-        z_pair,
-    } = *src;
-    let z = z_pair as u16 as i8;
+) -> Result<(), Error> {
+    let cols: &mut [i64; RGB_WORDS] = cols.try_into().map_err(|_| internal())?;
+    let z = src.z_pair as u16 as i8;
+    // The tap columns `x − 1..x + 2`, where all three lie inside the map.
+    let whole = x.checked_sub(1).filter(|&l| l + 3 <= src.in_w);
     #[cfg(autoscaler_smlad)]
-    if let (&[Some(r0), Some(r1), Some(r2)], Some(left)) =
-        (rows, x.checked_sub(1).filter(|&l| l + 3 <= in_w))
-    {
-        let at = (left - x0) * 3;
-        let row = |r: usize| input.get(r + at..r + at + 9);
-        if let (Some(a), Some(b), Some(c)) = (row(r0), row(r1), row(r2)) {
-            if cols.len() >= 2 * RGB_PATCH / LANES {
-                rgb_inside(cols, j, [a, b, c], z_pair);
-                return;
-            }
-        }
+    if let (&[Some(r0), Some(r1), Some(r2)], Some(left)) = (src.rows, whole) {
+        let row = |r: usize| -> Result<&[i8; 9], Error> {
+            src.bytes(r, left, 3, 9)?.try_into().map_err(|_| internal())
+        };
+        rgb_inside(cols, j, [row(r0)?, row(r1)?, row(r2)?], src.z_pair);
+        return Ok(());
     }
-    for (ky, &row) in rows.iter().enumerate().take(3) {
+    for (ky, &row) in src.rows.iter().enumerate().take(3) {
         let dst = &mut bytes[9 * ky..9 * ky + 9];
-        let whole = x.checked_sub(1).filter(|&l| l + 3 <= in_w);
         match (row, whole) {
-            (Some(row), Some(left)) => {
-                let at = row + (left - x0) * 3;
-                match input.get(at..at + 9) {
-                    Some(src) => dst.copy_from_slice(src),
-                    None => dst.fill(z),
-                }
-            }
+            (Some(row), Some(left)) => dst.copy_from_slice(src.bytes(row, left, 3, 9)?),
             (Some(row), None) => {
                 for (kx, tap) in dst.chunks_exact_mut(3).enumerate() {
                     let ix = (x + kx).wrapping_sub(1);
                     // Left of the map `ix` wraps past `in_w`: no tap.
-                    let src = ix.checked_sub(x0).filter(|_| ix < in_w).and_then(|d| {
-                        let at = row + d * 3;
-                        input.get(at..at + 3)
-                    });
-                    match src {
-                        Some(src) => tap.copy_from_slice(src),
-                        None => tap.fill(z),
+                    match ix < src.in_w {
+                        true => tap.copy_from_slice(src.bytes(row, ix, 3, 3)?),
+                        false => tap.fill(z),
                     }
                 }
             }
             (None, _) => dst.fill(z),
         }
     }
-    widen_into(cols, j, bytes, z_pair);
+    widen_into(cols, j, bytes, src.z_pair);
+    Ok(())
 }
 
 /// [`rgb_column`] for a patch inside the map on Armv7E-M: its 7 words straight from the 9
@@ -118,10 +121,7 @@ pub(super) fn rgb_column(
 #[cfg(autoscaler_smlad)]
 #[inline(always)]
 #[allow(unsafe_code)]
-fn rgb_inside(cols: &mut [i64], j: usize, [a, b, c]: [&[i8]; 3], z_pair: u32) {
-    if cols.len() < 2 * RGB_PATCH / LANES || a.len() < 9 || b.len() < 9 || c.len() < 9 {
-        return;
-    }
+fn rgb_inside(cols: &mut [i64; RGB_WORDS], j: usize, [a, b, c]: [&[i8; 9]; 3], z_pair: u32) {
     macro_rules! widen {
         () => {
             concat!(
@@ -133,10 +133,10 @@ fn rgb_inside(cols: &mut [i64], j: usize, [a, b, c]: [&[i8]; 3], z_pair: u32) {
             )
         };
     }
-    // SAFETY: reads bytes 0..9 of `a`, `b` and `c` (each at least 9 long: tested above; LDR
-    // and LDRH may be unaligned on M-profile cores) and writes the 8-byte slot `j & 1` of the
-    // first 7 word pairs of `cols` (at least 14 words: tested above); registers only
-    // otherwise; no stack; flags clobbered (SSUB16's GE bits).
+    // SAFETY: reads bytes 0..9 of `a`, `b` and `c` (9 bytes each, by their type; LDR and LDRH
+    // may be unaligned on M-profile cores) and writes the 8-byte slot `j & 1` of the 7 word
+    // pairs of `cols` (14 words, by its type); registers only otherwise; no stack; flags
+    // clobbered (SSUB16's GE bits).
     unsafe {
         core::arch::asm!(
             "ldr {x}, [{a}]",
@@ -175,11 +175,12 @@ fn rgb_inside(cols: &mut [i64], j: usize, [a, b, c]: [&[i8]; 3], z_pair: u32) {
 }
 
 /// Slot `j` (0 or 1) of each pixel-pair word pair of `cols` from the next 4 of `bytes`
-/// ([`word_of_bytes`]), for as many as both hold.
+/// ([`word_of_bytes`]): every caller passes as many pairs as `bytes` has words.
 #[cfg(not(autoscaler_smlad))]
 #[inline(always)]
 fn widen_into(cols: &mut [i64], j: usize, bytes: &[i8], z_pair: u32) {
-    for (d, b) in cols.chunks_exact_mut(2).zip(bytes.chunks_exact(LANES)) {
+    debug_assert_eq!(cols.len() / 2, bytes.len() / LANES);
+    for (d, b) in cols.chunks_exact_mut(2).zip(bytes.as_chunks::<LANES>().0) {
         d[j & 1] = word_of_bytes(b, z_pair);
     }
 }
@@ -191,6 +192,7 @@ fn widen_into(cols: &mut [i64], j: usize, bytes: &[i8], z_pair: u32) {
 #[inline(always)]
 #[allow(unsafe_code)]
 fn widen_into(cols: &mut [i64], j: usize, bytes: &[i8], z_pair: u32) {
+    debug_assert_eq!(cols.len() / 2, bytes.len() / LANES);
     let words = (cols.len() / 2).min(bytes.len() / LANES);
     if words == 0 {
         return;
@@ -273,60 +275,65 @@ pub(super) fn pointwise_columns(
 
 /// Slot `j` (0 or 1) of a pixel pair's interleaved column words straight from the input bytes,
 /// for `C_in` a multiple of 4 (each word then holds 4 channels of one tap): the same words as
-/// [`gather`](super::super::gather) and [`word`](super::word) give for the patch centred on input column `x` of the rows whose
-/// element offsets (of the frame's first column) are `rows` (`None`: outside the map).
+/// [`gather`](super::super::gather) and [`word`](super::word) give for the patch centred on
+/// input column `x` of `src`'s rows; the words past the patch's are zero taps.
+///
+/// # Errors
+/// [`Error::Internal`] if `cols` cannot hold the patch or a tap inside the map lies outside
+/// the input (the frame's and the block's sizing guarantee neither).
 #[inline(always)]
-pub(super) fn column(cols: &mut [i64], j: usize, src: &Source<'_>, x: usize, cin: usize) {
-    let Source {
-        input,
-        rows,
-        x0,
-        in_w,
-        z_pair,
-    } = *src;
-    let k = rows.len();
+pub(super) fn column(
+    cols: &mut [i64],
+    j: usize,
+    src: &Source<'_>,
+    x: usize,
+    cin: usize,
+) -> Result<(), Error> {
+    let k = src.rows.len();
     let (half, per_tap) = (k / 2, cin / LANES);
+    // The next tap's first word pair.
     let mut at = 0;
-    for &row in rows {
+    for &row in src.rows {
         // A patch row inside the map is `k·C_in` consecutive input bytes: one widening run.
-        if let Some(row) = row {
-            let whole = x.checked_sub(half).filter(|&left| left + k <= in_w);
-            if let Some(left) = whole {
-                let i = row + (left - x0) * cin;
-                let dst = cols.get_mut(2 * at..2 * (at + k * per_tap));
-                if let (Some(dst), Some(src)) = (dst, input.get(i..i + k * cin)) {
-                    widen_into(dst, j, src, z_pair);
-                    at += k * per_tap;
-                    continue;
-                }
-            }
+        let whole = x.checked_sub(half).filter(|&left| left + k <= src.in_w);
+        if let (Some(row), Some(left)) = (row, whole) {
+            let dst = next_taps(cols, &mut at, k * per_tap)?;
+            widen_into(dst, j, src.bytes(row, left, cin, k * cin)?, src.z_pair);
+            continue;
         }
         for kx in 0..k {
             let ix = (x + kx).wrapping_sub(half);
-            let dst = cols.get_mut(2 * at..2 * (at + per_tap)).unwrap_or(&mut []);
-            let src = match row {
-                Some(row) if ix < in_w => {
-                    let i = row + (ix - x0) * cin;
-                    input.get(i..i + cin)
+            let dst = next_taps(cols, &mut at, per_tap)?;
+            match row {
+                Some(row) if ix < src.in_w => {
+                    widen_into(dst, j, src.bytes(row, ix, cin, cin)?, src.z_pair)
                 }
-                _ => None,
-            };
-            match src {
-                Some(src) => widen_into(dst, j, src, z_pair),
-                None => {
-                    for d in dst.chunks_exact_mut(2) {
-                        d[j & 1] = 0;
-                    }
-                }
+                _ => zero_slot(dst, j),
             }
-            at += per_tap;
         }
     }
-    for d in cols
-        .get_mut(2 * at..)
-        .unwrap_or(&mut [])
-        .chunks_exact_mut(2)
-    {
+    zero_slot(cols.get_mut(2 * at..).ok_or_else(internal)?, j);
+    Ok(())
+}
+
+/// The `words` word pairs of `cols` from pair `*at`, which then moves past them.
+#[inline(always)]
+fn next_taps<'c>(
+    cols: &'c mut [i64],
+    at: &mut usize,
+    words: usize,
+) -> Result<&'c mut [i64], Error> {
+    let dst = cols
+        .get_mut(2 * *at..2 * (*at + words))
+        .ok_or_else(internal)?;
+    *at += words;
+    Ok(dst)
+}
+
+/// Slot `j` (0 or 1) of each word pair of `cols` a zero tap.
+#[inline(always)]
+fn zero_slot(cols: &mut [i64], j: usize) {
+    for d in cols.chunks_exact_mut(2) {
         d[j & 1] = 0;
     }
 }
