@@ -7,7 +7,7 @@
 use crate::error::Error;
 use crate::graph::Requant;
 use crate::map::{Frame, Interval, MapMut, Rect};
-use crate::numerics::{bilinear_weights, blend_rows, clamp_i8, requantize, Rescale, TapWalk};
+use crate::numerics::{bilinear_weights, blend_rows, clamp_i8, requantize, Rescale, Tap, TapWalk};
 use crate::pyramid::{second_tap, tap};
 
 pub use crate::map::MapRef;
@@ -96,18 +96,25 @@ pub fn upsample_region_with(
                 .ok_or(Error::KernelShape)
         };
         let (top, bottom) = (row(ty.i0)?, row(ty.i1)?);
+        // One output pixel from its four source pixels, column taps `tx`.
+        let corners = |dst: &mut [i8], tx: Tap| -> Result<(), Error> {
+            let (x0, x1) = (tx.i0 - fx0, tx.i1 - fx0);
+            let (v00, v01) = (pixel(top, x0, c)?, pixel(top, x1, c)?);
+            let (v10, v11) = (pixel(bottom, x0, c)?, pixel(bottom, x1, c)?);
+            blend(
+                dst,
+                [v00, v01, v10, v11],
+                bilinear_weights(tx.lambda10, ty.lambda10),
+            );
+            Ok(())
+        };
         let at = out_frame.index(region.x.start, y);
         let out_row = output
             .get_mut(at..at + region.x.len() * c)
             .ok_or(Error::KernelShape)?;
         if run < 1 {
             for (x, dst) in (region.x.start..region.x.end).zip(out_row.chunks_exact_mut(c)) {
-                let tx = tap(x, input.width, out_w);
-                let (x0, x1) = (tx.i0 - fx0, tx.i1 - fx0);
-                let (v00, v01) = (pixel(top, x0, c)?, pixel(top, x1, c)?);
-                let (v10, v11) = (pixel(bottom, x0, c)?, pixel(bottom, x1, c)?);
-                let w = bilinear_weights(tx.lambda10, ty.lambda10);
-                blend(dst, [v00, v01, v10, v11], w);
+                corners(dst, tap(x, input.width, out_w))?;
             }
             continue;
         }
@@ -125,12 +132,7 @@ pub fn upsample_region_with(
             if span > columns.len() {
                 // Not an up-sampling (a map resampled to a smaller size): corner by corner.
                 for dst in out_run.chunks_exact_mut(c) {
-                    let t = second_tap(walk.next().ok_or(Error::KernelShape)?);
-                    let (x0, x1) = (t.i0 - fx0, t.i1 - fx0);
-                    let (v00, v01) = (pixel(top, x0, c)?, pixel(top, x1, c)?);
-                    let (v10, v11) = (pixel(bottom, x0, c)?, pixel(bottom, x1, c)?);
-                    let w = bilinear_weights(t.lambda10, ty.lambda10);
-                    blend(dst, [v00, v01, v10, v11], w);
+                    corners(dst, second_tap(walk.next().ok_or(Error::KernelShape)?))?;
                 }
                 continue;
             }
@@ -193,7 +195,7 @@ impl<'a> ColumnRecords<'a> {
     /// # Errors
     /// [`Error::KernelShape`] if a column of the tap is not held.
     #[inline]
-    pub(crate) fn record(&self, t: crate::numerics::Tap) -> Result<[i32; 4], Error> {
+    pub(crate) fn record(&self, t: Tap) -> Result<[i32; 4], Error> {
         let (d0, d1) = (t.i0.wrapping_sub(self.first), t.i1.wrapping_sub(self.first));
         if d0 > d1 || d1 >= self.held {
             return Err(Error::KernelShape);

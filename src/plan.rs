@@ -382,6 +382,17 @@ struct AxisSummary {
     level_windows: [usize; MAX_OPS],
 }
 
+impl AxisSummary {
+    /// Before any tile: every interval and sum 0.
+    const ZERO: AxisSummary = AxisSummary {
+        max_q: 0,
+        max_pyramid: 0,
+        max_frame: [0; MAX_OPS],
+        sum_len: [0; MAX_OPS],
+        level_windows: [0; MAX_OPS],
+    };
+}
+
 fn summarize(
     geo: &Geometry,
     graph: &Graph,
@@ -391,13 +402,7 @@ fn summarize(
     level: usize,
     own_buffers: bool,
 ) -> AxisSummary {
-    let mut s = AxisSummary {
-        max_q: 0,
-        max_pyramid: 0,
-        max_frame: [0; MAX_OPS],
-        sum_len: [0; MAX_OPS],
-        level_windows: [0; MAX_OPS],
-    };
+    let mut s = AxisSummary::ZERO;
     for (t0, t1) in pieces(n, tile) {
         let r = geo.axis(graph, k, n, level, t0, t1);
         s.max_q = s.max_q.max(r.q.len());

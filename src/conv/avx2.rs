@@ -140,13 +140,8 @@ fn conv_avx2(
     }
     let packed = &packed[..packed_len(&g)];
     let layout = |rows, width| Strip {
-        k,
         rows,
-        width,
-        cin: g.cin,
-        stride: cin2,
-        pad: 0,
-        tail: 0,
+        ..Strip::row(&g, width, cin2, 0)
     };
     let mut strip = [0i16; STRIP2_MAX];
     let to = |v: i8| i16::from(v) - z_in;
@@ -301,15 +296,12 @@ fn conv_avxvnni(
     // block holds its two 8-channel vectors side by side.
     let conv = Blocked {
         lanes: token,
-        layout: Strip {
-            k: g.k,
-            rows: 1,
-            width: BLOCK,
-            cin: g.cin,
-            stride: g.cin_padded,
-            pad: (i32::from(layer.record.input_zero) + 128) as u8,
-            tail: 0,
-        },
+        layout: Strip::row(
+            &g,
+            BLOCK,
+            g.cin_padded,
+            (i32::from(layer.record.input_zero) + 128) as u8,
+        ),
         packed,
         order: Order::Paired,
         cout: g.cout,

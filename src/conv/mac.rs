@@ -20,7 +20,7 @@ use super::Maps;
 /// method is `#[inline(always)]`, for the kernel's `#[target_feature]` function to inline.
 pub(crate) trait Lanes: Copy {
     /// A strip element: an activation as the kernel stores it.
-    type In: Copy;
+    type In: Copy + Default;
     /// A packed weight.
     type W: Copy;
     /// One input group, broadcast to every lane.

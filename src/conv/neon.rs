@@ -203,15 +203,7 @@ fn conv_neon(
     let z_in = i16::from(layer.record.input_zero);
     let conv = Blocked {
         lanes: token,
-        layout: Strip {
-            k: g.k,
-            rows: 1,
-            width: BLOCK,
-            cin: g.cin,
-            stride: g.cin,
-            pad: 0,
-            tail: 0,
-        },
+        layout: Strip::row(&g, BLOCK, g.cin, 0),
         packed,
         order: Order::Blocked,
         cout: g.cout,
@@ -280,15 +272,7 @@ fn conv_sdot(
     // C_in meet zero weights.
     let conv = Blocked {
         lanes: token,
-        layout: Strip {
-            k: g.k,
-            rows: 1,
-            width: BLOCK,
-            cin: g.cin,
-            stride: g.cin_padded,
-            pad: layer.record.input_zero,
-            tail: 0,
-        },
+        layout: Strip::row(&g, BLOCK, g.cin_padded, layer.record.input_zero),
         packed,
         order: Order::Blocked,
         cout: g.cout,

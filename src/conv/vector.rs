@@ -16,6 +16,8 @@ use crate::format::{Layer, LayerKind};
 use crate::map::Rect;
 
 use super::kernel::{Call, Kernel};
+#[cfg(target_arch = "x86_64")]
+use super::Params;
 use super::{Maps, PreparedLayer};
 
 /// A conv layer's counts as a vector kernel packs it. `C_in` is padded to the group of input
@@ -61,6 +63,47 @@ impl PackShape {
     }
 }
 
+/// NUMERICS.md §8's bounds behind the x86 kernels' fast requantization (i32 lanes, no
+/// intermediate clamps), which is exact where no step of the output stage can saturate.
+#[cfg(target_arch = "x86_64")]
+pub(crate) struct Saturation {
+    /// `|z_out|`.
+    z_out: i128,
+    /// `|rq(r − z_res)|` for `|r − z_res| ≤ 255`, plus 1 for the floor of negative values (0
+    /// without a residual, or with a shift outside `1..=62`, which the callers refuse).
+    residual: i128,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Saturation {
+    pub(crate) fn of(layer: &Layer<'_>) -> Saturation {
+        let rec = &layer.record;
+        let (m, n) = (rec.residual_multiplier, rec.residual_shift);
+        let residual = if rec.residual && (1..=62).contains(&n) {
+            ((255 * i128::from(m).abs() + (1i128 << (n - 1))) >> n) + 1
+        } else {
+            0
+        };
+        Saturation {
+            z_out: i128::from(rec.output_zero).abs(),
+            residual,
+        }
+    }
+
+    /// Whether no step of channel `o`'s output stage can saturate, `sum_abs` its `Σ|w|` and its
+    /// shift in `1..=62`: `|acc| ≤ 255·Σ|w|` (`|x − z_in| ≤ 255`), with the bias it must fit
+    /// i32, and so must `z_out + rq(acc + bias) + rq_res(r − z_res)`.
+    pub(crate) fn unsaturated(&self, params: &Params<'_>, o: usize, sum_abs: i64) -> bool {
+        let n = params.shift(o);
+        let s_max = 255 * sum_abs + i64::from(params.bias(o)).abs();
+        let rq_max = ((i128::from(s_max) * i128::from(params.multiplier(o)).abs()
+            + (1i128 << (n - 1)))
+            >> n)
+            + 1;
+        s_max <= i64::from(i32::MAX) && self.z_out + rq_max + self.residual <= i128::from(i32::MAX)
+    }
+}
+
 /// [`super::kernel::Kernel::run`] of a vector kernel `K` whose stack form is at most `N` words:
 /// `run(layer, form, maps)` for a stride-1 call of a layer `K` prepares, on the call's prepared
 /// form where it is `K`'s, else on one [`Kernel::prepare`] writes on the stack for this call;
@@ -82,7 +125,7 @@ pub(crate) fn run_prepared<K: Kernel, const N: usize>(
 
 /// The [`Kernel`] of the vector kernel whose token is `$token`, named `$name`: prepared by
 /// `$words` and `$prepare` (on the stack, in at most `$max` words, where the call has no
-/// prepared form), run on stride-1 calls by [`run_prepared`] and the kernel's
+/// prepared form; `$prepare` gets exactly `$words` words, zeroed), run on stride-1 calls by [`run_prepared`] and the kernel's
 /// `#[target_feature]` function `$conv(token, layer, form, maps, region)`; `false` (nothing
 /// written) for a strided call and a layer outside the kernel's budgets.
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
@@ -97,6 +140,10 @@ macro_rules! vector_kernel {
                 $words(layer)
             }
             fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
+                if $words(layer) != Some(dst.len()) {
+                    return false;
+                }
+                dst.fill(0);
                 $prepare(layer, dst)
             }
             fn run(self, call: super::kernel::Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
@@ -162,13 +209,24 @@ pub(crate) struct Strip<T> {
     pub(crate) cin: usize,
     /// Elements per strip pixel: `C_in`, or `C_in` rounded up to the kernel's channel group.
     pub(crate) stride: usize,
-    /// What padding taps, and the pixels past a short block, hold.
+    /// What padding taps, and the pixels past a short block, hold (the elements past `C_in`
+    /// of a pixel hold 0, which meets zero weights).
     pub(crate) pad: T,
-    /// What the elements past `C_in` of a pixel hold.
-    pub(crate) tail: T,
 }
 
 impl<T> Strip<T> {
+    /// The strip of a block of one output row of `width` pixels of a layer of shape `g`,
+    /// `stride` elements a pixel, padding `pad`.
+    pub(crate) fn row(g: &PackShape, width: usize, stride: usize, pad: T) -> Self {
+        Strip {
+            k: g.k,
+            rows: 1,
+            width,
+            cin: g.cin,
+            stride,
+            pad,
+        }
+    }
     /// Pixels per strip row: the block's and the kernel's halo.
     pub(crate) fn strip_w(&self) -> usize {
         self.width + self.k - 1
@@ -195,7 +253,7 @@ pub(crate) struct Block {
 /// `layout.len()` elements filled; vector loads may run past them). Returns `false`, writing
 /// nothing, if the buffer is shorter than a block's strip; `run`'s first error.
 #[inline(always)]
-pub(crate) fn run_blocks<T: Copy>(
+pub(crate) fn run_blocks<T: Copy + Default>(
     maps: Maps<'_, '_>,
     region: &Rect,
     strip: &mut [T],
@@ -268,7 +326,7 @@ struct InputSide<'a> {
 /// lengths and the guarded fills keep the copies inline (no memset/memcpy calls for a few
 /// bytes).
 #[inline(always)]
-fn fill_strip<T: Copy>(
+fn fill_strip<T: Copy + Default>(
     strip: &mut [T],
     from: &InputSide<'_>,
     layout: &Strip<T>,
@@ -309,7 +367,7 @@ fn fill_strip<T: Copy>(
                 for (d, &s) in d.iter_mut().zip(src) {
                     *d = to(s);
                 }
-                d[cin..].fill(layout.tail);
+                d[cin..].fill(T::default());
             }
         }
     }

@@ -86,7 +86,7 @@ unsafe fn conv_avx512(
     };
     let rec = &layer.record;
     let k = g.k;
-    let (cin, cout, cin4, cout16) = (g.cin, g.cout, g.cin_padded, g.cout_to(16));
+    let (cout, cin4, cout16) = (g.cout, g.cin_padded, g.cout_to(16));
     let kk = k * k;
     let groups = cin4 / 4;
     let z_in = i32::from(rec.input_zero);
@@ -128,15 +128,7 @@ unsafe fn conv_avx512(
     // past the block's n pixels hold `pad`, channels past C_in 0.
     let conv = Blocked {
         lanes: token,
-        layout: Strip {
-            k,
-            rows: 1,
-            width: BLOCK,
-            cin,
-            stride: cin4,
-            pad: (z_in + 128) as u8,
-            tail: 0,
-        },
+        layout: Strip::row(&g, BLOCK, cin4, (z_in + 128) as u8),
         packed,
         order: Order::Blocked,
         cout,

@@ -225,13 +225,7 @@ pub(super) fn stream_summary(
     strip: usize,
     level: usize,
 ) -> AxisSummary {
-    let mut s = AxisSummary {
-        max_q: 0,
-        max_pyramid: 0,
-        max_frame: [0; MAX_OPS],
-        sum_len: [0; MAX_OPS],
-        level_windows: [0; MAX_OPS],
-    };
+    let mut s = AxisSummary::ZERO;
     let mut done = StreamDone::START;
     let mut step = StreamStep::NONE;
     for (t0, t1) in super::pieces(n, strip) {

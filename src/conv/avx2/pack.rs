@@ -6,6 +6,7 @@ use crate::format::Layer;
 
 use super::super::words::view_mut;
 
+use super::super::vector::Saturation;
 use super::super::{PackShape, Params};
 use super::{BLOCK, COUT_MAX, PACK_MAX, STRIP_MAX};
 
@@ -72,16 +73,13 @@ pub(super) fn shift_constants(n: u8) -> (i64, i64, i64) {
 /// flag word says whether bounds computed from the weights, biases and multipliers prove that
 /// no step of NUMERICS.md §8 can saturate (the vectorised requantization is then exact);
 /// otherwise every output goes through the scalar [`crate::numerics`] functions (see
-/// [`write_constants`]). Returns `false`, writing nothing meaningful, for a layer outside the
-/// budgets.
+/// [`write_constants`]). `words` is exactly [`prepared_words`] long and zeroed, as
+/// `vector_kernel!`'s `prepare` passes them. Returns `false`, writing nothing meaningful, for a
+/// layer outside the budgets.
 pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
-    let (Some(g), Some(n_words)) = (shape(layer), prepared_words(layer)) else {
+    let Some(g) = shape(layer) else {
         return false;
     };
-    if words.len() != n_words {
-        return false;
-    }
-    words.fill(0);
     let n8 = g.cout_to(8);
     let pairs = g.cin_padded / 2;
     let weights = layer.weight_bytes();
@@ -143,14 +141,7 @@ pub(super) fn write_constants(
     let (correction, constants) = constants.split_at_mut(n8);
     let (bias, mult) = view_mut::<i32>(constants).split_at_mut(n8);
     let shift_ok = |n: u8| (1..=62).contains(&n);
-    let residual_bound = if rec.residual && shift_ok(rec.residual_shift) {
-        // |rq(r − z_res)| for |r − z_res| ≤ 255, plus 1 for the floor of negative values.
-        ((255 * i128::from(rec.residual_multiplier).abs() + (1i128 << (rec.residual_shift - 1)))
-            >> rec.residual_shift)
-            + 1
-    } else {
-        0
-    };
+    let bounds = Saturation::of(layer);
     let mut fast_ok = taps > 0 && (!rec.residual || shift_ok(rec.residual_shift));
     for (o, w) in weights.chunks_exact(taps.max(1)).take(cout).enumerate() {
         let sum_abs = w
@@ -164,16 +155,9 @@ pub(super) fn write_constants(
             fast_ok = false;
             continue;
         }
-        // |acc| ≤ 255·Σ|w| (|x − z_in| ≤ 255): with the bias it must fit i32 unsaturated, and
-        // so must z_out + rq(acc + bias) + rq_res(r − z_res). (The wrapping sum of the raw
-        // accumulator and `bias + correction` is then the exact `acc + bias`.)
-        let s_max = 255 * sum_abs + i64::from(params.bias(o)).abs();
-        let rq_max = ((i128::from(s_max) * i128::from(params.multiplier(o)).abs()
-            + (1i128 << (n - 1)))
-            >> n)
-            + 1;
-        fast_ok &= s_max <= i64::from(i32::MAX)
-            && i128::from(rec.output_zero).abs() + rq_max + residual_bound <= i128::from(i32::MAX);
+        // (Unsaturated, the wrapping sum of the raw accumulator and `bias + correction` is the
+        // exact `acc + bias`.)
+        fast_ok &= bounds.unsaturated(&params, o, sum_abs);
         let at = lane_order(o);
         (round[at], shift[at], correction[at]) = shift_constants(n);
     }
@@ -211,19 +195,16 @@ pub(super) const VNNI_PACK_MAX: usize = 9 * 64 * 64;
 pub(super) const VNNI_WORDS_MAX: usize =
     CONSTANT_ROWS * COUT_MAX + 1 + COUT_MAX / 2 + VNNI_PACK_MAX / 8;
 
-/// Writes the layer's AVX-VNNI form into `words` (exactly [`vnni_prepared_words`] long): the
+/// Writes the layer's AVX-VNNI form into `words` (exactly [`vnni_prepared_words`] long and
+/// zeroed, as `vector_kernel!`'s `prepare` passes them): the
 /// constant rows for accumulators `Σ w·u` with `u = x + 128` (correction `−(z_in + 128)·Σw`,
 /// folded into the bias row and kept in a row of its own for the scalar path), then the weights
 /// in `[co/16][tap][ci/4][co%16][ci%4]` (i8, zero past C_in and C_out: the AVX-512 VNNI
 /// kernel's layout, each 64-byte group two 8-channel halves). `false` outside the budgets.
 pub(crate) fn prepare_vnni(layer: &Layer<'_>, words: &mut [i64]) -> bool {
-    let (Some(g), Some(n_words)) = (vnni_shape(layer), vnni_prepared_words(layer)) else {
+    let Some(g) = vnni_shape(layer) else {
         return false;
     };
-    if words.len() != n_words {
-        return false;
-    }
-    words.fill(0);
     let kk = g.k * g.k;
     let groups = g.cin_padded / 4;
     let n8 = g.cout_to(8);

@@ -59,16 +59,13 @@ pub(crate) fn prepared_words(layer: &Layer<'_>, form: Form) -> Option<usize> {
     Some(correction_words(&g, form) + packed_len(&g, form).div_ceil(per_word))
 }
 
-/// Writes the layer's `form` into `words` (exactly [`prepared_words`] long). Returns `false`,
-/// writing nothing meaningful, for a layer outside the budgets.
+/// Writes the layer's `form` into `words` (exactly [`prepared_words`] long and zeroed, as
+/// `vector_kernel!`'s `prepare` passes them). Returns `false`, writing nothing meaningful, for
+/// a layer outside the budgets.
 pub(crate) fn prepare(layer: &Layer<'_>, form: Form, words: &mut [i64]) -> bool {
-    let (Some(g), Some(n_words)) = (shape(layer), prepared_words(layer, form)) else {
+    let Some(g) = shape(layer) else {
         return false;
     };
-    if words.len() != n_words {
-        return false;
-    }
-    words.fill(0);
     let kk = g.k * g.k;
     let taps = kk * g.cin;
     let weights = layer.weight_bytes();

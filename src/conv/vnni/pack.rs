@@ -5,6 +5,7 @@ use crate::format::Layer;
 
 use super::super::words::view_mut;
 
+use super::super::vector::Saturation;
 use super::super::{PackShape, Params};
 use super::{BLOCK, COUT_MAX, PACK_MAX, STRIP_MAX};
 
@@ -38,18 +39,15 @@ pub(super) const CONSTANT_ROWS: usize = 7;
 /// Largest prepared form, the stack buffer of an unprepared call.
 pub(super) const WORDS_MAX: usize = CONSTANT_ROWS * COUT_MAX + 1 + PACK_MAX / 8;
 
-/// Writes the layer's form for this kernel into `words` (exactly [`prepared_words`] long):
+/// Writes the layer's form for this kernel into `words` (exactly [`prepared_words`] long and
+/// zeroed, as `vector_kernel!`'s `prepare` passes them):
 /// weights packed into `[co/16][tap][ci/4][co%16][ci%4]`, zero where co ≥ C_out or ci ≥ C_in,
 /// and the per-channel constants, which fold the bias and the zero-point correction. Returns
 /// `false`, writing nothing meaningful, for a layer outside the budgets.
 pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
-    let (Some(g), Some(n_words)) = (shape(layer), prepared_words(layer)) else {
+    let Some(g) = shape(layer) else {
         return false;
     };
-    if words.len() != n_words {
-        return false;
-    }
-    words.fill(0);
     let rec = &layer.record;
     let params = Params::of(layer);
     let n16 = g.cout_to(16);
@@ -70,14 +68,7 @@ pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
     let (fast_round, constants) = constants.split_at_mut(n16);
     let (fast_shift, fast32) = constants.split_at_mut(n16);
     let (fast_offset, fast_mult) = view_mut::<i32>(fast32).split_at_mut(n16);
-    let residual_bound = if rec.residual {
-        // |rq(r − z_res)| for |r − z_res| ≤ 255, plus 1 for the floor of negative values.
-        ((255 * i128::from(rec.residual_multiplier).abs() + (1i128 << (rec.residual_shift - 1)))
-            >> rec.residual_shift)
-            + 1
-    } else {
-        0
-    };
+    let bounds = Saturation::of(layer);
     let mut fast_ok = true;
     for (o, w) in weights.chunks_exact(taps).take(g.cout).enumerate() {
         let (cb, lane) = (o / 16, o % 16);
@@ -104,15 +95,7 @@ pub(crate) fn prepare(layer: &Layer<'_>, words: &mut [i64]) -> bool {
         let n = params.shift(o);
         round[o] = 1i64 << (n - 1);
         shift[o] = i64::from(n);
-        // |acc| ≤ 255·Σ|w| (|x − z_in| ≤ 255): with the bias it must fit i32 unsaturated, and
-        // so must z_out + rq(acc + bias) + rq_res(r − z_res).
-        let s_max = 255 * sum_abs + i64::from(params.bias(o)).abs();
-        let rq_max = ((i128::from(s_max) * i128::from(params.multiplier(o)).abs()
-            + (1i128 << (n - 1)))
-            >> n)
-            + 1;
-        fast_ok &= s_max <= i64::from(i32::MAX)
-            && i128::from(rec.output_zero).abs() + rq_max + residual_bound <= i128::from(i32::MAX);
+        fast_ok &= bounds.unsaturated(&params, o, sum_abs);
         // bias − correction may wrap: the lane sum with the accumulator is exact when the true
         // value fits i32, which the bound above guarantees.
         fast_offset[o] = params.bias(o).wrapping_sub((z_in + 128) * sum);
