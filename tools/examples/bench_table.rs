@@ -246,7 +246,7 @@ fn run() -> Result<(), String> {
         );
         if let Some(float) = &float {
             let r = Reference::new(float);
-            let rv = reference::ImageView {
+            let rv = reference::ReferenceImage {
                 width: w,
                 height: h,
                 channels,

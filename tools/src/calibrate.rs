@@ -15,9 +15,9 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use crate::model_file::{Network, OpKind, Src};
+use crate::model_file::{FloatOpKind, Network, Src};
 use crate::quantize::{sqnr_db, QuantParams};
-use crate::reference::{ImageView, LayerObserver, Reference, ReferenceError, Tensor};
+use crate::reference::{LayerObserver, Reference, ReferenceError, ReferenceImage, Tensor};
 
 /// The range factors tried by [`Clipping::Mse`]: the calibrated range `[lo, hi]` becomes
 /// `[f·lo, f·hi]`. Factor 1 is plain min/max.
@@ -51,8 +51,8 @@ pub struct ModelInput {
 
 impl ModelInput {
     /// A borrowed view for [`Reference::run`].
-    pub fn view(&self) -> ImageView<'_> {
-        ImageView {
+    pub fn view(&self) -> ReferenceImage<'_> {
+        ReferenceImage {
             width: self.width,
             height: self.height,
             channels: self.channels,
@@ -414,9 +414,9 @@ pub fn resolve_op_params(net: &Network, layers: &[LayerCalibration]) -> Vec<Quan
     let mut out: Vec<QuantParams> = Vec::with_capacity(net.ops.len());
     for (i, op) in net.ops.iter().enumerate() {
         let p = match op.kind {
-            OpKind::Relu | OpKind::Upsample { .. } => match op.inputs[0] {
+            FloatOpKind::Relu | FloatOpKind::Upsample { .. } => match op.inputs[0] {
                 Src::Op(j) => out[j],
-                Src::Input if op.net == crate::model_file::Net::Attention => out[net.features],
+                Src::Input if op.net == crate::model_file::SubNet::Attention => out[net.features],
                 Src::Input => QuantParams::INPUT,
             },
             _ => layers

@@ -8,7 +8,7 @@ use serde_json::{json, Value};
 
 use crate::calibrate::{calibrate, CalibrateError, Calibration, Clipping, ModelInput};
 use crate::fidelity::{int8_vs_reference, Fidelity, FidelityError};
-use crate::model_file::{FloatModel, OpKind};
+use crate::model_file::{FloatModel, FloatOpKind};
 use crate::quantize::{quantize_model, QuantizeError, QuantizedModel};
 use crate::reference::Reference;
 
@@ -92,7 +92,7 @@ pub fn convert(
         .layers
         .iter()
         .map(|l| match net.ops[l.op].kind {
-            OpKind::Conv { layer, .. } => Some(layer),
+            FloatOpKind::Conv { layer, .. } => Some(layer),
             _ => None,
         })
         .collect();

@@ -23,7 +23,8 @@ use serde::Serialize;
 use thiserror::Error;
 
 use crate::flow_io::{
-    decode_disparity_png, decode_kitti_flow_png, parse_flo, parse_pfm, Disparity, Flow, FormatError,
+    decode_disparity_png, decode_kitti_flow_png, parse_flo, parse_pfm, Disparity, Flow,
+    FlowFileError,
 };
 use crate::matching::geometry::transfer;
 use crate::matching::linalg::Mat3;
@@ -77,7 +78,7 @@ pub enum EvalError {
         /// The file.
         path: PathBuf,
         /// What is wrong.
-        source: FormatError,
+        source: FlowFileError,
     },
 }
 
@@ -350,7 +351,7 @@ pub fn read_predicted_flow(path: &Path) -> Result<Flow, EvalError> {
         }
     };
     flow.map_err(|source| match source {
-        FormatError::Io { path, source } => EvalError::Io { path, source },
+        FlowFileError::Io { path, source } => EvalError::Io { path, source },
         source => EvalError::Format {
             path: path.to_path_buf(),
             source,

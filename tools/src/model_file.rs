@@ -23,9 +23,13 @@ mod layers;
 mod network;
 mod rewrite;
 
-pub use config::*;
-use layers::*;
-pub use network::*;
+pub use config::{ConfigVariant, Fusion, LayerOp, LayerSpec, ModelConfig, ScaleFactor};
+pub use network::{Conv, FloatOp, FloatOpKind, LayerFlags, Network, Src, SubNet};
+
+// Used here and, through their `use super::*`, by the submodules.
+use config::{check_common, check_format, default_bn_eps, parse_scales};
+use layers::{list_channels, RawConfigV2};
+use network::{block_network, graph_network};
 
 /// A loaded, validated, BN-folded float model.
 #[derive(Debug, Clone, PartialEq)]
@@ -69,21 +73,21 @@ impl FloatModel {
     }
 
     /// Every conv in blob order with its role.
-    pub fn layers(&self) -> Vec<(&Conv, LayerRole)> {
+    pub fn layers(&self) -> Vec<(&Conv, LayerFlags)> {
         self.net
             .ops
             .iter()
             .filter_map(|op| match op.kind {
-                OpKind::Conv {
+                FloatOpKind::Conv {
                     layer,
                     residual,
                     relu,
                 } => Some((
                     &self.net.convs[layer],
-                    LayerRole {
+                    LayerFlags {
                         relu,
                         residual: residual.is_some(),
-                        attention: op.net == Net::Attention,
+                        attention: op.net == SubNet::Attention,
                     },
                 )),
                 _ => None,
@@ -96,7 +100,7 @@ impl FloatModel {
         self.net
             .ops
             .iter()
-            .filter(|op| matches!(op.kind, OpKind::Conv { .. }))
+            .filter(|op| matches!(op.kind, FloatOpKind::Conv { .. }))
             .map(|op| op.name.clone())
             .collect()
     }
@@ -135,19 +139,33 @@ impl std::error::Error for ModelError {}
 
 #[cfg(test)]
 mod tests {
+    use super::layers::parse_list;
+    use super::network::reference_order;
     use super::*;
     use serde_json::Value;
 
     #[test]
     fn scales_reduce_to_small_fractions() {
-        assert_eq!(Scale::from_f64(0.5), Some(Scale { num: 1, den: 2 }));
-        assert_eq!(Scale::from_f64(1.5), Some(Scale { num: 3, den: 2 }));
-        assert_eq!(Scale::from_f64(2.0), Some(Scale { num: 2, den: 1 }));
-        assert_eq!(Scale::from_f64(1.0 / 3.0), Some(Scale { num: 1, den: 3 }));
-        assert_eq!(Scale::from_f64(0.01), None);
-        assert_eq!(Scale::from_f64(17.0), None);
-        assert_eq!(Scale::from_f64(f64::NAN), None);
-        assert_eq!(Scale::from_f64(-1.0), None);
+        assert_eq!(
+            ScaleFactor::from_f64(0.5),
+            Some(ScaleFactor { num: 1, den: 2 })
+        );
+        assert_eq!(
+            ScaleFactor::from_f64(1.5),
+            Some(ScaleFactor { num: 3, den: 2 })
+        );
+        assert_eq!(
+            ScaleFactor::from_f64(2.0),
+            Some(ScaleFactor { num: 2, den: 1 })
+        );
+        assert_eq!(
+            ScaleFactor::from_f64(1.0 / 3.0),
+            Some(ScaleFactor { num: 1, den: 3 })
+        );
+        assert_eq!(ScaleFactor::from_f64(0.01), None);
+        assert_eq!(ScaleFactor::from_f64(17.0), None);
+        assert_eq!(ScaleFactor::from_f64(f64::NAN), None);
+        assert_eq!(ScaleFactor::from_f64(-1.0), None);
     }
 
     fn config_json(variant: &str, scales: &str, att: usize) -> String {
@@ -161,7 +179,7 @@ mod tests {
     #[test]
     fn config_validation_names_the_field() {
         let ok = ModelConfig::from_json(&config_json("x4", "[0.5,1.0,1.5,2.0]", 4)).unwrap();
-        assert_eq!(ok.variant, Variant::X4);
+        assert_eq!(ok.variant, ConfigVariant::X4);
         assert_eq!(ok.unit_scale_index(), Some(1));
         let e = ModelConfig::from_json(&config_json("x8", "[1.0]", 0)).unwrap_err();
         assert!(e.to_string().contains("unknown variant \"x8\""), "{e}");
@@ -233,7 +251,7 @@ mod tests {
         .unwrap();
         assert_eq!(ok.version, 2);
         assert_eq!(ok.channels, 8);
-        assert_eq!(ok.variant, Variant::Graph { attention: false });
+        assert_eq!(ok.variant, ConfigVariant::Graph { attention: false });
         let cases = [
             (
                 r#"{"name":"a","op":"conv","in":"input","out":4,"kk":3}"#,
@@ -348,7 +366,7 @@ mod tests {
         // conv2 adds its block input; the nets' last blocks have no final ReLU.
         assert_eq!(
             net.ops[4].kind,
-            OpKind::Conv {
+            FloatOpKind::Conv {
                 layer: 4,
                 residual: Some(Src::Op(2)),
                 relu: false
@@ -357,7 +375,7 @@ mod tests {
         assert_eq!(net.ops[5].inputs, vec![Src::Input]);
         assert_eq!(
             net.ops[7].kind,
-            OpKind::Conv {
+            FloatOpKind::Conv {
                 layer: 6,
                 residual: Some(Src::Op(5)),
                 relu: false

@@ -15,7 +15,7 @@
 
 use std::fmt;
 
-use autoscaler::format::{FusionRecord, InputKind, LayerRecord, Variant as BlobVariant};
+use autoscaler::format::{FusionRecord, InputKind, LayerRecord, Variant};
 use autoscaler::numerics::{quantize_multiplier, softmax_exp_table};
 use autoscaler::{FormatError, Model};
 
@@ -23,7 +23,7 @@ use crate::blob::{
     layer_kind, write_blob, BlobContents, BlobError, BlobGraph, OpCode, OpRecord, QuantLayer, NO_OP,
 };
 use crate::calibrate::Calibration;
-use crate::model_file::{Conv, FloatModel, Fusion, Net, OpKind, Src};
+use crate::model_file::{Conv, FloatModel, FloatOpKind, Fusion, Src, SubNet};
 
 /// Scale and zero point of an int8 tensor: real value `scale·(q − zero)`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -219,11 +219,11 @@ impl From<BlobError> for QuantizeError {
 }
 
 /// The blob's variant for `model`: version 2 has single (K = 1) and attention only.
-fn blob_variant(model: &FloatModel) -> BlobVariant {
+fn blob_variant(model: &FloatModel) -> Variant {
     match model.config.variant.fusion() {
-        Fusion::Single => BlobVariant::Single,
-        Fusion::Concat => BlobVariant::Concat,
-        Fusion::Attention => BlobVariant::Attention,
+        Fusion::Single => Variant::Single,
+        Fusion::Concat => Variant::Concat,
+        Fusion::Attention => Variant::Attention,
     }
 }
 
@@ -271,9 +271,9 @@ pub fn quantize_model(
         });
     }
     let params = &calibration.op_params;
-    let src_params = |op_net: Net, s: Src| match s {
+    let src_params = |op_net: SubNet, s: Src| match s {
         Src::Op(j) => params[j],
-        Src::Input if op_net == Net::Attention => params[net.features],
+        Src::Input if op_net == SubNet::Attention => params[net.features],
         Src::Input => QuantParams::INPUT,
     };
 
@@ -281,7 +281,7 @@ pub fn quantize_model(
     let mut weight_report = Vec::with_capacity(net.convs.len());
     for (i, conv) in net.conv_ops() {
         let op = &net.ops[i];
-        let OpKind::Conv { residual, relu, .. } = op.kind else {
+        let FloatOpKind::Conv { residual, relu, .. } = op.kind else {
             continue;
         };
         if conv.depthwise && conv.kernel != 3 {
@@ -413,7 +413,7 @@ fn check_written(blob: &[u8]) -> Result<(), QuantizeError> {
 fn op_records(
     model: &FloatModel,
     params: &[QuantParams],
-    src_params: &dyn Fn(Net, Src) -> QuantParams,
+    src_params: &dyn Fn(SubNet, Src) -> QuantParams,
 ) -> Result<Vec<OpRecord>, QuantizeError> {
     let net = &model.net;
     let unsupported = |op: &str, reason: &str| QuantizeError::Unsupported {
@@ -428,7 +428,7 @@ fn op_records(
     for (i, op) in net.ops.iter().enumerate() {
         let mut rec = OpRecord {
             code: OpCode::Conv,
-            attention: op.net == Net::Attention,
+            attention: op.net == SubNet::Attention,
             stride: 1,
             depthwise: false,
             relu: false,
@@ -440,7 +440,7 @@ fn op_records(
             shift: [0; 2],
         };
         match op.kind {
-            OpKind::Conv {
+            FloatOpKind::Conv {
                 layer, residual, ..
             } => {
                 let conv = &net.convs[layer];
@@ -458,24 +458,24 @@ fn op_records(
                     }
                 };
             }
-            OpKind::Relu => rec.code = OpCode::Relu,
-            OpKind::Upsample { to } => {
+            FloatOpKind::Relu => rec.code = OpCode::Relu,
+            FloatOpKind::Upsample { to } => {
                 rec.code = OpCode::Upsample;
                 rec.param = idx(to);
             }
-            OpKind::Concat | OpKind::Add { .. } => {
+            FloatOpKind::Concat | FloatOpKind::Add { .. } => {
                 if op.inputs.len() != 2 {
                     return Err(unsupported(
                         &op.name,
                         &format!("a concat of {} inputs (2 per op)", op.inputs.len()),
                     ));
                 }
-                rec.code = if matches!(op.kind, OpKind::Concat) {
+                rec.code = if matches!(op.kind, FloatOpKind::Concat) {
                     OpCode::Concat
                 } else {
                     OpCode::Add
                 };
-                rec.relu = matches!(op.kind, OpKind::Add { relu: true });
+                rec.relu = matches!(op.kind, FloatOpKind::Add { relu: true });
                 rec.input_b = idx(op.inputs[1]);
                 for (k, &s) in op.inputs.iter().enumerate() {
                     let (m, n) = requantization(src_params(op.net, s), params[i]);

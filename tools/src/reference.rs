@@ -15,7 +15,7 @@ use autoscaler::format::InputNorm;
 use autoscaler::pyramid::InputTables;
 use rayon::prelude::*;
 
-use crate::model_file::{Conv, FloatModel, Fusion, Net, OpKind, Src};
+use crate::model_file::{Conv, FloatModel, FloatOpKind, Fusion, Src, SubNet};
 
 /// A dense f32 map, `[height][width][channels]`, row-major, channels innermost.
 #[derive(Debug, Clone, PartialEq)]
@@ -54,7 +54,7 @@ impl Tensor {
 
 /// NUMERICS.md §13's tables of `image` for a model with `norm` (`None` without §13): the
 /// engine's, so the reference sees the very pixels the int8 engine does.
-fn input_tables(norm: InputNorm, image: &ImageView<'_>) -> Option<InputTables> {
+fn input_tables(norm: InputNorm, image: &ReferenceImage<'_>) -> Option<InputTables> {
     match norm {
         InputNorm::None => None,
         InputNorm::Image => {
@@ -70,7 +70,7 @@ fn input_tables(norm: InputNorm, image: &ImageView<'_>) -> Option<InputTables> {
 /// A borrowed u8 image, `[height][width][channels]` packed rows (the pixels the model sees:
 /// gray models take the luma of NUMERICS.md §1, computed by the caller).
 #[derive(Debug, Clone, Copy)]
-pub struct ImageView<'a> {
+pub struct ReferenceImage<'a> {
     /// Columns.
     pub width: usize,
     /// Rows.
@@ -365,7 +365,7 @@ impl<'m> Reference<'m> {
     /// [`ReferenceError`] when the image is empty, its channel count differs from the model's
     /// input channels, or its buffer has the wrong length; [`ReferenceError::Shape`] when the
     /// graph's maps do not line up at this image size.
-    pub fn run(&self, image: ImageView<'_>) -> Result<ReferenceOutput, ReferenceError> {
+    pub fn run(&self, image: ReferenceImage<'_>) -> Result<ReferenceOutput, ReferenceError> {
         self.run_observed(image, &mut NoObserver)
     }
 
@@ -375,7 +375,7 @@ impl<'m> Reference<'m> {
     /// As [`Reference::run`].
     pub fn run_observed(
         &self,
-        image: ImageView<'_>,
+        image: ReferenceImage<'_>,
         observer: &mut dyn LayerObserver,
     ) -> Result<ReferenceOutput, ReferenceError> {
         let cfg = &self.model.config;
@@ -419,13 +419,13 @@ impl<'m> Reference<'m> {
         let mut unit_features = None;
         for (level, s) in cfg.scales.iter().enumerate() {
             let features = if s.is_one() {
-                self.run_net(Net::Feature, &input, level, observer)?
+                self.run_net(SubNet::Feature, &input, level, observer)?
             } else {
                 // NUMERICS.md §2: every level from the original image, rounded size.
                 let ph = pyramid_len(h, s.num, s.den);
                 let pw = pyramid_len(w, s.num, s.den);
                 let level_input = resize_bilinear(&input, ph, pw);
-                self.run_net(Net::Feature, &level_input, level, observer)?
+                self.run_net(SubNet::Feature, &level_input, level, observer)?
             };
             // NUMERICS.md §5, §11: F_s from its own size back to H×W (identity when equal).
             upsampled.push(resize_bilinear(&features, h, w));
@@ -441,7 +441,7 @@ impl<'m> Reference<'m> {
                 // Config validation: attention models have the factor 1.
                 let level = cfg.unit_scale_index().unwrap_or(0);
                 let f1 = unit_features.unwrap_or_else(|| upsampled[level].clone());
-                let logits = self.run_net(Net::Attention, &f1, level, observer)?;
+                let logits = self.run_net(SubNet::Attention, &f1, level, observer)?;
                 // NUMERICS.md §11: logits smaller than W×H are upsampled before the softmax.
                 let attention = softmax_channels(&resize_bilinear(&logits, h, w));
                 (fuse(&attention, &upsampled), Some(attention))
@@ -461,7 +461,7 @@ impl<'m> Reference<'m> {
     /// net); returns the net's last op's output (F_s, or the logits).
     fn run_net(
         &self,
-        net: Net,
+        net: SubNet,
         input: &Tensor,
         level: usize,
         obs: &mut dyn LayerObserver,
@@ -499,7 +499,7 @@ impl<'m> Reference<'m> {
             };
             let x = get(op.inputs[0]);
             let y = match op.kind {
-                OpKind::Conv {
+                FloatOpKind::Conv {
                     layer,
                     residual,
                     relu,
@@ -512,23 +512,23 @@ impl<'m> Reference<'m> {
                     }
                     conv.apply(x, res, relu)
                 }
-                OpKind::Relu => {
+                FloatOpKind::Relu => {
                     let mut y = x.clone();
                     relu_in_place(&mut y);
                     y
                 }
-                OpKind::Upsample { to } => {
+                FloatOpKind::Upsample { to } => {
                     let t = get(to);
                     resize_bilinear(x, t.height, t.width)
                 }
-                OpKind::Concat => {
+                FloatOpKind::Concat => {
                     let maps: Vec<&Tensor> = op.inputs.iter().map(|&s| get(s)).collect();
                     for m in &maps[1..] {
                         same(x, m)?;
                     }
                     concat_refs(&maps)
                 }
-                OpKind::Add { relu } => {
+                FloatOpKind::Add { relu } => {
                     let b = get(op.inputs[1]);
                     same(x, b)?;
                     let mut y = x.clone();

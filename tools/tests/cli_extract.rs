@@ -6,7 +6,7 @@ mod cli_support;
 use cli_support::*;
 
 use autoscaler_tools::model_file::FloatModel;
-use autoscaler_tools::reference::{ImageView as RefImage, Reference};
+use autoscaler_tools::reference::{Reference, ReferenceImage};
 
 fn astronaut_rgb() -> (Vec<u8>, usize, usize) {
     let image = image::open(test_image("astronaut.png")).unwrap().to_rgb8();
@@ -112,7 +112,7 @@ fn float_npy_equals_the_reference() {
     let model = FloatModel::load(&weights, &config).unwrap();
     let (rgb, w, h) = astronaut_rgb();
     let expected = Reference::new(&model)
-        .run(RefImage {
+        .run(ReferenceImage {
             width: w,
             height: h,
             channels: 3,
@@ -146,7 +146,7 @@ fn gray_model_sees_the_luma_of_a_colour_picture() {
         .collect();
     let model = FloatModel::load(&weights, &config).unwrap();
     let expected = Reference::new(&model)
-        .run(RefImage {
+        .run(ReferenceImage {
             width: 37,
             height: 29,
             channels: 1,

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use autoscaler_tools::blob::{DEPTHWISE_3X3, NO_OP, OP_RECORD_LEN};
 use autoscaler_tools::calibrate::{load_images, Clipping};
 use autoscaler_tools::convert::{convert, Conversion};
-use autoscaler_tools::model_file::{FloatModel, OpKind, Src};
+use autoscaler_tools::model_file::{FloatModel, FloatOpKind, Src};
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -109,9 +109,9 @@ fn graph_model_writes_a_version_2_blob_field_by_field() {
         Src::Input => NO_OP,
         Src::Op(j) => j as u16,
     };
-    let input_params = |op: &autoscaler_tools::model_file::Op, s: Src| match s {
+    let input_params = |op: &autoscaler_tools::model_file::FloatOp, s: Src| match s {
         Src::Op(j) => p[j],
-        Src::Input if op.net == autoscaler_tools::model_file::Net::Attention => p[net.features],
+        Src::Input if op.net == autoscaler_tools::model_file::SubNet::Attention => p[net.features],
         Src::Input => autoscaler_tools::quantize::QuantParams::INPUT,
     };
     for (i, op) in net.ops.iter().enumerate() {
@@ -119,13 +119,13 @@ fn graph_model_writes_a_version_2_blob_field_by_field() {
         let what = &op.name;
         assert_eq!(
             r[1],
-            u8::from(op.net == autoscaler_tools::model_file::Net::Attention)
+            u8::from(op.net == autoscaler_tools::model_file::SubNet::Attention)
         );
         assert_eq!(u16_at(r, 4), src(op.inputs[0]), "{what} input a");
         assert_eq!(r[10] as i8, p[i].zero, "{what} output zero");
         assert_eq!((r[11], r[22], r[23]), (0, 0, 0), "{what} reserved");
         match op.kind {
-            OpKind::Conv {
+            FloatOpKind::Conv {
                 layer, residual, ..
             } => {
                 let c = &net.convs[layer];
@@ -163,11 +163,11 @@ fn graph_model_writes_a_version_2_blob_field_by_field() {
                     "{what} weights"
                 );
             }
-            OpKind::Relu | OpKind::Upsample { .. } => {
+            FloatOpKind::Relu | FloatOpKind::Upsample { .. } => {
                 assert_eq!(p[i], input_params(op, op.inputs[0]), "{what} keeps (s, z)");
                 assert_eq!(r[3], 0);
                 assert_eq!(u16_at(r, 6), NO_OP);
-                if let OpKind::Upsample { to } = op.kind {
+                if let FloatOpKind::Upsample { to } = op.kind {
                     assert_eq!(r[0], 2);
                     assert_eq!(u16_at(r, 8), src(to), "{what} to");
                 } else {
@@ -176,8 +176,8 @@ fn graph_model_writes_a_version_2_blob_field_by_field() {
                 }
                 assert_eq!(&r[12..22], &[0; 10]);
             }
-            OpKind::Concat | OpKind::Add { .. } => {
-                let add = matches!(op.kind, OpKind::Add { .. });
+            FloatOpKind::Concat | FloatOpKind::Add { .. } => {
+                let add = matches!(op.kind, FloatOpKind::Add { .. });
                 assert_eq!(r[0], if add { 4 } else { 3 }, "{what}");
                 assert_eq!(r[3], if add { 2 } else { 0 }, "{what} flags");
                 assert_eq!(u16_at(r, 6), src(op.inputs[1]), "{what} input b");

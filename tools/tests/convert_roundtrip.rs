@@ -3,12 +3,12 @@
 
 use std::path::PathBuf;
 
-use autoscaler::format::{LayerKind, Variant as BlobVariant};
+use autoscaler::format::{LayerKind, Variant};
 use autoscaler::numerics::softmax_exp_table;
 use autoscaler::Model;
 use autoscaler_tools::calibrate::{load_images, Clipping};
 use autoscaler_tools::convert::convert;
-use autoscaler_tools::model_file::{FloatModel, Variant};
+use autoscaler_tools::model_file::{ConfigVariant, FloatModel};
 use autoscaler_tools::quantize::QuantParams;
 
 fn repo() -> PathBuf {
@@ -43,10 +43,10 @@ fn written_blob_parses_and_matches_the_quantizer() {
 
         // Header = config.
         let want_variant = match cfg.variant {
-            Variant::Single => BlobVariant::Single,
-            Variant::Concat2 => BlobVariant::Concat,
-            Variant::X2 | Variant::X4 => BlobVariant::Attention,
-            Variant::Graph { .. } => unreachable!("version-1 models only"),
+            ConfigVariant::Single => Variant::Single,
+            ConfigVariant::Concat2 => Variant::Concat,
+            ConfigVariant::X2 | ConfigVariant::X4 => Variant::Attention,
+            ConfigVariant::Graph { .. } => unreachable!("version-1 models only"),
         };
         assert_eq!(parsed.variant(), want_variant, "{name}");
         assert_eq!(parsed.input().channels(), cfg.input_channels);

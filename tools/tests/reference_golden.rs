@@ -9,7 +9,7 @@
 use std::path::PathBuf;
 
 use autoscaler_tools::model_file::FloatModel;
-use autoscaler_tools::reference::{ImageView, Reference};
+use autoscaler_tools::reference::{Reference, ReferenceImage};
 use safetensors::{Dtype, SafeTensors};
 
 const TOLERANCE: f64 = 1e-4;
@@ -67,7 +67,7 @@ fn check(
         assert_eq!(img.dtype(), Dtype::U8);
         let (h, w, c) = (img.shape()[0], img.shape()[1], img.shape()[2]);
         let out = reference
-            .run(ImageView {
+            .run(ReferenceImage {
                 width: w,
                 height: h,
                 channels: c,

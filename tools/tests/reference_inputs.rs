@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use autoscaler_tools::calibrate::{collect_image_paths, load_model_input, CalibrateError};
 use autoscaler_tools::model_file::FloatModel;
-use autoscaler_tools::reference::{ImageView, Reference, ReferenceError};
+use autoscaler_tools::reference::{Reference, ReferenceError, ReferenceImage};
 use safetensors::SafeTensors;
 
 fn repo() -> PathBuf {
@@ -90,7 +90,7 @@ fn reference_refuses_mismatched_images() {
     .unwrap();
     let r = Reference::new(&model);
     let px = [0u8; 12];
-    let view = |w, h, c, n| ImageView {
+    let view = |w, h, c, n| ReferenceImage {
         width: w,
         height: h,
         channels: c,
@@ -140,7 +140,7 @@ fn observer_sees_every_layer_at_every_level() {
     let mut log = Log(Vec::new(), 0);
     Reference::new(&model)
         .run_observed(
-            ImageView {
+            ReferenceImage {
                 width: 7,
                 height: 5,
                 channels: 3,

@@ -14,13 +14,13 @@
 
 use std::path::{Path, PathBuf};
 
-use autoscaler::{extract_into, ExtractConfig, ImageView as EngineImage, Model, PixelFormat};
+use autoscaler::{extract_into, ExtractConfig, ImageView, Model, PixelFormat};
 use autoscaler_tools::fidelity::pixel_cosine;
 use autoscaler_tools::matching::{
     grid_points, match_points, DescriptorElement, DescriptorMap, MatchOptions,
 };
 use autoscaler_tools::model_file::FloatModel;
-use autoscaler_tools::reference::{ImageView, Reference};
+use autoscaler_tools::reference::{Reference, ReferenceImage};
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -33,7 +33,7 @@ fn rgb(path: &Path) -> (Vec<u8>, usize, usize) {
 }
 
 fn int8(model: &Model, pixels: &[u8], w: usize, h: usize) -> Vec<i8> {
-    let view = EngineImage::packed(pixels, w, h, PixelFormat::Rgb8).unwrap();
+    let view = ImageView::packed(pixels, w, h, PixelFormat::Rgb8).unwrap();
     let config = ExtractConfig::new(32, 32);
     let mut scratch = vec![0i8; autoscaler::scratch_len(model, w, h, &config).unwrap()];
     let mut out = vec![0i8; w * h * model.descriptor_channels()];
@@ -42,7 +42,7 @@ fn int8(model: &Model, pixels: &[u8], w: usize, h: usize) -> Vec<i8> {
 }
 
 fn float(reference: &Reference<'_>, pixels: &[u8], w: usize, h: usize) -> Vec<f32> {
-    let view = ImageView {
+    let view = ReferenceImage {
         width: w,
         height: h,
         channels: 3,

@@ -7,13 +7,13 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
 use autoscaler::conv::ConvKernel;
-use autoscaler::{ExtractConfig, ImageView as EngineImage, InputKind, Model, PixelFormat, Plan};
+use autoscaler::{ExtractConfig, ImageView, InputKind, Model, PixelFormat, Plan};
 
 use crate::identity::ModelIdentity;
 use crate::matching::DescriptorMap;
 use crate::model_file::{FloatModel, ModelConfig};
 use crate::npy::AnyDescriptorMap;
-use crate::reference::{ImageView, Reference};
+use crate::reference::{Reference, ReferenceImage};
 
 use super::embedded::{EMBEDDED_BLOB, EMBEDDED_FLOAT};
 use super::input::InputImage;
@@ -38,14 +38,45 @@ pub struct Extraction {
     pub attention: Option<Vec<f32>>,
 }
 
+/// What [`Backend`]'s accessors report of an int8 model, read from the parse that validated
+/// its blob, so that they need not parse it again.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Int8Facts {
+    /// The down-sample factors, in the model's order (the attention channels' order).
+    pub scale_factors: Vec<f64>,
+    /// Channels of one descriptor.
+    pub descriptor_channels: usize,
+    /// The real value of one int8 descriptor step (`Model::descriptor_scale`).
+    pub descriptor_scale: f32,
+    /// Whether the model has an attention net.
+    pub has_attention: bool,
+}
+
+impl Int8Facts {
+    fn of(model: &Model<'_>) -> Int8Facts {
+        Int8Facts {
+            scale_factors: model
+                .scales()
+                .iter()
+                .map(|s| f64::from(s.num) / f64::from(s.den))
+                .collect(),
+            descriptor_channels: model.descriptor_channels(),
+            descriptor_scale: model.descriptor_scale(),
+            has_attention: model.softmax_table().is_some(),
+        }
+    }
+}
+
 /// A loaded model, ready to extract.
 pub enum Backend {
     /// The int8 engine (the root crate).
     Int8 {
         /// Where the blob came from (file stem or embedded name).
         name: String,
-        /// The validated blob (parsed again, cheaply, for each run).
+        /// The validated blob (parsed again, cheaply, for each extraction).
         blob: Cow<'static, [u8]>,
+        /// What the log and the maps need of the model, read when the blob was validated.
+        facts: Int8Facts,
         /// Whether this is a random-init test model rather than the trained one.
         untrained: bool,
         /// Output tile edge in pixels; `None`: full-width bands, one per thread, where they fit
@@ -154,10 +185,12 @@ impl Backend {
         if tile == Some(0) {
             return Err(CliError("--tile must be at least 1".into()));
         }
-        Model::parse(&blob).map_err(|e| CliError(format!("model {name}: {e}")))?;
+        let model = Model::parse(&blob).map_err(|e| CliError(format!("model {name}: {e}")))?;
+        let facts = Int8Facts::of(&model);
         Ok(Backend::Int8 {
             name,
             blob,
+            facts,
             untrained,
             tile,
         })
@@ -187,25 +220,20 @@ impl Backend {
         )
     }
 
-    fn model(blob: &[u8]) -> Model<'_> {
-        Model::parse(blob).expect("validated in Backend::from_args")
-    }
-
     /// A one-line description for the log, e.g. `random-x4-c8 (f32 reference, x4, C=8)`.
     pub fn describe(&self) -> String {
         match self {
             Backend::Int8 {
-                name, blob, tile, ..
+                name, facts, tile, ..
             } => {
-                let model = Self::model(blob);
                 let schedule = match tile {
                     Some(t) => format!("{t}×{t} tiles"),
                     None => "a full-width band per thread".to_string(),
                 };
                 format!(
                     "{name} (int8 engine, {} scales, C={}, {schedule})",
-                    model.scales().len(),
-                    model.descriptor_channels()
+                    facts.scale_factors.len(),
+                    facts.descriptor_channels
                 )
             }
             Backend::Float { name, model, .. } => format!(
@@ -219,11 +247,7 @@ impl Backend {
     /// The model's down-sample factors, in its order (the attention channels' order).
     pub fn scale_factors(&self) -> Vec<f64> {
         match self {
-            Backend::Int8 { blob, .. } => Self::model(blob)
-                .scales()
-                .iter()
-                .map(|s| f64::from(s.num) / f64::from(s.den))
-                .collect(),
+            Backend::Int8 { facts, .. } => facts.scale_factors.clone(),
             Backend::Float { model, .. } => {
                 model.config.scales.iter().map(|s| s.as_f64()).collect()
             }
@@ -234,7 +258,7 @@ impl Backend {
     /// normalising model, else the fusion record's `s_D`); `None` for float descriptors.
     pub fn descriptor_scale(&self) -> Option<f32> {
         match self {
-            Backend::Int8 { blob, .. } => Some(Self::model(blob).descriptor_scale()),
+            Backend::Int8 { facts, .. } => Some(facts.descriptor_scale),
             Backend::Float { .. } => None,
         }
     }
@@ -242,7 +266,7 @@ impl Backend {
     /// Whether the model has an attention net (so `--attention` can be written).
     pub fn has_attention(&self) -> bool {
         match self {
-            Backend::Int8 { blob, .. } => Self::model(blob).softmax_table().is_some(),
+            Backend::Int8 { facts, .. } => facts.has_attention,
             Backend::Float { model, .. } => model.config.variant.has_attention(),
         }
     }
@@ -286,7 +310,8 @@ impl Backend {
         }
         match self {
             Backend::Int8 { blob, .. } => {
-                let model = Self::model(blob);
+                let model =
+                    Model::parse(blob).map_err(|e| CliError(format!("int8 engine: {e}")))?;
                 let gray = model.input() == InputKind::Gray;
                 let (channels, format) = if gray {
                     (1, PixelFormat::Gray8)
@@ -295,7 +320,7 @@ impl Backend {
                 };
                 let pixels = image.model_pixels(channels);
                 let (width, height) = (image.width(), image.height());
-                let view = EngineImage::packed(&pixels, width, height, format)
+                let view = ImageView::packed(&pixels, width, height, format)
                     .map_err(|e| CliError(format!("int8 engine: {e}")))?;
                 let attention = want_attention && model.softmax_table().is_some();
                 let kernel = kernel_from_env()?;
@@ -400,7 +425,7 @@ impl Backend {
             Backend::Float { model, .. } => {
                 let channels = model.config.input_channels;
                 let pixels = image.model_pixels(channels);
-                let view = ImageView {
+                let view = ReferenceImage {
                     width: image.width(),
                     height: image.height(),
                     channels,

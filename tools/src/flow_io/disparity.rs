@@ -6,7 +6,7 @@ use image::{DynamicImage, ImageBuffer, Luma};
 
 use super::{
     check_dimensions, decode_png, encode_png, invalid, read_file, with_path, write_file, Flow,
-    FormatError, KITTI_DISPARITY_SCALE,
+    FlowFileError, KITTI_DISPARITY_SCALE,
 };
 
 /// A disparity map of a rectified stereo pair: pixel `(x, y)` of the left image corresponds to
@@ -22,13 +22,13 @@ impl Disparity {
     /// A disparity map from row-major values.
     ///
     /// # Errors
-    /// [`FormatError::Invalid`] if `values.len() != width·height` or a valid value is not
+    /// [`FlowFileError::Invalid`] if `values.len() != width·height` or a valid value is not
     /// finite.
     pub fn from_values(
         width: usize,
         height: usize,
         values: Vec<Option<f32>>,
-    ) -> Result<Self, FormatError> {
+    ) -> Result<Self, FlowFileError> {
         if values.len() != width * height {
             return Err(invalid(format!(
                 "{} disparities for a {width}×{height} map",
@@ -49,8 +49,8 @@ impl Disparity {
     /// invalid.
     ///
     /// # Errors
-    /// [`FormatError::Invalid`] if the PFM does not have 1 channel.
-    pub fn from_pfm(pfm: &Pfm) -> Result<Self, FormatError> {
+    /// [`FlowFileError::Invalid`] if the PFM does not have 1 channel.
+    pub fn from_pfm(pfm: &Pfm) -> Result<Self, FlowFileError> {
         if pfm.channels != 1 {
             return Err(invalid(format!(
                 "a disparity PFM needs 1 channel (Pf), this one has {}",
@@ -141,16 +141,16 @@ fn next_token<'a>(bytes: &'a [u8], pos: &mut usize) -> Option<&'a str> {
 /// Parses a PFM file (`PF` or `Pf`, either byte order); rows are returned top-down.
 ///
 /// # Errors
-/// [`FormatError::Invalid`] on a bad header, a zero scale, an out-of-range size or a data
+/// [`FlowFileError::Invalid`] on a bad header, a zero scale, an out-of-range size or a data
 /// length that does not match the header.
-pub fn parse_pfm(bytes: &[u8]) -> Result<Pfm, FormatError> {
+pub fn parse_pfm(bytes: &[u8]) -> Result<Pfm, FlowFileError> {
     let mut pos = 0;
     let channels = match next_token(bytes, &mut pos) {
         Some("PF") => 3,
         Some("Pf") => 1,
         _ => return Err(invalid("not a PFM file: header must start with PF or Pf")),
     };
-    let mut number = |what: &str| -> Result<&str, FormatError> {
+    let mut number = |what: &str| -> Result<&str, FlowFileError> {
         next_token(bytes, &mut pos).ok_or_else(|| invalid(format!("PFM header: missing {what}")))
     };
     let width: usize = number("width")?
@@ -208,8 +208,8 @@ pub fn parse_pfm(bytes: &[u8]) -> Result<Pfm, FormatError> {
 /// Encodes a PFM, little-endian (scale −1), rows bottom-up as the format requires.
 ///
 /// # Errors
-/// [`FormatError::Invalid`] if `channels` is not 1 or 3 or the data length does not match.
-pub fn encode_pfm(pfm: &Pfm) -> Result<Vec<u8>, FormatError> {
+/// [`FlowFileError::Invalid`] if `channels` is not 1 or 3 or the data length does not match.
+pub fn encode_pfm(pfm: &Pfm) -> Result<Vec<u8>, FlowFileError> {
     let tag = match pfm.channels {
         1 => "Pf",
         3 => "PF",
@@ -234,7 +234,7 @@ pub fn encode_pfm(pfm: &Pfm) -> Result<Vec<u8>, FormatError> {
 ///
 /// # Errors
 /// I/O errors, and those of [`parse_pfm`] (prefixed with the path).
-pub fn read_pfm(path: &Path) -> Result<Pfm, FormatError> {
+pub fn read_pfm(path: &Path) -> Result<Pfm, FlowFileError> {
     parse_pfm(&read_file(path)?).map_err(|e| with_path(path, e))
 }
 
@@ -242,7 +242,7 @@ pub fn read_pfm(path: &Path) -> Result<Pfm, FormatError> {
 ///
 /// # Errors
 /// I/O errors and those of [`encode_pfm`].
-pub fn write_pfm(path: &Path, pfm: &Pfm) -> Result<(), FormatError> {
+pub fn write_pfm(path: &Path, pfm: &Pfm) -> Result<(), FlowFileError> {
     write_file(path, &encode_pfm(pfm)?)
 }
 
@@ -255,9 +255,9 @@ pub fn write_pfm(path: &Path, pfm: &Pfm) -> Result<(), FormatError> {
 /// (Middlebury 2001–2003 used 4 or 8 depending on the scene).
 ///
 /// # Errors
-/// [`FormatError::Invalid`] if the bytes are not a gray PNG, if an 8-bit PNG has no scale, or
+/// [`FlowFileError::Invalid`] if the bytes are not a gray PNG, if an 8-bit PNG has no scale, or
 /// if the scale is not positive.
-pub fn decode_disparity_png(bytes: &[u8], scale: Option<f32>) -> Result<Disparity, FormatError> {
+pub fn decode_disparity_png(bytes: &[u8], scale: Option<f32>) -> Result<Disparity, FlowFileError> {
     if let Some(scale) = scale {
         if !(scale > 0.0 && scale.is_finite()) {
             return Err(invalid(format!("disparity scale {scale} must be positive")));
@@ -304,9 +304,9 @@ pub fn decode_disparity_png(bytes: &[u8], scale: Option<f32>) -> Result<Disparit
 /// Encodes a disparity map as a 16-bit gray PNG storing `round(d·scale)`, invalid as 0.
 ///
 /// # Errors
-/// [`FormatError::Invalid`] if the scale is not positive or a valid disparity does not map to
+/// [`FlowFileError::Invalid`] if the scale is not positive or a valid disparity does not map to
 /// a stored value in `1..=65535` (0 would read back as invalid).
-pub fn encode_disparity_png(disparity: &Disparity, scale: f32) -> Result<Vec<u8>, FormatError> {
+pub fn encode_disparity_png(disparity: &Disparity, scale: f32) -> Result<Vec<u8>, FlowFileError> {
     if !(scale > 0.0 && scale.is_finite()) {
         return Err(invalid(format!("disparity scale {scale} must be positive")));
     }
@@ -336,7 +336,7 @@ pub fn encode_disparity_png(disparity: &Disparity, scale: f32) -> Result<Vec<u8>
 ///
 /// # Errors
 /// I/O errors, and those of [`decode_disparity_png`] (prefixed with the path).
-pub fn read_disparity_png(path: &Path, scale: Option<f32>) -> Result<Disparity, FormatError> {
+pub fn read_disparity_png(path: &Path, scale: Option<f32>) -> Result<Disparity, FlowFileError> {
     decode_disparity_png(&read_file(path)?, scale).map_err(|e| with_path(path, e))
 }
 
@@ -348,6 +348,6 @@ pub fn write_disparity_png(
     path: &Path,
     disparity: &Disparity,
     scale: f32,
-) -> Result<(), FormatError> {
+) -> Result<(), FlowFileError> {
     write_file(path, &encode_disparity_png(disparity, scale)?)
 }

@@ -44,7 +44,7 @@ pub const MAX_DIMENSION: usize = 1 << 15;
 
 /// What went wrong reading or writing a flow or disparity file.
 #[derive(Debug)]
-pub enum FormatError {
+pub enum FlowFileError {
     /// The file could not be read or written.
     Io {
         /// The file concerned.
@@ -56,50 +56,50 @@ pub enum FormatError {
     Invalid(String),
 }
 
-impl fmt::Display for FormatError {
+impl fmt::Display for FlowFileError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            FormatError::Io { path, source } => write!(f, "{}: {}", path.display(), source),
-            FormatError::Invalid(message) => f.write_str(message),
+            FlowFileError::Io { path, source } => write!(f, "{}: {}", path.display(), source),
+            FlowFileError::Invalid(message) => f.write_str(message),
         }
     }
 }
 
-impl std::error::Error for FormatError {
+impl std::error::Error for FlowFileError {
     fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
         match self {
-            FormatError::Io { source, .. } => Some(source),
-            FormatError::Invalid(_) => None,
+            FlowFileError::Io { source, .. } => Some(source),
+            FlowFileError::Invalid(_) => None,
         }
     }
 }
 
-fn invalid(message: impl Into<String>) -> FormatError {
-    FormatError::Invalid(message.into())
+fn invalid(message: impl Into<String>) -> FlowFileError {
+    FlowFileError::Invalid(message.into())
 }
 
-fn read_file(path: &Path) -> Result<Vec<u8>, FormatError> {
-    std::fs::read(path).map_err(|source| FormatError::Io {
+fn read_file(path: &Path) -> Result<Vec<u8>, FlowFileError> {
+    std::fs::read(path).map_err(|source| FlowFileError::Io {
         path: path.to_path_buf(),
         source,
     })
 }
 
-fn write_file(path: &Path, bytes: &[u8]) -> Result<(), FormatError> {
-    write_bytes_atomic(path, bytes).map_err(|source| FormatError::Io {
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), FlowFileError> {
+    write_bytes_atomic(path, bytes).map_err(|source| FlowFileError::Io {
         path: path.to_path_buf(),
         source,
     })
 }
 
-fn with_path(path: &Path, error: FormatError) -> FormatError {
+fn with_path(path: &Path, error: FlowFileError) -> FlowFileError {
     match error {
-        FormatError::Invalid(message) => invalid(format!("{}: {}", path.display(), message)),
-        io @ FormatError::Io { .. } => io,
+        FlowFileError::Invalid(message) => invalid(format!("{}: {}", path.display(), message)),
+        io @ FlowFileError::Io { .. } => io,
     }
 }
 
-fn check_dimensions(width: usize, height: usize) -> Result<(), FormatError> {
+fn check_dimensions(width: usize, height: usize) -> Result<(), FlowFileError> {
     if width == 0 || height == 0 || width > MAX_DIMENSION || height > MAX_DIMENSION {
         return Err(invalid(format!(
             "image size {width}×{height} is out of range (1..={MAX_DIMENSION} on each axis)"
@@ -131,13 +131,13 @@ impl Flow {
     /// A field from row-major vectors.
     ///
     /// # Errors
-    /// [`FormatError::Invalid`] if `vectors.len() != width·height` or a valid vector is not
+    /// [`FlowFileError::Invalid`] if `vectors.len() != width·height` or a valid vector is not
     /// finite.
     pub fn from_vectors(
         width: usize,
         height: usize,
         vectors: Vec<Option<[f32; 2]>>,
-    ) -> Result<Self, FormatError> {
+    ) -> Result<Self, FlowFileError> {
         if vectors.len() != width * height {
             return Err(invalid(format!(
                 "{} flow vectors for a {width}×{height} field",
@@ -200,8 +200,8 @@ impl Flow {
     /// non-finite vectors are invalid.
     ///
     /// # Errors
-    /// [`FormatError::Invalid`] if the PFM does not have 3 channels.
-    pub fn from_pfm(pfm: &Pfm) -> Result<Self, FormatError> {
+    /// [`FlowFileError::Invalid`] if the PFM does not have 3 channels.
+    pub fn from_pfm(pfm: &Pfm) -> Result<Self, FlowFileError> {
         if pfm.channels != 3 {
             return Err(invalid(format!(
                 "a flow PFM needs 3 channels (PF), this one has {}",
@@ -227,9 +227,9 @@ impl Flow {
 /// Parses a Middlebury `.flo` file.
 ///
 /// # Errors
-/// [`FormatError::Invalid`] on a wrong magic, an out-of-range size or a length that does not
+/// [`FlowFileError::Invalid`] on a wrong magic, an out-of-range size or a length that does not
 /// match the size.
-pub fn parse_flo(bytes: &[u8]) -> Result<Flow, FormatError> {
+pub fn parse_flo(bytes: &[u8]) -> Result<Flow, FlowFileError> {
     if bytes.len() < 12 {
         return Err(invalid("not a .flo file: shorter than its 12-byte header"));
     }
@@ -285,7 +285,7 @@ pub fn encode_flo(flow: &Flow) -> Vec<u8> {
 ///
 /// # Errors
 /// I/O errors, and those of [`parse_flo`] (prefixed with the path).
-pub fn read_flo(path: &Path) -> Result<Flow, FormatError> {
+pub fn read_flo(path: &Path) -> Result<Flow, FlowFileError> {
     parse_flo(&read_file(path)?).map_err(|e| with_path(path, e))
 }
 
@@ -293,19 +293,19 @@ pub fn read_flo(path: &Path) -> Result<Flow, FormatError> {
 ///
 /// # Errors
 /// I/O errors.
-pub fn write_flo(path: &Path, flow: &Flow) -> Result<(), FormatError> {
+pub fn write_flo(path: &Path, flow: &Flow) -> Result<(), FlowFileError> {
     write_file(path, &encode_flo(flow))
 }
 
 // ---------------------------------------------------------------------------------------------
 // KITTI flow PNG
 
-fn decode_png(bytes: &[u8]) -> Result<DynamicImage, FormatError> {
+fn decode_png(bytes: &[u8]) -> Result<DynamicImage, FlowFileError> {
     image::load_from_memory_with_format(bytes, ImageFormat::Png)
         .map_err(|e| invalid(format!("not a readable PNG: {e}")))
 }
 
-fn encode_png(image: &DynamicImage) -> Result<Vec<u8>, FormatError> {
+fn encode_png(image: &DynamicImage) -> Result<Vec<u8>, FlowFileError> {
     let mut bytes = Vec::new();
     image
         .write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png)
@@ -316,8 +316,8 @@ fn encode_png(image: &DynamicImage) -> Result<Vec<u8>, FormatError> {
 /// Decodes a KITTI flow PNG (16-bit RGB).
 ///
 /// # Errors
-/// [`FormatError::Invalid`] if the bytes are not a PNG or not 16-bit RGB.
-pub fn decode_kitti_flow_png(bytes: &[u8]) -> Result<Flow, FormatError> {
+/// [`FlowFileError::Invalid`] if the bytes are not a PNG or not 16-bit RGB.
+pub fn decode_kitti_flow_png(bytes: &[u8]) -> Result<Flow, FlowFileError> {
     let image = match decode_png(bytes)? {
         DynamicImage::ImageRgb16(image) => image,
         other => {
@@ -347,7 +347,7 @@ pub fn decode_kitti_flow_png(bytes: &[u8]) -> Result<Flow, FormatError> {
     })
 }
 
-fn kitti_component(value: f32, what: &str, x: usize, y: usize) -> Result<u16, FormatError> {
+fn kitti_component(value: f32, what: &str, x: usize, y: usize) -> Result<u16, FlowFileError> {
     let stored = (value * KITTI_FLOW_SCALE + KITTI_FLOW_OFFSET).round();
     if !(0.0..=65535.0).contains(&stored) {
         return Err(invalid(format!(
@@ -360,8 +360,8 @@ fn kitti_component(value: f32, what: &str, x: usize, y: usize) -> Result<u16, Fo
 /// Encodes a flow as a KITTI flow PNG (components rounded to 1/64 px).
 ///
 /// # Errors
-/// [`FormatError::Invalid`] if a component is outside `[−512, 512)` or the field is empty.
-pub fn encode_kitti_flow_png(flow: &Flow) -> Result<Vec<u8>, FormatError> {
+/// [`FlowFileError::Invalid`] if a component is outside `[−512, 512)` or the field is empty.
+pub fn encode_kitti_flow_png(flow: &Flow) -> Result<Vec<u8>, FlowFileError> {
     check_dimensions(flow.width, flow.height)?;
     let mut image = ImageBuffer::<Rgb<u16>, Vec<u16>>::new(flow.width as u32, flow.height as u32);
     for (i, vector) in flow.vectors.iter().enumerate() {
@@ -383,7 +383,7 @@ pub fn encode_kitti_flow_png(flow: &Flow) -> Result<Vec<u8>, FormatError> {
 ///
 /// # Errors
 /// I/O errors, and those of [`decode_kitti_flow_png`] (prefixed with the path).
-pub fn read_kitti_flow_png(path: &Path) -> Result<Flow, FormatError> {
+pub fn read_kitti_flow_png(path: &Path) -> Result<Flow, FlowFileError> {
     decode_kitti_flow_png(&read_file(path)?).map_err(|e| with_path(path, e))
 }
 
@@ -391,6 +391,6 @@ pub fn read_kitti_flow_png(path: &Path) -> Result<Flow, FormatError> {
 ///
 /// # Errors
 /// I/O errors and those of [`encode_kitti_flow_png`].
-pub fn write_kitti_flow_png(path: &Path, flow: &Flow) -> Result<(), FormatError> {
+pub fn write_kitti_flow_png(path: &Path, flow: &Flow) -> Result<(), FlowFileError> {
     write_file(path, &encode_kitti_flow_png(flow)?)
 }

@@ -6,7 +6,7 @@ use serde_json::Value;
 
 /// The model variants of FORMAT.md §1, and the version-2 graph models of §1.1.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Variant {
+pub enum ConfigVariant {
     /// Feature net alone at factor 1.
     Single,
     /// Two factors, features concatenated (NUMERICS.md §7).
@@ -23,7 +23,7 @@ pub enum Variant {
     },
 }
 
-impl Variant {
+impl ConfigVariant {
     /// Parses the `variant` string of a version-1 JSON config.
     pub fn from_name(name: &str) -> Option<Self> {
         match name {
@@ -74,16 +74,16 @@ pub enum Fusion {
 
 /// A down-sample factor `num/den` (NUMERICS.md §2), reduced, `1 ≤ num, den ≤ 16`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Scale {
+pub struct ScaleFactor {
     /// Numerator.
     pub num: u32,
     /// Denominator.
     pub den: u32,
 }
 
-impl Scale {
+impl ScaleFactor {
     /// The factor 1.
-    pub const ONE: Scale = Scale { num: 1, den: 1 };
+    pub const ONE: ScaleFactor = ScaleFactor { num: 1, den: 1 };
 
     /// The reduced fraction `num/den` with `num, den ≤ 16` equal to `s` within 1e-9, if any.
     pub fn from_f64(s: f64) -> Option<Self> {
@@ -94,7 +94,7 @@ impl Scale {
         (1..=16u32).find_map(|den| {
             let num = (s * f64::from(den)).round();
             let ok = (1.0..=16.0).contains(&num) && (num / f64::from(den) - s).abs() <= 1e-9;
-            ok.then_some(Scale {
+            ok.then_some(ScaleFactor {
                 num: num as u32,
                 den,
             })
@@ -164,14 +164,14 @@ pub enum LayerOp {
 pub struct ModelConfig {
     /// Config format version, 1 or 2.
     pub version: u32,
-    /// Model variant ([`Variant::Graph`] for version 2).
-    pub variant: Variant,
+    /// Model variant ([`ConfigVariant::Graph`] for version 2).
+    pub variant: ConfigVariant,
     /// Feature channels C: the channels of F (the feature net's last layer).
     pub channels: usize,
     /// Input channels: 1 (gray) or 3 (RGB).
     pub input_channels: usize,
     /// Down-sample factors in the model's order (the attention logits follow this order).
-    pub scales: Vec<Scale>,
+    pub scales: Vec<ScaleFactor>,
     /// Residual blocks of the feature net (version 1; 0 for version 2).
     pub feature_blocks: usize,
     /// Residual blocks of the attention net's own part (version 1; 0 without attention and for
@@ -273,10 +273,10 @@ pub(super) fn check_common(input_channels: usize, bn_eps: f64) -> Result<(), Mod
 }
 
 /// The factors of field `scales`: each `num/den` with `num, den ≤ 16`, distinct.
-pub(super) fn parse_scales(raw: &[f64]) -> Result<Vec<Scale>, ModelError> {
+pub(super) fn parse_scales(raw: &[f64]) -> Result<Vec<ScaleFactor>, ModelError> {
     let mut scales = Vec::with_capacity(raw.len());
     for &s in raw {
-        match Scale::from_f64(s) {
+        match ScaleFactor::from_f64(s) {
             Some(f) if scales.contains(&f) => {
                 return Err(ModelError::Config(format!(
                     "field `scales` lists the factor {s} twice"
@@ -303,7 +303,7 @@ impl RawConfig {
                 self.version
             ));
         }
-        let Some(variant) = Variant::from_name(&self.variant) else {
+        let Some(variant) = ConfigVariant::from_name(&self.variant) else {
             return bad(format!(
                 "unknown variant {:?} (expected single, concat2, x2 or x4)",
                 self.variant
@@ -325,19 +325,19 @@ impl RawConfig {
         let scales = parse_scales(&self.scales)?;
         let k = scales.len();
         match variant {
-            Variant::Single if scales != [Scale::ONE] => {
+            ConfigVariant::Single if scales != [ScaleFactor::ONE] => {
                 return bad("variant single needs `scales` [1.0]".into())
             }
-            Variant::Concat2 if k != 2 => {
+            ConfigVariant::Concat2 if k != 2 => {
                 return bad(format!("variant concat2 needs 2 scales, got {k}"))
             }
-            Variant::X2 | Variant::X4 if !(2..=4).contains(&k) => {
+            ConfigVariant::X2 | ConfigVariant::X4 if !(2..=4).contains(&k) => {
                 return bad(format!(
                     "variant {} needs 2..=4 scales, got {k}",
                     variant.name()
                 ))
             }
-            Variant::X2 | Variant::X4 if !scales.contains(&Scale::ONE) => {
+            ConfigVariant::X2 | ConfigVariant::X4 if !scales.contains(&ScaleFactor::ONE) => {
                 return bad(format!(
                     "variant {} needs the factor 1.0 among its scales",
                     variant.name()

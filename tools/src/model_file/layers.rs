@@ -79,7 +79,7 @@ impl RawConfigV2 {
             (1, Some(_)) => return bad("a one-scale model has no `attention` list".into()),
             (_, None) => return bad(format!("a model with {k} scales needs an `attention` list")),
             (_, Some(a)) => {
-                if !scales.contains(&Scale::ONE) {
+                if !scales.contains(&ScaleFactor::ONE) {
                     return bad("a multi-scale model needs the factor 1.0 among its scales".into());
                 }
                 let list = parse_list(&a, "attention")?;
@@ -98,7 +98,7 @@ impl RawConfigV2 {
         };
         Ok(ModelConfig {
             version: 2,
-            variant: Variant::Graph {
+            variant: ConfigVariant::Graph {
                 attention: !attention.is_empty(),
             },
             channels: c,

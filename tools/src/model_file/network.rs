@@ -41,7 +41,7 @@ impl Conv {
 /// Which net an op belongs to: the feature net runs on every pyramid level, the attention net
 /// once, on F_1.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Net {
+pub enum SubNet {
     /// The feature net (NUMERICS.md §4, §11); its input is the pyramid level.
     Feature,
     /// The attention net's own part (NUMERICS.md §6, §11); its input is F_1.
@@ -59,7 +59,7 @@ pub enum Src {
 
 /// What an op computes (NUMERICS.md §11).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum OpKind {
+pub enum FloatOpKind {
     /// Conv `layer` of [`Network::convs`] (its index in the blob's layer table).
     Conv {
         /// Index into [`Network::convs`].
@@ -87,27 +87,27 @@ pub enum OpKind {
 
 /// One node of the network.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Op {
+pub struct FloatOp {
     /// `feature.L` / `attention.L` (version 2: the layer name; version 1: `stem`,
     /// `feature.{i}.conv{1,2}`, `attention.relu`, `attention.{j}.conv{1,2}`, `attention.head`).
     pub name: String,
     /// Its net.
-    pub net: Net,
+    pub net: SubNet,
     /// What it computes.
-    pub kind: OpKind,
+    pub kind: FloatOpKind,
     /// Its inputs: one, or two for add, one or more for concat.
     pub inputs: Vec<Src>,
     /// Output channels.
     pub channels: usize,
 }
 
-impl Op {
+impl FloatOp {
     /// Whether the int8 output has its own calibrated `(s, z)` (conv, concat, add), rather than
     /// its input's (relu, upsample; NUMERICS.md §11).
     pub fn is_calibrated(&self) -> bool {
         matches!(
             self.kind,
-            OpKind::Conv { .. } | OpKind::Concat | OpKind::Add { .. }
+            FloatOpKind::Conv { .. } | FloatOpKind::Concat | FloatOpKind::Add { .. }
         )
     }
 
@@ -115,7 +115,9 @@ impl Op {
     pub fn relu_output(&self) -> bool {
         matches!(
             self.kind,
-            OpKind::Conv { relu: true, .. } | OpKind::Add { relu: true } | OpKind::Relu
+            FloatOpKind::Conv { relu: true, .. }
+                | FloatOpKind::Add { relu: true }
+                | FloatOpKind::Relu
         )
     }
 
@@ -123,10 +125,10 @@ impl Op {
     pub fn references(&self) -> Vec<Src> {
         let mut r = self.inputs.clone();
         match self.kind {
-            OpKind::Conv {
+            FloatOpKind::Conv {
                 residual: Some(s), ..
             } => r.push(s),
-            OpKind::Upsample { to } => r.push(to),
+            FloatOpKind::Upsample { to } => r.push(to),
             _ => {}
         }
         r
@@ -138,7 +140,7 @@ impl Op {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Network {
     /// Ops in topological order.
-    pub ops: Vec<Op>,
+    pub ops: Vec<FloatOp>,
     /// The BN-folded convs, in op order (the blob's layer table).
     pub convs: Vec<Conv>,
     /// The op whose output is F (the feature net's last op).
@@ -154,7 +156,7 @@ impl Network {
             .iter()
             .enumerate()
             .filter_map(|(i, op)| match op.kind {
-                OpKind::Conv { layer, .. } => Some((i, &self.convs[layer])),
+                FloatOpKind::Conv { layer, .. } => Some((i, &self.convs[layer])),
                 _ => None,
             })
     }
@@ -181,11 +183,11 @@ impl Network {
     ) -> Self {
         let mut ops = Vec::new();
         let mut layer = 0;
-        let mut conv = |ops: &mut Vec<Op>, name: String, net, input, residual, relu, c| {
-            ops.push(Op {
+        let mut conv = |ops: &mut Vec<FloatOp>, name: String, net, input, residual, relu, c| {
+            ops.push(FloatOp {
                 name,
                 net,
-                kind: OpKind::Conv {
+                kind: FloatOpKind::Conv {
                     layer,
                     residual,
                     relu,
@@ -200,7 +202,7 @@ impl Network {
         let mut x = conv(
             &mut ops,
             "stem".into(),
-            Net::Feature,
+            SubNet::Feature,
             Src::Input,
             None,
             true,
@@ -211,22 +213,22 @@ impl Network {
             let y = conv(
                 &mut ops,
                 format!("feature.{i}.conv1"),
-                Net::Feature,
+                SubNet::Feature,
                 x,
                 None,
                 true,
                 c,
             );
             let n = format!("feature.{i}.conv2");
-            x = conv(&mut ops, n, Net::Feature, y, Some(x), !last, c);
+            x = conv(&mut ops, n, SubNet::Feature, y, Some(x), !last, c);
         }
         let features = ops.len() - 1;
         let mut head_op = None;
         if head {
-            ops.push(Op {
+            ops.push(FloatOp {
                 name: "attention.relu".into(),
-                net: Net::Attention,
-                kind: OpKind::Relu,
+                net: SubNet::Attention,
+                kind: FloatOpKind::Relu,
                 inputs: vec![Src::Input],
                 channels: c,
             });
@@ -234,14 +236,14 @@ impl Network {
             for j in 0..attention_blocks {
                 let last = j + 1 == attention_blocks;
                 let n1 = format!("attention.{j}.conv1");
-                let y = conv(&mut ops, n1, Net::Attention, x, None, true, c);
+                let y = conv(&mut ops, n1, SubNet::Attention, x, None, true, c);
                 let n2 = format!("attention.{j}.conv2");
-                x = conv(&mut ops, n2, Net::Attention, y, Some(x), !last, c);
+                x = conv(&mut ops, n2, SubNet::Attention, y, Some(x), !last, c);
             }
             conv(
                 &mut ops,
                 "attention.head".into(),
-                Net::Attention,
+                SubNet::Attention,
                 x,
                 None,
                 false,
@@ -260,7 +262,7 @@ impl Network {
 
 /// What happens after a layer's conv (FORMAT.md §2 layer flags).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct LayerRole {
+pub struct LayerFlags {
     /// ReLU after the conv (and after the residual sum).
     pub relu: bool,
     /// A residual is added before the ReLU.
@@ -323,19 +325,19 @@ pub(super) fn block_network(config: &ModelConfig, st: &SafeTensors) -> Result<Ne
 /// upsample targets included, which the JSON may name before they are defined — is earlier
 /// (the JSON order wherever it already is), feature ops first.
 pub(super) fn graph_network(config: &ModelConfig, st: &SafeTensors) -> Result<Network, ModelError> {
-    let mut ops: Vec<Op> = Vec::new();
+    let mut ops: Vec<FloatOp> = Vec::new();
     let mut convs = Vec::new();
     let mut features = 0;
     let mut head = None;
     let lists = [
         (
-            Net::Feature,
+            SubNet::Feature,
             "feature",
             &config.feature,
             config.input_channels,
         ),
         (
-            Net::Attention,
+            SubNet::Attention,
             "attention",
             &config.attention,
             config.channels,
@@ -391,18 +393,18 @@ pub(super) fn graph_network(config: &ModelConfig, st: &SafeTensors) -> Result<Ne
                     let conv = format!("{prefix}.conv");
                     let bn = (!bias).then_some(bn.as_str());
                     convs.push(load_conv(st, &conv, bn, &spec, config.bn_eps)?);
-                    OpKind::Conv {
+                    FloatOpKind::Conv {
                         layer: convs.len() - 1,
                         residual: residual.as_deref().map(src),
                         relu: *relu,
                     }
                 }
-                LayerOp::Upsample { to } => OpKind::Upsample { to: src(to) },
-                LayerOp::Concat => OpKind::Concat,
-                LayerOp::Add { relu } => OpKind::Add { relu: *relu },
-                LayerOp::Relu => OpKind::Relu,
+                LayerOp::Upsample { to } => FloatOpKind::Upsample { to: src(to) },
+                LayerOp::Concat => FloatOpKind::Concat,
+                LayerOp::Add { relu } => FloatOpKind::Add { relu: *relu },
+                LayerOp::Relu => FloatOpKind::Relu,
             };
-            ops.push(Op {
+            ops.push(FloatOp {
                 name: format!("{list}.{}", l.name),
                 net,
                 kind,
@@ -412,8 +414,8 @@ pub(super) fn graph_network(config: &ModelConfig, st: &SafeTensors) -> Result<Ne
         }
         let last = index[layers.len() - 1];
         match net {
-            Net::Feature => features = last,
-            Net::Attention => head = Some(last),
+            SubNet::Feature => features = last,
+            SubNet::Attention => head = Some(last),
         }
     }
     Ok(Network {

@@ -39,13 +39,13 @@ impl Network {
         // Per op, the conv it runs (taken out of `self.convs` or split), in op order.
         let mut convs: Vec<Option<Conv>> = vec![None; ops.len()];
         for (i, op) in self.ops.iter().enumerate() {
-            if let OpKind::Conv { layer, .. } = op.kind {
+            if let FloatOpKind::Conv { layer, .. } = op.kind {
                 convs[i] = Some(self.convs[layer].clone());
             }
         }
         let mut lines = Vec::new();
         for (c, op) in self.ops.iter().enumerate() {
-            let OpKind::Conv {
+            let FloatOpKind::Conv {
                 layer,
                 residual: None,
                 relu,
@@ -61,7 +61,7 @@ impl Network {
                 continue;
             };
             let concat = &self.ops[k];
-            if concat.kind != OpKind::Concat
+            if concat.kind != FloatOpKind::Concat
                 || concat.inputs.len() != 2
                 || !only_read_once(Src::Op(k))
             {
@@ -69,7 +69,7 @@ impl Network {
             }
             let upsampled = concat.inputs.iter().position(|&s| {
                 only_read_once(s)
-                    && matches!(s, Src::Op(u) if matches!(self.ops[u].kind, OpKind::Upsample { .. }))
+                    && matches!(s, Src::Op(u) if matches!(self.ops[u].kind, FloatOpKind::Upsample { .. }))
             });
             let Some(p) = upsampled else {
                 continue;
@@ -78,7 +78,7 @@ impl Network {
                 continue;
             };
             let (up, other) = (&self.ops[u], concat.inputs[1 - p]);
-            let OpKind::Upsample { to } = up.kind else {
+            let FloatOpKind::Upsample { to } = up.kind else {
                 continue;
             };
             let low_input = up.inputs[0];
@@ -98,10 +98,10 @@ impl Network {
                 bias,
             };
             let low_name = format!("{}.low", op.name);
-            ops[u] = Op {
+            ops[u] = FloatOp {
                 name: low_name.clone(),
                 net: op.net,
-                kind: OpKind::Conv {
+                kind: FloatOpKind::Conv {
                     layer: 0,
                     residual: None,
                     relu: false,
@@ -110,16 +110,16 @@ impl Network {
                 channels: conv.out_channels,
             };
             convs[u] = Some(part(up_at, cu, vec![0.0; conv.out_channels]));
-            ops[k] = Op {
+            ops[k] = FloatOp {
                 name: up.name.clone(),
                 net: op.net,
-                kind: OpKind::Upsample { to },
+                kind: FloatOpKind::Upsample { to },
                 inputs: vec![Src::Op(u)],
                 channels: conv.out_channels,
             };
             convs[k] = None;
-            ops[c] = Op {
-                kind: OpKind::Conv {
+            ops[c] = FloatOp {
+                kind: FloatOpKind::Conv {
                     layer: 0,
                     residual: Some(Src::Op(k)),
                     relu,
@@ -151,7 +151,7 @@ impl Network {
         }
         let mut table = Vec::new();
         for (op, conv) in ops.iter_mut().zip(convs) {
-            if let (OpKind::Conv { layer, .. }, Some(conv)) = (&mut op.kind, conv) {
+            if let (FloatOpKind::Conv { layer, .. }, Some(conv)) = (&mut op.kind, conv) {
                 *layer = table.len();
                 table.push(conv);
             }
@@ -169,7 +169,7 @@ impl Network {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::reference::{ImageView, Reference, ReferenceOutput, Tensor};
+    use crate::reference::{Reference, ReferenceImage, ReferenceOutput, Tensor};
 
     /// A committed float model, by its path from the repository root without the extension.
     fn load(stem: &str) -> FloatModel {
@@ -214,7 +214,7 @@ mod tests {
             net,
         };
         let image: Vec<u8> = (0..w * h * 3).map(pixel).collect();
-        let view = ImageView {
+        let view = ReferenceImage {
             width: w,
             height: h,
             channels: 3,
@@ -230,10 +230,10 @@ mod tests {
         assert_eq!(lines.len(), 3, "{lines:#?}");
         assert_eq!(net.ops.len(), model.net.ops.len());
         assert_eq!(net.convs.len(), model.net.convs.len() + 3);
-        assert!(!net.ops.iter().any(|op| op.kind == OpKind::Concat));
+        assert!(!net.ops.iter().any(|op| op.kind == FloatOpKind::Concat));
         let f = &net.ops[net.features];
         assert_eq!(f.name, "feature.f");
-        let OpKind::Conv {
+        let FloatOpKind::Conv {
             residual: Some(Src::Op(r)),
             relu: false,
             layer,
@@ -241,13 +241,13 @@ mod tests {
         else {
             panic!("{f:?}")
         };
-        assert!(matches!(net.ops[r].kind, OpKind::Upsample { .. }));
+        assert!(matches!(net.ops[r].kind, FloatOpKind::Upsample { .. }));
         // F's own part reads `full` (12 channels); the 32 up-sampled ones moved to the low conv.
         assert_eq!(net.convs[layer].in_channels, 12);
         // Renumbered in op order.
         let layers: Vec<usize> = net.conv_ops().map(|(i, _)| i).collect();
         for (n, &i) in layers.iter().enumerate() {
-            assert!(matches!(net.ops[i].kind, OpKind::Conv { layer, .. } if layer == n));
+            assert!(matches!(net.ops[i].kind, FloatOpKind::Conv { layer, .. } if layer == n));
         }
         // Nothing to split a second time.
         let (again, more) = net.with_low_resolution_decoders();
@@ -267,10 +267,10 @@ mod tests {
         for read in [cat, up] {
             let mut net = model.net.clone();
             let channels = net.ops[read].channels;
-            let extra = Op {
+            let extra = FloatOp {
                 name: "feature.extra".into(),
-                net: Net::Feature,
-                kind: OpKind::Relu,
+                net: SubNet::Feature,
+                kind: FloatOpKind::Relu,
                 inputs: vec![Src::Op(read)],
                 channels,
             };
