@@ -139,6 +139,8 @@ pub mod ops;
 pub mod plan;
 pub mod prepare;
 pub mod pyramid;
+#[cfg(test)]
+mod test_rng;
 
 pub use error::{Error, ErrorKind, ExtractError, FormatError, FormatErrorKind, Section};
 pub use extract::{

@@ -387,7 +387,7 @@ mod tests {
 
     #[test]
     fn isqrt_shifted16_is_isqrt_u64() {
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = crate::test_rng::xorshift(0x9e37_79b9_7f4a_7c15);
         // Every value to 70,000, a sweep of the descriptor range (below 2²¹), the edge of the
         // counting-down path (2²⁶) and of u32.
         let edges = (0..70_000u32)
@@ -395,9 +395,7 @@ mod tests {
             .chain((1 << 26) - 3..(1 << 26) + 3)
             .chain([u32::MAX, u32::MAX - 1, 1 << 31, (1 << 31) - 1]);
         let random = (0..200_000).map(|_| {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
+            let state = next();
             (state >> (state % 32)) as u32
         });
         for s in edges.chain(random) {

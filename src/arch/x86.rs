@@ -75,6 +75,29 @@ impl Features {
     }
 }
 
+/// A vector kernel's token `$token`: a proof, made only by its `detect`, that the CPU has the
+/// features (and the OS saves the state) that [`Features`]'s `$has` tests.
+macro_rules! x86_token {
+    (
+        $(#[doc = $doc:expr])*
+        pub struct $token:ident;
+        $(#[doc = $detect_doc:expr])*
+        detect: $has:ident
+    ) => {
+        $(#[doc = $doc])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+        pub struct $token(());
+
+        impl $token {
+            $(#[doc = $detect_doc])*
+            pub fn detect() -> Option<Self> {
+                crate::arch::x86::Features::read()?.$has().then_some($token(()))
+            }
+        }
+    };
+}
+pub(crate) use x86_token;
+
 /// XCR0, the state components the OS saves.
 ///
 /// # Safety

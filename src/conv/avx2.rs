@@ -35,6 +35,7 @@
 
 use core::arch::x86_64::*;
 
+use crate::arch::x86::x86_token;
 use crate::error::{ensure, Error};
 use crate::format::Layer;
 use crate::map::Rect;
@@ -77,35 +78,24 @@ const TSTRIP_MAX: usize = (WBLOCK / 2) * 16 * TROW;
 /// One transformed column's stride in the Winograd strip, in i16.
 const TROW: usize = 64;
 
-/// Proof that this CPU has AVX2 and that the OS saves the AVX registers: made only by
-/// [`Avx2::detect`], it is what makes [`super::ConvKernel::Avx2`] safe to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Avx2(());
-
-impl Avx2 {
+x86_token! {
+    /// Proof that this CPU has AVX2 and that the OS saves the AVX registers: made only by
+    /// [`Avx2::detect`], it is what makes [`super::ConvKernel::Avx2`] safe to run.
+    pub struct Avx2;
     /// The token, if cpuid reports `avx` and `avx2` and XCR0 shows the OS saving the SSE and
     /// AVX state. Costs a few cpuid instructions (slow under a hypervisor): callers detect once
     /// per run.
-    pub fn detect() -> Option<Self> {
-        crate::arch::x86::Features::read()?
-            .avx2()
-            .then_some(Avx2(()))
-    }
+    detect: avx2
 }
 
-/// Proof that this CPU has AVX2 and AVX-VNNI (`vpdpbusd` on ymm, VEX-encoded: Alder Lake and
-/// later client CPUs, Sapphire Rapids, Zen 5) and that the OS saves the AVX registers: made
-/// only by [`AvxVnni::detect`], it is what makes [`super::ConvKernel::AvxVnni`] safe to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct AvxVnni(());
-
-impl AvxVnni {
+x86_token! {
+    /// Proof that this CPU has AVX2 and AVX-VNNI (`vpdpbusd` on ymm, VEX-encoded: Alder Lake
+    /// and later client CPUs, Sapphire Rapids, Zen 5) and that the OS saves the AVX registers:
+    /// made only by [`AvxVnni::detect`], it is what makes [`super::ConvKernel::AvxVnni`] safe to
+    /// run.
+    pub struct AvxVnni;
     /// The token, if [`Avx2::detect`] finds AVX2 and cpuid leaf 7 sub-leaf 1 reports AVX-VNNI.
-    pub fn detect() -> Option<Self> {
-        crate::arch::x86::Features::read()?
-            .avx_vnni()
-            .then_some(AvxVnni(()))
-    }
+    detect: avx_vnni
 }
 
 /// AVX-VNNI implies AVX2 ([`AvxVnni::detect`] checks both).

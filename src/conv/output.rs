@@ -696,13 +696,7 @@ mod tests {
 
     #[test]
     fn short_requantization_path_is_exact() {
-        let mut state = 0x2545_f491_4f6c_dd1du64;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
+        let mut next = crate::test_rng::xorshift(0x2545_f491_4f6c_dd1du64);
         let edges = [i32::MIN, i32::MIN + 1, -1, 0, 1, i32::MAX - 1, i32::MAX];
         for shift in 0..=64u8 {
             for m in [0, 1, 1 << 30, i32::MAX, -1, i32::MIN, (1 << 30) + 12345] {

@@ -21,6 +21,7 @@
 
 use core::arch::x86_64::*;
 
+use crate::arch::x86::x86_token;
 use crate::error::{internal, Error};
 use crate::format::Layer;
 use crate::map::Rect;
@@ -47,21 +48,15 @@ const BLOCK: usize = 8;
 /// Input strip budget: `k` rows × `(BLOCK + k − 1)` pixels × `⌈C_in/4⌉·4` bytes.
 const STRIP_MAX: usize = 3 * (BLOCK + 2) * 64;
 
-/// Proof that this CPU has AVX-512 F, BW and VNNI and that the OS saves the AVX-512 registers:
-/// made only by [`Avx512Vnni::detect`], it is what makes [`super::ConvKernel::Vnni512`] safe
-/// to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Avx512Vnni(());
-
-impl Avx512Vnni {
+x86_token! {
+    /// Proof that this CPU has AVX-512 F, BW and VNNI and that the OS saves the AVX-512
+    /// registers: made only by [`Avx512Vnni::detect`], it is what makes
+    /// [`super::ConvKernel::Vnni512`] safe to run.
+    pub struct Avx512Vnni;
     /// The token, if cpuid reports `avx512f`, `avx512bw` and `avx512vnni` and XCR0 shows the
     /// OS saving the SSE, AVX and AVX-512 state. Costs a few cpuid instructions (slow under a
     /// hypervisor): callers detect once per run.
-    pub fn detect() -> Option<Self> {
-        crate::arch::x86::Features::read()?
-            .avx512_vnni()
-            .then_some(Avx512Vnni(()))
-    }
+    detect: avx512_vnni
 }
 
 vector_kernel!(

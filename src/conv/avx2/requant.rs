@@ -296,13 +296,7 @@ mod tests {
         let Some(_token) = Avx2::detect() else {
             return;
         };
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
+        let mut next = crate::test_rng::xorshift(0x9e37_79b9_7f4a_7c15u64);
         for case in 0..4000 {
             let n: [u8; 8] = core::array::from_fn(|_| 1 + (next() % 62) as u8);
             let m: [i32; 8] = core::array::from_fn(|_| match next() % 3 {

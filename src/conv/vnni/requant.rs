@@ -277,13 +277,7 @@ mod tests {
         let Some(_token) = super::super::Avx512Vnni::detect() else {
             return;
         };
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
+        let mut next = crate::test_rng::xorshift(0x9e37_79b9_7f4a_7c15u64);
         let edge = [
             0i64,
             1,
@@ -297,7 +291,7 @@ mod tests {
             let pick = |v: u64, e: &[i64]| e[(v % e.len() as u64) as usize];
             let x: [i64; 8] = core::array::from_fn(|_| {
                 let v = next();
-                if v % 3 == 0 {
+                if v.is_multiple_of(3) {
                     pick(v >> 8, &edge[..3]) * (1 << 26)
                 } else {
                     (v as i64 >> 37).clamp(-(1 << 27), 1 << 27)
@@ -305,7 +299,7 @@ mod tests {
             });
             let offset: [i64; 8] = core::array::from_fn(|_| {
                 let v = next();
-                if v % 4 == 0 {
+                if v.is_multiple_of(4) {
                     pick(v >> 8, &edge)
                 } else {
                     i64::from(v as i32)
@@ -361,13 +355,7 @@ mod tests {
         let Some(_token) = super::super::Avx512Vnni::detect() else {
             return;
         };
-        let mut state = 0x2545_f491_4f6c_dd1du64;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
+        let mut next = crate::test_rng::xorshift(0x2545_f491_4f6c_dd1du64);
         for case in 0..3000 {
             let acc_max = 1 + (next() % (1 << 24)) as i64;
             let bias: [i32; 16] = core::array::from_fn(|_| (next() % (1 << 20)) as i32 - (1 << 19));
