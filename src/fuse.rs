@@ -458,6 +458,23 @@ fn add_columns_by_2(
     })
 }
 
+/// `$nest!([$load], [$sum])` of the Armv7E-M run nests below for the first scale (each
+/// pixel's sums in r12, lr start at the term: MUL of the values r10, r11 by the attention r4)
+/// or the others (the running sums loaded from `[r8]` first: LDRD, then MLA).
+#[cfg(autoscaler_smlad)]
+macro_rules! first_or_rest {
+    ($nest:ident, $first:expr) => {
+        if $first {
+            $nest!([], ["mul r12, r10, r4", "mul lr, r11, r4"]);
+        } else {
+            $nest!(
+                ["ldrd r12, lr, [r8]"],
+                ["mla r12, r10, r4, r12", "mla lr, r11, r4, lr"]
+            );
+        }
+    };
+}
+
 /// [`add_columns`] for a run of pixels on Armv7E-M, [`column_run_nest`]: pixel `p`'s `2·pairs`
 /// sums are the next ones of `acc`, its columns, weights and attention the record
 /// `[v0, v1, 1024 − λx, λx, a]` of `taps[p]` ([`ColumnRecords::record`]) and `a = weight(p)`.
@@ -520,16 +537,7 @@ fn add_columns_run(
     // columns, word-aligned, as LDRD needs: `ColumnRecords`) and, without `first`, as many of
     // `acc`, and writes `pixels·2·pairs ≤ acc.len()` words of `acc` (word-aligned, as
     // LDRD/STRD need); the nest's stack is its own and restored; flags clobbered (SUBS).
-    unsafe {
-        if first {
-            nest!([], ["mul r12, r10, r4", "mul lr, r11, r4"]);
-        } else {
-            nest!(
-                ["ldrd r12, lr, [r8]"],
-                ["mla r12, r10, r4, r12", "mla lr, r11, r4, lr"]
-            );
-        }
-    }
+    unsafe { first_or_rest!(nest, first) }
     Ok(())
 }
 
@@ -603,16 +611,7 @@ fn add_level_run(
     // inside: tested above; LDRH may be unaligned) and, without `first`, the sums it writes:
     // `pixels·2·pairs ≤ acc.len()` words of `acc` (word-aligned, as LDRD/STRD need); the 8
     // bytes below the stack pointer are its own and restored; flags clobbered (SUBS).
-    unsafe {
-        if first {
-            nest!([], ["mul r12, r10, r4", "mul lr, r11, r4"]);
-        } else {
-            nest!(
-                ["ldrd r12, lr, [r8]"],
-                ["mla r12, r10, r4, r12", "mla lr, r11, r4, lr"]
-            );
-        }
-    }
+    unsafe { first_or_rest!(nest, first) }
     Ok(())
 }
 

@@ -125,9 +125,10 @@ pub(crate) fn run_prepared<K: Kernel, const N: usize>(
 
 /// The [`Kernel`] of the vector kernel whose token is `$token`, named `$name`: prepared by
 /// `$words` and `$prepare` (on the stack, in at most `$max` words, where the call has no
-/// prepared form; `$prepare` gets exactly `$words` words, zeroed), run on stride-1 calls by [`run_prepared`] and the kernel's
-/// `#[target_feature]` function `$conv(token, layer, form, maps, region)`; `false` (nothing
-/// written) for a strided call and a layer outside the kernel's budgets.
+/// prepared form; `$prepare` gets exactly `$words` words, zeroed), run on stride-1 calls by
+/// [`run_prepared`] and the kernel's `#[target_feature]` function
+/// `$conv(token, layer, form, maps, region)`; `false` (nothing written) for a strided call and
+/// a layer outside the kernel's budgets.
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 macro_rules! vector_kernel {
     ($token:ident, $name:literal, $max:expr, $words:expr, $prepare:expr, $conv:ident) => {
