@@ -2,7 +2,7 @@
 //! side of the firmware's bit-exactness check (tests/firmware/run.sh).
 //!
 //! ```text
-//! cargo run --release --example digest -- MODEL.asq IMAGE.png [--tile N]
+//! cargo run --release --example digest -- MODEL.asq IMAGE.png [--tile N] [--pixels OUT.raw]
 //! ```
 //!
 //! The map is extracted into a full buffer (untiled unless `--tile N` is given) and hashed with
@@ -11,6 +11,8 @@
 //! gets the image's luma (NUMERICS.md §1).
 //!
 //! Prints `digest: <16 hex digits>`, then the image size, channels, scratch bytes and MACs.
+//! `--pixels OUT.raw` also writes the pixels the engine read (packed RGB, or luma for a gray
+//! model), for a test in another language to run the same image (tools/scripts/capi-test.sh).
 //! Any bad input: one line on stderr, exit code 1.
 
 use std::process::ExitCode;
@@ -31,19 +33,28 @@ fn main() -> ExitCode {
 
 fn run() -> Result<(), String> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let usage = "usage: digest MODEL.asq IMAGE.png [--tile N]";
-    let (model_path, image_path, tile) = match args.as_slice() {
-        [m, i] => (m, i, None),
-        [m, i, flag, n] if flag == "--tile" => {
-            let n: usize = n
-                .parse()
-                .ok()
-                .filter(|&n| n > 0)
-                .ok_or_else(|| format!("--tile needs a positive integer, got {n:?}"))?;
-            (m, i, Some(n))
-        }
+    let usage = "usage: digest MODEL.asq IMAGE.png [--tile N] [--pixels OUT.raw]";
+    let (model_path, image_path) = match args.as_slice() {
+        [m, i, ..] => (m, i),
         _ => return Err(usage.to_string()),
     };
+    let (mut tile, mut pixels_out) = (None, None);
+    let mut rest = args[2..].iter();
+    while let Some(flag) = rest.next() {
+        let value = rest.next().ok_or_else(|| usage.to_string())?;
+        match flag.as_str() {
+            "--tile" => {
+                let n: usize = value
+                    .parse()
+                    .ok()
+                    .filter(|&n| n > 0)
+                    .ok_or_else(|| format!("--tile needs a positive integer, got {value:?}"))?;
+                tile = Some(n);
+            }
+            "--pixels" => pixels_out = Some(value),
+            _ => return Err(usage.to_string()),
+        }
+    }
 
     let blob = std::fs::read(model_path).map_err(|e| format!("cannot read {model_path}: {e}"))?;
     let model = Model::parse(&blob).map_err(|e| format!("{model_path}: {e}"))?;
@@ -58,6 +69,9 @@ fn run() -> Result<(), String> {
             PixelFormat::Gray8,
         ),
     };
+    if let Some(path) = pixels_out {
+        std::fs::write(path, &pixels).map_err(|e| format!("cannot write {path}: {e}"))?;
+    }
     let image = ImageView::packed(&pixels, width, height, format)
         .map_err(|e| format!("{image_path}: {e}"))?;
 
@@ -82,6 +96,7 @@ fn run() -> Result<(), String> {
     println!("digest: {:016x}", digest_map(&descriptors, width, channels));
     println!("image: {width}x{height}");
     println!("channels: {channels}");
+    println!("bytes_per_pixel: {}", format.bytes_per_pixel());
     println!("scratch_bytes: {}", plan.scratch_len());
     println!("macs: {}", plan.macs().tiled);
     Ok(())
