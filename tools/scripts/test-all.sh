@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Runs every test of the project: the Rust workspace, the training data code (numpy only, no
-# torch), the no_std cross-build, the emulated firmware run and the AArch64 kernel tests under
-# qemu user mode. It modifies no tracked file.
+# Runs every test of the project: the Rust workspace, the C API on the host, the training data
+# code (numpy only, no torch), the no_std cross-build, the emulated firmware runs (Rust and C)
+# and the AArch64 kernel tests under qemu user mode. It modifies no tracked file.
 #
 #   tools/scripts/test-all.sh
 #
@@ -20,10 +20,11 @@ step() { printf '\n==> %s\n' "$*"; }
 
 # Debian packages the tests need: the offline Cortex-M toolchain (rustc-web, its core sources,
 # lld-22 to link), qemu for the emulated firmware and llvm-22 (llvm-size, llvm-objdump for its
-# table). Installed when missing and we are root; otherwise the missing ones are named and the
-# script stops.
+# table); for the C API, cbindgen (the pinned header generator) and gcc-arm-none-eabi (the C
+# firmware's compiler; no C library needed). Installed when missing and we are root; otherwise
+# the missing ones are named and the script stops.
 # Waits for the dpkg lock (up to 10 min): a fresh machine may be running unattended upgrades.
-need=(llvm-22 qemu-system-arm rustc-web rust-web-src lld-22)
+need=(llvm-22 qemu-system-arm rustc-web rust-web-src lld-22 cbindgen gcc-arm-none-eabi)
 missing=()
 for pkg in "${need[@]}"; do
     dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
@@ -42,6 +43,11 @@ fi
 
 step "cargo test --workspace"
 cargo test --workspace --release
+
+# The C API: its generated header is current, and the host C test (every function and its
+# error paths, digests against the Rust API's) passes under ASan and UBSan.
+step "C API on the host (header check, capi/tests/capi_test.c under ASan + UBSan)"
+tools/scripts/capi-test.sh
 
 # The vector kernels are chosen at run time in every build (the workspace tests above already
 # compare each one this CPU runs with the portable kernels); this also tests them compiled with
@@ -86,6 +92,11 @@ fi
 for path in "${paths[@]}"; do
     step "firmware on emulated Cortex-M7 and Cortex-M4 ($path toolchain)"
     AUTOSCALER_CROSS=$path tests/firmware/run.sh
+done
+
+for path in "${paths[@]}"; do
+    step "C firmware (tests/firmware-c) on emulated Cortex-M7 and Cortex-M4 ($path toolchain)"
+    AUTOSCALER_CROSS=$path tests/firmware-c/run.sh
 done
 
 # A format-2 model with every op kind of the graph (NUMERICS.md §11-§12), converted here by
