@@ -745,7 +745,7 @@ fn digest_tile(
         for (col, descriptor) in line.chunks_exact(c).enumerate() {
             let index = (tile.y + row) * digest.image_width + tile.x + col;
             value = value.wrapping_add(pixel_hash(index as u32, descriptor));
-            pixels += 1;
+            pixels = pixels.wrapping_add(1);
         }
     }
     Ok((value, pixels))
@@ -766,3 +766,75 @@ fn panic(_: &core::panic::PanicInfo<'_>) -> ! {
 #[allow(unsafe_code)]
 #[no_mangle]
 pub extern "C" fn rust_eh_personality() {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_status_has_a_name_and_unknown_values_are_named_so() {
+        let unknown = name_of(-1);
+        for code in [0, 1, 2, 3, 4, 5, 6, 16, 17, 18, 19, 127] {
+            let name = name_of(code);
+            assert!(!name.is_empty() && name != unknown, "status {code}");
+        }
+        assert_eq!(unknown, "not an autoscaler status code");
+    }
+
+    /// The name of `code`: the bytes `autoscaler_status_name` points at, NUL-terminated.
+    fn name_of(code: i32) -> std::string::String {
+        let text = status::text(code);
+        assert_eq!(text.last(), Some(&0));
+        assert_eq!(autoscaler_status_name(code).cast::<u8>(), text.as_ptr());
+        std::string::String::from_utf8(text[..text.len() - 1].to_vec()).unwrap()
+    }
+
+    #[test]
+    fn configurations_map_to_the_engine_and_bad_values_are_config_errors() {
+        let c = autoscaler_config_tiles(16, 8);
+        assert_eq!(config(&c), Ok(ExtractConfig::new(16, 8)));
+        let s = autoscaler_config_streamed(64, 1);
+        assert_eq!(config(&s), Ok(ExtractConfig::streamed(64, 1)));
+        let zero_parts = AutoscalerConfig { part_count: 0, ..c };
+        assert_eq!(config(&zero_parts), Ok(ExtractConfig::new(16, 8)));
+        for bad in [
+            AutoscalerConfig { schedule: 2, ..c },
+            AutoscalerConfig { kernel: 3, ..c },
+            AutoscalerConfig { kernel: -1, ..c },
+        ] {
+            assert_eq!(config(&bad), Err(Status::Config));
+        }
+    }
+
+    #[test]
+    fn the_tile_digest_is_the_engines() {
+        let (w, h, c) = (5usize, 3usize, 4usize);
+        let map: std::vec::Vec<i8> = (0..w * h * c).map(|i| (i * 37 % 256) as u8 as i8).collect();
+        let start = AutoscalerDigest {
+            value: 0,
+            pixels: 0,
+            image_width: w,
+        };
+        let tile = AutoscalerTile {
+            x: 0,
+            y: 0,
+            width: w,
+            height: h,
+            channels: c,
+            descriptors: map.as_ptr(),
+            len: map.len(),
+        };
+        let (value, pixels) = digest_tile(&start, &tile, &map).unwrap();
+        assert_eq!(value, autoscaler::digest::digest_map(&map, w, c));
+        assert_eq!(pixels, (w * h) as u64);
+        // A tile past the image's right edge, or of the wrong length, is refused.
+        let wide = AutoscalerTile { x: 1, ..tile };
+        assert_eq!(digest_tile(&start, &wide, &map), Err(Status::Buffer));
+        assert_eq!(digest_tile(&start, &tile, &map[1..]), Err(Status::Buffer));
+        let huge = AutoscalerTile {
+            y: usize::MAX - 1,
+            ..tile
+        };
+        assert_eq!(digest_tile(&start, &huge, &map), Err(Status::Overflow));
+    }
+}

@@ -73,7 +73,12 @@ impl From<autoscaler::FormatError> for Status {
 
 /// One line naming `status`, NUL-terminated, static: for logs.
 pub(crate) fn name(status: i32) -> *const c_char {
-    let text: &[u8] = match status {
+    text(status).as_ptr().cast()
+}
+
+/// The bytes of [`name`], NUL included.
+pub(crate) fn text(status: i32) -> &'static [u8] {
+    match status {
         0 => b"ok\0",
         1 => b"the model blob was rejected (truncated, corrupt or not supported)\0",
         2 => b"the image does not fit its buffer or the model\0",
@@ -87,6 +92,5 @@ pub(crate) fn name(status: i32) -> *const c_char {
         19 => b"the tile callback stopped the extraction\0",
         127 => b"a failure this version of the C API does not know\0",
         _ => b"not an autoscaler status code\0",
-    };
-    text.as_ptr().cast()
+    }
 }

@@ -7,7 +7,8 @@
 #   tools/scripts/capi-test.sh
 #
 # The Rust side is examples/digest.rs (the engine's extract_into, untiled, and digest_map),
-# which also writes the pixels it read so that the C test runs the same image.
+# which also writes the pixels it read so that the C test runs the same image. Then the host
+# example capi/examples/describe.c (no sanitizers), whose digest must be the same.
 # Environment: AUTOSCALER_CAPI_MODEL (default model-weights/autoscaler-mcu-c32.asq),
 # AUTOSCALER_CAPI_IMAGE (default tests/data/images/astronaut.png).
 set -euo pipefail
@@ -50,4 +51,10 @@ cc -std=c99 -pedantic -Wall -Wextra -Werror -g -O1 -fno-omit-frame-pointer \
     -Icapi/include capi/tests/capi_test.c "$lib" -o "$out/capi_test"
 ASAN_OPTIONS=detect_leaks=1:abort_on_error=0 UBSAN_OPTIONS=print_stacktrace=1 \
     "$out/capi_test" "$model" "$out/pixels.raw" "${size%x*}" "${size#*x}" "$rust_digest" "$sha"
+say "capi/examples/describe.c (the README's host example)"
+cc -std=c99 -pedantic -Wall -Wextra -Werror -Icapi/include capi/examples/describe.c "$lib" -o "$out/describe"
+example=$("$out/describe" "$model" "$out/pixels.raw" "${size%x*}" "${size#*x}") || die "describe failed"
+printf '%s\n' "$example" | sed 's/^/  /'
+[ "$(printf '%s\n' "$example" | sed -n 's/^digest: //p')" = "$rust_digest" ] ||
+    die "describe.c's digest differs from the Rust API's $rust_digest"
 say "ok: the C API's digests equal the Rust API's ($rust_digest)"
