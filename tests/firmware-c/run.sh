@@ -8,6 +8,9 @@
 #
 #   tests/firmware-c/run.sh                 the test; its table goes to tests/firmware-c/target/
 #   tests/firmware-c/run.sh --update-docs   also rewrites the committed tests/firmware-c/RESULTS.md
+#                                           and README's sentence on it (AUTOSCALER_CROSS=debian,
+#                                           shipped model); without it, a default run checks the
+#                                           committed table's compiler-independent rows
 #
 # Instructions per frame: counted as the Rust firmware counts them (qemu -icount shift=0, the
 # CMSDK timer, the sink timed apart), and compared with the Rust firmware's committed row when
@@ -194,10 +197,45 @@ results="$out/RESULTS.md"
     echo "Host digest (examples/digest.rs, the Rust API, untiled): \`$host_digest\` — $([ "$status" -eq 0 ] && echo "both cores match it, and the Rust firmware's" || echo "MISMATCH")."
 } >"$results"
 say "wrote ${results#"$root"/}"
+# The rows that no compiler changes (model and image bytes, scratch, prepared memory, MACs,
+# digest), as "label|M7|M4" lines of a results table.
+fixed_rows() {
+    grep -E '^\| (flash: model blob|flash: test image|  of which|MACs|descriptor digest)' "$1" |
+        awk -F'|' '{ for (i = 2; i <= 4; i++) gsub(/^ +| +$/, "", $i); print $2 "|" $3 "|" $4 }'
+}
 if [ "$update_docs" = 1 ]; then
     [ "$status" -eq 0 ] || die "results differ: the committed table is left as it was"
+    [ "$cross_path" = debian ] || die "--update-docs documents Debian's rustc (AUTOSCALER_CROSS=debian), the compiler of the Rust table"
     cp "$results" "$fw/RESULTS.md.tmp" && mv "$fw/RESULTS.md.tmp" "$fw/RESULTS.md"
     say "wrote tests/firmware-c/RESULTS.md"
+    # README's sentence under the Rust firmware table, between its marker comments.
+    sentence="The same run from C, through the C interface (\`tests/firmware-c/run.sh\`; \"Using the engine
+from C\"): the same digest on both cores, and $(engine m7) instructions on the M7 and $(engine m4) on
+the M4 for the extraction (${ratio[m7]} and ${ratio[m4]} against the rows above, the same rustc); its
+table, flash and RAM included, is \`tests/firmware-c/RESULTS.md\`."
+    python3 - README.md "$sentence" <<'PY' || die "cannot update README.md"
+import os
+import sys
+readme, block = sys.argv[1], sys.argv[2]
+text = open(readme, encoding="utf-8").read()
+begin, end = "<!-- firmware-c:begin -->", "<!-- firmware-c:end -->"
+a = text.index(begin) + len(begin)
+b = text.index(end)
+new = text[:a] + "\n" + block + "\n" + text[b:]
+if new != text:
+    open(readme + ".tmp", "w", encoding="utf-8").write(new)
+    os.replace(readme + ".tmp", readme)
+PY
+    say "updated README.md's C firmware sentence"
+elif [ "$default_run" = 1 ]; then
+    if stale=$(diff <(fixed_rows "$fw/RESULTS.md") <(fixed_rows "$results")); then
+        say "committed tests/firmware-c/RESULTS.md agrees on model and image bytes, scratch, prepared memory, MACs and digest"
+    else
+        printf '%s\n' "$stale" | sed 's/^/  /'
+        say "the committed tests/firmware-c/RESULTS.md is stale in the rows above (< committed, > this run):"
+        say "regenerate it with AUTOSCALER_CROSS=debian tests/firmware-c/run.sh --update-docs"
+        status=1
+    fi
 fi
 [ "$status" -eq 0 ] || die "the C firmware differs from the host or the Rust firmware"
 say "ok: M7 and M4 from C match the host digest $host_digest"
