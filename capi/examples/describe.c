@@ -68,7 +68,7 @@ int main(int argc, char **argv) {
         .pixels = pixels, .len = pixels_len, .width = width, .height = height,
         .stride_bytes = width * bpp, .format = info.input_format,
     };
-    s = autoscaler_extract_into(&model, &image, &config, scratch, scratch_len, map, map_len);
+    s = autoscaler_extract_into(&model, &image, &config, scratch, scratch_len, map, map_len, NULL, 0);
     if (s != AUTOSCALER_STATUS_OK) return fail("extract", s);
     uint64_t digest = 0;
     autoscaler_digest_map(map, map_len, width, info.descriptor_channels, &digest);

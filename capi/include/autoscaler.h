@@ -618,11 +618,16 @@ autoscaler_status autoscaler_extract_planned(const autoscaler_prepared *prepared
 /**
  * Extracts the whole descriptor map of `image` into `descriptors`: exactly
  * `width * height * descriptor_channels` int8 values, row-major, channels innermost
- * (`AUTOSCALER_STATUS_BUFFER` for any other `descriptors_len`).
+ * (`AUTOSCALER_STATUS_BUFFER` for any other `descriptors_len`). Where `attention` is not
+ * NULL, also the per-pixel attention weights: exactly `width * height * scales` Q15
+ * values (32768 = 1.0), row-major, scales innermost, in the model's scale order
+ * (`AUTOSCALER_STATUS_CONFIG` for a model without attention); `attention_len` is then
+ * their count, and is ignored when `attention` is NULL.
  *
  * # Safety
  * As `autoscaler_extract`; `descriptors` is NULL or points to `descriptors_len` writable
- * bytes no one else uses during the call.
+ * bytes, and `attention` is NULL or points to `attention_len` writable `uint16_t`, none
+ * of which anyone else uses during the call.
  */
 autoscaler_status autoscaler_extract_into(const autoscaler_model *model,
                                           const autoscaler_image *image,
@@ -630,7 +635,9 @@ autoscaler_status autoscaler_extract_into(const autoscaler_model *model,
                                           int8_t *scratch,
                                           size_t scratch_len,
                                           int8_t *descriptors,
-                                          size_t descriptors_len);
+                                          size_t descriptors_len,
+                                          uint16_t *attention,
+                                          size_t attention_len);
 
 /**
  * Starts a digest of the descriptor map of an image `image_width` pixels wide.

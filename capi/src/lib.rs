@@ -569,11 +569,16 @@ mod ffi {
 
     /// Extracts the whole descriptor map of `image` into `descriptors`: exactly
     /// `width * height * descriptor_channels` int8 values, row-major, channels innermost
-    /// (`AUTOSCALER_STATUS_BUFFER` for any other `descriptors_len`).
+    /// (`AUTOSCALER_STATUS_BUFFER` for any other `descriptors_len`). Where `attention` is not
+    /// NULL, also the per-pixel attention weights: exactly `width * height * scales` Q15
+    /// values (32768 = 1.0), row-major, scales innermost, in the model's scale order
+    /// (`AUTOSCALER_STATUS_CONFIG` for a model without attention); `attention_len` is then
+    /// their count, and is ignored when `attention` is NULL.
     ///
     /// # Safety
     /// As `autoscaler_extract`; `descriptors` is NULL or points to `descriptors_len` writable
-    /// bytes no one else uses during the call.
+    /// bytes, and `attention` is NULL or points to `attention_len` writable `uint16_t`, none
+    /// of which anyone else uses during the call.
     #[no_mangle]
     pub unsafe extern "C" fn autoscaler_extract_into(
         model: *const AutoscalerModel,
@@ -583,16 +588,23 @@ mod ffi {
         scratch_len: usize,
         descriptors: *mut i8,
         descriptors_len: usize,
+        attention: *mut u16,
+        attention_len: usize,
     ) -> AutoscalerStatus {
         code((|| {
             // SAFETY: the caller's contract.
-            let (model, image, c, scratch, descriptors) = unsafe {
+            let (model, image, c, scratch, descriptors, attention) = unsafe {
                 (
                     raw::get(model)?,
                     raw::get(image)?,
                     raw::get(config)?,
                     raw::slice_mut(scratch, scratch_len)?,
                     raw::slice_mut(descriptors, descriptors_len)?,
+                    if attention.is_null() {
+                        None
+                    } else {
+                        Some(raw::slice_mut(attention, attention_len)?)
+                    },
                 )
             };
             let model = handle::get(model)?;
@@ -605,7 +617,7 @@ mod ffi {
                 &config,
                 scratch,
                 descriptors,
-                None,
+                attention,
             )?)
         })())
     }

@@ -9,7 +9,12 @@
  *
  * PIXELS.raw: the packed pixels the Rust example read (examples/digest.rs --pixels);
  * RUST_DIGEST: its 16 hex digits; SHA256: the blob's `sha256:...` identity.
+ * Also: attention weights into a buffer, two threads extracting with one model and plan, and
+ * resealed corruptions of the blob's header and tables (each parse fails with
+ * AUTOSCALER_STATUS_MODEL, or succeeds and then every call returns a status, never INTERNAL).
  * Ends with the line "N passed, N failed"; exit status 0 only when none failed. */
+#define _POSIX_C_SOURCE 200809L
+#include <pthread.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -89,10 +94,50 @@ static int32_t never_called(void *user, const autoscaler_tile *tile) {
     return 0;
 }
 
+/* CRC-32 (zlib's), to reseal a corrupted blob so that the parser's other checks see it. */
+static uint32_t crc32(const uint8_t *p, size_t n) {
+    uint32_t c = 0xFFFFFFFFu;
+    for (size_t i = 0; i < n; i++) {
+        c ^= p[i];
+        for (int k = 0; k < 8; k++) c = (c & 1) ? 0xEDB88320u ^ (c >> 1) : c >> 1;
+    }
+    return ~c;
+}
+
+static void seal(uint8_t *blob, size_t len) {
+    uint32_t c = crc32(blob, len - 4);
+    for (int i = 0; i < 4; i++) blob[len - 4 + i] = (uint8_t)(c >> (8 * i));
+}
+
 /* Objects are large: static, as firmware would keep them. */
 static autoscaler_model model, zeroed_model, other_model;
 static autoscaler_prepared prepared, zeroed_prepared;
 static autoscaler_plan plan, other_plan, zeroed_plan;
+static autoscaler_model fuzz_model;
+static autoscaler_plan fuzz_plan;
+
+/* One thread's extraction: the shared prepared model and plan, its own scratch and digest. */
+typedef struct {
+    const autoscaler_image *image;
+    int8_t *scratch;
+    size_t scratch_len;
+    autoscaler_digest digest;
+    int32_t status;
+} job;
+
+static void *run_job(void *arg) {
+    job *j = arg;
+    autoscaler_digest_init(&j->digest, j->image->width);
+    for (int frame = 0; frame < 3 && j->status == AUTOSCALER_STATUS_OK; frame++) {
+        autoscaler_digest_init(&j->digest, j->image->width);
+        j->status = autoscaler_extract_planned(&prepared, &plan, j->image, j->scratch, j->scratch_len,
+                                               autoscaler_digest_sink, &j->digest);
+    }
+    return NULL;
+}
+
+/* Whether `s` is one of the engine's status codes other than INTERNAL. */
+static int engine_status(int32_t s) { return s >= AUTOSCALER_STATUS_OK && s < AUTOSCALER_STATUS_INTERNAL; }
 
 int main(int argc, char **argv) {
     if (argc != 7) {
@@ -400,24 +445,100 @@ int main(int argc, char **argv) {
     size_t map_len = width * height * info.descriptor_channels;
     int8_t *map = malloc(map_len + 1);
     memset(map, 0x33, map_len + 1);
-    EXPECT(autoscaler_extract_into(&model, &image, &tiles, scratch, scratch_len, map, map_len + 1),
+    EXPECT(autoscaler_extract_into(&model, &image, &tiles, scratch, scratch_len, map, map_len + 1, NULL, 0),
            AUTOSCALER_STATUS_BUFFER);
-    EXPECT(autoscaler_extract_into(&model, &image, &tiles, scratch, scratch_len, map, map_len - 1),
+    EXPECT(autoscaler_extract_into(&model, &image, &tiles, scratch, scratch_len, map, map_len - 1, NULL, 0),
            AUTOSCALER_STATUS_BUFFER);
-    EXPECT(autoscaler_extract_into(&model, &image, &tiles, scratch, scratch_len - 1, map, map_len),
+    EXPECT(autoscaler_extract_into(&model, &image, &tiles, scratch, scratch_len - 1, map, map_len, NULL, 0),
            AUTOSCALER_STATUS_BUFFER);
-    EXPECT(autoscaler_extract_into(&model, &image, &tiles, scratch, scratch_len, NULL, map_len),
+    EXPECT(autoscaler_extract_into(&model, &image, &tiles, scratch, scratch_len, NULL, map_len, NULL, 0),
            AUTOSCALER_STATUS_NULL_POINTER);
-    EXPECT(autoscaler_extract_into(&model, &short_buffer, &tiles, scratch, scratch_len, map, map_len),
+    EXPECT(autoscaler_extract_into(&model, &short_buffer, &tiles, scratch, scratch_len, map, map_len, NULL, 0),
            AUTOSCALER_STATUS_IMAGE);
     CHECK(all_bytes(map, map_len + 1, 0x33));
-    EXPECT(autoscaler_extract_into(&model, &image, &untiled, scratch, untiled_len, map, map_len),
+    EXPECT(autoscaler_extract_into(&model, &image, &untiled, scratch, untiled_len, map, map_len, NULL, 0),
            AUTOSCALER_STATUS_OK);
     uint64_t map_digest = 0;
     EXPECT(autoscaler_digest_map(map, map_len, width, info.descriptor_channels, &map_digest),
            AUTOSCALER_STATUS_OK);
     CHECK(map_digest == rust_digest);
     CHECK(map[map_len] == 0x33);
+
+    /* --- attention weights into a buffer --------------------------------------------- */
+    size_t att_len = width * height * info.scales;
+    uint16_t *att = malloc((att_len + 1) * sizeof *att);
+    memset(att, 0x77, (att_len + 1) * sizeof *att);
+    if (info.variant == AUTOSCALER_VARIANT_ATTENTION) {
+        EXPECT(autoscaler_extract_into(&model, &image, &tiles, scratch, scratch_len, map, map_len, att,
+                                       att_len - 1),
+               AUTOSCALER_STATUS_BUFFER);
+        CHECK(all_bytes(att, (att_len + 1) * sizeof *att, 0x77));
+        EXPECT(autoscaler_extract_into(&model, &image, &tiles, scratch, scratch_len, map, map_len, att,
+                                       att_len),
+               AUTOSCALER_STATUS_OK);
+        long worst = 0;
+        for (size_t p = 0; p < width * height; p++) {
+            long sum = 0;
+            for (size_t k = 0; k < info.scales; k++) sum += att[p * info.scales + k];
+            long off = sum > 32768 ? sum - 32768 : 32768 - sum;
+            if (off > worst) worst = off;
+        }
+        CHECK(worst <= (long)info.scales); /* Q15 weights that sum to 1.0, to rounding */
+        CHECK(att[att_len] == 0x7777);
+        EXPECT(autoscaler_digest_map(map, map_len, width, info.descriptor_channels, &map_digest),
+               AUTOSCALER_STATUS_OK);
+        CHECK(map_digest == rust_digest);
+    } else {
+        EXPECT(autoscaler_extract_into(&model, &image, &tiles, scratch, scratch_len, map, map_len, att,
+                                       att_len),
+               AUTOSCALER_STATUS_CONFIG);
+    }
+
+    /* --- two threads, one model and plan, a scratch each ------------------------------ */
+    int8_t *scratch2 = malloc(scratch_len);
+    job jobs[2] = {{&image, scratch, scratch_len, {0, 0, 0}, AUTOSCALER_STATUS_OK},
+                   {&image, scratch2, scratch_len, {0, 0, 0}, AUTOSCALER_STATUS_OK}};
+    pthread_t threads[2];
+    for (int t = 0; t < 2; t++) CHECK(pthread_create(&threads[t], NULL, run_job, &jobs[t]) == 0);
+    for (int t = 0; t < 2; t++) CHECK(pthread_join(threads[t], NULL) == 0);
+    for (int t = 0; t < 2; t++) CHECK(jobs[t].status == AUTOSCALER_STATUS_OK && jobs[t].digest.value == rust_digest);
+    free(scratch2);
+
+    /* --- resealed corruptions of the header and tables ------------------------------- */
+    size_t region = blob_len - 4 < 2048 ? blob_len - 4 : 2048;
+    size_t rejected = 0, accepted = 0, extracted = 0;
+    int8_t *fuzz_scratch = malloc(1u << 22);
+    for (size_t i = 0; i < 300; i++) {
+        memcpy(corrupt, blob, blob_len);
+        size_t at = (i * 7919u) % region;
+        corrupt[at] = (uint8_t)(i % 3 == 0 ? 0xFF : i % 3 == 1 ? 0x00 : corrupt[at] ^ (1u << (i % 8)));
+        seal(corrupt, blob_len);
+        int32_t st = autoscaler_model_parse(&fuzz_model, corrupt, blob_len);
+        if (st != AUTOSCALER_STATUS_OK) {
+            CHECK(st == AUTOSCALER_STATUS_MODEL);
+            rejected++;
+            continue;
+        }
+        accepted++;
+        autoscaler_model_info fi;
+        EXPECT(autoscaler_model_get_info(&fuzz_model, &fi), AUTOSCALER_STATUS_OK);
+        autoscaler_config small = autoscaler_config_tiles(8, 8);
+        size_t need = 0;
+        st = autoscaler_scratch_len(&fuzz_model, 16, 12, &small, &need);
+        CHECK(engine_status(st));
+        if (st != AUTOSCALER_STATUS_OK || need > (1u << 22)) continue;
+        st = autoscaler_plan_new(&fuzz_plan, &fuzz_model, 16, 12, &small);
+        CHECK(engine_status(st));
+        autoscaler_image crop16 = {pixels, pixels_len, 16, 12, width * bpp, fi.input_format};
+        autoscaler_digest fd;
+        autoscaler_digest_init(&fd, 16);
+        st = autoscaler_extract(&fuzz_model, &crop16, &small, fuzz_scratch, need, autoscaler_digest_sink, &fd);
+        CHECK(engine_status(st));
+        if (st == AUTOSCALER_STATUS_OK) extracted++;
+    }
+    CHECK(rejected > 0 && rejected + accepted == 300);
+    free(fuzz_scratch);
+    free(att);
 
     /* --- digest functions' own errors ---------------------------------------------- */
     uint64_t out = 5;
@@ -456,7 +577,7 @@ int main(int argc, char **argv) {
     EXPECT(autoscaler_extract(&model, &crop, &odd_tiles, scratch, crop_scratch, autoscaler_digest_sink, &d),
            AUTOSCALER_STATUS_OK);
     size_t crop_len = cw * ch * info.descriptor_channels;
-    EXPECT(autoscaler_extract_into(&model, &crop, &untiled, scratch, untiled_len, map, crop_len),
+    EXPECT(autoscaler_extract_into(&model, &crop, &untiled, scratch, untiled_len, map, crop_len, NULL, 0),
            AUTOSCALER_STATUS_OK);
     EXPECT(autoscaler_digest_map(map, crop_len, cw, info.descriptor_channels, &out), AUTOSCALER_STATUS_OK);
     CHECK(d.value == out && d.pixels == (uint64_t)(cw * ch) && out != rust_digest);
@@ -467,6 +588,8 @@ int main(int argc, char **argv) {
            height, scratch_len, prepared_len, (unsigned long long)pinfo.macs);
     printf("capi_test: digest %016llx (Rust API %016llx)\n", (unsigned long long)c_digest,
            (unsigned long long)rust_digest);
+    printf("capi_test: 300 resealed corruptions: %zu rejected by the parse, %zu accepted, %zu of those extracted\n",
+           rejected, accepted, extracted);
     printf("%d passed, %d failed\n", passed, failed);
     free(blob);
     free(pixels);

@@ -48,7 +48,7 @@ sha="sha256:$(sha256sum "$model" | awk '{print $1}')"
 say "capi_test.c with -fsanitize=address,undefined"
 cc -std=c99 -pedantic -Wall -Wextra -Werror -g -O1 -fno-omit-frame-pointer \
     -fsanitize=address,undefined -fno-sanitize-recover=all \
-    -Icapi/include capi/tests/capi_test.c "$lib" -o "$out/capi_test"
+    -Icapi/include capi/tests/capi_test.c "$lib" -pthread -o "$out/capi_test"
 ASAN_OPTIONS=detect_leaks=1:abort_on_error=0 UBSAN_OPTIONS=print_stacktrace=1 \
     "$out/capi_test" "$model" "$out/pixels.raw" "${size%x*}" "${size#*x}" "$rust_digest" "$sha"
 say "capi/examples/describe.c (the README's host example)"
