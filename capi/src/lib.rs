@@ -31,6 +31,7 @@ extern crate std;
 
 mod handle;
 mod raw;
+mod sha256;
 mod status;
 mod types;
 
@@ -281,7 +282,6 @@ mod ffi {
         out: *mut c_char,
         out_len: usize,
     ) -> AutoscalerStatus {
-        use sha2::Digest as _;
         code((|| {
             // SAFETY: the caller's contract.
             let (model, out) = unsafe { (raw::get(model)?, raw::slice_mut(out, out_len)?) };
@@ -289,7 +289,7 @@ mod ffi {
             let Some(out) = out.get_mut(..AUTOSCALER_MODEL_DIGEST_LEN) else {
                 return Err(Status::Buffer);
             };
-            let sum = sha2::Sha256::digest(model.bytes());
+            let sum = sha256::sha256(model.bytes());
             let (prefix, rest) = out.split_at_mut(7);
             for (o, &b) in prefix.iter_mut().zip(b"sha256:") {
                 *o = b as c_char;
