@@ -2,6 +2,8 @@
 //! descriptors (NUMERICS.md §5, §7).
 
 use crate::attention::weight_at;
+#[cfg(autoscaler_smlad)]
+use crate::error::ensure;
 use crate::error::Error;
 use crate::format::{FusionRecord, Variant};
 use crate::map::{Frame, Interval, Rect};
@@ -206,7 +208,7 @@ fn add_scale_run(
             let fits = last.is_some_and(|last| last < attention.len() / 2);
             if c % 2 == 0 && acc.len() >= n * c && fits {
                 let weights = &attention[2 * at..];
-                add_level_run(
+                return add_level_run(
                     &mut acc[..n * c],
                     src,
                     weights,
@@ -215,7 +217,6 @@ fn add_scale_run(
                     z_q4,
                     first,
                 );
-                return Ok(());
             }
         }
         for (p, (acc, src)) in acc.chunks_exact_mut(c).zip(src.chunks_exact(c)).enumerate() {
@@ -457,6 +458,23 @@ fn add_columns_by_2(
     })
 }
 
+/// `$nest!([$load], [$sum])` of the Armv7E-M run nests below for the first scale (each
+/// pixel's sums in r12, lr start at the term: MUL of the values r10, r11 by the attention r4)
+/// or the others (the running sums loaded from `[r8]` first: LDRD, then MLA).
+#[cfg(autoscaler_smlad)]
+macro_rules! first_or_rest {
+    ($nest:ident, $first:expr) => {
+        if $first {
+            $nest!([], ["mul r12, r10, r4", "mul lr, r11, r4"]);
+        } else {
+            $nest!(
+                ["ldrd r12, lr, [r8]"],
+                ["mla r12, r10, r4, r12", "mla lr, r11, r4, lr"]
+            );
+        }
+    };
+}
+
 /// [`add_columns`] for a run of pixels on Armv7E-M, [`column_run_nest`]: pixel `p`'s `2·pairs`
 /// sums are the next ones of `acc`, its columns, weights and attention the record
 /// `[v0, v1, 1024 − λx, λx, a]` of `taps[p]` ([`ColumnRecords::record`]) and `a = weight(p)`.
@@ -481,9 +499,10 @@ fn add_columns_run(
         let [v0, v1, w0, w1] = held.record(t)?;
         *rec = [v0, v1, w0, w1, i32::from(weight(p))];
     }
-    if pixels == 0 || pairs == 0 || acc.len() < pixels * 2 * pairs {
+    if pixels == 0 || pairs == 0 {
         return Ok(());
     }
+    ensure(acc.len() >= pixels * 2 * pairs)?;
     // The nest, with `$load` (the running sums into r12, lr once the sample no longer needs
     // them) and `$sum` (the terms into them) for the first scale or the others. Every register
     // is taken (r4 the attention, r8 the sums, r9 the rounding term), so the record pointer
@@ -518,16 +537,7 @@ fn add_columns_run(
     // columns, word-aligned, as LDRD needs: `ColumnRecords`) and, without `first`, as many of
     // `acc`, and writes `pixels·2·pairs ≤ acc.len()` words of `acc` (word-aligned, as
     // LDRD/STRD need); the nest's stack is its own and restored; flags clobbered (SUBS).
-    unsafe {
-        if first {
-            nest!([], ["mul r12, r10, r4", "mul lr, r11, r4"]);
-        } else {
-            nest!(
-                ["ldrd r12, lr, [r8]"],
-                ["mla r12, r10, r4, r12", "mla lr, r11, r4, lr"]
-            );
-        }
-    }
+    unsafe { first_or_rest!(nest, first) }
     Ok(())
 }
 
@@ -535,7 +545,8 @@ fn add_columns_run(
 /// sums are the next ones of `acc`, its features the next `2·pairs` bytes of `src`, its Q15
 /// attention the halfword at byte `p·weight_step` of `weights`. The per-value loop is
 /// [`add_level_by_2`]'s; a pixel costs 5 instructions of the nest, where a call per pixel cost
-/// about 40 on the M7.
+/// about 40 on the M7. [`Error::Internal`] if a pixel's sums or weight lie outside `acc` or
+/// `weights` (the caller tests that they do not).
 #[cfg(autoscaler_smlad)]
 #[allow(unsafe_code)]
 fn add_level_run(
@@ -546,13 +557,15 @@ fn add_level_run(
     pairs: usize,
     z_q4: i32,
     first: bool,
-) {
+) -> Result<(), Error> {
     let values = 2 * pairs;
     let pixels = src.len().checked_div(values).unwrap_or(0);
-    let last = (pixels.max(1) - 1).checked_mul(weight_step);
-    if pixels == 0 || acc.len() < pixels * values || last.is_none_or(|l| l + 2 > weights.len()) {
-        return;
+    if pixels == 0 {
+        return Ok(());
     }
+    // The caller's run: every pixel's sums and its weight's two bytes inside.
+    let last = (pixels - 1).checked_mul(weight_step);
+    ensure(acc.len() >= pixels * values && last.is_some_and(|l| l + 2 <= weights.len()))?;
     // The nest, with `$load` and `$sum` as in `add_level_by_2`. Registers: r0 the pixels left,
     // r1 the features, r2 the weight step, r3 the weight pointer, r4 the weight, r5 the pairs
     // left (reset from the stack), r8 the sums, r9 the zero point, r10–r12 and lr the values.
@@ -598,16 +611,8 @@ fn add_level_run(
     // inside: tested above; LDRH may be unaligned) and, without `first`, the sums it writes:
     // `pixels·2·pairs ≤ acc.len()` words of `acc` (word-aligned, as LDRD/STRD need); the 8
     // bytes below the stack pointer are its own and restored; flags clobbered (SUBS).
-    unsafe {
-        if first {
-            nest!([], ["mul r12, r10, r4", "mul lr, r11, r4"]);
-        } else {
-            nest!(
-                ["ldrd r12, lr, [r8]"],
-                ["mla r12, r10, r4, r12", "mla lr, r11, r4, lr"]
-            );
-        }
-    }
+    unsafe { first_or_rest!(nest, first) }
+    Ok(())
 }
 
 /// `D = clamp(rq(acc, M_D, n_D), −128, 127)` of a pixel's sums into `d`.
@@ -633,29 +638,46 @@ fn requantize_into(d: &mut [i8], acc: &[i32], rescale: &Rescale) {
     }
 }
 
+/// What [`fuse_tile`] fuses: `scales` (each one's kept features for the tile, `channels`
+/// channels), the model's `variant` and `fusion` record, the tile's `attention` and the output
+/// size `width × height`.
+#[derive(Debug, Clone, Copy)]
+pub struct FuseInput<'s, 'a> {
+    /// The model variant.
+    pub variant: Variant,
+    /// Every scale's kept features for the tile (at most [`MAX_SCALES`]).
+    pub scales: &'s [ScaleFeatures<'a>],
+    /// Feature channels `C` of each scale.
+    pub channels: usize,
+    /// The fusion record (`z_F`, `M_D`, `n_D`).
+    pub fusion: &'s FusionRecord,
+    /// K Q15 weights per tile pixel as written by [`crate::attention::softmax_tile`] (ignored
+    /// unless `variant` is attention).
+    pub attention: &'s [i8],
+    /// Output width.
+    pub width: usize,
+    /// Output height.
+    pub height: usize,
+}
+
 /// Fuses the tile `tile` of a `width × height` output (NUMERICS.md §7) into `out`
 /// (row-major over the tile, `descriptor channels` per pixel):
 /// `acc = Σ_k a_k · u_k` with `u_k = (V_k + 2¹⁵) >> 16` the Q4 up-sampled `F_k − z_F` and `a_k`
 /// the Q15 attention (`a = 32768` for single and concat, whose concat puts scale `k` in
 /// channels `k·C..(k+1)·C`), then `D = clamp(rq(acc, M_D, n_D), −128, 127)`.
 ///
-/// `attention` holds K Q15 weights per tile pixel as written by
-/// [`crate::attention::softmax_tile`] (ignored unless `variant` is attention).
-///
 /// # Errors
 /// [`Error::KernelShape`] if a scale's frame lacks a tap the tile needs or a buffer is short.
-#[allow(clippy::too_many_arguments)]
-pub fn fuse_tile(
-    variant: Variant,
-    scales: &[ScaleFeatures<'_>],
-    channels: usize,
-    fusion: &FusionRecord,
-    attention: &[i8],
-    width: usize,
-    height: usize,
-    tile: &Rect,
-    out: &mut [i8],
-) -> Result<(), Error> {
+pub fn fuse_tile(input: &FuseInput<'_, '_>, tile: &Rect, out: &mut [i8]) -> Result<(), Error> {
+    let FuseInput {
+        variant,
+        scales,
+        channels,
+        fusion,
+        attention,
+        width,
+        height,
+    } = *input;
     let k_count = scales.len();
     let dc = match variant {
         Variant::Concat => channels * k_count,
