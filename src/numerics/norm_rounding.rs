@@ -19,42 +19,44 @@ pub fn correct_descriptor_norm(d: &mut [i8]) {
         // Σ y² would leave i32; no model has that many channels (MAX_CHANNELS is 256).
         return;
     }
-    let mut e = sum_of_squares(d) - TARGET;
+    // Below 2¹⁶ values Σ y² < 2³⁰: the u32 sum is an i32.
+    let mut e = super::sum_of_squares(d) as i32 - TARGET;
     for _ in 0..NORM_STEPS {
         if e == 0 {
             return;
         }
-        let mut best: Option<(usize, i32)> = None;
+        // With m = |y_c|, a step towards zero (e > 0) gives `e + 1 − 2m`, one away (e < 0)
+        // `e + 2m + 1`: both are `±(2m − t)` for the `t` below, so the search compares one
+        // `|2m − t|` per component. `limit` excludes the components that may not step
+        // (|y| = 127 away from zero); zeros never step.
+        let (t, limit) = if e > 0 { (e + 1, 129) } else { (-e - 1, 127) };
+        // |2m − t| has the parity of t: nothing beats an error of `t & 1`, so the search stops
+        // there (the lowest such c is the one the rule takes).
+        let floor = t & 1;
         let mut best_err = e.abs();
+        let mut best = usize::MAX;
         for (c, &y) in d.iter().enumerate() {
             let m = i32::from(y.unsigned_abs());
-            let delta = match (e > 0, m) {
-                (_, 0) => continue,
-                (true, m) => 1 - 2 * m,
-                (false, 127..) => continue,
-                (false, m) => 2 * m + 1,
-            };
-            let err = (e + delta).abs();
-            if err < best_err {
+            let err = (2 * m - t).abs();
+            if err < best_err && m != 0 && m < limit {
                 best_err = err;
-                best = Some((c, delta));
+                best = c;
+                if err == floor {
+                    break;
+                }
             }
         }
-        let Some((c, delta)) = best else {
+        let Some(y) = d.get_mut(best) else {
             return;
         };
         let toward_zero = e > 0;
-        let y = &mut d[c];
+        let m = i32::from(y.unsigned_abs());
         *y = match (toward_zero, *y > 0) {
             (true, true) | (false, false) => *y - 1,
             (true, false) | (false, true) => *y + 1,
         };
-        e += delta;
+        e += if toward_zero { 1 - 2 * m } else { 2 * m + 1 };
     }
-}
-
-fn sum_of_squares(d: &[i8]) -> i32 {
-    d.iter().map(|&y| i32::from(y) * i32::from(y)).sum()
 }
 
 #[cfg(test)]
@@ -63,7 +65,7 @@ mod tests {
     use crate::numerics::normalize_descriptor;
 
     fn norm2(d: &[i8]) -> i32 {
-        sum_of_squares(d)
+        d.iter().map(|&y| i32::from(y) * i32::from(y)).sum()
     }
 
     #[test]
@@ -86,6 +88,62 @@ mod tests {
         assert_eq!(norm2(&v) - TARGET, -29);
         correct_descriptor_norm(&mut v);
         assert_eq!(v, [-120, 0, -40, 11, 0]);
+    }
+
+    /// The rule as NUMERICS.md §12 words it, one candidate step after another.
+    fn correct_as_specified(d: &mut [i8]) {
+        let mut e = norm2(d) - TARGET;
+        for _ in 0..NORM_STEPS {
+            if e == 0 {
+                return;
+            }
+            let mut best: Option<(usize, i32)> = None;
+            let mut best_err = e.abs();
+            for (c, &y) in d.iter().enumerate() {
+                let m = i32::from(y.unsigned_abs());
+                let delta = match (e > 0, m) {
+                    (_, 0) => continue,
+                    (true, m) => 1 - 2 * m,
+                    (false, 127..) => continue,
+                    (false, m) => 2 * m + 1,
+                };
+                if (e + delta).abs() < best_err {
+                    best_err = (e + delta).abs();
+                    best = Some((c, delta));
+                }
+            }
+            let Some((c, delta)) = best else {
+                return;
+            };
+            d[c] = if (e > 0) == (d[c] > 0) { d[c] - 1 } else { d[c] + 1 };
+            e += delta;
+        }
+    }
+
+    #[test]
+    fn the_search_takes_the_step_the_rule_words() {
+        let mut next = crate::test_rng::xorshift(35);
+        for trial in 0..20_000 {
+            let n = 1 + (next() % 40) as usize;
+            let mut buffer = [0i8; 40];
+            let d = &mut buffer[..n];
+            for y in d.iter_mut() {
+                *y = match next() % 8 {
+                    0 => 0,
+                    1 => 127,
+                    2 => -127,
+                    3 => -128,
+                    _ => next() as i8,
+                };
+            }
+            if trial % 2 == 0 {
+                normalize_descriptor(d);
+            }
+            let mut expected = buffer;
+            correct_as_specified(&mut expected[..n]);
+            correct_descriptor_norm(&mut buffer[..n]);
+            assert_eq!(buffer, expected, "trial {trial}");
+        }
     }
 
     #[test]
