@@ -261,8 +261,8 @@ pub fn conv(
     conv_in(kernel, params, input, output, region, None)
 }
 
-/// Working arrays that [`conv_with`] reuses from call to call (about 9 KiB; for
-/// [`ConvKernel::Pairs`] only): a caller that runs many convs keeps one, where [`conv`] makes
+/// Working arrays that [`conv_with`] reuses from call to call (about 31 KiB, 18 KiB of it the
+/// widened filters of a layer; for [`ConvKernel::Pairs`] only): a caller that runs many convs keeps one, where [`conv`] makes
 /// and zeroes its own each call.
 pub struct ConvBuffers(pairs::Buffers);
 

@@ -100,10 +100,10 @@
 //! memory the caller provides ([`prepared_len`] words), and [`extract_prepared`] uses it for
 //! every tile and call: the same bytes as [`extract()`]. The AVX-512 VNNI kernel packs weights
 //! and folds offsets (198 KiB for the shipped x4); the Cortex-M kernel
-//! ([`conv::ConvKernel::Pairs`]) stores i16 filters interleaved by channel pair (about twice
-//! the conv weight bytes, in RAM); [`conv::ConvKernel::Block8`] reads the blob as it is.
-//! Without preparation each kernel derives its form per call (per 8-pixel block for the
-//! Cortex-M kernel). The plan too can be made once: [`Plan::new`] for the image size and
+//! ([`conv::ConvKernel::Pairs`]) keeps only output-stage constants and residual tables (15 KB
+//! for the MCU model) and reads the int8 filters from the blob, in flash on a microcontroller;
+//! [`conv::ConvKernel::Block8`] reads the blob as it is. Without preparation each kernel
+//! derives its form per call. The plan too can be made once: [`Plan::new`] for the image size and
 //! configuration, then [`extract_planned`] for every frame (planning walks the schedule's
 //! strips to size the rings, about 2 % of a 160×120 frame of the MCU model on the M7).
 //!

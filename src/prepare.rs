@@ -13,19 +13,25 @@
 //!   same constants, the zero-point correction folded into the bias.
 //! - `ConvKernel::Neon` / `ConvKernel::Sdot` (AArch64): weights by 8 output channels, widened
 //!   to i16 (NEON) or in groups of 4 inputs with the `z_in·Σw` correction (`sdot`).
-//! - [`ConvKernel::Pairs`] (the Cortex-M kernel): each dense conv layer's filters widened to
-//!   i16 and interleaved by output-channel pair, four taps per word (`conv/pairs.rs`), so
-//!   the inner loop loads every register once for two multiply-accumulates and nothing is
-//!   widened per tile; a residual layer's table of the 256 block-input terms (512 B), which
-//!   was 256 requantizations per conv call. Twice the weight bytes, in RAM; the per-channel
-//!   requantization constants stay in the blob. Depthwise layers are read from the blob.
+//! - [`ConvKernel::Pairs`] (the Cortex-M kernel): per dense conv layer, a residual layer's
+//!   table of the 256 block-input terms (512 B), which was 256 requantizations per conv call,
+//!   and every channel's output-stage constants (16 B a channel): 14,928 B for the MCU model.
+//!   No filters: the kernel reads the blob's int8 filters where they lie (in flash on a
+//!   microcontroller) and widens them with SXTB16 (`conv/pairs.rs`, `pack_pair`) into its
+//!   working arrays, once a conv call for a layer of up to 9,216 weights, once a block of
+//!   pixels per channel pair for a wider one. Depthwise layers are read from the blob.
 //! - [`ConvKernel::Block8`]: nothing (`prepared_len` is 0); it reads weights and per-channel
 //!   parameters straight from the blob and widens each filter per 8-pixel block.
 //!
 //! The alternative — weights laid out packed in the blob by `convert-weights` — was not taken:
 //! the packed form is specific to one kernel and one ISA, and a blob is meant to run on every
-//! target bit-exactly. README.md (Benchmarks) and tests/firmware/RESULTS.md measure what preparing
-//! saves and costs.
+//! target bit-exactly. For the Cortex-M kernel it was measured (issue 38) as the filters
+//! prepared in RAM, which run the same loop as a packed form read from flash would: the
+//! widening costs the MCU model 2.8 % more instructions on the M7 and 2.6 % on the M4
+//! (`tests/firmware/MODELS.md`), and saves twice the filters' bytes, in RAM (125,744 B for the
+//! MCU model) or flash, and half the weight bytes read per frame on a part whose flash has wait
+//! states. README.md (Benchmarks) and tests/firmware/RESULTS.md measure what preparing saves
+//! and costs.
 
 use crate::conv::{ConvKernel, PreparedLayer};
 use crate::error::Error;

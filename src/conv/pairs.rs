@@ -9,16 +9,18 @@
 //! would form SMLAD only in its
 //! ARMParallelDSP pass, which pairs i16 loads, gives each loaded pair to at most one SMLAD (a
 //! register shared by two output channels or two pixels falls back to SMLABB/SMLATT) and looks
-//! at no more than 16 loads per basic block. The words also let the prepared form live in
-//! [`Prepared`](crate::Prepared)'s `i64` memory without `unsafe`.
+//! at no more than 16 loads per basic block.
 //!
 //! Layouts (one word = 4 taps of the `[ky][kx][ci]` patch order, taps `4k, 4k + 2, 4k + 1,
 //! 4k + 3` in bits `0..16, 16..32, 32..48, 48..64`, zero past the layer's taps; the order is
 //! SXTB16's, which widens bytes 0 and 2, then 1 and 3, of a loaded word, and since weights and
 //! columns share it every dot product is unchanged):
-//! - weights, prepared once per model ([`prepare`]) or per block without it: channel pair `q`
-//!   (channels `2q`, `2q + 1`; a missing last channel is zeros) is `2·W` words, word `2k + j`
-//!   holding word `k` of channel `2q + j` (`W` = padded taps / 4);
+//! - weights, widened from the blob's int8 filters once a call, or once a block for a layer
+//!   wider than the buffer ([`pack_pair`], [`FILTER_WORDS`]; nothing of them is prepared, so
+//!   they stay in flash on a microcontroller): channel pair `q` (channels `2q`,
+//!   `2q + 1`; a missing last channel is zeros, or on Armv7E-M the first's taps, whose sums are
+//!   never stored) is `2·W` words, word `2k + j` holding word `k` of channel `2q + j` (`W` =
+//!   padded taps / 4);
 //! - im2col columns, per block: pixel pair `r` likewise, word `2k + j` holding word `k` of
 //!   pixel `2r + j`'s patch `x − z_in` (built from 4 input bytes at a time when `C_in` is a
 //!   multiple of 4, through the portable `gather` otherwise).
@@ -53,7 +55,15 @@ const ACCUMULATORS: usize = 512;
 
 /// Im2col column words per block: two maximal patches, so every block holds at least one pixel
 /// pair. 4.5 KiB of stack, plus 2.25 KiB for one pixel's i16 patch.
+///
+/// Four (16 pixels of a 3×3 layer of 32 channels, not 8) cost 4.5 KiB more stack for 0.2 %
+/// fewer instructions on the MCU model and 1.3 % on single (M7, issue 38).
 const COLUMNS: usize = 2 * MAX_TAPS / LANES;
+
+/// Widened filter words ([`pack_pair`]) a conv call keeps: every channel pair of a layer of up
+/// to 9,216 weights (a 3×3 layer of 32 channels, or 64 → 64 1×1), widened once a call, or
+/// one pair of a wider layer (two maximal patches), widened once a block. 18 KiB.
+const FILTER_WORDS: usize = 8 * MAX_TAPS / LANES;
 
 /// A dense conv layer's geometry: kernel edge, `k·k·C_in`, and that rounded up to whole words
 /// ([`LANES`]: the portable kernels pad to 8, which cost the MCU model's 12-channel F layer a
@@ -71,12 +81,15 @@ fn geometry(layer: &Layer<'_>) -> Option<(usize, usize, usize)> {
     (taps > 0 && padded <= MAX_TAPS).then_some((k, taps, padded))
 }
 
-/// Words [`prepare`] writes for `layer`: its filters, `⌈C_out / 2⌉ · 2 · padded / 4`; for a
-/// residual layer a flag word and its [`ResidualTable`] ([`RESIDUAL_WORDS`]); then a flag word
-/// and every channel's [`Stage`] ([`STAGE_WORDS`] each). `None` when the kernel prepares
-/// nothing for it (depthwise).
+/// Words [`prepare`] writes for `layer`: for a residual layer a flag word and its
+/// [`ResidualTable`] ([`RESIDUAL_WORDS`]); then a flag word and every channel's [`Stage`]
+/// ([`STAGE_WORDS`] each). `None` when the kernel runs no dense loop for it (depthwise).
+///
+/// No filters: the loop reads them from the blob, where they stay (in flash on a
+/// microcontroller), and widens one channel pair per block ([`pack_pair`]).
 fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
-    Some(filter_words(layer)? + residual_words_of(layer) + stage_words(layer))
+    geometry(layer)?;
+    Some(residual_words_of(layer) + stage_words(layer))
 }
 
 /// The residual part of [`prepared_words`].
@@ -93,26 +106,22 @@ fn stage_words(layer: &Layer<'_>) -> usize {
     1 + STAGE_WORDS * usize::from(layer.record.out_channels)
 }
 
-/// A layer's prepared stages (after its filters and residual table in `prepared`), if
-/// [`Out::stages`] made them at prepare time: the flag word is 1.
+/// A layer's prepared stages (after its residual table in `prepared`), if [`Out::stages`] made
+/// them at prepare time: the flag word is 1.
 fn prepared_stages<'p>(prepared: &'p [i64], layer: &Layer<'_>) -> Option<&'p [[i64; STAGE_WORDS]]> {
-    let at = filter_words(layer)? + residual_words_of(layer);
-    match prepared.get(at..)? {
+    match prepared.get(residual_words_of(layer)..)? {
         [1, words @ ..] => Some(words.as_chunks::<STAGE_WORDS>().0),
         _ => None,
     }
 }
 
-/// The filter words of [`prepared_words`].
-fn filter_words(layer: &Layer<'_>) -> Option<usize> {
-    let (_, _, padded) = geometry(layer)?;
-    Some(usize::from(layer.record.out_channels).div_ceil(2) * 2 * (padded / LANES))
-}
-
-/// A residual layer's prepared [`ResidualTable`] (after its filters in `prepared`), if it has
+/// A residual layer's prepared [`ResidualTable`] (the first words of `prepared`), if it has
 /// one: the flag word is 1 where every term fits i16 ([`Out::residual_words`]).
-fn prepared_residuals(prepared: &[i64], filters: usize) -> Option<ResidualTable<'_>> {
-    match prepared.get(filters..)? {
+fn prepared_residuals<'p>(prepared: &'p [i64], layer: &Layer<'_>) -> Option<ResidualTable<'p>> {
+    if !layer.record.residual {
+        return None;
+    }
+    match prepared {
         [1, words @ ..] => words.first_chunk::<RESIDUAL_WORDS>().map(ResidualTable),
         _ => None,
     }
@@ -126,8 +135,16 @@ fn word(v: [i16; 4]) -> i64 {
     (u64::from(half(v[0], v[2])) | (u64::from(half(v[1], v[3])) << 32)) as i64
 }
 
-/// Channel pair `q`'s interleaved filter words into `dst` (`2·padded/4` words).
+/// Channel pair `q`'s interleaved filter words into `dst` (`2·padded/4` words), widened from
+/// the blob's int8 filters.
+#[cfg(not(autoscaler_smlad))]
+#[inline(always)]
 fn pack_pair(layer: &Layer<'_>, taps: usize, q: usize, dst: &mut [i64]) {
+    pack_pair_words(layer, taps, q, dst);
+}
+
+/// [`pack_pair`]'s words, one tap at a time (zero past the filter and for a missing channel).
+fn pack_pair_words(layer: &Layer<'_>, taps: usize, q: usize, dst: &mut [i64]) {
     let cout = usize::from(layer.record.out_channels);
     let weights = layer.weight_bytes();
     for j in 0..2 {
@@ -145,21 +162,110 @@ fn pack_pair(layer: &Layer<'_>, taps: usize, q: usize, dst: &mut [i64]) {
     }
 }
 
-/// Writes `layer`'s interleaved filter words into `dst` (exactly [`prepared_words`] long);
-/// `false` if the kernel prepares nothing for it.
+/// [`pack_pair`] on Armv7E-M: each word of 4 taps of both channels by two LDR (unaligned
+/// where the filter falls), four SXTB16 (plain and `ror #8`: the module doc's lane order) and
+/// one STM, two words a pass; the round-up tail word (`taps % 4` taps) as the portable
+/// [`pack_pair_words`] makes it. A missing last channel (odd `C_out`) repeats the first's
+/// taps: its sums are never stored. 8.5 instructions per word pair, where the compiled
+/// element loop took about 60.
+///
+/// Why per call (or per block) and not prepared once: the filters then stay in the blob (in
+/// flash on a microcontroller), where the prepared form was twice their bytes in RAM (125,744
+/// B for the MCU model). Widened once a call, a layer's pairs serve a whole strip or tile
+/// (2.8 % more instructions for the MCU model on the M7, 2 % for single, issue 38); widened
+/// per block, one pair serves the block's pixel pairs only (up to 8: 9.7 % of [`dot2x2`]'s 11
+/// instructions per word and pixel pair; single then ran 0.96 instructions per MAC, not 0.90).
+#[cfg(autoscaler_smlad)]
+#[inline(never)]
+#[allow(unsafe_code)]
+fn pack_pair(layer: &Layer<'_>, taps: usize, q: usize, dst: &mut [i64]) {
+    let cout = usize::from(layer.record.out_channels);
+    let weights = layer.weight_bytes();
+    let (first, second) = (2 * q, (2 * q + 1).min(cout.saturating_sub(1)));
+    let filter = |o: usize| weights.get(o * taps..(o + 1) * taps);
+    let whole = taps / LANES;
+    let padded = taps.div_ceil(LANES);
+    let (Some(a), Some(b)) = (filter(first), filter(second)) else {
+        return pack_pair_words(layer, taps, q, dst);
+    };
+    if dst.len() < 2 * padded {
+        return pack_pair_words(layer, taps, q, dst);
+    }
+    macro_rules! word_pair {
+        () => {
+            concat!(
+                "ldr r0, [{a}], #4\n",
+                "ldr r2, [{b}], #4\n",
+                "sxtb16 r1, r0, ror #8\n",
+                "sxtb16 r0, r0\n",
+                "sxtb16 r3, r2, ror #8\n",
+                "sxtb16 r2, r2\n",
+                "stm {d}!, {{r0, r1, r2, r3}}\n",
+            )
+        };
+    }
+    let (mut ap, mut bp, mut dp) = (a.as_ptr(), b.as_ptr(), dst.as_mut_ptr());
+    if whole >= 2 {
+        // SAFETY: reads `4·2·(whole / 2) ≤ taps` bytes from each of `a` and `b` (unaligned LDR
+        // is allowed on M-profile cores) and writes `2·2·(whole / 2) ≤ dst.len()` words of
+        // `dst` (STM to an 8-aligned i64 slice), advancing the pointers past them; r0–r3 and
+        // the count are clobbered; no stack; flags clobbered (SUBS).
+        unsafe {
+            core::arch::asm!(
+                "2:",
+                word_pair!(),
+                word_pair!(),
+                "subs {n}, {n}, #1",
+                "bne 2b",
+                a = inout(reg) ap,
+                b = inout(reg) bp,
+                d = inout(reg) dp,
+                n = inout(reg) whole / 2 => _,
+                out("r0") _,
+                out("r1") _,
+                out("r2") _,
+                out("r3") _,
+                options(nostack),
+            );
+        }
+    }
+    if whole % 2 == 1 {
+        // SAFETY: as above, for one more word of each (`4·whole ≤ taps` bytes in all).
+        unsafe {
+            core::arch::asm!(
+                word_pair!(),
+                a = inout(reg) ap => _,
+                b = inout(reg) bp => _,
+                d = inout(reg) dp => _,
+                out("r0") _,
+                out("r1") _,
+                out("r2") _,
+                out("r3") _,
+                options(nostack),
+            );
+        }
+    }
+    if whole < padded {
+        let tap = |f: &[u8], i: usize| f.get(i).map_or(0, |&v| i16::from(v as i8));
+        let i = LANES * whole;
+        let of = |f: &[u8]| word([tap(f, i), tap(f, i + 1), tap(f, i + 2), tap(f, i + 3)]);
+        if let Some(pair) = dst.get_mut(2 * whole..2 * whole + 2) {
+            pair[0] = of(a);
+            pair[1] = of(b);
+        }
+    }
+}
+
+/// Writes `layer`'s prepared words into `dst` (exactly [`prepared_words`] long): its residual
+/// table and output stages; `false` if the kernel prepares nothing for it.
 fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
-    let (Some((_, taps, padded)), Some(n)) = (geometry(layer), prepared_words(layer)) else {
+    let Some(n) = prepared_words(layer) else {
         return false;
     };
     if dst.len() != n {
         return false;
     }
-    let (filters, rest) = dst.split_at_mut(filter_words(layer).unwrap_or(n));
-    let (residual, stages) = rest.split_at_mut(residual_words_of(layer));
-    let pair = 2 * (padded / LANES);
-    for (q, d) in filters.chunks_exact_mut(pair).enumerate() {
-        pack_pair(layer, taps, q, d);
-    }
+    let (residual, stages) = dst.split_at_mut(residual_words_of(layer));
     let out = Out::of(layer);
     if let [flag, words @ ..] = residual {
         *flag = 0;
@@ -355,16 +461,9 @@ struct Shared<'c, 'l, 'a> {
     out_frame: &'c Frame,
 }
 
-/// Where a block's channel-pair filter words come from.
-enum Filters<'w> {
-    /// All pairs, as [`prepare`] wrote them.
-    Prepared(&'w [i64]),
-    /// Packed into this buffer (one pair) when needed.
-    Packed(&'w mut [i64]),
-}
-
-/// A conv call's working arrays: one pixel's i16 patch, a block's im2col columns and its
-/// accumulators (8.75 KiB).
+/// A conv call's working arrays: one pixel's i16 patch, a block's im2col columns, the widened
+/// filters (a layer's or one channel pair's, [`FILTER_WORDS`]) and the block's accumulators
+/// (27 KiB), and the output stages (4 KiB).
 ///
 /// Why they outlive a call: zeroing them, which safe Rust does for every stack array, was a
 /// `memset` of 8,960 bytes per call, about 1 % of the MCU model's instructions on the M7 with
@@ -373,6 +472,7 @@ enum Filters<'w> {
 pub(crate) struct Buffers {
     patch: [i16; MAX_TAPS],
     columns: [i64; COLUMNS],
+    filters: [i64; FILTER_WORDS],
     sums: [i32; ACCUMULATORS],
     stages: [Stage; MAX_CHANNELS],
 }
@@ -386,6 +486,7 @@ impl Buffers {
         Buffers {
             patch: [0; MAX_TAPS],
             columns: [0; COLUMNS],
+            filters: [0; FILTER_WORDS],
             sums: [0; ACCUMULATORS],
             stages: [Stage::ZERO; MAX_CHANNELS],
         }
@@ -444,61 +545,43 @@ fn conv(
     let Some(n) = prepared_words(call.layer) else {
         return Ok(false);
     };
+    // The prepared words (residual table, stages) where they are this kernel's form of the
+    // layer; made per call otherwise.
+    let prepared = (prepared.0.len() == n).then_some(prepared.0);
     match buffers {
-        Some(buffers) if prepared.0.len() == n => {
-            prepared_rows(call, prepared, output, region, buffers)
-        }
-        _ => with_buffers(call, prepared, n, output, region),
+        Some(buffers) => buffered_rows(call, prepared, output, region, buffers),
+        None => with_buffers(call, prepared, output, region),
     }
 }
 
-/// [`conv`]'s run path (prepared filters, the run's buffers) in a frame of its own: inlined
-/// into the engine's op dispatch, the im2col loop's register allocation changed with unrelated
-/// edits to other ops.
+/// [`conv`]'s run path (the run's buffers) in a frame of its own: inlined into the engine's op
+/// dispatch, the im2col loop's register allocation changed with unrelated edits to other ops.
 #[inline(never)]
-fn prepared_rows(
+fn buffered_rows(
     call: &Shared<'_, '_, '_>,
-    prepared: PreparedLayer<'_>,
+    prepared: Option<&[i64]>,
     output: &mut [i8],
     region: &Rect,
     buffers: &mut Buffers,
 ) -> Result<bool, Error> {
-    rows(call, output, region, Filters::Prepared(prepared.0), buffers)
+    rows(call, output, region, prepared, buffers)
 }
 
-/// [`conv`] on buffers of its own frame, and without a prepared form each channel pair packed
-/// into a stack buffer per block (4.5 KiB more stack, in this frame only).
+/// [`conv`] on buffers of its own frame (31 KiB more stack, in this frame only).
 #[inline(never)]
 fn with_buffers(
     call: &Shared<'_, '_, '_>,
-    prepared: PreparedLayer<'_>,
-    words: usize,
+    prepared: Option<&[i64]>,
     output: &mut [i8],
     region: &Rect,
 ) -> Result<bool, Error> {
     let mut buffers = Buffers::new();
-    if prepared.0.len() == words {
-        return rows(
-            call,
-            output,
-            region,
-            Filters::Prepared(prepared.0),
-            &mut buffers,
-        );
-    }
-    let mut packed = [0i64; COLUMNS];
-    rows(
-        call,
-        output,
-        region,
-        Filters::Packed(&mut packed),
-        &mut buffers,
-    )
+    rows(call, output, region, prepared, &mut buffers)
 }
 
-/// Every block of up to 16 pixels of `region`, row by row: gather the im2col columns, every
-/// channel pair against every pixel pair into the block's accumulators, then the output stage
-/// one channel at a time. `false` (nothing written) for a layer it does not take;
+/// Every block of up to 16 pixels of `region`, row by row: gather the im2col columns, widen
+/// each channel pair's filters from the blob ([`pack_pair`]) and run it against every pixel
+/// pair into the block's accumulators, then the output stage one channel at a time. `false` (nothing written) for a layer it does not take;
 /// [`Error::Internal`] if a bound its buffers' sizing guarantees fails past the first block.
 ///
 /// Why the output stage runs channel-outer over a block: its constants (bias, multiplier,
@@ -510,7 +593,7 @@ fn rows(
     call: &Shared<'_, '_, '_>,
     output: &mut [i8],
     region: &Rect,
-    mut filters: Filters<'_>,
+    prepared: Option<&[i64]>,
     buffers: &mut Buffers,
 ) -> Result<bool, Error> {
     let Some((kernel, taps, padded)) = geometry(call.layer) else {
@@ -537,12 +620,9 @@ fn rows(
     // Prepared: read where `prepare` put it, where making it is 256 requantizations per call
     // (and 512 bytes of this frame, which the prepared path then does not have).
     let made;
-    let residuals = match &filters {
-        Filters::Prepared(all) => {
-            let all: &[i64] = all;
-            filter_words(call.layer).and_then(|n| prepared_residuals(all, n))
-        }
-        Filters::Packed(_) => {
+    let residuals = match prepared {
+        Some(all) => prepared_residuals(all, call.layer),
+        None => {
             made = out.residual_words();
             made.as_ref().map(ResidualTable)
         }
@@ -552,16 +632,13 @@ fn rows(
     let Buffers {
         patch,
         columns,
+        filters,
         sums,
         stages,
     } = buffers;
     // Every channel's constants once per call, where all fold (`Out::stages`; prepared, they
     // are copied: making them was about 1 % of the MCU model's instructions on the M7); per
     // block and channel otherwise.
-    let prepared = match &filters {
-        Filters::Prepared(all) => Some(&**all),
-        Filters::Packed(_) => None,
-    };
     let stages = call_stages(
         call.layer,
         &out,
@@ -569,6 +646,15 @@ fn rows(
         prepared,
         stages.get_mut(..cout).unwrap_or(&mut []),
     );
+    // A layer whose widened pairs all fit the buffer is widened once a call, not once a block
+    // (most of the MCU model's 1×1 layers: a call is a strip of a row or a tile).
+    let pairs = cout.div_ceil(2);
+    let whole_layer = pairs * pair <= filters.len();
+    if whole_layer {
+        for (q, w) in filters.chunks_exact_mut(pair).take(pairs).enumerate() {
+            pack_pair(call.layer, taps, q, w);
+        }
+    }
     // `gather` writes the taps, not the round-up tail, which must be a zero tap.
     patch.get_mut(taps..padded).unwrap_or(&mut []).fill(0);
     // `rgb_column`'s patch bytes; its round-up tail stays `z_in` (a zero tap) for the call.
@@ -645,28 +731,19 @@ fn rows(
                     d[j % 2] = word([v[0], v[1], v[2], v[3]]);
                 }
             }
-            let (cols, pairs) = (&columns[..n.div_ceil(2) * pair], cout.div_ceil(2));
-            match &mut filters {
-                // Every pair's words and sums tested once a block, not once a pair.
-                Filters::Prepared(all) => {
-                    ensure(all.len() >= pairs * pair && sums.len() >= pairs * 2 * block)?;
-                    let each = all.chunks_exact(pair).zip(sums.chunks_exact_mut(2 * block));
-                    for (w, sums) in each.take(pairs) {
-                        channel_pair(w, cols, sums);
-                    }
+            let cols = &columns[..n.div_ceil(2) * pair];
+            // The filter words and every pair's sums tested once a block, not once a pair.
+            ensure(filters.len() >= pair && sums.len() >= pairs * 2 * block)?;
+            let each = sums.chunks_exact_mut(2 * block).take(pairs).enumerate();
+            if whole_layer {
+                for ((_, sums), w) in each.zip(filters.chunks_exact(pair)) {
+                    channel_pair(w, cols, sums);
                 }
-                Filters::Packed(buffer) => {
-                    for q in 0..pairs {
-                        let Some(w) = buffer.get_mut(..pair) else {
-                            return Err(internal());
-                        };
-                        pack_pair(call.layer, taps, q, w);
-                        let at = 2 * q * block;
-                        let Some(sums) = sums.get_mut(at..at + 2 * block) else {
-                            return Err(internal());
-                        };
-                        channel_pair(w, cols, sums);
-                    }
+            } else {
+                let w = &mut filters[..pair];
+                for (q, sums) in each {
+                    pack_pair(call.layer, taps, q, w);
+                    channel_pair(w, cols, sums);
                 }
             }
             let at = row_at + (x - region.x.start) * cout;

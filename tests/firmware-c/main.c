@@ -43,7 +43,9 @@ static autoscaler_prepared prepared;
 static autoscaler_plan plan;
 /* The engine's scratch: exactly autoscaler_scratch_len bytes for this model, image and tile. */
 static int8_t scratch[FW_SCRATCH_LEN];
-/* The conv layers in the Cortex-M kernel's form: autoscaler_prepared_len bytes, 8-aligned. */
+/* What the Cortex-M kernel prepares of the conv layers (output-stage constants, residual
+ * tables; no weights, which it reads from the blob in flash): autoscaler_prepared_len bytes,
+ * 8-aligned. */
 static uint64_t prepared_memory[FW_PREPARED_LEN / 8];
 
 /* ---- semihosting (qemu -semihosting-config enable=on) ------------------------------- */

@@ -36,8 +36,9 @@ static IMAGE: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/image.raw"));
 /// The engine's scratch: exactly `scratch_len` bytes for this model, image and tile (build.rs).
 static mut SCRATCH: [i8; SCRATCH_LEN] = [0; SCRATCH_LEN];
 
-/// The model's conv layers in the kernel's form (`Prepared::new`, once per model): exactly
-/// `prepared_len` words (build.rs).
+/// What the kernel prepares of the model's conv layers (`Prepared::new`, once per model): the
+/// residual layers' term tables and the output-stage constants, exactly `prepared_len` words
+/// (build.rs). No weights: the kernel reads the filters from `MODEL`, in flash.
 static mut PREPARED: [i64; PREPARED_LEN] = [0; PREPARED_LEN];
 
 /// The digest sink, timed: the ticks spent in it are the test's, not the engine's, and are
