@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Exact per-function instruction profile of a firmware image under qemu.
 
-Usage: tests/firmware/profile.py ELF [--machine mps2-an500 --cpu cortex-m7] [--top 40]
+Usage: tests/firmware/profile.py ELF [--machine mps2-an500 --cpu cortex-m7] [--top 40] [--plugin SO]
 
 Build the image first with tests/firmware/run.sh (it leaves the ELFs under tests/firmware/target/).
 qemu logs every translated block (`-d in_asm`) and every block it executes (`-d exec,nochain`, so
@@ -9,6 +9,10 @@ chained blocks are logged too) into a FIFO; this script counts executions per bl
 block to its instructions, and attributes every instruction to source through llvm-addr2line's
 inline chain (the image is built with debug info). The count is exact, not sampled: the total is
 the same figure run.sh's timer measures, plus start-up and the timer reads themselves.
+
+With --plugin SO (count_plugin.c, built by `cc -O2 -shared -fPIC`; profile.sh and models.sh do)
+qemu counts each block's executions itself and writes them at exit: the same counts, with no
+block log to parse (seconds, where the log takes about a minute per 200 M instructions).
 
 Tables printed (markdown), each with the share of all instructions executed: by pipeline stage
 (the first of STAGES whose pattern a frame of the instruction's inline chain contains), by the
@@ -34,6 +38,7 @@ STAGES = [
     ("conv: dense inner loop (`dot2x2`, `channel_pair`)", ["conv::pairs::dot2x2", "conv::pairs::channel_pair"]),
     ("conv: output stage (requantize, residual, clamp)", ["Strided", "store_strided", "store_block", "Blocks", "Out::stages", "residual_table", "store_to"]),
     ("conv: depthwise taps", ["conv::depthwise"]),
+    ("conv: filter widening (`pack_pair`, int8 filters from the blob)", ["conv::pairs::pack_pair"]),
     ("conv: im2col columns, per-block set-up", ["conv::pairs::"]),
     ("conv: patch gather (C_in not a multiple of 4)", ["conv::gather"]),
     ("conv: ReLU of the input, other", ["conv::"]),
@@ -43,12 +48,26 @@ STAGES = [
     ("pyramid levels", ["pyramid::pyramid_region"]),
     ("attention softmax", ["attention::"]),
     ("fusion (up-sample each scale, weigh, sum)", ["fuse::"]),
-    ("vertical blend of source rows (up-sampling op and fusion)", ["numerics::blend_rows"]),
+    ("vertical blend of source rows (up-sampling op and fusion)", ["numerics::blend_rows", "numerics::resample::blend_rows"]),
     ("descriptor normalisation", ["normalize_descriptor"]),
     ("sink (the example's digest)", ["digest::"]),
-    ("parse, prepare (once per model)", ["Model::parse", "format::", "prepare", "pack_pair"]),
+    ("parse, prepare (once per model)", ["Model::parse", "format::", "prepare"]),
     ("plan and strip geometry", ["plan::"]),
     ("run loop, other", ["autoscaler::"]),
+]
+
+
+# The stages of the ops that run no multiply-accumulates (per-pixel work): their sum is the
+# "non-MAC ops" column of tests/firmware/MODELS.md (models.sh reads the line main prints).
+NON_MAC_STAGES = [
+    "up-sampling op",
+    "concat op (requantize to the output's scale)",
+    "map row copies (a residual conv's input, kept features)",
+    "pyramid levels",
+    "attention softmax",
+    "fusion (up-sample each scale, weigh, sum)",
+    "vertical blend of source rows (up-sampling op and fusion)",
+    "descriptor normalisation",
 ]
 
 
@@ -96,6 +115,27 @@ def run_qemu(elf, machine, cpu):
     os.unlink(fifo)
     os.rmdir(tmp)
     return blocks, runs, out[0].decode(errors="replace")
+
+
+def run_qemu_plugin(elf, machine, cpu, plugin):
+    """run_qemu's counts through count_plugin.c (a block counter inside qemu) instead of the
+    block log: per-instruction counts directly, at about the speed of a plain run."""
+    tmp = tempfile.mkdtemp(prefix="fw-profile-")
+    counts = os.path.join(tmp, "counts")
+    cmd = ["qemu-system-arm", "-machine", machine, "-cpu", cpu, "-nographic", "-monitor", "none",
+           "-serial", "none", "-semihosting-config", "enable=on,target=native", "-icount", "shift=0",
+           "-kernel", elf, "-plugin", f"{os.path.abspath(plugin)},out={counts}"]
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    per_insn = collections.Counter()
+    with open(counts) as f:
+        for line in f:
+            a, n = line.split()
+            per_insn[int(a, 16)] += int(n)
+    os.unlink(counts)
+    os.rmdir(tmp)
+    if proc.returncode != 0:
+        sys.exit(f"profile: qemu exited with {proc.returncode}:\n{proc.stdout.decode(errors='replace')}")
+    return per_insn, proc.stdout.decode(errors="replace")
 
 
 def symbolise(elf, addrs):
@@ -165,12 +205,16 @@ def main():
     ap.add_argument("--lines", type=int, default=25, help="hottest source lines to print")
     ap.add_argument("--firmware-output", action="store_true", help="print the firmware's own lines")
     ap.add_argument("--dump", help="write every executed address, its count and inline chain (JSON)")
+    ap.add_argument("--plugin", help="count with this build of count_plugin.c, not the block log")
     args = ap.parse_args()
-    blocks, runs, out = run_qemu(args.elf, args.machine, args.cpu)
-    per_insn = collections.Counter()
-    for start, n in runs.items():
-        for a in blocks.get(start, (start,)):
-            per_insn[a] += n
+    if args.plugin:
+        per_insn, out = run_qemu_plugin(args.elf, args.machine, args.cpu, args.plugin)
+    else:
+        blocks, runs, out = run_qemu(args.elf, args.machine, args.cpu)
+        per_insn = collections.Counter()
+        for start, n in runs.items():
+            for a in blocks.get(start, (start,)):
+                per_insn[a] += n
     total = sum(per_insn.values())
     chains = symbolise(args.elf, sorted(per_insn))
     if args.dump:
@@ -192,6 +236,9 @@ def main():
     for name, n in by_stage.most_common():
         print(f"| {name} | {n} | {100 * n / total:.1f} % |")
     print()
+    non_mac = sum(by_stage[title] for title in NON_MAC_STAGES)
+    print(f"Ops without MACs ({', '.join(t.split(' (')[0] for t in NON_MAC_STAGES)}): "
+          f"{non_mac} instructions\n")
     for title, table in (("by op or kernel (outermost autoscaler frame that names one)", by_owner),
                          ("by innermost function", inner)):
         if not args.top:

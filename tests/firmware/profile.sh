@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # Where the Cortex-M7's instructions go, by pipeline stage: builds and checks the firmware with
 # run.sh (streamed schedule, full-width bands), then counts every executed instruction with
-# profile.py (qemu's block log, exact, attributed through the debug info's inline chains).
+# profile.py (a block counter inside qemu, count_plugin.c, exact, attributed through the debug
+# info's inline chains).
 #
 # Usage: tests/firmware/profile.sh [--update-docs]
 #   PROFILE_MODEL  blob (default model-weights/autoscaler-mcu-c32.asq)
 #   PROFILE_IMAGE  image (default examples/data/motorcycle-left.png, 160×120)
 # --update-docs writes tests/firmware/PROFILE.md (the shipped MCU model at 160×120 only).
-# Takes about 4 minutes at 160×120 (qemu logs every block it runs).
+# Takes run.sh's time and seconds more (profile.py without --plugin parses qemu's block log
+# instead, the same counts to 0.04 %, about 4 minutes at 160×120).
 set -euo pipefail
 fw="$(cd "$(dirname "$0")" && pwd)"
 root="$(cd "$fw/../.." && pwd)"
@@ -28,8 +30,11 @@ if [ "$update_docs" = 1 ] && { [ "$model" != model-weights/autoscaler-mcu-c32.as
 fi
 command -v llvm-addr2line-22 >/dev/null || die "llvm-addr2line-22 not found (apt-get install llvm-22)"
 width=$(python3 -c "import struct,sys; f=open(sys.argv[1],'rb'); f.read(16); print(struct.unpack('>I', f.read(4))[0])" "$image")
-log="$fw/target/profile-run.log"
+command -v cc >/dev/null || die "cc not found (apt-get install gcc)"
+plugin="$fw/target/count_plugin.so"
 mkdir -p "$fw/target"
+cc -O2 -shared -fPIC -o "$plugin" "$fw/count_plugin.c" || die "cannot build $fw/count_plugin.c"
+log="$fw/target/profile-run.log"
 AUTOSCALER_FW_MODEL=$model AUTOSCALER_FW_IMAGE=$image AUTOSCALER_FW_STREAM=${width}x1 \
     "$fw/run.sh" >"$log" 2>&1 || die "run.sh failed (see ${log#"$root"/})"
 # run.sh builds under target/<toolchain>-m7: the one it just built is the newest.
@@ -43,9 +48,9 @@ out="$fw/target/PROFILE.md"
     echo
     echo "Model \`$model\`, image \`$image\`, streamed schedule (full-width bands, 1-row strips), kernel \`pairs\`; digest \`$digest\` (checked against the host by run.sh). The extraction measures $measured instructions (run.sh's timer), of which $sink in the example's digest sink (timed per tile): the engine's $((measured - sink)); the total below adds the harness: start-up, stack painting, the timer calibration, parse, prepare and the plan (\`Plan::new\`, made once; its instructions are in the plan stage)."
     echo
-    echo "Counted by \`tests/firmware/profile.py\`: qemu logs every block it executes (\`-d in_asm,exec,nochain\`), every instruction of a block is counted once per execution (exact, not sampled), and llvm-addr2line's inline chain names the stage that owns it."
+    echo "Counted by \`tests/firmware/profile.py --plugin\`: a qemu plugin (\`tests/firmware/count_plugin.c\`) counts every block's executions, every instruction of a block is counted once per execution (exact, not sampled), and llvm-addr2line's inline chain names the stage that owns it."
     echo
-    python3 "$fw/profile.py" "$elf" --top 0 --lines 12
+    python3 "$fw/profile.py" "$elf" --plugin "$plugin" --top 0 --lines 12
 } >"$out"
 cat "$out"
 if [ "$update_docs" = 1 ]; then
