@@ -92,7 +92,7 @@
 //! Once the image exceeds the tile plus its halo, scratch stops growing. The halo is deep: 20
 //! 3×3 layers at factor 1 (feature + attention net), 11 at the other factors. Besides scratch,
 //! a run uses about 58 KiB of stack on Cortex-M (the kernels' working arrays, 18 KiB of them the
-//! filters widened from the blob; at most 59,200 B painted high-water for the shipped models,
+//! filters widened from the blob; at most 59,208 B painted high-water for the shipped models,
 //! `tests/firmware/MODELS.md`; about 64 KiB where the AVX-512
 //! VNNI kernel runs on an unprepared model, packing each layer's weights on the stack).
 //!

@@ -27,7 +27,7 @@
 //! the packed form is specific to one kernel and one ISA, and a blob is meant to run on every
 //! target bit-exactly. For the Cortex-M kernel it was measured (issue 38) as the filters
 //! prepared in RAM, which run the same loop as a packed form read from flash would: the
-//! widening costs the MCU model 2.8 % more instructions on the M7 and 2.6 % on the M4
+//! widening costs the MCU model 2.5 % more instructions on the M7 and 2.3 % on the M4
 //! (`tests/firmware/MODELS.md`), and saves twice the filters' bytes, in RAM (125,744 B for the
 //! MCU model) or flash, and half the weight bytes read per frame on a part whose flash has wait
 //! states. README.md (Benchmarks) and tests/firmware/RESULTS.md measure what preparing saves

@@ -53,8 +53,9 @@ const MAX_TAPS: usize = PATCH / 2;
 /// most); 2 KiB of stack.
 const ACCUMULATORS: usize = 512;
 
-/// Im2col column words per block: two maximal patches, so every block holds at least one pixel
-/// pair. 4.5 KiB of stack, plus 2.25 KiB for one pixel's i16 patch.
+/// The fewest im2col column words a block has ([`WORK_WORDS`]): two maximal patches, so every
+/// block holds at least one pixel pair. 4.5 KiB of stack, plus 2.25 KiB for one pixel's i16
+/// patch.
 ///
 /// Four (16 pixels of a 3×3 layer of 32 channels, not 8) cost 4.5 KiB more stack for 0.2 %
 /// fewer instructions on the MCU model and 1.3 % on single (M7, issue 38).
@@ -64,6 +65,12 @@ const COLUMNS: usize = 2 * MAX_TAPS / LANES;
 /// to 9,216 weights (a 3×3 layer of 32 channels, or 64 → 64 1×1), widened once a call, or
 /// one pair of a wider layer (two maximal patches), widened once a block. 18 KiB.
 const FILTER_WORDS: usize = 8 * MAX_TAPS / LANES;
+
+/// The words a call splits between its widened filters and its block's columns: at least
+/// [`COLUMNS`] of columns; where the filters take one pair, the rest are columns too (a 3×3
+/// layer of 64 channels then has blocks of 8 pixels, not 4: each widened pair serves twice the
+/// pixel pairs). 22.5 KiB.
+const WORK_WORDS: usize = COLUMNS + FILTER_WORDS;
 
 /// A dense conv layer's geometry: kernel edge, `k·k·C_in`, and that rounded up to whole words
 /// ([`LANES`]: the portable kernels pad to 8, which cost the MCU model's 12-channel F layer a
@@ -172,7 +179,7 @@ fn pack_pair_words(layer: &Layer<'_>, taps: usize, q: usize, dst: &mut [i64]) {
 /// Why per call (or per block) and not prepared once: the filters then stay in the blob (in
 /// flash on a microcontroller), where the prepared form was twice their bytes in RAM (125,744
 /// B for the MCU model). Widened once a call, a layer's pairs serve a whole strip or tile
-/// (2.8 % more instructions for the MCU model on the M7, 2 % for single, issue 38); widened
+/// (2.5 % more instructions for the MCU model on the M7, 1.9 % for single, issue 38); widened
 /// per block, one pair serves the block's pixel pairs only (up to 8: 9.7 % of [`dot2x2`]'s 11
 /// instructions per word and pixel pair; single then ran 0.96 instructions per MAC, not 0.90).
 #[cfg(autoscaler_smlad)]
@@ -461,8 +468,8 @@ struct Shared<'c, 'l, 'a> {
     out_frame: &'c Frame,
 }
 
-/// A conv call's working arrays: one pixel's i16 patch, a block's im2col columns, the widened
-/// filters (a layer's or one channel pair's, [`FILTER_WORDS`]) and the block's accumulators
+/// A conv call's working arrays: one pixel's i16 patch, the widened filters (a layer's or one
+/// channel pair's) and a block's im2col columns ([`WORK_WORDS`]) and the block's accumulators
 /// (27 KiB), and the output stages (4 KiB).
 ///
 /// Why they outlive a call: zeroing them, which safe Rust does for every stack array, was a
@@ -471,8 +478,7 @@ struct Shared<'c, 'l, 'a> {
 /// wrote it, except the patch's round-up tail, which [`rows`] zeroes.
 pub(crate) struct Buffers {
     patch: [i16; MAX_TAPS],
-    columns: [i64; COLUMNS],
-    filters: [i64; FILTER_WORDS],
+    work: [i64; WORK_WORDS],
     sums: [i32; ACCUMULATORS],
     stages: [Stage; MAX_CHANNELS],
 }
@@ -485,8 +491,7 @@ impl Buffers {
     pub(crate) const fn new() -> Buffers {
         Buffers {
             patch: [0; MAX_TAPS],
-            columns: [0; COLUMNS],
-            filters: [0; FILTER_WORDS],
+            work: [0; WORK_WORDS],
             sums: [0; ACCUMULATORS],
             stages: [Stage::ZERO; MAX_CHANNELS],
         }
@@ -608,7 +613,13 @@ fn rows(
     // output stage. Up to 16 pixels: each block pays the channels' constants and one output
     // stage call per channel, and 16 spent 3.3 % fewer instructions than 8 on the M7 for the
     // MCU model (32: 0.4 % more than 16; `tests/firmware/profile.py`).
-    let block = (COLUMNS / words)
+    // A layer whose widened pairs all fit [`FILTER_WORDS`] is widened once a call, not once a
+    // block (most of the MCU model's 1×1 layers: a call is a strip of a row or a tile); the
+    // work words past the filters hold the columns.
+    let pairs = cout.div_ceil(2);
+    let whole_layer = pairs * pair <= FILTER_WORDS;
+    let filter_words = if whole_layer { pairs * pair } else { pair };
+    let block = (WORK_WORDS.saturating_sub(filter_words) / words)
         .min(16)
         .min(ACCUMULATORS / cout.next_multiple_of(2))
         & !1;
@@ -631,11 +642,11 @@ fn rows(
     let stride = call.dims.stride;
     let Buffers {
         patch,
-        columns,
-        filters,
+        work,
         sums,
         stages,
     } = buffers;
+    let (filters, columns) = work.split_at_mut(filter_words.min(WORK_WORDS));
     // Every channel's constants once per call, where all fold (`Out::stages`; prepared, they
     // are copied: making them was about 1 % of the MCU model's instructions on the M7); per
     // block and channel otherwise.
@@ -646,10 +657,6 @@ fn rows(
         prepared,
         stages.get_mut(..cout).unwrap_or(&mut []),
     );
-    // A layer whose widened pairs all fit the buffer is widened once a call, not once a block
-    // (most of the MCU model's 1×1 layers: a call is a strip of a row or a tile).
-    let pairs = cout.div_ceil(2);
-    let whole_layer = pairs * pair <= filters.len();
     if whole_layer {
         for (q, w) in filters.chunks_exact_mut(pair).take(pairs).enumerate() {
             pack_pair(call.layer, taps, q, w);

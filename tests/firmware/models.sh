@@ -13,7 +13,8 @@
 # kept from the committed tests/firmware/MODELS.md, so the table still has every model.
 #
 # Not part of the test command: x4 at 320×240 alone is about 41 G emulated instructions per run
-# (three runs: M7, M4 and the M7 profile, about 10 minutes), the whole table about 30 minutes.
+# (three runs: M7, M4 and the M7 profile, about 6 minutes on a 2-core machine), the whole table
+# about 20 minutes.
 # Each run's full table stays in tests/firmware/target/models/, with its profile beside it.
 # Environment: AUTOSCALER_CROSS as for run.sh; FW_MODELS="a b" picks model stems
 # (default: every model-weights/*.asq, cheapest first); FW_REUSE=1 keeps a run's table from
