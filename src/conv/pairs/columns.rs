@@ -64,9 +64,9 @@ const RGB_WORDS: usize = 2 * RGB_PATCH / LANES;
 /// [`column()`] for a 3×3 conv of 3 input channels (the first layers of an RGB model): the patch's
 /// 27 bytes, 9 per tap row (contiguous in the input row), are assembled in `bytes` (taps outside
 /// the map read `z_in`, as does the tail past 27), then widened four at a time like [`column()`]'s
-/// words: the same words as [`gather`](super::super::gather) and [`word`](super::word) give.
+/// words: the same words as [`Im2col::gather`](super::super::Im2col::gather) and [`word`](super::word) give.
 ///
-/// Why: through the i16 [`gather`](super::super::gather) the patch cost about 400 instructions a pixel on Cortex-M
+/// Why: through the i16 [`Im2col::gather`](super::super::Im2col::gather) the patch cost about 400 instructions a pixel on Cortex-M
 /// (an element loop per row and `memset` calls for the borders), 3 % of the MCU model.
 ///
 /// # Errors
@@ -275,7 +275,7 @@ pub(super) fn pointwise_columns(
 
 /// Slot `j` (0 or 1) of a pixel pair's interleaved column words straight from the input bytes,
 /// for `C_in` a multiple of 4 (each word then holds 4 channels of one tap): the same words as
-/// [`gather`](super::super::gather) and [`word`](super::word) give for the patch centred on
+/// [`Im2col::gather`](super::super::Im2col::gather) and [`word`](super::word) give for the patch centred on
 /// input column `x` of `src`'s rows; the words past the patch's are zero taps.
 ///
 /// # Errors
