@@ -115,7 +115,11 @@ mod tests {
             let Some((c, delta)) = best else {
                 return;
             };
-            d[c] = if (e > 0) == (d[c] > 0) { d[c] - 1 } else { d[c] + 1 };
+            d[c] = if (e > 0) == (d[c] > 0) {
+                d[c] - 1
+            } else {
+                d[c] + 1
+            };
             e += delta;
         }
     }
