@@ -29,7 +29,13 @@ pub fn correct_descriptor_norm(d: &mut [i8]) {
         // `e + 2m + 1`: both are `±(2m − t)` for the `t` below, so the search compares one
         // `|2m − t|` per component. `limit` excludes the components that may not step
         // (|y| = 127 away from zero); zeros never step.
-        let (t, limit) = if e > 0 { (e + 1, 129) } else { (-e - 1, 127) };
+        let (t, limit) = if e > 0 {
+            (e + 1, 129u32)
+        } else {
+            (-e - 1, 127)
+        };
+        // 1 ≤ m < limit as one unsigned compare (m = 0 wraps to u32::MAX).
+        let eligible = limit - 1;
         // |2m − t| has the parity of t: nothing beats an error of `t & 1`, so the search stops
         // there (the lowest such c is the one the rule takes).
         let floor = t & 1;
@@ -38,7 +44,7 @@ pub fn correct_descriptor_norm(d: &mut [i8]) {
         for (c, &y) in d.iter().enumerate() {
             let m = i32::from(y.unsigned_abs());
             let err = (2 * m - t).abs();
-            if err < best_err && m != 0 && m < limit {
+            if err < best_err && ((m - 1) as u32) < eligible {
                 best_err = err;
                 best = c;
                 if err == floor {
