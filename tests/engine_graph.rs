@@ -382,11 +382,9 @@ fn ref_net(model: &Model, level: Map, features_in: Option<Map>, attention: bool)
                                     let chans: Vec<usize> =
                                         if dw { vec![o] } else { (0..input.c).collect() };
                                     for ci in chans {
-                                        let w = if dw {
-                                            l.weight_bytes()[o * 9 + ky * 3 + kx] as i8
-                                        } else {
-                                            l.weight(o, ky, kx, ci).unwrap()
-                                        };
+                                        // A depthwise filter reads its own channel only.
+                                        let w =
+                                            l.weight(o, ky, kx, if dw { 0 } else { ci }).unwrap();
                                         acc += i32::from(w)
                                             * (i32::from(input.v[px + ci])
                                                 - i32::from(r.input_zero));

@@ -450,17 +450,27 @@ impl<'a> Layer<'a> {
     pub fn param_bytes(&self) -> (&'a [u8], &'a [u8], &'a [u8]) {
         (self.bias, self.multiplier, self.shift)
     }
-    /// The filter of output channel `out`, `k·k·in` bytes `[ky][kx][in]` (i8 bit patterns).
+    /// Input channels one output channel's filter reads: all of them, or its own (depthwise).
+    fn filter_inputs(&self) -> usize {
+        if self.record.kind.reads_all_channels() {
+            usize::from(self.record.in_channels)
+        } else {
+            1
+        }
+    }
+    /// The filter of output channel `out`: `k·k·in` bytes `[ky][kx][in]`, or `k·k` for a
+    /// depthwise layer (i8 bit patterns).
     pub fn filter(&self, out: usize) -> Option<&'a [u8]> {
         let k = self.record.kind.kernel();
-        let n = k * k * usize::from(self.record.in_channels);
+        let n = k * k * self.filter_inputs();
         self.weights
             .get(out.checked_mul(n)?..out.checked_mul(n)?.checked_add(n)?)
     }
-    /// Weight `w[out][ky][kx][in]`.
+    /// Weight `w[out][ky][kx][in]` (`in` is 0 for a depthwise layer, whose filter reads
+    /// channel `out` only).
     pub fn weight(&self, out: usize, ky: usize, kx: usize, input: usize) -> Option<i8> {
         let k = self.record.kind.kernel();
-        let cin = usize::from(self.record.in_channels);
+        let cin = self.filter_inputs();
         if ky >= k || kx >= k || input >= cin {
             return None;
         }

@@ -135,6 +135,47 @@ pub enum NpyError {
     },
 }
 
+/// Brackets a descriptor header may nest: its dict holds the shape tuple (a structured dtype,
+/// which a descriptor map never has, would nest deeper).
+const MAX_HEADER_NESTING: usize = 3;
+
+/// Refuses a header before `npyz` parses it: npyz's parser takes time exponential in the
+/// nesting of brackets (a 200-byte header of nested `[` ran for minutes; found by
+/// `fuzz/fuzz_targets/npy.rs`), and a descriptor header is a flat dict with one tuple.
+fn check_header(bytes: &[u8]) -> Result<(), io::Error> {
+    let invalid = |what: &str| io::Error::new(io::ErrorKind::InvalidData, what.to_string());
+    if bytes.len() < 10 || !bytes.starts_with(b"\x93NUMPY") {
+        return Err(invalid("no .npy magic"));
+    }
+    let (len, start): (usize, usize) = match bytes[6] {
+        1 => (usize::from(u16::from_le_bytes([bytes[8], bytes[9]])), 10),
+        2 | 3 if bytes.len() >= 12 => (
+            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+            12,
+        ),
+        _ => return Err(invalid("unsupported .npy version")),
+    };
+    let header = bytes
+        .get(start..start.saturating_add(len))
+        .ok_or_else(|| invalid("header runs past the end of the file"))?;
+    let mut depth = 0usize;
+    for &b in header {
+        match b {
+            b'(' | b'[' | b'{' => {
+                depth += 1;
+                if depth > MAX_HEADER_NESTING {
+                    return Err(invalid(
+                        "header nests brackets deeper than a descriptor map's",
+                    ));
+                }
+            }
+            b')' | b']' | b'}' => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
 /// Reads a `(H, W, C)` `.npy` of dtype int8 or float32 (C order).
 ///
 /// # Errors
@@ -166,6 +207,7 @@ pub fn descriptors_from_bytes(bytes: &[u8], path: &Path) -> Result<AnyDescriptor
         path: path_buf(),
         source,
     };
+    check_header(bytes).map_err(malformed)?;
     let file = npyz::NpyFile::new(bytes).map_err(malformed)?;
     let shape = file.shape().to_vec();
     let [h, w, c] = shape[..] else {
@@ -205,6 +247,22 @@ pub fn descriptors_from_bytes(bytes: &[u8], path: &Path) -> Result<AnyDescriptor
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn nested_header_is_refused_at_once() {
+        // The fuzzer's input: nested brackets that npyz's parser takes minutes over.
+        let mut bytes =
+            b"\x93NUMPY\x01\x00v\x00{'descr': '|i1', 'fortran_order': False, 'shape': ".to_vec();
+        bytes.extend([b'['; 40]);
+        bytes.extend(b"(3, 5, ,, ), }");
+        bytes.resize(10 + 0x76, b' ');
+        bytes.push(b'\n');
+        let error = descriptors_from_bytes(&bytes, Path::new("d.npy")).unwrap_err();
+        assert!(
+            error.to_string().contains("nests brackets"),
+            "unexpected error: {error}"
+        );
+    }
 
     #[test]
     fn int8_file_layout_is_numpy_1_0() {

@@ -74,8 +74,8 @@ pub enum MatchIoError {
         /// The line.
         text: String,
     },
-    /// A CSV coordinate is NaN or infinite.
-    #[error("matches CSV line {line}: coordinates must be finite")]
+    /// A CSV coordinate is NaN, infinite or beyond the range of `f32`.
+    #[error("matches CSV line {line}: coordinates must be finite (and within f32's range)")]
     CsvNotFinite {
         /// 1-based line number.
         line: usize,
@@ -121,6 +121,13 @@ pub enum MatchIoError {
     Extension {
         /// The file.
         path: PathBuf,
+    },
+    /// A JSON match's coordinate is beyond `f32`'s range (JSON has no NaN or infinity, but
+    /// a finite number can overflow the `f32` a match stores).
+    #[error("match {index} of the JSON document: coordinates must be within f32's range")]
+    JsonNotFinite {
+        /// 0-based index in `matches`.
+        index: usize,
     },
     /// An error in the content of a file.
     #[error("{}: {source}", path.display())]
@@ -303,14 +310,16 @@ pub fn parse_matches_csv(text: &str) -> Result<Vec<Match>, MatchIoError> {
                     })
                 }
             };
+            // Checked as stored: a finite f64 beyond f32's range would become infinite.
+            let [x, y, x2, y2] = [x, y, x2, y2].map(|v| v as f32);
             if ![x, y, x2, y2].iter().all(|v| v.is_finite()) {
                 return Err(MatchIoError::CsvNotFinite { line: index + 1 });
             }
             Ok(Match {
-                x: x as f32,
-                y: y as f32,
-                x2: x2 as f32,
-                y2: y2 as f32,
+                x,
+                y,
+                x2,
+                y2,
                 score,
             })
         })
@@ -321,6 +330,29 @@ fn extension(path: &Path) -> Option<String> {
     path.extension()
         .and_then(|e| e.to_str())
         .map(str::to_ascii_lowercase)
+}
+
+/// Parses a `.json` matches document read from `path` (named in the errors).
+///
+/// # Errors
+/// Text that is not a matches document, or a coordinate beyond `f32`'s range.
+pub fn parse_matches_json(text: &str, path: &Path) -> Result<MatchesDocument, MatchIoError> {
+    let document: MatchesDocument =
+        serde_json::from_str(text).map_err(|source| MatchIoError::Json {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    if let Some(index) = document
+        .matches
+        .iter()
+        .position(|m| ![m.x, m.y, m.x2, m.y2].iter().all(|v| v.is_finite()))
+    {
+        return Err(MatchIoError::InFile {
+            path: path.to_path_buf(),
+            source: Box::new(MatchIoError::JsonNotFinite { index }),
+        });
+    }
+    Ok(document)
 }
 
 /// Reads a `.json` matches document, or a `.csv` as a document without stages (width and
@@ -340,10 +372,7 @@ pub fn read_matches_document(path: &Path) -> Result<MatchesDocument, MatchIoErro
         source,
     })?;
     if kind.as_deref() == Some("json") {
-        return serde_json::from_str(&text).map_err(|source| MatchIoError::Json {
-            path: path.to_path_buf(),
-            source,
-        });
+        return parse_matches_json(&text, path);
     }
     let matches = parse_matches_csv(&text).map_err(|e| MatchIoError::InFile {
         path: path.to_path_buf(),
@@ -465,6 +494,16 @@ mod tests {
         ));
         assert!(matches!(
             parse_matches_csv("x,y,x2,y2\n1,2,3,inf\n"),
+            Err(MatchIoError::CsvNotFinite { line: 2 })
+        ));
+        // Finite as f64, infinite as the f32 a match stores (found by fuzz/fuzz_targets/text_files.rs).
+        let json = r#"{"width":4,"height":4,"stages":[],"matches":[{"x":1,"y":1e48,"x2":3,"y2":4,"score":1}]}"#;
+        assert!(matches!(
+            parse_matches_json(json, Path::new("m.json")),
+            Err(MatchIoError::InFile { source, .. }) if matches!(*source, MatchIoError::JsonNotFinite { index: 0 })
+        ));
+        assert!(matches!(
+            parse_matches_csv("x,y,x2,y2\n1,1e48,3,4\n"),
             Err(MatchIoError::CsvNotFinite { line: 2 })
         ));
     }

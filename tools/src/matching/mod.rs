@@ -41,9 +41,9 @@ use thiserror::Error;
 pub use descriptor::{DescriptorElement, DescriptorError, DescriptorMap};
 pub use geometry::{GeometryError, GeometryKind, GeometryOptions, GeometryRecord};
 pub use io::{
-    grid_points, matches_to_flow, parse_matches_csv, parse_points, read_matches,
-    read_matches_document, read_points, write_matches, write_matches_csv, Match, MatchIoError,
-    MatchesDocument, StageCount, CSV_HEADER,
+    grid_points, matches_to_flow, parse_matches_csv, parse_matches_json, parse_points,
+    read_matches, read_matches_document, read_points, write_matches, write_matches_csv, Match,
+    MatchIoError, MatchesDocument, StageCount, CSV_HEADER,
 };
 
 use filters::Candidate;
