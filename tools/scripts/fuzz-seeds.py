@@ -58,8 +58,12 @@ def tiny_png(path, width, height, shift):
 
 
 def main():
+    # Regenerated seeds replace the old; the inputs of past findings (regression-*) stay.
     for target in ("model_parse", "blob_roundtrip", "model_extract", "capi", "flow_files", "npy", "text_files", "float_model"):
-        shutil.rmtree(os.path.join(CORPUS, target), ignore_errors=True)
+        folder = os.path.join(CORPUS, target)
+        for name in os.listdir(folder) if os.path.isdir(folder) else []:
+            if not name.startswith("regression-"):
+                os.remove(os.path.join(folder, name))
     tmp = tempfile.mkdtemp()
     blobs = {}
     for name in sorted(f[:-5] for f in os.listdir(RANDOM) if f.endswith(".json")):
