@@ -91,6 +91,46 @@ impl<E, F: FnMut(&DescriptorTile<'_>) -> Result<(), E>> DescriptorSink for F {
     }
 }
 
+/// A step of a run, as an [`ExtractObserver`] is told of it. Scales are indices into
+/// [`Model::scales`]; ops into [`crate::graph::Graph::ops`] of [`Model::graph`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[non_exhaustive]
+pub enum Stage {
+    /// Pyramid level `scale`'s pixels (NUMERICS.md §3) for a tile, or for one window row of a
+    /// streamed strip.
+    Pyramid {
+        /// The scale.
+        scale: usize,
+    },
+    /// Op `op` of the graph at `scale`, over one tile's or strip's region.
+    Op {
+        /// Index of the op in the graph.
+        op: usize,
+        /// The scale.
+        scale: usize,
+    },
+    /// The attention softmax (NUMERICS.md §6) of one tile at `scale`, the unit scale.
+    Softmax {
+        /// The scale.
+        scale: usize,
+    },
+    /// The fusion of the scales (§7) of one tile.
+    Fuse,
+    /// §12's descriptor normalisation of one tile (normalising models).
+    Normalize,
+}
+
+/// Told where each [`Stage`] of an [`extract_observed`] run begins and ends, in order, without
+/// nesting: for a host profiler, which reads its clock in `begin` and `end`. The engine keeps
+/// no clock and calls nothing else; `&self` because it is shared through the run (use a
+/// `Cell` for state).
+pub trait ExtractObserver {
+    /// `stage` is about to run.
+    fn begin(&self, stage: Stage);
+    /// `stage` has run (also when it failed: the run then stops with the error).
+    fn end(&self, stage: Stage);
+}
+
 /// Splits `n` elements off the front of `buf`.
 fn take<'s>(buf: &mut &'s mut [i8], n: usize) -> Result<&'s mut [i8], Error> {
     if n > buf.len() {
@@ -175,7 +215,7 @@ fn extract_with<S: DescriptorSink>(
         Some(p) => p.kernel(),
         None => config.kernel.unwrap_or_else(ConvKernel::detect),
     };
-    run_planned(model, prepared, kernel, &plan, image, scratch, sink)
+    run_planned(model, prepared, kernel, &plan, image, scratch, sink, None)
 }
 
 /// [`Error::InputMismatch`] unless `image`'s pixel format is the model's input kind.
@@ -192,6 +232,7 @@ fn check_input(model: &Model<'_>, image: &ImageView<'_>) -> Result<(), Error> {
 
 /// The run of `plan` (made for `model` and `image`'s size, and `image` of the model's input
 /// kind: the callers check) with `kernel`.
+#[allow(clippy::too_many_arguments)]
 fn run_planned<S: DescriptorSink>(
     model: &Model<'_>,
     prepared: Option<&Prepared<'_, '_>>,
@@ -200,6 +241,7 @@ fn run_planned<S: DescriptorSink>(
     image: &ImageView<'_>,
     scratch: &mut [i8],
     sink: &mut S,
+    observer: Option<&dyn ExtractObserver>,
 ) -> Result<(), ExtractError<S::Error>> {
     if scratch.len() < plan.scratch_len() {
         return Err(Error::ScratchTooSmall {
@@ -233,6 +275,7 @@ fn run_planned<S: DescriptorSink>(
         plan,
         image,
         input: InputTables::for_model(model, image),
+        observer,
     };
     let mut out = Outputs {
         feats,
@@ -291,6 +334,9 @@ struct Run<'r, 'm> {
     image: &'r ImageView<'r>,
     /// NUMERICS.md §13's tables for `image`, measured once per call (models with §13).
     input: Option<InputTables>,
+    /// Told where each stage begins and ends ([`extract_observed`]); `None` for every other
+    /// entry point, where it costs one branch per stage.
+    observer: Option<&'r dyn ExtractObserver>,
 }
 
 /// Per-tile results every scale adds to, and the buffers fusion writes.
@@ -318,6 +364,20 @@ struct Operands<'s, 'b> {
 }
 
 impl Run<'_, '_> {
+    /// `f`, between the observer's `begin` and `end` of `stage` when there is one.
+    #[inline(always)]
+    fn observed<T>(&self, stage: Stage, f: impl FnOnce() -> T) -> T {
+        match self.observer {
+            None => f(),
+            Some(o) => {
+                o.begin(stage);
+                let r = f();
+                o.end(stage);
+                r
+            }
+        }
+    }
+
     /// Op `op` over `region` into `output` from `operands`. Unless it runs in place, the
     /// tensor it consumes is copied into `output`'s `region` first.
     fn op(
@@ -397,7 +457,9 @@ impl Run<'_, '_> {
             },
             geo.in_channels,
         );
-        crate::pyramid::pyramid_region(self.image, self.input.as_ref(), lw, lh, &p_frame, pyr)?;
+        self.observed(Stage::Pyramid { scale: k }, || {
+            crate::pyramid::pyramid_region(self.image, self.input.as_ref(), lw, lh, &p_frame, pyr)
+        })?;
         let frame_of = |i: usize| {
             let r = Rect {
                 x: rx.frame(graph, i),
@@ -445,7 +507,9 @@ impl Run<'_, '_> {
                 second: second.as_ref(),
                 in_place,
             };
-            let done = self.op(op, operands, &mut output, &region, work);
+            let done = self.observed(Stage::Op { op: i, scale: k }, || {
+                self.op(op, operands, &mut output, &region, work)
+            });
             slots[op.slot] = dst;
             done?;
             if i == graph.features() {
@@ -457,7 +521,9 @@ impl Run<'_, '_> {
         if let Some(h) = graph.head().filter(|_| geo.runs(Net::Attention, k)) {
             let data = slots.get(graph.ops()[h].slot).map_or(&[][..], |s| &s[..]);
             let logits = op_map(data, frame_of(h), &rx, &ry, h);
-            self.softmax(&logits, tile, out)?;
+            self.observed(Stage::Softmax { scale: k }, || {
+                self.softmax(&logits, tile, out)
+            })?;
         }
         Ok(())
     }
@@ -546,24 +612,32 @@ impl Run<'_, '_> {
                             end: stream_reads(&ry, op, i, new.end - 1).end,
                         };
                         let frame = Frame::ring(rx.pyramid, needed.start, rows, cin);
-                        for y in needed.start.max(level_end[i])..needed.end {
-                            let row = Rect {
-                                x: rx.pyramid,
-                                y: Interval {
-                                    start: y,
-                                    end: y + 1,
-                                },
-                            };
-                            let at = frame.index(rx.pyramid.start, y);
-                            let dst = window.get_mut(at..at + row_len).ok_or(Error::KernelShape)?;
-                            crate::pyramid::pyramid_region(
-                                self.image,
-                                self.input.as_ref(),
-                                rx.level,
-                                ry.level,
-                                &Frame::of(&row, cin),
-                                dst,
-                            )?;
+                        let first = needed.start.max(level_end[i]);
+                        let fill = || -> Result<(), Error> {
+                            for y in first..needed.end {
+                                let row = Rect {
+                                    x: rx.pyramid,
+                                    y: Interval {
+                                        start: y,
+                                        end: y + 1,
+                                    },
+                                };
+                                let at = frame.index(rx.pyramid.start, y);
+                                let dst =
+                                    window.get_mut(at..at + row_len).ok_or(Error::KernelShape)?;
+                                crate::pyramid::pyramid_region(
+                                    self.image,
+                                    self.input.as_ref(),
+                                    rx.level,
+                                    ry.level,
+                                    &Frame::of(&row, cin),
+                                    dst,
+                                )?;
+                            }
+                            Ok(())
+                        };
+                        if first < needed.end {
+                            self.observed(Stage::Pyramid { scale: k }, fill)?;
                         }
                         level_end[i] = level_end[i].max(needed.end);
                         MapRef {
@@ -581,7 +655,9 @@ impl Run<'_, '_> {
                     second: second.as_ref(),
                     in_place: false,
                 };
-                self.op(op, operands, &mut output, &region, work)?;
+                self.observed(Stage::Op { op: i, scale: k }, || {
+                    self.op(op, operands, &mut output, &region, work)
+                })?;
             }
             Ok(())
         };
@@ -601,7 +677,9 @@ impl Run<'_, '_> {
         out.feature_maps[k] = (rx.maps[f], ry.maps[f]);
         if let Some(h) = graph.head().filter(|_| geo.runs(Net::Attention, k)) {
             let logits = op_map(view(h), ring_of(h), &rx, &ry, h);
-            self.softmax(&logits, tile, out)?;
+            self.observed(Stage::Softmax { scale: k }, || {
+                self.softmax(&logits, tile, out)
+            })?;
         }
         Ok(())
     }
@@ -678,16 +756,18 @@ impl Run<'_, '_> {
             width,
             height,
         };
-        fuse_tile(&input, tile, out.desc)?;
+        self.observed(Stage::Fuse, || fuse_tile(&input, tile, out.desc))?;
         let n = tile.area() * geo.descriptor_channels;
         if self.model.normalize() {
             let exact = self.model.norm_rounding() == NormRounding::NormExact;
-            for px in out.desc[..n].chunks_exact_mut(geo.descriptor_channels) {
-                normalize_descriptor(px);
-                if exact {
-                    correct_descriptor_norm(px);
+            self.observed(Stage::Normalize, || {
+                for px in out.desc[..n].chunks_exact_mut(geo.descriptor_channels) {
+                    normalize_descriptor(px);
+                    if exact {
+                        correct_descriptor_norm(px);
+                    }
                 }
-            }
+            });
         }
         let result = DescriptorTile {
             x: tile.x.start,
@@ -860,5 +940,46 @@ pub fn extract_planned<S: DescriptorSink>(
     }
     check_input(model, image)?;
     let kernel = prepared.kernel();
-    run_planned(model, Some(prepared), kernel, plan, image, scratch, sink)
+    run_planned(
+        model,
+        Some(prepared),
+        kernel,
+        plan,
+        image,
+        scratch,
+        sink,
+        None,
+    )
+}
+
+/// [`extract_planned`], telling `observer` where each [`Stage`] begins and ends: the same
+/// bytes, for a profiler that times ops from outside the engine (the tools crate's
+/// `op_profile` example). The other entry points run without an observer.
+///
+/// # Errors
+/// As [`extract_planned`].
+pub fn extract_observed<S: DescriptorSink>(
+    prepared: &Prepared<'_, '_>,
+    plan: &Plan,
+    image: &ImageView<'_>,
+    scratch: &mut [i8],
+    sink: &mut S,
+    observer: &dyn ExtractObserver,
+) -> Result<(), ExtractError<S::Error>> {
+    let model = prepared.model();
+    if !plan.is_for(model, image.width(), image.height()) {
+        return Err(Error::PlanMismatch.into());
+    }
+    check_input(model, image)?;
+    let kernel = prepared.kernel();
+    run_planned(
+        model,
+        Some(prepared),
+        kernel,
+        plan,
+        image,
+        scratch,
+        sink,
+        Some(observer),
+    )
 }

@@ -145,7 +145,8 @@ mod test_rng;
 
 pub use error::{Error, ErrorKind, ExtractError, FormatError, FormatErrorKind, Section};
 pub use extract::{
-    extract, extract_into, extract_planned, extract_prepared, DescriptorSink, DescriptorTile,
+    extract, extract_into, extract_observed, extract_planned, extract_prepared, DescriptorSink,
+    DescriptorTile, ExtractObserver, Stage,
 };
 pub use format::{
     crc32, seal, FusionRecord, Header, InputKind, InputNorm, Layer, LayerKind, LayerRecord, Model,
