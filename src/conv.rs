@@ -104,6 +104,8 @@ pub(crate) struct Maps<'a, 'b> {
     pub(crate) out_frame: &'a Frame,
     pub(crate) map_w: usize,
     pub(crate) map_h: usize,
+    /// The conv's stride: output pixel `(x, y)` reads around input pixel `(s·x, s·y)`.
+    pub(crate) stride: usize,
 }
 
 impl Maps<'_, '_> {
@@ -116,6 +118,7 @@ impl Maps<'_, '_> {
             out_frame: self.out_frame,
             map_w: self.map_w,
             map_h: self.map_h,
+            stride: self.stride,
         }
     }
 }
@@ -332,6 +335,7 @@ fn conv_in(
         out_frame,
         map_w: dims.in_w,
         map_h: dims.in_h,
+        stride: dims.stride,
     };
     let call = kernel::Call {
         params,

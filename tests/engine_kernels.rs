@@ -684,3 +684,79 @@ fn every_kernel_matches_blob(rng: &mut Rng, case: usize, blob: &[u8], w: usize, 
         }
     }
 }
+
+/// Strided 3×3 convs (the vector kernels that take them gather each pixel's patch,
+/// `Strip::patches`) on every kernel this CPU runs, prepared and not, against the portable
+/// kernel: channel counts around the vector widths and the budgets, the shipped models'
+/// (3, 12, 16, 24, 32, 40, 48, 64), odd and even map sizes, regions that start off the
+/// stride's grid and inputs stored in a frame offset from the map's origin.
+#[test]
+fn strided_convs_match_the_portable_kernel_on_every_kernel() {
+    let mut rng = Rng::new(71);
+    let channels = [
+        1u16, 3, 4, 5, 7, 8, 12, 15, 16, 17, 24, 31, 32, 33, 40, 48, 63, 64, 65,
+    ];
+    for (case, &c) in channels.iter().enumerate() {
+        let blob = random_blob(&Spec::single(c, 1), &mut rng);
+        let model = Model::parse(&blob).unwrap();
+        let (w, h) = (1 + rng.below(23) as usize, 1 + rng.below(9) as usize);
+        let (ow, oh) = (w.div_ceil(2), h.div_ceil(2));
+        for index in 0..model.layer_count() {
+            let layer = model.layer(index).unwrap();
+            let cin = usize::from(layer.record.in_channels);
+            let cout = usize::from(layer.record.out_channels);
+            let input: Vec<i8> = rng
+                .bytes(w * h * cin)
+                .into_iter()
+                .map(|b| b as i8)
+                .collect();
+            let resid: Vec<i8> = rng
+                .bytes(ow * oh * cout)
+                .into_iter()
+                .map(|b| b as i8)
+                .collect();
+            let out_map = whole(ow, oh);
+            let region = if case % 2 == 0 {
+                out_map
+            } else {
+                rand_rect(&mut rng, ow, oh)
+            };
+            // The input the region reads (rows and columns 2·start − 1 ..= 2·(end − 1) + 1),
+            // stored on its own, as a tile's frame holds it.
+            let reads = |i: Interval, n: usize| Interval {
+                start: (2 * i.start).saturating_sub(1),
+                end: (2 * (i.end - 1) + 2).min(n),
+            };
+            let in_rect = Rect {
+                x: reads(region.x, w),
+                y: reads(region.y, h),
+            };
+            let in_frame = Frame::of(&in_rect, cin);
+            let framed = crop(&input, w, &in_frame);
+            let run = |kernel: ConvKernel, form: PreparedLayer<'_>| {
+                let mut out = resid.clone();
+                let params = ConvParams {
+                    layer: &layer,
+                    stride: 2,
+                    prepared: form,
+                };
+                let input = view(&framed, in_frame, (w, h));
+                let mut output = view_mut(&mut out, Frame::of(&out_map, cout), (ow, oh));
+                conv(kernel, &params, &input, &mut output, &region).unwrap();
+                out
+            };
+            let want = run(ConvKernel::Block8, PreparedLayer::NONE);
+            for kernel in ConvKernel::available() {
+                let mut memory = vec![0i64; prepared_len(&model, kernel)];
+                let prepared = Prepared::new(&model, kernel, &mut memory).unwrap();
+                for form in [PreparedLayer::NONE, prepared.layer(index)] {
+                    assert_eq!(
+                        run(kernel, form),
+                        want,
+                        "C = {c}, {w}×{h}, layer {index}, {kernel:?}, {form:?}, {region:?}"
+                    );
+                }
+            }
+        }
+    }
+}

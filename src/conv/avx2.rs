@@ -27,6 +27,7 @@
 //!
 //! Strided convs and depthwise layers run [`super::ConvKernel::Block8`] (the caller falls back
 //! when [`super::kernel::Kernel::run`] returns `false`), as do layers beyond the budgets below.
+//! The AVX-VNNI kernel here takes strided convs (`Strip::patches` of `conv/vector.rs`).
 //!
 //! `unsafe` here (detection is `crate::arch::x86`'s): calling the `#[target_feature]` functions
 //! (sound because an [`Avx2`] token exists only where detection found the feature) and the
@@ -105,7 +106,16 @@ impl From<AvxVnni> for Avx2 {
     }
 }
 
-vector_kernel!(Avx2, "avx2", WORDS_MAX, prepared_words, prepare, conv_avx2);
+// Not strided: its 3×3 form is Winograd's, whose tiles hold only at stride 1.
+vector_kernel!(
+    Avx2,
+    "avx2",
+    WORDS_MAX,
+    prepared_words,
+    prepare,
+    conv_avx2,
+    strided: false
+);
 
 #[target_feature(enable = "avx2")]
 fn conv_avx2(
@@ -253,7 +263,8 @@ vector_kernel!(
     VNNI_WORDS_MAX,
     vnni_prepared_words,
     prepare_vnni,
-    conv_avxvnni
+    conv_avxvnni,
+    strided: true
 );
 
 /// The AVX-VNNI kernel: the AVX-512 VNNI kernel's arithmetic on ymm — `vpdpbusd` of four
@@ -284,20 +295,31 @@ fn conv_avxvnni(
     // As the AVX-512 VNNI kernel's strip: u = x + 128, padding and the columns past the block
     // hold `pad` (w·(pad − z_in − 128) = 0), channels past C_in 0. Each 16-channel weight
     // block holds its two 8-channel vectors side by side.
+    let rows = Strip::row(
+        &g,
+        BLOCK,
+        g.cin_padded,
+        (i32::from(layer.record.input_zero) + 128) as u8,
+    );
     let conv = Blocked {
         lanes: token,
-        layout: Strip::row(
-            &g,
-            BLOCK,
-            g.cin_padded,
-            (i32::from(layer.record.input_zero) + 128) as u8,
-        ),
+        layout: match maps.stride {
+            1 => rows,
+            s => rows.patches(s),
+        },
         packed,
         order: Order::Paired,
         cout: g.cout,
         store: requant,
     };
-    let mut strip = [0u8; 2 * STRIP_MAX];
+    // One buffer for both layouts (as the AVX-512 VNNI kernel's): 2·STRIP_MAX bytes, or the
+    // strided calls' patches, `BLOCK` pixels × 9 taps × 64.
+    const PATCHES_MAX: usize = BLOCK * 9 * 64;
+    let mut strip = [0u8; if PATCHES_MAX > 2 * STRIP_MAX {
+        PATCHES_MAX
+    } else {
+        2 * STRIP_MAX
+    }];
     conv.run::<BLOCK, 3>(maps, region, &mut strip, |v| (v as u8) ^ 0x80)
 }
 

@@ -22,6 +22,10 @@ pub(crate) trait Kernel: Copy + Into<ConvKernel> {
     /// Whether [`ConvKernel::detect`] picks the kernel where it is found (`false`: only
     /// [`ConvKernel::available`] lists it, for tests and forcing it by name).
     const PREFERRED: bool = true;
+    /// Whether [`Kernel::run`] takes strided calls (the vector kernels whose register block
+    /// reads a strip through [`super::mac::Blocked`], which then gathers each pixel's patch);
+    /// `false`: they run the portable loop.
+    const STRIDED: bool = false;
     /// The token, where this CPU runs the kernel.
     fn detect() -> Option<Self>;
     /// Words of the form [`Kernel::prepare`] writes for `layer`, `None` where the kernel
@@ -200,17 +204,20 @@ kernels! {
             /// [`crate::prepare`] (or per call without it), 8 pixels × 32 output channels of
             /// register accumulators, vectorised requantization. Only
             /// [`super::Avx512Vnni::detect`] makes the token, so this variant exists only on
-            /// CPUs that have the features; layers beyond its budgets (3×3 with more than 64
-            /// channels in or out) and strided convs run [`ConvKernel::Block8`].
+            /// CPUs that have the features. Strided convs read each output pixel's patch as a
+            /// 1×1 conv over `k²·C_in` inputs, on the same packed weights
+            /// ([`super::vector::Strip::patches`]); layers beyond its budgets (3×3 with more
+            /// than 64 channels in or out) and depthwise layers run [`ConvKernel::Block8`].
             #[cfg(target_arch = "x86_64")]
             Vnni512(super::Avx512Vnni),
             /// x86-64 AVX-VNNI (`conv/avx2.rs`, `vpdpbusd` on ymm: Alder Lake and later client
             /// CPUs, which lack AVX-512): the AVX-512 VNNI kernel's arithmetic (u8-offset
             /// activations, exact `(z_in + 128)·Σw` correction, weights packed once per model
             /// in its layout) on 256-bit vectors, 6 pixels × 16 output channels, the AVX2
-            /// kernel's requantization. Only [`super::AvxVnni::detect`] makes the token. Layers
-            /// beyond its budgets (3×3 with more than 64 channels in or out), strided convs and
-            /// depthwise layers run [`ConvKernel::Block8`].
+            /// kernel's requantization. Only [`super::AvxVnni::detect`] makes the token.
+            /// Strided convs read patches, as [`ConvKernel::Vnni512`]'s. Layers beyond its
+            /// budgets (3×3 with more than 64 channels in or out) and depthwise layers run
+            /// [`ConvKernel::Block8`].
             #[cfg(target_arch = "x86_64")]
             AvxVnni(super::AvxVnni),
             /// x86-64 AVX2 (`conv/avx2.rs`, `vpmaddwd`, i16 × i16 in pairs): activations stored
@@ -219,7 +226,8 @@ kernels! {
             /// output channels of register accumulators, vectorised requantization where
             /// per-layer bounds show it cannot saturate (scalar [`crate::numerics`] otherwise).
             /// Only [`super::Avx2::detect`] makes the token. Layers beyond its budgets (3×3
-            /// with more than 64 channels in or out), strided convs and depthwise layers run
+            /// with more than 64 channels in or out), strided convs (its 3×3 form is
+            /// Winograd's, whose tiles need stride 1) and depthwise layers run
             /// [`ConvKernel::Block8`].
             #[cfg(target_arch = "x86_64")]
             Avx2(super::Avx2),

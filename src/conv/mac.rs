@@ -193,7 +193,8 @@ pub(crate) trait Store<L: Lanes> {
 pub(crate) struct Blocked<'a, L: Lanes, S> {
     /// The kernel's token.
     pub(crate) lanes: L,
-    /// The strip of a register block: `layout.width` pixels of one output row.
+    /// The strip of a register block: `layout.width` pixels of one output row, or their
+    /// patches ([`Strip::patches`]) for a strided call.
     pub(crate) layout: Strip<L::In>,
     /// The packed weights: `k²·layout.stride` per output channel, from channel 0.
     pub(crate) packed: &'a [L::W],

@@ -115,7 +115,8 @@ vector_kernel!(
     WORDS_MAX,
     |layer| prepared_words(layer, Form::Widened),
     |layer, dst| prepare(layer, Form::Widened, dst),
-    conv_neon
+    conv_neon,
+    strided: false
 );
 
 vector_kernel!(
@@ -124,7 +125,8 @@ vector_kernel!(
     WORDS_MAX,
     |layer| prepared_words(layer, Form::Dot),
     |layer, dst| prepare(layer, Form::Dot, dst),
-    conv_sdot
+    conv_sdot,
+    strided: false
 );
 
 /// How accumulators become output bytes (NUMERICS.md §8), with the per-channel constants read

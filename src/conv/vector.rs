@@ -105,16 +105,18 @@ impl Saturation {
 }
 
 /// [`super::kernel::Kernel::run`] of a vector kernel `K` whose stack form is at most `N` words:
-/// `run(layer, form, maps)` for a stride-1 call of a layer `K` prepares, on the call's prepared
-/// form where it is `K`'s, else on one [`Kernel::prepare`] writes on the stack for this call;
-/// `false` (nothing written) for a strided call and a layer outside `K`'s budgets.
+/// `run(layer, form, maps)` for a call of a layer `K` prepares (stride 1, or any stride where
+/// [`Kernel::STRIDED`]), on the call's prepared form where it is `K`'s, else on one
+/// [`Kernel::prepare`] writes on the stack for this call; `false` (nothing written) for a
+/// strided call `K` does not take and a layer outside `K`'s budgets.
 #[inline(always)]
 pub(crate) fn run_prepared<K: Kernel, const N: usize>(
     call: Call<'_, '_>,
     run: impl FnOnce(&Layer<'_>, &[i64], Maps<'_, '_>) -> Result<bool, Error>,
 ) -> Result<bool, Error> {
     let layer = call.params.layer;
-    let Some(words) = K::prepared_words(layer).filter(|_| call.params.stride == 1) else {
+    let stride_ok = call.params.stride == 1 || K::STRIDED;
+    let Some(words) = K::prepared_words(layer).filter(|_| stride_ok) else {
         return Ok(false);
     };
     let maps = call.maps;
@@ -125,15 +127,16 @@ pub(crate) fn run_prepared<K: Kernel, const N: usize>(
 
 /// The [`Kernel`] of the vector kernel whose token is `$token`, named `$name`: prepared by
 /// `$words` and `$prepare` (on the stack, in at most `$max` words, where the call has no
-/// prepared form; `$prepare` gets exactly `$words` words, zeroed), run on stride-1 calls by
-/// [`run_prepared`] and the kernel's `#[target_feature]` function
-/// `$conv(token, layer, form, maps, region)`; `false` (nothing written) for a strided call and
-/// a layer outside the kernel's budgets.
+/// prepared form; `$prepare` gets exactly `$words` words, zeroed), run by [`run_prepared`] and
+/// the kernel's `#[target_feature]` function `$conv(token, layer, form, maps, region)` on
+/// stride-1 calls, and on strided ones where `$strided` ([`Kernel::STRIDED`]); `false`
+/// (nothing written) for the calls it does not take and a layer outside the kernel's budgets.
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 macro_rules! vector_kernel {
-    ($token:ident, $name:literal, $max:expr, $words:expr, $prepare:expr, $conv:ident) => {
+    ($token:ident, $name:literal, $max:expr, $words:expr, $prepare:expr, $conv:ident, strided: $strided:expr) => {
         impl super::kernel::Kernel for $token {
             const NAME: &'static str = $name;
+            const STRIDED: bool = $strided;
             fn detect() -> Option<Self> {
                 $token::detect()
             }
@@ -213,6 +216,20 @@ pub(crate) struct Strip<T> {
     /// What padding taps, and the pixels past a short block, hold (the elements past `C_in`
     /// of a pixel hold 0, which meets zero weights).
     pub(crate) pad: T,
+    /// `Some` for a strip of patches ([`Strip::patches`]).
+    pub(crate) patch: Option<Patch>,
+}
+
+/// A strip of whole patches: strip pixel `p` holds the `k × k` input pixels output pixel `p`
+/// reads at the conv's stride, tap by tap, `pixel` elements each.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Patch {
+    /// The conv's kernel size.
+    pub(crate) k: usize,
+    /// The conv's stride.
+    pub(crate) step: usize,
+    /// Elements per input pixel in a patch (`C_in` padded to the channel group).
+    pub(crate) pixel: usize,
 }
 
 impl<T> Strip<T> {
@@ -226,6 +243,36 @@ impl<T> Strip<T> {
             cin: g.cin,
             stride,
             pad,
+            patch: None,
+        }
+    }
+    /// The strip of the same block for a conv of stride `step`, as a 1×1 conv reads it: each
+    /// strip pixel holds its output pixel's whole `k × k` patch (`k²·stride` elements, taps in
+    /// the order of the weights `[ky][kx]`, each tap's input pixel laid out as in this strip).
+    ///
+    /// Why: [`super::mac::accumulate`] reads tap `(ky, kx)` of pixel `p` at strip pixel
+    /// `ky·strip_w + p + kx`, which holds only at stride 1. A pixel's `k²` taps of `G` groups
+    /// are its `k²·G` groups read in order, so the packed weights of the `k × k` layer (tap by
+    /// tap, group by group, in both [`super::mac::Order`]s) are the weights of this 1×1 view
+    /// as they are: the same form, the same sums.
+    // The AArch64 kernels do not take strided calls yet (their paths are tested under qemu).
+    #[cfg_attr(target_arch = "aarch64", allow(dead_code))]
+    pub(crate) fn patches(&self, step: usize) -> Self
+    where
+        T: Copy,
+    {
+        Strip {
+            k: 1,
+            rows: 1,
+            width: self.width,
+            cin: self.cin,
+            stride: self.k * self.k * self.stride,
+            pad: self.pad,
+            patch: Some(Patch {
+                k: self.k,
+                step,
+                pixel: self.stride,
+            }),
         }
     }
     /// Pixels per strip row: the block's and the kernel's halo.
@@ -286,7 +333,10 @@ pub(crate) fn run_blocks<T: Copy + Default>(
         while x < region.x.end {
             let n = layout.width.min(region.x.end - x);
             let block = Block { x, y, n, rows };
-            fill_strip(strip, &input, layout, block, &to);
+            match layout.patch {
+                Some(patch) => fill_patches(strip, &input, layout, &patch, block, &to),
+                None => fill_strip(strip, &input, layout, block, &to),
+            }
             run(strip, block, output)?;
             x += n;
         }
@@ -369,6 +419,54 @@ fn fill_strip<T: Copy + Default>(
                     *d = to(s);
                 }
                 d[cin..].fill(T::default());
+            }
+        }
+    }
+}
+
+/// Fills `strip` with the patches of `block` ([`Strip::patches`]): for each of its `n` pixels
+/// at `(x + p, y)`, tap `(ky, kx)` reads input pixel `(step·(x + p) + kx − k/2,
+/// step·y + ky − k/2)`; taps outside the map and the pixels past `n` hold `pad`, the
+/// elements past `C_in` of a tap 0.
+///
+/// Out of line: inlined, it made [`run_blocks`] too large for LLVM to inline the kernel's
+/// `run` closure into it, which then ran without the kernel's target features (its
+/// multiply-accumulate intrinsics became calls: stride-1 convs 2–7× slower). One call a block
+/// of pixels costs little beside the block's k² copies.
+#[inline(never)]
+fn fill_patches<T: Copy + Default>(
+    strip: &mut [T],
+    from: &InputSide<'_>,
+    layout: &Strip<T>,
+    patch: &Patch,
+    block: Block,
+    to: &impl Fn(i8) -> T,
+) {
+    let Block { x, y, n, .. } = block;
+    let Patch { k, step, pixel } = *patch;
+    let (cin, per, pad, half) = (layout.cin, layout.stride, layout.pad, k / 2);
+    for (p, px) in strip[..layout.width * per]
+        .chunks_exact_mut(per)
+        .enumerate()
+    {
+        if p >= n {
+            px.fill(pad);
+            continue;
+        }
+        for (ky, taps) in px.chunks_exact_mut(k * pixel).enumerate() {
+            let iy = (step * y + ky).wrapping_sub(half);
+            for (kx, tap) in taps.chunks_exact_mut(pixel).enumerate() {
+                let ix = (step * (x + p) + kx).wrapping_sub(half);
+                if iy >= from.map_h || ix >= from.map_w {
+                    tap.fill(pad);
+                    continue;
+                }
+                let at = from.in_frame.index(ix, iy);
+                let (dst, rest) = tap.split_at_mut(cin);
+                for (d, &s) in dst.iter_mut().zip(&from.input[at..at + cin]) {
+                    *d = to(s);
+                }
+                rest.fill(T::default());
             }
         }
     }

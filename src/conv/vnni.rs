@@ -47,6 +47,9 @@ const COUT_MAX: usize = 256;
 const BLOCK: usize = 8;
 /// Input strip budget: `k` rows × `(BLOCK + k − 1)` pixels × `⌈C_in/4⌉·4` bytes.
 const STRIP_MAX: usize = 3 * (BLOCK + 2) * 64;
+/// The strided calls' strip of patches ([`super::vector::Strip::patches`]): `BLOCK` pixels ×
+/// `k²` taps × `⌈C_in/4⌉·4` bytes.
+const PATCHES_MAX: usize = BLOCK * 9 * 64;
 
 x86_token! {
     /// Proof that this CPU has AVX-512 F, BW and VNNI and that the OS saves the AVX-512
@@ -65,7 +68,8 @@ vector_kernel!(
     WORDS_MAX,
     prepared_words,
     prepare,
-    conv_avx512
+    conv_avx512,
+    strided: true
 );
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
@@ -121,15 +125,26 @@ unsafe fn conv_avx512(
     };
     // Rows y−half..y+half, columns x−half..x+n+half, as u = x + 128; padding and the columns
     // past the block's n pixels hold `pad`, channels past C_in 0.
+    let rows = Strip::row(&g, BLOCK, cin4, (z_in + 128) as u8);
     let conv = Blocked {
         lanes: token,
-        layout: Strip::row(&g, BLOCK, cin4, (z_in + 128) as u8),
+        layout: match maps.stride {
+            1 => rows,
+            s => rows.patches(s),
+        },
         packed,
         order: Order::Blocked,
         cout,
         store: requant,
     };
-    let mut strip = [0u8; STRIP_MAX];
+    // Each its own buffer, so that stride-1 calls do not zero the larger one.
+    // One buffer for both layouts: choosing one of two at run time kept LLVM from inlining
+    // the register blocks' loop into this function (its intrinsics then ran as calls).
+    let mut strip = [0u8; if PATCHES_MAX > STRIP_MAX {
+        PATCHES_MAX
+    } else {
+        STRIP_MAX
+    }];
     conv.run::<BLOCK, 4>(maps, region, &mut strip, |v| (v as u8) ^ 0x80)
 }
 
