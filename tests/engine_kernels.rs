@@ -500,7 +500,7 @@ fn every_kernel_shape_gives_identical_results() {
 fn vector_kernels_match_at_channel_and_width_edges() {
     let mut rng = Rng::new(61);
     let channels = [
-        1u16, 2, 3, 4, 5, 7, 8, 9, 15, 16, 17, 24, 31, 32, 33, 48, 63, 64, 65,
+        1u16, 2, 3, 4, 5, 7, 8, 9, 15, 16, 17, 24, 31, 32, 33, 48, 63, 64, 65, 96, 128, 129,
     ];
     for (case, &c) in channels.iter().enumerate() {
         let w = 1 + case % 13;
@@ -687,14 +687,16 @@ fn every_kernel_matches_blob(rng: &mut Rng, case: usize, blob: &[u8], w: usize, 
 
 /// Strided 3×3 convs (the vector kernels that take them gather each pixel's patch,
 /// `Strip::patches`) on every kernel this CPU runs, prepared and not, against the portable
-/// kernel: channel counts around the vector widths and the budgets, the shipped models'
-/// (3, 12, 16, 24, 32, 40, 48, 64), odd and even map sizes, regions that start off the
-/// stride's grid and inputs stored in a frame offset from the map's origin.
+/// kernel: channel counts around the vector widths and the budgets (AVX-512 VNNI: patches of 8
+/// pixels up to 64 input channels, of 4 up to 128, and 64 unprepared), the shipped models'
+/// (3, 12, 16, 24, 32, 40, 48, 64, 96, 128), odd and even map sizes, regions that start off
+/// the stride's grid and inputs stored in a frame offset from the map's origin.
 #[test]
 fn strided_convs_match_the_portable_kernel_on_every_kernel() {
     let mut rng = Rng::new(71);
     let channels = [
-        1u16, 3, 4, 5, 7, 8, 12, 15, 16, 17, 24, 31, 32, 33, 40, 48, 63, 64, 65,
+        1u16, 3, 4, 5, 7, 8, 12, 15, 16, 17, 24, 31, 32, 33, 40, 48, 63, 64, 65, 72, 96, 125, 128,
+        129,
     ];
     for (case, &c) in channels.iter().enumerate() {
         let blob = random_blob(&Spec::single(c, 1), &mut rng);

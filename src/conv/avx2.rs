@@ -305,7 +305,7 @@ fn conv_avxvnni(
         lanes: token,
         layout: match maps.stride {
             1 => rows,
-            s => rows.patches(s),
+            s => rows.patches(s, BLOCK),
         },
         packed,
         order: Order::Paired,

@@ -246,9 +246,10 @@ impl<T> Strip<T> {
             patch: None,
         }
     }
-    /// The strip of the same block for a conv of stride `step`, as a 1×1 conv reads it: each
-    /// strip pixel holds its output pixel's whole `k × k` patch (`k²·stride` elements, taps in
-    /// the order of the weights `[ky][kx]`, each tap's input pixel laid out as in this strip).
+    /// The strip of a block of `width` pixels for a conv of stride `step`, as a 1×1 conv reads
+    /// it: each strip pixel holds its output pixel's whole `k × k` patch (`k²·stride` elements,
+    /// taps in the order of the weights `[ky][kx]`, each tap's input pixel laid out as in this
+    /// strip).
     ///
     /// Why: [`super::mac::accumulate`] reads tap `(ky, kx)` of pixel `p` at strip pixel
     /// `ky·strip_w + p + kx`, which holds only at stride 1. A pixel's `k²` taps of `G` groups
@@ -257,14 +258,14 @@ impl<T> Strip<T> {
     /// as they are: the same form, the same sums.
     // The AArch64 kernels do not take strided calls yet (their paths are tested under qemu).
     #[cfg_attr(target_arch = "aarch64", allow(dead_code))]
-    pub(crate) fn patches(&self, step: usize) -> Self
+    pub(crate) fn patches(&self, step: usize, width: usize) -> Self
     where
         T: Copy,
     {
         Strip {
             k: 1,
             rows: 1,
-            width: self.width,
+            width,
             cin: self.cin,
             stride: self.k * self.k * self.stride,
             pad: self.pad,

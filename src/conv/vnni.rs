@@ -9,6 +9,10 @@
 //! to an i32 lane without saturation; the sums stay below 2²⁷ in magnitude, so nothing wraps.
 //! Padding taps get `u = z + 128` and so contribute exactly 0, as in the portable kernels.
 //!
+//! Strided convs run the same loop on a strip of whole patches, each output pixel's `k²` taps
+//! read as the inputs of a 1×1 conv (`Strip::patches` of `conv/vector.rs`, on the same packed
+//! weights).
+//!
 //! Register blocking: 8 (or 4) adjacent output pixels × 32 (or 16) output channels of i32
 //! accumulators; each packed weight vector (16 channels × 4 inputs) serves 8 pixels and each
 //! broadcast input word serves 2 weight vectors. Requantization runs on i64 lanes with the
@@ -38,18 +42,28 @@ use pack::{prepare, prepared_words};
 use pack::{shape, CONSTANT_ROWS, WORDS_MAX};
 use requant::{copy_tail, requantize16, store_fast, Fast, Requant, Residual};
 
-/// Packed-weight budget in bytes (`k²·⌈C_in/4⌉·4·⌈C_out/16⌉·16`): every 3×3 layer up to
-/// C_in = C_out = 64. Wider layers use the portable kernel.
-const PACK_MAX: usize = 9 * 64 * 64;
+/// Packed-weight budget of a prepared layer in bytes (`k²·⌈C_in/4⌉·4·⌈C_out/16⌉·16`): every
+/// 3×3 layer up to C_in = C_out = 128 (the mid model's strided 96 → 128). Wider layers use the
+/// portable kernel.
+const PACK_MAX: usize = 9 * 128 * 128;
+/// The same budget for an unprepared call, which packs the layer on the stack: 3×3 layers up to
+/// C_in = C_out = 64 (64 KiB of stack, README); wider ones run the portable kernel unprepared.
+const STACK_PACK_MAX: usize = 9 * 64 * 64;
 /// Most output channels handled (per-channel constants live on the stack).
 const COUT_MAX: usize = 256;
+/// Most input channels, `⌈C_in/4⌉·4`: a strided call's patches of [`HALF`] pixels fill at
+/// most [`STRIP_MAX`].
+const CIN_MAX: usize = 128;
 /// Pixels per register block.
 const BLOCK: usize = 8;
-/// Input strip budget: `k` rows × `(BLOCK + k − 1)` pixels × `⌈C_in/4⌉·4` bytes.
-const STRIP_MAX: usize = 3 * (BLOCK + 2) * 64;
-/// The strided calls' strip of patches ([`super::vector::Strip::patches`]): `BLOCK` pixels ×
-/// `k²` taps × `⌈C_in/4⌉·4` bytes.
-const PATCHES_MAX: usize = BLOCK * 9 * 64;
+/// Pixels of the smaller register block (blocks' tails; strided calls of more than 64 input
+/// channels, whose patches of [`BLOCK`] pixels would not fit [`STRIP_MAX`]).
+const HALF: usize = 4;
+/// The input strip buffer, one for both layouts: a stride-1 strip of `k` rows ×
+/// `(BLOCK + k − 1)` pixels × `⌈C_in/4⌉·4` bytes, or a strided call's patches
+/// ([`super::vector::Strip::patches`]), `BLOCK` (or [`HALF`]) pixels × `k²` taps ×
+/// `⌈C_in/4⌉·4`. A call whose strip does not fit runs the portable kernel.
+const STRIP_MAX: usize = BLOCK * 9 * 64;
 
 x86_token! {
     /// Proof that this CPU has AVX-512 F, BW and VNNI and that the OS saves the AVX-512
@@ -126,26 +140,26 @@ unsafe fn conv_avx512(
     // Rows y−half..y+half, columns x−half..x+n+half, as u = x + 128; padding and the columns
     // past the block's n pixels hold `pad`, channels past C_in 0.
     let rows = Strip::row(&g, BLOCK, cin4, (z_in + 128) as u8);
+    let width = if BLOCK * k * k * cin4 <= STRIP_MAX {
+        BLOCK
+    } else {
+        HALF
+    };
     let conv = Blocked {
         lanes: token,
         layout: match maps.stride {
             1 => rows,
-            s => rows.patches(s),
+            s => rows.patches(s, width),
         },
         packed,
         order: Order::Blocked,
         cout,
         store: requant,
     };
-    // Each its own buffer, so that stride-1 calls do not zero the larger one.
     // One buffer for both layouts: choosing one of two at run time kept LLVM from inlining
     // the register blocks' loop into this function (its intrinsics then ran as calls).
-    let mut strip = [0u8; if PATCHES_MAX > STRIP_MAX {
-        PATCHES_MAX
-    } else {
-        STRIP_MAX
-    }];
-    conv.run::<BLOCK, 4>(maps, region, &mut strip, |v| (v as u8) ^ 0x80)
+    let mut strip = [0u8; STRIP_MAX];
+    conv.run::<BLOCK, HALF>(maps, region, &mut strip, |v| (v as u8) ^ 0x80)
 }
 
 x86_lanes!(

@@ -7,7 +7,7 @@ use super::super::words::view_mut;
 
 use super::super::vector::Saturation;
 use super::super::{PackShape, Params};
-use super::{BLOCK, COUT_MAX, PACK_MAX, STRIP_MAX};
+use super::{CIN_MAX, COUT_MAX, PACK_MAX, STACK_PACK_MAX};
 
 /// Words of [`prepare`]d form per layer, `None` when the layer is outside this kernel's budgets
 /// (it then runs the portable kernel and needs no preparation).
@@ -23,8 +23,7 @@ pub(crate) fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
 /// The layer's counts (`C_in` padded to whole groups of 4), `None` outside the budgets.
 pub(super) fn shape(layer: &Layer<'_>) -> Option<PackShape> {
     let g = PackShape::of(layer, 4)?;
-    (g.cout <= COUT_MAX && packed_len(&g) <= PACK_MAX && g.strip_len(BLOCK) <= STRIP_MAX)
-        .then_some(g)
+    (g.cout <= COUT_MAX && g.cin_padded <= CIN_MAX && packed_len(&g) <= PACK_MAX).then_some(g)
 }
 
 /// Packed weights, in bytes: per tap and group of 4 input channels, whole 16-channel blocks.
@@ -36,8 +35,9 @@ pub(super) fn packed_len(g: &PackShape) -> usize {
 /// weights: offset, mult, round, shift (general requantization, i64), fast round and shift
 /// (i64, vpmuldq lane order), fast offset and mult (i32, one row of words for both).
 pub(super) const CONSTANT_ROWS: usize = 7;
-/// Largest prepared form, the stack buffer of an unprepared call.
-pub(super) const WORDS_MAX: usize = CONSTANT_ROWS * COUT_MAX + 1 + PACK_MAX / 8;
+/// The stack buffer of an unprepared call: the form of a layer within [`STACK_PACK_MAX`] (a
+/// larger one's call runs the portable kernel, `vector::with_stack_form`).
+pub(super) const WORDS_MAX: usize = CONSTANT_ROWS * COUT_MAX + 1 + STACK_PACK_MAX / 8;
 
 /// Writes the layer's form for this kernel into `words` (exactly [`prepared_words`] long and
 /// zeroed, as `vector_kernel!`'s `prepare` passes them):
