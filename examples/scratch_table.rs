@@ -142,10 +142,7 @@ fn run() -> Result<(), String> {
         return rings(&model, w, h);
     }
     let header: Vec<String> = TILES.iter().map(|t| format!("{t}×{t}")).collect();
-    println!(
-        "| image \\ tile | {} | untiled |",
-        header.join(" | ").replace("32×32", "32×32 (default)")
-    );
+    println!("| image \\ tile | {} | untiled |", header.join(" | "));
     println!("|---{}|---|", "|---".repeat(TILES.len()));
     for (w, h) in IMAGES {
         let mut cells = Vec::new();

@@ -14,8 +14,11 @@
 //!   scratch slice whose exact size [`scratch_len`] tells in advance.
 //! - **Streaming output.** Descriptors are delivered tile by tile to a [`DescriptorSink`], so
 //!   firmware never holds an H×W×C buffer; [`extract_into`] fills a full buffer on top.
-//! - **Bounded scratch.** Scratch grows with the tile size and the model, not with the image
-//!   (NUMERICS.md §9); halos are recomputed, and [`Plan::macs`] reports what that costs.
+//! - **Bounded scratch.** With tiles ([`ExtractConfig::new`]) scratch grows with the tile size
+//!   and the model, not with the image (NUMERICS.md §9); halos are recomputed, and
+//!   [`Plan::macs`] reports what that costs. The default ([`ExtractConfig::default`]) streams
+//!   full-width bands a row at a time instead ([`Schedule::Rows`]): every value computed once,
+//!   in scratch that grows with the image width only.
 //! - **Bit-exact.** Integer arithmetic only: every tile size, image size and target gives the
 //!   same bytes.
 //!
@@ -82,14 +85,17 @@
 //! `cargo run --release --example scratch_table` prints the table) for the shipped model's
 //! shape (x4: factors ½, 1, 3⁄2, 2; C = 32; 5 + 4 blocks; RGB):
 //!
-//! | image \ tile | 8×8 | 16×16 | 32×32 (default) | 64×64 | untiled |
+//! | image \ tile | 8×8 | 16×16 | 32×32 | 64×64 | untiled |
 //! |---|---|---|---|---|---|
 //! | 64×48   | 135 694 (×4.71) | 234 284 (×2.17) | 592 171 (×1.40) | 1 506 304 (×1.00) | 1 506 304 |
 //! | 160×120 | 140 268 (×5.52) | 234 284 (×2.63) | 695 244 (×1.58) | 2 271 830 (×1.21) | 9 413 120 |
 //! | 320×240 | 140 268 (×5.80) | 234 284 (×2.72) | 695 244 (×1.68) | 2 368 684 (×1.26) | 37 647 360 |
 //! | 640×480 | 140 268 (×5.95) | 234 284 (×2.79) | 695 244 (×1.71) | 2 368 684 (×1.31) | 150 599 680 |
 //!
-//! Once the image exceeds the tile plus its halo, scratch stops growing. The halo is deep: 20
+//! Once the image exceeds the tile plus its halo, scratch stops growing. 32×32 tiles were the
+//! default until the strided models shipped, where their halos cost most (×7.9 of the MCU
+//! model's MACs at 320×240); [`ExtractConfig::default`] is now the streamed schedule, ×1.00
+//! for every model ([`Schedule`] says what each costs). The halo is deep: 20
 //! 3×3 layers at factor 1 (feature + attention net), 11 at the other factors. Besides scratch,
 //! a run uses about 58 KiB of stack on Cortex-M (the kernels' working arrays, 18 KiB of them the
 //! filters widened from the blob; at most 59,208 B painted high-water for the shipped models,

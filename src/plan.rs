@@ -29,16 +29,25 @@ pub(crate) use stream::{reads as stream_reads, StreamDone, StreamStep};
 pub use crate::map::{Interval, Rect};
 
 /// In what order the output is computed, and what is kept between steps.
+///
+/// What each costs (the shipped models; `Plan::macs` and `scratch_len`, and one thread's time
+/// on the host, BENCHMARKS.md): full-width [`Schedule::Rows`] bands compute every value once
+/// (×1.00 of the model's MACs) in scratch that grows with the image width only (MCU model at
+/// 320×240: 578,800 bytes); [`Schedule::Tiles`] of bounded size keep scratch independent of
+/// the image and recompute halos (32×32 tiles: ×7.9 of the MCU model's MACs and about 10×
+/// its time, ×1.7 for x4); one tile over the whole image recomputes nothing in the most
+/// scratch (11 MB for the MCU model at 320×240).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Schedule {
     /// Independent tiles, row-major (NUMERICS.md §9): each recomputes its halo in both
     /// directions, and ops whose lives do not overlap share activation buffers.
-    #[default]
     Tiles,
     /// Column bands `tile_width` wide, each streamed top to bottom `tile_height` rows at a
     /// time: every op of every scale keeps a rolling window of its rows in a ring buffer
     /// ([`crate::conv::Frame::ring`]), so within a band no row is computed twice; only the
-    /// horizontal halo between bands is recomputed. Tiles reach the sink band by band.
+    /// horizontal halo between bands is recomputed. Tiles reach the sink band by band. The
+    /// default ([`ExtractConfig::default`]: full-width bands, one row at a time).
+    #[default]
     Rows,
 }
 
@@ -66,22 +75,23 @@ pub struct ExtractConfig {
 }
 
 impl Default for ExtractConfig {
-    /// 32×32 tiles, no attention output: a middle ground between scratch (grows with the tile)
-    /// and halo recomputation (shrinks with it); see the table in the crate docs.
+    /// The cheapest exact schedule for every model: full-width bands streamed one row at a
+    /// time ([`ExtractConfig::streamed`]`(MAX_DIMENSION, 1)`), which compute every value once
+    /// (×1.00 of the model's MACs, [`Plan::macs`]), no attention output. Scratch
+    /// ([`scratch_len`]) grows with the image width (not its height): a caller who needs it
+    /// bounded whatever the image asks for tiles ([`ExtractConfig::new`]), which recompute
+    /// their halos (32×32 tiles, the default before: ×7.9 of the MCU model's MACs, ×1.7 of
+    /// x4's; the tables in the crate docs and the README). One band, so
+    /// [`ExtractConfig::with_part`] gives every row to part 0: threads need narrower bands or
+    /// tiles.
     fn default() -> Self {
-        ExtractConfig {
-            tile_width: 32,
-            tile_height: 32,
-            schedule: Schedule::Tiles,
-            part: (0, 1),
-            attention: false,
-            kernel: None,
-        }
+        ExtractConfig::streamed(MAX_DIMENSION, 1)
     }
 }
 
 impl ExtractConfig {
-    /// Tiles of `tile_width × tile_height`, no attention output.
+    /// Tiles of `tile_width × tile_height`, no attention output: scratch bounded by the tile
+    /// size whatever the image, halos recomputed (see [`Schedule`]).
     pub fn new(tile_width: usize, tile_height: usize) -> Self {
         ExtractConfig {
             tile_width,
@@ -753,8 +763,11 @@ fn model_key(model: &Model<'_>) -> (usize, u32) {
 }
 
 /// Exact scratch bytes a run of `model` on a `width × height` image with `config` needs
-/// (the same as [`Plan::scratch_len`]). Does not grow with the image, only with the tile size
-/// and the model (for tiles smaller than the image).
+/// (the same as [`Plan::scratch_len`]). With tiles ([`ExtractConfig::new`]) it does not grow
+/// with the image, only with the tile size and the model (for tiles smaller than the image);
+/// streamed ([`ExtractConfig::streamed`], and so [`ExtractConfig::default`]'s full-width
+/// bands) it grows with the band width, so with the image width up to the band's, and never
+/// with the height.
 ///
 /// # Errors
 /// As [`Plan::new`].

@@ -443,13 +443,20 @@ const char *autoscaler_version(void);
 const char *autoscaler_status_name(int32_t status);
 
 /**
- * A configuration of `tile_width × tile_height` tiles, kernel detected, whole image.
+ * A configuration of `tile_width × tile_height` tiles, kernel detected, whole image:
+ * scratch bounded by the tile size whatever the image, each tile recomputing its halo
+ * (32×32 tiles: 7.9 times the MCU model's MACs, 1.7 times x4's; one tile over the whole
+ * image recomputes nothing in the most scratch).
  */
 autoscaler_config autoscaler_config_tiles(size_t tile_width,
                                           size_t tile_height);
 
 /**
  * A streamed configuration: bands `band_width` wide, `strip_height` rows at a time.
+ * Bands at least as wide as the image (`SIZE_MAX` is clamped to it) with 1-row strips
+ * compute every value once (1.00 times the model's MACs) in scratch that grows with the
+ * image width only: the cheapest exact schedule, and the Rust API's default
+ * (`ExtractConfig::default`).
  */
 autoscaler_config autoscaler_config_streamed(size_t band_width,
                                              size_t strip_height);
@@ -498,7 +505,9 @@ autoscaler_status autoscaler_model_digest(const autoscaler_model *model,
 /**
  * Writes to `len` the exact scratch bytes an extraction of `model` on a
  * `width × height` image with `config` needs (e.g. to size a static buffer on the
- * host). It does not grow with the image, only with the tile size and the model.
+ * host). With tiles it does not grow with the image, only with the tile size and the
+ * model; streamed, it grows with the band width (so with the image width up to the
+ * band's), never with the height.
  *
  * # Safety
  * `model` is NULL or points to an `autoscaler_model`; `config` is NULL or points to an

@@ -4,7 +4,7 @@
 //! bench_table --blob M.asq [--weights M.safetensors --config M.json] [--runs N]
 //!             [--label BUILD] [--kernel NAME] [--one-thread] [--prepared] IMAGE.png...
 //! ```
-//! For every image: the int8 engine untiled and with the default 32×32 tiles (one thread), the
+//! For every image: the int8 engine untiled and with 32×32 tiles (one thread), the
 //! f32 reference (threads as rayon's pool has them: `RAYON_NUM_THREADS=1` for one), two
 //! pictures at once on two threads as `autoscaler match` runs them, and one picture's tiles in
 //! two parts on two threads as `autoscaler extract --threads 2` runs them. Prints one JSON object per
@@ -127,7 +127,8 @@ fn run() -> Result<(), String> {
     };
     let label = &args.label;
     let untiled = ExtractConfig::untiled().with_kernel(Some(kernel));
-    let tiled = ExtractConfig::default().with_kernel(Some(kernel));
+    // The default until issue 37 (`ExtractConfig::default()` now streams full-width bands).
+    let tiled = ExtractConfig::new(32, 32).with_kernel(Some(kernel));
     let mut memory = vec![0i64; autoscaler::prepared_len(&model, kernel)];
     let prepared =
         autoscaler::Prepared::new(&model, kernel, &mut memory).map_err(|e| e.to_string())?;

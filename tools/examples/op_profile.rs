@@ -25,8 +25,8 @@ use std::path::PathBuf;
 use autoscaler::conv::ConvKernel;
 use autoscaler::graph::{Input, Net, OpKind};
 use autoscaler::{
-    extract_observed, DescriptorTile, ExtractConfig, ExtractObserver, ImageView, Model,
-    PixelFormat, Plan, Prepared, Stage,
+    extract_observed, extract_planned, DescriptorTile, ExtractConfig, ExtractObserver, ImageView,
+    Model, PixelFormat, Plan, Prepared, Stage,
 };
 use autoscaler_tools::cli::input::load_image;
 
@@ -268,6 +268,17 @@ fn run() -> Result<(), String> {
                 }
             }
             let total = median(runs.iter().map(|r| r.0).collect());
+            // The same runs without the observer: the schedule's own time, without the
+            // clock's reads (thousands for a streamed run).
+            let mut plain = vec![];
+            for _ in 0..args.runs {
+                let mut sink = |_: &DescriptorTile<'_>| Ok::<(), std::convert::Infallible>(());
+                let t = thread_cpu_ns();
+                extract_planned(&prepared, &plan, &view, &mut scratch, &mut sink)
+                    .map_err(|e| format!("{name}: {e:?}"))?;
+                plain.push(thread_cpu_ns().saturating_sub(t) as f64 * 1e-6);
+            }
+            let plain = median(plain);
             let scales = model.scales().len();
             let mut rows: BTreeMap<String, (Vec<f64>, f64)> = BTreeMap::new();
             for ((label, scale), v) in cells {
@@ -282,8 +293,9 @@ fn run() -> Result<(), String> {
             rows.sort_by(|a, b| b.1 .1.total_cmp(&a.1 .1));
             println!(
                 "\n**{name}**, {w}×{h}, `{schedule}` ({}; {} tiles or strips), kernel `{}`, \
-                 one thread: {total:.2} ms CPU, median of {} runs, {:.1} M MACs untiled \
-                 (×{:.2} executed), {:.1} GMAC/s effective\n",
+                 one thread: **{plain:.2} ms** CPU without the observer ({:.1} GMAC/s \
+                 effective), {total:.2} ms with it (the table), medians of {} runs; \
+                 {:.1} M MACs untiled (×{:.2} executed), scratch {} bytes\n",
                 match config.schedule {
                     autoscaler::Schedule::Tiles =>
                         format!("tiles {}×{}", plan.tile_width(), plan.tile_height()),
@@ -295,10 +307,11 @@ fn run() -> Result<(), String> {
                 },
                 plan.tiles_x() * plan.tiles_y(),
                 kernel.name(),
+                plan.macs().untiled as f64 / (plain * 1e-3) * 1e-9,
                 args.runs,
                 plan.macs().untiled as f64 * 1e-6,
                 plan.macs().overhead(),
-                plan.macs().untiled as f64 / (total * 1e-3) * 1e-9,
+                plan.scratch_len(),
             );
             let mut head = String::from("| op kind |");
             let mut rule = String::from("|---|");
