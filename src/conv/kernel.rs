@@ -206,7 +206,7 @@ kernels! {
             /// [`super::Avx512Vnni::detect`] makes the token, so this variant exists only on
             /// CPUs that have the features. Strided convs read each output pixel's patch as a
             /// 1×1 conv over `k²·C_in` inputs, on the same packed weights
-            /// ([`super::vector::Strip::patches`]). Layers beyond its budgets (3×3 with more
+            /// (`Strip::patches` in `conv/vector.rs`). Layers beyond its budgets (3×3 with more
             /// than 128 channels in or out prepared, 64 unprepared) and depthwise layers run
             /// [`ConvKernel::Block8`].
             #[cfg(target_arch = "x86_64")]
