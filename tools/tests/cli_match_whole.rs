@@ -54,16 +54,20 @@ struct Pair {
 }
 
 fn write_pair(dir: &Path) -> Pair {
+    write_pair_sized(dir, (48, 40), (60, 52))
+}
+
+/// The pair with A of size `a` and B of size `b`.
+fn write_pair_sized(dir: &Path, a: (usize, usize), b: (usize, usize)) -> Pair {
+    let (size_a, size_b) = (a, b);
     let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     let a = dir.join("a.npy");
     let b = dir.join("b.npy");
     let h = dir.join("h.txt");
-    write_descriptors(&a, &AnyDescriptorMap::Int8(warped_map(48, 40, &identity))).unwrap();
-    write_descriptors(
-        &b,
-        &AnyDescriptorMap::Int8(warped_map(60, 52, &homography())),
-    )
-    .unwrap();
+    let map_a = warped_map(size_a.0, size_a.1, &identity);
+    write_descriptors(&a, &AnyDescriptorMap::Int8(map_a)).unwrap();
+    let map_b = warped_map(size_b.0, size_b.1, &homography());
+    write_descriptors(&b, &AnyDescriptorMap::Int8(map_b)).unwrap();
     let text: String = homography()
         .iter()
         .map(|r| format!("{} {} {}\n", r[0], r[1], r[2]))
@@ -221,6 +225,137 @@ fn geometry_recovers_the_homography_and_keeps_inliers() {
     assert!(!none.exists());
 }
 
+/// MMA@3 and the number of matches of `m` against the pair's homography.
+fn score(m: &Path, pair: &Pair) -> (f64, f64) {
+    let report: serde_json::Value = serde_json::from_str(&assert_ok(&autoscaler(&[
+        "eval",
+        "--matches",
+        m.to_str().unwrap(),
+        "--homography",
+        &pair.h,
+        "--json",
+    ])))
+    .unwrap();
+    (
+        report["mma"][2].as_f64().unwrap(),
+        report["matches"].as_f64().unwrap(),
+    )
+}
+
+#[test]
+fn coarse_to_fine_search_keeps_exhaustive_quality_for_any_thread_count() {
+    // Big enough for one pooled level (over 16,384 cells).
+    let dir = tempfile::tempdir().unwrap();
+    let pair = write_pair_sized(dir.path(), (180, 100), (200, 120));
+    let run = |search: &str, threads: &str, name: &str| {
+        let out = dir.path().join(name);
+        let stdout = assert_ok(&autoscaler(&[
+            "match",
+            &pair.a,
+            &pair.b,
+            "--whole-image",
+            "--search",
+            search,
+            "--step",
+            "6",
+            "--threads",
+            threads,
+            "-o",
+            out.to_str().unwrap(),
+        ]));
+        assert!(stdout.contains("mutual nearest"), "{stdout}");
+        out
+    };
+    let exhaustive = run("exhaustive", "2", "e.json");
+    let coarse = run("coarse-to-fine", "1", "c1.json");
+    let default = dir.path().join("d.json");
+    assert_ok(&autoscaler(&[
+        "match",
+        &pair.a,
+        &pair.b,
+        "--whole-image",
+        "--step",
+        "6",
+        "-o",
+        default.to_str().unwrap(),
+    ]));
+    for other in [run("coarse-to-fine", "3", "c3.json"), default] {
+        assert_eq!(
+            std::fs::read(&coarse).unwrap(),
+            std::fs::read(&other).unwrap(),
+            "coarse to fine is the default and the same on any thread count"
+        );
+    }
+    let (mma_e, n_e) = score(&exhaustive, &pair);
+    let (mma_c, n_c) = score(&coarse, &pair);
+    assert!(mma_e >= 0.95, "exhaustive MMA@3 {mma_e}");
+    // White-noise codes are the worst case for pooling (neighbouring pixels share nothing), so
+    // the bound here is looser than on photos (docs/RELIABILITY.md): measured 0.96 against
+    // 0.99 at 200×130.
+    assert!(mma_c >= mma_e - 0.05, "coarse {mma_c}, exhaustive {mma_e}");
+    eprintln!("coarse {mma_c} of {n_c}, exhaustive {mma_e} of {n_e}");
+    assert!(n_c >= 0.6 * n_e, "coarse {n_c} matches, exhaustive {n_e}");
+}
+
+#[test]
+fn a_match_over_the_memory_limit_is_refused_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let pair = write_pair(dir.path());
+    let out = dir.path().join("m.json");
+    let o = out.to_str().unwrap();
+    assert_fails_with(
+        &autoscaler(&[
+            "match",
+            &pair.a,
+            &pair.b,
+            "--whole-image",
+            "--max-memory",
+            "100K",
+            "-o",
+            o,
+        ]),
+        "of memory, more than the limit of 100.0 KiB (--max-memory)",
+    );
+    assert!(!out.exists());
+    // The two maps are 48·40·32 + 60·52·32 bytes (161 KiB), twice with cosine.
+    assert_ok(&autoscaler(&[
+        "match",
+        &pair.a,
+        &pair.b,
+        "--whole-image",
+        "--max-memory",
+        "1M",
+        "-o",
+        o,
+    ]));
+    for bad in ["12Q", "0", "-5"] {
+        let usage = autoscaler(&["match", &pair.a, &pair.b, "--max-memory", bad]);
+        assert_eq!(usage.status.code(), Some(2), "{bad}");
+    }
+}
+
+#[test]
+fn progress_is_shown_on_a_pipe_only_when_asked() {
+    let dir = tempfile::tempdir().unwrap();
+    let pair = write_pair(dir.path());
+    let run = |extra: &[&str]| {
+        let mut args = vec!["match", &pair.a, &pair.b, "--whole-image"];
+        args.extend_from_slice(extra);
+        let out = autoscaler(&args);
+        assert_ok(&out);
+        String::from_utf8(out.stderr).unwrap()
+    };
+    let plain = run(&[]);
+    assert!(!plain.contains("ETA"), "{plain}");
+    let asked = run(&["--progress"]);
+    assert!(
+        asked.contains("matching [") && asked.contains("ETA"),
+        "{asked}"
+    );
+    let usage = autoscaler(&["match", &pair.a, &pair.b, "-q", "--progress"]);
+    assert_eq!(usage.status.code(), Some(2));
+}
+
 #[test]
 fn flag_errors() {
     let dir = tempfile::tempdir().unwrap();
@@ -231,6 +366,8 @@ fn flag_errors() {
     );
     let usage = autoscaler(&["match", &pair.a, &pair.b, "--whole-image", "--radius", "4"]);
     assert_eq!(usage.status.code(), Some(2));
+    let usage = autoscaler(&["match", &pair.a, &pair.b, "--search", "exhaustive"]);
+    assert_eq!(usage.status.code(), Some(2), "--search needs --whole-image");
     let bad_h = dir.path().join("bad.txt");
     std::fs::write(&bad_h, "1 0 0\n0 1 0\n").unwrap();
     let csv = dir.path().join("m.csv");

@@ -244,6 +244,14 @@ impl Backend {
         }
     }
 
+    /// Channels of one descriptor, and bytes of one channel (1 for int8, 4 for f32).
+    pub fn descriptor_layout(&self) -> (usize, usize) {
+        match self {
+            Backend::Int8 { facts, .. } => (facts.descriptor_channels, 1),
+            Backend::Float { model, .. } => (model.config.channels, 4),
+        }
+    }
+
     /// The model's down-sample factors, in its order (the attention channels' order).
     pub fn scale_factors(&self) -> Vec<f64> {
         match self {
@@ -291,6 +299,42 @@ impl Backend {
         self.extract_with_tile(image, want_attention, threads, tile, on_tile)
     }
 
+    /// Bytes [`Backend::extract`] holds at its peak for a `width × height` picture on
+    /// `threads` threads, without attention: the model's input pixels, the prepared model, the
+    /// scratch of every thread and the descriptors (the picture itself not included). For the
+    /// f32 reference, which keeps whole feature maps, a rough 8 descriptor maps.
+    ///
+    /// # Errors
+    /// If the model refuses the picture size.
+    pub fn extract_bytes(
+        &self,
+        width: usize,
+        height: usize,
+        threads: usize,
+    ) -> Result<u64, CliError> {
+        let pixels = (width * height) as u64;
+        match self {
+            Backend::Int8 { blob, tile, .. } => {
+                let model =
+                    Model::parse(blob).map_err(|e| CliError(format!("int8 engine: {e}")))?;
+                let input = if model.input() == InputKind::Gray {
+                    1
+                } else {
+                    3
+                };
+                let (_, plan) = schedule(&model, (width, height), threads, *tile, false)?;
+                let parts = threads.max(1).min(plan.tiles_y()) as u64;
+                let kernel = kernel_from_env()?;
+                Ok(pixels * input
+                    + 8 * autoscaler::prepared_len(&model, kernel) as u64
+                    + parts * plan.scratch_len() as u64
+                    + pixels * model.descriptor_channels() as u64)
+            }
+            Backend::Float { model, .. } => Ok(pixels
+                * (4 * model.config.input_channels as u64 + 8 * 4 * model.config.channels as u64)),
+        }
+    }
+
     /// [`Backend::extract`] with output tiles of `tile` pixels instead of the backend's own
     /// (`None`: the default schedule; unused by the f32 reference), so one loaded model can
     /// serve calls with different tiles.
@@ -327,30 +371,7 @@ impl Backend {
                 let mut prepared_memory = vec![0i64; autoscaler::prepared_len(&model, kernel)];
                 let prepared = autoscaler::Prepared::new(&model, kernel, &mut prepared_memory)
                     .map_err(|e| CliError(format!("int8 engine: {e}")))?;
-                let plan_of = |config: &ExtractConfig| {
-                    Plan::new(&model, width, height, config)
-                        .map_err(|e| CliError(format!("int8 engine: {e}")))
-                };
-                let (config, plan) = match tile {
-                    Some(t) => {
-                        let config = ExtractConfig::new(t, t).with_attention(attention);
-                        (config, plan_of(&config)?)
-                    }
-                    None => {
-                        let rows = height.div_ceil(threads.max(1)).max(1);
-                        let bands =
-                            ExtractConfig::new(width.max(1), rows).with_attention(attention);
-                        let plan = plan_of(&bands)?;
-                        let total = plan.scratch_len().saturating_mul(plan.tiles_y());
-                        if total <= BAND_SCRATCH_BUDGET {
-                            (bands, plan)
-                        } else {
-                            let config = ExtractConfig::new(DEFAULT_TILE, DEFAULT_TILE)
-                                .with_attention(attention);
-                            (config, plan_of(&config)?)
-                        }
-                    }
-                };
+                let (config, plan) = schedule(&model, (width, height), threads, tile, attention)?;
                 let tiles = (plan.tiles_x() * plan.tiles_y()) as u64;
                 let c = model.descriptor_channels();
                 let k = model.scales().len();
@@ -446,6 +467,40 @@ impl Backend {
                         .flatten()
                         .map(|a| a.data),
                 })
+            }
+        }
+    }
+}
+
+/// The engine schedule for a `width × height` picture on `threads` threads: `tile`×`tile`
+/// tiles, or by default one full-width band per thread unless the bands' scratch exceeds
+/// [`BAND_SCRATCH_BUDGET`], then [`DEFAULT_TILE`] tiles.
+fn schedule(
+    model: &Model<'_>,
+    (width, height): (usize, usize),
+    threads: usize,
+    tile: Option<usize>,
+    attention: bool,
+) -> Result<(ExtractConfig, Plan), CliError> {
+    let plan_of = |config: &ExtractConfig| {
+        Plan::new(model, width, height, config).map_err(|e| CliError(format!("int8 engine: {e}")))
+    };
+    match tile {
+        Some(t) => {
+            let config = ExtractConfig::new(t, t).with_attention(attention);
+            Ok((config, plan_of(&config)?))
+        }
+        None => {
+            let rows = height.div_ceil(threads.max(1)).max(1);
+            let bands = ExtractConfig::new(width.max(1), rows).with_attention(attention);
+            let plan = plan_of(&bands)?;
+            let total = plan.scratch_len().saturating_mul(plan.tiles_y());
+            if total <= BAND_SCRATCH_BUDGET {
+                Ok((bands, plan))
+            } else {
+                let config =
+                    ExtractConfig::new(DEFAULT_TILE, DEFAULT_TILE).with_attention(attention);
+                Ok((config, plan_of(&config)?))
             }
         }
     }

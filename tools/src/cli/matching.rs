@@ -9,9 +9,9 @@ use indicatif::ProgressBar;
 use crate::flow_io::write_flo;
 use crate::identity::{check_same_model, read_identified, Provenance};
 use crate::matching::{
-    grid_points, match_points, matches_to_flow, read_points, write_matches, DescriptorElement,
-    DescriptorMap, GeometryKind, GeometryOptions, MatchOptions, MatchResult, MatchesDocument,
-    Similarity, SupportOptions,
+    grid_points, match_memory, match_points, matches_to_flow, read_points, write_matches,
+    DescriptorElement, DescriptorMap, GeometryKind, GeometryOptions, MatchOptions, MatchResult,
+    MatchesDocument, Similarity, SupportOptions, WholeImageSearch,
 };
 use crate::npy::AnyDescriptorMap;
 use crate::viz;
@@ -38,6 +38,15 @@ pub enum SimilarityArg {
     Cosine,
     /// Raw inner product (the paper's).
     Dot,
+}
+
+/// How `--whole-image` searches (`--search`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SearchArg {
+    /// Pyramids of pooled descriptors refined down to full resolution: linear in the pixels.
+    CoarseToFine,
+    /// Every pixel for every point: exact, quadratic in the pixels (hours at 12 MP).
+    Exhaustive,
 }
 
 /// The geometric model of `--geometry`.
@@ -94,6 +103,13 @@ pub struct SearchArgs {
     /// target over all of A is the source itself), instead of a window.
     #[arg(long)]
     pub whole_image: bool,
+    /// How --whole-image searches B (and A, for the mutual check).
+    #[arg(long, value_enum, default_value_t = SearchArg::CoarseToFine, requires = "whole_image")]
+    pub search: SearchArg,
+    /// Refuse, before any work, a request whose estimated peak memory exceeds SIZE (bytes or
+    /// K/M/G/T, e.g. 8G) [default: the memory available, MemAvailable of /proc/meminfo].
+    #[arg(long, value_name = "SIZE", value_parser = super::memory::parse_size)]
+    pub max_memory: Option<u64>,
     /// Worker threads of --whole-image [default: all cores]; the output is the same for any.
     #[arg(long, value_name = "N", requires = "whole_image")]
     pub threads: Option<usize>,
@@ -188,6 +204,13 @@ fn load_match_inputs(
             }
             let (a, provenance_a) = read_identified(a_path).map_err(|e| CliError(e.to_string()))?;
             let (b, provenance_b) = read_identified(b_path).map_err(|e| CliError(e.to_string()))?;
+            let (wa, ha, channels) = a.shape();
+            let (wb, hb, _) = b.shape();
+            let element = match &a {
+                AnyDescriptorMap::Int8(_) => 1,
+                AnyDescriptorMap::Float(_) => 4,
+            };
+            check_memory(search, ((wa, ha), (wb, hb)), (channels, element), |_| Ok(0))?;
             // Descriptors of two different models must not be matched (FORMAT.md §3.1).
             let (label_a, label_b) = (a_path.display().to_string(), b_path.display().to_string());
             let warning = check_same_model(
@@ -214,9 +237,22 @@ fn load_match_inputs(
             })
         }
         (false, false) => {
+            let backend = Backend::from_args(&search.model)?;
+            // From the headers, before decoding: a request too big is refused up front.
+            if let (Ok(a), Ok(b)) = (
+                image::image_dimensions(a_path),
+                image::image_dimensions(b_path),
+            ) {
+                let size = |(w, h): (u32, u32)| (w as usize, h as usize);
+                check_memory(
+                    search,
+                    (size(a), size(b)),
+                    backend.descriptor_layout(),
+                    |(w, h)| backend.extract_bytes(w, h, extract_threads()),
+                )?;
+            }
             let image_a = load_image(a_path)?;
             let image_b = load_image(b_path)?;
-            let backend = Backend::from_args(&search.model)?;
             warn_if_untrained(&backend, reporter);
             let started = Instant::now();
             let bar_a = reporter.bar(1, "descriptors A");
@@ -229,8 +265,7 @@ fn load_match_inputs(
                 }
             };
             let (on_a, on_b) = (progress(&bar_a), progress(&bar_b));
-            // The two pictures side by side, each on half the cores.
-            let threads = (super::backend::all_cores() / 2).max(1);
+            let threads = extract_threads();
             let (a, b) = rayon::join(
                 || backend.extract(&image_a, false, threads, &on_a),
                 || backend.extract(&image_b, false, threads, &on_b),
@@ -253,6 +288,42 @@ fn load_match_inputs(
             "A and B must both be pictures or both be .npy descriptor maps".into(),
         )),
     }
+}
+
+/// Threads of each of the two extractions, which run side by side on half the cores each.
+fn extract_threads() -> usize {
+    (super::backend::all_cores() / 2).max(1)
+}
+
+/// Refuses the match of pictures (or maps) of sizes `a` and `b` when its estimated peak exceeds
+/// `--max-memory`: the pictures (RGB, 3 bytes a pixel; none for maps) with either both
+/// extractions (`extract`: bytes of one) or the matching ([`match_memory`]), whichever is more.
+fn check_memory(
+    search: &SearchArgs,
+    (a, b): ((usize, usize), (usize, usize)),
+    (channels, element): (usize, usize),
+    extract: impl Fn((usize, usize)) -> Result<u64, CliError>,
+) -> Result<(), CliError> {
+    let options = match_options(search);
+    let (extract_a, extract_b) = (extract(a)?, extract(b)?);
+    let pictures = if extract_a > 0 {
+        3 * (a.0 * a.1 + b.0 * b.1) as u64
+    } else {
+        0
+    };
+    let points = match &search.points {
+        // Each line of a points file holds at least 4 bytes ("x y\n").
+        Some(path) => std::fs::metadata(path).map_or(0, |m| m.len() as usize / 4),
+        None => a.0.div_ceil(search.step.max(1)) * a.1.div_ceil(search.step.max(1)),
+    };
+    let matching = match_memory(a, b, channels, element, points, &options);
+    let peak = pictures + (extract_a + extract_b).max(matching);
+    let hint = if options.whole_image && options.search == WholeImageSearch::Exhaustive {
+        ""
+    } else {
+        " (smaller pictures or a larger --step need less)"
+    };
+    super::memory::check(peak, search.max_memory, "this match", hint)
 }
 
 fn run_matching<T: DescriptorElement>(
@@ -286,6 +357,10 @@ pub fn match_options(args: &SearchArgs) -> MatchOptions {
         radius: args.radius,
         radius_y: args.radius_y,
         whole_image: args.whole_image,
+        search: match args.search {
+            SearchArg::CoarseToFine => WholeImageSearch::CoarseToFine,
+            SearchArg::Exhaustive => WholeImageSearch::Exhaustive,
+        },
         threads: args.threads.unwrap_or(0),
         similarity,
         fb_threshold: (!args.no_fb && !args.whole_image).then_some(args.fb_threshold),

@@ -13,6 +13,7 @@ pub mod flow;
 pub mod info;
 pub mod input;
 pub mod matching;
+pub mod memory;
 
 use std::fmt;
 use std::io::{IsTerminal, Write};
@@ -55,6 +56,9 @@ pub struct Cli {
     /// No progress bars, warnings or summaries (errors are still printed).
     #[arg(short, long, global = true)]
     pub quiet: bool,
+    /// Progress (with an ETA) on stderr even when it is not a terminal: a line every 5 s.
+    #[arg(long, global = true, conflicts_with = "quiet")]
+    pub progress: bool,
 }
 
 /// The subcommands.
@@ -99,7 +103,7 @@ pub struct ModelArgs {
 /// # Errors
 /// The first failure, as the one-line message to print.
 pub fn run(cli: Cli) -> Result<(), CliError> {
-    let reporter = Reporter::new(cli.quiet);
+    let reporter = Reporter::new(cli.quiet, cli.progress);
     match cli.command {
         Command::Extract(args) => extract::run_extract(&args, &reporter),
         Command::Match(args) => matching::run_match(&args, &reporter),
@@ -116,11 +120,15 @@ pub(crate) struct Reporter {
 }
 
 impl Reporter {
-    fn new(quiet: bool) -> Self {
-        let target = if quiet || !std::io::stderr().is_terminal() {
+    fn new(quiet: bool, progress: bool) -> Self {
+        let target = if quiet {
             ProgressDrawTarget::hidden()
-        } else {
+        } else if std::io::stderr().is_terminal() {
             ProgressDrawTarget::stderr()
+        } else if progress {
+            ProgressDrawTarget::term_like(Box::new(LogLines::default()))
+        } else {
+            ProgressDrawTarget::hidden()
         };
         Reporter {
             quiet,
@@ -131,7 +139,7 @@ impl Reporter {
     pub(crate) fn bar(&self, len: u64, message: &str) -> ProgressBar {
         let bar = self.bars.add(ProgressBar::new(len));
         bar.set_style(
-            ProgressStyle::with_template("{msg:>18} [{bar:30}] {pos}/{len} {elapsed}")
+            ProgressStyle::with_template("{msg:>18} [{bar:30}] {pos}/{len} {elapsed} ETA {eta}")
                 .expect("valid template")
                 .progress_chars("=> "),
         );
@@ -143,6 +151,67 @@ impl Reporter {
         if !self.quiet {
             self.bars.suspend(|| eprintln!("{line}"));
         }
+    }
+}
+
+/// Progress bars as log lines, for `--progress` when stderr is not a terminal: each redraw's
+/// bars joined on one line, at most one line every [`LogLines::EVERY`], cursor moves ignored.
+#[derive(Debug, Default)]
+struct LogLines {
+    state: std::sync::Mutex<(Vec<String>, Option<std::time::Instant>)>,
+}
+
+impl LogLines {
+    const EVERY: std::time::Duration = std::time::Duration::from_secs(5);
+
+    fn push(&self, s: &str) {
+        let s = s.trim();
+        if let (false, Ok(mut state)) = (s.is_empty(), self.state.lock()) {
+            state
+                .0
+                .push(s.split_whitespace().collect::<Vec<_>>().join(" "));
+        }
+    }
+}
+
+impl indicatif::TermLike for LogLines {
+    fn width(&self) -> u16 {
+        120
+    }
+    fn move_cursor_up(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_down(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_right(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_left(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn write_line(&self, s: &str) -> std::io::Result<()> {
+        self.push(s);
+        Ok(())
+    }
+    fn write_str(&self, s: &str) -> std::io::Result<()> {
+        self.push(s);
+        Ok(())
+    }
+    fn clear_line(&self) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn flush(&self) -> std::io::Result<()> {
+        let Ok(mut state) = self.state.lock() else {
+            return Ok(());
+        };
+        let due = state.1.is_none_or(|t| t.elapsed() >= Self::EVERY);
+        if due && !state.0.is_empty() {
+            eprintln!("{}", state.0.join("; "));
+            state.1 = Some(std::time::Instant::now());
+        }
+        state.0.clear();
+        Ok(())
     }
 }
 

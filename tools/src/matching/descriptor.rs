@@ -29,6 +29,39 @@ pub trait DescriptorElement: Copy + Send + Sync + 'static {
     /// computed exactly in integers, the engine's normalisation op), so a score is `≈ 127²·cos`.
     /// A zero descriptor stays zero.
     fn normalize(descriptor: &mut [Self]);
+
+    /// The sum of `parts` (descriptors of `out.len()` values), normalised as
+    /// [`DescriptorElement::normalize`] does: one descriptor for the region the parts cover
+    /// (the coarse levels of the coarse-to-fine search). `sums` is scratch.
+    fn pool(parts: &[&[Self]], out: &mut [Self], sums: &mut Vec<f64>);
+}
+
+/// Sums `parts` channel by channel into `sums` (exact for int8: at most 2⁴⁵ parts).
+fn sum_parts<T: Copy + Into<f64>>(parts: &[&[T]], channels: usize, sums: &mut Vec<f64>) {
+    sums.clear();
+    sums.resize(channels, 0.0);
+    for part in parts {
+        for (s, &v) in sums.iter_mut().zip(part.iter()) {
+            *s += v.into();
+        }
+    }
+}
+
+/// `r = ⌊√(S·2¹⁶)⌋ ≈ 2⁸‖q‖` for the sum of squares `S` of an integer descriptor, `None` for 0.
+fn unit_i8_root(sum_of_squares: u64) -> Option<u64> {
+    (sum_of_squares != 0).then(|| (sum_of_squares << 16).isqrt())
+}
+
+/// `round(127·q/‖q‖)` of one integer value `q` given [`unit_i8_root`]'s `r`:
+/// `(2·|q|·127·2⁸ + r) div 2r`, half away from zero.
+fn unit_i8_value(q: i64, r: u64) -> i8 {
+    let magnitude = (2 * q.unsigned_abs() * 127 * 256 + r) / (2 * r);
+    let magnitude = magnitude.min(127) as i8;
+    if q < 0 {
+        -magnitude
+    } else {
+        magnitude
+    }
 }
 
 impl DescriptorElement for i8 {
@@ -61,15 +94,23 @@ impl DescriptorElement for i8 {
             .iter()
             .map(|&q| u64::from(q.unsigned_abs()).pow(2))
             .sum();
-        if sum == 0 {
-            return;
-        }
-        // r = ⌊√(S·2¹⁶)⌋ ≈ 2⁸‖q‖; y = (2·|q|·127·2⁸ + r) div 2r = round(127·|q|/‖q‖).
-        let r = (sum << 16).isqrt();
+        let Some(r) = unit_i8_root(sum) else { return };
         for q in descriptor.iter_mut() {
-            let magnitude = (2 * u64::from(q.unsigned_abs()) * 127 * 256 + r) / (2 * r);
-            let magnitude = magnitude.min(127) as i8;
-            *q = if *q < 0 { -magnitude } else { magnitude };
+            *q = unit_i8_value(i64::from(*q), r);
+        }
+    }
+
+    fn pool(parts: &[&[i8]], out: &mut [i8], sums: &mut Vec<f64>) {
+        sum_parts(parts, out.len(), sums);
+        // The sums are integers of at most 2⁵³ (exact in f64).
+        let sum: u64 = sums.iter().map(|&s| (s.abs() as u64).pow(2)).sum();
+        match unit_i8_root(sum) {
+            None => out.fill(0),
+            Some(r) => {
+                for (o, &s) in out.iter_mut().zip(sums.iter()) {
+                    *o = unit_i8_value(s as i64, r);
+                }
+            }
         }
     }
 }
@@ -100,6 +141,14 @@ impl DescriptorElement for f32 {
             .max(1e-12);
         for v in descriptor.iter_mut() {
             *v = (f64::from(*v) / norm) as f32;
+        }
+    }
+
+    fn pool(parts: &[&[f32]], out: &mut [f32], sums: &mut Vec<f64>) {
+        sum_parts(parts, out.len(), sums);
+        let norm = sums.iter().map(|s| s * s).sum::<f64>().sqrt().max(1e-12);
+        for (o, &s) in out.iter_mut().zip(sums.iter()) {
+            *o = (s / norm) as f32;
         }
     }
 }
@@ -215,13 +264,29 @@ impl<T: DescriptorElement> DescriptorMap<T> {
         &self.data[start..start + self.channels]
     }
 
+    /// The descriptors at `pixels`, one after the other.
+    pub(crate) fn gather(&self, pixels: &[(usize, usize)]) -> Vec<T> {
+        pixels
+            .iter()
+            .flat_map(|&(x, y)| self.descriptor(x, y).iter().copied())
+            .collect()
+    }
+
     /// The map with every descriptor L2-normalised ([`DescriptorElement::normalize`]), so inner
     /// products become cosines (scaled by 127² for int8).
     pub fn normalized(&self) -> Self {
+        self.normalized_on(1)
+    }
+
+    /// [`DescriptorMap::normalized`] on `threads` threads (0 = all cores); the same values.
+    pub(crate) fn normalized_on(&self, threads: usize) -> Self {
         let mut data = self.data.clone();
-        for d in data.chunks_exact_mut(self.channels) {
-            T::normalize(d);
-        }
+        let channels = self.channels;
+        super::search::parallel_chunks(&mut data, channels * 4096, threads, |_, chunk| {
+            for d in chunk.chunks_exact_mut(channels) {
+                T::normalize(d);
+            }
+        });
         DescriptorMap { data, ..*self }
     }
 }

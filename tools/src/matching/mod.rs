@@ -6,7 +6,9 @@
 //! first candidate in row-major order), searched either
 //! - over the window `[p.x − R, p.x + R] × [p.y − R_y, p.y + R_y]` clipped to B
 //!   ([`search`]; A and B may differ in size), or
-//! - over every pixel of B (`whole_image`: chunked, threaded, vectorised; [`search`]).
+//! - over every pixel of B (`whole_image`): by default coarse to fine, through pyramids of
+//!   pooled descriptors, at a cost linear in the number of points ([`pyramid`]), or exhaustively
+//!   ([`WholeImageSearch::Exhaustive`]: chunked, threaded, vectorised, quadratic; [`search`]).
 //!
 //! With [`Similarity::Cosine`] both maps are L2-normalised first ([`descriptor`]), so scores
 //! are cosines (×127² for int8). Then optional filters ([`filters`]), in this order:
@@ -31,6 +33,7 @@ pub mod filters;
 pub mod geometry;
 pub mod io;
 pub mod linalg;
+pub mod pyramid;
 pub mod search;
 
 use std::borrow::Cow;
@@ -48,7 +51,7 @@ pub use io::{
 
 use filters::Candidate;
 pub use filters::SupportOptions;
-use search::{search_whole, search_window, Best};
+use search::{search_window, Best};
 
 /// How descriptors are compared.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -58,6 +61,18 @@ pub enum Similarity {
     Dot,
     /// The inner product of L2-normalised descriptors (cosine; ×127² for int8).
     Cosine,
+}
+
+/// How [`MatchOptions::whole_image`] searches every pixel of the other picture.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum WholeImageSearch {
+    /// Pyramids of pooled descriptors, refined in windows down to full resolution
+    /// ([`pyramid`]): linear in the number of points; the same result as exhaustive search
+    /// wherever the true best lies in the windows.
+    #[default]
+    CoarseToFine,
+    /// Every pixel scored for every point: exact, quadratic in the pixel count.
+    Exhaustive,
 }
 
 /// Settings of [`match_points`].
@@ -71,6 +86,8 @@ pub struct MatchOptions {
     pub radius_y: Option<usize>,
     /// Search every pixel of B (and of A for the backward match) instead of a window.
     pub whole_image: bool,
+    /// How `whole_image` searches.
+    pub search: WholeImageSearch,
     /// Worker threads of the whole-image search (0 = every core); the result is the same for
     /// every count.
     pub threads: usize,
@@ -101,6 +118,7 @@ impl Default for MatchOptions {
             radius: 32,
             radius_y: None,
             whole_image: false,
+            search: WholeImageSearch::CoarseToFine,
             threads: 0,
             similarity: Similarity::Dot,
             fb_threshold: Some(3.0),
@@ -217,22 +235,22 @@ fn validate<T: DescriptorElement>(
     Ok(())
 }
 
-/// The descriptors at `pixels` of `map`, one after the other.
-fn gather<T: DescriptorElement>(map: &DescriptorMap<T>, pixels: &[(usize, usize)]) -> Vec<T> {
-    pixels
-        .iter()
-        .flat_map(|&(x, y)| map.descriptor(x, y).iter().copied())
-        .collect()
+/// The maps and, for a coarse-to-fine whole-image search, their pyramids (empty otherwise).
+struct Maps<'a, T> {
+    a: &'a DescriptorMap<T>,
+    b: &'a DescriptorMap<T>,
+    a_levels: Vec<DescriptorMap<T>>,
+    b_levels: Vec<DescriptorMap<T>>,
 }
 
 /// The backward match in A of each survivor's target.
 fn backward_matches<T: DescriptorElement>(
-    a: &DescriptorMap<T>,
-    b: &DescriptorMap<T>,
+    maps: &Maps<'_, T>,
     survivors: &[Candidate<T::Score>],
     options: &MatchOptions,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Vec<Option<(usize, usize)>> {
+    let (a, b) = (maps.a, maps.b);
     let radii = (options.radius, options.radius_y.unwrap_or(options.radius));
     if !options.whole_image {
         return survivors
@@ -257,8 +275,16 @@ fn backward_matches<T: DescriptorElement>(
     targets.sort_unstable();
     targets.dedup();
     let targets: Vec<(usize, usize)> = targets.into_iter().map(|(y, x)| (x, y)).collect();
-    let found = search_whole(&gather(b, &targets), a, false, options.threads, &|_| {});
-    progress(survivors.len() as u64);
+    let found = pyramid::search_coarse_to_fine(
+        (b, &maps.b_levels),
+        (a, &maps.a_levels),
+        &targets,
+        false,
+        options.threads,
+        progress,
+    );
+    // The bar counts survivors; distinct targets can be fewer.
+    progress((survivors.len() - targets.len()) as u64);
     survivors
         .iter()
         .map(|(_, best)| {
@@ -268,6 +294,35 @@ fn backward_matches<T: DescriptorElement>(
             Some((found[at].x, found[at].y))
         })
         .collect()
+}
+
+/// Bytes [`match_points`] holds at its peak, the two maps included, for maps of `a` and `b`
+/// pixels (width, height) with `channels` values of `element` bytes and `points` source
+/// points: the maps, their normalised copies (cosine), the pyramids (coarse to fine) and a
+/// few hundred bytes per point for the forward and backward searches and the matches.
+pub fn match_memory(
+    a: (usize, usize),
+    b: (usize, usize),
+    channels: usize,
+    element: usize,
+    points: usize,
+    options: &MatchOptions,
+) -> u64 {
+    let map = |(w, h): (usize, usize)| (w * h * channels * element) as u64;
+    let mut bytes = map(a) + map(b);
+    if options.similarity == Similarity::Cosine {
+        bytes *= 2;
+    }
+    if options.whole_image && options.search == WholeImageSearch::CoarseToFine {
+        let levels = pyramid::levels_for(a, b);
+        let pooled = |size: (usize, usize)| -> u64 {
+            (1..=levels)
+                .map(|l| (pyramid::cells(size, l) * channels * element) as u64)
+                .sum()
+        };
+        bytes += pooled(a) + pooled(b);
+    }
+    bytes + points as u64 * 2 * (channels * element + 256) as u64
 }
 
 /// Matches `points` of A into B with the pipeline described in the module docs.
@@ -289,16 +344,32 @@ pub fn match_points<T: DescriptorElement>(
     validate(a, b, points, options)?;
     let (a, b): (Cow<DescriptorMap<T>>, Cow<DescriptorMap<T>>) = match options.similarity {
         Similarity::Dot => (Cow::Borrowed(a), Cow::Borrowed(b)),
-        Similarity::Cosine => (Cow::Owned(a.normalized()), Cow::Owned(b.normalized())),
+        Similarity::Cosine => (
+            Cow::Owned(a.normalized_on(options.threads)),
+            Cow::Owned(b.normalized_on(options.threads)),
+        ),
     };
     let (a, b) = (a.as_ref(), b.as_ref());
+    let levels = match (options.whole_image, options.search) {
+        (true, WholeImageSearch::CoarseToFine) => {
+            pyramid::levels_for((a.width, a.height), (b.width, b.height))
+        }
+        _ => 0,
+    };
+    let maps = Maps {
+        a,
+        b,
+        a_levels: pyramid::pyramid(a, levels, options.threads),
+        b_levels: pyramid::pyramid(b, levels, options.threads),
+    };
     let want_second = options.ratio.is_some();
     let radii = (options.radius, options.radius_y.unwrap_or(options.radius));
 
     let forward: Vec<Option<Best<T::Score>>> = if options.whole_image {
-        search_whole(
-            &gather(a, points),
-            b,
+        pyramid::search_coarse_to_fine(
+            (a, &maps.a_levels),
+            (b, &maps.b_levels),
+            points,
             want_second,
             options.threads,
             progress,
@@ -341,7 +412,7 @@ pub fn match_points<T: DescriptorElement>(
         filters::ratio(&mut survivors, ratio, T::score_to_f64, &mut stages);
     }
     if options.fb_threshold.is_some() || options.mutual {
-        let backward = backward_matches(a, b, &survivors, options, progress);
+        let backward = backward_matches(&maps, &survivors, options, progress);
         survivors = filters::forward_backward(
             survivors,
             &backward,

@@ -83,13 +83,13 @@ pub(crate) fn search_window<T: DescriptorElement>(
 ///
 /// With `k = 10` the best score outside the best's 3×3 neighbourhood is exactly recoverable:
 /// at most 9 of the 10 lie inside it.
-struct TopK<S> {
+pub(crate) struct TopK<S> {
     k: usize,
-    items: Vec<(S, usize)>,
+    pub(crate) items: Vec<(S, usize)>,
 }
 
 impl<S: Copy + PartialOrd> TopK<S> {
-    fn new(k: usize) -> Self {
+    pub(crate) fn new(k: usize) -> Self {
         TopK {
             k,
             items: Vec::with_capacity(k + 1),
@@ -97,7 +97,7 @@ impl<S: Copy + PartialOrd> TopK<S> {
     }
 
     #[inline(always)]
-    fn offer(&mut self, score: S, index: usize) {
+    pub(crate) fn offer(&mut self, score: S, index: usize) {
         if self.items.len() == self.k {
             if score.partial_cmp(&self.items[self.k - 1].0) != Some(Ordering::Greater) {
                 return;
@@ -253,6 +253,57 @@ pub(crate) fn thread_count(threads: usize) -> usize {
     }
 }
 
+/// Runs `work(first, chunk)` over `out` cut into chunks of `chunk_len` items (`first`: the
+/// index of the chunk's first item) on `threads` threads (0 = all cores). Each item is computed
+/// by one call whatever the thread count, so the result does not depend on it.
+pub(crate) fn parallel_chunks<R: Send>(
+    out: &mut [R],
+    chunk_len: usize,
+    threads: usize,
+    work: impl Fn(usize, &mut [R]) + Sync,
+) {
+    let chunk_len = chunk_len.max(1);
+    let workers = thread_count(threads)
+        .min(out.len().div_ceil(chunk_len))
+        .max(1);
+    let work_queue = Mutex::new(out.chunks_mut(chunk_len).enumerate());
+    std::thread::scope(|scope| {
+        for _ in 0..workers {
+            scope.spawn(|| loop {
+                let next = work_queue.lock().map(|mut w| w.next()).unwrap_or(None);
+                let Some((c, chunk)) = next else { break };
+                work(c * chunk_len, chunk);
+            });
+        }
+    });
+}
+
+/// The `k` best `(score, index into target)` of every query (`queries`: `n × C` values) over
+/// every pixel of `target`, best first, on `threads` threads (0 = all cores); the same for every
+/// thread count. `progress` gets the number of queries finished (from any thread).
+pub(crate) fn top_whole<T: DescriptorElement>(
+    queries: &[T],
+    target: &DescriptorMap<T>,
+    k: usize,
+    threads: usize,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Vec<Vec<(T::Score, usize)>> {
+    let channels = target.channels;
+    let count = queries.len() / channels;
+    let chunk_len = (CHUNK_BYTES / (channels * std::mem::size_of::<T>())).max(16);
+    let mut results: Vec<Vec<(T::Score, usize)>> = vec![Vec::new(); count];
+    parallel_chunks(&mut results, QUERY_BLOCK, threads, |first, out| {
+        let block = &queries[first * channels..(first + out.len()) * channels];
+        let mut tops: Vec<TopK<T::Score>> = (0..out.len()).map(|_| TopK::new(k)).collect();
+        scan_block(block, &target.data, channels, chunk_len, &mut tops);
+        for (slot, top) in out.iter_mut().zip(tops) {
+            *slot = top.items;
+        }
+        progress(out.len() as u64);
+    });
+    results
+}
+
 /// Best match of every query (`queries`: `n × C` values, one descriptor after the other) over
 /// every pixel of `target`, on `threads` threads (0 = all cores). The result does not depend on
 /// the thread count. `progress` gets the number of queries finished (from any thread).
@@ -263,49 +314,25 @@ pub(crate) fn search_whole<T: DescriptorElement>(
     threads: usize,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Vec<Best<T::Score>> {
-    let channels = target.channels;
-    let count = queries.len() / channels;
     let k = if want_second { 10 } else { 1 };
-    let chunk_len = (CHUNK_BYTES / (channels * std::mem::size_of::<T>())).max(16);
-    let mut results: Vec<Option<Best<T::Score>>> = vec![None; count];
-    let work = Mutex::new(
-        queries
-            .chunks(QUERY_BLOCK * channels)
-            .zip(results.chunks_mut(QUERY_BLOCK)),
-    );
-    let workers = thread_count(threads)
-        .min(count.div_ceil(QUERY_BLOCK))
-        .max(1);
-    std::thread::scope(|scope| {
-        for _ in 0..workers {
-            scope.spawn(|| loop {
-                let next = work.lock().map(|mut w| w.next()).unwrap_or(None);
-                let Some((block, out)) = next else { break };
-                let mut tops: Vec<TopK<T::Score>> = (0..out.len()).map(|_| TopK::new(k)).collect();
-                scan_block(block, &target.data, channels, chunk_len, &mut tops);
-                for (slot, top) in out.iter_mut().zip(&tops) {
-                    *slot = best_of(top, target.width, want_second);
-                }
-                progress(out.len() as u64);
-            });
-        }
-    });
-    results
-        .into_iter()
-        .map(|r| r.expect("every query block was searched"))
+    top_whole(queries, target, k, threads, progress)
+        .iter()
+        .map(|top| best_of(top, target.width, want_second).expect("a target has pixels"))
         .collect()
 }
 
-fn best_of<S: Copy + PartialOrd>(
-    top: &TopK<S>,
+/// The best of `top` (best first) as a [`Best`] in a target `width` pixels wide, with the best
+/// score outside its 3×3 neighbourhood when `want_second`.
+pub(crate) fn best_of<S: Copy + PartialOrd>(
+    top: &[(S, usize)],
     width: usize,
     want_second: bool,
 ) -> Option<Best<S>> {
-    let &(score, index) = top.items.first()?;
+    let &(score, index) = top.first()?;
     let (x, y) = (index % width, index / width);
     let second_outside = want_second
         .then(|| {
-            top.items.iter().find_map(|&(s, i)| {
+            top.iter().find_map(|&(s, i)| {
                 let (sx, sy) = (i % width, i / width);
                 (sx.abs_diff(x) > 1 || sy.abs_diff(y) > 1).then_some(s)
             })
