@@ -1,11 +1,20 @@
 //! Atomic file output: write to a temporary file in the destination's directory, then rename.
 //!
 //! Every output of the `autoscaler` CLI goes through [`write_atomic`], so an error or a crash
-//! part-way leaves either the old file or no file, never a truncated one.
+//! part-way leaves either the old file or no file, never a truncated one (a crash can leave a
+//! `.autoscaler-*.tmp` file beside it).
+//!
+//! [`PAUSE_ENV`] is a test hook: `tools/tests/cli_atomic.rs` kills the CLI while it is paused
+//! in the middle of writing each kind of output and checks that the old file is intact.
 
 use std::fs::File;
 use std::io::{self, BufWriter, Write};
 use std::path::Path;
+
+/// When this variable names the file being written, [`write_atomic`] stops after writing the
+/// temporary file and before renaming it, says so on stderr
+/// (`autoscaler-test: paused writing PATH`) and sleeps until it is killed.
+pub const PAUSE_ENV: &str = "AUTOSCALER_TEST_PAUSE_WRITE";
 
 /// Writes `path` atomically: `fill` writes the whole content into a buffered temporary file in
 /// the same directory, which is flushed, synced and renamed over `path` only if `fill` succeeds.
@@ -35,6 +44,12 @@ where
         let mut writer = BufWriter::new(temp.as_file_mut());
         fill(&mut writer)?;
         writer.flush()?;
+    }
+    if std::env::var_os(PAUSE_ENV).is_some_and(|p| Path::new(&p) == path) {
+        eprintln!("autoscaler-test: paused writing {}", path.display());
+        loop {
+            std::thread::sleep(std::time::Duration::from_secs(1));
+        }
     }
     temp.as_file().sync_all()?;
     temp.persist(path).map_err(|e| e.error)?;
