@@ -11,7 +11,9 @@ use numpy::{
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-use autoscaler_tools::cli::matching::{match_options, GeometryArg, SearchArgs, SimilarityArg};
+use autoscaler_tools::cli::matching::{
+    match_options, GeometryArg, SearchArg, SearchArgs, SimilarityArg,
+};
 use autoscaler_tools::evaluate::{corner_error, evaluate, evaluate_homography, read_ground_truth};
 use autoscaler_tools::flow::edges::luma;
 use autoscaler_tools::flow::{interpolate, seeds_from_matches, InterpolationOptions, Method};
@@ -239,6 +241,9 @@ fn match_maps<'py>(
         step,
         points: None,
         whole_image,
+        // The CLI's default; the memory limit is the CLI's guard before loading pictures.
+        search: SearchArg::CoarseToFine,
+        max_memory: None,
         threads,
         similarity,
         radius: radius.unwrap_or(32),
