@@ -290,10 +290,9 @@ fn coarse_to_fine_search_keeps_exhaustive_quality_for_any_thread_count() {
     let (mma_c, n_c) = score(&coarse, &pair);
     assert!(mma_e >= 0.95, "exhaustive MMA@3 {mma_e}");
     // White-noise codes are the worst case for pooling (neighbouring pixels share nothing), so
-    // the bound here is looser than on photos (docs/RELIABILITY.md): measured 0.96 against
-    // 0.99 at 200×130.
+    // the bound here is looser than on photos (docs/RELIABILITY.md): measured 0.945 against
+    // 0.988 (326 matches against 497).
     assert!(mma_c >= mma_e - 0.05, "coarse {mma_c}, exhaustive {mma_e}");
-    eprintln!("coarse {mma_c} of {n_c}, exhaustive {mma_e} of {n_e}");
     assert!(n_c >= 0.6 * n_e, "coarse {n_c} matches, exhaustive {n_e}");
 }
 
