@@ -77,10 +77,24 @@ mod vector;
 #[allow(unsafe_code)]
 mod mac;
 
-// The vector kernels' view of prepared words as narrower integers.
+// The vector kernels' view of prepared words as narrower integers (and of scratch bytes as
+// words, for the forms an unprepared run packs).
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 #[allow(unsafe_code)]
 mod words;
+
+/// The `i64` words wholly inside `bytes`, where an unprepared run packs each layer's form for
+/// the vector kernels ([`crate::prepare::packing_len`] bytes of its scratch); none on the
+/// targets without vector kernels, whose packing space is 0 bytes.
+pub(crate) fn words_in(bytes: &mut [i8]) -> &mut [i64] {
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+    return words::words_in(bytes);
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        let _ = bytes;
+        &mut []
+    }
+}
 
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 pub(crate) use vector::PackShape;

@@ -7,7 +7,9 @@
 //! own ring buffer and the rows earlier strips computed are reused.
 
 use crate::attention::{softmax_tile, weight_at};
-use crate::conv::{conv_with, relu_in_place, ConvBuffers, ConvKernel, ConvParams, PreparedLayer};
+use crate::conv::{
+    conv, conv_with, relu_in_place, ConvBuffers, ConvKernel, ConvParams, PreparedLayer,
+};
 use crate::error::{Error, ExtractError};
 use crate::format::NormRounding;
 use crate::format::{Model, Variant};
@@ -210,12 +212,18 @@ fn extract_with<S: DescriptorSink>(
     sink: &mut S,
 ) -> Result<(), ExtractError<S::Error>> {
     check_input(model, image)?;
-    let plan = Plan::new(model, image.width(), image.height(), config)?;
+    // The plan used where it was made, not moved out of the result: one copy of it (6.5 KiB
+    // on x86-64) in this frame, not two.
+    let planned = Plan::new(model, image.width(), image.height(), config);
+    let plan = match &planned {
+        Ok(plan) => plan,
+        Err(e) => return Err(ExtractError::Engine(*e)),
+    };
     let kernel = match prepared {
         Some(p) => p.kernel(),
         None => config.kernel.unwrap_or_else(ConvKernel::detect),
     };
-    run_planned(model, prepared, kernel, &plan, image, scratch, sink, None)
+    run_planned(model, prepared, kernel, plan, image, scratch, sink, None)
 }
 
 /// [`Error::InputMismatch`] unless `image`'s pixel format is the model's input kind.
@@ -243,9 +251,16 @@ fn run_planned<S: DescriptorSink>(
     sink: &mut S,
     observer: Option<&dyn ExtractObserver>,
 ) -> Result<(), ExtractError<S::Error>> {
-    if scratch.len() < plan.scratch_len() {
+    // An unprepared run packs each layer's form for the vector kernels into its scratch, past
+    // the plan's (crate::packing_len: off the stack).
+    let packing = match prepared {
+        Some(_) => 0,
+        None => crate::prepare::packing_len(model, kernel),
+    };
+    let needed = plan.scratch_len() + packing;
+    if scratch.len() < needed {
         return Err(Error::ScratchTooSmall {
-            needed: plan.scratch_len(),
+            needed,
             provided: scratch.len(),
         }
         .into());
@@ -267,6 +282,7 @@ fn run_planned<S: DescriptorSink>(
     }
     let att = take(&mut rest, lay.attention)?;
     let desc = take(&mut rest, lay.descriptors)?;
+    let pack = crate::conv::words_in(take(&mut rest, packing)?);
     let run = Run {
         model,
         graph: model.graph(),
@@ -285,19 +301,76 @@ fn run_planned<S: DescriptorSink>(
         feature_maps: [(0, 0); MAX_SCALES],
         feature_rings: [None; MAX_SCALES],
     };
-    let mut work = Working {
-        conv: ConvBuffers::new(),
-        tables: RequantTables::new(),
+    // The Cortex-M kernel's working arrays (31 KiB) only where it runs: in a frame of their
+    // own, so that no other kernel's run holds them on its stack.
+    let go = |conv: ConvWork<'_>| {
+        let mut work = Working {
+            conv,
+            tables: RequantTables::new(),
+            pack,
+        };
+        run_schedule(
+            &run,
+            pyr,
+            &mut slots,
+            &mut streams,
+            &mut out,
+            &mut work,
+            sink,
+        )
     };
+    if kernel == ConvKernel::Pairs {
+        with_conv_buffers(go)
+    } else {
+        with_spare(go)
+    }
+}
+
+/// `f` on up-sampling's working memory alone, in this frame (out of line: the
+/// [`ConvKernel::Pairs`] runs, whose stack is the largest, lend theirs).
+#[inline(never)]
+fn with_spare<R>(f: impl FnOnce(ConvWork<'_>) -> R) -> R {
+    f(ConvWork::Spare(&mut [0; SPARE_WORDS]))
+}
+
+/// `f` on zeroed [`ConvBuffers`] of this frame (out of line: only [`ConvKernel::Pairs`] runs
+/// hold them).
+#[inline(never)]
+fn with_conv_buffers<R>(f: impl FnOnce(ConvWork<'_>) -> R) -> R {
+    let mut buffers = ConvBuffers::new();
+    f(ConvWork::Pairs(&mut buffers))
+}
+
+/// The conv kernels' working memory of a run.
+enum ConvWork<'b> {
+    /// [`ConvKernel::Pairs`]'s working arrays (up-sampling borrows their accumulators).
+    Pairs(&'b mut ConvBuffers),
+    /// The other kernels keep none: up-sampling's working memory only.
+    Spare(&'b mut [i32; SPARE_WORDS]),
+}
+
+/// The tiles or strips of `run`'s plan, each scale's ops and then the fusion, each finished
+/// tile handed to `sink`.
+#[inline(never)]
+fn run_schedule<S: DescriptorSink>(
+    run: &Run<'_, '_>,
+    pyr: &mut [i8],
+    slots: &mut [&mut [i8]; MAX_SLOTS],
+    streams: &mut [&mut [i8]; MAX_SCALES],
+    out: &mut Outputs<'_>,
+    work: &mut Working<'_>,
+    sink: &mut S,
+) -> Result<(), ExtractError<S::Error>> {
+    let plan = run.plan;
     match plan.schedule() {
         Schedule::Tiles => {
             for row in plan.part_range() {
                 for col in 0..plan.tiles_x() {
                     let tile = plan.tile_rect(col, row);
                     for k in 0..plan.geometry.scales {
-                        run.tile_scale(k, &tile, pyr, &mut slots, &mut out, &mut work)?;
+                        run.tile_scale(k, &tile, pyr, slots, out, work)?;
                     }
-                    run.finish(&tile, &mut out, &[], sink)?;
+                    run.finish(&tile, out, &[], sink)?;
                 }
             }
         }
@@ -307,9 +380,9 @@ fn run_planned<S: DescriptorSink>(
                 for row in 0..plan.tiles_y() {
                     let tile = plan.tile_rect(col, row);
                     for (k, ring) in streams.iter_mut().enumerate().take(plan.geometry.scales) {
-                        run.strip_scale(k, &tile, &mut done[k], ring, &mut out, &mut work)?;
+                        run.strip_scale(k, &tile, &mut done[k], ring, out, work)?;
                     }
-                    run.finish(&tile, &mut out, &streams, sink)?;
+                    run.finish(&tile, out, streams, sink)?;
                 }
             }
         }
@@ -317,11 +390,18 @@ fn run_planned<S: DescriptorSink>(
     Ok(())
 }
 
+/// Words of [`Working::spare`]: as many as [`ConvBuffers::spare_words`] lends.
+const SPARE_WORDS: usize = 512;
+
 /// Working memory every op of a run reuses: zeroed once, not per call (a `memset` per op and
 /// strip was 2–3 % of the MCU model's instructions on the M7).
-struct Working {
-    conv: ConvBuffers,
+struct Working<'s> {
+    /// The Cortex-M kernel's working arrays, or up-sampling's alone for the other kernels.
+    conv: ConvWork<'s>,
     tables: RequantTables,
+    /// Where an unprepared run packs a layer's form for the vector kernels, once per conv call
+    /// (the scratch's last [`crate::prepare::packing_len`] bytes; empty for a prepared run).
+    pack: &'s mut [i64],
 }
 
 /// What every step of a run shares.
@@ -386,7 +466,7 @@ impl Run<'_, '_> {
         operands: Operands<'_, '_>,
         output: &mut MapMut<'_>,
         region: &Rect,
-        work: &mut Working,
+        work: &mut Working<'_>,
     ) -> Result<(), Error> {
         let Operands {
             input,
@@ -403,16 +483,31 @@ impl Run<'_, '_> {
                 if let (false, Some(r)) = (in_place, second) {
                     copy_in(r, output)?;
                 }
-                let prepared = self
+                let mut prepared = self
                     .prepared
                     .map_or(PreparedLayer::NONE, |p| p.layer(layer));
                 let layer = self.model.layer(layer).ok_or(Error::KernelShape)?;
+                if self.prepared.is_none() {
+                    // The form the kernel would pack on the stack, packed into scratch instead:
+                    // the same words, so the same bytes.
+                    let n = self.kernel.per_call_words(&layer, stride);
+                    if let Some(form) = work.pack.get_mut(..n).filter(|_| n > 0) {
+                        if self.kernel.prepare(&layer, form) {
+                            prepared = PreparedLayer(form);
+                        }
+                    }
+                }
                 let params = ConvParams {
                     layer: &layer,
                     stride,
                     prepared,
                 };
-                conv_with(self.kernel, &params, input, output, region, &mut work.conv)
+                match &mut work.conv {
+                    ConvWork::Pairs(buffers) => {
+                        conv_with(self.kernel, &params, input, output, region, buffers)
+                    }
+                    ConvWork::Spare(_) => conv(self.kernel, &params, input, output, region),
+                }
             }
             OpKind::Relu => {
                 if !in_place {
@@ -421,7 +516,11 @@ impl Run<'_, '_> {
                 relu_in_place(output.data, &output.frame, region, op.zero)
             }
             OpKind::Upsample { .. } => {
-                upsample_region_with(input, output, region, work.conv.spare_words())
+                let spare = match &mut work.conv {
+                    ConvWork::Pairs(buffers) => buffers.spare_words(),
+                    ConvWork::Spare(words) => &mut words[..],
+                };
+                upsample_region_with(input, output, region, spare)
             }
             OpKind::Concat { requant, .. } => {
                 let b = second.ok_or(Error::KernelShape)?;
@@ -445,7 +544,7 @@ impl Run<'_, '_> {
         pyr: &mut [i8],
         slots: &mut [&mut [i8]; MAX_SLOTS],
         out: &mut Outputs<'_>,
-        work: &mut Working,
+        work: &mut Working<'_>,
     ) -> Result<(), Error> {
         let (graph, geo) = (self.graph, &self.plan.geometry);
         let (rx, ry) = self.plan.regions(graph, k, tile);
@@ -540,7 +639,7 @@ impl Run<'_, '_> {
         done: &mut StreamDone,
         rings: &mut [i8],
         out: &mut Outputs<'_>,
-        work: &mut Working,
+        work: &mut Working<'_>,
     ) -> Result<(), Error> {
         let (graph, geo, sizes) = (self.graph, &self.plan.geometry, &self.plan.rings);
         let (rx, ry) = self.plan.regions(graph, k, tile);

@@ -160,7 +160,7 @@ pub use format::{
 };
 pub use image::{ImageView, PixelFormat, MAX_DIMENSION};
 pub use plan::{scratch_len, ExtractConfig, Macs, Plan, RingSize, Schedule, ScratchLayout};
-pub use prepare::{prepared_len, Prepared};
+pub use prepare::{packing_len, prepared_len, Prepared};
 
 impl From<FormatError> for Error {
     fn from(e: FormatError) -> Self {

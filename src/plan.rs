@@ -762,8 +762,16 @@ fn model_key(model: &Model<'_>) -> (usize, u32) {
     (bytes.len(), crc)
 }
 
-/// Exact scratch bytes a run of `model` on a `width × height` image with `config` needs
-/// (the same as [`Plan::scratch_len`]). With tiles ([`ExtractConfig::new`]) it does not grow
+/// Exact scratch bytes a run of `model` on a `width × height` image with `config` needs:
+/// [`Plan::scratch_len`], what the prepared entry points ([`crate::extract_prepared`],
+/// [`crate::extract_planned`]) need, plus, for [`crate::extract()`] and
+/// [`crate::extract_into`] (unprepared), [`crate::packing_len`] for the kernel they run
+/// (`config.kernel`, else [`ConvKernel::detect`]): the largest layer form a vector kernel
+/// packs per call, in scratch rather than on the stack (0 for the portable kernels, so on
+/// Cortex-M; on x86-64, for example, 39 KiB for the mid model with the AVX-512 VNNI kernel
+/// and 130 KiB with AVX2, docs/RELIABILITY.md "Bounded stack"). The stack bound holds only
+/// with it: an unprepared run given just [`Plan::scratch_len`] bytes returns
+/// [`Error::ScratchTooSmall`]. With tiles ([`ExtractConfig::new`]) it does not grow
 /// with the image, only with the tile size and the model (for tiles smaller than the image);
 /// streamed ([`ExtractConfig::streamed`], and so [`ExtractConfig::default`]'s full-width
 /// bands) it grows with the band width, so with the image width up to the band's, and never
@@ -777,5 +785,7 @@ pub fn scratch_len(
     height: usize,
     config: &ExtractConfig,
 ) -> Result<usize, Error> {
-    Plan::new(model, width, height, config).map(|p| p.scratch_len())
+    let plan = Plan::new(model, width, height, config)?;
+    let kernel = config.kernel.unwrap_or_else(ConvKernel::detect);
+    Ok(plan.scratch_len() + crate::prepare::packing_len(model, kernel))
 }

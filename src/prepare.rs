@@ -6,7 +6,8 @@
 //! - `ConvKernel::Vnni512` (x86-64): weights packed into 4-input × 16-channel groups for
 //!   `vpdpbusd`, the bias folded with the zero-point correction `(z_in + 128)·Σw`, and the
 //!   requantization constants in vector-lane order, per conv layer within its budgets. Without
-//!   preparation the kernel does this on the stack for every layer × scale × tile.
+//!   preparation [`crate::extract()`] does this for every layer × scale × tile, into
+//!   [`packing_len`] bytes of its scratch (the vector kernels alike).
 //! - `ConvKernel::Avx2` (x86-64): weights widened to i16 in input-channel pairs, 3×3 layers
 //!   as their Winograd F(2×2, 3×3) transform (16 taps per filter), and the requantization
 //!   constants in vector-lane order; `ConvKernel::AvxVnni`: the VNNI weight layout with the
@@ -44,6 +45,26 @@ pub fn prepared_len(model: &Model<'_>, kernel: ConvKernel) -> usize {
         .filter_map(|i| model.layer(i))
         .map(|layer| kernel.prepared_words(&layer))
         .sum()
+}
+
+/// Bytes of scratch an unprepared run of `model` with `kernel` ([`crate::extract()`],
+/// [`crate::extract_into`]) adds to [`crate::Plan::scratch_len`] to pack each layer's form
+/// per call (what [`Prepared`] holds once for all): the largest form the kernel packs per
+/// call, in `i64` words, plus 7 bytes to align them in any scratch; 0 for the kernels that
+/// pack nothing per call ([`ConvKernel::Pairs`], [`ConvKernel::Block8`]: the firmware's) and
+/// for every prepared run. Before issue 41 item 4 this form was a stack buffer of the
+/// kernel's largest (139 KiB for AVX2); in scratch, it is only the model's largest layer's.
+pub fn packing_len(model: &Model<'_>, kernel: ConvKernel) -> usize {
+    let words = (0..model.layer_count())
+        .filter_map(|i| model.layer(i))
+        .map(|layer| kernel.per_call_words(&layer, 1))
+        .max()
+        .unwrap_or(0);
+    if words == 0 {
+        0
+    } else {
+        words * 8 + 7
+    }
 }
 
 /// A model prepared for one kernel: the model, the kernel and, per conv layer, its prepared

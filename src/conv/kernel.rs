@@ -40,6 +40,15 @@ pub(crate) trait Kernel: Copy + Into<ConvKernel> {
         let _ = (layer, dst);
         false
     }
+    /// Words of the form a [`Kernel::run`] without a prepared one would make for `layer` at
+    /// `stride` on every call (the vector kernels': within their per-call budgets, and only
+    /// for the strides they take), `None` where it makes none. An unprepared run
+    /// ([`crate::extract()`]) packs it into its scratch first ([`crate::prepare::packing_len`])
+    /// and passes it as prepared: the same form, off the stack.
+    fn per_call_words(layer: &Layer<'_>, stride: usize) -> Option<usize> {
+        let _ = (layer, stride);
+        None
+    }
     /// Runs the conv of `call` over `region` and returns `true`, or returns `false` without
     /// writing anything for a call the kernel does not take (a stride, a layer beyond its
     /// budgets): [`super::conv`] then runs the portable loop.
@@ -295,6 +304,18 @@ impl ConvKernel {
             }
         }
         self.visit(Words(layer))
+    }
+
+    /// [`Kernel::per_call_words`] of this kernel (0 where it packs nothing per call).
+    pub(crate) fn per_call_words(self, layer: &Layer<'_>, stride: usize) -> usize {
+        struct Words<'r, 'l>(&'r Layer<'l>, usize);
+        impl Visit for Words<'_, '_> {
+            type Out = usize;
+            fn visit<K: Kernel>(self, _: K) -> usize {
+                K::per_call_words(self.0, self.1).unwrap_or(0)
+            }
+        }
+        self.visit(Words(layer, stride))
     }
 
     /// Writes `layer`'s prepared form for this kernel into `dst` (exactly

@@ -104,6 +104,23 @@ impl Saturation {
     }
 }
 
+/// Most words of a layer form a vector kernel packs on the stack, for a [`super::conv`] call
+/// without a prepared form (34 KiB: every kernel's form of a 3×3 layer of up to 32 channels
+/// in and out). Larger forms of such a call run the
+/// portable kernel; [`crate::extract()`] packs every form within a kernel's per-call budget
+/// (`$max` of `vector_kernel!`) into its scratch instead, so that no entry point of the
+/// engine needs more than 64 KiB of stack on the host (docs/RELIABILITY.md, "Bounded stack").
+pub(crate) const STACK_FORM_WORDS: usize = 4352;
+
+/// The stack form budget of a kernel whose per-call budget is `max` words.
+pub(crate) const fn stack_form_words(max: usize) -> usize {
+    if max < STACK_FORM_WORDS {
+        max
+    } else {
+        STACK_FORM_WORDS
+    }
+}
+
 /// [`super::kernel::Kernel::run`] of a vector kernel `K` whose stack form is at most `N` words:
 /// `run(layer, form, maps)` for a call of a layer `K` prepares (stride 1, or any stride where
 /// [`Kernel::STRIDED`]), on the call's prepared form where it is `K`'s, else on one
@@ -143,6 +160,9 @@ macro_rules! vector_kernel {
             fn prepared_words(layer: &Layer<'_>) -> Option<usize> {
                 $words(layer)
             }
+            fn per_call_words(layer: &Layer<'_>, stride: usize) -> Option<usize> {
+                $words(layer).filter(|&n| n <= $max && (stride == 1 || $strided))
+            }
             fn prepare(layer: &Layer<'_>, dst: &mut [i64]) -> bool {
                 if $words(layer) != Some(dst.len()) {
                     return false;
@@ -151,11 +171,14 @@ macro_rules! vector_kernel {
                 $prepare(layer, dst)
             }
             fn run(self, call: super::kernel::Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
-                super::vector::run_prepared::<Self, { $max }>(call, |layer, form, maps| {
-                    // SAFETY: the token exists only where its `detect` found every feature
-                    // that `$conv` enables.
-                    unsafe { $conv(self, layer, form, maps, region) }
-                })
+                super::vector::run_prepared::<Self, { super::vector::stack_form_words($max) }>(
+                    call,
+                    |layer, form, maps| {
+                        // SAFETY: the token exists only where its `detect` found every feature
+                        // that `$conv` enables.
+                        unsafe { $conv(self, layer, form, maps, region) }
+                    },
+                )
             }
         }
     };
@@ -176,13 +199,15 @@ fn with_form<const N: usize>(
 ) -> Result<bool, Error> {
     if prepared.0.len() == words {
         run(prepared.0)
-    } else {
+    } else if words <= N {
         with_stack_form::<N>(layer, words, prepare, run)
+    } else {
+        Ok(false)
     }
 }
 
-/// [`with_form`] for an unprepared call, out of line so that the prepared path does not zero
-/// the buffer.
+/// [`with_form`] for an unprepared call, out of line so that the prepared path neither zeroes
+/// the buffer nor holds its frame.
 #[inline(never)]
 fn with_stack_form<const N: usize>(
     layer: &Layer<'_>,

@@ -47,3 +47,13 @@ pub(crate) fn view_mut<T: Narrow>(words: &mut [i64]) -> &mut [T] {
     // SAFETY: as `view`, with the unique borrow carried over.
     unsafe { core::slice::from_raw_parts_mut(words.as_mut_ptr().cast::<T>(), words.len() * n) }
 }
+
+/// The `i64` words wholly inside `bytes` (a caller's scratch): the bytes before the first
+/// 8-aligned address and after the last whole word are left out, at most 7 each. The words
+/// are the bytes themselves, borrowed for as long as `bytes`; an unprepared run packs layer
+/// forms into them (`crate::prepare::packing_len`).
+pub(crate) fn words_in(bytes: &mut [i8]) -> &mut [i64] {
+    // SAFETY: every bit pattern of 8 bytes is an `i64`, and `align_to_mut` returns only the
+    // aligned middle, exactly covering bytes of `bytes`, borrowed for as long as it.
+    unsafe { bytes.align_to_mut::<i64>() }.1
+}

@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 
 use autoscaler::conv::ConvKernel;
 use autoscaler::numerics::luma;
-use autoscaler::{prepared_len, scratch_len, ExtractConfig, InputKind, Model};
+use autoscaler::{prepared_len, ExtractConfig, InputKind, Model, Plan};
 
 fn main() {
     let out = PathBuf::from(env::var_os("OUT_DIR").expect("cargo sets OUT_DIR"));
@@ -85,7 +85,10 @@ fn main() {
         Some((band, strip)) => ExtractConfig::streamed(band, strip),
         None => ExtractConfig::new(tile, tile),
     };
-    let scratch = scratch_len(&model, width, height, &config)
+    // The plan's scratch, what the firmware's prepared run takes and checks on the target
+    // (`scratch_len` adds the host kernel's packing space for unprepared runs).
+    let scratch = Plan::new(&model, width, height, &config)
+        .map(|p| p.scratch_len())
         .unwrap_or_else(|e| fail(&format!("scratch_len: {e}")));
     // The kernel `ConvKernel::detect` picks on Cortex-M.
     let prepared = prepared_len(&model, ConvKernel::Pairs);
