@@ -474,16 +474,20 @@ impl Backend {
 
 /// The engine schedule for a `width × height` picture on `threads` threads: `tile`×`tile`
 /// tiles, or by default one full-width band per thread unless the bands' scratch exceeds
-/// [`BAND_SCRATCH_BUDGET`], then [`DEFAULT_TILE`] tiles.
+/// [`BAND_SCRATCH_BUDGET`], then [`DEFAULT_TILE`] tiles. The plan is boxed: 6.5 KiB that
+/// would otherwise be copied through the callers' frames (docs/RELIABILITY.md, "Bounded
+/// stack").
 fn schedule(
     model: &Model<'_>,
     (width, height): (usize, usize),
     threads: usize,
     tile: Option<usize>,
     attention: bool,
-) -> Result<(ExtractConfig, Plan), CliError> {
+) -> Result<(ExtractConfig, Box<Plan>), CliError> {
     let plan_of = |config: &ExtractConfig| {
-        Plan::new(model, width, height, config).map_err(|e| CliError(format!("int8 engine: {e}")))
+        Plan::new(model, width, height, config)
+            .map(Box::new)
+            .map_err(|e| CliError(format!("int8 engine: {e}")))
     };
     match tile {
         Some(t) => {
