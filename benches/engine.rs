@@ -14,8 +14,8 @@ use autoscaler::conv::{conv, ConvKernel, ConvParams, Frame, MapMut};
 use autoscaler::ops::MapRef;
 use autoscaler::plan::{Interval, Rect};
 use autoscaler::{
-    extract, extract_prepared, prepared_len, DescriptorTile, ExtractConfig, ImageView, Model,
-    PixelFormat, Plan, Prepared,
+    extract, extract_prepared, prepared_len, scratch_len, DescriptorTile, ExtractConfig, ImageView,
+    Model, PixelFormat, Plan, Prepared,
 };
 use criterion::{black_box, criterion_group, criterion_main, Criterion, Throughput};
 use engine_common::{random_blob, random_image, Rng, Spec};
@@ -76,7 +76,8 @@ fn end_to_end(c: &mut Criterion) {
             macs.overhead(),
             plan.scratch_len()
         );
-        let mut scratch = vec![0i8; plan.scratch_len()];
+        // `extract` is unprepared: the plan's scratch and the kernel's packing space.
+        let mut scratch = vec![0i8; scratch_len(&model, w, h, &cfg).unwrap()];
         group.throughput(Throughput::Elements(macs.tiled));
         group.bench_function(format!("{w}x{h}"), |b| {
             b.iter(|| {
@@ -184,7 +185,8 @@ fn prepare_once(c: &mut Criterion) {
     for (tw, th) in [(8usize, 8usize), (16, 16), (32, 32), (w, h)] {
         let cfg = ExtractConfig::new(tw, th).with_kernel(Some(kernel));
         let plan = Plan::new(&model, w, h, &cfg).unwrap();
-        let mut scratch = vec![0i8; plan.scratch_len()];
+        // Enough for the unprepared run, which also packs each layer's form into it.
+        let mut scratch = vec![0i8; scratch_len(&model, w, h, &cfg).unwrap()];
         group.throughput(Throughput::Elements(plan.macs().tiled));
         let mut sink = |t: &DescriptorTile<'_>| {
             black_box(t.descriptors[0]);

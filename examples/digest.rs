@@ -19,7 +19,9 @@ use std::process::ExitCode;
 
 use autoscaler::digest::digest_map;
 use autoscaler::numerics::luma;
-use autoscaler::{extract_into, ExtractConfig, ImageView, InputKind, Model, PixelFormat, Plan};
+use autoscaler::{
+    extract_into, scratch_len, ExtractConfig, ImageView, InputKind, Model, PixelFormat, Plan,
+};
 
 fn main() -> ExitCode {
     match run() {
@@ -81,7 +83,9 @@ fn run() -> Result<(), String> {
     };
     let plan = Plan::new(&model, width, height, &config).map_err(|e| e.to_string())?;
     let channels = model.descriptor_channels();
-    let mut scratch = vec![0i8; plan.scratch_len()];
+    // `extract_into` is unprepared: the plan's scratch and the kernel's packing space.
+    let mut scratch =
+        vec![0i8; scratch_len(&model, width, height, &config).map_err(|e| e.to_string())?];
     let mut descriptors = vec![0i8; width * height * channels];
     extract_into(
         &model,

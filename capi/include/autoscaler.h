@@ -302,7 +302,9 @@ typedef struct {
    */
   size_t height;
   /**
-   * Exact scratch bytes an extraction with this plan needs.
+   * Exact scratch bytes a prepared extraction with this plan needs
+   * (`autoscaler_extract_prepared`, `autoscaler_extract_planned`); an unprepared one also
+   * packs layers into its scratch (`autoscaler_scratch_len`).
    */
   size_t scratch_len;
   /**
@@ -508,6 +510,14 @@ autoscaler_status autoscaler_model_digest(const autoscaler_model *model,
  * host). With tiles it does not grow with the image, only with the tile size and the
  * model; streamed, it grows with the band width (so with the image width up to the
  * band's), never with the height.
+ *
+ * This is enough for every extraction function. The unprepared ones
+ * (`autoscaler_extract`, `autoscaler_extract_into`) need all of it: the plan's scratch
+ * (`autoscaler_plan_info.scratch_len`) and, for the vector kernels of `config->kernel`
+ * (AUTOSCALER_KERNEL_DETECT: the one this CPU picks), the space to pack each layer's
+ * weights per call, which bounds their stack (docs/RELIABILITY.md, "Bounded stack"; 0
+ * for AUTOSCALER_KERNEL_PAIRS and AUTOSCALER_KERNEL_BLOCK8, and so on Cortex-M). The
+ * prepared ones need only the plan's.
  *
  * # Safety
  * `model` is NULL or points to an `autoscaler_model`; `config` is NULL or points to an

@@ -319,6 +319,14 @@ mod ffi {
     /// model; streamed, it grows with the band width (so with the image width up to the
     /// band's), never with the height.
     ///
+    /// This is enough for every extraction function. The unprepared ones
+    /// (`autoscaler_extract`, `autoscaler_extract_into`) need all of it: the plan's scratch
+    /// (`autoscaler_plan_info.scratch_len`) and, for the vector kernels of `config->kernel`
+    /// (AUTOSCALER_KERNEL_DETECT: the one this CPU picks), the space to pack each layer's
+    /// weights per call, which bounds their stack (docs/RELIABILITY.md, "Bounded stack"; 0
+    /// for AUTOSCALER_KERNEL_PAIRS and AUTOSCALER_KERNEL_BLOCK8, and so on Cortex-M). The
+    /// prepared ones need only the plan's.
+    ///
     /// # Safety
     /// `model` is NULL or points to an `autoscaler_model`; `config` is NULL or points to an
     /// `autoscaler_config`; `len` is NULL or points to a writable `size_t`.

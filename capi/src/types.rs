@@ -145,7 +145,9 @@ pub struct AutoscalerPlanInfo {
     pub width: usize,
     /// Image height the plan is for.
     pub height: usize,
-    /// Exact scratch bytes an extraction with this plan needs.
+    /// Exact scratch bytes a prepared extraction with this plan needs
+    /// (`autoscaler_extract_prepared`, `autoscaler_extract_planned`); an unprepared one also
+    /// packs layers into its scratch (`autoscaler_scratch_len`).
     pub scratch_len: usize,
     /// Tiles across (bands, when streamed).
     pub tiles_x: usize,

@@ -312,7 +312,9 @@ int main(int argc, char **argv) {
     EXPECT(autoscaler_plan_get_info(&plan, NULL), AUTOSCALER_STATUS_NULL_POINTER);
     EXPECT(autoscaler_plan_get_info(&zeroed_plan, &pinfo), AUTOSCALER_STATUS_BAD_HANDLE);
     EXPECT(autoscaler_plan_get_info(&plan, &pinfo), AUTOSCALER_STATUS_OK);
-    CHECK(pinfo.width == width && pinfo.height == height && pinfo.scratch_len == scratch_len);
+    /* The plan's scratch is the prepared runs'; autoscaler_scratch_len adds the unprepared
+       runs' packing space for this CPU's vector kernel (0 where it packs nothing). */
+    CHECK(pinfo.width == width && pinfo.height == height && pinfo.scratch_len <= scratch_len);
     CHECK(pinfo.tiles_x == (width + 15) / 16 && pinfo.tiles_y == (height + 15) / 16);
     CHECK(pinfo.macs >= pinfo.macs_untiled && pinfo.macs_untiled > 0);
     EXPECT(autoscaler_plan_new(&other_plan, &model, width - 1, height, &tiles), AUTOSCALER_STATUS_OK);
@@ -409,7 +411,7 @@ int main(int argc, char **argv) {
     EXPECT(autoscaler_extract_prepared(&zeroed_prepared, &image, &tiles, scratch, scratch_len,
                                        autoscaler_digest_sink, &d),
            AUTOSCALER_STATUS_BAD_HANDLE);
-    EXPECT(autoscaler_extract_prepared(&prepared, &image, &tiles, scratch, scratch_len - 1,
+    EXPECT(autoscaler_extract_prepared(&prepared, &image, &tiles, scratch, pinfo.scratch_len - 1,
                                        autoscaler_digest_sink, &d),
            AUTOSCALER_STATUS_BUFFER);
     autoscaler_digest_init(&d, width);
@@ -427,7 +429,7 @@ int main(int argc, char **argv) {
     EXPECT(autoscaler_extract_planned(&prepared, NULL, &image, scratch, scratch_len,
                                       autoscaler_digest_sink, &d),
            AUTOSCALER_STATUS_NULL_POINTER);
-    EXPECT(autoscaler_extract_planned(&prepared, &plan, &image, scratch, scratch_len - 1,
+    EXPECT(autoscaler_extract_planned(&prepared, &plan, &image, scratch, pinfo.scratch_len - 1,
                                       autoscaler_digest_sink, &d),
            AUTOSCALER_STATUS_BUFFER);
     EXPECT(autoscaler_extract_planned(&prepared, &plan, &short_stride, scratch, scratch_len,

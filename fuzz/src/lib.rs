@@ -5,8 +5,8 @@
 use autoscaler::conv::ConvKernel;
 use autoscaler::format::seal;
 use autoscaler::{
-    extract, scratch_len, DescriptorTile, ExtractConfig, ExtractError, ImageView, InputKind, Model,
-    PixelFormat, Plan, Variant,
+    extract, packing_len, scratch_len, DescriptorTile, ExtractConfig, ExtractError, ImageView,
+    InputKind, Model, PixelFormat, Plan, Variant,
 };
 
 /// A blob the fuzzer mutated, with its length field and CRC-32 trailer made consistent, so
@@ -114,10 +114,11 @@ pub fn run(
         Ok(_) => return None,
         Err(e) => return Some(Err(e)),
     };
+    let kernel = config.kernel.unwrap_or_else(ConvKernel::detect);
     assert_eq!(
         len,
-        plan.scratch_len(),
-        "scratch_len and Plan::scratch_len differ"
+        plan.scratch_len() + packing_len(model, kernel),
+        "scratch_len is not Plan::scratch_len and packing_len"
     );
     let c = model.descriptor_channels();
     let k = model.scales().len();

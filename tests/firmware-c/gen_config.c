@@ -29,6 +29,9 @@ int main(int argc, char **argv) {
 
     autoscaler_model_info info;
     autoscaler_config config = autoscaler_config_tiles(tile, tile);
+    /* The target's kernel, not this host's: it packs nothing into scratch, so the length is
+       the plan's, which the firmware checks on the target. */
+    config.kernel = AUTOSCALER_KERNEL_PAIRS;
     size_t scratch = 0, prepared = 0;
     autoscaler_status s = autoscaler_model_parse(&model, blob, len);
     if (s == AUTOSCALER_STATUS_OK) s = autoscaler_model_get_info(&model, &info);

@@ -20,7 +20,10 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use autoscaler::{extract_into, ExtractConfig, ImageView, Model, PixelFormat, Plan};
+use autoscaler::conv::ConvKernel;
+use autoscaler::{
+    extract_into, packing_len, scratch_len, ExtractConfig, ImageView, Model, PixelFormat, Plan,
+};
 use autoscaler_tools::cli::input::load_image;
 use autoscaler_tools::model_file::FloatModel;
 use autoscaler_tools::reference::{self, Reference};
@@ -145,7 +148,12 @@ fn run() -> Result<(), String> {
             .untiled;
         let engine = |cfg: &ExtractConfig| -> Result<(f64, Vec<f64>, f64, u64), String> {
             let plan = Plan::new(&model, w, h, cfg).map_err(|e| e.to_string())?;
-            let mut scratch = vec![0i8; plan.scratch_len()];
+            // The unprepared run also packs each layer's form into its scratch.
+            let packing = match prepared {
+                Some(_) => 0,
+                None => packing_len(&model, cfg.kernel.unwrap_or_else(ConvKernel::detect)),
+            };
+            let mut scratch = vec![0i8; plan.scratch_len() + packing];
             let mut desc = vec![0i8; w * h * model.descriptor_channels()];
             let mut fail = None;
             let (m, t, c) = timed(args.runs, || {
@@ -196,12 +204,12 @@ fn run() -> Result<(), String> {
         }
         // Two pictures on two threads, one per core, the way `autoscaler match` extracts A and B.
         let cfg = untiled;
-        let plan = Plan::new(&model, w, h, &cfg).map_err(|e| e.to_string())?;
+        let len = scratch_len(&model, w, h, &cfg).map_err(|e| e.to_string())?;
         let (m, t, _) = timed(args.runs, || {
             std::thread::scope(|s| {
                 for _ in 0..2 {
                     s.spawn(|| {
-                        let mut scratch = vec![0i8; plan.scratch_len()];
+                        let mut scratch = vec![0i8; len];
                         let mut desc = vec![0i8; w * h * model.descriptor_channels()];
                         extract_into(&model, &view, &cfg, &mut scratch, &mut desc, None)
                             .expect("same call succeeded single-threaded");
@@ -228,8 +236,8 @@ fn run() -> Result<(), String> {
             std::thread::scope(|s| {
                 for cfg in &parts {
                     s.spawn(|| {
-                        let plan = Plan::new(&model, w, h, cfg).expect("planned above");
-                        let mut scratch = vec![0i8; plan.scratch_len()];
+                        let mut scratch =
+                            vec![0i8; scratch_len(&model, w, h, cfg).expect("planned above")];
                         let mut desc = vec![0i8; w * h * model.descriptor_channels()];
                         extract_into(&model, &view, cfg, &mut scratch, &mut desc, None)
                             .expect("same call succeeded single-threaded");
