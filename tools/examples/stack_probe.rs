@@ -1,0 +1,45 @@
+//! Runs one public entry point on a thread with a given stack, for `tools/scripts/stack.sh`,
+//! which bisects the smallest stack each one runs on (a stack overflow aborts this process;
+//! that is the signal). Issue 41 item 4, docs/RELIABILITY.md "Bounded stack".
+//!
+//! ```sh
+//! cargo run --release -p autoscaler-tools --example stack_probe -- list
+//! cargo run --release -p autoscaler-tools --example stack_probe -- ENTRY MODEL.asq STACK_BYTES
+//! ```
+//!
+//! Prints a checksum of the entry's output on success (the same on every stack size).
+
+#[path = "../tests/stack_entries/mod.rs"]
+mod stack_entries;
+
+use std::process::ExitCode;
+
+fn main() -> ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    match args.as_slice() {
+        [list] if list == "list" => {
+            for name in stack_entries::names() {
+                println!("{name}");
+            }
+            ExitCode::SUCCESS
+        }
+        [entry, model, stack] => {
+            let blob = std::fs::read(model).expect("model blob");
+            let stack: usize = stack.parse().expect("stack bytes");
+            match stack_entries::run_on_stack(entry, &blob, stack) {
+                Ok(sum) => {
+                    println!("{sum:016x}");
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("{entry}: {e}");
+                    ExitCode::from(2)
+                }
+            }
+        }
+        _ => {
+            eprintln!("usage: stack_probe list | stack_probe ENTRY MODEL.asq STACK_BYTES");
+            ExitCode::from(2)
+        }
+    }
+}
