@@ -6,7 +6,7 @@
 //! shared slot buffers, or streamed strips of column bands where every op's new rows go into its
 //! own ring buffer and the rows earlier strips computed are reused.
 
-use crate::attention::{softmax_tile, weight_at};
+use crate::attention::softmax_tile;
 use crate::conv::{conv_with, relu_in_place, ConvBuffers, ConvKernel, ConvParams, PreparedLayer};
 use crate::error::{Error, ExtractError};
 use crate::format::NormRounding;
@@ -23,113 +23,9 @@ use crate::plan::{AxisRegions, ExtractConfig, Plan, Schedule, StreamDone, Stream
 use crate::prepare::Prepared;
 use crate::pyramid::InputTables;
 
-/// One finished tile of the descriptor map.
-///
-/// Descriptors are int8 with zero point 0; the real value is `scale · q` with
-/// [`crate::Model::descriptor_scale`] (1/127 for a normalising model).
-#[derive(Debug, Clone, Copy)]
-pub struct DescriptorTile<'a> {
-    /// Column of the tile's first pixel in the image.
-    pub x: usize,
-    /// Row of the tile's first pixel in the image.
-    pub y: usize,
-    /// Tile width in pixels.
-    pub width: usize,
-    /// Tile height in pixels.
-    pub height: usize,
-    /// Descriptor channels per pixel (C, or K·C for concat).
-    pub channels: usize,
-    /// `width·height·channels` descriptors, row-major, channels innermost (HWC).
-    pub descriptors: &'a [i8],
-    /// Number of scales K (attention weights per pixel).
-    pub scales: usize,
-    /// Attention weights as little-endian u16 pairs inside the engine's int8 scratch; read them
-    /// with [`DescriptorTile::attention`]. (A `&[u16]` cannot be borrowed from byte scratch
-    /// without `unsafe`, which this crate does not use.)
-    attention: Option<&'a [i8]>,
-}
-
-impl<'a> DescriptorTile<'a> {
-    /// The descriptor of tile pixel `(col, row)` (tile coordinates).
-    pub fn descriptor(&self, col: usize, row: usize) -> Option<&'a [i8]> {
-        if col >= self.width || row >= self.height {
-            return None;
-        }
-        let at = (row * self.width + col) * self.channels;
-        self.descriptors.get(at..at + self.channels)
-    }
-
-    /// Whether the tile carries attention weights ([`ExtractConfig::attention`]).
-    pub fn has_attention(&self) -> bool {
-        self.attention.is_some()
-    }
-
-    /// Q15 attention weight of scale `k` at tile pixel `(col, row)` (32768 = 1.0;
-    /// NUMERICS.md §6), `None` without attention output or outside the tile.
-    pub fn attention(&self, col: usize, row: usize, k: usize) -> Option<u16> {
-        let buf = self.attention?;
-        if col >= self.width || row >= self.height || k >= self.scales {
-            return None;
-        }
-        Some(weight_at(buf, (row * self.width + col) * self.scales + k))
-    }
-}
-
-/// Receives descriptor tiles as they are finished, in row-major tile order (band by band, each top to bottom, for [`Schedule::Rows`]). Returning an error
-/// stops the run; [`extract()`] passes it back as [`ExtractError::Sink`].
-pub trait DescriptorSink {
-    /// The sink's own error.
-    type Error;
-    /// Takes one tile; the borrowed data is only valid during the call.
-    fn write_tile(&mut self, tile: &DescriptorTile<'_>) -> Result<(), Self::Error>;
-}
-
-impl<E, F: FnMut(&DescriptorTile<'_>) -> Result<(), E>> DescriptorSink for F {
-    type Error = E;
-    fn write_tile(&mut self, tile: &DescriptorTile<'_>) -> Result<(), E> {
-        self(tile)
-    }
-}
-
-/// A step of a run, as an [`ExtractObserver`] is told of it. Scales are indices into
-/// [`Model::scales`]; ops into [`crate::graph::Graph::ops`] of [`Model::graph`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[non_exhaustive]
-pub enum Stage {
-    /// Pyramid level `scale`'s pixels (NUMERICS.md §3) for a tile, or for one window row of a
-    /// streamed strip.
-    Pyramid {
-        /// The scale.
-        scale: usize,
-    },
-    /// Op `op` of the graph at `scale`, over one tile's or strip's region.
-    Op {
-        /// Index of the op in the graph.
-        op: usize,
-        /// The scale.
-        scale: usize,
-    },
-    /// The attention softmax (NUMERICS.md §6) of one tile at `scale`, the unit scale.
-    Softmax {
-        /// The scale.
-        scale: usize,
-    },
-    /// The fusion of the scales (§7) of one tile.
-    Fuse,
-    /// §12's descriptor normalisation of one tile (normalising models).
-    Normalize,
-}
-
-/// Told where each [`Stage`] of an [`extract_observed`] run begins and ends, in order, without
-/// nesting: for a host profiler, which reads its clock in `begin` and `end`. The engine keeps
-/// no clock and calls nothing else; `&self` because it is shared through the run (use a
-/// `Cell` for state).
-pub trait ExtractObserver {
-    /// `stage` is about to run.
-    fn begin(&self, stage: Stage);
-    /// `stage` has run (also when it failed: the run then stops with the error).
-    fn end(&self, stage: Stage);
-}
+mod sink;
+use sink::FullBuffer;
+pub use sink::{DescriptorSink, DescriptorTile, ExtractObserver, Stage};
 
 /// Splits `n` elements off the front of `buf`.
 fn take<'s>(buf: &mut &'s mut [i8], n: usize) -> Result<&'s mut [i8], Error> {
@@ -817,42 +713,6 @@ fn op_map_mut<'d>(
     }
 }
 
-/// Sink that copies tiles into full-image buffers.
-struct FullBuffer<'o> {
-    width: usize,
-    descriptors: &'o mut [i8],
-    attention: Option<&'o mut [u16]>,
-}
-
-impl DescriptorSink for FullBuffer<'_> {
-    type Error = Error;
-    fn write_tile(&mut self, tile: &DescriptorTile<'_>) -> Result<(), Error> {
-        let dc = tile.channels;
-        let row = tile.width * dc;
-        for r in 0..tile.height {
-            let dst = ((tile.y + r) * self.width + tile.x) * dc;
-            let src = r * row;
-            let (Some(d), Some(s)) = (
-                self.descriptors.get_mut(dst..dst + row),
-                tile.descriptors.get(src..src + row),
-            ) else {
-                return Err(Error::KernelShape);
-            };
-            d.copy_from_slice(s);
-            if let Some(att) = self.attention.as_deref_mut() {
-                for col in 0..tile.width {
-                    for k in 0..tile.scales {
-                        let i = ((tile.y + r) * self.width + tile.x + col) * tile.scales + k;
-                        let v = tile.attention(col, r, k).ok_or(Error::KernelShape)?;
-                        *att.get_mut(i).ok_or(Error::KernelShape)? = v;
-                    }
-                }
-            }
-        }
-        Ok(())
-    }
-}
-
 /// Convenience over [`extract()`]: fills `descriptors` (`H·W·channels`, row-major HWC, the layout
 /// of the `.npy` output) and, if given, `attention` (`H·W·K` Q15 weights; attention models only).
 ///
@@ -934,22 +794,7 @@ pub fn extract_planned<S: DescriptorSink>(
     scratch: &mut [i8],
     sink: &mut S,
 ) -> Result<(), ExtractError<S::Error>> {
-    let model = prepared.model();
-    if !plan.is_for(model, image.width(), image.height()) {
-        return Err(Error::PlanMismatch.into());
-    }
-    check_input(model, image)?;
-    let kernel = prepared.kernel();
-    run_planned(
-        model,
-        Some(prepared),
-        kernel,
-        plan,
-        image,
-        scratch,
-        sink,
-        None,
-    )
+    run_on_plan(prepared, plan, image, scratch, sink, None)
 }
 
 /// [`extract_planned`], telling `observer` where each [`Stage`] begins and ends: the same
@@ -966,20 +811,31 @@ pub fn extract_observed<S: DescriptorSink>(
     sink: &mut S,
     observer: &dyn ExtractObserver,
 ) -> Result<(), ExtractError<S::Error>> {
+    run_on_plan(prepared, plan, image, scratch, sink, Some(observer))
+}
+
+/// The plan-made-once entry points' shared body: the plan must be this model's and size's.
+fn run_on_plan<S: DescriptorSink>(
+    prepared: &Prepared<'_, '_>,
+    plan: &Plan,
+    image: &ImageView<'_>,
+    scratch: &mut [i8],
+    sink: &mut S,
+    observer: Option<&dyn ExtractObserver>,
+) -> Result<(), ExtractError<S::Error>> {
     let model = prepared.model();
     if !plan.is_for(model, image.width(), image.height()) {
         return Err(Error::PlanMismatch.into());
     }
     check_input(model, image)?;
-    let kernel = prepared.kernel();
     run_planned(
         model,
         Some(prepared),
-        kernel,
+        prepared.kernel(),
         plan,
         image,
         scratch,
         sink,
-        Some(observer),
+        observer,
     )
 }
