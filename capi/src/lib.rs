@@ -145,6 +145,38 @@ fn extracted(result: Result<(), ExtractError<i32>>) -> Result<(), Status> {
     }
 }
 
+/// The image, the scratch and the sink of a tile-delivering entry point, checked the same way
+/// for each: pointers first, then the image's description.
+struct TileCall<'a> {
+    image: ImageView<'a>,
+    scratch: &'a mut [i8],
+    sink: CallbackSink,
+}
+
+/// # Safety
+/// `image` is NULL or points to a valid `AutoscalerImage` whose `pixels` is NULL or points to
+/// `len` readable bytes; `scratch` is NULL or points to `scratch_len` writable bytes no one
+/// else uses during the call; `sink` may be called with `user`.
+#[allow(unsafe_code)]
+unsafe fn tile_call<'a>(
+    image: *const AutoscalerImage,
+    scratch: *mut i8,
+    scratch_len: usize,
+    sink: AutoscalerTileFn,
+    user: *mut c_void,
+) -> Result<TileCall<'a>, Status> {
+    // SAFETY: the caller's contract.
+    let (image, scratch) = unsafe { (raw::get(image)?, raw::slice_mut(scratch, scratch_len)?) };
+    sink.ok_or(Status::NullPointer)?;
+    // SAFETY: the caller's contract for the pixels.
+    let image = unsafe { image_view(image)? };
+    Ok(TileCall {
+        image,
+        scratch,
+        sink: CallbackSink { f: sink, user },
+    })
+}
+
 // ---------------------------------------------------------------------------------------------
 // The extern functions. Each checks its pointers through `raw` before anything else.
 #[allow(unsafe_code)]
@@ -472,25 +504,20 @@ mod ffi {
     ) -> AutoscalerStatus {
         code((|| {
             // SAFETY: the caller's contract.
-            let (model, image, c, scratch) = unsafe {
+            let (model, c, mut call) = unsafe {
                 (
                     raw::get(model)?,
-                    raw::get(image)?,
                     raw::get(config)?,
-                    raw::slice_mut(scratch, scratch_len)?,
+                    tile_call(image, scratch, scratch_len, sink, user)?,
                 )
             };
-            let model = handle::get(model)?;
-            sink.ok_or(Status::NullPointer)?;
-            // SAFETY: the caller's contract for the pixels.
-            let image = unsafe { image_view(image)? };
-            let config = super::config(c)?;
+            let (model, config) = (handle::get(model)?, super::config(c)?);
             extracted(extract(
                 model,
-                &image,
+                &call.image,
                 &config,
-                scratch,
-                &mut CallbackSink { f: sink, user },
+                call.scratch,
+                &mut call.sink,
             ))
         })())
     }
@@ -513,25 +540,20 @@ mod ffi {
     ) -> AutoscalerStatus {
         code((|| {
             // SAFETY: the caller's contract.
-            let (prepared, image, c, scratch) = unsafe {
+            let (prepared, c, mut call) = unsafe {
                 (
                     raw::get(prepared)?,
-                    raw::get(image)?,
                     raw::get(config)?,
-                    raw::slice_mut(scratch, scratch_len)?,
+                    tile_call(image, scratch, scratch_len, sink, user)?,
                 )
             };
-            let prepared = handle::get(prepared)?;
-            sink.ok_or(Status::NullPointer)?;
-            // SAFETY: the caller's contract for the pixels.
-            let image = unsafe { image_view(image)? };
-            let config = super::config(c)?;
+            let (prepared, config) = (handle::get(prepared)?, super::config(c)?);
             extracted(extract_prepared(
                 prepared,
-                &image,
+                &call.image,
                 &config,
-                scratch,
-                &mut CallbackSink { f: sink, user },
+                call.scratch,
+                &mut call.sink,
             ))
         })())
     }
@@ -554,24 +576,20 @@ mod ffi {
     ) -> AutoscalerStatus {
         code((|| {
             // SAFETY: the caller's contract.
-            let (prepared, plan, image, scratch) = unsafe {
+            let (prepared, plan, mut call) = unsafe {
                 (
                     raw::get(prepared)?,
                     raw::get(plan)?,
-                    raw::get(image)?,
-                    raw::slice_mut(scratch, scratch_len)?,
+                    tile_call(image, scratch, scratch_len, sink, user)?,
                 )
             };
             let (prepared, plan) = (handle::get(prepared)?, handle::get(plan)?);
-            sink.ok_or(Status::NullPointer)?;
-            // SAFETY: the caller's contract for the pixels.
-            let image = unsafe { image_view(image)? };
             extracted(extract_planned(
                 prepared,
                 plan,
-                &image,
-                scratch,
-                &mut CallbackSink { f: sink, user },
+                &call.image,
+                call.scratch,
+                &mut call.sink,
             ))
         })())
     }
