@@ -281,6 +281,7 @@ def match(
     points: Optional[Union[np.ndarray, Sequence[Tuple[int, int]]]] = None,
     step: int = 8,
     whole_image: bool = False,
+    search: Optional[str] = None,
     threads: Optional[int] = None,
     similarity: Optional[str] = None,
     radius: Optional[int] = None,
@@ -309,7 +310,8 @@ def match(
     Source points: a grid centred in A (``step``, default 8) or ``points`` (``(N, 2)``
     integer ``x, y``). Search: a window of ``radius`` (default 32; ``radius_y`` vertically, 0
     for a rectified pair) or ``whole_image=True`` (mutual nearest neighbours over all of B,
-    cosine; ``threads``). ``similarity``: ``"cosine"`` or ``"dot"`` (default: cosine for
+    cosine; ``threads``; ``search``: ``"coarse-to-fine"``, the default, linear in the pixels,
+    or ``"exhaustive"``, every pixel for every point, quadratic). ``similarity``: ``"cosine"`` or ``"dot"`` (default: cosine for
     whole-image, dot otherwise). Filters in order: ``min_score``, ``ratio``, forward-backward
     ``fb_threshold`` (default 3 px; ``no_fb=True`` skips it), ``mutual``; then sub-pixel
     refinement (``subpixel``), neighbour ``support`` (``support_radius``,
@@ -343,6 +345,7 @@ def match(
         points=point_array,
         step=step,
         whole_image=whole_image,
+        search=search,
         threads=threads,
         similarity=similarity,
         radius=radius,

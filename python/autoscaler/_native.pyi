@@ -62,6 +62,7 @@ def match_maps(
     points: Optional[npt.NDArray[np.int64]] = None,
     step: int = 8,
     whole_image: bool = False,
+    search: Optional[str] = None,
     threads: Optional[int] = None,
     similarity: Optional[str] = None,
     radius: Optional[int] = None,

@@ -131,7 +131,7 @@ fn stages_list<'py>(py: Python<'py>, stages: &[StageCount]) -> PyResult<Bound<'p
 /// (`autoscaler.match`, which checks the models first).
 #[pyfunction]
 #[pyo3(signature = (
-    a, b, *, points=None, step=8, whole_image=false, threads=None, similarity=None,
+    a, b, *, points=None, step=8, whole_image=false, search=None, threads=None, similarity=None,
     radius=None, radius_y=None, fb_threshold=None, no_fb=false, mutual=false, min_score=None,
     ratio=None, subpixel=true, support=None, support_radius=None, support_tolerance=None,
     geometry=None, inlier_threshold=None, seed=None
@@ -144,6 +144,7 @@ fn match_maps<'py>(
     points: Option<PyReadonlyArray2<'py, i64>>,
     step: usize,
     whole_image: bool,
+    search: Option<&str>,
     threads: Option<usize>,
     similarity: Option<&str>,
     radius: Option<usize>,
@@ -189,6 +190,7 @@ fn match_maps<'py>(
         "whole_image=True",
         whole_image,
     )?;
+    conflicts("search", search.is_some(), "whole_image=True", whole_image)?;
     conflicts(
         "support_radius",
         support_radius.is_some(),
@@ -227,6 +229,15 @@ fn match_maps<'py>(
             )))
         }
     };
+    let whole_image_search = match search {
+        None | Some("coarse-to-fine") => SearchArg::CoarseToFine,
+        Some("exhaustive") => SearchArg::Exhaustive,
+        Some(other) => {
+            return Err(value_error(format!(
+                "search must be 'coarse-to-fine' or 'exhaustive', got {other:?}"
+            )))
+        }
+    };
     let geometry = match geometry {
         None => None,
         Some("homography") => Some(GeometryArg::Homography),
@@ -241,8 +252,8 @@ fn match_maps<'py>(
         step,
         points: None,
         whole_image,
-        // The CLI's default; the memory limit is the CLI's guard before loading pictures.
-        search: SearchArg::CoarseToFine,
+        search: whole_image_search,
+        // The CLI's guard before it loads pictures; here the maps are the caller's already.
         max_memory: None,
         threads,
         similarity,
