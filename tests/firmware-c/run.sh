@@ -23,19 +23,9 @@
 # (auto, rustup or debian: tools/scripts/cross-toolchain.sh), FW_QEMU_TIMEOUT (default 300 s).
 # Installs gcc-arm-none-eabi and qemu-system-arm when missing and run as root.
 set -euo pipefail
-fw="$(cd "$(dirname "$0")" && pwd)"
-root="$(cd "$fw/../.." && pwd)"
-cd "$root"
-say() { printf 'firmware-c: %s\n' "$*"; }
-die() { printf 'firmware-c: error: %s\n' "$*" >&2; exit 1; }
-
-update_docs=0
-for arg in "$@"; do
-    case $arg in
-        --update-docs) update_docs=1 ;;
-        *) die "unknown argument '$arg' (usage: tests/firmware-c/run.sh [--update-docs])" ;;
-    esac
-done
+name=firmware-c
+# shellcheck source=../firmware/prologue.sh
+source "$(dirname "$0")/../firmware/prologue.sh" "$@"
 
 need=()
 command -v arm-none-eabi-gcc >/dev/null || need+=(gcc-arm-none-eabi)

@@ -20,19 +20,9 @@
 # (default: every model-weights/*.asq, cheapest first); FW_REUSE=1 keeps a run's table from
 # tests/firmware/target/models/ when it is newer than its model (for adding a model).
 set -euo pipefail
-fw="$(cd "$(dirname "$0")" && pwd)"
-root="$(cd "$fw/../.." && pwd)"
-cd "$root"
-say() { printf 'models: %s\n' "$*"; }
-die() { printf 'models: error: %s\n' "$*" >&2; exit 1; }
-
-update_docs=0
-for arg in "$@"; do
-    case $arg in
-        --update-docs) update_docs=1 ;;
-        *) die "unknown argument '$arg' (usage: tests/firmware/models.sh [--update-docs])" ;;
-    esac
-done
+name=models
+# shellcheck source=prologue.sh
+source "$(dirname "$0")/prologue.sh" "$@"
 
 shipped=()
 for order in mcu mid single x2 x4; do

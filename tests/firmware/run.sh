@@ -33,22 +33,12 @@
 # descriptor digest) is timed around each tile it takes; the tables give the engine's figure,
 # the extraction less the sink's.
 set -euo pipefail
-fw="$(cd "$(dirname "$0")" && pwd)"
-root="$(cd "$fw/../.." && pwd)"
-cd "$root"
+name=firmware
+# shellcheck source=prologue.sh
+source "$(dirname "$0")/prologue.sh" "$@"
 
 target=thumbv7em-none-eabihf
 timeout_s="${FW_QEMU_TIMEOUT:-300}"
-say() { printf 'firmware: %s\n' "$*"; }
-die() { printf 'firmware: error: %s\n' "$*" >&2; exit 1; }
-
-update_docs=0
-for arg in "$@"; do
-    case $arg in
-        --update-docs) update_docs=1 ;;
-        *) die "unknown argument '$arg' (usage: tests/firmware/run.sh [--update-docs])" ;;
-    esac
-done
 
 for tool in qemu-system-arm llvm-size-22 llvm-objdump-22 python3; do
     command -v "$tool" >/dev/null || die "$tool not found (apt-get install qemu-system-arm llvm-22 lld-22)"
