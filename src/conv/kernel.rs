@@ -23,7 +23,7 @@ pub(crate) trait Kernel: Copy + Into<ConvKernel> {
     /// [`ConvKernel::available`] lists it, for tests and forcing it by name).
     const PREFERRED: bool = true;
     /// Whether [`Kernel::run`] takes strided calls (the vector kernels whose register block
-    /// reads a strip through [`super::mac::Blocked`], which then gathers each pixel's patch);
+    /// reads a strip through `mac::Blocked` (x86_64 and AArch64 only), which then gathers each pixel's patch);
     /// `false`: they run the portable loop.
     const STRIDED: bool = false;
     /// The token, where this CPU runs the kernel.

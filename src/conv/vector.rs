@@ -251,10 +251,10 @@ impl<T> Strip<T> {
     /// taps in the order of the weights `[ky][kx]`, each tap's input pixel laid out as in this
     /// strip).
     ///
-    /// Why: [`super::mac::accumulate`] reads tap `(ky, kx)` of pixel `p` at strip pixel
+    /// Why: `mac::accumulate` reads tap `(ky, kx)` of pixel `p` at strip pixel
     /// `ky·strip_w + p + kx`, which holds only at stride 1. A pixel's `k²` taps of `G` groups
     /// are its `k²·G` groups read in order, so the packed weights of the `k × k` layer (tap by
-    /// tap, group by group, in both [`super::mac::Order`]s) are the weights of this 1×1 view
+    /// tap, group by group, in both `mac::Order`s) are the weights of this 1×1 view
     /// as they are: the same form, the same sums.
     // The AArch64 kernels do not take strided calls yet (their paths are tested under qemu).
     #[cfg_attr(target_arch = "aarch64", allow(dead_code))]
