@@ -9,6 +9,7 @@
 #   tools/scripts/fuzz.sh [SECONDS] [TARGET…]
 #     SECONDS  run time per target (default 20: CI's bounded smoke run)
 #     TARGET   only these targets (default: all of fuzz/Cargo.toml's)
+#   FUZZ_RUNS=N  also stop each target after N executions (a campaign: SECONDS is then its cap)
 #
 # Each target starts from its committed seeds (fuzz/corpus/TARGET, read only) and keeps what
 # it finds in target/fuzz/corpus/TARGET (reused by the next run). A crash stops the script with
@@ -21,6 +22,12 @@ seconds=${1:-20}
 shift || true
 [[ "$seconds" =~ ^[0-9]+$ ]] && [ "$seconds" -gt 0 ] ||
     { echo "fuzz.sh: SECONDS must be a positive integer, got '$seconds'" >&2; exit 2; }
+runs=()
+if [ -n "${FUZZ_RUNS:-}" ]; then
+    [[ "$FUZZ_RUNS" =~ ^[0-9]+$ ]] && [ "$FUZZ_RUNS" -gt 0 ] ||
+        { echo "fuzz.sh: FUZZ_RUNS must be a positive integer, got '$FUZZ_RUNS'" >&2; exit 2; }
+    runs=(-runs="$FUZZ_RUNS")
+fi
 if ! command -v g++ >/dev/null; then
     if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
         echo "fuzz: apt-get install g++ (libFuzzer is C++)"
@@ -62,7 +69,7 @@ for t in "${targets[@]}"; do
     log="$out/$t.log"
     echo "fuzz: $t for ${seconds}s"
     start=$(date +%s)
-    if ! ASAN_OPTIONS=detect_leaks=0 "$bin" -max_total_time="$seconds" -timeout=10 -rss_limit_mb=2048 \
+    if ! ASAN_OPTIONS=detect_leaks=0 "$bin" -max_total_time="$seconds" "${runs[@]}" -timeout=10 -rss_limit_mb=2048 \
         -max_len=400000 -print_final_stats=1 \
         -artifact_prefix="$out/artifacts/$t/" "$out/corpus/$t" "fuzz/corpus/$t" >"$log" 2>&1; then
         tail -n 40 "$log" >&2
