@@ -5,9 +5,12 @@
 //! ```sh
 //! cargo run --release -p autoscaler-tools --example stack_probe -- list
 //! cargo run --release -p autoscaler-tools --example stack_probe -- ENTRY MODEL.asq STACK_BYTES
+//! cargo run --release -p autoscaler-tools --example stack_probe -- packing MODEL.asq
 //! ```
 //!
-//! Prints a checksum of the entry's output on success (the same on every stack size).
+//! Prints a checksum of the entry's output on success (the same on every stack size);
+//! `packing` prints each kernel's `packing_len` for the model (the scratch an unprepared run
+//! adds).
 
 #[path = "../tests/stack_entries/mod.rs"]
 mod stack_entries;
@@ -20,6 +23,15 @@ fn main() -> ExitCode {
         [list] if list == "list" => {
             for name in stack_entries::names() {
                 println!("{name}");
+            }
+            ExitCode::SUCCESS
+        }
+        [packing, model] if packing == "packing" => {
+            let blob = std::fs::read(model).expect("model blob");
+            let model = autoscaler::Model::parse(&blob).expect("model parses");
+            for kernel in autoscaler::conv::ConvKernel::available() {
+                let bytes = autoscaler::packing_len(&model, kernel);
+                println!("{} {bytes}", kernel.name());
             }
             ExitCode::SUCCESS
         }
@@ -38,7 +50,9 @@ fn main() -> ExitCode {
             }
         }
         _ => {
-            eprintln!("usage: stack_probe list | stack_probe ENTRY MODEL.asq STACK_BYTES");
+            eprintln!(
+                "usage: stack_probe list | stack_probe ENTRY MODEL.asq STACK_BYTES | stack_probe packing MODEL.asq"
+            );
             ExitCode::from(2)
         }
     }

@@ -5,10 +5,11 @@
 //! result as on the main thread's. docs/RELIABILITY.md ("Bounded stack") has the measured
 //! figures (`tools/scripts/stack.sh`).
 //!
-//! The bound is for optimised builds (`cargo test --release`), as the engine ships; an
-//! unoptimised build keeps every temporary in its own stack slot, so the debug run of this test
-//! checks a looser bound (see [`LIMIT`]). A stack overflow aborts the test process: that is the
-//! failure.
+//! The bound is for optimised builds (`cargo test --release`, README's test command, which CI
+//! runs: 4–5 s), as the engine ships. An unoptimised build keeps every temporary in its own
+//! stack slot, so its frames are not the shipped ones, and its 350 runs take 4 minutes there:
+//! the tests are ignored in debug builds. A stack overflow aborts the test process: that is
+//! the failure.
 
 mod stack_entries;
 
@@ -21,22 +22,14 @@ const BOUND: usize = 64 * 1024;
 /// `extract_prepared`: 6.5 KiB on x86-64) it needs up to 70 KiB.
 const PAIRS_BOUND: usize = 72 * 1024;
 
-/// The stack each entry gets: [`BOUND`] (or [`PAIRS_BOUND`]) in optimised builds, 4 × that
-/// in debug builds.
+/// The stack each entry gets.
 fn limit(entry: &str) -> usize {
-    let bound = if entry.ends_with("/pairs") && !entry.starts_with("conv") {
+    if entry.ends_with("/pairs") && !entry.starts_with("conv") {
         PAIRS_BOUND
     } else {
         BOUND
-    };
-    if cfg!(debug_assertions) {
-        4 * bound
-    } else {
-        bound
     }
 }
-
-const LIMIT: &str = "64 KiB optimised, 256 KiB debug";
 
 fn model(name: &str) -> Vec<u8> {
     let path = format!(
@@ -46,7 +39,24 @@ fn model(name: &str) -> Vec<u8> {
     std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"))
 }
 
+/// Names the kernels of this architecture the CPU lacks: their entries are not run.
+fn note_skipped() {
+    let kernels: &[&str] = if cfg!(target_arch = "x86_64") {
+        &["vnni512", "avxvnni", "avx2", "block8", "pairs"]
+    } else if cfg!(target_arch = "aarch64") {
+        &["sdot", "neon", "block8", "pairs"]
+    } else {
+        &["block8", "pairs"]
+    };
+    for k in kernels {
+        if autoscaler::conv::ConvKernel::by_name(k).is_none() {
+            eprintln!("stack_bound: this CPU lacks the {k} kernel; its entries are skipped");
+        }
+    }
+}
+
 fn check(model_name: &str) {
+    note_skipped();
     let blob = model(model_name);
     for entry in stack_entries::names() {
         if entry == "baseline" {
@@ -54,8 +64,12 @@ fn check(model_name: &str) {
         }
         let expected = stack_entries::run_on_stack(&entry, &blob, 16 << 20)
             .unwrap_or_else(|e| panic!("{entry} on {model_name}: {e}"));
-        let got = stack_entries::run_on_stack(&entry, &blob, limit(&entry))
-            .unwrap_or_else(|e| panic!("{entry} on {model_name} ({LIMIT}): {e}"));
+        let got = stack_entries::run_on_stack(&entry, &blob, limit(&entry)).unwrap_or_else(|e| {
+            panic!(
+                "{entry} on {model_name} ({} KiB): {e}",
+                limit(&entry) / 1024
+            )
+        });
         assert_eq!(
             got, expected,
             "{entry} on {model_name}: other bytes on a small stack"

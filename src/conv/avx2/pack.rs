@@ -47,7 +47,8 @@ pub(super) const WINOGRAD_TAPS: usize = 16;
 /// `vpmuldq` lane order: per 8 channels the 4 even ones, then the 4 odd ones), then bias and
 /// multiplier (i32, channel order, one row of words for both).
 pub(super) const CONSTANT_ROWS: usize = 4;
-/// Largest prepared form, the stack buffer of an unprepared call.
+/// Largest form an unprepared call takes: `extract` packs it into scratch
+/// (`packing_len`), a direct `conv` call on the stack only within `vector::STACK_FORM_WORDS`.
 pub(super) const WORDS_MAX: usize = CONSTANT_ROWS * COUT_MAX + 1 + PACK_MAX / 4;
 
 /// The position of channel `o`'s i64 constant in a fast row: per 8 channels, the even
@@ -191,7 +192,7 @@ pub(super) fn vnni_packed_len(g: &PackShape) -> usize {
 
 /// Packed-weight budget of the AVX-VNNI form in bytes: every 3×3 layer up to 64 × 64.
 pub(super) const VNNI_PACK_MAX: usize = 9 * 64 * 64;
-/// Largest AVX-VNNI form, the stack buffer of an unprepared call.
+/// Largest AVX-VNNI form an unprepared call takes (packed as [`WORDS_MAX`]'s).
 pub(super) const VNNI_WORDS_MAX: usize =
     CONSTANT_ROWS * COUT_MAX + 1 + COUT_MAX / 2 + VNNI_PACK_MAX / 8;
 

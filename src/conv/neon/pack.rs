@@ -48,7 +48,8 @@ pub(super) fn correction_words(g: &PackShape, form: Form) -> usize {
     }
 }
 
-/// Largest prepared form, the stack buffer of an unprepared call.
+/// Largest form an unprepared call takes: `extract` packs it into scratch
+/// (`packing_len`), a direct `conv` call on the stack only within `vector::STACK_FORM_WORDS`.
 pub(super) const WORDS_MAX: usize = COUT_MAX / 2 + PACK_MAX / 4;
 
 /// Words of [`prepare`]d form per layer, `None` when the layer is outside the budgets (it then

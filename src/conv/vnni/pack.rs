@@ -35,8 +35,9 @@ pub(super) fn packed_len(g: &PackShape) -> usize {
 /// weights: offset, mult, round, shift (general requantization, i64), fast round and shift
 /// (i64, vpmuldq lane order), fast offset and mult (i32, one row of words for both).
 pub(super) const CONSTANT_ROWS: usize = 7;
-/// The stack buffer of an unprepared call: the form of a layer within [`STACK_PACK_MAX`] (a
-/// larger one's call runs the portable kernel, `vector::with_stack_form`).
+/// Largest form an unprepared call takes: a layer within [`STACK_PACK_MAX`] (a larger one's
+/// call runs the portable kernel); `extract` packs it into scratch (`packing_len`), a direct
+/// `conv` call on the stack only within `vector::STACK_FORM_WORDS`.
 pub(super) const WORDS_MAX: usize = CONSTANT_ROWS * COUT_MAX + 1 + STACK_PACK_MAX / 8;
 
 /// Writes the layer's form for this kernel into `words` (exactly [`prepared_words`] long and
