@@ -260,7 +260,10 @@ const CHUNK: usize = 8;
 /// `x − z_in` (padding taps are 0, so borders need no special case), widen each output
 /// channel's filter once per block and multiply it into all patches in one loop of i16 × i16 →
 /// i32 reductions — the `pmaddwd` / SMLAD shape. Stack: about 9 KiB (patches + widened
-/// filter). Depthwise layers ([`LayerKind::Depthwise3x3`]) have their own loop.
+/// filter). Depthwise layers ([`LayerKind::Depthwise3x3`]) have their own loop. A vector
+/// kernel called without a prepared form packs one on the stack if it fits 34 KiB, else runs
+/// the portable loop: at most 60 KiB of thread stack in all on x86-64, release
+/// (docs/RELIABILITY.md, "Bounded stack"; a prepared call, at most 41 KiB).
 ///
 /// # Errors
 /// [`Error::KernelShape`] if the maps' channels differ from the layer's, a buffer is shorter

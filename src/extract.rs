@@ -81,6 +81,11 @@ fn copy_region(
 /// every tile size. `scratch` must hold at least [`crate::scratch_len`] bytes for the same
 /// model, image size and configuration; the extra is unused. Nothing is allocated.
 ///
+/// Stack: at most 56 KiB of thread stack on x86-64 with the AVX2 kernel, 48 KiB with the
+/// others, 69 KiB with the Cortex-M kernel [`ConvKernel::Pairs`] chosen on a host (release
+/// builds; docs/RELIABILITY.md, "Bounded stack"). It packs each layer's form for the vector
+/// kernels into [`crate::packing_len`] bytes of `scratch`, not on the stack.
+///
 /// # Errors
 /// [`ExtractError::Engine`] with [`Error::InputMismatch`] (gray model, RGB image or the reverse),
 /// [`Error::ScratchTooSmall`], or any error of [`Plan::new`] — checked before any tile is
@@ -752,6 +757,8 @@ fn op_map_mut<'d>(
 /// Convenience over [`extract()`]: fills `descriptors` (`H·W·channels`, row-major HWC, the layout
 /// of the `.npy` output) and, if given, `attention` (`H·W·K` Q15 weights; attention models only).
 ///
+/// Stack: as [`extract()`]'s (56 KiB at most on x86-64, 69 KiB with [`ConvKernel::Pairs`]).
+///
 /// # Errors
 /// [`Error::OutputSizeMismatch`] if a buffer's length is not exactly the image's; otherwise as
 /// [`extract()`].
@@ -794,6 +801,10 @@ pub fn extract_into(
 /// [`crate::extract()`] with the kernel and layer forms of `prepared` (the `kernel` field of
 /// `config` is ignored): the same bytes, without re-preparing layers per tile.
 ///
+/// Stack: at most 57 KiB on x86-64 (AVX2; 49 KiB with the other kernels, 70 KiB with
+/// [`ConvKernel::Pairs`] on a host), the plan it makes (6.5 KiB) included
+/// (docs/RELIABILITY.md, "Bounded stack").
+///
 /// # Errors
 /// As [`crate::extract()`].
 pub fn extract_prepared<S: DescriptorSink>(
@@ -819,6 +830,10 @@ pub fn extract_prepared<S: DescriptorSink>(
 /// an extraction on the Cortex-M7 (`plan_instructions` of `tests/firmware/run.sh`), spent once
 /// instead of per frame.
 ///
+/// Stack: at most 51 KiB on x86-64 (AVX2; 43 KiB with the other kernels, 64 KiB with
+/// [`ConvKernel::Pairs`] on a host); on Cortex-M the whole firmware around it, 55 KiB
+/// (`tests/firmware/RESULTS.md`; docs/RELIABILITY.md, "Bounded stack").
+///
 /// # Errors
 /// [`Error::PlanMismatch`] if `plan` was made for another model or image size
 /// ([`Plan::is_for`]); otherwise as [`crate::extract()`] (its planning errors were `plan`'s to
@@ -836,6 +851,8 @@ pub fn extract_planned<S: DescriptorSink>(
 /// [`extract_planned`], telling `observer` where each [`Stage`] begins and ends: the same
 /// bytes, for a profiler that times ops from outside the engine (the tools crate's
 /// `op_profile` example). The other entry points run without an observer.
+///
+/// Stack: as [`extract_planned`]'s (51 KiB at most on x86-64, without the observer's own).
 ///
 /// # Errors
 /// As [`extract_planned`].

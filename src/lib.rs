@@ -81,7 +81,8 @@
 //! scratch); the only documented panics are [`digest`]'s checks of caller bugs.
 //!
 //! # Scratch and halo cost
-//! Scratch bytes ([`scratch_len`]) and MACs relative to an untiled run ([`Macs::overhead`];
+//! Scratch bytes ([`Plan::scratch_len`]; an unprepared run adds [`packing_len`]) and MACs
+//! relative to an untiled run ([`Macs::overhead`];
 //! `cargo run --release --example scratch_table` prints the table) for the shipped model's
 //! shape (x4: factors ½, 1, 3⁄2, 2; C = 32; 5 + 4 blocks; RGB):
 //!
@@ -99,8 +100,10 @@
 //! 3×3 layers at factor 1 (feature + attention net), 11 at the other factors. Besides scratch,
 //! a run uses about 58 KiB of stack on Cortex-M (the kernels' working arrays, 18 KiB of them the
 //! filters widened from the blob; at most 59,208 B painted high-water for the shipped models,
-//! `tests/firmware/MODELS.md`; about 64 KiB where the AVX-512
-//! VNNI kernel runs on an unprepared model, packing each layer's weights on the stack).
+//! `tests/firmware/MODELS.md`). On x86-64 no entry point needs a thread stack over 57 KiB
+//! (release; 70 KiB with the Cortex-M kernel forced on a host): an unprepared run packs each
+//! layer's form for the vector kernels into [`packing_len`] bytes of its scratch, which
+//! [`scratch_len`] includes (docs/RELIABILITY.md, "Bounded stack").
 //!
 //! # Prepare once, extract many
 //! [`Prepared::new`] computes the form of each conv layer that one kernel wants into persistent

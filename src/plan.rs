@@ -511,6 +511,9 @@ pub struct Plan {
 impl Plan {
     /// Plans a run of `model` on a `width × height` image.
     ///
+    /// Stack: 33 KiB of thread stack on x86-64, release (docs/RELIABILITY.md, "Bounded
+    /// stack"); [`crate::scratch_len`], which plans, the same.
+    ///
     /// # Errors
     /// [`Error::InvalidImageSize`] (zero side or above [`MAX_DIMENSION`]),
     /// [`Error::InvalidTileSize`] (zero tile side), [`Error::NoAttention`] (attention output
@@ -638,7 +641,9 @@ impl Plan {
         self.model == model_key(model) && (self.width, self.height) == (width, height)
     }
 
-    /// Exact scratch bytes the run uses.
+    /// Exact scratch bytes a prepared run on this plan uses ([`crate::extract_prepared`],
+    /// [`crate::extract_planned`]); an unprepared one also packs layers into its scratch
+    /// ([`crate::scratch_len`]).
     pub fn scratch_len(&self) -> usize {
         self.scratch_len
     }
@@ -768,8 +773,8 @@ fn model_key(model: &Model<'_>) -> (usize, u32) {
 /// [`crate::extract_into`] (unprepared), [`crate::packing_len`] for the kernel they run
 /// (`config.kernel`, else [`ConvKernel::detect`]): the largest layer form a vector kernel
 /// packs per call, in scratch rather than on the stack (0 for the portable kernels, so on
-/// Cortex-M; on x86-64, for example, 39 KiB for the mid model with the AVX-512 VNNI kernel
-/// and 130 KiB with AVX2, docs/RELIABILITY.md "Bounded stack"). The stack bound holds only
+/// Cortex-M; on x86-64 for the shipped models 10–46 KiB with the VNNI kernels and 33–82 KiB
+/// with AVX2, docs/RELIABILITY.md "Bounded stack"). The stack bound holds only
 /// with it: an unprepared run given just [`Plan::scratch_len`] bytes returns
 /// [`Error::ScratchTooSmall`]. With tiles ([`ExtractConfig::new`]) it does not grow
 /// with the image, only with the tile size and the model (for tiles smaller than the image);

@@ -82,6 +82,9 @@ impl<'m, 'p> Prepared<'m, 'p> {
     /// Prepares every conv layer of `model` for `kernel` into the first
     /// [`prepared_len`]`(model, kernel)` words of `memory`; the rest is not touched.
     ///
+    /// Stack: under 1 KiB above a thread's own on x86-64, release (docs/RELIABILITY.md,
+    /// "Bounded stack").
+    ///
     /// # Errors
     /// [`Error::PreparedTooSmall`] when `memory` is shorter than that.
     pub fn new(

@@ -80,6 +80,9 @@ impl<'a> Model<'a> {
     ///
     /// Zero-copy: the returned model borrows `bytes`; the buffer needs no alignment.
     ///
+    /// Stack: 47 KiB of thread stack on x86-64, release (docs/RELIABILITY.md, "Bounded
+    /// stack").
+    ///
     /// # Errors
     /// The first violated rule as a [`FormatError`]; no input makes this function panic.
     pub fn parse(bytes: &'a [u8]) -> Result<Self, FormatError> {
