@@ -171,8 +171,10 @@ fn streamed_runs_reproduce_the_pins_and_the_mcu_scratch() {
         ((160, 120), 287_480),
         ((640, 480), 1_157_600),
     ] {
+        // The plan's scratch, what the firmware's prepared runs take (`scratch_len` adds this
+        // CPU's vector-kernel packing space for unprepared runs).
         assert_eq!(
-            scratch_len(&model, w, h, &ExtractConfig::streamed(w, 1)),
+            Plan::new(&model, w, h, &ExtractConfig::streamed(w, 1)).map(|p| p.scratch_len()),
             Ok(bytes),
             "mcu-c32 streamed at {w}x{h}"
         );
