@@ -15,9 +15,15 @@ pub(super) fn with_spare<R>(f: impl FnOnce(ConvWork<'_>) -> R) -> R {
     f(ConvWork::Spare(&mut [0; SPARE_WORDS]))
 }
 
-/// `f` on zeroed [`ConvBuffers`] of this frame (out of line: only [`ConvKernel::Pairs`] runs
-/// hold them).
-#[inline(never)]
+/// `f` on zeroed [`ConvBuffers`] of this frame (out of line on the hosts: only
+/// [`ConvKernel::Pairs`] runs hold them). Inlined on the targets without vector kernels, where
+/// `Pairs` is the kernel that runs: out of line, fat LTO built the buffers in a temporary and
+/// copied them (Cortex-M7, 31 KiB more stack; `tests/firmware/RESULTS.md`).
+#[cfg_attr(any(target_arch = "x86_64", target_arch = "aarch64"), inline(never))]
+#[cfg_attr(
+    not(any(target_arch = "x86_64", target_arch = "aarch64")),
+    inline(always)
+)]
 pub(super) fn with_conv_buffers<R>(f: impl FnOnce(ConvWork<'_>) -> R) -> R {
     let mut buffers = ConvBuffers::new();
     f(ConvWork::Pairs(&mut buffers))
