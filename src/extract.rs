@@ -27,7 +27,7 @@ mod sink;
 mod work;
 use sink::FullBuffer;
 pub use sink::{DescriptorSink, DescriptorTile, ExtractObserver, Stage};
-use work::{with_conv_buffers, with_spare, ConvWork, Working};
+use work::{ConvWork, Working};
 
 /// Splits `n` elements off the front of `buf`.
 fn take<'s>(buf: &mut &'s mut [i8], n: usize) -> Result<&'s mut [i8], Error> {
@@ -202,11 +202,14 @@ fn run_planned<S: DescriptorSink>(
         feature_maps: [(0, 0); MAX_SCALES],
         feature_rings: [None; MAX_SCALES],
     };
-    // The Cortex-M kernel's working arrays (31 KiB) only where it runs: in a frame of their
-    // own, so that no other kernel's run holds them on its stack.
-    let go = |conv: ConvWork<'_>| {
+    // Where `Pairs` is the kernel that runs (no vector kernels: Cortex-M), its working arrays
+    // in this frame and the schedule inlined, so that fat LTO folds both into the caller's
+    // frame: in a frame or closure of their own they cost the M7 7 to 39 KB more stack.
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        let mut buffers = crate::conv::ConvBuffers::new();
         let mut work = Working {
-            conv,
+            conv: ConvWork::Pairs(&mut buffers),
             tables: RequantTables::new(),
             pack,
         };
@@ -219,17 +222,43 @@ fn run_planned<S: DescriptorSink>(
             &mut work,
             sink,
         )
-    };
-    if kernel == ConvKernel::Pairs {
-        with_conv_buffers(go)
-    } else {
-        with_spare(go)
+    }
+    // On the hosts the Cortex-M kernel's working arrays (31 KiB) only where it runs: in a
+    // frame of their own, so that no other kernel's run holds them on its stack.
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+    {
+        let go = |conv: ConvWork<'_>| {
+            let mut work = Working {
+                conv,
+                tables: RequantTables::new(),
+                pack,
+            };
+            run_schedule(
+                &run,
+                pyr,
+                &mut slots,
+                &mut streams,
+                &mut out,
+                &mut work,
+                sink,
+            )
+        };
+        if kernel == ConvKernel::Pairs {
+            work::with_conv_buffers(go)
+        } else {
+            work::with_spare(go)
+        }
     }
 }
 
 /// The tiles or strips of `run`'s plan, each scale's ops and then the fusion, each finished
-/// tile handed to `sink`.
-#[inline(never)]
+/// tile handed to `sink`. Out of line on the hosts, inlined where `Pairs` runs (see
+/// [`run_planned`]).
+#[cfg_attr(any(target_arch = "x86_64", target_arch = "aarch64"), inline(never))]
+#[cfg_attr(
+    not(any(target_arch = "x86_64", target_arch = "aarch64")),
+    inline(always)
+)]
 fn run_schedule<S: DescriptorSink>(
     run: &Run<'_, '_>,
     pyr: &mut [i8],
@@ -831,8 +860,8 @@ pub fn extract_prepared<S: DescriptorSink>(
 /// instead of per frame.
 ///
 /// Stack: at most 51 KiB on x86-64 (AVX2; 43 KiB with the other kernels, 64 KiB with
-/// [`ConvKernel::Pairs`] on a host); on Cortex-M the whole firmware around it, 55 KiB
-/// (`tests/firmware/RESULTS.md`; docs/RELIABILITY.md, "Bounded stack").
+/// [`ConvKernel::Pairs`] on a host); on Cortex-M the whole firmware around it, 54 692 bytes
+/// on the M7 (`tests/firmware/RESULTS.md`; docs/RELIABILITY.md, "Bounded stack").
 ///
 /// # Errors
 /// [`Error::PlanMismatch`] if `plan` was made for another model or image size

@@ -11,18 +11,20 @@ use crate::ops::RequantTables;
 /// `f` on up-sampling's working memory alone, in this frame (out of line: the
 /// [`ConvKernel::Pairs`] runs, whose stack is the largest, lend theirs).
 #[inline(never)]
+#[cfg_attr(
+    not(any(target_arch = "x86_64", target_arch = "aarch64")),
+    allow(dead_code)
+)]
 pub(super) fn with_spare<R>(f: impl FnOnce(ConvWork<'_>) -> R) -> R {
     f(ConvWork::Spare(&mut [0; SPARE_WORDS]))
 }
 
-/// `f` on zeroed [`ConvBuffers`] of this frame (out of line on the hosts: only
-/// [`ConvKernel::Pairs`] runs hold them). Inlined on the targets without vector kernels, where
-/// `Pairs` is the kernel that runs: out of line, fat LTO built the buffers in a temporary and
-/// copied them (Cortex-M7, 31 KiB more stack; `tests/firmware/RESULTS.md`).
-#[cfg_attr(any(target_arch = "x86_64", target_arch = "aarch64"), inline(never))]
+/// `f` on zeroed [`ConvBuffers`] of this frame (out of line: only [`ConvKernel::Pairs`] runs
+/// hold them; the targets without vector kernels hold them in `run_planned`'s).
+#[inline(never)]
 #[cfg_attr(
     not(any(target_arch = "x86_64", target_arch = "aarch64")),
-    inline(always)
+    allow(dead_code)
 )]
 pub(super) fn with_conv_buffers<R>(f: impl FnOnce(ConvWork<'_>) -> R) -> R {
     let mut buffers = ConvBuffers::new();
