@@ -2,7 +2,7 @@
 //! forwards ([`crate::graph`]: the feature net, and at factor 1 the attention net sharing F_1
 //! and its softmax head), then fusion; the tile goes to the caller's sink.
 //!
-//! Two schedules ([`Schedule`]) share the op dispatch and the fusion: independent tiles in
+//! Two schedules ([`crate::Schedule`]) share the op dispatch and the fusion: independent tiles in
 //! shared slot buffers, or streamed strips of column bands where every op's new rows go into its
 //! own ring buffer and the rows earlier strips computed are reused.
 
@@ -19,7 +19,7 @@ use crate::numerics::MAX_SCALES;
 use crate::numerics::{correct_descriptor_norm, normalize_descriptor};
 use crate::ops::{add_region, concat_region_with, upsample_region_with, RequantTables};
 use crate::plan::stream_reads;
-use crate::plan::{AxisRegions, ExtractConfig, Plan, Schedule, StreamDone, StreamStep};
+use crate::plan::{AxisRegions, ExtractConfig, Plan, StreamDone, StreamStep};
 use crate::prepare::Prepared;
 use crate::pyramid::InputTables;
 
@@ -27,7 +27,7 @@ mod sink;
 mod work;
 use sink::FullBuffer;
 pub use sink::{DescriptorSink, DescriptorTile, ExtractObserver, Stage};
-use work::{ConvWork, Working};
+use work::{run_schedule, ConvWork, Working};
 
 /// Splits `n` elements off the front of `buf`.
 fn take<'s>(buf: &mut &'s mut [i8], n: usize) -> Result<&'s mut [i8], Error> {
@@ -77,7 +77,7 @@ fn copy_region(
 }
 
 /// Computes the descriptor map of `image` with `model`, tile by tile, and hands each tile to
-/// `sink` (row-major tile order; band by band for [`Schedule::Rows`]). Integer-only (NUMERICS.md); the output is bit-identical for
+/// `sink` (row-major tile order; band by band for [`crate::Schedule::Rows`]). Integer-only (NUMERICS.md); the output is bit-identical for
 /// every tile size. `scratch` must hold at least [`crate::scratch_len`] bytes for the same
 /// model, image size and configuration; the extra is unused. Nothing is allocated.
 ///
@@ -249,52 +249,6 @@ fn run_planned<S: DescriptorSink>(
             work::with_spare(go)
         }
     }
-}
-
-/// The tiles or strips of `run`'s plan, each scale's ops and then the fusion, each finished
-/// tile handed to `sink`. Out of line on the hosts, inlined where `Pairs` runs (see
-/// [`run_planned`]).
-#[cfg_attr(any(target_arch = "x86_64", target_arch = "aarch64"), inline(never))]
-#[cfg_attr(
-    not(any(target_arch = "x86_64", target_arch = "aarch64")),
-    inline(always)
-)]
-fn run_schedule<S: DescriptorSink>(
-    run: &Run<'_, '_>,
-    pyr: &mut [i8],
-    slots: &mut [&mut [i8]; MAX_SLOTS],
-    streams: &mut [&mut [i8]; MAX_SCALES],
-    out: &mut Outputs<'_>,
-    work: &mut Working<'_>,
-    sink: &mut S,
-) -> Result<(), ExtractError<S::Error>> {
-    let plan = run.plan;
-    match plan.schedule() {
-        Schedule::Tiles => {
-            for row in plan.part_range() {
-                for col in 0..plan.tiles_x() {
-                    let tile = plan.tile_rect(col, row);
-                    for k in 0..plan.geometry.scales {
-                        run.tile_scale(k, &tile, pyr, slots, out, work)?;
-                    }
-                    run.finish(&tile, out, &[], sink)?;
-                }
-            }
-        }
-        Schedule::Rows => {
-            for col in plan.part_range() {
-                let mut done = [StreamDone::START; MAX_SCALES];
-                for row in 0..plan.tiles_y() {
-                    let tile = plan.tile_rect(col, row);
-                    for (k, ring) in streams.iter_mut().enumerate().take(plan.geometry.scales) {
-                        run.strip_scale(k, &tile, &mut done[k], ring, out, work)?;
-                    }
-                    run.finish(&tile, out, streams, sink)?;
-                }
-            }
-        }
-    }
-    Ok(())
 }
 
 /// What every step of a run shares.
@@ -494,7 +448,7 @@ impl Run<'_, '_> {
         Ok(())
     }
 
-    /// Scale `k` of one strip of a streamed band ([`Schedule::Rows`]): wave by wave
+    /// Scale `k` of one strip of a streamed band ([`crate::Schedule::Rows`]): wave by wave
     /// ([`crate::plan::Geometry::stream_strip`]), the new rows of every op into their rings in
     /// `rings` (first the level's: one window per op that reads the level, refilled from the
     /// image as that op advances; then one ring per op); then F_k's fusion region kept, the

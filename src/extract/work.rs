@@ -1,12 +1,17 @@
-//! The working memory a run's ops reuse, and the conv dispatch on it: the Cortex-M kernel's
+//! The loop over a run's tiles or strips, the working memory its ops reuse, and the conv
+//! dispatch on it: the Cortex-M kernel's
 //! working arrays where it runs, and the scratch an unprepared run packs each layer's form into
 //! (issue 41 item 4: no host entry point's stack holds what it does not use).
 
+use super::{DescriptorSink, Outputs, Run};
 use crate::conv::{conv, conv_with, ConvBuffers, ConvKernel, ConvParams, PreparedLayer};
-use crate::error::Error;
+use crate::error::{Error, ExtractError};
 use crate::format::Layer;
+use crate::graph::MAX_SLOTS;
 use crate::map::{MapMut, MapRef, Rect};
+use crate::numerics::MAX_SCALES;
 use crate::ops::RequantTables;
+use crate::plan::{Schedule, StreamDone};
 
 /// `f` on up-sampling's working memory alone, in this frame (out of line: the
 /// [`ConvKernel::Pairs`] runs, whose stack is the largest, lend theirs).
@@ -97,4 +102,50 @@ impl Working<'_> {
             ConvWork::Spare(words) => &mut words[..],
         }
     }
+}
+
+/// The tiles or strips of `run`'s plan, each scale's ops and then the fusion, each finished
+/// tile handed to `sink`. Out of line on the hosts, inlined where `Pairs` runs (see
+/// [`super::run_planned`]).
+#[cfg_attr(any(target_arch = "x86_64", target_arch = "aarch64"), inline(never))]
+#[cfg_attr(
+    not(any(target_arch = "x86_64", target_arch = "aarch64")),
+    inline(always)
+)]
+pub(super) fn run_schedule<S: DescriptorSink>(
+    run: &Run<'_, '_>,
+    pyr: &mut [i8],
+    slots: &mut [&mut [i8]; MAX_SLOTS],
+    streams: &mut [&mut [i8]; MAX_SCALES],
+    out: &mut Outputs<'_>,
+    work: &mut Working<'_>,
+    sink: &mut S,
+) -> Result<(), ExtractError<S::Error>> {
+    let plan = run.plan;
+    match plan.schedule() {
+        Schedule::Tiles => {
+            for row in plan.part_range() {
+                for col in 0..plan.tiles_x() {
+                    let tile = plan.tile_rect(col, row);
+                    for k in 0..plan.geometry.scales {
+                        run.tile_scale(k, &tile, pyr, slots, out, work)?;
+                    }
+                    run.finish(&tile, out, &[], sink)?;
+                }
+            }
+        }
+        Schedule::Rows => {
+            for col in plan.part_range() {
+                let mut done = [StreamDone::START; MAX_SCALES];
+                for row in 0..plan.tiles_y() {
+                    let tile = plan.tile_rect(col, row);
+                    for (k, ring) in streams.iter_mut().enumerate().take(plan.geometry.scales) {
+                        run.strip_scale(k, &tile, &mut done[k], ring, out, work)?;
+                    }
+                    run.finish(&tile, out, streams, sink)?;
+                }
+            }
+        }
+    }
+    Ok(())
 }
