@@ -20,6 +20,71 @@ pub(crate) fn in_groups(n: usize, group: usize, body: impl FnOnce(usize)) -> usi
     group * count
 }
 
+/// An Armv7E-M `asm!` block from its template lines and its operands by role, in the order
+/// given (the order is the register allocator's, so it stays as each block was tuned):
+/// `advance [p = start, …]` pointers the block moves past what it reads or writes (their ends
+/// discarded), `update [p = start => end, …]` those whose end the caller keeps,
+/// `keep [s = value, …]` registers read and written back into `value`, `read [k = value, …]`
+/// inputs, `count value` the count register `{n}` (a [`counted_loop`]'s), `scratch [x, …]`
+/// temporaries, `clobber ["r0", …]` named registers the block overwrites, then `options(…)`.
+///
+/// Why a macro: `asm!` operands cannot be passed to a function, and written out per block these
+/// roles were most of each block's lines.
+#[cfg(autoscaler_smlad)]
+macro_rules! thumb_asm {
+    (@operands [$($done:tt)*] options($($option:ident),*) $(,)?) => {
+        core::arch::asm!($($done)* options($($option),*))
+    };
+    (@operands [$($done:tt)*] count $count:expr, $($rest:tt)*) => {
+        $crate::arch::thumb_asm!(@operands [$($done)* n = inout(reg) $count => _,] $($rest)*)
+    };
+    (@operands [$($done:tt)*] advance [$($name:ident = $start:expr),* $(,)?], $($rest:tt)*) => {
+        $crate::arch::thumb_asm!(
+            @operands [$($done)* $($name = inout(reg) $start => _,)*] $($rest)*
+        )
+    };
+    (
+        @operands [$($done:tt)*]
+        update [$($name:ident = $start:expr => $end:tt),* $(,)?], $($rest:tt)*
+    ) => {
+        $crate::arch::thumb_asm!(
+            @operands [$($done)* $($name = inout(reg) $start => $end,)*] $($rest)*
+        )
+    };
+    (@operands [$($done:tt)*] keep [$($name:ident = $value:expr),* $(,)?], $($rest:tt)*) => {
+        $crate::arch::thumb_asm!(@operands [$($done)* $($name = inout(reg) $value,)*] $($rest)*)
+    };
+    (@operands [$($done:tt)*] read [$($name:ident = $value:expr),* $(,)?], $($rest:tt)*) => {
+        $crate::arch::thumb_asm!(@operands [$($done)* $($name = in(reg) $value,)*] $($rest)*)
+    };
+    (@operands [$($done:tt)*] scratch [$($name:ident),* $(,)?], $($rest:tt)*) => {
+        $crate::arch::thumb_asm!(@operands [$($done)* $($name = out(reg) _,)*] $($rest)*)
+    };
+    (@operands [$($done:tt)*] clobber [$($register:tt),* $(,)?], $($rest:tt)*) => {
+        $crate::arch::thumb_asm!(@operands [$($done)* $(out($register) _,)*] $($rest)*)
+    };
+    ([$($line:expr),* $(,)?], $($operands:tt)*) => {
+        $crate::arch::thumb_asm!(@operands [$($line,)*] $($operands)*)
+    };
+}
+#[cfg(autoscaler_smlad)]
+pub(crate) use thumb_asm;
+
+/// A [`thumb_asm`] loop: the template lines run `count` times, counted down in `{n}` (SUBS, so
+/// the block clobbers the flags). `count` must not be 0 (it would wrap): the caller's check, or
+/// [`in_groups`]'s.
+#[cfg(autoscaler_smlad)]
+macro_rules! counted_loop {
+    ([$($line:expr),* $(,)?], $($operands:tt)*) => {
+        $crate::arch::thumb_asm!(
+            ["2:", $($line,)* "subs {n}, {n}, #1", "bne 2b"],
+            $($operands)*
+        )
+    };
+}
+#[cfg(autoscaler_smlad)]
+pub(crate) use counted_loop;
+
 /// `dst.copy_from_slice(src)` for the slices' common length: rows of maps between buffers (a
 /// residual conv's input into its output, F into the fusion's buffer).
 ///
@@ -41,19 +106,11 @@ pub(crate) fn copy_bytes(dst: &mut [i8], src: &[i8]) {
                 // overlap (one is borrowed mutably); pointers and count are the asm's own
                 // registers, r2–r5 its data; no stack; flags clobbered (SUBS).
                 unsafe {
-                    core::arch::asm!(
-                        "2:",
-                        "ldm {s}!, {{r2, r3, r4, r5}}",
-                        "stm {d}!, {{r2, r3, r4, r5}}",
-                        "subs {n}, {n}, #1",
-                        "bne 2b",
-                        s = inout(reg) s => _,
-                        d = inout(reg) d => _,
-                        n = inout(reg) blocks => _,
-                        out("r2") _,
-                        out("r3") _,
-                        out("r4") _,
-                        out("r5") _,
+                    counted_loop!(
+                        ["ldm {s}!, {{r2, r3, r4, r5}}", "stm {d}!, {{r2, r3, r4, r5}}"],
+                        advance [s = s, d = d],
+                        count blocks,
+                        clobber ["r2", "r3", "r4", "r5"],
                         options(nostack),
                     );
                 }
@@ -63,19 +120,16 @@ pub(crate) fn copy_bytes(dst: &mut [i8], src: &[i8]) {
                 // SAFETY: as above for `8·pairs ≤ n` bytes, a word at a time (unaligned LDR
                 // and STR are allowed on M-profile cores).
                 unsafe {
-                    core::arch::asm!(
-                        "2:",
-                        "ldr {a}, [{s}], #4",
-                        "ldr {b}, [{s}], #4",
-                        "str {a}, [{d}], #4",
-                        "str {b}, [{d}], #4",
-                        "subs {n}, {n}, #1",
-                        "bne 2b",
-                        s = inout(reg) s => _,
-                        d = inout(reg) d => _,
-                        n = inout(reg) pairs => _,
-                        a = out(reg) _,
-                        b = out(reg) _,
+                    counted_loop!(
+                        [
+                            "ldr {a}, [{s}], #4",
+                            "ldr {b}, [{s}], #4",
+                            "str {a}, [{d}], #4",
+                            "str {b}, [{d}], #4",
+                        ],
+                        advance [s = s, d = d],
+                        count pairs,
+                        scratch [a, b],
                         options(nostack),
                     );
                 }

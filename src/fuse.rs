@@ -254,27 +254,17 @@ fn requantize_by_2(d: &mut [i8], acc: &[i32], short: &crate::numerics::ShortResc
         // `2·pairs` bytes of `d`, all within the slices (`pairs ≥ 1` is half the shorter); the
         // pointers and the count are the asm's own registers; no stack; flags clobbered (SUBS).
         unsafe {
-            core::arch::asm!(
-                "2:",
-                "ldrd {a}, {b}, [{acc}], #8",
-                "smmla {a}, {m}, {a}, {round}",
-                "smmla {b}, {m}, {b}, {round}",
-                "asr {a}, {a}, {shift}",
-                "asr {b}, {b}, {shift}",
-                "ssat {a}, #8, {a}",
-                "ssat {b}, #8, {b}",
-                "strb {b}, [{d}, #1]",
-                "strb {a}, [{d}], #2",
-                "subs {n}, {n}, #1",
-                "bne 2b",
-                acc = inout(reg) acc.as_ptr() => _,
-                d = inout(reg) d.as_mut_ptr() => _,
-                n = inout(reg) pairs => _,
-                m = in(reg) multiplier,
-                round = in(reg) round,
-                shift = in(reg) shift,
-                a = out(reg) _,
-                b = out(reg) _,
+            crate::arch::counted_loop!(
+                [
+                    "ldrd {a}, {b}, [{acc}], #8",
+                    crate::numerics::short_rescale_pair!(),
+                    "strb {b}, [{d}, #1]",
+                    "strb {a}, [{d}], #2",
+                ],
+                advance [acc = acc.as_ptr(), d = d.as_mut_ptr()],
+                count pairs,
+                read [m = multiplier, round = round, shift = shift],
+                scratch [a, b],
                 options(nostack),
             );
         }
@@ -316,26 +306,20 @@ fn add_level_by_2(acc: &mut [i32], src: &[i8], z_q4: i32, a: i32, first: bool) -
     // `x1` into them) for the first scale or the others.
     macro_rules! pairs_loop {
         ($pairs:expr, [$($load:literal),*], [$($sum:literal),*]) => {
-            core::arch::asm!(
-                "2:",
-                "ldrsb {x0}, [{src}], #1",
-                "ldrsb {x1}, [{src}], #1",
-                $($load,)*
-                "rsb {x0}, {z}, {x0}, lsl #4",
-                "rsb {x1}, {z}, {x1}, lsl #4",
-                $($sum,)*
-                "strd {s0}, {s1}, [{acc}], #8",
-                "subs {n}, {n}, #1",
-                "bne 2b",
-                acc = inout(reg) acc.as_mut_ptr() => _,
-                src = inout(reg) src.as_ptr() => _,
-                n = inout(reg) $pairs => _,
-                z = in(reg) z_q4,
-                a = in(reg) a,
-                x0 = out(reg) _,
-                x1 = out(reg) _,
-                s0 = out(reg) _,
-                s1 = out(reg) _,
+            crate::arch::counted_loop!(
+                [
+                    "ldrsb {x0}, [{src}], #1",
+                    "ldrsb {x1}, [{src}], #1",
+                    $($load,)*
+                    "rsb {x0}, {z}, {x0}, lsl #4",
+                    "rsb {x1}, {z}, {x1}, lsl #4",
+                    $($sum,)*
+                    "strd {s0}, {s1}, [{acc}], #8",
+                ],
+                advance [acc = acc.as_mut_ptr(), src = src.as_ptr()],
+                count $pairs,
+                read [z = z_q4, a = a],
+                scratch [x0, x1, s0, s1],
                 options(nostack),
             )
         };
@@ -408,33 +392,24 @@ fn add_columns_by_2(
     // them) and `$sum` (the terms `a·x0`, `a·x1` into them) for the first scale or the others.
     macro_rules! pairs_loop {
         ($pairs:expr, [$($load:literal),*], [$($sum:literal),*]) => {
-            core::arch::asm!(
-                "2:",
-                "ldrd {x0}, {x1}, [{v0}], #8",
-                "ldrd {y0}, {y1}, [{v1}], #8",
-                "mla {x0}, {x0}, {w0}, {round}",
-                "mla {x1}, {x1}, {w0}, {round}",
-                "mla {x0}, {y0}, {w1}, {x0}",
-                "mla {x1}, {y1}, {w1}, {x1}",
-                $($load,)*
-                "asr {x0}, {x0}, #16",
-                "asr {x1}, {x1}, #16",
-                $($sum,)*
-                "strd {y0}, {y1}, [{acc}], #8",
-                "subs {n}, {n}, #1",
-                "bne 2b",
-                acc = inout(reg) acc.as_mut_ptr() => _,
-                v0 = inout(reg) v0.as_ptr() => _,
-                v1 = inout(reg) v1.as_ptr() => _,
-                n = inout(reg) $pairs => _,
-                w0 = in(reg) w0,
-                w1 = in(reg) w1,
-                round = in(reg) round,
-                a = in(reg) a,
-                x0 = out(reg) _,
-                x1 = out(reg) _,
-                y0 = out(reg) _,
-                y1 = out(reg) _,
+            crate::arch::counted_loop!(
+                [
+                    "ldrd {x0}, {x1}, [{v0}], #8",
+                    "ldrd {y0}, {y1}, [{v1}], #8",
+                    "mla {x0}, {x0}, {w0}, {round}",
+                    "mla {x1}, {x1}, {w0}, {round}",
+                    "mla {x0}, {y0}, {w1}, {x0}",
+                    "mla {x1}, {y1}, {w1}, {x1}",
+                    $($load,)*
+                    "asr {x0}, {x0}, #16",
+                    "asr {x1}, {x1}, #16",
+                    $($sum,)*
+                    "strd {y0}, {y1}, [{acc}], #8",
+                ],
+                advance [acc = acc.as_mut_ptr(), v0 = v0.as_ptr(), v1 = v1.as_ptr()],
+                count $pairs,
+                read [w0 = w0, w1 = w1, round = round, a = a],
+                scratch [x0, x1, y0, y1],
                 options(nostack),
             )
         };

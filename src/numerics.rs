@@ -12,6 +12,8 @@ mod resample;
 pub use input_norm::{input_norm_table, ChannelSums, INPUT_NORM_MIN_STD, INPUT_NORM_TARGET};
 pub use norm_rounding::{correct_descriptor_norm, NORM_STEPS};
 
+#[cfg(autoscaler_smlad)]
+pub(crate) use requant::short_rescale_pair;
 pub use requant::{
     clamp_i8, multiplier_is_valid, quantize_multiplier, requantize, OutputStage, Rescale,
     ShortRescale,
@@ -212,31 +214,25 @@ fn divide_by_2(d: &mut [i8], r: i32, den: i32) -> usize {
         // `den > 0` (the caller's match), so SDIV neither divides by zero nor overflows; the
         // pointer and the count are the asm's own registers; no stack; flags clobbered (SUBS).
         unsafe {
-            core::arch::asm!(
-                "2:",
-                "ldrsb {q0}, [{p}]",
-                "ldrsb {q1}, [{p}, #1]",
-                "eor {t0}, {r}, {q0}, asr #31",
-                "eor {t1}, {r}, {q1}, asr #31",
-                "mla {t0}, {q0}, {k}, {t0}",
-                "mla {t1}, {q1}, {k}, {t1}",
-                "add {t0}, {t0}, {q0}, lsr #31",
-                "add {t1}, {t1}, {q1}, lsr #31",
-                "sdiv {t0}, {t0}, {den}",
-                "sdiv {t1}, {t1}, {den}",
-                "strb {t1}, [{p}, #1]",
-                "strb {t0}, [{p}], #2",
-                "subs {n}, {n}, #1",
-                "bne 2b",
-                p = inout(reg) d.as_mut_ptr() => _,
-                n = inout(reg) pairs => _,
-                r = in(reg) r,
-                k = in(reg) 2 * 127 * 256,
-                den = in(reg) den,
-                q0 = out(reg) _,
-                q1 = out(reg) _,
-                t0 = out(reg) _,
-                t1 = out(reg) _,
+            crate::arch::counted_loop!(
+                [
+                    "ldrsb {q0}, [{p}]",
+                    "ldrsb {q1}, [{p}, #1]",
+                    "eor {t0}, {r}, {q0}, asr #31",
+                    "eor {t1}, {r}, {q1}, asr #31",
+                    "mla {t0}, {q0}, {k}, {t0}",
+                    "mla {t1}, {q1}, {k}, {t1}",
+                    "add {t0}, {t0}, {q0}, lsr #31",
+                    "add {t1}, {t1}, {q1}, lsr #31",
+                    "sdiv {t0}, {t0}, {den}",
+                    "sdiv {t1}, {t1}, {den}",
+                    "strb {t1}, [{p}, #1]",
+                    "strb {t0}, [{p}], #2",
+                ],
+                advance [p = d.as_mut_ptr()],
+                count pairs,
+                read [r = r, k = 2 * 127 * 256, den = den],
+                scratch [q0, q1, t0, t1],
                 options(nostack),
             );
         }
@@ -263,21 +259,18 @@ fn sum_of_squares(d: &[i8]) -> u32 {
         // LDR is allowed on M-profile cores); the pointer and count are the asm's own
         // registers; no stack; flags clobbered (SUBS).
         unsafe {
-            core::arch::asm!(
-                "2:",
-                "ldr {x}, [{p}], #4",
-                "sxtb16 {a}, {x}",
-                "sxtb16 {b}, {x}, ror #8",
-                "smlad {s}, {a}, {a}, {s}",
-                "smlad {s}, {b}, {b}, {s}",
-                "subs {n}, {n}, #1",
-                "bne 2b",
-                p = inout(reg) d.as_ptr() => _,
-                n = inout(reg) words => _,
-                s = inout(reg) sum,
-                x = out(reg) _,
-                a = out(reg) _,
-                b = out(reg) _,
+            crate::arch::counted_loop!(
+                [
+                    "ldr {x}, [{p}], #4",
+                    "sxtb16 {a}, {x}",
+                    "sxtb16 {b}, {x}, ror #8",
+                    "smlad {s}, {a}, {a}, {s}",
+                    "smlad {s}, {b}, {b}, {s}",
+                ],
+                advance [p = d.as_ptr()],
+                count words,
+                keep [s = sum],
+                scratch [x, a, b],
                 options(nostack, readonly),
             );
         }

@@ -335,31 +335,23 @@ fn blend_columns_by_2(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: i32) -> usize 
         // shortest); the pointers and the count are the asm's own registers; no stack; flags
         // clobbered (SUBS).
         unsafe {
-            core::arch::asm!(
-                "2:",
-                "ldrd {a0}, {a1}, [{v0}], #8",
-                "ldrd {b0}, {b1}, [{v1}], #8",
-                "mla {a0}, {a0}, {w0}, {round}",
-                "mla {a1}, {a1}, {w0}, {round}",
-                "mla {a0}, {b0}, {w1}, {a0}",
-                "mla {a1}, {b1}, {w1}, {a1}",
-                "ssat {a0}, #8, {a0}, asr #20",
-                "ssat {a1}, #8, {a1}, asr #20",
-                "strb {a1}, [{dst}, #1]",
-                "strb {a0}, [{dst}], #2",
-                "subs {n}, {n}, #1",
-                "bne 2b",
-                dst = inout(reg) dst.as_mut_ptr() => _,
-                v0 = inout(reg) v0.as_ptr() => _,
-                v1 = inout(reg) v1.as_ptr() => _,
-                n = inout(reg) pairs => _,
-                w0 = in(reg) 1024 - lx,
-                w1 = in(reg) lx,
-                round = in(reg) 1i32 << 19,
-                a0 = out(reg) _,
-                a1 = out(reg) _,
-                b0 = out(reg) _,
-                b1 = out(reg) _,
+            crate::arch::counted_loop!(
+                [
+                    "ldrd {a0}, {a1}, [{v0}], #8",
+                    "ldrd {b0}, {b1}, [{v1}], #8",
+                    "mla {a0}, {a0}, {w0}, {round}",
+                    "mla {a1}, {a1}, {w0}, {round}",
+                    "mla {a0}, {b0}, {w1}, {a0}",
+                    "mla {a1}, {b1}, {w1}, {a1}",
+                    "ssat {a0}, #8, {a0}, asr #20",
+                    "ssat {a1}, #8, {a1}, asr #20",
+                    "strb {a1}, [{dst}, #1]",
+                    "strb {a0}, [{dst}], #2",
+                ],
+                advance [dst = dst.as_mut_ptr(), v0 = v0.as_ptr(), v1 = v1.as_ptr()],
+                count pairs,
+                read [w0 = 1024 - lx, w1 = lx, round = 1i32 << 19],
+                scratch [a0, a1, b0, b1],
                 options(nostack),
             );
         }

@@ -277,6 +277,22 @@ fn output<const S: usize>(
     }
 }
 
+/// The asm loops' next input column as template lines: its taps at `{at}` of the three rows
+/// (LDRSB), the top two packed into `{x0}` (PKHBT), the bottom one in `{x2}`; `{at}` advances
+/// by `{c}`.
+#[cfg(autoscaler_smlad)]
+macro_rules! next_column {
+    () => {
+        concat!(
+            "ldrsb {x0}, [{r0}, {at}]\n",
+            "ldrsb {x1}, [{r1}, {at}]\n",
+            "ldrsb {x2}, [{r2}, {at}]\n",
+            "add {at}, {at}, {c}\n",
+            "pkhbt {x0}, {x0}, {x1}, lsl #16",
+        )
+    };
+}
+
 /// [`Taps::sums`] at stride 1 for outputs whose input columns lie inside the map, on
 /// Armv7E-M: one asm loop of 21 instructions an output, where the compiled loop reloaded the
 /// weights and row pointers from the stack (about 40). Each input column's top two taps are
@@ -304,45 +320,34 @@ fn stride1_inside(
     // (checked above); writes the `n` words of `sums`; reads the six words of `packed`. The
     // pointers, offset and count are the asm's own registers; no stack; flags clobbered (SUBS).
     unsafe {
-        core::arch::asm!(
-            "2:",
-            "ldrsb {x0}, [{r0}, {at}]",
-            "ldrsb {x1}, [{r1}, {at}]",
-            "ldrsb {x2}, [{r2}, {at}]",
-            "add {at}, {at}, {c}",
-            "pkhbt {x0}, {x0}, {x1}, lsl #16",
-            // The output: a + kernel column 2 + the correction.
-            "ldr {x1}, [{w}, #8]",
-            "smlad {x1}, {x0}, {x1}, {a}",
-            "ldr {a}, [{w}, #16]",
-            "mla {x1}, {x2}, {a}, {x1}",
-            "ldr {a}, [{w}, #20]",
-            "add {x1}, {x1}, {a}",
-            "str {x1}, [{sums}], #4",
-            // a' = b + kernel column 1.
-            "ldr {x1}, [{w}, #4]",
-            "smlad {a}, {x0}, {x1}, {b}",
-            "ldr {x1}, [{w}, #12]",
-            "smlabt {a}, {x2}, {x1}, {a}",
-            // b' = kernel column 0.
-            "ldr {b}, [{w}]",
-            "smuad {b}, {x0}, {b}",
-            "smlabb {b}, {x2}, {x1}, {b}",
-            "subs {n}, {n}, #1",
-            "bne 2b",
-            r0 = in(reg) rows[0].as_ptr(),
-            r1 = in(reg) rows[1].as_ptr(),
-            r2 = in(reg) rows[2].as_ptr(),
-            at = inout(reg) at => _,
-            c = in(reg) c,
-            w = in(reg) packed.as_ptr(),
-            a = inout(reg) a,
-            b = inout(reg) b,
-            sums = inout(reg) sums.as_mut_ptr() => _,
-            n = inout(reg) n => _,
-            x0 = out(reg) _,
-            x1 = out(reg) _,
-            x2 = out(reg) _,
+        crate::arch::counted_loop!(
+            [
+                next_column!(),
+                // The output: a + kernel column 2 + the correction.
+                "ldr {x1}, [{w}, #8]",
+                "smlad {x1}, {x0}, {x1}, {a}",
+                "ldr {a}, [{w}, #16]",
+                "mla {x1}, {x2}, {a}, {x1}",
+                "ldr {a}, [{w}, #20]",
+                "add {x1}, {x1}, {a}",
+                "str {x1}, [{sums}], #4",
+                // a' = b + kernel column 1.
+                "ldr {x1}, [{w}, #4]",
+                "smlad {a}, {x0}, {x1}, {b}",
+                "ldr {x1}, [{w}, #12]",
+                "smlabt {a}, {x2}, {x1}, {a}",
+                // b' = kernel column 0.
+                "ldr {b}, [{w}]",
+                "smuad {b}, {x0}, {b}",
+                "smlabb {b}, {x2}, {x1}, {b}",
+            ],
+            read [r0 = rows[0].as_ptr(), r1 = rows[1].as_ptr(), r2 = rows[2].as_ptr()],
+            advance [at = at],
+            read [c = c, w = packed.as_ptr()],
+            keep [a = a, b = b],
+            advance [sums = sums.as_mut_ptr()],
+            count n,
+            scratch [x0, x1, x2],
             options(nostack),
         );
     }
@@ -371,51 +376,36 @@ fn stride2_inside(
     // (checked above); writes the `n` words of `sums`; reads the six words of `packed`. The
     // pointers, offset and count are the asm's own registers; no stack; flags clobbered (SUBS).
     unsafe {
-        core::arch::asm!(
-            "2:",
-            // The middle column: a + kernel column 1.
-            "ldrsb {x0}, [{r0}, {at}]",
-            "ldrsb {x1}, [{r1}, {at}]",
-            "ldrsb {x2}, [{r2}, {at}]",
-            "add {at}, {at}, {c}",
-            "pkhbt {x0}, {x0}, {x1}, lsl #16",
-            "ldr {x1}, [{w}, #4]",
-            "smlad {out}, {x0}, {x1}, {a}",
-            "ldr {x1}, [{w}, #12]",
-            "smlabt {out}, {x2}, {x1}, {out}",
-            // The right column: kernel column 2, the correction, the store.
-            "ldrsb {x0}, [{r0}, {at}]",
-            "ldrsb {x1}, [{r1}, {at}]",
-            "ldrsb {x2}, [{r2}, {at}]",
-            "add {at}, {at}, {c}",
-            "pkhbt {x0}, {x0}, {x1}, lsl #16",
-            "ldr {x1}, [{w}, #8]",
-            "smlad {out}, {x0}, {x1}, {out}",
-            "ldr {x1}, [{w}, #16]",
-            "mla {out}, {x2}, {x1}, {out}",
-            "ldr {x1}, [{w}, #20]",
-            "add {out}, {out}, {x1}",
-            "str {out}, [{sums}], #4",
-            // a' = the right column as the next output's kernel column 0.
-            "ldr {a}, [{w}]",
-            "smuad {a}, {x0}, {a}",
-            "ldr {x1}, [{w}, #12]",
-            "smlabb {a}, {x2}, {x1}, {a}",
-            "subs {n}, {n}, #1",
-            "bne 2b",
-            r0 = in(reg) rows[0].as_ptr(),
-            r1 = in(reg) rows[1].as_ptr(),
-            r2 = in(reg) rows[2].as_ptr(),
-            at = inout(reg) at => _,
-            c = in(reg) c,
-            w = in(reg) packed.as_ptr(),
-            a = inout(reg) a,
-            sums = inout(reg) sums.as_mut_ptr() => _,
-            n = inout(reg) n => _,
-            x0 = out(reg) _,
-            x1 = out(reg) _,
-            x2 = out(reg) _,
-            out = out(reg) _,
+        crate::arch::counted_loop!(
+            [
+                // The middle column: a + kernel column 1.
+                next_column!(),
+                "ldr {x1}, [{w}, #4]",
+                "smlad {out}, {x0}, {x1}, {a}",
+                "ldr {x1}, [{w}, #12]",
+                "smlabt {out}, {x2}, {x1}, {out}",
+                // The right column: kernel column 2, the correction, the store.
+                next_column!(),
+                "ldr {x1}, [{w}, #8]",
+                "smlad {out}, {x0}, {x1}, {out}",
+                "ldr {x1}, [{w}, #16]",
+                "mla {out}, {x2}, {x1}, {out}",
+                "ldr {x1}, [{w}, #20]",
+                "add {out}, {out}, {x1}",
+                "str {out}, [{sums}], #4",
+                // a' = the right column as the next output's kernel column 0.
+                "ldr {a}, [{w}]",
+                "smuad {a}, {x0}, {a}",
+                "ldr {x1}, [{w}, #12]",
+                "smlabb {a}, {x2}, {x1}, {a}",
+            ],
+            read [r0 = rows[0].as_ptr(), r1 = rows[1].as_ptr(), r2 = rows[2].as_ptr()],
+            advance [at = at],
+            read [c = c, w = packed.as_ptr()],
+            keep [a = a],
+            advance [sums = sums.as_mut_ptr()],
+            count n,
+            scratch [x0, x1, x2, out],
             options(nostack),
         );
     }

@@ -310,6 +310,58 @@ fn saturated_run(
     unsafe { saturated_asm(stage, sums.as_ptr(), dst.as_mut_ptr(), n, step) }
 }
 
+/// The frame of [`saturated_asm`] and [`residual_asm`]: with `n` odd, one output (its sum
+/// loaded, saturated-added to the bias and rescaled, then `odd`, then stored at `dst`), and
+/// then two a pass (`pair` on the sums loaded into `a` and `b`, storing both); `n` is halved
+/// by LSRS, whose carry and zero flags pick the paths. `scratch` and `read` are the block's
+/// operands besides the stage's.
+#[cfg(autoscaler_smlad)]
+macro_rules! output_pairs {
+    (
+        ($stage:expr, $sums:expr, $dst:expr, $n:expr, $step:expr),
+        odd: [$($odd:literal),* $(,)?],
+        pair: [$($pair:expr),* $(,)?],
+        scratch [$($scratch:ident),*],
+        read [$($name:ident = $value:expr),*],
+    ) => {{
+        let (multiplier, round, shift) = $stage.scale.parts();
+        crate::arch::thumb_asm!(
+            [
+                "lsrs {n}, {n}, #1",
+                "bcc 3f",
+                "ldr {a}, [{sums}], #4",
+                "qadd {a}, {a}, {bias}",
+                "smmla {a}, {m}, {a}, {round}",
+                "asr {a}, {a}, {shift}",
+                $($odd,)*
+                "strb {a}, [{dst}]",
+                "add {dst}, {dst}, {step}",
+                "3:",
+                "beq 4f",
+                "2:",
+                "ldrd {a}, {b}, [{sums}], #8",
+                $($pair,)*
+                "add {dst}, {dst}, {step}, lsl #1",
+                "subs {n}, {n}, #1",
+                "bne 2b",
+                "4:",
+            ],
+            advance [sums = $sums, dst = $dst],
+            count $n,
+            scratch [a, b, $($scratch),*],
+            read [
+                bias = $stage.bias,
+                m = multiplier,
+                round = round,
+                shift = shift,
+                step = $step,
+                $($name = $value),*
+            ],
+            options(nostack),
+        )
+    }};
+}
+
 /// [`saturated_run`]'s asm loop on `n` sums from `sums` to `n` outputs from `dst`, stride
 /// `step`.
 ///
@@ -320,47 +372,19 @@ fn saturated_run(
 #[inline(always)]
 #[allow(unsafe_code)]
 unsafe fn saturated_asm(stage: &Stage, sums: *const i32, dst: *mut i8, n: usize, step: usize) {
-    let (multiplier, round, shift) = stage.scale.parts();
     unsafe {
-        core::arch::asm!(
-            "lsrs {n}, {n}, #1",
-            "bcc 3f",
-            "ldr {a}, [{sums}], #4",
-            "qadd {a}, {a}, {bias}",
-            "smmla {a}, {m}, {a}, {round}",
-            "asr {a}, {a}, {shift}",
-            "ssat {a}, #8, {a}",
-            "strb {a}, [{dst}]",
-            "add {dst}, {dst}, {step}",
-            "3:",
-            "beq 4f",
-            "2:",
-            "ldrd {a}, {b}, [{sums}], #8",
-            "qadd {a}, {a}, {bias}",
-            "qadd {b}, {b}, {bias}",
-            "smmla {a}, {m}, {a}, {round}",
-            "smmla {b}, {m}, {b}, {round}",
-            "asr {a}, {a}, {shift}",
-            "asr {b}, {b}, {shift}",
-            "ssat {a}, #8, {a}",
-            "ssat {b}, #8, {b}",
-            "strb {a}, [{dst}]",
-            "strb {b}, [{dst}, {step}]",
-            "add {dst}, {dst}, {step}, lsl #1",
-            "subs {n}, {n}, #1",
-            "bne 2b",
-            "4:",
-            sums = inout(reg) sums => _,
-            dst = inout(reg) dst => _,
-            n = inout(reg) n => _,
-            a = out(reg) _,
-            b = out(reg) _,
-            bias = in(reg) stage.bias,
-            m = in(reg) multiplier,
-            round = in(reg) round,
-            shift = in(reg) shift,
-            step = in(reg) step,
-            options(nostack),
+        output_pairs!(
+            (stage, sums, dst, n, step),
+            odd: ["ssat {a}, #8, {a}"],
+            pair: [
+                "qadd {a}, {a}, {bias}",
+                "qadd {b}, {b}, {bias}",
+                crate::numerics::short_rescale_pair!(),
+                "strb {a}, [{dst}]",
+                "strb {b}, [{dst}, {step}]",
+            ],
+            scratch [],
+            read [],
         );
     }
 }
@@ -395,63 +419,40 @@ unsafe fn residual_asm(
     n: usize,
     step: usize,
 ) {
-    let (multiplier, round, shift) = stage.scale.parts();
     // SAFETY: reads the `n ≥ 1` words at `sums` (one first when `n` is odd, then two a pass),
     // reads and writes `n` bytes from `dst` with stride `step` (the caller's contract), and
     // reads `table`'s 256 halfwords at an unsigned byte index (LDRB: 0..=255); pointers and
     // the count are the asm's own registers; no stack; flags clobbered (LSRS, SUBS; nothing
     // between LSRS and BEQ sets them, as in `saturated_asm`).
     unsafe {
-        core::arch::asm!(
-            "lsrs {n}, {n}, #1",
-            "bcc 3f",
-            "ldr {a}, [{sums}], #4",
-            "qadd {a}, {a}, {bias}",
-            "smmla {a}, {m}, {a}, {round}",
-            "asr {a}, {a}, {shift}",
-            "ldrb {t}, [{dst}]",
-            "ldrsh {t}, [{table}, {t}, lsl #1]",
-            "qadd {a}, {a}, {t}",
-            "ssat {a}, #8, {a}",
-            "strb {a}, [{dst}]",
-            "add {dst}, {dst}, {step}",
-            "3:",
-            "beq 4f",
-            "2:",
-            "ldrd {a}, {b}, [{sums}], #8",
-            "qadd {a}, {a}, {bias}",
-            "smmla {a}, {m}, {a}, {round}",
-            "asr {a}, {a}, {shift}",
-            "ldrb {t}, [{dst}]",
-            "ldrsh {t}, [{table}, {t}, lsl #1]",
-            "qadd {a}, {a}, {t}",
-            "ssat {a}, #8, {a}",
-            "strb {a}, [{dst}]",
-            "qadd {b}, {b}, {bias}",
-            "smmla {b}, {m}, {b}, {round}",
-            "asr {b}, {b}, {shift}",
-            "ldrb {t}, [{dst}, {step}]",
-            "ldrsh {t}, [{table}, {t}, lsl #1]",
-            "qadd {b}, {b}, {t}",
-            "ssat {b}, #8, {b}",
-            "strb {b}, [{dst}, {step}]",
-            "add {dst}, {dst}, {step}, lsl #1",
-            "subs {n}, {n}, #1",
-            "bne 2b",
-            "4:",
-            sums = inout(reg) sums => _,
-            dst = inout(reg) dst => _,
-            n = inout(reg) n => _,
-            a = out(reg) _,
-            b = out(reg) _,
-            t = out(reg) _,
-            bias = in(reg) stage.bias,
-            m = in(reg) multiplier,
-            round = in(reg) round,
-            shift = in(reg) shift,
-            step = in(reg) step,
-            table = in(reg) table.halfwords(),
-            options(nostack),
+        output_pairs!(
+            (stage, sums, dst, n, step),
+            odd: [
+                "ldrb {t}, [{dst}]",
+                "ldrsh {t}, [{table}, {t}, lsl #1]",
+                "qadd {a}, {a}, {t}",
+                "ssat {a}, #8, {a}",
+            ],
+            pair: [
+                "qadd {a}, {a}, {bias}",
+                "smmla {a}, {m}, {a}, {round}",
+                "asr {a}, {a}, {shift}",
+                "ldrb {t}, [{dst}]",
+                "ldrsh {t}, [{table}, {t}, lsl #1]",
+                "qadd {a}, {a}, {t}",
+                "ssat {a}, #8, {a}",
+                "strb {a}, [{dst}]",
+                "qadd {b}, {b}, {bias}",
+                "smmla {b}, {m}, {b}, {round}",
+                "asr {b}, {b}, {shift}",
+                "ldrb {t}, [{dst}, {step}]",
+                "ldrsh {t}, [{table}, {t}, lsl #1]",
+                "qadd {b}, {b}, {t}",
+                "ssat {b}, #8, {b}",
+                "strb {b}, [{dst}, {step}]",
+            ],
+            scratch [t],
+            read [table = table.halfwords()],
         );
     }
 }

@@ -218,20 +218,11 @@ fn pack_pair(layer: &Layer<'_>, taps: usize, q: usize, dst: &mut [i64]) {
         // `dst` (STM to an 8-aligned i64 slice), advancing the pointers past them; r0–r3 and
         // the count are clobbered; no stack; flags clobbered (SUBS).
         unsafe {
-            core::arch::asm!(
-                "2:",
-                word_pair!(),
-                word_pair!(),
-                "subs {n}, {n}, #1",
-                "bne 2b",
-                a = inout(reg) ap,
-                b = inout(reg) bp,
-                d = inout(reg) dp,
-                n = inout(reg) whole / 2 => _,
-                out("r0") _,
-                out("r1") _,
-                out("r2") _,
-                out("r3") _,
+            crate::arch::counted_loop!(
+                [word_pair!(), word_pair!()],
+                keep [a = ap, b = bp, d = dp],
+                count whole / 2,
+                clobber ["r0", "r1", "r2", "r3"],
                 options(nostack),
             );
         }
@@ -239,15 +230,10 @@ fn pack_pair(layer: &Layer<'_>, taps: usize, q: usize, dst: &mut [i64]) {
     if whole % 2 == 1 {
         // SAFETY: as above, for one more word of each (`4·whole ≤ taps` bytes in all).
         unsafe {
-            core::arch::asm!(
-                word_pair!(),
-                a = inout(reg) ap => _,
-                b = inout(reg) bp => _,
-                d = inout(reg) dp => _,
-                out("r0") _,
-                out("r1") _,
-                out("r2") _,
-                out("r3") _,
+            crate::arch::thumb_asm!(
+                [word_pair!()],
+                advance [a = ap, b = bp, d = dp],
+                clobber ["r0", "r1", "r2", "r3"],
                 options(nostack),
             );
         }
@@ -395,20 +381,12 @@ fn dot2x2(w: &[i64], p: &[i64]) -> [i32; 4] {
     // One asm block of the given taps, the advanced pointers into `$w_end`, `$p_end`.
     macro_rules! steps {
         ($w_end:tt, $p_end:tt; $($step:expr),+) => {
-            core::arch::asm!(
-                $($step,)+
-                w = inout(reg) wp => $w_end,
-                p = inout(reg) pp => $p_end,
-                s0 = inout(reg) s0,
-                s1 = inout(reg) s1,
-                s2 = inout(reg) s2,
-                s3 = inout(reg) s3,
-                a0 = out(reg) _,
-                a1 = out(reg) _,
-                out("r0") _,
-                out("r1") _,
-                out("r2") _,
-                out("r3") _,
+            crate::arch::thumb_asm!(
+                [$($step,)+],
+                update [w = wp => $w_end, p = pp => $p_end],
+                keep [s0 = s0, s1 = s1, s2 = s2, s3 = s3],
+                scratch [a0, a1],
+                clobber ["r0", "r1", "r2", "r3"],
                 options(readonly, nostack),
             )
         };

@@ -94,6 +94,28 @@ impl ShortRescale {
     }
 }
 
+/// [`ShortRescale::apply`] and the clamp to int8 of two sums, in `{a}` and `{b}`, as Armv7E-M
+/// `asm!` template lines: SMMLA (the high word of the product plus the rounding term), ASR and
+/// SSAT #8, with the rescale's [`ShortRescale::parts`] in `{m}`, `{round}` and `{shift}`.
+///
+/// Why here: the conv output stage and the fusion's requantization both run it, and its
+/// integers are the ones `apply` defines.
+#[cfg(autoscaler_smlad)]
+macro_rules! short_rescale_pair {
+    () => {
+        concat!(
+            "smmla {a}, {m}, {a}, {round}\n",
+            "smmla {b}, {m}, {b}, {round}\n",
+            "asr {a}, {a}, {shift}\n",
+            "asr {b}, {b}, {shift}\n",
+            "ssat {a}, #8, {a}\n",
+            "ssat {b}, #8, {b}",
+        )
+    };
+}
+#[cfg(autoscaler_smlad)]
+pub(crate) use short_rescale_pair;
+
 impl Rescale {
     /// The rescale by `(multiplier, shift)`.
     #[inline(always)]
