@@ -237,7 +237,8 @@ impl<'b> Blocks<'b> {
     }
 }
 
-/// [`saturated_run`]'s portable loop.
+/// `dst[k·step] = sat8(scale(sums[k] + bias) + term(dst[k·step]))`, the term from `residual`
+/// (none: 0), for every sum whose output `dst` holds: [`saturated_run`]'s portable loop.
 #[inline(always)]
 fn saturated_checked(
     stage: &Stage,
@@ -261,19 +262,9 @@ fn saturated_checked(
     }
 }
 
-/// `dst[k·step] = sat8(scale(sums[k] + bias) + term(dst[k·step]))`, the term from `residual`
-/// (none: 0), for every sum whose output `dst` holds.
+// Off Armv7E-M there is no asm loop to check the slices for: the portable loop is the run.
 #[cfg(not(autoscaler_smlad))]
-#[inline(always)]
-fn saturated_run(
-    stage: &Stage,
-    residual: Option<&ResidualTable>,
-    sums: &[i32],
-    dst: &mut [i8],
-    step: usize,
-) {
-    saturated_checked(stage, residual, sums, dst, step);
-}
+use saturated_checked as saturated_run;
 
 /// Whether `n ≥ 1` outputs at stride `step` all fit in `len` bytes: output `k` goes to
 /// `dst[k·step]`, so they need `(n − 1)·step + 1` (a block's always have them).
