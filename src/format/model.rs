@@ -66,9 +66,14 @@ fn check_layer_tensors(bytes: &[u8], li: u16, rec: &LayerRecord) -> Result<(), F
     Ok(())
 }
 
-/// A record of `len` bytes at `index` of a table section.
-fn record<const N: usize>(table: &[u8], index: usize) -> Option<&[u8; N]> {
-    table.get(index * N..(index + 1) * N)?.try_into().ok()
+/// The `count` records of `N` bytes of the table section at `offset`, as [`section`] checks it.
+fn table_records<const N: usize>(
+    bytes: &[u8],
+    table: Section,
+    offset: u32,
+    count: usize,
+) -> Result<&[[u8; N]], FormatError> {
+    Ok(section(bytes, table, offset, count * N)?.as_chunks::<N>().0)
 }
 
 impl<'a> Model<'a> {
@@ -130,12 +135,11 @@ impl<'a> Model<'a> {
             }
         }
 
-        let count = usize::from(header.layer_count);
-        let table = section(
+        let table = table_records::<LAYER_RECORD_LEN>(
             bytes,
             Section::LayerTable,
             header.layer_table_offset,
-            count * LAYER_RECORD_LEN,
+            usize::from(header.layer_count),
         )?;
         let mut layers: heapless::Vec<LayerRecord, MAX_LAYERS> = heapless::Vec::new();
         let fusion_bytes = section(
@@ -203,16 +207,10 @@ impl<'a> Model<'a> {
     fn layers(
         bytes: &[u8],
         header: &Header,
-        table: &[u8],
+        table: &[[u8; LAYER_RECORD_LEN]],
         layers: &mut heapless::Vec<LayerRecord, MAX_LAYERS>,
     ) -> Result<(), FormatError> {
-        for li in 0..usize::from(header.layer_count) {
-            let raw =
-                record::<LAYER_RECORD_LEN>(table, li).ok_or(FormatError::SectionOutOfBounds {
-                    section: Section::LayerTable,
-                    offset: header.layer_table_offset,
-                    len: table.len() as u64,
-                })?;
+        for (li, raw) in table.iter().enumerate() {
             let rec = LayerRecord::decode(raw, li as u16)?;
             check_layer_tensors(bytes, li as u16, &rec)?;
             layers.push(rec).map_err(|_| FormatError::InvalidField {
@@ -228,20 +226,14 @@ impl<'a> Model<'a> {
         bytes: &[u8],
         header: &Header,
     ) -> Result<heapless::Vec<OpRecord, MAX_OPS>, FormatError> {
-        let count = usize::from(header.op_count);
-        let ops = section(
+        let ops = table_records::<OP_RECORD_LEN>(
             bytes,
             Section::OpTable,
             header.op_table_offset,
-            count * OP_RECORD_LEN,
+            usize::from(header.op_count),
         )?;
         let mut records: heapless::Vec<OpRecord, MAX_OPS> = heapless::Vec::new();
-        for i in 0..count {
-            let raw = record::<OP_RECORD_LEN>(ops, i).ok_or(FormatError::SectionOutOfBounds {
-                section: Section::OpTable,
-                offset: header.op_table_offset,
-                len: ops.len() as u64,
-            })?;
+        for (i, raw) in ops.iter().enumerate() {
             let rec = OpRecord::decode(raw, i as u16)?;
             records.push(rec).map_err(|_| FormatError::InvalidField {
                 field: "op count",
@@ -257,10 +249,10 @@ impl<'a> Model<'a> {
     fn layers_v1(
         bytes: &[u8],
         header: &Header,
-        table: &[u8],
+        table: &[[u8; LAYER_RECORD_LEN]],
         layers: &mut heapless::Vec<LayerRecord, MAX_LAYERS>,
     ) -> Result<(), FormatError> {
-        for (i, raw) in table.chunks_exact(LAYER_RECORD_LEN).enumerate() {
+        for (i, raw) in table.iter().enumerate() {
             let li = i as u16;
             // Header::decode checked L against the block counts.
             let want = lower::v1_layer(header, i).ok_or(FormatError::InvalidLayer {
@@ -269,13 +261,6 @@ impl<'a> Model<'a> {
                 expected: header.expected_layer_count().into(),
                 found: header.layer_count.into(),
             })?;
-            let raw: &[u8; LAYER_RECORD_LEN] =
-                raw.try_into()
-                    .map_err(|_| FormatError::SectionOutOfBounds {
-                        section: Section::LayerTable,
-                        offset: header.layer_table_offset,
-                        len: table.len() as u64,
-                    })?;
             let rec = LayerRecord::decode(raw, li)?;
             let mismatch = |field, expected: i64, found: i64| FormatError::InvalidLayer {
                 layer: li,
