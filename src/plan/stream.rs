@@ -49,6 +49,15 @@ impl StreamDone {
     };
 }
 
+/// What every wave of one strip reads and none changes: the graph, the scale `k` and the
+/// strip's needs `cur` ([`Geometry::axis`] on y).
+#[derive(Clone, Copy)]
+struct StripNeeds<'a> {
+    graph: &'a Graph,
+    k: usize,
+    cur: &'a AxisRegions,
+}
+
 impl Geometry {
     /// Runs one strip whose needs are `cur` (its [`Geometry::axis`] on y) in waves, calling
     /// `wave` with each; `done` is advanced past it. Returns the windows after the last wave
@@ -71,6 +80,7 @@ impl Geometry {
         mut wave: impl FnMut(&StreamStep) -> Result<(), E>,
     ) -> Result<(), E> {
         let ops = graph.ops();
+        let needs = StripNeeds { graph, k, cur };
         loop {
             let mut any = false;
             // The level advances one row a wave, as if it were computed: that paces its
@@ -105,7 +115,7 @@ impl Geometry {
                     && (op.input != Input::Level
                         || graph
                             .on_demand(i)
-                            .is_none_or(|c| pulled(graph, cur, done, i, c, r)));
+                            .is_none_or(|c| pulled(needs, done, i, c, r)));
                 if ready {
                     step.new[i] = Interval {
                         start: r,
@@ -115,7 +125,7 @@ impl Geometry {
                     any = true;
                 }
             }
-            self.windows(graph, k, cur, done, step);
+            self.windows(needs, done, step);
             if !any {
                 return Ok(());
             }
@@ -127,14 +137,8 @@ impl Geometry {
     /// wave (`done`'s lows from the last one) or a later one (the lows now), to the last
     /// computed row; `done`'s lows become the ones now. (The level's readers keep their own
     /// windows: [`reads`].)
-    fn windows(
-        &self,
-        graph: &Graph,
-        k: usize,
-        cur: &AxisRegions,
-        done: &mut StreamDone,
-        step: &mut StreamStep,
-    ) {
+    fn windows(&self, needs: StripNeeds<'_>, done: &mut StreamDone, step: &mut StreamStep) {
+        let StripNeeds { graph, k, cur } = needs;
         let ops = graph.ops();
         let mut low = [usize::MAX; MAX_OPS];
         for (c, op) in ops.iter().enumerate() {
@@ -176,14 +180,8 @@ impl Geometry {
 
 /// Whether on-demand op `i`'s consumer `c` ([`Graph::on_demand`]) is about to read its row `r`:
 /// the consumer's next row reads it and the consumer's other input is ready for that row.
-fn pulled(
-    graph: &Graph,
-    cur: &AxisRegions,
-    done: &StreamDone,
-    i: usize,
-    c: usize,
-    r: usize,
-) -> bool {
+fn pulled(needs: StripNeeds<'_>, done: &StreamDone, i: usize, c: usize, r: usize) -> bool {
+    let StripNeeds { graph, cur, .. } = needs;
     let Some(op) = graph.ops().get(c) else {
         return true;
     };
