@@ -315,8 +315,7 @@ impl Lanes for Sdot {
     const CHANNELS: usize = 8;
     #[inline(always)]
     fn zero(self) -> [int32x4_t; 2] {
-        // SAFETY: the token exists only where the CPU has NEON.
-        [unsafe { vdupq_n_s32(0) }; 2]
+        Neon::from(self).zero()
     }
     #[inline(always)]
     unsafe fn input(self, p: *const i8) -> int8x16_t {
