@@ -814,7 +814,7 @@ pub fn extract_prepared<S: DescriptorSink>(
 /// instead of per frame.
 ///
 /// Stack: at most 51 KiB on x86-64 (AVX2; 43 KiB with the other kernels, 64 KiB with
-/// [`ConvKernel::Pairs`] on a host); on Cortex-M the whole firmware around it, 54 692 bytes
+/// [`ConvKernel::Pairs`] on a host); on Cortex-M the whole firmware around it, 54 724 bytes
 /// on the M7 (`tests/firmware/RESULTS.md`; docs/RELIABILITY.md, "Bounded stack").
 ///
 /// # Errors
