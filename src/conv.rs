@@ -77,10 +77,24 @@ mod vector;
 #[allow(unsafe_code)]
 mod mac;
 
-// The vector kernels' view of prepared words as narrower integers.
+// The vector kernels' view of prepared words as narrower integers (and of scratch bytes as
+// words, for the forms an unprepared run packs).
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 #[allow(unsafe_code)]
 mod words;
+
+/// The `i64` words wholly inside `bytes`, where an unprepared run packs each layer's form for
+/// the vector kernels ([`crate::prepare::packing_len`] bytes of its scratch); none on the
+/// targets without vector kernels, whose packing space is 0 bytes.
+pub(crate) fn words_in(bytes: &mut [i8]) -> &mut [i64] {
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+    return words::words_in(bytes);
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        let _ = bytes;
+        &mut []
+    }
+}
 
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 pub(crate) use vector::PackShape;
@@ -246,7 +260,10 @@ const CHUNK: usize = 8;
 /// `x − z_in` (padding taps are 0, so borders need no special case), widen each output
 /// channel's filter once per block and multiply it into all patches in one loop of i16 × i16 →
 /// i32 reductions — the `pmaddwd` / SMLAD shape. Stack: about 9 KiB (patches + widened
-/// filter). Depthwise layers ([`LayerKind::Depthwise3x3`]) have their own loop.
+/// filter). Depthwise layers ([`LayerKind::Depthwise3x3`]) have their own loop. A vector
+/// kernel called without a prepared form packs one on the stack if it fits 34 KiB, else runs
+/// the portable loop: at most 60 KiB of thread stack in all on x86-64, release
+/// (docs/RELIABILITY.md, "Bounded stack"; a prepared call, at most 41 KiB).
 ///
 /// # Errors
 /// [`Error::KernelShape`] if the maps' channels differ from the layer's, a buffer is shorter

@@ -2,12 +2,12 @@
 //! forwards ([`crate::graph`]: the feature net, and at factor 1 the attention net sharing F_1
 //! and its softmax head), then fusion; the tile goes to the caller's sink.
 //!
-//! Two schedules ([`Schedule`]) share the op dispatch and the fusion: independent tiles in
+//! Two schedules ([`crate::Schedule`]) share the op dispatch and the fusion: independent tiles in
 //! shared slot buffers, or streamed strips of column bands where every op's new rows go into its
 //! own ring buffer and the rows earlier strips computed are reused.
 
 use crate::attention::softmax_tile;
-use crate::conv::{conv_with, relu_in_place, ConvBuffers, ConvKernel, ConvParams, PreparedLayer};
+use crate::conv::{relu_in_place, ConvKernel, PreparedLayer};
 use crate::error::{Error, ExtractError};
 use crate::format::NormRounding;
 use crate::format::{Model, Variant};
@@ -19,13 +19,15 @@ use crate::numerics::MAX_SCALES;
 use crate::numerics::{correct_descriptor_norm, normalize_descriptor};
 use crate::ops::{add_region, concat_region_with, upsample_region_with, RequantTables};
 use crate::plan::stream_reads;
-use crate::plan::{AxisRegions, ExtractConfig, Plan, Schedule, StreamDone, StreamStep};
+use crate::plan::{AxisRegions, ExtractConfig, Plan, StreamDone, StreamStep};
 use crate::prepare::Prepared;
 use crate::pyramid::InputTables;
 
 mod sink;
+mod work;
 use sink::FullBuffer;
 pub use sink::{DescriptorSink, DescriptorTile, ExtractObserver, Stage};
+use work::{run_schedule, ConvWork, Working};
 
 /// Splits `n` elements off the front of `buf`.
 fn take<'s>(buf: &mut &'s mut [i8], n: usize) -> Result<&'s mut [i8], Error> {
@@ -75,9 +77,14 @@ fn copy_region(
 }
 
 /// Computes the descriptor map of `image` with `model`, tile by tile, and hands each tile to
-/// `sink` (row-major tile order; band by band for [`Schedule::Rows`]). Integer-only (NUMERICS.md); the output is bit-identical for
+/// `sink` (row-major tile order; band by band for [`crate::Schedule::Rows`]). Integer-only (NUMERICS.md); the output is bit-identical for
 /// every tile size. `scratch` must hold at least [`crate::scratch_len`] bytes for the same
 /// model, image size and configuration; the extra is unused. Nothing is allocated.
+///
+/// Stack: at most 56 KiB of thread stack on x86-64 with the AVX2 kernel, 48 KiB with the
+/// others, 69 KiB with the Cortex-M kernel [`ConvKernel::Pairs`] chosen on a host (release
+/// builds; docs/RELIABILITY.md, "Bounded stack"). It packs each layer's form for the vector
+/// kernels into [`crate::packing_len`] bytes of `scratch`, not on the stack.
 ///
 /// # Errors
 /// [`ExtractError::Engine`] with [`Error::InputMismatch`] (gray model, RGB image or the reverse),
@@ -106,12 +113,18 @@ fn extract_with<S: DescriptorSink>(
     sink: &mut S,
 ) -> Result<(), ExtractError<S::Error>> {
     check_input(model, image)?;
-    let plan = Plan::new(model, image.width(), image.height(), config)?;
+    // The plan used where it was made, not moved out of the result: one copy of it (6.5 KiB
+    // on x86-64) in this frame, not two.
+    let planned = Plan::new(model, image.width(), image.height(), config);
+    let plan = match &planned {
+        Ok(plan) => plan,
+        Err(e) => return Err(ExtractError::Engine(*e)),
+    };
     let kernel = match prepared {
         Some(p) => p.kernel(),
         None => config.kernel.unwrap_or_else(ConvKernel::detect),
     };
-    run_planned(model, prepared, kernel, &plan, image, scratch, sink, None)
+    run_planned(model, prepared, kernel, plan, image, scratch, sink, None)
 }
 
 /// [`Error::InputMismatch`] unless `image`'s pixel format is the model's input kind.
@@ -139,9 +152,16 @@ fn run_planned<S: DescriptorSink>(
     sink: &mut S,
     observer: Option<&dyn ExtractObserver>,
 ) -> Result<(), ExtractError<S::Error>> {
-    if scratch.len() < plan.scratch_len() {
+    // An unprepared run packs each layer's form for the vector kernels into its scratch, past
+    // the plan's (crate::packing_len: off the stack).
+    let packing = match prepared {
+        Some(_) => 0,
+        None => crate::prepare::packing_len(model, kernel),
+    };
+    let needed = plan.scratch_len() + packing;
+    if scratch.len() < needed {
         return Err(Error::ScratchTooSmall {
-            needed: plan.scratch_len(),
+            needed,
             provided: scratch.len(),
         }
         .into());
@@ -163,6 +183,7 @@ fn run_planned<S: DescriptorSink>(
     }
     let att = take(&mut rest, lay.attention)?;
     let desc = take(&mut rest, lay.descriptors)?;
+    let pack = crate::conv::words_in(take(&mut rest, packing)?);
     let run = Run {
         model,
         graph: model.graph(),
@@ -181,43 +202,53 @@ fn run_planned<S: DescriptorSink>(
         feature_maps: [(0, 0); MAX_SCALES],
         feature_rings: [None; MAX_SCALES],
     };
-    let mut work = Working {
-        conv: ConvBuffers::new(),
-        tables: RequantTables::new(),
-    };
-    match plan.schedule() {
-        Schedule::Tiles => {
-            for row in plan.part_range() {
-                for col in 0..plan.tiles_x() {
-                    let tile = plan.tile_rect(col, row);
-                    for k in 0..plan.geometry.scales {
-                        run.tile_scale(k, &tile, pyr, &mut slots, &mut out, &mut work)?;
-                    }
-                    run.finish(&tile, &mut out, &[], sink)?;
-                }
-            }
-        }
-        Schedule::Rows => {
-            for col in plan.part_range() {
-                let mut done = [StreamDone::START; MAX_SCALES];
-                for row in 0..plan.tiles_y() {
-                    let tile = plan.tile_rect(col, row);
-                    for (k, ring) in streams.iter_mut().enumerate().take(plan.geometry.scales) {
-                        run.strip_scale(k, &tile, &mut done[k], ring, &mut out, &mut work)?;
-                    }
-                    run.finish(&tile, &mut out, &streams, sink)?;
-                }
-            }
+    // Where `Pairs` is the kernel that runs (no vector kernels: Cortex-M), its working arrays
+    // in this frame and the schedule inlined, so that fat LTO folds both into the caller's
+    // frame: in a frame or closure of their own they cost the M7 7 to 39 KB more stack.
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        let mut buffers = crate::conv::ConvBuffers::new();
+        let mut work = Working {
+            conv: ConvWork::Pairs(&mut buffers),
+            tables: RequantTables::new(),
+            pack,
+        };
+        run_schedule(
+            &run,
+            pyr,
+            &mut slots,
+            &mut streams,
+            &mut out,
+            &mut work,
+            sink,
+        )
+    }
+    // On the hosts the Cortex-M kernel's working arrays (31 KiB) only where it runs: in a
+    // frame of their own, so that no other kernel's run holds them on its stack.
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+    {
+        let go = |conv: ConvWork<'_>| {
+            let mut work = Working {
+                conv,
+                tables: RequantTables::new(),
+                pack,
+            };
+            run_schedule(
+                &run,
+                pyr,
+                &mut slots,
+                &mut streams,
+                &mut out,
+                &mut work,
+                sink,
+            )
+        };
+        if kernel == ConvKernel::Pairs {
+            work::with_conv_buffers(go)
+        } else {
+            work::with_spare(go)
         }
     }
-    Ok(())
-}
-
-/// Working memory every op of a run reuses: zeroed once, not per call (a `memset` per op and
-/// strip was 2–3 % of the MCU model's instructions on the M7).
-struct Working {
-    conv: ConvBuffers,
-    tables: RequantTables,
 }
 
 /// What every step of a run shares.
@@ -282,7 +313,7 @@ impl Run<'_, '_> {
         operands: Operands<'_, '_>,
         output: &mut MapMut<'_>,
         region: &Rect,
-        work: &mut Working,
+        work: &mut Working<'_>,
     ) -> Result<(), Error> {
         let Operands {
             input,
@@ -303,12 +334,7 @@ impl Run<'_, '_> {
                     .prepared
                     .map_or(PreparedLayer::NONE, |p| p.layer(layer));
                 let layer = self.model.layer(layer).ok_or(Error::KernelShape)?;
-                let params = ConvParams {
-                    layer: &layer,
-                    stride,
-                    prepared,
-                };
-                conv_with(self.kernel, &params, input, output, region, &mut work.conv)
+                work.conv(self.kernel, &layer, stride, prepared, input, output, region)
             }
             OpKind::Relu => {
                 if !in_place {
@@ -316,9 +342,7 @@ impl Run<'_, '_> {
                 }
                 relu_in_place(output.data, &output.frame, region, op.zero)
             }
-            OpKind::Upsample { .. } => {
-                upsample_region_with(input, output, region, work.conv.spare_words())
-            }
+            OpKind::Upsample { .. } => upsample_region_with(input, output, region, work.spare()),
             OpKind::Concat { requant, .. } => {
                 let b = second.ok_or(Error::KernelShape)?;
                 let zeros = (input_zero(self.graph, op), second_zero, op.zero);
@@ -341,7 +365,7 @@ impl Run<'_, '_> {
         pyr: &mut [i8],
         slots: &mut [&mut [i8]; MAX_SLOTS],
         out: &mut Outputs<'_>,
-        work: &mut Working,
+        work: &mut Working<'_>,
     ) -> Result<(), Error> {
         let (graph, geo) = (self.graph, &self.plan.geometry);
         let (rx, ry) = self.plan.regions(graph, k, tile);
@@ -424,7 +448,7 @@ impl Run<'_, '_> {
         Ok(())
     }
 
-    /// Scale `k` of one strip of a streamed band ([`Schedule::Rows`]): wave by wave
+    /// Scale `k` of one strip of a streamed band ([`crate::Schedule::Rows`]): wave by wave
     /// ([`crate::plan::Geometry::stream_strip`]), the new rows of every op into their rings in
     /// `rings` (first the level's: one window per op that reads the level, refilled from the
     /// image as that op advances; then one ring per op); then F_k's fusion region kept, the
@@ -436,7 +460,7 @@ impl Run<'_, '_> {
         done: &mut StreamDone,
         rings: &mut [i8],
         out: &mut Outputs<'_>,
-        work: &mut Working,
+        work: &mut Working<'_>,
     ) -> Result<(), Error> {
         let (graph, geo, sizes) = (self.graph, &self.plan.geometry, &self.plan.rings);
         let (rx, ry) = self.plan.regions(graph, k, tile);
@@ -716,6 +740,8 @@ fn op_map_mut<'d>(
 /// Convenience over [`extract()`]: fills `descriptors` (`H·W·channels`, row-major HWC, the layout
 /// of the `.npy` output) and, if given, `attention` (`H·W·K` Q15 weights; attention models only).
 ///
+/// Stack: as [`extract()`]'s (56 KiB at most on x86-64, 69 KiB with [`ConvKernel::Pairs`]).
+///
 /// # Errors
 /// [`Error::OutputSizeMismatch`] if a buffer's length is not exactly the image's; otherwise as
 /// [`extract()`].
@@ -758,6 +784,10 @@ pub fn extract_into(
 /// [`crate::extract()`] with the kernel and layer forms of `prepared` (the `kernel` field of
 /// `config` is ignored): the same bytes, without re-preparing layers per tile.
 ///
+/// Stack: at most 57 KiB on x86-64 (AVX2; 49 KiB with the other kernels, 70 KiB with
+/// [`ConvKernel::Pairs`] on a host), the plan it makes (6.5 KiB) included
+/// (docs/RELIABILITY.md, "Bounded stack").
+///
 /// # Errors
 /// As [`crate::extract()`].
 pub fn extract_prepared<S: DescriptorSink>(
@@ -783,6 +813,10 @@ pub fn extract_prepared<S: DescriptorSink>(
 /// an extraction on the Cortex-M7 (`plan_instructions` of `tests/firmware/run.sh`), spent once
 /// instead of per frame.
 ///
+/// Stack: at most 51 KiB on x86-64 (AVX2; 43 KiB with the other kernels, 64 KiB with
+/// [`ConvKernel::Pairs`] on a host); on Cortex-M the whole firmware around it, 54 724 bytes
+/// on the M7 (`tests/firmware/RESULTS.md`; docs/RELIABILITY.md, "Bounded stack").
+///
 /// # Errors
 /// [`Error::PlanMismatch`] if `plan` was made for another model or image size
 /// ([`Plan::is_for`]); otherwise as [`crate::extract()`] (its planning errors were `plan`'s to
@@ -800,6 +834,8 @@ pub fn extract_planned<S: DescriptorSink>(
 /// [`extract_planned`], telling `observer` where each [`Stage`] begins and ends: the same
 /// bytes, for a profiler that times ops from outside the engine (the tools crate's
 /// `op_profile` example). The other entry points run without an observer.
+///
+/// Stack: as [`extract_planned`]'s (51 KiB at most on x86-64, without the observer's own).
 ///
 /// # Errors
 /// As [`extract_planned`].
