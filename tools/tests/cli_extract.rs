@@ -401,3 +401,45 @@ fn every_thread_count_writes_the_same_npy() {
     assert_fails_with(&run, "--threads must be at least 1");
     assert!(!out.exists());
 }
+
+/// A truncated JPEG's decoder error ended in a newline, so stderr had two lines (found by
+/// `tools/examples/soak.rs`): every failure is exactly one line, whatever the decoder says.
+#[test]
+fn truncated_jpeg_fails_with_exactly_one_line() {
+    use image::ImageEncoder;
+    let dir = tempfile::tempdir().unwrap();
+    let (rgb, w, h) = astronaut_rgb();
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90)
+        .write_image(&rgb, w as u32, h as u32, image::ExtendedColorType::Rgb8)
+        .unwrap();
+    let input = dir.path().join("a.jpg");
+    let out = dir.path().join("a.npy");
+    let mut cuts: Vec<usize> = (1..12).map(|k| k * jpeg.len() / 12).collect();
+    cuts.extend([2, 20, 100, 200, 400]);
+    let mut failures = 0;
+    for cut in cuts {
+        std::fs::write(&input, &jpeg[..cut]).unwrap();
+        let run = autoscaler(&[
+            "extract",
+            input.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--model",
+            random_blob().to_str().unwrap(),
+        ]);
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        if run.status.success() {
+            // The decoder fills a picture cut inside its last scans: a valid run.
+            std::fs::remove_file(&out).unwrap();
+            continue;
+        }
+        failures += 1;
+        assert_eq!(run.status.code(), Some(1), "cut {cut}: {stderr}");
+        assert!(stderr.starts_with("autoscaler: "), "cut {cut}: {stderr:?}");
+        assert_eq!(stderr.matches('\n').count(), 1, "cut {cut}: {stderr:?}");
+        assert!(stderr.ends_with('\n'), "cut {cut}: {stderr:?}");
+        assert!(!out.exists(), "cut {cut}");
+    }
+    assert!(failures >= 5, "{failures} cuts failed");
+}

@@ -41,6 +41,23 @@ impl fmt::Display for CliError {
 
 impl std::error::Error for CliError {}
 
+impl CliError {
+    /// The message as one line: line breaks inside it (some decoders' messages end in one)
+    /// become `; `, and leading or trailing white space goes.
+    pub fn one_line(self) -> CliError {
+        if !self.0.contains(['\n', '\r']) && self.0.trim() == self.0 {
+            return self;
+        }
+        let parts: Vec<&str> = self
+            .0
+            .split(['\n', '\r'])
+            .map(str::trim)
+            .filter(|part| !part.is_empty())
+            .collect();
+        CliError(parts.join("; "))
+    }
+}
+
 /// Dense AutoScaler descriptors, sparse matches, evaluation and pictures.
 #[derive(Debug, Parser)]
 #[command(
@@ -110,6 +127,26 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Flow(args) => flow::run_flow(&args, &reporter),
         Command::Eval(args) => eval::run_eval(&args),
         Command::Info(args) => info::run_info(&args),
+    }
+    .map_err(CliError::one_line)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::CliError;
+
+    #[test]
+    fn one_line_joins_and_trims_line_breaks() {
+        let same = CliError("a.png: no such file".into());
+        assert_eq!(same.clone().one_line(), same);
+        assert_eq!(
+            CliError("a.jpg: cannot decode: not enough bytes\n".into()).one_line(),
+            CliError("a.jpg: cannot decode: not enough bytes".into())
+        );
+        assert_eq!(
+            CliError("first\r\n  second \n\nthird".into()).one_line(),
+            CliError("first; second; third".into())
+        );
     }
 }
 
