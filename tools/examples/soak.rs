@@ -1284,6 +1284,21 @@ fn signed_mib(bytes: i64) -> String {
     format!("{:+.1} MiB", bytes as f64 / (1 << 20) as f64)
 }
 
+/// Exits 2 with `message` on one line: the soak's own arguments get the rule it checks.
+fn usage_error(message: &str) -> ! {
+    eprintln!("soak: {message}");
+    std::process::exit(2)
+}
+
+/// `value` of `flag` as a number, or a usage error.
+fn number<T: std::str::FromStr>(flag: &str, value: &str) -> T {
+    value.parse().unwrap_or_else(|_| {
+        usage_error(&format!(
+            "{flag} takes a non-negative integer, got '{value}'"
+        ))
+    })
+}
+
 fn main() {
     let mut runs = 1000usize;
     let mut seed = 41u64;
@@ -1298,19 +1313,19 @@ fn main() {
     while let Some(flag) = args.next() {
         let mut value = || {
             args.next()
-                .unwrap_or_else(|| panic!("{flag} needs a value"))
+                .unwrap_or_else(|| usage_error(&format!("{flag} needs a value")))
         };
         match flag.as_str() {
-            "--runs" => runs = value().parse().expect("--runs N"),
-            "--seed" => seed = value().parse().expect("--seed N"),
-            "--large" => max_large = value().parse().expect("--large N"),
+            "--runs" => runs = number(&flag, &value()),
+            "--seed" => seed = number(&flag, &value()),
+            "--large" => max_large = number(&flag, &value()),
             "--bin" => bin = PathBuf::from(value()),
             "--work" => work = Some(PathBuf::from(value())),
-            "--timeout" => timeout = value().parse().expect("--timeout S"),
+            "--timeout" => timeout = number(&flag, &value()),
             "--keep" => keep = true,
             "--memory" => memory = true,
-            "--cycles" => cycles = value().parse().expect("--cycles N"),
-            other => panic!("unknown flag {other} (see the file's header)"),
+            "--cycles" => cycles = number(&flag, &value()),
+            other => usage_error(&format!("unknown flag {other} (see the file's header)")),
         }
     }
     if memory {
@@ -1322,12 +1337,15 @@ fn main() {
     }
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let mcu = root.join("model-weights/autoscaler-mcu-c32.asq");
-    assert!(
-        bin.is_file(),
-        "{}: build it first (see the file's header)",
-        bin.display()
-    );
-    assert!(mcu.is_file(), "{}: missing", mcu.display());
+    if !bin.is_file() {
+        usage_error(&format!(
+            "{}: build it first (see the file's header)",
+            bin.display()
+        ));
+    }
+    if !mcu.is_file() {
+        usage_error(&format!("{}: missing", mcu.display()));
+    }
     let temp = tempfile::tempdir().expect("temporary folder");
     let work = work.unwrap_or_else(|| temp.path().to_path_buf());
     std::fs::create_dir_all(&work).expect("work folder");
