@@ -442,6 +442,8 @@ struct Outcome {
 fn run_command(bin: &Path, args: &[String], log: &Path, timeout: Duration) -> Outcome {
     let stderr_file = std::fs::File::create(log).expect("stderr log");
     let started = Instant::now();
+    // Reaped by `wait4` below, not `Child::wait`: it also gives the child's peak memory.
+    #[allow(clippy::zombie_processes)]
     let child = Command::new(bin)
         .args(args)
         .stdin(Stdio::null())
