@@ -30,16 +30,19 @@
 //! hang (`--timeout`, default 600 s) — and its folder must never hold a temporary
 //! `.autoscaler-*.tmp`, a file nobody asked for, or an output of a failed command.
 //!
-//! `soak --memory [--cycles 8] [--work DIR]` is the in-process half: one process repeats a
-//! fixed cycle of pictures (1×1 to 2449×1633, every readable format, both models, odd engine
-//! strides) through the library — `autoscaler_tools::cli::run` on parsed command lines for
-//! `extract`, `match` and `flow` (the CLI's own code, files and all, with failing inputs too),
-//! and `autoscaler::extract_into` on an `ImageView` whose rows are an odd number of bytes apart —
-//! and samples its resident memory (`/proc/self/statm`) after every call, and at the end of a
-//! cycle after `malloc_trim(0)` (glibc's per-thread arenas keep a varying amount of freed
-//! memory; the trimmed figure is the live memory). The first two cycles are warm-up; it fails if
-//! the trimmed memory at the end of a later cycle exceeds that at the end of the warm-up by more
-//! than 1 % or 4 MiB, whichever is larger.
+//! `soak --memory [--cycles 8] [--work DIR] [--adaptive-malloc]` is the in-process half: one
+//! process repeats a fixed cycle of pictures (1×1 to 2449×1633, every readable format, both
+//! models, odd engine strides) through the library — `autoscaler_tools::cli::run` on parsed
+//! command lines for `extract`, `match` and `flow` (the CLI's own code, files and all, with
+//! failing inputs too), and `autoscaler::extract_into` on an `ImageView` whose rows are an odd
+//! number of bytes apart — and samples its resident memory (`/proc/self/statm`) after every
+//! call, and at the end of a cycle after `malloc_trim(0)`, with the live heap (glibc's
+//! `mallinfo2`: bytes handed out and not freed). glibc's mmap threshold is pinned at 1 MiB
+//! (`mallopt`) unless `--adaptive-malloc`: left adaptive, freed memory stays resident in steps
+//! (docs/RELIABILITY.md, "Soak"). The first two cycles are warm-up; it fails if the live heap
+//! at the end of a later cycle exceeds that at the end of the warm-up by more than 1 % or
+//! 1 MiB (a leak), or the trimmed resident memory by more than 1 % or 4 MiB, whichever is
+//! larger.
 //!
 //! Wall time and peak resident memory (`ru_maxrss`) of every command come from `wait4`. Prints
 //! a summary table, the failure messages by kind and the slowest and largest commands; exits 1
@@ -987,6 +990,15 @@ fn mib(bytes: u64) -> String {
 }
 
 /// Resident memory of this process, from `/proc/self/statm`.
+/// Bytes the allocator has handed out and not had back (glibc's `mallinfo2`: in-use heap
+/// chunks plus mmapped blocks): what the process really holds, whatever the allocator keeps
+/// of freed memory in its arenas or above a grown mmap threshold.
+fn live_heap_bytes() -> u64 {
+    // SAFETY: mallinfo2 has no preconditions.
+    let info = unsafe { libc::mallinfo2() };
+    (info.uordblks + info.hblkhd) as u64
+}
+
 fn resident_bytes() -> u64 {
     let statm = std::fs::read_to_string("/proc/self/statm").expect("/proc/self/statm");
     let pages: u64 = statm
@@ -1041,7 +1053,15 @@ fn engine_call(blob: &[u8], picture: &Path, pad: usize) -> bool {
 }
 
 /// `soak --memory`: see the file's header.
-fn memory_soak(cycles: usize, work: &Path) {
+fn memory_soak(cycles: usize, work: &Path, adaptive_malloc: bool) {
+    if !adaptive_malloc {
+        // glibc raises its mmap threshold each time a large mmapped block is freed; later
+        // blocks of that size then come from the heap, and what they leave there stays
+        // resident (45 MiB of freed memory after 8 cycles with 0.6 MiB live). Pinned, resident
+        // memory measures what the process holds. `--adaptive-malloc` keeps glibc's default.
+        // SAFETY: mallopt has no preconditions; it runs before this process's first thread.
+        unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 20) };
+    }
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let mcu_path = root.join("model-weights/autoscaler-mcu-c32.asq");
     let mcu = std::fs::read(&mcu_path).expect("MCU model");
@@ -1106,6 +1126,7 @@ fn memory_soak(cycles: usize, work: &Path) {
     let started = Instant::now();
     let mut ends = Vec::new();
     let mut raw_ends = Vec::new();
+    let mut lives = Vec::new();
     let mut peaks = Vec::new();
     let (mut calls, mut ok) = (0usize, 0usize);
     let mut first_rss = 0;
@@ -1200,6 +1221,7 @@ fn memory_soak(cycles: usize, work: &Path) {
         // SAFETY: malloc_trim has no preconditions.
         unsafe { libc::malloc_trim(0) };
         let end = resident_bytes();
+        lives.push(live_heap_bytes());
         if cycle == 0 {
             first_rss = end;
         }
@@ -1208,10 +1230,11 @@ fn memory_soak(cycles: usize, work: &Path) {
         peaks.push(peak);
         eprintln!(
             "memory soak: cycle {} of {cycles}: resident {} at the end ({} before malloc_trim), \
-             {} at most, {:.0} s",
+             live heap {}, {} at most, {:.0} s",
             cycle + 1,
             mib_exact(end),
             mib_exact(raw),
+            mib_exact(*lives.last().expect("this cycle's")),
             mib_exact(peak),
             started.elapsed().as_secs_f64()
         );
@@ -1232,6 +1255,13 @@ fn memory_soak(cycles: usize, work: &Path) {
         .max()
         .unwrap_or(0);
     let bound = (base / 100).max(4 << 20) as i64;
+    let live_base = lives[warm - 1];
+    let live_growth = lives[warm..]
+        .iter()
+        .map(|&e| e as i64 - live_base as i64)
+        .max()
+        .unwrap_or(0);
+    let live_bound = (live_base / 100).max(1 << 20) as i64;
     println!(
         "\n## memory soak: {cycles} cycles of {} pictures in one process\n",
         items.len()
@@ -1266,13 +1296,34 @@ fn memory_soak(cycles: usize, work: &Path) {
         "| peak resident | {} |",
         mib_exact(*peaks.iter().max().expect("a cycle"))
     );
-    println!("| bound | {} |", mib_exact(bound as u64));
+    println!(
+        "| live heap after warm-up, at the end | {}, {} |",
+        mib_exact(live_base),
+        mib_exact(*lives.last().expect("a cycle"))
+    );
+    println!(
+        "| largest live heap growth after warm-up | {} |",
+        signed_mib(live_growth)
+    );
+    println!("| bound (resident) | {} |", mib_exact(bound as u64));
+    println!("| bound (live heap) | {} |", mib_exact(live_bound as u64));
     println!("| time | {:.0} s |", started.elapsed().as_secs_f64());
+    let mut violated = false;
+    if live_growth > live_bound {
+        println!(
+            "\nVIOLATION: the live heap grew by {} after warm-up (a leak)",
+            signed_mib(live_growth)
+        );
+        violated = true;
+    }
     if growth > bound {
         println!(
             "\nVIOLATION: resident memory grew by {} after warm-up",
             signed_mib(growth)
         );
+        violated = true;
+    }
+    if violated {
         std::process::exit(1);
     }
     println!("\nno violation");
@@ -1311,6 +1362,7 @@ fn main() {
     let mut timeout = 600u64;
     let mut memory = false;
     let mut cycles = 8usize;
+    let mut adaptive_malloc = false;
     let mut args = std::env::args().skip(1);
     while let Some(flag) = args.next() {
         let mut value = || {
@@ -1326,6 +1378,7 @@ fn main() {
             "--timeout" => timeout = number(&flag, &value()),
             "--keep" => keep = true,
             "--memory" => memory = true,
+            "--adaptive-malloc" => adaptive_malloc = true,
             "--cycles" => cycles = number(&flag, &value()),
             other => usage_error(&format!("unknown flag {other} (see the file's header)")),
         }
@@ -1334,7 +1387,7 @@ fn main() {
         let temp = tempfile::tempdir().expect("temporary folder");
         let work = work.unwrap_or_else(|| temp.path().to_path_buf());
         std::fs::create_dir_all(&work).expect("work folder");
-        memory_soak(cycles.max(2), &work);
+        memory_soak(cycles.max(2), &work, adaptive_malloc);
         return;
     }
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
