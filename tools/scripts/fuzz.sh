@@ -77,13 +77,13 @@ for t in "${targets[@]}"; do
         exit 1
     fi
     secs=$(( $(date +%s) - start ))
-    runs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -n1)
+    executed=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -n1)
     rate=$(sed -n 's/^stat::average_exec_per_sec: *//p' "$log" | tail -n1)
     cov=$(grep -o 'cov: [0-9]*' "$log" | tail -n1 | cut -d' ' -f2)
     ft=$(grep -o 'ft: [0-9]*' "$log" | tail -n1 | cut -d' ' -f2)
     corp=$(find "$out/corpus/$t" "fuzz/corpus/$t" -type f | wc -l)
-    total=$((total + ${runs:-0}))
-    printf '| %s | %s | %s | %s | %s | %s | %s |\n' "$t" "${runs:-?}" "${rate:-?}" "${cov:-?}" "${ft:-?}" "$corp" "$secs" >>"$out/table.md"
+    total=$((total + ${executed:-0}))
+    printf '| %s | %s | %s | %s | %s | %s | %s |\n' "$t" "${executed:-?}" "${rate:-?}" "${cov:-?}" "${ft:-?}" "$corp" "$secs" >>"$out/table.md"
 done
 printf '| **all** | **%s** | | | | | |\n' "$total" >>"$out/table.md"
 cat "$out/table.md"
