@@ -36,7 +36,11 @@ use super::search::{best_of, parallel_chunks, top_whole, Best};
 pub const COARSE_CELLS: usize = 16_384;
 
 /// Candidates kept per cell at the top level, where the pooled descriptors are the coarsest.
-pub const COARSEST_CANDIDATES: usize = 16;
+/// 32 rather than 16: with the v3 mid model (input normalisation) the right cell ranked below
+/// 16 others at the top often enough on a foreshortened 12 MP pair to cost 1.5 points of MMA@3
+/// against exhaustive search; 32 recovers it for about the same search time, since the top
+/// level's search is the fixed cost and only the next level scores more (docs/RELIABILITY.md).
+pub const COARSEST_CANDIDATES: usize = 32;
 
 /// Candidates kept per cell at the levels below the top.
 pub const CANDIDATES: usize = 16;
