@@ -136,16 +136,19 @@ impl Op {
         }
     }
 
-    /// Whether the op overwrites, in its own slot, a tensor it consumes.
-    pub fn in_place(&self) -> bool {
-        matches!(
-            self.kind,
-            OpKind::Relu
-                | OpKind::Conv {
-                    residual: Some(_),
-                    ..
-                }
-        )
+    /// The tensor the op may overwrite in its own slot: a residual conv's residual, a ReLU's
+    /// input. Whether it does is the slots' decision ([`Graph::in_place`]).
+    fn consumed(&self) -> Option<usize> {
+        match (self.kind, self.input) {
+            (
+                OpKind::Conv {
+                    residual: Some(r), ..
+                },
+                _,
+            ) => Some(r),
+            (OpKind::Relu, Input::Op(j)) => Some(j),
+            _ => None,
+        }
     }
 }
 
@@ -208,6 +211,17 @@ impl Graph {
     /// Number of activation buffers a run needs.
     pub fn slots(&self) -> usize {
         self.slots
+    }
+
+    /// Whether op `i` overwrites, in its own slot, the tensor it consumes: a ReLU or a
+    /// residual conv given that tensor's slot. A residual read again by a later op keeps its
+    /// slot, and the conv gets one of its own, which the plan must size for it (a fuzzed
+    /// graph whose residual an Add also read ran out of its slot untiled, issue 41).
+    pub fn in_place(&self, i: usize) -> bool {
+        self.ops
+            .get(i)
+            .and_then(|op| op.consumed().map(|r| (op, r)))
+            .is_some_and(|(op, r)| self.ops.get(r).is_some_and(|t| t.slot == op.slot))
     }
 
     /// Channels of an op's main input: the level's (`level_channels`) or the input op's.
@@ -308,17 +322,7 @@ impl Graph {
                 Input::Op(j) => Some(ops[j].slot),
                 Input::Level => None,
             };
-            let consumed = match (op.kind, op.input) {
-                (
-                    OpKind::Conv {
-                        residual: Some(r), ..
-                    },
-                    _,
-                ) => Some(r),
-                (OpKind::Relu, Input::Op(j)) => Some(j),
-                _ => None,
-            };
-            let reuse = consumed.filter(|&r| {
+            let reuse = op.consumed().filter(|&r| {
                 let main_elsewhere = matches!(op.kind, OpKind::Relu)
                     || slot_of(op.input, &self.ops) != Some(self.ops[r].slot);
                 last_use[r] == i && main_elsewhere

@@ -417,9 +417,9 @@ fn summarize(
         let r = geo.axis(graph, k, n, level, t0, t1);
         s.max_q = s.max_q.max(r.q.len());
         s.max_pyramid = s.max_pyramid.max(r.pyramid.len());
-        for (i, op) in graph.ops().iter().enumerate() {
+        for i in 0..graph.ops().len() {
             s.sum_len[i] += r.ops[i].len() as u64;
-            if own_buffers || !op.in_place() {
+            if own_buffers || !graph.in_place(i) {
                 s.max_frame[i] = s.max_frame[i].max(r.ops[i].len());
             }
         }

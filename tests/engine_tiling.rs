@@ -235,3 +235,36 @@ fn parts_together_give_the_whole_map() {
         }
     }
 }
+
+/// A graph whose residual an Add reads again after the residual conv (found by the `capi`
+/// fuzz target, `tests/data/fuzz/residual-read-twice.asq`): the conv cannot overwrite its
+/// residual and gets a slot of its own, which the tiled plans sized as if it worked in place,
+/// so untiled and tiled runs failed with `KernelShape` where the streamed one ran. Every
+/// schedule and every kernel must now give the streamed run's bytes.
+#[test]
+fn a_residual_read_again_gets_a_slot_of_its_own() {
+    let blob = std::fs::read(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/fuzz/residual-read-twice.asq"
+    ))
+    .unwrap();
+    let model = Model::parse(&blob).unwrap();
+    let mut rng = Rng::new(41);
+    let (w, h) = (12, 8);
+    let pixels = random_image(w, h, PixelFormat::Rgb8, &mut rng);
+    let img = ImageView::new(&pixels, w, h, w * 3, PixelFormat::Rgb8).unwrap();
+    let (expected, _) = run_engine(&model, &img, &ExtractConfig::default(), false);
+    let configs = [
+        ExtractConfig::untiled(),
+        ExtractConfig::new(5, 3),
+        ExtractConfig::new(16, 16),
+        ExtractConfig::streamed(4, 2),
+    ];
+    for config in configs {
+        for kernel in autoscaler::conv::ConvKernel::available() {
+            let config = config.with_kernel(Some(kernel));
+            let (got, _) = run_engine(&model, &img, &config, false);
+            assert_eq!(got, expected, "{config:?}");
+        }
+    }
+}
