@@ -63,7 +63,8 @@ mod neon;
 // `ConvKernel::Pairs`: 2 output channels × 2 pixels over words of four i16 taps.
 mod pairs;
 
-// Depthwise 3×3, one channel along one output row at a time (every kernel runs it).
+// Depthwise 3×3: one channel along one output row at a time (the portable kernels'), or one
+// pixel's channels in vector groups (the vector kernels', `depthwise::by_lanes`).
 mod depthwise;
 
 // The blocked output stage the Cortex-M loops share (Pairs, depthwise).
@@ -100,6 +101,7 @@ pub(crate) fn words_in(bytes: &mut [i8]) -> &mut [i64] {
 pub(crate) use vector::PackShape;
 
 pub use kernel::ConvKernel;
+pub(crate) use kernel::LaneOp;
 
 #[cfg(target_arch = "x86_64")]
 pub use avx2::{Avx2, AvxVnni};
@@ -339,10 +341,8 @@ fn conv_in(
     let (in_frame, out_frame) = (&input.frame, &output.frame);
     let (input, output) = (input.data, &mut *output.data);
     check_shapes(layer, &dims, input, in_frame, output, out_frame, region)?;
-    if layer.record.kind == LayerKind::Depthwise3x3 {
-        return depthwise::depthwise(layer, &dims, input, in_frame, output, out_frame, region);
-    }
-    if block8::patch_len(layer).is_none() {
+    let depthwise = layer.record.kind == LayerKind::Depthwise3x3;
+    if !depthwise && block8::patch_len(layer).is_none() {
         return Err(Error::KernelShape);
     }
     let mut maps = Maps {
@@ -354,6 +354,19 @@ fn conv_in(
         map_h: dims.in_h,
         stride: dims.stride,
     };
+    if depthwise {
+        let call = kernel::Call {
+            params,
+            dims: &dims,
+            maps: maps.reborrow(),
+            buffers: None,
+        };
+        if kernel.depthwise(call, region)? {
+            return Ok(());
+        }
+        let Maps { input, output, .. } = maps;
+        return depthwise::depthwise(layer, &dims, input, in_frame, output, out_frame, region);
+    }
     let call = kernel::Call {
         params,
         dims: &dims,

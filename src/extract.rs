@@ -7,17 +7,17 @@
 //! own ring buffer and the rows earlier strips computed are reused.
 
 use crate::attention::softmax_tile;
-use crate::conv::{relu_in_place, ConvKernel, PreparedLayer};
+use crate::conv::{relu_in_place, ConvKernel, LaneOp, PreparedLayer};
 use crate::error::{Error, ExtractError};
 use crate::format::NormRounding;
 use crate::format::{Model, Variant};
-use crate::fuse::{fuse_tile, FuseInput, ScaleFeatures};
+use crate::fuse::{fuse, FuseInput, ScaleFeatures};
 use crate::graph::{Graph, Input, Net, Op, OpKind, MAX_OPS, MAX_SLOTS};
 use crate::image::ImageView;
 use crate::map::{Frame, Interval, MapMut, MapRef, Rect};
+use crate::numerics::normalize_descriptors;
 use crate::numerics::MAX_SCALES;
-use crate::numerics::{correct_descriptor_norm, normalize_descriptor};
-use crate::ops::{add_region, concat_region_with, upsample_region_with, RequantTables};
+use crate::ops::{add_region, concat_region_with, upsample, RequantTables};
 use crate::plan::stream_reads;
 use crate::plan::{AxisRegions, ExtractConfig, Plan, StreamDone, StreamStep};
 use crate::prepare::Prepared;
@@ -342,7 +342,12 @@ impl Run<'_, '_> {
                 }
                 relu_in_place(output.data, &output.frame, region, op.zero)
             }
-            OpKind::Upsample { .. } => upsample_region_with(input, output, region, work.spare()),
+            OpKind::Upsample { .. } => self.kernel.lanes(Upsample {
+                input,
+                output,
+                region,
+                columns: work.spare(),
+            }),
             OpKind::Concat { requant, .. } => {
                 let b = second.ok_or(Error::KernelShape)?;
                 let zeros = (input_zero(self.graph, op), second_zero, op.zero);
@@ -676,18 +681,21 @@ impl Run<'_, '_> {
             width,
             height,
         };
-        self.observed(Stage::Fuse, || fuse_tile(&input, tile, out.desc))?;
+        let fuse = Fuse {
+            input: &input,
+            tile,
+            out: &mut *out.desc,
+        };
+        self.observed(Stage::Fuse, || self.kernel.lanes(fuse))?;
         let n = tile.area() * geo.descriptor_channels;
         if self.model.normalize() {
             let exact = self.model.norm_rounding() == NormRounding::NormExact;
-            self.observed(Stage::Normalize, || {
-                for px in out.desc[..n].chunks_exact_mut(geo.descriptor_channels) {
-                    normalize_descriptor(px);
-                    if exact {
-                        correct_descriptor_norm(px);
-                    }
-                }
-            });
+            let normalize = Normalize {
+                descriptors: &mut out.desc[..n],
+                channels: geo.descriptor_channels,
+                exact,
+            };
+            self.observed(Stage::Normalize, || self.kernel.lanes(normalize));
         }
         let result = DescriptorTile {
             x: tile.x.start,
@@ -701,6 +709,55 @@ impl Run<'_, '_> {
                 .then(|| &out.att[..tile.area() * 2 * geo.scales]),
         };
         sink.write_tile(&result).map_err(ExtractError::Sink)
+    }
+}
+
+/// NUMERICS.md §7's fusion of a tile, as the kernel's vector registers run it
+/// ([`ConvKernel::lanes`]).
+struct Fuse<'i, 's, 'a, 'r, 'd> {
+    input: &'i FuseInput<'s, 'a>,
+    tile: &'r Rect,
+    out: &'d mut [i8],
+}
+
+impl LaneOp for Fuse<'_, '_, '_, '_, '_> {
+    type Out = Result<(), Error>;
+    #[inline(always)]
+    fn run(self) -> Result<(), Error> {
+        fuse(self.input, self.tile, self.out)
+    }
+}
+
+/// NUMERICS.md §3's up-sampling of one op's region, as the kernel's vector registers run it
+/// ([`ConvKernel::lanes`]).
+struct Upsample<'i, 'o, 'a, 'b, 'r, 'c> {
+    input: &'i MapRef<'a>,
+    output: &'o mut MapMut<'b>,
+    region: &'r Rect,
+    columns: &'c mut [i32],
+}
+
+impl LaneOp for Upsample<'_, '_, '_, '_, '_, '_> {
+    type Out = Result<(), Error>;
+    #[inline(always)]
+    fn run(self) -> Result<(), Error> {
+        upsample(self.input, self.output, self.region, self.columns)
+    }
+}
+
+/// NUMERICS.md §12 on a tile's descriptors, as the kernel's vector registers run it
+/// ([`ConvKernel::lanes`]).
+struct Normalize<'d> {
+    descriptors: &'d mut [i8],
+    channels: usize,
+    exact: bool,
+}
+
+impl LaneOp for Normalize<'_> {
+    type Out = ();
+    #[inline(always)]
+    fn run(self) {
+        normalize_descriptors(self.descriptors, self.channels, self.exact);
     }
 }
 

@@ -52,7 +52,10 @@ struct Rows {
 /// The cases: at a scale whose level is the output size the taps are the identity
 /// (`w = [2²⁰, 0, 0, 0]`) and along a source row the bottom weights are 0: one or two corners
 /// instead of four, the same integers.
-#[inline(never)]
+// Out of line on Cortex-M (its register allocation, measured); inlined elsewhere, so that the
+// fusion compiles inside a vector kernel's `lanes` function with its features.
+#[cfg_attr(autoscaler_mclass, inline(never))]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 fn add_scale(acc: &mut [i32], first: bool, a: u16, corners: [&[i8]; 4], w: [i32; 4], z_q4: i32) {
     let [w00, w01, w10, w11] = w;
     // Element by element: an array `==` became a `memcmp` call on Cortex-M.
@@ -133,7 +136,10 @@ struct ScaleRow<'a, 'f> {
 /// rounding between): each source column is blended vertically once for the two or four
 /// output pixels that read it, and the per-value loop has two corners to load, not four
 /// (19 instructions a value on the M7, with spills, before; `tests/firmware/profile.sh`).
-#[inline(never)]
+// Out of line on Cortex-M (its register allocation, measured); inlined elsewhere, so that the
+// fusion compiles inside a vector kernel's `lanes` function with its features.
+#[cfg_attr(autoscaler_mclass, inline(never))]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 fn add_scale_run(
     acc: &mut [i32],
     channels: usize,
@@ -591,7 +597,10 @@ fn add_level_run(
 }
 
 /// `D = clamp(rq(acc, M_D, n_D), −128, 127)` of a pixel's sums into `d`.
-#[inline(never)]
+// Out of line on Cortex-M (its register allocation, measured); inlined elsewhere, so that the
+// fusion compiles inside a vector kernel's `lanes` function with its features.
+#[cfg_attr(autoscaler_mclass, inline(never))]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 fn requantize_into(d: &mut [i8], acc: &[i32], rescale: &Rescale) {
     match rescale.short() {
         Some(short) => {
@@ -644,6 +653,13 @@ pub struct FuseInput<'s, 'a> {
 /// # Errors
 /// [`Error::KernelShape`] if a scale's frame lacks a tap the tile needs or a buffer is short.
 pub fn fuse_tile(input: &FuseInput<'_, '_>, tile: &Rect, out: &mut [i8]) -> Result<(), Error> {
+    fuse(input, tile, out)
+}
+
+/// [`fuse_tile`], inlined whole: the run's fuse stage compiles it inside a vector kernel's
+/// [`crate::conv::ConvKernel`] `lanes` function, for the kernel's registers.
+#[inline(always)]
+pub(crate) fn fuse(input: &FuseInput<'_, '_>, tile: &Rect, out: &mut [i8]) -> Result<(), Error> {
     let FuseInput {
         variant,
         scales,

@@ -148,6 +148,7 @@ isqrt_exact!(
 /// Scales one int8 descriptor (zero point 0) to unit L2 norm at scale 1/127 in place
 /// (NUMERICS.md §12): `S = Σ q²`, `r = isqrt(S·2¹⁶)`,
 /// `y = sign(q)·((2·|q|·127·2⁸ + r) div (2r))` clamped to ±127; all zero stays all zero.
+#[inline(always)]
 pub fn normalize_descriptor(d: &mut [i8]) {
     // In u32 below 2¹⁸ channels (Σ q² ≤ 2¹⁴ per channel), and then the root in u32 too
     // (`isqrt_shifted16`): 64-bit arithmetic is two to four instructions per step on Cortex-M.
@@ -173,23 +174,23 @@ pub fn normalize_descriptor(d: &mut [i8]) {
     };
     match i32::try_from(2 * r).ok().zip(i32::try_from(r).ok()) {
         // `r ≥ 1` here (S ≥ 1), so the divisor is positive: no zero or overflow case.
-        Some((den, r)) if den > 0 => {
+        // (`r ≥ 2²⁴`, from 2¹⁸ values on, takes the u64 rule below.)
+        Some((den, r)) if den > 0 && r < 1 << 24 => {
             #[cfg(autoscaler_smlad)]
             let done = divide_by_2(d, r, den);
             #[cfg(not(autoscaler_smlad))]
             let done = 0;
+            // `2·|q|·127·2⁸ + r < 2²³ + 2²⁴` (`r < 2²⁴`, as for every `S < 2³²`), so the quotient is a
+            // multiply and a shift ([`Reciprocal`]): one division per descriptor, not one per
+            // value, and a loop LLVM vectorises.
+            let reciprocal = Reciprocal::new(den as u32);
+            let r = r as u32;
             for q in d[done..].iter_mut() {
-                // The same quotient signed: `q·65024 ± r` (the sign of q; `r ^ s − s` is
-                // `−r` for negative q) divided truncating toward zero is
-                // `sign(q)·((2·|q|·127·2⁸ + r) div 2r)`, |numerator| < 2²⁴ + 2²⁴. No abs and
-                // sign-restore steps around the division.
-                let v = i32::from(*q);
-                let s = v >> 31;
-                let y = (v * (2 * 127 * 256) + ((r ^ s) - s)) / den;
-                // r ≥ 256·|q| (S ≥ q²), so |y| ≤ 32512·|q|/r + 1/2 < 128: the saturation is
-                // the ±127 clamp (one SSAT), never −128.
-                debug_assert!((-127..=127).contains(&y));
-                *q = y.clamp(-128, 127) as i8;
+                let y = reciprocal.quotient(u32::from(q.unsigned_abs()) * (2 * 127 * 256) + r);
+                // r ≥ 256·|q| (S ≥ q²), so y ≤ 32512·|q|/r + 1/2 < 128: the clamp to 127
+                // never acts; it keeps the cast exact for any input.
+                let y = y.min(127) as i8;
+                *q = if *q < 0 { -y } else { y };
             }
         }
         Some(_) | None => {
@@ -198,6 +199,49 @@ pub fn normalize_descriptor(d: &mut [i8]) {
                 *q = sign(*q, (2 * m * 127 * 256 + r) / (2 * r));
             }
         }
+    }
+}
+
+/// §12 on every `channels`-value descriptor of `descriptors`: [`normalize_descriptor`], then
+/// with `exact` (`"norm-exact"`) [`correct_descriptor_norm`]. Inlined whole, so that a vector
+/// kernel's [`crate::conv::ConvKernel`] compiles it for its registers (the run's normalise stage).
+#[inline(always)]
+pub(crate) fn normalize_descriptors(descriptors: &mut [i8], channels: usize, exact: bool) {
+    for px in descriptors.chunks_exact_mut(channels.max(1)) {
+        normalize_descriptor(px);
+        if exact {
+            correct_descriptor_norm(px);
+        }
+    }
+}
+
+/// `a div b` for every `a < 2²⁵` as `(a·m) >> k`, exactly: with `l = ⌈log₂ b⌉`, `k = 25 + l`
+/// and `m = ⌊2ᵏ / b⌋ + 1`, `2ᵏ < m·b ≤ 2ᵏ + b ≤ 2ᵏ + 2ˡ`, which is the condition of Granlund
+/// and Montgomery's theorem 4.2 ("Division by invariant integers using multiplication", 1994)
+/// for `N = 25`: `⌊m·a / 2ᵏ⌋ = ⌊a / b⌋` for `0 ≤ a < 2ᴺ`. `m < 2²⁶`, so `a·m < 2⁵¹`.
+#[derive(Clone, Copy)]
+struct Reciprocal {
+    /// Below 2²⁶: a u32, so the product is one 32 × 32 → 64-bit multiply per lane.
+    m: u32,
+    k: u32,
+}
+
+impl Reciprocal {
+    /// The reciprocal of `b` (at least 2, below 2²⁵).
+    #[inline(always)]
+    fn new(b: u32) -> Reciprocal {
+        let b = b.clamp(2, (1 << 25) - 1);
+        let k = 25 + (32 - (b - 1).leading_zeros());
+        Reciprocal {
+            m: ((1u64 << k) / u64::from(b) + 1) as u32,
+            k,
+        }
+    }
+
+    /// `a div b`, for `a < 2²⁵`.
+    #[inline(always)]
+    fn quotient(&self, a: u32) -> u32 {
+        ((u64::from(a) * u64::from(self.m)) >> self.k) as u32
     }
 }
 
@@ -241,6 +285,7 @@ fn divide_by_2(d: &mut [i8], r: i32, den: i32) -> usize {
 
 /// `Σ q²` over `d` (below 2¹⁸ values, so it fits u32).
 #[cfg(not(autoscaler_smlad))]
+#[inline(always)]
 fn sum_of_squares(d: &[i8]) -> u32 {
     d.iter()
         .map(|&q| (i32::from(q) * i32::from(q)) as u32)
@@ -285,6 +330,7 @@ fn sum_of_squares(d: &[i8]) -> u32 {
 /// ⌊√s⌋` and remainder `s − a²` — with `a` found by Newton's iteration (a handful of UDIVs
 /// where `s`'s 16 pairs took about 170 instructions on Cortex-M). The partial root stays
 /// below 2²⁴ and the remainder below 2²⁵.
+#[inline(always)]
 pub fn isqrt_shifted16(s: u32) -> u32 {
     let mut root = isqrt_u32(s);
     let mut rem = s - root * root;
@@ -317,6 +363,7 @@ pub fn isqrt_shifted16(s: u32) -> u32 {
 
 /// `⌊√s⌋`, exact: Newton's iteration from a power of two at or above the root, which decreases
 /// to the floor and stops there.
+#[inline(always)]
 fn isqrt_u32(s: u32) -> u32 {
     if s < 2 {
         return s;
@@ -809,6 +856,39 @@ mod tests {
         ] {
             let r = isqrt_u64(v);
             assert!(r * r <= v && (r + 1) * (r + 1) > v, "{v}");
+        }
+    }
+
+    #[test]
+    fn reciprocal_quotients_are_exact() {
+        let mut rng = Rng(0x2545_f491_4f6c_dd1d);
+        let check = |b: u32, rng: &mut Rng| {
+            let reciprocal = Reciprocal::new(b);
+            let b64 = u64::from(b);
+            let one = |a: u64| {
+                if a < 1 << 25 {
+                    let a = a as u32;
+                    assert_eq!(reciprocal.quotient(a), a / b, "{a} / {b}");
+                }
+            };
+            for k in (1..4).chain([(1 << 25) / b64]) {
+                for a in [k * b64 - 1, k * b64, k * b64 + 1] {
+                    one(a);
+                }
+            }
+            for a in [0, (1 << 25) - 1] {
+                one(a);
+            }
+            for _ in 0..40 {
+                one(rng.below(1 << 25));
+            }
+        };
+        for b in (2u32..5000).chain([(1 << 24) - 1, 1 << 24, (1 << 24) + 1, (1 << 25) - 1]) {
+            check(b, &mut rng);
+        }
+        for _ in 0..5000 {
+            let b = 2 + rng.below((1 << 25) - 2) as u32;
+            check(b, &mut rng);
         }
     }
 

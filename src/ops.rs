@@ -48,6 +48,18 @@ pub fn upsample_region_with(
     region: &Rect,
     columns: &mut [i32],
 ) -> Result<(), Error> {
+    upsample(input, output, region, columns)
+}
+
+/// [`upsample_region_with`], inlined whole: a run compiles it inside a vector kernel's
+/// [`crate::conv::ConvKernel`] `lanes` function, for the kernel's registers.
+#[inline(always)]
+pub(crate) fn upsample(
+    input: &MapRef<'_>,
+    output: &mut MapMut<'_>,
+    region: &Rect,
+    columns: &mut [i32],
+) -> Result<(), Error> {
     let (out_frame, out_w, out_h) = (&output.frame, output.width, output.height);
     let output = &mut *output.data;
     let c = out_frame.channels;
@@ -307,7 +319,10 @@ const MAX_RUN: usize = 16;
 /// One output pixel's channels from two vertically blended source columns
 /// ([`blend_rows`]): `(s + 2¹⁹) >> 20` of the sample `s = (1024 − λx)·v0 + λx·v1`, which is
 /// [`blend`]'s four-corner sample exactly.
-#[inline(never)]
+// Out of line on Cortex-M (its register allocation, measured); inlined elsewhere, so that
+// up-sampling compiles inside a vector kernel's `lanes` function with its features.
+#[cfg_attr(autoscaler_mclass, inline(never))]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 fn blend_columns(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: u32) {
     let lx = lx.min(1024) as i32;
     let n = dst.len().min(v0.len()).min(v1.len());
@@ -362,7 +377,10 @@ fn blend_columns_by_2(dst: &mut [i8], v0: &[i32], v1: &[i32], lx: i32) -> usize 
 ///
 /// Its own frame: inlined into the pixel loop, the weights were spilled and reloaded for every
 /// value (17 instructions a value on Cortex-M).
-#[inline(never)]
+// Out of line on Cortex-M (its register allocation, measured); inlined elsewhere, so that
+// up-sampling compiles inside a vector kernel's `lanes` function with its features.
+#[cfg_attr(autoscaler_mclass, inline(never))]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 fn blend(dst: &mut [i8], [v00, v01, v10, v11]: [&[i8]; 4], [w00, w01, w10, w11]: [i32; 4]) {
     let corners = v00.iter().zip(v01).zip(v10).zip(v11);
     for (d, (((&a, &b), &p), &q)) in dst.iter_mut().zip(corners) {

@@ -61,8 +61,8 @@ fn graph() -> (Vec<T>, usize) {
             depthwise: true,
             out: 6,
             relu: true,
-            residual: L,
-        }, // 2 depthwise
+            residual: 1,
+        }, // 2 depthwise + residual e0 (read again by 3: not in place)
         conv(2, 1, 1, 6, true, 1), // 3 pointwise + residual e0
         conv(3, 3, 2, 8, true, L), // 4 e1, quarter resolution
         // 5 the skip's projection, 6 → 4 channels: its input has a second reader (e1), so the

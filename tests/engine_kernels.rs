@@ -762,3 +762,75 @@ fn strided_convs_match_the_portable_kernel_on_every_kernel() {
         }
     }
 }
+
+/// The depthwise 3×3 layers of the shipped MCU and mid models (every channel count they use:
+/// 12 to 128, groups of 16, 8, 4 and 1 lanes), at strides 1 and 2, on every kernel this CPU
+/// runs (the vector kernels' pixel-major loop, `depthwise::by_lanes`) against the portable
+/// kernel's channel-outer loop: odd map sizes, regions off the stride's grid, inputs stored in
+/// a frame offset from the map's origin, outputs written into random bytes.
+#[test]
+fn depthwise_convs_match_the_portable_kernel_on_every_kernel() {
+    use autoscaler::format::LayerKind;
+    let mut rng = Rng::new(73);
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("model-weights");
+    let mut seen = std::collections::BTreeSet::new();
+    for name in ["autoscaler-mcu-c32.asq", "autoscaler-mid-c64.asq"] {
+        let blob = std::fs::read(root.join(name)).unwrap();
+        let model = Model::parse(&blob).unwrap();
+        for index in 0..model.layer_count() {
+            let layer = model.layer(index).unwrap();
+            if layer.record.kind != LayerKind::Depthwise3x3 {
+                continue;
+            }
+            let c = usize::from(layer.record.out_channels);
+            seen.insert(c);
+            for (case, stride) in [1usize, 2, 1, 2].into_iter().enumerate() {
+                let (w, h) = (1 + rng.below(37) as usize, 1 + rng.below(9) as usize);
+                let (ow, oh) = (w.div_ceil(stride), h.div_ceil(stride));
+                let input: Vec<i8> = rng.bytes(w * h * c).into_iter().map(|b| b as i8).collect();
+                let before: Vec<i8> = rng
+                    .bytes(ow * oh * c)
+                    .into_iter()
+                    .map(|b| b as i8)
+                    .collect();
+                let out_map = whole(ow, oh);
+                let region = if case < 2 {
+                    out_map
+                } else {
+                    rand_rect(&mut rng, ow, oh)
+                };
+                let reads = |i: Interval, n: usize| Interval {
+                    start: (stride * i.start).saturating_sub(1),
+                    end: (stride * (i.end - 1) + 2).min(n),
+                };
+                let in_rect = Rect {
+                    x: reads(region.x, w),
+                    y: reads(region.y, h),
+                };
+                let in_frame = Frame::of(&in_rect, c);
+                let framed = crop(&input, w, &in_frame);
+                let run = |kernel: ConvKernel| {
+                    let mut out = before.clone();
+                    let params = ConvParams {
+                        layer: &layer,
+                        stride,
+                        prepared: PreparedLayer::NONE,
+                    };
+                    let input = view(&framed, in_frame, (w, h));
+                    let mut output = view_mut(&mut out, Frame::of(&out_map, c), (ow, oh));
+                    conv(kernel, &params, &input, &mut output, &region).unwrap();
+                    out
+                };
+                let want = run(ConvKernel::Block8);
+                for kernel in ConvKernel::available() {
+                    assert_eq!(
+                        run(kernel),
+                        want,
+                        "{name} layer {index} (C = {c}), stride {stride}, {w}×{h}, {kernel:?}, {region:?}"
+                    );
+                }
+            }
+        }
+    }
+    assert!(seen.len() >= 4, "depthwise channel counts {seen:?}");
+}

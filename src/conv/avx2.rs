@@ -114,7 +114,8 @@ vector_kernel!(
     prepared_words,
     prepare,
     conv_avx2,
-    strided: false
+    strided: false,
+    lanes: "avx2"
 );
 
 #[target_feature(enable = "avx2")]
@@ -264,7 +265,8 @@ vector_kernel!(
     vnni_prepared_words,
     prepare_vnni,
     conv_avxvnni,
-    strided: true
+    strided: true,
+    lanes: "avx2"
 );
 
 /// The AVX-VNNI kernel: the AVX-512 VNNI kernel's arithmetic on ymm — `vpdpbusd` of four

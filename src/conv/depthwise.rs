@@ -34,6 +34,12 @@ use crate::error::Error;
 use crate::format::Layer;
 use crate::map::Rect;
 
+// The vector kernels' loop: one pixel's channels in vector groups.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+mod lanes;
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+pub(crate) use lanes::ByLanes;
+
 /// Most channels a depthwise layer may have: the blob's channel bound.
 const MAX: usize = crate::format::MAX_CHANNELS as usize;
 

@@ -56,6 +56,36 @@ pub(crate) trait Kernel: Copy + Into<ConvKernel> {
     /// # Errors
     /// [`Error::Internal`] where a bound the kernel's own sizing guarantees fails (a bug).
     fn run(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error>;
+
+    /// Runs `op` compiled for the kernel's vector registers (the vector kernels: a
+    /// `#[target_feature]` function of their features that `op` is inlined into), or as the
+    /// build compiled it (the portable kernels): how the ops outside the convs get the vector
+    /// code the CPU runs from one portable loop, in a default build.
+    fn lanes<Op: LaneOp>(self, op: Op) -> Op::Out {
+        op.run()
+    }
+
+    /// Runs the depthwise conv of `call` over `region` and returns `true`, or returns `false`
+    /// without writing anything where the kernel has no loop of its own for the layer: the
+    /// channel-outer loop of `conv/depthwise.rs` then runs it. The vector kernels run
+    /// `depthwise::by_lanes` compiled for their features.
+    ///
+    /// # Errors
+    /// As [`Kernel::run`].
+    fn depthwise(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
+        let _ = (call, region);
+        Ok(false)
+    }
+}
+
+/// A loop that [`Kernel::lanes`] compiles for a kernel's vector registers: its `run` and
+/// whatever that calls are `#[inline(always)]`, so that all of it is compiled inside the
+/// kernel's `#[target_feature]` function (a call out of it runs the build's baseline code).
+pub(crate) trait LaneOp {
+    /// What it returns.
+    type Out;
+    /// The loop.
+    fn run(self) -> Self::Out;
 }
 
 /// One dense conv call as a kernel receives it: shapes checked by [`super::conv`] (the maps'
@@ -341,5 +371,29 @@ impl ConvKernel {
             }
         }
         self.visit(Run(call, region))
+    }
+
+    /// Runs `op` compiled for this kernel's vector registers (see [`Kernel::lanes`]).
+    pub(crate) fn lanes<Op: LaneOp>(self, op: Op) -> Op::Out {
+        struct Lanes<Op>(Op);
+        impl<Op: LaneOp> Visit for Lanes<Op> {
+            type Out = Op::Out;
+            fn visit<K: Kernel>(self, kernel: K) -> Op::Out {
+                kernel.lanes(self.0)
+            }
+        }
+        self.visit(Lanes(op))
+    }
+
+    /// Runs this kernel's depthwise loop on `call` (see [`Kernel::depthwise`]).
+    pub(crate) fn depthwise(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
+        struct Depthwise<'a, 'b, 'r>(Call<'a, 'b>, &'r Rect);
+        impl Visit for Depthwise<'_, '_, '_> {
+            type Out = Result<bool, Error>;
+            fn visit<K: Kernel>(self, kernel: K) -> Result<bool, Error> {
+                kernel.depthwise(self.0, self.1)
+            }
+        }
+        self.visit(Depthwise(call, region))
     }
 }

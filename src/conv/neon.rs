@@ -116,7 +116,8 @@ vector_kernel!(
     |layer| prepared_words(layer, Form::Widened),
     |layer, dst| prepare(layer, Form::Widened, dst),
     conv_neon,
-    strided: false
+    strided: false,
+    lanes: "neon"
 );
 
 vector_kernel!(
@@ -126,7 +127,8 @@ vector_kernel!(
     |layer| prepared_words(layer, Form::Dot),
     |layer, dst| prepare(layer, Form::Dot, dst),
     conv_sdot,
-    strided: false
+    strided: false,
+    lanes: "neon"
 );
 
 /// How accumulators become output bytes (NUMERICS.md §8), with the per-channel constants read

@@ -36,6 +36,28 @@ impl Stage {
         [pair(self.bias, multiplier as u32), pair(round, shift)]
     }
 
+    /// `(bias, M, rounding term, shift)`: the stage as four lanes of a channel-vector loop
+    /// holds it ([`Stage::from_lanes`]).
+    pub(super) fn lanes(&self) -> [i32; 4] {
+        let (multiplier, round, shift) = self.scale.parts();
+        [self.bias, multiplier, round, shift as i32]
+    }
+
+    /// The stage [`Stage::lanes`] wrote.
+    #[inline(always)]
+    pub(super) fn from_lanes([bias, multiplier, round, shift]: [i32; 4]) -> Stage {
+        Stage {
+            bias,
+            scale: ShortRescale::from_parts(multiplier, round, shift as u32),
+        }
+    }
+
+    /// `scale(acc + bias)`: the output before the residual term and the clamp.
+    #[inline(always)]
+    pub(super) fn apply(&self, acc: i32) -> i32 {
+        self.scale.apply(acc.saturating_add(self.bias))
+    }
+
     /// The stage [`Stage::words`] wrote.
     #[inline(always)]
     pub(super) fn from_words([a, b]: &[i64; STAGE_WORDS]) -> Stage {
@@ -479,6 +501,33 @@ impl ResidualTable<'_> {
     }
 }
 
+/// A residual layer's term where [`Out::residual`] takes its short path, in the form a
+/// channel-vector loop runs it lane by lane.
+#[derive(Clone, Copy)]
+pub(super) struct ShortResidual {
+    zero: i32,
+    m: i32,
+    n: u8,
+    round: i64,
+}
+
+impl ShortResidual {
+    /// `requantize(r − z_res, M_res, n_res)`, exactly ([`Out::residual`]).
+    #[inline(always)]
+    pub(super) fn term(&self, r: i8) -> i32 {
+        ((i64::from(i32::from(r) - self.zero) * i64::from(self.m) + self.round) >> self.n) as i32
+    }
+}
+
+/// [`Out::lanes`]: the output stage's layer-wide part for a channel-vector loop.
+#[derive(Clone, Copy)]
+pub(super) struct OutLanes {
+    /// The clamp's lower end (`z_out` after ReLU, −128 without).
+    pub(super) lo: i8,
+    /// The residual term, for a residual layer.
+    pub(super) residual: Option<ShortResidual>,
+}
+
 /// What every output of a layer shares in NUMERICS.md §8's output stage: `z_out`, the clamp's
 /// lower end, and the residual term's constants.
 pub(super) struct Out {
@@ -512,11 +561,29 @@ impl Out {
     /// fits `i32` and needs no clamp.
     #[inline(always)]
     fn residual(r: i8, (zero, m, n, round): (i32, i32, u8, Option<i64>)) -> i32 {
-        let r = i32::from(r) - zero;
         match round {
-            Some(round) => ((i64::from(r) * i64::from(m) + round) >> n) as i32,
-            None => requantize(r, m, n),
+            Some(round) => ShortResidual { zero, m, n, round }.term(r),
+            None => requantize(i32::from(r) - zero, m, n),
         }
+    }
+
+    /// What a channel-vector loop needs of the output stage — the clamp's lower end and the
+    /// residual term's short form — or `None` where the residual term cannot take the short
+    /// path ([`Out::residual`]), which such a loop does not run.
+    pub(super) fn lanes(&self) -> Option<OutLanes> {
+        let residual = match self.residual {
+            None => None,
+            Some((zero, m, n, round)) => Some(ShortResidual {
+                zero,
+                m,
+                n,
+                round: round?,
+            }),
+        };
+        Some(OutLanes {
+            lo: self.lo,
+            residual,
+        })
     }
 
     /// [`Out::store_to`] for every sum of `block`, in its own frame with each case's test done
@@ -638,15 +705,14 @@ impl Out {
         // and the clamp is the saturation alone: a literal bound drops the `max`.
         match (self.residual, residuals) {
             (None, _) if lo == -128 => blocks.saturated(),
-            (None, _) => blocks
-                .each(move |s, acc, _| clamp_i8(s.scale.apply(acc.saturating_add(s.bias)), lo)),
+            (None, _) => blocks.each(move |s, acc, _| clamp_i8(s.apply(acc), lo)),
             (Some(_), Some(table)) if lo == -128 => blocks.residual_saturated(table),
             (Some(_), Some(table)) => blocks.each(move |s, acc, r| {
-                let v = s.scale.apply(acc.saturating_add(s.bias));
+                let v = s.apply(acc);
                 clamp_i8(v.saturating_add(table.term(r)), lo)
             }),
             (Some(residual), None) => blocks.each(move |s, acc, r| {
-                let v = s.scale.apply(acc.saturating_add(s.bias));
+                let v = s.apply(acc);
                 clamp_i8(v.saturating_add(Out::residual(r, residual)), lo)
             }),
         }

@@ -148,9 +148,14 @@ pub(crate) fn run_prepared<K: Kernel, const N: usize>(
 /// the kernel's `#[target_feature]` function `$conv(token, layer, form, maps, region)` on
 /// stride-1 calls, and on strided ones where `$strided` ([`Kernel::STRIDED`]); `false`
 /// (nothing written) for the calls it does not take and a layer outside the kernel's budgets.
+/// [`Kernel::lanes`] compiles its ops with the target features `$lanes`, depthwise layers
+/// among them (`depthwise::by_lanes`).
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 macro_rules! vector_kernel {
-    ($token:ident, $name:literal, $max:expr, $words:expr, $prepare:expr, $conv:ident, strided: $strided:expr) => {
+    (
+        $token:ident, $name:literal, $max:expr, $words:expr, $prepare:expr, $conv:ident,
+        strided: $strided:expr, lanes: $lanes:literal
+    ) => {
         impl super::kernel::Kernel for $token {
             const NAME: &'static str = $name;
             const STRIDED: bool = $strided;
@@ -179,6 +184,25 @@ macro_rules! vector_kernel {
                         unsafe { $conv(self, layer, form, maps, region) }
                     },
                 )
+            }
+            fn lanes<Op: super::kernel::LaneOp>(self, op: Op) -> Op::Out {
+                #[target_feature(enable = $lanes)]
+                fn run<Op: super::kernel::LaneOp>(op: Op) -> Op::Out {
+                    op.run()
+                }
+                // SAFETY: the token exists only where its `detect` found every feature that
+                // `$lanes` names.
+                #[allow(unused_unsafe)]
+                unsafe {
+                    run(op)
+                }
+            }
+            fn depthwise(
+                self,
+                call: super::kernel::Call<'_, '_>,
+                region: &Rect,
+            ) -> Result<bool, Error> {
+                self.lanes(super::depthwise::ByLanes(call, region))
             }
         }
     };

@@ -83,7 +83,8 @@ vector_kernel!(
     prepared_words,
     prepare,
     conv_avx512,
-    strided: true
+    strided: true,
+    lanes: "avx512f,avx512bw"
 );
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]

@@ -14,6 +14,7 @@ pub const NORM_STEPS: usize = 2;
 /// one away from it (by `2|y_c| + 1`); the step with the smallest `|E + δ|`, the lowest `c`
 /// among equals, is taken when `|E + δ| < |E|`. Zeros stay zero and no sign changes, so an
 /// all-zero descriptor stays all zero.
+#[inline(always)]
 pub fn correct_descriptor_norm(d: &mut [i8]) {
     if d.len() > 1 << 16 {
         // Σ y² would leave i32; no model has that many channels (MAX_CHANNELS is 256).
@@ -34,23 +35,11 @@ pub fn correct_descriptor_norm(d: &mut [i8]) {
         } else {
             (-e - 1, 127)
         };
-        // 1 ≤ m < limit as one unsigned compare (m = 0 wraps to u32::MAX).
-        let eligible = limit - 1;
-        // |2m − t| has the parity of t: nothing beats an error of `t & 1`, so the search stops
-        // there (the lowest such c is the one the rule takes).
-        let floor = t & 1;
-        let mut best_err = e.abs();
-        let mut best = usize::MAX;
-        for (c, &y) in d.iter().enumerate() {
-            let m = i32::from(y.unsigned_abs());
-            let err = (2 * m - t).abs();
-            if err < best_err && ((m - 1) as u32) < eligible {
-                best_err = err;
-                best = c;
-                if err == floor {
-                    break;
-                }
-            }
+        let Some((err, best)) = least_step(d, t, limit - 1) else {
+            return;
+        };
+        if err >= e.unsigned_abs() {
+            return;
         }
         let Some(y) = d.get_mut(best) else {
             return;
@@ -63,6 +52,34 @@ pub fn correct_descriptor_norm(d: &mut [i8]) {
         };
         e += if toward_zero { 1 - 2 * m } else { 2 * m + 1 };
     }
+}
+
+/// The lowest `c` of least `|2m − t|` over the components with `1 ≤ m = |y_c| ≤ eligible`, and
+/// that least error; `None` where none is eligible. `d` has at most 2¹⁶ values.
+///
+/// Why one minimum over keys: the search was a branch per component that went either way
+/// (whether it beat the best so far), and mispredicted branches were most of its time on the
+/// host. The key `(|2m − t| − base)·2¹⁶ + c` orders by error, then by index; `base` =
+/// `max(t − 256, 0)` (`2m ≤ 256`, so every error is at least `base` and exceeds it by at most
+/// 256) keeps it in u32 for every `t`, so the minimum is a vector reduction.
+#[inline(always)]
+fn least_step(d: &[i8], t: i32, eligible: u32) -> Option<(u32, usize)> {
+    let base = (t - 256).max(0);
+    let key = d
+        .iter()
+        .enumerate()
+        .map(|(c, &y)| {
+            let m = i32::from(y.unsigned_abs());
+            let err = ((2 * m - t).abs() - base) as u32;
+            // 1 ≤ m ≤ eligible as one unsigned compare (m = 0 wraps to u32::MAX).
+            if ((m - 1) as u32) < eligible {
+                (err << 16) | c as u32
+            } else {
+                u32::MAX
+            }
+        })
+        .min()?;
+    (key != u32::MAX).then(|| ((key >> 16) + base as u32, (key & 0xffff) as usize))
 }
 
 #[cfg(test)]

@@ -245,7 +245,9 @@ pub fn bilinear_weights(lx: u32, ly: u32) -> [i32; 4] {
 /// `v[j] = (1024 − λy)·top[j] + λy·bottom[j]` (|v| ≤ 2¹⁷). The weights are products, so a
 /// sample is exactly `(1024 − λx)·v[i0] + λx·v[i1]` of these: callers that resample many
 /// pixels blend each source column once, then two columns per value instead of four corners.
-#[inline(never)]
+// Out of line on Cortex-M; inlined elsewhere, into the vector kernels' `lanes` functions.
+#[cfg_attr(autoscaler_mclass, inline(never))]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 pub(crate) fn blend_rows(v: &mut [i32], top: &[i8], bottom: &[i8], ly: u32) {
     let ly = ly.min(1024) as i32;
     let n = v.len().min(top.len()).min(bottom.len());
