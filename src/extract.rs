@@ -81,8 +81,8 @@ fn copy_region(
 /// every tile size. `scratch` must hold at least [`crate::scratch_len`] bytes for the same
 /// model, image size and configuration; the extra is unused. Nothing is allocated.
 ///
-/// Stack: at most 56 KiB of thread stack on x86-64 with the AVX2 kernel, 48 KiB with the
-/// others, 69 KiB with the Cortex-M kernel [`ConvKernel::Pairs`] chosen on a host (release
+/// Stack: at most 49 KiB of thread stack on x86-64 with the AVX2 kernel, 41 KiB with the
+/// others, 62 KiB with the Cortex-M kernel [`ConvKernel::Pairs`] chosen on a host (release
 /// builds; docs/RELIABILITY.md, "Bounded stack"). It packs each layer's form for the vector
 /// kernels into [`crate::packing_len`] bytes of `scratch`, not on the stack.
 ///
@@ -478,24 +478,29 @@ impl Run<'_, '_> {
             Frame::ring(
                 rx.ops[i],
                 step.resident[i].start,
-                sizes.rows[k][i],
+                sizes.rows(k, i),
                 op.channels,
             )
         };
         let mut offset = [0usize; MAX_OPS];
         let mut at = 0usize;
-        for (o, &n) in offset.iter_mut().zip(&sizes.bytes[k]) {
+        for (i, o) in offset.iter_mut().enumerate() {
             *o = at;
-            at = at.checked_add(n).ok_or(Error::KernelShape)?;
+            at = at
+                .checked_add(sizes.bytes(k, i))
+                .ok_or(Error::KernelShape)?;
         }
         // Each reader of the level keeps its own window of it (`level_windows` rows, one after
         // the other), refilled from the image as it advances (plan/stream.rs says why).
         let row_len = rx.pyramid.len() * cin;
         let mut level_at = [0usize; MAX_OPS];
         let mut at = 0usize;
-        for (o, &rows) in level_at.iter_mut().zip(&sizes.level_windows[k]) {
+        for (i, o) in level_at.iter_mut().enumerate() {
             *o = at;
-            at = at.checked_add(rows * row_len).ok_or(Error::KernelShape)?;
+            let bytes = sizes.level_window(k, i).checked_mul(row_len);
+            at = bytes
+                .and_then(|b| at.checked_add(b))
+                .ok_or(Error::KernelShape)?;
         }
         let mut level_end = done.level_end;
         let wave = |step: &StreamStep| -> Result<(), Error> {
@@ -513,18 +518,18 @@ impl Run<'_, '_> {
                     .split_at_mut_checked(offset[i])
                     .ok_or(Error::KernelShape)?;
                 let dst = rest
-                    .get_mut(..sizes.bytes[k][i])
+                    .get_mut(..sizes.bytes(k, i))
                     .ok_or(Error::KernelShape)?;
                 let map = |j: usize| {
                     let data = before
-                        .get(offset[j]..offset[j] + sizes.bytes[k][j])
+                        .get(offset[j]..offset[j] + sizes.bytes(k, j))
                         .unwrap_or(&[]);
                     op_map(data, ring_of(j, step), &rx, &ry, j)
                 };
                 let input = match op.input {
                     Input::Op(j) => map(j),
                     Input::Level => {
-                        let rows = sizes.level_windows[k][i];
+                        let rows = sizes.level_window(k, i);
                         let window = level
                             .get_mut(level_at[i]..level_at[i] + rows * row_len)
                             .ok_or(Error::KernelShape)?;
@@ -537,7 +542,7 @@ impl Run<'_, '_> {
                             end: stream_reads(&ry, op, i, new.end - 1).end,
                         };
                         let frame = Frame::ring(rx.pyramid, needed.start, rows, cin);
-                        let first = needed.start.max(level_end[i]);
+                        let first = needed.start.max(level_end.get(i));
                         let fill = || -> Result<(), Error> {
                             for y in first..needed.end {
                                 let row = Rect {
@@ -564,7 +569,7 @@ impl Run<'_, '_> {
                         if first < needed.end {
                             self.observed(Stage::Pyramid { scale: k }, fill)?;
                         }
-                        level_end[i] = level_end[i].max(needed.end);
+                        level_end.set(i, level_end.get(i).max(needed.end));
                         MapRef {
                             data: &*window,
                             frame,
@@ -592,12 +597,12 @@ impl Run<'_, '_> {
         let ring_of = |i: usize| ring_of(i, &last);
         let view = |i: usize| {
             ops_rings
-                .get(offset[i]..offset[i] + sizes.bytes[k][i])
+                .get(offset[i]..offset[i] + sizes.bytes(k, i))
                 .unwrap_or(&[])
         };
         let f = graph.features();
         let at = sizes.level_bytes[k] + offset[f];
-        out.feature_rings[k] = Some((at, at + sizes.bytes[k][f]));
+        out.feature_rings[k] = Some((at, at + sizes.bytes(k, f)));
         out.frames[k] = ring_of(f);
         out.feature_maps[k] = (rx.maps[f], ry.maps[f]);
         if let Some(h) = graph.head().filter(|_| geo.runs(Net::Attention, k)) {
@@ -797,7 +802,7 @@ fn op_map_mut<'d>(
 /// Convenience over [`extract()`]: fills `descriptors` (`H·W·channels`, row-major HWC, the layout
 /// of the `.npy` output) and, if given, `attention` (`H·W·K` Q15 weights; attention models only).
 ///
-/// Stack: as [`extract()`]'s (56 KiB at most on x86-64, 69 KiB with [`ConvKernel::Pairs`]).
+/// Stack: as [`extract()`]'s (49 KiB at most on x86-64, 62 KiB with [`ConvKernel::Pairs`]).
 ///
 /// # Errors
 /// [`Error::OutputSizeMismatch`] if a buffer's length is not exactly the image's; otherwise as
@@ -841,8 +846,8 @@ pub fn extract_into(
 /// [`crate::extract()`] with the kernel and layer forms of `prepared` (the `kernel` field of
 /// `config` is ignored): the same bytes, without re-preparing layers per tile.
 ///
-/// Stack: at most 57 KiB on x86-64 (AVX2; 49 KiB with the other kernels, 70 KiB with
-/// [`ConvKernel::Pairs`] on a host), the plan it makes (6.5 KiB) included
+/// Stack: at most 50 KiB on x86-64 (AVX2; 42 KiB with the other kernels, 63 KiB with
+/// [`ConvKernel::Pairs`] on a host), the plan it makes (2.4 KiB) included
 /// (docs/RELIABILITY.md, "Bounded stack").
 ///
 /// # Errors
@@ -870,7 +875,7 @@ pub fn extract_prepared<S: DescriptorSink>(
 /// an extraction on the Cortex-M7 (`plan_instructions` of `tests/firmware/run.sh`), spent once
 /// instead of per frame.
 ///
-/// Stack: at most 51 KiB on x86-64 (AVX2; 43 KiB with the other kernels, 64 KiB with
+/// Stack: at most 47 KiB on x86-64 (AVX2; 39 KiB with the other kernels, 60 KiB with
 /// [`ConvKernel::Pairs`] on a host); on Cortex-M the whole firmware around it, 54 724 bytes
 /// on the M7 (`tests/firmware/RESULTS.md`; docs/RELIABILITY.md, "Bounded stack").
 ///
@@ -892,7 +897,7 @@ pub fn extract_planned<S: DescriptorSink>(
 /// bytes, for a profiler that times ops from outside the engine (the tools crate's
 /// `op_profile` example). The other entry points run without an observer.
 ///
-/// Stack: as [`extract_planned`]'s (51 KiB at most on x86-64, without the observer's own).
+/// Stack: as [`extract_planned`]'s (47 KiB at most on x86-64, without the observer's own).
 ///
 /// # Errors
 /// As [`extract_planned`].

@@ -100,8 +100,8 @@
 //! 3×3 layers at factor 1 (feature + attention net), 11 at the other factors. Besides scratch,
 //! a run uses about 58 KiB of stack on Cortex-M (the kernels' working arrays, 18 KiB of them the
 //! filters widened from the blob; at most 59,208 B painted high-water for the shipped models,
-//! `tests/firmware/MODELS.md`). On x86-64 no entry point needs a thread stack over 57 KiB
-//! (release; 70 KiB with the Cortex-M kernel forced on a host): an unprepared run packs each
+//! `tests/firmware/MODELS.md`). On x86-64 no entry point needs a thread stack over 60 KiB
+//! (release; 63 KiB with the Cortex-M kernel forced on a host): an unprepared run packs each
 //! layer's form for the vector kernels into [`packing_len`] bytes of its scratch, which
 //! [`scratch_len`] includes (docs/RELIABILITY.md, "Bounded stack").
 //!

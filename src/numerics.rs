@@ -183,9 +183,15 @@ pub fn normalize_descriptor(d: &mut [i8]) {
             // `2·|q|·127·2⁸ + r < 2²³ + 2²⁴` (`r < 2²⁴`, as for every `S < 2³²`), so the quotient is a
             // multiply and a shift ([`Reciprocal`]): one division per descriptor, not one per
             // value, and a loop LLVM vectorises.
-            let reciprocal = Reciprocal::new(den as u32);
+            let rest = d.get_mut(done..).unwrap_or(&mut []);
+            // (On Armv7E-M the asm leaves at most one value: no reciprocal, a u64 division
+            // there, for an even channel count.)
+            let reciprocal = match rest.is_empty() {
+                true => return,
+                false => Reciprocal::new(den as u32),
+            };
             let r = r as u32;
-            for q in d[done..].iter_mut() {
+            for q in rest.iter_mut() {
                 let y = reciprocal.quotient(u32::from(q.unsigned_abs()) * (2 * 127 * 256) + r);
                 // r ≥ 256·|q| (S ≥ q²), so y ≤ 32512·|q|/r + 1/2 < 128: the clamp to 127
                 // never acts; it keeps the cast exact for any input.

@@ -467,13 +467,18 @@ pub struct RingSize {
 /// Ring buffer sizes of a streamed run ([`Schedule::Rows`]), per scale: rows and bytes of the
 /// level's ring (the windows of the level's readers, one after the other: `level_windows`
 /// rows each) and of every op's.
+///
+/// Why u16 rows and u32 bytes per op: the plan lives in the frame of every entry point that
+/// plans, and in usize these tables were 6 KiB of it on 64-bit hosts (issue 41's stack bound);
+/// rows are below 2¹⁶ ([`crate::image::MAX_DIMENSION`] is 16384, a level at most twice the
+/// image) and [`Plan::new`] refuses a ring above 4 GiB with [`Error::SizeOverflow`].
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Rings {
     pub level_rows: [usize; MAX_SCALES],
     pub level_bytes: [usize; MAX_SCALES],
-    pub level_windows: [[usize; MAX_OPS]; MAX_SCALES],
-    pub rows: [[usize; MAX_OPS]; MAX_SCALES],
-    pub bytes: [[usize; MAX_OPS]; MAX_SCALES],
+    level_windows: [[u16; MAX_OPS]; MAX_SCALES],
+    rows: [[u16; MAX_OPS]; MAX_SCALES],
+    bytes: [[u32; MAX_OPS]; MAX_SCALES],
 }
 
 impl Rings {
@@ -484,6 +489,30 @@ impl Rings {
         rows: [[0; MAX_OPS]; MAX_SCALES],
         bytes: [[0; MAX_OPS]; MAX_SCALES],
     };
+
+    /// Rows of op `i`'s window of scale `k`'s level (0 where it does not read the level).
+    pub fn level_window(&self, k: usize, i: usize) -> usize {
+        self.level_windows
+            .get(k)
+            .and_then(|w| w.get(i))
+            .map_or(0, |&r| usize::from(r))
+    }
+
+    /// Rows of op `i`'s ring at scale `k`.
+    pub fn rows(&self, k: usize, i: usize) -> usize {
+        self.rows
+            .get(k)
+            .and_then(|r| r.get(i))
+            .map_or(0, |&r| usize::from(r))
+    }
+
+    /// Bytes of op `i`'s ring at scale `k`.
+    pub fn bytes(&self, k: usize, i: usize) -> usize {
+        self.bytes
+            .get(k)
+            .and_then(|b| b.get(i))
+            .map_or(0, |&b| b as usize)
+    }
 }
 
 /// The tiling of one run: tile grid, scratch layout and MAC counts.
@@ -511,8 +540,8 @@ pub struct Plan {
 impl Plan {
     /// Plans a run of `model` on a `width × height` image.
     ///
-    /// Stack: 33 KiB of thread stack on x86-64, release (docs/RELIABILITY.md, "Bounded
-    /// stack"); [`crate::scratch_len`], which plans, the same.
+    /// Stack: under 1 KiB above a thread's own on x86-64, release (docs/RELIABILITY.md,
+    /// "Bounded stack"); [`crate::scratch_len`], which plans, the same.
     ///
     /// # Errors
     /// [`Error::InvalidImageSize`] (zero side or above [`MAX_DIMENSION`]),
@@ -569,15 +598,17 @@ impl Plan {
             if streamed {
                 rings.level_rows[k] = ys.max_pyramid;
                 rings.level_bytes[k] = level;
-                rings.level_windows[k] = ys.level_windows;
+                for (w, &rows) in rings.level_windows[k].iter_mut().zip(&ys.level_windows) {
+                    *w = u16::try_from(rows).map_err(|_| ovf)?;
+                }
             } else {
                 pyramid = pyramid.max(level);
             }
             for (i, op) in graph.ops().iter().enumerate() {
                 let frame = mul(mul(xs.max_frame[i], ys.max_frame[i])?, op.channels)?;
                 if streamed {
-                    rings.rows[k][i] = ys.max_frame[i];
-                    rings.bytes[k][i] = frame;
+                    rings.rows[k][i] = u16::try_from(ys.max_frame[i]).map_err(|_| ovf)?;
+                    rings.bytes[k][i] = u32::try_from(frame).map_err(|_| ovf)?;
                 } else if let Some(a) = activations.get_mut(op.slot) {
                     *a = (*a).max(frame);
                 }
@@ -596,8 +627,8 @@ impl Plan {
         let mut streams = [0usize; MAX_SCALES];
         for (k, total) in streams.iter_mut().enumerate() {
             let mut t = rings.level_bytes[k];
-            for &b in &rings.bytes[k] {
-                t = t.checked_add(b).ok_or(ovf)?;
+            for i in 0..MAX_OPS {
+                t = t.checked_add(rings.bytes(k, i)).ok_or(ovf)?;
             }
             *total = t;
         }
@@ -666,8 +697,8 @@ impl Plan {
     pub fn op_ring(&self, k: usize, op: usize) -> Option<RingSize> {
         (self.schedule == Schedule::Rows && k < self.geometry.scales && op < self.ops).then(|| {
             RingSize {
-                rows: self.rings.rows[k][op],
-                bytes: self.rings.bytes[k][op],
+                rows: self.rings.rows(k, op),
+                bytes: self.rings.bytes(k, op),
             }
         })
     }

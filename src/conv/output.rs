@@ -38,12 +38,14 @@ impl Stage {
 
     /// `(bias, M, rounding term, shift)`: the stage as four lanes of a channel-vector loop
     /// holds it ([`Stage::from_lanes`]).
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
     pub(super) fn lanes(&self) -> [i32; 4] {
         let (multiplier, round, shift) = self.scale.parts();
         [self.bias, multiplier, round, shift as i32]
     }
 
     /// The stage [`Stage::lanes`] wrote.
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
     #[inline(always)]
     pub(super) fn from_lanes([bias, multiplier, round, shift]: [i32; 4]) -> Stage {
         Stage {
@@ -520,6 +522,7 @@ impl ShortResidual {
 }
 
 /// [`Out::lanes`]: the output stage's layer-wide part for a channel-vector loop.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 #[derive(Clone, Copy)]
 pub(super) struct OutLanes {
     /// The clamp's lower end (`z_out` after ReLU, −128 without).
@@ -570,6 +573,7 @@ impl Out {
     /// What a channel-vector loop needs of the output stage — the clamp's lower end and the
     /// residual term's short form — or `None` where the residual term cannot take the short
     /// path ([`Out::residual`]), which such a loop does not run.
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
     pub(super) fn lanes(&self) -> Option<OutLanes> {
         let residual = match self.residual {
             None => None,

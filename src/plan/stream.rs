@@ -32,21 +32,45 @@ impl StreamStep {
 /// (the pace at which the level's readers may go), the first row of each op that a consumer
 /// still reads (as of the last wave), and, for each op that reads the level, the end of the
 /// level rows its window holds (the run's).
+///
+/// Rows in u32 (every row index is below 2¹⁶, [`crate::image::MAX_DIMENSION`] being 16384): a
+/// run holds one per scale, and in usize they were 6 KiB of a streamed run's stack on 64-bit
+/// hosts (issue 41's bound).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct StreamDone {
-    pub ops: [usize; MAX_OPS],
+    pub ops: Rows,
     pub pyramid: usize,
-    low: [usize; MAX_OPS],
-    pub level_end: [usize; MAX_OPS],
+    low: Rows,
+    pub level_end: Rows,
 }
 
 impl StreamDone {
     pub const START: StreamDone = StreamDone {
-        ops: [0; MAX_OPS],
+        ops: Rows([0; MAX_OPS]),
         pyramid: 0,
-        low: [0; MAX_OPS],
-        level_end: [0; MAX_OPS],
+        low: Rows([0; MAX_OPS]),
+        level_end: Rows([0; MAX_OPS]),
     };
+}
+
+/// A row index per op ([`StreamDone`]).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Rows([u32; MAX_OPS]);
+
+impl Rows {
+    /// Op `i`'s row (0 past the ops).
+    #[inline]
+    pub fn get(&self, i: usize) -> usize {
+        self.0.get(i).map_or(0, |&r| r as usize)
+    }
+
+    /// Sets op `i`'s row to `r` (rows past u32 cannot occur: they are below 2¹⁶).
+    #[inline]
+    pub fn set(&mut self, i: usize, r: usize) {
+        if let Some(slot) = self.0.get_mut(i) {
+            *slot = u32::try_from(r).unwrap_or(u32::MAX);
+        }
+    }
 }
 
 /// What every wave of one strip reads and none changes: the graph, the scale `k` and the
@@ -95,7 +119,7 @@ impl Geometry {
                 if !self.runs(op.net, k) {
                     continue;
                 }
-                let r = done.ops[i].max(cur.ops[i].start);
+                let r = done.ops.get(i).max(cur.ops[i].start);
                 // A projection that runs ahead may compute past this strip's needs, up to its map
                 // ([`Graph::runs_ahead`]).
                 let end = if graph.runs_ahead(i) {
@@ -107,11 +131,11 @@ impl Geometry {
                     continue;
                 }
                 let have = match op.input {
-                    Input::Op(j) => done.ops[j],
+                    Input::Op(j) => done.ops.get(j),
                     Input::Level => done.pyramid,
                 };
                 let ready = reads(cur, op, i, r).end <= have
-                    && op.second().is_none_or(|b| done.ops[b] > r)
+                    && op.second().is_none_or(|b| done.ops.get(b) > r)
                     && (op.input != Input::Level
                         || graph
                             .on_demand(i)
@@ -121,7 +145,7 @@ impl Geometry {
                         start: r,
                         end: r + 1,
                     };
-                    done.ops[i] = r + 1;
+                    done.ops.set(i, r + 1);
                     any = true;
                 }
             }
@@ -145,7 +169,7 @@ impl Geometry {
             if !self.runs(op.net, k) {
                 continue;
             }
-            let r = done.ops[c].max(cur.ops[c].start);
+            let r = done.ops.get(c).max(cur.ops[c].start);
             if r >= cur.maps[c] {
                 continue;
             }
@@ -171,8 +195,8 @@ impl Geometry {
         };
         for (i, op) in ops.iter().enumerate() {
             if self.runs(op.net, k) {
-                step.resident[i] = window(done.low[i], low[i], done.ops[i]);
-                done.low[i] = low[i].min(done.ops[i]);
+                step.resident[i] = window(done.low.get(i), low[i], done.ops.get(i));
+                done.low.set(i, low[i].min(done.ops.get(i)));
             }
         }
     }
@@ -185,13 +209,15 @@ fn pulled(needs: StripNeeds<'_>, done: &StreamDone, i: usize, c: usize, r: usize
     let Some(op) = graph.ops().get(c) else {
         return true;
     };
-    let next = done.ops[c].max(cur.ops[c].start);
+    let next = done.ops.get(c).max(cur.ops[c].start);
     let main = reads(cur, op, c, next);
     match op.input {
         // `i` is the main input: the second (if any) holds row `next`.
-        Input::Op(j) if j == i => r < main.end && op.second().is_none_or(|b| done.ops[b] > next),
+        Input::Op(j) if j == i => {
+            r < main.end && op.second().is_none_or(|b| done.ops.get(b) > next)
+        }
         // `i` is the second input: the main input holds what row `next` reads.
-        Input::Op(j) => r <= next && main.end <= done.ops[j],
+        Input::Op(j) => r <= next && main.end <= done.ops.get(j),
         Input::Level => r <= next && main.end <= done.pyramid,
     }
 }

@@ -16,21 +16,6 @@ mod stack_entries;
 /// The bound of issue 41 item 4.
 const BOUND: usize = 64 * 1024;
 
-/// The one exception on the host: [`autoscaler::conv::ConvKernel::Pairs`], the Cortex-M kernel
-/// (never the one `ConvKernel::detect` picks on x86-64 or AArch64), keeps 31 KiB of working
-/// arrays for the whole run; with the plan in the entry's frame (`extract`, `extract_into`,
-/// `extract_prepared`: 6.5 KiB on x86-64) it needs up to 70 KiB.
-const PAIRS_BOUND: usize = 72 * 1024;
-
-/// The stack each entry gets.
-fn limit(entry: &str) -> usize {
-    if entry.ends_with("/pairs") && !entry.starts_with("conv") {
-        PAIRS_BOUND
-    } else {
-        BOUND
-    }
-}
-
 fn model(name: &str) -> Vec<u8> {
     let path = format!(
         "{}/../model-weights/autoscaler-{name}.asq",
@@ -64,12 +49,8 @@ fn check(model_name: &str) {
         }
         let expected = stack_entries::run_on_stack(&entry, &blob, 16 << 20)
             .unwrap_or_else(|e| panic!("{entry} on {model_name}: {e}"));
-        let got = stack_entries::run_on_stack(&entry, &blob, limit(&entry)).unwrap_or_else(|e| {
-            panic!(
-                "{entry} on {model_name} ({} KiB): {e}",
-                limit(&entry) / 1024
-            )
-        });
+        let got = stack_entries::run_on_stack(&entry, &blob, BOUND)
+            .unwrap_or_else(|e| panic!("{entry} on {model_name} ({} KiB): {e}", BOUND / 1024));
         assert_eq!(
             got, expected,
             "{entry} on {model_name}: other bytes on a small stack"
