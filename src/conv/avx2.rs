@@ -322,7 +322,7 @@ fn conv_avxvnni(
     } else {
         2 * STRIP_MAX
     }];
-    conv.run::<BLOCK, 3>(maps, region, &mut strip, |v| (v as u8) ^ 0x80)
+    conv.run::<BLOCK, 3>(maps, region, &mut strip, super::vector::offset_u8)
 }
 
 /// A 3×3 conv of `2Q = P` pixels (`Q` pairs) × 2 rows × 8 output channels starting at channel

@@ -413,6 +413,17 @@ pub(crate) fn for_each_channel_block(
     Ok(())
 }
 
+/// `x + 128` as u8, the strip element of the `vpdpbusd` kernels (AVX-512 VNNI, AVX-VNNI).
+///
+/// Why a function and not a closure at the call: a closure made inside a kernel's
+/// `#[target_feature]` function has the kernel's features, so LLVM may not inline it into
+/// [`fill_patches`], which is out of line and has none: it was a call per byte, 13 % of the MCU
+/// model's time on the host.
+#[inline(always)]
+pub(crate) fn offset_u8(v: i8) -> u8 {
+    (v as u8) ^ 0x80
+}
+
 /// The part of [`Maps`] a strip reads.
 struct InputSide<'a> {
     input: &'a [i8],
@@ -474,6 +485,23 @@ fn fill_strip<T: Copy + Default>(
     }
 }
 
+/// One patch row's taps from `src` (`CIN` values a tap) into `taps` (`PIXEL` elements a tap,
+/// the last `PIXEL − CIN` of them 0), with the tap sizes known to the compiler.
+#[inline(always)]
+fn row_taps<T: Copy + Default, const CIN: usize, const PIXEL: usize>(
+    taps: &mut [T],
+    src: &[i8],
+    to: &impl Fn(i8) -> T,
+) {
+    for (tap, src) in taps.chunks_exact_mut(PIXEL).zip(src.chunks_exact(CIN)) {
+        if let (Some(tap), Some(src)) = (tap.first_chunk_mut::<PIXEL>(), src.first_chunk::<CIN>()) {
+            for i in 0..PIXEL {
+                tap[i] = if i < CIN { to(src[i]) } else { T::default() };
+            }
+        }
+    }
+}
+
 /// Fills `strip` with the patches of `block` ([`Strip::patches`]): for each of its `n` pixels
 /// at `(x + p, y)`, tap `(ky, kx)` reads input pixel `(step·(x + p) + kx − k/2,
 /// step·y + ky − k/2)`; taps outside the map and the pixels past `n` hold `pad`, the
@@ -503,10 +531,42 @@ fn fill_patches<T: Copy + Default>(
             px.fill(pad);
             continue;
         }
+        // The patch's first input column; its `k` columns are adjacent pixels of a row.
+        let left = (step * (x + p)).wrapping_sub(half);
+        let inside_columns = left < from.map_w && from.map_w - left >= k;
         for (ky, taps) in px.chunks_exact_mut(k * pixel).enumerate() {
             let iy = (step * y + ky).wrapping_sub(half);
+            if iy < from.map_h && inside_columns {
+                // The row's taps are `k·C_in` contiguous bytes of the input: one index and
+                // one slice for them, and where the patch has no padding one copy, which LLVM
+                // vectorises (a tap at a time, with a `memset` call for each tap's padding,
+                // these copies were 13 % of the MCU model's time on the host).
+                let at = from.in_frame.index(left, iy);
+                let src = &from.input[at..at + k * cin];
+                match (cin, pixel) {
+                    _ if cin == pixel => {
+                        for (d, &s) in taps.iter_mut().zip(src) {
+                            *d = to(s);
+                        }
+                    }
+                    // The RGB first layers: three values and one zero a tap, unrolled.
+                    (3, 4) => row_taps::<T, 3, 4>(taps, src, to),
+                    _ => {
+                        for (tap, src) in taps.chunks_exact_mut(pixel).zip(src.chunks_exact(cin)) {
+                            let (dst, rest) = tap.split_at_mut(cin);
+                            for (d, &s) in dst.iter_mut().zip(src) {
+                                *d = to(s);
+                            }
+                            for d in rest {
+                                *d = T::default();
+                            }
+                        }
+                    }
+                }
+                continue;
+            }
             for (kx, tap) in taps.chunks_exact_mut(pixel).enumerate() {
-                let ix = (step * (x + p) + kx).wrapping_sub(half);
+                let ix = left.wrapping_add(kx);
                 if iy >= from.map_h || ix >= from.map_w {
                     tap.fill(pad);
                     continue;
@@ -516,7 +576,9 @@ fn fill_patches<T: Copy + Default>(
                 for (d, &s) in dst.iter_mut().zip(&from.input[at..at + cin]) {
                     *d = to(s);
                 }
-                rest.fill(T::default());
+                for d in rest {
+                    *d = T::default();
+                }
             }
         }
     }

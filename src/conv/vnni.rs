@@ -160,7 +160,7 @@ unsafe fn conv_avx512(
     // One buffer for both layouts: choosing one of two at run time kept LLVM from inlining
     // the register blocks' loop into this function (its intrinsics then ran as calls).
     let mut strip = [0u8; STRIP_MAX];
-    conv.run::<BLOCK, HALF>(maps, region, &mut strip, |v| (v as u8) ^ 0x80)
+    conv.run::<BLOCK, HALF>(maps, region, &mut strip, super::vector::offset_u8)
 }
 
 x86_lanes!(
@@ -186,7 +186,7 @@ impl Store<Avx512Vnni> for Requant<'_> {
         at: impl Fn(usize) -> usize,
     ) -> Result<(), Error> {
         if let Some(fast) = &self.fast {
-            if c0 + 16 * NV <= self.cout {
+            if c0 < self.cout {
                 // Not `array::from_fn`, whose call of `at` is not always inlined.
                 let mut bases = [0; P];
                 for (j, b) in bases.iter_mut().enumerate() {

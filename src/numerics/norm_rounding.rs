@@ -65,21 +65,21 @@ pub fn correct_descriptor_norm(d: &mut [i8]) {
 #[inline(always)]
 fn least_step(d: &[i8], t: i32, eligible: u32) -> Option<(u32, usize)> {
     let base = (t - 256).max(0);
-    let key = d
-        .iter()
-        .enumerate()
-        .map(|(c, &y)| {
-            let m = i32::from(y.unsigned_abs());
-            let err = ((2 * m - t).abs() - base) as u32;
-            // 1 ≤ m ≤ eligible as one unsigned compare (m = 0 wraps to u32::MAX).
-            if ((m - 1) as u32) < eligible {
-                (err << 16) | c as u32
-            } else {
-                u32::MAX
-            }
-        })
-        .min()?;
-    (key != u32::MAX).then(|| ((key >> 16) + base as u32, (key & 0xffff) as usize))
+    // A fold, not `Iterator::min`: its `Option` kept LLVM from vectorising the loop well (3×
+    // slower with AVX-512).
+    let mut least = u32::MAX;
+    for (c, &y) in d.iter().enumerate() {
+        let m = i32::from(y.unsigned_abs());
+        let err = ((2 * m - t).abs() - base) as u32;
+        // 1 ≤ m ≤ eligible as one unsigned compare (m = 0 wraps to u32::MAX).
+        let key = if ((m - 1) as u32) < eligible {
+            (err << 16) | c as u32
+        } else {
+            u32::MAX
+        };
+        least = least.min(key);
+    }
+    (least != u32::MAX).then(|| ((least >> 16) + base as u32, (least & 0xffff) as usize))
 }
 
 #[cfg(test)]

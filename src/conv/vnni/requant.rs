@@ -54,9 +54,11 @@ macro_rules! mul_round_shift {
     }};
 }
 
-/// [`requantize16_fast`] for a whole block whose `NV`·16 channels are all valid: the
-/// per-channel constants are loaded once, then every pixel `j < n` is requantized and stored
-/// at `output[bases[j] + c0..]` (residual read from there first). `#[inline]` because its
+/// [`requantize16_fast`] for a whole block: the per-channel constants are loaded once, then
+/// every pixel `j < n` is requantized and stored at `output[bases[j] + c0..]` (residual read
+/// from there first). Channels at or past `cout` are neither read nor written: the last
+/// vector's loads and stores are masked to its valid lanes (a layer of 12, 24 or 40 channels,
+/// whose tail went through a scalar copy and an out-of-line requantization per pixel). `#[inline]` because its
 /// caller, `block`, is in another module and may be in another codegen unit: without it the
 /// call stays out of line, and the kernel runs at half speed.
 #[target_feature(enable = "avx512f,avx512bw")]
@@ -83,19 +85,27 @@ pub(super) fn store_fast<const P: usize, const NV: usize>(
     });
     for v in 0..NV {
         let c = c0 + 16 * v;
+        let valid = rq.cout.saturating_sub(c).min(16);
+        if valid == 0 {
+            break;
+        }
+        // The valid lanes of the vector, as a byte mask of its 16 outputs.
+        let mask = (u64::MAX >> (64 - valid)) & 0xffff;
         let offset = lanes32(fast.offset, c);
         let mult = lanes32(fast.mult, c);
         let round = (lanes(fast.round, c), lanes(fast.round, c + 8));
         let shift = (lanes(fast.shift, c), lanes(fast.shift, c + 8));
         for j in 0..n.min(P) {
-            let Some((dst, _)) = output[bases[j] + c..].split_first_chunk_mut::<16>() else {
+            let Some(dst) = output.get_mut(bases[j] + c..bases[j] + c + valid) else {
                 return Err(internal());
             };
             let s = _mm512_add_epi32(acc[j][v], offset);
             let mut y = _mm512_add_epi32(mul_round_shift!(s, mult, round, shift), z_out);
             if let Some((zero, m, r_round, r_shift)) = res {
-                // SAFETY: `dst` is 16 readable bytes.
-                let r8 = unsafe { _mm_loadu_si128(dst.as_ptr().cast()) };
+                // SAFETY: `dst` is `valid` readable bytes, and the load reads only those (the
+                // masked-off lanes are not accessed, and read as 0).
+                let r8 = unsafe { _mm512_maskz_loadu_epi8(mask, dst.as_ptr().cast()) };
+                let r8 = _mm512_castsi512_si128(r8);
                 let x = _mm512_sub_epi32(_mm512_cvtepi8_epi32(r8), zero);
                 y = _mm512_add_epi32(
                     y,
@@ -103,8 +113,9 @@ pub(super) fn store_fast<const P: usize, const NV: usize>(
                 );
             }
             let y = _mm512_min_epi32(_mm512_max_epi32(y, lo), hi);
-            // SAFETY: `dst` is 16 writable bytes; the store writes all of them.
-            unsafe { _mm_storeu_si128(dst.as_mut_ptr().cast(), _mm512_cvtepi32_epi8(y)) };
+            let bytes = _mm512_castsi128_si512(_mm512_cvtepi32_epi8(y));
+            // SAFETY: `dst` is `valid` writable bytes; the masked store writes only those.
+            unsafe { _mm512_mask_storeu_epi8(dst.as_mut_ptr().cast(), mask, bytes) };
         }
     }
     Ok(())
