@@ -367,15 +367,22 @@ pub fn isqrt_shifted16(s: u32) -> u32 {
     root
 }
 
-/// `⌊√s⌋`, exact: Newton's iteration from a power of two at or above the root, which decreases
-/// to the floor and stops there.
+/// `⌊√s⌋`, exact: Newton's iteration from a start at or above the root, which decreases to the
+/// floor and stops there.
+///
+/// The start is the tangent of √ at 2 on `s = 2²ᵉ·t`, `t ∈ [1, 4)`: `2ᵉ·(t + 2)/(2√2)`, above
+/// the root (√ is concave) by at most 6 %, so two steps and the stopping one follow (a power of
+/// two above the root, up to 41 % off, took four to six divisions: a third of §12's
+/// normalisation on the host). Rounded up throughout, so it stays at or above the root.
 #[inline(always)]
 fn isqrt_u32(s: u32) -> u32 {
     if s < 2 {
         return s;
     }
-    // 2^⌈bits/2⌉ ≥ √s.
-    let mut x = 1u32 << (32 - s.leading_zeros()).div_ceil(2);
+    let e = (31 - s.leading_zeros()) / 2;
+    // ⌈2¹⁶ / (2√2)⌉; (s >> e) + 1 ≥ s / 2ᵉ, and the final + 1 covers the shift's floor.
+    let tangent = (u64::from(s >> e) + (2 << e) + 1) * 23_171;
+    let mut x = (tangent >> 16) as u32 + 1;
     loop {
         let next = (x + s / x) >> 1;
         if next >= x {
