@@ -384,7 +384,7 @@ fn conv_in(
         maps,
         buffers: None,
     };
-    if block8::rows(call, region, short) {
+    if kernel.lanes(block8::Rows(call, region, short)) {
         Ok(())
     } else {
         Err(Error::KernelShape)

@@ -10,7 +10,7 @@ use crate::format::{Layer, LayerKind};
 use crate::map::Rect;
 use crate::numerics::OutputStage;
 
-use super::kernel::{Call, Kernel};
+use super::kernel::{Call, Kernel, LaneOp};
 use super::{output_stage, Frame, Im2col, Maps, Params, CHUNK, PATCH};
 
 /// The token of [`super::ConvKernel::Block8`] (every CPU runs it).
@@ -41,6 +41,7 @@ pub(super) fn patch_len(layer: &Layer<'_>) -> Option<(usize, usize)> {
 /// where `short` (the other kernels' fallback keeps that of the kernel it stands in for:
 /// [`super::ConvKernel::Pairs`] reduces 8 wide). `false` (nothing written) only for a layer
 /// [`patch_len`] refuses, which [`super::conv`] returns as an error before any kernel runs.
+#[inline(always)]
 pub(super) fn rows(call: Call<'_, '_>, region: &Rect, short: bool) -> bool {
     let layer = call.params.layer;
     let Some((taps, padded)) = patch_len(layer) else {
@@ -63,6 +64,23 @@ pub(super) fn rows(call: Call<'_, '_>, region: &Rect, short: bool) -> bool {
     true
 }
 
+/// [`rows`] as a [`LaneOp`]: the portable loop, compiled for the registers of the kernel it
+/// stands in for ([`super::ConvKernel::lanes`]: a strided conv on AVX2, a layer beyond a vector
+/// kernel's budgets).
+pub(super) struct Rows<'a, 'b, 'r>(
+    pub(super) Call<'a, 'b>,
+    pub(super) &'r Rect,
+    pub(super) bool,
+);
+
+impl LaneOp for Rows<'_, '_, '_> {
+    type Out = bool;
+    #[inline(always)]
+    fn run(self) -> bool {
+        rows(self.0, self.1, self.2)
+    }
+}
+
 /// What every block of one conv call shares.
 struct Ctx<'l, 'a> {
     /// Blocks of up to 4 pixels take the 4-wide reduction (8-wide otherwise).
@@ -80,8 +98,14 @@ impl Ctx<'_, '_> {
     ///
     /// Its own frame: its two patch buffers are 9 KiB of stack, which, inlined into the
     /// engine's op dispatch, every op paid for, on Cortex-M too, where no shipped layer comes
-    /// here.
-    #[inline(never)]
+    /// here. On the hosts it is inlined into [`Rows`]'s run, the frame of a vector kernel's
+    /// `lanes` function (the other kernels' calls it stands in for: compiled for their
+    /// registers).
+    #[cfg_attr(
+        not(any(target_arch = "x86_64", target_arch = "aarch64")),
+        inline(never)
+    )]
+    #[cfg_attr(any(target_arch = "x86_64", target_arch = "aarch64"), inline(always))]
     fn rows(
         &self,
         maps: Maps<'_, '_>,

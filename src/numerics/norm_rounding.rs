@@ -35,12 +35,10 @@ pub fn correct_descriptor_norm(d: &mut [i8]) {
         } else {
             (-e - 1, 127)
         };
-        let Some((err, best)) = least_step(d, t, limit - 1) else {
+        let walk = least_step::<{ cfg!(autoscaler_mclass) }>;
+        let Some((_, best)) = walk(d, t, limit - 1, e.unsigned_abs()) else {
             return;
         };
-        if err >= e.unsigned_abs() {
-            return;
-        }
         let Some(y) = d.get_mut(best) else {
             return;
         };
@@ -54,16 +52,45 @@ pub fn correct_descriptor_norm(d: &mut [i8]) {
     }
 }
 
-/// The lowest `c` of least `|2m − t|` over the components with `1 ≤ m = |y_c| ≤ eligible`, and
-/// that least error; `None` where none is eligible. `d` has at most 2¹⁶ values.
+/// The lowest `c` of least `|2m − t|` below `bound` over the components with `1 ≤ m = |y_c| ≤
+/// eligible`, and that error; `None` where no eligible component's error is below `bound`. `d`
+/// has at most 2¹⁶ values.
 ///
-/// Why one minimum over keys: the search was a branch per component that went either way
-/// (whether it beat the best so far), and mispredicted branches were most of its time on the
-/// host. The key `(|2m − t| − base)·2¹⁶ + c` orders by error, then by index; `base` =
-/// `max(t − 256, 0)` (`2m ≤ 256`, so every error is at least `base` and exceeds it by at most
-/// 256) keeps it in u32 for every `t`, so the minimum is a vector reduction.
+/// Two walks, the same step (`both_walks_take_the_same_step`):
+/// - `EARLY` (M-profile cores: no vectors, a branch is cheap): a component at a time, stopping
+///   at the first of the least error there can be, `t`'s parity (`|2m − t| ≡ t mod 2`), which
+///   on a typical descriptor comes a third of the way in.
+/// - otherwise one minimum over keys `(|2m − t| − base)·2¹⁶ + c`, which order by error, then by
+///   index; `base = max(t − 256, 0)` (`2m ≤ 256`, so every error is at least `base` and exceeds
+///   it by at most 256) keeps them in u32 for every `t`, so the minimum is a vector reduction.
+///   The branch per component went either way (whether it beat the best so far), and its
+///   mispredictions were most of the search's time on the host; on the M7 the fold cost the
+///   MCU model 8.7 M instructions at 160×120 (+4 %).
 #[inline(always)]
-fn least_step(d: &[i8], t: i32, eligible: u32) -> Option<(u32, usize)> {
+fn least_step<const EARLY: bool>(
+    d: &[i8],
+    t: i32,
+    eligible: u32,
+    bound: u32,
+) -> Option<(u32, usize)> {
+    if EARLY {
+        let floor = (t & 1) as u32;
+        let mut best: Option<(u32, usize)> = None;
+        let mut best_err = bound;
+        for (c, &y) in d.iter().enumerate() {
+            let m = i32::from(y.unsigned_abs());
+            let err = (2 * m - t).unsigned_abs();
+            // 1 ≤ m ≤ eligible as one unsigned compare (m = 0 wraps to u32::MAX).
+            if err < best_err && ((m - 1) as u32) < eligible {
+                best_err = err;
+                best = Some((err, c));
+                if err == floor {
+                    break;
+                }
+            }
+        }
+        return best;
+    }
     let base = (t - 256).max(0);
     // A fold, not `Iterator::min`: its `Option` kept LLVM from vectorising the loop well (3×
     // slower with AVX-512).
@@ -71,7 +98,6 @@ fn least_step(d: &[i8], t: i32, eligible: u32) -> Option<(u32, usize)> {
     for (c, &y) in d.iter().enumerate() {
         let m = i32::from(y.unsigned_abs());
         let err = ((2 * m - t).abs() - base) as u32;
-        // 1 ≤ m ≤ eligible as one unsigned compare (m = 0 wraps to u32::MAX).
         let key = if ((m - 1) as u32) < eligible {
             (err << 16) | c as u32
         } else {
@@ -79,7 +105,8 @@ fn least_step(d: &[i8], t: i32, eligible: u32) -> Option<(u32, usize)> {
         };
         least = least.min(key);
     }
-    (least != u32::MAX).then(|| ((least >> 16) + base as u32, (least & 0xffff) as usize))
+    let err = (least >> 16) + base as u32;
+    (least != u32::MAX && err < bound).then_some((err, (least & 0xffff) as usize))
 }
 
 #[cfg(test)]
@@ -170,6 +197,32 @@ mod tests {
             correct_as_specified(&mut expected[..n]);
             correct_descriptor_norm(&mut buffer[..n]);
             assert_eq!(buffer, expected, "trial {trial}");
+        }
+    }
+
+    /// The early-exit walk (M-profile) and the fold (everywhere else) pick the same step.
+    #[test]
+    fn both_walks_take_the_same_step() {
+        let mut next = crate::test_rng::xorshift(36);
+        for _ in 0..50_000 {
+            let n = 1 + (next() % 64) as usize;
+            let mut d = [0i8; 64];
+            for y in d[..n].iter_mut() {
+                *y = match next() % 6 {
+                    0 => 0,
+                    1 => (next() % 8) as i8,
+                    _ => next() as i8,
+                };
+            }
+            let t = (next() % 600) as i32;
+            let eligible = [126, 128][(next() % 2) as usize];
+            let bound = [1, 2, 7, 40, 300, 700, u32::MAX][(next() % 7) as usize];
+            assert_eq!(
+                least_step::<true>(&d[..n], t, eligible, bound),
+                least_step::<false>(&d[..n], t, eligible, bound),
+                "{:?} t = {t}",
+                &d[..n]
+            );
         }
     }
 

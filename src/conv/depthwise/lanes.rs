@@ -132,7 +132,16 @@ impl Lanes {
                 .output
                 .get_mut(at..at + n_out * c)
                 .ok_or(Error::KernelShape)?;
+            let all_rows = inside.iter().all(|&inside| inside);
             for (dst, x) in out_row.chunks_exact_mut(c).zip(x0..x1) {
+                let dst = dst.get_mut(self.first..).ok_or(Error::KernelShape)?;
+                // A pixel whose nine taps all lie inside the map (most of them) reads them at
+                // fixed offsets from its first: no list of taps to make.
+                let left = (stride * x).checked_sub(1).filter(|&ix| ix + 2 < hi);
+                if let (true, Some(left)) = (all_rows, left) {
+                    self.pixel::<true>(&rows, &[], (left - lo) * c, c, dst)?;
+                    continue;
+                }
                 // The taps inside the map: rows outside it and columns left or right of it weigh
                 // nothing (§11), so they are left out of the sum.
                 let mut taps = [Tap::default(); 9];
@@ -149,26 +158,39 @@ impl Lanes {
                         }
                     }
                 }
-                let taps = &taps[..n];
-                let dst = dst.get_mut(self.first..).ok_or(Error::KernelShape)?;
-                let (n, mut o) = (self.channels, 0);
-                while o + 16 <= n {
-                    self.group::<16>(&rows, taps, o, dst)?;
-                    o += 16;
-                }
-                if o + 8 <= n {
-                    self.group::<8>(&rows, taps, o, dst)?;
-                    o += 8;
-                }
-                if o + 4 <= n {
-                    self.group::<4>(&rows, taps, o, dst)?;
-                    o += 4;
-                }
-                while o < n {
-                    self.group::<1>(&rows, taps, o, dst)?;
-                    o += 1;
-                }
+                self.pixel::<false>(&rows, &taps[..n], 0, c, dst)?;
             }
+        }
+        Ok(())
+    }
+
+    /// This pass's channels of one output pixel in groups of 16, 8, 4 and 1: its nine taps
+    /// from `at` on (`INSIDE`), or `taps`.
+    #[inline(always)]
+    fn pixel<const INSIDE: bool>(
+        &self,
+        rows: &[&[i8]; 3],
+        taps: &[Tap],
+        at: usize,
+        c: usize,
+        dst: &mut [i8],
+    ) -> Result<(), Error> {
+        let (n, mut o) = (self.channels, 0);
+        while o + 16 <= n {
+            self.group::<16, INSIDE>(rows, taps, at, c, o, dst)?;
+            o += 16;
+        }
+        if o + 8 <= n {
+            self.group::<8, INSIDE>(rows, taps, at, c, o, dst)?;
+            o += 8;
+        }
+        if o + 4 <= n {
+            self.group::<4, INSIDE>(rows, taps, at, c, o, dst)?;
+            o += 4;
+        }
+        while o < n {
+            self.group::<1, INSIDE>(rows, taps, at, c, o, dst)?;
+            o += 1;
         }
         Ok(())
     }
@@ -206,10 +228,12 @@ impl Lanes {
     /// sum over `taps` of `w·(x − z_in)`, then §8's output stage into `dst[o..o + G]` (`dst`
     /// starts at the pass's first channel and holds the block input of a residual layer).
     #[inline(always)]
-    fn group<const G: usize>(
+    fn group<const G: usize, const INSIDE: bool>(
         &self,
         rows: &[&[i8]; 3],
         taps: &[Tap],
+        at: usize,
+        c: usize,
         o: usize,
         dst: &mut [i8],
     ) -> Result<(), Error> {
@@ -218,14 +242,26 @@ impl Lanes {
             s.get(o..).and_then(|s| s.first_chunk::<G>())
         }
         let mut acc = [0i32; G];
-        for tap in taps {
-            let x = rows[tap.row]
-                .get(tap.at + self.first + o..)
+        let mut tap = |row: &[i8], at: usize, t: usize| -> Result<(), Error> {
+            let x = row
+                .get(at + self.first + o..)
                 .and_then(|r| r.first_chunk::<G>())
                 .ok_or(Error::KernelShape)?;
-            let w = chunk::<G>(&self.weights[tap.t], o).ok_or(Error::KernelShape)?;
+            let w = chunk::<G>(&self.weights[t], o).ok_or(Error::KernelShape)?;
             for l in 0..G {
                 acc[l] += w[l] * (i32::from(x[l]) - self.z_in);
+            }
+            Ok(())
+        };
+        if INSIDE {
+            for (ky, row) in rows.iter().enumerate() {
+                for kx in 0..3 {
+                    tap(row, at + kx * c, 3 * ky + kx)?;
+                }
+            }
+        } else {
+            for t in taps {
+                tap(rows[t.row], t.at, t.t)?;
             }
         }
         let (Some(bias), Some(mult), Some(round), Some(shift)) = (
