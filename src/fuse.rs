@@ -656,9 +656,9 @@ pub fn fuse_tile(input: &FuseInput<'_, '_>, tile: &Rect, out: &mut [i8]) -> Resu
     fuse(input, tile, out)
 }
 
-/// [`fuse_tile`], inlined whole: the run's fuse stage compiles it inside a vector kernel's
+/// [`fuse_tile`], inlined whole on the hosts: the run's fuse stage compiles it inside a vector kernel's
 /// [`crate::conv::ConvKernel`] `lanes` function, for the kernel's registers.
-#[inline(always)]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 pub(crate) fn fuse(input: &FuseInput<'_, '_>, tile: &Rect, out: &mut [i8]) -> Result<(), Error> {
     let FuseInput {
         variant,

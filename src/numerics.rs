@@ -148,7 +148,7 @@ isqrt_exact!(
 /// Scales one int8 descriptor (zero point 0) to unit L2 norm at scale 1/127 in place
 /// (NUMERICS.md §12): `S = Σ q²`, `r = isqrt(S·2¹⁶)`,
 /// `y = sign(q)·((2·|q|·127·2⁸ + r) div (2r))` clamped to ±127; all zero stays all zero.
-#[inline(always)]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 pub fn normalize_descriptor(d: &mut [i8]) {
     // In u32 below 2¹⁸ channels (Σ q² ≤ 2¹⁴ per channel), and then the root in u32 too
     // (`isqrt_shifted16`): 64-bit arithmetic is two to four instructions per step on Cortex-M.
@@ -209,9 +209,9 @@ pub fn normalize_descriptor(d: &mut [i8]) {
 }
 
 /// §12 on every `channels`-value descriptor of `descriptors`: [`normalize_descriptor`], then
-/// with `exact` (`"norm-exact"`) [`correct_descriptor_norm`]. Inlined whole, so that a vector
+/// with `exact` (`"norm-exact"`) [`correct_descriptor_norm`]. Inlined whole on the hosts, so that a vector
 /// kernel's [`crate::conv::ConvKernel`] compiles it for its registers (the run's normalise stage).
-#[inline(always)]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 pub(crate) fn normalize_descriptors(descriptors: &mut [i8], channels: usize, exact: bool) {
     for px in descriptors.chunks_exact_mut(channels.max(1)) {
         normalize_descriptor(px);
@@ -336,7 +336,7 @@ fn sum_of_squares(d: &[i8]) -> u32 {
 /// ⌊√s⌋` and remainder `s − a²` — with `a` found by Newton's iteration (a handful of UDIVs
 /// where `s`'s 16 pairs took about 170 instructions on Cortex-M). The partial root stays
 /// below 2²⁴ and the remainder below 2²⁵.
-#[inline(always)]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 pub fn isqrt_shifted16(s: u32) -> u32 {
     let mut root = isqrt_u32(s);
     let mut rem = s - root * root;
@@ -374,7 +374,7 @@ pub fn isqrt_shifted16(s: u32) -> u32 {
 /// the root (√ is concave) by at most 6 %, so two steps and the stopping one follow (a power of
 /// two above the root, up to 41 % off, took four to six divisions: a third of §12's
 /// normalisation on the host). Rounded up throughout, so it stays at or above the root.
-#[inline(always)]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 fn isqrt_u32(s: u32) -> u32 {
     if s < 2 {
         return s;

@@ -51,9 +51,9 @@ pub fn upsample_region_with(
     upsample(input, output, region, columns)
 }
 
-/// [`upsample_region_with`], inlined whole: a run compiles it inside a vector kernel's
+/// [`upsample_region_with`], inlined whole on the hosts: a run compiles it inside a vector kernel's
 /// [`crate::conv::ConvKernel`] `lanes` function, for the kernel's registers.
-#[inline(always)]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 pub(crate) fn upsample(
     input: &MapRef<'_>,
     output: &mut MapMut<'_>,

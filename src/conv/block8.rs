@@ -41,7 +41,7 @@ pub(super) fn patch_len(layer: &Layer<'_>) -> Option<(usize, usize)> {
 /// where `short` (the other kernels' fallback keeps that of the kernel it stands in for:
 /// [`super::ConvKernel::Pairs`] reduces 8 wide). `false` (nothing written) only for a layer
 /// [`patch_len`] refuses, which [`super::conv`] returns as an error before any kernel runs.
-#[inline(always)]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 pub(super) fn rows(call: Call<'_, '_>, region: &Rect, short: bool) -> bool {
     let layer = call.params.layer;
     let Some((taps, padded)) = patch_len(layer) else {

@@ -14,7 +14,7 @@ pub const NORM_STEPS: usize = 2;
 /// one away from it (by `2|y_c| + 1`); the step with the smallest `|E + δ|`, the lowest `c`
 /// among equals, is taken when `|E + δ| < |E|`. Zeros stay zero and no sign changes, so an
 /// all-zero descriptor stays all zero.
-#[inline(always)]
+#[cfg_attr(not(autoscaler_mclass), inline(always))]
 pub fn correct_descriptor_norm(d: &mut [i8]) {
     if d.len() > 1 << 16 {
         // Σ y² would leave i32; no model has that many channels (MAX_CHANNELS is 256).
