@@ -7,24 +7,25 @@
 //! own ring buffer and the rows earlier strips computed are reused.
 
 use crate::attention::softmax_tile;
-use crate::conv::{relu_in_place, ConvKernel, LaneOp, PreparedLayer};
+use crate::conv::{relu_in_place, ConvKernel, PreparedLayer};
 use crate::error::{Error, ExtractError};
 use crate::format::NormRounding;
 use crate::format::{Model, Variant};
-use crate::fuse::{fuse, FuseInput, ScaleFeatures};
+use crate::fuse::{FuseInput, ScaleFeatures};
 use crate::graph::{Graph, Input, Net, Op, OpKind, MAX_OPS, MAX_SLOTS};
 use crate::image::ImageView;
 use crate::map::{Frame, Interval, MapMut, MapRef, Rect};
-use crate::numerics::normalize_descriptors;
 use crate::numerics::MAX_SCALES;
-use crate::ops::{add_region, concat_region_with, upsample, RequantTables};
+use crate::ops::{add_region, concat_region_with, RequantTables};
 use crate::plan::stream_reads;
 use crate::plan::{AxisRegions, ExtractConfig, Plan, StreamDone, StreamStep};
 use crate::prepare::Prepared;
 use crate::pyramid::InputTables;
 
+mod lanes;
 mod sink;
 mod work;
+use lanes::{Fuse, Normalize, Upsample};
 use sink::FullBuffer;
 pub use sink::{DescriptorSink, DescriptorTile, ExtractObserver, Stage};
 use work::{run_schedule, ConvWork, Working};
@@ -714,55 +715,6 @@ impl Run<'_, '_> {
                 .then(|| &out.att[..tile.area() * 2 * geo.scales]),
         };
         sink.write_tile(&result).map_err(ExtractError::Sink)
-    }
-}
-
-/// NUMERICS.md §7's fusion of a tile, as the kernel's vector registers run it
-/// ([`ConvKernel::lanes`]).
-struct Fuse<'i, 's, 'a, 'r, 'd> {
-    input: &'i FuseInput<'s, 'a>,
-    tile: &'r Rect,
-    out: &'d mut [i8],
-}
-
-impl LaneOp for Fuse<'_, '_, '_, '_, '_> {
-    type Out = Result<(), Error>;
-    #[inline(always)]
-    fn run(self) -> Result<(), Error> {
-        fuse(self.input, self.tile, self.out)
-    }
-}
-
-/// NUMERICS.md §3's up-sampling of one op's region, as the kernel's vector registers run it
-/// ([`ConvKernel::lanes`]).
-struct Upsample<'i, 'o, 'a, 'b, 'r, 'c> {
-    input: &'i MapRef<'a>,
-    output: &'o mut MapMut<'b>,
-    region: &'r Rect,
-    columns: &'c mut [i32],
-}
-
-impl LaneOp for Upsample<'_, '_, '_, '_, '_, '_> {
-    type Out = Result<(), Error>;
-    #[inline(always)]
-    fn run(self) -> Result<(), Error> {
-        upsample(self.input, self.output, self.region, self.columns)
-    }
-}
-
-/// NUMERICS.md §12 on a tile's descriptors, as the kernel's vector registers run it
-/// ([`ConvKernel::lanes`]).
-struct Normalize<'d> {
-    descriptors: &'d mut [i8],
-    channels: usize,
-    exact: bool,
-}
-
-impl LaneOp for Normalize<'_> {
-    type Out = ();
-    #[inline(always)]
-    fn run(self) {
-        normalize_descriptors(self.descriptors, self.channels, self.exact);
     }
 }
 

@@ -419,6 +419,7 @@ pub(crate) fn for_each_channel_block(
 /// `#[target_feature]` function has the kernel's features, so LLVM may not inline it into
 /// [`fill_patches`], which is out of line and has none: it was a call per byte, 13 % of the MCU
 /// model's time on the host.
+#[cfg(target_arch = "x86_64")]
 #[inline(always)]
 pub(crate) fn offset_u8(v: i8) -> u8 {
     (v as u8) ^ 0x80

@@ -21,7 +21,7 @@ pub fn correct_descriptor_norm(d: &mut [i8]) {
         return;
     }
     // Below 2¹⁶ values Σ y² < 2³⁰: the u32 sum is an i32.
-    let mut e = super::sum_of_squares(d) as i32 - TARGET;
+    let mut e = super::descriptor_norm::sum_of_squares(d) as i32 - TARGET;
     for _ in 0..NORM_STEPS {
         if e == 0 {
             return;
