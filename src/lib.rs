@@ -38,7 +38,7 @@
 //!     `src/conv/pairs.rs` and its im2col widening (`conv/pairs/columns.rs`), the blocked
 //!     output stage (`conv/output.rs`), the depthwise loops (`conv/depthwise.rs`), the ReLU
 //!     of `src/conv.rs` (SSUB8/SEL), the descriptor norm's sum of squares and division
-//!     (`numerics.rs`), the row and column blends of up-sampling (`numerics/resample.rs`,
+//!     (`numerics/descriptor_norm.rs`), the row and column blends of up-sampling (`numerics/resample.rs`,
 //!     `ops.rs`), fusion's per-value loops and requantization (`fuse.rs`), and the row copy
 //!     and the empty `keep_rolled` of `src/arch.rs`.
 //!

@@ -234,8 +234,10 @@ kernels! {
             /// AArch64 NEON (`conv/neon.rs`, `smlal` on i16, the AArch64 baseline):
             /// activations as `x − z_in` in i16, weights widened once per model by
             /// [`crate::prepare`], 4 pixels × 16 output channels of register accumulators,
-            /// scalar [`crate::numerics`] requantization. Strided convs, depthwise layers and
-            /// 3×3 layers with more than 64 channels in or out run [`ConvKernel::Block8`].
+            /// scalar [`crate::numerics`] requantization. Strided convs and 3×3 layers with
+            /// more than 64 channels in or out run [`ConvKernel::Block8`]'s loop, depthwise
+            /// layers the pixel-major one (`depthwise::by_lanes`), both on NEON registers
+            /// (`Kernel::lanes`).
             #[cfg(target_arch = "aarch64")]
             Neon(super::Neon),
             /// x86-64 AVX-512 VNNI (`vpdpbusd`, u8 × i8 in groups of 4): activations offset to
@@ -246,8 +248,9 @@ kernels! {
             /// CPUs that have the features. Strided convs read each output pixel's patch as a
             /// 1×1 conv over `k²·C_in` inputs, on the same packed weights
             /// (`Strip::patches` in `conv/vector.rs`). Layers beyond its budgets (3×3 with more
-            /// than 128 channels in or out prepared, 64 unprepared) and depthwise layers run
-            /// [`ConvKernel::Block8`].
+            /// than 128 channels in or out prepared, 64 unprepared) run [`ConvKernel::Block8`]'s
+            /// loop, depthwise layers the pixel-major one (`depthwise::by_lanes`), both
+            /// compiled for AVX-512 (`Kernel::lanes`).
             #[cfg(target_arch = "x86_64")]
             Vnni512(super::Avx512Vnni),
             /// x86-64 AVX-VNNI (`conv/avx2.rs`, `vpdpbusd` on ymm: Alder Lake and later client
@@ -256,8 +259,9 @@ kernels! {
             /// in its layout) on 256-bit vectors, 6 pixels × 16 output channels, the AVX2
             /// kernel's requantization. Only [`super::AvxVnni::detect`] makes the token.
             /// Strided convs read patches, as [`ConvKernel::Vnni512`]'s. Layers beyond its
-            /// budgets (3×3 with more than 64 channels in or out) and depthwise layers run
-            /// [`ConvKernel::Block8`].
+            /// budgets (3×3 with more than 64 channels in or out) run [`ConvKernel::Block8`]'s
+            /// loop, depthwise layers the pixel-major one, both compiled for AVX2
+            /// (`Kernel::lanes`).
             #[cfg(target_arch = "x86_64")]
             AvxVnni(super::AvxVnni),
             /// x86-64 AVX2 (`conv/avx2.rs`, `vpmaddwd`, i16 × i16 in pairs): activations stored
@@ -266,9 +270,10 @@ kernels! {
             /// output channels of register accumulators, vectorised requantization where
             /// per-layer bounds show it cannot saturate (scalar [`crate::numerics`] otherwise).
             /// Only [`super::Avx2::detect`] makes the token. Layers beyond its budgets (3×3
-            /// with more than 64 channels in or out), strided convs (its 3×3 form is
-            /// Winograd's, whose tiles need stride 1) and depthwise layers run
-            /// [`ConvKernel::Block8`].
+            /// with more than 64 channels in or out) and strided convs (its 3×3 form is
+            /// Winograd's, whose tiles need stride 1) run [`ConvKernel::Block8`]'s loop,
+            /// depthwise layers the pixel-major one, both compiled for AVX2
+            /// (`Kernel::lanes`).
             #[cfg(target_arch = "x86_64")]
             Avx2(super::Avx2),
         }
