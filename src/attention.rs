@@ -3,7 +3,7 @@
 use crate::error::Error;
 use crate::map::{Frame, Interval, MapMut, MapRef, Rect};
 use crate::numerics::{softmax_q15, MAX_SCALES};
-use crate::ops::upsample_region;
+use crate::ops::upsample_region_with;
 
 /// For every pixel of `tile` of the `width × height` output, the Q15 softmax (NUMERICS.md §6)
 /// over the K logits of the head's output map `logits` (int8, scale `s_L`; the softmax and the
@@ -34,6 +34,10 @@ pub fn softmax_tile(
     // op (per pixel, its set-up was about 500 instructions on Cortex-M).
     const RUN: usize = 64;
     let mut run = [0i8; RUN * MAX_SCALES];
+    // The run's vertically blended source columns (`upsample_region_with`): taps stepped along
+    // the row, where each pixel's own tap (a division each) and four corners were a third of
+    // the softmax's time on the host (MCU model, 320×240: 3.0–3.2 → 1.8–2.1 ms).
+    let mut columns = [0i32; (RUN + 1) * MAX_SCALES];
     let mut weights = [0u16; MAX_SCALES];
     let mut at = 0;
     for y in tile.y.start..tile.y.end {
@@ -56,7 +60,7 @@ pub fn softmax_tile(
                 width,
                 height,
             };
-            upsample_region(logits, &mut map, &pixels)?;
+            upsample_region_with(logits, &mut map, &pixels, &mut columns[..(n + 1) * k])?;
             for px in run[..n * k].chunks_exact(k.max(1)) {
                 softmax_q15(px, table, &mut weights[..k]);
                 for &a in &weights[..k] {
