@@ -50,6 +50,9 @@ STAGES = [
     ("fusion (up-sample each scale, weigh, sum)", ["fuse::"]),
     ("vertical blend of source rows (up-sampling op and fusion)", ["numerics::blend_rows", "numerics::resample::blend_rows"]),
     ("descriptor normalisation", ["normalize_descriptor"]),
+    # NUMERICS §12's norm correction ("norm-exact" blobs): under "run loop, other" until the
+    # shipped MCU model turned it on, 16 M instructions at 160×120 hid there.
+    ("descriptor norm correction (§12 `norm-exact`)", ["norm_rounding::", "correct_descriptor_norm"]),
     ("sink (the example's digest)", ["digest::"]),
     ("parse, prepare (once per model)", ["Model::parse", "format::", "prepare"]),
     ("plan and strip geometry", ["plan::"]),
@@ -68,6 +71,7 @@ NON_MAC_STAGES = [
     "fusion (up-sample each scale, weigh, sum)",
     "vertical blend of source rows (up-sampling op and fusion)",
     "descriptor normalisation",
+    "descriptor norm correction (§12 `norm-exact`)",
 ]
 
 

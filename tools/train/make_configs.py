@@ -123,6 +123,40 @@ def stream_feature(full: int, widths: Sequence[int], blocks: Sequence[int], dec:
     return layers + decoder(enc, dec, out)
 
 
+def budget_feature(full: int, widths: Sequence[int], skips: Sequence[int], dec: Sequence[int], out: int) -> List[Dict]:
+    """The firmware budget's feature net (issue 38 item 3): ``stream_feature``'s shape (skip
+    projections run ahead, a pointwise deepest stage) with one block per stage, and F not a 1×1
+    of a full-resolution concat but the full-resolution path's 1×1 plus the decoder's output
+    up-sampled (``residual``): the decoder's last 1×1 (no ReLU) mixes at half resolution what
+    F's 1×1 mixed at full, a quarter of its MACs, and the full-resolution concat is gone."""
+    layers = [conv("full", "input", full)]
+    enc, src = [], "input"
+    deepest = len(widths) - 1
+    for i, w in enumerate(widths):
+        layers.append(conv(f"e{i}", src, w, stride=2))
+        if i == deepest:
+            layers.append(conv(f"e{i}b0pw", f"e{i}", w, k=1, residual=f"e{i}"))
+            src = f"e{i}b0pw"
+            enc.append(src)
+        else:
+            bl, src = sep_blocks(f"e{i}", f"e{i}", w, 1)
+            layers += bl
+            layers.append(conv(f"s{i}", src, skips[i], k=1))
+            enc.append(f"s{i}")
+    top = enc[-1]
+    for i in range(len(enc) - 2, -1, -1):
+        layers += [
+            {"name": f"u{i}", "op": "upsample", "in": top, "to": enc[i]},
+            {"name": f"c{i}", "op": "concat", "in": [f"u{i}", enc[i]]},
+            conv(f"d{i}", f"c{i}", out if i == 0 else dec[i], k=1, relu=i != 0),
+        ]
+        top = f"d{i}"
+    return layers + [
+        {"name": "up", "op": "upsample", "in": top, "to": "full"},
+        conv("f", "full", out, k=1, relu=False, residual="up"),
+    ]
+
+
 def stream_attention(width: int, k: int, out: int) -> List[Dict]:
     """One stride-2 stage on F itself (no ReLU copy of F to hold), a depthwise-separable block
     and the head: F's look-ahead is one stage, not two."""
@@ -197,6 +231,13 @@ MODELS = {
     "mcu-stream-c32": dict(
         graph_config(
             stream_feature(full=12, widths=(24, 40, 64), blocks=(1, 2, 2), dec=(32, 40), out=32, skips=(8, 16)),
+            scales=(1.0, 2.0, 4.0), att_width=16),
+        attention=stream_attention(16, 3, 32)),
+    # The firmware budget (issue 38 item 3): ~45 % of mcu-c32's MACs, a third less streamed
+    # scratch; attention with a one-stage look-ahead on F itself.
+    "mcu-budget-c32": dict(
+        graph_config(
+            budget_feature(full=12, widths=(16, 32, 48), skips=(8, 16), dec=(None, 32), out=32),
             scales=(1.0, 2.0, 4.0), att_width=16),
         attention=stream_attention(16, 3, 32)),
     # ≤ 26 000 MACs per output pixel.
