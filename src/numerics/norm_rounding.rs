@@ -35,8 +35,11 @@ pub fn correct_descriptor_norm(d: &mut [i8]) {
         } else {
             (-e - 1, 127)
         };
-        let walk = least_step::<{ cfg!(autoscaler_mclass) }>;
-        let Some((_, best)) = walk(d, t, limit - 1, e.unsigned_abs()) else {
+        #[cfg(autoscaler_smlad)]
+        let found = least_step_by_4(d, t, limit - 1, e.unsigned_abs());
+        #[cfg(not(autoscaler_smlad))]
+        let found = least_step::<{ cfg!(autoscaler_mclass) }>(d, t, limit - 1, e.unsigned_abs());
+        let Some((_, best)) = found else {
             return;
         };
         let Some(y) = d.get_mut(best) else {
@@ -57,7 +60,8 @@ pub fn correct_descriptor_norm(d: &mut [i8]) {
 /// has at most 2¹⁶ values.
 ///
 /// Two walks, the same step (`both_walks_take_the_same_step`):
-/// - `EARLY` (M-profile cores: no vectors, a branch is cheap): a component at a time, stopping
+/// - `EARLY` (M-profile cores without the DSP extension, and Armv7E-M's cases beyond
+///   [`least_step_by_4`]: no vectors, a branch is cheap): a component at a time, stopping
 ///   at the first of the least error there can be, `t`'s parity (`|2m − t| ≡ t mod 2`), which
 ///   on a typical descriptor comes a third of the way in.
 /// - otherwise one minimum over keys `(|2m − t| − base)·2¹⁶ + c`, which order by error, then by
@@ -107,6 +111,73 @@ fn least_step<const EARLY: bool>(
     }
     let err = (least >> 16) + base as u32;
     (least != u32::MAX && err < bound).then_some((err, (least & 0xffff) as usize))
+}
+
+/// [`least_step`] on Armv7E-M, four components a pass in byte and halfword lanes, for
+/// descriptors of `4·k ≤ 128` values and `t ≤ 127` (the first step's `|E|` is below 88 on the
+/// shipped models; others take the early walk): one minimum over keys `|2m − t|·128 + c`, as
+/// the vector fold's, with no branch per component. Per word: `|y|` by SSUB8 and SEL, `2m` by
+/// UADD8 (`2·128` wraps to 0, an error of `t`, which no bound below `t` accepts, as `|256 − t|`
+/// is not), the ineligible components' `2m` set to 255 (`|255 − t| ≥ 128`, not below any bound
+/// of a `t ≤ 127`, and above every eligible error below it); then per halfword pair the error
+/// `|2m − t|` by two SSUB16 and SEL, the key by one ADD with the error shifted (below 2¹⁶ a
+/// lane: no carry between lanes), and the running minimum by USUB16 and SEL. 6.5 instructions a
+/// component where the early walk took about 12 (it seldom finds the parity floor early).
+#[cfg(autoscaler_smlad)]
+#[allow(unsafe_code)]
+fn least_step_by_4(d: &[i8], t: i32, eligible: u32, bound: u32) -> Option<(u32, usize)> {
+    let words = d.len() / 4;
+    if d.len() % 4 != 0 || d.len() > 128 || words == 0 || !(0..=127).contains(&t) {
+        return least_step::<true>(d, t, eligible, bound);
+    }
+    // Ineligible: `2m − 2 ≥ 2·eligible − 1` in a byte, `m = 0` wrapping to 254 (for the
+    // steps towards zero, `eligible = 128`, no byte reaches 255: zeros count as eligible there,
+    // harmlessly, their error `t` being above the bound `t − 1`).
+    let limit = (2 * eligible).saturating_sub(1).min(255) * 0x0101_0101;
+    let lanes_t = t as u32 * 0x0001_0001;
+    let mut best = u32::MAX;
+    // SAFETY: reads the `4·words = d.len()` bytes of `d` a word at a time (unaligned LDR is
+    // allowed on M-profile cores), `words ≥ 1`; the pointer, the count and the running
+    // minimum are the asm's own registers; no stack; flags and GE bits clobbered.
+    unsafe {
+        crate::arch::counted_loop!(
+            [
+                "ldr {x}, [{p}], #4",
+                "ssub8 {a}, {zero}, {x}",
+                "sel {x}, {a}, {x}",
+                "uadd8 {x}, {x}, {x}",
+                "usub8 {a}, {x}, {two}",
+                "usub8 {a}, {a}, {limit}",
+                "mvn {b}, {zero}",
+                "sel {x}, {b}, {x}",
+                "uxtb16 {a}, {x}",
+                "uxtb16 {x}, {x}, ror #8",
+                "ssub16 {b}, {a}, {tt}",
+                "ssub16 {a}, {tt}, {a}",
+                "sel {b}, {a}, {b}",
+                "add {b}, {idx}, {b}, lsl #7",
+                "usub16 {a}, {best}, {b}",
+                "sel {best}, {b}, {best}",
+                "ssub16 {b}, {x}, {tt}",
+                "ssub16 {a}, {tt}, {x}",
+                "sel {b}, {a}, {b}",
+                "add {b}, {idx}, {b}, lsl #7",
+                "add {b}, {b}, #0x00010001",
+                "usub16 {a}, {best}, {b}",
+                "sel {best}, {b}, {best}",
+                "add {idx}, {idx}, #0x00040004",
+            ],
+            advance [p = d.as_ptr(), idx = 0x0002_0000u32],
+            count words,
+            keep [best = best],
+            read [zero = 0u32, two = 0x0202_0202u32, limit = limit, tt = lanes_t],
+            scratch [x, a, b],
+            options(nostack, readonly),
+        );
+    }
+    let key = (best & 0xffff).min(best >> 16);
+    let err = key >> 7;
+    (err < bound).then_some((err, (key & 127) as usize))
 }
 
 #[cfg(test)]

@@ -49,10 +49,11 @@ STAGES = [
     ("attention softmax", ["attention::"]),
     ("fusion (up-sample each scale, weigh, sum)", ["fuse::"]),
     ("vertical blend of source rows (up-sampling op and fusion)", ["numerics::blend_rows", "numerics::resample::blend_rows"]),
-    ("descriptor normalisation", ["normalize_descriptor"]),
     # NUMERICS §12's norm correction ("norm-exact" blobs): under "run loop, other" until the
-    # shipped MCU model turned it on, 16 M instructions at 160×120 hid there.
+    # shipped MCU model turned it on, 16 M instructions at 160×120 hid there. Before the
+    # normalisation, whose pattern the inlined chain of both contains.
     ("descriptor norm correction (§12 `norm-exact`)", ["norm_rounding::", "correct_descriptor_norm"]),
+    ("descriptor normalisation", ["normalize_descriptor"]),
     ("sink (the example's digest)", ["digest::"]),
     ("parse, prepare (once per model)", ["Model::parse", "format::", "prepare"]),
     ("plan and strip geometry", ["plan::"]),
