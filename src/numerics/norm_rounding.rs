@@ -61,7 +61,7 @@ pub fn correct_descriptor_norm(d: &mut [i8]) {
 ///
 /// Two walks, the same step (`both_walks_take_the_same_step`):
 /// - `EARLY` (M-profile cores without the DSP extension, and Armv7E-M's cases beyond
-///   [`least_step_by_4`]: no vectors, a branch is cheap): a component at a time, stopping
+///   `least_step_by_4`: no vectors, a branch is cheap): a component at a time, stopping
 ///   at the first of the least error there can be, `t`'s parity (`|2m − t| ≡ t mod 2`), which
 ///   on a typical descriptor comes a third of the way in.
 /// - otherwise one minimum over keys `(|2m − t| − base)·2¹⁶ + c`, which order by error, then by
