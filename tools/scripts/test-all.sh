@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Runs every test of the project: the Rust workspace, the C API on the host, the training data
-# code (numpy only, no torch), the no_std cross-build, the emulated firmware runs (Rust and C)
-# and the AArch64 kernel tests under qemu user mode. It modifies no tracked file.
+# code (numpy only, no torch), the no_std cross-build, the emulated firmware runs (Rust and C),
+# the STM32H743 example's build and size check and the AArch64 kernel tests under qemu user
+# mode. It modifies no tracked file.
 #
 #   tools/scripts/test-all.sh
 #
@@ -98,6 +99,16 @@ for path in "${paths[@]}"; do
     step "C firmware (tests/firmware-c) on emulated Cortex-M7 and Cortex-M4 ($path toolchain)"
     AUTOSCALER_CROSS=$path tests/firmware-c/run.sh
 done
+
+# A real part: the STM32H743 example (examples/stm32h743, embassy-stm32, DCMI camera), built,
+# not run (qemu has no STM32H7), on the rustup target only, which the script adds; its size
+# report is checked against the committed examples/stm32h743/SIZE.md.
+if [ "${AUTOSCALER_CROSS:-auto}" != debian ]; then
+    step "STM32H743 firmware example: build and size check (rustup toolchain)"
+    tools/scripts/stm32h743-size.sh
+else
+    echo "test-all: AUTOSCALER_CROSS=debian: skipping the STM32H743 example (rustup target only)"
+fi
 
 # A format-2 model with every op kind of the graph (NUMERICS.md §11-§12), converted here by
 # convert-weights from the committed random-init float model: as trained, which keeps its
