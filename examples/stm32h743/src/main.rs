@@ -361,6 +361,7 @@ mod ov7725 {
     const PRODUCT_ID: [u8; 2] = [0x77, 0x21];
 
     const PID: u8 = 0x0a;
+    const VER: u8 = 0x0b;
     const COM7: u8 = 0x12;
     const HSTART: u8 = 0x17;
     const HSIZE: u8 = 0x18;
@@ -395,10 +396,8 @@ mod ov7725 {
     pub async fn init(bus: &mut I2c<'_, Async, embassy_stm32::i2c::Master>) -> Result<(), Error> {
         write(bus, COM7, 0x80).await?; // SCCB register reset
         Timer::after_millis(10).await;
-        let mut id = [0; 2];
-        bus.write_read(ADDRESS, &[PID], &mut id)
-            .await
-            .map_err(Error::Bus)?;
+        // One register per read: SCCB does not promise auto-increment.
+        let id = [read(bus, PID).await?, read(bus, VER).await?];
         if id != PRODUCT_ID {
             return Err(Error::ProductId(id));
         }
@@ -422,6 +421,17 @@ mod ov7725 {
         // Let the new timing settle before the first frame.
         Timer::after_millis(300).await;
         Ok(())
+    }
+
+    async fn read(
+        bus: &mut I2c<'_, Async, embassy_stm32::i2c::Master>,
+        register: u8,
+    ) -> Result<u8, Error> {
+        let mut value = [0];
+        bus.write_read(ADDRESS, &[register], &mut value)
+            .await
+            .map_err(Error::Bus)?;
+        Ok(value[0])
     }
 
     async fn write(
