@@ -135,7 +135,7 @@ fn check_input(model: &Model<'_>, image: &ImageView<'_>) -> Result<(), Error> {
     } else {
         Err(Error::InputMismatch {
             model_channels: model.input().channels(),
-            image_channels: image.format().bytes_per_pixel(),
+            image_channels: image.format().channels(),
         })
     }
 }

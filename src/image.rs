@@ -1,4 +1,4 @@
-//! The caller's frame, borrowed as is (no copies): u8 pixels, gray or RGB, with a row stride.
+//! The caller's frame, borrowed as is (no copies): gray, RGB or RGB565 pixels, with a row stride.
 
 use crate::error::Error;
 use crate::format::InputKind;
@@ -7,27 +7,96 @@ use crate::format::InputKind;
 /// computation and the planning work; far above any frame a microcontroller holds.
 pub const MAX_DIMENSION: usize = 16384;
 
-/// Pixel layout of an [`ImageView`].
+/// Pixel layout of an [`ImageView`]. Non-exhaustive: formats may be added.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
 pub enum PixelFormat {
     /// One byte per pixel.
     Gray8,
     /// Three bytes per pixel, R, G, B.
     Rgb8,
+    /// Two bytes per pixel, a little-endian 16-bit word `R5 G6 B5` (red in the top five bits):
+    /// frame buffers and most display controllers. Read as RGB (NUMERICS.md §1's 5/6-bit
+    /// expansion), for RGB models.
+    Rgb565Le,
+    /// Two bytes per pixel, the same word big-endian: the byte order in which camera sensors
+    /// (OV7725, OV2640) send it, and so the order a DCMI's DMA stores it in. For RGB models.
+    Rgb565Be,
 }
 
 impl PixelFormat {
-    /// Bytes (= channels) per pixel.
+    /// Bytes per pixel in the caller's buffer.
     pub fn bytes_per_pixel(self) -> usize {
         match self {
             PixelFormat::Gray8 => 1,
             PixelFormat::Rgb8 => 3,
+            PixelFormat::Rgb565Le | PixelFormat::Rgb565Be => 2,
+        }
+    }
+
+    /// Channels the engine reads from a pixel: 1 for gray, 3 (R, G, B) otherwise.
+    pub fn channels(self) -> usize {
+        match self {
+            PixelFormat::Gray8 => 1,
+            PixelFormat::Rgb8 | PixelFormat::Rgb565Le | PixelFormat::Rgb565Be => 3,
         }
     }
 
     /// Whether a model with this input kind reads this format.
     pub fn matches(self, input: InputKind) -> bool {
-        self.bytes_per_pixel() == input.channels()
+        self.channels() == input.channels()
+    }
+}
+
+/// How a row's bytes hold each pixel's channels: the image pyramid and §13's statistics are
+/// written once over this and instantiated per kind of format (not per format: each copy of the
+/// pyramid's loop nest is about 2 KB of a firmware's flash).
+pub(crate) trait Pixels: Copy {
+    /// Channels of a pixel.
+    fn channels(self) -> usize;
+
+    /// Channel `ch` of pixel `x` of `row` as a u8 (NUMERICS.md §1), `None` past the row.
+    fn get(self, row: &[u8], x: usize, ch: usize) -> Option<u8>;
+}
+
+/// Formats whose pixels are their channels' bytes ([`PixelFormat::Gray8`], [`PixelFormat::Rgb8`]).
+#[derive(Clone, Copy)]
+pub(crate) struct Bytes {
+    pub channels: usize,
+}
+
+impl Pixels for Bytes {
+    #[inline(always)]
+    fn channels(self) -> usize {
+        self.channels
+    }
+
+    #[inline(always)]
+    fn get(self, row: &[u8], x: usize, ch: usize) -> Option<u8> {
+        row.get(x * self.channels + ch).copied()
+    }
+}
+
+/// [`PixelFormat::Rgb565Le`] and [`PixelFormat::Rgb565Be`].
+#[derive(Clone, Copy)]
+pub(crate) struct Rgb565 {
+    pub big_endian: bool,
+}
+
+impl Pixels for Rgb565 {
+    #[inline(always)]
+    fn channels(self) -> usize {
+        3
+    }
+
+    #[inline(always)]
+    fn get(self, row: &[u8], x: usize, ch: usize) -> Option<u8> {
+        let bytes = [*row.get(2 * x)?, *row.get(2 * x + 1)?];
+        let word = match self.big_endian {
+            true => u16::from_be_bytes(bytes),
+            false => u16::from_le_bytes(bytes),
+        };
+        Some(crate::numerics::rgb565_channel(word, ch))
     }
 }
 
@@ -123,7 +192,8 @@ impl<'a> ImageView<'a> {
         self.data
     }
 
-    /// The bytes of pixel `(x, y)` (1 or 3), `None` outside the image.
+    /// The bytes of pixel `(x, y)` ([`PixelFormat::bytes_per_pixel`]: 1, 3 or 2), `None`
+    /// outside the image.
     #[inline]
     pub fn pixel(&self, x: usize, y: usize) -> Option<&'a [u8]> {
         if x >= self.width || y >= self.height {

@@ -24,7 +24,7 @@ pub use requant::{
 pub(crate) use resample::blend_rows;
 pub use resample::{
     bilinear_q20, bilinear_weights, input_pixel, luma, pyramid_pixel, pyramid_size, resample_tap,
-    upsample_q4, Tap, TapWalk,
+    rgb565_channel, upsample_q4, Tap, TapWalk,
 };
 
 /// Largest number of scales a model has (FORMAT.md §2 header byte 20).
@@ -558,6 +558,26 @@ mod tests {
             upsample_q4(bilinear_q20(-255, -255, -255, -255, 7, 9)),
             -4080
         );
+    }
+
+    #[test]
+    fn rgb565_channels_expand_every_field() {
+        // Every field value of each channel, through the word both ways round.
+        for v in 0u16..32 {
+            let expected = ((v << 3) | (v >> 2)) as u8;
+            assert_eq!(rgb565_channel(v << 11, 0), expected);
+            assert_eq!(rgb565_channel(v, 2), expected);
+        }
+        for v in 0u16..64 {
+            assert_eq!(rgb565_channel(v << 5, 1), ((v << 2) | (v >> 4)) as u8);
+        }
+        assert_eq!(rgb565_channel(0xffff, 0), 255);
+        assert_eq!(rgb565_channel(0xffff, 1), 255);
+        assert_eq!(rgb565_channel(0xffff, 2), 255);
+        // Fields do not leak into each other.
+        assert_eq!(rgb565_channel(0x07ff, 0), 0);
+        assert_eq!(rgb565_channel(0xf81f, 1), 0);
+        assert_eq!(rgb565_channel(0xffe0, 2), 0);
     }
 
     #[test]

@@ -4,7 +4,7 @@
 
 use crate::error::Error;
 use crate::format::{InputNorm, Model};
-use crate::image::ImageView;
+use crate::image::{Bytes, ImageView, PixelFormat, Pixels, Rgb565};
 use crate::map::Frame;
 use crate::numerics::{
     bilinear_q20, input_norm_table, input_pixel, pyramid_pixel, resample_tap, ChannelSums, Tap,
@@ -22,7 +22,17 @@ impl InputTables {
     /// One pass over `image`: each channel's sums, then its table.
     pub fn measure(image: &ImageView<'_>) -> Self {
         let rows = (0..image.height()).filter_map(|y| image.row(y));
-        Self::from_rows(image.format().bytes_per_pixel(), rows)
+        match image.format() {
+            PixelFormat::Gray8 | PixelFormat::Rgb8 => {
+                Self::from_rows(image.format().channels(), rows)
+            }
+            f @ (PixelFormat::Rgb565Le | PixelFormat::Rgb565Be) => {
+                let pixels = Rgb565 {
+                    big_endian: f == PixelFormat::Rgb565Be,
+                };
+                Self::from_pixels(pixels, image.width(), rows)
+            }
+        }
     }
 
     /// [`InputTables::measure`] over pixel rows of `channels` interleaved channels (1 or 3; a
@@ -33,6 +43,27 @@ impl InputTables {
             for px in row.chunks_exact(channels.clamp(1, 3)) {
                 for (s, &p) in sums.iter_mut().zip(px) {
                     s.add(p);
+                }
+            }
+        }
+        InputTables {
+            tables: sums.map(|s| input_norm_table(&s)),
+        }
+    }
+
+    /// [`InputTables::measure`] over rows of `width` pixels of `pixels`' format.
+    fn from_pixels<'a>(
+        pixels: impl Pixels,
+        width: usize,
+        rows: impl Iterator<Item = &'a [u8]>,
+    ) -> Self {
+        let mut sums = [ChannelSums::default(); 3];
+        for row in rows {
+            for x in 0..width {
+                for (ch, s) in sums.iter_mut().enumerate().take(pixels.channels()) {
+                    if let Some(p) = pixels.get(row, x, ch) {
+                        s.add(p);
+                    }
                 }
             }
         }
@@ -92,33 +123,56 @@ pub fn pyramid_region(
     frame: &Frame,
     out: &mut [i8],
 ) -> Result<(), Error> {
-    // One loop nest, instantiated per source: a model without §13 reads the bytes as they are,
-    // with no table lookup in its inner loop.
-    match tables {
-        None => region_through(image, None, |_, p| p, level_w, level_h, frame, out),
-        Some(t) => region_through(
-            image,
-            Some(t),
-            |ch, p| t.map(ch, p),
-            level_w,
-            level_h,
-            frame,
-            out,
-        ),
+    // One loop nest, instantiated per source for the byte formats (a model without §13 reads
+    // the values as they are, with no table lookup in its inner loop) and once for RGB565
+    // (its per-value decoding outweighs the lookup).
+    match image.format() {
+        f @ (PixelFormat::Gray8 | PixelFormat::Rgb8) => {
+            let pixels = Bytes {
+                channels: f.channels(),
+            };
+            match tables {
+                None => region_through(
+                    pixels,
+                    image,
+                    None,
+                    |_, p| p,
+                    (level_w, level_h),
+                    frame,
+                    out,
+                ),
+                Some(t) => region_through(
+                    pixels,
+                    image,
+                    Some(t),
+                    |ch, p| t.map(ch, p),
+                    (level_w, level_h),
+                    frame,
+                    out,
+                ),
+            }
+        }
+        f @ (PixelFormat::Rgb565Le | PixelFormat::Rgb565Be) => {
+            let pixels = Rgb565 {
+                big_endian: f == PixelFormat::Rgb565Be,
+            };
+            let read = |ch, p| tables.map_or(p, |t| t.map(ch, p));
+            region_through(pixels, image, tables, read, (level_w, level_h), frame, out)
+        }
     }
 }
 
 #[inline(always)]
 fn region_through(
+    pixels: impl Pixels,
     image: &ImageView<'_>,
     tables: Option<&InputTables>,
     read: impl Fn(usize, u8) -> u8,
-    level_w: usize,
-    level_h: usize,
+    (level_w, level_h): (usize, usize),
     frame: &Frame,
     out: &mut [i8],
 ) -> Result<(), Error> {
-    let c = image.format().bytes_per_pixel();
+    let c = pixels.channels();
     let r = frame.rect();
     if frame.channels != c
         || r.x.end > level_w
@@ -129,13 +183,16 @@ fn region_through(
     }
     let (w, h) = (image.width(), image.height());
     let identity = level_w == w && level_h == h;
+    // The channels' bytes of a pixel are its values: the identity rows copy them as slices.
+    let bytes = image.format().bytes_per_pixel() == c;
+    let pixel = |row: &[u8], x: usize, ch: usize| pixels.get(row, x, ch).ok_or(Error::KernelShape);
     let mut at = 0;
     for dy in r.y.start..r.y.end {
         let ty = tap(dy, h, level_h);
         let (Some(row0), Some(row1)) = (image.row(ty.i0), image.row(ty.i1)) else {
             return Err(Error::KernelShape);
         };
-        if identity {
+        if identity && bytes {
             let src = &row0[r.x.start * c..r.x.end * c];
             let dst = &mut out[at..at + src.len()];
             if tables.is_none() {
@@ -152,15 +209,23 @@ fn region_through(
             at += src.len();
             continue;
         }
+        if identity {
+            for x in r.x.start..r.x.end {
+                for ch in 0..c {
+                    out[at] = input_pixel(read(ch, pixel(row0, x, ch)?));
+                    at += 1;
+                }
+            }
+            continue;
+        }
         for dx in r.x.start..r.x.end {
             let tx = tap(dx, w, level_w);
-            let (a, b) = (tx.i0 * c, tx.i1 * c);
             for ch in 0..c {
                 let v = bilinear_q20(
-                    read(ch, row0[a + ch]).into(),
-                    read(ch, row0[b + ch]).into(),
-                    read(ch, row1[a + ch]).into(),
-                    read(ch, row1[b + ch]).into(),
+                    read(ch, pixel(row0, tx.i0, ch)?).into(),
+                    read(ch, pixel(row0, tx.i1, ch)?).into(),
+                    read(ch, pixel(row1, tx.i0, ch)?).into(),
+                    read(ch, pixel(row1, tx.i1, ch)?).into(),
                     tx.lambda10,
                     ty.lambda10,
                 );

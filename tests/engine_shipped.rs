@@ -208,3 +208,68 @@ fn streamed_runs_reproduce_the_pins_and_the_mcu_scratch() {
     assert_eq!(tiled.level_ring(0), None);
     assert_eq!(tiled.op_ring(0, 0), None);
 }
+
+/// An RGB565 picture read in place (`PixelFormat::Rgb565Le` / `Rgb565Be`, as a camera's DMA
+/// leaves it) gives the descriptors of its NUMERICS §1 expansion to RGB8, byte for byte: every
+/// RGB model, untiled, tiled and streamed, packed and with a padded stride (the MCU model reads
+/// the picture's statistics for §13 as well).
+#[test]
+fn rgb565_views_read_as_their_rgb8_expansion() {
+    let image = image::open(root().join("tests/data/images/coffee.png"))
+        .expect("test image")
+        .to_rgb8();
+    let (w, h) = (image.width() as usize, image.height() as usize);
+    let words: Vec<u16> = image
+        .pixels()
+        .map(|p| (u16::from(p[0] >> 3) << 11) | (u16::from(p[1] >> 2) << 5) | u16::from(p[2] >> 3))
+        .collect();
+    let expanded: Vec<u8> = words
+        .iter()
+        .flat_map(|&v| (0..3).map(move |ch| autoscaler::numerics::rgb565_channel(v, ch)))
+        .collect();
+    let pad = 6;
+    let encode = |big_endian: bool, stride: usize| -> Vec<u8> {
+        let mut out = vec![0xa5u8; stride * h];
+        for (y, row) in words.chunks_exact(w).enumerate() {
+            for (x, &v) in row.iter().enumerate() {
+                let b = if big_endian {
+                    v.to_be_bytes()
+                } else {
+                    v.to_le_bytes()
+                };
+                out[y * stride + 2 * x..y * stride + 2 * x + 2].copy_from_slice(&b);
+            }
+        }
+        out
+    };
+    for blob_path in shipped_blobs() {
+        let blob = std::fs::read(&blob_path).unwrap();
+        let model = Model::parse(&blob).unwrap();
+        if model.input() != InputKind::Rgb {
+            continue;
+        }
+        let reference = ImageView::packed(&expanded, w, h, PixelFormat::Rgb8).unwrap();
+        for config in [
+            ExtractConfig::untiled(),
+            ExtractConfig::new(16, 16),
+            ExtractConfig::streamed(w, 1),
+        ] {
+            let (expected, _) = run_engine(&model, &reference, &config, false);
+            for (format, big_endian) in [
+                (PixelFormat::Rgb565Le, false),
+                (PixelFormat::Rgb565Be, true),
+            ] {
+                for stride in [2 * w, 2 * w + pad] {
+                    let bytes = encode(big_endian, stride);
+                    let view = ImageView::new(&bytes, w, h, stride, format).unwrap();
+                    let (got, _) = run_engine(&model, &view, &config, false);
+                    assert!(
+                        got == expected,
+                        "{} {format:?} stride {stride} {config:?}",
+                        blob_path.display()
+                    );
+                }
+            }
+        }
+    }
+}

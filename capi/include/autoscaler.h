@@ -84,6 +84,18 @@
 #define AUTOSCALER_PIXEL_RGB8 3
 
 /**
+ * `autoscaler_image.format`: two bytes per pixel, a little-endian 16-bit `R5 G6 B5` word (a
+ * frame buffer's order; RGB models, read through NUMERICS.md §1's expansion).
+ */
+#define AUTOSCALER_PIXEL_RGB565LE 16
+
+/**
+ * `autoscaler_image.format`: two bytes per pixel, the same word big-endian (the order in which
+ * camera sensors send it and a DCMI's DMA stores it; RGB models).
+ */
+#define AUTOSCALER_PIXEL_RGB565BE 17
+
+/**
  * `autoscaler_model_info.variant`: the feature net alone at factor 1.
  */
 #define AUTOSCALER_VARIANT_SINGLE 0
@@ -350,7 +362,8 @@ typedef struct {
    */
   size_t stride_bytes;
   /**
-   * `AUTOSCALER_PIXEL_GRAY8` or `AUTOSCALER_PIXEL_RGB8`, as the model takes.
+   * `AUTOSCALER_PIXEL_GRAY8` for a gray model; `AUTOSCALER_PIXEL_RGB8`,
+   * `AUTOSCALER_PIXEL_RGB565LE` or `AUTOSCALER_PIXEL_RGB565BE` for an RGB model.
    */
   int32_t format;
 } autoscaler_image;

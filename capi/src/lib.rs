@@ -99,6 +99,8 @@ unsafe fn image_view<'a>(image: &AutoscalerImage) -> Result<ImageView<'a>, Statu
     let format = match image.format {
         AUTOSCALER_PIXEL_GRAY8 => PixelFormat::Gray8,
         AUTOSCALER_PIXEL_RGB8 => PixelFormat::Rgb8,
+        AUTOSCALER_PIXEL_RGB565LE => PixelFormat::Rgb565Le,
+        AUTOSCALER_PIXEL_RGB565BE => PixelFormat::Rgb565Be,
         _ => return Err(Status::Image),
     };
     // SAFETY: the caller's contract.

@@ -30,6 +30,12 @@ pub const AUTOSCALER_KERNEL_PAIRS: i32 = 2;
 pub const AUTOSCALER_PIXEL_GRAY8: i32 = 1;
 /// `autoscaler_image.format`: three bytes per pixel, R, G, B (RGB models).
 pub const AUTOSCALER_PIXEL_RGB8: i32 = 3;
+/// `autoscaler_image.format`: two bytes per pixel, a little-endian 16-bit `R5 G6 B5` word (a
+/// frame buffer's order; RGB models, read through NUMERICS.md §1's expansion).
+pub const AUTOSCALER_PIXEL_RGB565LE: i32 = 16;
+/// `autoscaler_image.format`: two bytes per pixel, the same word big-endian (the order in which
+/// camera sensors send it and a DCMI's DMA stores it; RGB models).
+pub const AUTOSCALER_PIXEL_RGB565BE: i32 = 17;
 
 /// How to run an extraction. All-zero is not valid (a tile side of 0); start from
 /// `autoscaler_config_tiles` or `autoscaler_config_streamed`, or set the fields.
@@ -68,7 +74,8 @@ pub struct AutoscalerImage {
     pub height: usize,
     /// Bytes from one row to the next, at least `width * bpp`.
     pub stride_bytes: usize,
-    /// `AUTOSCALER_PIXEL_GRAY8` or `AUTOSCALER_PIXEL_RGB8`, as the model takes.
+    /// `AUTOSCALER_PIXEL_GRAY8` for a gray model; `AUTOSCALER_PIXEL_RGB8`,
+    /// `AUTOSCALER_PIXEL_RGB565LE` or `AUTOSCALER_PIXEL_RGB565BE` for an RGB model.
     pub format: i32,
 }
 

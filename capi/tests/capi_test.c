@@ -396,6 +396,52 @@ int main(int argc, char **argv) {
     EXPECT(autoscaler_extract(&model, &image, &streamed, scratch, streamed_len, autoscaler_digest_sink, &d),
            AUTOSCALER_STATUS_OK);
     CHECK(d.value == rust_digest);
+
+    /* RGB565 read in place (a camera's DMA buffer): the digest of its RGB8 expansion
+       (NUMERICS.md §1), both byte orders; a stride short of two bytes a pixel is refused. */
+    if (info.input_format == AUTOSCALER_PIXEL_RGB8) {
+        size_t n = width * height;
+        uint8_t *expanded = malloc(3 * n), *le = malloc(2 * n), *be = malloc(2 * n);
+        for (size_t i = 0; i < n; i++) {
+            const uint8_t *p = pixels + 3 * i;
+            unsigned v = ((unsigned)(p[0] >> 3) << 11) | ((unsigned)(p[1] >> 2) << 5) | (p[2] >> 3);
+            unsigned r5 = v >> 11, g6 = (v >> 5) & 63, b5 = v & 31;
+            expanded[3 * i] = (uint8_t)((r5 << 3) | (r5 >> 2));
+            expanded[3 * i + 1] = (uint8_t)((g6 << 2) | (g6 >> 4));
+            expanded[3 * i + 2] = (uint8_t)((b5 << 3) | (b5 >> 2));
+            le[2 * i] = (uint8_t)(v & 0xff);
+            le[2 * i + 1] = (uint8_t)(v >> 8);
+            be[2 * i] = (uint8_t)(v >> 8);
+            be[2 * i + 1] = (uint8_t)(v & 0xff);
+        }
+        autoscaler_image rgb = {expanded, 3 * n, width, height, 3 * width, AUTOSCALER_PIXEL_RGB8};
+        autoscaler_image views[2] = {{le, 2 * n, width, height, 2 * width, AUTOSCALER_PIXEL_RGB565LE},
+                                     {be, 2 * n, width, height, 2 * width, AUTOSCALER_PIXEL_RGB565BE}};
+        autoscaler_digest_init(&d, width);
+        EXPECT(autoscaler_extract(&model, &rgb, &tiles, scratch, scratch_len, autoscaler_digest_sink, &d),
+               AUTOSCALER_STATUS_OK);
+        uint64_t expected = d.value;
+        for (int v = 0; v < 2; v++) {
+            autoscaler_digest_init(&d, width);
+            EXPECT(autoscaler_extract(&model, &views[v], &tiles, scratch, scratch_len,
+                                      autoscaler_digest_sink, &d),
+                   AUTOSCALER_STATUS_OK);
+            CHECK(d.value == expected);
+            autoscaler_digest_init(&d, width);
+            EXPECT(autoscaler_extract(&model, &views[v], &streamed, scratch, streamed_len,
+                                      autoscaler_digest_sink, &d),
+                   AUTOSCALER_STATUS_OK);
+            CHECK(d.value == expected);
+            autoscaler_image short_row = views[v];
+            short_row.stride_bytes = 2 * width - 1;
+            EXPECT(autoscaler_extract(&model, &short_row, &tiles, scratch, scratch_len, never_called,
+                                      &calls),
+                   AUTOSCALER_STATUS_IMAGE);
+        }
+        free(expanded);
+        free(le);
+        free(be);
+    }
     /* Two parts of the run, each with its own call, add up to the whole map. */
     autoscaler_digest_init(&d, width);
     for (size_t part = 0; part < 2; part++) {

@@ -1,7 +1,7 @@
 //! Build script: puts memory.x on the linker path and computes on the host, with the engine
 //! itself, what the firmware's statics must hold for the embedded model at the camera's
-//! 160×120 (OUT_DIR/config.rs): the plan's scratch, the prepared tables, the blob's length and
-//! the pixel format the model takes.
+//! 160×120 (OUT_DIR/config.rs): the plan's scratch, the prepared tables and the blob's length.
+//! The engine reads the camera's RGB565 frame in place, so the model must take RGB.
 //!
 //! The model is the shipped `model-weights/autoscaler-mcu-c32.asq` (tests/firmware/MODELS.md);
 //! `AUTOSCALER_STM32_MODEL` (a path, relative to the repository root if relative) embeds
@@ -49,10 +49,12 @@ fn main() {
         .unwrap_or_else(|e| fail(&format!("plan at {WIDTH}x{HEIGHT}: {e}")));
     // The kernel `ConvKernel::detect` picks on Cortex-M.
     let prepared = prepared_len(&model, ConvKernel::Pairs);
-    let format = match model.input() {
-        InputKind::Rgb => "Rgb8",
-        InputKind::Gray => "Gray8",
-    };
+    if model.input() != InputKind::Rgb {
+        fail(&format!(
+            "{}: a gray model; the firmware hands the camera's RGB565 frame to the engine as it is, which an RGB model reads",
+            model_path.display()
+        ));
+    }
 
     println!(
         "cargo:rustc-env=AUTOSCALER_STM32_MODEL_PATH={}",
@@ -69,8 +71,6 @@ fn main() {
          pub const STRIP: usize = {STRIP};\n\
          /// The embedded model's length in bytes.\n\
          pub const MODEL_LEN: usize = {model_len};\n\
-         /// Pixel format the model takes.\n\
-         pub const FORMAT: autoscaler::PixelFormat = autoscaler::PixelFormat::{format};\n\
          /// `Plan::scratch_len` of this model, size and schedule, computed on the host.\n\
          pub const SCRATCH_LEN: usize = {scratch};\n\
          /// `prepared_len` of this model for `ConvKernel::Pairs`, in i64 words.\n\

@@ -12,8 +12,8 @@
  *   RAM   0x20014000   48 KiB .data, .bss (the engine's prepared tables, 14,928 B, read on
  *                            every conv row: the fastest RAM) and the executor's task.
  * AXISRAM 0x24000000  512 KiB the engine's scratch (287,480 B: does not fit DTCM), the DCMI
- *                            frame (RGB565, DMA1 writes it: DMA1/2 reach AXI SRAM but not DTCM)
- *                            and the RGB8 image the engine reads. NOLOAD: zeroed by main.
+ *                            frame (RGB565, DMA1 writes it: DMA1/2 reach AXI SRAM but not DTCM),
+ *                            which the engine reads in place. NOLOAD: zeroed by main.
  * SRAM1   0x30000000  128 KiB D2 SRAMs, free (a second frame buffer would go here). Not used: the
  * SRAM2   0x30020000  128 KiB HAL leaves their RCC_AHB2ENR clock bits as it finds them, and AXI
  * SRAM3   0x30040000   32 KiB SRAM holds everything with room to spare.

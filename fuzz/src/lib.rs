@@ -50,9 +50,11 @@ impl TestImage {
     pub fn new(model: &Model<'_>, sizes: [u8; 3], seed: u8) -> Self {
         let width = 1 + usize::from(sizes[0] % 24);
         let height = 1 + usize::from(sizes[1] % 24);
-        let format = match model.input() {
-            InputKind::Gray => PixelFormat::Gray8,
-            InputKind::Rgb => PixelFormat::Rgb8,
+        let format = match (model.input(), seed % 4) {
+            (InputKind::Gray, _) => PixelFormat::Gray8,
+            (InputKind::Rgb, 0) => PixelFormat::Rgb565Le,
+            (InputKind::Rgb, 1) => PixelFormat::Rgb565Be,
+            (InputKind::Rgb, _) => PixelFormat::Rgb8,
         };
         let stride = width * format.bytes_per_pixel() + usize::from(sizes[2] % 4);
         let mut state = u32::from(seed) | 0x9e37_7900;

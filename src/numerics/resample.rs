@@ -331,6 +331,27 @@ pub fn upsample_q4(v_q20: i32) -> i32 {
     v_q20.wrapping_add(1 << 15) >> 16
 }
 
+/// Channel `ch` (0 R, 1 G, 2 B) of an RGB565 word as a u8 (NUMERICS.md §1): the 5- or 6-bit
+/// field with its top bits repeated below it, `r8 = r5·8 + r5/4`, `g8 = g6·4 + g6/16`, so that
+/// 0 is 0 and a full field is 255.
+#[inline(always)]
+pub fn rgb565_channel(word: u16, ch: usize) -> u8 {
+    match ch {
+        0 => {
+            let r5 = (word >> 11) as u8;
+            (r5 << 3) | (r5 >> 2)
+        }
+        1 => {
+            let g6 = ((word >> 5) & 0x3f) as u8;
+            (g6 << 2) | (g6 >> 4)
+        }
+        _ => {
+            let b5 = (word & 0x1f) as u8;
+            (b5 << 3) | (b5 >> 2)
+        }
+    }
+}
+
 /// Luma of an RGB pixel: `Y = (77·R + 150·G + 29·B + 128) >> 8` (NUMERICS.md §1).
 #[inline]
 pub fn luma(r: u8, g: u8, b: u8) -> u8 {

@@ -119,8 +119,7 @@ trap 'rm -f "$report"' EXIT
     echo "| of which the executor's main task (POOL) | DTCM | $(symbol_size '__embassy_main::POOL::') |"
     echo "| stack, reserved (memory.x; 59268 painted on qemu's M7, MODELS.md) | DTCM | $stack |"
     echo "| engine scratch (SCRATCH) | AXISRAM | $(symbol_size '::SCRATCH::') |"
-    echo "| DCMI frame, RGB565 (FRAME) | AXISRAM | $(symbol_size '::FRAME::') |"
-    echo "| engine input, RGB8 (IMAGE) | AXISRAM | $(symbol_size '::IMAGE::') |"
+    echo "| DCMI frame, RGB565, the engine's input (FRAME) | AXISRAM | $(symbol_size '::FRAME::') |"
 } >"$report"
 
 if [ "$update_docs" = 1 ]; then

@@ -1,7 +1,7 @@
 //! The autoscaler int8 engine on an STM32H743 with an OV7725 camera: every loop captures one
-//! 160×120 RGB565 frame through DCMI + DMA1 into AXI SRAM, converts it to the model's input
-//! (RGB8, or luma for a gray model), runs the planned streamed extraction with the embedded
-//! model and publishes the descriptors' digest in statics a debugger reads.
+//! 160×120 RGB565 frame through DCMI + DMA1 into AXI SRAM, runs the planned streamed extraction
+//! of the embedded model on that buffer as it is (`PixelFormat::Rgb565Be`: no converted copy)
+//! and publishes the descriptors' digest in statics a debugger reads.
 //!
 //! Built in CI for its size report (`tools/scripts/stm32h743-size.sh`, SIZE.md), not run: qemu
 //! has no STM32H7 machine. The engine's correctness and instruction counts on a Cortex-M7 are
@@ -21,7 +21,6 @@ use core::sync::atomic::{AtomicU32, Ordering};
 
 use autoscaler::conv::ConvKernel;
 use autoscaler::digest::DigestSink;
-use autoscaler::numerics::luma;
 use autoscaler::{
     extract_planned, prepared_len, ExtractConfig, ExtractError, ImageView, Model, PixelFormat,
     Plan, Prepared,
@@ -37,12 +36,10 @@ use panic_halt as _;
 mod config {
     include!(concat!(env!("OUT_DIR"), "/config.rs"));
 }
-use config::{BAND, FORMAT, HEIGHT, MODEL_LEN, PREPARED_LEN, SCRATCH_LEN, STRIP, WIDTH};
+use config::{BAND, HEIGHT, MODEL_LEN, PREPARED_LEN, SCRATCH_LEN, STRIP, WIDTH};
 
 /// Bytes of one RGB565 frame, as DCMI's DMA writes it.
 const FRAME_BYTES: usize = WIDTH * HEIGHT * 2;
-/// Bytes of the engine's input image (RGB8; a gray model uses the first third).
-const IMAGE_BYTES: usize = WIDTH * HEIGHT * 3;
 
 /// The quantized model, in flash (.rodata), read in place: FORMAT.md §2 needs no alignment.
 /// Its own symbol, so that the size report finds the blob's bytes in the ELF.
@@ -66,11 +63,6 @@ static mut SCRATCH: MaybeUninit<[i8; SCRATCH_LEN]> = MaybeUninit::uninit();
 struct Frame([u32; FRAME_BYTES / 4]);
 #[link_section = ".axisram.frame"]
 static mut FRAME: MaybeUninit<Frame> = MaybeUninit::uninit();
-
-/// The image the engine reads ([`ImageView`] borrows a whole frame of RGB8 or gray bytes; the
-/// streamed schedule reads each row more than once, so the conversion cannot be per row).
-#[link_section = ".axisram.image"]
-static mut IMAGE: MaybeUninit<[u8; IMAGE_BYTES]> = MaybeUninit::uninit();
 
 // What a debugger reads (probe-rs, gdb: the symbols are unmangled).
 /// Frames extracted so far.
@@ -103,7 +95,7 @@ enum Stage {
     Prepare = 4,
     /// The camera's I2C (SCCB) setup failed or its product id is not an OV7725's.
     Camera = 5,
-    /// `ImageView::packed` rejected the converted frame.
+    /// `ImageView::packed` rejected the frame.
     Image = 6,
     /// `extract_planned` failed.
     Extract = 7,
@@ -180,12 +172,11 @@ async fn main(_spawner: Spawner) {
     }
     // SAFETY: the only references ever made to these statics, here, once, in the only task;
     // no interrupt handler touches them.
-    let (memory, scratch, frame, image) = unsafe {
+    let (memory, scratch, frame) = unsafe {
         (
             &mut *addr_of_mut!(PREPARED),
             zeroed(addr_of_mut!(SCRATCH)),
             &mut zeroed(addr_of_mut!(FRAME)).0,
-            zeroed(addr_of_mut!(IMAGE)),
         )
     };
     let prepared = match Prepared::new(&model, kernel, memory) {
@@ -243,8 +234,10 @@ async fn main(_spawner: Spawner) {
         // SAFETY: the frame is whole cache lines of its own (`Frame`'s alignment and size).
         unsafe { core.SCB.invalidate_dcache_by_slice(&mut frame[..]) };
 
-        let input = convert(frame, image);
-        let view = match ImageView::packed(input, WIDTH, HEIGHT, FORMAT) {
+        // The OV7725 sends each pixel's high byte first and DCMI packs the first byte it
+        // receives into bits 7:0 of each word: in memory every pixel is a big-endian RGB565
+        // word, which the engine reads in place (NUMERICS.md §1 widens each field).
+        let view = match ImageView::packed(as_bytes(frame), WIDTH, HEIGHT, PixelFormat::Rgb565Be) {
             Ok(view) => view,
             Err(e) => halt(Stage::Image, &e),
         };
@@ -261,34 +254,11 @@ async fn main(_spawner: Spawner) {
     }
 }
 
-/// The RGB565 frame as the model's input, in `image`; returns the bytes the view covers.
-///
-/// The OV7725 sends each pixel's high byte first and DCMI packs the first byte it receives
-/// into bits 7:0 of each word, so pixel `2i` is bytes 0–1 of word `i`, big-endian, and pixel
-/// `2i + 1` bytes 2–3. Channels widen by replicating their top bits (`r5 → r5·8 + r5/4`), so
-/// that 0x1F is 255.
-fn convert<'i>(frame: &[u32], image: &'i mut [u8]) -> &'i [u8] {
-    let bpp = FORMAT.bytes_per_pixel();
-    for (word, out) in frame.iter().zip(image.chunks_exact_mut(2 * bpp)) {
-        let b = word.to_le_bytes();
-        for (pixel, out) in [[b[0], b[1]], [b[2], b[3]]]
-            .into_iter()
-            .zip(out.chunks_exact_mut(bpp))
-        {
-            let v = u16::from_be_bytes(pixel);
-            let (r5, g6, b5) = ((v >> 11) as u8, ((v >> 5) & 0x3f) as u8, (v & 0x1f) as u8);
-            let (r, g, b) = (
-                (r5 << 3) | (r5 >> 2),
-                (g6 << 2) | (g6 >> 4),
-                (b5 << 3) | (b5 >> 2),
-            );
-            match FORMAT {
-                PixelFormat::Rgb8 => out.copy_from_slice(&[r, g, b]),
-                PixelFormat::Gray8 => out[0] = luma(r, g, b),
-            }
-        }
-    }
-    &image[..WIDTH * HEIGHT * bpp]
+/// The frame's bytes in memory order (the DMA writes words; the engine reads bytes).
+fn as_bytes(frame: &[u32]) -> &[u8] {
+    // SAFETY: u32 has no padding and every byte of it is initialised; u8's alignment is 1;
+    // the length is the words' bytes, inside the same allocation.
+    unsafe { core::slice::from_raw_parts(frame.as_ptr().cast::<u8>(), 4 * frame.len()) }
 }
 
 /// Zeroes a NOLOAD static (startup code does not) and returns it.
