@@ -26,6 +26,10 @@ pub(crate) trait Kernel: Copy + Into<ConvKernel> {
     /// reads a strip through `mac::Blocked` (x86_64 and AArch64 only), which then gathers each pixel's patch);
     /// `false`: they run the portable loop.
     const STRIDED: bool = false;
+    /// Whether depthwise layers run pixel-major (`depthwise::by_lanes`, one pixel's channels
+    /// in vector groups) through [`Kernel::lanes`]: the vector kernels. `false`: the
+    /// channel-outer loop of `conv/depthwise.rs` (the portable kernels, the Cortex-M asm).
+    const PIXEL_MAJOR_DEPTHWISE: bool = false;
     /// The token, where this CPU runs the kernel.
     fn detect() -> Option<Self>;
     /// Words of the form [`Kernel::prepare`] writes for `layer`, `None` where the kernel
@@ -63,18 +67,6 @@ pub(crate) trait Kernel: Copy + Into<ConvKernel> {
     /// code the CPU runs from one portable loop, in a default build.
     fn lanes<Op: LaneOp>(self, op: Op) -> Op::Out {
         op.run()
-    }
-
-    /// Runs the depthwise conv of `call` over `region` and returns `true`, or returns `false`
-    /// without writing anything where the kernel has no loop of its own for the layer: the
-    /// channel-outer loop of `conv/depthwise.rs` then runs it. The vector kernels run
-    /// `depthwise::by_lanes` compiled for their features.
-    ///
-    /// # Errors
-    /// As [`Kernel::run`].
-    fn depthwise(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
-        let _ = (call, region);
-        Ok(false)
     }
 }
 
@@ -390,15 +382,26 @@ impl ConvKernel {
         self.visit(Lanes(op))
     }
 
-    /// Runs this kernel's depthwise loop on `call` (see [`Kernel::depthwise`]).
+    /// Runs the depthwise conv of `call` over `region` pixel-major on this kernel's registers
+    /// and returns `true`, or returns `false` without writing anything where the kernel keeps
+    /// the channel-outer loop ([`Kernel::PIXEL_MAJOR_DEPTHWISE`]).
+    ///
+    /// # Errors
+    /// As [`Kernel::run`].
     pub(crate) fn depthwise(self, call: Call<'_, '_>, region: &Rect) -> Result<bool, Error> {
-        struct Depthwise<'a, 'b, 'r>(Call<'a, 'b>, &'r Rect);
-        impl Visit for Depthwise<'_, '_, '_> {
-            type Out = Result<bool, Error>;
-            fn visit<K: Kernel>(self, kernel: K) -> Result<bool, Error> {
-                kernel.depthwise(self.0, self.1)
+        struct PixelMajor;
+        impl Visit for PixelMajor {
+            type Out = bool;
+            fn visit<K: Kernel>(self, _: K) -> bool {
+                K::PIXEL_MAJOR_DEPTHWISE
             }
         }
-        self.visit(Depthwise(call, region))
+        // The pixel-major loop exists where vector kernels do.
+        #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+        if self.visit(PixelMajor) {
+            return self.lanes(super::depthwise::ByLanes(call, region));
+        }
+        let _ = (call, region, PixelMajor);
+        Ok(false)
     }
 }

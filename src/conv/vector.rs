@@ -159,6 +159,7 @@ macro_rules! vector_kernel {
         impl super::kernel::Kernel for $token {
             const NAME: &'static str = $name;
             const STRIDED: bool = $strided;
+            const PIXEL_MAJOR_DEPTHWISE: bool = true;
             fn detect() -> Option<Self> {
                 $token::detect()
             }
@@ -196,13 +197,6 @@ macro_rules! vector_kernel {
                 unsafe {
                     run(op)
                 }
-            }
-            fn depthwise(
-                self,
-                call: super::kernel::Call<'_, '_>,
-                region: &Rect,
-            ) -> Result<bool, Error> {
-                self.lanes(super::depthwise::ByLanes(call, region))
             }
         }
     };
