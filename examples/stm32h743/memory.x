@@ -5,10 +5,10 @@
  * DTCM    0x20000000  128 KiB the CPU's zero-wait-state RAM, not reachable by DMA1/DMA2. Split:
  *   STACK 0x20000000   80 KiB the stack, at the bottom of DTCM, growing down towards
  *                            0x1FFFFFFF: an overflow faults (no RAM below) instead of silently
- *                            overwriting .bss. tests/firmware/MODELS.md paints 59,268 B for the
+ *                            overwriting .bss. tests/firmware/MODELS.md paints 55,972 B for the
  *                            whole qemu firmware with this model at 160×120 (an 18 KiB
  *                            filter-widening buffer of the engine included); 80 KiB is that plus
- *                            35 % for the HAL's interrupt frames and executor.
+ *                            46 % for the HAL's interrupt frames and executor.
  *   RAM   0x20014000   48 KiB .data, .bss (the engine's prepared tables, 14,928 B, read on
  *                            every conv row: the fastest RAM) and the executor's task.
  * AXISRAM 0x24000000  512 KiB the engine's scratch (287,480 B: does not fit DTCM), the DCMI

@@ -117,7 +117,7 @@ trap 'rm -f "$report"' EXIT
     echo "| .bss | DTCM | $(section_size .bss) |"
     echo "| of which the prepared tables (PREPARED) | DTCM | $(symbol_size '::PREPARED::') |"
     echo "| of which the executor's main task (POOL) | DTCM | $(symbol_size '__embassy_main::POOL::') |"
-    echo "| stack, reserved (memory.x; 59268 painted on qemu's M7, MODELS.md) | DTCM | $stack |"
+    echo "| stack, reserved (memory.x; 55972 painted on qemu's M7, MODELS.md) | DTCM | $stack |"
     echo "| engine scratch (SCRATCH) | AXISRAM | $(symbol_size '::SCRATCH::') |"
     echo "| DCMI frame, RGB565, the engine's input (FRAME) | AXISRAM | $(symbol_size '::FRAME::') |"
 } >"$report"
