@@ -8,7 +8,10 @@
 use std::mem::MaybeUninit;
 
 use autoscaler::{extract_into, ExtractConfig, ImageView, Model, PixelFormat, Plan};
-use autoscaler_c::{AutoscalerConfig, AutoscalerImage, AutoscalerModel, AutoscalerStatus};
+use autoscaler_c::{
+    AutoscalerConfig, AutoscalerImage, AutoscalerModel, AutoscalerStatus, AUTOSCALER_PIXEL_GRAY8,
+    AUTOSCALER_PIXEL_RGB565BE, AUTOSCALER_PIXEL_RGB565LE, AUTOSCALER_PIXEL_RGB8,
+};
 use autoscaler_fuzz::{resealed, take, TestImage};
 use libfuzzer_sys::fuzz_target;
 
@@ -71,11 +74,12 @@ fuzz_target!(|data: &[u8]| {
         part_count: usize::from(c[5] % 3),
     };
     // The image as C describes it: the format code, stride and length fuzzed around the true ones.
+    // 0: no such code; 1: the other channel count's byte format; else the true code.
     let format = match (c[6] % 5, image.format) {
         (0, _) => 7,
-        (1, PixelFormat::Gray8) | (2, PixelFormat::Rgb8) => 3 - 2 * i32::from(c[6] % 5 == 1),
-        (_, PixelFormat::Gray8) => 1,
-        (_, PixelFormat::Rgb8) => 3,
+        (1, PixelFormat::Gray8) => AUTOSCALER_PIXEL_RGB8,
+        (1, _) => AUTOSCALER_PIXEL_GRAY8,
+        (_, f) => c_format(f),
     };
     let c_image = AutoscalerImage {
         pixels: image.pixels.as_ptr(),
@@ -134,10 +138,11 @@ fuzz_target!(|data: &[u8]| {
         );
         return;
     }
-    let format = if c_image.format == 1 {
-        PixelFormat::Gray8
-    } else {
-        PixelFormat::Rgb8
+    let format = match c_image.format {
+        AUTOSCALER_PIXEL_GRAY8 => PixelFormat::Gray8,
+        AUTOSCALER_PIXEL_RGB565LE => PixelFormat::Rgb565Le,
+        AUTOSCALER_PIXEL_RGB565BE => PixelFormat::Rgb565Be,
+        _ => PixelFormat::Rgb8,
     };
     let view = ImageView::new(
         &image.pixels[..c_image.len],
@@ -171,3 +176,14 @@ fuzz_target!(|data: &[u8]| {
         );
     }
 });
+
+/// The C API's code of `format` (7, no format's, for one it lacks).
+fn c_format(format: PixelFormat) -> i32 {
+    match format {
+        PixelFormat::Gray8 => AUTOSCALER_PIXEL_GRAY8,
+        PixelFormat::Rgb8 => AUTOSCALER_PIXEL_RGB8,
+        PixelFormat::Rgb565Le => AUTOSCALER_PIXEL_RGB565LE,
+        PixelFormat::Rgb565Be => AUTOSCALER_PIXEL_RGB565BE,
+        _ => 7,
+    }
+}
