@@ -11,17 +11,9 @@
 # Takes run.sh's time and seconds more (profile.py without --plugin parses qemu's block log
 # instead, the same counts to 0.04 %, about 4 minutes at 160×120).
 set -euo pipefail
-fw="$(cd "$(dirname "$0")" && pwd)"
-root="$(cd "$fw/../.." && pwd)"
-cd "$root"
-die() { printf 'profile: error: %s\n' "$*" >&2; exit 1; }
-update_docs=0
-for arg in "$@"; do
-    case $arg in
-        --update-docs) update_docs=1 ;;
-        *) die "unknown argument '$arg' (usage: tests/firmware/profile.sh [--update-docs])" ;;
-    esac
-done
+name=profile
+# shellcheck source=prologue.sh
+source "$(dirname "$0")/prologue.sh" "$@"
 model=${PROFILE_MODEL:-model-weights/autoscaler-mcu-c32.asq}
 image=${PROFILE_IMAGE:-examples/data/motorcycle-left.png}
 if [ "$update_docs" = 1 ] && { [ "$model" != model-weights/autoscaler-mcu-c32.asq ] ||

@@ -1,5 +1,5 @@
-# The shared start of tests/firmware/run.sh, tests/firmware/models.sh and
-# tests/firmware-c/run.sh, sourced with the script's arguments after it sets `name` (the prefix
+# The shared start of tests/firmware/run.sh, models.sh and profile.sh, tests/firmware-c/run.sh
+# and tools/scripts/stm32h743-size.sh, sourced with the script's arguments after it sets `name` (the prefix
 # of its messages): `fw` (the script's folder), `root` (the working directory from here on),
 # `say`, `die`, and `update_docs` from the one flag the scripts take.
 fw="$(cd "$(dirname "${BASH_SOURCE[1]}")" && pwd)"

@@ -19,19 +19,9 @@
 # part has fails too), when any region's use or any line of the report grows by more than 2 %
 # over the committed SIZE.md, or when SIZE.md is missing. It modifies no tracked file.
 set -euo pipefail
-root="$(cd "$(dirname "$0")/../.." && pwd)"
-cd "$root"
 name=stm32h743-size
-say() { printf '%s: %s\n' "$name" "$*"; }
-die() { printf '%s: error: %s\n' "$name" "$*" >&2; exit 1; }
-
-update_docs=0
-for arg in "$@"; do
-    case $arg in
-        --update-docs) update_docs=1 ;;
-        *) die "unknown argument '$arg' (usage: tools/scripts/stm32h743-size.sh [--update-docs])" ;;
-    esac
-done
+# shellcheck source=../../tests/firmware/prologue.sh
+source "$(dirname "$0")/../../tests/firmware/prologue.sh" "$@"
 
 ex=examples/stm32h743
 target=thumbv7em-none-eabihf
