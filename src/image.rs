@@ -83,6 +83,17 @@ pub(crate) struct Rgb565 {
     pub big_endian: bool,
 }
 
+impl Rgb565 {
+    /// The RGB565 reader of `format`, `None` for the byte formats.
+    pub(crate) fn of(format: PixelFormat) -> Option<Rgb565> {
+        match format {
+            PixelFormat::Rgb565Le => Some(Rgb565 { big_endian: false }),
+            PixelFormat::Rgb565Be => Some(Rgb565 { big_endian: true }),
+            PixelFormat::Gray8 | PixelFormat::Rgb8 => None,
+        }
+    }
+}
+
 impl Pixels for Rgb565 {
     #[inline(always)]
     fn channels(self) -> usize {

@@ -4,7 +4,7 @@
 
 use crate::error::Error;
 use crate::format::{InputNorm, Model};
-use crate::image::{Bytes, ImageView, PixelFormat, Pixels, Rgb565};
+use crate::image::{Bytes, ImageView, Pixels, Rgb565};
 use crate::map::Frame;
 use crate::numerics::{
     bilinear_q20, input_norm_table, input_pixel, pyramid_pixel, resample_tap, ChannelSums, Tap,
@@ -22,16 +22,9 @@ impl InputTables {
     /// One pass over `image`: each channel's sums, then its table.
     pub fn measure(image: &ImageView<'_>) -> Self {
         let rows = (0..image.height()).filter_map(|y| image.row(y));
-        match image.format() {
-            PixelFormat::Gray8 | PixelFormat::Rgb8 => {
-                Self::from_rows(image.format().channels(), rows)
-            }
-            f @ (PixelFormat::Rgb565Le | PixelFormat::Rgb565Be) => {
-                let pixels = Rgb565 {
-                    big_endian: f == PixelFormat::Rgb565Be,
-                };
-                Self::from_pixels(pixels, image.width(), rows)
-            }
+        match Rgb565::of(image.format()) {
+            None => Self::from_rows(image.format().channels(), rows),
+            Some(pixels) => Self::from_pixels(pixels, image.width(), rows),
         }
     }
 
@@ -126,10 +119,10 @@ pub fn pyramid_region(
     // One loop nest, instantiated per source for the byte formats (a model without §13 reads
     // the values as they are, with no table lookup in its inner loop) and once for RGB565
     // (its per-value decoding outweighs the lookup).
-    match image.format() {
-        f @ (PixelFormat::Gray8 | PixelFormat::Rgb8) => {
+    match Rgb565::of(image.format()) {
+        None => {
             let pixels = Bytes {
-                channels: f.channels(),
+                channels: image.format().channels(),
             };
             match tables {
                 None => region_through(
@@ -152,10 +145,7 @@ pub fn pyramid_region(
                 ),
             }
         }
-        f @ (PixelFormat::Rgb565Le | PixelFormat::Rgb565Be) => {
-            let pixels = Rgb565 {
-                big_endian: f == PixelFormat::Rgb565Be,
-            };
+        Some(pixels) => {
             let read = |ch, p| tables.map_or(p, |t| t.map(ch, p));
             region_through(pixels, image, tables, read, (level_w, level_h), frame, out)
         }
